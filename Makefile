@@ -1,0 +1,33 @@
+# Each target installs what it needs first (scripts/setup.sh is idempotent), so any of them
+# works as the first command on a fresh clone.
+.PHONY: setup build run test bench fmt lint
+
+CARGO ?= cargo
+JOB ?= quick
+
+setup:
+	@bash scripts/setup.sh
+
+build: setup
+	$(CARGO) build --release --workspace --bins
+
+# The main job: the whole pipeline, embedded, on the `quick` preset.
+run: build
+	./target/release/metahrl run --job $(JOB)
+
+# Every test, in release mode: one optimised build serves the binary and the tests, and the
+# learning tests run in seconds rather than minutes.
+test: build
+	$(CARGO) test --release --workspace
+
+bench: build
+	./target/release/metahrl bench env --json
+	./target/release/metahrl bench learner --json
+	./target/release/metahrl bench transport --json
+
+fmt:
+	$(CARGO) fmt --all
+
+lint: setup
+	$(CARGO) fmt --all -- --check
+	$(CARGO) clippy --workspace --all-targets -- -D warnings

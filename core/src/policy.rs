@@ -1,0 +1,505 @@
+//! Networks as actors run them: an MLP layout over one flat weight vector, the forward pass,
+//! the Gaussian (skills) and categorical (master) heads, and the observation normaliser.
+//!
+//! Weight format (shared with the learner and with checkpoints): for each layer in order, the
+//! weight matrix `W` (out x in, row-major) then the bias `b` (out). A Gaussian policy's vector
+//! is its MLP's followed by the state-independent `log_std` (one per action). Hidden layers use
+//! tanh; the output layer is linear.
+//!
+//! The learner differentiates the same functions in its own (batched) code and checks itself
+//! against [`Mlp::forward`] in tests; this module is the reference.
+
+use serde::{Deserialize, Serialize};
+
+use crate::rng::Rng;
+
+/// Layer sizes of an MLP: input, hidden..., output.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct MlpShape {
+    pub sizes: Vec<usize>,
+}
+
+/// One layer's place in the flat vector.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LayerSpan {
+    pub n_in: usize,
+    pub n_out: usize,
+    /// Offset of `W` (n_out x n_in, row-major).
+    pub w: usize,
+    /// Offset of `b` (n_out).
+    pub b: usize,
+}
+
+impl MlpShape {
+    pub fn new(input: usize, hidden: &[usize], output: usize) -> Self {
+        let mut sizes = Vec::with_capacity(hidden.len() + 2);
+        sizes.push(input);
+        sizes.extend_from_slice(hidden);
+        sizes.push(output);
+        MlpShape { sizes }
+    }
+
+    pub fn input(&self) -> usize {
+        self.sizes[0]
+    }
+
+    pub fn output(&self) -> usize {
+        *self.sizes.last().expect("an MlpShape always has input and output sizes")
+    }
+
+    /// The widest layer, for scratch buffers.
+    pub fn max_width(&self) -> usize {
+        self.sizes.iter().copied().max().unwrap_or(0)
+    }
+
+    pub fn layers(&self) -> impl Iterator<Item = LayerSpan> + '_ {
+        let mut offset = 0;
+        self.sizes.windows(2).map(move |w| {
+            let (n_in, n_out) = (w[0], w[1]);
+            let span = LayerSpan { n_in, n_out, w: offset, b: offset + n_in * n_out };
+            offset += n_in * n_out + n_out;
+            span
+        })
+    }
+
+    pub fn n_params(&self) -> usize {
+        self.sizes.windows(2).map(|w| w[0] * w[1] + w[1]).sum()
+    }
+
+    /// Seeded initialisation: weights uniform with variance `gain^2 / fan_in` (gain 1 for hidden
+    /// layers, `out_gain` for the last, small for policy means as in CleanRL); biases zero.
+    pub fn init(&self, rng: &mut Rng, out_gain: f64) -> Vec<f32> {
+        let mut params = vec![0.0f32; self.n_params()];
+        let n_layers = self.sizes.len() - 1;
+        for (i, l) in self.layers().enumerate() {
+            let gain = if i + 1 == n_layers { out_gain } else { 1.0 };
+            let bound = gain * (3.0 / l.n_in as f64).sqrt();
+            for w in &mut params[l.w..l.w + l.n_in * l.n_out] {
+                *w = rng.uniform(-bound, bound) as f32;
+            }
+        }
+        params
+    }
+}
+
+/// Reusable activations for [`Mlp::forward`], so inference allocates nothing per step.
+#[derive(Debug, Clone, Default)]
+pub struct Scratch {
+    a: Vec<f32>,
+    b: Vec<f32>,
+}
+
+impl Scratch {
+    pub fn for_shape(shape: &MlpShape) -> Self {
+        Scratch { a: vec![0.0; shape.max_width()], b: vec![0.0; shape.max_width()] }
+    }
+}
+
+/// An MLP: its shape and flat weights (f32, as shipped to actors).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Mlp {
+    pub shape: MlpShape,
+    pub params: Vec<f32>,
+}
+
+/// A weight vector that does not fit its shape.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum WeightError {
+    #[error("{what}: expected {expected} parameters, got {got}")]
+    Length { what: &'static str, expected: usize, got: usize },
+    #[error("{what}: parameter {index} is not finite")]
+    NonFinite { what: &'static str, index: usize },
+    #[error("{what}: {reason}")]
+    Shape { what: &'static str, reason: String },
+}
+
+fn check_params(what: &'static str, params: &[f32], expected: usize) -> Result<(), WeightError> {
+    if params.len() != expected {
+        return Err(WeightError::Length { what, expected, got: params.len() });
+    }
+    if let Some(index) = params.iter().position(|p| !p.is_finite()) {
+        return Err(WeightError::NonFinite { what, index });
+    }
+    Ok(())
+}
+
+fn check_shape(what: &'static str, shape: &MlpShape) -> Result<(), WeightError> {
+    if shape.sizes.len() < 2 || shape.sizes.contains(&0) {
+        return Err(WeightError::Shape { what, reason: format!("bad layer sizes {:?}", shape.sizes) });
+    }
+    Ok(())
+}
+
+impl Mlp {
+    pub fn new(shape: MlpShape, params: Vec<f32>) -> Result<Self, WeightError> {
+        check_shape("mlp", &shape)?;
+        check_params("mlp", &params, shape.n_params())?;
+        Ok(Mlp { shape, params })
+    }
+
+    /// `out = f(input)`; `input.len()` and `out.len()` must match the shape.
+    pub fn forward(&self, input: &[f32], out: &mut [f32], scratch: &mut Scratch) {
+        forward(&self.shape, &self.params, input, out, scratch);
+    }
+}
+
+/// The MLP forward pass over a flat weight slice (see the module doc for the layout).
+pub fn forward(shape: &MlpShape, params: &[f32], input: &[f32], out: &mut [f32], scratch: &mut Scratch) {
+    debug_assert_eq!(input.len(), shape.input());
+    debug_assert_eq!(out.len(), shape.output());
+    let width = shape.max_width();
+    if scratch.a.len() < width {
+        scratch.a.resize(width, 0.0);
+        scratch.b.resize(width, 0.0);
+    }
+    let n_layers = shape.sizes.len() - 1;
+    scratch.a[..input.len()].copy_from_slice(input);
+    for (i, l) in shape.layers().enumerate() {
+        let (src, dst) = (&scratch.a[..l.n_in], &mut scratch.b[..l.n_out]);
+        let w = &params[l.w..l.w + l.n_in * l.n_out];
+        let b = &params[l.b..l.b + l.n_out];
+        for (o, d) in dst.iter_mut().enumerate() {
+            let row = &w[o * l.n_in..(o + 1) * l.n_in];
+            let s: f32 = row.iter().zip(src).map(|(w, x)| w * x).sum();
+            *d = s + b[o];
+        }
+        if i + 1 < n_layers {
+            for d in dst.iter_mut() {
+                *d = d.tanh();
+            }
+        }
+        std::mem::swap(&mut scratch.a, &mut scratch.b);
+    }
+    out.copy_from_slice(&scratch.a[..shape.output()]);
+}
+
+/// The output head of a policy network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Head {
+    /// Diagonal Gaussian with a state-independent log-std (skills).
+    Gaussian { act_dim: usize },
+    /// Softmax over `n` discrete choices (the master over the skills).
+    Categorical { n: usize },
+}
+
+/// A policy network: MLP plus head. For [`Head::Gaussian`] the `log_std` follows the MLP
+/// weights in the same flat vector (`params.len() == shape.n_params() + act_dim`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyNet {
+    pub shape: MlpShape,
+    pub head: Head,
+    pub params: Vec<f32>,
+}
+
+impl PolicyNet {
+    pub fn n_params(shape: &MlpShape, head: Head) -> usize {
+        match head {
+            Head::Gaussian { act_dim } => shape.n_params() + act_dim,
+            Head::Categorical { .. } => shape.n_params(),
+        }
+    }
+
+    pub fn new(shape: MlpShape, head: Head, params: Vec<f32>) -> Result<Self, WeightError> {
+        check_shape("policy", &shape)?;
+        let out = match head {
+            Head::Gaussian { act_dim } => act_dim,
+            Head::Categorical { n } => n,
+        };
+        if shape.output() != out {
+            return Err(WeightError::Shape {
+                what: "policy",
+                reason: format!("head wants {out} outputs, mlp has {}", shape.output()),
+            });
+        }
+        check_params("policy", &params, Self::n_params(&shape, head))?;
+        Ok(PolicyNet { shape, head, params })
+    }
+
+    /// The action dimension (Gaussian) or number of choices (categorical).
+    pub fn out_dim(&self) -> usize {
+        self.shape.output()
+    }
+
+    /// The state-independent log-std of a Gaussian policy (empty for categorical).
+    pub fn log_std(&self) -> &[f32] {
+        &self.params[self.shape.n_params()..]
+    }
+}
+
+/// Frozen observation normalisation as actors apply it: `clip((x - mean) * inv_std)`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ObsNormalizer {
+    pub mean: Vec<f32>,
+    pub inv_std: Vec<f32>,
+    pub clip: f32,
+}
+
+impl ObsNormalizer {
+    /// The identity normaliser (before any statistics exist).
+    pub fn identity(dim: usize) -> Self {
+        ObsNormalizer { mean: vec![0.0; dim], inv_std: vec![1.0; dim], clip: f32::INFINITY }
+    }
+
+    pub fn apply(&self, obs: &[f32], out: &mut [f32]) {
+        for (((o, &x), &m), &s) in out.iter_mut().zip(obs).zip(&self.mean).zip(&self.inv_std) {
+            *o = ((x - m) * s).clamp(-self.clip, self.clip);
+        }
+    }
+}
+
+/// Running mean and variance (Chan et al.'s parallel update), in f64. The learner owns one
+/// per policy, updates it from each batch in task order, and ships [`RunningMeanStd::frozen`]
+/// with the weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunningMeanStd {
+    pub count: f64,
+    pub mean: Vec<f64>,
+    pub var: Vec<f64>,
+}
+
+impl RunningMeanStd {
+    pub const EPS: f64 = 1e-8;
+    pub const CLIP: f32 = 10.0;
+
+    pub fn new(dim: usize) -> Self {
+        RunningMeanStd { count: 0.0, mean: vec![0.0; dim], var: vec![1.0; dim] }
+    }
+
+    /// Folds in a batch of observations, `batch.len() == n * dim`.
+    pub fn update(&mut self, batch: &[f32]) {
+        let dim = self.mean.len();
+        if dim == 0 || batch.is_empty() {
+            return;
+        }
+        let n = (batch.len() / dim) as f64;
+        let mut b_mean = vec![0.0f64; dim];
+        for row in batch.chunks_exact(dim) {
+            for (m, &x) in b_mean.iter_mut().zip(row) {
+                *m += x as f64;
+            }
+        }
+        b_mean.iter_mut().for_each(|m| *m /= n);
+        let mut b_var = vec![0.0f64; dim];
+        for row in batch.chunks_exact(dim) {
+            for ((v, &x), m) in b_var.iter_mut().zip(row).zip(&b_mean) {
+                *v += (x as f64 - m).powi(2);
+            }
+        }
+        b_var.iter_mut().for_each(|v| *v /= n);
+        if self.count == 0.0 {
+            self.mean = b_mean;
+            self.var = b_var;
+            self.count = n;
+            return;
+        }
+        let total = self.count + n;
+        for i in 0..dim {
+            let delta = b_mean[i] - self.mean[i];
+            let m2 = self.var[i] * self.count + b_var[i] * n + delta * delta * self.count * n / total;
+            self.mean[i] += delta * n / total;
+            self.var[i] = m2 / total;
+        }
+        self.count = total;
+    }
+
+    /// The normaliser actors apply, frozen at the current statistics.
+    pub fn frozen(&self) -> ObsNormalizer {
+        if self.count == 0.0 {
+            return ObsNormalizer::identity(self.mean.len());
+        }
+        ObsNormalizer {
+            mean: self.mean.iter().map(|&m| m as f32).collect(),
+            inv_std: self.var.iter().map(|&v| (1.0 / (v + Self::EPS).sqrt()) as f32).collect(),
+            clip: Self::CLIP,
+        }
+    }
+}
+
+/// ln(2 pi) / 2, the Gaussian log-density constant per dimension.
+pub const HALF_LN_2PI: f64 = 0.918_938_533_204_672_8;
+
+/// Log-density of `action` under N(mean, exp(log_std)^2), summed over dimensions, in f64.
+pub fn gaussian_log_prob(mean: &[f32], log_std: &[f32], action: &[f32]) -> f64 {
+    mean.iter()
+        .zip(log_std)
+        .zip(action)
+        .map(|((&m, &ls), &a)| {
+            let z = (a as f64 - m as f64) * (-(ls as f64)).exp();
+            -0.5 * z * z - ls as f64 - HALF_LN_2PI
+        })
+        .sum()
+}
+
+/// Log-softmax of `logits` at `index`, in f64.
+pub fn categorical_log_prob(logits: &[f32], index: usize) -> f64 {
+    let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64;
+    let lse = max + logits.iter().map(|&l| (l as f64 - max).exp()).sum::<f64>().ln();
+    logits[index] as f64 - lse
+}
+
+/// What one policy decision returns.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Decision {
+    pub log_prob: f32,
+    pub value: f32,
+}
+
+/// A policy ready to act: weights, critic and normaliser, with scratch space. One per worker
+/// thread; acting allocates nothing.
+#[derive(Debug, Clone)]
+pub struct Actor {
+    pub policy: PolicyNet,
+    pub critic: Mlp,
+    pub normalizer: ObsNormalizer,
+    scratch: Scratch,
+    norm_obs: Vec<f32>,
+    out: Vec<f32>,
+    value: [f32; 1],
+}
+
+impl Actor {
+    pub fn new(policy: PolicyNet, critic: Mlp, normalizer: ObsNormalizer) -> Result<Self, WeightError> {
+        let dim = policy.shape.input();
+        if critic.shape.input() != dim || critic.shape.output() != 1 {
+            return Err(WeightError::Shape {
+                what: "critic",
+                reason: format!("expected {dim} inputs and 1 output, got {:?}", critic.shape.sizes),
+            });
+        }
+        if normalizer.mean.len() != dim || normalizer.inv_std.len() != dim {
+            return Err(WeightError::Shape { what: "normalizer", reason: format!("expected {dim} entries") });
+        }
+        let width = policy.shape.max_width().max(critic.shape.max_width());
+        let out = vec![0.0; policy.out_dim()];
+        Ok(Actor {
+            policy,
+            critic,
+            normalizer,
+            scratch: Scratch { a: vec![0.0; width], b: vec![0.0; width] },
+            norm_obs: vec![0.0; dim],
+            out,
+            value: [0.0],
+        })
+    }
+
+    /// The critic's value of a raw observation.
+    pub fn value(&mut self, obs: &[f32]) -> f32 {
+        self.normalizer.apply(obs, &mut self.norm_obs);
+        forward(&self.critic.shape, &self.critic.params, &self.norm_obs, &mut self.value, &mut self.scratch);
+        self.value[0]
+    }
+
+    /// Samples a Gaussian action into `action` (unclipped; clip when sending to the simulator).
+    /// With `deterministic`, returns the mean. Draws exactly `act_dim` normals unless
+    /// deterministic, so RNG consumption is a function of the call sequence alone.
+    pub fn act_gaussian(&mut self, obs: &[f32], rng: &mut Rng, deterministic: bool, action: &mut [f32]) -> Decision {
+        debug_assert!(matches!(self.policy.head, Head::Gaussian { .. }));
+        self.normalizer.apply(obs, &mut self.norm_obs);
+        let n = self.policy.shape.n_params();
+        forward(&self.policy.shape, &self.policy.params[..n], &self.norm_obs, &mut self.out, &mut self.scratch);
+        let log_std = &self.policy.params[n..];
+        for ((a, &m), &ls) in action.iter_mut().zip(&self.out).zip(log_std) {
+            *a = if deterministic { m } else { m + ls.exp() * rng.normal() as f32 };
+        }
+        let log_prob = gaussian_log_prob(&self.out, log_std, action) as f32;
+        forward(&self.critic.shape, &self.critic.params, &self.norm_obs, &mut self.value, &mut self.scratch);
+        Decision { log_prob, value: self.value[0] }
+    }
+
+    /// Samples a categorical choice (one uniform draw), or the arg-max with `deterministic`.
+    pub fn act_categorical(&mut self, obs: &[f32], rng: &mut Rng, deterministic: bool) -> (usize, Decision) {
+        debug_assert!(matches!(self.policy.head, Head::Categorical { .. }));
+        self.normalizer.apply(obs, &mut self.norm_obs);
+        forward(&self.policy.shape, &self.policy.params, &self.norm_obs, &mut self.out, &mut self.scratch);
+        let n = self.out.len();
+        let choice = if deterministic {
+            (0..n).fold(0, |best, i| if self.out[i] > self.out[best] { i } else { best })
+        } else {
+            let u = rng.next_f64();
+            let mut acc = 0.0;
+            let mut pick = n - 1;
+            for i in 0..n {
+                acc += categorical_log_prob(&self.out, i).exp();
+                if u < acc {
+                    pick = i;
+                    break;
+                }
+            }
+            pick
+        };
+        let log_prob = categorical_log_prob(&self.out, choice) as f32;
+        forward(&self.critic.shape, &self.critic.params, &self.norm_obs, &mut self.value, &mut self.scratch);
+        (choice, Decision { log_prob, value: self.value[0] })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn layout_counts_and_offsets() {
+        let s = MlpShape::new(27, &[64, 64, 64], 8);
+        assert_eq!(s.n_params(), 27 * 64 + 64 + 2 * (64 * 64 + 64) + 64 * 8 + 8);
+        let spans: Vec<LayerSpan> = s.layers().collect();
+        assert_eq!(spans[0], LayerSpan { n_in: 27, n_out: 64, w: 0, b: 27 * 64 });
+        assert_eq!(spans[1].w, 27 * 64 + 64);
+    }
+
+    #[test]
+    fn forward_matches_hand_computation() {
+        // 2 -> 2 (tanh) -> 1, hand-set weights.
+        let shape = MlpShape::new(2, &[2], 1);
+        let params = vec![1.0, 2.0, -1.0, 0.5, 0.1, -0.2, 3.0, -4.0, 0.25];
+        let mlp = Mlp::new(shape.clone(), params).unwrap();
+        let mut out = [0.0];
+        mlp.forward(&[0.3, -0.7], &mut out, &mut Scratch::for_shape(&shape));
+        let h0 = (0.3f32 * 1.0 + -0.7 * 2.0 + 0.1).tanh();
+        let h1 = (-0.3f32 + -0.7 * 0.5 - 0.2).tanh();
+        assert!((out[0] - (3.0 * h0 - 4.0 * h1 + 0.25)).abs() < 1e-6);
+    }
+
+    #[test]
+    fn bad_weights_are_named() {
+        let shape = MlpShape::new(2, &[2], 1);
+        assert!(matches!(Mlp::new(shape.clone(), vec![0.0; 3]), Err(WeightError::Length { expected: 9, got: 3, .. })));
+        let mut p = vec![0.0; 9];
+        p[4] = f32::NAN;
+        assert!(matches!(Mlp::new(shape, p), Err(WeightError::NonFinite { index: 4, .. })));
+    }
+
+    #[test]
+    fn running_stats_match_two_pass() {
+        let mut r = Rng::new(1);
+        let data: Vec<f32> = (0..3 * 100).map(|_| r.uniform(-2.0, 5.0) as f32).collect();
+        let mut rms = RunningMeanStd::new(3);
+        rms.update(&data[..3 * 37]);
+        rms.update(&data[3 * 37..]);
+        for d in 0..3 {
+            let xs: Vec<f64> = data.chunks(3).map(|c| c[d] as f64).collect();
+            let mean = xs.iter().sum::<f64>() / 100.0;
+            let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / 100.0;
+            assert!((rms.mean[d] - mean).abs() < 1e-9 && (rms.var[d] - var).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn categorical_sampling_follows_probabilities() {
+        let shape = MlpShape::new(1, &[], 3);
+        // Zero weights, biases are the logits.
+        let policy =
+            PolicyNet::new(shape.clone(), Head::Categorical { n: 3 }, vec![0.0, 0.0, 0.0, 0.0, 1.0, 2.0]).unwrap();
+        let critic = Mlp::new(MlpShape::new(1, &[], 1), vec![0.0, 0.0]).unwrap();
+        let mut actor = Actor::new(policy, critic, ObsNormalizer::identity(1)).unwrap();
+        let mut rng = Rng::new(9);
+        let mut counts = [0usize; 3];
+        for _ in 0..30_000 {
+            counts[actor.act_categorical(&[0.0], &mut rng, false).0] += 1;
+        }
+        let z = 1.0 + 1f64.exp() + 2f64.exp();
+        for (i, c) in counts.iter().enumerate() {
+            let p = (i as f64).exp() / z;
+            assert!((*c as f64 / 30_000.0 - p).abs() < 0.01, "{counts:?}");
+        }
+    }
+}

@@ -1,0 +1,146 @@
+//! What a rollout is asked to do. A [`RolloutTask`] is everything an actor needs and nothing
+//! it may remember: the trajectory it returns is a pure function of the task.
+
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::EnvConfig;
+use crate::policy::{Mlp, ObsNormalizer, PolicyNet};
+
+/// The four skills, in the order the master indexes them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+pub enum SkillDirection {
+    #[serde(rename = "+x")]
+    PlusX,
+    #[serde(rename = "-x")]
+    MinusX,
+    #[serde(rename = "+y")]
+    PlusY,
+    #[serde(rename = "-y")]
+    MinusY,
+}
+
+impl SkillDirection {
+    pub const ALL: [SkillDirection; 4] =
+        [SkillDirection::PlusX, SkillDirection::MinusX, SkillDirection::PlusY, SkillDirection::MinusY];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            SkillDirection::PlusX => "+x",
+            SkillDirection::MinusX => "-x",
+            SkillDirection::PlusY => "+y",
+            SkillDirection::MinusY => "-y",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|d| d.name() == name)
+    }
+
+    pub fn index(self) -> usize {
+        self as usize
+    }
+
+    /// The paper's reward: velocity along the direction minus twice the drift across it.
+    /// `r_+x = v_x - 2|v_y|`, `r_-x = -v_x - 2|v_y|`, `r_+y = v_y - 2|v_x|`, `r_-y = -v_y - 2|v_x|`.
+    pub fn reward(self, vx: f64, vy: f64) -> f64 {
+        match self {
+            SkillDirection::PlusX => vx - 2.0 * vy.abs(),
+            SkillDirection::MinusX => -vx - 2.0 * vy.abs(),
+            SkillDirection::PlusY => vy - 2.0 * vx.abs(),
+            SkillDirection::MinusY => -vy - 2.0 * vx.abs(),
+        }
+    }
+}
+
+/// The two mazes of the paper's Figure 1 (Maze 2 is Maze 1 reflected).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MazeId {
+    Maze1,
+    Maze2,
+}
+
+/// A policy as shipped to actors: versioned weights, critic and frozen normaliser.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyBundle {
+    /// Increases with every learner update; actors cache bundles by (policy id, version).
+    pub version: u64,
+    pub policy: PolicyNet,
+    pub critic: Mlp,
+    pub normalizer: ObsNormalizer,
+}
+
+/// Reward options of the skill tasks; the rllab extras are off by default.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SkillRewardOptions {
+    /// rllab: 0.005 * sum((a / half_range)^2), here on actions in [-1, 1].
+    pub ctrl_cost_weight: f64,
+    /// rllab: 0.0005 * sum(clip(cfrc_ext, -1, 1)^2).
+    pub contact_cost_weight: f64,
+    /// rllab: 0.05 per step alive.
+    pub survive_bonus: f64,
+}
+
+impl Default for SkillRewardOptions {
+    fn default() -> Self {
+        SkillRewardOptions { ctrl_cost_weight: 0.0, contact_cost_weight: 0.0, survive_bonus: 0.0 }
+    }
+}
+
+/// What the environment is.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TaskKind {
+    /// A locomotion skill on the empty floor; the task's policy is a Gaussian skill policy.
+    Skill { direction: SkillDirection, reward: SkillRewardOptions },
+    /// The maze; the task's policy is the categorical master over the four frozen skills
+    /// (indexed by [`SkillDirection::index`]), each run for `skill_horizon` env steps.
+    Maze { maze: MazeId, skill_horizon: u32, skills: [Arc<PolicyBundle>; 4], deterministic_skills: bool },
+}
+
+/// How much to collect.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum RolloutLength {
+    /// Whole episodes (each ends by termination or the time limit).
+    Episodes(u32),
+    /// A fixed number of policy decisions; the last episode may be cut (truncated).
+    Steps(u32),
+}
+
+/// One unit of actor work.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RolloutTask {
+    /// Unique within a job; results are consumed in task-id order.
+    pub task_id: u64,
+    /// Seeds reset noise and action sampling of every episode in the task.
+    pub seed: u64,
+    pub env: EnvConfig,
+    pub kind: TaskKind,
+    /// The acting policy (skill or master).
+    pub policy: Arc<PolicyBundle>,
+    pub length: RolloutLength,
+    /// Time limit in env steps (1000 for skills, 10,000 for the maze by default).
+    pub max_episode_steps: u32,
+    /// Act with the mean (Gaussian) or arg-max (categorical) instead of sampling.
+    pub deterministic: bool,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rewards_follow_the_paper() {
+        let (vx, vy) = (0.7, -0.2);
+        assert_eq!(SkillDirection::PlusX.reward(vx, vy), 0.7 - 0.4);
+        assert_eq!(SkillDirection::MinusX.reward(vx, vy), -0.7 - 0.4);
+        assert_eq!(SkillDirection::PlusY.reward(vx, vy), -0.2 - 1.4);
+        assert_eq!(SkillDirection::MinusY.reward(vx, vy), 0.2 - 1.4);
+        for d in SkillDirection::ALL {
+            assert_eq!(SkillDirection::from_name(d.name()), Some(d));
+            assert_eq!(SkillDirection::ALL[d.index()], d);
+        }
+    }
+}

@@ -1,0 +1,50 @@
+//! `metahrl`: one binary, one subcommand per role. This file only parses arguments, sets up
+//! logging and the shutdown signal, and hands over to a library's `run`.
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+mod cli;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "metahrl",
+    version,
+    about = "Meta-learned locomotion skills and a master policy for sparse-reward mazes"
+)]
+struct Args {
+    /// Log as JSON lines instead of human-readable text.
+    #[arg(long, global = true)]
+    log_json: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Run the whole pipeline embedded in one process (coordinator, learner and actors).
+    Run(cli::RunArgs),
+    /// Serve the job API (gRPC `metahrl.v1.Coordinator`).
+    Coordinator(cli::ServiceArgs),
+    /// Serve the learner, driven by a coordinator.
+    Learner(cli::ServiceArgs),
+    /// Run an actor: pull rollout tasks, stream trajectories back.
+    Actor(cli::ServiceArgs),
+    /// Render the ant in a configuration, or a maze with a path, to PNG.
+    Render(cli::RenderArgs),
+    /// Benchmarks; each prints one JSON line.
+    Bench(cli::BenchArgs),
+}
+
+fn main() -> Result<()> {
+    let args = Args::parse();
+    cli::init_tracing(args.log_json);
+    match args.command {
+        Command::Run(a) => cli::run(a),
+        Command::Coordinator(a) => cli::not_yet("coordinator", "the coordinator issue (#6)", &a),
+        Command::Learner(a) => cli::not_yet("learner", "the coordinator issue (#6)", &a),
+        Command::Actor(a) => cli::not_yet("actor", "the actors and transport issue (#5)", &a),
+        Command::Render(a) => cli::render(a),
+        Command::Bench(a) => cli::bench(a),
+    }
+}
