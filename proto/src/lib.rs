@@ -1,5 +1,18 @@
 //! `metahrl-proto`: the wire contract between coordinator, learner and actors.
 //!
-//! The `.proto` files under `proto/proto/` are compiled here (protox, no protoc) and the
-//! generated code never leaves this crate: other crates use `metahrl-core` domain types through
-//! validating `TryFrom` conversions.
+//! - `proto/metahrl/v1/*.proto`: the services and messages, compiled at build time with protox
+//!   (no protoc) into [`pb`]. Generated code stays inside this crate's [`pb`] module.
+//! - [`convert`]: validating conversions between wire messages and `metahrl-core` domain
+//!   types; a bad message becomes a [`convert::WireError`] that names the offending field.
+//! - [`FILE_DESCRIPTOR_SET`]: the encoded descriptors, served by gRPC reflection.
+
+pub mod convert;
+
+/// Generated prost messages and tonic services of package `metahrl.v1`.
+pub mod pb {
+    #![allow(clippy::all, missing_docs)]
+    tonic::include_proto!("metahrl.v1");
+}
+
+/// Encoded `FileDescriptorSet` of every `.proto` in this crate, for server reflection.
+pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/metahrl_descriptor.bin"));
