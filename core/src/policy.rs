@@ -144,7 +144,38 @@ impl Mlp {
 }
 
 /// The MLP forward pass over a flat weight slice (see the module doc for the layout).
+///
+/// On x86-64 CPUs with AVX the same code runs compiled for AVX: wider registers, the same
+/// operations in the same order (no fused multiply-add), so the results are identical bit for
+/// bit on every machine.
 pub fn forward(shape: &MlpShape, params: &[f32], input: &[f32], out: &mut [f32], scratch: &mut Scratch) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: the CPU supports AVX, checked just above.
+        unsafe { forward_avx(shape, params, input, out, scratch) };
+        return;
+    }
+    forward_impl(shape, params, input, out, scratch, matvec_portable);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+fn forward_avx(shape: &MlpShape, params: &[f32], input: &[f32], out: &mut [f32], scratch: &mut Scratch) {
+    forward_impl(shape, params, input, out, scratch, |w, x, b, y| {
+        // SAFETY: this function only runs on CPUs with AVX (see `forward`).
+        unsafe { avx::matvec(w, x, b, y) }
+    });
+}
+
+#[inline(always)]
+fn forward_impl(
+    shape: &MlpShape,
+    params: &[f32],
+    input: &[f32],
+    out: &mut [f32],
+    scratch: &mut Scratch,
+    matvec: impl Fn(&[f32], &[f32], &[f32], &mut [f32]),
+) {
     debug_assert_eq!(input.len(), shape.input());
     debug_assert_eq!(out.len(), shape.output());
     let width = shape.max_width();
@@ -158,19 +189,141 @@ pub fn forward(shape: &MlpShape, params: &[f32], input: &[f32], out: &mut [f32],
         let (src, dst) = (&scratch.a[..l.n_in], &mut scratch.b[..l.n_out]);
         let w = &params[l.w..l.w + l.n_in * l.n_out];
         let b = &params[l.b..l.b + l.n_out];
-        for (o, d) in dst.iter_mut().enumerate() {
-            let row = &w[o * l.n_in..(o + 1) * l.n_in];
-            let s: f32 = row.iter().zip(src).map(|(w, x)| w * x).sum();
-            *d = s + b[o];
-        }
+        matvec(w, src, b, dst);
         if i + 1 < n_layers {
             for d in dst.iter_mut() {
-                *d = d.tanh();
+                *d = tanh(*d);
             }
         }
         std::mem::swap(&mut scratch.a, &mut scratch.b);
     }
     out.copy_from_slice(&scratch.a[..shape.output()]);
+}
+
+/// Partial sums per lane: enough independent additions for the CPU's SIMD registers.
+const LANES: usize = 8;
+
+/// Combines the lane sums in the fixed order the AVX path uses:
+/// `((a0 + a4) + (a2 + a6)) + ((a1 + a5) + (a3 + a7))`.
+#[inline(always)]
+fn reduce_lanes(a: &[f32; LANES]) -> f32 {
+    ((a[0] + a[4]) + (a[2] + a[6])) + ((a[1] + a[5]) + (a[3] + a[7]))
+}
+
+/// `sum(w[i] * x[i])` in a fixed order: lane k adds the terms i = k mod [`LANES`] of the
+/// full chunks, in order; the lanes are combined by [`reduce_lanes`]; the tail is added last,
+/// left to right. It differs from a strict left-to-right sum only by rounding, and it
+/// vectorises where the sequential sum cannot (each addition would wait for the previous one).
+#[inline(always)]
+pub fn dot(w: &[f32], x: &[f32]) -> f32 {
+    debug_assert_eq!(w.len(), x.len());
+    let (wc, wt) = w.as_chunks::<LANES>();
+    let (xc, xt) = x.as_chunks::<LANES>();
+    let mut acc = [0.0f32; LANES];
+    for (wc, xc) in wc.iter().zip(xc) {
+        for k in 0..LANES {
+            acc[k] += wc[k] * xc[k];
+        }
+    }
+    let mut s = reduce_lanes(&acc);
+    for (w, x) in wt.iter().zip(xt) {
+        s += w * x;
+    }
+    s
+}
+
+/// `y = W x + b` with `W` row-major (`y.len()` rows of `x.len()`), each row by [`dot`].
+fn matvec_portable(w: &[f32], x: &[f32], b: &[f32], y: &mut [f32]) {
+    for ((row, &b), y) in w.chunks_exact(x.len()).zip(b).zip(y.iter_mut()) {
+        *y = dot(row, x) + b;
+    }
+}
+
+/// The same matrix-vector product with AVX registers, four rows at a time so that each chunk
+/// of `x` is loaded once for four rows; the same operations per row as [`dot`] (multiply, then
+/// add, per lane; no fused multiply-add), hence the same bits.
+#[cfg(target_arch = "x86_64")]
+mod avx {
+    use std::arch::x86_64::*;
+
+    use super::{LANES, reduce_lanes};
+
+    #[inline]
+    #[target_feature(enable = "avx")]
+    fn lanes(v: __m256) -> [f32; LANES] {
+        let mut a = [0.0f32; LANES];
+        // SAFETY: `a` holds exactly 8 f32; unaligned stores are allowed.
+        unsafe { _mm256_storeu_ps(a.as_mut_ptr(), v) };
+        a
+    }
+
+    /// # Safety
+    /// The CPU must support AVX; `w.len() == x.len() * y.len()`, `b.len() == y.len()`.
+    #[target_feature(enable = "avx")]
+    pub(super) unsafe fn matvec(w: &[f32], x: &[f32], b: &[f32], y: &mut [f32]) {
+        let n = x.len();
+        assert!(w.len() == n * y.len() && b.len() == y.len(), "matvec: inconsistent sizes");
+        let full = n - n % LANES;
+        let wp = w.as_ptr();
+        let xp = x.as_ptr();
+        let mut o = 0;
+        let tail = |row: usize, mut s: f32| {
+            for i in full..n {
+                s += w[row * n + i] * x[i];
+            }
+            s
+        };
+        while o + 4 <= y.len() {
+            let (mut a0, mut a1, mut a2, mut a3) =
+                (_mm256_setzero_ps(), _mm256_setzero_ps(), _mm256_setzero_ps(), _mm256_setzero_ps());
+            let mut c = 0;
+            while c < full {
+                // SAFETY: c + 8 <= full <= n, and rows o..o+4 lie inside `w` (asserted sizes).
+                unsafe {
+                    let xv = _mm256_loadu_ps(xp.add(c));
+                    a0 = _mm256_add_ps(a0, _mm256_mul_ps(_mm256_loadu_ps(wp.add(o * n + c)), xv));
+                    a1 = _mm256_add_ps(a1, _mm256_mul_ps(_mm256_loadu_ps(wp.add((o + 1) * n + c)), xv));
+                    a2 = _mm256_add_ps(a2, _mm256_mul_ps(_mm256_loadu_ps(wp.add((o + 2) * n + c)), xv));
+                    a3 = _mm256_add_ps(a3, _mm256_mul_ps(_mm256_loadu_ps(wp.add((o + 3) * n + c)), xv));
+                }
+                c += LANES;
+            }
+            for (k, a) in [a0, a1, a2, a3].into_iter().enumerate() {
+                y[o + k] = tail(o + k, reduce_lanes(&lanes(a))) + b[o + k];
+            }
+            o += 4;
+        }
+        while o < y.len() {
+            let mut a = _mm256_setzero_ps();
+            let mut c = 0;
+            while c < full {
+                // SAFETY: as above, for the single row o.
+                unsafe {
+                    a = _mm256_add_ps(a, _mm256_mul_ps(_mm256_loadu_ps(wp.add(o * n + c)), _mm256_loadu_ps(xp.add(c))));
+                }
+                c += LANES;
+            }
+            y[o] = tail(o, reduce_lanes(&lanes(a))) + b[o];
+            o += 1;
+        }
+    }
+}
+
+/// tanh as a branch-free rational function (odd degree-13 numerator over even degree-6
+/// denominator, the minimax fit Eigen uses for `float`), so the activation loop vectorises.
+/// Within a few ulp of `f32::tanh` (tested below); exactly +-1 beyond |x| = 7.9053.
+#[inline(always)]
+pub fn tanh(x: f32) -> f32 {
+    const CLAMP: f32 = 7.905_311;
+    const A: [f32; 7] =
+        [4.893_524_6e-3, 6.372_619_3e-4, 1.485_722_4e-5, 5.122_297e-8, -8.604_672e-11, 2.000_188e-13, -2.760_768_5e-16];
+    const B: [f32; 4] = [4.893_525e-3, 2.268_434_6e-3, 1.185_347_1e-4, 1.198_258_4e-6];
+    let x = x.clamp(-CLAMP, CLAMP);
+    let x2 = x * x;
+    // Plain multiply-adds: `mul_add` without a hardware FMA target is a libm call.
+    let p = ((((((A[6] * x2 + A[5]) * x2 + A[4]) * x2 + A[3]) * x2 + A[2]) * x2 + A[1]) * x2 + A[0]) * x;
+    let q = ((B[3] * x2 + B[2]) * x2 + B[1]) * x2 + B[0];
+    p / q
 }
 
 /// The output head of a policy network.
@@ -393,6 +546,20 @@ impl Actor {
     /// With `deterministic`, returns the mean. Draws exactly `act_dim` normals unless
     /// deterministic, so RNG consumption is a function of the call sequence alone.
     pub fn act_gaussian(&mut self, obs: &[f32], rng: &mut Rng, deterministic: bool, action: &mut [f32]) -> Decision {
+        let log_prob = self.act_gaussian_no_value(obs, rng, deterministic, action);
+        forward(&self.critic.shape, &self.critic.params, &self.norm_obs, &mut self.value, &mut self.scratch);
+        Decision { log_prob, value: self.value[0] }
+    }
+
+    /// [`Actor::act_gaussian`] without the critic (frozen skills inside a maze rollout need no
+    /// values): the same action and RNG draws; returns the log-probability.
+    pub fn act_gaussian_no_value(
+        &mut self,
+        obs: &[f32],
+        rng: &mut Rng,
+        deterministic: bool,
+        action: &mut [f32],
+    ) -> f32 {
         debug_assert!(matches!(self.policy.head, Head::Gaussian { .. }));
         self.normalizer.apply(obs, &mut self.norm_obs);
         let n = self.policy.shape.n_params();
@@ -401,9 +568,7 @@ impl Actor {
         for ((a, &m), &ls) in action.iter_mut().zip(&self.out).zip(log_std) {
             *a = if deterministic { m } else { m + ls.exp() * rng.normal() as f32 };
         }
-        let log_prob = gaussian_log_prob(&self.out, log_std, action) as f32;
-        forward(&self.critic.shape, &self.critic.params, &self.norm_obs, &mut self.value, &mut self.scratch);
-        Decision { log_prob, value: self.value[0] }
+        gaussian_log_prob(&self.out, log_std, action) as f32
     }
 
     /// Samples a categorical choice (one uniform draw), or the arg-max with `deterministic`.
@@ -457,6 +622,72 @@ mod tests {
         let h0 = (0.3f32 * 1.0 + -0.7 * 2.0 + 0.1).tanh();
         let h1 = (-0.3f32 + -0.7 * 0.5 - 0.2).tanh();
         assert!((out[0] - (3.0 * h0 - 4.0 * h1 + 0.25)).abs() < 1e-6);
+    }
+
+    #[test]
+    fn forward_is_dot_then_tanh_bit_for_bit() {
+        // Whatever instruction set `forward` picks, it computes exactly this.
+        let mut r = Rng::new(8);
+        let shape = MlpShape::new(27, &[64, 64, 64], 8);
+        let params = shape.init(&mut r, 1.0);
+        let input: Vec<f32> = (0..27).map(|_| r.uniform(-2.0, 2.0) as f32).collect();
+        let mut out = [0.0f32; 8];
+        forward(&shape, &params, &input, &mut out, &mut Scratch::for_shape(&shape));
+        let mut x = input.clone();
+        let n_layers = shape.sizes.len() - 1;
+        for (i, l) in shape.layers().enumerate() {
+            let w = &params[l.w..l.w + l.n_in * l.n_out];
+            x = (0..l.n_out)
+                .map(|o| {
+                    let s = dot(&w[o * l.n_in..(o + 1) * l.n_in], &x) + params[l.b + o];
+                    if i + 1 < n_layers { tanh(s) } else { s }
+                })
+                .collect();
+        }
+        assert_eq!(out.map(f32::to_bits).to_vec(), x.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn fast_tanh_tracks_std_tanh() {
+        let mut worst = 0.0f32;
+        for i in -200_000..=200_000 {
+            let x = i as f32 * 5e-5;
+            let (got, want) = (tanh(x), x.tanh());
+            let err = (got - want).abs();
+            assert!(err <= 4.0 * f32::EPSILON * want.abs().max(1e-3), "tanh({x}) = {got}, std {want}");
+            worst = worst.max(err);
+        }
+        assert!(worst > 0.0, "the approximation is not std's tanh, so some rounding differs");
+        for x in [8.0f32, 30.0, f32::MAX, f32::INFINITY] {
+            assert_eq!((tanh(x), tanh(-x)), (1.0, -1.0));
+        }
+        assert_eq!(tanh(0.0), 0.0);
+        assert!(tanh(f32::NAN).is_nan());
+    }
+
+    #[test]
+    fn dot_matches_a_wide_sum() {
+        let mut r = Rng::new(4);
+        for n in 0..40 {
+            let w: Vec<f32> = (0..n).map(|_| r.uniform(-1.0, 1.0) as f32).collect();
+            let x: Vec<f32> = (0..n).map(|_| r.uniform(-1.0, 1.0) as f32).collect();
+            let want: f64 = w.iter().zip(&x).map(|(&a, &b)| a as f64 * b as f64).sum();
+            assert!((dot(&w, &x) as f64 - want).abs() < 1e-5, "n = {n}");
+            // Every instruction set gives the same bits, for every row count (blocks of 4 and rest).
+            for rows in (1..7).filter(|_| n > 0) {
+                let w: Vec<f32> = (0..rows * n).map(|_| r.uniform(-1.0, 1.0) as f32).collect();
+                let b: Vec<f32> = (0..rows).map(|_| r.uniform(-1.0, 1.0) as f32).collect();
+                let mut want = vec![0.0f32; rows];
+                matvec_portable(&w, &x, &b, &mut want);
+                #[cfg(target_arch = "x86_64")]
+                if std::arch::is_x86_feature_detected!("avx") {
+                    let mut got = vec![0.0f32; rows];
+                    // SAFETY: AVX support checked just above.
+                    unsafe { avx::matvec(&w, &x, &b, &mut got) };
+                    assert_eq!(got, want, "n = {n}, rows = {rows}");
+                }
+            }
+        }
     }
 
     #[test]

@@ -1,0 +1,204 @@
+//! Pictures: the ant in a configuration, rendered by MuJoCo's own offscreen renderer (EGL;
+//! Mesa's software rasteriser is enough, no display needed), and a top-down picture of a maze
+//! with the path of the ant's centre of mass, drawn here pixel by pixel (walls, goal, path)
+//! so that it works wherever the binary runs, with or without OpenGL.
+
+use std::path::Path;
+
+use metahrl_core::EnvConfig;
+use metahrl_core::rng::Rng;
+use mujoco_rs::prelude::*;
+use mujoco_rs::renderer::MjRenderer;
+
+use crate::env::maze::{Cell, Maze};
+use crate::env::{Env, EnvError, EnvParams, SkillEnv};
+
+#[derive(Debug, thiserror::Error)]
+pub enum RenderError {
+    #[error("{0}")]
+    Env(#[from] EnvError),
+    #[error("MuJoCo offscreen rendering failed (it needs EGL, e.g. Debian's libegl1 and libegl-mesa0): {0}")]
+    Gl(String),
+    #[error("writing {path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error("encoding {path}: {source}")]
+    Png { path: String, source: png::EncodingError },
+}
+
+/// Renders the ant in `config` standing on the floor (after `settle_steps` steps of zero
+/// control from the reset pose) to a `width x height` PNG at `out`.
+pub fn render_ant(
+    config: &EnvConfig,
+    width: usize,
+    height: usize,
+    settle_steps: u32,
+    out: &Path,
+) -> Result<(), RenderError> {
+    let params = EnvParams {
+        reset: crate::env::ResetParams { qpos_noise: 0.0, qvel_noise: 0.0, ..Default::default() },
+        ..EnvParams::default()
+    };
+    let mut env = SkillEnv::new(config, &params, metahrl_core::SkillDirection::PlusX, Default::default(), u32::MAX)?;
+    env.reset(&mut Rng::new(0));
+    for _ in 0..settle_steps {
+        env.step(&[0.0; 8]);
+    }
+    let model = env.ant.model();
+    let mut renderer = MjRenderer::new(model, width, height, 0).map_err(|e| RenderError::Gl(e.to_string()))?;
+    let [x, y, _] = env.ant.torso_position();
+    let cam = renderer.camera_mut();
+    cam.lookat = [x, y, 0.3];
+    cam.distance = 2.2 + config.torso_scale;
+    cam.azimuth = 120.0;
+    cam.elevation = -25.0;
+    let mut data = MjData::new(model);
+    data.qpos_mut().copy_from_slice(env.ant.data().qpos());
+    data.forward();
+    renderer.sync_data(&mut data).map_err(|e| RenderError::Gl(e.to_string()))?;
+    renderer.render().map_err(|e| RenderError::Gl(e.to_string()))?;
+    renderer.save_rgb(out).map_err(|e| RenderError::Gl(e.to_string()))
+}
+
+/// An RGB raster.
+struct Canvas {
+    w: usize,
+    h: usize,
+    px: Vec<u8>,
+}
+
+impl Canvas {
+    fn new(w: usize, h: usize, rgb: [u8; 3]) -> Self {
+        Canvas { w, h, px: rgb.iter().copied().cycle().take(w * h * 3).collect() }
+    }
+
+    fn set(&mut self, x: i64, y: i64, rgb: [u8; 3]) {
+        if x >= 0 && y >= 0 && (x as usize) < self.w && (y as usize) < self.h {
+            let i = (y as usize * self.w + x as usize) * 3;
+            self.px[i..i + 3].copy_from_slice(&rgb);
+        }
+    }
+
+    fn rect(&mut self, x0: i64, y0: i64, x1: i64, y1: i64, rgb: [u8; 3]) {
+        for y in y0..y1 {
+            for x in x0..x1 {
+                self.set(x, y, rgb);
+            }
+        }
+    }
+
+    fn disk(&mut self, cx: f64, cy: f64, r: f64, rgb: [u8; 3]) {
+        let ri = r.ceil() as i64;
+        for dy in -ri..=ri {
+            for dx in -ri..=ri {
+                if (dx * dx + dy * dy) as f64 <= r * r {
+                    self.set(cx.round() as i64 + dx, cy.round() as i64 + dy, rgb);
+                }
+            }
+        }
+    }
+
+    fn line(&mut self, a: [f64; 2], b: [f64; 2], r: f64, rgb: [u8; 3]) {
+        let n = ((b[0] - a[0]).abs().max((b[1] - a[1]).abs()).ceil() as usize).max(1);
+        for k in 0..=n {
+            let t = k as f64 / n as f64;
+            self.disk(a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]), r, rgb);
+        }
+    }
+
+    fn save(&self, out: &Path) -> Result<(), RenderError> {
+        let path = out.display().to_string();
+        let file = std::fs::File::create(out).map_err(|source| RenderError::Io { path: path.clone(), source })?;
+        let mut enc = png::Encoder::new(std::io::BufWriter::new(file), self.w as u32, self.h as u32);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let png_err = |source| RenderError::Png { path: path.clone(), source };
+        let mut writer = enc.write_header().map_err(png_err)?;
+        writer.write_image_data(&self.px).map_err(png_err)
+    }
+}
+
+/// Pixels per cell of the top-down picture.
+pub const CELL_PX: usize = 80;
+
+/// Draws `maze` from above (walls dark, goal green, start blue) with `path` (world x, y of
+/// the centre of mass, in order) in red, ending in a dark red dot, and writes a PNG.
+pub fn render_maze_path(maze: &Maze, path: &[[f64; 2]], out: &Path) -> Result<(), RenderError> {
+    let (rows, cols) = (maze.rows(), maze.cols());
+    let mut c = Canvas::new(cols * CELL_PX, rows * CELL_PX, [240, 240, 240]);
+    // Row 0 is the lowest y, so it is drawn at the bottom of the image.
+    let to_px = |p: [f64; 2]| {
+        let u = p[0] / maze.scaling + maze.start.1 as f64 + 0.5;
+        let v = p[1] / maze.scaling + maze.start.0 as f64 + 0.5;
+        [u * CELL_PX as f64, (rows as f64 - v) * CELL_PX as f64]
+    };
+    for (i, row) in maze.cells.iter().enumerate() {
+        for (j, &cell) in row.iter().enumerate() {
+            let rgb = match cell {
+                Cell::Wall => [70, 70, 90],
+                Cell::Goal => [120, 200, 120],
+                Cell::Free => continue,
+            };
+            let (x0, y0) = ((j * CELL_PX) as i64, ((rows - 1 - i) * CELL_PX) as i64);
+            c.rect(x0, y0, x0 + CELL_PX as i64, y0 + CELL_PX as i64, rgb);
+        }
+    }
+    let start = to_px(maze.cell_center(maze.start));
+    c.disk(start[0], start[1], 8.0, [60, 90, 220]);
+    for w in path.windows(2) {
+        c.line(to_px(w[0]), to_px(w[1]), 1.5, [220, 40, 40]);
+    }
+    if let Some(&last) = path.last() {
+        let p = to_px(last);
+        c.disk(p[0], p[1], 5.0, [140, 0, 0]);
+    }
+    c.save(out)
+}
+
+/// The centre-of-mass path of an ant in `maze_id` driven by untrained stand-ins for the
+/// hierarchy (four random 3x64 skill policies, switched uniformly at random every
+/// `skill_horizon` steps), for `env_steps` steps or until the episode ends. Trained policies
+/// give purposeful paths; this only shows the machinery.
+pub fn random_hierarchy_path(
+    config: &EnvConfig,
+    maze_id: metahrl_core::task::MazeId,
+    seed: u64,
+    env_steps: u32,
+    skill_horizon: u32,
+) -> Result<(Maze, Vec<[f64; 2]>), RenderError> {
+    use metahrl_core::layout::{ACT_DIM, HIDDEN, MASTER_OBS_DIM, SKILL_OBS_DIM};
+    use metahrl_core::policy::{Actor, Head, Mlp, MlpShape, ObsNormalizer, PolicyNet};
+
+    let mut env = crate::env::MazeEnv::new(config, &EnvParams::default(), maze_id, env_steps.max(1))?;
+    let mut rng = Rng::derived(seed, &[0]);
+    let mut skills: Vec<Actor> = (0..4)
+        .map(|_| {
+            let shape = MlpShape::new(SKILL_OBS_DIM, &HIDDEN, ACT_DIM);
+            let mut params = shape.init(&mut rng, 1.0);
+            params.extend([-0.5f32; ACT_DIM]);
+            let cshape = MlpShape::new(SKILL_OBS_DIM, &HIDDEN, 1);
+            let critic = Mlp::new(cshape.clone(), vec![0.0; cshape.n_params()]).expect("zeros fit the shape");
+            let policy =
+                PolicyNet::new(shape, Head::Gaussian { act_dim: ACT_DIM }, params).expect("init fits the shape");
+            Actor::new(policy, critic, ObsNormalizer::identity(SKILL_OBS_DIM)).expect("shapes are built to match")
+        })
+        .collect();
+    env.reset(&mut rng);
+    let mut obs = [0.0f32; MASTER_OBS_DIM];
+    let mut action = [0.0f32; ACT_DIM];
+    env.observe(&mut obs);
+    let mut path = vec![env.ant.com_position()];
+    let mut skill = 0;
+    for t in 0..env_steps {
+        if t % skill_horizon.max(1) == 0 {
+            skill = rng.below(4) as usize;
+        }
+        skills[skill].act_gaussian_no_value(&obs[..SKILL_OBS_DIM], &mut rng, false, &mut action);
+        let step = env.step(&action);
+        env.observe(&mut obs);
+        path.push(env.ant.com_position());
+        if step.end.is_some() {
+            break;
+        }
+    }
+    Ok((env.maze.clone(), path))
+}

@@ -1,0 +1,350 @@
+//! Rollouts: a [`RolloutTask`] in, a [`Trajectory`] out, as a pure function of the task.
+//!
+//! Episode e of a task draws its reset noise and every action from
+//! `Rng::derived(task.seed, &[e])`, so the trajectory is the same bit for bit on any thread,
+//! any number of times. Skill tasks record one step per env step; maze tasks one step per
+//! master decision, each running the chosen frozen skill for `skill_horizon` env steps.
+//!
+//! [`run_batch`] spreads tasks over worker threads; each worker keeps the models it compiled
+//! (one per `EnvConfig` and maze) for the rest of the batch, and stepping allocates nothing.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use metahrl_core::layout::{ACT_DIM, MASTER_OBS_DIM, N_SKILLS, SKILL_OBS_DIM};
+use metahrl_core::policy::{Actor, Head, PolicyNet, WeightError};
+use metahrl_core::rng::Rng;
+use metahrl_core::task::{MazeId, PolicyBundle, RolloutLength, TaskKind};
+use metahrl_core::trajectory::{EpisodeEnd, EpisodeSummary};
+use metahrl_core::{EnvConfig, RolloutTask, Trajectory};
+
+use crate::env::maze::Maze;
+use crate::env::{Ant, Env, EnvError, EnvParams, MazeEnv, SkillEnv, compile_ant};
+
+/// A task that cannot be run; the message names what is wrong.
+#[derive(Debug, thiserror::Error)]
+pub enum RolloutError {
+    #[error("task {task_id}: {source}")]
+    Env { task_id: u64, source: EnvError },
+    #[error("task {task_id}: {what}: {source}")]
+    Policy { task_id: u64, what: String, source: WeightError },
+    #[error("task {task_id}: {field}: {reason}")]
+    Invalid { task_id: u64, field: &'static str, reason: String },
+}
+
+impl RolloutError {
+    /// The task the error belongs to.
+    pub fn task_id(&self) -> u64 {
+        match self {
+            RolloutError::Env { task_id, .. }
+            | RolloutError::Policy { task_id, .. }
+            | RolloutError::Invalid { task_id, .. } => *task_id,
+        }
+    }
+}
+
+/// The bit pattern of a config: the model cache key (configs are finite, so bits are equality).
+fn config_key(c: &EnvConfig) -> [u64; 8] {
+    let f = |x: f64| x.to_bits();
+    [
+        f(c.friction[0]),
+        f(c.friction[1]),
+        f(c.torso_scale),
+        f(c.ankle_scale[0]),
+        f(c.ankle_scale[1]),
+        f(c.ankle_scale[2]),
+        f(c.ankle_scale[3]),
+        f(c.ctrl_range),
+    ]
+}
+
+/// Compiled ants kept by one worker: keyed by config and maze (none for the open floor).
+#[derive(Default)]
+pub struct ModelCache {
+    ants: HashMap<([u64; 8], Option<MazeId>), Ant>,
+}
+
+impl ModelCache {
+    /// Takes the cached ant for (config, maze), compiling it on first use.
+    fn take(&mut self, config: &EnvConfig, maze: Option<(MazeId, &Maze)>, params: &EnvParams) -> Result<Ant, EnvError> {
+        let key = (config_key(config), maze.map(|m| m.0));
+        if let Some(ant) = self.ants.remove(&key) {
+            return Ok(ant);
+        }
+        let walls = maze.map(|(_, m)| m.walls(params.maze.wall_height)).unwrap_or_default();
+        compile_ant(config, params, &walls)
+    }
+
+    fn put(&mut self, config: &EnvConfig, maze: Option<MazeId>, ant: Ant) {
+        self.ants.insert((config_key(config), maze), ant);
+    }
+}
+
+fn invalid(task: &RolloutTask, field: &'static str, reason: impl Into<String>) -> RolloutError {
+    RolloutError::Invalid { task_id: task.task_id, field, reason: reason.into() }
+}
+
+/// Builds an acting policy after checking that it fits `obs_dim` and its head.
+fn make_actor(
+    task: &RolloutTask,
+    what: &str,
+    bundle: &PolicyBundle,
+    obs_dim: usize,
+    head: Head,
+) -> Result<Actor, RolloutError> {
+    let err = |source| RolloutError::Policy { task_id: task.task_id, what: what.to_string(), source };
+    let p = &bundle.policy;
+    if p.head != head {
+        return Err(err(WeightError::Shape {
+            what: "policy",
+            reason: format!("head {:?}, expected {head:?}", p.head),
+        }));
+    }
+    if p.shape.input() != obs_dim {
+        return Err(err(WeightError::Shape {
+            what: "policy",
+            reason: format!("{} inputs, the observation has {obs_dim}", p.shape.input()),
+        }));
+    }
+    let policy = PolicyNet::new(p.shape.clone(), p.head, p.params.clone()).map_err(err)?;
+    let critic =
+        metahrl_core::policy::Mlp::new(bundle.critic.shape.clone(), bundle.critic.params.clone()).map_err(err)?;
+    if let Some(i) = bundle.normalizer.mean.iter().chain(&bundle.normalizer.inv_std).position(|x| !x.is_finite()) {
+        return Err(err(WeightError::NonFinite { what: "normalizer", index: i }));
+    }
+    Actor::new(policy, critic, bundle.normalizer.clone()).map_err(err)
+}
+
+/// How many decisions and episodes a task asks for.
+#[derive(Clone, Copy)]
+struct Budget {
+    episodes: Option<u32>,
+    steps: Option<u32>,
+}
+
+impl Budget {
+    fn of(task: &RolloutTask) -> Result<Self, RolloutError> {
+        match task.length {
+            RolloutLength::Episodes(0) | RolloutLength::Steps(0) => Err(invalid(task, "length", "must be positive")),
+            RolloutLength::Episodes(n) => Ok(Budget { episodes: Some(n), steps: None }),
+            RolloutLength::Steps(n) => Ok(Budget { episodes: None, steps: Some(n) }),
+        }
+    }
+
+    fn more_episodes(&self, done: u32) -> bool {
+        self.episodes.is_none_or(|n| done < n)
+    }
+
+    fn step_budget_left(&self, used: usize) -> bool {
+        self.steps.is_none_or(|n| used < n as usize)
+    }
+}
+
+fn reserve(traj: &mut Trajectory, decisions: usize) {
+    // Capped: an `Episodes` budget may end much earlier than its time limit allows.
+    let n = decisions.min(1 << 16);
+    traj.obs.reserve(n * traj.obs_dim);
+    traj.actions.reserve(n * traj.act_dim);
+    traj.rewards.reserve(n);
+    traj.log_probs.reserve(n);
+    traj.values.reserve(n);
+}
+
+/// Runs one task with a fresh model cache.
+pub fn run(task: &RolloutTask) -> Result<Trajectory, RolloutError> {
+    run_with(task, &EnvParams::default(), &mut ModelCache::default())
+}
+
+/// Runs tasks on `threads` worker threads (at least one); results in the order of `tasks`.
+pub fn run_batch(tasks: &[RolloutTask], threads: usize) -> Vec<Result<Trajectory, RolloutError>> {
+    let params = EnvParams::default();
+    let threads = threads.clamp(1, tasks.len().max(1));
+    if threads == 1 {
+        let mut cache = ModelCache::default();
+        return tasks.iter().map(|t| run_with(t, &params, &mut cache)).collect();
+    }
+    let next = AtomicUsize::new(0);
+    let mut slots: Vec<Option<Result<Trajectory, RolloutError>>> = (0..tasks.len()).map(|_| None).collect();
+    std::thread::scope(|s| {
+        let workers: Vec<_> = (0..threads)
+            .map(|_| {
+                s.spawn(|| {
+                    let mut cache = ModelCache::default();
+                    let mut done = Vec::new();
+                    loop {
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        let Some(task) = tasks.get(i) else { break };
+                        done.push((i, run_with(task, &params, &mut cache)));
+                    }
+                    done
+                })
+            })
+            .collect();
+        for w in workers {
+            // A worker only panics if a rollout panics, which is a bug worth propagating.
+            for (i, r) in w.join().expect("rollout worker panicked") {
+                slots[i] = Some(r);
+            }
+        }
+    });
+    slots.into_iter().map(|r| r.expect("every task index is claimed by exactly one worker")).collect()
+}
+
+/// Runs one task with the given environment parameters, reusing `cache`'s compiled models
+/// (a cache is keyed by config and maze only: use one cache with one `EnvParams`).
+pub fn run_with(task: &RolloutTask, params: &EnvParams, cache: &mut ModelCache) -> Result<Trajectory, RolloutError> {
+    let env_err = |source| RolloutError::Env { task_id: task.task_id, source };
+    task.env.validate().map_err(|e| env_err(e.into()))?;
+    if task.max_episode_steps == 0 {
+        return Err(invalid(task, "max_episode_steps", "must be positive"));
+    }
+    let budget = Budget::of(task)?;
+    match &task.kind {
+        TaskKind::Skill { direction, reward } => {
+            let mut actor =
+                make_actor(task, "policy", &task.policy, SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM })?;
+            let ant = cache.take(&task.env, None, params).map_err(env_err)?;
+            let mut env = SkillEnv::with_ant(ant, params, *direction, *reward, task.max_episode_steps);
+            let traj = skill_rollout(task, budget, &mut env, &mut actor);
+            cache.put(&task.env, None, env.ant);
+            Ok(traj)
+        }
+        TaskKind::Maze { maze, skill_horizon, skills, deterministic_skills } => {
+            if *skill_horizon == 0 {
+                return Err(invalid(task, "skill_horizon", "must be positive"));
+            }
+            let mut master =
+                make_actor(task, "policy", &task.policy, MASTER_OBS_DIM, Head::Categorical { n: N_SKILLS })?;
+            let mut skill_actors = Vec::with_capacity(N_SKILLS);
+            for (k, s) in skills.iter().enumerate() {
+                let what = format!("skills[{k}]");
+                skill_actors.push(make_actor(task, &what, s, SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM })?);
+            }
+            let grid = Maze::named(*maze, params.maze.scaling).map_err(env_err)?;
+            let ant = cache.take(&task.env, Some((*maze, &grid)), params).map_err(env_err)?;
+            let mut env = MazeEnv::with_ant(ant, grid, params, task.max_episode_steps).map_err(env_err)?;
+            let opts = MasterOptions { horizon: *skill_horizon, deterministic_skills: *deterministic_skills };
+            let traj = maze_rollout(task, budget, &mut env, &mut master, &mut skill_actors, opts);
+            cache.put(&task.env, Some(*maze), env.ant);
+            Ok(traj)
+        }
+    }
+}
+
+/// Closes an episode in `traj`; truncated episodes bootstrap from the critic at `final_obs`.
+fn close_episode(
+    traj: &mut Trajectory,
+    start: usize,
+    env_steps: u32,
+    ret: f64,
+    end: EpisodeEnd,
+    actor: &mut Actor,
+    final_obs: &[f32],
+) {
+    let bootstrap_value = if end.is_terminal() { 0.0 } else { actor.value(final_obs) };
+    traj.episodes.push(EpisodeSummary {
+        start: start as u32,
+        len: (traj.len() - start) as u32,
+        env_steps,
+        ret,
+        end,
+        bootstrap_value,
+    });
+}
+
+fn skill_rollout(task: &RolloutTask, budget: Budget, env: &mut SkillEnv, actor: &mut Actor) -> Trajectory {
+    let mut traj = Trajectory::new(SKILL_OBS_DIM, ACT_DIM);
+    let per_episode = task.max_episode_steps as usize;
+    reserve(&mut traj, budget.steps.map_or(per_episode * budget.episodes.unwrap_or(1) as usize, |n| n as usize));
+    let mut obs = [0.0f32; SKILL_OBS_DIM];
+    let mut action = [0.0f32; ACT_DIM];
+    let mut episode = 0u32;
+    while budget.more_episodes(episode) && budget.step_budget_left(traj.len()) {
+        let mut rng = Rng::derived(task.seed, &[episode as u64]);
+        env.reset(&mut rng);
+        env.observe(&mut obs);
+        let start = traj.len();
+        let mut ret = 0.0;
+        let end = loop {
+            let d = actor.act_gaussian(&obs, &mut rng, task.deterministic, &mut action);
+            traj.obs.extend_from_slice(&obs);
+            traj.actions.extend_from_slice(&action);
+            traj.log_probs.push(d.log_prob);
+            traj.values.push(d.value);
+            let step = env.step(&action);
+            traj.rewards.push(step.reward as f32);
+            ret += step.reward;
+            env.observe(&mut obs);
+            if let Some(end) = step.end {
+                break end;
+            }
+            if !budget.step_budget_left(traj.len()) {
+                break EpisodeEnd::RolloutEnd;
+            }
+        };
+        close_episode(&mut traj, start, env.steps(), ret, end, actor, &obs);
+        episode += 1;
+    }
+    traj
+}
+
+#[derive(Clone, Copy)]
+struct MasterOptions {
+    horizon: u32,
+    deterministic_skills: bool,
+}
+
+fn maze_rollout(
+    task: &RolloutTask,
+    budget: Budget,
+    env: &mut MazeEnv,
+    master: &mut Actor,
+    skills: &mut [Actor],
+    opts: MasterOptions,
+) -> Trajectory {
+    let mut traj = Trajectory::new(MASTER_OBS_DIM, 1);
+    let per_episode = task.max_episode_steps.div_ceil(opts.horizon) as usize;
+    reserve(&mut traj, budget.steps.map_or(per_episode * budget.episodes.unwrap_or(1) as usize, |n| n as usize));
+    let mut obs = [0.0f32; MASTER_OBS_DIM];
+    let mut action = [0.0f32; ACT_DIM];
+    let mut episode = 0u32;
+    while budget.more_episodes(episode) && budget.step_budget_left(traj.len()) {
+        let mut rng = Rng::derived(task.seed, &[episode as u64]);
+        env.reset(&mut rng);
+        env.observe(&mut obs);
+        let start = traj.len();
+        let mut ret = 0.0;
+        let end = 'episode: loop {
+            let (choice, d) = master.act_categorical(&obs, &mut rng, task.deterministic);
+            traj.obs.extend_from_slice(&obs);
+            traj.actions.push(choice as f32);
+            traj.log_probs.push(d.log_prob);
+            traj.values.push(d.value);
+            let skill = &mut skills[choice];
+            let mut reward = 0.0;
+            let mut end = None;
+            for _ in 0..opts.horizon {
+                // The skill sees only its own 27 values, the head of the master observation.
+                skill.act_gaussian_no_value(&obs[..SKILL_OBS_DIM], &mut rng, opts.deterministic_skills, &mut action);
+                let step = env.step(&action);
+                reward += step.reward;
+                env.observe(&mut obs);
+                if step.end.is_some() {
+                    end = step.end;
+                    break;
+                }
+            }
+            traj.rewards.push(reward as f32);
+            ret += reward;
+            if let Some(end) = end {
+                break 'episode end;
+            }
+            if !budget.step_budget_left(traj.len()) {
+                break EpisodeEnd::RolloutEnd;
+            }
+        };
+        close_episode(&mut traj, start, env.steps(), ret, end, master, &obs);
+        episode += 1;
+    }
+    traj
+}

@@ -1,0 +1,187 @@
+//! Rollouts as pure functions of their task: bit-identical twice and on any number of
+//! threads, different with a different seed; invalid tasks are errors naming what is wrong.
+
+use std::sync::Arc;
+
+use metahrl_actor::rollout;
+use metahrl_core::layout::{ACT_DIM, HIDDEN, MASTER_OBS_DIM, N_SKILLS, SKILL_OBS_DIM};
+use metahrl_core::policy::{Head, Mlp, MlpShape, ObsNormalizer, PolicyNet};
+use metahrl_core::rng::Rng;
+use metahrl_core::task::{MazeId, PolicyBundle, RolloutLength, SkillRewardOptions, TaskKind};
+use metahrl_core::trajectory::EpisodeEnd;
+use metahrl_core::{EnvConfig, RolloutTask, SkillDirection};
+
+fn bundle(obs: usize, head: Head, seed: u64) -> Arc<PolicyBundle> {
+    let mut rng = Rng::new(seed);
+    let out = match head {
+        Head::Gaussian { act_dim } => act_dim,
+        Head::Categorical { n } => n,
+    };
+    let shape = MlpShape::new(obs, &HIDDEN, out);
+    let mut params = shape.init(&mut rng, 1.0);
+    if let Head::Gaussian { act_dim } = head {
+        params.extend(std::iter::repeat_n(-0.5f32, act_dim));
+    }
+    let cshape = MlpShape::new(obs, &HIDDEN, 1);
+    let critic = Mlp::new(cshape.clone(), cshape.init(&mut rng, 1.0)).unwrap();
+    let policy = PolicyNet::new(shape, head, params).unwrap();
+    Arc::new(PolicyBundle { version: 1, policy, critic, normalizer: ObsNormalizer::identity(obs) })
+}
+
+fn skill_bundle(seed: u64) -> Arc<PolicyBundle> {
+    bundle(SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM }, seed)
+}
+
+fn skill_task(seed: u64) -> RolloutTask {
+    RolloutTask {
+        task_id: 7,
+        seed,
+        env: EnvConfig { friction: [0.3, 0.6], torso_scale: 1.1, ankle_scale: [0.9; 4], ctrl_range: 50.0 },
+        kind: TaskKind::Skill { direction: SkillDirection::PlusY, reward: SkillRewardOptions::default() },
+        policy: skill_bundle(1),
+        length: RolloutLength::Steps(250),
+        max_episode_steps: 100,
+        deterministic: false,
+    }
+}
+
+fn maze_task(seed: u64) -> RolloutTask {
+    RolloutTask {
+        task_id: 8,
+        seed,
+        env: EnvConfig::default(),
+        kind: TaskKind::Maze {
+            maze: MazeId::Maze2,
+            skill_horizon: 25,
+            skills: [skill_bundle(2), skill_bundle(3), skill_bundle(4), skill_bundle(5)],
+            deterministic_skills: false,
+        },
+        policy: bundle(MASTER_OBS_DIM, Head::Categorical { n: N_SKILLS }, 6),
+        length: RolloutLength::Episodes(1),
+        max_episode_steps: 300,
+        deterministic: false,
+    }
+}
+
+#[test]
+fn a_skill_rollout_is_bit_identical_twice_and_differs_with_the_seed() {
+    let task = skill_task(11);
+    let a = rollout::run(&task).unwrap();
+    let b = rollout::run(&task).unwrap();
+    a.validate().unwrap();
+    assert_eq!(a.digest(), b.digest());
+    assert_eq!((a.len(), a.obs_dim, a.act_dim), (250, SKILL_OBS_DIM, ACT_DIM));
+    // 250 steps with a 100-step limit: unless the ant fell, two time limits then a cut.
+    let last = a.episodes.last().unwrap();
+    assert_eq!(last.end, EpisodeEnd::RolloutEnd);
+    assert_ne!(last.bootstrap_value, 0.0);
+    for e in &a.episodes {
+        assert_eq!(e.env_steps, e.len);
+        let sum: f64 = a.rewards[e.start as usize..(e.start + e.len) as usize].iter().map(|&r| r as f64).sum();
+        assert!((sum - e.ret).abs() < 1e-3 * (1.0 + e.ret.abs()));
+        if e.end.is_terminal() {
+            assert_eq!(e.bootstrap_value, 0.0);
+        }
+    }
+    let c = rollout::run(&skill_task(12)).unwrap();
+    assert_ne!(a.digest(), c.digest());
+    // Episode 0 and episode 1 start from different noise.
+    assert_ne!(a.obs[..SKILL_OBS_DIM], a.obs[100 * SKILL_OBS_DIM..101 * SKILL_OBS_DIM]);
+}
+
+#[test]
+fn a_maze_rollout_is_bit_identical_twice_and_differs_with_the_seed() {
+    let task = maze_task(21);
+    let a = rollout::run(&task).unwrap();
+    a.validate().unwrap();
+    assert_eq!(a.digest(), rollout::run(&task).unwrap().digest());
+    assert_eq!((a.obs_dim, a.act_dim), (MASTER_OBS_DIM, 1));
+    let e = a.episodes[0];
+    assert_eq!(a.episodes.len(), 1);
+    // 300 env steps in decisions of 25, unless it fell earlier.
+    if e.end == EpisodeEnd::TimeLimit {
+        assert_eq!((e.len, e.env_steps), (12, 300));
+    } else {
+        assert!(e.end.is_terminal() && e.env_steps < 300);
+    }
+    assert!(a.actions.iter().all(|&c| c == c.round() && (0.0..4.0).contains(&c)));
+    assert_ne!(a.digest(), rollout::run(&maze_task(22)).unwrap().digest());
+}
+
+#[test]
+fn batches_match_single_runs_in_task_order_on_any_thread_count() {
+    let tasks: Vec<RolloutTask> =
+        (0..5).map(|i| if i == 2 { maze_task(i) } else { RolloutTask { task_id: i, ..skill_task(i) } }).collect();
+    let single: Vec<[u8; 32]> = tasks.iter().map(|t| rollout::run(t).unwrap().digest()).collect();
+    for threads in [1, 3] {
+        let batch: Vec<[u8; 32]> =
+            rollout::run_batch(&tasks, threads).into_iter().map(|r| r.unwrap().digest()).collect();
+        assert_eq!(batch, single, "{threads} threads");
+    }
+}
+
+fn error_of(task: &RolloutTask) -> String {
+    match rollout::run(task) {
+        Err(e) => {
+            assert_eq!(e.task_id(), task.task_id);
+            e.to_string()
+        }
+        Ok(_) => panic!("task should have been rejected"),
+    }
+}
+
+#[test]
+fn every_invalid_env_config_field_is_named() {
+    let ok = skill_task(1).env;
+    let cases: Vec<(EnvConfig, &str)> = vec![
+        (EnvConfig { friction: [f64::NAN, 1.0], ..ok }, "friction[0]"),
+        (EnvConfig { friction: [1.0, -0.1], ..ok }, "friction[1]"),
+        (EnvConfig { torso_scale: 0.0, ..ok }, "torso_scale"),
+        (EnvConfig { torso_scale: f64::INFINITY, ..ok }, "torso_scale"),
+        (EnvConfig { ankle_scale: [-1.0, 1.0, 1.0, 1.0], ..ok }, "ankle_scale[0]"),
+        (EnvConfig { ankle_scale: [1.0, 0.0, 1.0, 1.0], ..ok }, "ankle_scale[1]"),
+        (EnvConfig { ankle_scale: [1.0, 1.0, 50.0, 1.0], ..ok }, "ankle_scale[2]"),
+        (EnvConfig { ankle_scale: [1.0, 1.0, 1.0, f64::NAN], ..ok }, "ankle_scale[3]"),
+        (EnvConfig { ctrl_range: -5.0, ..ok }, "ctrl_range"),
+    ];
+    for (env, field) in cases {
+        let msg = error_of(&RolloutTask { env, ..skill_task(1) });
+        assert!(msg.contains(field), "{field}: {msg}");
+        let msg = error_of(&RolloutTask { env, ..maze_task(1) });
+        assert!(msg.contains(field), "{field}: {msg}");
+    }
+}
+
+#[test]
+fn policies_that_do_not_fit_are_named() {
+    let wrong_obs = RolloutTask { policy: bundle(26, Head::Gaussian { act_dim: ACT_DIM }, 1), ..skill_task(1) };
+    assert!(error_of(&wrong_obs).contains("policy"), "{}", error_of(&wrong_obs));
+    let wrong_head = RolloutTask { policy: bundle(SKILL_OBS_DIM, Head::Categorical { n: 8 }, 1), ..skill_task(1) };
+    assert!(error_of(&wrong_head).contains("head"));
+    let mut truncated = (*skill_bundle(1)).clone();
+    truncated.policy.params.pop();
+    let msg = error_of(&RolloutTask { policy: Arc::new(truncated), ..skill_task(1) });
+    assert!(msg.contains("policy") && msg.contains("parameters"), "{msg}");
+    let mut bad_norm = (*skill_bundle(1)).clone();
+    bad_norm.normalizer.mean.pop();
+    assert!(error_of(&RolloutTask { policy: Arc::new(bad_norm), ..skill_task(1) }).contains("normalizer"));
+
+    let mut task = maze_task(1);
+    if let TaskKind::Maze { skills, .. } = &mut task.kind {
+        skills[2] = bundle(MASTER_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM }, 1);
+    }
+    assert!(error_of(&task).contains("skills[2]"), "{}", error_of(&task));
+    let master_as_skill = RolloutTask { policy: skill_bundle(1), ..maze_task(1) };
+    assert!(error_of(&master_as_skill).contains("policy"));
+}
+
+#[test]
+fn bad_lengths_are_named() {
+    assert!(error_of(&RolloutTask { max_episode_steps: 0, ..skill_task(1) }).contains("max_episode_steps"));
+    assert!(error_of(&RolloutTask { length: RolloutLength::Steps(0), ..skill_task(1) }).contains("length"));
+    let mut task = maze_task(1);
+    if let TaskKind::Maze { skill_horizon, .. } = &mut task.kind {
+        *skill_horizon = 0;
+    }
+    assert!(error_of(&task).contains("skill_horizon"));
+}
