@@ -1,2 +1,36 @@
 //! `metahrl-learner`: the paper's algorithms as plain synchronous code over flat parameter
-//! vectors. The learner never steps a simulator; it asks a sampler for trajectories.
+//! vectors. The learner never steps a simulator; it asks a [`sampler::Sampler`] for
+//! trajectories (returned in request order) and derives every seed from the run seed and the
+//! iteration/task identity, so results do not depend on who samples.
+//!
+//! - [`scalar`]: the compute type (`f32` for speed, `f64` for gradient checks and MAML's
+//!   Hessian-vector products) and its GEMM kernel.
+//! - [`nn`]: batched MLP forward/backward over core's flat weight format; Gaussian and
+//!   categorical log-probabilities and entropies with their gradients.
+//! - [`optim`]: Adam and gradient-norm clipping.
+//! - [`batch`]: trajectories to training arrays (validation, normalisation), GAE, the linear
+//!   feature baseline.
+//! - [`sampler`]: the `Sampler` and `EnvDistribution` traits, rollout requests, seed streams.
+//! - [`ppo`]: PPO (skills, pre-trained baseline, master).
+//! - [`maml`]: MAML with the meta-gradient through the adaptation (second and first order),
+//!   and meta-test fine-tuning.
+//! - [`checkpoint`]: safetensors weights and optimiser/normaliser state; resume is bit-identical.
+//! - [`bench`]: `metahrl bench learner` (also `cargo run --release -p metahrl-learner
+//!   --example bench_learner`; `--example write_checkpoint DIR` writes a checkpoint to inspect).
+//! - [`error`]: the one error type.
+
+pub mod batch;
+pub mod bench;
+pub mod checkpoint;
+pub mod error;
+pub mod maml;
+pub mod nn;
+pub mod optim;
+pub mod ppo;
+pub mod sampler;
+pub mod scalar;
+
+pub use error::{LearnerError, Result};
+pub use maml::{Maml, MamlConfig, MamlOrder, MetaTestConfig, meta_test};
+pub use ppo::{Ppo, PpoConfig, PpoMetrics};
+pub use sampler::{EnvDistribution, RolloutRequest, SampleError, Sampler};

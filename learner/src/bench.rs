@@ -1,0 +1,184 @@
+//! `metahrl bench learner`: PPO update throughput and MAML meta-step time on synthetic data of
+//! the paper's shapes (skill policy: obs 27, act 8, actor and critic 3x64 tanh).
+//!
+//! - PPO: one [`Ppo::update`] on a 2048-step batch (10 epochs x 32 minibatches of 64, Adam),
+//!   f32; `ppo_update_samples_per_s = 2048 / median update time`.
+//! - MAML: one meta-step = the meta-gradient over 20 tasks (each: 1 inner step on 4000 samples,
+//!   the outer surrogate on 4000 post-adaptation samples, and for second order the Hessian-vector
+//!   product) plus the Adam step on psi; f64 (MAML's default, see [`crate::maml`]), single thread
+//!   unless stated. Sampling is not included (the learner never steps a simulator).
+//!
+//! Figures are medians over `repeats` timed runs after one warm-up.
+
+use std::time::Instant;
+
+use metahrl_core::policy::{Actor, Head, MlpShape};
+use metahrl_core::rng::Rng;
+use metahrl_core::trajectory::{EpisodeEnd, EpisodeSummary, Trajectory};
+use serde::Serialize;
+
+use crate::batch::{Batch, baseline_advantages, build_batch};
+use crate::error::Result;
+use crate::maml::{Maml, MamlConfig, MamlOrder, TaskData, Workspace, pg_step};
+use crate::ppo::{Ppo, PpoConfig};
+use crate::scalar::Scalar;
+
+/// One JSON line.
+#[derive(Debug, Clone, Serialize)]
+pub struct LearnerBench {
+    /// Single thread, from the thread's CPU time (see [`run`]).
+    pub ppo_update_samples_per_s: f64,
+    pub ppo_update_s: f64,
+    pub ppo_update_wall_s: f64,
+    /// Achieved arithmetic rate of the PPO update (dense-layer FLOPs only).
+    pub ppo_gflops: f64,
+    /// Single thread, f64, CPU time.
+    pub maml_meta_step_s_second_order: f64,
+    pub maml_meta_step_s_first_order: f64,
+    pub maml_meta_step_wall_s_second_order: f64,
+    pub maml_meta_step_s_second_order_f32: f64,
+    /// Wall time with the tasks split over 2 threads.
+    pub maml_meta_step_wall_s_second_order_2_threads: f64,
+    pub maml_gflops_second_order: f64,
+    pub repeats: usize,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+/// On-CPU time of the calling thread (Linux schedstat, nanoseconds), if available.
+fn thread_cpu_s() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    Some(s.split_whitespace().next()?.parse::<f64>().ok()? * 1e-9)
+}
+
+/// Median (wall seconds, thread CPU seconds) over `repeats` runs after one warm-up. CPU time
+/// is what a single-threaded figure means on a shared machine; wall time is also reported.
+fn time(repeats: usize, mut f: impl FnMut() -> Result<()>) -> Result<(f64, f64)> {
+    f()?;
+    let (mut wall, mut cpu) = (Vec::with_capacity(repeats), Vec::with_capacity(repeats));
+    for _ in 0..repeats {
+        let (s, c) = (Instant::now(), thread_cpu_s());
+        f()?;
+        let w = s.elapsed().as_secs_f64();
+        wall.push(w);
+        cpu.push(match (c, thread_cpu_s()) {
+            (Some(a), Some(b)) => b - a,
+            _ => w,
+        });
+    }
+    Ok((median(wall), median(cpu)))
+}
+
+/// A trajectory of `steps` steps acted by `actor` on random observations, in episodes of
+/// `episode_len` (the observations are noise: the bench measures arithmetic, not learning).
+pub fn synthetic_trajectory(actor: &mut Actor, rng: &mut Rng, steps: usize, episode_len: usize) -> Trajectory {
+    let (od, ad) = (actor.policy.shape.input(), actor.policy.out_dim());
+    let mut t = Trajectory::new(od, ad);
+    let mut obs = vec![0.0f32; od];
+    let mut act = vec![0.0f32; ad];
+    for s in 0..steps {
+        rng.fill_normal(&mut obs);
+        let d = actor.act_gaussian(&obs, rng, false, &mut act);
+        t.obs.extend_from_slice(&obs);
+        t.actions.extend_from_slice(&act);
+        t.rewards.push(rng.normal() as f32);
+        t.log_probs.push(d.log_prob);
+        t.values.push(d.value);
+        if (s + 1) % episode_len == 0 || s + 1 == steps {
+            let start = t.episodes.last().map(|e| e.start + e.len).unwrap_or(0);
+            let len = s as u32 + 1 - start;
+            let ret = t.rewards[start as usize..].iter().map(|&r| r as f64).sum();
+            t.episodes.push(EpisodeSummary {
+                start,
+                len,
+                env_steps: len,
+                ret,
+                end: EpisodeEnd::TimeLimit,
+                bootstrap_value: 0.0,
+            });
+        }
+    }
+    t
+}
+
+/// FLOPs of one forward (x1) or forward+backward (x3) pass of an MLP per sample.
+fn mlp_flops(shape: &MlpShape) -> f64 {
+    shape.layers().map(|l| 2.0 * (l.n_in * l.n_out) as f64).sum()
+}
+
+fn maml_tasks<T: Scalar>(maml: &Maml<T>, tasks: usize, samples: usize) -> Result<Vec<TaskData<T>>> {
+    let bundle = maml.bundle();
+    let mut actor = Actor::new(bundle.policy.clone(), bundle.critic.clone(), bundle.normalizer.clone())
+        .expect("a learner's own bundle is consistent");
+    let mut rng = Rng::new(7);
+    let mut out = Vec::with_capacity(tasks);
+    let mut ws = Workspace::default();
+    for _ in 0..tasks {
+        let inner = synthetic_trajectory(&mut actor, &mut rng, samples, 200);
+        let b: Batch<T> = build_batch(&maml.spec, &bundle.normalizer, &[inner])?;
+        let adv: Vec<T> = baseline_advantages(&b, 0.995, 1.0, true)?.iter().map(|&a| T::from_f64(a)).collect();
+        // Outer data sampled by the adapted policy, so the surrogate's ratios start at 1.
+        let theta = pg_step(&maml.spec, &maml.psi, &b, &adv, maml.cfg.inner_lr, &mut ws);
+        let mut adapted = bundle.policy.clone();
+        adapted.params = theta.iter().map(|x| x.to_f32()).collect();
+        let mut a2 = Actor::new(adapted, bundle.critic.clone(), bundle.normalizer.clone())
+            .expect("same shapes as the learner's bundle");
+        let outer = synthetic_trajectory(&mut a2, &mut rng, samples, 200);
+        let ob: Batch<T> = build_batch(&maml.spec, &bundle.normalizer, &[outer])?;
+        let oadv = baseline_advantages(&ob, 0.995, 1.0, true)?.iter().map(|&a| T::from_f64(a)).collect();
+        out.push(TaskData { inner: vec![(b, adv)], outer: (ob, oadv) });
+    }
+    Ok(out)
+}
+
+fn maml_step_time<T: Scalar>(order: MamlOrder, threads: usize, repeats: usize) -> Result<(f64, f64)> {
+    let cfg = MamlConfig { order, threads, ..MamlConfig::default() };
+    let mut maml = Maml::<T>::new(cfg, 27, Head::Gaussian { act_dim: 8 })?;
+    let tasks = maml_tasks(&maml, 20, 4000)?;
+    time(repeats, || {
+        let (g, _) = maml.meta_grad_mean(&tasks)?;
+        let adam_cfg = maml.cfg.outer_adam;
+        maml.adam.update(&adam_cfg, &mut maml.psi, &g);
+        Ok(())
+    })
+}
+
+pub fn run(repeats: usize) -> Result<LearnerBench> {
+    let repeats = repeats.max(1);
+    let mut ppo = Ppo::<f32>::new(PpoConfig::default(), 27, Head::Gaussian { act_dim: 8 })?;
+    let bundle = ppo.bundle();
+    let mut actor = Actor::new(bundle.policy, bundle.critic, bundle.normalizer.clone())
+        .expect("a learner's own bundle is consistent");
+    let traj = synthetic_trajectory(&mut actor, &mut Rng::new(3), 2048, 1000);
+    let norm = bundle.normalizer;
+    let (ppo_wall, ppo_s) = time(repeats, || ppo.update(std::slice::from_ref(&traj), &norm).map(|_| ()))?;
+    // Per sample and epoch: actor and critic forward + backward (dW and dA, except dA of the
+    // first layer): ~3x the forward FLOPs.
+    let fwd = mlp_flops(&ppo.spec.shape) + mlp_flops(&ppo.critic_shape);
+    let ppo_flops = 2048.0 * 10.0 * 3.0 * fwd;
+
+    let (so_wall, so) = maml_step_time::<f64>(MamlOrder::SecondOrder, 1, repeats)?;
+    let (_, fo) = maml_step_time::<f64>(MamlOrder::FirstOrder, 1, repeats)?;
+    let (_, so32) = maml_step_time::<f32>(MamlOrder::SecondOrder, 1, repeats)?;
+    let (so2_wall, _) = maml_step_time::<f64>(MamlOrder::SecondOrder, 2, repeats)?;
+    // Per task: inner gradient at psi, outer gradient at theta' (plus its adaptation, which
+    // recomputes the inner gradient), two gradients for the HVP: 4000 x 3 x fwd each, 5 of them.
+    let pol = mlp_flops(&MlpShape::new(27, &[64, 64, 64], 8));
+    let maml_flops = 20.0 * 5.0 * 4000.0 * 3.0 * pol;
+    Ok(LearnerBench {
+        ppo_update_samples_per_s: 2048.0 / ppo_s,
+        ppo_update_s: ppo_s,
+        ppo_update_wall_s: ppo_wall,
+        ppo_gflops: ppo_flops / ppo_s / 1e9,
+        maml_meta_step_s_second_order: so,
+        maml_meta_step_s_first_order: fo,
+        maml_meta_step_wall_s_second_order: so_wall,
+        maml_meta_step_s_second_order_f32: so32,
+        maml_meta_step_wall_s_second_order_2_threads: so2_wall,
+        maml_gflops_second_order: maml_flops / so / 1e9,
+        repeats,
+    })
+}

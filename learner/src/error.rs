@@ -1,0 +1,47 @@
+//! The learner's one error type: every variant names the input that was wrong.
+
+use metahrl_core::trajectory::TrajectoryError;
+
+use crate::sampler::SampleError;
+
+#[derive(Debug, thiserror::Error)]
+pub enum LearnerError {
+    #[error("trajectory {index}: {source}")]
+    Trajectory {
+        index: usize,
+        #[source]
+        source: TrajectoryError,
+    },
+    #[error("trajectory {index}: {field} has dimension {got}, the policy expects {expected}")]
+    Dimension { index: usize, field: &'static str, expected: usize, got: usize },
+    #[error("trajectory {index}: action at step {step} is {value}, not a choice index below {n}")]
+    BadAction { index: usize, step: usize, value: f32, n: usize },
+    #[error("{what} is not finite (at index {index})")]
+    NonFinite { what: &'static str, index: usize },
+    #[error("empty batch: {0}")]
+    Empty(&'static str),
+    #[error("sampler: {0}")]
+    Sample(#[from] SampleError),
+    #[error("sampler returned {got} trajectories for {expected} requests")]
+    SampleCount { expected: usize, got: usize },
+    #[error("config field {field}: {reason}")]
+    Config { field: &'static str, reason: String },
+    #[error("checkpoint: {0}")]
+    Checkpoint(String),
+    #[error("checkpoint {path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+pub type Result<T, E = LearnerError> = std::result::Result<T, E>;
+
+/// The first non-finite entry of `v`, as an error naming `what`.
+pub fn check_finite<T: crate::scalar::Scalar>(what: &'static str, v: &[T]) -> Result<()> {
+    match v.iter().position(|x| !x.is_finite()) {
+        Some(index) => Err(LearnerError::NonFinite { what, index }),
+        None => Ok(()),
+    }
+}

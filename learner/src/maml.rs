@@ -1,0 +1,676 @@
+//! MAML for RL (Finn et al. 2017; the paper's Algorithm 1), and meta-test fine-tuning.
+//!
+//! Per meta-iteration: draw `meta_batch` env configs; for each, sample with psi, adapt
+//! `theta_{j+1} = theta_j - alpha * grad L_in(theta_j)` (`inner_steps` times, fresh samples with
+//! each `theta_j`), sample again with the adapted `theta_n`, then take `outer_steps` Adam steps on
+//! the mean over tasks of the PPO clipped surrogate of the post-adaptation samples, as a
+//! function of psi THROUGH the adaptation:
+//!
+//! `d L_out(theta_n(psi)) / d psi = prod_j (I - alpha H_j) grad L_out(theta_n)`, evaluated from
+//! the last step back, `H_j` the Hessian of the inner loss at `theta_j` (second order), or with
+//! the `H_j` terms dropped (first order, FOMAML).
+//!
+//! Hessian-vector products: central differences of the (exact, gradient-checked) inner-loss
+//! gradient along the unit direction, `H v = |v| (g(theta + h u) - g(theta - h u)) / 2h`.
+//! Why this and not an R-operator pass: it reuses the one backward pass that the tests check
+//! against finite differences instead of adding a second, tangent-mode implementation of every
+//! layer; in f64 with `h = eps^(1/3)` the truncation and rounding errors are both ~1e-10
+//! relative, far below the Monte-Carlo noise of the gradient (the meta-gradient test holds it to
+//! finite differences of the whole objective at 1e-5). Its cost equals two gradient
+//! evaluations, the same as an R-op pass. MAML therefore defaults to f64 (`Maml<f64>`); in f32
+//! the step must be larger and the product is only approximate.
+//!
+//! Inner loss: vanilla policy gradient `-mean(log pi(a|s) A)`; advantages from the per-task
+//! linear feature baseline (see [`crate::batch::linear_baseline`] for why), normalised per task.
+//! Meta-test uses exactly the inner step, at its own learning rate ([`meta_test`]).
+
+use std::sync::Arc;
+
+use metahrl_core::policy::{Head, Mlp, MlpShape, ObsNormalizer, PolicyNet, RunningMeanStd};
+use metahrl_core::rng::{Rng, derive_seed};
+use metahrl_core::task::{PolicyBundle, RolloutLength};
+use metahrl_core::trajectory::Trajectory;
+use serde::{Deserialize, Serialize};
+
+use crate::batch::{Batch, baseline_advantages, build_batch};
+use crate::error::{LearnerError, Result, check_finite};
+use crate::nn::{PolicySpec, PolicyTape, policy_backward, policy_log_prob, to_f32, to_scalar};
+use crate::optim::{Adam, AdamConfig};
+use crate::ppo::mean;
+use crate::sampler::{EnvDistribution, RolloutRequest, Sampler, stream};
+use crate::scalar::{Scalar, axpy, norm};
+
+/// Which meta-gradient.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MamlOrder {
+    /// Exact: through the adaptation, with Hessian-vector products (the paper).
+    SecondOrder,
+    /// FOMAML: the post-adaptation gradient applied to psi.
+    FirstOrder,
+}
+
+/// MAML hyperparameters; defaults from `spec/algorithms.md` (MAML-RL practice).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MamlConfig {
+    pub seed: u64,
+    pub hidden: Vec<usize>,
+    /// Env configurations per meta-iteration.
+    pub meta_batch: usize,
+    /// What each task samples before each inner step (K trajectories) and after adapting (K').
+    pub inner_length: RolloutLength,
+    pub outer_length: RolloutLength,
+    /// Inner learning rate alpha.
+    pub inner_lr: f64,
+    pub inner_steps: usize,
+    /// Outer Adam (beta = lr 5e-4).
+    pub outer_adam: AdamConfig,
+    pub outer_steps: usize,
+    pub clip_coef: f64,
+    pub gamma: f64,
+    /// GAE lambda over the linear baseline (MAML-RL and ProMP use 1: Monte-Carlo returns).
+    pub gae_lambda: f64,
+    pub normalize_adv: bool,
+    pub order: MamlOrder,
+    /// Central-difference step of the Hessian-vector product; None: `eps^(1/3)` of the type.
+    pub hvp_step: Option<f64>,
+    pub normalize_obs: bool,
+    pub init_log_std: f64,
+    pub policy_out_gain: f64,
+    /// Threads for the per-task meta-gradients (summed in task order: results do not depend on
+    /// the count).
+    pub threads: usize,
+}
+
+impl Default for MamlConfig {
+    fn default() -> Self {
+        MamlConfig {
+            seed: 0,
+            hidden: vec![64, 64, 64],
+            meta_batch: 20,
+            inner_length: RolloutLength::Episodes(20),
+            outer_length: RolloutLength::Episodes(20),
+            inner_lr: 0.1,
+            inner_steps: 1,
+            outer_adam: AdamConfig { lr: 5e-4, ..AdamConfig::default() },
+            outer_steps: 5,
+            clip_coef: 0.2,
+            gamma: 0.995,
+            gae_lambda: 1.0,
+            normalize_adv: true,
+            order: MamlOrder::SecondOrder,
+            hvp_step: None,
+            normalize_obs: true,
+            init_log_std: 0.0,
+            policy_out_gain: 0.01,
+            threads: 1,
+        }
+    }
+}
+
+impl MamlConfig {
+    pub fn validate(&self) -> Result<()> {
+        let bad = |field, reason: &str| Err(LearnerError::Config { field, reason: reason.into() });
+        if self.meta_batch == 0 {
+            return bad("meta_batch", "must be positive");
+        }
+        if self.outer_steps == 0 {
+            return bad("outer_steps", "must be positive");
+        }
+        if self.threads == 0 {
+            return bad("threads", "must be positive");
+        }
+        if self.hidden.contains(&0) {
+            return bad("hidden", "layer sizes must be positive");
+        }
+        for (field, v) in [
+            ("inner_lr", self.inner_lr),
+            ("gamma", self.gamma),
+            ("gae_lambda", self.gae_lambda),
+            ("clip_coef", self.clip_coef),
+            ("outer_adam.lr", self.outer_adam.lr),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(field, "must be finite and non-negative");
+            }
+        }
+        if let Some(h) = self.hvp_step
+            && !(h.is_finite() && h > 0.0)
+        {
+            return bad("hvp_step", "must be finite and positive");
+        }
+        Ok(())
+    }
+}
+
+/// One task's fixed data for the meta-gradient: the batch and advantages of every inner step,
+/// and of the post-adaptation samples (whose recorded log-probs are PPO's old policy).
+#[derive(Debug, Clone)]
+pub struct TaskData<T> {
+    pub inner: Vec<(Batch<T>, Vec<T>)>,
+    pub outer: (Batch<T>, Vec<T>),
+}
+
+/// Reusable buffers.
+#[derive(Debug, Clone, Default)]
+pub struct Workspace<T> {
+    tape: PolicyTape<T>,
+    d_logp: Vec<T>,
+}
+
+/// Inner loss `-mean(logp A)`; adds its gradient to `grad`.
+pub fn pg_loss<T: Scalar>(
+    spec: &PolicySpec,
+    theta: &[T],
+    b: &Batch<T>,
+    adv: &[T],
+    ws: &mut Workspace<T>,
+    grad: &mut [T],
+) -> f64 {
+    let (logp, _) = policy_log_prob(spec, theta, &b.obs, &b.actions, b.n, &mut ws.tape);
+    let inv_n = T::from_f64(1.0 / b.n as f64);
+    let loss = -logp.iter().zip(adv).map(|(&l, &a)| (l * a).to_f64()).sum::<f64>() / b.n as f64;
+    ws.d_logp.clear();
+    ws.d_logp.extend(adv.iter().map(|&a| -a * inv_n));
+    let d = std::mem::take(&mut ws.d_logp);
+    policy_backward(spec, theta, &mut ws.tape, &d, T::ZERO, grad);
+    ws.d_logp = d;
+    loss
+}
+
+/// The outer loss (PPO clipped surrogate against the recorded log-probs); adds its gradient to
+/// `grad`. Returns (loss, approx_kl, clip_frac).
+pub fn surrogate_loss<T: Scalar>(
+    spec: &PolicySpec,
+    theta: &[T],
+    b: &Batch<T>,
+    adv: &[T],
+    clip: f64,
+    ws: &mut Workspace<T>,
+    grad: &mut [T],
+) -> (f64, f64, f64) {
+    let (logp, _) = policy_log_prob(spec, theta, &b.obs, &b.actions, b.n, &mut ws.tape);
+    let inv_n = T::from_f64(1.0 / b.n as f64);
+    let (lo, hi) = (T::from_f64(1.0 - clip), T::from_f64(1.0 + clip));
+    ws.d_logp.clear();
+    let (mut loss, mut kl, mut clipped) = (0.0, 0.0, 0usize);
+    for ((&lp, &old), &a) in logp.iter().zip(&b.old_log_probs).zip(adv) {
+        let lr = lp - old;
+        let r = lr.exp();
+        let u = -a * r;
+        let c = -a * r.max(lo).min(hi);
+        if u >= c {
+            loss += u.to_f64();
+            ws.d_logp.push(u * inv_n);
+        } else {
+            loss += c.to_f64();
+            ws.d_logp.push(T::ZERO);
+        }
+        kl += (r - T::ONE - lr).to_f64();
+        if (r - T::ONE).abs().to_f64() > clip {
+            clipped += 1;
+        }
+    }
+    let d = std::mem::take(&mut ws.d_logp);
+    policy_backward(spec, theta, &mut ws.tape, &d, T::ZERO, grad);
+    ws.d_logp = d;
+    let n = b.n as f64;
+    (loss / n, kl / n, clipped as f64 / n)
+}
+
+/// One adaptation step `theta - lr * grad L_in(theta)` (also meta-test's update rule).
+pub fn pg_step<T: Scalar>(
+    spec: &PolicySpec,
+    theta: &[T],
+    b: &Batch<T>,
+    adv: &[T],
+    lr: f64,
+    ws: &mut Workspace<T>,
+) -> Vec<T> {
+    let mut g = vec![T::ZERO; theta.len()];
+    pg_loss(spec, theta, b, adv, ws, &mut g);
+    let mut out = theta.to_vec();
+    axpy(T::from_f64(-lr), &g, &mut out);
+    out
+}
+
+/// The chain `theta_0 = psi, theta_{j+1} = theta_j - alpha grad L_in_j(theta_j)`, all of it.
+pub fn adapt<T: Scalar>(
+    spec: &PolicySpec,
+    psi: &[T],
+    task: &TaskData<T>,
+    alpha: f64,
+    ws: &mut Workspace<T>,
+) -> Vec<Vec<T>> {
+    let mut thetas = vec![psi.to_vec()];
+    for (b, adv) in &task.inner {
+        let next = pg_step(spec, thetas.last().expect("the chain starts with psi"), b, adv, alpha, ws);
+        thetas.push(next);
+    }
+    thetas
+}
+
+/// `H v` of the inner loss at `theta` by central differences of its gradient (see module doc).
+pub fn hvp<T: Scalar>(
+    spec: &PolicySpec,
+    theta: &[T],
+    b: &Batch<T>,
+    adv: &[T],
+    v: &[T],
+    step: f64,
+    ws: &mut Workspace<T>,
+) -> Vec<T> {
+    let nv = norm(v);
+    let mut out = vec![T::ZERO; v.len()];
+    if nv == T::ZERO {
+        return out;
+    }
+    let h = T::from_f64(step);
+    let scale = h / nv;
+    let mut plus = theta.to_vec();
+    axpy(scale, v, &mut plus);
+    let mut minus = theta.to_vec();
+    axpy(-scale, v, &mut minus);
+    let mut gm = vec![T::ZERO; v.len()];
+    pg_loss(spec, &plus, b, adv, ws, &mut out);
+    pg_loss(spec, &minus, b, adv, ws, &mut gm);
+    let f = nv / (T::from_f64(2.0) * h);
+    for (o, &m) in out.iter_mut().zip(&gm) {
+        *o = (*o - m) * f;
+    }
+    out
+}
+
+/// The whole meta-objective of one task, `L_out(theta_n(psi))`, for finite-difference checks.
+pub fn meta_objective<T: Scalar>(spec: &PolicySpec, psi: &[T], task: &TaskData<T>, alpha: f64, clip: f64) -> f64 {
+    let mut ws = Workspace::default();
+    let thetas = adapt(spec, psi, task, alpha, &mut ws);
+    let mut g = vec![T::ZERO; psi.len()];
+    let theta_n = thetas.last().expect("the chain starts with psi");
+    surrogate_loss(spec, theta_n, &task.outer.0, &task.outer.1, clip, &mut ws, &mut g).0
+}
+
+/// What one task's meta-gradient reports besides the gradient.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct MetaGradStats {
+    pub loss: f64,
+    pub approx_kl: f64,
+    pub clip_frac: f64,
+}
+
+/// `d L_out(theta_n(psi)) / d psi` for one task.
+#[allow(clippy::too_many_arguments)]
+pub fn meta_gradient<T: Scalar>(
+    spec: &PolicySpec,
+    psi: &[T],
+    task: &TaskData<T>,
+    alpha: f64,
+    clip: f64,
+    order: MamlOrder,
+    hvp_step: f64,
+    ws: &mut Workspace<T>,
+) -> (Vec<T>, MetaGradStats) {
+    let thetas = adapt(spec, psi, task, alpha, ws);
+    let mut g = vec![T::ZERO; psi.len()];
+    let theta_n = thetas.last().expect("the chain starts with psi");
+    let (loss, approx_kl, clip_frac) = surrogate_loss(spec, theta_n, &task.outer.0, &task.outer.1, clip, ws, &mut g);
+    if order == MamlOrder::SecondOrder {
+        // v <- (I - alpha H_j) v, from the last inner step back to the first.
+        for (j, (b, adv)) in task.inner.iter().enumerate().rev() {
+            let hv = hvp(spec, &thetas[j], b, adv, &g, hvp_step, ws);
+            axpy(T::from_f64(-alpha), &hv, &mut g);
+        }
+    }
+    (g, MetaGradStats { loss, approx_kl, clip_frac })
+}
+
+/// Per-iteration report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MamlMetrics {
+    pub iteration: u64,
+    /// Mean episode return before adaptation (the first inner samples) and after.
+    pub pre_adaptation_return: Option<f64>,
+    pub post_adaptation_return: Option<f64>,
+    /// Outer surrogate at the first outer step; KL and clip fraction at the last.
+    pub outer_loss: f64,
+    pub approx_kl: f64,
+    pub clip_frac: f64,
+    pub samples: usize,
+}
+
+impl MamlMetrics {
+    pub fn named(&self) -> Vec<(&'static str, f64)> {
+        let mut v = vec![
+            ("losses/outer", self.outer_loss),
+            ("losses/approx_kl", self.approx_kl),
+            ("losses/clip_frac", self.clip_frac),
+            ("charts/samples", self.samples as f64),
+        ];
+        if let Some(r) = self.pre_adaptation_return {
+            v.push(("charts/pre_adaptation_return", r));
+        }
+        if let Some(r) = self.post_adaptation_return {
+            v.push(("charts/episodic_return", r));
+        }
+        v
+    }
+}
+
+/// MAML's full state: psi, outer Adam, normaliser, iteration.
+#[derive(Debug, Clone)]
+pub struct Maml<T: Scalar> {
+    pub cfg: MamlConfig,
+    pub spec: PolicySpec,
+    pub psi: Vec<T>,
+    pub adam: Adam<T>,
+    pub obs_rms: RunningMeanStd,
+    pub iteration: u64,
+}
+
+/// The critic shipped with MAML's bundles: MAML uses the linear baseline, so actors get a
+/// zero linear critic (values and bootstrap values 0, never read by MAML).
+pub fn zero_critic(obs_dim: usize) -> Mlp {
+    let shape = MlpShape::new(obs_dim, &[], 1);
+    Mlp { params: vec![0.0; shape.n_params()], shape }
+}
+
+impl<T: Scalar> Maml<T> {
+    pub fn new(cfg: MamlConfig, obs_dim: usize, head: Head) -> Result<Self> {
+        cfg.validate()?;
+        let out = match head {
+            Head::Gaussian { act_dim } => act_dim,
+            Head::Categorical { n } => n,
+        };
+        if obs_dim == 0 || out == 0 {
+            return Err(LearnerError::Config { field: "obs_dim/head", reason: "dimensions must be positive".into() });
+        }
+        let spec = PolicySpec { shape: MlpShape::new(obs_dim, &cfg.hidden, out), head };
+        let mut rng = Rng::derived(cfg.seed, &[stream::INIT]);
+        let mut psi = spec.shape.init(&mut rng, cfg.policy_out_gain);
+        if let Head::Gaussian { act_dim } = head {
+            psi.extend(std::iter::repeat_n(cfg.init_log_std as f32, act_dim));
+        }
+        let n = psi.len();
+        Ok(Maml {
+            cfg,
+            spec,
+            psi: to_scalar(&psi),
+            adam: Adam::new(n),
+            obs_rms: RunningMeanStd::new(obs_dim),
+            iteration: 0,
+        })
+    }
+
+    pub fn normalizer(&self) -> ObsNormalizer {
+        if self.cfg.normalize_obs { self.obs_rms.frozen() } else { ObsNormalizer::identity(self.spec.obs_dim()) }
+    }
+
+    /// A bundle with the given parameters (psi or an adapted theta) and the current normaliser.
+    pub fn bundle_with(&self, params: &[T]) -> PolicyBundle {
+        PolicyBundle {
+            version: self.iteration,
+            policy: PolicyNet { shape: self.spec.shape.clone(), head: self.spec.head, params: to_f32(params) },
+            critic: zero_critic(self.spec.obs_dim()),
+            normalizer: self.normalizer(),
+        }
+    }
+
+    /// The meta-learned initialisation as shipped to actors.
+    pub fn bundle(&self) -> PolicyBundle {
+        self.bundle_with(&self.psi)
+    }
+
+    fn hvp_step(&self) -> f64 {
+        self.cfg.hvp_step.unwrap_or_else(|| T::EPSILON.to_f64().cbrt())
+    }
+
+    fn task_batch(&self, index: usize, norm: &ObsNormalizer, t: &Trajectory) -> Result<(Batch<T>, Vec<T>)> {
+        let b: Batch<T> = build_batch(&self.spec, norm, std::slice::from_ref(t)).map_err(|e| reindex(e, index))?;
+        let adv = baseline_advantages(&b, self.cfg.gamma, self.cfg.gae_lambda, self.cfg.normalize_adv)?;
+        Ok((b, to_scalar_f64(&adv)))
+    }
+
+    /// One meta-iteration: sample, adapt, sample, `outer_steps` meta-updates. All or nothing.
+    pub fn step<S: Sampler>(&mut self, sampler: &mut S, envs: &impl EnvDistribution<S::Env>) -> Result<MamlMetrics> {
+        let (it, seed, m) = (self.iteration, self.cfg.seed, self.cfg.meta_batch);
+        let norm = self.normalizer();
+        let env_list: Vec<S::Env> =
+            (0..m as u64).map(|i| envs.draw(derive_seed(seed, &[stream::MAML_ENV, it, i]))).collect();
+        let mut ws = Workspace::default();
+        let mut thetas: Vec<Vec<T>> = vec![self.psi.clone(); m];
+        let mut tasks_inner: Vec<Vec<(Batch<T>, Vec<T>)>> = vec![Vec::new(); m];
+        let mut pre_returns = Vec::new();
+        let mut seen: Vec<Trajectory> = Vec::new();
+        let mut samples = 0;
+        for j in 0..self.cfg.inner_steps as u64 {
+            let trajs = self.sample(sampler, &env_list, &thetas, stream::MAML_INNER, j, self.cfg.inner_length)?;
+            for (i, t) in trajs.iter().enumerate() {
+                let (b, adv) = self.task_batch(i, &norm, t)?;
+                if j == 0 {
+                    pre_returns.extend_from_slice(&b.episode_returns);
+                }
+                samples += b.n;
+                thetas[i] = pg_step(&self.spec, &thetas[i], &b, &adv, self.cfg.inner_lr, &mut ws);
+                check_finite("adapted parameters", &thetas[i])?;
+                tasks_inner[i].push((b, adv));
+            }
+            seen.extend(trajs);
+        }
+        let trajs = self.sample(sampler, &env_list, &thetas, stream::MAML_OUTER, 0, self.cfg.outer_length)?;
+        let mut tasks = Vec::with_capacity(m);
+        let mut post_returns = Vec::new();
+        for (i, (t, inner)) in trajs.iter().zip(tasks_inner).enumerate() {
+            let outer = self.task_batch(i, &norm, t)?;
+            post_returns.extend_from_slice(&outer.0.episode_returns);
+            samples += outer.0.n;
+            tasks.push(TaskData { inner, outer });
+        }
+        seen.extend(trajs);
+
+        let (psi0, adam0) = (self.psi.clone(), self.adam.clone());
+        let mut first_loss = 0.0;
+        let mut last = MetaGradStats::default();
+        for s in 0..self.cfg.outer_steps {
+            let (g, stats) = match self.meta_grad_mean(&tasks) {
+                Ok(v) => v,
+                Err(e) => {
+                    (self.psi, self.adam) = (psi0, adam0);
+                    return Err(e);
+                }
+            };
+            if s == 0 {
+                first_loss = stats.loss;
+            }
+            last = stats;
+            self.adam.update(&self.cfg.outer_adam, &mut self.psi, &g);
+        }
+        if let Err(e) = check_finite("meta parameters", &self.psi) {
+            (self.psi, self.adam) = (psi0, adam0);
+            return Err(e);
+        }
+        if self.cfg.normalize_obs {
+            for t in &seen {
+                self.obs_rms.update(&t.obs);
+            }
+        }
+        let metrics = MamlMetrics {
+            iteration: it,
+            pre_adaptation_return: mean(&pre_returns),
+            post_adaptation_return: mean(&post_returns),
+            outer_loss: first_loss,
+            approx_kl: last.approx_kl,
+            clip_frac: last.clip_frac,
+            samples,
+        };
+        self.iteration += 1;
+        Ok(metrics)
+    }
+
+    fn sample<S: Sampler>(
+        &self,
+        sampler: &mut S,
+        envs: &[S::Env],
+        thetas: &[Vec<T>],
+        stream_id: u64,
+        j: u64,
+        length: RolloutLength,
+    ) -> Result<Vec<Trajectory>> {
+        let requests: Vec<_> = envs
+            .iter()
+            .zip(thetas)
+            .enumerate()
+            .map(|(i, (env, theta))| RolloutRequest {
+                env: env.clone(),
+                policy: Arc::new(self.bundle_with(theta)),
+                seed: derive_seed(self.cfg.seed, &[stream_id, self.iteration, i as u64, j]),
+                length,
+                deterministic: false,
+            })
+            .collect();
+        let trajs = sampler.sample(&requests)?;
+        if trajs.len() != requests.len() {
+            return Err(LearnerError::SampleCount { expected: requests.len(), got: trajs.len() });
+        }
+        Ok(trajs)
+    }
+
+    /// The mean over tasks of the meta-gradients at the current psi, and the mean stats.
+    /// Tasks are split over `threads` but always summed in task order.
+    pub fn meta_grad_mean(&self, tasks: &[TaskData<T>]) -> Result<(Vec<T>, MetaGradStats)> {
+        let (alpha, clip, order, h) = (self.cfg.inner_lr, self.cfg.clip_coef, self.cfg.order, self.hvp_step());
+        let one = |task: &TaskData<T>, ws: &mut Workspace<T>| {
+            meta_gradient(&self.spec, &self.psi, task, alpha, clip, order, h, ws)
+        };
+        let per_task: Vec<(Vec<T>, MetaGradStats)> = if self.cfg.threads <= 1 || tasks.len() <= 1 {
+            let mut ws = Workspace::default();
+            tasks.iter().map(|t| one(t, &mut ws)).collect()
+        } else {
+            let chunk = tasks.len().div_ceil(self.cfg.threads);
+            std::thread::scope(|sc| {
+                let handles: Vec<_> = tasks
+                    .chunks(chunk)
+                    .map(|c| {
+                        sc.spawn(move || {
+                            let mut ws = Workspace::default();
+                            c.iter().map(|t| one(t, &mut ws)).collect::<Vec<_>>()
+                        })
+                    })
+                    .collect();
+                handles.into_iter().flat_map(|h| h.join().expect("a meta-gradient worker does not panic")).collect()
+            })
+        };
+        let n = tasks.len().max(1) as f64;
+        let mut g = vec![T::ZERO; self.psi.len()];
+        let mut stats = MetaGradStats::default();
+        for (gi, s) in &per_task {
+            axpy(T::ONE, gi, &mut g);
+            stats.loss += s.loss / n;
+            stats.approx_kl += s.approx_kl / n;
+            stats.clip_frac += s.clip_frac / n;
+        }
+        let inv = T::from_f64(1.0 / n);
+        g.iter_mut().for_each(|x| *x *= inv);
+        check_finite("meta-gradient", &g)?;
+        Ok((g, stats))
+    }
+}
+
+fn reindex(e: LearnerError, index: usize) -> LearnerError {
+    match e {
+        LearnerError::Trajectory { source, .. } => LearnerError::Trajectory { index, source },
+        LearnerError::Dimension { field, expected, got, .. } => LearnerError::Dimension { index, field, expected, got },
+        LearnerError::BadAction { step, value, n, .. } => LearnerError::BadAction { index, step, value, n },
+        e => e,
+    }
+}
+
+fn to_scalar_f64<T: Scalar>(v: &[f64]) -> Vec<T> {
+    v.iter().map(|&x| T::from_f64(x)).collect()
+}
+
+/// Meta-test settings (spec: 4 updates at lr 0.01).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MetaTestConfig {
+    pub seed: u64,
+    pub updates: usize,
+    pub lr: f64,
+    /// Fresh samples for each update.
+    pub length: RolloutLength,
+    /// The evaluation after the last update (Table 1: 50 episodes).
+    pub eval_length: RolloutLength,
+    pub gamma: f64,
+    pub gae_lambda: f64,
+    pub normalize_adv: bool,
+}
+
+impl Default for MetaTestConfig {
+    fn default() -> Self {
+        MetaTestConfig {
+            seed: 0,
+            updates: 4,
+            lr: 0.01,
+            length: RolloutLength::Episodes(20),
+            eval_length: RolloutLength::Episodes(50),
+            gamma: 0.995,
+            gae_lambda: 1.0,
+            normalize_adv: true,
+        }
+    }
+}
+
+/// Figure 2's curve for one initialisation and one env config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MetaTestReport {
+    /// `returns[u]`: mean episode return with the parameters after `u` updates, `u = 0..=k`
+    /// (for `u < k` these are the samples that update `u + 1` trains on; the last is the
+    /// evaluation sample).
+    pub returns: Vec<f64>,
+    /// Per-episode returns of the final evaluation (for Table 1's mean and std).
+    pub final_episode_returns: Vec<f64>,
+    /// The fine-tuned policy (same normaliser, frozen, and critic as `init`).
+    pub policy: PolicyBundle,
+}
+
+/// Fine-tunes `init` on `env`: `updates` times, sample fresh trajectories and take MAML's inner
+/// step (`theta - lr grad(-mean(logp A))`, linear-baseline advantages) at `lr`; then evaluate.
+/// The normaliser stays frozen. Computed in f64. Seeds: `(cfg.seed, META_TEST, u)`.
+pub fn meta_test<S: Sampler>(
+    sampler: &mut S,
+    env: &S::Env,
+    init: &PolicyBundle,
+    cfg: &MetaTestConfig,
+) -> Result<MetaTestReport> {
+    let spec = PolicySpec { shape: init.policy.shape.clone(), head: init.policy.head };
+    let mut theta: Vec<f64> = to_scalar(&init.policy.params);
+    let mut ws = Workspace::default();
+    let mut returns = Vec::with_capacity(cfg.updates + 1);
+    for u in 0..=cfg.updates {
+        let bundle = Arc::new(PolicyBundle {
+            policy: PolicyNet { params: to_f32(&theta), ..init.policy.clone() },
+            ..init.clone()
+        });
+        let length = if u == cfg.updates { cfg.eval_length } else { cfg.length };
+        let request = RolloutRequest {
+            env: env.clone(),
+            policy: bundle.clone(),
+            seed: derive_seed(cfg.seed, &[stream::META_TEST, u as u64]),
+            length,
+            deterministic: false,
+        };
+        let trajs = sampler.sample(std::slice::from_ref(&request))?;
+        if trajs.len() != 1 {
+            return Err(LearnerError::SampleCount { expected: 1, got: trajs.len() });
+        }
+        let b: Batch<f64> = build_batch(&spec, &init.normalizer, &trajs)?;
+        returns.push(mean(&b.episode_returns).unwrap_or(f64::NAN));
+        if u == cfg.updates {
+            return Ok(MetaTestReport { returns, final_episode_returns: b.episode_returns, policy: (*bundle).clone() });
+        }
+        let adv = baseline_advantages(&b, cfg.gamma, cfg.gae_lambda, cfg.normalize_adv)?;
+        theta = pg_step(&spec, &theta, &b, &adv, cfg.lr, &mut ws);
+        check_finite("fine-tuned parameters", &theta)?;
+    }
+    unreachable!("the loop returns at u == updates")
+}

@@ -1,0 +1,269 @@
+//! Networks with backward passes over flat parameter vectors, batched as GEMMs.
+//!
+//! Layout is core's ([`metahrl_core::policy`]): per layer `W` (out x in, row-major) then `b`;
+//! a Gaussian policy's `log_std` follows its MLP weights. Batches are row-major `n x dim`.
+//! Forward: `Z = A W^T + b` (hidden layers tanh, output linear). Backward accumulates
+//! `dW += dZ^T A`, `db += colsum dZ`, `dA = dZ W`, `dZ_prev = dA * (1 - A^2)`.
+
+use metahrl_core::policy::{HALF_LN_2PI, Head, MlpShape, PolicyNet};
+
+use crate::scalar::Scalar;
+
+/// Activations of one batched forward pass, kept for the backward pass; reused across calls so
+/// the training loop allocates only when the batch grows.
+#[derive(Debug, Clone, Default)]
+pub struct MlpTape<T> {
+    n: usize,
+    /// `acts[0]` is the input, `acts[l + 1]` the output of layer `l` (after tanh if hidden).
+    acts: Vec<Vec<T>>,
+    dz: Vec<T>,
+    da: Vec<T>,
+}
+
+impl<T: Scalar> MlpTape<T> {
+    pub fn new() -> Self {
+        MlpTape { n: 0, acts: Vec::new(), dz: Vec::new(), da: Vec::new() }
+    }
+
+    /// The output of the last forward pass (`n x out`).
+    pub fn output(&self) -> &[T] {
+        self.acts.last().map(|v| v.as_slice()).unwrap_or(&[])
+    }
+
+    pub fn batch(&self) -> usize {
+        self.n
+    }
+}
+
+/// Batched forward pass: `input` is `n x shape.input()`; returns `n x shape.output()`.
+pub fn mlp_forward<'t, T: Scalar>(
+    shape: &MlpShape,
+    params: &[T],
+    input: &[T],
+    n: usize,
+    tape: &'t mut MlpTape<T>,
+) -> &'t [T] {
+    debug_assert_eq!(input.len(), n * shape.input());
+    debug_assert!(params.len() >= shape.n_params());
+    let n_layers = shape.sizes.len() - 1;
+    tape.n = n;
+    tape.acts.resize_with(n_layers + 1, Vec::new);
+    tape.acts[0].clear();
+    tape.acts[0].extend_from_slice(input);
+    for (i, l) in shape.layers().enumerate() {
+        let (head, tail) = tape.acts.split_at_mut(i + 1);
+        let (x, z) = (&head[i], &mut tail[0]);
+        z.clear();
+        let b = &params[l.b..l.b + l.n_out];
+        for _ in 0..n {
+            z.extend_from_slice(b);
+        }
+        let w = &params[l.w..l.w + l.n_in * l.n_out];
+        T::gemm(n, l.n_in, l.n_out, T::ONE, x, l.n_in, 1, w, 1, l.n_in, T::ONE, z, l.n_out, 1);
+        if i + 1 < n_layers {
+            z.iter_mut().for_each(|v| *v = v.tanh());
+        }
+    }
+    tape.output()
+}
+
+/// Backward pass of the last [`mlp_forward`] on `tape`: `grad += d loss / d params` given
+/// `d_out = d loss / d output` (`n x out`).
+pub fn mlp_backward<T: Scalar>(shape: &MlpShape, params: &[T], tape: &mut MlpTape<T>, d_out: &[T], grad: &mut [T]) {
+    let n = tape.n;
+    debug_assert_eq!(d_out.len(), n * shape.output());
+    let layers: Vec<_> = shape.layers().collect();
+    tape.dz.clear();
+    tape.dz.extend_from_slice(d_out);
+    for (i, l) in layers.iter().enumerate().rev() {
+        let a = &tape.acts[i];
+        let gw = &mut grad[l.w..l.w + l.n_in * l.n_out];
+        T::gemm(l.n_out, n, l.n_in, T::ONE, &tape.dz, 1, l.n_out, a, l.n_in, 1, T::ONE, gw, l.n_in, 1);
+        let gb = &mut grad[l.b..l.b + l.n_out];
+        for row in tape.dz.chunks_exact(l.n_out) {
+            for (g, &d) in gb.iter_mut().zip(row) {
+                *g += d;
+            }
+        }
+        if i == 0 {
+            break;
+        }
+        let w = &params[l.w..l.w + l.n_in * l.n_out];
+        tape.da.clear();
+        tape.da.resize(n * l.n_in, T::ZERO);
+        T::gemm(n, l.n_out, l.n_in, T::ONE, &tape.dz, l.n_out, 1, w, l.n_in, 1, T::ZERO, &mut tape.da, l.n_in, 1);
+        // Through tanh: the activation `a` is the tanh output of the layer below.
+        for (d, &y) in tape.da.iter_mut().zip(a) {
+            *d *= T::ONE - y * y;
+        }
+        std::mem::swap(&mut tape.dz, &mut tape.da);
+    }
+}
+
+/// A policy network's structure (the weights are a separate flat vector).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PolicySpec {
+    pub shape: MlpShape,
+    pub head: Head,
+}
+
+impl PolicySpec {
+    pub fn n_params(&self) -> usize {
+        PolicyNet::n_params(&self.shape, self.head)
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        self.shape.input()
+    }
+
+    /// Floats per action in a trajectory: `act_dim` (Gaussian) or 1 (categorical index).
+    pub fn action_width(&self) -> usize {
+        match self.head {
+            Head::Gaussian { act_dim } => act_dim,
+            Head::Categorical { .. } => 1,
+        }
+    }
+}
+
+/// Forward state of a policy's log-probability computation.
+#[derive(Debug, Clone, Default)]
+pub struct PolicyTape<T> {
+    pub mlp: MlpTape<T>,
+    actions: Vec<T>,
+    /// Gaussian: `z = (a - mean) / std`; categorical: softmax probabilities (`n x k`).
+    aux: Vec<T>,
+    /// Categorical: per-sample entropy.
+    ent: Vec<T>,
+    logp: Vec<T>,
+    d_out: Vec<T>,
+}
+
+impl<T: Scalar> PolicyTape<T> {
+    pub fn new() -> Self {
+        PolicyTape {
+            mlp: MlpTape::new(),
+            actions: Vec::new(),
+            aux: Vec::new(),
+            ent: Vec::new(),
+            logp: Vec::new(),
+            d_out: Vec::new(),
+        }
+    }
+}
+
+/// Log-probabilities of `actions` (`n x action_width`; categorical indices as floats, already
+/// validated) at normalised observations `obs` (`n x obs_dim`). Returns the mean entropy too.
+pub fn policy_log_prob<'t, T: Scalar>(
+    spec: &PolicySpec,
+    params: &[T],
+    obs: &[T],
+    actions: &[T],
+    n: usize,
+    tape: &'t mut PolicyTape<T>,
+) -> (&'t [T], T) {
+    let n_mlp = spec.shape.n_params();
+    mlp_forward(&spec.shape, &params[..n_mlp], obs, n, &mut tape.mlp);
+    let out = tape.mlp.output();
+    tape.actions.clear();
+    tape.actions.extend_from_slice(actions);
+    tape.logp.clear();
+    tape.aux.clear();
+    tape.ent.clear();
+    let half_ln_2pi = T::from_f64(HALF_LN_2PI);
+    let entropy = match spec.head {
+        Head::Gaussian { act_dim } => {
+            let log_std = &params[n_mlp..n_mlp + act_dim];
+            let inv_std: Vec<T> = log_std.iter().map(|&ls| (-ls).exp()).collect();
+            let norm_const = log_std.iter().fold(T::ZERO, |s, &ls| s + ls + half_ln_2pi);
+            for (mean, act) in out.chunks_exact(act_dim).zip(actions.chunks_exact(act_dim)) {
+                let mut sq = T::ZERO;
+                for ((&m, &a), &is) in mean.iter().zip(act).zip(&inv_std) {
+                    let z = (a - m) * is;
+                    tape.aux.push(z);
+                    sq += z * z;
+                }
+                tape.logp.push(-(T::from_f64(0.5) * sq) - norm_const);
+            }
+            log_std.iter().fold(T::ZERO, |s, &ls| s + ls + T::from_f64(0.5) + half_ln_2pi)
+        }
+        Head::Categorical { n: k } => {
+            let mut total = T::ZERO;
+            for (logits, act) in out.chunks_exact(k).zip(actions) {
+                let max = logits.iter().fold(logits[0], |m, &l| m.max(l));
+                let lse = max + logits.iter().fold(T::ZERO, |s, &l| s + (l - max).exp()).ln();
+                let mut h = T::ZERO;
+                for &l in logits {
+                    let lp = l - lse;
+                    let p = lp.exp();
+                    tape.aux.push(p);
+                    h -= p * lp;
+                }
+                tape.ent.push(h);
+                total += h;
+                let a = act.to_f64() as usize;
+                tape.logp.push(logits[a] - lse);
+            }
+            if n == 0 { T::ZERO } else { total / T::from_f64(n as f64) }
+        }
+    };
+    (&tape.logp, entropy)
+}
+
+/// Backward pass of the last [`policy_log_prob`]: `grad += sum_i d_logp[i] * d logp_i / d params
+/// + d_entropy * d (mean entropy) / d params`.
+pub fn policy_backward<T: Scalar>(
+    spec: &PolicySpec,
+    params: &[T],
+    tape: &mut PolicyTape<T>,
+    d_logp: &[T],
+    d_entropy: T,
+    grad: &mut [T],
+) {
+    let n_mlp = spec.shape.n_params();
+    let n = tape.mlp.batch();
+    tape.d_out.clear();
+    match spec.head {
+        Head::Gaussian { act_dim } => {
+            let log_std = &params[n_mlp..n_mlp + act_dim];
+            let inv_std: Vec<T> = log_std.iter().map(|&ls| (-ls).exp()).collect();
+            let g_ls = &mut grad[n_mlp..n_mlp + act_dim];
+            for (zs, &dl) in tape.aux.chunks_exact(act_dim).zip(d_logp) {
+                for (d, (&z, &is)) in zs.iter().zip(&inv_std).enumerate() {
+                    // d logp / d mean = z / std; d logp / d log_std = z^2 - 1.
+                    tape.d_out.push(dl * z * is);
+                    g_ls[d] += dl * (z * z - T::ONE);
+                }
+            }
+            for g in g_ls.iter_mut() {
+                *g += d_entropy;
+            }
+        }
+        Head::Categorical { n: k } => {
+            let scale = if n == 0 { T::ZERO } else { d_entropy / T::from_f64(n as f64) };
+            for (i, (probs, &dl)) in tape.aux.chunks_exact(k).zip(d_logp).enumerate() {
+                let a = tape.actions[i].to_f64() as usize;
+                let h = tape.ent[i];
+                for (j, &p) in probs.iter().enumerate() {
+                    let ind = if j == a { T::ONE } else { T::ZERO };
+                    // d H / d logit_j = -p_j (log p_j + H); p_j > 0 always after softmax in
+                    // f64/f32 unless it underflowed, where the term is 0.
+                    let dh = if p > T::ZERO { -p * (p.ln() + h) } else { T::ZERO };
+                    tape.d_out.push(dl * (ind - p) + scale * dh);
+                }
+            }
+        }
+    }
+    let d_out = std::mem::take(&mut tape.d_out);
+    mlp_backward(&spec.shape, &params[..n_mlp], &mut tape.mlp, &d_out, &mut grad[..n_mlp]);
+    tape.d_out = d_out;
+}
+
+/// Converts f32 weights to the compute type.
+pub fn to_scalar<T: Scalar>(v: &[f32]) -> Vec<T> {
+    v.iter().map(|&x| T::from_f32(x)).collect()
+}
+
+/// Converts compute-type weights to f32 (as shipped to actors).
+pub fn to_f32<T: Scalar>(v: &[T]) -> Vec<f32> {
+    v.iter().map(|&x| x.to_f32()).collect()
+}

@@ -1,0 +1,63 @@
+//! Adam (Kingma and Ba, as in PyTorch: bias-corrected moments, `eps` outside the square root)
+//! and global gradient-norm clipping.
+
+use serde::{Deserialize, Serialize};
+
+use crate::scalar::Scalar;
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AdamConfig {
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    /// CleanRL's PPO uses 1e-5 (PyTorch's default is 1e-8).
+    pub eps: f64,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        AdamConfig { lr: 5e-4, beta1: 0.9, beta2: 0.999, eps: 1e-5 }
+    }
+}
+
+/// Adam's state for one flat parameter vector.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Adam<T> {
+    pub step: u64,
+    pub m: Vec<T>,
+    pub v: Vec<T>,
+}
+
+impl<T: Scalar> Adam<T> {
+    pub fn new(n: usize) -> Self {
+        Adam { step: 0, m: vec![T::ZERO; n], v: vec![T::ZERO; n] }
+    }
+
+    /// One descent step `params -= lr * m_hat / (sqrt(v_hat) + eps)` on gradient `grad`.
+    pub fn update(&mut self, cfg: &AdamConfig, params: &mut [T], grad: &[T]) {
+        self.step += 1;
+        let (b1, b2) = (T::from_f64(cfg.beta1), T::from_f64(cfg.beta2));
+        let bc1 = 1.0 - cfg.beta1.powi(self.step as i32);
+        let bc2 = 1.0 - cfg.beta2.powi(self.step as i32);
+        let step_size = T::from_f64(cfg.lr / bc1);
+        let inv_sqrt_bc2 = T::from_f64(1.0 / bc2.sqrt());
+        let eps = T::from_f64(cfg.eps);
+        for (((p, &g), m), v) in params.iter_mut().zip(grad).zip(&mut self.m).zip(&mut self.v) {
+            *m = b1 * *m + (T::ONE - b1) * g;
+            *v = b2 * *v + (T::ONE - b2) * g * g;
+            *p -= step_size * *m / (v.sqrt() * inv_sqrt_bc2 + eps);
+        }
+    }
+}
+
+/// Scales the gradients (taken together) so their joint norm is at most `max_norm`; returns the
+/// norm before clipping.
+pub fn clip_grad_norm<T: Scalar>(grads: &mut [&mut [T]], max_norm: f64) -> f64 {
+    let total: f64 = grads.iter().flat_map(|g| g.iter()).map(|&x| x.to_f64() * x.to_f64()).sum::<f64>().sqrt();
+    if total > max_norm {
+        let scale = T::from_f64(max_norm / (total + 1e-6));
+        grads.iter_mut().flat_map(|g| g.iter_mut()).for_each(|x| *x *= scale);
+    }
+    total
+}

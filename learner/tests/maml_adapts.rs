@@ -1,0 +1,94 @@
+//! MAML adapts on the MAML paper's 2-D navigation (goal per task, unobserved; reward minus the
+//! distance): after meta-training, ONE adaptation step on new goals beats one step from a
+//! policy pre-trained with PPO on the same goal distribution (a new goal every episode).
+
+mod common;
+
+use common::{ToyEnv, ToySampler, nav_goal};
+use metahrl_core::policy::Head;
+use metahrl_core::task::RolloutLength;
+use metahrl_learner::optim::AdamConfig;
+use metahrl_learner::{Maml, MamlConfig, MamlOrder, MetaTestConfig, Ppo, PpoConfig, meta_test};
+
+const HORIZON: u32 = 16;
+
+fn nav(seed: u64) -> ToyEnv {
+    ToyEnv::Nav { goal: nav_goal(seed), horizon: HORIZON, step: 0.1 }
+}
+
+/// Mean over `goals` new goals of meta-test returns after 0 and 1 updates at `lr`.
+fn one_step(sampler: &mut ToySampler, init: &metahrl_core::task::PolicyBundle, lr: f64) -> (f64, f64) {
+    let goals = 20;
+    let (mut r0, mut r1) = (0.0, 0.0);
+    for g in 0..goals {
+        let env = nav(1_000_000 + g);
+        let cfg = MetaTestConfig {
+            seed: 77 + g,
+            updates: 1,
+            lr,
+            length: RolloutLength::Episodes(20),
+            eval_length: RolloutLength::Episodes(20),
+            gamma: 0.99,
+            ..MetaTestConfig::default()
+        };
+        let rep = meta_test(sampler, &env, init, &cfg).expect("toy data is valid");
+        r0 += rep.returns[0] / goals as f64;
+        r1 += rep.returns[1] / goals as f64;
+    }
+    (r0, r1)
+}
+
+fn maml_cfg(order: MamlOrder) -> MamlConfig {
+    MamlConfig {
+        seed: 5,
+        hidden: vec![32, 32],
+        meta_batch: 10,
+        inner_length: RolloutLength::Episodes(10),
+        outer_length: RolloutLength::Episodes(10),
+        inner_lr: 0.1,
+        // The spec's 5e-4 is for the Ant's hours-long runs; this test has seconds.
+        outer_adam: AdamConfig { lr: 1e-2, ..AdamConfig::default() },
+        gamma: 0.99,
+        order,
+        normalize_obs: false,
+        ..MamlConfig::default()
+    }
+}
+
+#[test]
+fn one_step_after_maml_beats_one_step_after_pretraining() {
+    let iterations = 60;
+    let mut sampler = ToySampler::default();
+    let mut maml = Maml::<f64>::new(maml_cfg(MamlOrder::SecondOrder), 2, Head::Gaussian { act_dim: 2 }).expect("valid");
+    for i in 0..iterations {
+        let m = maml.step(&mut sampler, &nav).expect("toy data is valid");
+        if i % 10 == 0 {
+            eprintln!("maml {i}: pre {:?} post {:?}", m.pre_adaptation_return, m.post_adaptation_return);
+        }
+    }
+    let maml_steps = sampler.steps;
+
+    // Pre-trained baseline with the same sample budget.
+    let cfg = PpoConfig {
+        seed: 5,
+        hidden: vec![32, 32],
+        rollouts_per_update: 10,
+        rollout_length: RolloutLength::Episodes(1),
+        adam: AdamConfig { lr: 3e-3, ..AdamConfig::default() },
+        gamma: 0.99,
+        normalize_obs: false,
+        ..PpoConfig::default()
+    };
+    let mut ppo = Ppo::<f32>::new(cfg, 2, Head::Gaussian { act_dim: 2 }).expect("valid");
+    let mut ps = ToySampler::default();
+    while ps.steps < maml_steps {
+        ppo.step(&mut ps, &nav).expect("toy data is valid");
+    }
+
+    let mut eval = ToySampler::default();
+    let (m0, m1) = one_step(&mut eval, &maml.bundle(), 0.1);
+    let (p0, p1) = one_step(&mut eval, &ppo.bundle(), 0.1);
+    eprintln!("maml: {m0:.2} -> {m1:.2}; pretrained: {p0:.2} -> {p1:.2} ({maml_steps} samples each)");
+    assert!(m1 > m0 + 1.0, "the adaptation step must help MAML's init: {m0:.2} -> {m1:.2}");
+    assert!(m1 > p1 + 1.0, "one step after MAML {m1:.2} vs after pre-training {p1:.2}");
+}
