@@ -1,1 +1,453 @@
-//! `metahrl-coordinator`: takes jobs, runs the paper's stages, tracks actors, writes reports.
+//! `metahrl-coordinator`: takes jobs, runs the paper's stages, tracks progress, writes reports.
+//!
+//! - [`trainer`]: the one trait ([`Trainer`]) through which the pipeline asks for training:
+//!   skills by MAML or pre-training, meta-test, master, evaluation.
+//! - [`pipeline`]: plans a job into units and runs them in order, durably, cancellable and
+//!   resumable after a restart.
+//! - [`store`]: the embedded redb database of jobs, stage state, results and metric rows.
+//! - [`results`]: the tables as data, the paper's numbers, `metrics.csv` and `report.md`.
+//! - [`report`] and [`plot`]: the job directory's files and its PNG plots.
+//! - [`service`]: the gRPC job API `metahrl.v1.Coordinator`; [`auth`]: its bearer token.
+//! - [`hub`]: live progress for `WatchJob`; [`telemetry`]: the Prometheus `/metrics` endpoint.
+//! - [`run`]: the coordinator as a server on a listener you pass in, until a shutdown future
+//!   resolves.
+//!
+//! The job type itself ([`JobSpec`]) and its wire conversion live in `metahrl_proto::job`.
+
+pub mod auth;
+pub mod hub;
+pub mod pipeline;
+pub mod plot;
+pub mod report;
+pub mod results;
+pub mod service;
+pub mod store;
+pub mod telemetry;
+pub mod trainer;
+
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+
+use metahrl_proto::convert::WireError;
+pub use metahrl_proto::job::{Budget, Init, JobSpec, Stage, Variant};
+use serde::{Deserialize, Serialize};
+use tokio::net::TcpListener;
+use tokio::sync::Notify;
+use tracing::{error, info};
+
+use crate::hub::ProgressHub;
+use crate::pipeline::{Pipeline, StopFlags};
+use crate::store::{JobRecord, JobStatus, Store, StoreError};
+use crate::telemetry::Telemetry;
+pub use crate::trainer::Trainer;
+
+/// The built-in job presets (the files under `presets/`), by name.
+pub const PRESETS: [(&str, &str); 2] =
+    [("quick", include_str!("../../presets/quick.json")), ("paper", include_str!("../../presets/paper.json"))];
+
+/// The built-in job preset `name`, parsed and validated.
+pub fn builtin_preset(name: &str) -> Result<JobSpec, WireError> {
+    let (_, text) = PRESETS
+        .iter()
+        .find(|(n, _)| *n == name)
+        .ok_or_else(|| WireError::new("preset", format!("unknown job preset `{name}` (known: quick, paper)")))?;
+    JobSpec::from_json(text)
+}
+
+/// The coordinator's configuration (a JSON file and/or flags).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CoordinatorConfig {
+    /// gRPC listen address.
+    #[serde(default = "default_listen")]
+    pub listen: SocketAddr,
+    /// Prometheus `/metrics` listen address; none = no endpoint.
+    #[serde(default)]
+    pub metrics_listen: Option<SocketAddr>,
+    /// Database and job directories.
+    #[serde(default = "default_data_dir")]
+    pub data_dir: PathBuf,
+    /// Bearer token of the job API. Required unless `no_auth`.
+    #[serde(default)]
+    pub token: Option<String>,
+    /// Serve the job API without authentication (explicit opt-out).
+    #[serde(default)]
+    pub no_auth: bool,
+}
+
+fn default_listen() -> SocketAddr {
+    SocketAddr::from(([127, 0, 0, 1], 50051))
+}
+
+fn default_data_dir() -> PathBuf {
+    PathBuf::from("artifacts")
+}
+
+impl Default for CoordinatorConfig {
+    fn default() -> Self {
+        CoordinatorConfig {
+            listen: default_listen(),
+            metrics_listen: None,
+            data_dir: default_data_dir(),
+            token: None,
+            no_auth: false,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum CoordinatorError {
+    #[error("config: {0}")]
+    Config(String),
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error("io: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("gRPC server: {0}")]
+    Transport(#[from] tonic::transport::Error),
+}
+
+impl CoordinatorConfig {
+    /// The auth mode this config asks for; exactly one of a token and `no_auth` must be set.
+    pub fn auth(&self) -> Result<auth::Auth, CoordinatorError> {
+        match (&self.token, self.no_auth) {
+            (Some(_), true) => Err(CoordinatorError::Config("token and no_auth are mutually exclusive".into())),
+            (Some(t), false) if t.trim().is_empty() => Err(CoordinatorError::Config("token: must not be empty".into())),
+            (Some(t), false) => Ok(auth::Auth::Token(t.clone())),
+            (None, true) => Ok(auth::Auth::Disabled),
+            (None, false) => Err(CoordinatorError::Config(
+                "token: required (or disable authentication explicitly with no_auth)".into(),
+            )),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SubmitError {
+    #[error("{0}")]
+    Invalid(WireError),
+    #[error(transparent)]
+    Store(#[from] StoreError),
+}
+
+/// One coordinator: its database, runner and live state. Shared by the gRPC service and the
+/// scheduler task.
+pub struct Coordinator {
+    pub store: Arc<Store>,
+    pub hub: Arc<ProgressHub>,
+    pub telemetry: Arc<Telemetry>,
+    pipeline: Pipeline,
+    data_dir: PathBuf,
+    cancels: Mutex<HashMap<String, Arc<AtomicBool>>>,
+    shutdown: Arc<AtomicBool>,
+    wake: Notify,
+}
+
+impl std::fmt::Debug for Coordinator {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Coordinator").field("data_dir", &self.data_dir).finish_non_exhaustive()
+    }
+}
+
+fn now_ms() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0)
+}
+
+impl Coordinator {
+    /// Opens (or creates) the database under `data_dir`.
+    pub fn open(data_dir: PathBuf, trainer: Arc<dyn Trainer>) -> Result<Arc<Coordinator>, CoordinatorError> {
+        std::fs::create_dir_all(&data_dir)?;
+        let store = Arc::new(Store::open(&data_dir.join("coordinator.redb"))?);
+        let hub = Arc::new(ProgressHub::default());
+        let telemetry = Arc::new(Telemetry::default());
+        let pipeline = Pipeline {
+            store: store.clone(),
+            trainer,
+            data_dir: data_dir.clone(),
+            hub: hub.clone(),
+            telemetry: telemetry.clone(),
+        };
+        Ok(Arc::new(Coordinator {
+            store,
+            hub,
+            telemetry,
+            pipeline,
+            data_dir,
+            cancels: Mutex::new(HashMap::new()),
+            shutdown: Arc::new(AtomicBool::new(false)),
+            wake: Notify::new(),
+        }))
+    }
+
+    /// The job's artifacts directory.
+    pub fn job_dir(&self, id: &str) -> PathBuf {
+        pipeline::JobDirs::new(&self.data_dir, id).root
+    }
+
+    fn cancel_flag(&self, id: &str) -> Arc<AtomicBool> {
+        let mut map = self.cancels.lock().unwrap_or_else(|p| p.into_inner());
+        map.entry(id.to_owned()).or_default().clone()
+    }
+
+    /// Validates and stores a job (queued); the scheduler picks it up.
+    pub fn submit(&self, spec: JobSpec) -> Result<JobRecord, SubmitError> {
+        spec.validate().map_err(SubmitError::Invalid)?;
+        let units = pipeline::plan(&spec).len() as u32;
+        let record = self.store.create_job(spec, now_ms(), units)?;
+        info!(job_id = %record.id, units, "job submitted");
+        self.hub.publish(&record);
+        self.wake.notify_one();
+        Ok(record)
+    }
+
+    /// Cancels a job: a queued job at once, a running one at its next recorded step.
+    /// Cancelling a finished job changes nothing.
+    pub fn cancel(&self, id: &str) -> Result<JobRecord, StoreError> {
+        self.cancel_flag(id).store(true, Ordering::SeqCst);
+        let record = self.store.update(id, None, |r| {
+            if r.status == JobStatus::Queued {
+                r.status = JobStatus::Cancelled;
+                r.updated_unix_ms = now_ms();
+            } else if r.status == JobStatus::Running {
+                r.cancel_requested = true;
+            }
+        })?;
+        self.hub.publish(&record);
+        if record.status == JobStatus::Cancelled {
+            self.pipeline.write_reports(&record);
+        }
+        Ok(record)
+    }
+
+    /// The next job to run: a running one (resumed after a restart) first, else the oldest queued.
+    fn next_job(&self) -> Result<Option<String>, StoreError> {
+        let jobs = self.store.list()?;
+        let queued = jobs.iter().filter(|j| j.status == JobStatus::Queued).count() as u64;
+        let running = jobs.iter().filter(|j| j.status == JobStatus::Running).count() as u64;
+        self.telemetry.set_jobs(queued, running);
+        let next = jobs
+            .iter()
+            .find(|j| j.status == JobStatus::Running)
+            .or_else(|| jobs.iter().find(|j| j.status == JobStatus::Queued));
+        Ok(next.map(|j| j.id.clone()))
+    }
+
+    /// Runs jobs one at a time (the machine's cores belong to one job's actors) until shutdown.
+    pub async fn scheduler(self: Arc<Self>) {
+        loop {
+            if self.shutdown.load(Ordering::SeqCst) {
+                return;
+            }
+            let notified = self.wake.notified();
+            match self.next_job() {
+                Ok(Some(id)) => {
+                    let me = self.clone();
+                    let stop = StopFlags { cancel: self.cancel_flag(&id), shutdown: self.shutdown.clone() };
+                    let result = tokio::task::spawn_blocking(move || me.pipeline.run_job(&id, &stop)).await;
+                    match result {
+                        Ok(Ok(status)) => info!(status = status.name(), "runner returned"),
+                        Ok(Err(e)) => {
+                            error!(error = %e, "runner failed; retrying in 1 s");
+                            tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+                        }
+                        Err(e) => {
+                            error!(error = %e, "runner panicked; retrying in 1 s");
+                            tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+                        }
+                    }
+                }
+                Ok(None) => notified.await,
+                Err(e) => {
+                    error!(error = %e, "cannot list jobs; retrying in 1 s");
+                    tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+                }
+            }
+        }
+    }
+
+    /// Asks the scheduler and the running unit to stop (the job stays `running`, to resume).
+    pub fn begin_shutdown(&self) {
+        self.shutdown.store(true, Ordering::SeqCst);
+        self.wake.notify_one();
+    }
+}
+
+/// The trainer of a coordinator built without the learner: every unit fails with a clear
+/// message, so jobs can be submitted, validated, listed and cancelled but not trained.
+#[derive(Debug, Default)]
+pub struct UnavailableTrainer;
+
+impl UnavailableTrainer {
+    fn fail<T>() -> Result<T, trainer::TrainError> {
+        Err(trainer::TrainError::Failed(
+            "no trainer in this build: training arrives with the learner and actors".into(),
+        ))
+    }
+}
+
+impl Trainer for UnavailableTrainer {
+    fn train_skill(&self, _: &trainer::SkillTraining, _: &mut dyn trainer::Context) -> Result<(), trainer::TrainError> {
+        Self::fail()
+    }
+    fn meta_test(
+        &self,
+        _: &trainer::MetaTest,
+        _: &mut dyn trainer::Context,
+    ) -> Result<trainer::MetaTestOutcome, trainer::TrainError> {
+        Self::fail()
+    }
+    fn train_master(
+        &self,
+        _: &trainer::MasterTraining,
+        _: &mut dyn trainer::Context,
+    ) -> Result<(), trainer::TrainError> {
+        Self::fail()
+    }
+    fn evaluate_master(
+        &self,
+        _: &trainer::EvaluateMaster,
+        _: &mut dyn trainer::Context,
+    ) -> Result<trainer::EvaluationOutcome, trainer::TrainError> {
+        Self::fail()
+    }
+}
+
+/// The job API's full gRPC service name.
+pub const SERVICE_NAME: &str = "metahrl.v1.Coordinator";
+
+/// Largest accepted request (bytes): a JobSpec is a few hundred bytes.
+pub const MAX_REQUEST_BYTES: usize = 64 * 1024;
+
+/// Serves the job API on `listener` (and `/metrics` on `metrics_listener`) and runs jobs, until
+/// `shutdown` resolves; then stops the running unit at its next step, waits for it, and returns
+/// with the database closed.
+pub async fn run(
+    config: CoordinatorConfig,
+    listener: TcpListener,
+    metrics_listener: Option<TcpListener>,
+    trainer: Arc<dyn Trainer>,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<(), CoordinatorError> {
+    let auth = config.auth()?;
+    let coordinator = Coordinator::open(config.data_dir.clone(), trainer)?;
+    let addr = listener.local_addr()?;
+    info!(%addr, data_dir = %config.data_dir.display(), auth = auth.describe(), "coordinator listening");
+
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let scheduler = tokio::spawn(coordinator.clone().scheduler());
+    let metrics = metrics_listener.map(|l| {
+        let mut rx = stop_rx.clone();
+        tokio::spawn(telemetry::serve_metrics(l, coordinator.telemetry.clone(), async move {
+            let _ = rx.wait_for(|s| *s).await;
+        }))
+    });
+
+    // The descriptor set also holds the learner's and actors' services; list only ours.
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(metahrl_proto::FILE_DESCRIPTOR_SET)
+        .with_service_name(SERVICE_NAME)
+        .build_v1()
+        .map_err(|e| CoordinatorError::Config(format!("reflection: {e}")))?;
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(metahrl_proto::FILE_DESCRIPTOR_SET)
+        .with_service_name(SERVICE_NAME)
+        .build_v1alpha()
+        .map_err(|e| CoordinatorError::Config(format!("reflection: {e}")))?;
+    let api = metahrl_proto::pb::coordinator_server::CoordinatorServer::new(service::CoordinatorService {
+        inner: coordinator.clone(),
+    })
+    .max_decoding_message_size(MAX_REQUEST_BYTES);
+    let api = tonic::service::interceptor::InterceptedService::new(api, auth::Interceptor::new(auth));
+
+    let mut server_stop = stop_rx.clone();
+    let served = tonic::transport::Server::builder()
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(api)
+        .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), async move {
+            let _ = server_stop.wait_for(|s| *s).await;
+        });
+    tokio::pin!(served);
+    tokio::pin!(shutdown);
+    let result = tokio::select! {
+        r = &mut served => r,
+        _ = &mut shutdown => {
+            info!("shutting down");
+            let _ = stop_tx.send(true);
+            served.await
+        }
+    };
+    let _ = stop_tx.send(true);
+    coordinator.begin_shutdown();
+    if let Err(e) = scheduler.await {
+        error!(error = %e, "scheduler task failed");
+    }
+    if let Some(m) = metrics {
+        let _ = m.await;
+    }
+    drop(coordinator);
+    result.map_err(CoordinatorError::from)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_parse_fill_every_table_and_match_their_stated_plan() {
+        let quick = builtin_preset("quick").unwrap();
+        assert_eq!(quick.stages, Stage::ALL.to_vec());
+        assert_eq!(quick.table1_presets.len(), 3);
+        assert_eq!(quick.table2_presets.len(), 3);
+        // The description states the plan; keep the two in step.
+        assert_eq!(quick.planned_env_steps().total, 6_379_200);
+        assert!(quick.description.contains("6.38M"));
+        let paper = builtin_preset("paper").unwrap();
+        let p = paper.planned_env_steps();
+        assert_eq!(p.skills, 4_800_000_000);
+        assert_eq!(p.total, 5_252_376_000);
+        assert!(paper.description.contains("5.25e9"));
+        assert_eq!(paper.budget.meta_batch, 20);
+        assert_eq!(paper.budget.eval_episodes, 3000);
+        assert_eq!(builtin_preset("huge").unwrap_err().field, "preset");
+        // examples/quick.json is the grpcurl body of the same job.
+        let example: serde_json::Value = serde_json::from_str(include_str!("../../examples/quick.json")).unwrap();
+        let spec: JobSpec = serde_json::from_value(example["spec"].clone()).unwrap();
+        assert_eq!(spec, quick);
+    }
+
+    #[test]
+    fn auth_needs_a_token_or_an_explicit_opt_out() {
+        let c = CoordinatorConfig::default();
+        assert!(c.auth().is_err());
+        assert_eq!(CoordinatorConfig { no_auth: true, ..c.clone() }.auth().unwrap(), auth::Auth::Disabled);
+        assert!(CoordinatorConfig { token: Some("t".into()), no_auth: true, ..c.clone() }.auth().is_err());
+        assert!(CoordinatorConfig { token: Some(" ".into()), ..c.clone() }.auth().is_err());
+        let err = serde_json::from_str::<CoordinatorConfig>(r#"{"listen":"127.0.0.1:1","tokn":"x"}"#).unwrap_err();
+        assert!(err.to_string().contains("tokn"));
+    }
+
+    #[test]
+    fn plan_orders_units_and_seeds_by_identity() {
+        let spec = builtin_preset("quick").unwrap();
+        let units = pipeline::plan(&spec);
+        assert_eq!(units.len(), 12 + 36 + 9 + 9);
+        let stages: Vec<Stage> = units.iter().map(|u| u.stage).collect();
+        assert!(stages.windows(2).all(|w| w[0] <= w[1]), "stages run in the fixed order");
+        let mut keys: Vec<String> = units.iter().map(|u| u.key()).collect();
+        keys.sort();
+        keys.dedup();
+        assert_eq!(keys.len(), units.len());
+        // A smaller job's units keep their seeds.
+        let mut small = spec.clone();
+        small.table1_presets = vec![metahrl_core::config::Preset::AsymmetricAnkles];
+        let seed_of =
+            |s: &JobSpec, key: &str| pipeline::plan(s).iter().find(|u| u.key() == key).map(|u| u.seed(s.seed));
+        let key = "meta_test/asymmetric_ankles/-y/pretrained";
+        assert_eq!(seed_of(&small, key), seed_of(&spec, key));
+        assert!(seed_of(&spec, key).is_some());
+    }
+}

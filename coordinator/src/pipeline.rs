@@ -1,0 +1,554 @@
+//! The stage runner: walks one job through its units in a fixed order, records every step and
+//! every unit's result durably, stops when cancelled or shut down, and resumes after a restart
+//! from the first unfinished unit and that unit's last checkpoint.
+//!
+//! A job is planned ([`plan`]) into units: skills (each skill x each initialisation), meta-test
+//! (each Table 1 preset x skill x initialisation), master and evaluate (each Table 2 setting x
+//! initialisation). A unit's seed is derived from the job seed and the unit's identity, never
+//! from its position, so adding a preset to a job does not change the other units' results.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use metahrl_core::SkillDirection;
+use metahrl_core::config::Preset;
+use metahrl_core::rng::derive_seed;
+use metahrl_proto::job::{Init, JobSpec, Stage};
+use tracing::{info, warn};
+
+use crate::hub::ProgressHub;
+use crate::report;
+use crate::results::{Table1Row, Table2Row, mean_std};
+use crate::store::{JobRecord, JobStatus, MetricRow, ProgressSnapshot, Store, StoreError};
+use crate::telemetry::Telemetry;
+use crate::trainer::{
+    Context, EvaluateMaster, MasterTraining, MetaTest, Progress, SkillMethod, SkillTraining, TrainError, Trainer,
+};
+
+/// What one unit does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum UnitKind {
+    TrainSkill { skill: SkillDirection, init: Init },
+    MetaTest { preset: Preset, skill: SkillDirection, init: Init },
+    Master { setting: Preset, init: Init },
+    Evaluate { setting: Preset, init: Init },
+}
+
+/// One step of the pipeline whose result is recorded as a whole.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Unit {
+    pub stage: Stage,
+    pub kind: UnitKind,
+}
+
+fn preset_code(p: Preset) -> u64 {
+    Preset::ALL.iter().position(|&q| q == p).expect("Preset::ALL lists every preset") as u64
+}
+
+/// File-name form of a skill (`+x` -> `px`).
+fn skill_file(s: SkillDirection) -> String {
+    s.name().replace('+', "p").replace('-', "m")
+}
+
+impl Unit {
+    /// Human-readable identity, e.g. `skills/+x/maml_second_order`.
+    pub fn key(&self) -> String {
+        match self.kind {
+            UnitKind::TrainSkill { skill, init } => format!("skills/{}/{}", skill.name(), init.name()),
+            UnitKind::MetaTest { preset, skill, init } => {
+                format!("meta_test/{}/{}/{}", preset.name(), skill.name(), init.name())
+            }
+            UnitKind::Master { setting, init } => format!("master/{}/{}", setting.name(), init.name()),
+            UnitKind::Evaluate { setting, init } => format!("evaluate/{}/{}", setting.name(), init.name()),
+        }
+    }
+
+    /// The unit's seed: derived from the job seed and the unit's identity.
+    pub fn seed(&self, job_seed: u64) -> u64 {
+        let path: Vec<u64> = match self.kind {
+            UnitKind::TrainSkill { skill, init } => vec![1, skill.index() as u64, init.code()],
+            UnitKind::MetaTest { preset, skill, init } => {
+                vec![2, preset_code(preset), skill.index() as u64, init.code()]
+            }
+            UnitKind::Master { setting, init } => vec![3, preset_code(setting), init.code()],
+            UnitKind::Evaluate { setting, init } => vec![4, preset_code(setting), init.code()],
+        };
+        derive_seed(job_seed, &path)
+    }
+
+    /// Iterations the unit reports (for progress totals).
+    pub fn iterations(&self, spec: &JobSpec) -> u64 {
+        let b = &spec.budget;
+        match self.kind {
+            UnitKind::TrainSkill { init: Init::Pretrained, .. } => b.effective_pretrain_iterations(),
+            UnitKind::TrainSkill { .. } => u64::from(b.meta_iterations),
+            UnitKind::MetaTest { .. } => u64::from(b.meta_test_updates) + 1,
+            UnitKind::Master { .. } => u64::from(b.master_iterations),
+            UnitKind::Evaluate { .. } => u64::from(b.eval_episodes),
+        }
+    }
+}
+
+/// The job's units in execution order.
+pub fn plan(spec: &JobSpec) -> Vec<Unit> {
+    let inits = spec.inits();
+    let mut units = Vec::new();
+    for stage in Stage::ALL.into_iter().filter(|&s| spec.runs(s)) {
+        match stage {
+            Stage::Skills => {
+                for &skill in &spec.skills {
+                    for &init in &inits {
+                        units.push(Unit { stage, kind: UnitKind::TrainSkill { skill, init } });
+                    }
+                }
+            }
+            Stage::MetaTest => {
+                for &preset in &spec.table1_presets {
+                    for &skill in &spec.skills {
+                        for &init in &inits {
+                            units.push(Unit { stage, kind: UnitKind::MetaTest { preset, skill, init } });
+                        }
+                    }
+                }
+            }
+            Stage::Master | Stage::Evaluate => {
+                for &setting in &spec.table2_presets {
+                    for &init in &inits {
+                        let kind = if stage == Stage::Master {
+                            UnitKind::Master { setting, init }
+                        } else {
+                            UnitKind::Evaluate { setting, init }
+                        };
+                        units.push(Unit { stage, kind });
+                    }
+                }
+            }
+        }
+    }
+    units
+}
+
+/// Where a job's files live: `<data_dir>/jobs/<job id>/`.
+#[derive(Debug, Clone)]
+pub struct JobDirs {
+    pub root: PathBuf,
+}
+
+impl JobDirs {
+    pub fn new(data_dir: &Path, job_id: &str) -> Self {
+        JobDirs { root: data_dir.join("jobs").join(job_id) }
+    }
+
+    pub fn skill_policy(&self, skill: SkillDirection, init: Init) -> PathBuf {
+        self.root.join("policies").join("skills").join(format!("{}__{}.bin", skill_file(skill), init.name()))
+    }
+
+    fn master_dir(&self, setting: Preset, init: Init) -> PathBuf {
+        self.root.join("policies").join("master").join(format!("{}__{}", setting.name(), init.name()))
+    }
+
+    pub fn fine_tuned_skill(&self, setting: Preset, init: Init, skill: SkillDirection) -> PathBuf {
+        self.master_dir(setting, init).join(format!("skill_{}.bin", skill_file(skill)))
+    }
+
+    pub fn master_policy(&self, setting: Preset, init: Init) -> PathBuf {
+        self.master_dir(setting, init).join("master.bin")
+    }
+
+    pub fn checkpoint(&self, unit: &Unit) -> PathBuf {
+        let name = unit.key().replace('/', "__").replace('+', "p").replace('-', "m");
+        self.root.join("checkpoints").join(name).join("checkpoint.bin")
+    }
+}
+
+/// Why the runner stopped a job.
+#[derive(Debug, Clone)]
+pub struct StopFlags {
+    /// The user cancelled this job.
+    pub cancel: Arc<AtomicBool>,
+    /// The coordinator is shutting down: leave the job running, to resume on restart.
+    pub shutdown: Arc<AtomicBool>,
+}
+
+impl StopFlags {
+    fn stop_requested(&self) -> bool {
+        self.cancel.load(Ordering::SeqCst) || self.shutdown.load(Ordering::SeqCst)
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error("job {0} does not exist")]
+    NoJob(String),
+}
+
+fn now_ms() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0)
+}
+
+/// The runner of one coordinator: the store, the trainer and where progress goes.
+#[derive(Clone)]
+pub struct Pipeline {
+    pub store: Arc<Store>,
+    pub trainer: Arc<dyn Trainer>,
+    pub data_dir: PathBuf,
+    pub hub: Arc<ProgressHub>,
+    pub telemetry: Arc<Telemetry>,
+}
+
+/// The [`Context`] a unit runs in.
+struct UnitContext<'a> {
+    pipeline: &'a Pipeline,
+    job_id: &'a str,
+    unit_index: u32,
+    unit_key: String,
+    stage: Stage,
+    iterations_total: u64,
+    base_env_steps: u64,
+    checkpoint: PathBuf,
+    stop: &'a StopFlags,
+    unit_env_steps: u64,
+    last: Option<(Instant, u64)>,
+    rate: f64,
+    last_reissued: u64,
+}
+
+impl Context for UnitContext<'_> {
+    fn report(&mut self, p: Progress) -> Result<(), TrainError> {
+        let now = Instant::now();
+        // Steps done since the last report in this process; a resumed unit restarts the clock.
+        if let Some((t, steps)) = self.last {
+            let dt = now.duration_since(t).as_secs_f64();
+            if dt > 0.0 && p.env_steps >= steps {
+                let r = (p.env_steps - steps) as f64 / dt;
+                self.rate = if self.rate == 0.0 { r } else { 0.7 * self.rate + 0.3 * r };
+            }
+            self.pipeline.telemetry.add_env_steps(p.env_steps.saturating_sub(steps));
+        }
+        self.last = Some((now, p.env_steps));
+        self.unit_env_steps = p.env_steps;
+        self.pipeline.telemetry.set_env_steps_per_s(self.rate);
+        if let Some(pool) = p.pool {
+            self.pipeline.telemetry.set_pool(&pool);
+            self.pipeline.telemetry.add_tasks_reissued(pool.tasks_reissued.saturating_sub(self.last_reissued));
+            self.last_reissued = pool.tasks_reissued;
+        }
+        let job_steps = self.base_env_steps + p.env_steps;
+        let row = MetricRow {
+            unit_index: self.unit_index,
+            unit: self.unit_key.clone(),
+            stage: self.stage.name().to_owned(),
+            iteration: p.iteration,
+            env_steps: job_steps,
+            unit_env_steps: p.env_steps,
+            metrics: p.metrics.clone(),
+        };
+        let rate = self.rate;
+        let (unit_key, stage, total, unit_index) =
+            (self.unit_key.clone(), self.stage.name().to_owned(), self.iterations_total, self.unit_index);
+        let record = self
+            .pipeline
+            .store
+            .update(self.job_id, Some(&row), |r| {
+                r.updated_unix_ms = now_ms();
+                r.progress = ProgressSnapshot {
+                    stage,
+                    unit: unit_key,
+                    unit_index,
+                    units_total: r.progress.units_total,
+                    iteration: p.iteration,
+                    iterations_total: total,
+                    env_steps: job_steps,
+                    env_steps_per_s: rate,
+                    metrics: p.metrics,
+                };
+            })
+            .map_err(|e| TrainError::Failed(format!("recording progress: {e}")))?;
+        self.pipeline.hub.publish(&record);
+        if self.stop.stop_requested() { Err(TrainError::Stopped) } else { Ok(()) }
+    }
+
+    fn save_checkpoint(&mut self, iteration: u64, state: &[u8]) -> Result<(), TrainError> {
+        if let Some(dir) = self.checkpoint.parent() {
+            std::fs::create_dir_all(dir)?;
+        }
+        let tmp = self.checkpoint.with_extension("tmp");
+        let mut bytes = Vec::with_capacity(16 + state.len());
+        bytes.extend_from_slice(&iteration.to_le_bytes());
+        bytes.extend_from_slice(&self.unit_env_steps.to_le_bytes());
+        bytes.extend_from_slice(state);
+        {
+            use std::io::Write as _;
+            let mut f = std::fs::File::create(&tmp)?;
+            f.write_all(&bytes)?;
+            // The rename below must never expose a checkpoint whose bytes are not on disk.
+            f.sync_all()?;
+        }
+        std::fs::rename(&tmp, &self.checkpoint)?;
+        Ok(())
+    }
+
+    fn load_checkpoint(&mut self) -> Result<Option<(u64, Vec<u8>)>, TrainError> {
+        let bytes = match std::fs::read(&self.checkpoint) {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(e.into()),
+        };
+        if bytes.len() < 16 {
+            return Err(TrainError::Failed(format!("checkpoint {} is truncated", self.checkpoint.display())));
+        }
+        let word =
+            |i: usize| u64::from_le_bytes(bytes[i..i + 8].try_into().expect("8-byte slice of a >= 16-byte buffer"));
+        let (iteration, env_steps) = (word(0), word(8));
+        // The unit continues counting from where the checkpoint was taken.
+        self.unit_env_steps = env_steps;
+        self.last = Some((Instant::now(), env_steps));
+        Ok(Some((iteration, bytes[16..].to_vec())))
+    }
+}
+
+/// What a finished unit adds to the job's results.
+enum Outcome {
+    Nothing,
+    Table1(Table1Row),
+    Table2(Table2Row),
+}
+
+impl Pipeline {
+    fn execute(
+        &self,
+        spec: &JobSpec,
+        dirs: &JobDirs,
+        unit: &Unit,
+        ctx: &mut UnitContext<'_>,
+    ) -> Result<Outcome, TrainError> {
+        let b = spec.budget;
+        let seed = unit.seed(spec.seed);
+        let all_skills = |f: &dyn Fn(SkillDirection) -> PathBuf| SkillDirection::ALL.map(f);
+        std::fs::create_dir_all(dirs.root.join("policies").join("skills"))?;
+        match unit.kind {
+            UnitKind::TrainSkill { skill, init } => {
+                let method = match init {
+                    Init::Maml(v) => SkillMethod::Maml(v),
+                    Init::Pretrained => SkillMethod::Pretrain,
+                };
+                let job = SkillTraining {
+                    skill,
+                    method,
+                    seed,
+                    distribution: spec.training_distribution,
+                    budget: b,
+                    iterations: unit.iterations(spec),
+                    output: dirs.skill_policy(skill, init),
+                };
+                self.trainer.train_skill(&job, ctx)?;
+                Ok(Outcome::Nothing)
+            }
+            UnitKind::MetaTest { preset, skill, init } => {
+                let job = MetaTest {
+                    skill,
+                    init,
+                    preset,
+                    env: preset.config(),
+                    seed,
+                    budget: b,
+                    initial: dirs.skill_policy(skill, init),
+                };
+                let o = self.trainer.meta_test(&job, ctx)?;
+                let expected = b.meta_test_updates as usize + 1;
+                if o.reward_after_update.len() != expected {
+                    return Err(TrainError::Failed(format!(
+                        "meta-test returned {} rewards, expected {expected} (after 0..{} updates)",
+                        o.reward_after_update.len(),
+                        b.meta_test_updates
+                    )));
+                }
+                Ok(Outcome::Table1(Table1Row {
+                    preset,
+                    skill,
+                    init,
+                    reward_after_update: o.reward_after_update,
+                    mean: o.eval_mean,
+                    std: o.eval_std,
+                    episodes: o.eval_episodes,
+                }))
+            }
+            UnitKind::Master { setting, init } => {
+                std::fs::create_dir_all(dirs.master_dir(setting, init))?;
+                let job = MasterTraining {
+                    setting,
+                    env: setting.config(),
+                    init,
+                    seed,
+                    budget: b,
+                    skills: all_skills(&|s| dirs.skill_policy(s, init)),
+                    fine_tuned: all_skills(&|s| dirs.fine_tuned_skill(setting, init, s)),
+                    master: dirs.master_policy(setting, init),
+                };
+                self.trainer.train_master(&job, ctx)?;
+                Ok(Outcome::Nothing)
+            }
+            UnitKind::Evaluate { setting, init } => {
+                let job = EvaluateMaster {
+                    setting,
+                    env: setting.config(),
+                    init,
+                    seed,
+                    budget: b,
+                    skills: all_skills(&|s| dirs.fine_tuned_skill(setting, init, s)),
+                    master: dirs.master_policy(setting, init),
+                };
+                let o = self.trainer.evaluate_master(&job, ctx)?;
+                if o.episodes == 0 || o.success_steps.len() > o.episodes as usize {
+                    return Err(TrainError::Failed(format!(
+                        "evaluation returned {} successes of {} episodes",
+                        o.success_steps.len(),
+                        o.episodes
+                    )));
+                }
+                let steps: Vec<f64> = o.success_steps.iter().map(|&s| s as f64).collect();
+                let (steps_mean, steps_std) = mean_std(&steps);
+                let successes = o.success_steps.len() as u32;
+                Ok(Outcome::Table2(Table2Row {
+                    setting,
+                    init,
+                    episodes: o.episodes,
+                    successes,
+                    success_fraction: f64::from(successes) / f64::from(o.episodes),
+                    steps_mean,
+                    steps_std,
+                }))
+            }
+        }
+    }
+
+    fn finish(&self, job_id: &str, status: JobStatus, error: Option<String>) -> Result<JobRecord, PipelineError> {
+        let record = self.store.update(job_id, None, |r| {
+            r.status = status;
+            r.error = error;
+            r.updated_unix_ms = now_ms();
+        })?;
+        self.hub.publish(&record);
+        self.write_reports(&record);
+        Ok(record)
+    }
+
+    /// Writes metrics.csv, report.md and the plots; a failure here is logged, never fatal.
+    pub fn write_reports(&self, record: &JobRecord) {
+        let dirs = JobDirs::new(&self.data_dir, &record.id);
+        let metrics = match self.store.metrics(&record.id) {
+            Ok(m) => m,
+            Err(e) => {
+                warn!(job_id = %record.id, error = %e, "cannot read metrics for the report");
+                return;
+            }
+        };
+        if let Err(e) = report::write_all(&dirs.root, record, &metrics) {
+            warn!(job_id = %record.id, error = %e, "cannot write the report");
+        }
+    }
+
+    /// Runs (or resumes) a job until it ends or is stopped; returns its status afterwards.
+    pub fn run_job(&self, job_id: &str, stop: &StopFlags) -> Result<JobStatus, PipelineError> {
+        let record = self.store.get(job_id)?.ok_or_else(|| PipelineError::NoJob(job_id.to_owned()))?;
+        if record.status.is_terminal() {
+            return Ok(record.status);
+        }
+        // A cancel recorded before a restart still counts.
+        if stop.cancel.load(Ordering::SeqCst) || record.cancel_requested {
+            stop.cancel.store(true, Ordering::SeqCst);
+            return Ok(self.finish(job_id, JobStatus::Cancelled, None)?.status);
+        }
+        let units = plan(&record.spec);
+        let resumed = record.status == JobStatus::Running;
+        let record = self.store.update(job_id, None, |r| {
+            r.status = JobStatus::Running;
+            r.progress.units_total = units.len() as u32;
+            r.updated_unix_ms = now_ms();
+        })?;
+        self.hub.publish(&record);
+        info!(job_id, next_unit = record.next_unit, units = units.len(), resumed, "job running");
+        let dirs = JobDirs::new(&self.data_dir, job_id);
+        let spec = record.spec.clone();
+        let mut completed_env_steps = record.completed_env_steps;
+        for index in record.next_unit as usize..units.len() {
+            let unit = &units[index];
+            if stop.shutdown.load(Ordering::SeqCst) {
+                return Ok(JobStatus::Running);
+            }
+            if stop.cancel.load(Ordering::SeqCst) {
+                return Ok(self.finish(job_id, JobStatus::Cancelled, None)?.status);
+            }
+            let mut ctx = UnitContext {
+                pipeline: self,
+                job_id,
+                unit_index: index as u32,
+                unit_key: unit.key(),
+                stage: unit.stage,
+                iterations_total: unit.iterations(&spec),
+                base_env_steps: completed_env_steps,
+                checkpoint: dirs.checkpoint(unit),
+                stop,
+                unit_env_steps: 0,
+                last: Some((Instant::now(), 0)),
+                rate: 0.0,
+                last_reissued: 0,
+            };
+            let outcome = self.execute(&spec, &dirs, unit, &mut ctx);
+            let unit_env_steps = ctx.unit_env_steps;
+            match outcome {
+                Ok(outcome) => {
+                    completed_env_steps += unit_env_steps;
+                    let next = index as u32 + 1;
+                    let record = self.store.update(job_id, None, |r| {
+                        match outcome {
+                            Outcome::Nothing => {}
+                            Outcome::Table1(row) => {
+                                r.results
+                                    .table1
+                                    .retain(|x| (x.preset, x.skill, x.init) != (row.preset, row.skill, row.init));
+                                r.results.table1.push(row);
+                            }
+                            Outcome::Table2(row) => {
+                                r.results.table2.retain(|x| (x.setting, x.init) != (row.setting, row.init));
+                                r.results.table2.push(row);
+                            }
+                        }
+                        r.next_unit = next;
+                        r.completed_env_steps = completed_env_steps;
+                        r.progress.unit_index = next;
+                        r.progress.env_steps = completed_env_steps;
+                        r.updated_unix_ms = now_ms();
+                    })?;
+                    self.hub.publish(&record);
+                    // The result is recorded; the checkpoint is no longer needed.
+                    if let Some(dir) = dirs.checkpoint(unit).parent() {
+                        let _ = std::fs::remove_dir_all(dir);
+                    }
+                    let stage_done = units.get(index + 1).is_none_or(|u| u.stage != unit.stage);
+                    if stage_done {
+                        info!(job_id, stage = unit.stage.name(), "stage done");
+                        self.write_reports(&record);
+                    }
+                }
+                Err(TrainError::Stopped) => {
+                    if stop.cancel.load(Ordering::SeqCst) {
+                        return Ok(self.finish(job_id, JobStatus::Cancelled, None)?.status);
+                    }
+                    info!(job_id, unit = %unit.key(), "stopped for shutdown; resumes on restart");
+                    return Ok(JobStatus::Running);
+                }
+                Err(e) => {
+                    warn!(job_id, unit = %unit.key(), error = %e, "unit failed");
+                    let msg = format!("{}: {e}", unit.key());
+                    return Ok(self.finish(job_id, JobStatus::Failed, Some(msg))?.status);
+                }
+            }
+        }
+        Ok(self.finish(job_id, JobStatus::Succeeded, None)?.status)
+    }
+}

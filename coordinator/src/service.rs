@@ -1,0 +1,201 @@
+//! The gRPC job API `metahrl.v1.Coordinator`: wire messages in, validated domain values to the
+//! [`crate::Coordinator`], records back out. Authentication is an interceptor in front of it
+//! (see [`crate::auth`]).
+
+use std::pin::Pin;
+use std::sync::Arc;
+
+use metahrl_proto::job::JobSpec;
+use metahrl_proto::pb;
+use tokio_stream::Stream;
+use tonic::{Request, Response, Status};
+
+use crate::store::{JobRecord, StoreError};
+use crate::{Coordinator, SubmitError};
+
+/// The tonic service over a shared [`Coordinator`].
+#[derive(Debug, Clone)]
+pub struct CoordinatorService {
+    pub inner: Arc<Coordinator>,
+}
+
+fn internal(e: StoreError) -> Status {
+    tracing::error!(error = %e, "store error");
+    Status::internal(format!("coordinator database: {e}"))
+}
+
+/// Job ids are short and printable; anything else cannot name a job.
+fn check_id(id: &str) -> Result<(), Status> {
+    if id.is_empty() {
+        return Err(Status::invalid_argument("job_id: is required"));
+    }
+    if id.len() > 64 || !id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-') {
+        return Err(Status::invalid_argument("job_id: not a job id"));
+    }
+    Ok(())
+}
+
+fn progress(r: &JobRecord) -> pb::JobProgress {
+    let p = &r.progress;
+    pb::JobProgress {
+        job_id: r.id.clone(),
+        status: r.status.name().to_owned(),
+        stage: p.stage.clone(),
+        unit: p.unit.clone(),
+        unit_index: p.unit_index,
+        units_total: p.units_total,
+        iteration: p.iteration,
+        iterations_total: p.iterations_total,
+        env_steps: p.env_steps,
+        env_steps_per_s: p.env_steps_per_s,
+        metrics: p.metrics.iter().map(|(name, value)| pb::Metric { name: name.clone(), value: *value }).collect(),
+    }
+}
+
+pub fn job_message(r: &JobRecord, artifacts_dir: String) -> pb::Job {
+    pb::Job {
+        job_id: r.id.clone(),
+        status: r.status.name().to_owned(),
+        spec: Some(pb::JobSpec::from(&r.spec)),
+        progress: Some(progress(r)),
+        error: r.error.clone().unwrap_or_default(),
+        artifacts_dir,
+        planned_env_steps: r.spec.planned_env_steps().total,
+        created_unix_ms: r.created_unix_ms,
+        updated_unix_ms: r.updated_unix_ms,
+    }
+}
+
+pub fn results_message(r: &JobRecord) -> pb::JobResults {
+    let res = &r.results;
+    pb::JobResults {
+        job_id: r.id.clone(),
+        status: r.status.name().to_owned(),
+        table1: res
+            .table1
+            .iter()
+            .map(|t| pb::Table1Row {
+                preset: t.preset.name().to_owned(),
+                skill: t.skill.name().to_owned(),
+                init: t.init.name().to_owned(),
+                mean: t.mean,
+                std: t.std,
+                episodes: t.episodes,
+                env: Some(pb::EnvConfig::from(&t.preset.config())),
+            })
+            .collect(),
+        figure2: res
+            .table1
+            .iter()
+            .map(|t| pb::Figure2Curve {
+                preset: t.preset.name().to_owned(),
+                skill: t.skill.name().to_owned(),
+                init: t.init.name().to_owned(),
+                reward: t.reward_after_update.clone(),
+            })
+            .collect(),
+        table2: res
+            .table2
+            .iter()
+            .map(|t| pb::Table2Row {
+                setting: t.setting.name().to_owned(),
+                init: t.init.name().to_owned(),
+                success_fraction: t.success_fraction,
+                steps_mean: t.steps_mean,
+                steps_std: t.steps_std,
+                episodes: t.episodes,
+                successes: t.successes,
+                env: Some(pb::EnvConfig::from(&t.setting.config())),
+            })
+            .collect(),
+    }
+}
+
+impl CoordinatorService {
+    fn job(&self, id: &str) -> Result<JobRecord, Status> {
+        check_id(id)?;
+        self.inner.store.get(id).map_err(internal)?.ok_or_else(|| Status::not_found(format!("no job {id}")))
+    }
+
+    fn message(&self, r: &JobRecord) -> pb::Job {
+        job_message(r, self.inner.job_dir(&r.id).display().to_string())
+    }
+}
+
+type ProgressStream = Pin<Box<dyn Stream<Item = Result<pb::JobProgress, Status>> + Send + 'static>>;
+
+#[tonic::async_trait]
+impl pb::coordinator_server::Coordinator for CoordinatorService {
+    async fn submit_job(&self, request: Request<pb::SubmitJobRequest>) -> Result<Response<pb::Job>, Status> {
+        let req = request.into_inner();
+        let spec = match (&req.spec, req.preset.as_str()) {
+            (Some(_), p) if !p.is_empty() => {
+                return Err(Status::invalid_argument("preset: give either a spec or a preset, not both"));
+            }
+            (Some(m), _) => JobSpec::try_from(m).map_err(|e| Status::invalid_argument(e.to_string()))?,
+            (None, "") => return Err(Status::invalid_argument("spec: is required (or name a preset)")),
+            (None, name) => crate::builtin_preset(name).map_err(|e| Status::invalid_argument(e.to_string()))?,
+        };
+        match self.inner.submit(spec) {
+            Ok(r) => Ok(Response::new(self.message(&r))),
+            Err(SubmitError::Invalid(e)) => Err(Status::invalid_argument(e.to_string())),
+            Err(SubmitError::Store(e)) => Err(internal(e)),
+        }
+    }
+
+    async fn get_job(&self, request: Request<pb::GetJobRequest>) -> Result<Response<pb::Job>, Status> {
+        let r = self.job(&request.into_inner().job_id)?;
+        Ok(Response::new(self.message(&r)))
+    }
+
+    async fn list_jobs(
+        &self,
+        _request: Request<pb::ListJobsRequest>,
+    ) -> Result<Response<pb::ListJobsResponse>, Status> {
+        let jobs = self.inner.store.list().map_err(internal)?;
+        Ok(Response::new(pb::ListJobsResponse { jobs: jobs.iter().map(|r| self.message(r)).collect() }))
+    }
+
+    type WatchJobStream = ProgressStream;
+
+    async fn watch_job(&self, request: Request<pb::WatchJobRequest>) -> Result<Response<Self::WatchJobStream>, Status> {
+        let current = self.job(&request.into_inner().job_id)?;
+        let mut rx = self.inner.hub.subscribe(&current);
+        let stream = async_stream(move |tx| async move {
+            loop {
+                let record = rx.borrow_and_update().clone();
+                let done = record.status.is_terminal();
+                if tx.send(Ok(progress(&record))).await.is_err() || done {
+                    return;
+                }
+                if rx.changed().await.is_err() {
+                    return;
+                }
+            }
+        });
+        Ok(Response::new(stream))
+    }
+
+    async fn cancel_job(&self, request: Request<pb::CancelJobRequest>) -> Result<Response<pb::Job>, Status> {
+        let id = request.into_inner().job_id;
+        self.job(&id)?;
+        let r = self.inner.cancel(&id).map_err(internal)?;
+        Ok(Response::new(self.message(&r)))
+    }
+
+    async fn get_results(&self, request: Request<pb::GetResultsRequest>) -> Result<Response<pb::JobResults>, Status> {
+        let r = self.job(&request.into_inner().job_id)?;
+        Ok(Response::new(results_message(&r)))
+    }
+}
+
+/// A stream fed by a task through a small channel (no extra stream-macro dependency).
+fn async_stream<F, Fut>(f: F) -> ProgressStream
+where
+    F: FnOnce(tokio::sync::mpsc::Sender<Result<pb::JobProgress, Status>>) -> Fut,
+    Fut: std::future::Future<Output = ()> + Send + 'static,
+{
+    let (tx, rx) = tokio::sync::mpsc::channel(16);
+    tokio::spawn(f(tx));
+    Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))
+}

@@ -1,0 +1,227 @@
+//! Durable state: jobs, their stage state and results, and every recorded metric row, in one
+//! embedded redb database (`<data_dir>/coordinator.redb`).
+//!
+//! Why redb: pure Rust (no C compile, unlike rusqlite's bundled SQLite), ACID with
+//! copy-on-write commits that survive a SIGKILL (an interrupted commit is rolled back on the
+//! next open), and the coordinator's access pattern is key-value: a job record by id and metric
+//! rows by (job, unit, iteration). Nothing here needs SQL.
+//!
+//! Each change is one write transaction: a job never exists half-created, and a unit's result
+//! lands together with the job's advance to the next unit.
+
+use std::path::Path;
+
+use redb::{Database, ReadableDatabase, ReadableTable, TableDefinition};
+use serde::{Deserialize, Serialize};
+
+use crate::results::Results;
+use metahrl_proto::job::JobSpec;
+
+/// job id -> JSON [`JobRecord`].
+const JOBS: TableDefinition<&str, &[u8]> = TableDefinition::new("jobs");
+/// (job id, unit index, iteration) -> JSON [`MetricRow`]; a unit that resumes from a checkpoint
+/// rewrites the rows of the iterations it repeats, so there are never duplicates.
+const METRICS: TableDefinition<(&str, u32, u64), &[u8]> = TableDefinition::new("metrics");
+/// Counters ("next_job").
+const META: TableDefinition<&str, u64> = TableDefinition::new("meta");
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("database: {0}")]
+    Db(#[from] redb::Error),
+    #[error("corrupt record: {0}")]
+    Json(#[from] serde_json::Error),
+    #[error("no job {0}")]
+    NotFound(String),
+}
+
+fn db<E: Into<redb::Error>>(e: E) -> StoreError {
+    StoreError::Db(e.into())
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum JobStatus {
+    Queued,
+    Running,
+    Succeeded,
+    Failed,
+    Cancelled,
+}
+
+impl JobStatus {
+    pub fn name(self) -> &'static str {
+        match self {
+            JobStatus::Queued => "queued",
+            JobStatus::Running => "running",
+            JobStatus::Succeeded => "succeeded",
+            JobStatus::Failed => "failed",
+            JobStatus::Cancelled => "cancelled",
+        }
+    }
+
+    pub fn is_terminal(self) -> bool {
+        matches!(self, JobStatus::Succeeded | JobStatus::Failed | JobStatus::Cancelled)
+    }
+}
+
+/// Where a job is: the latest recorded step.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct ProgressSnapshot {
+    pub stage: String,
+    pub unit: String,
+    pub unit_index: u32,
+    pub units_total: u32,
+    pub iteration: u64,
+    pub iterations_total: u64,
+    /// Env steps of the whole job so far.
+    pub env_steps: u64,
+    pub env_steps_per_s: f64,
+    pub metrics: Vec<(String, f64)>,
+}
+
+/// One job and its stage state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JobRecord {
+    pub id: String,
+    pub spec: JobSpec,
+    pub status: JobStatus,
+    pub error: Option<String>,
+    pub created_unix_ms: u64,
+    pub updated_unix_ms: u64,
+    /// Index of the first unit not yet completed; units before it have their results recorded.
+    pub next_unit: u32,
+    /// Env steps of the completed units.
+    pub completed_env_steps: u64,
+    pub results: Results,
+    pub progress: ProgressSnapshot,
+    /// A user asked to cancel the running job; durable so that a restart honours it.
+    #[serde(default)]
+    pub cancel_requested: bool,
+}
+
+/// One recorded step of one unit (a line of metrics.csv).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MetricRow {
+    pub unit_index: u32,
+    pub unit: String,
+    pub stage: String,
+    pub iteration: u64,
+    /// Env steps of the whole job at this step.
+    pub env_steps: u64,
+    /// Env steps of this unit at this step.
+    #[serde(default)]
+    pub unit_env_steps: u64,
+    pub metrics: Vec<(String, f64)>,
+}
+
+/// The coordinator's database.
+pub struct Store {
+    db: Database,
+}
+
+impl std::fmt::Debug for Store {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Store")
+    }
+}
+
+impl Store {
+    /// Opens (or creates) the database; redb repairs an interrupted commit here.
+    pub fn open(path: &Path) -> Result<Store, StoreError> {
+        let database = Database::create(path).map_err(db)?;
+        let txn = database.begin_write().map_err(db)?;
+        txn.open_table(JOBS).map_err(db)?;
+        txn.open_table(METRICS).map_err(db)?;
+        txn.open_table(META).map_err(db)?;
+        txn.commit().map_err(db)?;
+        Ok(Store { db: database })
+    }
+
+    /// Stores a new job with the next id (`job-000001`, ...), in one transaction.
+    pub fn create_job(&self, spec: JobSpec, now_ms: u64, units_total: u32) -> Result<JobRecord, StoreError> {
+        let txn = self.db.begin_write().map_err(db)?;
+        let record = {
+            let mut meta = txn.open_table(META).map_err(db)?;
+            let n = meta.get("next_job").map_err(db)?.map(|g| g.value()).unwrap_or(1);
+            meta.insert("next_job", n + 1).map_err(db)?;
+            let record = JobRecord {
+                id: format!("job-{n:06}"),
+                spec,
+                status: JobStatus::Queued,
+                error: None,
+                created_unix_ms: now_ms,
+                updated_unix_ms: now_ms,
+                next_unit: 0,
+                completed_env_steps: 0,
+                results: Results::default(),
+                progress: ProgressSnapshot { units_total, ..ProgressSnapshot::default() },
+                cancel_requested: false,
+            };
+            let mut jobs = txn.open_table(JOBS).map_err(db)?;
+            jobs.insert(record.id.as_str(), serde_json::to_vec(&record)?.as_slice()).map_err(db)?;
+            record
+        };
+        txn.commit().map_err(db)?;
+        Ok(record)
+    }
+
+    pub fn get(&self, id: &str) -> Result<Option<JobRecord>, StoreError> {
+        let txn = self.db.begin_read().map_err(db)?;
+        let jobs = txn.open_table(JOBS).map_err(db)?;
+        match jobs.get(id).map_err(db)? {
+            Some(g) => Ok(Some(serde_json::from_slice(g.value())?)),
+            None => Ok(None),
+        }
+    }
+
+    /// Every job, oldest first (ids sort by creation).
+    pub fn list(&self) -> Result<Vec<JobRecord>, StoreError> {
+        let txn = self.db.begin_read().map_err(db)?;
+        let jobs = txn.open_table(JOBS).map_err(db)?;
+        let mut out = Vec::new();
+        for entry in jobs.iter().map_err(db)? {
+            let (_, v) = entry.map_err(db)?;
+            out.push(serde_json::from_slice(v.value())?);
+        }
+        Ok(out)
+    }
+
+    /// Reads, changes and writes one job atomically, optionally with a metric row.
+    pub fn update(
+        &self,
+        id: &str,
+        row: Option<&MetricRow>,
+        change: impl FnOnce(&mut JobRecord),
+    ) -> Result<JobRecord, StoreError> {
+        let txn = self.db.begin_write().map_err(db)?;
+        let record = {
+            let mut jobs = txn.open_table(JOBS).map_err(db)?;
+            let mut record: JobRecord = match jobs.get(id).map_err(db)? {
+                Some(g) => serde_json::from_slice(g.value())?,
+                None => return Err(StoreError::NotFound(id.to_owned())),
+            };
+            change(&mut record);
+            jobs.insert(id, serde_json::to_vec(&record)?.as_slice()).map_err(db)?;
+            if let Some(row) = row {
+                let mut metrics = txn.open_table(METRICS).map_err(db)?;
+                metrics.insert((id, row.unit_index, row.iteration), serde_json::to_vec(row)?.as_slice()).map_err(db)?;
+            }
+            record
+        };
+        txn.commit().map_err(db)?;
+        Ok(record)
+    }
+
+    /// The job's metric rows in (unit, iteration) order.
+    pub fn metrics(&self, id: &str) -> Result<Vec<MetricRow>, StoreError> {
+        let txn = self.db.begin_read().map_err(db)?;
+        let metrics = txn.open_table(METRICS).map_err(db)?;
+        let mut out = Vec::new();
+        for entry in metrics.range((id, 0u32, 0u64)..=(id, u32::MAX, u64::MAX)).map_err(db)? {
+            let (_, v) = entry.map_err(db)?;
+            out.push(serde_json::from_slice(v.value())?);
+        }
+        Ok(out)
+    }
+}

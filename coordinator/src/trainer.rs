@@ -1,0 +1,154 @@
+//! The one seam between the pipeline and the training code: [`Trainer`].
+//!
+//! The pipeline decides *what* runs (units, seeds, budgets, where files go) and records every
+//! step durably; a `Trainer` does the work of one unit, synchronously, reporting progress and
+//! saving checkpoints through the [`Context`] it is handed. The learner and the actor pool
+//! implement it; tests implement it with a small deterministic fake.
+//!
+//! Contract: a unit's outputs are a pure function of its request (seed included) and of the
+//! checkpoint it resumes from. The pipeline may stop a unit at any [`Context::report`] and run
+//! it again later, with [`Context::load_checkpoint`] returning the last checkpoint saved; the
+//! unit's final outputs must equal those of an uninterrupted run.
+
+use std::path::PathBuf;
+
+use metahrl_core::config::{Preset, TrainingDistribution};
+use metahrl_core::{EnvConfig, SkillDirection};
+use metahrl_proto::job::{Budget, Init, Variant};
+use serde::{Deserialize, Serialize};
+
+/// Why a unit did not finish.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// The job was cancelled or the coordinator is shutting down; not a failure.
+    #[error("stopped")]
+    Stopped,
+    #[error("checkpoint I/O: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("{0}")]
+    Failed(String),
+}
+
+/// How a skill's weights are learned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum SkillMethod {
+    /// Algorithm 1 with the given meta-gradient.
+    Maml(Variant),
+    /// The pre-trained baseline: PPO on the training distribution, a new config every episode.
+    Pretrain,
+}
+
+/// Train one skill: MAML for `iterations` meta-iterations, or PPO for `iterations` updates.
+#[derive(Debug, Clone)]
+pub struct SkillTraining {
+    pub skill: SkillDirection,
+    pub method: SkillMethod,
+    pub seed: u64,
+    pub distribution: TrainingDistribution,
+    pub budget: Budget,
+    /// Meta-iterations (MAML) or PPO updates (pre-training): what [`Progress::iteration`] counts.
+    pub iterations: u64,
+    /// Where the trained policy goes (the trainer's format; safetensors for the real one).
+    pub output: PathBuf,
+}
+
+/// Meta-test one initialisation of one skill on one preset (Table 1, Figure 2).
+#[derive(Debug, Clone)]
+pub struct MetaTest {
+    pub skill: SkillDirection,
+    pub init: Init,
+    pub preset: Preset,
+    pub env: EnvConfig,
+    pub seed: u64,
+    pub budget: Budget,
+    /// The initial policy, as written by [`Trainer::train_skill`].
+    pub initial: PathBuf,
+}
+
+/// What meta-test measured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MetaTestOutcome {
+    /// Mean episode reward after 0, 1, ..., `meta_test_updates` updates (Figure 2).
+    pub reward_after_update: Vec<f64>,
+    /// Mean and standard deviation of the reward over the evaluation episodes after the last
+    /// update (Table 1).
+    pub eval_mean: f64,
+    pub eval_std: f64,
+    pub eval_episodes: u32,
+}
+
+/// Fine-tune the four skills on a maze setting, freeze them, train the master (Algorithm 2).
+#[derive(Debug, Clone)]
+pub struct MasterTraining {
+    pub setting: Preset,
+    pub env: EnvConfig,
+    pub init: Init,
+    pub seed: u64,
+    pub budget: Budget,
+    /// Initial skills, indexed by [`SkillDirection::index`].
+    pub skills: [PathBuf; 4],
+    /// Where the fine-tuned, frozen skills go (same order).
+    pub fine_tuned: [PathBuf; 4],
+    pub master: PathBuf,
+}
+
+/// Run the master with its frozen skills on the maze (Table 2).
+#[derive(Debug, Clone)]
+pub struct EvaluateMaster {
+    pub setting: Preset,
+    pub env: EnvConfig,
+    pub init: Init,
+    pub seed: u64,
+    pub budget: Budget,
+    pub skills: [PathBuf; 4],
+    pub master: PathBuf,
+}
+
+/// What the evaluation measured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvaluationOutcome {
+    pub episodes: u32,
+    /// Env steps of each successful episode (the goal was reached), in episode order.
+    pub success_steps: Vec<u64>,
+}
+
+/// Actor-pool health, as far as the trainer knows it (fed to the Prometheus endpoint).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct PoolStats {
+    pub queue_depth: u64,
+    pub actors_alive: u64,
+    /// Total over the unit so far.
+    pub tasks_reissued: u64,
+    pub policy_version_lag: u64,
+}
+
+/// One step of a unit: after an iteration (or a chunk of evaluation episodes).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct Progress {
+    /// Iterations done so far (1-based after the first).
+    pub iteration: u64,
+    /// Env steps done by this unit so far.
+    pub env_steps: u64,
+    /// Namespaced metrics of this step (`charts/episodic_return`, `losses/approx_kl`, ...).
+    pub metrics: Vec<(String, f64)>,
+    pub pool: Option<PoolStats>,
+}
+
+/// What the pipeline offers a running unit.
+pub trait Context {
+    /// Records a step durably and returns [`TrainError::Stopped`] if the unit must stop now.
+    fn report(&mut self, progress: Progress) -> Result<(), TrainError>;
+    /// Saves the unit's resumable state atomically, replacing the previous checkpoint. The
+    /// bytes must include everything that matters (weights, optimiser, normaliser, RNG).
+    fn save_checkpoint(&mut self, iteration: u64, state: &[u8]) -> Result<(), TrainError>;
+    /// The last checkpoint of this unit, if an earlier run of it saved one.
+    fn load_checkpoint(&mut self) -> Result<Option<(u64, Vec<u8>)>, TrainError>;
+}
+
+/// The training work of the pipeline's four stages.
+pub trait Trainer: Send + Sync + 'static {
+    fn train_skill(&self, job: &SkillTraining, ctx: &mut dyn Context) -> Result<(), TrainError>;
+    fn meta_test(&self, job: &MetaTest, ctx: &mut dyn Context) -> Result<MetaTestOutcome, TrainError>;
+    fn train_master(&self, job: &MasterTraining, ctx: &mut dyn Context) -> Result<(), TrainError>;
+    fn evaluate_master(&self, job: &EvaluateMaster, ctx: &mut dyn Context) -> Result<EvaluationOutcome, TrainError>;
+}

@@ -1,0 +1,294 @@
+//! The job API end to end, in-process: a server on 127.0.0.1:0 with the fake trainer.
+
+mod common;
+
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use common::{FakeTrainer, TestServer, authed, http_get, tiny_spec, watch_to_end};
+use metahrl_proto::pb;
+use tonic::Code;
+
+const TOKEN: &str = "s3cret";
+
+fn submit_req(spec: &metahrl_coordinator::JobSpec) -> pb::SubmitJobRequest {
+    pb::SubmitJobRequest { spec: Some(pb::JobSpec::from(spec)), preset: String::new() }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn submit_watch_results_and_reports() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
+    let mut c = server.client().await;
+    let spec = tiny_spec(3);
+    let job = c.submit_job(authed(submit_req(&spec), TOKEN)).await.unwrap().into_inner();
+    assert_eq!(job.job_id, "job-000001");
+    assert_eq!(job.planned_env_steps, spec.planned_env_steps().total);
+
+    let progress = watch_to_end(&mut c, &job.job_id, TOKEN).await;
+    let last = progress.last().unwrap();
+    assert_eq!(last.status, "succeeded");
+    // 4 skills x 3 inits, 2 presets x 4 skills x 3 inits, 2 settings x 3 inits twice.
+    assert_eq!(last.units_total, 12 + 24 + 6 + 6);
+    assert_eq!(last.unit_index, last.units_total);
+    assert!(progress.windows(2).all(|w| w[0].env_steps <= w[1].env_steps), "env steps never go back");
+    assert!(last.env_steps > 0);
+
+    let got = c.get_job(authed(pb::GetJobRequest { job_id: job.job_id.clone() }, TOKEN)).await.unwrap().into_inner();
+    assert_eq!(got.status, "succeeded");
+    assert_eq!(metahrl_coordinator::JobSpec::try_from(got.spec.as_ref().unwrap()).unwrap(), spec);
+    let list = c.list_jobs(authed(pb::ListJobsRequest {}, TOKEN)).await.unwrap().into_inner();
+    assert_eq!(list.jobs.len(), 1);
+
+    let res =
+        c.get_results(authed(pb::GetResultsRequest { job_id: job.job_id.clone() }, TOKEN)).await.unwrap().into_inner();
+    assert_eq!(res.table1.len(), 24);
+    assert_eq!(res.figure2.len(), 24);
+    assert!(res.figure2.iter().all(|f| f.reward.len() == 5));
+    assert_eq!(res.table2.len(), 6);
+    for r in &res.table2 {
+        assert_eq!(r.episodes, 8);
+        assert!((r.success_fraction - f64::from(r.successes) / 8.0).abs() < 1e-12);
+        assert_eq!(r.env.as_ref().unwrap().friction.len(), 2);
+    }
+
+    let jobdir = dir.path().join("jobs").join(&job.job_id);
+    let report = std::fs::read_to_string(jobdir.join("report.md")).unwrap();
+    assert!(report.contains("## Table 1") && report.contains("## Table 2"), "{report}");
+    assert!(report.contains("1562.55") && report.contains("0.81"), "paper numbers beside ours");
+    assert!(!report.contains("| - |"), "every cell filled:\n{report}");
+    let csv = std::fs::read_to_string(jobdir.join("metrics.csv")).unwrap();
+    assert!(csv.starts_with("unit_index,unit,stage,iteration,env_steps,unit_env_steps,metric,value\n"));
+    assert!(csv.contains(",skills/+x/maml_second_order,skills,1,") && csv.contains("charts/episodic_return"));
+    for png in ["figure2_low_friction_big_torso.png", "figure2_asymmetric_ankles.png", "training_curves.png"] {
+        let bytes = std::fs::read(jobdir.join(png)).unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{png}");
+    }
+
+    let metrics = http_get(server.metrics_addr, "/metrics").await;
+    assert!(metrics.starts_with("HTTP/1.1 200"), "{metrics}");
+    let steps: u64 = metrics
+        .lines()
+        .find_map(|l| l.strip_prefix("metahrl_env_steps_total "))
+        .and_then(|v| v.parse().ok())
+        .expect("env steps counter");
+    assert!(steps > 0);
+    assert!(metrics.contains("metahrl_actors_alive 2"));
+    assert!(metrics.contains("metahrl_tasks_reissued_total") && metrics.contains("metahrl_policy_version_lag"));
+    assert!(http_get(server.metrics_addr, "/other").await.starts_with("HTTP/1.1 404"));
+    drop(c);
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn invalid_specs_are_refused_by_field_and_nothing_is_created() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
+    let mut c = server.client().await;
+    let base = pb::JobSpec::from(&tiny_spec(1));
+    let mut cases: Vec<(pb::SubmitJobRequest, &str)> = Vec::new();
+    let mut m = base.clone();
+    m.table1_presets[0] = "on_the_moon".into();
+    cases.push((pb::SubmitJobRequest { spec: Some(m), preset: String::new() }, "table1_presets[0]"));
+    let mut m = base.clone();
+    m.budget.as_mut().unwrap().k = -4;
+    cases.push((pb::SubmitJobRequest { spec: Some(m), preset: String::new() }, "budget.k"));
+    let mut m = base.clone();
+    m.budget.as_mut().unwrap().episode_length = 10_000_000;
+    cases.push((pb::SubmitJobRequest { spec: Some(m), preset: String::new() }, "budget.episode_length"));
+    let mut m = base.clone();
+    m.name = "x".repeat(10_000);
+    cases.push((pb::SubmitJobRequest { spec: Some(m), preset: String::new() }, "name"));
+    let mut m = base.clone();
+    m.stages = vec!["evaluate".into()];
+    cases.push((pb::SubmitJobRequest { spec: Some(m), preset: String::new() }, "stages"));
+    cases.push((pb::SubmitJobRequest { spec: None, preset: "huge".into() }, "preset"));
+    cases.push((pb::SubmitJobRequest { spec: Some(base.clone()), preset: "quick".into() }, "preset"));
+    cases.push((pb::SubmitJobRequest { spec: None, preset: String::new() }, "spec"));
+    for (req, field) in cases {
+        let status = c.submit_job(authed(req, TOKEN)).await.unwrap_err();
+        assert_eq!(status.code(), Code::InvalidArgument, "{field}: {status:?}");
+        assert!(status.message().starts_with(&format!("{field}:")), "{field}: {}", status.message());
+    }
+    // An oversized request never reaches validation.
+    let mut m = base.clone();
+    m.description = "x".repeat(metahrl_coordinator::MAX_REQUEST_BYTES + 1);
+    let status =
+        c.submit_job(authed(pb::SubmitJobRequest { spec: Some(m), preset: String::new() }, TOKEN)).await.unwrap_err();
+    assert_ne!(status.code(), Code::Ok);
+    let list = c.list_jobs(authed(pb::ListJobsRequest {}, TOKEN)).await.unwrap().into_inner();
+    assert!(list.jobs.is_empty(), "no job was created");
+    assert!(!dir.path().join("jobs").exists(), "no job directory was created");
+    let status = c.get_job(authed(pb::GetJobRequest { job_id: "job-999999".into() }, TOKEN)).await.unwrap_err();
+    assert_eq!(status.code(), Code::NotFound);
+    let status = c.get_job(authed(pb::GetJobRequest { job_id: "../etc".into() }, TOKEN)).await.unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument);
+    drop(c);
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn missing_or_wrong_token_is_unauthenticated() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
+    let mut c = server.client().await;
+    let status = c.list_jobs(pb::ListJobsRequest {}).await.unwrap_err();
+    assert_eq!(status.code(), Code::Unauthenticated);
+    let status = c.list_jobs(authed(pb::ListJobsRequest {}, "wrong")).await.unwrap_err();
+    assert_eq!(status.code(), Code::Unauthenticated);
+    let status = c.submit_job(authed(submit_req(&tiny_spec(1)), "s3cre")).await.unwrap_err();
+    assert_eq!(status.code(), Code::Unauthenticated);
+    assert!(c.list_jobs(authed(pb::ListJobsRequest {}, TOKEN)).await.is_ok());
+    drop(c);
+    server.stop().await;
+    // A token is required unless authentication is disabled explicitly.
+    let config = metahrl_coordinator::CoordinatorConfig { data_dir: dir.path().into(), ..Default::default() };
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let err =
+        metahrl_coordinator::run(config, listener, None, Arc::new(FakeTrainer::default()), async {}).await.unwrap_err();
+    assert!(err.to_string().contains("token"), "{err}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cancel_running_and_queued_jobs() {
+    let dir = tempfile::tempdir().unwrap();
+    let server =
+        TestServer::start(dir.path(), Arc::new(FakeTrainer::new(Duration::from_millis(20))), Some(TOKEN)).await;
+    let mut c = server.client().await;
+    let a = c.submit_job(authed(submit_req(&tiny_spec(1)), TOKEN)).await.unwrap().into_inner().job_id;
+    let b = c.submit_job(authed(submit_req(&tiny_spec(2)), TOKEN)).await.unwrap().into_inner().job_id;
+    // Queued: cancelled at once.
+    let job = c.cancel_job(authed(pb::CancelJobRequest { job_id: b.clone() }, TOKEN)).await.unwrap().into_inner();
+    assert_eq!(job.status, "cancelled");
+    // Running: cancelled at its next step.
+    let mut stream = c.watch_job(authed(pb::WatchJobRequest { job_id: a.clone() }, TOKEN)).await.unwrap().into_inner();
+    while let Some(p) = stream.message().await.unwrap() {
+        if p.status == "running" && p.iteration > 0 {
+            break;
+        }
+    }
+    c.cancel_job(authed(pb::CancelJobRequest { job_id: a.clone() }, TOKEN)).await.unwrap();
+    let progress = watch_to_end(&mut c, &a, TOKEN).await;
+    let last = progress.last().unwrap();
+    assert_eq!(last.status, "cancelled");
+    assert!(last.unit_index < last.units_total);
+    let list = c.list_jobs(authed(pb::ListJobsRequest {}, TOKEN)).await.unwrap().into_inner();
+    assert!(list.jobs.iter().all(|j| j.status == "cancelled"));
+    drop(c);
+    server.stop().await;
+}
+
+async fn results_of(server: &TestServer, job_id: &str) -> pb::JobResults {
+    let mut c = server.client().await;
+    c.get_results(authed(pb::GetResultsRequest { job_id: job_id.into() }, TOKEN)).await.unwrap().into_inner()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn restart_mid_job_resumes_and_matches_an_undisturbed_run() {
+    let spec = tiny_spec(11);
+    // Undisturbed.
+    let dir_a = tempfile::tempdir().unwrap();
+    let fake_a = Arc::new(FakeTrainer::default());
+    let server = TestServer::start(dir_a.path(), fake_a.clone(), Some(TOKEN)).await;
+    let mut c = server.client().await;
+    let id = c.submit_job(authed(submit_req(&spec), TOKEN)).await.unwrap().into_inner().job_id;
+    assert_eq!(watch_to_end(&mut c, &id, TOKEN).await.last().unwrap().status, "succeeded");
+    let undisturbed = results_of(&server, &id).await;
+    drop(c);
+    server.stop().await;
+    let full_iterations = fake_a.iterations_run.load(Ordering::SeqCst);
+
+    // Interrupted in the middle of a unit, twice (skills, then master), then run to the end.
+    let dir_b = tempfile::tempdir().unwrap();
+    let fake_b = Arc::new(FakeTrainer::new(Duration::from_millis(3)));
+    let mut submitted = None;
+    for stop_at in [("skills", 7u32), ("master", 38u32)] {
+        let server = TestServer::start(dir_b.path(), fake_b.clone(), Some(TOKEN)).await;
+        let mut c = server.client().await;
+        let id = match &submitted {
+            None => c.submit_job(authed(submit_req(&spec), TOKEN)).await.unwrap().into_inner().job_id,
+            Some(id) => String::clone(id),
+        };
+        submitted = Some(id.clone());
+        let mut stream =
+            c.watch_job(authed(pb::WatchJobRequest { job_id: id.clone() }, TOKEN)).await.unwrap().into_inner();
+        while let Some(p) = stream.message().await.unwrap() {
+            assert_ne!(p.status, "succeeded", "the job must not finish before the stop");
+            if p.stage == stop_at.0 && p.unit_index >= stop_at.1 && p.iteration >= 3 {
+                break;
+            }
+        }
+        drop(stream);
+        drop(c);
+        server.stop().await;
+    }
+    let id = submitted.unwrap();
+    let server = TestServer::start(dir_b.path(), fake_b.clone(), Some(TOKEN)).await;
+    let mut c = server.client().await;
+    let job = c.get_job(authed(pb::GetJobRequest { job_id: id.clone() }, TOKEN)).await.unwrap().into_inner();
+    assert_ne!(job.status, "queued", "the job was running when stopped");
+    assert_eq!(watch_to_end(&mut c, &id, TOKEN).await.last().unwrap().status, "succeeded");
+    let resumed = results_of(&server, &id).await;
+    assert_eq!(resumed.table1, undisturbed.table1);
+    assert_eq!(resumed.figure2, undisturbed.figure2);
+    assert_eq!(resumed.table2, undisturbed.table2);
+    // Nothing completed was redone, and each stop lost at most the steps since a checkpoint.
+    let resumed_iterations = fake_b.iterations_run.load(Ordering::SeqCst);
+    assert!(resumed_iterations >= full_iterations);
+    assert!(resumed_iterations <= full_iterations + 2 * 2, "{resumed_iterations} vs {full_iterations}");
+    // The policies on disk are the same bytes.
+    let policy = |d: &std::path::Path| {
+        std::fs::read(d.join("jobs").join(&id).join("policies/master/difficult__pretrained/master.bin")).unwrap()
+    };
+    assert_eq!(policy(dir_a.path()), policy(dir_b.path()));
+    drop(c);
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reflection_v1_and_v1alpha_list_the_job_api_without_a_token() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
+    drop(server.client().await);
+    let url = format!("http://{}", server.addr);
+    let v1 = {
+        use tonic_reflection::pb::v1::ServerReflectionRequest;
+        use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+        use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+        use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+        let channel = tonic::transport::Endpoint::from_shared(url.clone()).unwrap().connect().await.unwrap();
+        let mut c = ServerReflectionClient::new(channel);
+        let req = ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(MessageRequest::ListServices(String::new())),
+        };
+        let mut resp = c.server_reflection_info(tokio_stream::iter(vec![req])).await.unwrap().into_inner();
+        match resp.message().await.unwrap().unwrap().message_response {
+            Some(MessageResponse::ListServicesResponse(l)) => l.service.into_iter().map(|s| s.name).collect::<Vec<_>>(),
+            other => panic!("unexpected {other:?}"),
+        }
+    };
+    let v1alpha = {
+        use tonic_reflection::pb::v1alpha::ServerReflectionRequest;
+        use tonic_reflection::pb::v1alpha::server_reflection_client::ServerReflectionClient;
+        use tonic_reflection::pb::v1alpha::server_reflection_request::MessageRequest;
+        use tonic_reflection::pb::v1alpha::server_reflection_response::MessageResponse;
+        let channel = tonic::transport::Endpoint::from_shared(url.clone()).unwrap().connect().await.unwrap();
+        let mut c = ServerReflectionClient::new(channel);
+        let req = ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(MessageRequest::ListServices(String::new())),
+        };
+        let mut resp = c.server_reflection_info(tokio_stream::iter(vec![req])).await.unwrap().into_inner();
+        match resp.message().await.unwrap().unwrap().message_response {
+            Some(MessageResponse::ListServicesResponse(l)) => l.service.into_iter().map(|s| s.name).collect::<Vec<_>>(),
+            other => panic!("unexpected {other:?}"),
+        }
+    };
+    for names in [&v1, &v1alpha] {
+        assert!(names.iter().any(|n| n == metahrl_coordinator::SERVICE_NAME), "{names:?}");
+        assert!(!names.iter().any(|n| n == "metahrl.v1.ActorGateway"), "{names:?}");
+    }
+    server.stop().await;
+}

@@ -1,0 +1,664 @@
+//! The job a user submits: [`JobSpec`] (stages, skills, presets, MAML variants, seed, budgets),
+//! its validation, its planned size, and its wire form (`metahrl.v1.JobSpec`).
+//!
+//! The domain type lives here rather than in the coordinator so that the validating conversion
+//! from the wire sits beside the other conversions; JSON job files (`presets/*.json`) and the
+//! gRPC body (`examples/quick.json`) use the same field names. Every error is a [`WireError`]
+//! naming the field (`budget.k_prime`, `stages[2]`), whether it came from a file or the wire.
+
+use metahrl_core::SkillDirection;
+use metahrl_core::config::{Preset, TrainingDistribution};
+use serde::{Deserialize, Serialize};
+
+use crate::convert::WireError;
+use crate::pb;
+
+/// Longest accepted job name and description (bytes): a request is data, not a payload.
+pub const MAX_NAME_LEN: usize = 128;
+pub const MAX_DESCRIPTION_LEN: usize = 4096;
+/// Largest accepted planned size of one job (env steps). The paper preset is about 3e9.
+pub const MAX_PLANNED_ENV_STEPS: u64 = 1_000_000_000_000;
+/// Largest accepted skill episode, maze episode and episode count.
+pub const MAX_EPISODE_LENGTH: u32 = 100_000;
+pub const MAX_MAZE_EPISODE_LENGTH: u32 = 1_000_000;
+pub const MAX_EPISODES: u32 = 1_000_000;
+/// Largest accepted learning rate.
+pub const MAX_LR: f64 = 10.0;
+
+/// The stages of the pipeline, in the order they always run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Stage {
+    /// Meta-train each skill by MAML and train its pre-trained baseline.
+    Skills,
+    /// Table 1 and Figure 2: k updates from each initialisation on each Table 1 preset.
+    MetaTest,
+    /// Table 2: fine-tune the four skills on each setting, freeze them, train the master.
+    Master,
+    /// Success fraction and steps of successful episodes of each master.
+    Evaluate,
+}
+
+impl Stage {
+    pub const ALL: [Stage; 4] = [Stage::Skills, Stage::MetaTest, Stage::Master, Stage::Evaluate];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Skills => "skills",
+            Stage::MetaTest => "meta_test",
+            Stage::Master => "master",
+            Stage::Evaluate => "evaluate",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Stage> {
+        Stage::ALL.into_iter().find(|s| s.name() == name)
+    }
+}
+
+/// How the MAML meta-gradient is taken.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Variant {
+    /// Exact: differentiate through the adaptation (Hessian-vector products), the paper.
+    SecondOrder,
+    /// FOMAML: drop the Hessian term.
+    FirstOrder,
+}
+
+impl Variant {
+    pub const ALL: [Variant; 2] = [Variant::SecondOrder, Variant::FirstOrder];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Variant::SecondOrder => "second_order",
+            Variant::FirstOrder => "first_order",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Variant> {
+        Variant::ALL.into_iter().find(|v| v.name() == name)
+    }
+}
+
+/// Where a skill's initial weights come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Init {
+    Maml(Variant),
+    Pretrained,
+}
+
+impl Init {
+    pub fn name(self) -> &'static str {
+        match self {
+            Init::Maml(Variant::SecondOrder) => "maml_second_order",
+            Init::Maml(Variant::FirstOrder) => "maml_first_order",
+            Init::Pretrained => "pretrained",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Init> {
+        [Init::Maml(Variant::SecondOrder), Init::Maml(Variant::FirstOrder), Init::Pretrained]
+            .into_iter()
+            .find(|i| i.name() == name)
+    }
+
+    /// A small stable code, for seed derivation.
+    pub fn code(self) -> u64 {
+        match self {
+            Init::Maml(Variant::SecondOrder) => 0,
+            Init::Maml(Variant::FirstOrder) => 1,
+            Init::Pretrained => 2,
+        }
+    }
+}
+
+/// Sizes of every stage (see shared/spec/algorithms.md for the paper's values).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Budget {
+    /// MAML outer iterations per skill and variant.
+    pub meta_iterations: u32,
+    /// Configurations E_i per meta-iteration.
+    pub meta_batch: u32,
+    /// Trajectories per configuration before adaptation (per inner step).
+    pub k: u32,
+    /// Trajectories per configuration after adaptation.
+    pub k_prime: u32,
+    /// Skill episode length (env steps) while training and meta-testing skills.
+    pub episode_length: u32,
+    pub inner_steps: u32,
+    /// alpha of Algorithm 1.
+    pub inner_lr: f64,
+    /// PPO updates of the pre-trained baseline; 0 = the same sample budget as MAML.
+    pub pretrain_iterations: u32,
+    pub pretrain_episodes_per_update: u32,
+    /// Gradient updates of meta-test and of the fine-tuning before the maze (the paper: 4).
+    pub meta_test_updates: u32,
+    pub meta_test_lr: f64,
+    pub meta_test_episodes_per_update: u32,
+    /// Table 1 evaluation episodes after the updates (the paper: 50).
+    pub meta_test_eval_episodes: u32,
+    /// Master PPO updates per setting and initialisation.
+    pub master_iterations: u32,
+    pub master_episodes_per_update: u32,
+    /// h: env steps per master decision (the paper: 200).
+    pub skill_horizon: u32,
+    /// Maze episode limit in env steps (the paper: 10,000).
+    pub maze_episode_length: u32,
+    /// Table 2 evaluation episodes per setting and initialisation (the paper: 3,000).
+    pub eval_episodes: u32,
+    /// Training units save a checkpoint every this many iterations.
+    pub checkpoint_every: u32,
+}
+
+impl Budget {
+    /// Env steps of one MAML meta-iteration: K per inner step and K' after, per configuration.
+    pub fn maml_iteration_env_steps(&self) -> u64 {
+        u64::from(self.meta_batch)
+            * (u64::from(self.k) * u64::from(self.inner_steps) + u64::from(self.k_prime))
+            * u64::from(self.episode_length)
+    }
+
+    /// PPO updates of the pre-trained baseline: as given, or matched to MAML's sample budget.
+    pub fn effective_pretrain_iterations(&self) -> u64 {
+        if self.pretrain_iterations > 0 {
+            return u64::from(self.pretrain_iterations);
+        }
+        let episodes = u64::from(self.meta_iterations)
+            * u64::from(self.meta_batch)
+            * (u64::from(self.k) * u64::from(self.inner_steps) + u64::from(self.k_prime));
+        episodes.div_ceil(u64::from(self.pretrain_episodes_per_update.max(1)))
+    }
+}
+
+/// Nominal env steps of a job, per stage (episodes that end early use fewer).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct PlannedSteps {
+    pub skills: u64,
+    pub meta_test: u64,
+    pub master: u64,
+    pub evaluate: u64,
+    pub total: u64,
+}
+
+/// One job: which of the paper's experiments to run, with which seed and sizes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JobSpec {
+    #[serde(default)]
+    pub name: String,
+    #[serde(default)]
+    pub description: String,
+    pub seed: u64,
+    pub stages: Vec<Stage>,
+    pub skills: Vec<SkillDirection>,
+    #[serde(default)]
+    pub table1_presets: Vec<Preset>,
+    #[serde(default)]
+    pub table2_presets: Vec<Preset>,
+    pub variants: Vec<Variant>,
+    pub budget: Budget,
+    #[serde(default)]
+    pub training_distribution: TrainingDistribution,
+}
+
+fn err(field: impl Into<String>, reason: impl Into<String>) -> WireError {
+    WireError::new(field, reason)
+}
+
+fn no_duplicates<T: PartialEq + Copy>(field: &str, items: &[T]) -> Result<(), WireError> {
+    for (i, a) in items.iter().enumerate() {
+        if items[..i].contains(a) {
+            return Err(err(format!("{field}[{i}]"), "is listed twice"));
+        }
+    }
+    Ok(())
+}
+
+fn positive(field: &str, v: u32) -> Result<(), WireError> {
+    if v == 0 { Err(err(format!("budget.{field}"), "must be positive")) } else { Ok(()) }
+}
+
+fn at_most(field: &str, v: u32, max: u32) -> Result<(), WireError> {
+    if v > max { Err(err(format!("budget.{field}"), format!("{v} is too large (at most {max})"))) } else { Ok(()) }
+}
+
+fn learning_rate(field: &str, v: f64) -> Result<(), WireError> {
+    if !v.is_finite() || v <= 0.0 || v > MAX_LR {
+        return Err(err(
+            format!("budget.{field}"),
+            format!("{v} must be a positive learning rate of at most {MAX_LR}"),
+        ));
+    }
+    Ok(())
+}
+
+impl JobSpec {
+    pub fn runs(&self, stage: Stage) -> bool {
+        self.stages.contains(&stage)
+    }
+
+    /// The initialisations the job compares: each MAML variant, then the pre-trained baseline.
+    pub fn inits(&self) -> Vec<Init> {
+        let mut v: Vec<Init> = self.variants.iter().map(|&v| Init::Maml(v)).collect();
+        v.push(Init::Pretrained);
+        v
+    }
+
+    /// Checks every field; the error names the first bad one.
+    pub fn validate(&self) -> Result<(), WireError> {
+        if self.name.len() > MAX_NAME_LEN {
+            return Err(err("name", format!("is {} bytes long (at most {MAX_NAME_LEN})", self.name.len())));
+        }
+        if self.description.len() > MAX_DESCRIPTION_LEN {
+            return Err(err("description", format!("is too long (at most {MAX_DESCRIPTION_LEN} bytes)")));
+        }
+        if self.stages.is_empty() {
+            return Err(err("stages", "must name at least one stage"));
+        }
+        no_duplicates("stages", &self.stages)?;
+        no_duplicates("skills", &self.skills)?;
+        no_duplicates("table1_presets", &self.table1_presets)?;
+        no_duplicates("table2_presets", &self.table2_presets)?;
+        no_duplicates("variants", &self.variants)?;
+        // Later stages consume earlier stages' artifacts from the same job.
+        for (stage, needs) in
+            [(Stage::MetaTest, Stage::Skills), (Stage::Master, Stage::Skills), (Stage::Evaluate, Stage::Master)]
+        {
+            if self.runs(stage) && !self.runs(needs) {
+                return Err(err("stages", format!("{} needs the {} stage", stage.name(), needs.name())));
+            }
+        }
+        if self.runs(Stage::Skills) {
+            if self.skills.is_empty() {
+                return Err(err("skills", "must name at least one skill"));
+            }
+            if self.variants.is_empty() {
+                return Err(err("variants", "must name at least one MAML variant"));
+            }
+        }
+        if self.runs(Stage::Master) && self.skills.len() != SkillDirection::ALL.len() {
+            return Err(err("skills", "the master stage chooses among all four skills: list +x, -x, +y, -y"));
+        }
+        if self.runs(Stage::MetaTest) == self.table1_presets.is_empty() {
+            let reason = if self.table1_presets.is_empty() {
+                "the meta_test stage needs at least one preset"
+            } else {
+                "are given but the meta_test stage is not run"
+            };
+            return Err(err("table1_presets", reason));
+        }
+        if self.runs(Stage::Master) == self.table2_presets.is_empty() {
+            let reason = if self.table2_presets.is_empty() {
+                "the master stage needs at least one setting"
+            } else {
+                "are given but the master stage is not run"
+            };
+            return Err(err("table2_presets", reason));
+        }
+        self.training_distribution
+            .validate()
+            .map_err(|e| err(format!("training_distribution.{}", e.field), e.to_string()))?;
+        self.validate_budget()?;
+        let planned = self.planned_env_steps();
+        if planned.total > MAX_PLANNED_ENV_STEPS {
+            return Err(err(
+                "budget",
+                format!("the job plans {} env steps, more than the limit {MAX_PLANNED_ENV_STEPS}", planned.total),
+            ));
+        }
+        Ok(())
+    }
+
+    fn validate_budget(&self) -> Result<(), WireError> {
+        let b = &self.budget;
+        for (field, v) in [
+            ("meta_iterations", b.meta_iterations),
+            ("meta_batch", b.meta_batch),
+            ("k", b.k),
+            ("k_prime", b.k_prime),
+            ("episode_length", b.episode_length),
+            ("inner_steps", b.inner_steps),
+            ("pretrain_episodes_per_update", b.pretrain_episodes_per_update),
+            ("meta_test_updates", b.meta_test_updates),
+            ("meta_test_episodes_per_update", b.meta_test_episodes_per_update),
+            ("meta_test_eval_episodes", b.meta_test_eval_episodes),
+            ("master_iterations", b.master_iterations),
+            ("master_episodes_per_update", b.master_episodes_per_update),
+            ("skill_horizon", b.skill_horizon),
+            ("maze_episode_length", b.maze_episode_length),
+            ("eval_episodes", b.eval_episodes),
+            ("checkpoint_every", b.checkpoint_every),
+        ] {
+            positive(field, v)?;
+        }
+        at_most("episode_length", b.episode_length, MAX_EPISODE_LENGTH)?;
+        at_most("maze_episode_length", b.maze_episode_length, MAX_MAZE_EPISODE_LENGTH)?;
+        for (field, v) in [
+            ("k", b.k),
+            ("k_prime", b.k_prime),
+            ("meta_batch", b.meta_batch),
+            ("meta_test_eval_episodes", b.meta_test_eval_episodes),
+            ("eval_episodes", b.eval_episodes),
+            ("pretrain_episodes_per_update", b.pretrain_episodes_per_update),
+            ("meta_test_episodes_per_update", b.meta_test_episodes_per_update),
+            ("master_episodes_per_update", b.master_episodes_per_update),
+        ] {
+            at_most(field, v, MAX_EPISODES)?;
+        }
+        learning_rate("inner_lr", b.inner_lr)?;
+        learning_rate("meta_test_lr", b.meta_test_lr)?;
+        if b.skill_horizon > b.maze_episode_length {
+            return Err(err(
+                "budget.skill_horizon",
+                format!("{} is longer than the maze episode ({})", b.skill_horizon, b.maze_episode_length),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Nominal env steps per stage, for the plan shown to users and the size limit.
+    pub fn planned_env_steps(&self) -> PlannedSteps {
+        let b = &self.budget;
+        let ep = u64::from(b.episode_length);
+        let skills = self.skills.len() as u64;
+        let inits = self.inits().len() as u64;
+        let mut p = PlannedSteps::default();
+        if self.runs(Stage::Skills) {
+            let maml = self.variants.len() as u64 * u64::from(b.meta_iterations) * b.maml_iteration_env_steps();
+            let pretrain = b.effective_pretrain_iterations() * u64::from(b.pretrain_episodes_per_update) * ep;
+            p.skills = skills * (maml + pretrain);
+        }
+        let fine_tune = u64::from(b.meta_test_updates) * u64::from(b.meta_test_episodes_per_update) * ep;
+        if self.runs(Stage::MetaTest) {
+            let per = fine_tune + u64::from(b.meta_test_eval_episodes) * ep;
+            p.meta_test = self.table1_presets.len() as u64 * skills * inits * per;
+        }
+        let maze = u64::from(b.maze_episode_length);
+        if self.runs(Stage::Master) {
+            let per =
+                skills * fine_tune + u64::from(b.master_iterations) * u64::from(b.master_episodes_per_update) * maze;
+            p.master = self.table2_presets.len() as u64 * inits * per;
+        }
+        if self.runs(Stage::Evaluate) {
+            p.evaluate = self.table2_presets.len() as u64 * inits * u64::from(b.eval_episodes) * maze;
+        }
+        p.total = p.skills.saturating_add(p.meta_test).saturating_add(p.master).saturating_add(p.evaluate);
+        p
+    }
+
+    /// Parses and validates a JSON job file.
+    pub fn from_json(text: &str) -> Result<JobSpec, WireError> {
+        let spec: JobSpec = serde_json::from_str(text).map_err(|e| err("job", e.to_string()))?;
+        spec.validate()?;
+        Ok(spec)
+    }
+}
+
+fn names<T: Copy>(
+    field: &str,
+    items: &[String],
+    parse: impl Fn(&str) -> Option<T>,
+    known: &str,
+) -> Result<Vec<T>, WireError> {
+    items
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            parse(s).ok_or_else(|| err(format!("{field}[{i}]"), format!("unknown value `{s}` (known: {known})")))
+        })
+        .collect()
+}
+
+fn count(field: &str, v: i64, zero_ok: bool) -> Result<u32, WireError> {
+    let field = format!("budget.{field}");
+    if v < 0 || (v == 0 && !zero_ok) {
+        return Err(err(field, format!("{v} must be positive")));
+    }
+    u32::try_from(v).map_err(|_| err(field, format!("{v} is too large")))
+}
+
+fn range(field: &str, v: &[f64]) -> Result<[f64; 2], WireError> {
+    v.try_into()
+        .map_err(|_| err(format!("training_distribution.{field}"), format!("expected 2 values, got {}", v.len())))
+}
+
+impl TryFrom<&pb::Budget> for Budget {
+    type Error = WireError;
+
+    fn try_from(m: &pb::Budget) -> Result<Self, WireError> {
+        Ok(Budget {
+            meta_iterations: count("meta_iterations", m.meta_iterations, false)?,
+            meta_batch: count("meta_batch", m.meta_batch, false)?,
+            k: count("k", m.k, false)?,
+            k_prime: count("k_prime", m.k_prime, false)?,
+            episode_length: count("episode_length", m.episode_length, false)?,
+            inner_steps: count("inner_steps", m.inner_steps, false)?,
+            inner_lr: m.inner_lr,
+            pretrain_iterations: count("pretrain_iterations", m.pretrain_iterations, true)?,
+            pretrain_episodes_per_update: count("pretrain_episodes_per_update", m.pretrain_episodes_per_update, false)?,
+            meta_test_updates: count("meta_test_updates", m.meta_test_updates, false)?,
+            meta_test_lr: m.meta_test_lr,
+            meta_test_episodes_per_update: count(
+                "meta_test_episodes_per_update",
+                m.meta_test_episodes_per_update,
+                false,
+            )?,
+            meta_test_eval_episodes: count("meta_test_eval_episodes", m.meta_test_eval_episodes, false)?,
+            master_iterations: count("master_iterations", m.master_iterations, false)?,
+            master_episodes_per_update: count("master_episodes_per_update", m.master_episodes_per_update, false)?,
+            skill_horizon: count("skill_horizon", m.skill_horizon, false)?,
+            maze_episode_length: count("maze_episode_length", m.maze_episode_length, false)?,
+            eval_episodes: count("eval_episodes", m.eval_episodes, false)?,
+            checkpoint_every: count("checkpoint_every", m.checkpoint_every, false)?,
+        })
+    }
+}
+
+impl From<&Budget> for pb::Budget {
+    fn from(b: &Budget) -> Self {
+        pb::Budget {
+            meta_iterations: b.meta_iterations.into(),
+            meta_batch: b.meta_batch.into(),
+            k: b.k.into(),
+            k_prime: b.k_prime.into(),
+            episode_length: b.episode_length.into(),
+            inner_steps: b.inner_steps.into(),
+            inner_lr: b.inner_lr,
+            pretrain_iterations: b.pretrain_iterations.into(),
+            pretrain_episodes_per_update: b.pretrain_episodes_per_update.into(),
+            meta_test_updates: b.meta_test_updates.into(),
+            meta_test_lr: b.meta_test_lr,
+            meta_test_episodes_per_update: b.meta_test_episodes_per_update.into(),
+            meta_test_eval_episodes: b.meta_test_eval_episodes.into(),
+            master_iterations: b.master_iterations.into(),
+            master_episodes_per_update: b.master_episodes_per_update.into(),
+            skill_horizon: b.skill_horizon.into(),
+            maze_episode_length: b.maze_episode_length.into(),
+            eval_episodes: b.eval_episodes.into(),
+            checkpoint_every: b.checkpoint_every.into(),
+        }
+    }
+}
+
+impl TryFrom<&pb::JobSpec> for JobSpec {
+    type Error = WireError;
+
+    /// Parses names and sizes, then runs [`JobSpec::validate`].
+    fn try_from(m: &pb::JobSpec) -> Result<Self, WireError> {
+        if m.name.len() > MAX_NAME_LEN {
+            return Err(err("name", format!("is {} bytes long (at most {MAX_NAME_LEN})", m.name.len())));
+        }
+        // Every list names distinct members of a small set; a longer list is refused before
+        // its entries are looked at.
+        for (field, len, max) in [
+            ("stages", m.stages.len(), Stage::ALL.len()),
+            ("skills", m.skills.len(), SkillDirection::ALL.len()),
+            ("table1_presets", m.table1_presets.len(), Preset::ALL.len()),
+            ("table2_presets", m.table2_presets.len(), Preset::ALL.len()),
+            ("variants", m.variants.len(), Variant::ALL.len()),
+        ] {
+            if len > max {
+                return Err(err(field, format!("has {len} entries (at most {max})")));
+            }
+        }
+        let preset_names = Preset::ALL.map(Preset::name).join(", ");
+        let budget = m.budget.as_ref().ok_or_else(|| err("budget", "is required"))?;
+        let training_distribution = match &m.training_distribution {
+            None => TrainingDistribution::default(),
+            Some(d) => TrainingDistribution {
+                friction: range("friction", &d.friction)?,
+                torso_scale: range("torso_scale", &d.torso_scale)?,
+                ankle_scale: range("ankle_scale", &d.ankle_scale)?,
+                ctrl_range: d.ctrl_range,
+            },
+        };
+        let spec = JobSpec {
+            name: m.name.clone(),
+            description: m.description.clone(),
+            seed: m.seed,
+            stages: names("stages", &m.stages, Stage::from_name, "skills, meta_test, master, evaluate")?,
+            skills: names("skills", &m.skills, SkillDirection::from_name, "+x, -x, +y, -y")?,
+            table1_presets: names("table1_presets", &m.table1_presets, Preset::from_name, &preset_names)?,
+            table2_presets: names("table2_presets", &m.table2_presets, Preset::from_name, &preset_names)?,
+            variants: names("variants", &m.variants, Variant::from_name, "second_order, first_order")?,
+            budget: Budget::try_from(budget)?,
+            training_distribution,
+        };
+        spec.validate()?;
+        Ok(spec)
+    }
+}
+
+impl From<&JobSpec> for pb::JobSpec {
+    fn from(s: &JobSpec) -> Self {
+        let d = &s.training_distribution;
+        pb::JobSpec {
+            name: s.name.clone(),
+            description: s.description.clone(),
+            seed: s.seed,
+            stages: s.stages.iter().map(|x| x.name().to_owned()).collect(),
+            skills: s.skills.iter().map(|x| x.name().to_owned()).collect(),
+            table1_presets: s.table1_presets.iter().map(|x| x.name().to_owned()).collect(),
+            table2_presets: s.table2_presets.iter().map(|x| x.name().to_owned()).collect(),
+            variants: s.variants.iter().map(|x| x.name().to_owned()).collect(),
+            budget: Some(pb::Budget::from(&s.budget)),
+            training_distribution: Some(pb::TrainingDistribution {
+                friction: d.friction.to_vec(),
+                torso_scale: d.torso_scale.to_vec(),
+                ankle_scale: d.ankle_scale.to_vec(),
+                ctrl_range: d.ctrl_range,
+            }),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny() -> JobSpec {
+        JobSpec {
+            name: "tiny".into(),
+            description: String::new(),
+            seed: 7,
+            stages: Stage::ALL.to_vec(),
+            skills: SkillDirection::ALL.to_vec(),
+            table1_presets: Preset::TABLE1.to_vec(),
+            table2_presets: Preset::TABLE2.to_vec(),
+            variants: Variant::ALL.to_vec(),
+            budget: Budget {
+                meta_iterations: 2,
+                meta_batch: 2,
+                k: 2,
+                k_prime: 3,
+                episode_length: 10,
+                inner_steps: 1,
+                inner_lr: 0.1,
+                pretrain_iterations: 0,
+                pretrain_episodes_per_update: 2,
+                meta_test_updates: 4,
+                meta_test_lr: 0.01,
+                meta_test_episodes_per_update: 2,
+                meta_test_eval_episodes: 5,
+                master_iterations: 3,
+                master_episodes_per_update: 4,
+                skill_horizon: 5,
+                maze_episode_length: 50,
+                eval_episodes: 6,
+                checkpoint_every: 1,
+            },
+            training_distribution: TrainingDistribution::default(),
+        }
+    }
+
+    #[test]
+    fn wire_round_trip_and_json_round_trip() {
+        let spec = tiny();
+        spec.validate().unwrap();
+        assert_eq!(JobSpec::try_from(&pb::JobSpec::from(&spec)).unwrap(), spec);
+        let json = serde_json::to_string(&spec).unwrap();
+        assert_eq!(JobSpec::from_json(&json).unwrap(), spec);
+    }
+
+    #[test]
+    fn pretrain_matches_the_maml_sample_budget() {
+        let b = tiny().budget;
+        // 2 iterations x 2 configs x (2 + 3) trajectories = 20 episodes, 2 per update.
+        assert_eq!(b.effective_pretrain_iterations(), 10);
+        let p = tiny().planned_env_steps();
+        // Per skill: 2 variants x 2 x 100 steps of MAML + 10 x 2 x 10 of pre-training.
+        assert_eq!(p.skills, 4 * (2 * 2 * 100 + 200));
+        assert_eq!(p.total, p.skills + p.meta_test + p.master + p.evaluate);
+        assert_eq!(p.evaluate, 3 * 3 * 6 * 50);
+    }
+
+    #[test]
+    fn bad_fields_are_named() {
+        type Edit = Box<dyn Fn(&mut pb::JobSpec)>;
+        let cases: Vec<(Edit, &str)> = vec![
+            (Box::new(|m| m.table1_presets[1] = "moon".into()), "table1_presets[1]"),
+            (Box::new(|m| m.stages.push("meta_test".into())), "stages"),
+            (Box::new(|m| m.stages.retain(|s| s != "skills")), "stages"),
+            (Box::new(|m| m.budget.as_mut().unwrap().k_prime = -3), "budget.k_prime"),
+            (Box::new(|m| m.budget.as_mut().unwrap().meta_batch = 0), "budget.meta_batch"),
+            (Box::new(|m| m.budget.as_mut().unwrap().eval_episodes = 1 << 40), "budget.eval_episodes"),
+            (Box::new(|m| m.budget.as_mut().unwrap().skill_horizon = 51), "budget.skill_horizon"),
+            (Box::new(|m| m.budget.as_mut().unwrap().inner_lr = f64::NAN), "budget.inner_lr"),
+            (Box::new(|m| m.budget = None), "budget"),
+            (
+                Box::new(|m| {
+                    m.skills.pop();
+                }),
+                "skills",
+            ),
+            (Box::new(|m| m.skills.push("+z".into())), "skills"),
+            (Box::new(|m| m.variants = vec!["zeroth_order".into()]), "variants[0]"),
+            (Box::new(|m| m.name = "n".repeat(MAX_NAME_LEN + 1)), "name"),
+            (
+                Box::new(|m| m.training_distribution.as_mut().unwrap().friction = vec![0.9, 0.1]),
+                "training_distribution.friction[0]",
+            ),
+            (Box::new(|m| m.budget.as_mut().unwrap().meta_iterations = i64::from(u32::MAX)), "budget"),
+        ];
+        for (edit, field) in cases {
+            let mut m = pb::JobSpec::from(&tiny());
+            edit(&mut m);
+            let e = JobSpec::try_from(&m).unwrap_err();
+            assert_eq!(e.field, field, "{e}");
+        }
+    }
+
+    #[test]
+    fn json_files_are_strict() {
+        let mut v = serde_json::to_value(tiny()).unwrap();
+        v["budget"]["gamma"] = 0.99.into();
+        let e = JobSpec::from_json(&v.to_string()).unwrap_err();
+        assert!(e.reason.contains("gamma"), "{e}");
+        let mut v = serde_json::to_value(tiny()).unwrap();
+        v["budget"]["k"] = 0.into();
+        assert_eq!(JobSpec::from_json(&v.to_string()).unwrap_err().field, "budget.k");
+    }
+}
