@@ -18,7 +18,7 @@ run: build
 # Every test, in release mode: one optimised build serves the binary and the tests, and the
 # learning tests run in seconds rather than minutes.
 test: build
-	$(CARGO) test --release --workspace
+	$(CARGO) test --release --workspace --no-fail-fast
 
 bench: build
 	./target/release/metahrl bench env --json

@@ -25,11 +25,11 @@ enum Command {
     /// Run the whole pipeline embedded in one process (coordinator, learner and actors).
     Run(cli::RunArgs),
     /// Serve the job API (gRPC `metahrl.v1.Coordinator`).
-    Coordinator(cli::ServiceArgs),
+    Coordinator(cli::CoordinatorArgs),
     /// Serve the learner, driven by a coordinator.
     Learner(cli::ServiceArgs),
     /// Run an actor: pull rollout tasks, stream trajectories back.
-    Actor(cli::ServiceArgs),
+    Actor(cli::ActorArgs),
     /// Render the ant in a configuration, or a maze with a path, to PNG.
     Render(cli::RenderArgs),
     /// Benchmarks; each prints one JSON line.
@@ -41,9 +41,9 @@ fn main() -> Result<()> {
     cli::init_tracing(args.log_json);
     match args.command {
         Command::Run(a) => cli::run(a),
-        Command::Coordinator(a) => cli::not_yet("coordinator", "the coordinator issue (#6)", &a),
+        Command::Coordinator(a) => cli::coordinator(a),
         Command::Learner(a) => cli::not_yet("learner", "the coordinator issue (#6)", &a),
-        Command::Actor(a) => cli::not_yet("actor", "the actors and transport issue (#5)", &a),
+        Command::Actor(a) => cli::actor(a),
         Command::Render(a) => cli::render(a),
         Command::Bench(a) => cli::bench(a),
     }

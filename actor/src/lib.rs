@@ -1,5 +1,22 @@
 //! `metahrl-actor`: stateless workers that turn rollout tasks into trajectories.
 //!
 //! - [`sim`]: the link to MuJoCo (through mujoco-rs): compiling models, stepping them.
+//! - [`env`]: the Ant environments: MJCF generator, skill and maze tasks, ray sensor.
+//! - [`rollout`]: a rollout task in, a trajectory out (pure function of the task), and batches.
+//! - [`render`]: PNGs of the ant (MuJoCo offscreen, EGL) and of a maze with the ant's path.
+//! - [`transport`]: the one trait for trajectory chunks and its gRPC and iceoryx2 implementations.
+//! - [`pool`]: the learner side: `Pool::run(tasks)` -> trajectories in task order, re-issuing
+//!   the tasks of dead or late actors, rejecting and counting bad chunks.
+//! - [`worker`]: the actor process (`metahrl actor`): register, pull, roll out, send, reconnect.
+//! - [`bench`]: `metahrl bench env` (env steps/s with and without a policy, beside bare `mj_step`).
+//! - [`bench_transport`]: `metahrl bench transport` and `metahrl bench rollout`.
 
+pub mod bench;
+pub mod bench_transport;
+pub mod env;
+pub mod pool;
+pub mod render;
+pub mod rollout;
 pub mod sim;
+pub mod transport;
+pub mod worker;

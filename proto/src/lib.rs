@@ -4,9 +4,15 @@
 //!   (no protoc) into [`pb`]. Generated code stays inside this crate's [`pb`] module.
 //! - [`convert`]: validating conversions between wire messages and `metahrl-core` domain
 //!   types; a bad message becomes a [`convert::WireError`] that names the offending field.
+//! - [`rollout`]: rollout tasks, policy bundles and trajectory chunks (`actor.proto`) to and
+//!   from the core types, with packed little-endian arrays and digest-referenced policies.
+//! - [`job`]: the job a user submits ([`job::JobSpec`]: stages, skills, presets, variants,
+//!   seed, budgets), its validation and planned size, and its wire form (`coordinator.proto`).
 //! - [`FILE_DESCRIPTOR_SET`]: the encoded descriptors, served by gRPC reflection.
 
 pub mod convert;
+pub mod job;
+pub mod rollout;
 
 /// Generated prost messages and tonic services of package `metahrl.v1`.
 pub mod pb {

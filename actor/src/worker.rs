@@ -1,0 +1,416 @@
+//! The actor process: `metahrl actor`. Connects to a pool, registers with the shared token,
+//! then runs `worker_threads` rollout workers, each pulling one task at a time, acting with the
+//! task's weights (bundles cached by digest, so a policy version crosses the wire once per
+//! actor), and sending the trajectory back in chunks over the configured transport. A lost
+//! connection (learner gone, heartbeat refused, transport closed) ends the session; the actor
+//! reconnects with exponential backoff. A refused token ends the actor: retrying cannot help.
+//!
+//! Actors keep no state that matters: an attempt cut short is simply issued again by the pool.
+
+use std::collections::{HashMap, VecDeque};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use metahrl_core::layout::{ACT_DIM, MASTER_OBS_DIM, SKILL_OBS_DIM};
+use metahrl_core::rng::Rng;
+use metahrl_core::task::{PolicyBundle, RolloutLength, TaskKind};
+use metahrl_core::trajectory::{EpisodeEnd, EpisodeSummary};
+use metahrl_core::{RolloutTask, Trajectory};
+use metahrl_proto::pb;
+use metahrl_proto::pb::actor_gateway_client::ActorGatewayClient;
+use metahrl_proto::rollout as wire;
+use serde::{Deserialize, Serialize};
+use tokio::sync::watch;
+use tonic::transport::{Channel, Endpoint};
+
+use crate::env::EnvParams;
+use crate::rollout::ModelCache;
+use crate::transport::grpc::{GrpcSender, request};
+use crate::transport::shm::{ShmOptions, ShmSender};
+use crate::transport::{ChunkSender, TransportKind};
+
+/// A rollout function: a pure function of the task (the model cache only saves compile time).
+pub type RolloutFn = Arc<dyn Fn(&RolloutTask, &mut ModelCache) -> Result<Trajectory, String> + Send + Sync>;
+
+/// The real thing: MuJoCo Ant rollouts.
+pub fn ant_rollout() -> RolloutFn {
+    let params = EnvParams::default();
+    Arc::new(move |task, cache| crate::rollout::run_with(task, &params, cache).map_err(|e| e.to_string()))
+}
+
+/// A deterministic stand-in with the real shapes and no physics: for transport tests and the
+/// transport benchmark, where the simulator would only add noise. Still a pure function of
+/// the task (seed, length, dims, policy version).
+pub fn synthetic_rollout() -> RolloutFn {
+    Arc::new(|task, _| Ok(synthetic_trajectory(task)))
+}
+
+pub fn synthetic_trajectory(task: &RolloutTask) -> Trajectory {
+    let (od, ad) = match task.kind {
+        TaskKind::Skill { .. } => (SKILL_OBS_DIM, ACT_DIM),
+        TaskKind::Maze { .. } => (MASTER_OBS_DIM, 1),
+    };
+    let mut rng = Rng::derived(task.seed, &[task.policy.version]);
+    let max = task.max_episode_steps.max(1);
+    let (episodes, steps) = match task.length {
+        RolloutLength::Episodes(n) => (n, n * max),
+        RolloutLength::Steps(n) => (u32::MAX, n),
+    };
+    let mut t = Trajectory::new(od, ad);
+    let (mut done_steps, mut ep) = (0u32, 0u32);
+    while done_steps < steps && ep < episodes {
+        let len = max.min(steps - done_steps);
+        let mut ret = 0.0;
+        for _ in 0..len {
+            let o0 = t.obs.len();
+            t.obs.resize(o0 + od, 0.0);
+            rng.fill_normal(&mut t.obs[o0..]);
+            let a0 = t.actions.len();
+            t.actions.resize(a0 + ad, 0.0);
+            rng.fill_normal(&mut t.actions[a0..]);
+            let r = rng.uniform(-1.0, 1.0) as f32;
+            ret += r as f64;
+            t.rewards.push(r);
+            t.log_probs.push(-(rng.next_f64() as f32) * 10.0);
+            t.values.push(rng.uniform(-5.0, 5.0) as f32);
+        }
+        let end = if len == max { EpisodeEnd::TimeLimit } else { EpisodeEnd::RolloutEnd };
+        t.episodes.push(EpisodeSummary { start: done_steps, len, env_steps: len, ret, end, bootstrap_value: 0.5 });
+        done_steps += len;
+        ep += 1;
+    }
+    t
+}
+
+/// How an actor connects and works. Every field has a flag in `metahrl actor`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorConfig {
+    /// The pool's gRPC address, e.g. `http://127.0.0.1:50061`.
+    pub learner: String,
+    /// Shared token; required unless `auth_disabled`.
+    pub token: Option<String>,
+    pub auth_disabled: bool,
+    /// For logs and for the pool's bookkeeping.
+    pub name: String,
+    /// Rollout workers (environments) in this process.
+    pub worker_threads: usize,
+    pub transport: TransportKind,
+    /// Long-poll wait for a task.
+    pub pull_wait_ms: u32,
+    pub reconnect_initial_ms: u64,
+    pub reconnect_max_ms: u64,
+    /// Policy bundles kept, newest first.
+    pub policy_cache: usize,
+    pub shm: ShmOptions,
+}
+
+impl Default for ActorConfig {
+    fn default() -> Self {
+        ActorConfig {
+            learner: "http://127.0.0.1:50061".into(),
+            token: None,
+            auth_disabled: false,
+            name: format!("actor-{}", std::process::id()),
+            worker_threads: 2,
+            transport: TransportKind::Grpc,
+            pull_wait_ms: 500,
+            reconnect_initial_ms: 100,
+            reconnect_max_ms: 5000,
+            policy_cache: 32,
+            shm: ShmOptions::default(),
+        }
+    }
+}
+
+impl ActorConfig {
+    pub fn validate(&self) -> Result<(), ActorError> {
+        let bad = |field, reason: &str| Err(ActorError::Config { field, reason: reason.to_string() });
+        if self.token.is_none() && !self.auth_disabled {
+            return bad("token", "required (set auth_disabled to connect without one)");
+        }
+        let scheme = self.learner.starts_with("http://") || self.learner.starts_with("https://");
+        if !scheme || Endpoint::from_shared(self.learner.clone()).is_err() {
+            return bad("learner", "not a valid URI (e.g. http://127.0.0.1:50061)");
+        }
+        if self.worker_threads == 0 || self.worker_threads > 256 {
+            return bad("worker_threads", "must be between 1 and 256");
+        }
+        if self.reconnect_initial_ms == 0 || self.reconnect_max_ms < self.reconnect_initial_ms {
+            return bad("reconnect_initial_ms", "must be positive and at most reconnect_max_ms");
+        }
+        if self.policy_cache == 0 {
+            return bad("policy_cache", "must be positive");
+        }
+        Ok(())
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ActorError {
+    #[error("config.{field}: {reason}")]
+    Config { field: &'static str, reason: String },
+    #[error("the pool refused this actor: {0}")]
+    Refused(String),
+}
+
+/// Bundles by digest, bounded, shared by the workers of one process.
+struct PolicyCache {
+    cap: usize,
+    map: HashMap<[u8; 32], Arc<PolicyBundle>>,
+    order: VecDeque<[u8; 32]>,
+}
+
+impl PolicyCache {
+    fn insert(&mut self, d: [u8; 32], b: &Arc<PolicyBundle>) {
+        if self.map.insert(d, b.clone()).is_none() {
+            self.order.push_back(d);
+            while self.order.len() > self.cap {
+                if let Some(old) = self.order.pop_front() {
+                    self.map.remove(&old);
+                }
+            }
+        }
+    }
+}
+
+enum SessionEnd {
+    Shutdown,
+    Lost(String),
+}
+
+/// Runs the actor until `shutdown` turns true (or the token is refused).
+pub async fn run(
+    config: ActorConfig,
+    rollout: RolloutFn,
+    mut shutdown: watch::Receiver<bool>,
+) -> Result<(), ActorError> {
+    config.validate()?;
+    let cache =
+        Arc::new(Mutex::new(PolicyCache { cap: config.policy_cache, map: HashMap::new(), order: VecDeque::new() }));
+    let mut backoff = Duration::from_millis(config.reconnect_initial_ms);
+    let max_backoff = Duration::from_millis(config.reconnect_max_ms);
+    loop {
+        if *shutdown.borrow() {
+            return Ok(());
+        }
+        let started = Instant::now();
+        match session(&config, &rollout, &cache, shutdown.clone()).await {
+            Ok(SessionEnd::Shutdown) => return Ok(()),
+            Ok(SessionEnd::Lost(reason)) => {
+                tracing::warn!(name = config.name, reason, "lost the pool; reconnecting");
+                // A session that worked for a while resets the backoff.
+                if started.elapsed() > 4 * max_backoff {
+                    backoff = Duration::from_millis(config.reconnect_initial_ms);
+                }
+            }
+            Err(e @ ActorError::Refused(_)) => return Err(e),
+            Err(e) => tracing::warn!(name = config.name, error = %e, "session failed; reconnecting"),
+        }
+        tokio::select! {
+            _ = tokio::time::sleep(backoff) => {}
+            _ = shutdown.changed() => {}
+        }
+        backoff = (backoff * 2).min(max_backoff);
+    }
+}
+
+async fn session(
+    config: &ActorConfig,
+    rollout: &RolloutFn,
+    cache: &Arc<Mutex<PolicyCache>>,
+    mut shutdown: watch::Receiver<bool>,
+) -> Result<SessionEnd, ActorError> {
+    let token = config.token.clone();
+    let lost = |e: &dyn std::fmt::Display| Ok(SessionEnd::Lost(e.to_string()));
+    let endpoint = Endpoint::from_shared(config.learner.clone())
+        .map_err(|e| ActorError::Config { field: "learner", reason: e.to_string() })?
+        .connect_timeout(Duration::from_secs(2))
+        .tcp_nodelay(true)
+        .initial_stream_window_size(Some(crate::pool::WINDOW))
+        .initial_connection_window_size(Some(crate::pool::WINDOW));
+    let channel = tokio::select! {
+        c = endpoint.connect() => match c { Ok(c) => c, Err(e) => return lost(&e) },
+        _ = shutdown.changed() => return Ok(SessionEnd::Shutdown),
+    };
+    let mut client = ActorGatewayClient::new(channel).max_decoding_message_size(256 << 20);
+    let reg = pb::RegisterRequest {
+        actor_name: config.name.clone(),
+        worker_threads: config.worker_threads as u32,
+        transport: config.transport.to_wire() as i32,
+    };
+    let req =
+        request(reg, token.as_deref()).map_err(|e| ActorError::Config { field: "token", reason: e.to_string() })?;
+    let reply = match client.register(req).await {
+        Ok(r) => r.into_inner(),
+        Err(s) if s.code() == tonic::Code::Unauthenticated => return Err(ActorError::Refused(s.message().to_string())),
+        Err(s) => return lost(&s),
+    };
+    let actor_id = reply.actor_id;
+    let max_chunk = reply.max_chunk_bytes as usize;
+    tracing::info!(name = config.name, actor_id, transport = config.transport.name(), "registered");
+    let rt = tokio::runtime::Handle::current();
+    let sender: Arc<dyn ChunkSender> = match config.transport {
+        TransportKind::Grpc => match GrpcSender::connect(&rt, client.clone(), token.as_deref(), max_chunk) {
+            Ok(s) => Arc::new(s),
+            Err(e) => return lost(&e),
+        },
+        TransportKind::Iceoryx2 => match ShmSender::connect(&reply.shm_service, max_chunk, &config.shm) {
+            Ok(s) => Arc::new(s),
+            Err(e) => return lost(&e),
+        },
+    };
+    let dead: Arc<Mutex<Option<String>>> = Arc::default();
+    let is_dead = Arc::new(AtomicBool::new(false));
+    let die = {
+        let (dead, is_dead) = (dead.clone(), is_dead.clone());
+        move |why: String| {
+            let mut d = dead.lock().unwrap_or_else(|p| p.into_inner());
+            d.get_or_insert(why);
+            is_dead.store(true, Ordering::Relaxed);
+        }
+    };
+    let heartbeat = {
+        let (mut client, token, die, mut shutdown, is_dead) =
+            (client.clone(), token.clone(), die.clone(), shutdown.clone(), is_dead.clone());
+        let every = Duration::from_millis(reply.heartbeat_interval_ms.max(10) as u64);
+        tokio::spawn(async move {
+            while !is_dead.load(Ordering::Relaxed) {
+                tokio::select! {
+                    _ = tokio::time::sleep(every) => {}
+                    _ = shutdown.changed() => return,
+                }
+                let Ok(req) = request(pb::HeartbeatRequest { actor_id }, token.as_deref()) else { return };
+                match client.heartbeat(req).await {
+                    Ok(r) if r.get_ref().known => {}
+                    Ok(_) => return die("the pool no longer knows this actor".into()),
+                    Err(s) => return die(format!("heartbeat: {s}")),
+                }
+            }
+        })
+    };
+    let workers = {
+        let ctx = WorkerCtx {
+            rt: rt.clone(),
+            client,
+            token,
+            actor_id,
+            max_chunk,
+            wait_ms: config.pull_wait_ms,
+            sender,
+            cache: cache.clone(),
+            rollout: rollout.clone(),
+            is_dead: is_dead.clone(),
+            shutdown: shutdown.clone(),
+        };
+        let n = config.worker_threads;
+        let die = die.clone();
+        tokio::task::spawn_blocking(move || {
+            std::thread::scope(|s| {
+                for w in 0..n {
+                    let (ctx, die) = (&ctx, die.clone());
+                    std::thread::Builder::new()
+                        .name(format!("rollout-{w}"))
+                        .spawn_scoped(s, move || {
+                            if let Err(why) = ctx.work() {
+                                die(why);
+                            }
+                        })
+                        .expect("spawning a worker thread only fails when the OS is out of threads");
+                }
+            })
+        })
+    };
+    let _ = workers.await;
+    heartbeat.abort();
+    if *shutdown.borrow_and_update() {
+        return Ok(SessionEnd::Shutdown);
+    }
+    let why = dead.lock().unwrap_or_else(|p| p.into_inner()).take().unwrap_or_else(|| "workers stopped".into());
+    Ok(SessionEnd::Lost(why))
+}
+
+struct WorkerCtx {
+    rt: tokio::runtime::Handle,
+    client: ActorGatewayClient<Channel>,
+    token: Option<String>,
+    actor_id: u64,
+    max_chunk: usize,
+    wait_ms: u32,
+    sender: Arc<dyn ChunkSender>,
+    cache: Arc<Mutex<PolicyCache>>,
+    rollout: RolloutFn,
+    is_dead: Arc<AtomicBool>,
+    shutdown: watch::Receiver<bool>,
+}
+
+impl WorkerCtx {
+    fn stopped(&self) -> bool {
+        self.is_dead.load(Ordering::Relaxed) || *self.shutdown.borrow()
+    }
+
+    fn cache(&self) -> std::sync::MutexGuard<'_, PolicyCache> {
+        self.cache.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Pulls and runs tasks until the session ends; `Err` says why it was lost.
+    fn work(&self) -> Result<(), String> {
+        let mut models = ModelCache::default();
+        while !self.stopped() {
+            let cached: Vec<bytes::Bytes> =
+                self.cache().order.iter().map(|d| bytes::Bytes::copy_from_slice(d)).collect();
+            let pull = pb::PullTaskRequest { actor_id: self.actor_id, cached_policies: cached, wait_ms: self.wait_ms };
+            let req = request(pull, self.token.as_deref()).map_err(|e| e.to_string())?;
+            let mut client = self.client.clone();
+            let mut shutdown = self.shutdown.clone();
+            let reply = self.rt.block_on(async move {
+                tokio::select! {
+                    r = client.pull_task(req) => Some(r),
+                    _ = shutdown.changed() => None,
+                }
+            });
+            let reply = match reply {
+                None => return Ok(()),
+                Some(Ok(r)) => r.into_inner(),
+                Some(Err(s)) => return Err(format!("pull: {s}")),
+            };
+            let Some(m) = reply.task else { continue };
+            let task = {
+                let mut cache = self.cache();
+                let mut fresh = Vec::new();
+                let t = wire::task_from_wire(&m, &mut |d| cache.map.get(d).cloned(), &mut |d, b| {
+                    fresh.push((d, b.clone()))
+                });
+                for (d, b) in fresh {
+                    cache.insert(d, &b);
+                }
+                t
+            };
+            let result =
+                task.map_err(|e| e.to_string()).and_then(|t| (self.rollout)(&t, &mut models).map(|tr| (t, tr)));
+            let (task, traj) = match result {
+                Ok(x) => x,
+                Err(reason) => {
+                    tracing::warn!(actor_id = self.actor_id, task_id = m.task_id, reason, "task failed");
+                    let f =
+                        pb::TaskFailure { actor_id: self.actor_id, task_id: m.task_id, attempt: reply.attempt, reason };
+                    let req = request(f, self.token.as_deref()).map_err(|e| e.to_string())?;
+                    let mut client = self.client.clone();
+                    self.rt.block_on(client.report_failure(req)).map_err(|s| format!("report: {s}"))?;
+                    continue;
+                }
+            };
+            let header = wire::ChunkHeader {
+                actor_id: self.actor_id,
+                task_id: task.task_id,
+                attempt: reply.attempt,
+                policy_version: task.policy.version,
+            };
+            for chunk in wire::trajectory_to_chunks(&traj, header, self.max_chunk) {
+                self.sender.send(&chunk).map_err(|e| e.to_string())?;
+            }
+        }
+        Ok(())
+    }
+}

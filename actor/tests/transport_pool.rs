@@ -1,0 +1,274 @@
+//! The pool and both transports, in process: identical bytes over gRPC and iceoryx2 (synthetic
+//! and real Ant rollouts), refused tokens, malformed chunks rejected and counted while the batch
+//! stays intact, a silent actor's task re-issued, and a failing task failing the batch.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use metahrl_actor::bench_transport::skill_tasks;
+use metahrl_actor::pool::{Pool, PoolConfig, PoolError};
+use metahrl_actor::transport::TransportKind;
+use metahrl_actor::transport::grpc::request;
+use metahrl_actor::worker::{self, ActorConfig, ActorError, RolloutFn};
+use metahrl_core::{RolloutTask, Trajectory};
+use metahrl_proto::pb;
+use metahrl_proto::pb::actor_gateway_client::ActorGatewayClient;
+use metahrl_proto::rollout as wire;
+use tokio::sync::{oneshot, watch};
+
+/// An in-process actor, running on the harness's runtime.
+type ActorTask = tokio::task::JoinHandle<Result<(), ActorError>>;
+
+const LIMIT: Duration = Duration::from_secs(60);
+
+struct Harness {
+    rt: tokio::runtime::Runtime,
+    pool: Pool,
+    addr: String,
+    stop: Option<oneshot::Sender<()>>,
+    actors: Vec<(watch::Sender<bool>, ActorTask)>,
+}
+
+impl Harness {
+    fn new(config: PoolConfig) -> Self {
+        let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+        let pool = Pool::new(config).unwrap();
+        let listener = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).unwrap();
+        let addr = format!("http://{}", listener.local_addr().unwrap());
+        let (tx, rx) = oneshot::channel::<()>();
+        let p = pool.clone();
+        rt.spawn(async move {
+            p.serve(listener, async {
+                let _ = rx.await;
+            })
+            .await
+        });
+        Harness { rt, pool, addr, stop: Some(tx), actors: Vec::new() }
+    }
+
+    fn actor_config(&self, name: &str, transport: TransportKind, token: Option<&str>) -> ActorConfig {
+        ActorConfig {
+            learner: self.addr.clone(),
+            token: token.map(str::to_string),
+            name: name.into(),
+            worker_threads: 2,
+            transport,
+            pull_wait_ms: 200,
+            ..Default::default()
+        }
+    }
+
+    fn spawn_actor(&mut self, config: ActorConfig, rollout: RolloutFn) {
+        let (tx, rx) = watch::channel(false);
+        let h = self.rt.spawn(worker::run(config, rollout, rx));
+        self.actors.push((tx, h));
+    }
+
+    fn run(&self, tasks: Vec<RolloutTask>) -> Result<Vec<Trajectory>, PoolError> {
+        self.rt.block_on(async { tokio::time::timeout(LIMIT, self.pool.run(tasks)).await }).expect("batch timed out")
+    }
+
+    fn client(&self) -> ActorGatewayClient<tonic::transport::Channel> {
+        let addr = self.addr.clone();
+        self.rt.block_on(async move { ActorGatewayClient::connect(addr).await }).unwrap()
+    }
+}
+
+impl Drop for Harness {
+    fn drop(&mut self) {
+        for (tx, h) in self.actors.drain(..) {
+            let _ = tx.send(true);
+            let _ = self.rt.block_on(async { tokio::time::timeout(Duration::from_secs(10), h).await });
+        }
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+    }
+}
+
+fn pool_config(token: &str) -> PoolConfig {
+    PoolConfig {
+        token: Some(token.into()),
+        heartbeat_interval_ms: 100,
+        heartbeat_timeout_ms: 600,
+        // Small chunks, so every task travels in several.
+        max_chunk_bytes: 16 << 10,
+        ..Default::default()
+    }
+}
+
+fn digests(ts: &[Trajectory]) -> Vec<[u8; 32]> {
+    ts.iter().map(Trajectory::digest).collect()
+}
+
+#[test]
+fn both_transports_deliver_identical_bytes() {
+    let synthetic = skill_tasks(6, 300, 120, 5);
+    let want: Vec<_> = synthetic.iter().map(|t| worker::synthetic_trajectory(t).digest()).collect();
+    // Two real Ant tasks, two episodes of 50 steps each.
+    let ant = skill_tasks(2, 100, 50, 6);
+    let want_ant: Vec<_> = ant.iter().map(|t| metahrl_actor::rollout::run(t).unwrap().digest()).collect();
+    let mut seen = Vec::new();
+    for transport in [TransportKind::Grpc, TransportKind::Iceoryx2] {
+        let mut h = Harness::new(pool_config("tok"));
+        h.spawn_actor(h.actor_config("a", transport, Some("tok")), worker::synthetic_rollout());
+        let got = h.run(synthetic.clone()).unwrap();
+        assert_eq!(digests(&got), want, "{transport:?}: synthetic trajectories differ");
+        assert!(got.iter().all(|t| t.len() == 300));
+        drop(h);
+        let mut h = Harness::new(pool_config("tok"));
+        h.spawn_actor(h.actor_config("b", transport, Some("tok")), worker::ant_rollout());
+        let got = h.run(ant.clone()).unwrap();
+        assert_eq!(digests(&got), want_ant, "{transport:?}: Ant trajectories differ");
+        let c = h.pool.counters();
+        assert_eq!(c.rejected(), 0, "{c:?}");
+        assert_eq!(c.tasks_completed, 2);
+        // 100 skill steps are about 15 KiB: more than one 16 KiB chunk with the summaries.
+        assert!(c.chunks_accepted >= 2, "{c:?}");
+        seen.push(got);
+    }
+    assert_eq!(digests(&seen[0]), digests(&seen[1]));
+}
+
+#[test]
+fn wrong_or_missing_token_is_refused() {
+    let mut h = Harness::new(pool_config("right"));
+    h.spawn_actor(h.actor_config("stranger", TransportKind::Grpc, Some("wrong")), worker::synthetic_rollout());
+    let (_keep_running, handle) = h.actors.pop().unwrap();
+    let res = h.rt.block_on(async { tokio::time::timeout(LIMIT, handle).await }).unwrap().unwrap();
+    assert!(matches!(res, Err(ActorError::Refused(_))), "{res:?}");
+    // Raw calls without a token are refused too, data included.
+    let mut client = h.client();
+    let err = h.rt.block_on(client.register(request(pb::RegisterRequest::default(), None).unwrap())).unwrap_err();
+    assert_eq!(err.code(), tonic::Code::Unauthenticated);
+    let chunks = tokio_stream::iter(vec![pb::TrajectoryChunk::default()]);
+    let err = h.rt.block_on(client.push_chunks(request(chunks, Some("nope")).unwrap())).unwrap_err();
+    assert_eq!(err.code(), tonic::Code::Unauthenticated);
+    let c = h.pool.counters();
+    assert_eq!(c.auth_refused, 3, "{c:?}");
+    assert!(h.pool.actors().is_empty());
+    assert_eq!(c.chunks_accepted + c.rejected(), 0);
+    // And an actor cannot be configured without a token unless it says so.
+    let cfg = ActorConfig { token: None, ..h.actor_config("x", TransportKind::Grpc, None) };
+    assert!(matches!(cfg.validate(), Err(ActorError::Config { field: "token", .. })));
+}
+
+#[test]
+fn malformed_chunks_are_rejected_and_counted_and_the_batch_is_unaffected() {
+    let mut h = Harness::new(pool_config("tok"));
+    let tasks = skill_tasks(3, 200, 80, 9);
+    let want: Vec<_> = tasks.iter().map(|t| worker::synthetic_trajectory(t).digest()).collect();
+    let pool = h.pool.clone();
+    let batch = h.rt.spawn({
+        let tasks = tasks.clone();
+        async move { tokio::time::timeout(LIMIT, pool.run(tasks)).await }
+    });
+
+    // A rogue with the right token takes the first task, then misbehaves.
+    let mut client = h.client();
+    let tok = Some("tok");
+    let reg =
+        pb::RegisterRequest { actor_name: "rogue".into(), worker_threads: 1, transport: pb::Transport::Grpc as i32 };
+    let rogue = h.rt.block_on(client.register(request(reg, tok).unwrap())).unwrap().into_inner();
+    let pull = pb::PullTaskRequest { actor_id: rogue.actor_id, cached_policies: vec![], wait_ms: 5000 };
+    let reply = h.rt.block_on(client.pull_task(request(pull, tok).unwrap())).unwrap().into_inner();
+    let m = reply.task.expect("a task is queued");
+    let task = wire::task_from_wire(&m, &mut |_| None, &mut |_, _| {}).unwrap();
+    assert_eq!(task.task_id, 0);
+    let traj = worker::synthetic_trajectory(&task);
+    let header = wire::ChunkHeader {
+        actor_id: rogue.actor_id,
+        task_id: 0,
+        attempt: reply.attempt,
+        policy_version: task.policy.version,
+    };
+    let chunks = wire::trajectory_to_chunks(&traj, header, 8 << 10);
+    assert!(chunks.len() >= 3);
+    let good = chunks[0].clone();
+    let mut short = good.clone();
+    short.actions = short.actions.slice(4..);
+    let unknown_task = pb::TrajectoryChunk { task_id: 999, ..good.clone() };
+    let stale = pb::TrajectoryChunk { policy_version: task.policy.version + 1, ..good.clone() };
+    let mut oversized = good.clone();
+    oversized.obs = vec![0u8; 20 << 10].into();
+    let stranger = pb::TrajectoryChunk { actor_id: 4242, ..good.clone() };
+    let mut gap = chunks[2].clone();
+    gap.first_step += 1;
+    // Only `good` is accepted; it starts an assembly that must never join the batch.
+    let sent = vec![short, unknown_task, stale, oversized, stranger, good, gap];
+    let pushed =
+        h.rt.block_on(client.push_chunks(request(tokio_stream::iter(sent), tok).unwrap())).unwrap().into_inner();
+    assert_eq!((pushed.accepted, pushed.rejected), (1, 6));
+    let c = h.pool.counters();
+    assert_eq!(
+        (c.rejected_malformed, c.rejected_unknown_task, c.rejected_stale_version, c.rejected_oversized),
+        (2, 1, 1, 1),
+        "{c:?}"
+    );
+    assert_eq!(c.rejected_unknown_actor, 1);
+
+    // The rogue goes silent; an honest actor joins; the rogue's task is re-issued to it.
+    h.spawn_actor(h.actor_config("honest", TransportKind::Grpc, tok), worker::synthetic_rollout());
+    let got = h.rt.block_on(batch).unwrap().expect("batch timed out").unwrap();
+    assert_eq!(digests(&got), want);
+    let c = h.pool.counters();
+    assert!(c.actors_lost >= 1 && c.tasks_reissued >= 1, "{c:?}");
+    // The dead rogue's remaining chunks are turned away.
+    let late = tokio_stream::iter(chunks[1..].to_vec());
+    let pushed = h.rt.block_on(client.push_chunks(request(late, tok).unwrap())).unwrap().into_inner();
+    assert_eq!(pushed.accepted, 0);
+    assert_eq!(h.pool.counters().rejected_unknown_actor, 1 + chunks.len() as u64 - 1);
+}
+
+#[test]
+fn a_task_that_always_fails_fails_the_batch() {
+    let mut h = Harness::new(pool_config("tok"));
+    let boom: RolloutFn =
+        Arc::new(|t, _| if t.task_id == 1 { Err("boom".into()) } else { Ok(worker::synthetic_trajectory(t)) });
+    h.spawn_actor(h.actor_config("a", TransportKind::Grpc, Some("tok")), boom);
+    let err = h.run(skill_tasks(3, 50, 50, 1)).unwrap_err();
+    assert!(matches!(err, PoolError::TaskFailed { task_id: 1, failures: 3, .. }), "{err}");
+    // The pool serves the next batch normally.
+    let tasks = skill_tasks(2, 50, 50, 2);
+    let tasks: Vec<_> = tasks.into_iter().map(|t| RolloutTask { task_id: t.task_id + 10, ..t }).collect();
+    let got = h.run(tasks.clone()).unwrap();
+    assert_eq!(digests(&got), tasks.iter().map(|t| worker::synthetic_trajectory(t).digest()).collect::<Vec<_>>());
+}
+
+#[test]
+fn actor_reconnects_with_backoff_after_losing_the_pool() {
+    // A port nobody listens on yet: the actor starts first and must keep retrying.
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let addr = format!("127.0.0.1:{port}");
+    let actor_rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let config = ActorConfig {
+        learner: format!("http://{addr}"),
+        token: Some("tok".into()),
+        name: "phoenix".into(),
+        worker_threads: 1,
+        pull_wait_ms: 100,
+        reconnect_initial_ms: 20,
+        reconnect_max_ms: 200,
+        ..Default::default()
+    };
+    let actor = actor_rt.spawn(worker::run(config, worker::synthetic_rollout(), stop_rx));
+    std::thread::sleep(Duration::from_millis(300));
+    for round in 0..2u64 {
+        // Each pool lives on its own runtime; dropping the runtime cuts every connection.
+        let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
+        let pool = Pool::new(pool_config("tok")).unwrap();
+        let listener = rt.block_on(tokio::net::TcpListener::bind(&addr)).unwrap();
+        let p = pool.clone();
+        rt.spawn(async move { p.serve(listener, std::future::pending()).await });
+        let tasks = skill_tasks(3, 100, 100, 40 + round);
+        let want: Vec<_> = tasks.iter().map(|t| worker::synthetic_trajectory(t).digest()).collect();
+        let got = rt.block_on(async { tokio::time::timeout(LIMIT, pool.run(tasks)).await }).unwrap().unwrap();
+        assert_eq!(digests(&got), want, "round {round}");
+        assert_eq!(pool.actors().len(), 1);
+        rt.shutdown_timeout(Duration::from_secs(2));
+    }
+    stop_tx.send(true).unwrap();
+    let res = actor_rt.block_on(async { tokio::time::timeout(LIMIT, actor).await }).unwrap().unwrap();
+    assert!(res.is_ok(), "{res:?}");
+}

@@ -1,0 +1,547 @@
+//! Rollout tasks, policy bundles and trajectory chunks between the wire and `metahrl-core`.
+//!
+//! Weights and per-step arrays travel as packed little-endian `bytes` (one memcpy-like pass
+//! each way, no per-value varints). A policy travels once per actor: afterwards the task names
+//! it by [`bundle_digest`], the SHA-256 of its encoding, which is what actors cache it by.
+//! Every conversion from the wire validates and names the offending field.
+
+use std::sync::Arc;
+
+use bytes::Bytes;
+use metahrl_core::policy::{Head, Mlp, MlpShape, ObsNormalizer, PolicyNet};
+use metahrl_core::task::{MazeId, PolicyBundle, RolloutLength, SkillRewardOptions, TaskKind};
+use metahrl_core::trajectory::{EpisodeEnd, EpisodeSummary};
+use metahrl_core::{EnvConfig, RolloutTask, SkillDirection, Trajectory};
+use prost::Message;
+use sha2::{Digest, Sha256};
+
+use crate::convert::WireError;
+use crate::pb;
+
+/// Packs f32 values little-endian.
+pub fn pack_f32(v: &[f32]) -> Bytes {
+    let mut out = Vec::with_capacity(v.len() * 4);
+    for x in v {
+        out.extend_from_slice(&x.to_le_bytes());
+    }
+    Bytes::from(out)
+}
+
+/// Unpacks little-endian f32 values, refusing a byte count that is not a multiple of 4.
+pub fn unpack_f32(field: &str, b: &[u8]) -> Result<Vec<f32>, WireError> {
+    if !b.len().is_multiple_of(4) {
+        return Err(WireError::new(field, format!("{} bytes is not a whole number of f32", b.len())));
+    }
+    Ok(b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+}
+
+fn finite(field: &str, v: &[f32]) -> Result<(), WireError> {
+    match v.iter().position(|x| !x.is_finite()) {
+        Some(i) => Err(WireError::new(format!("{field}[{i}]"), "not finite")),
+        None => Ok(()),
+    }
+}
+
+fn mlp_to_wire(shape: &MlpShape, params: &[f32]) -> pb::MlpWeights {
+    pb::MlpWeights { sizes: shape.sizes.iter().map(|&s| s as u32).collect(), params: pack_f32(params) }
+}
+
+fn shape_from_wire(field: &str, m: &pb::MlpWeights) -> Result<MlpShape, WireError> {
+    if m.sizes.len() < 2 || m.sizes.contains(&0) || m.sizes.iter().any(|&s| s > 65_536) {
+        return Err(WireError::new(format!("{field}.sizes"), format!("bad layer sizes {:?}", m.sizes)));
+    }
+    Ok(MlpShape { sizes: m.sizes.iter().map(|&s| s as usize).collect() })
+}
+
+impl From<&PolicyBundle> for pb::PolicyBundle {
+    fn from(b: &PolicyBundle) -> Self {
+        let head = match b.policy.head {
+            Head::Gaussian { act_dim } => pb::policy_bundle::Head::GaussianActDim(act_dim as u32),
+            Head::Categorical { n } => pb::policy_bundle::Head::CategoricalN(n as u32),
+        };
+        pb::PolicyBundle {
+            version: b.version,
+            policy: Some(mlp_to_wire(&b.policy.shape, &b.policy.params)),
+            head: Some(head),
+            critic: Some(mlp_to_wire(&b.critic.shape, &b.critic.params)),
+            norm_mean: pack_f32(&b.normalizer.mean),
+            norm_inv_std: pack_f32(&b.normalizer.inv_std),
+            norm_clip: b.normalizer.clip,
+        }
+    }
+}
+
+impl TryFrom<&pb::PolicyBundle> for PolicyBundle {
+    type Error = WireError;
+
+    fn try_from(m: &pb::PolicyBundle) -> Result<Self, WireError> {
+        let pm = m.policy.as_ref().ok_or_else(|| WireError::new("policy", "missing"))?;
+        let head = match m.head {
+            Some(pb::policy_bundle::Head::GaussianActDim(d)) => Head::Gaussian { act_dim: d as usize },
+            Some(pb::policy_bundle::Head::CategoricalN(n)) => Head::Categorical { n: n as usize },
+            None => return Err(WireError::new("head", "missing")),
+        };
+        let params = unpack_f32("policy.params", &pm.params)?;
+        let policy = PolicyNet::new(shape_from_wire("policy", pm)?, head, params)
+            .map_err(|e| WireError::new("policy", e.to_string()))?;
+        let cm = m.critic.as_ref().ok_or_else(|| WireError::new("critic", "missing"))?;
+        let critic = Mlp::new(shape_from_wire("critic", cm)?, unpack_f32("critic.params", &cm.params)?)
+            .map_err(|e| WireError::new("critic", e.to_string()))?;
+        let dim = policy.shape.input();
+        if critic.shape.input() != dim || critic.shape.output() != 1 {
+            return Err(WireError::new("critic.sizes", format!("expected {dim} inputs and 1 output")));
+        }
+        let mean = unpack_f32("norm_mean", &m.norm_mean)?;
+        let inv_std = unpack_f32("norm_inv_std", &m.norm_inv_std)?;
+        for (field, v) in [("norm_mean", &mean), ("norm_inv_std", &inv_std)] {
+            if v.len() != dim {
+                return Err(WireError::new(field, format!("expected {dim} values, got {}", v.len())));
+            }
+            finite(field, v)?;
+        }
+        // +inf is the identity normaliser's clip; NaN or a non-positive clip is not a normaliser.
+        if m.norm_clip.is_nan() || m.norm_clip <= 0.0 {
+            return Err(WireError::new("norm_clip", format!("must be positive, got {}", m.norm_clip)));
+        }
+        Ok(PolicyBundle {
+            version: m.version,
+            policy,
+            critic,
+            normalizer: ObsNormalizer { mean, inv_std, clip: m.norm_clip },
+        })
+    }
+}
+
+/// SHA-256 of a bundle's encoding: the key actors cache bundles by.
+pub fn bundle_digest(m: &pb::PolicyBundle) -> [u8; 32] {
+    Sha256::digest(m.encode_to_vec()).into()
+}
+
+/// Resolves a [`pb::PolicySlot`]: decodes a shipped bundle, or looks a digest up in the
+/// caller's cache. Returns the digest too, so the caller can cache what it decoded.
+pub fn resolve_slot(
+    field: &str,
+    slot: Option<&pb::PolicySlot>,
+    cache: &mut dyn FnMut(&[u8]) -> Option<Arc<PolicyBundle>>,
+) -> Result<([u8; 32], Arc<PolicyBundle>), WireError> {
+    match slot.and_then(|s| s.slot.as_ref()) {
+        Some(pb::policy_slot::Slot::Bundle(b)) => {
+            let bundle = PolicyBundle::try_from(b).map_err(|e| e.within(field))?;
+            Ok((bundle_digest(b), Arc::new(bundle)))
+        }
+        Some(pb::policy_slot::Slot::CachedDigest(d)) => {
+            let digest: [u8; 32] =
+                d[..].try_into().map_err(|_| WireError::new(format!("{field}.cached_digest"), "expected 32 bytes"))?;
+            let bundle = cache(&digest)
+                .ok_or_else(|| WireError::new(format!("{field}.cached_digest"), "not in this actor's cache"))?;
+            Ok((digest, bundle))
+        }
+        None => Err(WireError::new(field, "missing")),
+    }
+}
+
+/// The wire form of a task with every policy inlined or referenced: `slot` decides per bundle.
+pub fn task_to_wire(t: &RolloutTask, slot: &mut dyn FnMut(&PolicyBundle) -> pb::PolicySlot) -> pb::RolloutTask {
+    let kind = match &t.kind {
+        TaskKind::Skill { direction, reward } => pb::rollout_task::Kind::Skill(pb::SkillKind {
+            direction: direction.name().to_string(),
+            ctrl_cost_weight: reward.ctrl_cost_weight,
+            contact_cost_weight: reward.contact_cost_weight,
+            survive_bonus: reward.survive_bonus,
+        }),
+        TaskKind::Maze { maze, skill_horizon, skills, deterministic_skills } => {
+            pb::rollout_task::Kind::Maze(pb::MazeKind {
+                maze: match maze {
+                    MazeId::Maze1 => 1,
+                    MazeId::Maze2 => 2,
+                },
+                skill_horizon: *skill_horizon,
+                skills: skills.iter().map(|s| slot(s)).collect(),
+                deterministic_skills: *deterministic_skills,
+            })
+        }
+    };
+    let length = match t.length {
+        RolloutLength::Episodes(n) => pb::rollout_task::Length::Episodes(n),
+        RolloutLength::Steps(n) => pb::rollout_task::Length::Steps(n),
+    };
+    pb::RolloutTask {
+        task_id: t.task_id,
+        seed: t.seed,
+        env: Some(pb::EnvConfig::from(&t.env)),
+        kind: Some(kind),
+        policy: Some(slot(&t.policy)),
+        length: Some(length),
+        max_episode_steps: t.max_episode_steps,
+        deterministic: t.deterministic,
+    }
+}
+
+/// A slot that always inlines the bundle.
+pub fn inline_slot(b: &PolicyBundle) -> pb::PolicySlot {
+    pb::PolicySlot { slot: Some(pb::policy_slot::Slot::Bundle(pb::PolicyBundle::from(b))) }
+}
+
+/// A validated task from the wire; `cache` resolves policies sent by digest, and `decoded`
+/// is told about every bundle that arrived inline (so the actor can cache it).
+pub fn task_from_wire(
+    m: &pb::RolloutTask,
+    cache: &mut dyn FnMut(&[u8]) -> Option<Arc<PolicyBundle>>,
+    decoded: &mut dyn FnMut([u8; 32], &Arc<PolicyBundle>),
+) -> Result<RolloutTask, WireError> {
+    let env = EnvConfig::try_from(m.env.as_ref().ok_or_else(|| WireError::new("env", "missing"))?)
+        .map_err(|e| e.within("env"))?;
+    let mut resolve = |field: &str, slot: Option<&pb::PolicySlot>| -> Result<Arc<PolicyBundle>, WireError> {
+        let (digest, bundle) = resolve_slot(field, slot, cache)?;
+        if matches!(slot.and_then(|s| s.slot.as_ref()), Some(pb::policy_slot::Slot::Bundle(_))) {
+            decoded(digest, &bundle);
+        }
+        Ok(bundle)
+    };
+    let policy = resolve("policy", m.policy.as_ref())?;
+    let kind = match m.kind.as_ref() {
+        Some(pb::rollout_task::Kind::Skill(s)) => {
+            let direction = SkillDirection::from_name(&s.direction).ok_or_else(|| {
+                WireError::new("skill.direction", format!("expected +x, -x, +y or -y, got {:?}", s.direction))
+            })?;
+            let reward = SkillRewardOptions {
+                ctrl_cost_weight: s.ctrl_cost_weight,
+                contact_cost_weight: s.contact_cost_weight,
+                survive_bonus: s.survive_bonus,
+            };
+            for (f, v) in [
+                ("skill.ctrl_cost_weight", reward.ctrl_cost_weight),
+                ("skill.contact_cost_weight", reward.contact_cost_weight),
+                ("skill.survive_bonus", reward.survive_bonus),
+            ] {
+                if !v.is_finite() {
+                    return Err(WireError::new(f, "not finite"));
+                }
+            }
+            if !matches!(policy.policy.head, Head::Gaussian { .. }) {
+                return Err(WireError::new("policy.head", "a skill task needs a Gaussian policy"));
+            }
+            TaskKind::Skill { direction, reward }
+        }
+        Some(pb::rollout_task::Kind::Maze(mz)) => {
+            let maze = match mz.maze {
+                1 => MazeId::Maze1,
+                2 => MazeId::Maze2,
+                n => return Err(WireError::new("maze.maze", format!("expected 1 or 2, got {n}"))),
+            };
+            if mz.skill_horizon == 0 {
+                return Err(WireError::new("maze.skill_horizon", "must be positive"));
+            }
+            if mz.skills.len() != 4 {
+                return Err(WireError::new("maze.skills", format!("expected 4 skills, got {}", mz.skills.len())));
+            }
+            let mut skills = Vec::with_capacity(4);
+            for (i, s) in mz.skills.iter().enumerate() {
+                skills.push(resolve(&format!("maze.skills[{i}]"), Some(s))?);
+            }
+            if !matches!(policy.policy.head, Head::Categorical { n: 4 }) {
+                return Err(WireError::new("policy.head", "a maze task needs a categorical master over 4 skills"));
+            }
+            let skills: [Arc<PolicyBundle>; 4] = skills.try_into().expect("exactly 4 skills were checked above");
+            TaskKind::Maze {
+                maze,
+                skill_horizon: mz.skill_horizon,
+                skills,
+                deterministic_skills: mz.deterministic_skills,
+            }
+        }
+        None => return Err(WireError::new("kind", "missing")),
+    };
+    let length = match m.length {
+        Some(pb::rollout_task::Length::Episodes(n)) if n > 0 => RolloutLength::Episodes(n),
+        Some(pb::rollout_task::Length::Steps(n)) if n > 0 => RolloutLength::Steps(n),
+        Some(_) => return Err(WireError::new("length", "must be positive")),
+        None => return Err(WireError::new("length", "missing")),
+    };
+    if m.max_episode_steps == 0 {
+        return Err(WireError::new("max_episode_steps", "must be positive"));
+    }
+    Ok(RolloutTask {
+        task_id: m.task_id,
+        seed: m.seed,
+        env,
+        kind,
+        policy,
+        length,
+        max_episode_steps: m.max_episode_steps,
+        deterministic: m.deterministic,
+    })
+}
+
+/// Who sent a chunk and for which attempt at which task.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ChunkHeader {
+    pub actor_id: u64,
+    pub task_id: u64,
+    pub attempt: u64,
+    pub policy_version: u64,
+}
+
+/// Bytes of one step in a chunk (5 f32 arrays and the done byte, plus per-field overhead
+/// amortised away), for sizing chunks below a byte budget.
+pub fn step_bytes(obs_dim: usize, act_dim: usize) -> usize {
+    4 * (obs_dim + act_dim + 3) + 1
+}
+
+/// Splits a finished trajectory into chunks of at most `max_chunk_bytes` encoded bytes each
+/// (at least one step per chunk). The last chunk carries the episode summaries.
+pub fn trajectory_to_chunks(t: &Trajectory, h: ChunkHeader, max_chunk_bytes: usize) -> Vec<pb::TrajectoryChunk> {
+    let episodes: Vec<pb::EpisodeSummary> = t
+        .episodes
+        .iter()
+        .map(|e| pb::EpisodeSummary {
+            start: e.start,
+            len: e.len,
+            env_steps: e.env_steps,
+            ret: e.ret,
+            end: e.end.code() as u32,
+            bootstrap_value: e.bootstrap_value,
+        })
+        .collect();
+    // Headroom for the header fields, the six length prefixes and the episode summaries.
+    let overhead = 256 + episodes.len() * 48;
+    let per_chunk = (max_chunk_bytes.saturating_sub(overhead) / step_bytes(t.obs_dim, t.act_dim)).max(1);
+    let dones = t.dones();
+    let n = t.len();
+    let mut out = Vec::with_capacity(n.div_ceil(per_chunk).max(1));
+    let mut first = 0;
+    loop {
+        let end = (first + per_chunk).min(n);
+        let last = end == n;
+        out.push(pb::TrajectoryChunk {
+            actor_id: h.actor_id,
+            task_id: h.task_id,
+            attempt: h.attempt,
+            policy_version: h.policy_version,
+            first_step: first as u32,
+            steps: (end - first) as u32,
+            obs_dim: t.obs_dim as u32,
+            act_dim: t.act_dim as u32,
+            obs: pack_f32(&t.obs[first * t.obs_dim..end * t.obs_dim]),
+            actions: pack_f32(&t.actions[first * t.act_dim..end * t.act_dim]),
+            rewards: pack_f32(&t.rewards[first..end]),
+            dones: Bytes::copy_from_slice(&dones[first..end]),
+            log_probs: pack_f32(&t.log_probs[first..end]),
+            values: pack_f32(&t.values[first..end]),
+            last,
+            total_steps: if last { n as u32 } else { 0 },
+            episodes: if last { episodes.clone() } else { Vec::new() },
+        });
+        if last {
+            return out;
+        }
+        first = end;
+    }
+}
+
+/// Checks one chunk on its own: every array has the length its step count implies, and the
+/// values are finite. Returns the unpacked arrays.
+pub fn chunk_arrays(c: &pb::TrajectoryChunk) -> Result<ChunkArrays, WireError> {
+    let n = c.steps as usize;
+    let (od, ad) = (c.obs_dim as usize, c.act_dim as usize);
+    if od == 0 || od > 4096 || ad == 0 || ad > 4096 {
+        return Err(WireError::new("obs_dim", format!("bad dims {od} x {ad}")));
+    }
+    let take = |field: &str, b: &[u8], per_step: usize| -> Result<Vec<f32>, WireError> {
+        let v = unpack_f32(field, b)?;
+        if v.len() != n * per_step {
+            return Err(WireError::new(
+                field,
+                format!("expected {} values for {n} steps, got {}", n * per_step, v.len()),
+            ));
+        }
+        finite(field, &v)?;
+        Ok(v)
+    };
+    let arrays = ChunkArrays {
+        obs: take("obs", &c.obs, od)?,
+        actions: take("actions", &c.actions, ad)?,
+        rewards: take("rewards", &c.rewards, 1)?,
+        log_probs: take("log_probs", &c.log_probs, 1)?,
+        values: take("values", &c.values, 1)?,
+        dones: c.dones.to_vec(),
+    };
+    if arrays.dones.len() != n {
+        return Err(WireError::new("dones", format!("expected {n} bytes, got {}", arrays.dones.len())));
+    }
+    if arrays.dones.iter().any(|&d| d > 1) {
+        return Err(WireError::new("dones", "values must be 0 or 1"));
+    }
+    Ok(arrays)
+}
+
+/// The unpacked arrays of one chunk.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChunkArrays {
+    pub obs: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub log_probs: Vec<f32>,
+    pub values: Vec<f32>,
+    pub dones: Vec<u8>,
+}
+
+/// Episode summaries from the wire.
+pub fn episodes_from_wire(v: &[pb::EpisodeSummary]) -> Result<Vec<EpisodeSummary>, WireError> {
+    v.iter()
+        .enumerate()
+        .map(|(i, e)| {
+            let end = u8::try_from(e.end)
+                .ok()
+                .and_then(EpisodeEnd::from_code)
+                .ok_or_else(|| WireError::new(format!("episodes[{i}].end"), format!("unknown code {}", e.end)))?;
+            Ok(EpisodeSummary {
+                start: e.start,
+                len: e.len,
+                env_steps: e.env_steps,
+                ret: e.ret,
+                end,
+                bootstrap_value: e.bootstrap_value,
+            })
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use metahrl_core::rng::Rng;
+
+    fn bundle(version: u64, head: Head, out: usize) -> PolicyBundle {
+        let shape = MlpShape::new(3, &[4], out);
+        let mut rng = Rng::new(version);
+        let mut params = shape.init(&mut rng, 0.01);
+        if let Head::Gaussian { act_dim } = head {
+            params.extend(std::iter::repeat_n(-0.5, act_dim));
+        }
+        let cshape = MlpShape::new(3, &[4], 1);
+        let critic = Mlp::new(cshape.clone(), cshape.init(&mut rng, 1.0)).unwrap();
+        PolicyBundle {
+            version,
+            policy: PolicyNet::new(shape, head, params).unwrap(),
+            critic,
+            normalizer: ObsNormalizer::identity(3),
+        }
+    }
+
+    fn skill_task() -> RolloutTask {
+        RolloutTask {
+            task_id: 7,
+            seed: 99,
+            env: EnvConfig::default(),
+            kind: TaskKind::Skill { direction: SkillDirection::MinusY, reward: SkillRewardOptions::default() },
+            policy: Arc::new(bundle(3, Head::Gaussian { act_dim: 2 }, 2)),
+            length: RolloutLength::Steps(10),
+            max_episode_steps: 1000,
+            deterministic: false,
+        }
+    }
+
+    #[test]
+    fn tasks_round_trip_inline_and_by_digest() {
+        let t = skill_task();
+        let wire = task_to_wire(&t, &mut inline_slot);
+        let mut seen = Vec::new();
+        let back = task_from_wire(&wire, &mut |_| None, &mut |d, b| seen.push((d, b.clone()))).unwrap();
+        assert_eq!(back, t);
+        assert_eq!(seen.len(), 1);
+        let (digest, cached) = seen[0].clone();
+        let by_ref = task_to_wire(&t, &mut |_| pb::PolicySlot {
+            slot: Some(pb::policy_slot::Slot::CachedDigest(Bytes::copy_from_slice(&digest))),
+        });
+        let back =
+            task_from_wire(&by_ref, &mut |d| (d == digest).then(|| cached.clone()), &mut |_, _| panic!("no inline"))
+                .unwrap();
+        assert_eq!(back, t);
+        let err = task_from_wire(&by_ref, &mut |_| None, &mut |_, _| {}).unwrap_err();
+        assert_eq!(err.field, "policy.cached_digest");
+
+        let master = Arc::new(bundle(4, Head::Categorical { n: 4 }, 4));
+        let skill = Arc::new(bundle(1, Head::Gaussian { act_dim: 2 }, 2));
+        let maze = RolloutTask {
+            kind: TaskKind::Maze {
+                maze: MazeId::Maze2,
+                skill_horizon: 200,
+                skills: [skill.clone(), skill.clone(), skill.clone(), skill],
+                deterministic_skills: true,
+            },
+            policy: master,
+            ..skill_task()
+        };
+        let wire = task_to_wire(&maze, &mut inline_slot);
+        assert_eq!(task_from_wire(&wire, &mut |_| None, &mut |_, _| {}).unwrap(), maze);
+    }
+
+    #[test]
+    fn bad_tasks_name_the_field() {
+        let t = skill_task();
+        let base = task_to_wire(&t, &mut inline_slot);
+        let check = |m: pb::RolloutTask, field: &str| {
+            let err = task_from_wire(&m, &mut |_| None, &mut |_, _| {}).unwrap_err();
+            assert_eq!(err.field, field, "{err}");
+        };
+        let mut m = base.clone();
+        m.env.as_mut().unwrap().ankle_scale.pop();
+        check(m, "env.ankle_scale");
+        let mut m = base.clone();
+        if let Some(pb::rollout_task::Kind::Skill(s)) = m.kind.as_mut() {
+            s.direction = "up".into();
+        }
+        check(m, "skill.direction");
+        let mut m = base.clone();
+        if let Some(pb::policy_slot::Slot::Bundle(b)) = m.policy.as_mut().unwrap().slot.as_mut() {
+            b.norm_mean = Bytes::from_static(&[0, 0, 0]);
+        }
+        check(m, "policy.norm_mean");
+        let mut m = base.clone();
+        m.length = Some(pb::rollout_task::Length::Steps(0));
+        check(m, "length");
+        let mut m = base;
+        m.kind = None;
+        check(m, "kind");
+    }
+
+    #[test]
+    fn chunks_cover_the_trajectory_and_check_lengths() {
+        let mut t = Trajectory::new(3, 2);
+        for i in 0..50 {
+            t.obs.extend([i as f32, 0.5, -1.0]);
+            t.actions.extend([0.1, 0.2]);
+            t.rewards.push(1.0);
+            t.log_probs.push(-0.3);
+            t.values.push(0.2);
+        }
+        t.episodes.push(EpisodeSummary {
+            start: 0,
+            len: 50,
+            env_steps: 50,
+            ret: 50.0,
+            end: EpisodeEnd::RolloutEnd,
+            bootstrap_value: 0.1,
+        });
+        let h = ChunkHeader { actor_id: 1, task_id: 2, attempt: 0, policy_version: 3 };
+        let chunks = trajectory_to_chunks(&t, h, 512);
+        assert!(chunks.len() > 1);
+        let mut steps = 0;
+        for c in &chunks {
+            assert!(c.encoded_len() <= 512, "{}", c.encoded_len());
+            assert_eq!(c.first_step, steps);
+            let a = chunk_arrays(c).unwrap();
+            assert_eq!(a.obs.len(), c.steps as usize * 3);
+            steps += c.steps;
+        }
+        assert!(chunks.last().unwrap().last);
+        assert_eq!(episodes_from_wire(&chunks.last().unwrap().episodes).unwrap(), t.episodes);
+        let mut bad = chunks[0].clone();
+        bad.actions = bad.actions.slice(4..);
+        assert_eq!(chunk_arrays(&bad).unwrap_err().field, "actions");
+        let mut bad = chunks[0].clone();
+        bad.rewards = pack_f32(&vec![f32::NAN; bad.steps as usize]);
+        assert_eq!(chunk_arrays(&bad).unwrap_err().field, "rewards[0]");
+    }
+}
