@@ -2,7 +2,11 @@
 //! the paper's shapes (skill policy: obs 27, act 8, actor and critic 3x64 tanh).
 //!
 //! - PPO: one [`Ppo::update`] on a 2048-step batch (10 epochs x 32 minibatches of 64, Adam),
-//!   f32; `ppo_update_samples_per_s = 2048 / median update time`.
+//!   f32; `ppo_update_samples_per_s = 2048 / median update time` (batch samples per second), and
+//!   `ppo_update_sample_epochs_per_s = 2048 x 10 / median update time` (sample gradient passes
+//!   per second). The PyTorch reference (35k samples/s) does not say which it counts; at
+//!   35k batch samples/s PyTorch would run 320 minibatch steps of two 3x64 nets in 59 ms, which
+//!   its per-op overhead rules out, so the second reading is the comparable one. Both are printed.
 //! - MAML: one meta-step = the meta-gradient over 20 tasks (each: 1 inner step on 4000 samples,
 //!   the outer surrogate on 4000 post-adaptation samples, and for second order the Hessian-vector
 //!   product) plus the Adam step on psi; f64 (MAML's default, see [`crate::maml`]), single thread
@@ -28,6 +32,8 @@ use crate::scalar::Scalar;
 pub struct LearnerBench {
     /// Single thread, from the thread's CPU time (see [`run`]).
     pub ppo_update_samples_per_s: f64,
+    /// Sample gradient passes (batch x epochs) per second, single thread.
+    pub ppo_update_sample_epochs_per_s: f64,
     pub ppo_update_s: f64,
     pub ppo_update_wall_s: f64,
     /// Achieved arithmetic rate of the PPO update (dense-layer FLOPs only).
@@ -170,6 +176,7 @@ pub fn run(repeats: usize) -> Result<LearnerBench> {
     let maml_flops = 20.0 * 5.0 * 4000.0 * 3.0 * pol;
     Ok(LearnerBench {
         ppo_update_samples_per_s: 2048.0 / ppo_s,
+        ppo_update_sample_epochs_per_s: 2048.0 * 10.0 / ppo_s,
         ppo_update_s: ppo_s,
         ppo_update_wall_s: ppo_wall,
         ppo_gflops: ppo_flops / ppo_s / 1e9,
