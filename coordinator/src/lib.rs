@@ -1,5 +1,6 @@
 //! `metahrl-coordinator`: takes jobs, runs the paper's stages, tracks progress, writes reports.
 //!
+//! - [`ant`]: the learner's `Sampler` for the MuJoCo Ant, running rollouts in this process.
 //! - [`trainer`]: the one trait ([`Trainer`]) through which the pipeline asks for training:
 //!   skills by MAML or pre-training, meta-test, master, evaluation.
 //! - [`pipeline`]: plans a job into units and runs them in order, durably, cancellable and
@@ -14,6 +15,7 @@
 //!
 //! The job type itself ([`JobSpec`]) and its wire conversion live in `metahrl_proto::job`.
 
+pub mod ant;
 pub mod auth;
 pub mod hub;
 pub mod pipeline;

@@ -1,0 +1,129 @@
+//! The learner's [`Sampler`] for the MuJoCo Ant: learner requests become [`RolloutTask`]s,
+//! run in this process on worker threads by [`metahrl_actor::rollout::run_batch`].
+//!
+//! Task ids are numbered in request order within each call, and every rollout is a pure
+//! function of its task, so the trajectories (and hence every learner update) do not depend on
+//! the number of threads. The distributed pool implements the same trait over the network.
+
+use metahrl_actor::rollout;
+use metahrl_core::task::{RolloutTask, TaskKind};
+use metahrl_core::{EnvConfig, Trajectory};
+use metahrl_learner::sampler::{RolloutRequest, SampleError, Sampler};
+
+/// One Ant environment as the learner sees it: the body and floor, the task, the time limit.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AntEnv {
+    pub config: EnvConfig,
+    pub kind: TaskKind,
+    pub max_episode_steps: u32,
+}
+
+/// Runs rollouts in this process.
+#[derive(Debug, Clone)]
+pub struct LocalSampler {
+    threads: usize,
+    /// Env steps simulated so far, for progress reports.
+    pub env_steps: u64,
+}
+
+impl LocalSampler {
+    pub fn new(threads: usize) -> Self {
+        LocalSampler { threads: threads.max(1), env_steps: 0 }
+    }
+}
+
+impl Sampler for LocalSampler {
+    type Env = AntEnv;
+
+    fn sample(&mut self, requests: &[RolloutRequest<AntEnv>]) -> Result<Vec<Trajectory>, SampleError> {
+        let tasks: Vec<RolloutTask> = requests
+            .iter()
+            .zip(0u64..)
+            .map(|(r, task_id)| RolloutTask {
+                task_id,
+                seed: r.seed,
+                env: r.env.config,
+                kind: r.env.kind.clone(),
+                policy: r.policy.clone(),
+                length: r.length,
+                max_episode_steps: r.env.max_episode_steps,
+                deterministic: r.deterministic,
+            })
+            .collect();
+        let mut out = Vec::with_capacity(tasks.len());
+        for (task, result) in tasks.iter().zip(rollout::run_batch(&tasks, self.threads)) {
+            let traj = result.map_err(|e| SampleError(format!("task {}: {e}", task.task_id)))?;
+            self.env_steps += traj.env_steps();
+            out.push(traj);
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use metahrl_core::SkillDirection;
+    use metahrl_core::config::TrainingDistribution;
+    use metahrl_core::layout::{ACT_DIM, SKILL_OBS_DIM};
+    use metahrl_core::policy::Head;
+    use metahrl_core::rng::Rng;
+    use metahrl_core::task::{RolloutLength, SkillRewardOptions};
+    use metahrl_learner::ppo::{Ppo, PpoConfig};
+
+    fn skill_env(seed: u64) -> AntEnv {
+        AntEnv {
+            config: TrainingDistribution::default().sample(&mut Rng::new(seed)),
+            kind: TaskKind::Skill { direction: SkillDirection::PlusX, reward: SkillRewardOptions::default() },
+            max_episode_steps: 60,
+        }
+    }
+
+    /// Three PPO updates of the +x skill on real Ant rollouts; returns the final policy weights.
+    fn train(threads: usize) -> (Vec<f32>, u64) {
+        let cfg = PpoConfig {
+            seed: 5,
+            hidden: vec![16, 16],
+            rollouts_per_update: 4,
+            rollout_length: RolloutLength::Episodes(1),
+            update_epochs: 2,
+            ..PpoConfig::default()
+        };
+        let mut ppo = Ppo::<f32>::new(cfg, SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM }).unwrap();
+        let mut sampler = LocalSampler::new(threads);
+        for _ in 0..3 {
+            let metrics = ppo.step(&mut sampler, &skill_env).unwrap();
+            assert!(metrics.named().iter().all(|(_, v)| v.is_finite()), "{:?}", metrics.named());
+        }
+        (ppo.bundle().policy.params, sampler.env_steps)
+    }
+
+    #[test]
+    fn ppo_on_the_ant_is_independent_of_thread_count() {
+        let (one, steps) = train(1);
+        let (three, steps3) = train(3);
+        assert!(steps > 0 && steps == steps3);
+        assert_eq!(one, three, "weights differ between 1 and 3 rollout threads");
+        // And the updates did something: the weights moved away from the seeded initialisation.
+        let cfg = PpoConfig { seed: 5, hidden: vec![16, 16], ..PpoConfig::default() };
+        let init = Ppo::<f32>::new(cfg, SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM }).unwrap();
+        assert_ne!(one, init.bundle().policy.params);
+    }
+
+    #[test]
+    fn a_bad_task_is_an_error_naming_it() {
+        let cfg = PpoConfig { seed: 1, hidden: vec![8], ..PpoConfig::default() };
+        let ppo = Ppo::<f32>::new(cfg, SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM }).unwrap();
+        let mut env = skill_env(1);
+        env.config.torso_scale = -1.0;
+        let request = RolloutRequest {
+            env,
+            policy: std::sync::Arc::new(ppo.bundle()),
+            seed: 1,
+            length: RolloutLength::Episodes(1),
+            deterministic: false,
+        };
+        let err = LocalSampler::new(1).sample(&[request]).unwrap_err();
+        assert!(err.0.contains("task 0") && err.0.contains("torso_scale"), "{err}");
+    }
+}
