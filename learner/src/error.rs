@@ -45,3 +45,27 @@ pub fn check_finite<T: crate::scalar::Scalar>(what: &'static str, v: &[T]) -> Re
         None => Ok(()),
     }
 }
+
+/// Config check: every named count must be at least 1.
+pub fn check_counts(fields: &[(&'static str, usize)]) -> Result<()> {
+    match fields.iter().find(|(_, n)| *n == 0) {
+        Some(&(field, _)) => Err(LearnerError::Config { field, reason: "must be positive".into() }),
+        None => Ok(()),
+    }
+}
+
+/// Config check: every named rate or coefficient must be finite and non-negative.
+pub fn check_non_negative(fields: &[(&'static str, f64)]) -> Result<()> {
+    match fields.iter().find(|(_, v)| !(v.is_finite() && *v >= 0.0)) {
+        Some(&(field, _)) => Err(LearnerError::Config { field, reason: "must be finite and non-negative".into() }),
+        None => Ok(()),
+    }
+}
+
+/// Config check: hidden layer sizes must all be positive.
+pub fn check_hidden(hidden: &[usize]) -> Result<()> {
+    if hidden.contains(&0) {
+        return Err(LearnerError::Config { field: "hidden", reason: "layer sizes must be positive".into() });
+    }
+    Ok(())
+}

@@ -33,7 +33,7 @@ use metahrl_core::trajectory::Trajectory;
 use serde::{Deserialize, Serialize};
 
 use crate::batch::{Batch, baseline_advantages, build_batch};
-use crate::error::{LearnerError, Result, check_finite};
+use crate::error::{LearnerError, Result, check_counts, check_finite, check_hidden, check_non_negative};
 use crate::nn::{PolicySpec, PolicyTape, policy_backward, policy_log_prob, to_f32, to_scalar};
 use crate::optim::{Adam, AdamConfig};
 use crate::ppo::mean;
@@ -111,34 +111,19 @@ impl Default for MamlConfig {
 
 impl MamlConfig {
     pub fn validate(&self) -> Result<()> {
-        let bad = |field, reason: &str| Err(LearnerError::Config { field, reason: reason.into() });
-        if self.meta_batch == 0 {
-            return bad("meta_batch", "must be positive");
-        }
-        if self.outer_steps == 0 {
-            return bad("outer_steps", "must be positive");
-        }
-        if self.threads == 0 {
-            return bad("threads", "must be positive");
-        }
-        if self.hidden.contains(&0) {
-            return bad("hidden", "layer sizes must be positive");
-        }
-        for (field, v) in [
+        check_counts(&[("meta_batch", self.meta_batch), ("outer_steps", self.outer_steps), ("threads", self.threads)])?;
+        check_hidden(&self.hidden)?;
+        check_non_negative(&[
             ("inner_lr", self.inner_lr),
             ("gamma", self.gamma),
             ("gae_lambda", self.gae_lambda),
             ("clip_coef", self.clip_coef),
             ("outer_adam.lr", self.outer_adam.lr),
-        ] {
-            if !(v.is_finite() && v >= 0.0) {
-                return bad(field, "must be finite and non-negative");
-            }
-        }
+        ])?;
         if let Some(h) = self.hvp_step
             && !(h.is_finite() && h > 0.0)
         {
-            return bad("hvp_step", "must be finite and positive");
+            return Err(LearnerError::Config { field: "hvp_step", reason: "must be finite and positive".into() });
         }
         Ok(())
     }

@@ -17,7 +17,7 @@ use metahrl_core::trajectory::Trajectory;
 use serde::{Deserialize, Serialize};
 
 use crate::batch::{Batch, build_batch, critic_bootstrap, gae, normalize_advantages};
-use crate::error::{LearnerError, Result, check_finite};
+use crate::error::{LearnerError, Result, check_counts, check_finite, check_hidden, check_non_negative};
 use crate::nn::{MlpTape, PolicySpec, PolicyTape, mlp_backward, mlp_forward, policy_backward, policy_log_prob, to_f32};
 use crate::optim::{Adam, AdamConfig, clip_grad_norm};
 use crate::sampler::{EnvDistribution, RolloutRequest, Sampler, stream};
@@ -80,30 +80,19 @@ impl Default for PpoConfig {
 
 impl PpoConfig {
     pub fn validate(&self) -> Result<()> {
-        let bad = |field, reason: &str| Err(LearnerError::Config { field, reason: reason.into() });
-        if self.update_epochs == 0 {
-            return bad("update_epochs", "must be positive");
-        }
-        if self.minibatch_size == 0 {
-            return bad("minibatch_size", "must be positive");
-        }
-        if self.rollouts_per_update == 0 {
-            return bad("rollouts_per_update", "must be positive");
-        }
-        if self.hidden.contains(&0) {
-            return bad("hidden", "layer sizes must be positive");
-        }
-        for (field, v) in [
+        check_counts(&[
+            ("update_epochs", self.update_epochs),
+            ("minibatch_size", self.minibatch_size),
+            ("rollouts_per_update", self.rollouts_per_update),
+        ])?;
+        check_hidden(&self.hidden)?;
+        check_non_negative(&[
             ("gamma", self.gamma),
             ("gae_lambda", self.gae_lambda),
             ("clip_coef", self.clip_coef),
             ("adam.lr", self.adam.lr),
             ("max_grad_norm", self.max_grad_norm),
-        ] {
-            if !(v.is_finite() && v >= 0.0) {
-                return bad(field, "must be finite and non-negative");
-            }
-        }
+        ])?;
         Ok(())
     }
 }
