@@ -1,0 +1,128 @@
+#!/usr/bin/env bash
+# Builds the images that deploy/docker-compose.yml runs, from parts on this host only, for
+# machines that reach no container registry (`docker pull` fails there):
+#   1. metahrl/debian:bookworm  a minimal Debian root made by debootstrap from Debian's package
+#                               mirror and imported with `docker import` (built once, then kept);
+#   2. metahrl:local            deploy/Dockerfile.local on top of it, with the host-built
+#                               target/release/metahrl and .mujoco/lib/libmujoco.so.*.
+# It also creates deploy/metahrl.env with random tokens if it does not exist yet.
+# Idempotent: a second run reuses the base image and docker's build cache. Users with a registry
+# build deploy/Dockerfile instead (see README, "## Docker").
+#
+# Usage: deploy/build-images.sh [all|base]   (base: only the Debian base image and the env file)
+# Environment: METAHRL_IMAGE (runtime tag, default metahrl:local), METAHRL_BASE_IMAGE (default
+# metahrl/debian:bookworm), METAHRL_DEBIAN_MIRROR, METAHRL_REBUILD_BASE=1 to redo the base,
+# METAHRL_BIN (the binary to ship, default target/release/metahrl).
+set -euo pipefail
+
+what="${1:-all}"
+case "$what" in all|base) ;; *) echo "usage: $0 [all|base]" >&2; exit 2 ;; esac
+
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+
+BASE_IMAGE="${METAHRL_BASE_IMAGE:-metahrl/debian:bookworm}"
+IMAGE="${METAHRL_IMAGE:-metahrl:local}"
+MIRROR="${METAHRL_DEBIAN_MIRROR:-http://deb.debian.org/debian}"
+SUITE=bookworm
+# Beyond minbase (which already has bash, coreutils, libc6, libgcc-s1, libstdc++6 and passwd):
+# nothing. libmujoco needs only libc/libm/libdl/libpthread/librt for simulation; its EGL/GL use
+# (`metahrl render`) is loaded at run time and is not part of the services, see the README.
+INCLUDE="${METAHRL_BASE_INCLUDE:-}"
+
+log() { echo "build-images: $*" >&2; }
+die() { echo "build-images: error: $*" >&2; exit 1; }
+
+docker info >/dev/null 2>&1 || die "no Docker engine answers (\`docker info\` failed); start dockerd or set DOCKER_HOST"
+
+# --- tokens -------------------------------------------------------------------------------
+# The compose file reads the tokens from deploy/metahrl.env (git-ignored). A fresh checkout
+# gets random ones so that no two deployments share a token by accident.
+env_file="$root/deploy/metahrl.env"
+if [ ! -f "$env_file" ]; then
+  rand() { od -An -tx1 -N32 /dev/urandom | tr -d ' \n'; }
+  umask 077
+  sed -e "s/^METAHRL_TOKEN=.*/METAHRL_TOKEN=$(rand)/" \
+      -e "s/^METAHRL_ACTOR_TOKEN=.*/METAHRL_ACTOR_TOKEN=$(rand)/" \
+      "$root/deploy/metahrl.env.example" > "$env_file.tmp"
+  mv "$env_file.tmp" "$env_file"
+  umask 022
+  log "created deploy/metahrl.env with random tokens"
+fi
+
+# --- base image -----------------------------------------------------------------------------
+if [ "${METAHRL_REBUILD_BASE:-0}" != 1 ] && docker image inspect "$BASE_IMAGE" >/dev/null 2>&1; then
+  log "base image $BASE_IMAGE exists; reusing it (METAHRL_REBUILD_BASE=1 rebuilds it)"
+else
+  if ! command -v debootstrap >/dev/null 2>&1; then
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+      log "installing debootstrap with apt-get"
+      apt-get install -y -qq debootstrap >/dev/null \
+        || { apt-get update -qq && apt-get install -y -qq debootstrap >/dev/null; } \
+        || die "could not install debootstrap"
+    else
+      die "debootstrap is needed to build $BASE_IMAGE (apt-get install debootstrap, as root)"
+    fi
+  fi
+  [ "$(id -u)" = 0 ] || die "debootstrap must run as root to build $BASE_IMAGE"
+  work="$(mktemp -d /var/tmp/metahrl-rootfs.XXXXXX)"
+  trap 'rm -rf "$work"' EXIT
+  log "debootstrap --variant=minbase $SUITE from $MIRROR (about 2 minutes)"
+  debootstrap --variant=minbase ${INCLUDE:+--include="$INCLUDE"} "$SUITE" "$work/root" "$MIRROR" \
+    > "$work/debootstrap.log" 2>&1 \
+    || { tail -n 30 "$work/debootstrap.log" >&2; die "debootstrap failed (log above)"; }
+  # Downloaded .debs and package lists are only build leftovers: 100+ MB the image need not carry.
+  rm -rf "$work/root/var/cache/apt/archives/"*.deb "$work/root/var/lib/apt/lists/"* \
+         "$work/root/var/log/"*.log "$work/root/tmp/"*
+  log "importing the root as $BASE_IMAGE"
+  tar -C "$work/root" --numeric-owner -c . | docker import \
+    --change 'ENV PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin' \
+    --change 'ENV LANG=C.UTF-8' \
+    --change 'CMD ["/bin/bash"]' \
+    --message "debootstrap --variant=minbase $SUITE $MIRROR" \
+    - "$BASE_IMAGE" >/dev/null
+  rm -rf "$work"
+  trap - EXIT
+fi
+
+[ "$what" = base ] && exit 0
+
+# --- host parts -------------------------------------------------------------------------------
+bin="${METAHRL_BIN:-$root/target/release/metahrl}"
+if [ ! -x "$bin" ] && [ -z "${METAHRL_BIN:-}" ]; then
+  log "target/release/metahrl is missing: running make build"
+  make -C "$root" build
+fi
+[ -x "$bin" ] || die "no executable binary at $bin"
+lib="$(ls "$root"/.mujoco/lib/libmujoco.so.*.*.* 2>/dev/null | head -n 1 || true)"
+if [ -z "$lib" ]; then
+  bash "$root/scripts/setup.sh"
+  lib="$(ls "$root"/.mujoco/lib/libmujoco.so.*.*.* 2>/dev/null | head -n 1 || true)"
+fi
+[ -n "$lib" ] || die "no .mujoco/lib/libmujoco.so.X.Y.Z after scripts/setup.sh"
+# A binary older than the checked-out commit is shipped as it is, but said, since the image would
+# not match the source.
+if [ -d "$root/.git" ] && [ "$(stat -c %Y "$bin")" -lt "$(git -C "$root" log -1 --format=%ct 2>/dev/null || echo 0)" ]; then
+  log "note: $bin is older than the last commit; rebuild it (make build) for an image that matches HEAD"
+fi
+
+# --- runtime image -----------------------------------------------------------------------------
+# A context of just the two files (a few MB) instead of the repository: the legacy builder
+# would otherwise send target/ (GBs) to the daemon on every build.
+ctx="$(mktemp -d /var/tmp/metahrl-ctx.XXXXXX)"
+trap 'rm -rf "$ctx"' EXIT
+cp "$bin" "$ctx/metahrl"
+cp "$lib" "$ctx/$(basename "$lib")"
+cp "$root/deploy/Dockerfile.local" "$ctx/Dockerfile"
+log "building $IMAGE from $BASE_IMAGE + $bin + $(basename "$lib")"
+docker build --quiet --build-arg BASE_IMAGE="$BASE_IMAGE" --build-arg MUJOCO_LIB="$(basename "$lib")" \
+  -t "$IMAGE" "$ctx" >/dev/null 2> "$ctx/build.log" \
+  || { cat "$ctx/build.log" >&2; die "docker build of $IMAGE failed (log above)"; }
+
+# --- check the image ---------------------------------------------------------------------------
+# Every shared library the binary links must resolve inside the image: a missing one would only
+# show when a service starts.
+missing="$(docker run --rm --entrypoint /usr/bin/ldd "$IMAGE" /usr/local/bin/metahrl | grep 'not found' || true)"
+[ -z "$missing" ] || die "libraries missing in $IMAGE: $missing"
+docker run --rm "$IMAGE" --help >/dev/null || die "\`metahrl --help\` fails inside $IMAGE"
+log "ok: $IMAGE ($(docker image inspect -f '{{.Size}}' "$IMAGE" | awk '{printf "%.0f MB", $1/1e6}'))"
