@@ -115,7 +115,8 @@ fn mlp_flops(shape: &MlpShape) -> f64 {
     shape.layers().map(|l| 2.0 * (l.n_in * l.n_out) as f64).sum()
 }
 
-fn maml_tasks<T: Scalar>(maml: &Maml<T>, tasks: usize, samples: usize) -> Result<Vec<TaskData<T>>> {
+/// `tasks` tasks of `samples` inner and `samples` outer synthetic steps at `maml`'s psi.
+pub fn maml_tasks<T: Scalar>(maml: &Maml<T>, tasks: usize, samples: usize) -> Result<Vec<TaskData<T>>> {
     let bundle = maml.bundle();
     let mut actor = Actor::new(bundle.policy.clone(), bundle.critic.clone(), bundle.normalizer.clone())
         .expect("a learner's own bundle is consistent");

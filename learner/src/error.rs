@@ -40,6 +40,11 @@ pub type Result<T, E = LearnerError> = std::result::Result<T, E>;
 
 /// The first non-finite entry of `v`, as an error naming `what`.
 pub fn check_finite<T: crate::scalar::Scalar>(what: &'static str, v: &[T]) -> Result<()> {
+    // A branch-free pass first (it vectorises; the training loop checks every gradient), the
+    // search for the index only when something is wrong.
+    if v.iter().fold(true, |ok, x| ok & x.is_finite()) {
+        return Ok(());
+    }
     match v.iter().position(|x| !x.is_finite()) {
         Some(index) => Err(LearnerError::NonFinite { what, index }),
         None => Ok(()),

@@ -5,6 +5,7 @@
 //!
 //! - [`scalar`]: the compute type (`f32` for speed, `f64` for gradient checks and MAML's
 //!   Hessian-vector products) and its GEMM kernel.
+//! - [`gemm`]: the matrix products the networks use, register-tiled for their small shapes.
 //! - [`nn`]: batched MLP forward/backward over core's flat weight format; Gaussian and
 //!   categorical log-probabilities and entropies with their gradients.
 //! - [`optim`]: Adam and gradient-norm clipping.
@@ -23,6 +24,7 @@ pub mod batch;
 pub mod bench;
 pub mod checkpoint;
 pub mod error;
+pub mod gemm;
 pub mod maml;
 pub mod nn;
 pub mod optim;

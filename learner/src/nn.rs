@@ -7,22 +7,28 @@
 
 use metahrl_core::policy::{HALF_LN_2PI, Head, MlpShape, PolicyNet};
 
+use crate::gemm::gemm;
 use crate::scalar::Scalar;
 
-/// Activations of one batched forward pass, kept for the backward pass; reused across calls so
-/// the training loop allocates only when the batch grows.
+/// Activations of one batched forward pass, kept for the backward pass (and the backward
+/// pass's intermediates, kept for the R-operator in [`crate::hvp`]); reused across calls so the
+/// training loop allocates only when the batch grows.
 #[derive(Debug, Clone, Default)]
 pub struct MlpTape<T> {
     n: usize,
     /// `acts[0]` is the input, `acts[l + 1]` the output of layer `l` (after tanh if hidden).
     acts: Vec<Vec<T>>,
-    dz: Vec<T>,
-    da: Vec<T>,
+    /// `dz[l]`: d loss / d pre-activation of layer `l` (`n x n_out`), from the last backward.
+    dz: Vec<Vec<T>>,
+    /// `da[l]`, `l >= 1`: d loss / d input of layer `l` (`n x n_in`), before the tanh factor.
+    da: Vec<Vec<T>>,
+    /// One layer's `W^T` (`n_in x n_out`), so the forward product reads B by rows.
+    wt: Vec<T>,
 }
 
 impl<T: Scalar> MlpTape<T> {
     pub fn new() -> Self {
-        MlpTape { n: 0, acts: Vec::new(), dz: Vec::new(), da: Vec::new() }
+        MlpTape { n: 0, acts: Vec::new(), dz: Vec::new(), da: Vec::new(), wt: Vec::new() }
     }
 
     /// The output of the last forward pass (`n x out`).
@@ -35,6 +41,27 @@ impl<T: Scalar> MlpTape<T> {
     }
 }
 
+/// Runs `$body` compiled for AVX2 + FMA where the CPU has them. Only the instruction selection
+/// differs: Rust never contracts `a * b + c` on its own, and the one explicit FMA
+/// ([`crate::gemm`]) is correctly rounded on both paths, so the results are the same bits.
+macro_rules! simd_dispatch {
+    (fn $name:ident<$t:ident>($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty $body:block) => {
+        {
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2,fma")]
+            #[allow(clippy::too_many_arguments)]
+            unsafe fn $name<$t: Scalar>($($arg: $ty),*) -> $ret $body
+            #[cfg(target_arch = "x86_64")]
+            if crate::gemm::has_avx2_fma() {
+                // SAFETY: the CPU has AVX2 and FMA, checked just above.
+                return unsafe { $name::<$t>($($arg),*) };
+            }
+            $body
+        }
+    };
+}
+pub(crate) use simd_dispatch;
+
 /// Batched forward pass: `input` is `n x shape.input()`; returns `n x shape.output()`.
 pub fn mlp_forward<'t, T: Scalar>(
     shape: &MlpShape,
@@ -43,6 +70,20 @@ pub fn mlp_forward<'t, T: Scalar>(
     n: usize,
     tape: &'t mut MlpTape<T>,
 ) -> &'t [T] {
+    forward_dispatch(shape, params, input, n, tape);
+    tape.output()
+}
+
+fn forward_dispatch<T: Scalar>(shape: &MlpShape, params: &[T], input: &[T], n: usize, tape: &mut MlpTape<T>) {
+    simd_dispatch!(
+        fn forward_simd<T>(shape: &MlpShape, params: &[T], input: &[T], n: usize, tape: &mut MlpTape<T>) -> () {
+            forward_impl(shape, params, input, n, tape)
+        }
+    )
+}
+
+#[inline(always)]
+fn forward_impl<T: Scalar>(shape: &MlpShape, params: &[T], input: &[T], n: usize, tape: &mut MlpTape<T>) {
     debug_assert_eq!(input.len(), n * shape.input());
     debug_assert!(params.len() >= shape.n_params());
     let n_layers = shape.sizes.len() - 1;
@@ -58,29 +99,50 @@ pub fn mlp_forward<'t, T: Scalar>(
         for _ in 0..n {
             z.extend_from_slice(b);
         }
-        let w = &params[l.w..l.w + l.n_in * l.n_out];
-        T::gemm(n, l.n_in, l.n_out, T::ONE, x, l.n_in, 1, w, 1, l.n_in, T::ONE, z, l.n_out, 1);
+        transpose(&params[l.w..l.w + l.n_in * l.n_out], l.n_out, l.n_in, &mut tape.wt);
+        gemm(n, l.n_in, l.n_out, x, l.n_in, 1, &tape.wt, l.n_out, z, l.n_out, true);
         if i + 1 < n_layers {
             z.iter_mut().for_each(|v| *v = v.tanh());
         }
     }
-    tape.output()
+}
+
+/// `out = W^T` for `W` rows x cols, row-major.
+#[inline(always)]
+pub(crate) fn transpose<T: Scalar>(w: &[T], rows: usize, cols: usize, out: &mut Vec<T>) {
+    out.clear();
+    for c in 0..cols {
+        out.extend(w[c..].iter().step_by(cols).take(rows));
+    }
 }
 
 /// Backward pass of the last [`mlp_forward`] on `tape`: `grad += d loss / d params` given
 /// `d_out = d loss / d output` (`n x out`).
 pub fn mlp_backward<T: Scalar>(shape: &MlpShape, params: &[T], tape: &mut MlpTape<T>, d_out: &[T], grad: &mut [T]) {
+    simd_dispatch!(
+        fn backward_simd<T>(shape: &MlpShape, params: &[T], tape: &mut MlpTape<T>, d_out: &[T], grad: &mut [T]) -> () {
+            backward_impl(shape, params, tape, d_out, grad)
+        }
+    )
+}
+
+#[inline(always)]
+fn backward_impl<T: Scalar>(shape: &MlpShape, params: &[T], tape: &mut MlpTape<T>, d_out: &[T], grad: &mut [T]) {
     let n = tape.n;
     debug_assert_eq!(d_out.len(), n * shape.output());
-    let layers: Vec<_> = shape.layers().collect();
-    tape.dz.clear();
-    tape.dz.extend_from_slice(d_out);
-    for (i, l) in layers.iter().enumerate().rev() {
+    let n_layers = shape.sizes.len() - 1;
+    tape.dz.resize_with(n_layers, Vec::new);
+    tape.da.resize_with(n_layers, Vec::new);
+    tape.dz[n_layers - 1].clear();
+    tape.dz[n_layers - 1].extend_from_slice(d_out);
+    for (i, l) in shape.layers().enumerate().collect::<Vec<_>>().into_iter().rev() {
         let a = &tape.acts[i];
+        let dz = &tape.dz[i];
         let gw = &mut grad[l.w..l.w + l.n_in * l.n_out];
-        T::gemm(l.n_out, n, l.n_in, T::ONE, &tape.dz, 1, l.n_out, a, l.n_in, 1, T::ONE, gw, l.n_in, 1);
+        // dW += dZ^T A: A of the product is dZ read column-wise.
+        gemm(l.n_out, n, l.n_in, dz, 1, l.n_out, a, l.n_in, gw, l.n_in, true);
         let gb = &mut grad[l.b..l.b + l.n_out];
-        for row in tape.dz.chunks_exact(l.n_out) {
+        for row in dz.chunks_exact(l.n_out) {
             for (g, &d) in gb.iter_mut().zip(row) {
                 *g += d;
             }
@@ -89,14 +151,14 @@ pub fn mlp_backward<T: Scalar>(shape: &MlpShape, params: &[T], tape: &mut MlpTap
             break;
         }
         let w = &params[l.w..l.w + l.n_in * l.n_out];
-        tape.da.clear();
-        tape.da.resize(n * l.n_in, T::ZERO);
-        T::gemm(n, l.n_out, l.n_in, T::ONE, &tape.dz, l.n_out, 1, w, l.n_in, 1, T::ZERO, &mut tape.da, l.n_in, 1);
+        let da = &mut tape.da[i];
+        da.clear();
+        da.resize(n * l.n_in, T::ZERO);
+        gemm(n, l.n_out, l.n_in, dz, l.n_out, 1, w, l.n_in, da, l.n_in, false);
         // Through tanh: the activation `a` is the tanh output of the layer below.
-        for (d, &y) in tape.da.iter_mut().zip(a) {
-            *d *= T::ONE - y * y;
-        }
-        std::mem::swap(&mut tape.dz, &mut tape.da);
+        let (dz_below, da) = (&mut tape.dz[i - 1], &tape.da[i]);
+        dz_below.clear();
+        dz_below.extend(da.iter().zip(a).map(|(&d, &y)| d * (T::ONE - y * y)));
     }
 }
 

@@ -43,21 +43,54 @@ impl<T: Scalar> Adam<T> {
         let step_size = T::from_f64(cfg.lr / bc1);
         let inv_sqrt_bc2 = T::from_f64(1.0 / bc2.sqrt());
         let eps = T::from_f64(cfg.eps);
-        for (((p, &g), m), v) in params.iter_mut().zip(grad).zip(&mut self.m).zip(&mut self.v) {
-            *m = b1 * *m + (T::ONE - b1) * g;
-            *v = b2 * *v + (T::ONE - b2) * g * g;
-            *p -= step_size * *m / (v.sqrt() * inv_sqrt_bc2 + eps);
-        }
+        let (m, v) = (&mut self.m[..], &mut self.v[..]);
+        crate::nn::simd_dispatch!(
+            fn adam_simd<T>(
+                params: &mut [T],
+                grad: &[T],
+                m: &mut [T],
+                v: &mut [T],
+                b1: T,
+                b2: T,
+                step_size: T,
+                inv_sqrt_bc2: T,
+                eps: T,
+            ) -> () {
+                for (((p, &g), m), v) in params.iter_mut().zip(grad).zip(m.iter_mut()).zip(v.iter_mut()) {
+                    *m = b1 * *m + (T::ONE - b1) * g;
+                    *v = b2 * *v + (T::ONE - b2) * g * g;
+                    *p -= step_size * *m / (v.sqrt() * inv_sqrt_bc2 + eps);
+                }
+            }
+        )
     }
 }
 
 /// Scales the gradients (taken together) so their joint norm is at most `max_norm`; returns the
 /// norm before clipping.
 pub fn clip_grad_norm<T: Scalar>(grads: &mut [&mut [T]], max_norm: f64) -> f64 {
-    let total: f64 = grads.iter().flat_map(|g| g.iter()).map(|&x| x.to_f64() * x.to_f64()).sum::<f64>().sqrt();
+    let total = grads.iter().map(|g| sum_squares(g)).sum::<f64>().sqrt();
     if total > max_norm {
         let scale = T::from_f64(max_norm / (total + 1e-6));
         grads.iter_mut().flat_map(|g| g.iter_mut()).for_each(|x| *x *= scale);
     }
     total
+}
+
+/// `sum x^2` in f64, in 8 interleaved partial sums (a fixed order, so deterministic): one
+/// running sum would make every addition wait for the previous one.
+fn sum_squares<T: Scalar>(v: &[T]) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let chunks = v.chunks_exact(8);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for (a, &x) in acc.iter_mut().zip(c) {
+            *a += x.to_f64() * x.to_f64();
+        }
+    }
+    let mut s = ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]));
+    for &x in tail {
+        s += x.to_f64() * x.to_f64();
+    }
+    s
 }

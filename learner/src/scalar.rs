@@ -36,6 +36,8 @@ pub trait Scalar:
     /// (so the learner differentiates what acts), for f64 [`tanh_f64`] (exact to rounding, so
     /// gradient checks see the true function).
     fn tanh(self) -> Self;
+    /// `self * a + b` rounded once (hardware FMA where the code is compiled for it).
+    fn mul_add(self, a: Self, b: Self) -> Self;
     fn exp(self) -> Self;
     fn ln(self) -> Self;
     fn sqrt(self) -> Self;
@@ -98,6 +100,10 @@ macro_rules! impl_scalar {
             #[inline(always)]
             fn to_f32(self) -> f32 {
                 self as f32
+            }
+            #[inline(always)]
+            fn mul_add(self, a: Self, b: Self) -> Self {
+                <$t>::mul_add(self, a, b)
             }
             #[inline(always)]
             fn exp(self) -> Self {
