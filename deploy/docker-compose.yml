@@ -1,0 +1,146 @@
+# metahrl as three services: the coordinator (job API, job database, artifacts), the learner (PPO
+# and MAML updates, the rollout pool) and actors (MuJoCo rollouts), scalable with
+# `--scale actor=N`. The image is metahrl:local from deploy/build-images.sh (no registry needed),
+# or whatever METAHRL_IMAGE names (e.g. one built from deploy/Dockerfile).
+#
+#   bash deploy/build-images.sh && docker-compose -f deploy/docker-compose.yml up -d
+#
+# Settings, all optional, read by compose from the shell or a .env file beside this one:
+#   METAHRL_IMAGE            image of every service                     [metahrl:local]
+#   METAHRL_PUBLISH_ADDR     host address the ports are published on    [127.0.0.1]
+#                            (0.0.0.0 for remote actors, see README "## Docker")
+#   METAHRL_API_PORT, METAHRL_LEARNER_PORT, METAHRL_ACTOR_PORT, METAHRL_COORDINATOR_METRICS_PORT,
+#   METAHRL_LEARNER_METRICS_PORT
+#                            host ports [50051, 50052, 50061, 9101, 9102]; set to an empty
+#                            string for a free port chosen by Docker (the tests do)
+#   METAHRL_ACTOR_TRANSPORT  iceoryx2 (shared memory with the learner, same host) or grpc
+#                            [iceoryx2]
+#   METAHRL_ACTOR_WORKERS    rollout threads per actor container        [1]
+#   METAHRL_SHM_SIZE         size of the shared-memory tmpfs            [1g]
+# The tokens come from deploy/metahrl.env (see metahrl.env.example); the coordinator's own
+# settings from config/coordinator.json, mounted read-only.
+#
+# This file is written for Compose 1.27+ and Compose v2 (the Compose Specification, no `version`
+# key), and `docker stack deploy` reads it too: see stack.yml. There is no `depends_on`: a stack
+# ignores it, so the services must not rely on start order anyway (actors and the coordinator
+# retry until the learner answers), and compose's `extends` (the root docker-compose.yml) refuses
+# services that have it.
+
+x-service: &service
+  image: ${METAHRL_IMAGE:-metahrl:local}
+  # docker-init as PID 1 forwards SIGTERM to metahrl and reaps; metahrl itself finishes its
+  # current work on SIGTERM and exits 0, so `docker-compose stop`/`down` are clean.
+  init: true
+  stop_signal: SIGTERM
+  env_file: metahrl.env
+  restart: unless-stopped
+
+services:
+  coordinator:
+    <<: *service
+    command:
+      - coordinator
+      - --config
+      - /etc/metahrl/coordinator.json
+      - --learner
+      - http://learner:50052
+    volumes:
+      # The job database (coordinator.redb) and every job's artifacts (jobs/<job id>/).
+      - data:/data
+      - ./config/coordinator.json:/etc/metahrl/coordinator.json:ro
+    ports:
+      - "${METAHRL_PUBLISH_ADDR:-127.0.0.1}:${METAHRL_API_PORT-50051}:50051"
+      - "${METAHRL_PUBLISH_ADDR:-127.0.0.1}:${METAHRL_COORDINATOR_METRICS_PORT-9101}:9101"
+    healthcheck:
+      # No curl in the image: a TCP connect from bash says the gRPC listener is up.
+      test: ["CMD", "bash", "-c", "exec 3<>/dev/tcp/127.0.0.1/50051"]
+      interval: 5s
+      timeout: 3s
+      retries: 6
+      start_period: 10s
+    # Long enough for the running unit to write its checkpoint and the database to close.
+    stop_grace_period: 30s
+
+  learner:
+    <<: *service
+    command:
+      - learner
+      - --listen
+      - 0.0.0.0:50052
+      - --actor-listen
+      - 0.0.0.0:50061
+      - --metrics-listen
+      - 0.0.0.0:9102
+      - --data-dir
+      - /data/learner
+    volumes:
+      # Scratch only: the learner holds no job state (the coordinator sends each unit with its
+      # checkpoint), so losing this volume loses nothing.
+      - learner-data:/data
+      # Shared memory and iceoryx2's node/service files, shared with the actors of this host. A
+      # named tmpfs volume rather than `ipc: service:learner`: a restarted learner container gets
+      # a fresh /dev/shm of its own while actors that joined its IPC namespace keep the old one,
+      # so the two would no longer see each other's segments. A volume outlives the restart.
+      - shm:/dev/shm
+      - iceoryx2:/tmp/iceoryx2
+    ports:
+      - "${METAHRL_PUBLISH_ADDR:-127.0.0.1}:${METAHRL_LEARNER_PORT-50052}:50052"
+      - "${METAHRL_PUBLISH_ADDR:-127.0.0.1}:${METAHRL_ACTOR_PORT-50061}:50061"
+      - "${METAHRL_PUBLISH_ADDR:-127.0.0.1}:${METAHRL_LEARNER_METRICS_PORT-9102}:9102"
+    healthcheck:
+      # Both listeners: the coordinator link and the actors' pool.
+      test: ["CMD", "bash", "-c", "exec 3<>/dev/tcp/127.0.0.1/50052 4<>/dev/tcp/127.0.0.1/50061"]
+      interval: 5s
+      timeout: 3s
+      retries: 6
+      start_period: 10s
+    stop_grace_period: 30s
+
+  actor:
+    <<: *service
+    # The container's hostname as the actor's name, so that the pool's logs tell the replicas
+    # apart (the default, actor-<pid>, is the same small pid in every container).
+    entrypoint: ["bash", "-c", "exec metahrl actor --name \"$$HOSTNAME\" \"$$@\"", "metahrl-actor"]
+    command:
+      - --learner
+      - ${METAHRL_ACTOR_LEARNER:-http://learner:50061}
+      - --transport
+      - ${METAHRL_ACTOR_TRANSPORT:-iceoryx2}
+      - --workers
+      - "${METAHRL_ACTOR_WORKERS:-1}"
+    volumes:
+      - shm:/dev/shm
+      - iceoryx2:/tmp/iceoryx2
+    healthcheck:
+      # An actor has no listener of its own; what can go wrong from its side is reaching the pool.
+      test:
+        - CMD
+        - bash
+        - -c
+        - u='${METAHRL_ACTOR_LEARNER:-http://learner:50061}'; u=$${u#*://}; exec 3<>/dev/tcp/$${u%:*}/$${u##*:}
+      interval: 10s
+      timeout: 3s
+      retries: 3
+      start_period: 10s
+    # A SIGTERM'd actor returns its current tasks; SIGKILL after this is what `docker kill` does
+    # anyway, and the pool re-issues a lost actor's tasks.
+    stop_grace_period: 15s
+    deploy:
+      # Swarm: actors are the replicated service (`docker service scale <stack>_actor=N`).
+      replicas: 1
+
+volumes:
+  data: {}
+  learner-data: {}
+  shm:
+    driver: local
+    driver_opts:
+      type: tmpfs
+      device: tmpfs
+      o: "size=${METAHRL_SHM_SIZE:-1g},mode=1777"
+  iceoryx2:
+    driver: local
+    driver_opts:
+      type: tmpfs
+      device: tmpfs
+      o: "size=64m,mode=1777"
