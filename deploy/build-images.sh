@@ -100,10 +100,11 @@ if [ -z "$lib" ]; then
   lib="$(ls "$root"/.mujoco/lib/libmujoco.so.*.*.* 2>/dev/null | head -n 1 || true)"
 fi
 [ -n "$lib" ] || die "no .mujoco/lib/libmujoco.so.X.Y.Z after scripts/setup.sh"
-# A binary older than the checked-out commit is shipped as it is, but said, since the image would
-# not match the source.
-if [ -d "$root/.git" ] && [ "$(stat -c %Y "$bin")" -lt "$(git -C "$root" log -1 --format=%ct 2>/dev/null || echo 0)" ]; then
-  log "note: $bin is older than the last commit; rebuild it (make build) for an image that matches HEAD"
+# A binary older than the last commit of the Rust sources is shipped as it is, but said, since
+# the image would not match the source. (Commits to deploy/ or docs do not count.)
+src_time="$(git -C "$root" log -1 --format=%ct -- Cargo.toml Cargo.lock src core actor learner coordinator proto 2>/dev/null || true)"
+if [ -n "$src_time" ] && [ "$(stat -c %Y "$bin")" -lt "$src_time" ]; then
+  log "note: $bin is older than the last commit to the Rust sources; rebuild it (make build) for an image that matches HEAD"
 fi
 
 # --- runtime image -----------------------------------------------------------------------------

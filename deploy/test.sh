@@ -1,0 +1,222 @@
+#!/usr/bin/env bash
+# The deploy issue's end-to-end test (issue 7). Skips, with the reason, when no Docker engine
+# answers; otherwise:
+#   1. builds the images (deploy/build-images.sh) and checks that the root docker-compose.yml
+#      gives the same configuration as deploy/docker-compose.yml;
+#   2. run "calm": compose up (2 actors, gRPC), `grpcurl list`, the tiny job (tiny-job.json) to
+#      the end, its result digest;
+#   3. run "faults": the same job and seed on a fresh project (1 actor, iceoryx2), scaled to 4
+#      actors while it runs, one actor SIGKILLed (`docker kill`) mid-job, the learner container
+#      restarted mid-unit; the job must finish, resume that unit from its checkpoint (its
+#      iteration never falls below the checkpoint), and give the same digest as "calm";
+#   4. after each run: SIGTERM stop (every container exits 0 within its grace period), then
+#      `down -v`, and no container, volume, network, /dev/shm or iceoryx2 file of it is left.
+# Prints wall times and digests, a JSON summary, and a closing "N passed, 0 failed" line.
+#
+# Environment: METAHRL_TEST_JOB (request file, default deploy/tiny-job.json),
+# METAHRL_TEST_JOB_TIMEOUT (seconds per job, default 900), METAHRL_TEST_KEEP=1 (leave a failed
+# run's containers up for inspection).
+set -euo pipefail
+# shellcheck source=deploy/lib.sh
+source "$(dirname "${BASH_SOURCE[0]}")/lib.sh"
+
+skip_without_docker
+find_compose
+find_grpcurl
+
+JOB_FILE="${METAHRL_TEST_JOB:-$deploy_dir/tiny-job.json}"
+JOB_TIMEOUT="${METAHRL_TEST_JOB_TIMEOUT:-900}"
+CHECKPOINT_EVERY="$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["spec"]["budget"]["checkpoint_every"])' "$JOB_FILE")"
+run_id="$(date +%s)-$$"
+started=$SECONDS
+passed=0
+live_projects=()
+summary_runs=()
+
+pass() { passed=$((passed + 1)); log "ok: $*"; }
+
+on_exit() {
+  local rc=$? p
+  for p in "${live_projects[@]}"; do
+    [ -n "$p" ] || continue
+    if [ "$rc" != 0 ]; then
+      log "logs of $p (last 40 lines per service):"
+      compose "$p" logs --no-color --tail=40 >&2 2>/dev/null || true
+      if [ "${METAHRL_TEST_KEEP:-0}" = 1 ]; then
+        log "METAHRL_TEST_KEEP=1: leaving $p up; remove it with: ${COMPOSE[*]} -f deploy/docker-compose.yml -p $p down -v"
+        continue
+      fi
+    fi
+    compose "$p" down -v --remove-orphans -t 30 >/dev/null 2>&1 || true
+  done
+  if [ "$rc" != 0 ]; then
+    echo "deploy-test: $passed passed, 1 failed"
+  fi
+}
+trap on_exit EXIT
+
+# --- 1. images and compose files ------------------------------------------------------------
+bash "$deploy_dir/build-images.sh"
+ensure_env_file
+pass "images built"
+
+root_cfg="$(cd "$repo_root" && "${COMPOSE[@]}" config 2>&1 | sort)" || die "the root docker-compose.yml does not parse: $root_cfg"
+deploy_cfg="$(compose metahrl-test-config config 2>&1 | sort)" || die "deploy/docker-compose.yml does not parse: $deploy_cfg"
+[ "$root_cfg" = "$deploy_cfg" ] \
+  || die "the root docker-compose.yml and deploy/docker-compose.yml differ: $(diff <(echo "$root_cfg") <(echo "$deploy_cfg") | head -20)"
+pass "root docker-compose.yml = deploy/docker-compose.yml"
+
+read -r rows_t1 rows_f2 rows_t2 < <(expected_rows "$JOB_FILE")
+shm_before="$(host_shm_snapshot)"
+use_free_ports
+
+# container_exit_codes PROJECT: "name exitcode" for every container of the project.
+container_exit_codes() {
+  local c
+  for c in $(compose "$1" ps -q); do
+    docker inspect -f '{{.Name}} {{.State.Status}} {{.State.ExitCode}}' "$c"
+  done
+}
+
+# stop_and_clean PROJECT SKIP_CONTAINER: SIGTERM stop, every container exits 0; then down -v
+# and nothing of the project left on the host.
+stop_and_clean() {
+  local p="$1" skip="${2:-}" t line name status code
+  t=$SECONDS
+  compose "$p" stop >/dev/null 2>&1 || die "compose stop failed for $p"
+  while read -r name status code; do
+    [ -n "$name" ] || continue
+    [ "$name" = "/$skip" ] && continue
+    [ "$status" = exited ] && [ "$code" = 0 ] \
+      || die "$name did not stop cleanly on SIGTERM: $status, exit code $code (137 = killed after the grace period)"
+  done < <(container_exit_codes "$p")
+  pass "$p: every container exited 0 on SIGTERM ($((SECONDS - t)) s)"
+
+  compose "$p" down -v --remove-orphans >/dev/null 2>&1 || die "compose down -v failed for $p"
+  local left
+  left="$(docker ps -aq --filter "label=com.docker.compose.project=$p")"
+  [ -z "$left" ] || die "containers of $p left after down -v: $left"
+  left="$(docker volume ls -q --filter "label=com.docker.compose.project=$p")"
+  [ -z "$left" ] || die "volumes of $p left after down -v: $left"
+  left="$(docker network ls -q --filter "label=com.docker.compose.project=$p")"
+  [ -z "$left" ] || die "networks of $p left after down -v: $left"
+  left="$(comm -13 <(echo "$shm_before") <(host_shm_snapshot))"
+  [ -z "$left" ] || die "shared-memory files or tmpfs mounts left on the host after down -v of $p: $left"
+  live_projects=("${live_projects[@]/$p}")
+  pass "$p: down -v left no container, volume, network, /dev/shm or iceoryx2 file"
+}
+
+# run_job NAME TRANSPORT ACTORS FAULTS(0|1): one project, one job; sets DIGEST and JOB_S.
+run_job() {
+  local name="$1" transport="$2" actors="$3" faults="$4"
+  local p="metahrl-test-$run_id-$name" t_run=$SECONDS
+  live_projects+=("$p")
+  export METAHRL_ACTOR_TRANSPORT="$transport"
+  log "[$name] compose up: $actors actor(s), transport $transport, project $p"
+  compose "$p" up -d --scale "actor=$actors" >/dev/null 2>&1 \
+    || { compose "$p" up -d --scale "actor=$actors" >&2 || true; die "compose up failed for $p"; }
+  wait_project_healthy "$p" 120
+  pass "[$name] all $((actors + 2)) containers healthy"
+
+  local addr; addr="$(api_addr "$p")"
+  wait_api "$addr" 60
+  local methods; methods="$("$GRPCURL" -plaintext "$addr" list metahrl.v1.Coordinator)"
+  for m in SubmitJob GetJob ListJobs WatchJob CancelJob GetResults; do
+    grep -qx "metahrl.v1.Coordinator.$m" <<<"$methods" || die "[$name] grpcurl list lacks $m: $methods"
+  done
+  pass "[$name] grpcurl list: metahrl.v1.Coordinator with its six methods"
+
+  local job; job="$(submit_job "$addr" "$JOB_FILE")"
+  local t_job=$SECONDS phase=0 killed="" last_unit="" scaled_steps=0
+  local restart_unit="" restart_ckpt=0 min_after=-1 seen_after=0
+  local status stage unit uidx iter steps rate
+  while :; do
+    read -r status stage unit uidx iter steps rate < <(job_state "$addr" "$job") \
+      || die "[$name] GetJob $job failed"
+    if [ "$unit" != "$last_unit" ]; then
+      log "[$name] $status $stage $unit (unit $uidx) env_steps=$steps rate=${rate}/s"
+      last_unit="$unit"
+    fi
+    case "$status" in
+      succeeded) break ;;
+      failed|cancelled)
+        die "[$name] job $job ended $status: $(rpc "$addr" GetJob "{\"job_id\":\"$job\"}" | json_get error)" ;;
+    esac
+    [ $((SECONDS - t_job)) -lt "$JOB_TIMEOUT" ] \
+      || die "[$name] job $job not finished after ${JOB_TIMEOUT}s (last: $status $unit iteration $iter)"
+
+    if [ "$faults" = 1 ] && [ "$status" = running ]; then
+      case "$phase" in
+        0) # Work is flowing: add three actors while it runs.
+          if [ "$steps" -gt 0 ]; then
+            compose "$p" up -d --no-recreate --scale actor=4 actor >/dev/null 2>&1 \
+              || die "[$name] scaling to 4 actors failed"
+            for c in $(compose "$p" ps -q actor); do wait_healthy "$c" 60; done
+            [ "$(compose "$p" ps -q actor | wc -l)" -eq 4 ] || die "[$name] not 4 actor containers after --scale actor=4"
+            pass "[$name] scaled to 4 actors mid-job (at $steps env steps)"
+            scaled_steps="$steps"; phase=1
+          fi ;;
+        1) # The new actors took part (steps moved on): SIGKILL one of them, no goodbye.
+          if [ "$steps" -gt "$scaled_steps" ]; then
+            killed="$(docker inspect -f '{{.Name}}' "$(compose "$p" ps -q actor | tail -n 1)" | tr -d /)"
+            docker kill "$killed" >/dev/null || die "[$name] docker kill $killed failed"
+            pass "[$name] SIGKILLed actor $killed mid-job (at $steps env steps)"
+            phase=2
+          fi ;;
+        2) # Restart the learner once a checkpoint of the current unit exists and the unit still
+           # has iterations to go, so that resuming can be told from starting over.
+          if [ "$stage" = skills ] && [ "$iter" -ge "$CHECKPOINT_EVERY" ] && [ "$iter" -lt $((CHECKPOINT_EVERY * 2)) ]; then
+            restart_unit="$unit"
+            restart_ckpt=$(( iter / CHECKPOINT_EVERY * CHECKPOINT_EVERY ))
+            log "[$name] restarting the learner in $unit at iteration $iter (checkpoint at $restart_ckpt)"
+            docker restart -t 30 "$(compose "$p" ps -q learner)" >/dev/null || die "[$name] docker restart of the learner failed"
+            phase=3
+          fi ;;
+        3) # Until the unit ends: its iteration must never fall below the checkpoint.
+          if [ "$unit" = "$restart_unit" ]; then
+            seen_after=$((seen_after + 1))
+            if [ "$min_after" -lt 0 ] || [ "$iter" -lt "$min_after" ]; then min_after="$iter"; fi
+          else
+            phase=4
+          fi ;;
+      esac
+    fi
+    sleep 1
+  done
+  JOB_S=$((SECONDS - t_job))
+  pass "[$name] job $job succeeded in ${JOB_S}s"
+
+  if [ "$faults" = 1 ]; then
+    [ "$phase" -ge 3 ] || die "[$name] the job ended before every fault was injected (phase $phase of 3): make the job longer"
+    [ "$seen_after" -gt 0 ] \
+      || die "[$name] $restart_unit ended before the test saw it after the learner restart: cannot tell a resume from a restart; make the unit longer"
+    [ "$min_after" -ge "$restart_ckpt" ] \
+      || die "[$name] after the learner restart $restart_unit went back to iteration $min_after, below its checkpoint at $restart_ckpt: it started over instead of resuming"
+    pass "[$name] learner restart: $restart_unit resumed at iteration >= $restart_ckpt (lowest seen $min_after)"
+  fi
+
+  DIGEST="$(results_digest "$addr" "$job" "$rows_t1" "$rows_f2" "$rows_t2")"
+  log "[$name] result digest $DIGEST"
+  local report
+  report="$(docker exec "$(compose "$p" ps -q coordinator)" bash -c "ls /data/jobs/$job/report.md" 2>&1)" \
+    || die "[$name] no report in the coordinator's volume at /data/jobs/$job/report.md: $report"
+  pass "[$name] report at /data/jobs/$job/report.md in the coordinator's volume"
+
+  stop_and_clean "$p" "$killed"
+  summary_runs+=("{\"run\":\"$name\",\"transport\":\"$transport\",\"actors\":\"$actors$([ "$faults" = 1 ] && echo '->4, 1 killed, learner restarted')\",\"job_s\":$JOB_S,\"run_s\":$((SECONDS - t_run)),\"digest\":\"$DIGEST\"}")
+}
+
+# --- 2. and 3. ------------------------------------------------------------------------------
+run_job calm grpc 2 0
+calm_digest="$DIGEST"
+run_job faults iceoryx2 1 1
+faults_digest="$DIGEST"
+
+[ "$calm_digest" = "$faults_digest" ] \
+  || die "result digests differ: calm $calm_digest, with faults $faults_digest"
+pass "result digest with faults = undisturbed run ($calm_digest)"
+
+wall=$((SECONDS - started))
+echo "{\"test\":\"deploy\",\"wall_s\":$wall,\"job\":\"$(basename "$JOB_FILE")\",\"runs\":[$(IFS=,; echo "${summary_runs[*]}")]}"
+echo "deploy-test: wall time ${wall}s; digests: calm $calm_digest, faults $faults_digest"
+echo "deploy-test: $passed passed, 0 failed"
