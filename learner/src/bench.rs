@@ -8,9 +8,28 @@
 //!   35k batch samples/s PyTorch would run 320 minibatch steps of two 3x64 nets in 59 ms, which
 //!   its per-op overhead rules out, so the second reading is the comparable one. Both are printed.
 //! - MAML: one meta-step = the meta-gradient over 20 tasks (each: 1 inner step on 4000 samples,
-//!   the outer surrogate on 4000 post-adaptation samples, and for second order the Hessian-vector
-//!   product) plus the Adam step on psi; f64 (MAML's default, see [`crate::maml`]), single thread
-//!   unless stated. Sampling is not included (the learner never steps a simulator).
+//!   the outer surrogate on 4000 post-adaptation samples, and for second order the exact
+//!   Hessian-vector product by the R-operator, the default) plus the Adam step on psi; f64 (what
+//!   the coordinator runs) unless the key says f32, single thread (CPU time) unless the key says
+//!   threads (wall time, the tasks split over the threads and summed in task order).
+//!   `..._central_differences` is the previous finite-difference product, for comparison.
+//!   Sampling is not included (the learner never steps a simulator).
+//!
+//! What the targets ask, in arithmetic (multiply-adds counted as 2 FLOPs, dense layers only):
+//! - One sample's gradient pass through actor and critic is `3 x forward - the first layer's dA`
+//!   = 3 x (10432 + 9984) - 2 x 1728 = 57.8k multiply-adds = 116 kFLOP. A PPO update is
+//!   20480 of them: 2.37 GFLOP. Read as batch samples, the 350k samples/s is 5.9 ms per
+//!   update, 405 GFLOP/s: four times one core's f32 peak (AVX2: 2 FMA units x 8 lanes x 2 FLOP
+//!   = 32 FLOP per cycle, about 100 GFLOP/s at 3 GHz). Read as sample-epochs (as the PyTorch
+//!   figure must be), it is 58.5 ms per update, 40 GFLOP/s: within reach.
+//! - A second-order meta-step per sample and task: the inner gradient (29.6k multiply-adds), the
+//!   outer gradient (29.6k) and the R-operator's tangent pass (2 products per layer forward,
+//!   4 backward, fewer at the input layer: 55.7k), 115k multiply-adds; times 20 tasks x 4000
+//!   samples: 18.4 GFLOP (central differences cost 19 GFLOP: the tangent pass saves little
+//!   arithmetic, its gains are no step size and f32). The 0.04 s target is 460 GFLOP/s: 4.6x
+//!   one core's f32 peak, 9x its f64 peak, and 2.3x the f32 peak of both cores. It cannot be met
+//!   on this machine by any implementation of the same arithmetic; `maml_gflops_*` report the
+//!   achieved rate.
 //!
 //! Figures are medians over `repeats` timed runs after one warm-up.
 
@@ -23,7 +42,7 @@ use serde::Serialize;
 
 use crate::batch::{Batch, baseline_advantages, build_batch};
 use crate::error::Result;
-use crate::maml::{Maml, MamlConfig, MamlOrder, TaskData, Workspace, pg_step};
+use crate::maml::{HvpMethod, Maml, MamlConfig, MamlOrder, TaskData, Workspace, pg_step};
 use crate::ppo::{Ppo, PpoConfig};
 use crate::scalar::Scalar;
 
@@ -38,14 +57,19 @@ pub struct LearnerBench {
     pub ppo_update_wall_s: f64,
     /// Achieved arithmetic rate of the PPO update (dense-layer FLOPs only).
     pub ppo_gflops: f64,
-    /// Single thread, f64, CPU time.
+    /// Single thread, f64, R-operator, CPU time.
     pub maml_meta_step_s_second_order: f64,
     pub maml_meta_step_s_first_order: f64,
     pub maml_meta_step_wall_s_second_order: f64,
+    /// The same with central-difference Hessian-vector products (f64).
+    pub maml_meta_step_s_second_order_central_differences: f64,
     pub maml_meta_step_s_second_order_f32: f64,
+    pub maml_meta_step_s_first_order_f32: f64,
     /// Wall time with the tasks split over 2 threads.
     pub maml_meta_step_wall_s_second_order_2_threads: f64,
+    pub maml_meta_step_wall_s_second_order_f32_2_threads: f64,
     pub maml_gflops_second_order: f64,
+    pub maml_gflops_second_order_f32: f64,
     pub repeats: usize,
 }
 
@@ -110,9 +134,22 @@ pub fn synthetic_trajectory(actor: &mut Actor, rng: &mut Rng, steps: usize, epis
     t
 }
 
-/// FLOPs of one forward (x1) or forward+backward (x3) pass of an MLP per sample.
+/// FLOPs of one forward pass of an MLP per sample.
 fn mlp_flops(shape: &MlpShape) -> f64 {
     shape.layers().map(|l| 2.0 * (l.n_in * l.n_out) as f64).sum()
+}
+
+/// FLOPs of one gradient pass per sample: forward, dW, and dA except at the input.
+fn grad_flops(shape: &MlpShape) -> f64 {
+    let first = shape.layers().next().map(|l| 2.0 * (l.n_in * l.n_out) as f64).unwrap_or(0.0);
+    3.0 * mlp_flops(shape) - first
+}
+
+/// FLOPs of the R-operator's tangent pass per sample: two products per layer forward, four
+/// backward, one fewer of each at the input layer (its input has no tangent) and no dA there.
+fn rop_flops(shape: &MlpShape) -> f64 {
+    let first = shape.layers().next().map(|l| 2.0 * (l.n_in * l.n_out) as f64).unwrap_or(0.0);
+    6.0 * mlp_flops(shape) - 4.0 * first
 }
 
 /// `tasks` tasks of `samples` inner and `samples` outer synthetic steps at `maml`'s psi.
@@ -141,8 +178,8 @@ pub fn maml_tasks<T: Scalar>(maml: &Maml<T>, tasks: usize, samples: usize) -> Re
     Ok(out)
 }
 
-fn maml_step_time<T: Scalar>(order: MamlOrder, threads: usize, repeats: usize) -> Result<(f64, f64)> {
-    let cfg = MamlConfig { order, threads, ..MamlConfig::default() };
+fn maml_step_time<T: Scalar>(order: MamlOrder, hvp: HvpMethod, threads: usize, repeats: usize) -> Result<(f64, f64)> {
+    let cfg = MamlConfig { order, hvp, threads, ..MamlConfig::default() };
     let mut maml = Maml::<T>::new(cfg, 27, Head::Gaussian { act_dim: 8 })?;
     let tasks = maml_tasks(&maml, 20, 4000)?;
     time(repeats, || {
@@ -162,19 +199,19 @@ pub fn run(repeats: usize) -> Result<LearnerBench> {
     let traj = synthetic_trajectory(&mut actor, &mut Rng::new(3), 2048, 1000);
     let norm = bundle.normalizer;
     let (ppo_wall, ppo_s) = time(repeats, || ppo.update(std::slice::from_ref(&traj), &norm).map(|_| ()))?;
-    // Per sample and epoch: actor and critic forward + backward (dW and dA, except dA of the
-    // first layer): ~3x the forward FLOPs.
-    let fwd = mlp_flops(&ppo.spec.shape) + mlp_flops(&ppo.critic_shape);
-    let ppo_flops = 2048.0 * 10.0 * 3.0 * fwd;
+    let ppo_flops = 2048.0 * 10.0 * (grad_flops(&ppo.spec.shape) + grad_flops(&ppo.critic_shape));
 
-    let (so_wall, so) = maml_step_time::<f64>(MamlOrder::SecondOrder, 1, repeats)?;
-    let (_, fo) = maml_step_time::<f64>(MamlOrder::FirstOrder, 1, repeats)?;
-    let (_, so32) = maml_step_time::<f32>(MamlOrder::SecondOrder, 1, repeats)?;
-    let (so2_wall, _) = maml_step_time::<f64>(MamlOrder::SecondOrder, 2, repeats)?;
-    // Per task: inner gradient at psi, outer gradient at theta' (plus its adaptation, which
-    // recomputes the inner gradient), two gradients for the HVP: 4000 x 3 x fwd each, 5 of them.
-    let pol = mlp_flops(&MlpShape::new(27, &[64, 64, 64], 8));
-    let maml_flops = 20.0 * 5.0 * 4000.0 * 3.0 * pol;
+    use HvpMethod::{CentralDifferences, ROperator};
+    use MamlOrder::{FirstOrder, SecondOrder};
+    let (so_wall, so) = maml_step_time::<f64>(SecondOrder, ROperator, 1, repeats)?;
+    let (_, fo) = maml_step_time::<f64>(FirstOrder, ROperator, 1, repeats)?;
+    let (_, so_cd) = maml_step_time::<f64>(SecondOrder, CentralDifferences, 1, repeats)?;
+    let (_, so32) = maml_step_time::<f32>(SecondOrder, ROperator, 1, repeats)?;
+    let (_, fo32) = maml_step_time::<f32>(FirstOrder, ROperator, 1, repeats)?;
+    let (so2_wall, _) = maml_step_time::<f64>(SecondOrder, ROperator, 2, repeats)?;
+    let (so32_2_wall, _) = maml_step_time::<f32>(SecondOrder, ROperator, 2, repeats)?;
+    let pol = MlpShape::new(27, &[64, 64, 64], 8);
+    let maml_flops = 20.0 * 4000.0 * (2.0 * grad_flops(&pol) + rop_flops(&pol));
     Ok(LearnerBench {
         ppo_update_samples_per_s: 2048.0 / ppo_s,
         ppo_update_sample_epochs_per_s: 2048.0 * 10.0 / ppo_s,
@@ -184,9 +221,31 @@ pub fn run(repeats: usize) -> Result<LearnerBench> {
         maml_meta_step_s_second_order: so,
         maml_meta_step_s_first_order: fo,
         maml_meta_step_wall_s_second_order: so_wall,
+        maml_meta_step_s_second_order_central_differences: so_cd,
         maml_meta_step_s_second_order_f32: so32,
+        maml_meta_step_s_first_order_f32: fo32,
         maml_meta_step_wall_s_second_order_2_threads: so2_wall,
+        maml_meta_step_wall_s_second_order_f32_2_threads: so32_2_wall,
         maml_gflops_second_order: maml_flops / so / 1e9,
+        maml_gflops_second_order_f32: maml_flops / so32 / 1e9,
         repeats,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The figures quoted in the module doc.
+    #[test]
+    fn flop_counts_match_the_doc() {
+        let actor = MlpShape::new(27, &[64, 64, 64], 8);
+        let critic = MlpShape::new(27, &[64, 64, 64], 1);
+        let ppo = 2048.0 * 10.0 * (grad_flops(&actor) + grad_flops(&critic));
+        assert!((ppo / 1e9 - 2.37).abs() < 0.01, "{ppo}");
+        assert_eq!(grad_flops(&actor) / 2.0, 29568.0);
+        assert_eq!(rop_flops(&actor) / 2.0, 55680.0);
+        let maml = 20.0 * 4000.0 * (2.0 * grad_flops(&actor) + rop_flops(&actor));
+        assert!((maml / 1e9 - 18.4).abs() < 0.05, "{maml}");
+    }
 }

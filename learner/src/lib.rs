@@ -12,6 +12,7 @@
 //! - [`batch`]: trajectories to training arrays (validation, normalisation), GAE, the linear
 //!   feature baseline.
 //! - [`sampler`]: the `Sampler` and `EnvDistribution` traits, rollout requests, seed streams.
+//! - [`rop`]: exact Hessian-vector products (Pearlmutter's R-operator) for MAML.
 //! - [`ppo`]: PPO (skills, pre-trained baseline, master).
 //! - [`maml`]: MAML with the meta-gradient through the adaptation (second and first order),
 //!   and meta-test fine-tuning.
@@ -29,10 +30,11 @@ pub mod maml;
 pub mod nn;
 pub mod optim;
 pub mod ppo;
+pub mod rop;
 pub mod sampler;
 pub mod scalar;
 
 pub use error::{LearnerError, Result};
-pub use maml::{Maml, MamlConfig, MamlOrder, MetaTestConfig, meta_test};
+pub use maml::{HvpMethod, Maml, MamlConfig, MamlOrder, MetaTestConfig, meta_test};
 pub use ppo::{Ppo, PpoConfig, PpoMetrics};
 pub use sampler::{EnvDistribution, RolloutRequest, SampleError, Sampler};

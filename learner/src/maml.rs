@@ -10,15 +10,15 @@
 //! the last step back, `H_j` the Hessian of the inner loss at `theta_j` (second order), or with
 //! the `H_j` terms dropped (first order, FOMAML).
 //!
-//! Hessian-vector products: central differences of the (exact, gradient-checked) inner-loss
-//! gradient along the unit direction, `H v = |v| (g(theta + h u) - g(theta - h u)) / 2h`.
-//! Why this and not an R-operator pass: it reuses the one backward pass that the tests check
-//! against finite differences instead of adding a second, tangent-mode implementation of every
-//! layer; in f64 with `h = eps^(1/3)` the truncation and rounding errors are both ~1e-10
-//! relative, far below the Monte-Carlo noise of the gradient (the meta-gradient test holds it to
-//! finite differences of the whole objective at 1e-5). Its cost equals two gradient
-//! evaluations, the same as an R-op pass. MAML therefore defaults to f64 (`Maml<f64>`); in f32
-//! the step must be larger and the product is only approximate.
+//! Hessian-vector products: exact, by Pearlmutter's R-operator ([`crate::rop`]): the tangent of
+//! the inner gradient along `v`, carried through the forward and backward passes the adaptation
+//! step already made (their intermediates stay on the tape), so the product costs about two
+//! gradient passes and has no step size. Central differences of the gradient along the unit
+//! direction, `H v = |v| (g(theta + h u) - g(theta - h u)) / 2h`, remain as
+//! [`HvpMethod::CentralDifferences`] and as the tests' oracle: they need f64 (in f32 the step
+//! must be large and the product is approximate), the R-operator does not, which is what makes
+//! an f32 meta-step exact. Both are checked against finite differences of the whole objective
+//! (relative error < 1e-5 in f64).
 //!
 //! Inner loss: vanilla policy gradient `-mean(log pi(a|s) A)`; advantages from the per-task
 //! linear feature baseline (see [`crate::batch::linear_baseline`] for why), normalised per task.
@@ -37,6 +37,7 @@ use crate::error::{LearnerError, Result, check_counts, check_finite, check_hidde
 use crate::nn::{PolicySpec, PolicyTape, policy_backward, policy_log_prob, to_f32, to_scalar};
 use crate::optim::{Adam, AdamConfig};
 use crate::ppo::mean;
+use crate::rop::{RopScratch, policy_log_prob_hvp};
 use crate::sampler::{EnvDistribution, RolloutRequest, Sampler, stream};
 use crate::scalar::{Scalar, axpy, norm};
 
@@ -48,6 +49,16 @@ pub enum MamlOrder {
     SecondOrder,
     /// FOMAML: the post-adaptation gradient applied to psi.
     FirstOrder,
+}
+
+/// How the second-order meta-gradient forms its Hessian-vector products.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HvpMethod {
+    /// Exact (Pearlmutter's R-operator), any precision.
+    ROperator,
+    /// Central differences of the gradient with step `hvp_step` (f64 only to be accurate).
+    CentralDifferences,
 }
 
 /// MAML hyperparameters; defaults from `spec/algorithms.md` (MAML-RL practice).
@@ -73,7 +84,8 @@ pub struct MamlConfig {
     pub gae_lambda: f64,
     pub normalize_adv: bool,
     pub order: MamlOrder,
-    /// Central-difference step of the Hessian-vector product; None: `eps^(1/3)` of the type.
+    pub hvp: HvpMethod,
+    /// Step of [`HvpMethod::CentralDifferences`]; None: `eps^(1/3)` of the type.
     pub hvp_step: Option<f64>,
     pub normalize_obs: bool,
     pub init_log_std: f64,
@@ -100,6 +112,7 @@ impl Default for MamlConfig {
             gae_lambda: 1.0,
             normalize_adv: true,
             order: MamlOrder::SecondOrder,
+            hvp: HvpMethod::ROperator,
             hvp_step: None,
             normalize_obs: true,
             init_log_std: 0.0,
@@ -142,6 +155,9 @@ pub struct TaskData<T> {
 pub struct Workspace<T> {
     tape: PolicyTape<T>,
     d_logp: Vec<T>,
+    /// The forward and backward pass of each inner step, kept for the R-operator.
+    inner: Vec<PolicyTape<T>>,
+    rop: RopScratch<T>,
 }
 
 /// Inner loss `-mean(logp A)`; adds its gradient to `grad`.
@@ -153,14 +169,25 @@ pub fn pg_loss<T: Scalar>(
     ws: &mut Workspace<T>,
     grad: &mut [T],
 ) -> f64 {
-    let (logp, _) = policy_log_prob(spec, theta, &b.obs, &b.actions, b.n, &mut ws.tape);
+    pg_loss_on(spec, theta, b, adv, &mut ws.tape, &mut ws.d_logp, grad)
+}
+
+/// [`pg_loss`] on a given tape; `d_logp` is left holding the loss's weights `-A / n`.
+fn pg_loss_on<T: Scalar>(
+    spec: &PolicySpec,
+    theta: &[T],
+    b: &Batch<T>,
+    adv: &[T],
+    tape: &mut PolicyTape<T>,
+    d_logp: &mut Vec<T>,
+    grad: &mut [T],
+) -> f64 {
+    let (logp, _) = policy_log_prob(spec, theta, &b.obs, &b.actions, b.n, tape);
     let inv_n = T::from_f64(1.0 / b.n as f64);
     let loss = -logp.iter().zip(adv).map(|(&l, &a)| (l * a).to_f64()).sum::<f64>() / b.n as f64;
-    ws.d_logp.clear();
-    ws.d_logp.extend(adv.iter().map(|&a| -a * inv_n));
-    let d = std::mem::take(&mut ws.d_logp);
-    policy_backward(spec, theta, &mut ws.tape, &d, T::ZERO, grad);
-    ws.d_logp = d;
+    d_logp.clear();
+    d_logp.extend(adv.iter().map(|&a| -a * inv_n));
+    policy_backward(spec, theta, tape, d_logp, T::ZERO, grad);
     loss
 }
 
@@ -267,6 +294,23 @@ pub fn hvp<T: Scalar>(
     out
 }
 
+/// `H v` of the inner loss at `theta`, exact (R-operator): one gradient pass for the primal
+/// quantities, then the tangent pass. [`meta_gradient_with`] reuses the adaptation's pass instead.
+pub fn hvp_exact<T: Scalar>(
+    spec: &PolicySpec,
+    theta: &[T],
+    b: &Batch<T>,
+    adv: &[T],
+    v: &[T],
+    ws: &mut Workspace<T>,
+) -> Vec<T> {
+    let mut g = vec![T::ZERO; theta.len()];
+    pg_loss(spec, theta, b, adv, ws, &mut g);
+    let mut out = vec![T::ZERO; v.len()];
+    policy_log_prob_hvp(spec, theta, &ws.tape, &ws.d_logp, v, &mut ws.rop, &mut out);
+    out
+}
+
 /// The whole meta-objective of one task, `L_out(theta_n(psi))`, for finite-difference checks.
 pub fn meta_objective<T: Scalar>(spec: &PolicySpec, psi: &[T], task: &TaskData<T>, alpha: f64, clip: f64) -> f64 {
     let mut ws = Workspace::default();
@@ -284,7 +328,8 @@ pub struct MetaGradStats {
     pub clip_frac: f64,
 }
 
-/// `d L_out(theta_n(psi)) / d psi` for one task.
+/// `d L_out(theta_n(psi)) / d psi` for one task, with central-difference Hessian-vector
+/// products of step `hvp_step` (the oracle; [`meta_gradient_with`] chooses).
 #[allow(clippy::too_many_arguments)]
 pub fn meta_gradient<T: Scalar>(
     spec: &PolicySpec,
@@ -296,14 +341,48 @@ pub fn meta_gradient<T: Scalar>(
     hvp_step: f64,
     ws: &mut Workspace<T>,
 ) -> (Vec<T>, MetaGradStats) {
-    let thetas = adapt(spec, psi, task, alpha, ws);
+    meta_gradient_with(spec, psi, task, alpha, clip, order, HvpMethod::CentralDifferences, hvp_step, ws)
+}
+
+/// `d L_out(theta_n(psi)) / d psi` for one task; `hvp_step` is read by central differences only.
+#[allow(clippy::too_many_arguments)]
+pub fn meta_gradient_with<T: Scalar>(
+    spec: &PolicySpec,
+    psi: &[T],
+    task: &TaskData<T>,
+    alpha: f64,
+    clip: f64,
+    order: MamlOrder,
+    method: HvpMethod,
+    hvp_step: f64,
+    ws: &mut Workspace<T>,
+) -> (Vec<T>, MetaGradStats) {
+    // The adaptation chain as [`adapt`] computes it, each step's tape kept for the R-operator.
+    let mut thetas = vec![psi.to_vec()];
+    ws.inner.resize_with(task.inner.len(), PolicyTape::new);
+    let mut weights = Vec::with_capacity(task.inner.len());
+    for (j, (b, adv)) in task.inner.iter().enumerate() {
+        let mut g = vec![T::ZERO; psi.len()];
+        pg_loss_on(spec, &thetas[j], b, adv, &mut ws.inner[j], &mut ws.d_logp, &mut g);
+        weights.push(ws.d_logp.clone());
+        let mut next = thetas[j].clone();
+        axpy(T::from_f64(-alpha), &g, &mut next);
+        thetas.push(next);
+    }
     let mut g = vec![T::ZERO; psi.len()];
     let theta_n = thetas.last().expect("the chain starts with psi");
     let (loss, approx_kl, clip_frac) = surrogate_loss(spec, theta_n, &task.outer.0, &task.outer.1, clip, ws, &mut g);
     if order == MamlOrder::SecondOrder {
         // v <- (I - alpha H_j) v, from the last inner step back to the first.
         for (j, (b, adv)) in task.inner.iter().enumerate().rev() {
-            let hv = hvp(spec, &thetas[j], b, adv, &g, hvp_step, ws);
+            let hv = match method {
+                HvpMethod::ROperator => {
+                    let mut hv = vec![T::ZERO; g.len()];
+                    policy_log_prob_hvp(spec, &thetas[j], &ws.inner[j], &weights[j], &g, &mut ws.rop, &mut hv);
+                    hv
+                }
+                HvpMethod::CentralDifferences => hvp(spec, &thetas[j], b, adv, &g, hvp_step, ws),
+            };
             axpy(T::from_f64(-alpha), &hv, &mut g);
         }
     }
@@ -524,8 +603,9 @@ impl<T: Scalar> Maml<T> {
     /// Tasks are split over `threads` but always summed in task order.
     pub fn meta_grad_mean(&self, tasks: &[TaskData<T>]) -> Result<(Vec<T>, MetaGradStats)> {
         let (alpha, clip, order, h) = (self.cfg.inner_lr, self.cfg.clip_coef, self.cfg.order, self.hvp_step());
+        let method = self.cfg.hvp;
         let one = |task: &TaskData<T>, ws: &mut Workspace<T>| {
-            meta_gradient(&self.spec, &self.psi, task, alpha, clip, order, h, ws)
+            meta_gradient_with(&self.spec, &self.psi, task, alpha, clip, order, method, h, ws)
         };
         let per_task: Vec<(Vec<T>, MetaGradStats)> = if self.cfg.threads <= 1 || tasks.len() <= 1 {
             let mut ws = Workspace::default();

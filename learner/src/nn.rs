@@ -15,13 +15,13 @@ use crate::scalar::Scalar;
 /// training loop allocates only when the batch grows.
 #[derive(Debug, Clone, Default)]
 pub struct MlpTape<T> {
-    n: usize,
+    pub(crate) n: usize,
     /// `acts[0]` is the input, `acts[l + 1]` the output of layer `l` (after tanh if hidden).
-    acts: Vec<Vec<T>>,
+    pub(crate) acts: Vec<Vec<T>>,
     /// `dz[l]`: d loss / d pre-activation of layer `l` (`n x n_out`), from the last backward.
-    dz: Vec<Vec<T>>,
+    pub(crate) dz: Vec<Vec<T>>,
     /// `da[l]`, `l >= 1`: d loss / d input of layer `l` (`n x n_in`), before the tanh factor.
-    da: Vec<Vec<T>>,
+    pub(crate) da: Vec<Vec<T>>,
     /// One layer's `W^T` (`n_in x n_out`), so the forward product reads B by rows.
     wt: Vec<T>,
 }
@@ -191,9 +191,9 @@ impl PolicySpec {
 #[derive(Debug, Clone, Default)]
 pub struct PolicyTape<T> {
     pub mlp: MlpTape<T>,
-    actions: Vec<T>,
+    pub(crate) actions: Vec<T>,
     /// Gaussian: `z = (a - mean) / std`; categorical: softmax probabilities (`n x k`).
-    aux: Vec<T>,
+    pub(crate) aux: Vec<T>,
     /// Categorical: per-sample entropy.
     ent: Vec<T>,
     logp: Vec<T>,

@@ -9,7 +9,8 @@ use metahrl_core::rng::Rng;
 use metahrl_core::trajectory::{EpisodeEnd, EpisodeSummary};
 use metahrl_learner::batch::Batch;
 use metahrl_learner::maml::{
-    MamlOrder, TaskData, Workspace, adapt, meta_gradient, meta_objective, pg_loss, surrogate_loss,
+    HvpMethod, MamlOrder, TaskData, Workspace, adapt, hvp, hvp_exact, meta_gradient, meta_gradient_with,
+    meta_objective, pg_loss, surrogate_loss,
 };
 use metahrl_learner::nn::{
     MlpTape, PolicySpec, PolicyTape, mlp_backward, mlp_forward, policy_backward, policy_log_prob,
@@ -241,6 +242,20 @@ fn second_order_meta_gradient_matches_finite_differences_of_the_whole_objective(
         let num = fd(&psi, 1e-5, |p| meta_objective(&spec, p, &task, alpha, clip));
         let e = rel_err(&g, &num);
         assert!(e < 1e-5, "{inner_steps} inner steps: meta-gradient rel err {e}");
+        // The exact R-operator products, the default.
+        let (g_rop, _) = meta_gradient_with(
+            &spec,
+            &psi,
+            &task,
+            alpha,
+            clip,
+            MamlOrder::SecondOrder,
+            HvpMethod::ROperator,
+            0.0,
+            &mut Workspace::default(),
+        );
+        let e = rel_err(&g_rop, &num);
+        assert!(e < 1e-5, "{inner_steps} inner steps: R-operator meta-gradient rel err {e}");
         // The first-order gradient is visibly different (the Hessian term matters here).
         let (fo, _) =
             meta_gradient(&spec, &psi, &task, alpha, clip, MamlOrder::FirstOrder, h, &mut Workspace::default());
@@ -288,4 +303,43 @@ fn first_order_differs_by_exactly_the_hessian_term() {
     let expected: Vec<f64> = hv.iter().map(|x| -alpha * x).collect();
     let e = rel_err(&diff, &expected);
     assert!(e < 1e-5, "so - fo vs -alpha H v: rel err {e}");
+}
+
+/// The R-operator product against central differences of the gradient, both heads, and in f32
+/// against f64 (no step size, so f32 stays close).
+#[test]
+fn r_operator_hessian_vector_product_matches_central_differences() {
+    for (head, seed) in [(Head::Gaussian { act_dim: 3 }, 30), (Head::Categorical { n: 3 }, 31)] {
+        let spec = PolicySpec { shape: MlpShape::new(4, &[6, 5], 3), head };
+        let mut rng = Rng::new(seed);
+        let theta = randv(&mut rng, spec.n_params(), 0.6);
+        let mut b = random_batch(&mut rng, 16, 4, spec.action_width());
+        if let Head::Categorical { n } = head {
+            b.actions = (0..16).map(|i| (i % n) as f64).collect();
+        }
+        let adv = randv(&mut rng, 16, 1.0);
+        let v = randv(&mut rng, spec.n_params(), 1.0);
+        let mut ws = Workspace::default();
+        let exact = hvp_exact(&spec, &theta, &b, &adv, &v, &mut ws);
+        let oracle = hvp(&spec, &theta, &b, &adv, &v, f64::EPSILON.cbrt(), &mut ws);
+        let e = rel_err(&exact, &oracle);
+        assert!(e < 1e-7, "{head:?}: R-operator vs central differences rel err {e}");
+
+        let f = |x: &[f64]| x.iter().map(|&y| y as f32).collect::<Vec<f32>>();
+        let b32 = Batch::<f32> {
+            n: b.n,
+            obs_dim: b.obs_dim,
+            obs: f(&b.obs),
+            actions: f(&b.actions),
+            old_log_probs: f(&b.old_log_probs),
+            rewards: b.rewards.clone(),
+            values: b.values.clone(),
+            episodes: b.episodes.clone(),
+            episode_returns: vec![],
+        };
+        let hv32 = hvp_exact(&spec, &f(&theta), &b32, &f(&adv), &f(&v), &mut Workspace::default());
+        let hv32: Vec<f64> = hv32.iter().map(|&x| x as f64).collect();
+        let e = rel_err(&hv32, &exact);
+        assert!(e < 1e-4, "{head:?}: f32 R-operator vs f64 rel err {e}");
+    }
 }
