@@ -33,6 +33,9 @@ x-service: &service
   init: true
   stop_signal: SIGTERM
   env_file: metahrl.env
+  environment:
+    # Plain log lines for `docker logs` and log shippers (tracing-subscriber honours NO_COLOR).
+    NO_COLOR: "1"
   restart: unless-stopped
 
 services:

@@ -45,9 +45,12 @@ cleanup_stack() {
 on_exit() {
   local rc=$?
   if [ "$rc" != 0 ]; then
-    for s in coordinator learner actor; do
-      log "logs of ${stack}_$s (last 30 lines):"
-      docker service logs --no-task-ids --tail 30 "${stack}_$s" >&2 2>/dev/null || true
+    # The containers' own logs: they outlive failed tasks until stack rm, unlike what
+    # `docker service logs` shows of a service whose tasks keep being replaced.
+    local c
+    for c in $(docker ps -aq --filter "label=com.docker.stack.namespace=$stack" | head -n 6); do
+      log "logs of $(docker inspect -f '{{.Name}}' "$c") (last 15 lines):"
+      docker logs --tail 15 "$c" >&2 2>&1 || true
     done
   fi
   cleanup_stack
@@ -90,6 +93,10 @@ replicas_running() {
       [ "$(docker inspect -f '{{if .State.Health}}{{.State.Health.Status}}{{else}}none{{end}}' "$c")" = healthy ] && got=$((got + 1))
     done
     [ "$got" -ge "$n" ] && return 0
+    # A task that keeps failing will not become healthy: stop waiting after three.
+    if [ "$(docker service ps --format '{{.CurrentState}}' "$svc" | grep -cE '^(Failed|Rejected)')" -ge 3 ]; then
+      die "$svc: tasks keep failing: $(docker service ps --no-trunc --format '{{.CurrentState}} {{.Error}}' "$svc" | head -3)"
+    fi
     [ $((SECONDS - start)) -lt "$timeout" ] \
       || die "$svc: $got of $n tasks healthy after ${timeout}s: $(docker service ps --no-trunc --format '{{.CurrentState}} {{.Error}}' "$svc" | head -5)"
     sleep 2
