@@ -1,3 +1,4 @@
+# shellcheck shell=bash
 # Helpers shared by deploy/test.sh, deploy/scale-bench.sh and deploy/swarm-test.sh; sourced, not
 # run. Every helper fails loudly (die) with what it waited for and what it saw instead.
 

@@ -48,14 +48,14 @@ results=()
 for n in $COUNTS; do
   current="metahrl-bench-$run_id-$n"
   log "$n actor(s), transport $METAHRL_ACTOR_TRANSPORT"
-  compose "$current" up -d --scale "actor=$n" >/dev/null 2>&1 || die "compose up failed for $current"
+  out="$(compose "$current" up -d --scale "actor=$n" 2>&1)" || die "compose up failed for $current: $out"
   wait_project_healthy "$current" 180
   addr="$(api_addr "$current")"
   wait_api "$addr" 60
   job="$(submit_job "$addr" "$JOB_FILE")"
   t0=$SECONDS rates=() peak=0 steps=0
   while :; do
-    read -r status stage unit uidx iter steps rate < <(job_state "$addr" "$job") || die "GetJob $job failed"
+    read -r status _ _ _ _ steps rate < <(job_state "$addr" "$job") || die "GetJob $job failed"
     case "$status" in
       succeeded) break ;;
       failed|cancelled) die "$n actors: job $job ended $status: $(rpc "$addr" GetJob "{\"job_id\":\"$job\"}" | json_get error)" ;;

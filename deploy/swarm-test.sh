@@ -30,8 +30,7 @@ stack_containers() { docker ps -aq --filter "label=com.docker.stack.namespace=$s
 cleanup_stack() {
   docker stack rm "$stack" >/dev/null 2>&1 || true
   # stack rm returns before the tasks are gone, and a volume in use cannot be removed.
-  local i
-  for i in $(seq 60); do
+  for _ in $(seq 60); do
     [ -z "$(stack_containers)" ] && [ -z "$(docker network ls -q --filter "label=com.docker.stack.namespace=$stack")" ] && break
     sleep 1
   done
@@ -77,11 +76,14 @@ esac
 
 # Free host ports picked here: with empty ones (as deploy/test.sh uses) stack deploy keeps only
 # one port per service.
-export METAHRL_API_PORT="$(free_port)" METAHRL_LEARNER_PORT="$(free_port)" METAHRL_ACTOR_PORT="$(free_port)"
-export METAHRL_COORDINATOR_METRICS_PORT="$(free_port)" METAHRL_LEARNER_METRICS_PORT="$(free_port)"
+for var in METAHRL_API_PORT METAHRL_LEARNER_PORT METAHRL_ACTOR_PORT METAHRL_COORDINATOR_METRICS_PORT \
+           METAHRL_LEARNER_METRICS_PORT; do
+  port="$(free_port)" || die "no free port for $var"
+  export "$var=$port"
+done
 export METAHRL_ACTORS=2
-docker stack deploy -c "$deploy_dir/docker-compose.yml" -c "$deploy_dir/stack.yml" "$stack" >/dev/null 2>&1 \
-  || { docker stack deploy -c "$deploy_dir/docker-compose.yml" -c "$deploy_dir/stack.yml" "$stack" >&2 || true; die "docker stack deploy failed"; }
+out="$(docker stack deploy -c "$deploy_dir/docker-compose.yml" -c "$deploy_dir/stack.yml" "$stack" 2>&1)" \
+  || die "docker stack deploy failed: $out"
 pass "stack $stack deployed"
 
 # replicas_running SERVICE N TIMEOUT_S: until N tasks of the service run and are healthy.
@@ -116,7 +118,7 @@ pass "grpcurl list through the ingress at $addr"
 job="$(submit_job "$addr" "$JOB_FILE")"
 t_job=$SECONDS scaled=0
 while :; do
-  read -r status stage unit uidx iter steps rate < <(job_state "$addr" "$job") || die "GetJob $job failed"
+  read -r status _ unit _ _ steps _ < <(job_state "$addr" "$job") || die "GetJob $job failed"
   case "$status" in
     succeeded) break ;;
     failed|cancelled) die "job $job ended $status: $(rpc "$addr" GetJob "{\"job_id\":\"$job\"}" | json_get error)" ;;

@@ -81,7 +81,7 @@ container_exit_codes() {
 # stop_and_clean PROJECT SKIP_CONTAINER: SIGTERM stop, every container exits 0; then down -v
 # and nothing of the project left on the host.
 stop_and_clean() {
-  local p="$1" skip="${2:-}" t line name status code
+  local p="$1" skip="${2:-}" t name status code
   t=$SECONDS
   compose "$p" stop >/dev/null 2>&1 || die "compose stop failed for $p"
   while read -r name status code; do
@@ -113,8 +113,8 @@ run_job() {
   live_projects+=("$p")
   export METAHRL_ACTOR_TRANSPORT="$transport"
   log "[$name] compose up: $actors actor(s), transport $transport, project $p"
-  compose "$p" up -d --scale "actor=$actors" >/dev/null 2>&1 \
-    || { compose "$p" up -d --scale "actor=$actors" >&2 || true; die "compose up failed for $p"; }
+  local out
+  out="$(compose "$p" up -d --scale "actor=$actors" 2>&1)" || die "compose up failed for $p: $out"
   wait_project_healthy "$p" 120
   pass "[$name] all $((actors + 2)) containers healthy"
 
@@ -149,8 +149,8 @@ run_job() {
       case "$phase" in
         0) # Work is flowing: add three actors while it runs.
           if [ "$steps" -gt 0 ]; then
-            compose "$p" up -d --no-recreate --scale actor=4 actor >/dev/null 2>&1 \
-              || die "[$name] scaling to 4 actors failed"
+            out="$(compose "$p" up -d --no-recreate --scale actor=4 actor 2>&1)" \
+              || die "[$name] scaling to 4 actors failed: $out"
             for c in $(compose "$p" ps -q actor); do wait_healthy "$c" 60; done
             [ "$(compose "$p" ps -q actor | wc -l)" -eq 4 ] || die "[$name] not 4 actor containers after --scale actor=4"
             pass "[$name] scaled to 4 actors mid-job (at $steps env steps)"
