@@ -36,20 +36,7 @@ impl Sampler for LocalSampler {
     type Env = AntEnv;
 
     fn sample(&mut self, requests: &[RolloutRequest<AntEnv>]) -> Result<Vec<Trajectory>, SampleError> {
-        let tasks: Vec<RolloutTask> = requests
-            .iter()
-            .zip(0u64..)
-            .map(|(r, task_id)| RolloutTask {
-                task_id,
-                seed: r.seed,
-                env: r.env.config,
-                kind: r.env.kind.clone(),
-                policy: r.policy.clone(),
-                length: r.length,
-                max_episode_steps: r.env.max_episode_steps,
-                deterministic: r.deterministic,
-            })
-            .collect();
+        let tasks: Vec<RolloutTask> = requests.iter().zip(0u64..).map(|(r, task_id)| task(r, task_id)).collect();
         let mut out = Vec::with_capacity(tasks.len());
         for (task, result) in tasks.iter().zip(rollout::run_batch(&tasks, self.threads)) {
             let traj = result.map_err(|e| SampleError(format!("task {}: {e}", task.task_id)))?;
@@ -57,6 +44,59 @@ impl Sampler for LocalSampler {
             out.push(traj);
         }
         Ok(out)
+    }
+}
+
+/// Runs rollouts on the actor pool: actors in other processes (or hosts) attach to the pool's
+/// gateway and pull the tasks. Task ids keep growing across calls, so an actor's late answer
+/// to an earlier batch can never be mistaken for one of the current batch.
+pub struct PoolSampler {
+    pool: metahrl_actor::pool::Pool,
+    runtime: tokio::runtime::Handle,
+    next_task: u64,
+}
+
+impl PoolSampler {
+    /// `runtime` drives the pool; `sample` blocks on it, so call it from a blocking thread.
+    pub fn new(pool: metahrl_actor::pool::Pool, runtime: tokio::runtime::Handle) -> Self {
+        PoolSampler { pool, runtime, next_task: 0 }
+    }
+}
+
+impl Sampler for PoolSampler {
+    type Env = AntEnv;
+
+    fn sample(&mut self, requests: &[RolloutRequest<AntEnv>]) -> Result<Vec<Trajectory>, SampleError> {
+        let first = self.next_task;
+        self.next_task += requests.len() as u64;
+        let tasks = requests.iter().zip(first..).map(|(r, task_id)| task(r, task_id)).collect();
+        self.runtime.block_on(self.pool.run(tasks)).map_err(|e| SampleError(e.to_string()))
+    }
+}
+
+impl crate::ant_trainer::AntSampler for PoolSampler {
+    fn pool_stats(&self) -> Option<crate::trainer::PoolStats> {
+        let c = self.pool.counters();
+        Some(crate::trainer::PoolStats {
+            queue_depth: 0,
+            actors_alive: self.pool.actors().len() as u64,
+            tasks_reissued: c.tasks_reissued,
+            // Every task carries the policy it must run, so no actor ever acts on an old one.
+            policy_version_lag: 0,
+        })
+    }
+}
+
+fn task(r: &RolloutRequest<AntEnv>, task_id: u64) -> RolloutTask {
+    RolloutTask {
+        task_id,
+        seed: r.seed,
+        env: r.env.config,
+        kind: r.env.kind.clone(),
+        policy: r.policy.clone(),
+        length: r.length,
+        max_episode_steps: r.env.max_episode_steps,
+        deterministic: r.deterministic,
     }
 }
 

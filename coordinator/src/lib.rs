@@ -16,10 +16,14 @@
 //! The job type itself ([`JobSpec`]) and its wire conversion live in `metahrl_proto::job`.
 
 pub mod ant;
+pub mod ant_trainer;
 pub mod auth;
+pub mod embedded;
 pub mod hub;
 pub mod pipeline;
 pub mod plot;
+pub mod policy_file;
+pub mod remote;
 pub mod report;
 pub mod results;
 pub mod service;

@@ -142,7 +142,7 @@ impl JobDirs {
     }
 
     pub fn skill_policy(&self, skill: SkillDirection, init: Init) -> PathBuf {
-        self.root.join("policies").join("skills").join(format!("{}__{}.bin", skill_file(skill), init.name()))
+        self.root.join("policies").join("skills").join(format!("{}__{}.safetensors", skill_file(skill), init.name()))
     }
 
     fn master_dir(&self, setting: Preset, init: Init) -> PathBuf {
@@ -150,11 +150,11 @@ impl JobDirs {
     }
 
     pub fn fine_tuned_skill(&self, setting: Preset, init: Init, skill: SkillDirection) -> PathBuf {
-        self.master_dir(setting, init).join(format!("skill_{}.bin", skill_file(skill)))
+        self.master_dir(setting, init).join(format!("skill_{}.safetensors", skill_file(skill)))
     }
 
     pub fn master_policy(&self, setting: Preset, init: Init) -> PathBuf {
-        self.master_dir(setting, init).join("master.bin")
+        self.master_dir(setting, init).join("master.safetensors")
     }
 
     pub fn checkpoint(&self, unit: &Unit) -> PathBuf {
@@ -270,6 +270,10 @@ impl Context for UnitContext<'_> {
             .map_err(|e| TrainError::Failed(format!("recording progress: {e}")))?;
         self.pipeline.hub.publish(&record);
         if self.stop.stop_requested() { Err(TrainError::Stopped) } else { Ok(()) }
+    }
+
+    fn stop_requested(&self) -> bool {
+        self.stop.stop_requested()
     }
 
     fn save_checkpoint(&mut self, iteration: u64, state: &[u8]) -> Result<(), TrainError> {

@@ -67,8 +67,31 @@ pub fn job_message(r: &JobRecord, artifacts_dir: String) -> pb::Job {
 }
 
 pub fn results_message(r: &JobRecord) -> pb::JobResults {
+    let mut m = tables_message(r);
+    m.results_digest = results_digest(&m);
+    m.job_id = r.id.clone();
+    m.status = r.status.name().to_owned();
+    m
+}
+
+/// The digest of the tables alone (not the job id or status): prost encodes fields in number
+/// order and floats bit for bit, so equal tables give equal bytes.
+pub fn results_digest(m: &pb::JobResults) -> String {
+    use prost::Message as _;
+    use sha2::Digest as _;
+    let tables = pb::JobResults {
+        table1: m.table1.clone(),
+        figure2: m.figure2.clone(),
+        table2: m.table2.clone(),
+        ..Default::default()
+    };
+    sha2::Sha256::digest(tables.encode_to_vec()).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn tables_message(r: &JobRecord) -> pb::JobResults {
     let res = &r.results;
     pb::JobResults {
+        results_digest: String::new(),
         job_id: r.id.clone(),
         status: r.status.name().to_owned(),
         table1: res

@@ -39,7 +39,7 @@ pub enum SkillMethod {
 }
 
 /// Train one skill: MAML for `iterations` meta-iterations, or PPO for `iterations` updates.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SkillTraining {
     pub skill: SkillDirection,
     pub method: SkillMethod,
@@ -53,7 +53,7 @@ pub struct SkillTraining {
 }
 
 /// Meta-test one initialisation of one skill on one preset (Table 1, Figure 2).
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MetaTest {
     pub skill: SkillDirection,
     pub init: Init,
@@ -78,7 +78,7 @@ pub struct MetaTestOutcome {
 }
 
 /// Fine-tune the four skills on a maze setting, freeze them, train the master (Algorithm 2).
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MasterTraining {
     pub setting: Preset,
     pub env: EnvConfig,
@@ -93,7 +93,7 @@ pub struct MasterTraining {
 }
 
 /// Run the master with its frozen skills on the maze (Table 2).
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvaluateMaster {
     pub setting: Preset,
     pub env: EnvConfig,
@@ -138,6 +138,8 @@ pub struct Progress {
 pub trait Context {
     /// Records a step durably and returns [`TrainError::Stopped`] if the unit must stop now.
     fn report(&mut self, progress: Progress) -> Result<(), TrainError>;
+    /// Whether the unit must stop (cancel or shutdown), without recording anything.
+    fn stop_requested(&self) -> bool;
     /// Saves the unit's resumable state atomically, replacing the previous checkpoint. The
     /// bytes must include everything that matters (weights, optimiser, normaliser, RNG).
     fn save_checkpoint(&mut self, iteration: u64, state: &[u8]) -> Result<(), TrainError>;
@@ -151,4 +153,70 @@ pub trait Trainer: Send + Sync + 'static {
     fn meta_test(&self, job: &MetaTest, ctx: &mut dyn Context) -> Result<MetaTestOutcome, TrainError>;
     fn train_master(&self, job: &MasterTraining, ctx: &mut dyn Context) -> Result<(), TrainError>;
     fn evaluate_master(&self, job: &EvaluateMaster, ctx: &mut dyn Context) -> Result<EvaluationOutcome, TrainError>;
+}
+
+/// One unit's work as a value, for a trainer in another process (see [`crate::remote`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum UnitRequest {
+    TrainSkill(SkillTraining),
+    MetaTest(MetaTest),
+    Master(MasterTraining),
+    Evaluate(EvaluateMaster),
+}
+
+/// What a unit returns.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum UnitOutcome {
+    Done,
+    MetaTest(MetaTestOutcome),
+    Evaluate(EvaluationOutcome),
+}
+
+impl UnitRequest {
+    /// The files the unit reads (written by earlier units).
+    pub fn inputs(&self) -> Vec<&PathBuf> {
+        match self {
+            UnitRequest::TrainSkill(_) => Vec::new(),
+            UnitRequest::MetaTest(j) => vec![&j.initial],
+            UnitRequest::Master(j) => j.skills.iter().collect(),
+            UnitRequest::Evaluate(j) => j.skills.iter().chain([&j.master]).collect(),
+        }
+    }
+
+    /// The files the unit writes.
+    pub fn outputs(&self) -> Vec<&PathBuf> {
+        match self {
+            UnitRequest::TrainSkill(j) => vec![&j.output],
+            UnitRequest::MetaTest(_) | UnitRequest::Evaluate(_) => Vec::new(),
+            UnitRequest::Master(j) => j.fine_tuned.iter().chain([&j.master]).collect(),
+        }
+    }
+
+    /// Every path, inputs and outputs, for rewriting into another file system.
+    pub fn paths_mut(&mut self) -> Vec<&mut PathBuf> {
+        match self {
+            UnitRequest::TrainSkill(j) => vec![&mut j.output],
+            UnitRequest::MetaTest(j) => vec![&mut j.initial],
+            UnitRequest::Master(j) => {
+                j.skills.iter_mut().chain(j.fine_tuned.iter_mut()).chain([&mut j.master]).collect()
+            }
+            UnitRequest::Evaluate(j) => j.skills.iter_mut().chain([&mut j.master]).collect(),
+        }
+    }
+
+    /// Runs the unit on `trainer`.
+    pub fn run(&self, trainer: &dyn Trainer, ctx: &mut dyn Context) -> Result<UnitOutcome, TrainError> {
+        Ok(match self {
+            UnitRequest::TrainSkill(j) => {
+                trainer.train_skill(j, ctx)?;
+                UnitOutcome::Done
+            }
+            UnitRequest::MetaTest(j) => UnitOutcome::MetaTest(trainer.meta_test(j, ctx)?),
+            UnitRequest::Master(j) => {
+                trainer.train_master(j, ctx)?;
+                UnitOutcome::Done
+            }
+            UnitRequest::Evaluate(j) => UnitOutcome::Evaluate(trainer.evaluate_master(j, ctx)?),
+        })
+    }
 }

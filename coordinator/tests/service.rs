@@ -239,7 +239,8 @@ async fn restart_mid_job_resumes_and_matches_an_undisturbed_run() {
     assert!(resumed_iterations <= full_iterations + 2 * 2, "{resumed_iterations} vs {full_iterations}");
     // The policies on disk are the same bytes.
     let policy = |d: &std::path::Path| {
-        std::fs::read(d.join("jobs").join(&id).join("policies/master/difficult__pretrained/master.bin")).unwrap()
+        std::fs::read(d.join("jobs").join(&id).join("policies/master/difficult__pretrained/master.safetensors"))
+            .unwrap()
     };
     assert_eq!(policy(dir_a.path()), policy(dir_b.path()));
     drop(c);
