@@ -8,19 +8,45 @@ use metahrl_actor::transport::TransportKind;
 
 #[derive(Args, Debug)]
 pub struct RunArgs {
-    /// Job file (JSON JobSpec) or the name of a preset under `presets/` (`quick`, `paper`).
+    /// A built-in job preset (`quick`, `paper`) or a job file: a JSON JobSpec, or a SubmitJob
+    /// body (`{"spec": {...}}` or `{"preset": "quick"}`) as in `examples/`.
     #[arg(long, default_value = "quick")]
     pub job: String,
-    /// Where the job's artifacts (checkpoints, metrics, plots, report) go.
+    /// Database and per-job artifacts (checkpoints, metrics, plots, report). Running again on
+    /// the same directory resumes the unfinished job of the same spec.
     #[arg(long, default_value = "artifacts")]
     pub artifacts: PathBuf,
+    /// Rollout worker threads [default: the number of cores].
+    #[arg(long)]
+    pub threads: Option<usize>,
 }
 
 #[derive(Args, Debug)]
-pub struct ServiceArgs {
-    /// Service configuration file (TOML).
+pub struct LearnerArgs {
+    /// The learner service (`metahrl.v1.Learner`) the coordinator drives.
+    #[arg(long, default_value = "127.0.0.1:50052")]
+    pub listen: std::net::SocketAddr,
+    /// The actor gateway (`metahrl.v1.ActorGateway`) actors attach to.
+    #[arg(long, default_value = "127.0.0.1:50061")]
+    pub actor_listen: std::net::SocketAddr,
+    /// Prometheus `/metrics` listen address (plain HTTP); none = no endpoint.
     #[arg(long)]
-    pub config: Option<PathBuf>,
+    pub metrics_listen: Option<std::net::SocketAddr>,
+    /// Scratch space for the unit in progress (the learner keeps no state that matters).
+    #[arg(long, default_value = "learner-scratch")]
+    pub data_dir: PathBuf,
+    /// Bearer token the coordinator presents.
+    #[arg(long, env = "METAHRL_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// Token actors present [default: the same as --token].
+    #[arg(long, env = "METAHRL_ACTOR_TOKEN", hide_env_values = true)]
+    pub actor_token: Option<String>,
+    /// Serve both the learner API and the actor gateway without authentication.
+    #[arg(long)]
+    pub no_auth: bool,
+    /// Sample on this many threads in this process instead of through actors (0 = actors).
+    #[arg(long, default_value_t = 0)]
+    pub local_workers: usize,
 }
 
 #[derive(Args, Debug)]
@@ -44,6 +70,15 @@ pub struct CoordinatorArgs {
     /// Serve the job API without authentication.
     #[arg(long)]
     pub no_auth: bool,
+    /// The learner service (`http://host:50052`); absent = train in this process.
+    #[arg(long)]
+    pub learner: Option<String>,
+    /// Token for the learner [default: the job API's token].
+    #[arg(long, env = "METAHRL_LEARNER_TOKEN", hide_env_values = true)]
+    pub learner_token: Option<String>,
+    /// Rollout threads when training in this process [default: the number of cores].
+    #[arg(long)]
+    pub local_workers: Option<usize>,
 }
 
 #[derive(Args, Debug)]
@@ -246,8 +281,190 @@ pub fn not_yet(what: &str, arrives_with: &str, _args: &impl std::fmt::Debug) -> 
     bail!("`metahrl {what}` is not implemented yet: it arrives with {arrives_with}")
 }
 
+fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// A preset name, or a job file in any of the forms `examples/` and `presets/` use.
+fn load_job(job: &str) -> Result<metahrl_coordinator::JobSpec> {
+    use anyhow::Context as _;
+    if !job.ends_with(".json") && !std::path::Path::new(job).exists() {
+        return metahrl_coordinator::builtin_preset(job).map_err(|e| anyhow::anyhow!("--job: {e}"));
+    }
+    let text = std::fs::read_to_string(job).with_context(|| format!("reading {job}"))?;
+    let value: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("parsing {job}"))?;
+    let spec_text = match (value.get("spec"), value.get("preset")) {
+        (Some(spec), None) => spec.to_string(),
+        (None, Some(serde_json::Value::String(name))) => {
+            return metahrl_coordinator::builtin_preset(name).map_err(|e| anyhow::anyhow!("{job}: {e}"));
+        }
+        (None, None) => text,
+        _ => bail!("{job}: give either `spec` or `preset`, not both"),
+    };
+    metahrl_coordinator::JobSpec::from_json(&spec_text).map_err(|e| anyhow::anyhow!("{job}: {e}"))
+}
+
+/// The terminal progress line of `metahrl run`: stage, unit, iterations, env steps/s, ETA.
+struct ProgressLine {
+    planned: u64,
+    started: std::time::Instant,
+    first_steps: Option<u64>,
+    last_draw: Option<std::time::Instant>,
+    tty: bool,
+}
+
+fn human(n: f64) -> String {
+    match n {
+        n if n >= 1e6 => format!("{:.2}M", n / 1e6),
+        n if n >= 1e3 => format!("{:.1}k", n / 1e3),
+        n => format!("{n:.0}"),
+    }
+}
+
+fn clock(s: f64) -> String {
+    let s = s.max(0.0) as u64;
+    format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
+}
+
+impl ProgressLine {
+    fn update(&mut self, r: &metahrl_coordinator::store::JobRecord) {
+        use std::io::Write as _;
+        let now = std::time::Instant::now();
+        // A terminal gets 5 redraws a second; a log file one line every 15 s.
+        let every = if self.tty { 0.2 } else { 15.0 };
+        if self.last_draw.is_some_and(|t| now.duration_since(t).as_secs_f64() < every) && !r.status.is_terminal() {
+            return;
+        }
+        self.last_draw = Some(now);
+        let p = &r.progress;
+        let first = *self.first_steps.get_or_insert(p.env_steps);
+        let elapsed = now.duration_since(self.started).as_secs_f64();
+        let rate = if elapsed > 1.0 { p.env_steps.saturating_sub(first) as f64 / elapsed } else { 0.0 };
+        let eta = if rate > 0.0 { clock(self.planned.saturating_sub(p.env_steps) as f64 / rate) } else { "-".into() };
+        let line = format!(
+            "[{}] unit {}/{} {} | iter {}/{} | {}/{} env steps | {} steps/s | elapsed {} | ETA {}",
+            if p.stage.is_empty() { r.status.name() } else { &p.stage },
+            (p.unit_index + 1).min(p.units_total.max(1)),
+            p.units_total,
+            p.unit,
+            p.iteration,
+            p.iterations_total,
+            human(p.env_steps as f64),
+            human(self.planned as f64),
+            human(rate),
+            clock(elapsed),
+            eta,
+        );
+        let mut err = std::io::stderr().lock();
+        if self.tty {
+            let _ = write!(err, "\r\x1b[2K{line}");
+        } else {
+            let _ = writeln!(err, "{line}");
+        }
+        let _ = err.flush();
+    }
+}
+
 pub fn run(args: RunArgs) -> Result<()> {
-    not_yet("run", "the coordinator issue (#6)", &args)
+    use anyhow::Context as _;
+    use std::io::IsTerminal as _;
+    let spec = load_job(&args.job)?;
+    let threads = args.threads.unwrap_or_else(cores).max(1);
+    let planned = spec.planned_env_steps().total;
+    let sampler = metahrl_coordinator::ant::LocalSampler::new(threads);
+    let trainer = metahrl_coordinator::ant_trainer::AntTrainer::new(sampler, args.artifacts.join("scratch"));
+    eprintln!(
+        "metahrl run: job {:?}, {} units, {} planned env steps, {threads} rollout threads, artifacts in {}",
+        spec.name,
+        metahrl_coordinator::pipeline::plan(&spec).len(),
+        human(planned as f64),
+        args.artifacts.display()
+    );
+    let started = std::time::Instant::now();
+    let mut line =
+        ProgressLine { planned, started, first_steps: None, last_draw: None, tty: std::io::stderr().is_terminal() };
+    let rt = tokio::runtime::Runtime::new().context("starting the tokio runtime")?;
+    let result = rt.block_on(metahrl_coordinator::embedded::run(
+        spec,
+        args.artifacts.clone(),
+        trainer,
+        shutdown_signal(),
+        |r| line.update(r),
+    ));
+    eprintln!();
+    let (record, dir) = result?;
+    let wall = started.elapsed().as_secs_f64();
+    println!("job {} {} in {} (wall {wall:.0} s)", record.id, record.status.name(), clock(wall));
+    println!("results_digest: {}", metahrl_coordinator::service::results_message(&record).results_digest);
+    println!("report: {}", dir.join("report.md").display());
+    if let Ok(report) = std::fs::read_to_string(dir.join("report.md")) {
+        println!("\n{report}");
+    }
+    match record.status {
+        metahrl_coordinator::store::JobStatus::Succeeded => Ok(()),
+        s => bail!("job {} ended {}: {}", record.id, s.name(), record.error.as_deref().unwrap_or("no error recorded")),
+    }
+}
+
+pub fn learner(args: LearnerArgs) -> Result<()> {
+    use anyhow::Context as _;
+    use metahrl_coordinator::ant_trainer::AntTrainer;
+    use metahrl_coordinator::auth::Auth;
+    let auth = match (&args.token, args.no_auth) {
+        (Some(t), false) if !t.trim().is_empty() => Auth::Token(t.clone()),
+        (None, true) => Auth::Disabled,
+        (Some(_), true) => bail!("--token and --no-auth: choose one"),
+        _ => bail!("--token (or METAHRL_TOKEN) is required unless --no-auth"),
+    };
+    let rt = tokio::runtime::Runtime::new().context("starting the tokio runtime")?;
+    rt.block_on(async move {
+        let listener =
+            tokio::net::TcpListener::bind(args.listen).await.with_context(|| format!("binding {}", args.listen))?;
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+            let _ = rx.wait_for(|s| *s).await;
+        };
+        let scratch = args.data_dir.clone();
+        let mut tasks = Vec::new();
+        let trainer: std::sync::Arc<dyn metahrl_coordinator::Trainer> = if args.local_workers > 0 {
+            AntTrainer::new(metahrl_coordinator::ant::LocalSampler::new(args.local_workers), scratch.clone())
+        } else {
+            let pool_config = metahrl_actor::pool::PoolConfig {
+                token: if args.no_auth { None } else { args.actor_token.clone().or(args.token.clone()) },
+                auth_disabled: args.no_auth,
+                ..Default::default()
+            };
+            let pool = metahrl_actor::pool::Pool::new(pool_config)?;
+            let actor_listener = tokio::net::TcpListener::bind(args.actor_listen)
+                .await
+                .with_context(|| format!("binding {}", args.actor_listen))?;
+            tracing::info!(addr = %args.actor_listen, "actor gateway listening");
+            let (p, rx) = (pool.clone(), stop_rx.clone());
+            tasks.push(tokio::spawn(async move {
+                if let Err(e) = p.serve(actor_listener, stopped(rx)).await {
+                    tracing::error!(error = %e, "actor gateway stopped");
+                }
+            }));
+            let sampler = metahrl_coordinator::ant::PoolSampler::new(pool, tokio::runtime::Handle::current());
+            AntTrainer::new(sampler, scratch.clone())
+        };
+        let service = metahrl_coordinator::remote::LearnerService::new(trainer, scratch);
+        if let Some(addr) = args.metrics_listen {
+            let l = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))?;
+            let (t, rx) = (service.telemetry.clone(), stop_rx.clone());
+            tasks.push(tokio::spawn(metahrl_coordinator::telemetry::serve_metrics(l, t, stopped(rx))));
+        }
+        let shutdown = async move {
+            shutdown_signal().await;
+            tracing::info!("shutdown signal: stopping");
+            let _ = stop_tx.send(true);
+        };
+        metahrl_coordinator::remote::serve_learner(service, auth, listener, shutdown).await?;
+        for t in tasks {
+            let _ = t.await;
+        }
+        Ok(())
+    })
 }
 
 /// Resolves when SIGINT or SIGTERM arrives.
@@ -305,9 +522,22 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
             Some(a) => Some(tokio::net::TcpListener::bind(a).await.with_context(|| format!("binding {a}"))?),
             None => None,
         };
-        // Until the learner and actors plug in, jobs are accepted and stored but every unit
-        // fails with a message saying so.
-        let trainer = std::sync::Arc::new(metahrl_coordinator::UnavailableTrainer);
+        let trainer: std::sync::Arc<dyn metahrl_coordinator::Trainer> = match &args.learner {
+            Some(url) => {
+                let token = args.learner_token.clone().or(config.token.clone());
+                let remote = metahrl_coordinator::remote::RemoteTrainer::new(
+                    url.clone(),
+                    token,
+                    tokio::runtime::Handle::current(),
+                );
+                std::sync::Arc::new(remote)
+            }
+            None => {
+                let threads = args.local_workers.unwrap_or_else(cores).max(1);
+                let sampler = metahrl_coordinator::ant::LocalSampler::new(threads);
+                metahrl_coordinator::ant_trainer::AntTrainer::new(sampler, config.data_dir.join("scratch"))
+            }
+        };
         metahrl_coordinator::run(config, listener, metrics, trainer, shutdown_signal()).await?;
         Ok(())
     })
@@ -351,7 +581,7 @@ pub fn bench(args: BenchArgs) -> Result<()> {
             Ok(())
         }
         Bench::Learner(_) => {
-            let report = metahrl_learner::bench::run(3)?;
+            let report = metahrl_learner::bench::run(5)?;
             println!("{}", serde_json::to_string(&report)?);
             Ok(())
         }

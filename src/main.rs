@@ -27,7 +27,7 @@ enum Command {
     /// Serve the job API (gRPC `metahrl.v1.Coordinator`).
     Coordinator(cli::CoordinatorArgs),
     /// Serve the learner, driven by a coordinator.
-    Learner(cli::ServiceArgs),
+    Learner(cli::LearnerArgs),
     /// Run an actor: pull rollout tasks, stream trajectories back.
     Actor(cli::ActorArgs),
     /// Render the ant in a configuration, or a maze with a path, to PNG.
@@ -42,7 +42,7 @@ fn main() -> Result<()> {
     match args.command {
         Command::Run(a) => cli::run(a),
         Command::Coordinator(a) => cli::coordinator(a),
-        Command::Learner(a) => cli::not_yet("learner", "the coordinator issue (#6)", &a),
+        Command::Learner(a) => cli::learner(a),
         Command::Actor(a) => cli::actor(a),
         Command::Render(a) => cli::render(a),
         Command::Bench(a) => cli::bench(a),

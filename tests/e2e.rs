@@ -1,0 +1,302 @@
+//! The product end to end, as processes: `metahrl coordinator`, `metahrl learner` and two
+//! `metahrl actor`s on ephemeral loopback ports, driven with the installed grpcurl the way a
+//! user drives them. The reference for every result is `metahrl run` (the embedded pipeline)
+//! on the same job file: distributed and embedded must agree bit for bit, also when the
+//! coordinator and the learner are SIGKILLed mid-job and restarted.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const TOKEN: &str = "e2e-job-token";
+const ACTOR_TOKEN: &str = "e2e-actor-token";
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn metahrl() -> &'static str {
+    env!("CARGO_BIN_EXE_metahrl")
+}
+
+/// grpcurl, or `None` where `scripts/setup.sh` never ran. Where setup ran (it installs MuJoCo
+/// and grpcurl together) a missing grpcurl is a failure, not a skip.
+fn grpcurl() -> Option<PathBuf> {
+    let bin = repo().join(".tools/bin/grpcurl");
+    if bin.exists() {
+        return Some(bin);
+    }
+    assert!(!repo().join(".mujoco/lib").exists(), "setup ran but {} is missing", bin.display());
+    eprintln!("SKIPPED: grpcurl not installed and setup never ran (run scripts/setup.sh)");
+    None
+}
+
+fn free_port() -> u16 {
+    // The port is free when the listener drops; the child binds it a moment later.
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// A child process that is killed when the test lets go of it.
+struct Proc(Child);
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+impl Proc {
+    fn sigkill(mut self) {
+        self.0.kill().expect("SIGKILL the child");
+        self.0.wait().expect("reap the child");
+    }
+}
+
+fn spawn(args: &[&str], log: &Path) -> Proc {
+    let out = std::fs::File::create(log).unwrap();
+    let child = Command::new(metahrl())
+        .args(args)
+        .env("METAHRL_TOKEN", TOKEN)
+        .env("METAHRL_ACTOR_TOKEN", ACTOR_TOKEN)
+        .env("RUST_LOG", "info")
+        .stdin(Stdio::null())
+        .stdout(out.try_clone().unwrap())
+        .stderr(out)
+        .spawn()
+        .expect("metahrl starts");
+    Proc(child)
+}
+
+struct Cluster {
+    dir: PathBuf,
+    api: String,
+    learner_port: u16,
+    actor_port: u16,
+    coordinator: Option<Proc>,
+    learner: Option<Proc>,
+    _actors: Vec<Proc>,
+}
+
+impl Cluster {
+    fn start(dir: &Path) -> Cluster {
+        let api_port = free_port();
+        let mut c = Cluster {
+            dir: dir.to_path_buf(),
+            api: format!("127.0.0.1:{api_port}"),
+            learner_port: free_port(),
+            actor_port: free_port(),
+            coordinator: None,
+            learner: None,
+            _actors: Vec::new(),
+        };
+        c.start_learner();
+        c.start_coordinator();
+        let pool = format!("http://127.0.0.1:{}", c.actor_port);
+        for i in 0..2 {
+            let name = format!("actor-{i}");
+            let log = dir.join(format!("{name}.log"));
+            c._actors.push(spawn(&["actor", "--learner", &pool, "--workers", "1", "--name", &name], &log));
+        }
+        c.wait_for_api();
+        c
+    }
+
+    fn start_learner(&mut self) {
+        let n = std::fs::read_dir(&self.dir).unwrap().count();
+        let (listen, actors) = (format!("127.0.0.1:{}", self.learner_port), format!("127.0.0.1:{}", self.actor_port));
+        let scratch = self.dir.join("learner");
+        let log = self.dir.join(format!("learner-{n}.log"));
+        let args = ["learner", "--listen", &listen, "--actor-listen", &actors, "--data-dir", scratch.to_str().unwrap()];
+        self.learner = Some(spawn(&args, &log));
+    }
+
+    fn start_coordinator(&mut self) {
+        let n = std::fs::read_dir(&self.dir).unwrap().count();
+        let learner = format!("http://127.0.0.1:{}", self.learner_port);
+        let data = self.dir.join("coordinator");
+        let log = self.dir.join(format!("coordinator-{n}.log"));
+        let args = ["coordinator", "--listen", &self.api, "--data-dir", data.to_str().unwrap(), "--learner", &learner];
+        self.coordinator = Some(spawn(&args, &log));
+    }
+
+    fn wait_for_api(&self) {
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while std::net::TcpStream::connect(&self.api).is_err() {
+            assert!(Instant::now() < deadline, "the coordinator never listened on {}", self.api);
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    fn grpcurl(&self, bin: &Path, token: Option<&str>, method: &str, body: &str) -> (bool, String, String) {
+        let mut cmd = Command::new(bin);
+        cmd.arg("-plaintext");
+        if let Some(t) = token {
+            cmd.arg("-H").arg(format!("authorization: Bearer {t}"));
+        }
+        if !body.is_empty() {
+            cmd.arg("-d").arg("@");
+        }
+        cmd.arg(&self.api);
+        if !method.is_empty() {
+            cmd.arg(method);
+        }
+        let mut child =
+            cmd.stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().expect("grpcurl runs");
+        {
+            use std::io::Write as _;
+            let mut stdin = child.stdin.take().expect("stdin was piped");
+            stdin.write_all(body.as_bytes()).unwrap();
+        }
+        let out = child.wait_with_output().unwrap();
+        let text = |b: &[u8]| String::from_utf8_lossy(b).into_owned();
+        (out.status.success(), text(&out.stdout), text(&out.stderr))
+    }
+
+    fn call(&self, bin: &Path, method: &str, body: &str) -> serde_json::Value {
+        let (ok, out, err) = self.grpcurl(bin, Some(TOKEN), method, body);
+        assert!(ok, "{method} failed: {err}");
+        serde_json::from_str(&out).unwrap_or_else(|e| panic!("{method} printed {out:?}: {e}"))
+    }
+
+    fn job(&self, bin: &Path, id: &str) -> serde_json::Value {
+        self.call(bin, "metahrl.v1.Coordinator/GetJob", &format!(r#"{{"job_id": "{id}"}}"#))
+    }
+
+    /// Polls the job until `done` holds for it; panics after `timeout`.
+    fn wait(
+        &self,
+        bin: &Path,
+        id: &str,
+        timeout: Duration,
+        done: impl Fn(&serde_json::Value) -> bool,
+    ) -> serde_json::Value {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let job = self.job(bin, id);
+            if done(&job) {
+                return job;
+            }
+            let status = job["status"].as_str().unwrap_or_default().to_owned();
+            assert!(status == "queued" || status == "running", "job ended early: {job}");
+            assert!(Instant::now() < deadline, "timed out; last state {job}");
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}
+
+/// The embedded run's digest of the same job file.
+fn embedded_digest(job: &Path, dir: &Path) -> String {
+    let out = Command::new(metahrl())
+        .args(["run", "--job", job.to_str().unwrap(), "--artifacts", dir.to_str().unwrap(), "--threads", "2"])
+        .output()
+        .expect("metahrl run starts");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "metahrl run failed: {stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let line = stdout.lines().find_map(|l| l.strip_prefix("results_digest: ")).expect("run prints the digest");
+    assert_eq!(line.len(), 64, "{line}");
+    line.to_owned()
+}
+
+fn field<'a>(v: &'a serde_json::Value, path: &[&str]) -> &'a serde_json::Value {
+    path.iter().fold(v, |v, k| &v[*k])
+}
+
+fn number(v: &serde_json::Value) -> u64 {
+    // proto3 JSON writes 64-bit integers as strings and leaves zero values out.
+    match v {
+        serde_json::Value::String(s) => s.parse().unwrap(),
+        serde_json::Value::Number(n) => n.as_u64().unwrap(),
+        _ => 0,
+    }
+}
+
+#[test]
+fn distributed_job_through_grpcurl_equals_the_embedded_run() {
+    let Some(bin) = grpcurl() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let job_file = repo().join("examples/tiny.json");
+    let reference = embedded_digest(&job_file, &tmp.path().join("embedded"));
+
+    let cluster_dir = tmp.path().join("cluster");
+    std::fs::create_dir_all(&cluster_dir).unwrap();
+    let c = Cluster::start(&cluster_dir);
+
+    let (ok, services, err) = c.grpcurl(&bin, None, "list", "");
+    assert!(ok, "list: {err}");
+    assert!(services.lines().any(|l| l == "metahrl.v1.Coordinator"), "{services}");
+
+    let body = std::fs::read_to_string(&job_file).unwrap();
+    let (ok, _, err) = c.grpcurl(&bin, None, "metahrl.v1.Coordinator/SubmitJob", &body);
+    assert!(!ok && err.contains("Unauthenticated"), "without a token: {err}");
+    let bad = body.replace(r#""meta_batch": 2"#, r#""meta_batch": -2"#);
+    assert_ne!(bad, body);
+    let (ok, _, err) = c.grpcurl(&bin, Some(TOKEN), "metahrl.v1.Coordinator/SubmitJob", &bad);
+    assert!(!ok && err.contains("InvalidArgument") && err.contains("meta_batch"), "bad spec: {err}");
+
+    let job = c.call(&bin, "metahrl.v1.Coordinator/SubmitJob", &body);
+    let id = job["jobId"].as_str().expect("a job id").to_owned();
+    // WatchJob streams until the job ends; grpcurl prints one JSON object per message.
+    let (ok, watched, err) =
+        c.grpcurl(&bin, Some(TOKEN), "metahrl.v1.Coordinator/WatchJob", &format!(r#"{{"job_id": "{id}"}}"#));
+    assert!(ok, "watch: {err}");
+    assert!(watched.matches("\"stage\"").count() > 5, "progress while it ran: {watched}");
+    let job = c.job(&bin, &id);
+    assert_eq!(job["status"], "succeeded", "{job}");
+
+    let results = c.call(&bin, "metahrl.v1.Coordinator/GetResults", &format!(r#"{{"job_id": "{id}"}}"#));
+    assert_eq!(results["table1"].as_array().map(Vec::len), Some(8), "4 skills x 2 inits: {results}");
+    assert_eq!(results["table2"].as_array().map(Vec::len), Some(2), "{results}");
+    assert_eq!(results["resultsDigest"].as_str(), Some(reference.as_str()), "distributed vs embedded");
+    let report = PathBuf::from(job["artifactsDir"].as_str().unwrap()).join("report.md");
+    assert!(std::fs::read_to_string(&report).unwrap().contains("## Table 2"));
+}
+
+#[test]
+fn killed_coordinator_and_learner_resume_to_the_same_results() {
+    let Some(bin) = grpcurl() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    // Longer MAML units than the tiny job, checkpointed every 2 iterations, so the kills land
+    // inside a unit and the resume goes through a checkpoint.
+    let mut job: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(repo().join("examples/tiny.json")).unwrap()).unwrap();
+    job["spec"]["budget"]["meta_iterations"] = 20.into();
+    job["spec"]["budget"]["k"] = 2.into();
+    job["spec"]["budget"]["k_prime"] = 2.into();
+    job["spec"]["budget"]["episode_length"] = 100.into();
+    job["spec"]["budget"]["checkpoint_every"] = 2.into();
+    job["spec"]["stages"] = serde_json::json!(["skills", "meta_test"]);
+    job["spec"]["table2_presets"] = serde_json::json!([]);
+    let job_file = tmp.path().join("job.json");
+    std::fs::write(&job_file, job.to_string()).unwrap();
+    let reference = embedded_digest(&job_file, &tmp.path().join("embedded"));
+
+    let cluster_dir = tmp.path().join("cluster");
+    std::fs::create_dir_all(&cluster_dir).unwrap();
+    let mut c = Cluster::start(&cluster_dir);
+    let submitted = c.call(&bin, "metahrl.v1.Coordinator/SubmitJob", &job.to_string());
+    let id = submitted["jobId"].as_str().unwrap().to_owned();
+
+    // Mid-way through a unit, past its second checkpoint.
+    let at = c.wait(&bin, &id, Duration::from_secs(120), |j| number(field(j, &["progress", "iteration"])) >= 5);
+    let (it, total) =
+        (number(field(&at, &["progress", "iteration"])), number(field(&at, &["progress", "iterationsTotal"])));
+    assert!(it < total, "the kill lands inside a unit: {at}");
+    c.coordinator.take().unwrap().sigkill();
+    c.start_coordinator();
+    c.wait_for_api();
+
+    // Inside a later training unit: kill the learner; the coordinator retries the unit.
+    c.wait(&bin, &id, Duration::from_secs(180), |j| {
+        number(field(j, &["progress", "unitIndex"])) >= 4 && number(field(j, &["progress", "iteration"])) >= 3
+    });
+    c.learner.take().unwrap().sigkill();
+    c.start_learner();
+
+    let done = c.wait(&bin, &id, Duration::from_secs(300), |j| j["status"] == "succeeded");
+    let results = c.call(&bin, "metahrl.v1.Coordinator/GetResults", &format!(r#"{{"job_id": "{id}"}}"#));
+    assert_eq!(results["resultsDigest"].as_str(), Some(reference.as_str()), "{done}");
+    let logs: String =
+        std::fs::read_dir(&cluster_dir).unwrap().filter_map(|e| std::fs::read_to_string(e.ok()?.path()).ok()).collect();
+    assert!(logs.contains("learner unavailable"), "the coordinator saw the learner go and retried");
+}
