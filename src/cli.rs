@@ -19,6 +19,9 @@ pub struct RunArgs {
     /// Rollout worker threads [default: the number of cores].
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Override the job's seed (e.g. the seeds of a Table 1 spread).
+    #[arg(long)]
+    pub seed: Option<u64>,
 }
 
 #[derive(Args, Debug)]
@@ -256,7 +259,23 @@ pub enum Bench {
     /// End-to-end env steps/s of the rollout pool with N actors.
     Rollout(RolloutBenchArgs),
     /// PPO training of the +x skill end to end: env steps/s and where the time goes.
-    Train(BenchCommon),
+    Train(TrainBenchArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct TrainBenchArgs {
+    /// Print JSON (the only format; accepted for scripts that pass it).
+    #[arg(long)]
+    pub json: bool,
+    /// Actor processes (one worker each); the in-process comparison uses as many threads.
+    #[arg(long, default_value_t = 2)]
+    pub actors: usize,
+    /// Timed runs; the report gives medians.
+    #[arg(long, default_value_t = 3)]
+    pub runs: usize,
+    /// PPO updates per run (each on `max(actors, 2)` episodes of 1000 steps).
+    #[arg(long, default_value_t = 10)]
+    pub updates: usize,
 }
 
 #[derive(Args, Debug)]
@@ -274,11 +293,6 @@ pub fn init_tracing(json: bool) {
     } else {
         builder.init();
     }
-}
-
-/// A subcommand that does not work yet says so and fails; it never pretends.
-pub fn not_yet(what: &str, arrives_with: &str, _args: &impl std::fmt::Debug) -> Result<()> {
-    bail!("`metahrl {what}` is not implemented yet: it arrives with {arrives_with}")
 }
 
 fn cores() -> usize {
@@ -368,7 +382,10 @@ impl ProgressLine {
 pub fn run(args: RunArgs) -> Result<()> {
     use anyhow::Context as _;
     use std::io::IsTerminal as _;
-    let spec = load_job(&args.job)?;
+    let mut spec = load_job(&args.job)?;
+    if let Some(seed) = args.seed {
+        spec.seed = seed;
+    }
     let threads = args.threads.unwrap_or_else(cores).max(1);
     let planned = spec.planned_env_steps().total;
     let sampler = metahrl_coordinator::ant::LocalSampler::new(threads);
@@ -594,6 +611,11 @@ pub fn bench(args: BenchArgs) -> Result<()> {
             println!("{}", serde_json::to_string(&report)?);
             Ok(())
         }
-        Bench::Train(_) => not_yet("bench train", "the coordinator issue (#6)", &()),
+        Bench::Train(a) => {
+            let exe = std::env::current_exe()?;
+            let report = metahrl_coordinator::bench_train::run(&exe, a.actors.max(1), a.runs, a.updates.max(1))?;
+            println!("{}", serde_json::to_string(&report)?);
+            Ok(())
+        }
     }
 }
