@@ -8,6 +8,9 @@ script_name="$(basename "$0" .sh)"
 
 log() { echo "[$script_name $(date +%H:%M:%S)] $*" >&2; }
 die() { echo "[$script_name] FAIL: $*" >&2; exit 1; }
+# A command that fails outside die (set -e) names itself, so no failure is silent.
+set -E
+trap 'echo "[$script_name] FAIL: \`$BASH_COMMAND\` exited $? (${BASH_SOURCE[0]##*/} line $LINENO)" >&2' ERR
 
 # skip_without_docker: the tests need a Docker engine; without one they say why and pass, so
 # that `.ci/run` works on machines that have none.
@@ -156,14 +159,16 @@ submit_job() {
   echo "$id"
 }
 
-# job_state ADDR JOB: one line "status stage unit unit_index iteration env_steps env_steps_per_s".
+# job_state ADDR JOB: one line
+# "status stage unit unit_index iteration env_steps env_steps_per_s iterations_total".
 job_state() {
   rpc "$1" GetJob "{\"job_id\":\"$2\"}" | python3 -c '
 import json, sys
 j = json.load(sys.stdin)
 p = j.get("progress", {})
 print(j.get("status", "?"), p.get("stage", "-") or "-", p.get("unit", "-") or "-",
-      p.get("unitIndex", 0), p.get("iteration", 0), p.get("envSteps", 0), p.get("envStepsPerS", 0))
+      p.get("unitIndex", 0), p.get("iteration", 0), p.get("envSteps", 0), p.get("envStepsPerS", 0),
+      p.get("iterationsTotal", 0))
 '
 }
 
@@ -206,8 +211,10 @@ print(t1, t1, t2)
 # host_shm_snapshot: what iceoryx2 or any container could have left on the host: /dev/shm and
 # /tmp/iceoryx2 entries, and tmpfs mounts of docker volumes.
 host_shm_snapshot() {
-  { ls -A /dev/shm 2>/dev/null | sed 's|^|/dev/shm/|'
-    ls -A /tmp/iceoryx2 2>/dev/null | sed 's|^|/tmp/iceoryx2/|'
+  local d
+  { for d in /dev/shm /tmp/iceoryx2; do
+      [ -d "$d" ] && find "$d" -mindepth 1 -maxdepth 1 -printf "$d/%f\n"
+    done
     awk '$3 == "tmpfs" && $2 ~ /docker\/volumes/ {print "mount " $2}' /proc/mounts
   } | sort
 }

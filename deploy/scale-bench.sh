@@ -55,7 +55,7 @@ for n in $COUNTS; do
   job="$(submit_job "$addr" "$JOB_FILE")"
   t0=$SECONDS rates=() peak=0 steps=0
   while :; do
-    read -r status _ _ _ _ steps rate < <(job_state "$addr" "$job") || die "GetJob $job failed"
+    read -r status _ _ _ _ steps rate _ < <(job_state "$addr" "$job") || die "GetJob $job failed"
     case "$status" in
       succeeded) break ;;
       failed|cancelled) die "$n actors: job $job ended $status: $(rpc "$addr" GetJob "{\"job_id\":\"$job\"}" | json_get error)" ;;
@@ -67,7 +67,7 @@ for n in $COUNTS; do
   done
   job_s=$((SECONDS - t0))
   # The job's own count at the end, not the last poll's.
-  read -r _ _ _ _ _ steps _ < <(job_state "$addr" "$job")
+  read -r _ _ _ _ _ steps _ _ < <(job_state "$addr" "$job")
   line="$(python3 -c '
 import json, statistics, sys
 n, steps, job_s, peak, transport = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]

@@ -118,7 +118,7 @@ pass "grpcurl list through the ingress at $addr"
 job="$(submit_job "$addr" "$JOB_FILE")"
 t_job=$SECONDS scaled=0
 while :; do
-  read -r status _ unit _ _ steps _ < <(job_state "$addr" "$job") || die "GetJob $job failed"
+  read -r status _ unit _ _ steps _ _ < <(job_state "$addr" "$job") || die "GetJob $job failed"
   case "$status" in
     succeeded) break ;;
     failed|cancelled) die "job $job ended $status: $(rpc "$addr" GetJob "{\"job_id\":\"$job\"}" | json_get error)" ;;

@@ -34,6 +34,10 @@ live_projects=()
 summary_runs=()
 
 pass() { passed=$((passed + 1)); log "ok: $*"; }
+# soft_fail: a failed check after which the run can still go on and tell more (the digests);
+# the script fails at the end.
+soft_failures=()
+soft_fail() { soft_failures+=("$*"); log "FAILED (the run goes on): $*"; }
 
 on_exit() {
   local rc=$? p
@@ -128,10 +132,10 @@ run_job() {
 
   local job; job="$(submit_job "$addr" "$JOB_FILE")"
   local t_job=$SECONDS phase=0 killed="" last_unit="" scaled_steps=0
-  local restart_unit="" restart_ckpt=0 min_after=-1 seen_after=0
-  local status stage unit uidx iter steps rate
+  local restart_unit="" restart_ckpt=0 min_after=-1 seen_after=0 restart_since=""
+  local status stage unit uidx iter steps rate total learner t_stop code
   while :; do
-    read -r status stage unit uidx iter steps rate < <(job_state "$addr" "$job") \
+    read -r status stage unit uidx iter steps rate total < <(job_state "$addr" "$job") \
       || die "[$name] GetJob $job failed"
     if [ "$unit" != "$last_unit" ]; then
       log "[$name] $status $stage $unit (unit $uidx) env_steps=$steps rate=${rate}/s"
@@ -164,12 +168,27 @@ run_job() {
             phase=2
           fi ;;
         2) # Restart the learner once a checkpoint of the current unit exists and the unit still
-           # has iterations to go, so that resuming can be told from starting over.
-          if [ "$stage" = skills ] && [ "$iter" -ge "$CHECKPOINT_EVERY" ] && [ "$iter" -lt $((CHECKPOINT_EVERY * 2)) ]; then
+           # has iterations to go, so that resuming can be told from starting over. A MAML unit
+           # in its first half: its iterations take long enough for the polls to see where it
+           # resumes, and enough of them are left that the unit is still running when the
+           # learner comes back (it may go on working for a few seconds after SIGTERM).
+          if [ "$stage" = skills ] && [[ "$unit" == *maml* ]] && [ "$iter" -ge "$CHECKPOINT_EVERY" ] \
+             && [ "$iter" -lt $((total / 2)) ]; then
             restart_unit="$unit"
             restart_ckpt=$(( iter / CHECKPOINT_EVERY * CHECKPOINT_EVERY ))
-            log "[$name] restarting the learner in $unit at iteration $iter (checkpoint at $restart_ckpt)"
-            docker restart -t 30 "$(compose "$p" ps -q learner)" >/dev/null || die "[$name] docker restart of the learner failed"
+            learner="$(compose "$p" ps -q learner)"
+            log "[$name] restarting the learner in $unit at iteration $iter of $total (checkpoint at $restart_ckpt)"
+            # stop + start is what `docker restart` does, in two steps to see how the stop went.
+            t_stop=$SECONDS
+            restart_since="$(date -u +%Y-%m-%dT%H:%M:%S)"
+            docker stop -t 30 "$learner" >/dev/null || die "[$name] docker stop of the learner failed"
+            code="$(docker inspect -f '{{.State.ExitCode}}' "$learner")"
+            if [ "$code" = 0 ]; then
+              pass "[$name] the learner exited 0 on SIGTERM mid-unit ($((SECONDS - t_stop)) s)"
+            else
+              soft_fail "[$name] the learner did not exit on SIGTERM mid-unit: exit code $code after $((SECONDS - t_stop)) s (137 = SIGKILLed at the end of the 30 s grace period)"
+            fi
+            docker start "$learner" >/dev/null || die "[$name] docker start of the learner failed"
             phase=3
           fi ;;
         3) # Until the unit ends: its iteration must never fall below the checkpoint.
@@ -192,8 +211,23 @@ run_job() {
       || die "[$name] $restart_unit ended before the test saw it after the learner restart: cannot tell a resume from a restart; make the unit longer"
     [ "$min_after" -ge "$restart_ckpt" ] \
       || die "[$name] after the learner restart $restart_unit went back to iteration $min_after, below its checkpoint at $restart_ckpt: it started over instead of resuming"
-    pass "[$name] learner restart: $restart_unit resumed at iteration >= $restart_ckpt (lowest seen $min_after)"
+    # The learner's own word: it logs each unit it starts with resumed=true|false. (Read whole,
+    # then searched: `docker logs | grep -q` fails under pipefail when grep stops reading early.)
+    local since_restart
+    since_restart="$(docker logs --since "$restart_since" "$(compose "$p" ps -q learner)" 2>&1)"
+    grep -q 'unit starts.*resumed=true' <<<"$since_restart" \
+      || die "[$name] the restarted learner logged no \"unit starts ... resumed=true\": the unit was not resumed from a checkpoint"
+    pass "[$name] learner restart: $restart_unit resumed from its checkpoint (iteration never below $restart_ckpt, lowest seen $min_after; learner logged resumed=true)"
   fi
+
+  # Every actor registration used the transport asked for: a silent fallback would leave the
+  # iceoryx2 path untested.
+  local regs wrong
+  regs="$(compose "$p" logs --no-color learner 2>&1 | grep 'actor registered' || true)"
+  wrong="$(grep -v "transport=\"$transport\"" <<<"$regs" || true)"
+  [ -n "$regs" ] || die "[$name] the learner logged no \"actor registered\" line"
+  [ -z "$wrong" ] || die "[$name] actors registered with another transport than $transport: $wrong"
+  pass "[$name] all $(wc -l <<<"$regs") actor registrations used $transport"
 
   DIGEST="$(results_digest "$addr" "$job" "$rows_t1" "$rows_f2" "$rows_t2")"
   log "[$name] result digest $DIGEST"
@@ -203,7 +237,9 @@ run_job() {
   pass "[$name] report at /data/jobs/$job/report.md in the coordinator's volume"
 
   stop_and_clean "$p" "$killed"
-  summary_runs+=("{\"run\":\"$name\",\"transport\":\"$transport\",\"actors\":\"$actors$([ "$faults" = 1 ] && echo '->4, 1 killed, learner restarted')\",\"job_s\":$JOB_S,\"run_s\":$((SECONDS - t_run)),\"digest\":\"$DIGEST\"}")
+  local what="$actors actor(s)"
+  if [ "$faults" = 1 ]; then what="$actors -> 4 actors, 1 killed, learner restarted"; fi
+  summary_runs+=("{\"run\":\"$name\",\"transport\":\"$transport\",\"actors\":\"$what\",\"job_s\":$JOB_S,\"run_s\":$((SECONDS - t_run)),\"digest\":\"$DIGEST\"}")
 }
 
 # --- 2. and 3. ------------------------------------------------------------------------------
@@ -219,4 +255,10 @@ pass "result digest with faults = undisturbed run ($calm_digest)"
 wall=$((SECONDS - started))
 echo "{\"test\":\"deploy\",\"wall_s\":$wall,\"job\":\"$(basename "$JOB_FILE")\",\"runs\":[$(IFS=,; echo "${summary_runs[*]}")]}"
 echo "deploy-test: wall time ${wall}s; digests: calm $calm_digest, faults $faults_digest"
+if [ "${#soft_failures[@]}" -gt 0 ]; then
+  printf '[%s] FAIL: %s\n' "$script_name" "${soft_failures[@]}" >&2
+  trap - EXIT
+  echo "deploy-test: $passed passed, ${#soft_failures[@]} failed"
+  exit 1
+fi
 echo "deploy-test: $passed passed, 0 failed"
