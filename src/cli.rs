@@ -25,6 +25,20 @@ pub struct RunArgs {
 }
 
 #[derive(Args, Debug)]
+pub struct ReportArgs {
+    /// The data directory of `metahrl run` or the coordinator.
+    #[arg(long, default_value = "artifacts")]
+    pub artifacts: PathBuf,
+}
+
+pub fn report(args: ReportArgs) -> Result<()> {
+    for dir in metahrl_coordinator::embedded::rewrite_reports(&args.artifacts)? {
+        println!("{}", dir.join("report.md").display());
+    }
+    Ok(())
+}
+
+#[derive(Args, Debug)]
 pub struct LearnerArgs {
     /// The learner service (`metahrl.v1.Learner`) the coordinator drives.
     #[arg(long, default_value = "127.0.0.1:50052")]

@@ -30,6 +30,8 @@ enum Command {
     Learner(cli::LearnerArgs),
     /// Run an actor: pull rollout tasks, stream trajectories back.
     Actor(cli::ActorArgs),
+    /// Rewrite the reports (report.md, results.json, plots) of every job under a data directory.
+    Report(cli::ReportArgs),
     /// Render the ant in a configuration, or a maze with a path, to PNG.
     Render(cli::RenderArgs),
     /// Benchmarks; each prints one JSON line.
@@ -44,6 +46,7 @@ fn main() -> Result<()> {
         Command::Coordinator(a) => cli::coordinator(a),
         Command::Learner(a) => cli::learner(a),
         Command::Actor(a) => cli::actor(a),
+        Command::Report(a) => cli::report(a),
         Command::Render(a) => cli::render(a),
         Command::Bench(a) => cli::bench(a),
     }

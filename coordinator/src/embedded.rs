@@ -20,6 +20,8 @@ pub enum EmbeddedError {
     Submit(#[from] SubmitError),
     #[error(transparent)]
     Store(#[from] crate::store::StoreError),
+    #[error("writing a report: {0}")]
+    Report(String),
     #[error("interrupted: the job stays running in the database and resumes on the next run")]
     Interrupted,
 }
@@ -66,4 +68,19 @@ pub async fn run(
     let _ = scheduler.await;
     let dir = coordinator.job_dir(&id);
     outcome.map(|r| (r, dir))
+}
+
+/// Rewrites every job's report files (report.md, results.json, metrics.csv, plots) from the
+/// database in `data_dir`, e.g. after an upgrade that adds a plot. Returns the job directories.
+pub fn rewrite_reports(data_dir: &std::path::Path) -> Result<Vec<PathBuf>, EmbeddedError> {
+    let store = crate::store::Store::open(&data_dir.join("coordinator.redb"))?;
+    let mut dirs = Vec::new();
+    for job in store.list()? {
+        let dir = crate::pipeline::JobDirs::new(data_dir, &job.id).root;
+        let metrics = store.metrics(&job.id)?;
+        crate::report::write_all(&dir, &job, &metrics)
+            .map_err(|e| EmbeddedError::Report(format!("{}: {e}", dir.display())))?;
+        dirs.push(dir);
+    }
+    Ok(dirs)
 }

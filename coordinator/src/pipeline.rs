@@ -502,13 +502,25 @@ impl Pipeline {
                 rate: 0.0,
                 last_reissued: 0,
             };
+            let started = Instant::now();
             let outcome = self.execute(&spec, &dirs, unit, &mut ctx);
             let unit_env_steps = ctx.unit_env_steps;
             match outcome {
                 Ok(outcome) => {
                     completed_env_steps += unit_env_steps;
                     let next = index as u32 + 1;
-                    let record = self.store.update(job_id, None, |r| {
+                    // This process's share of the unit: a resumed unit's earlier attempts are
+                    // not in it (their progress rows are).
+                    let timing = MetricRow {
+                        unit_index: index as u32,
+                        unit: unit.key(),
+                        stage: unit.stage.name().to_owned(),
+                        iteration: unit.iterations(&spec),
+                        env_steps: completed_env_steps,
+                        unit_env_steps,
+                        metrics: vec![("time/unit_wall_s".to_owned(), started.elapsed().as_secs_f64())],
+                    };
+                    let record = self.store.update(job_id, Some(&timing), |r| {
                         match outcome {
                             Outcome::Nothing => {}
                             Outcome::Table1(row) => {

@@ -1,5 +1,7 @@
 //! Writes a job's user-facing files into its directory: `metrics.csv`, `report.md`,
-//! `figure2_<preset>.png` (reward vs updates, each initialisation) and `training_curves.png`.
+//! `results.json` (the tables as data, with their digest and each unit's wall time),
+//! `figure2_<preset>.png` (reward vs updates, each initialisation), `training_curves.png`
+//! (skills) and `master_curves.png` (the master's success rate while it trains).
 
 use std::path::Path;
 
@@ -49,28 +51,62 @@ pub fn write_all(dir: &Path, job: &JobRecord, metrics: &[MetricRow]) -> Result<V
         write_png(&dir.join(&name), &chart, SIZE)?;
         plots.push(name);
     }
-    // Training curves: the return of every skill-training unit against the unit's env steps
-    // (MAML and pre-training have the same sample budget, so the curves span the same range).
+    // Training curves: the return of every training unit against the unit's env steps (MAML
+    // and pre-training have the same sample budget, so the skill curves span the same range).
+    let curves = [
+        ("skills", "Skill training", "training_curves.png", RETURN_METRIC),
+        ("master", "Master training (maze)", "master_curves.png", "charts/success_rate"),
+    ];
+    for (stage, title, file, metric) in curves {
+        let series = unit_series(metrics, stage, metric);
+        if series.is_empty() {
+            continue;
+        }
+        let chart = Chart {
+            title: title.into(),
+            x_label: "env steps of the unit".into(),
+            y_label: metric.into(),
+            series,
+            markers: false,
+        };
+        write_png(&dir.join(file), &chart, SIZE)?;
+        plots.push(file.to_owned());
+    }
+    write_atomic(&dir.join("report.md"), &report_md(job, &plots))?;
+    write_atomic(&dir.join("results.json"), &results_json(job, metrics))?;
+    Ok(plots)
+}
+
+/// One series per unit of `stage`: `metric` against the unit's env steps.
+fn unit_series(metrics: &[MetricRow], stage: &str, metric: &str) -> Vec<Series> {
     let mut series: Vec<Series> = Vec::new();
-    for row in metrics.iter().filter(|r| r.stage == "skills") {
-        let Some(&(_, value)) = row.metrics.iter().find(|(n, _)| n == RETURN_METRIC) else { continue };
-        let label = row.unit.trim_start_matches("skills/").to_owned();
+    for row in metrics.iter().filter(|r| r.stage == stage) {
+        let Some(&(_, value)) = row.metrics.iter().find(|(n, _)| n == metric) else { continue };
+        let label = row.unit.trim_start_matches(stage).trim_start_matches('/').to_owned();
         match series.iter_mut().find(|s| s.label == label) {
             Some(s) => s.points.push((row.unit_env_steps as f64, value)),
             None => series.push(Series { label, points: vec![(row.unit_env_steps as f64, value)] }),
         }
     }
-    if !series.is_empty() {
-        let chart = Chart {
-            title: "Skill training".into(),
-            x_label: "env steps of the unit".into(),
-            y_label: RETURN_METRIC.into(),
-            series,
-            markers: false,
-        };
-        write_png(&dir.join("training_curves.png"), &chart, SIZE)?;
-        plots.push("training_curves.png".to_owned());
-    }
-    write_atomic(&dir.join("report.md"), &report_md(job, &plots))?;
-    Ok(plots)
+    series
+}
+
+fn results_json(job: &JobRecord, metrics: &[MetricRow]) -> String {
+    let unit_wall_s: Vec<serde_json::Value> = metrics
+        .iter()
+        .filter_map(|r| {
+            let (_, s) = r.metrics.iter().find(|(n, _)| n == "time/unit_wall_s")?;
+            Some(serde_json::json!({ "unit": r.unit, "wall_s": s }))
+        })
+        .collect();
+    let value = serde_json::json!({
+        "job_id": job.id,
+        "status": job.status.name(),
+        "name": job.spec.name,
+        "seed": job.spec.seed,
+        "results_digest": crate::service::results_message(job).results_digest,
+        "results": job.results,
+        "unit_wall_s": unit_wall_s,
+    });
+    serde_json::to_string_pretty(&value).expect("a JSON value always serialises")
 }
