@@ -37,6 +37,10 @@ services:
       - {target: 9102, published: "${METAHRL_LEARNER_METRICS_PORT-9102}", mode: host}
     deploy:
       replicas: 1
+      # Service names resolve to the task's own address instead of a virtual IP: a single
+      # replica gains nothing from the IPVS load balancer, and where it does not work (as on this
+      # project's machines) actors and the coordinator could not reach the learner at all.
+      endpoint_mode: dnsrr
       placement:
         # The learner holds no job state, so it may run anywhere; a label lets it have the
         # node with the most cores (docker node update --label-add metahrl.learner=true NODE).
@@ -56,5 +60,7 @@ services:
     deploy:
       replicas: ${METAHRL_ACTORS:-2}
       restart_policy:
-        condition: on-failure
+        # any, not on-failure: an actor that the health check stopped exits 0 on SIGTERM, and
+        # the service must still get its replica back.
+        condition: any
         delay: 2s

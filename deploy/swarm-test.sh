@@ -113,7 +113,7 @@ port="$(docker service inspect -f '{{range .Endpoint.Ports}}{{if eq .TargetPort 
 [ -n "$port" ] || die "the coordinator service publishes no port for 50051"
 addr="127.0.0.1:$port"
 wait_api "$addr" 60
-pass "grpcurl list through the ingress at $addr"
+pass "grpcurl list on the published port (host mode) at $addr"
 
 job="$(submit_job "$addr" "$JOB_FILE")"
 t_job=$SECONDS scaled=0
