@@ -7,11 +7,16 @@
 #      the end, its result digest;
 #   3. run "faults": the same job and seed on a fresh project (1 actor, iceoryx2), scaled to 4
 #      actors while it runs, one actor SIGKILLed (`docker kill`) mid-job, the learner container
-#      restarted mid-unit; the job must finish, resume that unit from its checkpoint (its
-#      iteration never falls below the checkpoint), and give the same digest as "calm";
-#   4. after each run: SIGTERM stop (every container exits 0 within its grace period), then
-#      `down -v`, and no container, volume, network, /dev/shm or iceoryx2 file of it is left.
-# Prints wall times and digests, a JSON summary, and a closing "N passed, 0 failed" line.
+#      restarted (stop + start) mid-unit: it must exit 0 on SIGTERM within its grace period, and
+#      the unit must resume from its checkpoint (the learner logs resumed=true and the unit's
+#      iteration never falls below the checkpoint); the job must finish with the same digest
+#      as "calm";
+#   4. after each run: every actor registered with the transport asked for, the report is in
+#      the coordinator's volume; SIGTERM stop (every container exits 0 within its grace
+#      period), then `down -v`, and no container, volume, network, /dev/shm or iceoryx2 file of
+#      the project is left.
+# Prints wall times and digests, a JSON summary, and a closing "N passed, M failed" line; exits
+# non-zero on any failure.
 #
 # Environment: METAHRL_TEST_JOB (request file, default deploy/tiny-job.json),
 # METAHRL_TEST_JOB_TIMEOUT (seconds per job, default 900), METAHRL_TEST_KEEP=1 (leave a failed
