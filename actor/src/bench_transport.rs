@@ -411,9 +411,9 @@ pub fn bench_rollout(
     let base_tasks = skill_tasks(2, steps, 1000, 99);
     let rollout = crate::worker::ant_rollout();
     let mut cache = crate::rollout::ModelCache::default();
-    rollout(&base_tasks[0], &mut cache).map_err(setup)?;
+    rollout(&base_tasks[0], &mut cache, &mut |_, _| {}).map_err(setup)?;
     let t0 = Instant::now();
-    let traj = rollout(&base_tasks[1], &mut cache).map_err(setup)?;
+    let traj = rollout(&base_tasks[1], &mut cache, &mut |_, _| {}).map_err(setup)?;
     let single = traj.env_steps() as f64 / t0.elapsed().as_secs_f64();
 
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(setup)?;

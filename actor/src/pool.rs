@@ -697,7 +697,7 @@ impl ActorGateway for Gateway {
         let m = req.into_inner();
         let mut st = self.shared.lock();
         let max = self.shared.config.max_task_failures;
-        let State { batch, counters, .. } = &mut *st;
+        let State { batch, counters, assemblies, .. } = &mut *st;
         let Some(batch) = batch.as_mut() else { return Ok(Response::new(pb::PushReply::default())) };
         let Some(&i) = batch.index.get(&m.task_id) else { return Ok(Response::new(pb::PushReply::default())) };
         let slot = &mut batch.slots[i];
@@ -706,6 +706,8 @@ impl ActorGateway for Gateway {
         if slot.attempts.len() == before || batch.results[i].is_some() {
             return Ok(Response::new(pb::PushReply::default()));
         }
+        // The attempt may have streamed some steps before failing; they can never complete.
+        assemblies.remove(&(m.task_id, m.attempt));
         counters.task_failures += 1;
         slot.failures += 1;
         tracing::warn!(actor_id = m.actor_id, task_id = m.task_id, reason = m.reason, "rollout failed");

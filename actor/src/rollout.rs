@@ -193,6 +193,22 @@ pub fn run_batch(tasks: &[RolloutTask], threads: usize) -> Vec<Result<Trajectory
 /// Runs one task with the given environment parameters, reusing `cache`'s compiled models
 /// (a cache is keyed by config and maze only: use one cache with one `EnvParams`).
 pub fn run_with(task: &RolloutTask, params: &EnvParams, cache: &mut ModelCache) -> Result<Trajectory, RolloutError> {
+    run_streaming(task, params, cache, &mut |_, _| {})
+}
+
+/// Told while a rollout runs that the first `settled` steps of the trajectory so far are
+/// final: their arrays no longer change, and step i among them is done exactly when an
+/// episode in `traj.episodes` ends at i. The actor streams them out from here. Watching
+/// cannot change the rollout: it sees the trajectory only by shared reference.
+pub type Progress<'a> = &'a mut dyn FnMut(&Trajectory, usize);
+
+/// [`run_with`], reporting settled steps to `progress` as they accumulate (once per decision).
+pub fn run_streaming(
+    task: &RolloutTask,
+    params: &EnvParams,
+    cache: &mut ModelCache,
+    progress: Progress<'_>,
+) -> Result<Trajectory, RolloutError> {
     let env_err = |source| RolloutError::Env { task_id: task.task_id, source };
     task.env.validate().map_err(|e| env_err(e.into()))?;
     if task.max_episode_steps == 0 {
@@ -205,7 +221,7 @@ pub fn run_with(task: &RolloutTask, params: &EnvParams, cache: &mut ModelCache) 
                 make_actor(task, "policy", &task.policy, SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM })?;
             let ant = cache.take(&task.env, None, params).map_err(env_err)?;
             let mut env = SkillEnv::with_ant(ant, params, *direction, *reward, task.max_episode_steps);
-            let traj = skill_rollout(task, budget, &mut env, &mut actor);
+            let traj = skill_rollout(task, budget, &mut env, &mut actor, progress);
             cache.put(&task.env, None, env.ant);
             Ok(traj)
         }
@@ -224,7 +240,7 @@ pub fn run_with(task: &RolloutTask, params: &EnvParams, cache: &mut ModelCache) 
             let ant = cache.take(&task.env, Some((*maze, &grid)), params).map_err(env_err)?;
             let mut env = MazeEnv::with_ant(ant, grid, params, task.max_episode_steps).map_err(env_err)?;
             let opts = MasterOptions { horizon: *skill_horizon, deterministic_skills: *deterministic_skills };
-            let traj = maze_rollout(task, budget, &mut env, &mut master, &mut skill_actors, opts);
+            let traj = maze_rollout(task, budget, &mut env, &mut master, &mut skill_actors, opts, progress);
             cache.put(&task.env, Some(*maze), env.ant);
             Ok(traj)
         }
@@ -252,7 +268,13 @@ fn close_episode(
     });
 }
 
-fn skill_rollout(task: &RolloutTask, budget: Budget, env: &mut SkillEnv, actor: &mut Actor) -> Trajectory {
+fn skill_rollout(
+    task: &RolloutTask,
+    budget: Budget,
+    env: &mut SkillEnv,
+    actor: &mut Actor,
+    progress: Progress<'_>,
+) -> Trajectory {
     let mut traj = Trajectory::new(SKILL_OBS_DIM, ACT_DIM);
     let per_episode = task.max_episode_steps as usize;
     reserve(&mut traj, budget.steps.map_or(per_episode * budget.episodes.unwrap_or(1) as usize, |n| n as usize));
@@ -266,6 +288,8 @@ fn skill_rollout(task: &RolloutTask, budget: Budget, env: &mut SkillEnv, actor: 
         let start = traj.len();
         let mut ret = 0.0;
         let end = loop {
+            // Every step so far is final: the open episode went on past all of them.
+            progress(&traj, traj.len());
             let d = actor.act_gaussian(&obs, &mut rng, task.deterministic, &mut action);
             traj.obs.extend_from_slice(&obs);
             traj.actions.extend_from_slice(&action);
@@ -301,6 +325,7 @@ fn maze_rollout(
     master: &mut Actor,
     skills: &mut [Actor],
     opts: MasterOptions,
+    progress: Progress<'_>,
 ) -> Trajectory {
     let mut traj = Trajectory::new(MASTER_OBS_DIM, 1);
     let per_episode = task.max_episode_steps.div_ceil(opts.horizon) as usize;
@@ -315,6 +340,8 @@ fn maze_rollout(
         let start = traj.len();
         let mut ret = 0.0;
         let end = 'episode: loop {
+            // Every decision so far is final: the open episode went on past all of them.
+            progress(&traj, traj.len());
             let (choice, d) = master.act_categorical(&obs, &mut rng, task.deterministic);
             traj.obs.extend_from_slice(&obs);
             traj.actions.push(choice as f32);

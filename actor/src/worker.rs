@@ -1,7 +1,8 @@
 //! The actor process: `metahrl actor`. Connects to a pool, registers with the shared token,
 //! then runs `worker_threads` rollout workers, each pulling one task at a time, acting with the
 //! task's weights (bundles cached by digest, so a policy version crosses the wire once per
-//! actor), and sending the trajectory back in chunks over the configured transport. A lost
+//! actor), and streaming the trajectory back over the configured transport: each chunk leaves
+//! as soon as the rollout has filled it, the rest and the episode summaries at the end. A lost
 //! connection (learner gone, heartbeat refused, transport closed) ends the session; the actor
 //! reconnects with exponential backoff. A refused token ends the actor: retrying cannot help.
 //!
@@ -25,28 +26,39 @@ use tokio::sync::watch;
 use tonic::transport::{Channel, Endpoint};
 
 use crate::env::EnvParams;
-use crate::rollout::ModelCache;
+use crate::rollout::{ModelCache, Progress};
 use crate::transport::grpc::{GrpcSender, request};
 use crate::transport::shm::{ShmOptions, ShmSender};
 use crate::transport::{ChunkSender, TransportKind};
 
 /// A rollout function: a pure function of the task (the model cache only saves compile time).
-pub type RolloutFn = Arc<dyn Fn(&RolloutTask, &mut ModelCache) -> Result<Trajectory, String> + Send + Sync>;
+/// It reports settled steps to the [`Progress`] as it goes, so that the actor can stream full
+/// chunks while it simulates; a function that reports nothing is still correct, it only sends
+/// everything at the end.
+pub type RolloutFn =
+    Arc<dyn Fn(&RolloutTask, &mut ModelCache, Progress<'_>) -> Result<Trajectory, String> + Send + Sync>;
 
 /// The real thing: MuJoCo Ant rollouts.
 pub fn ant_rollout() -> RolloutFn {
     let params = EnvParams::default();
-    Arc::new(move |task, cache| crate::rollout::run_with(task, &params, cache).map_err(|e| e.to_string()))
+    Arc::new(move |task, cache, progress| {
+        crate::rollout::run_streaming(task, &params, cache, progress).map_err(|e| e.to_string())
+    })
 }
 
 /// A deterministic stand-in with the real shapes and no physics: for transport tests and the
 /// transport benchmark, where the simulator would only add noise. Still a pure function of
 /// the task (seed, length, dims, policy version).
 pub fn synthetic_rollout() -> RolloutFn {
-    Arc::new(|task, _| Ok(synthetic_trajectory(task)))
+    Arc::new(|task, _, progress| Ok(synthetic_streaming(task, progress)))
 }
 
 pub fn synthetic_trajectory(task: &RolloutTask) -> Trajectory {
+    synthetic_streaming(task, &mut |_, _| {})
+}
+
+/// [`synthetic_trajectory`], reporting settled steps like a real rollout does.
+pub fn synthetic_streaming(task: &RolloutTask, progress: Progress<'_>) -> Trajectory {
     let (od, ad) = match task.kind {
         TaskKind::Skill { .. } => (SKILL_OBS_DIM, ACT_DIM),
         TaskKind::Maze { .. } => (MASTER_OBS_DIM, 1),
@@ -63,6 +75,7 @@ pub fn synthetic_trajectory(task: &RolloutTask) -> Trajectory {
         let len = max.min(steps - done_steps);
         let mut ret = 0.0;
         for _ in 0..len {
+            progress(&t, t.len());
             let o0 = t.obs.len();
             t.obs.resize(o0 + od, 0.0);
             rng.fill_normal(&mut t.obs[o0..]);
@@ -354,6 +367,15 @@ impl WorkerCtx {
         self.cache.lock().unwrap_or_else(|p| p.into_inner())
     }
 
+    fn report_failure(&self, task_id: u64, attempt: u64, reason: String) -> Result<(), String> {
+        tracing::warn!(actor_id = self.actor_id, task_id, reason, "task failed");
+        let f = pb::TaskFailure { actor_id: self.actor_id, task_id, attempt, reason };
+        let req = request(f, self.token.as_deref()).map_err(|e| e.to_string())?;
+        let mut client = self.client.clone();
+        self.rt.block_on(client.report_failure(req)).map_err(|s| format!("report: {s}"))?;
+        Ok(())
+    }
+
     /// Pulls and runs tasks until the session ends; `Err` says why it was lost.
     fn work(&self) -> Result<(), String> {
         let mut models = ModelCache::default();
@@ -387,17 +409,10 @@ impl WorkerCtx {
                 }
                 t
             };
-            let result =
-                task.map_err(|e| e.to_string()).and_then(|t| (self.rollout)(&t, &mut models).map(|tr| (t, tr)));
-            let (task, traj) = match result {
-                Ok(x) => x,
-                Err(reason) => {
-                    tracing::warn!(actor_id = self.actor_id, task_id = m.task_id, reason, "task failed");
-                    let f =
-                        pb::TaskFailure { actor_id: self.actor_id, task_id: m.task_id, attempt: reply.attempt, reason };
-                    let req = request(f, self.token.as_deref()).map_err(|e| e.to_string())?;
-                    let mut client = self.client.clone();
-                    self.rt.block_on(client.report_failure(req)).map_err(|s| format!("report: {s}"))?;
+            let task = match task {
+                Ok(t) => t,
+                Err(e) => {
+                    self.report_failure(m.task_id, reply.attempt, e.to_string())?;
                     continue;
                 }
             };
@@ -407,7 +422,31 @@ impl WorkerCtx {
                 attempt: reply.attempt,
                 policy_version: task.policy.version,
             };
-            for chunk in wire::trajectory_to_chunks(&traj, header, self.max_chunk) {
+            let mut stream = wire::ChunkStream::new(header, self.max_chunk);
+            let mut lost: Option<String> = None;
+            // Full chunks leave from inside the rollout, so the pool receives while we
+            // simulate. A full transport blocks the send and with it the simulation
+            // (backpressure); a broken one stops the sending, and the session ends below.
+            let result = (self.rollout)(&task, &mut models, &mut |traj, settled| {
+                while lost.is_none() {
+                    let Some(chunk) = stream.next_full(traj, settled) else { break };
+                    if let Err(e) = self.sender.send(&chunk) {
+                        lost = Some(e.to_string());
+                    }
+                }
+            });
+            if let Some(why) = lost {
+                return Err(why);
+            }
+            let traj = match result {
+                Ok(t) => t,
+                Err(reason) => {
+                    // Chunks already sent stay an incomplete attempt, which the pool drops.
+                    self.report_failure(task.task_id, reply.attempt, reason)?;
+                    continue;
+                }
+            };
+            for chunk in stream.finish(&traj) {
                 self.sender.send(&chunk).map_err(|e| e.to_string())?;
             }
         }

@@ -224,7 +224,7 @@ fn malformed_chunks_are_rejected_and_counted_and_the_batch_is_unaffected() {
 fn a_task_that_always_fails_fails_the_batch() {
     let mut h = Harness::new(pool_config("tok"));
     let boom: RolloutFn =
-        Arc::new(|t, _| if t.task_id == 1 { Err("boom".into()) } else { Ok(worker::synthetic_trajectory(t)) });
+        Arc::new(|t, _, _| if t.task_id == 1 { Err("boom".into()) } else { Ok(worker::synthetic_trajectory(t)) });
     h.spawn_actor(h.actor_config("a", TransportKind::Grpc, Some("tok")), boom);
     let err = h.run(skill_tasks(3, 50, 50, 1)).unwrap_err();
     assert!(matches!(err, PoolError::TaskFailed { task_id: 1, failures: 3, .. }), "{err}");
@@ -271,4 +271,88 @@ fn actor_reconnects_with_backoff_after_losing_the_pool() {
     stop_tx.send(true).unwrap();
     let res = actor_rt.block_on(async { tokio::time::timeout(LIMIT, actor).await }).unwrap().unwrap();
     assert!(res.is_ok(), "{res:?}");
+}
+
+/// Waits (polling) until `ok` holds, for at most `LIMIT`.
+fn wait_for(what: &str, mut ok: impl FnMut() -> bool) {
+    let until = std::time::Instant::now() + LIMIT;
+    while !ok() {
+        assert!(std::time::Instant::now() < until, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+#[test]
+fn chunks_stream_while_the_rollout_runs_and_assemble_into_the_rollout() {
+    // One real Ant task of 400 steps: about four 16 KiB chunks.
+    let tasks = skill_tasks(1, 400, 200, 77);
+    let want = metahrl_actor::rollout::run(&tasks[0]).unwrap();
+    for transport in [TransportKind::Grpc, TransportKind::Iceoryx2] {
+        let mut h = Harness::new(pool_config("tok"));
+        let pool = h.pool.clone();
+        let ant = worker::ant_rollout();
+        // Before it returns (so before the actor can send what is left), the rollout waits
+        // for the pool to have accepted two chunks of it: those can only have been streamed.
+        let watched: RolloutFn = Arc::new(move |task, cache, progress| {
+            let traj = ant(task, cache, progress)?;
+            wait_for("streamed chunks", || pool.counters().chunks_accepted >= 2);
+            assert_eq!(pool.counters().tasks_completed, 0, "the task completed before its rollout did");
+            Ok(traj)
+        });
+        let config = ActorConfig { worker_threads: 1, ..h.actor_config("streamer", transport, Some("tok")) };
+        h.spawn_actor(config, watched);
+        let got = h.run(tasks.clone()).unwrap();
+        assert_eq!(got[0], want, "{transport:?}: the assembled trajectory differs from rollout::run");
+        assert_eq!(got[0].digest(), want.digest());
+        let c = h.pool.counters();
+        assert_eq!(c.rejected(), 0, "{c:?}");
+        assert!(c.chunks_accepted >= 4, "{transport:?}: {c:?}");
+    }
+}
+
+#[test]
+fn an_actor_dead_after_streaming_part_of_a_task_leaves_no_trace_in_the_batch() {
+    // 300 synthetic steps in 16 KiB chunks: two full chunks stream before the tail.
+    let tasks = skill_tasks(1, 300, 120, 31);
+    let want = worker::synthetic_trajectory(&tasks[0]);
+    for transport in [TransportKind::Grpc, TransportKind::Iceoryx2] {
+        let mut h = Harness::new(pool_config("tok"));
+        let pool = h.pool.clone();
+        let batch = h.rt.spawn({
+            let tasks = tasks.clone();
+            async move { tokio::time::timeout(LIMIT, pool.run(tasks)).await }
+        });
+        // The victim streams until 250 steps are settled, says so, then hangs (its process
+        // "dies" below); it never sends the rest.
+        let (hung_tx, hung_rx) = std::sync::mpsc::channel::<()>();
+        let (release_tx, release_rx) = std::sync::mpsc::channel::<()>();
+        let release_rx = Arc::new(std::sync::Mutex::new(release_rx));
+        let victim: RolloutFn = Arc::new(move |task, _, progress| {
+            let (hung_tx, release_rx) = (hung_tx.clone(), release_rx.clone());
+            Ok(worker::synthetic_streaming(task, &mut |t, settled| {
+                progress(t, settled);
+                if settled == 250 {
+                    let _ = hung_tx.send(());
+                    let _ = release_rx.lock().unwrap().recv();
+                }
+            }))
+        });
+        let victim_rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
+        let (_victim_stop, stop_rx) = watch::channel(false);
+        let config = ActorConfig { worker_threads: 1, ..h.actor_config("victim", transport, Some("tok")) };
+        victim_rt.spawn(worker::run(config, victim, stop_rx));
+        hung_rx.recv_timeout(LIMIT).expect("the victim never reached step 250");
+        wait_for("the streamed chunks", || h.pool.counters().chunks_accepted >= 2);
+        assert_eq!(h.pool.counters().tasks_completed, 0);
+        // The process dies: no more heartbeats, its connections and streams drop.
+        victim_rt.shutdown_background();
+        h.spawn_actor(h.actor_config("heir", transport, Some("tok")), worker::synthetic_rollout());
+        let got = h.rt.block_on(batch).unwrap().expect("batch timed out").unwrap();
+        assert_eq!(got[0], want, "{transport:?}: the batch holds something other than the clean rerun");
+        let c = h.pool.counters();
+        assert!(c.actors_lost >= 1 && c.tasks_reissued >= 1, "{transport:?}: {c:?}");
+        assert_eq!(c.tasks_completed, 1, "{c:?}");
+        // The hung rollout thread wakes up to a dead transport and ends.
+        drop(release_tx);
+    }
 }

@@ -288,11 +288,13 @@ pub fn step_bytes(obs_dim: usize, act_dim: usize) -> usize {
     4 * (obs_dim + act_dim + 3) + 1
 }
 
-/// Splits a finished trajectory into chunks of at most `max_chunk_bytes` encoded bytes each
-/// (at least one step per chunk). The last chunk carries the episode summaries.
-pub fn trajectory_to_chunks(t: &Trajectory, h: ChunkHeader, max_chunk_bytes: usize) -> Vec<pb::TrajectoryChunk> {
-    let episodes: Vec<pb::EpisodeSummary> = t
-        .episodes
+/// Headroom of every chunk for the header fields and the six length prefixes.
+const CHUNK_OVERHEAD: usize = 256;
+/// Upper bound of one encoded episode summary (tag, length and six fields).
+const EPISODE_BYTES: usize = 48;
+
+fn episodes_to_wire(t: &Trajectory) -> Vec<pb::EpisodeSummary> {
+    t.episodes
         .iter()
         .map(|e| pb::EpisodeSummary {
             start: e.start,
@@ -302,18 +304,85 @@ pub fn trajectory_to_chunks(t: &Trajectory, h: ChunkHeader, max_chunk_bytes: usi
             end: e.end.code() as u32,
             bootstrap_value: e.bootstrap_value,
         })
-        .collect();
-    // Headroom for the header fields, the six length prefixes and the episode summaries.
-    let overhead = 256 + episodes.len() * 48;
-    let per_chunk = (max_chunk_bytes.saturating_sub(overhead) / step_bytes(t.obs_dim, t.act_dim)).max(1);
-    let dones = t.dones();
-    let n = t.len();
-    let mut out = Vec::with_capacity(n.div_ceil(per_chunk).max(1));
-    let mut first = 0;
-    loop {
-        let end = (first + per_chunk).min(n);
-        let last = end == n;
-        out.push(pb::TrajectoryChunk {
+        .collect()
+}
+
+/// Cuts a trajectory into chunks while it is still being produced: [`ChunkStream::next_full`]
+/// hands out full chunks as soon as enough steps are final, [`ChunkStream::finish`] the rest,
+/// the last chunk with the episode summaries. Where the cuts fall does not change what the
+/// pool assembles: chunks are consecutive ranges of the same arrays.
+#[derive(Debug, Clone)]
+pub struct ChunkStream {
+    header: ChunkHeader,
+    max_chunk_bytes: usize,
+    sent: usize,
+}
+
+impl ChunkStream {
+    pub fn new(header: ChunkHeader, max_chunk_bytes: usize) -> Self {
+        ChunkStream { header, max_chunk_bytes, sent: 0 }
+    }
+
+    /// Steps handed out so far.
+    pub fn sent(&self) -> usize {
+        self.sent
+    }
+
+    fn steps_per_chunk(&self, t: &Trajectory, episodes: usize) -> usize {
+        let budget = self.max_chunk_bytes.saturating_sub(CHUNK_OVERHEAD + episodes * EPISODE_BYTES);
+        budget / step_bytes(t.obs_dim, t.act_dim)
+    }
+
+    /// The next full chunk of `t`, if its first `settled` steps hold a chunk's worth not yet
+    /// handed out. `settled` steps are final: their arrays no longer change, and step i among
+    /// them is done exactly when an episode in `t.episodes` ends at i (the open episode's
+    /// steps before its newest one cannot be its last).
+    pub fn next_full(&mut self, t: &Trajectory, settled: usize) -> Option<pb::TrajectoryChunk> {
+        let per_chunk = self.steps_per_chunk(t, 0).max(1);
+        if settled.min(t.len()) < self.sent + per_chunk {
+            return None;
+        }
+        let end = self.sent + per_chunk;
+        Some(self.chunk(t, end, false))
+    }
+
+    /// The remaining chunks of the finished trajectory `t` (at least one; `t` must extend
+    /// the trajectory given to `next_full`): the last one
+    /// carries the episode summaries and the total step count, and its steps are few enough
+    /// that the summaries fit beside them.
+    pub fn finish(mut self, t: &Trajectory) -> Vec<pb::TrajectoryChunk> {
+        let n = t.len();
+        assert!(self.sent <= n, "the finished trajectory extends the one whose steps were streamed");
+        let per_chunk = self.steps_per_chunk(t, 0).max(1);
+        let last_room = self.steps_per_chunk(t, t.episodes.len());
+        let mut out = Vec::with_capacity((n - self.sent).div_ceil(per_chunk) + 1);
+        // Full chunks until what is left fits beside the summaries (with summaries too big
+        // for any step, the last chunk carries none).
+        while n - self.sent > last_room {
+            let end = (self.sent + per_chunk).min(n - last_room);
+            out.push(self.chunk(t, end, false));
+        }
+        out.push(self.chunk(t, n, true));
+        out
+    }
+
+    fn chunk(&mut self, t: &Trajectory, end: usize, last: bool) -> pb::TrajectoryChunk {
+        let first = self.sent;
+        let mut dones = vec![0u8; end - first];
+        // Episodes are sorted by start; only those ending inside [first, end) matter.
+        let from = t.episodes.partition_point(|e| ((e.start + e.len) as usize) <= first);
+        for e in &t.episodes[from..] {
+            let stop = (e.start + e.len) as usize;
+            if stop > end {
+                break;
+            }
+            if e.len > 0 {
+                dones[stop - 1 - first] = 1;
+            }
+        }
+        self.sent = end;
+        let h = self.header;
+        pb::TrajectoryChunk {
             actor_id: h.actor_id,
             task_id: h.task_id,
             attempt: h.attempt,
@@ -325,18 +394,21 @@ pub fn trajectory_to_chunks(t: &Trajectory, h: ChunkHeader, max_chunk_bytes: usi
             obs: pack_f32(&t.obs[first * t.obs_dim..end * t.obs_dim]),
             actions: pack_f32(&t.actions[first * t.act_dim..end * t.act_dim]),
             rewards: pack_f32(&t.rewards[first..end]),
-            dones: Bytes::copy_from_slice(&dones[first..end]),
+            dones: Bytes::from(dones),
             log_probs: pack_f32(&t.log_probs[first..end]),
             values: pack_f32(&t.values[first..end]),
             last,
-            total_steps: if last { n as u32 } else { 0 },
-            episodes: if last { episodes.clone() } else { Vec::new() },
-        });
-        if last {
-            return out;
+            total_steps: if last { end as u32 } else { 0 },
+            episodes: if last { episodes_to_wire(t) } else { Vec::new() },
         }
-        first = end;
     }
+}
+
+/// Splits a finished trajectory into chunks of at most `max_chunk_bytes` encoded bytes each
+/// (at least one step per chunk, unless the trajectory is empty). The last chunk carries the
+/// episode summaries.
+pub fn trajectory_to_chunks(t: &Trajectory, h: ChunkHeader, max_chunk_bytes: usize) -> Vec<pb::TrajectoryChunk> {
+    ChunkStream::new(h, max_chunk_bytes).finish(t)
 }
 
 /// Checks one chunk on its own: every array has the length its step count implies, and the
@@ -543,5 +615,76 @@ mod tests {
         let mut bad = chunks[0].clone();
         bad.rewards = pack_f32(&vec![f32::NAN; bad.steps as usize]);
         assert_eq!(chunk_arrays(&bad).unwrap_err().field, "rewards[0]");
+    }
+
+    /// Reassembles chunks the way the pool does, checking their order and sizes.
+    fn assemble(chunks: &[pb::TrajectoryChunk], od: usize, ad: usize, max: usize) -> (Trajectory, Vec<u8>) {
+        let mut t = Trajectory::new(od, ad);
+        let mut dones = Vec::new();
+        for (i, c) in chunks.iter().enumerate() {
+            assert!(c.encoded_len() <= max, "chunk {i}: {} bytes", c.encoded_len());
+            assert_eq!(c.first_step as usize, t.len());
+            assert_eq!(c.last, i + 1 == chunks.len());
+            let a = chunk_arrays(c).unwrap();
+            t.obs.extend(a.obs);
+            t.actions.extend(a.actions);
+            t.rewards.extend(a.rewards);
+            t.log_probs.extend(a.log_probs);
+            t.values.extend(a.values);
+            dones.extend(a.dones);
+            if c.last {
+                assert_eq!(c.total_steps as usize, t.len());
+                t.episodes = episodes_from_wire(&c.episodes).unwrap();
+            }
+        }
+        (t, dones)
+    }
+
+    #[test]
+    fn streamed_chunks_assemble_into_the_finished_trajectory() {
+        // Many short episodes, so the summaries take real room in the last chunk.
+        let (od, ad, max) = (3, 2, 1024);
+        let mut full = Trajectory::new(od, ad);
+        let mut rng = Rng::new(5);
+        let mut streamed = Vec::new();
+        let h = ChunkHeader { actor_id: 1, task_id: 2, attempt: 3, policy_version: 4 };
+        let mut stream = ChunkStream::new(h, max);
+        for ep in 0..30u32 {
+            let start = full.len();
+            for _ in 0..(ep % 7 + 1) {
+                // The rollout reports before each step, as `rollout::run_streaming` does.
+                streamed.extend(stream.next_full(&full, full.len()));
+                for _ in 0..od {
+                    full.obs.push(rng.uniform(-1.0, 1.0) as f32);
+                }
+                full.actions.extend([rng.uniform(-1.0, 1.0) as f32, 0.5]);
+                full.rewards.push(rng.uniform(-1.0, 1.0) as f32);
+                full.log_probs.push(-1.0);
+                full.values.push(0.25);
+            }
+            let len = (full.len() - start) as u32;
+            full.episodes.push(EpisodeSummary {
+                start: start as u32,
+                len,
+                env_steps: len,
+                ret: 0.0,
+                end: EpisodeEnd::TimeLimit,
+                bootstrap_value: 0.0,
+            });
+        }
+        assert!(streamed.len() >= 3, "{} chunks streamed", streamed.len());
+        assert!(stream.sent() < full.len());
+        streamed.extend(stream.finish(&full));
+        let (got, dones) = assemble(&streamed, od, ad, max);
+        assert_eq!(got, full);
+        assert_eq!(dones, full.dones());
+        let (once, once_dones) = assemble(&trajectory_to_chunks(&full, h, max), od, ad, max);
+        assert_eq!((once, once_dones), (full.clone(), full.dones()));
+
+        // An empty trajectory still ends with one (empty) last chunk.
+        let empty = Trajectory::new(od, ad);
+        let chunks = trajectory_to_chunks(&empty, h, max);
+        assert_eq!(chunks.len(), 1);
+        assert!(chunks[0].last && chunks[0].steps == 0);
     }
 }
