@@ -208,13 +208,17 @@ print(t1, t1, t2)
 ' "$1"
 }
 
-# host_shm_snapshot: what iceoryx2 or any container could have left on the host: /dev/shm and
-# /tmp/iceoryx2 entries, and tmpfs mounts of docker volumes.
+# host_shm_snapshot [PROJECT]: what the containers could have left on the host: files of the
+# image's user (uid 10001) in /dev/shm and /tmp/iceoryx2, and tmpfs mounts of the project's
+# docker volumes. Only the containers' uid counts: other programs on the host (another
+# developer's iceoryx2 bench, say) create and remove files there at any time.
 host_shm_snapshot() {
-  local d
+  local project="${1:-}" d
   { for d in /dev/shm /tmp/iceoryx2; do
-      [ -d "$d" ] && find "$d" -mindepth 1 -maxdepth 1 -printf "$d/%f\n"
+      [ -d "$d" ] && find "$d" -mindepth 1 -maxdepth 1 -uid 10001 -printf "$d/%f\n"
     done
-    awk '$3 == "tmpfs" && $2 ~ /docker\/volumes/ {print "mount " $2}' /proc/mounts
+    if [ -n "$project" ]; then
+      awk -v p="/volumes/${project}_" '$3 == "tmpfs" && index($2, p) {print "mount " $2}' /proc/mounts
+    fi
   } | sort
 }

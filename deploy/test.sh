@@ -109,7 +109,7 @@ stop_and_clean() {
   [ -z "$left" ] || die "volumes of $p left after down -v: $left"
   left="$(docker network ls -q --filter "label=com.docker.compose.project=$p")"
   [ -z "$left" ] || die "networks of $p left after down -v: $left"
-  left="$(comm -13 <(echo "$shm_before") <(host_shm_snapshot))"
+  left="$(comm -13 <(echo "$shm_before") <(host_shm_snapshot "$p"))"
   [ -z "$left" ] || die "shared-memory files or tmpfs mounts left on the host after down -v of $p: $left"
   live_projects=("${live_projects[@]/$p}")
   pass "$p: down -v left no container, volume, network, /dev/shm or iceoryx2 file"
