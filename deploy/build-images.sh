@@ -115,10 +115,19 @@ trap 'rm -rf "$ctx"' EXIT
 cp "$bin" "$ctx/metahrl"
 cp "$lib" "$ctx/$(basename "$lib")"
 cp "$root/deploy/Dockerfile.local" "$ctx/Dockerfile"
+previous="$(docker image inspect -f '{{.Id}}' "$IMAGE" 2>/dev/null || true)"
 log "building $IMAGE from $BASE_IMAGE + $bin + $(basename "$lib")"
 docker build --quiet --build-arg BASE_IMAGE="$BASE_IMAGE" --build-arg MUJOCO_LIB="$(basename "$lib")" \
   -t "$IMAGE" "$ctx" >/dev/null 2> "$ctx/build.log" \
   || { cat "$ctx/build.log" >&2; die "docker build of $IMAGE failed (log above)"; }
+
+# The image this tag named before, now untagged, would only take up disk (200 MB a build).
+# Only that one: other dangling images on the engine are not this script's.
+current="$(docker image inspect -f '{{.Id}}' "$IMAGE")"
+if [ -n "$previous" ] && [ "$previous" != "$current" ] \
+   && [ "$(docker image inspect -f '{{len .RepoTags}}' "$previous" 2>/dev/null || echo 1)" = 0 ]; then
+  docker rmi "$previous" >/dev/null 2>&1 || log "note: could not remove the previous $IMAGE ($previous); a container may still use it"
+fi
 
 # --- check the image ---------------------------------------------------------------------------
 # Every shared library the binary links must resolve inside the image: a missing one would only
