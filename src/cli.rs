@@ -476,10 +476,11 @@ pub fn learner(args: LearnerArgs) -> Result<()> {
                     tracing::error!(error = %e, "actor gateway stopped");
                 }
             }));
-            let sampler = metahrl_coordinator::ant::PoolSampler::new(pool, tokio::runtime::Handle::current());
+            let sampler = metahrl_coordinator::ant::PoolSampler::new(pool, tokio::runtime::Handle::current())
+                .with_shutdown(stop_rx.clone());
             AntTrainer::new(sampler, scratch.clone())
         };
-        let service = metahrl_coordinator::remote::LearnerService::new(trainer, scratch);
+        let service = metahrl_coordinator::remote::LearnerService::new(trainer, scratch, stop_rx.clone());
         if let Some(addr) = args.metrics_listen {
             let l = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))?;
             let (t, rx) = (service.telemetry.clone(), stop_rx.clone());

@@ -54,12 +54,21 @@ pub struct PoolSampler {
     pool: metahrl_actor::pool::Pool,
     runtime: tokio::runtime::Handle,
     next_task: u64,
+    /// Set when the process shuts down: a batch waiting for actors gives up instead of
+    /// holding the shutdown until actors that are gone come back.
+    shutdown: Option<tokio::sync::watch::Receiver<bool>>,
 }
 
 impl PoolSampler {
     /// `runtime` drives the pool; `sample` blocks on it, so call it from a blocking thread.
     pub fn new(pool: metahrl_actor::pool::Pool, runtime: tokio::runtime::Handle) -> Self {
-        PoolSampler { pool, runtime, next_task: 0 }
+        PoolSampler { pool, runtime, next_task: 0, shutdown: None }
+    }
+
+    /// Gives up a batch (an error) as soon as `shutdown` reads true.
+    pub fn with_shutdown(mut self, shutdown: tokio::sync::watch::Receiver<bool>) -> Self {
+        self.shutdown = Some(shutdown);
+        self
     }
 }
 
@@ -70,7 +79,17 @@ impl Sampler for PoolSampler {
         let first = self.next_task;
         self.next_task += requests.len() as u64;
         let tasks = requests.iter().zip(first..).map(|(r, task_id)| task(r, task_id)).collect();
-        self.runtime.block_on(self.pool.run(tasks)).map_err(|e| SampleError(e.to_string()))
+        let run = self.pool.run(tasks);
+        let Some(mut shutdown) = self.shutdown.clone() else {
+            return self.runtime.block_on(run).map_err(|e| SampleError(e.to_string()));
+        };
+        self.runtime.block_on(async move {
+            tokio::select! {
+                r = run => r.map_err(|e| SampleError(e.to_string())),
+                // Dropping `run` withdraws the batch from the pool.
+                _ = shutdown.wait_for(|s| *s) => Err(SampleError("shutting down".into())),
+            }
+        })
     }
 }
 

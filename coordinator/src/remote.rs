@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 use metahrl_proto::pb;
 use metahrl_proto::pb::learner_server::{Learner, LearnerServer};
 use tokio::net::TcpListener;
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, watch};
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
 use tracing::{info, warn};
@@ -74,10 +74,14 @@ struct StreamContext {
     telemetry: Arc<Telemetry>,
     /// The previous report's time and counters, for the rate and the deltas.
     last: (Instant, u64, u64),
+    shutdown: watch::Receiver<bool>,
 }
 
 impl StreamContext {
     fn send(&self, e: pb::unit_event::Event) -> Result<(), TrainError> {
+        if *self.shutdown.borrow() {
+            return Err(TrainError::Stopped);
+        }
         self.tx.blocking_send(event(e)).map_err(|_| TrainError::Stopped)
     }
 }
@@ -103,7 +107,7 @@ impl Context for StreamContext {
     }
 
     fn stop_requested(&self) -> bool {
-        self.tx.is_closed()
+        self.tx.is_closed() || *self.shutdown.borrow()
     }
 
     fn save_checkpoint(&mut self, iteration: u64, state: &[u8]) -> Result<(), TrainError> {
@@ -122,11 +126,16 @@ pub struct LearnerService {
     units: AtomicU64,
     /// Fed from the units' progress, for the learner's `/metrics`.
     pub telemetry: Arc<Telemetry>,
+    shutdown: watch::Receiver<bool>,
 }
 
 impl LearnerService {
-    pub fn new(trainer: Arc<dyn Trainer>, scratch: PathBuf) -> Self {
-        LearnerService { trainer, scratch, units: AtomicU64::new(0), telemetry: Arc::default() }
+    /// When `shutdown` reads true, the running unit stops at its next step and its stream ends
+    /// with `Unavailable`, so the coordinator runs it again (elsewhere, or after a restart)
+    /// from its last checkpoint. Give the sampler the same signal, so a unit waiting for
+    /// rollouts stops too.
+    pub fn new(trainer: Arc<dyn Trainer>, scratch: PathBuf, shutdown: watch::Receiver<bool>) -> Self {
+        LearnerService { trainer, scratch, units: AtomicU64::new(0), telemetry: Arc::default(), shutdown }
     }
 
     /// Rewrites the request's paths into `dir` and writes its inputs there; returns the local
@@ -172,11 +181,15 @@ impl Learner for LearnerService {
         let outputs = Self::localise(&mut unit, r.inputs, &dir)?;
         info!(job_id = %r.job_id, unit = %r.unit, resumed = r.checkpoint.is_some(), "unit starts");
         let (tx, rx) = mpsc::channel(64);
-        let (trainer, telemetry) = (self.trainer.clone(), self.telemetry.clone());
+        if *self.shutdown.borrow() {
+            return Err(Status::unavailable("the learner is shutting down"));
+        }
+        let (trainer, telemetry, shutdown) = (self.trainer.clone(), self.telemetry.clone(), self.shutdown.clone());
         let (job_id, unit_key) = (r.job_id, r.unit);
         tokio::task::spawn_blocking(move || {
             let last = (Instant::now(), 0, 0);
-            let mut ctx = StreamContext { tx: tx.clone(), checkpoint: r.checkpoint, telemetry, last };
+            let mut ctx =
+                StreamContext { tx: tx.clone(), checkpoint: r.checkpoint, telemetry, last, shutdown: shutdown.clone() };
             let result = unit.run(&*trainer, &mut ctx);
             let sent = match result {
                 Ok(outcome) => (|| {
@@ -188,6 +201,12 @@ impl Learner for LearnerService {
                     let json = serde_json::to_string(&outcome).map_err(|e| e.to_string())?;
                     ctx.send(pb::unit_event::Event::OutcomeJson(json)).map_err(|_| "stream closed".to_owned())
                 })(),
+                // Whatever the unit died of while the learner shuts down (a withdrawn batch, a
+                // refused report), the coordinator must retry it, not fail the job.
+                Err(e) if *shutdown.borrow() => {
+                    let _ = tx.blocking_send(Err(Status::unavailable("the learner is shutting down; retry the unit")));
+                    Err(format!("shutdown: {e}"))
+                }
                 Err(TrainError::Stopped) => Err("stopped: the coordinator closed the stream".to_owned()),
                 Err(e) => {
                     let _ = tx.blocking_send(Err(Status::aborted(format!("unit failed: {e}"))));
