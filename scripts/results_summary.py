@@ -1,0 +1,160 @@
+#!/usr/bin/env python3
+"""Summarise several `metahrl run` artifact directories (one per seed) for docs/results.md.
+
+Usage: python3 scripts/results_summary.py artifacts/quick-s1 artifacts/quick-s2 ...
+
+Reads each directory's jobs/<id>/results.json and metrics.csv (written by the run, or by
+`metahrl report --artifacts DIR` for runs made before those files existed) and prints Markdown:
+Table 1 across seeds, Figure 2 data, first- vs second-order MAML (reward and meta-training wall
+time), Table 2 across seeds, and the adaptation check (return before vs after MAML's inner step).
+Only the standard library: the numbers must regenerate on a bare machine.
+"""
+
+import csv
+import glob
+import json
+import os
+import statistics
+import sys
+from collections import defaultdict
+
+PAPER_T1 = {  # (pre-trained mean, std, MAML mean, std), the paper's Table 1
+    "low_friction_big_torso": (654.45, 489.51, 1562.55, 55.35),
+    "asymmetric_ankles": (285.43, 459.85, 1205.53, 165.51),
+    "asymmetric_friction_big_torso": (568.51, 462.51, 1644.79, 151.35),
+}
+PAPER_T2 = {  # (success MAML, pre-trained), the paper's Table 2
+    "low_friction": (0.81, 0.65),
+    "asymmetric_friction": (0.73, 0.59),
+    "difficult": (0.61, 0.32),
+}
+INITS = ["maml_second_order", "maml_first_order", "pretrained"]
+
+
+def init_name(init):
+    if init == "pretrained":
+        return "pretrained"
+    return "maml_" + init["maml"]
+
+
+def load(artifacts):
+    paths = sorted(glob.glob(os.path.join(artifacts, "jobs", "*", "results.json")))
+    if not paths:
+        sys.exit(f"{artifacts}: no jobs/*/results.json (run `metahrl report --artifacts {artifacts}`)")
+    job_dir = os.path.dirname(paths[-1])
+    with open(paths[-1]) as f:
+        results = json.load(f)
+    with open(os.path.join(job_dir, "metrics.csv")) as f:
+        metrics = list(csv.DictReader(f))
+    return results, metrics
+
+
+def spread(values):
+    if not values:
+        return "-"
+    if len(values) == 1:
+        return f"{values[0]:.1f}"
+    return f"{statistics.mean(values):.1f} ± {statistics.stdev(values):.1f}"
+
+
+def main(dirs):
+    runs = [load(d) for d in dirs]
+    seeds = [r["seed"] for r, _ in runs]
+    print(f"Seeds: {seeds}; results digests: " + ", ".join(f"`{r['results_digest'][:12]}`" for r, _ in runs))
+    print()
+
+    # Table 1: per seed, the mean over skills of each skill's 50-episode mean; then across seeds.
+    t1 = defaultdict(list)  # (preset, init) -> [per-seed value]
+    curves = defaultdict(list)  # (preset, init) -> [per-seed, per-skill curves]
+    for res, _ in runs:
+        per = defaultdict(list)
+        for row in res["results"]["table1"]:
+            key = (row["preset"], init_name(row["init"]))
+            per[key].append(row["mean"])
+            curves[key].append(row["reward_after_update"])
+        for key, v in per.items():
+            t1[key].append(statistics.mean(v))
+    presets = sorted({p for p, _ in t1}, key=list(PAPER_T1).index)
+    print("### Table 1 (reward after the meta-test updates; mean over the 4 skills, then mean ± std over seeds)")
+    print()
+    print("| Preset | MAML 2nd order | MAML 1st order | Pre-trained | Paper MAML | Paper pre-trained |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    for p in presets:
+        pp = PAPER_T1[p]
+        cells = [spread(t1.get((p, i), [])) for i in INITS]
+        print(f"| {p} | {' | '.join(cells)} | {pp[2]:.0f} ± {pp[3]:.0f} | {pp[0]:.0f} ± {pp[1]:.0f} |")
+    print()
+    print("### Figure 2 data (mean reward after 0..k updates; mean over skills and seeds)")
+    print()
+    print("| Preset | Initialisation | after 0, 1, 2, ... updates |")
+    print("| --- | --- | --- |")
+    for p in presets:
+        for i in INITS:
+            cs = curves.get((p, i))
+            if not cs:
+                continue
+            mean_curve = [statistics.mean(c[u] for c in cs) for u in range(len(cs[0]))]
+            print(f"| {p} | {i} | {', '.join(f'{v:.1f}' for v in mean_curve)} |")
+    print()
+
+    # Meta-training wall time per variant: skills units, summed over the four skills.
+    print("### First- vs second-order MAML: skill-training wall time (s, sum over the 4 skills; mean ± std over seeds)")
+    print()
+    print("| Initialisation | wall time (s) | seeds with unit timings |")
+    print("| --- | ---: | ---: |")
+    for i in INITS:
+        per_seed = []
+        for res, _ in runs:
+            s = [u["wall_s"] for u in res["unit_wall_s"] if u["unit"].startswith("skills/") and u["unit"].endswith(i)]
+            if s:
+                per_seed.append(sum(s))
+        print(f"| {i} | {spread(per_seed)} | {len(per_seed)} |")
+    print()
+
+    print("### Table 2 (success fraction; mean ± std over seeds; episodes per seed in brackets)")
+    print()
+    print("| Setting | MAML 2nd order | MAML 1st order | Pre-trained | Paper MAML | Paper pre-trained |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    t2 = defaultdict(list)
+    episodes = {}
+    for res, _ in runs:
+        for row in res["results"]["table2"]:
+            key = (row["setting"], init_name(row["init"]))
+            t2[key].append(row["success_fraction"])
+            episodes[key] = row["episodes"]
+    for s in PAPER_T2:
+        cells = []
+        for i in INITS:
+            v = t2.get((s, i))
+            cells.append(f"{statistics.mean(v):.2f} ({episodes[(s, i)]})" if v else "-")
+        print(f"| {s} | {' | '.join(cells)} | {PAPER_T2[s][0]:.2f} | {PAPER_T2[s][1]:.2f} |")
+    print()
+
+    # Does MAML's inner step help? Pre- vs post-adaptation return, first and last 5 iterations.
+    print("### Adaptation check: mean episode return before and after MAML's inner step (mean over skills and seeds)")
+    print()
+    print("| Variant | iterations | before adaptation | after adaptation |")
+    print("| --- | --- | ---: | ---: |")
+    for variant in INITS[:2]:
+        for label, pick in (("first 5", lambda its: its[:5]), ("last 5", lambda its: its[-5:])):
+            pre, post = [], []
+            for _, metrics in runs:
+                by_unit = defaultdict(dict)
+                for m in metrics:
+                    if m["stage"] == "skills" and m["unit"].endswith(variant):
+                        by_unit[m["unit"]].setdefault(int(m["iteration"]), {})[m["metric"]] = float(m["value"])
+                for its in by_unit.values():
+                    for it in pick(sorted(its)):
+                        row = its[it]
+                        if "charts/pre_adaptation_return" in row and "charts/episodic_return" in row:
+                            pre.append(row["charts/pre_adaptation_return"])
+                            post.append(row["charts/episodic_return"])
+            if pre:
+                print(f"| {variant} | {label} | {statistics.mean(pre):.1f} | {statistics.mean(post):.1f} |")
+    print()
+
+
+if __name__ == "__main__":
+    if len(sys.argv) < 2:
+        sys.exit(__doc__)
+    main(sys.argv[1:])
