@@ -52,6 +52,56 @@ pub trait AntSampler: Sampler<Env = AntEnv> + Send + 'static {
 
 impl AntSampler for crate::ant::LocalSampler {}
 
+/// What the skill-training loop needs of a learner: MAML and PPO both provide it.
+trait SkillLearner {
+    fn iteration(&self) -> u64;
+    fn step<S: Sampler<Env = AntEnv>>(
+        &mut self,
+        sampler: &mut S,
+        envs: &impl Fn(u64) -> AntEnv,
+    ) -> metahrl_learner::Result<Vec<(&'static str, f64)>>;
+    fn save(&self, dir: &Path) -> metahrl_learner::Result<()>;
+    fn bundle(&self) -> PolicyBundle;
+}
+
+impl SkillLearner for Maml<f32> {
+    fn iteration(&self) -> u64 {
+        self.iteration
+    }
+    fn step<S: Sampler<Env = AntEnv>>(
+        &mut self,
+        sampler: &mut S,
+        envs: &impl Fn(u64) -> AntEnv,
+    ) -> metahrl_learner::Result<Vec<(&'static str, f64)>> {
+        Maml::step(self, sampler, envs).map(|m| m.named())
+    }
+    fn save(&self, dir: &Path) -> metahrl_learner::Result<()> {
+        Maml::save(self, dir)
+    }
+    fn bundle(&self) -> PolicyBundle {
+        Maml::bundle(self)
+    }
+}
+
+impl SkillLearner for Ppo<f32> {
+    fn iteration(&self) -> u64 {
+        self.iteration
+    }
+    fn step<S: Sampler<Env = AntEnv>>(
+        &mut self,
+        sampler: &mut S,
+        envs: &impl Fn(u64) -> AntEnv,
+    ) -> metahrl_learner::Result<Vec<(&'static str, f64)>> {
+        Ppo::step(self, sampler, envs).map(|m| m.named())
+    }
+    fn save(&self, dir: &Path) -> metahrl_learner::Result<()> {
+        Ppo::save(self, dir)
+    }
+    fn bundle(&self) -> PolicyBundle {
+        Ppo::bundle(self)
+    }
+}
+
 /// Counts the env steps of what passes through.
 struct Counting<'a, S> {
     inner: &'a mut S,
@@ -237,61 +287,59 @@ impl<S: AntSampler> AntTrainer<S> {
             },
             ..MamlConfig::default()
         };
-        let dir = self.scratch_dir();
-        let (mut maml, mut env_steps) = match resume(ctx, &dir)? {
-            Some(steps) => (Maml::<f32>::load(&dir).map_err(learner)?, steps),
-            None => (Maml::<f32>::new(cfg, SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM }).map_err(learner)?, 0),
-        };
-        let envs = |seed: u64| AntEnv {
-            config: job.distribution.sample(&mut Rng::new(seed)),
-            kind: skill_kind(job.skill),
-            max_episode_steps: b.episode_length,
-        };
-        let mut sampler = self.sampler();
-        while maml.iteration < job.iterations {
-            let mut counting = Counting { inner: &mut *sampler, env_steps: 0 };
-            let m = maml.step(&mut counting, &envs).map_err(learner)?;
-            env_steps += counting.env_steps;
-            if maml.iteration % every(b) == 0 || maml.iteration == job.iterations {
-                checkpoint(ctx, &dir, maml.iteration, env_steps, |d| maml.save(d))?;
-            }
-            ctx.report(progress(maml.iteration, env_steps, m.named(), sampler.pool_stats()))?;
-        }
-        let _ = std::fs::remove_dir_all(&dir);
-        policy_file::save(&job.output, &maml.bundle()).map_err(file)
+        self.train_skill_with(job, ctx, |dir| match dir {
+            Some(dir) => Maml::<f32>::load(dir),
+            None => Maml::<f32>::new(cfg.clone(), SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM }),
+        })
     }
 
     fn train_pretrained(&self, job: &SkillTraining, ctx: &mut dyn Context) -> Result<(), TrainError> {
-        let b = &job.budget;
         let cfg = PpoConfig {
             seed: job.seed,
-            rollouts_per_update: b.pretrain_episodes_per_update as usize,
+            rollouts_per_update: job.budget.pretrain_episodes_per_update as usize,
             rollout_length: RolloutLength::Episodes(1),
             ..PpoConfig::default()
         };
+        self.train_skill_with(job, ctx, |dir| match dir {
+            Some(dir) => Ppo::<f32>::load(dir),
+            None => Ppo::<f32>::new(cfg.clone(), SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM }),
+        })
+    }
+
+    /// The skill-training loop both methods share: resume or start (`open` gets the unpacked
+    /// checkpoint directory, or None), step until `job.iterations`, checkpoint and report, and
+    /// write the final policy.
+    fn train_skill_with<L: SkillLearner>(
+        &self,
+        job: &SkillTraining,
+        ctx: &mut dyn Context,
+        open: impl Fn(Option<&Path>) -> metahrl_learner::Result<L>,
+    ) -> Result<(), TrainError> {
+        let b = &job.budget;
         let dir = self.scratch_dir();
-        let (mut ppo, mut env_steps) = match resume(ctx, &dir)? {
-            Some(steps) => (Ppo::<f32>::load(&dir).map_err(learner)?, steps),
-            None => (Ppo::<f32>::new(cfg, SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM }).map_err(learner)?, 0),
+        let (mut learner_state, mut env_steps) = match resume(ctx, &dir)? {
+            Some(steps) => (open(Some(&dir)).map_err(learner)?, steps),
+            None => (open(None).map_err(learner)?, 0),
         };
-        // A new configuration every episode: the draw seed differs per episode and update.
+        // A new configuration for every draw: MAML draws per task, PPO per episode and update.
         let envs = |seed: u64| AntEnv {
             config: job.distribution.sample(&mut Rng::new(seed)),
             kind: skill_kind(job.skill),
             max_episode_steps: b.episode_length,
         };
         let mut sampler = self.sampler();
-        while ppo.iteration < job.iterations {
+        while learner_state.iteration() < job.iterations {
             let mut counting = Counting { inner: &mut *sampler, env_steps: 0 };
-            let m = ppo.step(&mut counting, &envs).map_err(learner)?;
+            let metrics = learner_state.step(&mut counting, &envs).map_err(learner)?;
             env_steps += counting.env_steps;
-            if ppo.iteration % every(b) == 0 || ppo.iteration == job.iterations {
-                checkpoint(ctx, &dir, ppo.iteration, env_steps, |d| ppo.save(d))?;
+            let it = learner_state.iteration();
+            if it % every(b) == 0 || it == job.iterations {
+                checkpoint(ctx, &dir, it, env_steps, |d| learner_state.save(d))?;
             }
-            ctx.report(progress(ppo.iteration, env_steps, m.named(), sampler.pool_stats()))?;
+            ctx.report(progress(it, env_steps, metrics, sampler.pool_stats()))?;
         }
         let _ = std::fs::remove_dir_all(&dir);
-        policy_file::save(&job.output, &ppo.bundle()).map_err(file)
+        policy_file::save(&job.output, &learner_state.bundle()).map_err(file)
     }
 
     /// Fine-tunes the four skills on `env` (the meta-test rule); returns them in skill order.
