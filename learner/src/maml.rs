@@ -204,26 +204,7 @@ pub fn surrogate_loss<T: Scalar>(
 ) -> (f64, f64, f64) {
     let (logp, _) = policy_log_prob(spec, theta, &b.obs, &b.actions, b.n, &mut ws.tape);
     let inv_n = T::from_f64(1.0 / b.n as f64);
-    let (lo, hi) = (T::from_f64(1.0 - clip), T::from_f64(1.0 + clip));
-    ws.d_logp.clear();
-    let (mut loss, mut kl, mut clipped) = (0.0, 0.0, 0usize);
-    for ((&lp, &old), &a) in logp.iter().zip(&b.old_log_probs).zip(adv) {
-        let lr = lp - old;
-        let r = lr.exp();
-        let u = -a * r;
-        let c = -a * r.max(lo).min(hi);
-        if u >= c {
-            loss += u.to_f64();
-            ws.d_logp.push(u * inv_n);
-        } else {
-            loss += c.to_f64();
-            ws.d_logp.push(T::ZERO);
-        }
-        kl += (r - T::ONE - lr).to_f64();
-        if (r - T::ONE).abs().to_f64() > clip {
-            clipped += 1;
-        }
-    }
+    let (loss, kl, clipped) = crate::ppo::clipped_surrogate(logp, &b.old_log_probs, adv, clip, inv_n, &mut ws.d_logp);
     let d = std::mem::take(&mut ws.d_logp);
     policy_backward(spec, theta, &mut ws.tape, &d, T::ZERO, grad);
     ws.d_logp = d;

@@ -160,6 +160,42 @@ pub struct PpoScratch<T> {
     d_v: Vec<T>,
 }
 
+/// PPO's clipped surrogate `mean(max(-A r, -A clip(r)))` per sample, shared by PPO and MAML's
+/// outer loss: fills `d_logp` with d(loss)/d(log-prob) (already scaled by `inv_n`) and returns
+/// the sums of the loss and of the approximate KL `r - 1 - log r`, and how many ratios left
+/// the clip range.
+pub(crate) fn clipped_surrogate<T: Scalar>(
+    logp: &[T],
+    old_log_probs: &[T],
+    adv: &[T],
+    clip: f64,
+    inv_n: T,
+    d_logp: &mut Vec<T>,
+) -> (f64, f64, usize) {
+    let (lo, hi) = (T::from_f64(1.0 - clip), T::from_f64(1.0 + clip));
+    d_logp.clear();
+    let (mut loss, mut kl, mut clipped) = (0.0, 0.0, 0usize);
+    for ((&lp, &old), &a) in logp.iter().zip(old_log_probs).zip(adv) {
+        let log_ratio = lp - old;
+        let r = log_ratio.exp();
+        let unclipped = -a * r;
+        let clipped_obj = -a * r.max(lo).min(hi);
+        // The max picks the unclipped branch on ties, where both branches have slope -A r.
+        if unclipped >= clipped_obj {
+            loss += unclipped.to_f64();
+            d_logp.push(unclipped * inv_n);
+        } else {
+            loss += clipped_obj.to_f64();
+            d_logp.push(T::ZERO);
+        }
+        kl += (r - T::ONE - log_ratio).to_f64();
+        if (r - T::ONE).abs().to_f64() > clip {
+            clipped += 1;
+        }
+    }
+    (loss, kl, clipped)
+}
+
 /// The PPO loss `pg - ent_coef * entropy + vf_coef * value` of one minibatch and its gradients,
 /// added to `g_pi` and `g_v`. `pg = mean(max(-A r, -A clip(r, 1-c, 1+c)))`, `r = exp(logp - old)`;
 /// `value = 0.5 mean((V - R)^2)`.
@@ -177,28 +213,9 @@ pub fn ppo_loss<T: Scalar>(
 ) -> PpoLoss {
     let n = mb.n;
     let inv_n = T::from_f64(1.0 / n as f64);
-    let (lo, hi) = (T::from_f64(1.0 - cfg.clip_coef), T::from_f64(1.0 + cfg.clip_coef));
     let (logp, entropy) = policy_log_prob(spec, policy, &mb.obs, &mb.actions, n, &mut s.pi);
-    s.d_logp.clear();
-    let (mut pg, mut kl, mut clipped) = (0.0, 0.0, 0usize);
-    for ((&lp, &old), &a) in logp.iter().zip(&mb.old_log_probs).zip(&mb.advantages) {
-        let log_ratio = lp - old;
-        let r = log_ratio.exp();
-        let unclipped = -a * r;
-        let clipped_obj = -a * r.max(lo).min(hi);
-        // The max picks the unclipped branch on ties, where both branches have slope -A r.
-        if unclipped >= clipped_obj {
-            pg += unclipped.to_f64();
-            s.d_logp.push(unclipped * inv_n);
-        } else {
-            pg += clipped_obj.to_f64();
-            s.d_logp.push(T::ZERO);
-        }
-        kl += (r - T::ONE - log_ratio).to_f64();
-        if (r - T::ONE).abs().to_f64() > cfg.clip_coef {
-            clipped += 1;
-        }
-    }
+    let (pg, kl, clipped) =
+        clipped_surrogate(logp, &mb.old_log_probs, &mb.advantages, cfg.clip_coef, inv_n, &mut s.d_logp);
     let entropy = entropy.to_f64();
     let d_logp = std::mem::take(&mut s.d_logp);
     policy_backward(spec, policy, &mut s.pi, &d_logp, T::from_f64(-cfg.ent_coef), g_pi);
