@@ -243,17 +243,127 @@ pub struct RenderArgs {
     /// Which maze: `maze1` or `maze2`.
     #[arg(long, default_value = "maze1")]
     pub maze: String,
-    /// Seed of the path's (untrained, random) policies and reset noise.
+    /// Seed of the path's policies (when untrained) and of its reset noise and actions.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Env steps of the path.
+    /// Env steps of the path: the maze episode's length.
     #[arg(long, default_value_t = 2000)]
     pub steps: u32,
+    /// A trained hierarchy, `policies/master/<setting>__<init>/` of a job: draw its episodes
+    /// (the master sampling skills every `--skill-horizon` steps, as in evaluation) instead of
+    /// random skills, and no ant picture. `--preset` should then name the setting.
+    #[arg(long)]
+    pub master_dir: Option<PathBuf>,
+    /// With `--master-dir`: episodes to run, until one reaches the goal and one does not.
+    /// The first of each is drawn, to `<maze-out>` with `-success` or `-failure` before `.png`.
+    #[arg(long, default_value_t = 20)]
+    pub episodes: u32,
+    #[arg(long, default_value_t = 200)]
+    pub skill_horizon: u32,
     /// Image size of the ant picture, width x height pixels (at most 1280 x 960).
     #[arg(long, default_value_t = 640)]
     pub width: usize,
     #[arg(long, default_value_t = 480)]
     pub height: usize,
+}
+
+#[derive(Args, Debug)]
+pub struct MetaTestArgs {
+    /// The job whose budget to use: a preset name or a job file.
+    #[arg(long, default_value = "quick")]
+    pub job: String,
+    /// A skill policy file, e.g. `<artifacts>/jobs/<id>/policies/skills/px__pretrained.safetensors`.
+    #[arg(long)]
+    pub policy: PathBuf,
+    /// The skill the policy was trained for: `+x`, `-x`, `+y` or `-y`.
+    #[arg(long)]
+    pub skill: String,
+    /// The Table 1 preset to adapt to.
+    #[arg(long)]
+    pub preset: String,
+    /// Step size of the updates; the job's `meta_test_lr` if absent.
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// Seed of the meta-test's rollouts.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Rollout threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+/// Accepts every report and keeps no checkpoint: a meta-test that runs once, for a person.
+struct Detached;
+
+impl metahrl_coordinator::trainer::Context for Detached {
+    fn report(
+        &mut self,
+        _: metahrl_coordinator::trainer::Progress,
+    ) -> Result<(), metahrl_coordinator::trainer::TrainError> {
+        Ok(())
+    }
+    fn stop_requested(&self) -> bool {
+        false
+    }
+    fn save_checkpoint(&mut self, _: u64, _: &[u8]) -> Result<(), metahrl_coordinator::trainer::TrainError> {
+        Ok(())
+    }
+    fn load_checkpoint(&mut self) -> Result<Option<(u64, Vec<u8>)>, metahrl_coordinator::trainer::TrainError> {
+        Ok(None)
+    }
+}
+
+pub fn meta_test(args: MetaTestArgs) -> Result<()> {
+    use metahrl_coordinator::Trainer as _;
+    use metahrl_core::config::Preset;
+
+    let mut spec = load_job(&args.job)?;
+    if let Some(lr) = args.lr {
+        if !(lr.is_finite() && lr >= 0.0) {
+            bail!("--lr: must be a finite number >= 0, got {lr}");
+        }
+        spec.budget.meta_test_lr = lr;
+    }
+    let skill = metahrl_core::SkillDirection::from_name(&args.skill)
+        .ok_or_else(|| anyhow::anyhow!("--skill: expected +x, -x, +y or -y, got {:?}", args.skill))?;
+    let preset = Preset::from_name(&args.preset).ok_or_else(|| {
+        let names: Vec<&str> = Preset::ALL.iter().map(|p| p.name()).collect();
+        anyhow::anyhow!("--preset: unknown preset {:?}; expected one of {names:?}", args.preset)
+    })?;
+    let scratch = tempfile_dir()?;
+    let sampler = metahrl_coordinator::ant::LocalSampler::new(args.threads.unwrap_or_else(cores).max(1));
+    let trainer = metahrl_coordinator::ant_trainer::AntTrainer::new(sampler, scratch.clone());
+    let job = metahrl_coordinator::trainer::MetaTest {
+        skill,
+        // Only the file matters to the trainer; the name is for reports.
+        init: metahrl_coordinator::Init::Pretrained,
+        preset,
+        env: preset.config(),
+        seed: args.seed,
+        budget: spec.budget.clone(),
+        initial: args.policy.clone(),
+    };
+    let outcome = trainer.meta_test(&job, &mut Detached);
+    let _ = std::fs::remove_dir_all(&scratch);
+    let outcome = outcome.map_err(|e| anyhow::anyhow!("meta-test of {}: {e}", args.policy.display()))?;
+    let line = serde_json::json!({
+        "policy": args.policy,
+        "skill": skill.name(),
+        "preset": preset.name(),
+        "lr": spec.budget.meta_test_lr,
+        "seed": args.seed,
+        "outcome": outcome,
+    });
+    println!("{line}");
+    Ok(())
+}
+
+/// A fresh scratch directory under the system's temporary directory.
+fn tempfile_dir() -> Result<PathBuf> {
+    use anyhow::Context as _;
+    let dir = std::env::temp_dir().join(format!("metahrl-meta-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    Ok(dir)
 }
 
 #[derive(Args, Debug)]
@@ -597,11 +707,83 @@ pub fn render(args: RenderArgs) -> Result<()> {
     if args.width == 0 || args.height == 0 || args.width > 1280 || args.height > 960 {
         bail!("--width/--height: {}x{} is outside 1x1..1280x960", args.width, args.height);
     }
-    let (grid, path) = render::random_hierarchy_path(&config, maze, args.seed, args.steps, 200)?;
+    if let Some(dir) = &args.master_dir {
+        return render_trained(&args, dir, config, maze);
+    }
+    let (grid, path) = render::random_hierarchy_path(&config, maze, args.seed, args.steps, args.skill_horizon)?;
     render::render_maze_path(&grid, &path, &args.maze_out)?;
     println!("wrote {} (top-down {maze:?}, {} path points)", args.maze_out.display(), path.len());
     render::render_ant(&config, args.width, args.height, 25, &args.out)?;
     println!("wrote {} (the ant, {})", args.out.display(), args.preset.as_deref().unwrap_or("nominal config"));
+    Ok(())
+}
+
+/// `metahrl render --master-dir`: episodes of a trained hierarchy, the first success and the
+/// first failure drawn from above.
+fn render_trained(
+    args: &RenderArgs,
+    dir: &std::path::Path,
+    config: metahrl_core::EnvConfig,
+    maze: metahrl_core::task::MazeId,
+) -> Result<()> {
+    use anyhow::Context as _;
+    use metahrl_core::task::{RolloutLength, RolloutTask, TaskKind};
+    use metahrl_core::trajectory::EpisodeEnd;
+    use std::sync::Arc;
+
+    if args.skill_horizon == 0 || args.steps == 0 {
+        bail!("--skill-horizon and --steps must be positive");
+    }
+    let files = metahrl_coordinator::pipeline::MasterFiles::of(dir);
+    let load = |p: &std::path::Path| {
+        metahrl_coordinator::policy_file::load(p).map(Arc::new).with_context(|| format!("loading {}", p.display()))
+    };
+    let [px, mx, py, my] = files.skills();
+    let skills = [load(&px)?, load(&mx)?, load(&py)?, load(&my)?];
+    let master = load(&files.master)?;
+    let out = |what: &str| {
+        let stem = args.maze_out.file_stem().map_or("maze".into(), |s| s.to_string_lossy().into_owned());
+        args.maze_out.with_file_name(format!("{stem}-{what}.png"))
+    };
+    let (mut drawn_success, mut drawn_failure, mut successes) = (false, false, 0);
+    let mut run = 0;
+    while run < args.episodes && !(drawn_success && drawn_failure) {
+        let task = RolloutTask {
+            task_id: u64::from(run),
+            seed: metahrl_core::rng::derive_seed(args.seed, &[u64::from(run)]),
+            env: config,
+            kind: TaskKind::Maze {
+                maze,
+                skill_horizon: args.skill_horizon,
+                skills: skills.clone(),
+                deterministic_skills: false,
+            },
+            policy: master.clone(),
+            length: RolloutLength::Episodes(1),
+            max_episode_steps: args.steps,
+            deterministic: false,
+        };
+        let (traj, grid, path) = metahrl_actor::rollout::trace_maze(&task)?;
+        let episode = traj.episodes.first().context("a one-episode task returns its episode")?;
+        let success = episode.end == EpisodeEnd::Goal;
+        successes += usize::from(success);
+        let choices: Vec<String> = traj.actions.iter().map(|&a| format!("{}", a as usize)).collect();
+        println!(
+            "episode {run}: {} after {} env steps; skills chosen (0 +x, 1 -x, 2 +y, 3 -y): {}",
+            if success { "goal" } else { "no goal" },
+            episode.env_steps,
+            choices.join(" ")
+        );
+        let drawn = if success { &mut drawn_success } else { &mut drawn_failure };
+        if !*drawn {
+            let file = out(if success { "success" } else { "failure" });
+            metahrl_actor::render::render_maze_path(&grid, &path, &file)?;
+            println!("wrote {} (episode {run}, {} path points)", file.display(), path.len());
+            *drawn = true;
+        }
+        run += 1;
+    }
+    println!("{successes} of {run} episodes reached the goal");
     Ok(())
 }
 

@@ -34,6 +34,9 @@ enum Command {
     Report(cli::ReportArgs),
     /// Render the ant in a configuration, or a maze with a path, to PNG.
     Render(cli::RenderArgs),
+    /// Meta-test one trained skill policy on a preset, as the pipeline does, with the job's
+    /// budget and any step size: prints the outcome as one JSON line.
+    MetaTest(cli::MetaTestArgs),
     /// Benchmarks; each prints one JSON line.
     Bench(cli::BenchArgs),
 }
@@ -48,6 +51,7 @@ fn main() -> Result<()> {
         Command::Actor(a) => cli::actor(a),
         Command::Report(a) => cli::report(a),
         Command::Render(a) => cli::render(a),
+        Command::MetaTest(a) => cli::meta_test(a),
         Command::Bench(a) => cli::bench(a),
     }
 }

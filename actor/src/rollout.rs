@@ -209,6 +209,37 @@ pub fn run_streaming(
     cache: &mut ModelCache,
     progress: Progress<'_>,
 ) -> Result<Trajectory, RolloutError> {
+    run_observed(task, params, cache, progress, &mut |_| {})
+}
+
+/// A maze task's trajectory with the centre-of-mass path of its ant: the start and then one
+/// point per env step, all episodes in order. The rollout is the one [`run`] does (watching
+/// the ant cannot change it), so this is the path of exactly that trajectory. Skill tasks
+/// give an empty path.
+pub fn trace_maze(task: &RolloutTask) -> Result<(Trajectory, Maze, Vec<[f64; 2]>), RolloutError> {
+    let params = EnvParams::default();
+    let mut path = Vec::new();
+    let traj = run_observed(task, &params, &mut ModelCache::default(), &mut |_, _| {}, &mut |env| {
+        path.push(env.ant.com_position())
+    })?;
+    let maze = match &task.kind {
+        TaskKind::Maze { maze, .. } => Maze::named(*maze, params.maze.scaling)
+            .map_err(|source| RolloutError::Env { task_id: task.task_id, source })?,
+        TaskKind::Skill { .. } => return Err(invalid(task, "kind", "a skill task has no maze to trace")),
+    };
+    Ok((traj, maze, path))
+}
+
+/// Called after every reset and every env step of a maze rollout.
+type MazeObserver<'a> = &'a mut dyn FnMut(&MazeEnv);
+
+fn run_observed(
+    task: &RolloutTask,
+    params: &EnvParams,
+    cache: &mut ModelCache,
+    progress: Progress<'_>,
+    observe: MazeObserver<'_>,
+) -> Result<Trajectory, RolloutError> {
     let env_err = |source| RolloutError::Env { task_id: task.task_id, source };
     task.env.validate().map_err(|e| env_err(e.into()))?;
     if task.max_episode_steps == 0 {
@@ -240,7 +271,8 @@ pub fn run_streaming(
             let ant = cache.take(&task.env, Some((*maze, &grid)), params).map_err(env_err)?;
             let mut env = MazeEnv::with_ant(ant, grid, params, task.max_episode_steps).map_err(env_err)?;
             let opts = MasterOptions { horizon: *skill_horizon, deterministic_skills: *deterministic_skills };
-            let traj = maze_rollout(task, budget, &mut env, &mut master, &mut skill_actors, opts, progress);
+            let hierarchy = Hierarchy { master: &mut master, skills: &mut skill_actors };
+            let traj = maze_rollout(task, budget, &mut env, hierarchy, opts, progress, observe);
             cache.put(&task.env, Some(*maze), env.ant);
             Ok(traj)
         }
@@ -312,6 +344,12 @@ fn skill_rollout(
     traj
 }
 
+/// The master and the frozen skills it chooses among.
+struct Hierarchy<'a> {
+    master: &'a mut Actor,
+    skills: &'a mut [Actor],
+}
+
 #[derive(Clone, Copy)]
 struct MasterOptions {
     horizon: u32,
@@ -322,10 +360,10 @@ fn maze_rollout(
     task: &RolloutTask,
     budget: Budget,
     env: &mut MazeEnv,
-    master: &mut Actor,
-    skills: &mut [Actor],
+    Hierarchy { master, skills }: Hierarchy<'_>,
     opts: MasterOptions,
     progress: Progress<'_>,
+    observe: MazeObserver<'_>,
 ) -> Trajectory {
     let mut traj = Trajectory::new(MASTER_OBS_DIM, 1);
     let per_episode = task.max_episode_steps.div_ceil(opts.horizon) as usize;
@@ -337,6 +375,7 @@ fn maze_rollout(
         let mut rng = Rng::derived(task.seed, &[episode as u64]);
         env.reset(&mut rng);
         env.observe(&mut obs);
+        observe(env);
         let start = traj.len();
         let mut ret = 0.0;
         let end = 'episode: loop {
@@ -356,6 +395,7 @@ fn maze_rollout(
                 let step = env.step(&action);
                 reward += step.reward;
                 env.observe(&mut obs);
+                observe(env);
                 if step.end.is_some() {
                     end = step.end;
                     break;

@@ -109,6 +109,20 @@ fn a_maze_rollout_is_bit_identical_twice_and_differs_with_the_seed() {
 }
 
 #[test]
+fn tracing_a_maze_rollout_leaves_it_unchanged_and_records_every_step() {
+    let task = maze_task(21);
+    let (traj, maze, path) = rollout::trace_maze(&task).unwrap();
+    assert_eq!(traj.digest(), rollout::run(&task).unwrap().digest(), "watching changed the rollout");
+    // The reset position and then one point per env step.
+    assert_eq!(path.len(), traj.episodes[0].env_steps as usize + 1);
+    let start = maze.cell_center(maze.start);
+    assert!((path[0][0] - start[0]).hypot(path[0][1] - start[1]) < 0.5, "{:?} vs {start:?}", path[0]);
+    // The ant moves: the path is not one point repeated.
+    assert!(path.iter().any(|p| (p[0] - path[0][0]).hypot(p[1] - path[0][1]) > 1e-3));
+    assert!(rollout::trace_maze(&skill_task(1)).is_err(), "a skill task has no maze");
+}
+
+#[test]
 fn batches_match_single_runs_in_task_order_on_any_thread_count() {
     let tasks: Vec<RolloutTask> =
         (0..5).map(|i| if i == 2 { maze_task(i) } else { RolloutTask { task_id: i, ..skill_task(i) } }).collect();

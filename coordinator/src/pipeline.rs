@@ -130,6 +130,29 @@ pub fn plan(spec: &JobSpec) -> Vec<Unit> {
     units
 }
 
+/// A trained hierarchy's directory (`policies/master/<setting>__<init>/`): the master and the
+/// four skills it chooses among, each fine-tuned on the setting.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MasterFiles {
+    pub dir: PathBuf,
+    pub master: PathBuf,
+}
+
+impl MasterFiles {
+    pub fn of(dir: &Path) -> Self {
+        MasterFiles { dir: dir.to_path_buf(), master: dir.join("master.safetensors") }
+    }
+
+    pub fn skill(&self, skill: SkillDirection) -> PathBuf {
+        self.dir.join(format!("skill_{}.safetensors", skill_file(skill)))
+    }
+
+    /// The skills in the order of the master's actions.
+    pub fn skills(&self) -> [PathBuf; 4] {
+        SkillDirection::ALL.map(|s| self.skill(s))
+    }
+}
+
 /// Where a job's files live: `<data_dir>/jobs/<job id>/`.
 #[derive(Debug, Clone)]
 pub struct JobDirs {
@@ -145,16 +168,17 @@ impl JobDirs {
         self.root.join("policies").join("skills").join(format!("{}__{}.safetensors", skill_file(skill), init.name()))
     }
 
-    fn master_dir(&self, setting: Preset, init: Init) -> PathBuf {
+    /// The master of `setting` and `init` with its fine-tuned skills: see [`MasterFiles`].
+    pub fn master_dir(&self, setting: Preset, init: Init) -> PathBuf {
         self.root.join("policies").join("master").join(format!("{}__{}", setting.name(), init.name()))
     }
 
     pub fn fine_tuned_skill(&self, setting: Preset, init: Init, skill: SkillDirection) -> PathBuf {
-        self.master_dir(setting, init).join(format!("skill_{}.safetensors", skill_file(skill)))
+        MasterFiles::of(&self.master_dir(setting, init)).skill(skill)
     }
 
     pub fn master_policy(&self, setting: Preset, init: Init) -> PathBuf {
-        self.master_dir(setting, init).join("master.safetensors")
+        MasterFiles::of(&self.master_dir(setting, init)).master
     }
 
     pub fn checkpoint(&self, unit: &Unit) -> PathBuf {
