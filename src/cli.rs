@@ -340,6 +340,7 @@ pub fn meta_test(args: MetaTestArgs) -> Result<()> {
         preset,
         env: preset.config(),
         seed: args.seed,
+        reward: spec.skill_reward,
         budget: spec.budget.clone(),
         initial: args.policy.clone(),
     };

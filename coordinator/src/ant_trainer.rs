@@ -226,8 +226,8 @@ impl<S: AntSampler> AntTrainer<S> {
     }
 }
 
-fn skill_kind(direction: SkillDirection) -> TaskKind {
-    TaskKind::Skill { direction, reward: SkillRewardOptions::default() }
+fn skill_kind(direction: SkillDirection, reward: SkillRewardOptions) -> TaskKind {
+    TaskKind::Skill { direction, reward }
 }
 
 fn every(b: &Budget) -> u64 {
@@ -324,7 +324,7 @@ impl<S: AntSampler> AntTrainer<S> {
         // A new configuration for every draw: MAML draws per task, PPO per episode and update.
         let envs = |seed: u64| AntEnv {
             config: job.distribution.sample(&mut Rng::new(seed)),
-            kind: skill_kind(job.skill),
+            kind: skill_kind(job.skill, job.reward),
             max_episode_steps: b.episode_length,
         };
         let mut sampler = self.sampler();
@@ -352,7 +352,8 @@ impl<S: AntSampler> AntTrainer<S> {
         let mut out = Vec::with_capacity(4);
         for skill in SkillDirection::ALL {
             let init = policy_file::load(&job.skills[skill.index()]).map_err(file)?;
-            let env = AntEnv { config: job.env, kind: skill_kind(skill), max_episode_steps: b.episode_length };
+            let env =
+                AntEnv { config: job.env, kind: skill_kind(skill, job.reward), max_episode_steps: b.episode_length };
             // The evaluation episode meta-test ends with is not used here; one keeps it cheap.
             let cfg = meta_test_config(b, derive_seed(job.seed, &[1, skill.index() as u64]), 1);
             let report = meta_test(sampler, &env, &init, &cfg).map_err(learner)?;
@@ -387,7 +388,8 @@ impl<S: AntSampler> Trainer for AntTrainer<S> {
     fn meta_test(&self, job: &MetaTest, ctx: &mut dyn Context) -> Result<MetaTestOutcome, TrainError> {
         let b = &job.budget;
         let init = policy_file::load(&job.initial).map_err(file)?;
-        let env = AntEnv { config: job.env, kind: skill_kind(job.skill), max_episode_steps: b.episode_length };
+        let env =
+            AntEnv { config: job.env, kind: skill_kind(job.skill, job.reward), max_episode_steps: b.episode_length };
         let cfg = meta_test_config(b, job.seed, b.meta_test_eval_episodes);
         let mut sampler = self.sampler();
         let mut counting = Counting { inner: &mut *sampler, env_steps: 0 };

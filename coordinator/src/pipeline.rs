@@ -369,6 +369,7 @@ impl Pipeline {
                     method,
                     seed,
                     distribution: spec.training_distribution,
+                    reward: spec.skill_reward,
                     budget: b,
                     iterations: unit.iterations(spec),
                     output: dirs.skill_policy(skill, init),
@@ -383,6 +384,7 @@ impl Pipeline {
                     preset,
                     env: preset.config(),
                     seed,
+                    reward: spec.skill_reward,
                     budget: b,
                     initial: dirs.skill_policy(skill, init),
                 };
@@ -412,6 +414,7 @@ impl Pipeline {
                     env: setting.config(),
                     init,
                     seed,
+                    reward: spec.skill_reward,
                     budget: b,
                     skills: all_skills(&|s| dirs.skill_policy(s, init)),
                     fine_tuned: all_skills(&|s| dirs.fine_tuned_skill(setting, init, s)),

@@ -13,6 +13,7 @@
 use std::path::PathBuf;
 
 use metahrl_core::config::{Preset, TrainingDistribution};
+use metahrl_core::task::SkillRewardOptions;
 use metahrl_core::{EnvConfig, SkillDirection};
 use metahrl_proto::job::{Budget, Init, Variant};
 use serde::{Deserialize, Serialize};
@@ -45,6 +46,7 @@ pub struct SkillTraining {
     pub method: SkillMethod,
     pub seed: u64,
     pub distribution: TrainingDistribution,
+    pub reward: SkillRewardOptions,
     pub budget: Budget,
     /// Meta-iterations (MAML) or PPO updates (pre-training): what [`Progress::iteration`] counts.
     pub iterations: u64,
@@ -60,6 +62,7 @@ pub struct MetaTest {
     pub preset: Preset,
     pub env: EnvConfig,
     pub seed: u64,
+    pub reward: SkillRewardOptions,
     pub budget: Budget,
     /// The initial policy, as written by [`Trainer::train_skill`].
     pub initial: PathBuf,
@@ -84,6 +87,8 @@ pub struct MasterTraining {
     pub env: EnvConfig,
     pub init: Init,
     pub seed: u64,
+    /// The skills' reward while they are fine-tuned on the setting.
+    pub reward: SkillRewardOptions,
     pub budget: Budget,
     /// Initial skills, indexed by [`SkillDirection::index`].
     pub skills: [PathBuf; 4],

@@ -8,6 +8,7 @@
 
 use metahrl_core::SkillDirection;
 use metahrl_core::config::{Preset, TrainingDistribution};
+use metahrl_core::task::SkillRewardOptions;
 use serde::{Deserialize, Serialize};
 
 use crate::convert::WireError;
@@ -24,6 +25,8 @@ pub const MAX_MAZE_EPISODE_LENGTH: u32 = 1_000_000;
 pub const MAX_EPISODES: u32 = 1_000_000;
 /// Largest accepted learning rate.
 pub const MAX_LR: f64 = 10.0;
+/// Largest weight of an rllab reward term (theirs are at most 0.05).
+pub const MAX_REWARD_WEIGHT: f64 = 10.0;
 
 /// The stages of the pipeline, in the order they always run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -202,6 +205,9 @@ pub struct JobSpec {
     pub budget: Budget,
     #[serde(default)]
     pub training_distribution: TrainingDistribution,
+    /// The rllab reward terms of the skill tasks (all off by default).
+    #[serde(default)]
+    pub skill_reward: SkillRewardOptions,
 }
 
 fn err(field: impl Into<String>, reason: impl Into<String>) -> WireError {
@@ -301,6 +307,16 @@ impl JobSpec {
         self.training_distribution
             .validate()
             .map_err(|e| err(format!("training_distribution.{}", e.field), e.to_string()))?;
+        let r = &self.skill_reward;
+        for (field, v) in [
+            ("ctrl_cost_weight", r.ctrl_cost_weight),
+            ("contact_cost_weight", r.contact_cost_weight),
+            ("survive_bonus", r.survive_bonus),
+        ] {
+            if !(v.is_finite() && (0.0..=MAX_REWARD_WEIGHT).contains(&v)) {
+                return Err(err(format!("skill_reward.{field}"), format!("{v} is outside 0..={MAX_REWARD_WEIGHT}")));
+            }
+        }
         self.validate_budget()?;
         let planned = self.planned_env_steps();
         if planned.total > MAX_PLANNED_ENV_STEPS {
@@ -526,6 +542,11 @@ impl TryFrom<&pb::JobSpec> for JobSpec {
             variants: names("variants", &m.variants, Variant::from_name, "second_order, first_order")?,
             budget: Budget::try_from(budget)?,
             training_distribution,
+            skill_reward: m.skill_reward.as_ref().map_or_else(SkillRewardOptions::default, |r| SkillRewardOptions {
+                ctrl_cost_weight: r.ctrl_cost_weight,
+                contact_cost_weight: r.contact_cost_weight,
+                survive_bonus: r.survive_bonus,
+            }),
         };
         spec.validate()?;
         Ok(spec)
@@ -550,6 +571,11 @@ impl From<&JobSpec> for pb::JobSpec {
                 torso_scale: d.torso_scale.to_vec(),
                 ankle_scale: d.ankle_scale.to_vec(),
                 ctrl_range: d.ctrl_range,
+            }),
+            skill_reward: Some(pb::SkillReward {
+                ctrl_cost_weight: s.skill_reward.ctrl_cost_weight,
+                contact_cost_weight: s.skill_reward.contact_cost_weight,
+                survive_bonus: s.skill_reward.survive_bonus,
             }),
         }
     }
@@ -591,16 +617,28 @@ mod tests {
                 checkpoint_every: 1,
             },
             training_distribution: TrainingDistribution::default(),
+            skill_reward: SkillRewardOptions::default(),
         }
     }
 
     #[test]
     fn wire_round_trip_and_json_round_trip() {
-        let spec = tiny();
-        spec.validate().unwrap();
-        assert_eq!(JobSpec::try_from(&pb::JobSpec::from(&spec)).unwrap(), spec);
-        let json = serde_json::to_string(&spec).unwrap();
-        assert_eq!(JobSpec::from_json(&json).unwrap(), spec);
+        let mut spec = tiny();
+        for reward in [SkillRewardOptions::default(), SkillRewardOptions { survive_bonus: 0.05, ..Default::default() }]
+        {
+            spec.skill_reward = reward;
+            spec.validate().unwrap();
+            assert_eq!(JobSpec::try_from(&pb::JobSpec::from(&spec)).unwrap(), spec);
+            let json = serde_json::to_string(&spec).unwrap();
+            assert_eq!(JobSpec::from_json(&json).unwrap(), spec);
+        }
+        // A spec without the field (every job file before it existed) means no extra terms.
+        let mut value = serde_json::to_value(tiny()).unwrap();
+        value.as_object_mut().unwrap().remove("skill_reward");
+        assert_eq!(JobSpec::from_json(&value.to_string()).unwrap().skill_reward, SkillRewardOptions::default());
+        let mut wire = pb::JobSpec::from(&tiny());
+        wire.skill_reward = None;
+        assert_eq!(JobSpec::try_from(&wire).unwrap().skill_reward, SkillRewardOptions::default());
     }
 
     #[test]
@@ -640,6 +678,11 @@ mod tests {
             (
                 Box::new(|m| m.training_distribution.as_mut().unwrap().friction = vec![0.9, 0.1]),
                 "training_distribution.friction[0]",
+            ),
+            (Box::new(|m| m.skill_reward.as_mut().unwrap().survive_bonus = -0.05), "skill_reward.survive_bonus"),
+            (
+                Box::new(|m| m.skill_reward.as_mut().unwrap().ctrl_cost_weight = f64::NAN),
+                "skill_reward.ctrl_cost_weight",
             ),
             (Box::new(|m| m.budget.as_mut().unwrap().meta_iterations = i64::from(u32::MAX)), "budget"),
         ];

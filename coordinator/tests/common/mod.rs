@@ -219,6 +219,7 @@ pub fn tiny_spec(seed: u64) -> JobSpec {
             checkpoint_every: 2,
         },
         training_distribution: TrainingDistribution::default(),
+        skill_reward: Default::default(),
     }
 }
 
