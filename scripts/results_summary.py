@@ -6,7 +6,8 @@ Usage: python3 scripts/results_summary.py artifacts/quick-s1 artifacts/quick-s2 
 Reads each directory's jobs/<id>/results.json and metrics.csv (written by the run, or by
 `metahrl report --artifacts DIR` for runs made before those files existed) and prints Markdown:
 Table 1 across seeds, Figure 2 data, first- vs second-order MAML (reward and meta-training wall
-time), Table 2 across seeds, and the adaptation check (return before vs after MAML's inner step).
+time), Table 2 across seeds, the adaptation check (return before vs after MAML's inner step) and the
+episode length while the skills train (do they stay up?).
 Only the standard library: the numbers must regenerate on a bare machine.
 """
 
@@ -47,6 +48,15 @@ def load(artifacts):
     with open(os.path.join(job_dir, "metrics.csv")) as f:
         metrics = list(csv.DictReader(f))
     return results, metrics
+
+
+def preset_spec(name):
+    """The spec of a built-in preset, for results.json files written before they held theirs."""
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "presets", f"{name}.json")
+    if not os.path.exists(path):
+        sys.exit(f"results.json of job {name!r} has no spec and there is no {path}")
+    with open(path) as f:
+        return json.load(f)
 
 
 def spread(values):
@@ -151,6 +161,37 @@ def main(dirs):
                             post.append(row["charts/episodic_return"])
             if pre:
                 print(f"| {variant} | {label} | {statistics.mean(pre):.1f} | {statistics.mean(post):.1f} |")
+    print()
+
+    # Do the skills stay up? Mean episode length (transitions per episode) and return while
+    # they train, first and last tenth of each unit's iterations.
+    print("### Episode length while the skills train (env steps per episode; mean over skills and seeds)")
+    print()
+    print("| Initialisation | first tenth: length | return | last tenth: length | return |")
+    print("| --- | ---: | ---: | ---: | ---: |")
+    for init in INITS:
+        cols = defaultdict(list)
+        for results, metrics in runs:
+            spec = results.get("spec") or preset_spec(results["name"])
+            b = spec["budget"]
+            if init == "pretrained":
+                episodes = b["pretrain_episodes_per_update"]
+            else:
+                episodes = b["meta_batch"] * (b["k"] * b["inner_steps"] + b["k_prime"])
+            by_unit = defaultdict(dict)
+            for m in metrics:
+                if m["stage"] == "skills" and m["unit"].endswith(init):
+                    by_unit[m["unit"]].setdefault(int(m["iteration"]), {})[m["metric"]] = float(m["value"])
+            for its in by_unit.values():
+                order = sorted(its)
+                tenth = max(1, len(order) // 10)
+                for label, part in (("first", order[:tenth]), ("last", order[-tenth:])):
+                    rows = [its[i] for i in part if "charts/samples" in its[i]]
+                    cols[label + "_len"].append(statistics.mean(r["charts/samples"] for r in rows) / episodes)
+                    cols[label + "_ret"].append(statistics.mean(r["charts/episodic_return"] for r in rows))
+        if cols:
+            cells = [f"{statistics.mean(cols[k]):.1f}" for k in ("first_len", "first_ret", "last_len", "last_ret")]
+            print(f"| {init} | {' | '.join(cells)} |")
     print()
 
 

@@ -1,5 +1,5 @@
 //! Writes a job's user-facing files into its directory: `metrics.csv`, `report.md`,
-//! `results.json` (the tables as data, with their digest and each unit's wall time),
+//! `results.json` (the tables as data, with their digest, each unit's wall time and the spec),
 //! `figure2_<preset>.png` (reward vs updates, each initialisation), `training_curves.png`
 //! (skills) and `master_curves.png` (the master's success rate while it trains).
 
@@ -107,6 +107,8 @@ fn results_json(job: &JobRecord, metrics: &[MetricRow]) -> String {
         "results_digest": crate::service::results_message(job).results_digest,
         "results": job.results,
         "unit_wall_s": unit_wall_s,
+        // The whole job as submitted, so that the numbers can be read against their budget.
+        "spec": job.spec,
     });
     serde_json::to_string_pretty(&value).expect("a JSON value always serialises")
 }
