@@ -3,7 +3,7 @@
 
 Usage: python3 scripts/results_summary.py artifacts/quick-s1 artifacts/quick-s2 ...
 
-Reads each directory's jobs/<id>/results.json and metrics.csv (written by the run, or by
+Reads each directory's jobs/<id>/results.json and metrics.csv or metrics.csv.gz (written by the run, or by
 `metahrl report --artifacts DIR` for runs made before those files existed) and prints Markdown:
 Table 1 across seeds, Figure 2 data, first- vs second-order MAML (reward and meta-training wall
 time), Table 2 across seeds, the adaptation check (return before vs after MAML's inner step) and the
@@ -13,6 +13,7 @@ Only the standard library: the numbers must regenerate on a bare machine.
 
 import csv
 import glob
+import gzip
 import json
 import os
 import statistics
@@ -45,7 +46,10 @@ def load(artifacts):
     job_dir = os.path.dirname(paths[-1])
     with open(paths[-1]) as f:
         results = json.load(f)
-    with open(os.path.join(job_dir, "metrics.csv")) as f:
+    # Kept runs store their metrics gzipped; a fresh run writes them plain.
+    plain = os.path.join(job_dir, "metrics.csv")
+    opener = (lambda: open(plain)) if os.path.exists(plain) else (lambda: gzip.open(plain + ".gz", "rt"))
+    with opener() as f:
         metrics = list(csv.DictReader(f))
     return results, metrics
 
