@@ -39,6 +39,37 @@ pub struct Chart {
     pub markers: bool,
 }
 
+/// The mean of `points` (in x order) over `bins` equal runs of consecutive points: a curve of
+/// thousands of noisy updates becomes a readable trend. Curves with at most `bins` points
+/// are returned as they are.
+pub fn binned(points: &[(f64, f64)], bins: usize) -> Vec<(f64, f64)> {
+    if points.len() <= bins.max(1) {
+        return points.to_vec();
+    }
+    let per = points.len().div_ceil(bins.max(1));
+    points
+        .chunks(per)
+        .map(|c| {
+            let n = c.len() as f64;
+            (c.iter().map(|p| p.0).sum::<f64>() / n, c.iter().map(|p| p.1).sum::<f64>() / n)
+        })
+        .collect()
+}
+
+/// Axis numbers without a wall of digits: 2500000 reads 2.5M.
+fn short_number(v: &f64) -> String {
+    let a = v.abs();
+    if a >= 1e6 {
+        format!("{:.1}M", v / 1e6)
+    } else if a >= 1e4 {
+        format!("{:.0}k", v / 1e3)
+    } else if a >= 100.0 || *v == v.round() {
+        format!("{v:.0}")
+    } else {
+        format!("{v:.2}")
+    }
+}
+
 fn draw_err<E: std::fmt::Debug>(e: E) -> PlotError {
     PlotError::Draw(format!("{e:?}"))
 }
@@ -76,7 +107,11 @@ fn draw(buf: &mut [u8], size: (u32, u32), chart: &Chart, text: bool) -> Result<(
     {
         let mut mesh = ctx.configure_mesh();
         if text {
-            mesh.x_desc(chart.x_label.as_str()).y_desc(chart.y_label.as_str()).label_style((FAMILY, 14));
+            mesh.x_desc(chart.x_label.as_str())
+                .y_desc(chart.y_label.as_str())
+                .label_style((FAMILY, 14))
+                .x_label_formatter(&short_number)
+                .y_label_formatter(&short_number);
         } else {
             mesh.x_labels(0).y_labels(0);
         }
@@ -142,6 +177,19 @@ mod tests {
             ],
             markers: true,
         }
+    }
+
+    #[test]
+    fn binning_averages_runs_of_points_and_keeps_short_curves() {
+        let short = vec![(0.0, 1.0), (1.0, 3.0)];
+        assert_eq!(binned(&short, 5), short);
+        let long: Vec<(f64, f64)> = (0..10).map(|i| (i as f64, if i % 2 == 0 { 0.0 } else { 2.0 })).collect();
+        assert_eq!(binned(&long, 5), vec![(0.5, 1.0), (2.5, 1.0), (4.5, 1.0), (6.5, 1.0), (8.5, 1.0)]);
+        assert_eq!(binned(&long[..9], 3).len(), 3);
+        assert_eq!(short_number(&2_500_000.0), "2.5M");
+        assert_eq!(short_number(&40_000.0), "40k");
+        assert_eq!(short_number(&-150.0), "-150");
+        assert_eq!(short_number(&0.25), "0.25");
     }
 
     #[test]

@@ -10,6 +10,8 @@ use crate::results::{figure2_curve, metrics_csv, report_md};
 use crate::store::{JobRecord, MetricRow};
 
 const SIZE: (u32, u32) = (900, 600);
+/// Points per training curve: each is the mean of that fraction of the unit's iterations.
+const CURVE_BINS: usize = 100;
 /// The metric the training curves plot.
 pub const RETURN_METRIC: &str = "charts/episodic_return";
 
@@ -58,14 +60,18 @@ pub fn write_all(dir: &Path, job: &JobRecord, metrics: &[MetricRow]) -> Result<V
         ("master", "Master training (maze)", "master_curves.png", "charts/success_rate"),
     ];
     for (stage, title, file, metric) in curves {
-        let series = unit_series(metrics, stage, metric);
+        let mut series = unit_series(metrics, stage, metric);
         if series.is_empty() {
             continue;
+        }
+        // Thousands of PPO updates of two episodes each are noise point by point.
+        for s in &mut series {
+            s.points = crate::plot::binned(&s.points, CURVE_BINS);
         }
         let chart = Chart {
             title: title.into(),
             x_label: "env steps of the unit".into(),
-            y_label: metric.into(),
+            y_label: format!("{metric} (mean of each {CURVE_BINS}th)"),
             series,
             markers: false,
         };
