@@ -198,6 +198,50 @@ fn embedded_digest(job: &Path, dir: &Path) -> String {
     line.to_owned()
 }
 
+/// `metahrl meta-test` and `metahrl render --master-dir` on the files a finished run left in
+/// `dir`: they load them, run, and refuse bad arguments by name.
+fn check_diagnosis_tools(job: &Path, dir: &Path) {
+    let policies = dir.join("jobs/job-000001/policies");
+    let meta_test = |extra: &[&str]| {
+        let policy = policies.join("skills/px__pretrained.safetensors");
+        let mut args = vec!["meta-test", "--job", job.to_str().unwrap(), "--policy", policy.to_str().unwrap()];
+        args.extend_from_slice(extra);
+        Command::new(metahrl()).args(&args).output().expect("metahrl meta-test starts")
+    };
+    let out = meta_test(&["--skill=+x", "--preset", "asymmetric_ankles", "--lr", "0.1"]);
+    assert!(out.status.success(), "meta-test: {}", String::from_utf8_lossy(&out.stderr));
+    let line: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON line");
+    // tiny.json: 2 updates, then 4 evaluation episodes.
+    assert_eq!(line["outcome"]["reward_after_update"].as_array().map(Vec::len), Some(3), "{line}");
+    assert_eq!(line["outcome"]["eval_episodes"], 4, "{line}");
+    assert_eq!(line["lr"], 0.1, "{line}");
+    let out = meta_test(&["--skill=+z", "--preset", "asymmetric_ankles"]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--skill"));
+    let out = meta_test(&["--skill=+x", "--preset", "moon"]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--preset"));
+
+    let master = policies.join("master/low_friction__maml_second_order");
+    let png = dir.join("maze.png");
+    let out = Command::new(metahrl())
+        .args(["render", "--master-dir", master.to_str().unwrap(), "--preset", "low_friction"])
+        .args(["--steps", "200", "--skill-horizon", "50", "--episodes", "3", "--maze-out", png.to_str().unwrap()])
+        .output()
+        .expect("metahrl render starts");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "render: {stdout}{}", String::from_utf8_lossy(&out.stderr));
+    let drawn: Vec<PathBuf> =
+        ["maze-success.png", "maze-failure.png"].iter().map(|f| dir.join(f)).filter(|p| p.exists()).collect();
+    assert!(!drawn.is_empty() && stdout.contains("episodes reached the goal"), "{stdout}");
+    for p in drawn {
+        assert!(std::fs::read(&p).unwrap().starts_with(b"\x89PNG"), "{}", p.display());
+    }
+    let missing = Command::new(metahrl())
+        .args(["render", "--master-dir", dir.join("nowhere").to_str().unwrap(), "--preset", "low_friction"])
+        .output()
+        .unwrap();
+    assert!(!missing.status.success() && String::from_utf8_lossy(&missing.stderr).contains("nowhere"));
+}
+
 fn field<'a>(v: &'a serde_json::Value, path: &[&str]) -> &'a serde_json::Value {
     path.iter().fold(v, |v, k| &v[*k])
 }
@@ -217,6 +261,7 @@ fn distributed_job_through_grpcurl_equals_the_embedded_run() {
     let tmp = tempfile::tempdir().unwrap();
     let job_file = repo().join("examples/tiny.json");
     let reference = embedded_digest(&job_file, &tmp.path().join("embedded"));
+    check_diagnosis_tools(&job_file, &tmp.path().join("embedded"));
 
     let cluster_dir = tmp.path().join("cluster");
     std::fs::create_dir_all(&cluster_dir).unwrap();
