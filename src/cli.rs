@@ -292,6 +292,110 @@ pub struct MetaTestArgs {
     pub threads: Option<usize>,
 }
 
+#[derive(Args, Debug)]
+pub struct EpisodesArgs {
+    /// A skill policy file.
+    #[arg(long)]
+    pub policy: PathBuf,
+    /// The skill the policy was trained for: `+x`, `-x`, `+y` or `-y` (its reward is reported).
+    #[arg(long)]
+    pub skill: String,
+    /// A preset to run in; absent: a new configuration from the training distribution each
+    /// episode, as the skills train.
+    #[arg(long)]
+    pub preset: Option<String>,
+    #[arg(long, default_value_t = 50)]
+    pub episodes: u32,
+    /// The episode's time limit.
+    #[arg(long, default_value_t = 200)]
+    pub steps: u32,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// `metahrl episodes`: how a policy's episodes end. The loop is the skill rollout's (reset
+/// from the episode's seeded RNG, sampled actions), watched from outside so that the torso's
+/// height at the end is seen: the trajectory only says "fell".
+pub fn episodes(args: EpisodesArgs) -> Result<()> {
+    use anyhow::Context as _;
+    use metahrl_actor::env::{Env, EnvParams, SkillEnv};
+    use metahrl_core::layout::{ACT_DIM, SKILL_OBS_DIM};
+    use metahrl_core::policy::{Actor, Mlp, PolicyNet};
+    use metahrl_core::rng::{Rng, derive_seed};
+    use metahrl_core::trajectory::EpisodeEnd;
+
+    let skill = metahrl_core::SkillDirection::from_name(&args.skill)
+        .ok_or_else(|| anyhow::anyhow!("--skill: expected +x, -x, +y or -y, got {:?}", args.skill))?;
+    let preset = match &args.preset {
+        None => None,
+        Some(name) => Some(
+            metahrl_core::config::Preset::from_name(name)
+                .ok_or_else(|| anyhow::anyhow!("--preset: unknown preset {name:?}"))?,
+        ),
+    };
+    if args.episodes == 0 || args.steps == 0 {
+        bail!("--episodes and --steps must be positive");
+    }
+    let b = metahrl_coordinator::policy_file::load(&args.policy)
+        .with_context(|| format!("loading {}", args.policy.display()))?;
+    let policy = PolicyNet::new(b.policy.shape.clone(), b.policy.head, b.policy.params.clone())?;
+    let critic = Mlp::new(b.critic.shape.clone(), b.critic.params.clone())?;
+    let mut actor = Actor::new(policy, critic, b.normalizer.clone())?;
+    let params = EnvParams::default();
+    let band = params.termination.z_range;
+    let distribution = metahrl_core::config::TrainingDistribution::default();
+    let (mut time_limit, mut above, mut below, mut flipped, mut unstable) = (0u32, 0u32, 0u32, 0u32, 0u32);
+    let (mut steps, mut returns) = (Vec::new(), Vec::new());
+    for e in 0..args.episodes {
+        let mut rng = Rng::new(derive_seed(args.seed, &[u64::from(e)]));
+        let config = preset.map_or_else(|| distribution.sample(&mut rng), |p| p.config());
+        let mut env = SkillEnv::new(&config, &params, skill, Default::default(), args.steps)?;
+        env.reset(&mut rng);
+        let (mut obs, mut action, mut ret) = ([0f32; SKILL_OBS_DIM], [0f32; ACT_DIM], 0.0);
+        env.observe(&mut obs);
+        let end = loop {
+            actor.act_gaussian(&obs, &mut rng, false, &mut action);
+            let step = env.step(&action);
+            ret += step.reward;
+            env.observe(&mut obs);
+            if let Some(end) = step.end {
+                break end;
+            }
+        };
+        let z = env.ant.torso_position()[2];
+        match end {
+            EpisodeEnd::Fell if z > band[1] => above += 1,
+            EpisodeEnd::Fell if z < band[0] => below += 1,
+            EpisodeEnd::Fell => flipped += 1,
+            EpisodeEnd::Unstable => unstable += 1,
+            _ => time_limit += 1,
+        }
+        steps.push(f64::from(env.steps()));
+        returns.push(ret);
+    }
+    let (mean_steps, _) = metahrl_coordinator::results::mean_std(&steps);
+    let (mean_return, std_return) = metahrl_coordinator::results::mean_std(&returns);
+    let line = serde_json::json!({
+        "policy": args.policy,
+        "skill": skill.name(),
+        "preset": preset.map_or("training_distribution", |p| p.name()),
+        "episodes": args.episodes,
+        "time_limit": args.steps,
+        "ends": {
+            "time_limit": time_limit,
+            "torso_above_band": above,
+            "torso_below_band": below,
+            "upside_down": flipped,
+            "unstable": unstable,
+        },
+        "mean_episode_steps": mean_steps,
+        "mean_return": mean_return,
+        "std_return": std_return,
+    });
+    println!("{line}");
+    Ok(())
+}
+
 /// Accepts every report and keeps no checkpoint: a meta-test that runs once, for a person.
 struct Detached;
 

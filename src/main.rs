@@ -37,6 +37,9 @@ enum Command {
     /// Meta-test one trained skill policy on a preset, as the pipeline does, with the job's
     /// budget and any step size: prints the outcome as one JSON line.
     MetaTest(cli::MetaTestArgs),
+    /// Run a skill policy for some episodes and say how they end (time limit, or the torso
+    /// leaving its height band: above or below), as one JSON line.
+    Episodes(cli::EpisodesArgs),
     /// Benchmarks; each prints one JSON line.
     Bench(cli::BenchArgs),
 }
@@ -52,6 +55,7 @@ fn main() -> Result<()> {
         Command::Report(a) => cli::report(a),
         Command::Render(a) => cli::render(a),
         Command::MetaTest(a) => cli::meta_test(a),
+        Command::Episodes(a) => cli::episodes(a),
         Command::Bench(a) => cli::bench(a),
     }
 }

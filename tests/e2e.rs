@@ -220,6 +220,17 @@ fn check_diagnosis_tools(job: &Path, dir: &Path) {
     let out = meta_test(&["--skill=+x", "--preset", "moon"]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--preset"));
 
+    let out = Command::new(metahrl())
+        .args(["episodes", "--policy", policies.join("skills/py__maml_second_order.safetensors").to_str().unwrap()])
+        .args(["--skill=+y", "--episodes", "6", "--steps", "40"])
+        .output()
+        .expect("metahrl episodes starts");
+    assert!(out.status.success(), "episodes: {}", String::from_utf8_lossy(&out.stderr));
+    let line: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON line");
+    let ends: u64 = line["ends"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
+    assert_eq!(ends, 6, "every episode ends one way: {line}");
+    assert!(line["mean_episode_steps"].as_f64().unwrap() <= 40.0, "{line}");
+
     let master = policies.join("master/low_friction__maml_second_order");
     let png = dir.join("maze.png");
     let out = Command::new(metahrl())
