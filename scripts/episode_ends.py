@@ -1,13 +1,14 @@
 #!/usr/bin/env python3
 """How the trained skills' episodes end, for each skill policy of a run.
 
-Usage: python3 scripts/episode_ends.py ARTIFACTS [EPISODE_STEPS]
+Usage: python3 scripts/episode_ends.py ARTIFACTS [EPISODE_STEPS [JOB_FILE]]
 
 Runs `metahrl episodes` (50 episodes, each in a new configuration from the training
 distribution, time limit EPISODE_STEPS, default 200) on every file under
 ARTIFACTS/jobs/<id>/policies/skills/ and prints Markdown: mean episode length, mean return, and
 how many episodes hit the time limit or ended with the torso above or below the allowed height
-band (or upside down). The binary is target/release/metahrl.
+band (or upside down). With JOB_FILE, the return includes that job's `skill_reward` terms.
+The binary is target/release/metahrl.
 """
 
 import glob
@@ -20,7 +21,7 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 SKILLS = {"px": "+x", "mx": "-x", "py": "+y", "my": "-y"}
 
 
-def main(artifacts, steps):
+def main(artifacts, steps, job):
     exe = os.path.join(ROOT, "target", "release", "metahrl")
     policies = sorted(glob.glob(os.path.join(artifacts, "jobs", "*", "policies", "skills", "*.safetensors")))
     if not policies:
@@ -32,6 +33,8 @@ def main(artifacts, steps):
     for path in policies:
         skill, init = os.path.basename(path)[: -len(".safetensors")].split("__")
         cmd = [exe, "episodes", "--policy", path, f"--skill={SKILLS[skill]}", "--steps", str(steps)]
+        if job:
+            cmd += ["--job", job]
         line = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
         e = line["ends"]
         print(f"| {SKILLS[skill]} | {init} | {line['mean_episode_steps']:.0f} | {line['mean_return']:.1f} | "
@@ -42,4 +45,4 @@ def main(artifacts, steps):
 if __name__ == "__main__":
     if len(sys.argv) < 2:
         sys.exit(__doc__)
-    main(sys.argv[1], int(sys.argv[2]) if len(sys.argv) > 2 else 200)
+    main(sys.argv[1], int(sys.argv[2]) if len(sys.argv) > 2 else 200, sys.argv[3] if len(sys.argv) > 3 else None)

@@ -311,6 +311,9 @@ pub struct EpisodesArgs {
     pub steps: u32,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// A job (preset name or file) whose `skill_reward` to pay; absent: the velocity reward alone.
+    #[arg(long)]
+    pub job: Option<String>,
 }
 
 /// `metahrl episodes`: how a policy's episodes end. The loop is the skill rollout's (reset
@@ -341,6 +344,10 @@ pub fn episodes(args: EpisodesArgs) -> Result<()> {
     let policy = PolicyNet::new(b.policy.shape.clone(), b.policy.head, b.policy.params.clone())?;
     let critic = Mlp::new(b.critic.shape.clone(), b.critic.params.clone())?;
     let mut actor = Actor::new(policy, critic, b.normalizer.clone())?;
+    let reward = match &args.job {
+        Some(job) => load_job(job)?.skill_reward,
+        None => Default::default(),
+    };
     let params = EnvParams::default();
     let band = params.termination.z_range;
     let distribution = metahrl_core::config::TrainingDistribution::default();
@@ -349,7 +356,7 @@ pub fn episodes(args: EpisodesArgs) -> Result<()> {
     for e in 0..args.episodes {
         let mut rng = Rng::new(derive_seed(args.seed, &[u64::from(e)]));
         let config = preset.map_or_else(|| distribution.sample(&mut rng), |p| p.config());
-        let mut env = SkillEnv::new(&config, &params, skill, Default::default(), args.steps)?;
+        let mut env = SkillEnv::new(&config, &params, skill, reward, args.steps)?;
         env.reset(&mut rng);
         let (mut obs, mut action, mut ret) = ([0f32; SKILL_OBS_DIM], [0f32; ACT_DIM], 0.0);
         env.observe(&mut obs);
