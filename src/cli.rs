@@ -260,6 +260,11 @@ pub struct RenderArgs {
     pub episodes: u32,
     #[arg(long, default_value_t = 200)]
     pub skill_horizon: u32,
+    /// With `--master-dir`: sequence its skills by an oracle that knows the ant's cell and
+    /// the shortest path, instead of by the trained master (files get `-oracle` in the name).
+    /// A diagnosis: can these skills reach the goal when chosen well?
+    #[arg(long)]
+    pub oracle: bool,
     /// Image size of the ant picture, width x height pixels (at most 1280 x 960).
     #[arg(long, default_value_t = 640)]
     pub width: usize,
@@ -855,7 +860,8 @@ fn render_trained(
     let master = load(&files.master)?;
     let out = |what: &str| {
         let stem = args.maze_out.file_stem().map_or("maze".into(), |s| s.to_string_lossy().into_owned());
-        args.maze_out.with_file_name(format!("{stem}-{what}.png"))
+        let oracle = if args.oracle { "-oracle" } else { "" };
+        args.maze_out.with_file_name(format!("{stem}{oracle}-{what}.png"))
     };
     let (mut drawn_success, mut drawn_failure, mut successes) = (false, false, 0);
     let mut run = 0;
@@ -875,15 +881,27 @@ fn render_trained(
             max_episode_steps: args.steps,
             deterministic: false,
         };
-        let (traj, grid, path) = metahrl_actor::rollout::trace_maze(&task)?;
-        let episode = traj.episodes.first().context("a one-episode task returns its episode")?;
-        let success = episode.end == EpisodeEnd::Goal;
+        let (success, env_steps, grid, path, choices) = if args.oracle {
+            let r = metahrl_actor::render::oracle_hierarchy_path(
+                &config,
+                maze,
+                &skills,
+                task.seed,
+                args.steps,
+                args.skill_horizon,
+            )?;
+            (r.reached_goal, r.env_steps, r.maze, r.path, r.choices)
+        } else {
+            let (traj, grid, path) = metahrl_actor::rollout::trace_maze(&task)?;
+            let episode = traj.episodes.first().context("a one-episode task returns its episode")?;
+            let choices = traj.actions.iter().map(|&a| a as usize).collect();
+            (episode.end == EpisodeEnd::Goal, episode.env_steps, grid, path, choices)
+        };
         successes += usize::from(success);
-        let choices: Vec<String> = traj.actions.iter().map(|&a| format!("{}", a as usize)).collect();
+        let choices: Vec<String> = choices.iter().map(|c: &usize| c.to_string()).collect();
         println!(
-            "episode {run}: {} after {} env steps; skills chosen (0 +x, 1 -x, 2 +y, 3 -y): {}",
+            "episode {run}: {} after {env_steps} env steps; skills chosen (0 +x, 1 -x, 2 +y, 3 -y): {}",
             if success { "goal" } else { "no goal" },
-            episode.env_steps,
             choices.join(" ")
         );
         let drawn = if success { &mut drawn_success } else { &mut drawn_failure };

@@ -246,6 +246,14 @@ fn check_diagnosis_tools(job: &Path, dir: &Path) {
     for p in drawn {
         assert!(std::fs::read(&p).unwrap().starts_with(b"\x89PNG"), "{}", p.display());
     }
+    // The same skills sequenced by the oracle: every decision names a skill, files say so.
+    let out = Command::new(metahrl())
+        .args(["render", "--master-dir", master.to_str().unwrap(), "--preset", "low_friction", "--oracle"])
+        .args(["--steps", "100", "--skill-horizon", "25", "--episodes", "1", "--maze-out", png.to_str().unwrap()])
+        .output()
+        .expect("metahrl render starts");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success() && stdout.contains("maze-oracle-"), "oracle: {stdout}");
     let missing = Command::new(metahrl())
         .args(["render", "--master-dir", dir.join("nowhere").to_str().unwrap(), "--preset", "low_friction"])
         .output()

@@ -23,6 +23,8 @@ pub enum RenderError {
     Io { path: String, source: std::io::Error },
     #[error("encoding {path}: {source}")]
     Png { path: String, source: png::EncodingError },
+    #[error("a skill policy does not fit: {0}")]
+    Policy(String),
 }
 
 /// Renders the ant in `config` standing on the floor (after `settle_steps` steps of zero
@@ -165,12 +167,11 @@ pub fn random_hierarchy_path(
     env_steps: u32,
     skill_horizon: u32,
 ) -> Result<(Maze, Vec<[f64; 2]>), RenderError> {
-    use metahrl_core::layout::{ACT_DIM, HIDDEN, MASTER_OBS_DIM, SKILL_OBS_DIM};
+    use metahrl_core::layout::{ACT_DIM, HIDDEN, SKILL_OBS_DIM};
     use metahrl_core::policy::{Actor, Head, Mlp, MlpShape, ObsNormalizer, PolicyNet};
 
-    let mut env = crate::env::MazeEnv::new(config, &EnvParams::default(), maze_id, env_steps.max(1))?;
     let mut rng = Rng::derived(seed, &[0]);
-    let mut skills: Vec<Actor> = (0..4)
+    let skills: Vec<Actor> = (0..4)
         .map(|_| {
             let shape = MlpShape::new(SKILL_OBS_DIM, &HIDDEN, ACT_DIM);
             let mut params = shape.init(&mut rng, 1.0);
@@ -182,23 +183,133 @@ pub fn random_hierarchy_path(
             Actor::new(policy, critic, ObsNormalizer::identity(SKILL_OBS_DIM)).expect("shapes are built to match")
         })
         .collect();
+    let run = hierarchy_path(config, maze_id, skills, rng, env_steps, skill_horizon, |_, rng| rng.below(4) as usize)?;
+    Ok((run.maze, run.path))
+}
+
+/// One maze episode of [`oracle_hierarchy_path`].
+pub struct MazeRun {
+    pub maze: Maze,
+    /// Centre of mass, from the reset on, one point per env step.
+    pub path: Vec<[f64; 2]>,
+    pub reached_goal: bool,
+    pub env_steps: u32,
+    /// Skill chosen at each decision (0 +x, 1 -x, 2 +y, 3 -y).
+    pub choices: Vec<usize>,
+}
+
+/// Trained skills sequenced by an oracle instead of a master: every `skill_horizon` steps it
+/// looks up the ant's cell, finds the next cell on the shortest path to the goal, and picks
+/// the skill that points from the ant toward that cell's centre (the larger of the two
+/// offsets). It sees the ant's position, which the master does not; it answers whether the
+/// skills can carry the ant to the goal when chosen well, apart from whether a master learns
+/// to choose them. Episode `seed` draws reset noise and actions like a rollout would.
+pub fn oracle_hierarchy_path(
+    config: &EnvConfig,
+    maze_id: metahrl_core::task::MazeId,
+    skills: &[std::sync::Arc<metahrl_core::task::PolicyBundle>; 4],
+    seed: u64,
+    env_steps: u32,
+    skill_horizon: u32,
+) -> Result<MazeRun, RenderError> {
+    use metahrl_core::policy::{Actor, Mlp, PolicyNet};
+    let actors = skills
+        .iter()
+        .map(|b| {
+            let p = &b.policy;
+            let policy = PolicyNet::new(p.shape.clone(), p.head, p.params.clone())?;
+            let critic = Mlp::new(b.critic.shape.clone(), b.critic.params.clone())?;
+            Actor::new(policy, critic, b.normalizer.clone())
+        })
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| RenderError::Policy(e.to_string()))?;
+    let maze = Maze::named(maze_id, EnvParams::default().maze.scaling)?;
+    let distance = distances_to_goal(&maze);
+    let choose = move |env: &crate::env::MazeEnv, _: &mut Rng| {
+        let [x, y] = env.ant.com_position();
+        let Some(here) = env.maze.cell_at(x, y) else { return 0 };
+        let next = neighbours(&env.maze, here)
+            .into_iter()
+            .filter_map(|c| distance.get(&c).map(|d| (*d, c)))
+            .min()
+            .map_or(env.maze.goal, |(_, c)| c);
+        let [tx, ty] = env.maze.cell_center(next);
+        let (dx, dy) = (tx - x, ty - y);
+        match (dx.abs() >= dy.abs(), dx >= 0.0, dy >= 0.0) {
+            (true, true, _) => 0,
+            (true, false, _) => 1,
+            (false, _, true) => 2,
+            (false, _, false) => 3,
+        }
+    };
+    hierarchy_path(config, maze_id, actors, Rng::derived(seed, &[0]), env_steps, skill_horizon, choose)
+}
+
+/// Free (or goal) cells next to `c`, four-connected.
+fn neighbours(maze: &Maze, (i, j): (usize, usize)) -> Vec<(usize, usize)> {
+    let mut out = Vec::with_capacity(4);
+    for (di, dj) in [(1i64, 0i64), (-1, 0), (0, 1), (0, -1)] {
+        let (a, b) = (i as i64 + di, j as i64 + dj);
+        if a >= 0 && b >= 0 && (a as usize) < maze.rows() && (b as usize) < maze.cols() {
+            let c = (a as usize, b as usize);
+            if maze.cells[c.0][c.1] != Cell::Wall {
+                out.push(c);
+            }
+        }
+    }
+    out
+}
+
+/// Steps from every reachable cell to the goal (breadth first).
+fn distances_to_goal(maze: &Maze) -> std::collections::HashMap<(usize, usize), u32> {
+    let mut dist = std::collections::HashMap::from([(maze.goal, 0u32)]);
+    let mut queue = std::collections::VecDeque::from([maze.goal]);
+    while let Some(c) = queue.pop_front() {
+        let d = dist[&c];
+        for n in neighbours(maze, c) {
+            if let std::collections::hash_map::Entry::Vacant(e) = dist.entry(n) {
+                e.insert(d + 1);
+                queue.push_back(n);
+            }
+        }
+    }
+    dist
+}
+
+/// One maze episode with `choose` picking a skill every `skill_horizon` steps.
+fn hierarchy_path(
+    config: &EnvConfig,
+    maze_id: metahrl_core::task::MazeId,
+    mut skills: Vec<metahrl_core::policy::Actor>,
+    mut rng: Rng,
+    env_steps: u32,
+    skill_horizon: u32,
+    mut choose: impl FnMut(&crate::env::MazeEnv, &mut Rng) -> usize,
+) -> Result<MazeRun, RenderError> {
+    use metahrl_core::layout::{ACT_DIM, MASTER_OBS_DIM, SKILL_OBS_DIM};
+    use metahrl_core::trajectory::EpisodeEnd;
+
+    let mut env = crate::env::MazeEnv::new(config, &EnvParams::default(), maze_id, env_steps.max(1))?;
     env.reset(&mut rng);
     let mut obs = [0.0f32; MASTER_OBS_DIM];
     let mut action = [0.0f32; ACT_DIM];
     env.observe(&mut obs);
     let mut path = vec![env.ant.com_position()];
-    let mut skill = 0;
+    let (mut skill, mut choices, mut end) = (0, Vec::new(), None);
     for t in 0..env_steps {
         if t % skill_horizon.max(1) == 0 {
-            skill = rng.below(4) as usize;
+            skill = choose(&env, &mut rng).min(skills.len() - 1);
+            choices.push(skill);
         }
         skills[skill].act_gaussian_no_value(&obs[..SKILL_OBS_DIM], &mut rng, false, &mut action);
         let step = env.step(&action);
         env.observe(&mut obs);
         path.push(env.ant.com_position());
         if step.end.is_some() {
+            end = step.end;
             break;
         }
     }
-    Ok((env.maze.clone(), path))
+    let env_steps = env.steps();
+    Ok(MazeRun { maze: env.maze.clone(), path, reached_goal: end == Some(EpisodeEnd::Goal), env_steps, choices })
 }
