@@ -31,6 +31,7 @@ PAPER_T2 = {  # (success MAML, pre-trained), the paper's Table 2
     "difficult": (0.61, 0.32),
 }
 INITS = ["maml_second_order", "maml_first_order", "pretrained"]
+HEADS = {"maml_second_order": "MAML 2nd order", "maml_first_order": "MAML 1st order", "pretrained": "Pre-trained"}
 
 
 def init_name(init):
@@ -89,13 +90,17 @@ def main(dirs):
         for key, v in per.items():
             t1[key].append(statistics.mean(v))
     presets = sorted({p for p, _ in t1}, key=list(PAPER_T1).index)
+    # Only the initialisations these runs trained (a job may leave out a MAML variant).
+    inits = [i for i in INITS if any(k[1] == i for k in t1)]
+    head = " | ".join(HEADS[i] for i in inits)
+    rule = " | ".join("---:" for _ in inits)
     print("### Table 1 (reward after the meta-test updates; mean over the 4 skills, then mean ± std over seeds)")
     print()
-    print("| Preset | MAML 2nd order | MAML 1st order | Pre-trained | Paper MAML | Paper pre-trained |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: |")
+    print(f"| Preset | {head} | Paper MAML | Paper pre-trained |")
+    print(f"| --- | {rule} | ---: | ---: |")
     for p in presets:
         pp = PAPER_T1[p]
-        cells = [spread(t1.get((p, i), [])) for i in INITS]
+        cells = [spread(t1.get((p, i), [])) for i in inits]
         print(f"| {p} | {' | '.join(cells)} | {pp[2]:.0f} ± {pp[3]:.0f} | {pp[0]:.0f} ± {pp[1]:.0f} |")
     print()
     print("### Figure 2 data (mean reward after 0..k updates; mean over skills and seeds)")
@@ -103,7 +108,7 @@ def main(dirs):
     print("| Preset | Initialisation | after 0, 1, 2, ... updates |")
     print("| --- | --- | --- |")
     for p in presets:
-        for i in INITS:
+        for i in inits:
             cs = curves.get((p, i))
             if not cs:
                 continue
@@ -112,11 +117,11 @@ def main(dirs):
     print()
 
     # Meta-training wall time per variant: skills units, summed over the four skills.
-    print("### First- vs second-order MAML: skill-training wall time (s, sum over the 4 skills; mean ± std over seeds)")
+    print("### Skill-training wall time (s, sum over the 4 skills; mean ± std over seeds)")
     print()
     print("| Initialisation | wall time (s) | seeds with unit timings |")
     print("| --- | ---: | ---: |")
-    for i in INITS:
+    for i in inits:
         per_seed = []
         for res, _ in runs:
             s = [u["wall_s"] for u in res["unit_wall_s"] if u["unit"].startswith("skills/") and u["unit"].endswith(i)]
@@ -127,8 +132,6 @@ def main(dirs):
 
     print("### Table 2 (success fraction; mean ± std over seeds; episodes per seed in brackets)")
     print()
-    print("| Setting | MAML 2nd order | MAML 1st order | Pre-trained | Paper MAML | Paper pre-trained |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: |")
     t2 = defaultdict(list)
     episodes = {}
     for res, _ in runs:
@@ -136,9 +139,15 @@ def main(dirs):
             key = (row["setting"], init_name(row["init"]))
             t2[key].append(row["success_fraction"])
             episodes[key] = row["episodes"]
-    for s in PAPER_T2:
+    if not t2:
+        print("(no master stage in these runs)")
+        print()
+    else:
+        print(f"| Setting | {head} | Paper MAML | Paper pre-trained |")
+        print(f"| --- | {rule} | ---: | ---: |")
+    for s in PAPER_T2 if t2 else []:
         cells = []
-        for i in INITS:
+        for i in inits:
             v = t2.get((s, i))
             cells.append(f"{statistics.mean(v):.2f} ({episodes[(s, i)]})" if v else "-")
         print(f"| {s} | {' | '.join(cells)} | {PAPER_T2[s][0]:.2f} | {PAPER_T2[s][1]:.2f} |")
@@ -149,7 +158,7 @@ def main(dirs):
     print()
     print("| Variant | iterations | before adaptation | after adaptation |")
     print("| --- | --- | ---: | ---: |")
-    for variant in INITS[:2]:
+    for variant in [i for i in inits if i != "pretrained"]:
         for label, pick in (("first 5", lambda its: its[:5]), ("last 5", lambda its: its[-5:])):
             pre, post = [], []
             for _, metrics in runs:
@@ -173,7 +182,7 @@ def main(dirs):
     print()
     print("| Initialisation | first tenth: length | return | last tenth: length | return |")
     print("| --- | ---: | ---: | ---: | ---: |")
-    for init in INITS:
+    for init in inits:
         cols = defaultdict(list)
         for results, metrics in runs:
             spec = results.get("spec") or preset_spec(results["name"])
