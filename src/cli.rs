@@ -457,7 +457,7 @@ pub fn meta_test(args: MetaTestArgs) -> Result<()> {
         env: preset.config(),
         seed: args.seed,
         reward: spec.skill_reward,
-        budget: spec.budget.clone(),
+        budget: spec.budget,
         initial: args.policy.clone(),
     };
     let outcome = trainer.meta_test(&job, &mut Detached);
