@@ -173,11 +173,12 @@ run_job() {
             phase=2
           fi ;;
         2) # Restart the learner once a checkpoint of the current unit exists and the unit still
-           # has iterations to go, so that resuming can be told from starting over. A MAML unit
-           # in its first half: its iterations take long enough for the polls to see where it
-           # resumes, and enough of them are left that the unit is still running when the
-           # learner comes back (it may go on working for a few seconds after SIGTERM).
-          if [ "$stage" = skills ] && [[ "$unit" == *maml* ]] && [ "$iter" -ge "$CHECKPOINT_EVERY" ] \
+           # has iterations to go, so that resuming can be told from starting over: a skills unit
+           # in its first half, so that enough is left for the unit to be still running when the
+           # learner comes back (it may go on working for a few seconds after SIGTERM). Any
+           # skills unit: waiting for a MAML one could see the job's last one pass between two
+           # polls on a busy machine, and pre-training units checkpoint the same way.
+          if [ "$stage" = skills ] && [ "$iter" -ge "$CHECKPOINT_EVERY" ] \
              && [ "$iter" -lt $((total / 2)) ]; then
             restart_unit="$unit"
             restart_ckpt=$(( iter / CHECKPOINT_EVERY * CHECKPOINT_EVERY ))
@@ -205,7 +206,8 @@ run_job() {
           fi ;;
       esac
     fi
-    sleep 1
+    # Often enough to catch a unit's first half: a tiny job's units last a few seconds.
+    sleep 0.3
   done
   JOB_S=$((SECONDS - t_job))
   pass "[$name] job $job succeeded in ${JOB_S}s"
