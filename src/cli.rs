@@ -446,9 +446,9 @@ pub fn meta_test(args: MetaTestArgs) -> Result<()> {
         let names: Vec<&str> = Preset::ALL.iter().map(|p| p.name()).collect();
         anyhow::anyhow!("--preset: unknown preset {:?}; expected one of {names:?}", args.preset)
     })?;
-    let scratch = tempfile_dir()?;
     let sampler = metahrl_coordinator::ant::LocalSampler::new(args.threads.unwrap_or_else(cores).max(1));
-    let trainer = metahrl_coordinator::ant_trainer::AntTrainer::new(sampler, scratch.clone());
+    // Meta-test keeps no checkpoint, so the trainer's scratch directory is never created.
+    let trainer = metahrl_coordinator::ant_trainer::AntTrainer::new(sampler, std::env::temp_dir().join("metahrl"));
     let job = metahrl_coordinator::trainer::MetaTest {
         skill,
         // Only the file matters to the trainer; the name is for reports.
@@ -460,9 +460,9 @@ pub fn meta_test(args: MetaTestArgs) -> Result<()> {
         budget: spec.budget,
         initial: args.policy.clone(),
     };
-    let outcome = trainer.meta_test(&job, &mut Detached);
-    let _ = std::fs::remove_dir_all(&scratch);
-    let outcome = outcome.map_err(|e| anyhow::anyhow!("meta-test of {}: {e}", args.policy.display()))?;
+    let outcome = trainer
+        .meta_test(&job, &mut Detached)
+        .map_err(|e| anyhow::anyhow!("meta-test of {}: {e}", args.policy.display()))?;
     let line = serde_json::json!({
         "policy": args.policy,
         "skill": skill.name(),
@@ -473,14 +473,6 @@ pub fn meta_test(args: MetaTestArgs) -> Result<()> {
     });
     println!("{line}");
     Ok(())
-}
-
-/// A fresh scratch directory under the system's temporary directory.
-fn tempfile_dir() -> Result<PathBuf> {
-    use anyhow::Context as _;
-    let dir = std::env::temp_dir().join(format!("metahrl-meta-test-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    Ok(dir)
 }
 
 #[derive(Args, Debug)]
