@@ -8,8 +8,11 @@
 //!
 //! Every element of C is one fused multiply-add chain over `p = 0..k` in order (`k` split into
 //! blocks of [`KC`], each block's sum added to C), so the result does not depend on the CPU:
-//! with AVX2 + FMA the same code is compiled for those units; without them `mul_add` is the
-//! correctly rounded libm `fma` (slow, identical bits).
+//! with AVX-512 an intrinsics kernel runs the same chains 16 (f32) or 8 (f64) lanes wide, tiles
+//! of up to 4 registers per row with the last one masked (so a width of 27 or 8 needs no
+//! narrower tiles); with AVX2 + FMA the portable code is compiled for those units; without
+//! them `mul_add` is the correctly rounded libm `fma` (slow). All three give identical bits
+//! (tested), so a checkpoint does not depend on the machine that wrote it.
 
 use crate::scalar::Scalar;
 
@@ -36,6 +39,80 @@ pub fn gemm<T: Scalar>(
     rsc: usize,
     accumulate: bool,
 ) {
+    let init = if accumulate { Init::Keep } else { Init::Zero };
+    gemm_with(m, k, n, a, rsa, csa, b, rsb, c, rsc, init);
+}
+
+/// `C = bias + A B` with the row `bias` (n long) added to every row of C: the same bits as
+/// filling C with `bias` and accumulating, without writing C twice (a forward layer's `Z`).
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_bias<T: Scalar>(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[T],
+    rsa: usize,
+    csa: usize,
+    b: &[T],
+    rsb: usize,
+    bias: &[T],
+    c: &mut [T],
+    rsc: usize,
+) {
+    assert!(bias.len() >= n, "gemm: bias too short");
+    gemm_with(m, k, n, a, rsa, csa, b, rsb, c, rsc, Init::Row(bias.as_ptr()));
+}
+
+/// What C holds before the product is added to it.
+#[derive(Clone, Copy)]
+enum Init<T> {
+    /// Zeros: C is overwritten.
+    Zero,
+    /// C's own contents.
+    Keep,
+    /// A row of n values (a bias), the same for every row of C.
+    Row(*const T),
+}
+
+impl<T> Init<T> {
+    /// The same initialisation for the strip of columns starting at `j`.
+    ///
+    /// # Safety
+    /// For `Row`, `j` must be within the row.
+    #[inline(always)]
+    unsafe fn at(self, j: usize) -> Self {
+        match self {
+            // SAFETY: forwarded.
+            Init::Row(r) => Init::Row(unsafe { r.add(j) }),
+            other => other,
+        }
+    }
+
+    /// The same initialisation, its row read as another type (the AVX-512 build's dispatch).
+    #[cfg(target_arch = "x86_64")]
+    fn cast<U>(self) -> Init<U> {
+        match self {
+            Init::Zero => Init::Zero,
+            Init::Keep => Init::Keep,
+            Init::Row(r) => Init::Row(r.cast()),
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn gemm_with<T: Scalar>(
+    m: usize,
+    k: usize,
+    n: usize,
+    a: &[T],
+    rsa: usize,
+    csa: usize,
+    b: &[T],
+    rsb: usize,
+    c: &mut [T],
+    rsc: usize,
+    init: Init<T>,
+) {
     if m == 0 || n == 0 {
         return;
     }
@@ -46,13 +123,19 @@ pub fn gemm<T: Scalar>(
     }
     assert!(c.len() >= (m - 1) * rsc + n, "gemm: C too short");
     #[cfg(target_arch = "x86_64")]
+    if has_avx512() {
+        // SAFETY: the CPU has AVX-512F (checked); bounds asserted above.
+        unsafe { avx512::gemm(m, k, n, a, rsa, csa, b, rsb, c, rsc, init) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
     if has_avx2_fma() {
         // SAFETY: the CPU has AVX2 and FMA (checked); bounds asserted above.
-        unsafe { gemm_avx2(m, k, n, a, rsa, csa, b, rsb, c, rsc, accumulate) };
+        unsafe { gemm_avx2(m, k, n, a, rsa, csa, b, rsb, c, rsc, init) };
         return;
     }
     // SAFETY: bounds asserted above.
-    unsafe { gemm_impl(m, k, n, a, rsa, csa, b, rsb, c, rsc, accumulate) };
+    unsafe { gemm_impl(m, k, n, a, rsa, csa, b, rsb, c, rsc, init) };
 }
 
 /// Whether the AVX2 + FMA builds of the learner's kernels may run.
@@ -60,6 +143,13 @@ pub fn gemm<T: Scalar>(
 #[inline]
 pub fn has_avx2_fma() -> bool {
     std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+}
+
+/// Whether the AVX-512 build of the learner's kernels may run (twice AVX2's lanes per FMA).
+#[cfg(target_arch = "x86_64")]
+#[inline]
+pub fn has_avx512() -> bool {
+    std::arch::is_x86_feature_detected!("avx512f") && has_avx2_fma()
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -76,10 +166,10 @@ unsafe fn gemm_avx2<T: Scalar>(
     rsb: usize,
     c: &mut [T],
     rsc: usize,
-    accumulate: bool,
+    init: Init<T>,
 ) {
     // SAFETY: forwarded from `gemm`.
-    unsafe { gemm_impl(m, k, n, a, rsa, csa, b, rsb, c, rsc, accumulate) }
+    unsafe { gemm_impl(m, k, n, a, rsa, csa, b, rsb, c, rsc, init) }
 }
 
 /// The portable loop nest of [`gemm`] (also the AVX2 build's body).
@@ -99,16 +189,12 @@ unsafe fn gemm_impl<T: Scalar>(
     rsb: usize,
     c: &mut [T],
     rsc: usize,
-    accumulate: bool,
+    init: Init<T>,
 ) {
     let (a, b, c) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
     if k == 0 {
-        if !accumulate {
-            for i in 0..m {
-                // SAFETY: row i of C has n elements in range.
-                unsafe { std::ptr::write_bytes(c.add(i * rsc), 0, n) };
-            }
-        }
+        // SAFETY: the extents of C and of the bias row were asserted.
+        unsafe { fill(m, n, c, rsc, init) };
         return;
     }
     // f32 has 8 lanes per AVX register, f64 4: a tile row is two registers either way.
@@ -116,13 +202,15 @@ unsafe fn gemm_impl<T: Scalar>(
     let mut p0 = 0;
     while p0 < k {
         let kc = KC.min(k - p0);
-        let acc = accumulate || p0 > 0;
+        let blk = if p0 > 0 { Init::Keep } else { init };
         let mut i0 = 0;
         while i0 < m {
             let mc = MC.min(m - i0);
             let mut j = 0;
             while j < n {
                 let w = n - j;
+                // SAFETY: j < n.
+                let acc = unsafe { blk.at(j) };
                 // SAFETY (all tiles): rows i0..i0+mc, columns j..j+width, k range p0..p0+kc are
                 // inside the asserted extents of A, B and C.
                 let (bp, cp) = unsafe { (b.add(p0 * rsb + j), c.add(i0 * rsc + j)) };
@@ -159,6 +247,23 @@ unsafe fn gemm_impl<T: Scalar>(
     }
 }
 
+/// `C = init` for `k = 0`.
+///
+/// # Safety
+/// C's `m` rows of `n` and a bias row of `n` must be in range.
+unsafe fn fill<T: Scalar>(m: usize, n: usize, c: *mut T, rsc: usize, init: Init<T>) {
+    for i in 0..m {
+        // SAFETY: row i of C has n elements in range, as has the bias row.
+        unsafe {
+            match init {
+                Init::Zero => std::ptr::write_bytes(c.add(i * rsc), 0, n),
+                Init::Keep => {}
+                Init::Row(bias) => std::ptr::copy_nonoverlapping(bias, c.add(i * rsc), n),
+            }
+        }
+    }
+}
+
 /// An `mc x W` strip of C (`W <= NR`), in tiles of [`MR`] rows and the rest.
 ///
 /// # Safety
@@ -175,7 +280,7 @@ unsafe fn rows<T: Scalar, const NR: usize, const W: usize>(
     rsb: usize,
     c: *mut T,
     rsc: usize,
-    acc: bool,
+    acc: Init<T>,
 ) {
     let mut i = 0;
     // SAFETY (all): forwarded, rows i..i+MR (or the remainder) are within mc.
@@ -213,7 +318,7 @@ unsafe fn tile<T: Scalar, const R: usize, const NR: usize, const W: usize>(
     rsb: usize,
     c: *mut T,
     rsc: usize,
-    acc: bool,
+    init: Init<T>,
 ) {
     let mut s = [[T::ZERO; NR]; R];
     for p in 0..k {
@@ -236,10 +341,288 @@ unsafe fn tile<T: Scalar, const R: usize, const NR: usize, const W: usize>(
     }
     for (r, s) in s.iter().enumerate() {
         for (j, &v) in s.iter().enumerate().take(W) {
-            // SAFETY: r < R, j < NR.
+            // SAFETY: r < R, j < W (and a bias row covers the strip).
             unsafe {
                 let cp = c.add(r * rsc + j);
-                *cp = if acc { *cp + v } else { v };
+                *cp = match init {
+                    Init::Zero => v,
+                    Init::Keep => *cp + v,
+                    Init::Row(bias) => *bias.add(j) + v,
+                };
+            }
+        }
+    }
+}
+
+/// The AVX-512 build: the same loop nest and the same per-element FMA chains as
+/// [`gemm_impl`] (so the same bits), with tiles of up to 4 zmm registers per row of C and the
+/// last register of a row masked, so that any width (27, 8, 1) runs in one strip.
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use std::any::TypeId;
+    use std::arch::x86_64::*;
+
+    use super::{Init, KC, MC, fill};
+    use crate::scalar::Scalar;
+
+    /// As [`super::gemm`], for f32 and f64 (the only [`Scalar`]s).
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F, and the bounds asserted in [`super::gemm`] hold.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn gemm<T: Scalar>(
+        m: usize,
+        k: usize,
+        n: usize,
+        a: &[T],
+        rsa: usize,
+        csa: usize,
+        b: &[T],
+        rsb: usize,
+        c: &mut [T],
+        rsc: usize,
+        init: Init<T>,
+    ) {
+        let (a, b, c) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
+        // SAFETY (both): T is the type named, so the casts are identities; forwarded contract.
+        if TypeId::of::<T>() == TypeId::of::<f32>() {
+            unsafe { F32::nest(m, k, n, a.cast(), rsa, csa, b.cast(), rsb, c.cast(), rsc, init.cast()) }
+        } else if TypeId::of::<T>() == TypeId::of::<f64>() {
+            unsafe { F64::nest(m, k, n, a.cast(), rsa, csa, b.cast(), rsb, c.cast(), rsc, init.cast()) }
+        } else {
+            unreachable!("Scalar is implemented for f32 and f64 only")
+        }
+    }
+
+    /// One zmm register's worth of a scalar type, and the operations the kernel needs.
+    trait Lanes: Copy {
+        type E: Scalar;
+        type V: Copy;
+        type M: Copy;
+        const L: usize;
+        /// The mask of the first `w` lanes (`w <= L`).
+        fn mask(w: usize) -> Self::M;
+        unsafe fn zero() -> Self::V;
+        unsafe fn load(m: Self::M, p: *const Self::E) -> Self::V;
+        unsafe fn splat(p: *const Self::E) -> Self::V;
+        unsafe fn fma(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
+        unsafe fn add(a: Self::V, b: Self::V) -> Self::V;
+        unsafe fn store(p: *mut Self::E, m: Self::M, v: Self::V);
+    }
+
+    #[derive(Clone, Copy)]
+    struct F32;
+    #[derive(Clone, Copy)]
+    struct F64;
+
+    /// `impl Lanes` for one type from its intrinsics.
+    macro_rules! lanes {
+        ($s:ident, $e:ty, $v:ty, $m:ty, $l:literal, $zero:ident, $load:ident, $splat:ident, $fma:ident, $add:ident, $store:ident) => {
+            // SAFETY (all methods): called only from `avx512f` functions; masked loads and
+            // stores touch only the masked-in lanes (masked-out lanes never fault), which the
+            // callers keep in range.
+            impl Lanes for $s {
+                type E = $e;
+                type V = $v;
+                type M = $m;
+                const L: usize = $l;
+                #[inline(always)]
+                fn mask(w: usize) -> $m {
+                    ((1u32 << w) - 1) as $m
+                }
+                #[inline(always)]
+                unsafe fn zero() -> $v {
+                    unsafe { $zero() }
+                }
+                #[inline(always)]
+                unsafe fn load(m: $m, p: *const $e) -> $v {
+                    unsafe { $load(m, p) }
+                }
+                #[inline(always)]
+                unsafe fn splat(p: *const $e) -> $v {
+                    unsafe { $splat(*p) }
+                }
+                #[inline(always)]
+                unsafe fn fma(a: $v, b: $v, c: $v) -> $v {
+                    unsafe { $fma(a, b, c) }
+                }
+                #[inline(always)]
+                unsafe fn add(a: $v, b: $v) -> $v {
+                    unsafe { $add(a, b) }
+                }
+                #[inline(always)]
+                unsafe fn store(p: *mut $e, m: $m, v: $v) {
+                    unsafe { $store(p, m, v) }
+                }
+            }
+        };
+    }
+    #[rustfmt::skip]
+    lanes!(F32, f32, __m512, __mmask16, 16, _mm512_setzero_ps, _mm512_maskz_loadu_ps, _mm512_set1_ps,
+        _mm512_fmadd_ps, _mm512_add_ps, _mm512_mask_storeu_ps);
+    #[rustfmt::skip]
+    lanes!(F64, f64, __m512d, __mmask8, 8, _mm512_setzero_pd, _mm512_maskz_loadu_pd, _mm512_set1_pd,
+        _mm512_fmadd_pd, _mm512_add_pd, _mm512_mask_storeu_pd);
+
+    /// Raw-pointer views of A, B, C (strides as in [`super::gemm`]).
+    #[derive(Clone, Copy)]
+    struct Mats<E> {
+        a: *const E,
+        rsa: usize,
+        csa: usize,
+        b: *const E,
+        rsb: usize,
+        c: *mut E,
+        rsc: usize,
+    }
+
+    trait Nest: Lanes {
+        #[allow(clippy::too_many_arguments)]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn nest(
+            m: usize,
+            k: usize,
+            n: usize,
+            a: *const Self::E,
+            rsa: usize,
+            csa: usize,
+            b: *const Self::E,
+            rsb: usize,
+            c: *mut Self::E,
+            rsc: usize,
+            init: Init<Self::E>,
+        ) {
+            if k == 0 {
+                // SAFETY: forwarded.
+                unsafe { fill(m, n, c, rsc, init) };
+                return;
+            }
+            let l = Self::L;
+            let mut p0 = 0;
+            while p0 < k {
+                let kc = KC.min(k - p0);
+                let blk = if p0 > 0 { Init::Keep } else { init };
+                let mut i0 = 0;
+                while i0 < m {
+                    let mc = MC.min(m - i0);
+                    let mut j = 0;
+                    while j < n {
+                        // A strip of up to 4 registers per row; its last register is masked
+                        // to the strip's width.
+                        let width = (n - j).min(4 * l);
+                        let regs = width.div_ceil(l);
+                        let tail = Self::mask(width - (regs - 1) * l);
+                        // SAFETY: j < n.
+                        let acc = unsafe { blk.at(j) };
+                        // SAFETY: rows i0..i0+mc, columns j..j+width and k range p0..p0+kc are
+                        // inside the asserted extents of A, B and C.
+                        let t = unsafe {
+                            Mats {
+                                a: a.add(i0 * rsa + p0 * csa),
+                                rsa,
+                                csa,
+                                b: b.add(p0 * rsb + j),
+                                rsb,
+                                c: c.add(i0 * rsc + j),
+                                rsc,
+                            }
+                        };
+                        // Rows per tile: about 24 accumulators, leaving registers for B.
+                        unsafe {
+                            match regs {
+                                4 => rows::<Self, 4, 6>(mc, kc, t, acc, tail),
+                                3 => rows::<Self, 3, 8>(mc, kc, t, acc, tail),
+                                2 => rows::<Self, 2, 12>(mc, kc, t, acc, tail),
+                                _ => rows::<Self, 1, 12>(mc, kc, t, acc, tail),
+                            }
+                        }
+                        j += width;
+                    }
+                    i0 += mc;
+                }
+                p0 += kc;
+            }
+        }
+    }
+    impl Nest for F32 {}
+    impl Nest for F64 {}
+
+    /// An `mc`-row strip of `V` registers per row, in tiles of `R` rows and the rest.
+    ///
+    /// # Safety
+    /// As [`tile`], for all `mc` rows.
+    #[inline(always)]
+    unsafe fn rows<S: Lanes, const V: usize, const R: usize>(
+        mc: usize,
+        k: usize,
+        t: Mats<S::E>,
+        acc: Init<S::E>,
+        tail: S::M,
+    ) {
+        let mut i = 0;
+        // SAFETY (all): forwarded; rows i..i+R (or the remainder) are within mc.
+        unsafe {
+            while i + R <= mc {
+                tile::<S, V, R>(k, t, i, acc, tail);
+                i += R;
+            }
+            macro_rules! rest {
+                ($($r:literal)*) => {
+                    match mc - i {
+                        0 => {}
+                        $($r => tile::<S, V, $r>(k, t, i, acc, tail),)*
+                        _ => unreachable!("the remainder is below R <= 12"),
+                    }
+                };
+            }
+            rest!(1 2 3 4 5 6 7 8 9 10 11);
+        }
+    }
+
+    /// Rows `i..i + R` of the strip: `C[r][j] (+)= sum_p A[r][p] B[p][j]`, one FMA chain per
+    /// element in `p` order, held in registers across the k loop.
+    ///
+    /// # Safety
+    /// The strip's A rows `i..i + R` over `k`, its B rows over `k` and its C rows must be in
+    /// range for the strip's width (`V - 1` full registers and the `tail` lanes).
+    #[inline(always)]
+    unsafe fn tile<S: Lanes, const V: usize, const R: usize>(
+        k: usize,
+        t: Mats<S::E>,
+        i: usize,
+        init: Init<S::E>,
+        tail: S::M,
+    ) {
+        let full = S::mask(S::L);
+        let mask = |v: usize| if v + 1 == V { tail } else { full };
+        // SAFETY (all): in range per the contract; the caller has AVX-512F.
+        unsafe {
+            let a = t.a.add(i * t.rsa);
+            let c = t.c.add(i * t.rsc);
+            let mut s = [[S::zero(); V]; R];
+            for p in 0..k {
+                let bp = t.b.add(p * t.rsb);
+                let mut bv = [S::zero(); V];
+                for (v, x) in bv.iter_mut().enumerate() {
+                    *x = S::load(mask(v), bp.add(v * S::L));
+                }
+                for (r, s) in s.iter_mut().enumerate() {
+                    let av = S::splat(a.add(r * t.rsa + p * t.csa));
+                    for (s, &b) in s.iter_mut().zip(&bv) {
+                        *s = S::fma(av, b, *s);
+                    }
+                }
+            }
+            for (r, s) in s.iter().enumerate() {
+                for (v, &x) in s.iter().enumerate() {
+                    let cp = c.add(r * t.rsc + v * S::L);
+                    let out = match init {
+                        Init::Zero => x,
+                        Init::Keep => S::add(S::load(mask(v), cp), x),
+                        Init::Row(bias) => S::add(S::load(mask(v), bias.add(v * S::L)), x),
+                    };
+                    S::store(cp, mask(v), out);
+                }
             }
         }
     }
@@ -291,17 +674,68 @@ mod tests {
         }
     }
 
-    /// The AVX2 build and the portable build give the same bits.
+    /// Every build (portable, AVX2, AVX-512, whichever the CPU has) gives the same bits, for
+    /// every initialisation, at widths that exercise each register tile and mask, row
+    /// remainders 1 to 11 and k over more than one block.
     #[test]
-    fn simd_and_portable_builds_agree_bit_for_bit() {
-        let (m, k, n) = (70, 300, 27);
-        let a: Vec<f32> = data(m * k, 4).iter().map(|&x| x as f32).collect();
-        let b: Vec<f32> = data(k * n, 5).iter().map(|&x| x as f32).collect();
-        let mut fast = vec![0.5f32; m * n];
-        let mut portable = fast.clone();
-        gemm(m, k, n, &a, k, 1, &b, n, &mut fast, n, true);
-        // SAFETY: the extents match the asserts in `gemm`.
-        unsafe { gemm_impl(m, k, n, &a, k, 1, &b, n, &mut portable, n, true) };
-        assert!(fast.iter().zip(&portable).all(|(x, y)| x.to_bits() == y.to_bits()));
+    fn every_build_agrees_bit_for_bit() {
+        fn check<T: Scalar + PartialEq>(cast: fn(f64) -> T) {
+            let shapes = [(70, 300, 27), (23, 64, 64), (13, 5, 1), (35, 520, 8), (9, 64, 70), (64, 4000, 16)];
+            for &(m, k, n) in &shapes {
+                let a: Vec<T> = data(m * k, 4).into_iter().map(cast).collect();
+                let b: Vec<T> = data(k * n, 5).into_iter().map(cast).collect();
+                let bias: Vec<T> = data(n, 6).into_iter().map(cast).collect();
+                let c0: Vec<T> = data(m * n, 7).into_iter().map(cast).collect();
+                for init in [Init::Zero, Init::Keep, Init::Row(bias.as_ptr())] {
+                    let mut builds: Vec<Vec<T>> = Vec::new();
+                    let mut portable = c0.clone();
+                    // SAFETY (all): the extents match the asserts in `gemm`; each SIMD build
+                    // runs only where the CPU has its features.
+                    unsafe { gemm_impl(m, k, n, &a, k, 1, &b, n, &mut portable, n, init) };
+                    builds.push(portable);
+                    #[cfg(target_arch = "x86_64")]
+                    if has_avx2_fma() {
+                        let mut c = c0.clone();
+                        unsafe { gemm_avx2(m, k, n, &a, k, 1, &b, n, &mut c, n, init) };
+                        builds.push(c);
+                    }
+                    #[cfg(target_arch = "x86_64")]
+                    if has_avx512() {
+                        let mut c = c0.clone();
+                        unsafe { avx512::gemm(m, k, n, &a, k, 1, &b, n, &mut c, n, init) };
+                        builds.push(c);
+                    }
+                    for (x, build) in builds.iter().enumerate().skip(1) {
+                        assert!(
+                            build.iter().zip(&builds[0]).all(|(x, y)| x == y),
+                            "{m}x{k}x{n}: build {x} differs from the portable one"
+                        );
+                    }
+                }
+                // The bias row gives the bits of filling C with it and accumulating.
+                let mut filled: Vec<T> = (0..m).flat_map(|_| bias.iter().copied()).collect();
+                gemm(m, k, n, &a, k, 1, &b, n, &mut filled, n, true);
+                let mut biased = c0.clone();
+                gemm_bias(m, k, n, &a, k, 1, &b, n, &bias, &mut biased, n);
+                assert!(filled.iter().zip(&biased).all(|(x, y)| x == y), "{m}x{k}x{n}: bias");
+            }
+        }
+        check::<f32>(|x| x as f32);
+        check::<f64>(|x| x);
+    }
+
+    #[test]
+    fn bias_rows_match_naive_products() {
+        let (m, k, n) = (17, 40, 27);
+        let (a, b, bias) = (data(m * k, 1), data(k * n, 2), data(n, 3));
+        let mut want: Vec<f64> = (0..m).flat_map(|_| bias.iter().copied()).collect();
+        naive(m, k, n, &a, k, 1, &b, &mut want);
+        let mut got = vec![f64::NAN; m * n];
+        gemm_bias(m, k, n, &a, k, 1, &b, n, &bias, &mut got, n);
+        let err = want.iter().zip(&got).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+        assert!(err < 1e-12, "{err}");
+        let mut empty = vec![f64::NAN; m * n];
+        gemm_bias(m, 0, n, &a, k, 1, &b, n, &bias, &mut empty, n);
+        assert!(empty.chunks_exact(n).all(|row| row == bias.as_slice()), "k = 0 leaves the bias");
     }
 }
