@@ -18,7 +18,8 @@
 //!   and meta-test fine-tuning.
 //! - [`checkpoint`]: safetensors weights and optimiser/normaliser state; resume is bit-identical.
 //! - [`bench`]: `metahrl bench learner` (also `cargo run --release -p metahrl-learner
-//!   --example bench_learner`; `--example write_checkpoint DIR` writes a checkpoint to inspect).
+//!   --example bench_learner`; `--example write_checkpoint DIR` writes a checkpoint to inspect;
+//!   `--example maml_step` and `--example gemm_shapes` are profiling aids).
 //! - [`error`]: the one error type.
 
 pub mod batch;

@@ -7,7 +7,7 @@
 
 use metahrl_core::policy::{HALF_LN_2PI, Head, MlpShape, PolicyNet};
 
-use crate::gemm::gemm;
+use crate::gemm::{gemm, gemm_bias};
 use crate::scalar::Scalar;
 
 /// Activations of one batched forward pass, kept for the backward pass (and the backward
@@ -41,7 +41,7 @@ impl<T: Scalar> MlpTape<T> {
     }
 }
 
-/// Runs `$body` compiled for AVX2 + FMA where the CPU has them. Only the instruction selection
+/// Runs `$body` compiled for AVX-512 or AVX2 + FMA where the CPU has them. Only the instruction selection
 /// differs: Rust never contracts `a * b + c` on its own, and the one explicit FMA
 /// ([`crate::gemm`]) is correctly rounded on both paths, so the results are the same bits.
 macro_rules! simd_dispatch {
@@ -51,6 +51,15 @@ macro_rules! simd_dispatch {
             #[target_feature(enable = "avx2,fma")]
             #[allow(clippy::too_many_arguments)]
             unsafe fn $name<$t: Scalar>($($arg: $ty),*) -> $ret $body
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx512f,avx2,fma")]
+            #[allow(clippy::too_many_arguments)]
+            unsafe fn wide<$t: Scalar>($($arg: $ty),*) -> $ret $body
+            #[cfg(target_arch = "x86_64")]
+            if crate::gemm::has_avx512() {
+                // SAFETY: the CPU has AVX-512F, AVX2 and FMA, checked just above.
+                return unsafe { wide::<$t>($($arg),*) };
+            }
             #[cfg(target_arch = "x86_64")]
             if crate::gemm::has_avx2_fma() {
                 // SAFETY: the CPU has AVX2 and FMA, checked just above.
@@ -94,13 +103,11 @@ fn forward_impl<T: Scalar>(shape: &MlpShape, params: &[T], input: &[T], n: usize
     for (i, l) in shape.layers().enumerate() {
         let (head, tail) = tape.acts.split_at_mut(i + 1);
         let (x, z) = (&head[i], &mut tail[0]);
-        z.clear();
+        // Every element is overwritten: resizing keeps a reused buffer's contents unzeroed.
+        z.resize(n * l.n_out, T::ZERO);
         let b = &params[l.b..l.b + l.n_out];
-        for _ in 0..n {
-            z.extend_from_slice(b);
-        }
         transpose(&params[l.w..l.w + l.n_in * l.n_out], l.n_out, l.n_in, &mut tape.wt);
-        gemm(n, l.n_in, l.n_out, x, l.n_in, 1, &tape.wt, l.n_out, z, l.n_out, true);
+        gemm_bias(n, l.n_in, l.n_out, x, l.n_in, 1, &tape.wt, l.n_out, b, z, l.n_out);
         if i + 1 < n_layers {
             z.iter_mut().for_each(|v| *v = v.tanh());
         }
@@ -110,9 +117,19 @@ fn forward_impl<T: Scalar>(shape: &MlpShape, params: &[T], input: &[T], n: usize
 /// `out = W^T` for `W` rows x cols, row-major.
 #[inline(always)]
 pub(crate) fn transpose<T: Scalar>(w: &[T], rows: usize, cols: usize, out: &mut Vec<T>) {
-    out.clear();
-    for c in 0..cols {
-        out.extend(w[c..].iter().step_by(cols).take(rows));
+    // Every element is overwritten; a reused buffer is not zeroed first. PPO transposes each
+    // layer once per minibatch, so this loop is on its hot path: rows of W are read in order,
+    // and blocks of 8 rows keep the scattered writes within a few cache lines.
+    out.resize(rows * cols, T::ZERO);
+    let w = &w[..rows * cols];
+    for r0 in (0..rows).step_by(8) {
+        let r1 = (r0 + 8).min(rows);
+        for c in 0..cols {
+            let dst = &mut out[c * rows + r0..c * rows + r1];
+            for (d, r) in dst.iter_mut().zip(r0..r1) {
+                *d = w[r * cols + c];
+            }
+        }
     }
 }
 
@@ -152,7 +169,7 @@ fn backward_impl<T: Scalar>(shape: &MlpShape, params: &[T], tape: &mut MlpTape<T
         }
         let w = &params[l.w..l.w + l.n_in * l.n_out];
         let da = &mut tape.da[i];
-        da.clear();
+        // Overwritten by the product (accumulate = false).
         da.resize(n * l.n_in, T::ZERO);
         gemm(n, l.n_out, l.n_in, dz, l.n_out, 1, w, l.n_in, da, l.n_in, false);
         // Through tanh: the activation `a` is the tanh output of the layer below.

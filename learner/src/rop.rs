@@ -13,7 +13,7 @@
 
 use metahrl_core::policy::Head;
 
-use crate::gemm::gemm;
+use crate::gemm::{gemm, gemm_bias};
 use crate::nn::{PolicySpec, PolicyTape, simd_dispatch, transpose};
 use crate::scalar::Scalar;
 
@@ -77,13 +77,11 @@ fn hvp_impl<T: Scalar>(
     for (i, l) in layers.iter().enumerate() {
         let (below, here) = s.r_out.split_at_mut(i);
         let rz = &mut here[0];
-        rz.clear();
+        // Every element is overwritten by the first product.
+        rz.resize(n * l.n_out, T::ZERO);
         let vb = &v[l.b..l.b + l.n_out];
-        for _ in 0..n {
-            rz.extend_from_slice(vb);
-        }
         transpose(&v[l.w..l.w + l.n_in * l.n_out], l.n_out, l.n_in, &mut s.wt);
-        gemm(n, l.n_in, l.n_out, &mlp.acts[i], l.n_in, 1, &s.wt, l.n_out, rz, l.n_out, true);
+        gemm_bias(n, l.n_in, l.n_out, &mlp.acts[i], l.n_in, 1, &s.wt, l.n_out, vb, rz, l.n_out);
         if i > 0 {
             transpose(&theta[l.w..l.w + l.n_in * l.n_out], l.n_out, l.n_in, &mut s.wt);
             gemm(n, l.n_in, l.n_out, &below[i - 1], l.n_in, 1, &s.wt, l.n_out, rz, l.n_out, true);
@@ -144,7 +142,7 @@ fn hvp_impl<T: Scalar>(
         if i == 0 {
             break;
         }
-        s.rda.clear();
+        // Overwritten by the first product (accumulate = false).
         s.rda.resize(n * l.n_in, T::ZERO);
         gemm(n, l.n_out, l.n_in, &s.rdz, l.n_out, 1, &theta[l.w..], l.n_in, &mut s.rda, l.n_in, false);
         gemm(n, l.n_out, l.n_in, &mlp.dz[i], l.n_out, 1, &v[l.w..], l.n_in, &mut s.rda, l.n_in, true);
