@@ -1,6 +1,6 @@
 # Each target installs what it needs first (scripts/setup.sh is idempotent), so any of them
 # works as the first command on a fresh clone.
-.PHONY: setup build run test bench fmt lint
+.PHONY: setup build run test bench bench-torch fmt lint
 
 CARGO ?= cargo
 JOB ?= quick
@@ -24,6 +24,12 @@ bench: build
 	./target/release/metahrl bench env --json
 	./target/release/metahrl bench learner --json
 	./target/release/metahrl bench transport --json
+
+# The learner bench in rounds beside its PyTorch reference, the ratios the targets are stated in.
+# Installs torch into .venv-torch first (PyPI's wheel with its CUDA libraries: about 3.5 GB).
+bench-torch: build
+	bash scripts/setup_torch.sh
+	./target/release/metahrl bench learner --json --torch .venv-torch/bin/python
 
 fmt:
 	$(CARGO) fmt --all

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use metahrl_actor::transport::TransportKind;
 
@@ -485,8 +485,9 @@ pub struct BenchArgs {
 pub enum Bench {
     /// Env steps/s: random actions, with a 3x64 policy, and the bare mj_step loop beside them.
     Env(BenchCommon),
-    /// PPO update samples/s and MAML meta-step seconds (second and first order).
-    Learner(BenchCommon),
+    /// PPO update samples/s and MAML meta-step seconds (second and first order), optionally
+    /// beside the PyTorch reference.
+    Learner(LearnerBenchArgs),
     /// gRPC and iceoryx2 throughput (1 MiB chunks) and small-message latency.
     Transport(TransportBenchArgs),
     /// End-to-end env steps/s of the rollout pool with N actors.
@@ -509,6 +510,21 @@ pub struct TrainBenchArgs {
     /// PPO updates per run (each on `max(actors, 2)` episodes of 1000 steps).
     #[arg(long, default_value_t = 10)]
     pub updates: usize,
+}
+
+#[derive(Args, Debug)]
+pub struct LearnerBenchArgs {
+    /// Print JSON (the only format; accepted for scripts that pass it).
+    #[arg(long)]
+    pub json: bool,
+    /// Timed runs per figure (medians are reported), or rounds with `--torch`.
+    #[arg(long, default_value_t = 5)]
+    pub repeats: usize,
+    /// A Python with torch (`scripts/setup_torch.sh` makes `.venv-torch/bin/python`): run the
+    /// PyTorch reference of the same shapes in the same command, in rounds alternating with
+    /// ours, and report the ratios the targets are stated in.
+    #[arg(long)]
+    pub torch: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -909,6 +925,101 @@ fn render_trained(
     Ok(())
 }
 
+/// The PyTorch reference of `metahrl bench learner` (CleanRL-style PPO update, autograd MAML).
+const TORCH_BASELINE: &str = include_str!("../scripts/torch_learner_baseline.py");
+
+/// One run of the PyTorch reference (`--repeats 1`, one thread) as a JSON object.
+fn torch_round(python: &std::path::Path, dtype: &str) -> Result<serde_json::Map<String, serde_json::Value>> {
+    use std::io::Write;
+    let mut child = std::process::Command::new(python)
+        .args(["-", "--repeats", "1", "--threads", "1", "--dtype", dtype])
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .with_context(|| format!("--torch: cannot run {}", python.display()))?;
+    child
+        .stdin
+        .take()
+        .context("stdin was piped")?
+        .write_all(TORCH_BASELINE.as_bytes())
+        .context("--torch: writing the baseline script")?;
+    let out = child.wait_with_output().context("--torch: waiting for the baseline")?;
+    if !out.status.success() {
+        bail!("--torch: the PyTorch baseline failed ({}); is torch installed (scripts/setup_torch.sh)?", out.status);
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    match serde_json::from_str(text.trim())? {
+        serde_json::Value::Object(m) => Ok(m),
+        other => bail!("--torch: expected a JSON object, got {other}"),
+    }
+}
+
+/// Median of each numeric key over the rounds.
+fn median_keys(rounds: &[serde_json::Map<String, serde_json::Value>]) -> serde_json::Map<String, serde_json::Value> {
+    let mut out = serde_json::Map::new();
+    for key in rounds[0].keys() {
+        let mut v: Vec<f64> = rounds.iter().filter_map(|r| r.get(key).and_then(|x| x.as_f64())).collect();
+        if v.len() == rounds.len() {
+            v.sort_by(f64::total_cmp);
+            out.insert(key.clone(), v[v.len() / 2].into());
+        } else if let Some(x) = rounds[0].get(key) {
+            out.insert(key.clone(), x.clone());
+        }
+    }
+    out
+}
+
+/// `metahrl bench learner --torch PY`: `rounds` rounds, each one run of the PyTorch reference
+/// (f32 and f64) and one of ours, back to back, so that every ratio compares runs that shared
+/// the machine's state of the moment; the ratios' medians over the rounds are the figures. All
+/// times are single-thread CPU seconds on both sides.
+fn bench_learner_vs_torch(python: &std::path::Path, rounds: usize) -> Result<()> {
+    let as_map = |v: serde_json::Value| match v {
+        serde_json::Value::Object(m) => m,
+        _ => unreachable!("a struct serialises as an object"),
+    };
+    let (mut ours, mut t32, mut t64) = (Vec::new(), Vec::new(), Vec::new());
+    let mut ratios: Vec<serde_json::Map<String, serde_json::Value>> = Vec::new();
+    for round in 0..rounds {
+        tracing::info!(round, rounds, "learner bench round");
+        let a = torch_round(python, "float32")?;
+        let b = torch_round(python, "float64")?;
+        let r = metahrl_learner::bench::run(1)?;
+        let f = |m: &serde_json::Map<String, serde_json::Value>, k: &str| -> Result<f64> {
+            m.get(k).and_then(|x| x.as_f64()).with_context(|| format!("the PyTorch baseline has no {k}"))
+        };
+        let mut q = serde_json::Map::new();
+        q.insert("ppo_update_speedup".into(), (f(&a, "ppo_update_cpu_s")? / r.ppo_update_s).into());
+        let so32 = r.maml_meta_step_s_second_order_f32 / f(&a, "maml_meta_step_cpu_s_second_order")?;
+        let fo32 = r.maml_meta_step_s_first_order_f32 / f(&a, "maml_meta_step_cpu_s_first_order")?;
+        let so64 = r.maml_meta_step_s_second_order / f(&b, "maml_meta_step_cpu_s_second_order")?;
+        let fo64 = r.maml_meta_step_s_first_order / f(&b, "maml_meta_step_cpu_s_first_order")?;
+        q.insert("maml_second_order_f32_time_fraction".into(), so32.into());
+        q.insert("maml_first_order_f32_time_fraction".into(), fo32.into());
+        q.insert("maml_second_order_f64_time_fraction".into(), so64.into());
+        q.insert("maml_first_order_f64_time_fraction".into(), fo64.into());
+        ratios.push(q);
+        ours.push(as_map(serde_json::to_value(&r)?));
+        t32.push(a);
+        t64.push(b);
+    }
+    let ratios = median_keys(&ratios);
+    let get = |k: &str| ratios.get(k).and_then(|x| x.as_f64()).unwrap_or(f64::NAN);
+    let report = serde_json::json!({
+        "rounds": rounds,
+        "ratios": ratios,
+        "targets": {
+            "ppo_update_speedup_at_least_10": get("ppo_update_speedup") >= 10.0,
+            "maml_second_order_f32_time_fraction_at_most_0.2": get("maml_second_order_f32_time_fraction") <= 0.2,
+        },
+        "metahrl": median_keys(&ours),
+        "torch_float32": median_keys(&t32),
+        "torch_float64": median_keys(&t64),
+    });
+    println!("{report}");
+    Ok(())
+}
+
 pub fn bench(args: BenchArgs) -> Result<()> {
     match args.bench {
         Bench::Env(_) => {
@@ -916,11 +1027,14 @@ pub fn bench(args: BenchArgs) -> Result<()> {
             println!("{}", serde_json::to_string(&report)?);
             Ok(())
         }
-        Bench::Learner(_) => {
-            let report = metahrl_learner::bench::run(5)?;
-            println!("{}", serde_json::to_string(&report)?);
-            Ok(())
-        }
+        Bench::Learner(a) => match &a.torch {
+            None => {
+                let report = metahrl_learner::bench::run(a.repeats)?;
+                println!("{}", serde_json::to_string(&report)?);
+                Ok(())
+            }
+            Some(python) => bench_learner_vs_torch(python, a.repeats.max(1)),
+        },
         Bench::Transport(a) => bench_transport(a),
         Bench::Rollout(a) => {
             let transport = TransportKind::from_name(&a.transport)

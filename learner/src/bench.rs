@@ -4,9 +4,8 @@
 //! - PPO: one [`Ppo::update`] on a 2048-step batch (10 epochs x 32 minibatches of 64, Adam),
 //!   f32; `ppo_update_samples_per_s = 2048 / median update time` (batch samples per second), and
 //!   `ppo_update_sample_epochs_per_s = 2048 x 10 / median update time` (sample gradient passes
-//!   per second). The PyTorch reference (35k samples/s) does not say which it counts; at
-//!   35k batch samples/s PyTorch would run 320 minibatch steps of two 3x64 nets in 59 ms, which
-//!   its per-op overhead rules out, so the second reading is the comparable one. Both are printed.
+//!   per second). Measured beside it, CleanRL's update runs at about 24k sample-epochs/s here,
+//!   so the 35k is that unit; the speed-up over PyTorch is the same in either.
 //! - MAML: one meta-step = the meta-gradient over 20 tasks (each: 1 inner step on 4000 samples,
 //!   the outer surrogate on 4000 post-adaptation samples, and for second order the exact
 //!   Hessian-vector product by the R-operator, the default) plus the Adam step on psi; f64 (what
@@ -18,18 +17,22 @@
 //! What the targets ask, in arithmetic (multiply-adds counted as 2 FLOPs, dense layers only):
 //! - One sample's gradient pass through actor and critic is `3 x forward - the first layer's dA`
 //!   = 3 x (10432 + 9984) - 2 x 1728 = 57.8k multiply-adds = 116 kFLOP. A PPO update is
-//!   20480 of them: 2.37 GFLOP. Read as batch samples, the 350k samples/s is 5.9 ms per
-//!   update, 405 GFLOP/s: four times one core's f32 peak (AVX2: 2 FMA units x 8 lanes x 2 FLOP
-//!   = 32 FLOP per cycle, about 100 GFLOP/s at 3 GHz). Read as sample-epochs (as the PyTorch
-//!   figure must be), it is 58.5 ms per update, 40 GFLOP/s: within reach.
+//!   20480 of them: 2.37 GFLOP.
 //! - A second-order meta-step per sample and task: the inner gradient (29.6k multiply-adds), the
 //!   outer gradient (29.6k) and the R-operator's tangent pass (2 products per layer forward,
 //!   4 backward, fewer at the input layer: 55.7k), 115k multiply-adds; times 20 tasks x 4000
 //!   samples: 18.4 GFLOP (central differences cost 19 GFLOP: the tangent pass saves little
-//!   arithmetic, its gains are no step size and f32). The 0.04 s target is 460 GFLOP/s: 4.6x
-//!   one core's f32 peak, 9x its f64 peak, and 2.3x the f32 peak of both cores. It cannot be met
-//!   on this machine by any implementation of the same arithmetic; `maml_gflops_*` report the
-//!   achieved rate.
+//!   arithmetic, its gains are no step size and f32).
+//!
+//! The targets are ratios to PyTorch (10x its PPO update rate, 1/5 of its meta-step time), so
+//! they are measured as ratios: `metahrl bench learner --torch PY` runs
+//! `scripts/torch_learner_baseline.py` beside this bench in alternating rounds (see the CLI).
+//! The absolute figures (350k samples/s, 0.04 s) came from PyTorch on a faster host and
+//! do not transfer: on one core, 0.04 s for 18.4 GFLOP is 460 GFLOP/s, above any core's f32
+//! FMA peak here, which `core_f32_fma_peak_gflops` measures in the same run (about 100 with
+//! AVX2, 200 with AVX-512 on a quiet host). Read against that peak, 1/5 of PyTorch's time is
+//! five times PyTorch's rate: PyTorch reaches about 30 GFLOP/s here, so 150 GFLOP/s sustained
+//! over the whole step, matrix products and elementwise work together.
 //!
 //! Figures are medians over `repeats` timed runs after one warm-up.
 
@@ -70,6 +73,11 @@ pub struct LearnerBench {
     pub maml_meta_step_wall_s_second_order_f32_2_threads: f64,
     pub maml_gflops_second_order: f64,
     pub maml_gflops_second_order_f32: f64,
+    /// This core's f32 multiply-add peak, measured in the same run (see [`fma_peak_gflops`]):
+    /// what the achieved rates are to be read against.
+    pub core_f32_fma_peak_gflops: f64,
+    /// The SIMD width the learner's kernels ran with: "avx512", "avx2" or "portable".
+    pub simd: &'static str,
     pub repeats: usize,
 }
 
@@ -190,6 +198,92 @@ fn maml_step_time<T: Scalar>(order: MamlOrder, hvp: HvpMethod, threads: usize, r
     })
 }
 
+fn simd_name() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if crate::gemm::has_avx512() {
+            return "avx512";
+        }
+        if crate::gemm::has_avx2_fma() {
+            return "avx2";
+        }
+    }
+    "portable"
+}
+
+/// The f32 multiply-add rate of one core at the width the kernels use: 16 independent FMA
+/// chains (enough to fill both FMA units through their latency), no memory traffic. Median
+/// GFLOP/s (an FMA counted as 2) over `repeats` runs of about 0.1 s each, thread CPU time.
+pub fn fma_peak_gflops(repeats: usize) -> f64 {
+    const CHAINS: usize = 16;
+    const ITERS: usize = 1_000_000;
+    let mut rates = Vec::with_capacity(repeats);
+    for _ in 0..repeats.max(1) {
+        let (wall, c0) = (Instant::now(), thread_cpu_s());
+        let (flops, sink) = peak_loop::<CHAINS>(ITERS);
+        let w = wall.elapsed().as_secs_f64();
+        let t = match (c0, thread_cpu_s()) {
+            (Some(a), Some(b)) if b > a => b - a,
+            _ => w,
+        };
+        std::hint::black_box(sink);
+        rates.push(flops / t / 1e9);
+    }
+    median(rates)
+}
+
+/// (FLOPs done, a value that depends on all of them).
+fn peak_loop<const CHAINS: usize>(iters: usize) -> (f64, f32) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::*;
+        if crate::gemm::has_avx512() {
+            #[target_feature(enable = "avx512f")]
+            fn chains<const C: usize>(iters: usize) -> f32 {
+                let (a, b) = (_mm512_set1_ps(0.999_9), _mm512_set1_ps(1e-4));
+                let mut acc = [_mm512_set1_ps(0.0); C];
+                for _ in 0..iters {
+                    for x in acc.iter_mut() {
+                        *x = _mm512_fmadd_ps(*x, a, b);
+                    }
+                }
+                let sum = acc.iter().fold(_mm512_set1_ps(0.0), |s, &x| _mm512_add_ps(s, x));
+                _mm512_reduce_add_ps(sum)
+            }
+            // SAFETY: the CPU has AVX-512F (checked above).
+            let sink = unsafe { chains::<CHAINS>(iters) };
+            return ((iters * CHAINS * 16 * 2) as f64, sink);
+        }
+        if crate::gemm::has_avx2_fma() {
+            #[target_feature(enable = "avx2,fma")]
+            fn chains<const C: usize>(iters: usize) -> f32 {
+                let (a, b) = (_mm256_set1_ps(0.999_9), _mm256_set1_ps(1e-4));
+                let mut acc = [_mm256_set1_ps(0.0); C];
+                for _ in 0..iters {
+                    for x in acc.iter_mut() {
+                        *x = _mm256_fmadd_ps(*x, a, b);
+                    }
+                }
+                let mut out = [0.0f32; 8];
+                let sum = acc.iter().fold(_mm256_set1_ps(0.0), |s, &x| _mm256_add_ps(s, x));
+                // SAFETY: `out` holds 8 floats.
+                unsafe { _mm256_storeu_ps(out.as_mut_ptr(), sum) };
+                out.iter().sum()
+            }
+            // SAFETY: the CPU has AVX2 and FMA (checked above).
+            let sink = unsafe { chains::<CHAINS>(iters) };
+            return ((iters * CHAINS * 8 * 2) as f64, sink);
+        }
+    }
+    let mut acc = [0.0f32; CHAINS];
+    for _ in 0..iters {
+        for x in acc.iter_mut() {
+            *x = x.mul_add(0.999_9, 1e-4);
+        }
+    }
+    ((iters * CHAINS * 2) as f64, acc.iter().sum())
+}
+
 pub fn run(repeats: usize) -> Result<LearnerBench> {
     let repeats = repeats.max(1);
     let mut ppo = Ppo::<f32>::new(PpoConfig::default(), 27, Head::Gaussian { act_dim: 8 })?;
@@ -228,6 +322,8 @@ pub fn run(repeats: usize) -> Result<LearnerBench> {
         maml_meta_step_wall_s_second_order_f32_2_threads: so32_2_wall,
         maml_gflops_second_order: maml_flops / so / 1e9,
         maml_gflops_second_order_f32: maml_flops / so32 / 1e9,
+        core_f32_fma_peak_gflops: fma_peak_gflops(repeats),
+        simd: simd_name(),
         repeats,
     })
 }

@@ -1,0 +1,34 @@
+//! Profiling aid for `perf record`: the bench's f32 second-order MAML meta-step, or its PPO
+//! update, ITERS times: `cargo run --release -p metahrl-learner --example maml_step [ITERS] [ppo]`.
+use metahrl_core::policy::{Actor, Head};
+use metahrl_core::rng::Rng;
+use metahrl_learner::bench::{maml_tasks, synthetic_trajectory};
+use metahrl_learner::{Maml, MamlConfig, Ppo, PpoConfig};
+
+fn main() -> Result<(), metahrl_learner::LearnerError> {
+    let iters: usize = std::env::args().nth(1).and_then(|s| s.parse().ok()).unwrap_or(10);
+    let ppo = std::env::args().nth(2).is_some_and(|s| s == "ppo");
+    let t;
+    if ppo {
+        let mut ppo = Ppo::<f32>::new(PpoConfig::default(), 27, Head::Gaussian { act_dim: 8 })?;
+        let bundle = ppo.bundle();
+        let mut actor = Actor::new(bundle.policy, bundle.critic, bundle.normalizer.clone())
+            .expect("a learner's own bundle is consistent");
+        let traj = synthetic_trajectory(&mut actor, &mut Rng::new(3), 2048, 1000);
+        t = std::time::Instant::now();
+        for _ in 0..iters {
+            ppo.update(std::slice::from_ref(&traj), &bundle.normalizer)?;
+        }
+    } else {
+        let mut maml = Maml::<f32>::new(MamlConfig::default(), 27, Head::Gaussian { act_dim: 8 })?;
+        let tasks = maml_tasks(&maml, 20, 4000)?;
+        t = std::time::Instant::now();
+        for _ in 0..iters {
+            let (g, _) = maml.meta_grad_mean(&tasks)?;
+            let cfg = maml.cfg.outer_adam;
+            maml.adam.update(&cfg, &mut maml.psi, &g);
+        }
+    }
+    println!("{:.4} s per step", t.elapsed().as_secs_f64() / iters as f64);
+    Ok(())
+}
