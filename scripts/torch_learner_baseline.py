@@ -38,8 +38,8 @@ max are reported beside it (`..._min`, `..._max`). The headline figures (`ppo_up
 the process's CPU time (time.process_time) over the same runs: with one thread that is the
 single thread's CPU time, which is what the Rust bench's unsuffixed figures report and what is
 least disturbed on a shared machine; with several threads it is their sum, not a duration.
-The Rust bench's MAML headline is f64; compare with `--dtype float64` (its `_f32` keys with the
-default float32).
+The Rust bench's MAML headline is f32, as this script's default; its `_f64` keys compare with
+`--dtype float64`. `metahrl bench learner --torch PY` runs both and prints the ratios.
 
 `--check`: for a tiny policy (2->4->2, 1 task, 8 samples, float64) compares the second-order
 meta-gradient with central finite differences of the whole meta-objective (the outer loss after

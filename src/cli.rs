@@ -990,10 +990,10 @@ fn bench_learner_vs_torch(python: &std::path::Path, rounds: usize) -> Result<()>
         };
         let mut q = serde_json::Map::new();
         q.insert("ppo_update_speedup".into(), (f(&a, "ppo_update_cpu_s")? / r.ppo_update_s).into());
-        let so32 = r.maml_meta_step_s_second_order_f32 / f(&a, "maml_meta_step_cpu_s_second_order")?;
-        let fo32 = r.maml_meta_step_s_first_order_f32 / f(&a, "maml_meta_step_cpu_s_first_order")?;
-        let so64 = r.maml_meta_step_s_second_order / f(&b, "maml_meta_step_cpu_s_second_order")?;
-        let fo64 = r.maml_meta_step_s_first_order / f(&b, "maml_meta_step_cpu_s_first_order")?;
+        let so32 = r.maml_meta_step_s_second_order / f(&a, "maml_meta_step_cpu_s_second_order")?;
+        let fo32 = r.maml_meta_step_s_first_order / f(&a, "maml_meta_step_cpu_s_first_order")?;
+        let so64 = r.maml_meta_step_s_second_order_f64 / f(&b, "maml_meta_step_cpu_s_second_order")?;
+        let fo64 = r.maml_meta_step_s_first_order_f64 / f(&b, "maml_meta_step_cpu_s_first_order")?;
         q.insert("maml_second_order_f32_time_fraction".into(), so32.into());
         q.insert("maml_first_order_f32_time_fraction".into(), fo32.into());
         q.insert("maml_second_order_f64_time_fraction".into(), so64.into());

@@ -8,10 +8,11 @@
 //!   so the 35k is that unit; the speed-up over PyTorch is the same in either.
 //! - MAML: one meta-step = the meta-gradient over 20 tasks (each: 1 inner step on 4000 samples,
 //!   the outer surrogate on 4000 post-adaptation samples, and for second order the exact
-//!   Hessian-vector product by the R-operator, the default) plus the Adam step on psi; f64 (what
-//!   the coordinator runs) unless the key says f32, single thread (CPU time) unless the key says
-//!   threads (wall time, the tasks split over the threads and summed in task order).
-//!   `..._central_differences` is the previous finite-difference product, for comparison.
+//!   Hessian-vector product by the R-operator, the default) plus the Adam step on psi; f32 (what
+//!   the pipeline runs: the R-operator is exact in f32) unless the key says f64, single thread
+//!   (CPU time) unless the key says threads (wall time, the tasks split over the threads and
+//!   summed in task order). `..._central_differences` is the finite-difference product in f64,
+//!   the tests' oracle, for comparison.
 //!   Sampling is not included (the learner never steps a simulator).
 //!
 //! What the targets ask, in arithmetic (multiply-adds counted as 2 FLOPs, dense layers only):
@@ -60,19 +61,20 @@ pub struct LearnerBench {
     pub ppo_update_wall_s: f64,
     /// Achieved arithmetic rate of the PPO update (dense-layer FLOPs only).
     pub ppo_gflops: f64,
-    /// Single thread, f64, R-operator, CPU time.
+    /// Single thread, f32 (what the pipeline runs), R-operator, CPU time.
     pub maml_meta_step_s_second_order: f64,
     pub maml_meta_step_s_first_order: f64,
     pub maml_meta_step_wall_s_second_order: f64,
-    /// The same with central-difference Hessian-vector products (f64).
-    pub maml_meta_step_s_second_order_central_differences: f64,
-    pub maml_meta_step_s_second_order_f32: f64,
-    pub maml_meta_step_s_first_order_f32: f64,
+    /// The same in f64.
+    pub maml_meta_step_s_second_order_f64: f64,
+    pub maml_meta_step_s_first_order_f64: f64,
+    /// f64 with central-difference Hessian-vector products (the oracle the tests use).
+    pub maml_meta_step_s_second_order_f64_central_differences: f64,
     /// Wall time with the tasks split over 2 threads.
     pub maml_meta_step_wall_s_second_order_2_threads: f64,
-    pub maml_meta_step_wall_s_second_order_f32_2_threads: f64,
+    pub maml_meta_step_wall_s_second_order_f64_2_threads: f64,
     pub maml_gflops_second_order: f64,
-    pub maml_gflops_second_order_f32: f64,
+    pub maml_gflops_second_order_f64: f64,
     /// This core's f32 multiply-add peak, measured in the same run (see [`fma_peak_gflops`]):
     /// what the achieved rates are to be read against.
     pub core_f32_fma_peak_gflops: f64,
@@ -297,13 +299,13 @@ pub fn run(repeats: usize) -> Result<LearnerBench> {
 
     use HvpMethod::{CentralDifferences, ROperator};
     use MamlOrder::{FirstOrder, SecondOrder};
-    let (so_wall, so) = maml_step_time::<f64>(SecondOrder, ROperator, 1, repeats)?;
-    let (_, fo) = maml_step_time::<f64>(FirstOrder, ROperator, 1, repeats)?;
-    let (_, so_cd) = maml_step_time::<f64>(SecondOrder, CentralDifferences, 1, repeats)?;
-    let (_, so32) = maml_step_time::<f32>(SecondOrder, ROperator, 1, repeats)?;
-    let (_, fo32) = maml_step_time::<f32>(FirstOrder, ROperator, 1, repeats)?;
-    let (so2_wall, _) = maml_step_time::<f64>(SecondOrder, ROperator, 2, repeats)?;
-    let (so32_2_wall, _) = maml_step_time::<f32>(SecondOrder, ROperator, 2, repeats)?;
+    let (so_wall, so) = maml_step_time::<f32>(SecondOrder, ROperator, 1, repeats)?;
+    let (_, fo) = maml_step_time::<f32>(FirstOrder, ROperator, 1, repeats)?;
+    let (_, so64) = maml_step_time::<f64>(SecondOrder, ROperator, 1, repeats)?;
+    let (_, fo64) = maml_step_time::<f64>(FirstOrder, ROperator, 1, repeats)?;
+    let (_, so64_cd) = maml_step_time::<f64>(SecondOrder, CentralDifferences, 1, repeats)?;
+    let (so2_wall, _) = maml_step_time::<f32>(SecondOrder, ROperator, 2, repeats)?;
+    let (so64_2_wall, _) = maml_step_time::<f64>(SecondOrder, ROperator, 2, repeats)?;
     let pol = MlpShape::new(27, &[64, 64, 64], 8);
     let maml_flops = 20.0 * 4000.0 * (2.0 * grad_flops(&pol) + rop_flops(&pol));
     Ok(LearnerBench {
@@ -315,13 +317,13 @@ pub fn run(repeats: usize) -> Result<LearnerBench> {
         maml_meta_step_s_second_order: so,
         maml_meta_step_s_first_order: fo,
         maml_meta_step_wall_s_second_order: so_wall,
-        maml_meta_step_s_second_order_central_differences: so_cd,
-        maml_meta_step_s_second_order_f32: so32,
-        maml_meta_step_s_first_order_f32: fo32,
+        maml_meta_step_s_second_order_f64: so64,
+        maml_meta_step_s_first_order_f64: fo64,
+        maml_meta_step_s_second_order_f64_central_differences: so64_cd,
         maml_meta_step_wall_s_second_order_2_threads: so2_wall,
-        maml_meta_step_wall_s_second_order_f32_2_threads: so32_2_wall,
+        maml_meta_step_wall_s_second_order_f64_2_threads: so64_2_wall,
         maml_gflops_second_order: maml_flops / so / 1e9,
-        maml_gflops_second_order_f32: maml_flops / so32 / 1e9,
+        maml_gflops_second_order_f64: maml_flops / so64 / 1e9,
         core_f32_fma_peak_gflops: fma_peak_gflops(repeats),
         simd: simd_name(),
         repeats,
