@@ -123,7 +123,7 @@ fn gemm_with<T: Scalar>(
     }
     assert!(c.len() >= (m - 1) * rsc + n, "gemm: C too short");
     #[cfg(target_arch = "x86_64")]
-    if has_avx512() {
+    if has_avx512() && avx512::supports::<T>() {
         // SAFETY: the CPU has AVX-512F (checked); bounds asserted above.
         unsafe { avx512::gemm(m, k, n, a, rsa, csa, b, rsb, c, rsc, init) };
         return;
@@ -365,10 +365,16 @@ mod avx512 {
     use super::{Init, KC, MC, fill};
     use crate::scalar::Scalar;
 
-    /// As [`super::gemm`], for f32 and f64 (the only [`Scalar`]s).
+    /// Whether this build has a kernel for `T` (f32 and f64, the crate's two [`Scalar`]s; any
+    /// other takes the portable path).
+    pub(super) fn supports<T: 'static>() -> bool {
+        TypeId::of::<T>() == TypeId::of::<f32>() || TypeId::of::<T>() == TypeId::of::<f64>()
+    }
+
+    /// As [`super::gemm`], for the types [`supports`] names.
     ///
     /// # Safety
-    /// The CPU has AVX-512F, and the bounds asserted in [`super::gemm`] hold.
+    /// The CPU has AVX-512F, `supports::<T>()`, and the bounds asserted in [`super::gemm`] hold.
     #[allow(clippy::too_many_arguments)]
     pub(super) unsafe fn gemm<T: Scalar>(
         m: usize,
@@ -390,7 +396,7 @@ mod avx512 {
         } else if TypeId::of::<T>() == TypeId::of::<f64>() {
             unsafe { F64::nest(m, k, n, a.cast(), rsa, csa, b.cast(), rsb, c.cast(), rsc, init.cast()) }
         } else {
-            unreachable!("Scalar is implemented for f32 and f64 only")
+            unreachable!("callers check `supports::<T>()`")
         }
     }
 
