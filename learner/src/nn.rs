@@ -41,9 +41,9 @@ impl<T: Scalar> MlpTape<T> {
     }
 }
 
-/// Runs `$body` compiled for AVX-512 or AVX2 + FMA where the CPU has them. Only the instruction selection
-/// differs: Rust never contracts `a * b + c` on its own, and the one explicit FMA
-/// ([`crate::gemm`]) is correctly rounded on both paths, so the results are the same bits.
+/// Runs `$body` compiled for AVX-512 or AVX2 + FMA where the CPU has them. Only the instruction
+/// selection differs: Rust never contracts `a * b + c` on its own, and the one explicit FMA
+/// ([`crate::gemm`]) is correctly rounded on every path, so the results are the same bits.
 macro_rules! simd_dispatch {
     (fn $name:ident<$t:ident>($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty $body:block) => {
         {
