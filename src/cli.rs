@@ -167,7 +167,6 @@ pub struct RolloutBenchArgs {
 }
 
 pub fn actor(args: ActorArgs) -> Result<()> {
-    use anyhow::Context as _;
     let mut config = match &args.config {
         Some(path) => {
             let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
@@ -325,7 +324,6 @@ pub struct EpisodesArgs {
 /// from the episode's seeded RNG, sampled actions), watched from outside so that the torso's
 /// height at the end is seen: the trajectory only says "fell".
 pub fn episodes(args: EpisodesArgs) -> Result<()> {
-    use anyhow::Context as _;
     use metahrl_actor::env::{Env, EnvParams, SkillEnv};
     use metahrl_core::layout::{ACT_DIM, SKILL_OBS_DIM};
     use metahrl_core::policy::{Actor, Mlp, PolicyNet};
@@ -550,7 +548,6 @@ fn cores() -> usize {
 
 /// A preset name, or a job file in any of the forms `examples/` and `presets/` use.
 fn load_job(job: &str) -> Result<metahrl_coordinator::JobSpec> {
-    use anyhow::Context as _;
     if !job.ends_with(".json") && !std::path::Path::new(job).exists() {
         return metahrl_coordinator::builtin_preset(job).map_err(|e| anyhow::anyhow!("--job: {e}"));
     }
@@ -629,7 +626,6 @@ impl ProgressLine {
 }
 
 pub fn run(args: RunArgs) -> Result<()> {
-    use anyhow::Context as _;
     use std::io::IsTerminal as _;
     let mut spec = load_job(&args.job)?;
     if let Some(seed) = args.seed {
@@ -673,7 +669,6 @@ pub fn run(args: RunArgs) -> Result<()> {
 }
 
 pub fn learner(args: LearnerArgs) -> Result<()> {
-    use anyhow::Context as _;
     use metahrl_coordinator::ant_trainer::AntTrainer;
     use metahrl_coordinator::auth::Auth;
     let auth = match (&args.token, args.no_auth) {
@@ -759,7 +754,6 @@ async fn shutdown_signal() {
 }
 
 pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
-    use anyhow::Context as _;
     let mut config = match &args.config {
         Some(path) => {
             let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
@@ -851,7 +845,6 @@ fn render_trained(
     config: metahrl_core::EnvConfig,
     maze: metahrl_core::task::MazeId,
 ) -> Result<()> {
-    use anyhow::Context as _;
     use metahrl_core::task::{RolloutLength, RolloutTask, TaskKind};
     use metahrl_core::trajectory::EpisodeEnd;
     use std::sync::Arc;
@@ -925,11 +918,13 @@ fn render_trained(
     Ok(())
 }
 
+type JsonObject = serde_json::Map<String, serde_json::Value>;
+
 /// The PyTorch reference of `metahrl bench learner` (CleanRL-style PPO update, autograd MAML).
 const TORCH_BASELINE: &str = include_str!("../scripts/torch_learner_baseline.py");
 
 /// One run of the PyTorch reference (`--repeats 1`, one thread) as a JSON object.
-fn torch_round(python: &std::path::Path, dtype: &str) -> Result<serde_json::Map<String, serde_json::Value>> {
+fn torch_round(python: &std::path::Path, dtype: &str) -> Result<JsonObject> {
     use std::io::Write;
     let mut child = std::process::Command::new(python)
         .args(["-", "--repeats", "1", "--threads", "1", "--dtype", dtype])
@@ -948,14 +943,14 @@ fn torch_round(python: &std::path::Path, dtype: &str) -> Result<serde_json::Map<
         bail!("--torch: the PyTorch baseline failed ({}); is torch installed (scripts/setup_torch.sh)?", out.status);
     }
     let text = String::from_utf8_lossy(&out.stdout);
-    match serde_json::from_str(text.trim())? {
+    match serde_json::from_str(text.trim()).context("--torch: the baseline printed no JSON line")? {
         serde_json::Value::Object(m) => Ok(m),
         other => bail!("--torch: expected a JSON object, got {other}"),
     }
 }
 
 /// Median of each numeric key over the rounds.
-fn median_keys(rounds: &[serde_json::Map<String, serde_json::Value>]) -> serde_json::Map<String, serde_json::Value> {
+fn median_keys(rounds: &[JsonObject]) -> JsonObject {
     let mut out = serde_json::Map::new();
     for key in rounds[0].keys() {
         let mut v: Vec<f64> = rounds.iter().filter_map(|r| r.get(key).and_then(|x| x.as_f64())).collect();
@@ -979,13 +974,13 @@ fn bench_learner_vs_torch(python: &std::path::Path, rounds: usize) -> Result<()>
         _ => unreachable!("a struct serialises as an object"),
     };
     let (mut ours, mut t32, mut t64) = (Vec::new(), Vec::new(), Vec::new());
-    let mut ratios: Vec<serde_json::Map<String, serde_json::Value>> = Vec::new();
+    let mut ratios: Vec<JsonObject> = Vec::new();
     for round in 0..rounds {
         tracing::info!(round, rounds, "learner bench round");
         let a = torch_round(python, "float32")?;
         let b = torch_round(python, "float64")?;
         let r = metahrl_learner::bench::run(1)?;
-        let f = |m: &serde_json::Map<String, serde_json::Value>, k: &str| -> Result<f64> {
+        let f = |m: &JsonObject, k: &str| -> Result<f64> {
             m.get(k).and_then(|x| x.as_f64()).with_context(|| format!("the PyTorch baseline has no {k}"))
         };
         let mut q = serde_json::Map::new();
