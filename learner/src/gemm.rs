@@ -122,20 +122,102 @@ fn gemm_with<T: Scalar>(
         assert!(b.len() >= (k - 1) * rsb + n, "gemm: B too short");
     }
     assert!(c.len() >= (m - 1) * rsc + n, "gemm: C too short");
+    let t = Mats { a: a.as_ptr(), rsa, csa, b: b.as_ptr(), rsb, c: c.as_mut_ptr(), rsc };
     #[cfg(target_arch = "x86_64")]
     if has_avx512() && avx512::supports::<T>() {
         // SAFETY: the CPU has AVX-512F (checked); bounds asserted above.
-        unsafe { avx512::gemm(m, k, n, a, rsa, csa, b, rsb, c, rsc, init) };
+        unsafe { avx512::gemm(m, k, n, t, init) };
         return;
     }
     #[cfg(target_arch = "x86_64")]
     if has_avx2_fma() {
         // SAFETY: the CPU has AVX2 and FMA (checked); bounds asserted above.
-        unsafe { gemm_avx2(m, k, n, a, rsa, csa, b, rsb, c, rsc, init) };
+        unsafe { gemm_avx2(m, k, n, t, init) };
         return;
     }
     // SAFETY: bounds asserted above.
-    unsafe { gemm_impl(m, k, n, a, rsa, csa, b, rsb, c, rsc, init) };
+    unsafe { gemm_impl(m, k, n, t, init) };
+}
+
+/// A product's operands as raw pointers and strides: A at `a[i * rsa + p * csa]`, B at
+/// `b[p * rsb + j]`, C at `c[i * rsc + j]`.
+#[derive(Clone, Copy)]
+struct Mats<T> {
+    a: *const T,
+    rsa: usize,
+    csa: usize,
+    b: *const T,
+    rsb: usize,
+    c: *mut T,
+    rsc: usize,
+}
+
+impl<T> Mats<T> {
+    /// The views starting at row `i` of A and C, index `p` of the k range, column `j` of B and C.
+    ///
+    /// # Safety
+    /// The offsets must stay within the extents asserted in [`gemm_with`].
+    #[inline(always)]
+    unsafe fn at(self, i: usize, p: usize, j: usize) -> Self {
+        // SAFETY: forwarded.
+        unsafe {
+            Mats {
+                a: self.a.add(i * self.rsa + p * self.csa),
+                b: self.b.add(p * self.rsb + j),
+                c: self.c.add(i * self.rsc + j),
+                ..self
+            }
+        }
+    }
+
+    /// The same views, read as another type (the AVX-512 build's dispatch).
+    #[cfg(target_arch = "x86_64")]
+    fn cast<U>(self) -> Mats<U> {
+        let Mats { a, rsa, csa, b, rsb, c, rsc } = self;
+        Mats { a: a.cast(), rsa, csa, b: b.cast(), rsb, c: c.cast(), rsc }
+    }
+}
+
+/// The loop nest every build shares: `k` in blocks of [`KC`] (each block's sums added to C, the
+/// first block's to `init`), rows in blocks of [`MC`], and each row block in strips of columns.
+/// `strip(mc, kc, w, views, init)` computes the strip at the views' origin, at most `w` columns
+/// wide, and returns how many columns it took.
+///
+/// # Safety
+/// The extents asserted in [`gemm_with`] must hold for `t`, and `strip` must stay within the
+/// rows, k range and columns it is given.
+#[inline(always)]
+unsafe fn blocks<T: Scalar>(
+    m: usize,
+    k: usize,
+    n: usize,
+    t: Mats<T>,
+    init: Init<T>,
+    mut strip: impl FnMut(usize, usize, usize, Mats<T>, Init<T>) -> usize,
+) {
+    if k == 0 {
+        // SAFETY: the extents of C and of the bias row were asserted.
+        unsafe { fill(m, n, t.c, t.rsc, init) };
+        return;
+    }
+    let mut p0 = 0;
+    while p0 < k {
+        let kc = KC.min(k - p0);
+        let blk = if p0 > 0 { Init::Keep } else { init };
+        let mut i0 = 0;
+        while i0 < m {
+            let mc = MC.min(m - i0);
+            let mut j = 0;
+            while j < n {
+                // SAFETY: rows i0..i0+mc, k range p0..p0+kc and columns j..n are inside the
+                // asserted extents (and the bias row's).
+                let (views, init) = unsafe { (t.at(i0, p0, j), blk.at(j)) };
+                j += strip(mc, kc, n - j, views, init);
+            }
+            i0 += mc;
+        }
+        p0 += kc;
+    }
 }
 
 /// Whether the AVX2 + FMA builds of the learner's kernels may run.
@@ -154,22 +236,9 @@ pub fn has_avx512() -> bool {
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn gemm_avx2<T: Scalar>(
-    m: usize,
-    k: usize,
-    n: usize,
-    a: &[T],
-    rsa: usize,
-    csa: usize,
-    b: &[T],
-    rsb: usize,
-    c: &mut [T],
-    rsc: usize,
-    init: Init<T>,
-) {
+unsafe fn gemm_avx2<T: Scalar>(m: usize, k: usize, n: usize, t: Mats<T>, init: Init<T>) {
     // SAFETY: forwarded from `gemm`.
-    unsafe { gemm_impl(m, k, n, a, rsa, csa, b, rsb, c, rsc, init) }
+    unsafe { gemm_impl(m, k, n, t, init) }
 }
 
 /// The portable loop nest of [`gemm`] (also the AVX2 build's body).
@@ -177,73 +246,35 @@ unsafe fn gemm_avx2<T: Scalar>(
 /// # Safety
 /// The bounds asserted in [`gemm`] must hold.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-unsafe fn gemm_impl<T: Scalar>(
-    m: usize,
-    k: usize,
-    n: usize,
-    a: &[T],
-    rsa: usize,
-    csa: usize,
-    b: &[T],
-    rsb: usize,
-    c: &mut [T],
-    rsc: usize,
-    init: Init<T>,
-) {
-    let (a, b, c) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
-    if k == 0 {
-        // SAFETY: the extents of C and of the bias row were asserted.
-        unsafe { fill(m, n, c, rsc, init) };
-        return;
-    }
+unsafe fn gemm_impl<T: Scalar>(m: usize, k: usize, n: usize, t: Mats<T>, init: Init<T>) {
     // f32 has 8 lanes per AVX register, f64 4: a tile row is two registers either way.
     let nr = if size_of::<T>() == 4 { 16 } else { 8 };
-    let mut p0 = 0;
-    while p0 < k {
-        let kc = KC.min(k - p0);
-        let blk = if p0 > 0 { Init::Keep } else { init };
-        let mut i0 = 0;
-        while i0 < m {
-            let mc = MC.min(m - i0);
-            let mut j = 0;
-            while j < n {
-                let w = n - j;
-                // SAFETY: j < n.
-                let acc = unsafe { blk.at(j) };
-                // SAFETY (all tiles): rows i0..i0+mc, columns j..j+width, k range p0..p0+kc are
-                // inside the asserted extents of A, B and C.
-                let (bp, cp) = unsafe { (b.add(p0 * rsb + j), c.add(i0 * rsc + j)) };
-                let ap = unsafe { a.add(i0 * rsa + p0 * csa) };
-                let width = if w >= nr {
-                    if nr == 16 {
-                        unsafe { rows::<T, 16, 16>(mc, kc, ap, rsa, csa, bp, rsb, cp, rsc, acc) };
-                    } else {
-                        unsafe { rows::<T, 8, 8>(mc, kc, ap, rsa, csa, bp, rsb, cp, rsc, acc) };
-                    }
-                    nr
-                } else if w >= 8 {
-                    unsafe { rows::<T, 8, 8>(mc, kc, ap, rsa, csa, bp, rsb, cp, rsc, acc) };
-                    8
+    // SAFETY (all strips): `blocks` hands each strip views within the asserted extents, and
+    // each strip takes at most the `w` columns it is offered.
+    unsafe {
+        blocks(m, k, n, t, init, |mc, kc, w, t, acc| {
+            if w >= nr {
+                if nr == 16 {
+                    rows::<T, 16, 16>(mc, kc, t, acc);
                 } else {
-                    // The last 1 to 7 columns (n = 27 or 1 at these shapes): 4-wide registers,
-                    // zero-padded past the last column.
-                    let (x, y) = (mc, kc);
-                    unsafe {
-                        match w {
-                            1 => rows::<T, 4, 1>(x, y, ap, rsa, csa, bp, rsb, cp, rsc, acc),
-                            2 => rows::<T, 4, 2>(x, y, ap, rsa, csa, bp, rsb, cp, rsc, acc),
-                            3 => rows::<T, 4, 3>(x, y, ap, rsa, csa, bp, rsb, cp, rsc, acc),
-                            _ => rows::<T, 4, 4>(x, y, ap, rsa, csa, bp, rsb, cp, rsc, acc),
-                        }
-                    }
-                    w.min(4)
-                };
-                j += width;
+                    rows::<T, 8, 8>(mc, kc, t, acc);
+                }
+                nr
+            } else if w >= 8 {
+                rows::<T, 8, 8>(mc, kc, t, acc);
+                8
+            } else {
+                // The last 1 to 7 columns (n = 27 or 1 at these shapes): 4-wide registers,
+                // zero-padded past the last column.
+                match w {
+                    1 => rows::<T, 4, 1>(mc, kc, t, acc),
+                    2 => rows::<T, 4, 2>(mc, kc, t, acc),
+                    3 => rows::<T, 4, 3>(mc, kc, t, acc),
+                    _ => rows::<T, 4, 4>(mc, kc, t, acc),
+                }
+                w.min(4)
             }
-            i0 += mc;
-        }
-        p0 += kc;
+        })
     }
 }
 
@@ -269,57 +300,35 @@ unsafe fn fill<T: Scalar>(m: usize, n: usize, c: *mut T, rsc: usize, init: Init<
 /// # Safety
 /// As [`tile`], for all `mc` rows.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-unsafe fn rows<T: Scalar, const NR: usize, const W: usize>(
-    mc: usize,
-    k: usize,
-    a: *const T,
-    rsa: usize,
-    csa: usize,
-    b: *const T,
-    rsb: usize,
-    c: *mut T,
-    rsc: usize,
-    acc: Init<T>,
-) {
+unsafe fn rows<T: Scalar, const NR: usize, const W: usize>(mc: usize, k: usize, t: Mats<T>, acc: Init<T>) {
     let mut i = 0;
     // SAFETY (all): forwarded, rows i..i+MR (or the remainder) are within mc.
     unsafe {
         while i + MR <= mc {
-            tile::<T, MR, NR, W>(k, a.add(i * rsa), rsa, csa, b, rsb, c.add(i * rsc), rsc, acc);
+            tile::<T, MR, NR, W>(k, t.at(i, 0, 0), acc);
             i += MR;
         }
-        let (a, c) = (a.add(i * rsa), c.add(i * rsc));
+        let t = t.at(i, 0, 0);
         match mc - i {
             0 => {}
-            1 => tile::<T, 1, NR, W>(k, a, rsa, csa, b, rsb, c, rsc, acc),
-            2 => tile::<T, 2, NR, W>(k, a, rsa, csa, b, rsb, c, rsc, acc),
-            3 => tile::<T, 3, NR, W>(k, a, rsa, csa, b, rsb, c, rsc, acc),
-            4 => tile::<T, 4, NR, W>(k, a, rsa, csa, b, rsb, c, rsc, acc),
-            _ => tile::<T, 5, NR, W>(k, a, rsa, csa, b, rsb, c, rsc, acc),
+            1 => tile::<T, 1, NR, W>(k, t, acc),
+            2 => tile::<T, 2, NR, W>(k, t, acc),
+            3 => tile::<T, 3, NR, W>(k, t, acc),
+            4 => tile::<T, 4, NR, W>(k, t, acc),
+            _ => tile::<T, 5, NR, W>(k, t, acc),
         }
     }
 }
 
-/// One `R x W` tile (`W <= NR`): `C[r][j] (+)= sum_p A[r][p] B[p][j]`, the sums held
-/// in NR-wide registers (zero-padded past `width`).
+/// One `R x W` tile (`W <= NR`) at the views' origin: `C[r][j] (+)= sum_p A[r][p] B[p][j]`,
+/// the sums held in NR-wide registers (zero-padded past `width`).
 ///
 /// # Safety
 /// `a[r * rsa + p * csa]`, `b[p * rsb + j]`, `c[r * rsc + j]` must be valid for `r < R`,
 /// `p < k`, `j < W`.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
-unsafe fn tile<T: Scalar, const R: usize, const NR: usize, const W: usize>(
-    k: usize,
-    a: *const T,
-    rsa: usize,
-    csa: usize,
-    b: *const T,
-    rsb: usize,
-    c: *mut T,
-    rsc: usize,
-    init: Init<T>,
-) {
+unsafe fn tile<T: Scalar, const R: usize, const NR: usize, const W: usize>(k: usize, t: Mats<T>, init: Init<T>) {
+    let Mats { a, rsa, csa, b, rsb, c, rsc } = t;
     let mut s = [[T::ZERO; NR]; R];
     for p in 0..k {
         // SAFETY: p < k and j < W, per the contract.
@@ -362,7 +371,7 @@ mod avx512 {
     use std::any::TypeId;
     use std::arch::x86_64::*;
 
-    use super::{Init, KC, MC, fill};
+    use super::{Init, Mats, blocks};
     use crate::scalar::Scalar;
 
     /// Whether this build has a kernel for `T` (f32 and f64, the crate's two [`Scalar`]s; any
@@ -375,26 +384,12 @@ mod avx512 {
     ///
     /// # Safety
     /// The CPU has AVX-512F, `supports::<T>()`, and the bounds asserted in [`super::gemm`] hold.
-    #[allow(clippy::too_many_arguments)]
-    pub(super) unsafe fn gemm<T: Scalar>(
-        m: usize,
-        k: usize,
-        n: usize,
-        a: &[T],
-        rsa: usize,
-        csa: usize,
-        b: &[T],
-        rsb: usize,
-        c: &mut [T],
-        rsc: usize,
-        init: Init<T>,
-    ) {
-        let (a, b, c) = (a.as_ptr(), b.as_ptr(), c.as_mut_ptr());
+    pub(super) unsafe fn gemm<T: Scalar>(m: usize, k: usize, n: usize, t: Mats<T>, init: Init<T>) {
         // SAFETY (both): T is the type named, so the casts are identities; forwarded contract.
         if TypeId::of::<T>() == TypeId::of::<f32>() {
-            unsafe { F32::nest(m, k, n, a.cast(), rsa, csa, b.cast(), rsb, c.cast(), rsc, init.cast()) }
+            unsafe { F32::nest(m, k, n, t.cast(), init.cast()) }
         } else if TypeId::of::<T>() == TypeId::of::<f64>() {
-            unsafe { F64::nest(m, k, n, a.cast(), rsa, csa, b.cast(), rsb, c.cast(), rsc, init.cast()) }
+            unsafe { F64::nest(m, k, n, t.cast(), init.cast()) }
         } else {
             unreachable!("callers check `supports::<T>()`")
         }
@@ -470,83 +465,27 @@ mod avx512 {
     lanes!(F64, f64, __m512d, __mmask8, 8, _mm512_setzero_pd, _mm512_maskz_loadu_pd, _mm512_set1_pd,
         _mm512_fmadd_pd, _mm512_add_pd, _mm512_mask_storeu_pd);
 
-    /// Raw-pointer views of A, B, C (strides as in [`super::gemm`]).
-    #[derive(Clone, Copy)]
-    struct Mats<E> {
-        a: *const E,
-        rsa: usize,
-        csa: usize,
-        b: *const E,
-        rsb: usize,
-        c: *mut E,
-        rsc: usize,
-    }
-
     trait Nest: Lanes {
-        #[allow(clippy::too_many_arguments)]
         #[target_feature(enable = "avx512f")]
-        unsafe fn nest(
-            m: usize,
-            k: usize,
-            n: usize,
-            a: *const Self::E,
-            rsa: usize,
-            csa: usize,
-            b: *const Self::E,
-            rsb: usize,
-            c: *mut Self::E,
-            rsc: usize,
-            init: Init<Self::E>,
-        ) {
-            if k == 0 {
-                // SAFETY: forwarded.
-                unsafe { fill(m, n, c, rsc, init) };
-                return;
-            }
+        unsafe fn nest(m: usize, k: usize, n: usize, t: Mats<Self::E>, init: Init<Self::E>) {
             let l = Self::L;
-            let mut p0 = 0;
-            while p0 < k {
-                let kc = KC.min(k - p0);
-                let blk = if p0 > 0 { Init::Keep } else { init };
-                let mut i0 = 0;
-                while i0 < m {
-                    let mc = MC.min(m - i0);
-                    let mut j = 0;
-                    while j < n {
-                        // A strip of up to 4 registers per row; its last register is masked
-                        // to the strip's width.
-                        let width = (n - j).min(4 * l);
-                        let regs = width.div_ceil(l);
-                        let tail = Self::mask(width - (regs - 1) * l);
-                        // SAFETY: j < n.
-                        let acc = unsafe { blk.at(j) };
-                        // SAFETY: rows i0..i0+mc, columns j..j+width and k range p0..p0+kc are
-                        // inside the asserted extents of A, B and C.
-                        let t = unsafe {
-                            Mats {
-                                a: a.add(i0 * rsa + p0 * csa),
-                                rsa,
-                                csa,
-                                b: b.add(p0 * rsb + j),
-                                rsb,
-                                c: c.add(i0 * rsc + j),
-                                rsc,
-                            }
-                        };
-                        // Rows per tile: about 24 accumulators, leaving registers for B.
-                        unsafe {
-                            match regs {
-                                4 => rows::<Self, 4, 6>(mc, kc, t, acc, tail),
-                                3 => rows::<Self, 3, 8>(mc, kc, t, acc, tail),
-                                2 => rows::<Self, 2, 12>(mc, kc, t, acc, tail),
-                                _ => rows::<Self, 1, 12>(mc, kc, t, acc, tail),
-                            }
-                        }
-                        j += width;
+            // SAFETY (all strips): `blocks` hands each strip views within the asserted extents;
+            // a strip takes at most 4 registers of the `w` columns it is offered.
+            unsafe {
+                blocks(m, k, n, t, init, |mc, kc, w, t, acc| {
+                    // Up to 4 registers per row; the last one masked to the strip's width.
+                    let width = w.min(4 * l);
+                    let regs = width.div_ceil(l);
+                    let tail = Self::mask(width - (regs - 1) * l);
+                    // Rows per tile: about 24 accumulators, leaving registers for B.
+                    match regs {
+                        4 => rows::<Self, 4, 6>(mc, kc, t, acc, tail),
+                        3 => rows::<Self, 3, 8>(mc, kc, t, acc, tail),
+                        2 => rows::<Self, 2, 12>(mc, kc, t, acc, tail),
+                        _ => rows::<Self, 1, 12>(mc, kc, t, acc, tail),
                     }
-                    i0 += mc;
-                }
-                p0 += kc;
+                    width
+                })
             }
         }
     }
@@ -651,6 +590,11 @@ mod tests {
         }
     }
 
+    /// Row-major A (k columns), B and C (n columns).
+    fn views<T>(a: &[T], k: usize, b: &[T], n: usize, c: &mut [T]) -> Mats<T> {
+        Mats { a: a.as_ptr(), rsa: k, csa: 1, b: b.as_ptr(), rsb: n, c: c.as_mut_ptr(), rsc: n }
+    }
+
     fn data(len: usize, seed: u64) -> Vec<f64> {
         let mut rng = metahrl_core::rng::Rng::new(seed);
         (0..len).map(|_| rng.normal()).collect()
@@ -697,18 +641,18 @@ mod tests {
                     let mut portable = c0.clone();
                     // SAFETY (all): the extents match the asserts in `gemm`; each SIMD build
                     // runs only where the CPU has its features.
-                    unsafe { gemm_impl(m, k, n, &a, k, 1, &b, n, &mut portable, n, init) };
+                    unsafe { gemm_impl(m, k, n, views(&a, k, &b, n, &mut portable), init) };
                     builds.push(portable);
                     #[cfg(target_arch = "x86_64")]
                     if has_avx2_fma() {
                         let mut c = c0.clone();
-                        unsafe { gemm_avx2(m, k, n, &a, k, 1, &b, n, &mut c, n, init) };
+                        unsafe { gemm_avx2(m, k, n, views(&a, k, &b, n, &mut c), init) };
                         builds.push(c);
                     }
                     #[cfg(target_arch = "x86_64")]
                     if has_avx512() {
                         let mut c = c0.clone();
-                        unsafe { avx512::gemm(m, k, n, &a, k, 1, &b, n, &mut c, n, init) };
+                        unsafe { avx512::gemm(m, k, n, views(&a, k, &b, n, &mut c), init) };
                         builds.push(c);
                     }
                     for (x, build) in builds.iter().enumerate().skip(1) {
