@@ -82,6 +82,45 @@ impl MlpShape {
     }
 }
 
+impl MlpShape {
+    /// Orthogonal initialisation (Saxe et al.; what CleanRL's `layer_init` and SB3 use):
+    /// each weight matrix has orthonormal rows or columns times `gain`, `hidden_gain` for the
+    /// hidden layers (sqrt 2 in both libraries) and `out_gain` for the last; biases zero.
+    /// The orthonormal basis comes from modified Gram-Schmidt on a seeded Gaussian matrix: a
+    /// QR decomposition's Q up to column signs, without a linear-algebra dependency for 20
+    /// lines, and the same bits on every machine.
+    pub fn init_orthogonal(&self, rng: &mut Rng, hidden_gain: f64, out_gain: f64) -> Vec<f32> {
+        let mut params = vec![0.0f32; self.n_params()];
+        let n_layers = self.sizes.len() - 1;
+        for (i, l) in self.layers().enumerate() {
+            let gain = if i + 1 == n_layers { out_gain } else { hidden_gain };
+            // Orthonormalise the `short` vectors of length `long` (rows if n_out <= n_in).
+            let (short, long) = (l.n_out.min(l.n_in), l.n_out.max(l.n_in));
+            let mut q: Vec<Vec<f64>> = Vec::with_capacity(short);
+            while q.len() < short {
+                let mut v: Vec<f64> = (0..long).map(|_| rng.normal()).collect();
+                for u in &q {
+                    let d: f64 = v.iter().zip(u).map(|(a, b)| a * b).sum();
+                    v.iter_mut().zip(u).for_each(|(a, b)| *a -= d * b);
+                }
+                let norm = v.iter().map(|a| a * a).sum::<f64>().sqrt();
+                // A draw (numerically) in the span of the previous ones is redrawn.
+                if norm > 1e-6 {
+                    q.push(v.into_iter().map(|a| a / norm).collect());
+                }
+            }
+            let w = &mut params[l.w..l.w + l.n_in * l.n_out];
+            for r in 0..l.n_out {
+                for c in 0..l.n_in {
+                    let x = if l.n_out <= l.n_in { q[r][c] } else { q[c][r] };
+                    w[r * l.n_in + c] = (gain * x) as f32;
+                }
+            }
+        }
+        params
+    }
+}
+
 /// Reusable activations for [`Mlp::forward`], so inference allocates nothing per step.
 #[derive(Debug, Clone, Default)]
 pub struct Scratch {
@@ -455,6 +494,21 @@ impl RunningMeanStd {
         self.count = total;
     }
 
+    /// SB3's starting point for a statistic folded in one value at a time: mean 0, variance 1,
+    /// weight 1e-4 (so the first values dominate without a zero variance at the start).
+    pub fn prior(dim: usize) -> Self {
+        RunningMeanStd { count: 1e-4, mean: vec![0.0; dim], var: vec![1.0; dim] }
+    }
+
+    /// Folds in one value of a one-dimensional statistic, in f64 (Chan's update with n = 1).
+    pub fn update_one(&mut self, x: f64) {
+        let total = self.count + 1.0;
+        let delta = x - self.mean[0];
+        self.var[0] = (self.var[0] * self.count + delta * delta * self.count / total) / total;
+        self.mean[0] += delta / total;
+        self.count = total;
+    }
+
     /// The normaliser actors apply, frozen at the current statistics.
     pub fn frozen(&self) -> ObsNormalizer {
         if self.count == 0.0 {
@@ -732,5 +786,33 @@ mod tests {
             let p = (i as f64).exp() / z;
             assert!((*c as f64 / 30_000.0 - p).abs() < 0.01, "{counts:?}");
         }
+    }
+}
+
+#[cfg(test)]
+mod init_tests {
+    use super::*;
+
+    #[test]
+    fn orthogonal_init_has_orthonormal_rows_or_columns_times_the_gain() {
+        let shape = MlpShape::new(27, &[64, 64], 8);
+        let p = shape.init_orthogonal(&mut Rng::new(3), 2f64.sqrt(), 0.01);
+        let n_layers = shape.layers().count();
+        for (i, l) in shape.layers().enumerate() {
+            let gain = if i + 1 == n_layers { 0.01 } else { 2f64.sqrt() };
+            let w = |r: usize, c: usize| f64::from(p[l.w + r * l.n_in + c]);
+            // The shorter side's vectors are orthonormal (times the gain).
+            let (short, long) = (l.n_out.min(l.n_in), l.n_out.max(l.n_in));
+            let at = |a: usize, k: usize| if l.n_out <= l.n_in { w(a, k) } else { w(k, a) };
+            for a in 0..short {
+                for b in 0..short {
+                    let dot: f64 = (0..long).map(|k| at(a, k) * at(b, k)).sum::<f64>() / (gain * gain);
+                    let want = if a == b { 1.0 } else { 0.0 };
+                    assert!((dot - want).abs() < 1e-5, "layer {i}: <{a},{b}> = {dot}");
+                }
+            }
+            assert!(p[l.b..l.b + l.n_out].iter().all(|&b| b == 0.0));
+        }
+        assert_eq!(p, shape.init_orthogonal(&mut Rng::new(3), 2f64.sqrt(), 0.01), "seeded");
     }
 }

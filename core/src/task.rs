@@ -72,21 +72,46 @@ pub struct PolicyBundle {
     pub normalizer: ObsNormalizer,
 }
 
-/// Reward options of the skill tasks; the rllab extras are off by default.
+/// Reward terms the skill tasks add to the paper's velocity reward. The default is the
+/// authors' own: the paper *modified* rllab's Ant reward, replacing its forward term, and their
+/// published `ant_env.py` keeps rllab's control cost, contact cost and survival bonus.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SkillRewardOptions {
-    /// rllab: 0.005 * sum((a / half_range)^2), here on actions in [-1, 1].
+    /// rllab: 0.5 * 1e-2 * sum((a / half_range)^2), here on actions in [-1, 1].
     pub ctrl_cost_weight: f64,
-    /// rllab: 0.0005 * sum(clip(cfrc_ext, -1, 1)^2).
+    /// rllab: 0.5 * 1e-3 * sum(clip(cfrc_ext, -1, 1)^2).
     pub contact_cost_weight: f64,
     /// rllab: 0.05 per step alive.
     pub survive_bonus: f64,
 }
 
+impl SkillRewardOptions {
+    /// rllab's Ant terms, as the authors kept them (the default).
+    pub const RLLAB: SkillRewardOptions =
+        SkillRewardOptions { ctrl_cost_weight: 0.005, contact_cost_weight: 0.0005, survive_bonus: 0.05 };
+    /// The paper's velocity formula alone (a narrower reading; label it wherever it is used).
+    pub const VELOCITY_ONLY: SkillRewardOptions =
+        SkillRewardOptions { ctrl_cost_weight: 0.0, contact_cost_weight: 0.0, survive_bonus: 0.0 };
+
+    /// A short label for reports: `rllab`, `velocity only` or the three weights.
+    pub fn label(&self) -> String {
+        if *self == Self::RLLAB {
+            "rllab terms (the authors')".into()
+        } else if *self == Self::VELOCITY_ONLY {
+            "velocity only (no rllab terms)".into()
+        } else {
+            format!(
+                "custom: ctrl {}, contact {}, survive {}",
+                self.ctrl_cost_weight, self.contact_cost_weight, self.survive_bonus
+            )
+        }
+    }
+}
+
 impl Default for SkillRewardOptions {
     fn default() -> Self {
-        SkillRewardOptions { ctrl_cost_weight: 0.0, contact_cost_weight: 0.0, survive_bonus: 0.0 }
+        Self::RLLAB
     }
 }
 

@@ -25,6 +25,8 @@ pub struct Batch<T> {
     pub episodes: Vec<EpisodeSummary>,
     /// Undiscounted returns of the episodes that ended (terminal or time limit), for metrics.
     pub episode_returns: Vec<f64>,
+    /// Their lengths in policy decisions.
+    pub episode_lengths: Vec<f64>,
 }
 
 /// Validates `trajs` against the policy (dimensions, finiteness, action indices) and builds a
@@ -59,6 +61,7 @@ pub fn build_batch<T: Scalar>(spec: &PolicySpec, normalizer: &ObsNormalizer, tra
             b.episodes.push(EpisodeSummary { start: e.start + b.n as u32, ..*e });
             if e.end != metahrl_core::trajectory::EpisodeEnd::RolloutEnd {
                 b.episode_returns.push(e.ret);
+                b.episode_lengths.push(f64::from(e.len));
             }
         }
         b.n += t.len();

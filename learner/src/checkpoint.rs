@@ -1,6 +1,7 @@
 //! Checkpoints: a directory with
 //! - `weights.safetensors`: per layer `{net}.layers.{i}.weight` (out x in) and `.bias`, the
-//!   Gaussian `policy.log_std`, and the normaliser `obs_rms.{mean,var,count}` (f64): loadable
+//!   Gaussian `policy.log_std`, and the normalisers `obs_rms.{mean,var,count}` and (PPO)
+//!   `ret_rms.*`, the reward scaling's return statistics (f64): loadable
 //!   with Python's `safetensors.numpy.load_file`;
 //! - `optimizer.safetensors`: Adam moments `adam.{net}.{m,v}` (flat, the compute type);
 //! - `state.json`: algorithm, config, dimensions, iteration and Adam step counts.
@@ -45,10 +46,10 @@ impl TensorSet {
         }
     }
 
-    fn add_rms(&mut self, rms: &RunningMeanStd) {
-        self.add("obs_rms.mean", vec![rms.mean.len()], &rms.mean);
-        self.add("obs_rms.var", vec![rms.var.len()], &rms.var);
-        self.add("obs_rms.count", vec![1], &[rms.count]);
+    fn add_rms(&mut self, name: &str, rms: &RunningMeanStd) {
+        self.add(format!("{name}.mean"), vec![rms.mean.len()], &rms.mean);
+        self.add(format!("{name}.var"), vec![rms.var.len()], &rms.var);
+        self.add(format!("{name}.count"), vec![1], &[rms.count]);
     }
 
     fn write(&self, path: &Path) -> Result<()> {
@@ -111,11 +112,11 @@ impl Loaded {
         Ok(out)
     }
 
-    fn get_rms(&self, dim: usize) -> Result<RunningMeanStd> {
+    fn get_rms(&self, name: &str, dim: usize) -> Result<RunningMeanStd> {
         Ok(RunningMeanStd {
-            mean: self.get("obs_rms.mean", dim)?,
-            var: self.get("obs_rms.var", dim)?,
-            count: self.get::<f64>("obs_rms.count", 1)?[0],
+            mean: self.get(&format!("{name}.mean"), dim)?,
+            var: self.get(&format!("{name}.var"), dim)?,
+            count: self.get::<f64>(&format!("{name}.count"), 1)?[0],
         })
     }
 }
@@ -165,7 +166,8 @@ impl<T: Scalar> Ppo<T> {
         let mut w = TensorSet::default();
         add_policy(&mut w, &self.spec, &self.policy);
         w.add_mlp("critic", &self.critic_shape, &self.critic);
-        w.add_rms(&self.obs_rms);
+        w.add_rms("obs_rms", &self.obs_rms);
+        w.add_rms("ret_rms", &self.ret_rms);
         w.write(&dir.join("weights.safetensors"))?;
         let mut o = TensorSet::default();
         o.add("adam.policy.m", vec![self.policy.len()], &self.adam_policy.m);
@@ -197,7 +199,8 @@ impl<T: Scalar> Ppo<T> {
         let w = Loaded::read(&dir.join("weights.safetensors"))?;
         ppo.policy = get_policy(&w, &ppo.spec)?;
         ppo.critic = w.get_mlp("critic", &ppo.critic_shape)?;
-        ppo.obs_rms = w.get_rms(st.obs_dim)?;
+        ppo.obs_rms = w.get_rms("obs_rms", st.obs_dim)?;
+        ppo.ret_rms = w.get_rms("ret_rms", 1)?;
         let o = Loaded::read(&dir.join("optimizer.safetensors"))?;
         let (np, nc) = (ppo.policy.len(), ppo.critic.len());
         ppo.adam_policy =
@@ -225,7 +228,7 @@ impl<T: Scalar> Maml<T> {
         std::fs::create_dir_all(dir).map_err(io(dir))?;
         let mut w = TensorSet::default();
         add_policy(&mut w, &self.spec, &self.psi);
-        w.add_rms(&self.obs_rms);
+        w.add_rms("obs_rms", &self.obs_rms);
         w.write(&dir.join("weights.safetensors"))?;
         let mut o = TensorSet::default();
         o.add("adam.policy.m", vec![self.psi.len()], &self.adam.m);
@@ -252,7 +255,7 @@ impl<T: Scalar> Maml<T> {
         let mut m = Maml::<T>::new(st.config, st.obs_dim, st.head)?;
         let w = Loaded::read(&dir.join("weights.safetensors"))?;
         m.psi = get_policy(&w, &m.spec)?;
-        m.obs_rms = w.get_rms(st.obs_dim)?;
+        m.obs_rms = w.get_rms("obs_rms", st.obs_dim)?;
         let o = Loaded::read(&dir.join("optimizer.safetensors"))?;
         let n = m.psi.len();
         m.adam = Adam { step: st.adam_step, m: o.get("adam.policy.m", n)?, v: o.get("adam.policy.v", n)? };

@@ -16,6 +16,7 @@
 //! - [`ppo`]: PPO (skills, pre-trained baseline, master).
 //! - [`maml`]: MAML with the meta-gradient through the adaptation (second and first order),
 //!   and meta-test fine-tuning.
+//! - [`hyper`]: every learning hyperparameter of a job in one place, merged over its defaults.
 //! - [`checkpoint`]: safetensors weights and optimiser/normaliser state; resume is bit-identical.
 //! - [`bench`]: `metahrl bench learner` (also `cargo run --release -p metahrl-learner
 //!   --example bench_learner`; `--example write_checkpoint DIR` writes a checkpoint to inspect;
@@ -27,6 +28,7 @@ pub mod bench;
 pub mod checkpoint;
 pub mod error;
 pub mod gemm;
+pub mod hyper;
 pub mod maml;
 pub mod nn;
 pub mod optim;
@@ -36,6 +38,7 @@ pub mod sampler;
 pub mod scalar;
 
 pub use error::{LearnerError, Result};
+pub use hyper::Hyperparameters;
 pub use maml::{HvpMethod, Maml, MamlConfig, MamlOrder, MetaTestConfig, meta_test};
 pub use ppo::{Ppo, PpoConfig, PpoMetrics};
 pub use sampler::{EnvDistribution, RolloutRequest, SampleError, Sampler};

@@ -61,23 +61,36 @@ pub enum HvpMethod {
     CentralDifferences,
 }
 
-/// MAML hyperparameters; defaults from `spec/algorithms.md` (MAML-RL practice).
+/// MAML hyperparameters; defaults from `spec/algorithms.md` (MAML-RL practice) and ProMP
+/// (Rothfuss et al. 2019) for the outer loop, as measured in `docs/learning.md`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MamlConfig {
+    /// Seeds the initialisation and every rollout (set from the job's seed).
     pub seed: u64,
+    /// Hidden layers of the policy (the paper: 3 x 64), tanh.
     pub hidden: Vec<usize>,
-    /// Env configurations per meta-iteration.
+    /// Env configurations per meta-iteration (the job's `budget.meta_batch`).
     pub meta_batch: usize,
     /// What each task samples before each inner step (K trajectories) and after adapting (K').
     pub inner_length: RolloutLength,
     pub outer_length: RolloutLength,
-    /// Inner learning rate alpha.
+    /// Inner learning rate alpha (the job's `budget.inner_lr`).
     pub inner_lr: f64,
     pub inner_steps: usize,
-    /// Outer Adam (beta = lr 5e-4).
+    /// Outer Adam: ProMP's lr 1e-3 (the spec's 5e-4 with 5 steps hardly moves psi: see
+    /// `docs/learning.md`).
     pub outer_adam: AdamConfig,
+    /// Outer epochs per meta-iteration over the same post-adaptation samples (ProMP: 5 steps).
     pub outer_steps: usize,
+    /// Each outer epoch splits the meta-batch's tasks (shuffled) into this many groups and
+    /// takes one Adam step on each group's mean meta-gradient: more, cheaper, noisier steps,
+    /// as PPO's minibatches. 1: one full-batch step per epoch (MAML-RL, ProMP).
+    pub outer_minibatches: usize,
+    /// Stop the outer steps once the mean over tasks of approx_kl (adapted policy against the
+    /// one that sampled) exceeds this, measured before each step. None: never.
+    pub outer_target_kl: Option<f64>,
+    /// Clip of the outer PPO surrogate (ProMP: 0.3).
     pub clip_coef: f64,
     pub gamma: f64,
     /// GAE lambda over the linear baseline (MAML-RL and ProMP use 1: Monte-Carlo returns).
@@ -89,6 +102,8 @@ pub struct MamlConfig {
     pub hvp_step: Option<f64>,
     pub normalize_obs: bool,
     pub init_log_std: f64,
+    /// psi's log-std parameters are kept inside [lo, hi] after every outer step.
+    pub log_std_bounds: [f64; 2],
     pub policy_out_gain: f64,
     /// Threads for the per-task meta-gradients (summed in task order: results do not depend on
     /// the count).
@@ -107,6 +122,8 @@ impl Default for MamlConfig {
             inner_steps: 1,
             outer_adam: AdamConfig { lr: 5e-4, ..AdamConfig::default() },
             outer_steps: 5,
+            outer_minibatches: 1,
+            outer_target_kl: None,
             clip_coef: 0.2,
             gamma: 0.995,
             gae_lambda: 1.0,
@@ -116,6 +133,7 @@ impl Default for MamlConfig {
             hvp_step: None,
             normalize_obs: true,
             init_log_std: 0.0,
+            log_std_bounds: [-20.0, 2.0],
             policy_out_gain: 0.01,
             threads: 1,
         }
@@ -124,7 +142,18 @@ impl Default for MamlConfig {
 
 impl MamlConfig {
     pub fn validate(&self) -> Result<()> {
-        check_counts(&[("meta_batch", self.meta_batch), ("outer_steps", self.outer_steps), ("threads", self.threads)])?;
+        check_counts(&[
+            ("meta_batch", self.meta_batch),
+            ("outer_steps", self.outer_steps),
+            ("outer_minibatches", self.outer_minibatches),
+            ("threads", self.threads),
+        ])?;
+        if self.outer_minibatches > self.meta_batch {
+            return Err(LearnerError::Config {
+                field: "outer_minibatches",
+                reason: format!("{} groups of {} tasks leave some empty", self.outer_minibatches, self.meta_batch),
+            });
+        }
         check_hidden(&self.hidden)?;
         check_non_negative(&[
             ("inner_lr", self.inner_lr),
@@ -132,13 +161,44 @@ impl MamlConfig {
             ("gae_lambda", self.gae_lambda),
             ("clip_coef", self.clip_coef),
             ("outer_adam.lr", self.outer_adam.lr),
+            ("policy_out_gain", self.policy_out_gain),
         ])?;
+        let bad = |field: &'static str, reason: &str| Err(LearnerError::Config { field, reason: reason.into() });
         if let Some(h) = self.hvp_step
             && !(h.is_finite() && h > 0.0)
         {
-            return Err(LearnerError::Config { field: "hvp_step", reason: "must be finite and positive".into() });
+            return bad("hvp_step", "must be finite and positive");
         }
-        Ok(())
+        if let Some(kl) = self.outer_target_kl
+            && !(kl.is_finite() && kl > 0.0)
+        {
+            return bad("outer_target_kl", "must be finite and positive (or null for no early stop)");
+        }
+        if self.gamma > 1.0 {
+            return bad("gamma", "must be at most 1");
+        }
+        if self.gae_lambda > 1.0 {
+            return bad("gae_lambda", "must be at most 1");
+        }
+        let [lo, hi] = self.log_std_bounds;
+        if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+            return bad("log_std_bounds", "must be two finite numbers, low <= high");
+        }
+        if !(self.init_log_std.is_finite() && (lo..=hi).contains(&self.init_log_std)) {
+            return bad("init_log_std", "must be finite and inside log_std_bounds");
+        }
+        self.outer_adam.validate().map_err(|e| match e {
+            LearnerError::Config { field, reason } => LearnerError::Config {
+                field: match field {
+                    "adam.lr" => "outer_adam.lr",
+                    "adam.beta1" => "outer_adam.beta1",
+                    "adam.beta2" => "outer_adam.beta2",
+                    _ => "outer_adam.eps",
+                },
+                reason,
+            },
+            e => e,
+        })
     }
 }
 
@@ -377,10 +437,15 @@ pub struct MamlMetrics {
     /// Mean episode return before adaptation (the first inner samples) and after.
     pub pre_adaptation_return: Option<f64>,
     pub post_adaptation_return: Option<f64>,
-    /// Outer surrogate at the first outer step; KL and clip fraction at the last.
+    /// Outer surrogate at the first outer step; KL and clip fraction at the last step taken
+    /// (measured before it).
     pub outer_loss: f64,
     pub approx_kl: f64,
     pub clip_frac: f64,
+    /// Outer steps taken (fewer than `outer_steps` after an outer target-KL stop).
+    pub outer_steps: usize,
+    /// Mean of psi's log-std after the iteration.
+    pub log_std_mean: f64,
     pub samples: usize,
 }
 
@@ -390,12 +455,15 @@ impl MamlMetrics {
             ("losses/outer", self.outer_loss),
             ("losses/approx_kl", self.approx_kl),
             ("losses/clip_frac", self.clip_frac),
+            ("charts/outer_steps", self.outer_steps as f64),
+            ("charts/log_std_mean", self.log_std_mean),
             ("charts/samples", self.samples as f64),
         ];
         if let Some(r) = self.pre_adaptation_return {
             v.push(("charts/pre_adaptation_return", r));
         }
         if let Some(r) = self.post_adaptation_return {
+            v.push(("charts/post_adaptation_return", r));
             v.push(("charts/episodic_return", r));
         }
         v
@@ -466,6 +534,24 @@ impl<T: Scalar> Maml<T> {
         self.bundle_with(&self.psi)
     }
 
+    fn log_std_range(&self) -> std::ops::Range<usize> {
+        match self.spec.head {
+            Head::Gaussian { act_dim } => self.psi.len() - act_dim..self.psi.len(),
+            Head::Categorical { .. } => 0..0,
+        }
+    }
+
+    fn clamp_log_std(&mut self) {
+        let r = self.log_std_range();
+        let (lo, hi) = (T::from_f64(self.cfg.log_std_bounds[0]), T::from_f64(self.cfg.log_std_bounds[1]));
+        self.psi[r].iter_mut().for_each(|x| *x = x.max(lo).min(hi));
+    }
+
+    fn log_std_mean(&self) -> f64 {
+        let r = self.log_std_range();
+        if r.is_empty() { 0.0 } else { self.psi[r.clone()].iter().map(|x| x.to_f64()).sum::<f64>() / r.len() as f64 }
+    }
+
     fn hvp_step(&self) -> f64 {
         self.cfg.hvp_step.unwrap_or_else(|| T::EPSILON.to_f64().cbrt())
     }
@@ -516,19 +602,37 @@ impl<T: Scalar> Maml<T> {
         let (psi0, adam0) = (self.psi.clone(), self.adam.clone());
         let mut first_loss = 0.0;
         let mut last = MetaGradStats::default();
-        for s in 0..self.cfg.outer_steps {
-            let (g, stats) = match self.meta_grad_mean(&tasks) {
-                Ok(v) => v,
-                Err(e) => {
-                    (self.psi, self.adam) = (psi0, adam0);
-                    return Err(e);
-                }
-            };
-            if s == 0 {
-                first_loss = stats.loss;
+        let mut steps_taken = 0;
+        let mut order: Vec<usize> = (0..tasks.len()).collect();
+        let mut shuffle = Rng::derived(seed, &[stream::MAML_OUTER_SHUFFLE, it]);
+        let group = tasks.len().div_ceil(self.cfg.outer_minibatches);
+        'epochs: for epoch in 0..self.cfg.outer_steps {
+            if self.cfg.outer_minibatches > 1 {
+                shuffle.shuffle(&mut order);
             }
-            last = stats;
-            self.adam.update(&self.cfg.outer_adam, &mut self.psi, &g);
+            for ids in order.chunks(group) {
+                let (g, stats) = match self.meta_grad_mean_of(&tasks, ids) {
+                    Ok(v) => v,
+                    Err(e) => {
+                        (self.psi, self.adam) = (psi0, adam0);
+                        return Err(e);
+                    }
+                };
+                if epoch == 0 && steps_taken == 0 {
+                    first_loss = stats.loss;
+                }
+                last = stats;
+                // The KL at psi_s is known only once its gradient is; a step past the limit
+                // is not taken (PPO's rule).
+                if let Some(limit) = self.cfg.outer_target_kl
+                    && stats.approx_kl > limit
+                {
+                    break 'epochs;
+                }
+                self.adam.update(&self.cfg.outer_adam, &mut self.psi, &g);
+                self.clamp_log_std();
+                steps_taken += 1;
+            }
         }
         if let Err(e) = check_finite("meta parameters", &self.psi) {
             (self.psi, self.adam) = (psi0, adam0);
@@ -546,6 +650,8 @@ impl<T: Scalar> Maml<T> {
             outer_loss: first_loss,
             approx_kl: last.approx_kl,
             clip_frac: last.clip_frac,
+            outer_steps: steps_taken,
+            log_std_mean: self.log_std_mean(),
             samples,
         };
         self.iteration += 1;
@@ -583,6 +689,13 @@ impl<T: Scalar> Maml<T> {
     /// The mean over tasks of the meta-gradients at the current psi, and the mean stats.
     /// Tasks are split over `threads` but always summed in task order.
     pub fn meta_grad_mean(&self, tasks: &[TaskData<T>]) -> Result<(Vec<T>, MetaGradStats)> {
+        let all: Vec<usize> = (0..tasks.len()).collect();
+        self.meta_grad_mean_of(tasks, &all)
+    }
+
+    /// [`Maml::meta_grad_mean`] over the tasks `ids` (summed in the order given).
+    pub fn meta_grad_mean_of(&self, tasks: &[TaskData<T>], ids: &[usize]) -> Result<(Vec<T>, MetaGradStats)> {
+        let tasks: Vec<&TaskData<T>> = ids.iter().map(|&i| &tasks[i]).collect();
         let (alpha, clip, order, h) = (self.cfg.inner_lr, self.cfg.clip_coef, self.cfg.order, self.hvp_step());
         let method = self.cfg.hvp;
         let one = |task: &TaskData<T>, ws: &mut Workspace<T>| {
@@ -635,20 +748,35 @@ fn to_scalar_f64<T: Scalar>(v: &[f64]) -> Vec<T> {
     v.iter().map(|&x| T::from_f64(x)).collect()
 }
 
-/// Meta-test settings (spec: 4 updates at lr 0.01).
+/// Meta-test settings (spec: 4 updates at lr 0.01), also the fine-tuning before the maze.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MetaTestConfig {
+    /// Seeds the rollouts (set from the job's seed and the unit).
     pub seed: u64,
+    /// Gradient updates (the job's `budget.meta_test_updates`; the paper: 4).
     pub updates: usize,
+    /// Their step size (the job's `budget.meta_test_lr`; the paper: 0.01).
     pub lr: f64,
     /// Fresh samples for each update.
     pub length: RolloutLength,
     /// The evaluation after the last update (Table 1: 50 episodes).
     pub eval_length: RolloutLength,
+    /// Discount and GAE lambda of the update's linear-baseline advantages (as MAML's inner step).
     pub gamma: f64,
     pub gae_lambda: f64,
     pub normalize_adv: bool,
+}
+
+impl MetaTestConfig {
+    pub fn validate(&self) -> Result<()> {
+        check_non_negative(&[("lr", self.lr), ("gamma", self.gamma), ("gae_lambda", self.gae_lambda)])?;
+        if self.gamma > 1.0 || self.gae_lambda > 1.0 {
+            let field = if self.gamma > 1.0 { "gamma" } else { "gae_lambda" };
+            return Err(LearnerError::Config { field, reason: "must be at most 1".into() });
+        }
+        Ok(())
+    }
 }
 
 impl Default for MetaTestConfig {

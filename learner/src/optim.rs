@@ -15,6 +15,27 @@ pub struct AdamConfig {
     pub eps: f64,
 }
 
+impl AdamConfig {
+    /// Refuses a step size or moment rate that cannot work; the error names the field.
+    pub fn validate(&self) -> crate::error::Result<()> {
+        let bad = |field: &'static str, reason: &str| {
+            Err(crate::error::LearnerError::Config { field, reason: reason.into() })
+        };
+        if !(self.lr.is_finite() && self.lr >= 0.0) {
+            return bad("adam.lr", "must be finite and non-negative");
+        }
+        for (field, b) in [("adam.beta1", self.beta1), ("adam.beta2", self.beta2)] {
+            if !(0.0..1.0).contains(&b) {
+                return bad(field, "must be in [0, 1)");
+            }
+        }
+        if !(self.eps.is_finite() && self.eps > 0.0) {
+            return bad("adam.eps", "must be finite and positive");
+        }
+        Ok(())
+    }
+}
+
 impl Default for AdamConfig {
     fn default() -> Self {
         AdamConfig { lr: 5e-4, beta1: 0.9, beta2: 0.999, eps: 1e-5 }

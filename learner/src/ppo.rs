@@ -23,31 +23,92 @@ use crate::optim::{Adam, AdamConfig, clip_grad_norm};
 use crate::sampler::{EnvDistribution, RolloutRequest, Sampler, stream};
 use crate::scalar::Scalar;
 
-/// PPO hyperparameters; defaults from `spec/algorithms.md`.
+/// How advantages are normalised to zero mean and unit std.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AdvantageNorm {
+    None,
+    /// Over the whole batch, once before the epochs.
+    Batch,
+    /// Over each minibatch (CleanRL's `norm_adv`, SB3's `normalize_advantage`).
+    Minibatch,
+}
+
+/// The learning rate over the run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LrSchedule {
+    Constant,
+    /// `lr * (1 - update / total_updates)`, reaching 0 at the end (CleanRL's `anneal_lr`).
+    Linear,
+}
+
+/// How the networks' weights are drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WeightInit {
+    /// Uniform with variance `gain^2 / fan_in` (LeCun); hidden gain 1.
+    Uniform,
+    /// Orthogonal with gain sqrt 2 on hidden layers (CleanRL's `layer_init`, SB3's `ortho_init`).
+    Orthogonal,
+}
+
+/// PPO hyperparameters, one documented field each; defaults from `spec/algorithms.md` and the
+/// measurements in `docs/learning.md` (the source of each default is named beside it).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PpoConfig {
+    /// Seeds the initialisation, every rollout and every shuffle (set from the job's seed).
     pub seed: u64,
-    /// Hidden layers of actor and critic (separate networks), tanh.
+    /// Hidden layers of actor and critic (separate networks), tanh. The paper: 3 x 64.
     pub hidden: Vec<usize>,
-    /// Adam; the spec's learning rate 5e-4.
+    /// Adam; the paper's learning rate 5e-4; eps 1e-5 as CleanRL.
     pub adam: AdamConfig,
+    /// Learning-rate schedule over `total_updates`.
+    pub lr_schedule: LrSchedule,
+    /// Length of the schedule in updates (the trainer sets the unit's iteration count; 0 with
+    /// `linear` is refused).
+    pub total_updates: u64,
+    /// The paper: 0.995.
     pub gamma: f64,
+    /// GAE lambda (choice: 0.95, as CleanRL and SB3).
     pub gae_lambda: f64,
+    /// Epochs over each batch (the paper: 10).
     pub update_epochs: usize,
+    /// Samples per gradient step (choice: 64, as SB3).
     pub minibatch_size: usize,
+    /// Surrogate clip range (0.2, as everyone).
     pub clip_coef: f64,
+    /// Stop the update's remaining minibatches once one's approx_kl (measured before its step)
+    /// exceeds 1.5 x this (SB3's rule). None: never stop early.
+    pub target_kl: Option<f64>,
     pub vf_coef: f64,
+    /// Entropy bonus (0: the spec's choice, as SB3's default on MuJoCo).
     pub ent_coef: f64,
+    /// Joint gradient-norm clip of actor and critic (0.5, as CleanRL and SB3).
     pub max_grad_norm: f64,
-    /// Normalise advantages over the whole batch (the spec), before the epochs.
-    pub norm_adv: bool,
-    /// Rollouts per update (the paper updates every 2 episodes for skills, 4 for the master).
+    pub norm_adv: AdvantageNorm,
+    /// Rollouts per update (the paper updates every 2 episodes for skills, 4 for the master;
+    /// set from the job's budget), each of `rollout_length`.
     pub rollouts_per_update: usize,
     pub rollout_length: RolloutLength,
-    /// Keep a running observation normaliser (frozen within an update, shipped with weights).
+    /// The batch in env steps instead: when positive, each of the `rollouts_per_update`
+    /// rollouts is `batch_env_steps / rollouts_per_update` decisions (rounded up), episodes
+    /// restarting inside it and the last one cut (bootstrapped). 0: `rollout_length`.
+    pub batch_env_steps: u32,
+    /// Keep a running observation normaliser (frozen within an update, shipped with weights,
+    /// frozen at evaluation).
     pub normalize_obs: bool,
+    /// Scale rewards by the running std of the discounted return, as SB3's VecNormalize
+    /// (`norm_reward`) and CleanRL's NormalizeReward do; only the learner sees the scaled
+    /// rewards (returns and reports stay in the env's units). State in the checkpoint.
+    pub normalize_reward: bool,
+    /// Scaled rewards are clipped to +-this (SB3: 10).
+    pub reward_clip: f64,
+    pub init: WeightInit,
     pub init_log_std: f64,
+    /// The Gaussian head's log-std parameters are kept inside [lo, hi] after every step.
+    pub log_std_bounds: [f64; 2],
     /// Init gain of the policy's output layer (CleanRL: 0.01) and the critic's (1.0).
     pub policy_out_gain: f64,
     pub critic_out_gain: f64,
@@ -59,19 +120,27 @@ impl Default for PpoConfig {
             seed: 0,
             hidden: vec![64, 64, 64],
             adam: AdamConfig::default(),
+            lr_schedule: LrSchedule::Constant,
+            total_updates: 0,
             gamma: 0.995,
             gae_lambda: 0.95,
             update_epochs: 10,
             minibatch_size: 64,
             clip_coef: 0.2,
+            target_kl: None,
             vf_coef: 0.5,
             ent_coef: 0.0,
             max_grad_norm: 0.5,
-            norm_adv: true,
+            norm_adv: AdvantageNorm::Batch,
             rollouts_per_update: 2,
             rollout_length: RolloutLength::Episodes(1),
+            batch_env_steps: 0,
             normalize_obs: true,
+            normalize_reward: false,
+            reward_clip: 10.0,
+            init: WeightInit::Uniform,
             init_log_std: 0.0,
+            log_std_bounds: [-20.0, 2.0],
             policy_out_gain: 0.01,
             critic_out_gain: 1.0,
         }
@@ -79,7 +148,20 @@ impl Default for PpoConfig {
 }
 
 impl PpoConfig {
+    /// Every check, including that a linear schedule knows its length.
     pub fn validate(&self) -> Result<()> {
+        self.validate_settings()?;
+        if self.lr_schedule == LrSchedule::Linear && self.total_updates == 0 {
+            return Err(LearnerError::Config {
+                field: "total_updates",
+                reason: "a linear schedule needs its length in updates".into(),
+            });
+        }
+        Ok(())
+    }
+
+    /// The checks of the fields a job sets (the schedule's length is the trainer's).
+    pub fn validate_settings(&self) -> Result<()> {
         check_counts(&[
             ("update_epochs", self.update_epochs),
             ("minibatch_size", self.minibatch_size),
@@ -92,8 +174,44 @@ impl PpoConfig {
             ("clip_coef", self.clip_coef),
             ("adam.lr", self.adam.lr),
             ("max_grad_norm", self.max_grad_norm),
+            ("vf_coef", self.vf_coef),
+            ("ent_coef", self.ent_coef),
+            ("reward_clip", self.reward_clip),
+            ("policy_out_gain", self.policy_out_gain),
+            ("critic_out_gain", self.critic_out_gain),
         ])?;
+        let bad = |field: &'static str, reason: &str| Err(LearnerError::Config { field, reason: reason.into() });
+        if self.gamma > 1.0 {
+            return bad("gamma", "must be at most 1");
+        }
+        if self.gae_lambda > 1.0 {
+            return bad("gae_lambda", "must be at most 1");
+        }
+        if let Some(kl) = self.target_kl
+            && !(kl.is_finite() && kl > 0.0)
+        {
+            return bad("target_kl", "must be finite and positive (or null for no early stop)");
+        }
+        let [lo, hi] = self.log_std_bounds;
+        if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+            return bad("log_std_bounds", "must be two finite numbers, low <= high");
+        }
+        if !(self.init_log_std.is_finite() && (lo..=hi).contains(&self.init_log_std)) {
+            return bad("init_log_std", "must be finite and inside log_std_bounds");
+        }
+        self.adam.validate()?;
         Ok(())
+    }
+
+    /// The learning rate of update `iteration` (0-based).
+    pub fn lr_at(&self, iteration: u64) -> f64 {
+        match self.lr_schedule {
+            LrSchedule::Constant => self.adam.lr,
+            LrSchedule::Linear => {
+                let frac = 1.0 - (iteration.min(self.total_updates) as f64) / self.total_updates.max(1) as f64;
+                self.adam.lr * frac
+            }
+        }
     }
 }
 
@@ -102,14 +220,28 @@ impl PpoConfig {
 pub struct PpoMetrics {
     pub iteration: u64,
     pub samples: usize,
-    /// Means over the minibatches of the last epoch.
+    /// Means over every minibatch step of the update (SB3's definitions; CleanRL's
+    /// `approx_kl` is the same estimator, `r - 1 - log r`, measured before each step).
     pub policy_loss: f64,
     pub value_loss: f64,
     pub entropy: f64,
     pub approx_kl: f64,
     pub clip_frac: f64,
-    /// Mean return of the episodes in the batch that ended (None if none did).
+    /// The same KL estimator between the sampling policy and the updated one over the whole
+    /// batch: how far the update moved the policy.
+    pub final_kl: f64,
+    /// `1 - Var(R - V) / Var(R)` of the sampling-time critic against the GAE returns.
+    pub explained_variance: f64,
+    pub learning_rate: f64,
+    /// Minibatch steps taken (fewer than epochs x minibatches after a target-KL stop).
+    pub minibatch_steps: usize,
+    pub stopped_early: bool,
+    /// Mean of the Gaussian head's log-std after the update (0 for a categorical head).
+    pub log_std_mean: f64,
+    /// Mean return and length of the episodes in the batch that ended (None if none did),
+    /// in the env's own reward units.
     pub episodic_return: Option<f64>,
+    pub episodic_length: Option<f64>,
 }
 
 impl PpoMetrics {
@@ -120,10 +252,19 @@ impl PpoMetrics {
             ("losses/entropy", self.entropy),
             ("losses/approx_kl", self.approx_kl),
             ("losses/clip_frac", self.clip_frac),
+            ("losses/final_kl", self.final_kl),
+            ("losses/explained_variance", self.explained_variance),
+            ("charts/learning_rate", self.learning_rate),
+            ("charts/minibatch_steps", self.minibatch_steps as f64),
+            ("charts/stopped_early", f64::from(u8::from(self.stopped_early))),
+            ("charts/log_std_mean", self.log_std_mean),
             ("charts/samples", self.samples as f64),
         ];
         if let Some(r) = self.episodic_return {
             v.push(("charts/episodic_return", r));
+        }
+        if let Some(l) = self.episodic_length {
+            v.push(("charts/episodic_length", l));
         }
         v
     }
@@ -257,6 +398,8 @@ pub struct Ppo<T: Scalar> {
     pub adam_policy: Adam<T>,
     pub adam_critic: Adam<T>,
     pub obs_rms: RunningMeanStd,
+    /// Running variance of the discounted return, for `normalize_reward` (one dimension).
+    pub ret_rms: RunningMeanStd,
     /// Updates done so far (also the bundle version).
     pub iteration: u64,
     scratch: PpoScratch<T>,
@@ -276,11 +419,15 @@ impl<T: Scalar> Ppo<T> {
         let spec = PolicySpec { shape: MlpShape::new(obs_dim, &cfg.hidden, out), head };
         let critic_shape = MlpShape::new(obs_dim, &cfg.hidden, 1);
         let mut rng = Rng::derived(cfg.seed, &[stream::INIT]);
-        let mut policy = spec.shape.init(&mut rng, cfg.policy_out_gain);
+        let init = |shape: &MlpShape, rng: &mut Rng, out_gain: f64| match cfg.init {
+            WeightInit::Uniform => shape.init(rng, out_gain),
+            WeightInit::Orthogonal => shape.init_orthogonal(rng, std::f64::consts::SQRT_2, out_gain),
+        };
+        let mut policy = init(&spec.shape, &mut rng, cfg.policy_out_gain);
         if let Head::Gaussian { act_dim } = head {
             policy.extend(std::iter::repeat_n(cfg.init_log_std as f32, act_dim));
         }
-        let critic = critic_shape.init(&mut rng, cfg.critic_out_gain);
+        let critic = init(&critic_shape, &mut rng, cfg.critic_out_gain);
         let (np, nc) = (policy.len(), critic.len());
         Ok(Ppo {
             cfg,
@@ -291,6 +438,7 @@ impl<T: Scalar> Ppo<T> {
             adam_policy: Adam::new(np),
             adam_critic: Adam::new(nc),
             obs_rms: RunningMeanStd::new(obs_dim),
+            ret_rms: RunningMeanStd::prior(1),
             iteration: 0,
             scratch: PpoScratch::default(),
         })
@@ -315,12 +463,13 @@ impl<T: Scalar> Ppo<T> {
     pub fn step<S: Sampler>(&mut self, sampler: &mut S, envs: &impl EnvDistribution<S::Env>) -> Result<PpoMetrics> {
         let bundle = Arc::new(self.bundle());
         let it = self.iteration;
+        let length = self.rollout_length();
         let requests: Vec<_> = (0..self.cfg.rollouts_per_update as u64)
             .map(|i| RolloutRequest {
                 env: envs.draw(derive_seed(self.cfg.seed, &[stream::PPO_ENV, it, i])),
                 policy: bundle.clone(),
                 seed: derive_seed(self.cfg.seed, &[stream::PPO_ROLLOUT, it, i]),
-                length: self.cfg.rollout_length,
+                length,
                 deterministic: false,
             })
             .collect();
@@ -331,19 +480,32 @@ impl<T: Scalar> Ppo<T> {
         self.update(&trajs, &bundle.normalizer)
     }
 
+    /// What each rollout of an update collects (see [`PpoConfig::batch_env_steps`]).
+    pub fn rollout_length(&self) -> RolloutLength {
+        match self.cfg.batch_env_steps {
+            0 => self.cfg.rollout_length,
+            n => RolloutLength::Steps(n.div_ceil(self.cfg.rollouts_per_update as u32)),
+        }
+    }
+
     /// One PPO update on trajectories collected with the current policy under `normalizer`.
     /// All or nothing: on error the state is unchanged (never NaN weights).
     pub fn update(&mut self, trajs: &[Trajectory], normalizer: &ObsNormalizer) -> Result<PpoMetrics> {
-        let batch: Batch<T> = build_batch(&self.spec, normalizer, trajs)?;
+        let mut batch: Batch<T> = build_batch(&self.spec, normalizer, trajs)?;
+        let ret_rms_before = self.ret_rms.clone();
+        if self.cfg.normalize_reward {
+            self.scale_rewards(&mut batch);
+        }
         let (mut adv, ret) =
             gae(&batch.rewards, &batch.values, &batch.episodes, critic_bootstrap, self.cfg.gamma, self.cfg.gae_lambda);
         // In the compute type: finite f64 returns can still overflow f32.
         check_finite("returns", &ret.iter().map(|&r| T::from_f64(r)).collect::<Vec<T>>())?;
-        if self.cfg.norm_adv {
+        if self.cfg.norm_adv == AdvantageNorm::Batch {
             normalize_advantages(&mut adv)?;
         } else {
             check_finite("advantages", &adv)?;
         }
+        let explained_variance = explained_variance(&batch.values, &ret);
         let backup = (self.policy.clone(), self.critic.clone(), self.adam_policy.clone(), self.adam_critic.clone());
         match self.epochs(&batch, &adv, &ret) {
             Ok(mut m) => {
@@ -352,14 +514,36 @@ impl<T: Scalar> Ppo<T> {
                         self.obs_rms.update(&t.obs);
                     }
                 }
+                m.explained_variance = explained_variance;
                 m.episodic_return = mean(&batch.episode_returns);
+                m.episodic_length = mean(&batch.episode_lengths);
                 m.iteration = self.iteration;
                 self.iteration += 1;
                 Ok(m)
             }
             Err(e) => {
                 (self.policy, self.critic, self.adam_policy, self.adam_critic) = backup;
+                self.ret_rms = ret_rms_before;
                 Err(e)
+            }
+        }
+    }
+
+    /// SB3's VecNormalize reward scaling, episode by episode: the discounted return
+    /// `G_t = gamma G_{t-1} + r_t` (0 at each episode's start) feeds the running variance, and
+    /// each reward is divided by the running std after its own return was folded in, then
+    /// clipped. Episodes start at reset in every rollout, so no return is carried across
+    /// updates and the update stays a pure function of its batch and the learner's state.
+    fn scale_rewards(&mut self, batch: &mut Batch<T>) {
+        let eps = 1e-8;
+        let clip = self.cfg.reward_clip;
+        for e in &batch.episodes {
+            let mut g = 0.0f64;
+            for t in e.start as usize..(e.start + e.len) as usize {
+                g = self.cfg.gamma * g + batch.rewards[t];
+                self.ret_rms.update_one(g);
+                let std = (self.ret_rms.var[0] + eps).sqrt();
+                batch.rewards[t] = (batch.rewards[t] / std).clamp(-clip, clip);
             }
         }
     }
@@ -372,13 +556,14 @@ impl<T: Scalar> Ppo<T> {
         let mut mb = Minibatch::default();
         let mut g_pi = vec![T::ZERO; self.policy.len()];
         let mut g_v = vec![T::ZERO; self.critic.len()];
-        let mut last = PpoLoss::default();
-        let mut last_count = 0usize;
-        for epoch in 0..self.cfg.update_epochs {
+        let mut sum = PpoLoss::default();
+        let mut steps = 0usize;
+        let mut stopped_early = false;
+        let lr = self.cfg.lr_at(self.iteration);
+        let adam = AdamConfig { lr, ..self.cfg.adam };
+        let stop_kl = self.cfg.target_kl.map(|k| 1.5 * k);
+        'epochs: for _ in 0..self.cfg.update_epochs {
             rng.shuffle(&mut idx);
-            if epoch + 1 == self.cfg.update_epochs {
-                last = PpoLoss::default();
-            }
             for chunk in idx.chunks(self.cfg.minibatch_size) {
                 mb.n = chunk.len();
                 mb.obs.clear();
@@ -386,11 +571,15 @@ impl<T: Scalar> Ppo<T> {
                 mb.old_log_probs.clear();
                 mb.advantages.clear();
                 mb.returns.clear();
-                for &i in chunk {
+                let mut mb_adv: Vec<f64> = chunk.iter().map(|&i| adv[i]).collect();
+                if self.cfg.norm_adv == AdvantageNorm::Minibatch && mb_adv.len() > 1 {
+                    normalize_advantages(&mut mb_adv)?;
+                }
+                for (&i, &a) in chunk.iter().zip(&mb_adv) {
                     mb.obs.extend_from_slice(&batch.obs[i * od..(i + 1) * od]);
                     mb.actions.extend_from_slice(&batch.actions[i * aw..(i + 1) * aw]);
                     mb.old_log_probs.push(batch.old_log_probs[i]);
-                    mb.advantages.push(T::from_f64(adv[i]));
+                    mb.advantages.push(T::from_f64(a));
                     mb.returns.push(T::from_f64(ret[i]));
                 }
                 g_pi.fill(T::ZERO);
@@ -406,35 +595,101 @@ impl<T: Scalar> Ppo<T> {
                     &mut g_pi,
                     &mut g_v,
                 );
+                // SB3's rule: the KL is measured before the step, and a minibatch past the
+                // threshold is not stepped on.
+                if let Some(limit) = stop_kl
+                    && loss.approx_kl > limit
+                {
+                    stopped_early = true;
+                    break 'epochs;
+                }
                 check_finite("policy gradient", &g_pi)?;
                 check_finite("critic gradient", &g_v)?;
                 clip_grad_norm(&mut [&mut g_pi, &mut g_v], self.cfg.max_grad_norm);
-                self.adam_policy.update(&self.cfg.adam, &mut self.policy, &g_pi);
-                self.adam_critic.update(&self.cfg.adam, &mut self.critic, &g_v);
-                if epoch + 1 == self.cfg.update_epochs {
-                    last.policy += loss.policy;
-                    last.value += loss.value;
-                    last.entropy += loss.entropy;
-                    last.approx_kl += loss.approx_kl;
-                    last.clip_frac += loss.clip_frac;
-                    last_count += 1;
-                }
+                self.adam_policy.update(&adam, &mut self.policy, &g_pi);
+                self.adam_critic.update(&adam, &mut self.critic, &g_v);
+                self.clamp_log_std();
+                sum.policy += loss.policy;
+                sum.value += loss.value;
+                sum.entropy += loss.entropy;
+                sum.approx_kl += loss.approx_kl;
+                sum.clip_frac += loss.clip_frac;
+                steps += 1;
             }
         }
         check_finite("policy parameters", &self.policy)?;
         check_finite("critic parameters", &self.critic)?;
-        let c = last_count.max(1) as f64;
+        let c = steps.max(1) as f64;
         Ok(PpoMetrics {
             iteration: self.iteration,
             samples: n,
-            policy_loss: last.policy / c,
-            value_loss: last.value / c,
-            entropy: last.entropy / c,
-            approx_kl: last.approx_kl / c,
-            clip_frac: last.clip_frac / c,
+            policy_loss: sum.policy / c,
+            value_loss: sum.value / c,
+            entropy: sum.entropy / c,
+            approx_kl: sum.approx_kl / c,
+            clip_frac: sum.clip_frac / c,
+            final_kl: self.batch_kl(batch),
+            explained_variance: 0.0,
+            learning_rate: lr,
+            minibatch_steps: steps,
+            stopped_early,
+            log_std_mean: self.log_std_mean(),
             episodic_return: None,
+            episodic_length: None,
         })
     }
+
+    /// The Gaussian head's log-std parameters (empty for a categorical head).
+    fn log_std_range(&self) -> std::ops::Range<usize> {
+        match self.spec.head {
+            Head::Gaussian { act_dim } => self.policy.len() - act_dim..self.policy.len(),
+            Head::Categorical { .. } => 0..0,
+        }
+    }
+
+    fn clamp_log_std(&mut self) {
+        let r = self.log_std_range();
+        let (lo, hi) = (T::from_f64(self.cfg.log_std_bounds[0]), T::from_f64(self.cfg.log_std_bounds[1]));
+        self.policy[r].iter_mut().for_each(|x| *x = x.max(lo).min(hi));
+    }
+
+    fn log_std_mean(&self) -> f64 {
+        let r = self.log_std_range();
+        if r.is_empty() { 0.0 } else { self.policy[r.clone()].iter().map(|x| x.to_f64()).sum::<f64>() / r.len() as f64 }
+    }
+
+    /// `mean(r - 1 - log r)` of the current policy against the batch's sampling policy.
+    fn batch_kl(&mut self, batch: &Batch<T>) -> f64 {
+        let (logp, _) =
+            policy_log_prob(&self.spec, &self.policy, &batch.obs, &batch.actions, batch.n, &mut self.scratch.pi);
+        let kl: f64 = logp
+            .iter()
+            .zip(&batch.old_log_probs)
+            .map(|(&lp, &old)| {
+                let lr = (lp - old).to_f64();
+                lr.exp() - 1.0 - lr
+            })
+            .sum();
+        kl / batch.n as f64
+    }
+}
+
+/// `1 - Var(returns - values) / Var(returns)`; NaN-free: 0 when the returns do not vary.
+pub fn explained_variance(values: &[f64], returns: &[f64]) -> f64 {
+    let var = |x: &mut dyn Iterator<Item = f64>, n: f64| {
+        let v: Vec<f64> = x.collect();
+        let m = v.iter().sum::<f64>() / n;
+        v.iter().map(|a| (a - m).powi(2)).sum::<f64>() / n
+    };
+    let n = returns.len() as f64;
+    if n == 0.0 {
+        return 0.0;
+    }
+    let var_r = var(&mut returns.iter().copied(), n);
+    if var_r <= 0.0 {
+        return 0.0;
+    }
+    1.0 - var(&mut returns.iter().zip(values).map(|(r, v)| r - v), n) / var_r
 }
 
 pub(crate) fn mean(v: &[f64]) -> Option<f64> {

@@ -50,6 +50,7 @@ pub mod stream {
     pub const MAML_ENV: u64 = 11;
     pub const MAML_INNER: u64 = 12;
     pub const MAML_OUTER: u64 = 13;
+    pub const MAML_OUTER_SHUFFLE: u64 = 14;
     pub const META_TEST: u64 = 21;
     pub const INIT: u64 = 31;
 }

@@ -204,6 +204,7 @@ fn random_batch(rng: &mut Rng, n: usize, obs_dim: usize, act: usize) -> Batch<f6
         values: vec![0.0; n],
         episodes,
         episode_returns: vec![],
+        episode_lengths: vec![],
     }
 }
 
@@ -336,6 +337,7 @@ fn r_operator_hessian_vector_product_matches_central_differences() {
             values: b.values.clone(),
             episodes: b.episodes.clone(),
             episode_returns: vec![],
+            episode_lengths: vec![],
         };
         let hv32 = hvp_exact(&spec, &f(&theta), &b32, &f(&adv), &f(&v), &mut Workspace::default());
         let hv32: Vec<f64> = hv32.iter().map(|&x| x as f64).collect();

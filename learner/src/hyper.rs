@@ -1,0 +1,213 @@
+//! Every learning hyperparameter of a job, in one place: the learners' own configurations
+//! ([`PpoConfig`], [`MamlConfig`], [`MetaTestConfig`]), each field documented where it is
+//! defined, with the defaults of this project (see each section's `default_*` function for
+//! where the values come from).
+//!
+//! A job names only what it changes: `{"skill_ppo": {"adam": {"lr": 1e-3}}}` is merged over
+//! [`Hyperparameters::default`] before it is parsed, so an omitted field keeps this project's
+//! default (not the bare struct's), and an unknown field is an error naming its path
+//! (`skill_ppo.adam.lrr`). Serialised, the struct is the whole resolved configuration, which
+//! is what results.json records.
+//!
+//! Fields that the job's seed and budget decide (seeds, sample counts, schedule lengths, the
+//! MAML variant) are set by the trainer for every unit; [`Hyperparameters::validate`] refuses
+//! them here so that no setting is silently overridden.
+
+use serde::{Deserialize, Deserializer, Serialize};
+
+use crate::error::{LearnerError, Result};
+use crate::maml::{MamlConfig, MetaTestConfig};
+use crate::ppo::{AdvantageNorm, LrSchedule, PpoConfig, WeightInit};
+
+/// The learning hyperparameters of a job.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Hyperparameters {
+    /// PPO of the skills' pre-trained baseline (and of `metahrl bench learn`).
+    pub skill_ppo: PpoConfig,
+    /// PPO of the master policy over the four frozen skills.
+    pub master_ppo: PpoConfig,
+    /// MAML's meta-training of the skills (Algorithm 1).
+    pub maml: MamlConfig,
+    /// Meta-test (Table 1, Figure 2) and the fine-tuning of the skills before the maze.
+    pub meta_test: MetaTestConfig,
+}
+
+/// The skills' PPO. The paper fixes Adam at 5e-4, gamma 0.995, 10 epochs and 2-episode
+/// batches; the rest are the choices measured in `docs/learning.md` against Stable-Baselines3
+/// on the same body and reward.
+pub fn default_skill_ppo() -> PpoConfig {
+    PpoConfig {
+        // SB3's VecNormalize(norm_reward=True): without it the value loss dwarfs the policy
+        // loss under the joint gradient clip.
+        normalize_reward: true,
+        // SB3 and CleanRL normalise per minibatch.
+        norm_adv: AdvantageNorm::Minibatch,
+        init: WeightInit::Orthogonal,
+        // Measured: without a KL stop every run's KL grows into the units once the policy's
+        // noise shrinks, and the return decays from its peak.
+        target_kl: Some(0.02),
+        // Measured: annealing to 0 (CleanRL) ended lower (2175 against 2707 at 3M steps).
+        lr_schedule: LrSchedule::Constant,
+        ..PpoConfig::default()
+    }
+}
+
+/// The master's PPO: the spec's settings (every 4 episodes, Adam 5e-4, gamma 0.995).
+pub fn default_master_ppo() -> PpoConfig {
+    PpoConfig::default()
+}
+
+impl Default for Hyperparameters {
+    fn default() -> Self {
+        Hyperparameters {
+            skill_ppo: default_skill_ppo(),
+            master_ppo: default_master_ppo(),
+            maml: MamlConfig::default(),
+            meta_test: MetaTestConfig::default(),
+        }
+    }
+}
+
+/// The strict shape a merged document must have.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Strict {
+    skill_ppo: PpoConfig,
+    master_ppo: PpoConfig,
+    maml: MamlConfig,
+    meta_test: MetaTestConfig,
+}
+
+/// `base` with every key of `patch` written over it, recursively into objects.
+pub fn merge_json(base: &mut serde_json::Value, patch: &serde_json::Value) {
+    match (base, patch) {
+        (serde_json::Value::Object(a), serde_json::Value::Object(b)) => {
+            for (k, v) in b {
+                merge_json(a.entry(k.clone()).or_insert(serde_json::Value::Null), v);
+            }
+        }
+        (a, b) => *a = b.clone(),
+    }
+}
+
+impl Hyperparameters {
+    /// The defaults with `patch` (a JSON object, possibly partial) merged over them. The error
+    /// names the path of the offending field.
+    pub fn from_patch(patch: &serde_json::Value) -> std::result::Result<Self, PatchError> {
+        if !patch.is_object() && !patch.is_null() {
+            return Err(PatchError { path: String::new(), reason: "must be a JSON object".into() });
+        }
+        let mut v = serde_json::to_value(Hyperparameters::default()).expect("plain data serialises");
+        merge_json(&mut v, patch);
+        let s: Strict = serde_path_to_error::deserialize(v).map_err(|e| PatchError {
+            path: e.path().to_string().trim_start_matches('.').to_owned(),
+            reason: e.inner().to_string(),
+        })?;
+        Ok(Hyperparameters { skill_ppo: s.skill_ppo, master_ppo: s.master_ppo, maml: s.maml, meta_test: s.meta_test })
+    }
+
+    /// Each section's own checks, and the refusal of the fields the trainer sets. The error's
+    /// field is the full path (`skill_ppo.adam.lr`).
+    pub fn validate(&self) -> std::result::Result<(), PatchError> {
+        let section = |name: &str, r: Result<()>| {
+            r.map_err(|e| match e {
+                LearnerError::Config { field, reason } => PatchError { path: format!("{name}.{field}"), reason },
+                e => PatchError { path: name.to_owned(), reason: e.to_string() },
+            })
+        };
+        section("skill_ppo", self.skill_ppo.validate_settings())?;
+        section("master_ppo", self.master_ppo.validate_settings())?;
+        section("maml", self.maml.validate())?;
+        section("meta_test", self.meta_test.validate())?;
+        let d = Hyperparameters::default();
+        let owned = |path: &str, same: bool, by: &str| {
+            if same {
+                Ok(())
+            } else {
+                Err(PatchError { path: path.to_owned(), reason: format!("is set by the job's {by}; remove it here") })
+            }
+        };
+        for (name, p, dp) in
+            [("skill_ppo", &self.skill_ppo, &d.skill_ppo), ("master_ppo", &self.master_ppo, &d.master_ppo)]
+        {
+            owned(&format!("{name}.seed"), p.seed == dp.seed, "seed")?;
+            owned(&format!("{name}.rollouts_per_update"), p.rollouts_per_update == dp.rollouts_per_update, "budget")?;
+            owned(&format!("{name}.rollout_length"), p.rollout_length == dp.rollout_length, "budget")?;
+            owned(&format!("{name}.total_updates"), p.total_updates == dp.total_updates, "budget")?;
+        }
+        let (m, dm) = (&self.maml, &d.maml);
+        owned("maml.seed", m.seed == dm.seed, "seed")?;
+        owned("maml.meta_batch", m.meta_batch == dm.meta_batch, "budget (meta_batch)")?;
+        owned("maml.inner_length", m.inner_length == dm.inner_length, "budget (k)")?;
+        owned("maml.outer_length", m.outer_length == dm.outer_length, "budget (k_prime)")?;
+        owned("maml.inner_lr", m.inner_lr == dm.inner_lr, "budget (inner_lr)")?;
+        owned("maml.inner_steps", m.inner_steps == dm.inner_steps, "budget (inner_steps)")?;
+        owned("maml.order", m.order == dm.order, "variants")?;
+        let (t, dt) = (&self.meta_test, &d.meta_test);
+        owned("meta_test.seed", t.seed == dt.seed, "seed")?;
+        owned("meta_test.updates", t.updates == dt.updates, "budget (meta_test_updates)")?;
+        owned("meta_test.lr", t.lr == dt.lr, "budget (meta_test_lr)")?;
+        owned("meta_test.length", t.length == dt.length, "budget (meta_test_episodes_per_update)")?;
+        owned("meta_test.eval_length", t.eval_length == dt.eval_length, "budget (meta_test_eval_episodes)")?;
+        Ok(())
+    }
+}
+
+impl<'de> Deserialize<'de> for Hyperparameters {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        let patch = serde_json::Value::deserialize(d)?;
+        Hyperparameters::from_patch(&patch).map_err(serde::de::Error::custom)
+    }
+}
+
+/// A hyperparameter that could not be taken: `path` names it (`skill_ppo.adam.lr`).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{path}: {reason}")]
+pub struct PatchError {
+    pub path: String,
+    pub reason: String,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    #[test]
+    fn a_partial_patch_keeps_the_project_defaults() {
+        let h = Hyperparameters::from_patch(&json!({"skill_ppo": {"adam": {"lr": 1e-3}}})).unwrap();
+        assert_eq!(h.skill_ppo.adam.lr, 1e-3);
+        // Not PpoConfig's bare default: the skill section's own.
+        assert_eq!(h.skill_ppo.target_kl, default_skill_ppo().target_kl);
+        assert_eq!(h.master_ppo, default_master_ppo());
+        assert_eq!(Hyperparameters::from_patch(&json!({})).unwrap(), Hyperparameters::default());
+        // The resolved form round-trips.
+        let v = serde_json::to_value(&h).unwrap();
+        assert_eq!(serde_json::from_value::<Hyperparameters>(v).unwrap(), h);
+    }
+
+    #[test]
+    fn bad_fields_are_named_by_path() {
+        let cases = [
+            (json!({"skill_ppo": {"adam": {"lrr": 1}}}), "skill_ppo.adam.lrr"),
+            (json!({"maml": {"outer_steps": "many"}}), "maml.outer_steps"),
+            (json!({"critic": {}}), "critic"),
+        ];
+        for (patch, path) in cases {
+            let e = Hyperparameters::from_patch(&patch).unwrap_err();
+            assert_eq!(e.path, path, "{e}");
+        }
+        let invalid = [
+            (json!({"skill_ppo": {"adam": {"lr": -1.0}}}), "skill_ppo.adam.lr"),
+            (json!({"skill_ppo": {"target_kl": 0.0}}), "skill_ppo.target_kl"),
+            (json!({"master_ppo": {"gamma": 1.5}}), "master_ppo.gamma"),
+            (json!({"skill_ppo": {"seed": 4}}), "skill_ppo.seed"),
+            (json!({"maml": {"meta_batch": 3}}), "maml.meta_batch"),
+            (json!({"maml": {"outer_adam": {"beta1": 1.0}}}), "maml.outer_adam.beta1"),
+        ];
+        for (patch, path) in invalid {
+            let e = Hyperparameters::from_patch(&patch).unwrap().validate().unwrap_err();
+            assert_eq!(e.path, path, "{e}");
+        }
+    }
+}
