@@ -456,6 +456,7 @@ pub fn meta_test(args: MetaTestArgs) -> Result<()> {
         seed: args.seed,
         reward: spec.skill_reward,
         budget: spec.budget,
+        hyper: spec.hyperparameters.clone(),
         initial: args.policy.clone(),
     };
     let outcome = trainer
@@ -492,6 +493,219 @@ pub enum Bench {
     Rollout(RolloutBenchArgs),
     /// PPO training of the +x skill end to end: env steps/s and where the time goes.
     Train(TrainBenchArgs),
+    /// Learning: a skill trained from scratch by PPO and by MAML for a fixed budget, and how
+    /// fast the final policy walks (50-episode evaluation), with the run's KL, clip fraction,
+    /// entropy and return by tenths.
+    Learn(LearnBenchArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct LearnBenchArgs {
+    /// Print JSON (the only format; accepted for scripts that pass it).
+    #[arg(long)]
+    pub json: bool,
+    /// The job (preset name or file) whose reward, training distribution, episode length,
+    /// hyperparameters and meta-test rule to use.
+    #[arg(long, default_value = "quick")]
+    pub job: String,
+    /// Which learners: `ppo`, `maml` or `both`.
+    #[arg(long, default_value = "both")]
+    pub method: String,
+    /// The skill to train: +x, -x, +y or -y.
+    #[arg(long, default_value = "+x", allow_hyphen_values = true)]
+    pub skill: String,
+    /// Train and report all four skills by PPO (the `skills` key; `--skill`'s run is also `ppo`).
+    #[arg(long)]
+    pub all_skills: bool,
+    /// Env steps of the PPO run.
+    #[arg(long, default_value_t = 3_000_000)]
+    pub ppo_env_steps: u64,
+    /// Env steps of the MAML run.
+    #[arg(long, default_value_t = 10_000_000)]
+    pub maml_env_steps: u64,
+    /// `training` (a new configuration from the job's distribution every episode) or `nominal`.
+    #[arg(long, default_value = "training")]
+    pub config: String,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 50)]
+    pub eval_episodes: u32,
+    /// MAML: adapt on this many evaluation configurations (the episodes split among them).
+    #[arg(long, default_value_t = 10)]
+    pub adapt_configs: u32,
+    /// JSON merged over the job's skill PPO settings, e.g. `{"normalize_reward": true}`.
+    #[arg(long)]
+    pub ppo: Option<String>,
+    /// JSON merged over the job's MAML settings, e.g. `{"outer_steps": 10}`.
+    #[arg(long)]
+    pub maml: Option<String>,
+    /// Write each run's per-update metrics to `<PREFIX>-<method>.csv`.
+    #[arg(long)]
+    pub curve: Option<PathBuf>,
+    /// Write each run's final policy to `<PREFIX>-<method>.safetensors`.
+    #[arg(long)]
+    pub policy_out: Option<PathBuf>,
+    /// Rollout threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+/// `base` with the JSON object `patch` (from flag `flag`) merged over it, strictly parsed.
+fn patched<T: serde::Serialize + serde::de::DeserializeOwned>(base: &T, patch: Option<&str>, flag: &str) -> Result<T> {
+    let Some(patch) = patch else { return Ok(serde_json::from_value(serde_json::to_value(base)?)?) };
+    let patch: serde_json::Value = serde_json::from_str(patch).with_context(|| format!("{flag}: not JSON"))?;
+    let mut v = serde_json::to_value(base)?;
+    metahrl_learner::hyper::merge_json(&mut v, &patch);
+    serde_json::from_value(v).with_context(|| flag.to_owned())
+}
+
+fn write_curve(path: &std::path::Path, rows: &[metahrl_coordinator::bench_learn::CurveRow]) -> Result<()> {
+    use std::fmt::Write as _;
+    let mut keys: Vec<String> = Vec::new();
+    for r in rows {
+        for (k, _) in &r.metrics {
+            if !keys.contains(k) {
+                keys.push(k.clone());
+            }
+        }
+    }
+    let mut out = format!("iteration,env_steps,{}\n", keys.join(","));
+    for r in rows {
+        let _ = write!(out, "{},{}", r.iteration, r.env_steps);
+        for k in &keys {
+            match r.metrics.iter().find(|(n, _)| n == k) {
+                Some((_, v)) => {
+                    let _ = write!(out, ",{v}");
+                }
+                None => out.push(','),
+            }
+        }
+        out.push('\n');
+    }
+    std::fs::write(path, out).with_context(|| format!("writing {}", path.display()))
+}
+
+fn with_suffix(prefix: &std::path::Path, suffix: &str) -> PathBuf {
+    let mut s = prefix.as_os_str().to_owned();
+    s.push(suffix);
+    PathBuf::from(s)
+}
+
+fn bench_learn(a: &LearnBenchArgs) -> Result<()> {
+    use metahrl_coordinator::bench_learn::{LearnSetup, train_maml, train_ppo};
+    let job = load_job(&a.job)?;
+    let skill = metahrl_core::SkillDirection::from_name(&a.skill)
+        .ok_or_else(|| anyhow::anyhow!("--skill: expected +x, -x, +y or -y, got {:?}", a.skill))?;
+    let distribution = match a.config.as_str() {
+        "training" => Some(job.training_distribution),
+        "nominal" => None,
+        other => bail!("--config: expected training or nominal, got {other:?}"),
+    };
+    let (ppo, maml) = match a.method.as_str() {
+        "ppo" => (true, false),
+        "maml" => (false, true),
+        "both" => (true, true),
+        other => bail!("--method: expected ppo, maml or both, got {other:?}"),
+    };
+    let setup = LearnSetup {
+        skill,
+        reward: job.skill_reward,
+        distribution,
+        episode_length: job.budget.episode_length,
+        seed: a.seed,
+        eval_episodes: a.eval_episodes.max(1),
+        threads: a.threads.unwrap_or_else(cores),
+    };
+    let b = &job.budget;
+    let ppo_cfg = metahrl_learner::PpoConfig {
+        rollouts_per_update: b.pretrain_episodes_per_update as usize,
+        ..patched(&job.hyperparameters.skill_ppo, a.ppo.as_deref(), "--ppo")?
+    };
+    ppo_cfg.validate_settings().context("--ppo")?;
+    // The sizes of Algorithm 1 come from the job's budget, as in the pipeline.
+    let maml_cfg = metahrl_learner::MamlConfig {
+        meta_batch: b.meta_batch as usize,
+        inner_length: metahrl_core::task::RolloutLength::Episodes(b.k),
+        outer_length: metahrl_core::task::RolloutLength::Episodes(b.k_prime),
+        inner_lr: b.inner_lr,
+        inner_steps: b.inner_steps as usize,
+        ..patched(&job.hyperparameters.maml, a.maml.as_deref(), "--maml")?
+    };
+    maml_cfg.validate().context("--maml")?;
+    let progress = |method: &'static str| {
+        move |r: &metahrl_coordinator::bench_learn::CurveRow| {
+            let get = |k: &str| r.metrics.iter().find(|(n, _)| n == k).map_or(f64::NAN, |&(_, v)| v);
+            tracing::info!(
+                method,
+                iteration = r.iteration,
+                env_steps = r.env_steps,
+                ret = get("charts/episodic_return"),
+                kl = get("losses/approx_kl"),
+                clip = get("losses/clip_frac"),
+                ent = get("losses/entropy"),
+                len = get("charts/episodic_length"),
+                "update"
+            );
+        }
+    };
+    let mut out = serde_json::Map::new();
+    out.insert("skill".into(), skill.name().into());
+    out.insert("config".into(), a.config.clone().into());
+    out.insert("seed".into(), a.seed.into());
+    out.insert("skill_reward".into(), serde_json::to_value(job.skill_reward)?);
+    out.insert("episode_length".into(), job.budget.episode_length.into());
+    // With --all-skills every skill is trained once; `skill`'s run is also the `ppo` entry.
+    let skills = if a.all_skills { metahrl_core::SkillDirection::ALL.to_vec() } else { vec![skill] };
+    let mut per_skill = serde_json::Map::new();
+    for s in skills.into_iter().filter(|_| ppo) {
+        let setup = LearnSetup { skill: s, ..setup.clone() };
+        let r = train_ppo(&setup, ppo_cfg.clone(), a.ppo_env_steps, progress("ppo"))?;
+        let tag = if s == skill { String::new() } else { format!("-{}", s.name()) };
+        if let Some(p) = &a.curve {
+            write_curve(&with_suffix(p, &format!("{tag}-ppo.csv")), &r.curve)?;
+        }
+        if let (Some(p), Some(b)) = (&a.policy_out, &r.policy) {
+            metahrl_coordinator::policy_file::save(&with_suffix(p, &format!("{tag}-ppo.safetensors")), b)?;
+        }
+        per_skill.insert(
+            s.name().into(),
+            serde_json::json!({
+                "forward_velocity_m_s": r.eval_forward_velocity_m_s,
+                "perp_velocity_m_s": r.eval_perp_velocity_m_s,
+                "perp_drift_m_s": r.eval.perp_drift_m_s,
+                "perp_over_forward": r.eval_perp_velocity_m_s / r.eval_forward_velocity_m_s,
+                "final_return": r.tenths.final_return,
+                "peak_return": r.tenths.peak_return,
+                "approx_kl_max_tenth": r.tenths.approx_kl_max_tenth,
+                "env_steps": r.env_steps,
+            }),
+        );
+        if s == skill {
+            out.insert("ppo".into(), serde_json::to_value(&r)?);
+        }
+    }
+    if a.all_skills && ppo {
+        out.insert("skills".into(), per_skill.into());
+    }
+    if maml {
+        // "After adaptation": Algorithm 1's own inner step (alpha, K episodes), as in training.
+        let mt = metahrl_learner::MetaTestConfig {
+            updates: b.inner_steps as usize,
+            lr: b.inner_lr,
+            length: metahrl_core::task::RolloutLength::Episodes(b.k),
+            gamma: maml_cfg.gamma,
+            gae_lambda: maml_cfg.gae_lambda,
+            normalize_adv: maml_cfg.normalize_adv,
+            ..job.hyperparameters.meta_test.clone()
+        };
+        let r = train_maml(&setup, maml_cfg, a.maml_env_steps, mt, a.adapt_configs, progress("maml"))?;
+        if let Some(p) = &a.curve {
+            write_curve(&with_suffix(p, "-maml.csv"), &r.curve)?;
+        }
+        out.insert("maml".into(), serde_json::to_value(&r)?);
+    }
+    println!("{}", serde_json::Value::Object(out));
+    Ok(())
 }
 
 #[derive(Args, Debug)]
@@ -804,6 +1018,67 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
     })
 }
 
+#[derive(Args, Debug)]
+pub struct MjcfArgs {
+    /// Environment preset (`low_friction_big_torso`, `difficult`, ...); the nominal ant if
+    /// neither this nor `--config` is given.
+    #[arg(long, conflicts_with = "config")]
+    pub preset: Option<String>,
+    /// An inline configuration as JSON (or a file holding it), e.g.
+    /// `{"friction":[0.6,0.2],"torso_scale":0.9,"ankle_scale":[1,1,1,0.5],"ctrl_range":50}`.
+    #[arg(long)]
+    pub config: Option<String>,
+    /// Add a maze's walls (`maze1` or `maze2`), as the maze task compiles it.
+    #[arg(long)]
+    pub maze: Option<String>,
+}
+
+/// An environment configuration from `--preset NAME` or `--config JSON|FILE` (nominal if neither).
+fn env_config_arg(preset: Option<&str>, config: Option<&str>) -> Result<metahrl_core::EnvConfig> {
+    use metahrl_core::config::Preset;
+    let c = match (preset, config) {
+        (Some(name), _) => Preset::from_name(name)
+            .ok_or_else(|| {
+                let names: Vec<&str> = Preset::ALL.iter().map(|p| p.name()).collect();
+                anyhow::anyhow!("--preset: unknown preset {name:?}; expected one of {names:?}")
+            })?
+            .config(),
+        (None, Some(text)) => {
+            let text = if text.trim_start().starts_with('{') {
+                text.to_owned()
+            } else {
+                std::fs::read_to_string(text).with_context(|| format!("--config: reading {text}"))?
+            };
+            serde_json::from_str(&text).context("--config")?
+        }
+        (None, None) => metahrl_core::EnvConfig::default(),
+    };
+    c.validate().context("--config")?;
+    Ok(c)
+}
+
+/// `metahrl mjcf`: the generated model of a configuration on stdout (for `python -m
+/// mujoco.viewer`, the SB3 reference, or any other MuJoCo tool).
+pub fn mjcf(args: MjcfArgs) -> Result<()> {
+    use metahrl_actor::env::{EnvParams, Maze, mjcf};
+    use metahrl_core::task::MazeId;
+    let config = env_config_arg(args.preset.as_deref(), args.config.as_deref())?;
+    let params = EnvParams::default();
+    let walls = match args.maze.as_deref() {
+        None => Vec::new(),
+        Some(name) => {
+            let id = match name {
+                "maze1" => MazeId::Maze1,
+                "maze2" => MazeId::Maze2,
+                other => bail!("--maze: expected maze1 or maze2, got {other:?}"),
+            };
+            Maze::named(id, params.maze.scaling)?.walls(params.maze.wall_height)
+        }
+    };
+    print!("{}", mjcf::ant_xml(&config, &params.ant, &walls));
+    Ok(())
+}
+
 pub fn render(args: RenderArgs) -> Result<()> {
     use metahrl_actor::render;
     use metahrl_core::config::Preset;
@@ -1039,6 +1314,7 @@ pub fn bench(args: BenchArgs) -> Result<()> {
             println!("{}", serde_json::to_string(&report)?);
             Ok(())
         }
+        Bench::Learn(a) => bench_learn(&a),
         Bench::Train(a) => {
             let exe = std::env::current_exe()?;
             let report = metahrl_coordinator::bench_train::run(&exe, a.actors.max(1), a.runs, a.updates.max(1))?;

@@ -40,6 +40,8 @@ enum Command {
     /// Run a skill policy for some episodes and say how they end (time limit, or the torso
     /// leaving its height band: above or below), as one JSON line.
     Episodes(cli::EpisodesArgs),
+    /// Print the generated MJCF of a configuration (a preset or an inline JSON one).
+    Mjcf(cli::MjcfArgs),
     /// Benchmarks; each prints one JSON line.
     Bench(cli::BenchArgs),
 }
@@ -56,6 +58,7 @@ fn main() -> Result<()> {
         Command::Render(a) => cli::render(a),
         Command::MetaTest(a) => cli::meta_test(a),
         Command::Episodes(a) => cli::episodes(a),
+        Command::Mjcf(a) => cli::mjcf(a),
         Command::Bench(a) => cli::bench(a),
     }
 }

@@ -2,6 +2,7 @@
 //!
 //! - [`sim`]: the link to MuJoCo (through mujoco-rs): compiling models, stepping them.
 //! - [`env`]: the Ant environments: MJCF generator, skill and maze tasks, ray sensor.
+//! - [`eval`]: how well a skill policy walks: velocity along and across its direction.
 //! - [`rollout`]: a rollout task in, a trajectory out (pure function of the task), and batches.
 //! - [`render`]: PNGs of the ant (MuJoCo offscreen, EGL) and of a maze with the ant's path.
 //! - [`transport`]: the one trait for trajectory chunks and its gRPC and iceoryx2 implementations.
@@ -14,6 +15,7 @@
 pub mod bench;
 pub mod bench_transport;
 pub mod env;
+pub mod eval;
 pub mod pool;
 pub mod render;
 pub mod rollout;

@@ -129,7 +129,7 @@ fn skill_env() -> SkillEnv {
         &EnvConfig::default(),
         &EnvParams::default(),
         SkillDirection::PlusX,
-        SkillRewardOptions::default(),
+        SkillRewardOptions::VELOCITY_ONLY,
         1000,
     )
     .unwrap()

@@ -30,7 +30,7 @@ fn each_skill_reward_is_the_papers_formula_of_the_com_velocity() {
         &EnvConfig::default(),
         &EnvParams::default(),
         SkillDirection::PlusX,
-        SkillRewardOptions::default(),
+        SkillRewardOptions::VELOCITY_ONLY,
         1000,
     )
     .unwrap();
@@ -60,7 +60,7 @@ fn a_step_rewards_the_velocity_after_the_step() {
         &EnvConfig::default(),
         &EnvParams::default(),
         SkillDirection::MinusY,
-        SkillRewardOptions::default(),
+        SkillRewardOptions::VELOCITY_ONLY,
         1000,
     )
     .unwrap();

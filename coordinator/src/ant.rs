@@ -186,3 +186,46 @@ mod tests {
         assert!(err.0.contains("task 0") && err.0.contains("torso_scale"), "{err}");
     }
 }
+
+#[cfg(test)]
+mod logprob_tests {
+    use super::*;
+    use metahrl_core::SkillDirection;
+    use metahrl_core::layout::{ACT_DIM, SKILL_OBS_DIM};
+    use metahrl_core::policy::Head;
+    use metahrl_core::task::{RolloutLength, SkillRewardOptions};
+    use metahrl_learner::ppo::{Ppo, PpoConfig};
+
+    /// The log-probabilities actors record are the learner's own, so PPO's first ratio is 1.
+    #[test]
+    fn recorded_log_probs_match_the_learner() {
+        let cfg = PpoConfig { seed: 3, rollout_length: RolloutLength::Steps(300), ..PpoConfig::default() };
+        let mut ppo = Ppo::<f32>::new(cfg, SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM }).unwrap();
+        let env = |_s: u64| AntEnv {
+            config: EnvConfig::default(),
+            kind: TaskKind::Skill { direction: SkillDirection::PlusX, reward: SkillRewardOptions::default() },
+            max_episode_steps: 1000,
+        };
+        let mut sampler = LocalSampler::new(1);
+        // A few updates first, so the normaliser is not the identity.
+        for _ in 0..3 {
+            ppo.step(&mut sampler, &env).unwrap();
+        }
+        let bundle = std::sync::Arc::new(ppo.bundle());
+        let req = RolloutRequest {
+            env: env(0),
+            policy: bundle.clone(),
+            seed: 9,
+            length: RolloutLength::Steps(300),
+            deterministic: false,
+        };
+        let trajs = sampler.sample(&[req]).unwrap();
+        let b: metahrl_learner::batch::Batch<f32> =
+            metahrl_learner::batch::build_batch(&ppo.spec, &bundle.normalizer, &trajs).unwrap();
+        let mut tape = metahrl_learner::nn::PolicyTape::new();
+        let (logp, _) =
+            metahrl_learner::nn::policy_log_prob(&ppo.spec, &ppo.policy, &b.obs, &b.actions, b.n, &mut tape);
+        let worst = logp.iter().zip(&b.old_log_probs).map(|(a, o)| (a - o).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-3, "largest |log p - recorded| = {worst}");
+    }
+}

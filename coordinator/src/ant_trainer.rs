@@ -260,14 +260,15 @@ fn resume(ctx: &mut dyn Context, dir: &Path) -> Result<Option<u64>, TrainError> 
     }
 }
 
-fn meta_test_config(b: &Budget, seed: u64, eval_episodes: u32) -> MetaTestConfig {
+/// The job's meta-test settings with the sizes its budget decides.
+fn meta_test_config(hyper: &MetaTestConfig, b: &Budget, seed: u64, eval_episodes: u32) -> MetaTestConfig {
     MetaTestConfig {
         seed,
         updates: b.meta_test_updates as usize,
         lr: b.meta_test_lr,
         length: RolloutLength::Episodes(b.meta_test_episodes_per_update),
         eval_length: RolloutLength::Episodes(eval_episodes.max(1)),
-        ..MetaTestConfig::default()
+        ..hyper.clone()
     }
 }
 
@@ -285,7 +286,7 @@ impl<S: AntSampler> AntTrainer<S> {
                 Variant::SecondOrder => MamlOrder::SecondOrder,
                 Variant::FirstOrder => MamlOrder::FirstOrder,
             },
-            ..MamlConfig::default()
+            ..job.hyper.maml.clone()
         };
         self.train_skill_with(job, ctx, |dir| match dir {
             Some(dir) => Maml::<f32>::load(dir),
@@ -298,7 +299,8 @@ impl<S: AntSampler> AntTrainer<S> {
             seed: job.seed,
             rollouts_per_update: job.budget.pretrain_episodes_per_update as usize,
             rollout_length: RolloutLength::Episodes(1),
-            ..PpoConfig::default()
+            total_updates: job.iterations,
+            ..job.hyper.skill_ppo.clone()
         };
         self.train_skill_with(job, ctx, |dir| match dir {
             Some(dir) => Ppo::<f32>::load(dir),
@@ -355,7 +357,7 @@ impl<S: AntSampler> AntTrainer<S> {
             let env =
                 AntEnv { config: job.env, kind: skill_kind(skill, job.reward), max_episode_steps: b.episode_length };
             // The evaluation episode meta-test ends with is not used here; one keeps it cheap.
-            let cfg = meta_test_config(b, derive_seed(job.seed, &[1, skill.index() as u64]), 1);
+            let cfg = meta_test_config(&job.hyper.meta_test, b, derive_seed(job.seed, &[1, skill.index() as u64]), 1);
             let report = meta_test(sampler, &env, &init, &cfg).map_err(learner)?;
             policy_file::save(&job.fine_tuned[skill.index()], &report.policy).map_err(file)?;
             out.push(Arc::new(report.policy));
@@ -390,7 +392,7 @@ impl<S: AntSampler> Trainer for AntTrainer<S> {
         let init = policy_file::load(&job.initial).map_err(file)?;
         let env =
             AntEnv { config: job.env, kind: skill_kind(job.skill, job.reward), max_episode_steps: b.episode_length };
-        let cfg = meta_test_config(b, job.seed, b.meta_test_eval_episodes);
+        let cfg = meta_test_config(&job.hyper.meta_test, b, job.seed, b.meta_test_eval_episodes);
         let mut sampler = self.sampler();
         let mut counting = Counting { inner: &mut *sampler, env_steps: 0 };
         let report = meta_test(&mut counting, &env, &init, &cfg).map_err(learner)?;
@@ -423,7 +425,8 @@ impl<S: AntSampler> Trainer for AntTrainer<S> {
             seed: derive_seed(job.seed, &[2]),
             rollouts_per_update: b.master_episodes_per_update as usize,
             rollout_length: RolloutLength::Episodes(1),
-            ..PpoConfig::default()
+            total_updates: u64::from(b.master_iterations),
+            ..job.hyper.master_ppo.clone()
         };
         let (mut ppo, mut env_steps) = match resumed {
             Some(steps) => (Ppo::<f32>::load(&dir).map_err(learner)?, steps),

@@ -18,6 +18,7 @@
 pub mod ant;
 pub mod ant_trainer;
 pub mod auth;
+pub mod bench_learn;
 pub mod bench_train;
 pub mod embedded;
 pub mod hub;

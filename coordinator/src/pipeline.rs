@@ -82,7 +82,9 @@ impl Unit {
     pub fn iterations(&self, spec: &JobSpec) -> u64 {
         let b = &spec.budget;
         match self.kind {
-            UnitKind::TrainSkill { init: Init::Pretrained, .. } => b.effective_pretrain_iterations(),
+            UnitKind::TrainSkill { init: Init::Pretrained, .. } => {
+                b.effective_pretrain_iterations(spec.hyperparameters.skill_ppo.batch_env_steps)
+            }
             UnitKind::TrainSkill { .. } => u64::from(b.meta_iterations),
             UnitKind::MetaTest { .. } => u64::from(b.meta_test_updates) + 1,
             UnitKind::Master { .. } => u64::from(b.master_iterations),
@@ -371,6 +373,7 @@ impl Pipeline {
                     distribution: spec.training_distribution,
                     reward: spec.skill_reward,
                     budget: b,
+                    hyper: spec.hyperparameters.clone(),
                     iterations: unit.iterations(spec),
                     output: dirs.skill_policy(skill, init),
                 };
@@ -386,6 +389,7 @@ impl Pipeline {
                     seed,
                     reward: spec.skill_reward,
                     budget: b,
+                    hyper: spec.hyperparameters.clone(),
                     initial: dirs.skill_policy(skill, init),
                 };
                 let o = self.trainer.meta_test(&job, ctx)?;
@@ -416,6 +420,7 @@ impl Pipeline {
                     seed,
                     reward: spec.skill_reward,
                     budget: b,
+                    hyper: spec.hyperparameters.clone(),
                     skills: all_skills(&|s| dirs.skill_policy(s, init)),
                     fine_tuned: all_skills(&|s| dirs.fine_tuned_skill(setting, init, s)),
                     master: dirs.master_policy(setting, init),

@@ -133,7 +133,14 @@ pub fn report_md(job: &JobRecord, plots: &[String]) -> String {
     let _ = writeln!(md, "- stages: {}", spec.stages.iter().map(|s| s.name()).collect::<Vec<_>>().join(", "));
     let _ = writeln!(md, "- env steps: {} done of {} planned", job.progress.env_steps, planned.total);
     let wall_s = job.updated_unix_ms.saturating_sub(job.created_unix_ms) as f64 / 1000.0;
-    let _ = writeln!(md, "- wall time (submission to last update): {wall_s:.1} s\n");
+    let _ = writeln!(md, "- wall time (submission to last update): {wall_s:.1} s");
+    let _ = writeln!(md, "- skill reward: the paper's velocity term plus {}", spec.skill_reward.label());
+    let _ = writeln!(md, "- skill episodes: {} env steps\n", spec.budget.episode_length);
+    let hyper = serde_json::to_string_pretty(&spec.hyperparameters).unwrap_or_default();
+    let _ = writeln!(
+        md,
+        "<details><summary>Resolved hyperparameters (also in results.json)</summary>\n\n```json\n{hyper}\n```\n</details>\n"
+    );
 
     if !spec.table1_presets.is_empty() {
         let _ = writeln!(md, "## Table 1: meta-test\n");

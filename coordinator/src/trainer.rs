@@ -15,6 +15,7 @@ use std::path::PathBuf;
 use metahrl_core::config::{Preset, TrainingDistribution};
 use metahrl_core::task::SkillRewardOptions;
 use metahrl_core::{EnvConfig, SkillDirection};
+use metahrl_learner::Hyperparameters;
 use metahrl_proto::job::{Budget, Init, Variant};
 use serde::{Deserialize, Serialize};
 
@@ -48,6 +49,8 @@ pub struct SkillTraining {
     pub distribution: TrainingDistribution,
     pub reward: SkillRewardOptions,
     pub budget: Budget,
+    /// The job's resolved hyperparameters (`skill_ppo` for pre-training, `maml` for MAML).
+    pub hyper: Hyperparameters,
     /// Meta-iterations (MAML) or PPO updates (pre-training): what [`Progress::iteration`] counts.
     pub iterations: u64,
     /// Where the trained policy goes (the trainer's format; safetensors for the real one).
@@ -64,6 +67,8 @@ pub struct MetaTest {
     pub seed: u64,
     pub reward: SkillRewardOptions,
     pub budget: Budget,
+    /// The job's resolved hyperparameters (`meta_test`).
+    pub hyper: Hyperparameters,
     /// The initial policy, as written by [`Trainer::train_skill`].
     pub initial: PathBuf,
 }
@@ -90,6 +95,8 @@ pub struct MasterTraining {
     /// The skills' reward while they are fine-tuned on the setting.
     pub reward: SkillRewardOptions,
     pub budget: Budget,
+    /// The job's resolved hyperparameters (`meta_test` for fine-tuning, `master_ppo`).
+    pub hyper: Hyperparameters,
     /// Initial skills, indexed by [`SkillDirection::index`].
     pub skills: [PathBuf; 4],
     /// Where the fine-tuned, frozen skills go (same order).

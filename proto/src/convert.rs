@@ -80,3 +80,53 @@ mod tests {
         assert_eq!(err.field, "env.friction[1]");
     }
 }
+
+/// A `google.protobuf.Struct` (what grpcurl makes of a JSON object) as JSON. Protobuf has one
+/// number type, so an integral number becomes a JSON integer: `10` must stay a valid count.
+pub fn struct_to_json(s: &prost_types::Struct) -> serde_json::Value {
+    serde_json::Value::Object(s.fields.iter().map(|(k, v)| (k.clone(), value_to_json(v))).collect())
+}
+
+fn value_to_json(v: &prost_types::Value) -> serde_json::Value {
+    use prost_types::value::Kind;
+    match &v.kind {
+        None | Some(Kind::NullValue(_)) => serde_json::Value::Null,
+        Some(Kind::BoolValue(b)) => (*b).into(),
+        Some(Kind::StringValue(s)) => s.clone().into(),
+        Some(Kind::NumberValue(x)) => {
+            // Exactly representable integers (|x| < 2^53) only; anything else stays a float.
+            if x.fract() == 0.0 && x.abs() < 9.0e15 {
+                if *x >= 0.0 { (*x as u64).into() } else { (*x as i64).into() }
+            } else {
+                serde_json::Number::from_f64(*x).map_or(serde_json::Value::Null, serde_json::Value::Number)
+            }
+        }
+        Some(Kind::StructValue(s)) => struct_to_json(s),
+        Some(Kind::ListValue(l)) => l.values.iter().map(value_to_json).collect(),
+    }
+}
+
+/// JSON as a `google.protobuf.Struct` (an object; anything else becomes an empty Struct).
+pub fn json_to_struct(v: &serde_json::Value) -> prost_types::Struct {
+    match v {
+        serde_json::Value::Object(m) => {
+            prost_types::Struct { fields: m.iter().map(|(k, v)| (k.clone(), json_to_value(v))).collect() }
+        }
+        _ => prost_types::Struct::default(),
+    }
+}
+
+fn json_to_value(v: &serde_json::Value) -> prost_types::Value {
+    use prost_types::value::Kind;
+    let kind = match v {
+        serde_json::Value::Null => Kind::NullValue(0),
+        serde_json::Value::Bool(b) => Kind::BoolValue(*b),
+        serde_json::Value::Number(n) => Kind::NumberValue(n.as_f64().unwrap_or(f64::NAN)),
+        serde_json::Value::String(s) => Kind::StringValue(s.clone()),
+        serde_json::Value::Array(a) => {
+            Kind::ListValue(prost_types::ListValue { values: a.iter().map(json_to_value).collect() })
+        }
+        serde_json::Value::Object(_) => Kind::StructValue(json_to_struct(v)),
+    };
+    prost_types::Value { kind: Some(kind) }
+}

@@ -9,6 +9,7 @@
 use metahrl_core::SkillDirection;
 use metahrl_core::config::{Preset, TrainingDistribution};
 use metahrl_core::task::SkillRewardOptions;
+use metahrl_learner::Hyperparameters;
 use serde::{Deserialize, Serialize};
 
 use crate::convert::WireError;
@@ -164,15 +165,28 @@ impl Budget {
             * u64::from(self.episode_length)
     }
 
-    /// PPO updates of the pre-trained baseline: as given, or matched to MAML's sample budget.
-    pub fn effective_pretrain_iterations(&self) -> u64 {
+    /// PPO updates of the pre-trained baseline: as given, or matched to MAML's sample budget
+    /// (in episodes, or in env steps when the PPO batch is `batch_env_steps`).
+    pub fn effective_pretrain_iterations(&self, batch_env_steps: u32) -> u64 {
         if self.pretrain_iterations > 0 {
             return u64::from(self.pretrain_iterations);
         }
         let episodes = u64::from(self.meta_iterations)
             * u64::from(self.meta_batch)
             * (u64::from(self.k) * u64::from(self.inner_steps) + u64::from(self.k_prime));
+        if batch_env_steps > 0 {
+            return (episodes * u64::from(self.episode_length)).div_ceil(u64::from(batch_env_steps));
+        }
         episodes.div_ceil(u64::from(self.pretrain_episodes_per_update.max(1)))
+    }
+
+    /// Env steps of one PPO update of the pre-trained baseline (nominal: whole episodes).
+    pub fn pretrain_batch_env_steps(&self, batch_env_steps: u32) -> u64 {
+        if batch_env_steps > 0 {
+            u64::from(batch_env_steps)
+        } else {
+            u64::from(self.pretrain_episodes_per_update) * u64::from(self.episode_length)
+        }
     }
 }
 
@@ -205,9 +219,13 @@ pub struct JobSpec {
     pub budget: Budget,
     #[serde(default)]
     pub training_distribution: TrainingDistribution,
-    /// The rllab reward terms of the skill tasks (all off by default).
+    /// The rllab reward terms of the skill tasks (the authors' values by default).
     #[serde(default)]
     pub skill_reward: SkillRewardOptions,
+    /// Learning hyperparameters: a partial object merged over the defaults (see
+    /// [`metahrl_learner::hyper`]); serialised whole, as resolved.
+    #[serde(default)]
+    pub hyperparameters: Hyperparameters,
 }
 
 fn err(field: impl Into<String>, reason: impl Into<String>) -> WireError {
@@ -318,6 +336,7 @@ impl JobSpec {
             }
         }
         self.validate_budget()?;
+        self.hyperparameters.validate().map_err(|e| err(format!("hyperparameters.{}", e.path), e.reason))?;
         let planned = self.planned_env_steps();
         if planned.total > MAX_PLANNED_ENV_STEPS {
             return Err(err(
@@ -384,7 +403,8 @@ impl JobSpec {
         let mut p = PlannedSteps::default();
         if self.runs(Stage::Skills) {
             let maml = self.variants.len() as u64 * u64::from(b.meta_iterations) * b.maml_iteration_env_steps();
-            let pretrain = b.effective_pretrain_iterations() * u64::from(b.pretrain_episodes_per_update) * ep;
+            let batch = self.hyperparameters.skill_ppo.batch_env_steps;
+            let pretrain = b.effective_pretrain_iterations(batch) * b.pretrain_batch_env_steps(batch);
             p.skills = skills * (maml + pretrain);
         }
         let fine_tune = u64::from(b.meta_test_updates) * u64::from(b.meta_test_episodes_per_update) * ep;
@@ -547,6 +567,11 @@ impl TryFrom<&pb::JobSpec> for JobSpec {
                 contact_cost_weight: r.contact_cost_weight,
                 survive_bonus: r.survive_bonus,
             }),
+            hyperparameters: match &m.hyperparameters {
+                None => Hyperparameters::default(),
+                Some(st) => Hyperparameters::from_patch(&crate::convert::struct_to_json(st))
+                    .map_err(|e| err(format!("hyperparameters.{}", e.path).trim_end_matches('.'), e.reason))?,
+            },
         };
         spec.validate()?;
         Ok(spec)
@@ -577,6 +602,9 @@ impl From<&JobSpec> for pb::JobSpec {
                 contact_cost_weight: s.skill_reward.contact_cost_weight,
                 survive_bonus: s.skill_reward.survive_bonus,
             }),
+            hyperparameters: Some(crate::convert::json_to_struct(
+                &serde_json::to_value(&s.hyperparameters).expect("plain data serialises"),
+            )),
         }
     }
 }
@@ -618,6 +646,7 @@ mod tests {
             },
             training_distribution: TrainingDistribution::default(),
             skill_reward: SkillRewardOptions::default(),
+            hyperparameters: Hyperparameters::default(),
         }
     }
 
@@ -632,7 +661,7 @@ mod tests {
             let json = serde_json::to_string(&spec).unwrap();
             assert_eq!(JobSpec::from_json(&json).unwrap(), spec);
         }
-        // A spec without the field (every job file before it existed) means no extra terms.
+        // A spec without the field means the default terms (the authors' rllab terms).
         let mut value = serde_json::to_value(tiny()).unwrap();
         value.as_object_mut().unwrap().remove("skill_reward");
         assert_eq!(JobSpec::from_json(&value.to_string()).unwrap().skill_reward, SkillRewardOptions::default());
@@ -645,7 +674,9 @@ mod tests {
     fn pretrain_matches_the_maml_sample_budget() {
         let b = tiny().budget;
         // 2 iterations x 2 configs x (2 + 3) trajectories = 20 episodes, 2 per update.
-        assert_eq!(b.effective_pretrain_iterations(), 10);
+        assert_eq!(b.effective_pretrain_iterations(0), 10);
+        // In env steps: 20 episodes x 10 steps over batches of 30.
+        assert_eq!(b.effective_pretrain_iterations(30), 7);
         let p = tiny().planned_env_steps();
         // Per skill: 2 variants x 2 x 100 steps of MAML + 10 x 2 x 10 of pre-training.
         assert_eq!(p.skills, 4 * (2 * 2 * 100 + 200));

@@ -1,0 +1,350 @@
+//! `metahrl bench learn`: does the learning core learn to walk? Trains a skill from scratch for
+//! a fixed budget of env steps, by PPO and by MAML, under a job's reward, distribution and
+//! hyperparameters, and reports what a reader of a PPO run looks at: the evaluation velocity
+//! of the final policy along and across its direction (50 episodes), the training return's
+//! peak and end, and the first and last tenths of approx_kl, clip fraction and entropy.
+//!
+//! Tenths: the updates of a run split into ten contiguous groups; a tenth's figure is the mean
+//! of its updates. "Peak return" is the best tenth, "final return" the last one, so neither is
+//! one lucky batch.
+
+use std::time::Instant;
+
+use metahrl_actor::eval::{SkillEval, evaluate_skill};
+use metahrl_core::config::TrainingDistribution;
+use metahrl_core::layout::{ACT_DIM, SKILL_OBS_DIM};
+use metahrl_core::policy::Head;
+use metahrl_core::rng::{Rng, derive_seed};
+use metahrl_core::task::{PolicyBundle, SkillRewardOptions, TaskKind};
+use metahrl_core::{EnvConfig, SkillDirection};
+use metahrl_learner::{Maml, MamlConfig, Ppo, PpoConfig};
+use serde::Serialize;
+
+use crate::ant::{AntEnv, LocalSampler};
+
+#[derive(Debug, thiserror::Error)]
+#[error("bench learn: {0}")]
+pub struct LearnError(String);
+
+fn err(e: impl std::fmt::Display) -> LearnError {
+    LearnError(e.to_string())
+}
+
+/// What is trained, where, and how it is judged.
+#[derive(Debug, Clone)]
+pub struct LearnSetup {
+    pub skill: SkillDirection,
+    pub reward: SkillRewardOptions,
+    /// A new configuration from this distribution every episode; None: the nominal ant.
+    pub distribution: Option<TrainingDistribution>,
+    pub episode_length: u32,
+    pub seed: u64,
+    pub eval_episodes: u32,
+    pub threads: usize,
+}
+
+impl LearnSetup {
+    fn config(&self, seed: u64) -> EnvConfig {
+        match &self.distribution {
+            Some(d) => d.sample(&mut Rng::new(seed)),
+            None => EnvConfig::default(),
+        }
+    }
+
+    fn env(&self, seed: u64) -> AntEnv {
+        AntEnv {
+            config: self.config(seed),
+            kind: TaskKind::Skill { direction: self.skill, reward: self.reward },
+            max_episode_steps: self.episode_length,
+        }
+    }
+
+    /// The final policy's evaluation: configurations and noise from a stream training never used.
+    fn evaluate(&self, bundle: &PolicyBundle, deterministic: bool) -> Result<SkillEval, LearnError> {
+        let eval_seed = derive_seed(self.seed, &[0xe7a1]);
+        evaluate_skill(
+            bundle,
+            self.skill,
+            self.reward,
+            |e| self.config(derive_seed(eval_seed, &[1, e])),
+            self.eval_episodes,
+            self.episode_length,
+            eval_seed,
+            deterministic,
+        )
+        .map_err(err)
+    }
+}
+
+/// One row of a training curve: the update's metrics by name.
+#[derive(Debug, Clone, Serialize)]
+pub struct CurveRow {
+    pub iteration: u64,
+    pub env_steps: u64,
+    pub metrics: Vec<(String, f64)>,
+}
+
+/// Tenths of a metric over a run's updates (NaN where a tenth has no value).
+fn tenths(rows: &[CurveRow], key: &str) -> Vec<f64> {
+    let vals: Vec<Option<f64>> =
+        rows.iter().map(|r| r.metrics.iter().find(|(k, _)| k == key).map(|&(_, v)| v)).collect();
+    let n = vals.len();
+    (0..10)
+        .map(|t| {
+            let (a, b) = (t * n / 10, ((t + 1) * n / 10).max(t * n / 10 + 1).min(n));
+            let xs: Vec<f64> = vals.get(a..b).unwrap_or(&[]).iter().flatten().copied().collect();
+            if xs.is_empty() { f64::NAN } else { xs.iter().sum::<f64>() / xs.len() as f64 }
+        })
+        .collect()
+}
+
+fn max_finite(v: &[f64]) -> f64 {
+    v.iter().copied().filter(|x| x.is_finite()).fold(f64::NAN, f64::max)
+}
+
+/// The tenth-figures every report carries, from a run's curve.
+#[derive(Debug, Clone, Serialize)]
+pub struct Tenths {
+    pub return_tenths: Vec<f64>,
+    pub peak_return: f64,
+    pub final_return: f64,
+    pub approx_kl_first_tenth: f64,
+    pub approx_kl_last_tenth: f64,
+    pub approx_kl_max_tenth: f64,
+    pub clip_frac_first_tenth: f64,
+    pub clip_frac_last_tenth: f64,
+    pub entropy_first_tenth: f64,
+    pub entropy_last_tenth: f64,
+    pub episode_length_first_tenth: f64,
+    pub episode_length_last_tenth: f64,
+}
+
+impl Tenths {
+    fn of(rows: &[CurveRow], ret: &str, kl: &str, clip: &str, ent: &str, len: &str) -> Tenths {
+        let r = tenths(rows, ret);
+        let k = tenths(rows, kl);
+        let c = tenths(rows, clip);
+        let e = tenths(rows, ent);
+        let l = tenths(rows, len);
+        Tenths {
+            peak_return: max_finite(&r),
+            final_return: r[9],
+            approx_kl_first_tenth: k[0],
+            approx_kl_last_tenth: k[9],
+            approx_kl_max_tenth: max_finite(&k),
+            clip_frac_first_tenth: c[0],
+            clip_frac_last_tenth: c[9],
+            entropy_first_tenth: e[0],
+            entropy_last_tenth: e[9],
+            episode_length_first_tenth: l[0],
+            episode_length_last_tenth: l[9],
+            return_tenths: r,
+        }
+    }
+}
+
+/// A PPO run's report.
+#[derive(Debug, Clone, Serialize)]
+pub struct PpoLearn {
+    pub eval_forward_velocity_m_s: f64,
+    pub eval_perp_velocity_m_s: f64,
+    pub eval: SkillEval,
+    pub eval_deterministic: SkillEval,
+    #[serde(flatten)]
+    pub tenths: Tenths,
+    pub explained_variance_last_tenth: f64,
+    pub updates: u64,
+    pub env_steps: u64,
+    pub wall_s: f64,
+    pub config: PpoConfig,
+    #[serde(skip)]
+    pub policy: Option<PolicyBundle>,
+    #[serde(skip)]
+    pub curve: Vec<CurveRow>,
+}
+
+/// Trains PPO from scratch for at least `env_steps` env steps, then evaluates.
+pub fn train_ppo(
+    setup: &LearnSetup,
+    mut cfg: PpoConfig,
+    env_steps: u64,
+    mut on_update: impl FnMut(&CurveRow),
+) -> Result<PpoLearn, LearnError> {
+    let started = Instant::now();
+    cfg.seed = setup.seed;
+    let batch = cfg.rollouts_per_update as u64 * u64::from(setup.episode_length);
+    if cfg.total_updates == 0 {
+        cfg.total_updates = env_steps.div_ceil(batch.max(1));
+    }
+    let mut ppo = Ppo::<f32>::new(cfg.clone(), SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM }).map_err(err)?;
+    let mut sampler = LocalSampler::new(setup.threads);
+    let envs = |seed: u64| setup.env(seed);
+    let mut curve = Vec::new();
+    while sampler.env_steps < env_steps {
+        let m = ppo.step(&mut sampler, &envs).map_err(err)?;
+        let row = CurveRow {
+            iteration: ppo.iteration,
+            env_steps: sampler.env_steps,
+            metrics: m.named().into_iter().map(|(k, v)| (k.to_owned(), v)).collect(),
+        };
+        on_update(&row);
+        curve.push(row);
+    }
+    let bundle = ppo.bundle();
+    let eval = setup.evaluate(&bundle, false)?;
+    let eval_deterministic = setup.evaluate(&bundle, true)?;
+    let t = Tenths::of(
+        &curve,
+        "charts/episodic_return",
+        "losses/approx_kl",
+        "losses/clip_frac",
+        "losses/entropy",
+        "charts/episodic_length",
+    );
+    Ok(PpoLearn {
+        eval_forward_velocity_m_s: eval.forward_velocity_m_s,
+        eval_perp_velocity_m_s: eval.perp_velocity_m_s,
+        eval,
+        eval_deterministic,
+        tenths: t,
+        explained_variance_last_tenth: tenths(&curve, "losses/explained_variance")[9],
+        updates: ppo.iteration,
+        env_steps: sampler.env_steps,
+        wall_s: started.elapsed().as_secs_f64(),
+        config: cfg,
+        policy: Some(bundle),
+        curve,
+    })
+}
+
+/// A MAML run's report.
+#[derive(Debug, Clone, Serialize)]
+pub struct MamlLearn {
+    /// The meta-learned initialisation, evaluated as it is.
+    pub eval_forward_velocity_before_adaptation_m_s: f64,
+    /// After the inner step (the job's meta-test rule) on each evaluation configuration.
+    pub eval_forward_velocity_after_adaptation_m_s: f64,
+    pub eval_perp_velocity_after_adaptation_m_s: f64,
+    pub eval_before: SkillEval,
+    pub eval_after: SkillEval,
+    pub pre_adaptation_return_first_tenth: f64,
+    pub pre_adaptation_return_last_tenth: f64,
+    pub post_adaptation_return_first_tenth: f64,
+    pub post_adaptation_return_last_tenth: f64,
+    pub approx_kl_first_tenth: f64,
+    pub approx_kl_last_tenth: f64,
+    pub approx_kl_max_tenth: f64,
+    pub clip_frac_last_tenth: f64,
+    pub log_std_last_tenth: f64,
+    pub iterations: u64,
+    pub env_steps: u64,
+    pub wall_s: f64,
+    pub config: MamlConfig,
+    #[serde(skip)]
+    pub curve: Vec<CurveRow>,
+}
+
+/// Meta-trains MAML from scratch for at least `env_steps`, then evaluates the initialisation
+/// before and after one adaptation (`meta_test_cfg` on `adapt_configs` fresh configurations).
+pub fn train_maml(
+    setup: &LearnSetup,
+    mut cfg: MamlConfig,
+    env_steps: u64,
+    meta_test_cfg: metahrl_learner::MetaTestConfig,
+    adapt_configs: u32,
+    mut on_update: impl FnMut(&CurveRow),
+) -> Result<MamlLearn, LearnError> {
+    let started = Instant::now();
+    cfg.seed = setup.seed;
+    let mut maml = Maml::<f32>::new(cfg.clone(), SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM }).map_err(err)?;
+    let mut sampler = LocalSampler::new(setup.threads);
+    let envs = |seed: u64| setup.env(seed);
+    let mut curve = Vec::new();
+    while sampler.env_steps < env_steps {
+        let m = maml.step(&mut sampler, &envs).map_err(err)?;
+        let row = CurveRow {
+            iteration: maml.iteration,
+            env_steps: sampler.env_steps,
+            metrics: m.named().into_iter().map(|(k, v)| (k.to_owned(), v)).collect(),
+        };
+        on_update(&row);
+        curve.push(row);
+    }
+    let init = maml.bundle();
+    let eval_before = setup.evaluate(&init, false)?;
+    // Adapt on `adapt_configs` evaluation configurations and pool their evaluations.
+    let eval_seed = derive_seed(setup.seed, &[0xada9]);
+    let per = (setup.eval_episodes / adapt_configs.max(1)).max(1);
+    let mut evals = Vec::new();
+    for c in 0..u64::from(adapt_configs.max(1)) {
+        let config = setup.config(derive_seed(eval_seed, &[1, c]));
+        let env = AntEnv {
+            config,
+            kind: TaskKind::Skill { direction: setup.skill, reward: setup.reward },
+            max_episode_steps: setup.episode_length,
+        };
+        let mt = metahrl_learner::MetaTestConfig {
+            seed: derive_seed(eval_seed, &[2, c]),
+            eval_length: metahrl_core::task::RolloutLength::Episodes(1),
+            ..meta_test_cfg.clone()
+        };
+        let report = metahrl_learner::meta_test(&mut sampler, &env, &init, &mt).map_err(err)?;
+        let e = evaluate_skill(
+            &report.policy,
+            setup.skill,
+            setup.reward,
+            |_| config,
+            per,
+            setup.episode_length,
+            derive_seed(eval_seed, &[3, c]),
+            false,
+        )
+        .map_err(err)?;
+        evals.push(e);
+    }
+    let eval_after = pool_evals(&evals);
+    let pre = tenths(&curve, "charts/pre_adaptation_return");
+    let post = tenths(&curve, "charts/post_adaptation_return");
+    let kl = tenths(&curve, "losses/approx_kl");
+    Ok(MamlLearn {
+        eval_forward_velocity_before_adaptation_m_s: eval_before.forward_velocity_m_s,
+        eval_forward_velocity_after_adaptation_m_s: eval_after.forward_velocity_m_s,
+        eval_perp_velocity_after_adaptation_m_s: eval_after.perp_velocity_m_s,
+        eval_before,
+        eval_after,
+        pre_adaptation_return_first_tenth: pre[0],
+        pre_adaptation_return_last_tenth: pre[9],
+        post_adaptation_return_first_tenth: post[0],
+        post_adaptation_return_last_tenth: post[9],
+        approx_kl_first_tenth: kl[0],
+        approx_kl_last_tenth: kl[9],
+        approx_kl_max_tenth: max_finite(&kl),
+        clip_frac_last_tenth: tenths(&curve, "losses/clip_frac")[9],
+        log_std_last_tenth: tenths(&curve, "charts/log_std_mean")[9],
+        iterations: maml.iteration,
+        env_steps: sampler.env_steps,
+        wall_s: started.elapsed().as_secs_f64(),
+        config: cfg,
+        curve,
+    })
+}
+
+/// Step-weighted pooling of evaluations of equal episode counts.
+fn pool_evals(evals: &[SkillEval]) -> SkillEval {
+    let n = evals.len().max(1) as f64;
+    let avg = |f: fn(&SkillEval) -> f64| evals.iter().map(f).sum::<f64>() / n;
+    let mean = avg(|e| e.return_mean);
+    // Pooled std: within-config variance plus the spread of the config means.
+    let var =
+        avg(|e| e.return_std * e.return_std) + evals.iter().map(|e| (e.return_mean - mean).powi(2)).sum::<f64>() / n;
+    SkillEval {
+        episodes: evals.iter().map(|e| e.episodes).sum(),
+        forward_velocity_m_s: avg(|e| e.forward_velocity_m_s),
+        perp_velocity_m_s: avg(|e| e.perp_velocity_m_s),
+        perp_drift_m_s: avg(|e| e.perp_drift_m_s),
+        return_mean: mean,
+        return_std: var.sqrt(),
+        episode_length_mean: avg(|e| e.episode_length_mean),
+        time_limit_fraction: avg(|e| e.time_limit_fraction),
+    }
+}
