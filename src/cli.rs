@@ -310,12 +310,13 @@ pub struct EpisodesArgs {
     pub preset: Option<String>,
     #[arg(long, default_value_t = 50)]
     pub episodes: u32,
-    /// The episode's time limit.
-    #[arg(long, default_value_t = 200)]
+    /// The episode's time limit (skills train on 1,000-step episodes).
+    #[arg(long, default_value_t = 1000)]
     pub steps: u32,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// A job (preset name or file) whose `skill_reward` to pay; absent: the velocity reward alone.
+    /// A job (preset name or file) whose `skill_reward` to pay; absent: the default (the
+    /// authors' rllab terms).
     #[arg(long)]
     pub job: Option<String>,
 }
@@ -559,32 +560,6 @@ fn patched<T: serde::Serialize + serde::de::DeserializeOwned>(base: &T, patch: O
     serde_json::from_value(v).with_context(|| flag.to_owned())
 }
 
-fn write_curve(path: &std::path::Path, rows: &[metahrl_coordinator::bench_learn::CurveRow]) -> Result<()> {
-    use std::fmt::Write as _;
-    let mut keys: Vec<String> = Vec::new();
-    for r in rows {
-        for (k, _) in &r.metrics {
-            if !keys.contains(k) {
-                keys.push(k.clone());
-            }
-        }
-    }
-    let mut out = format!("iteration,env_steps,{}\n", keys.join(","));
-    for r in rows {
-        let _ = write!(out, "{},{}", r.iteration, r.env_steps);
-        for k in &keys {
-            match r.metrics.iter().find(|(n, _)| n == k) {
-                Some((_, v)) => {
-                    let _ = write!(out, ",{v}");
-                }
-                None => out.push(','),
-            }
-        }
-        out.push('\n');
-    }
-    std::fs::write(path, out).with_context(|| format!("writing {}", path.display()))
-}
-
 fn with_suffix(prefix: &std::path::Path, suffix: &str) -> PathBuf {
     let mut s = prefix.as_os_str().to_owned();
     s.push(suffix);
@@ -662,7 +637,9 @@ fn bench_learn(a: &LearnBenchArgs) -> Result<()> {
         let r = train_ppo(&setup, ppo_cfg.clone(), a.ppo_env_steps, progress("ppo"))?;
         let tag = if s == skill { String::new() } else { format!("-{}", s.name()) };
         if let Some(p) = &a.curve {
-            write_curve(&with_suffix(p, &format!("{tag}-ppo.csv")), &r.curve)?;
+            let path = with_suffix(p, &format!("{tag}-ppo.csv"));
+            metahrl_coordinator::bench_learn::write_curve(&path, &r.curve)
+                .with_context(|| format!("writing {}", path.display()))?;
         }
         if let (Some(p), Some(b)) = (&a.policy_out, &r.policy) {
             metahrl_coordinator::policy_file::save(&with_suffix(p, &format!("{tag}-ppo.safetensors")), b)?;
@@ -700,10 +677,13 @@ fn bench_learn(a: &LearnBenchArgs) -> Result<()> {
         };
         let r = train_maml(&setup, maml_cfg, a.maml_env_steps, mt, a.adapt_configs, progress("maml"))?;
         if let Some(p) = &a.curve {
-            write_curve(&with_suffix(p, "-maml.csv"), &r.curve)?;
+            let path = with_suffix(p, "-maml.csv");
+            metahrl_coordinator::bench_learn::write_curve(&path, &r.curve)
+                .with_context(|| format!("writing {}", path.display()))?;
         }
         out.insert("maml".into(), serde_json::to_value(&r)?);
     }
+    out.insert("targets".into(), metahrl_coordinator::bench_learn::targets(&out).into());
     println!("{}", serde_json::Value::Object(out));
     Ok(())
 }

@@ -220,13 +220,16 @@ pub fn train_ppo(
 /// A MAML run's report.
 #[derive(Debug, Clone, Serialize)]
 pub struct MamlLearn {
-    /// The meta-learned initialisation, evaluated as it is.
+    /// The meta-learned initialisation, evaluated as it is on the same configurations and
+    /// with the same episode seeds as after adaptation (a paired comparison).
     pub eval_forward_velocity_before_adaptation_m_s: f64,
-    /// After the inner step (the job's meta-test rule) on each evaluation configuration.
+    /// After the inner step (Algorithm 1's alpha and K) on each evaluation configuration.
     pub eval_forward_velocity_after_adaptation_m_s: f64,
     pub eval_perp_velocity_after_adaptation_m_s: f64,
     pub eval_before: SkillEval,
     pub eval_after: SkillEval,
+    /// psi on `eval_episodes` configurations of their own, one episode each (as PPO's).
+    pub eval_init: SkillEval,
     pub pre_adaptation_return_first_tenth: f64,
     pub pre_adaptation_return_last_tenth: f64,
     pub post_adaptation_return_first_tenth: f64,
@@ -240,6 +243,8 @@ pub struct MamlLearn {
     pub env_steps: u64,
     pub wall_s: f64,
     pub config: MamlConfig,
+    #[serde(skip)]
+    pub policy: Option<PolicyBundle>,
     #[serde(skip)]
     pub curve: Vec<CurveRow>,
 }
@@ -271,11 +276,11 @@ pub fn train_maml(
         curve.push(row);
     }
     let init = maml.bundle();
-    let eval_before = setup.evaluate(&init, false)?;
+    let eval_init = setup.evaluate(&init, false)?;
     // Adapt on `adapt_configs` evaluation configurations and pool their evaluations.
     let eval_seed = derive_seed(setup.seed, &[0xada9]);
     let per = (setup.eval_episodes / adapt_configs.max(1)).max(1);
-    let mut evals = Vec::new();
+    let (mut befores, mut evals) = (Vec::new(), Vec::new());
     for c in 0..u64::from(adapt_configs.max(1)) {
         let config = setup.config(derive_seed(eval_seed, &[1, c]));
         let env = AntEnv {
@@ -289,19 +294,15 @@ pub fn train_maml(
             ..meta_test_cfg.clone()
         };
         let report = metahrl_learner::meta_test(&mut sampler, &env, &init, &mt).map_err(err)?;
-        let e = evaluate_skill(
-            &report.policy,
-            setup.skill,
-            setup.reward,
-            |_| config,
-            per,
-            setup.episode_length,
-            derive_seed(eval_seed, &[3, c]),
-            false,
-        )
-        .map_err(err)?;
-        evals.push(e);
+        let eval = |bundle: &PolicyBundle| {
+            let seed = derive_seed(eval_seed, &[3, c]);
+            evaluate_skill(bundle, setup.skill, setup.reward, |_| config, per, setup.episode_length, seed, false)
+                .map_err(err)
+        };
+        befores.push(eval(&init)?);
+        evals.push(eval(&report.policy)?);
     }
+    let eval_before = pool_evals(&befores);
     let eval_after = pool_evals(&evals);
     let pre = tenths(&curve, "charts/pre_adaptation_return");
     let post = tenths(&curve, "charts/post_adaptation_return");
@@ -312,6 +313,7 @@ pub fn train_maml(
         eval_perp_velocity_after_adaptation_m_s: eval_after.perp_velocity_m_s,
         eval_before,
         eval_after,
+        eval_init,
         pre_adaptation_return_first_tenth: pre[0],
         pre_adaptation_return_last_tenth: pre[9],
         post_adaptation_return_first_tenth: post[0],
@@ -325,6 +327,7 @@ pub fn train_maml(
         env_steps: sampler.env_steps,
         wall_s: started.elapsed().as_secs_f64(),
         config: cfg,
+        policy: Some(init),
         curve,
     })
 }
@@ -347,4 +350,64 @@ fn pool_evals(evals: &[SkillEval]) -> SkillEval {
         episode_length_mean: avg(|e| e.episode_length_mean),
         time_limit_fraction: avg(|e| e.time_limit_fraction),
     }
+}
+
+/// Writes a run's per-update metrics as CSV (`iteration,env_steps,<metric>...`).
+pub fn write_curve(path: &std::path::Path, rows: &[CurveRow]) -> std::io::Result<()> {
+    use std::fmt::Write as _;
+    let mut keys: Vec<String> = Vec::new();
+    for r in rows {
+        for (k, _) in &r.metrics {
+            if !keys.contains(k) {
+                keys.push(k.clone());
+            }
+        }
+    }
+    let mut out = format!("iteration,env_steps,{}\n", keys.join(","));
+    for r in rows {
+        let _ = write!(out, "{},{}", r.iteration, r.env_steps);
+        for k in &keys {
+            match r.metrics.iter().find(|(n, _)| n == k) {
+                Some((_, v)) => {
+                    let _ = write!(out, ",{v}");
+                }
+                None => out.push(','),
+            }
+        }
+        out.push('\n');
+    }
+    std::fs::write(path, out)
+}
+
+/// The learning issue's targets, read off a report (keys absent when their run was not made).
+pub fn targets(out: &serde_json::Map<String, serde_json::Value>) -> serde_json::Map<String, serde_json::Value> {
+    let f = |run: &str, k: &str| out.get(run).and_then(|r| r.get(k)).and_then(serde_json::Value::as_f64);
+    let mut t = serde_json::Map::new();
+    if let (Some(v), Some(fin), Some(peak), Some(kl)) = (
+        f("ppo", "eval_forward_velocity_m_s"),
+        f("ppo", "final_return"),
+        f("ppo", "peak_return"),
+        f("ppo", "approx_kl_max_tenth"),
+    ) {
+        t.insert("ppo_forward_velocity_at_least_1".into(), (v >= 1.0).into());
+        t.insert("ppo_final_return_at_least_0.9_of_peak".into(), (fin >= 0.9 * peak).into());
+        t.insert("ppo_approx_kl_at_most_0.05_every_tenth".into(), (kl <= 0.05).into());
+    }
+    if let (Some(v), Some(pre), Some(post)) = (
+        f("maml", "eval_forward_velocity_after_adaptation_m_s"),
+        f("maml", "pre_adaptation_return_last_tenth"),
+        f("maml", "post_adaptation_return_last_tenth"),
+    ) {
+        t.insert("maml_forward_velocity_after_adaptation_at_least_1".into(), (v >= 1.0).into());
+        t.insert("maml_post_above_pre_adaptation_last_tenth".into(), (post > pre).into());
+    }
+    if let Some(skills) = out.get("skills").and_then(serde_json::Value::as_object) {
+        let ok = skills.values().all(|s| {
+            let v = s.get("forward_velocity_m_s").and_then(serde_json::Value::as_f64).unwrap_or(0.0);
+            let p = s.get("perp_velocity_m_s").and_then(serde_json::Value::as_f64).unwrap_or(f64::INFINITY);
+            v >= 1.0 && p <= 0.2 * v
+        });
+        t.insert("all_skills_at_least_1_with_perp_at_most_0.2_of_it".into(), ok.into());
+    }
+    t
 }

@@ -411,8 +411,8 @@ mod tests {
         assert_eq!(quick.table1_presets.len(), 3);
         assert_eq!(quick.table2_presets.len(), 3);
         // The description states the plan; keep the two in step.
-        assert_eq!(quick.planned_env_steps().total, 6_379_200);
-        assert!(quick.description.contains("6.38M"));
+        assert_eq!(quick.planned_env_steps().total, 11_352_000);
+        assert!(quick.description.contains("11.35M"));
         let paper = builtin_preset("paper").unwrap();
         let p = paper.planned_env_steps();
         assert_eq!(p.skills, 4_800_000_000);

@@ -103,6 +103,17 @@ async fn invalid_specs_are_refused_by_field_and_nothing_is_created() {
     let mut m = base.clone();
     m.stages = vec!["evaluate".into()];
     cases.push((pb::SubmitJobRequest { spec: Some(m), preset: String::new() }, "stages"));
+    // Hyperparameters arrive as a google.protobuf.Struct (a JSON object through grpcurl).
+    let hyper = |v: serde_json::Value| {
+        let mut m = base.clone();
+        m.hyperparameters = Some(metahrl_proto::convert::json_to_struct(&v));
+        pb::SubmitJobRequest { spec: Some(m), preset: String::new() }
+    };
+    cases.push((hyper(serde_json::json!({"skill_ppo": {"adam": {"lr": -1.0}}})), "hyperparameters.skill_ppo.adam.lr"));
+    cases.push((hyper(serde_json::json!({"skill_ppo": {"target_kll": 0.02}})), "hyperparameters.skill_ppo.target_kll"));
+    cases.push((hyper(serde_json::json!({"maml": {"outer_steps": 0}})), "hyperparameters.maml.outer_steps"));
+    cases.push((hyper(serde_json::json!({"master_ppo": {"seed": 3}})), "hyperparameters.master_ppo.seed"));
+    cases.push((hyper(serde_json::json!({"meta_test": {"gamma": 2.0}})), "hyperparameters.meta_test.gamma"));
     cases.push((pb::SubmitJobRequest { spec: None, preset: "huge".into() }, "preset"));
     cases.push((pb::SubmitJobRequest { spec: Some(base.clone()), preset: "quick".into() }, "preset"));
     cases.push((pb::SubmitJobRequest { spec: None, preset: String::new() }, "spec"));

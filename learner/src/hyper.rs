@@ -19,8 +19,9 @@ use crate::error::{LearnerError, Result};
 use crate::maml::{MamlConfig, MetaTestConfig};
 use crate::ppo::{AdvantageNorm, LrSchedule, PpoConfig, WeightInit};
 
-/// The learning hyperparameters of a job.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+/// The learning hyperparameters of a job. Serialised, each section leaves out the fields the
+/// trainer sets ([`TRAINER_OWNED`]): what a report shows is what the job decided.
+#[derive(Debug, Clone, PartialEq)]
 pub struct Hyperparameters {
     /// PPO of the skills' pre-trained baseline (and of `metahrl bench learn`).
     pub skill_ppo: PpoConfig,
@@ -52,6 +53,21 @@ pub fn default_skill_ppo() -> PpoConfig {
     }
 }
 
+/// MAML's outer loop. The spec's 5 full-batch steps at 5e-4 hardly move psi in a budget of
+/// millions of env steps (log-std still 0 after 200 iterations); ProMP's outer lr 1e-3 and
+/// clip 0.3, ten epochs of five task-groups each (PPO's minibatches, over tasks), and a KL stop
+/// as the skills' PPO has. Measured in `docs/learning.md`.
+pub fn default_maml() -> MamlConfig {
+    MamlConfig {
+        outer_adam: crate::optim::AdamConfig { lr: 1e-3, ..crate::optim::AdamConfig::default() },
+        clip_coef: 0.3,
+        outer_steps: 10,
+        outer_minibatches: 5,
+        outer_target_kl: Some(0.02),
+        ..MamlConfig::default()
+    }
+}
+
 /// The master's PPO: the spec's settings (every 4 episodes, Adam 5e-4, gamma 0.995).
 pub fn default_master_ppo() -> PpoConfig {
     PpoConfig::default()
@@ -62,9 +78,36 @@ impl Default for Hyperparameters {
         Hyperparameters {
             skill_ppo: default_skill_ppo(),
             master_ppo: default_master_ppo(),
-            maml: MamlConfig::default(),
+            maml: default_maml(),
             meta_test: MetaTestConfig::default(),
         }
+    }
+}
+
+/// Per section, the fields the job's seed and budget decide, set by the trainer for each unit.
+pub const TRAINER_OWNED: [(&str, &[&str]); 4] = [
+    ("skill_ppo", &["seed", "rollouts_per_update", "rollout_length", "total_updates"]),
+    ("master_ppo", &["seed", "rollouts_per_update", "rollout_length", "total_updates"]),
+    ("maml", &["seed", "meta_batch", "inner_length", "outer_length", "inner_lr", "inner_steps", "order", "threads"]),
+    ("meta_test", &["seed", "updates", "lr", "length", "eval_length"]),
+];
+
+impl Serialize for Hyperparameters {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        let mut v = serde_json::json!({
+            "skill_ppo": self.skill_ppo,
+            "master_ppo": self.master_ppo,
+            "maml": self.maml,
+            "meta_test": self.meta_test,
+        });
+        for (section, fields) in TRAINER_OWNED {
+            if let Some(m) = v.get_mut(section).and_then(serde_json::Value::as_object_mut) {
+                for f in fields {
+                    m.remove(*f);
+                }
+            }
+        }
+        v.serialize(s)
     }
 }
 
@@ -97,7 +140,13 @@ impl Hyperparameters {
         if !patch.is_object() && !patch.is_null() {
             return Err(PatchError { path: String::new(), reason: "must be a JSON object".into() });
         }
-        let mut v = serde_json::to_value(Hyperparameters::default()).expect("plain data serialises");
+        let d = Hyperparameters::default();
+        let mut v = serde_json::json!({
+            "skill_ppo": d.skill_ppo,
+            "master_ppo": d.master_ppo,
+            "maml": d.maml,
+            "meta_test": d.meta_test,
+        });
         merge_json(&mut v, patch);
         let s: Strict = serde_path_to_error::deserialize(v).map_err(|e| PatchError {
             path: e.path().to_string().trim_start_matches('.').to_owned(),
@@ -181,9 +230,11 @@ mod tests {
         assert_eq!(h.skill_ppo.target_kl, default_skill_ppo().target_kl);
         assert_eq!(h.master_ppo, default_master_ppo());
         assert_eq!(Hyperparameters::from_patch(&json!({})).unwrap(), Hyperparameters::default());
-        // The resolved form round-trips.
+        // The resolved form round-trips, and shows only what a job decides.
         let v = serde_json::to_value(&h).unwrap();
-        assert_eq!(serde_json::from_value::<Hyperparameters>(v).unwrap(), h);
+        assert_eq!(serde_json::from_value::<Hyperparameters>(v.clone()).unwrap(), h);
+        assert!(v["skill_ppo"].get("seed").is_none() && v["maml"].get("meta_batch").is_none(), "{v}");
+        assert_eq!(v["skill_ppo"]["target_kl"], serde_json::json!(0.02));
     }
 
     #[test]

@@ -2,9 +2,10 @@
 //!
 //! Per meta-iteration: draw `meta_batch` env configs; for each, sample with psi, adapt
 //! `theta_{j+1} = theta_j - alpha * grad L_in(theta_j)` (`inner_steps` times, fresh samples with
-//! each `theta_j`), sample again with the adapted `theta_n`, then take `outer_steps` Adam steps on
-//! the mean over tasks of the PPO clipped surrogate of the post-adaptation samples, as a
-//! function of psi THROUGH the adaptation:
+//! each `theta_j`), sample again with the adapted `theta_n`, then take `outer_steps` epochs of
+//! Adam steps (each epoch over `outer_minibatches` shuffled groups of tasks, until the outer KL
+//! stop) on the mean over a group of the PPO clipped surrogate of the post-adaptation samples,
+//! as a function of psi THROUGH the adaptation:
 //!
 //! `d L_out(theta_n(psi)) / d psi = prod_j (I - alpha H_j) grad L_out(theta_n)`, evaluated from
 //! the last step back, `H_j` the Hessian of the inner loss at `theta_j` (second order), or with
@@ -83,9 +84,10 @@ pub struct MamlConfig {
     pub outer_adam: AdamConfig,
     /// Outer epochs per meta-iteration over the same post-adaptation samples (ProMP: 5 steps).
     pub outer_steps: usize,
-    /// Each outer epoch splits the meta-batch's tasks (shuffled) into this many groups and
-    /// takes one Adam step on each group's mean meta-gradient: more, cheaper, noisier steps,
-    /// as PPO's minibatches. 1: one full-batch step per epoch (MAML-RL, ProMP).
+    /// Each outer epoch splits the meta-batch's tasks (shuffled) into this many groups (at
+    /// most one per task) and takes one Adam step on each group's mean meta-gradient: more,
+    /// cheaper, noisier steps, as PPO's minibatches. 1: one full-batch step per epoch
+    /// (MAML-RL, ProMP).
     pub outer_minibatches: usize,
     /// Stop the outer steps once the mean over tasks of approx_kl (adapted policy against the
     /// one that sampled) exceeds this, measured before each step. None: never.
@@ -148,12 +150,6 @@ impl MamlConfig {
             ("outer_minibatches", self.outer_minibatches),
             ("threads", self.threads),
         ])?;
-        if self.outer_minibatches > self.meta_batch {
-            return Err(LearnerError::Config {
-                field: "outer_minibatches",
-                reason: format!("{} groups of {} tasks leave some empty", self.outer_minibatches, self.meta_batch),
-            });
-        }
         check_hidden(&self.hidden)?;
         check_non_negative(&[
             ("inner_lr", self.inner_lr),
@@ -605,7 +601,7 @@ impl<T: Scalar> Maml<T> {
         let mut steps_taken = 0;
         let mut order: Vec<usize> = (0..tasks.len()).collect();
         let mut shuffle = Rng::derived(seed, &[stream::MAML_OUTER_SHUFFLE, it]);
-        let group = tasks.len().div_ceil(self.cfg.outer_minibatches);
+        let group = tasks.len().div_ceil(self.cfg.outer_minibatches.min(tasks.len()).max(1));
         'epochs: for epoch in 0..self.cfg.outer_steps {
             if self.cfg.outer_minibatches > 1 {
                 shuffle.shuffle(&mut order);

@@ -1,7 +1,14 @@
 //! PPO (Schulman et al. 2017), CleanRL style: clipped surrogate, value loss, optional entropy
-//! bonus, epochs over shuffled minibatches, per-batch advantage normalisation, joint
-//! gradient-norm clipping, Adam. Serves the skill policies and the pre-trained baseline
-//! (Gaussian head) and the master (categorical over the four skills).
+//! bonus, epochs over shuffled minibatches, joint gradient-norm clipping, Adam. Serves the
+//! skill policies and the pre-trained baseline (Gaussian head) and the master (categorical
+//! over the four skills).
+//!
+//! What the best implementations add, each a [`PpoConfig`] field with a test of its behaviour
+//! (`tests/ppo_options.rs`): reward scaling by the running std of the discounted return (SB3's
+//! VecNormalize), advantage normalisation per batch or per minibatch, a target-KL stop (SB3's
+//! rule), a linear learning-rate schedule (CleanRL's `anneal_lr`), orthogonal initialisation,
+//! log-std bounds, and a batch given in env steps. Which are on for the skills, and why, is in
+//! [`crate::hyper`] and `docs/learning.md`.
 //!
 //! One [`Ppo::step`] = sample `rollouts_per_update` rollouts (a fresh env config each, drawn
 //! from the training distribution) + one [`Ppo::update`]. Every random choice is derived from

@@ -211,7 +211,10 @@ fn maml_outer_kl_stop_and_minibatches() {
         m.psi.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
     };
     assert_eq!(run(1), run(2));
-    let err = Maml::<f64>::new(MamlConfig { outer_minibatches: 7, ..maml_base() }, 2, Head::Gaussian { act_dim: 2 })
+    // More groups than tasks: one task per group.
+    let many = maml(MamlConfig { outer_minibatches: 50, ..maml_base() }).step(&mut s, &nav).unwrap();
+    assert_eq!(many.outer_steps, 24, "4 epochs x 6 single-task groups");
+    let err = Maml::<f64>::new(MamlConfig { outer_minibatches: 0, ..maml_base() }, 2, Head::Gaussian { act_dim: 2 })
         .unwrap_err();
     assert!(err.to_string().contains("outer_minibatches"), "{err}");
 }

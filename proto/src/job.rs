@@ -661,6 +661,17 @@ mod tests {
             let json = serde_json::to_string(&spec).unwrap();
             assert_eq!(JobSpec::from_json(&json).unwrap(), spec);
         }
+        // Hyperparameters: a partial object resolved over the defaults, and back whole, through
+        // the wire's Struct (whose numbers are all doubles: counts must come back as counts).
+        spec.hyperparameters = Hyperparameters::from_patch(
+            &serde_json::json!({"skill_ppo": {"adam": {"lr": 1e-3}, "update_epochs": 7}, "maml": {"outer_steps": 3}}),
+        )
+        .unwrap();
+        spec.validate().unwrap();
+        let back = JobSpec::try_from(&pb::JobSpec::from(&spec)).unwrap();
+        assert_eq!(back, spec);
+        assert_eq!(back.hyperparameters.skill_ppo.update_epochs, 7);
+        assert_eq!(JobSpec::from_json(&serde_json::to_string(&spec).unwrap()).unwrap(), spec);
         // A spec without the field means the default terms (the authors' rllab terms).
         let mut value = serde_json::to_value(tiny()).unwrap();
         value.as_object_mut().unwrap().remove("skill_reward");
