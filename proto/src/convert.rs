@@ -56,31 +56,6 @@ impl From<&EnvConfig> for pb::EnvConfig {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use metahrl_core::config::Preset;
-
-    #[test]
-    fn env_config_round_trips() {
-        for p in Preset::ALL {
-            let c = p.config();
-            assert_eq!(EnvConfig::try_from(&pb::EnvConfig::from(&c)).unwrap(), c);
-        }
-    }
-
-    #[test]
-    fn bad_env_config_names_the_field() {
-        let mut m = pb::EnvConfig::from(&EnvConfig::default());
-        m.ankle_scale.pop();
-        assert_eq!(EnvConfig::try_from(&m).unwrap_err().field, "ankle_scale");
-        let mut m = pb::EnvConfig::from(&EnvConfig::default());
-        m.friction[1] = -1.0;
-        let err = EnvConfig::try_from(&m).unwrap_err().within("env");
-        assert_eq!(err.field, "env.friction[1]");
-    }
-}
-
 /// A `google.protobuf.Struct` (what grpcurl makes of a JSON object) as JSON. Protobuf has one
 /// number type, so an integral number becomes a JSON integer: `10` must stay a valid count.
 pub fn struct_to_json(s: &prost_types::Struct) -> serde_json::Value {
@@ -129,4 +104,29 @@ fn json_to_value(v: &serde_json::Value) -> prost_types::Value {
         serde_json::Value::Object(_) => Kind::StructValue(json_to_struct(v)),
     };
     prost_types::Value { kind: Some(kind) }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use metahrl_core::config::Preset;
+
+    #[test]
+    fn env_config_round_trips() {
+        for p in Preset::ALL {
+            let c = p.config();
+            assert_eq!(EnvConfig::try_from(&pb::EnvConfig::from(&c)).unwrap(), c);
+        }
+    }
+
+    #[test]
+    fn bad_env_config_names_the_field() {
+        let mut m = pb::EnvConfig::from(&EnvConfig::default());
+        m.ankle_scale.pop();
+        assert_eq!(EnvConfig::try_from(&m).unwrap_err().field, "ankle_scale");
+        let mut m = pb::EnvConfig::from(&EnvConfig::default());
+        m.friction[1] = -1.0;
+        let err = EnvConfig::try_from(&m).unwrap_err().within("env");
+        assert_eq!(err.field, "env.friction[1]");
+    }
 }
