@@ -109,13 +109,39 @@ async fn grpcurl_lists_submits_and_gets_error_codes() {
     .await;
     assert!(by_name.ok && by_name.stdout.contains("job-000002"), "{}{}", by_name.stdout, by_name.stderr);
 
-    let bad = body.replace("\"k\": 4", "\"k\": -4");
+    let bad = body.replace("\"meta_batch\": 8", "\"meta_batch\": -8");
     assert_ne!(bad, body);
     let refused =
         run(&bin, s(&["-plaintext", "-H", &auth, "-d", "@", &addr, "metahrl.v1.Coordinator/SubmitJob"]), Some(bad))
             .await;
     assert!(!refused.ok);
-    assert!(refused.stderr.contains("InvalidArgument") && refused.stderr.contains("budget.k"), "{}", refused.stderr);
+    assert!(
+        refused.stderr.contains("InvalidArgument") && refused.stderr.contains("budget.meta_batch"),
+        "{}",
+        refused.stderr
+    );
+    // Hyperparameters travel as a JSON object (google.protobuf.Struct): a bad one is named by
+    // its path, a good partial one is accepted.
+    let with_hyper = |h: serde_json::Value| {
+        let mut v: serde_json::Value = serde_json::from_str(&body).expect("the example is JSON");
+        v["spec"]["hyperparameters"] = h;
+        v.to_string()
+    };
+    let bad = with_hyper(serde_json::json!({"skill_ppo": {"adam": {"lr": -1.0}}}));
+    let refused =
+        run(&bin, s(&["-plaintext", "-H", &auth, "-d", "@", &addr, "metahrl.v1.Coordinator/SubmitJob"]), Some(bad))
+            .await;
+    assert!(!refused.ok);
+    assert!(
+        refused.stderr.contains("InvalidArgument") && refused.stderr.contains("hyperparameters.skill_ppo.adam.lr"),
+        "{}",
+        refused.stderr
+    );
+    let good = with_hyper(serde_json::json!({"skill_ppo": {"target_kl": 0.01, "update_epochs": 5}}));
+    let accepted =
+        run(&bin, s(&["-plaintext", "-H", &auth, "-d", "@", &addr, "metahrl.v1.Coordinator/SubmitJob"]), Some(good))
+            .await;
+    assert!(accepted.ok && accepted.stdout.contains("\"update_epochs\": 5"), "{}{}", accepted.stdout, accepted.stderr);
 
     let anonymous = run(&bin, s(&["-plaintext", "-d", "{}", &addr, "metahrl.v1.Coordinator/ListJobs"]), None).await;
     assert!(!anonymous.ok);
