@@ -530,24 +530,6 @@ impl<T: Scalar> Maml<T> {
         self.bundle_with(&self.psi)
     }
 
-    fn log_std_range(&self) -> std::ops::Range<usize> {
-        match self.spec.head {
-            Head::Gaussian { act_dim } => self.psi.len() - act_dim..self.psi.len(),
-            Head::Categorical { .. } => 0..0,
-        }
-    }
-
-    fn clamp_log_std(&mut self) {
-        let r = self.log_std_range();
-        let (lo, hi) = (T::from_f64(self.cfg.log_std_bounds[0]), T::from_f64(self.cfg.log_std_bounds[1]));
-        self.psi[r].iter_mut().for_each(|x| *x = x.max(lo).min(hi));
-    }
-
-    fn log_std_mean(&self) -> f64 {
-        let r = self.log_std_range();
-        if r.is_empty() { 0.0 } else { self.psi[r.clone()].iter().map(|x| x.to_f64()).sum::<f64>() / r.len() as f64 }
-    }
-
     fn hvp_step(&self) -> f64 {
         self.cfg.hvp_step.unwrap_or_else(|| T::EPSILON.to_f64().cbrt())
     }
@@ -626,7 +608,7 @@ impl<T: Scalar> Maml<T> {
                     break 'epochs;
                 }
                 self.adam.update(&self.cfg.outer_adam, &mut self.psi, &g);
-                self.clamp_log_std();
+                crate::nn::clamp_log_std(&self.spec, &mut self.psi, self.cfg.log_std_bounds);
                 steps_taken += 1;
             }
         }
@@ -647,7 +629,7 @@ impl<T: Scalar> Maml<T> {
             approx_kl: last.approx_kl,
             clip_frac: last.clip_frac,
             outer_steps: steps_taken,
-            log_std_mean: self.log_std_mean(),
+            log_std_mean: crate::nn::log_std_mean(&self.spec, &self.psi),
             samples,
         };
         self.iteration += 1;

@@ -338,6 +338,28 @@ pub fn policy_backward<T: Scalar>(
 }
 
 /// Converts f32 weights to the compute type.
+/// Where a policy's state-independent log-std parameters sit in its flat vector (empty for a
+/// categorical head): the last `act_dim` values.
+pub fn log_std_range(spec: &PolicySpec, n_params: usize) -> std::ops::Range<usize> {
+    match spec.head {
+        Head::Gaussian { act_dim } => n_params - act_dim..n_params,
+        Head::Categorical { .. } => 0..0,
+    }
+}
+
+/// Keeps the log-std parameters inside `[lo, hi]`.
+pub fn clamp_log_std<T: Scalar>(spec: &PolicySpec, params: &mut [T], [lo, hi]: [f64; 2]) {
+    let r = log_std_range(spec, params.len());
+    let (lo, hi) = (T::from_f64(lo), T::from_f64(hi));
+    params[r].iter_mut().for_each(|x| *x = x.max(lo).min(hi));
+}
+
+/// The mean of the log-std parameters (0 for a categorical head).
+pub fn log_std_mean<T: Scalar>(spec: &PolicySpec, params: &[T]) -> f64 {
+    let r = log_std_range(spec, params.len());
+    if r.is_empty() { 0.0 } else { params[r.clone()].iter().map(|x| x.to_f64()).sum::<f64>() / r.len() as f64 }
+}
+
 pub fn to_scalar<T: Scalar>(v: &[f32]) -> Vec<T> {
     v.iter().map(|&x| T::from_f32(x)).collect()
 }

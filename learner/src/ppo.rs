@@ -615,7 +615,7 @@ impl<T: Scalar> Ppo<T> {
                 clip_grad_norm(&mut [&mut g_pi, &mut g_v], self.cfg.max_grad_norm);
                 self.adam_policy.update(&adam, &mut self.policy, &g_pi);
                 self.adam_critic.update(&adam, &mut self.critic, &g_v);
-                self.clamp_log_std();
+                crate::nn::clamp_log_std(&self.spec, &mut self.policy, self.cfg.log_std_bounds);
                 sum.policy += loss.policy;
                 sum.value += loss.value;
                 sum.entropy += loss.entropy;
@@ -640,29 +640,10 @@ impl<T: Scalar> Ppo<T> {
             learning_rate: lr,
             minibatch_steps: steps,
             stopped_early,
-            log_std_mean: self.log_std_mean(),
+            log_std_mean: crate::nn::log_std_mean(&self.spec, &self.policy),
             episodic_return: None,
             episodic_length: None,
         })
-    }
-
-    /// The Gaussian head's log-std parameters (empty for a categorical head).
-    fn log_std_range(&self) -> std::ops::Range<usize> {
-        match self.spec.head {
-            Head::Gaussian { act_dim } => self.policy.len() - act_dim..self.policy.len(),
-            Head::Categorical { .. } => 0..0,
-        }
-    }
-
-    fn clamp_log_std(&mut self) {
-        let r = self.log_std_range();
-        let (lo, hi) = (T::from_f64(self.cfg.log_std_bounds[0]), T::from_f64(self.cfg.log_std_bounds[1]));
-        self.policy[r].iter_mut().for_each(|x| *x = x.max(lo).min(hi));
-    }
-
-    fn log_std_mean(&self) -> f64 {
-        let r = self.log_std_range();
-        if r.is_empty() { 0.0 } else { self.policy[r.clone()].iter().map(|x| x.to_f64()).sum::<f64>() / r.len() as f64 }
     }
 
     /// `mean(r - 1 - log r)` of the current policy against the batch's sampling policy.
