@@ -681,6 +681,9 @@ fn bench_learn(a: &LearnBenchArgs) -> Result<()> {
             metahrl_coordinator::bench_learn::write_curve(&path, &r.curve)
                 .with_context(|| format!("writing {}", path.display()))?;
         }
+        if let (Some(p), Some(b)) = (&a.policy_out, &r.policy) {
+            metahrl_coordinator::policy_file::save(&with_suffix(p, "-maml.safetensors"), b)?;
+        }
         out.insert("maml".into(), serde_json::to_value(&r)?);
     }
     out.insert("targets".into(), metahrl_coordinator::bench_learn::targets(&out).into());
