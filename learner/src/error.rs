@@ -68,6 +68,23 @@ pub fn check_non_negative(fields: &[(&'static str, f64)]) -> Result<()> {
 }
 
 /// Config check: hidden layer sizes must all be positive.
+/// Log-std bounds are two finite numbers, low <= high, and the initial log-std lies inside.
+pub fn check_log_std([lo, hi]: [f64; 2], init: f64) -> Result<()> {
+    if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+        return Err(LearnerError::Config {
+            field: "log_std_bounds",
+            reason: "must be two finite numbers, low <= high".into(),
+        });
+    }
+    if !(init.is_finite() && (lo..=hi).contains(&init)) {
+        return Err(LearnerError::Config {
+            field: "init_log_std",
+            reason: "must be finite and inside log_std_bounds".into(),
+        });
+    }
+    Ok(())
+}
+
 pub fn check_hidden(hidden: &[usize]) -> Result<()> {
     if hidden.contains(&0) {
         return Err(LearnerError::Config { field: "hidden", reason: "layer sizes must be positive".into() });

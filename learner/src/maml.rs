@@ -34,7 +34,7 @@ use metahrl_core::trajectory::Trajectory;
 use serde::{Deserialize, Serialize};
 
 use crate::batch::{Batch, baseline_advantages, build_batch};
-use crate::error::{LearnerError, Result, check_counts, check_finite, check_hidden, check_non_negative};
+use crate::error::{LearnerError, Result, check_counts, check_finite, check_hidden, check_log_std, check_non_negative};
 use crate::nn::{PolicySpec, PolicyTape, policy_backward, policy_log_prob, to_f32, to_scalar};
 use crate::optim::{Adam, AdamConfig};
 use crate::ppo::mean;
@@ -176,13 +176,7 @@ impl MamlConfig {
         if self.gae_lambda > 1.0 {
             return bad("gae_lambda", "must be at most 1");
         }
-        let [lo, hi] = self.log_std_bounds;
-        if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
-            return bad("log_std_bounds", "must be two finite numbers, low <= high");
-        }
-        if !(self.init_log_std.is_finite() && (lo..=hi).contains(&self.init_log_std)) {
-            return bad("init_log_std", "must be finite and inside log_std_bounds");
-        }
+        check_log_std(self.log_std_bounds, self.init_log_std)?;
         self.outer_adam.validate().map_err(|e| match e {
             LearnerError::Config { field, reason } => LearnerError::Config {
                 field: match field {

@@ -24,7 +24,7 @@ use metahrl_core::trajectory::Trajectory;
 use serde::{Deserialize, Serialize};
 
 use crate::batch::{Batch, build_batch, critic_bootstrap, gae, normalize_advantages};
-use crate::error::{LearnerError, Result, check_counts, check_finite, check_hidden, check_non_negative};
+use crate::error::{LearnerError, Result, check_counts, check_finite, check_hidden, check_log_std, check_non_negative};
 use crate::nn::{MlpTape, PolicySpec, PolicyTape, mlp_backward, mlp_forward, policy_backward, policy_log_prob, to_f32};
 use crate::optim::{Adam, AdamConfig, clip_grad_norm};
 use crate::sampler::{EnvDistribution, RolloutRequest, Sampler, stream};
@@ -199,13 +199,7 @@ impl PpoConfig {
         {
             return bad("target_kl", "must be finite and positive (or null for no early stop)");
         }
-        let [lo, hi] = self.log_std_bounds;
-        if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
-            return bad("log_std_bounds", "must be two finite numbers, low <= high");
-        }
-        if !(self.init_log_std.is_finite() && (lo..=hi).contains(&self.init_log_std)) {
-            return bad("init_log_std", "must be finite and inside log_std_bounds");
-        }
+        check_log_std(self.log_std_bounds, self.init_log_std)?;
         self.adam.validate()?;
         Ok(())
     }
