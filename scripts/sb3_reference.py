@@ -45,8 +45,9 @@ MAX_STATE = 1e10  # ant.rs MAX_STATE (MuJoCo's mjMAXVAL)
 NOMINAL = {"friction": [1.0, 1.0], "torso_scale": 1.0, "ankle_scale": [1.0] * 4, "ctrl_range": 50.0}
 TRAINING_DIST = {"friction": (0.1, 0.8), "torso_scale": (0.75, 1.25), "ankle_scale": (0.75, 1.25),
                  "ctrl_range": 50.0}
-DEFAULT_BINARY = "/tmp/metahrl-ref"
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# The checkout's own build (`make build`); a copy elsewhere keeps a rebuild from changing a run.
+DEFAULT_BINARY = os.path.join(REPO, "target", "release", "metahrl")
 
 
 def log(*a):
@@ -550,7 +551,7 @@ def main():
     p.add_argument("--check", action="store_true", help="check the port (random and zero actions) and exit")
     p.add_argument("--check-episodes", type=int, default=20)
     p.add_argument("--binary", default=os.environ.get("METAHRL_BIN", DEFAULT_BINARY),
-                   help="the metahrl binary that prints the MJCF (default /tmp/metahrl-ref, $METAHRL_BIN)")
+                   help="the metahrl binary that prints the MJCF (default target/release/metahrl, $METAHRL_BIN)")
     p.add_argument("--ctrl-cost", type=float, default=0.005)
     p.add_argument("--contact-cost", type=float, default=0.0005)
     p.add_argument("--survive-bonus", type=float, default=0.05)
