@@ -498,6 +498,9 @@ pub enum Bench {
     /// fast the final policy walks (50-episode evaluation), with the run's KL, clip fraction,
     /// entropy and return by tenths.
     Learn(LearnBenchArgs),
+    /// Adaptation: a saved policy's paired evaluation before and after MAML's inner step on new
+    /// configurations, at each of several step sizes (a line search over alpha).
+    Adapt(AdaptBenchArgs),
 }
 
 #[derive(Args, Debug)]
@@ -571,11 +574,7 @@ fn bench_learn(a: &LearnBenchArgs) -> Result<()> {
     let job = load_job(&a.job)?;
     let skill = metahrl_core::SkillDirection::from_name(&a.skill)
         .ok_or_else(|| anyhow::anyhow!("--skill: expected +x, -x, +y or -y, got {:?}", a.skill))?;
-    let distribution = match a.config.as_str() {
-        "training" => Some(job.training_distribution),
-        "nominal" => None,
-        other => bail!("--config: expected training or nominal, got {other:?}"),
-    };
+    let distribution = learn_distribution(&job, &a.config)?;
     let (ppo, maml) = match a.method.as_str() {
         "ppo" => (true, false),
         "maml" => (false, true),
@@ -672,6 +671,7 @@ fn bench_learn(a: &LearnBenchArgs) -> Result<()> {
             length: metahrl_core::task::RolloutLength::Episodes(b.k),
             gamma: maml_cfg.gamma,
             gae_lambda: maml_cfg.gae_lambda,
+            baseline: maml_cfg.baseline,
             normalize_adv: maml_cfg.normalize_adv,
             ..job.hyperparameters.meta_test.clone()
         };
@@ -688,6 +688,125 @@ fn bench_learn(a: &LearnBenchArgs) -> Result<()> {
     }
     out.insert("targets".into(), metahrl_coordinator::bench_learn::targets(&out).into());
     println!("{}", serde_json::Value::Object(out));
+    Ok(())
+}
+
+#[derive(Args, Debug)]
+pub struct AdaptBenchArgs {
+    /// Print JSON (the only format; accepted for scripts that pass it).
+    #[arg(long)]
+    pub json: bool,
+    /// The policy to adapt (`bench learn --policy-out`, `metahrl export`).
+    #[arg(long)]
+    pub policy: PathBuf,
+    /// The job whose reward, training distribution, episode length and inner step to use.
+    #[arg(long, default_value = "quick")]
+    pub job: String,
+    #[arg(long, default_value = "+x", allow_hyphen_values = true)]
+    pub skill: String,
+    /// `training` or `nominal`.
+    #[arg(long, default_value = "training")]
+    pub config: String,
+    /// Step sizes, comma-separated (default: the job's `inner_lr`).
+    #[arg(long, value_delimiter = ',')]
+    pub lrs: Vec<f64>,
+    /// Episodes per update (default: the job's K).
+    #[arg(long)]
+    pub k: Option<u32>,
+    /// Updates (default: the job's inner steps).
+    #[arg(long)]
+    pub updates: Option<usize>,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Evaluation episodes, split among `--configs` configurations.
+    #[arg(long, default_value_t = 50)]
+    pub eval_episodes: u32,
+    #[arg(long, default_value_t = 10)]
+    pub configs: u32,
+    /// Rollout threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+fn learn_distribution(
+    job: &metahrl_coordinator::JobSpec,
+    config: &str,
+) -> Result<Option<metahrl_core::config::TrainingDistribution>> {
+    match config {
+        "training" => Ok(Some(job.training_distribution)),
+        "nominal" => Ok(None),
+        other => bail!("--config: expected training or nominal, got {other:?}"),
+    }
+}
+
+fn bench_adapt(a: &AdaptBenchArgs) -> Result<()> {
+    use metahrl_coordinator::bench_learn::{LearnSetup, paired_adaptation};
+    let job = load_job(&a.job)?;
+    let skill = metahrl_core::SkillDirection::from_name(&a.skill)
+        .ok_or_else(|| anyhow::anyhow!("--skill: expected +x, -x, +y or -y, got {:?}", a.skill))?;
+    let init =
+        metahrl_coordinator::policy_file::load(&a.policy).with_context(|| format!("loading {}", a.policy.display()))?;
+    let b = &job.budget;
+    let setup = LearnSetup {
+        skill,
+        reward: job.skill_reward,
+        distribution: learn_distribution(&job, &a.config)?,
+        episode_length: b.episode_length,
+        seed: a.seed,
+        eval_episodes: a.eval_episodes.max(1),
+        threads: a.threads.unwrap_or_else(cores),
+    };
+    let maml = &job.hyperparameters.maml;
+    let (k, updates) = (a.k.unwrap_or(b.k), a.updates.unwrap_or(b.inner_steps as usize));
+    let lrs = if a.lrs.is_empty() { vec![b.inner_lr] } else { a.lrs.clone() };
+    let mut sampler = metahrl_coordinator::ant::LocalSampler::new(setup.threads);
+    let mut rows = Vec::new();
+    for &lr in &lrs {
+        // The inner step exactly as Algorithm 1 takes it, at this step size.
+        let mt = metahrl_learner::MetaTestConfig {
+            updates,
+            lr,
+            length: metahrl_core::task::RolloutLength::Episodes(k),
+            gamma: maml.gamma,
+            gae_lambda: maml.gae_lambda,
+            baseline: maml.baseline,
+            normalize_adv: maml.normalize_adv,
+            ..job.hyperparameters.meta_test.clone()
+        };
+        mt.validate().with_context(|| format!("--lrs {lr}"))?;
+        let p = paired_adaptation(&setup, &mut sampler, &init, &mt, a.configs)?;
+        let (gain, gain_se) = p.gain(|e| e.return_mean);
+        let (fwd_gain, fwd_gain_se) = p.gain(|e| e.forward_velocity_m_s);
+        let avg = |v: &[metahrl_actor::eval::SkillEval], f: fn(&metahrl_actor::eval::SkillEval) -> f64| {
+            v.iter().map(f).sum::<f64>() / v.len().max(1) as f64
+        };
+        tracing::info!(lr, gain, gain_se, "adapted");
+        rows.push(serde_json::json!({
+            "lr": lr,
+            "step_kl": p.step_kl.iter().sum::<f64>() / p.step_kl.len().max(1) as f64,
+            "return_before": avg(&p.before, |e| e.return_mean),
+            "return_after": avg(&p.after, |e| e.return_mean),
+            "return_gain": gain,
+            "return_gain_se": gain_se,
+            "forward_velocity_before_m_s": avg(&p.before, |e| e.forward_velocity_m_s),
+            "forward_velocity_after_m_s": avg(&p.after, |e| e.forward_velocity_m_s),
+            "forward_velocity_gain_m_s": fwd_gain,
+            "forward_velocity_gain_se_m_s": fwd_gain_se,
+        }));
+    }
+    let out = serde_json::json!({
+        "policy": a.policy.display().to_string(),
+        "skill": skill.name(),
+        "config": a.config,
+        "seed": a.seed,
+        "k": k,
+        "updates": updates,
+        "configs": a.configs,
+        "eval_episodes": a.eval_episodes,
+        "skill_reward": job.skill_reward,
+        "rows": rows,
+    });
+    println!("{out}");
     Ok(())
 }
 
@@ -1298,6 +1417,7 @@ pub fn bench(args: BenchArgs) -> Result<()> {
             Ok(())
         }
         Bench::Learn(a) => bench_learn(&a),
+        Bench::Adapt(a) => bench_adapt(&a),
         Bench::Train(a) => {
             let exe = std::env::current_exe()?;
             let report = metahrl_coordinator::bench_train::run(&exe, a.actors.max(1), a.runs, a.updates.max(1))?;

@@ -226,6 +226,12 @@ pub struct MamlLearn {
     /// After the inner step (Algorithm 1's alpha and K) on each evaluation configuration.
     pub eval_forward_velocity_after_adaptation_m_s: f64,
     pub eval_perp_velocity_after_adaptation_m_s: f64,
+    /// Paired over the evaluation configurations: after - before, mean and standard error.
+    pub eval_adaptation_gain_return: f64,
+    pub eval_adaptation_gain_return_se: f64,
+    pub eval_adaptation_gain_forward_m_s: f64,
+    /// Mean KL of the adaptation step from psi, on its own samples, at evaluation.
+    pub eval_adaptation_step_kl: f64,
     pub eval_before: SkillEval,
     pub eval_after: SkillEval,
     /// psi on `eval_episodes` configurations of their own, one episode each (as PPO's).
@@ -234,6 +240,13 @@ pub struct MamlLearn {
     pub pre_adaptation_return_last_tenth: f64,
     pub post_adaptation_return_first_tenth: f64,
     pub post_adaptation_return_last_tenth: f64,
+    /// Post - pre adaptation return per meta-iteration over the last tenth: mean and standard
+    /// error (the iterations' tasks are independent draws, so the error is honest).
+    pub adaptation_gain_last_tenth: f64,
+    pub adaptation_gain_last_tenth_se: f64,
+    /// The inner step's KL from psi (`adaptation/inner_kl`), first and last tenth.
+    pub adaptation_kl_first_tenth: f64,
+    pub adaptation_kl_last_tenth: f64,
     pub approx_kl_first_tenth: f64,
     pub approx_kl_last_tenth: f64,
     pub approx_kl_max_tenth: f64,
@@ -277,40 +290,22 @@ pub fn train_maml(
     }
     let init = maml.bundle();
     let eval_init = setup.evaluate(&init, false)?;
-    // Adapt on `adapt_configs` evaluation configurations and pool their evaluations.
-    let eval_seed = derive_seed(setup.seed, &[0xada9]);
-    let per = (setup.eval_episodes / adapt_configs.max(1)).max(1);
-    let (mut befores, mut evals) = (Vec::new(), Vec::new());
-    for c in 0..u64::from(adapt_configs.max(1)) {
-        let config = setup.config(derive_seed(eval_seed, &[1, c]));
-        let env = AntEnv {
-            config,
-            kind: TaskKind::Skill { direction: setup.skill, reward: setup.reward },
-            max_episode_steps: setup.episode_length,
-        };
-        let mt = metahrl_learner::MetaTestConfig {
-            seed: derive_seed(eval_seed, &[2, c]),
-            eval_length: metahrl_core::task::RolloutLength::Episodes(1),
-            ..meta_test_cfg.clone()
-        };
-        let report = metahrl_learner::meta_test(&mut sampler, &env, &init, &mt).map_err(err)?;
-        let eval = |bundle: &PolicyBundle| {
-            let seed = derive_seed(eval_seed, &[3, c]);
-            evaluate_skill(bundle, setup.skill, setup.reward, |_| config, per, setup.episode_length, seed, false)
-                .map_err(err)
-        };
-        befores.push(eval(&init)?);
-        evals.push(eval(&report.policy)?);
-    }
-    let eval_before = pool_evals(&befores);
-    let eval_after = pool_evals(&evals);
+    let paired = paired_adaptation(setup, &mut sampler, &init, &meta_test_cfg, adapt_configs)?;
+    let (eval_before, eval_after) = (pool_evals(&paired.before), pool_evals(&paired.after));
     let pre = tenths(&curve, "charts/pre_adaptation_return");
     let post = tenths(&curve, "charts/post_adaptation_return");
     let kl = tenths(&curve, "losses/approx_kl");
+    let inner_kl = tenths(&curve, "adaptation/inner_kl");
+    let (gain, gain_se) = mean_and_se(&last_tenth_gains(&curve));
+    let (gain_return, gain_return_se) = paired.gain(|e| e.return_mean);
     Ok(MamlLearn {
         eval_forward_velocity_before_adaptation_m_s: eval_before.forward_velocity_m_s,
         eval_forward_velocity_after_adaptation_m_s: eval_after.forward_velocity_m_s,
         eval_perp_velocity_after_adaptation_m_s: eval_after.perp_velocity_m_s,
+        eval_adaptation_gain_return: gain_return,
+        eval_adaptation_gain_return_se: gain_return_se,
+        eval_adaptation_gain_forward_m_s: paired.gain(|e| e.forward_velocity_m_s).0,
+        eval_adaptation_step_kl: paired.step_kl.iter().sum::<f64>() / paired.step_kl.len().max(1) as f64,
         eval_before,
         eval_after,
         eval_init,
@@ -318,6 +313,10 @@ pub fn train_maml(
         pre_adaptation_return_last_tenth: pre[9],
         post_adaptation_return_first_tenth: post[0],
         post_adaptation_return_last_tenth: post[9],
+        adaptation_gain_last_tenth: gain,
+        adaptation_gain_last_tenth_se: gain_se,
+        adaptation_kl_first_tenth: inner_kl[0],
+        adaptation_kl_last_tenth: inner_kl[9],
         approx_kl_first_tenth: kl[0],
         approx_kl_last_tenth: kl[9],
         approx_kl_max_tenth: max_finite(&kl),
@@ -330,6 +329,81 @@ pub fn train_maml(
         policy: Some(init),
         curve,
     })
+}
+
+/// One inner step (or `mt.updates` of them) on each of several new configurations, and the
+/// evaluation of the policy before and after it on each, with the same episode seeds.
+#[derive(Debug, Clone)]
+pub struct PairedAdaptation {
+    pub before: Vec<SkillEval>,
+    pub after: Vec<SkillEval>,
+    /// Per configuration: the mean over updates of the step's KL from the policy that sampled it.
+    pub step_kl: Vec<f64>,
+}
+
+impl PairedAdaptation {
+    /// Mean and standard error over configurations of `after - before` of `f`.
+    pub fn gain(&self, f: fn(&SkillEval) -> f64) -> (f64, f64) {
+        let d: Vec<f64> = self.before.iter().zip(&self.after).map(|(b, a)| f(a) - f(b)).collect();
+        mean_and_se(&d)
+    }
+}
+
+/// `post - pre` adaptation return of each meta-iteration in the last tenth of the run.
+fn last_tenth_gains(rows: &[CurveRow]) -> Vec<f64> {
+    let get = |r: &CurveRow, k: &str| r.metrics.iter().find(|(n, _)| n == k).map(|&(_, v)| v);
+    // The last tenth as `tenths` cuts it.
+    let n = rows.len();
+    rows[(9 * n / 10).min(n.saturating_sub(1))..]
+        .iter()
+        .filter_map(|r| Some(get(r, "charts/post_adaptation_return")? - get(r, "charts/pre_adaptation_return")?))
+        .collect()
+}
+
+fn mean_and_se(v: &[f64]) -> (f64, f64) {
+    let n = v.len() as f64;
+    let m = v.iter().sum::<f64>() / n;
+    let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+    (m, (var / n).sqrt())
+}
+
+/// Adapts `init` by `mt` on `configs` evaluation configurations (the setup's evaluation
+/// episodes split among them) and evaluates it before and after on each. Configurations,
+/// adaptation samples and evaluation episodes come from streams of their own, the same for
+/// every `mt`, so two step sizes are compared on the same configurations and episodes.
+pub fn paired_adaptation(
+    setup: &LearnSetup,
+    sampler: &mut LocalSampler,
+    init: &PolicyBundle,
+    mt: &metahrl_learner::MetaTestConfig,
+    configs: u32,
+) -> Result<PairedAdaptation, LearnError> {
+    let eval_seed = derive_seed(setup.seed, &[0xada9]);
+    let per = (setup.eval_episodes / configs.max(1)).max(1);
+    let mut out = PairedAdaptation { before: Vec::new(), after: Vec::new(), step_kl: Vec::new() };
+    for c in 0..u64::from(configs.max(1)) {
+        let config = setup.config(derive_seed(eval_seed, &[1, c]));
+        let env = AntEnv {
+            config,
+            kind: TaskKind::Skill { direction: setup.skill, reward: setup.reward },
+            max_episode_steps: setup.episode_length,
+        };
+        let cfg = metahrl_learner::MetaTestConfig {
+            seed: derive_seed(eval_seed, &[2, c]),
+            eval_length: metahrl_core::task::RolloutLength::Episodes(1),
+            ..mt.clone()
+        };
+        let report = metahrl_learner::meta_test(sampler, &env, init, &cfg).map_err(err)?;
+        let eval = |bundle: &PolicyBundle| {
+            let seed = derive_seed(eval_seed, &[3, c]);
+            evaluate_skill(bundle, setup.skill, setup.reward, |_| config, per, setup.episode_length, seed, false)
+                .map_err(err)
+        };
+        out.before.push(eval(init)?);
+        out.after.push(eval(&report.policy)?);
+        out.step_kl.push(report.step_kl.iter().sum::<f64>() / report.step_kl.len().max(1) as f64);
+    }
+    Ok(out)
 }
 
 /// Step-weighted pooling of evaluations of equal episode counts.

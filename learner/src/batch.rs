@@ -4,6 +4,8 @@
 use metahrl_core::policy::{Head, ObsNormalizer};
 use metahrl_core::trajectory::{EpisodeSummary, Trajectory};
 
+use serde::{Deserialize, Serialize};
+
 use crate::error::{LearnerError, Result, check_finite};
 use crate::nn::PolicySpec;
 use crate::scalar::Scalar;
@@ -137,14 +139,27 @@ pub fn returns_to_go(rewards: &[f64], episodes: &[EpisodeSummary], gamma: f64) -
 /// train a value network, and a critic shared across tasks would bias every task's advantages.
 /// Returns the baseline value of every step.
 pub fn linear_baseline<T: Scalar>(obs: &[T], obs_dim: usize, episodes: &[EpisodeSummary], targets: &[f64]) -> Vec<f64> {
-    let d = 2 * obs_dim + 4;
+    fit_linear(obs, obs_dim, true, episodes, targets)
+}
+
+/// [`linear_baseline`]'s ridge fit, with the observation features or (ProMP's
+/// `LinearTimeBaseline`) the time features alone.
+fn fit_linear<T: Scalar>(
+    obs: &[T],
+    obs_dim: usize,
+    with_obs: bool,
+    episodes: &[EpisodeSummary],
+    targets: &[f64],
+) -> Vec<f64> {
+    let obs_feats = if with_obs { obs_dim } else { 0 };
+    let d = 2 * obs_feats + 4;
     let feat = |t: usize, step: usize, out: &mut Vec<f64>| {
         out.clear();
-        for &o in &obs[t * obs_dim..(t + 1) * obs_dim] {
+        for &o in &obs[t * obs_dim..t * obs_dim + obs_feats] {
             let o = o.to_f64().clamp(-10.0, 10.0);
             out.push(o);
         }
-        for i in 0..obs_dim {
+        for i in 0..obs_feats {
             let o = out[i];
             out.push(o * o);
         }
@@ -235,16 +250,105 @@ fn cholesky_solve(a: &mut [f64], b: &[f64], d: usize) -> Option<Vec<f64>> {
     Some(y)
 }
 
-/// Advantages for MAML's losses: GAE over the linear baseline fitted to this task's reward-to-go
+/// The baseline MAML's advantages subtract, fitted per task on that task's own batch.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Baseline {
+    /// [`linear_baseline`]: observations, their squares and time (MAML-RL, garage, ProMP).
+    #[default]
+    LinearFeature,
+    /// The same ridge fit on the time features alone (ProMP's `LinearTimeBaseline`): the mean
+    /// return-to-go at each step, blind to the state.
+    LinearTime,
+    /// No baseline: the advantage is the reward-to-go (then normalised, if asked).
+    Zero,
+}
+
+/// The baseline's value of every step of `b`, fitted to `targets` (its reward-to-go).
+pub fn baseline_values<T: Scalar>(baseline: Baseline, b: &Batch<T>, targets: &[f64]) -> Vec<f64> {
+    match baseline {
+        Baseline::LinearFeature => fit_linear(&b.obs, b.obs_dim, true, &b.episodes, targets),
+        Baseline::LinearTime => fit_linear(&b.obs, b.obs_dim, false, &b.episodes, targets),
+        Baseline::Zero => vec![0.0; targets.len()],
+    }
+}
+
+/// Advantages for MAML's losses: GAE over `baseline` fitted to this task's reward-to-go
 /// (episode ends are not bootstrapped, as in MAML-RL), normalised per task.
-pub fn baseline_advantages<T: Scalar>(b: &Batch<T>, gamma: f64, lambda: f64, normalize: bool) -> Result<Vec<f64>> {
+pub fn baseline_advantages<T: Scalar>(
+    b: &Batch<T>,
+    baseline: Baseline,
+    gamma: f64,
+    lambda: f64,
+    normalize: bool,
+) -> Result<Vec<f64>> {
+    Ok(baseline_fit(b, baseline, gamma, lambda, normalize)?.0)
+}
+
+/// [`baseline_advantages`] and the baseline's explained variance of the reward-to-go (1: a
+/// perfect fit, 0: no better than its mean), the diagnostic of the fit.
+pub fn baseline_fit<T: Scalar>(
+    b: &Batch<T>,
+    baseline: Baseline,
+    gamma: f64,
+    lambda: f64,
+    normalize: bool,
+) -> Result<(Vec<f64>, f64)> {
     let targets = returns_to_go(&b.rewards, &b.episodes, gamma);
-    let values = linear_baseline(&b.obs, b.obs_dim, &b.episodes, &targets);
+    let values = baseline_values(baseline, b, &targets);
+    let ev = crate::ppo::explained_variance(&values, &targets);
     let (mut adv, _) = gae(&b.rewards, &values, &b.episodes, |_| 0.0, gamma, lambda);
     if normalize {
         normalize_advantages(&mut adv)?;
     } else {
         check_finite("advantages", &adv)?;
     }
-    Ok(adv)
+    Ok((adv, ev))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two episodes of 50 steps with rewards `reward(episode, t)`; the one observation feature
+    /// is the reward-to-go (scaled into the baseline's clip range) if `observed`, else noise.
+    fn batch(reward: impl Fn(usize, usize) -> f64, observed: bool) -> Batch<f64> {
+        let len = 50;
+        let mut b = Batch { obs_dim: 1, ..Batch::default() };
+        for e in 0..2 {
+            b.episodes.push(EpisodeSummary {
+                start: (e * len) as u32,
+                len: len as u32,
+                env_steps: len as u32,
+                ret: 0.0,
+                end: metahrl_core::trajectory::EpisodeEnd::Fell,
+                bootstrap_value: 0.0,
+            });
+            b.rewards.extend((0..len).map(|t| reward(e, t)));
+        }
+        b.n = b.rewards.len();
+        let rtg = returns_to_go(&b.rewards, &b.episodes, 1.0);
+        b.obs = (0..b.n).map(|t| if observed { rtg[t] / 100.0 } else { ((t * 13) % 5) as f64 }).collect();
+        b
+    }
+
+    fn ev(baseline: Baseline, b: &Batch<f64>) -> f64 {
+        baseline_fit(b, baseline, 1.0, 1.0, false).unwrap().1
+    }
+
+    #[test]
+    fn each_baseline_fits_what_it_sees() {
+        // Reward-to-go a function of time only: the time baseline explains it.
+        let timed = batch(|_, _| 1.0, false);
+        assert!(ev(Baseline::LinearTime, &timed) > 0.99, "{}", ev(Baseline::LinearTime, &timed));
+        // Reward-to-go that differs between episodes and is observed: only the feature
+        // baseline sees it.
+        let stated = batch(|e, t| if e == 0 { 1.0 } else { ((t * 7) % 3) as f64 * 2.0 }, true);
+        let (feature, time) = (ev(Baseline::LinearFeature, &stated), ev(Baseline::LinearTime, &stated));
+        assert!(feature > 0.99 && feature > time + 0.1, "feature {feature}, time {time}");
+        // No baseline: the advantage is the reward-to-go itself, explaining nothing.
+        let (adv, e0) = baseline_fit(&timed, Baseline::Zero, 1.0, 1.0, false).unwrap();
+        assert_eq!(adv, returns_to_go(&timed.rewards, &timed.episodes, 1.0));
+        assert!(e0 <= 0.0, "{e0}");
+    }
 }

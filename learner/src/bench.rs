@@ -44,7 +44,7 @@ use metahrl_core::rng::Rng;
 use metahrl_core::trajectory::{EpisodeEnd, EpisodeSummary, Trajectory};
 use serde::Serialize;
 
-use crate::batch::{Batch, baseline_advantages, build_batch};
+use crate::batch::{Baseline, Batch, baseline_advantages, build_batch};
 use crate::error::Result;
 use crate::maml::{HvpMethod, Maml, MamlConfig, MamlOrder, TaskData, Workspace, pg_step};
 use crate::ppo::{Ppo, PpoConfig};
@@ -173,7 +173,10 @@ pub fn maml_tasks<T: Scalar>(maml: &Maml<T>, tasks: usize, samples: usize) -> Re
     for _ in 0..tasks {
         let inner = synthetic_trajectory(&mut actor, &mut rng, samples, 200);
         let b: Batch<T> = build_batch(&maml.spec, &bundle.normalizer, &[inner])?;
-        let adv: Vec<T> = baseline_advantages(&b, 0.995, 1.0, true)?.iter().map(|&a| T::from_f64(a)).collect();
+        let adv: Vec<T> = baseline_advantages(&b, Baseline::LinearFeature, 0.995, 1.0, true)?
+            .iter()
+            .map(|&a| T::from_f64(a))
+            .collect();
         // Outer data sampled by the adapted policy, so the surrogate's ratios start at 1.
         let theta = pg_step(&maml.spec, &maml.psi, &b, &adv, maml.cfg.inner_lr, &mut ws);
         let mut adapted = bundle.policy.clone();
@@ -182,7 +185,10 @@ pub fn maml_tasks<T: Scalar>(maml: &Maml<T>, tasks: usize, samples: usize) -> Re
             .expect("same shapes as the learner's bundle");
         let outer = synthetic_trajectory(&mut a2, &mut rng, samples, 200);
         let ob: Batch<T> = build_batch(&maml.spec, &bundle.normalizer, &[outer])?;
-        let oadv = baseline_advantages(&ob, 0.995, 1.0, true)?.iter().map(|&a| T::from_f64(a)).collect();
+        let oadv = baseline_advantages(&ob, Baseline::LinearFeature, 0.995, 1.0, true)?
+            .iter()
+            .map(|&a| T::from_f64(a))
+            .collect();
         out.push(TaskData { inner: vec![(b, adv)], outer: (ob, oadv) });
     }
     Ok(out)

@@ -230,6 +230,8 @@ mod tests {
         assert_eq!(h.skill_ppo.target_kl, default_skill_ppo().target_kl);
         assert_eq!(h.master_ppo, default_master_ppo());
         assert_eq!(Hyperparameters::from_patch(&json!({})).unwrap(), Hyperparameters::default());
+        let t = Hyperparameters::from_patch(&json!({"maml": {"baseline": "linear_time"}})).unwrap();
+        assert_eq!(t.maml.baseline, crate::batch::Baseline::LinearTime);
         // The resolved form round-trips, and shows only what a job decides.
         let v = serde_json::to_value(&h).unwrap();
         assert_eq!(serde_json::from_value::<Hyperparameters>(v.clone()).unwrap(), h);
@@ -243,6 +245,8 @@ mod tests {
             (json!({"skill_ppo": {"adam": {"lrr": 1}}}), "skill_ppo.adam.lrr"),
             (json!({"maml": {"outer_steps": "many"}}), "maml.outer_steps"),
             (json!({"critic": {}}), "critic"),
+            (json!({"maml": {"baseline": "critic"}}), "maml.baseline"),
+            (json!({"meta_test": {"baseline": 1}}), "meta_test.baseline"),
         ];
         for (patch, path) in cases {
             let e = Hyperparameters::from_patch(&patch).unwrap_err();

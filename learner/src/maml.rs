@@ -22,7 +22,10 @@
 //! (relative error < 1e-5 in f64).
 //!
 //! Inner loss: vanilla policy gradient `-mean(log pi(a|s) A)`; advantages from the per-task
-//! linear feature baseline (see [`crate::batch::linear_baseline`] for why), normalised per task.
+//! baseline (by default the linear feature baseline: see [`crate::batch::linear_baseline`] for
+//! why; [`crate::batch::Baseline`] for the others), normalised per task. The metrics
+//! `adaptation/inner_kl` (how far the step moves the policy) and
+//! `adaptation/baseline_explained_variance` (how well the baseline fits) say what the step did.
 //! Meta-test uses exactly the inner step, at its own learning rate ([`meta_test`]).
 
 use std::sync::Arc;
@@ -33,7 +36,7 @@ use metahrl_core::task::{PolicyBundle, RolloutLength};
 use metahrl_core::trajectory::Trajectory;
 use serde::{Deserialize, Serialize};
 
-use crate::batch::{Batch, baseline_advantages, build_batch};
+use crate::batch::{Baseline, Batch, baseline_advantages, baseline_fit, build_batch};
 use crate::error::{LearnerError, Result, check_counts, check_finite, check_hidden, check_log_std, check_non_negative};
 use crate::nn::{PolicySpec, PolicyTape, policy_backward, policy_log_prob, to_f32, to_scalar};
 use crate::optim::{Adam, AdamConfig};
@@ -95,8 +98,10 @@ pub struct MamlConfig {
     /// Clip of the outer PPO surrogate (ProMP: 0.3).
     pub clip_coef: f64,
     pub gamma: f64,
-    /// GAE lambda over the linear baseline (MAML-RL and ProMP use 1: Monte-Carlo returns).
+    /// GAE lambda over the baseline (MAML-RL and ProMP use 1: Monte-Carlo returns).
     pub gae_lambda: f64,
+    /// The per-task baseline of the inner and outer advantages (MAML-RL: `linear_feature`).
+    pub baseline: Baseline,
     pub normalize_adv: bool,
     pub order: MamlOrder,
     pub hvp: HvpMethod,
@@ -129,6 +134,7 @@ impl Default for MamlConfig {
             clip_coef: 0.2,
             gamma: 0.995,
             gae_lambda: 1.0,
+            baseline: Baseline::LinearFeature,
             normalize_adv: true,
             order: MamlOrder::SecondOrder,
             hvp: HvpMethod::ROperator,
@@ -260,6 +266,22 @@ pub fn surrogate_loss<T: Scalar>(
     ws.d_logp = d;
     let n = b.n as f64;
     (loss / n, kl / n, clipped as f64 / n)
+}
+
+/// How far `theta` has moved from the policy that sampled `b`, on `b`'s samples: the mean of
+/// `r - 1 - log r`, `r = pi_theta(a|s) / pi_old(a|s)` (the estimator PPO's `approx_kl` uses).
+/// Read after an adaptation step, it says whether alpha moves the policy at all.
+pub fn sampled_kl<T: Scalar>(spec: &PolicySpec, theta: &[T], b: &Batch<T>, ws: &mut Workspace<T>) -> f64 {
+    let (logp, _) = policy_log_prob(spec, theta, &b.obs, &b.actions, b.n, &mut ws.tape);
+    let sum: f64 = logp
+        .iter()
+        .zip(&b.old_log_probs)
+        .map(|(&lp, &old)| {
+            let log_ratio = (lp - old).to_f64();
+            log_ratio.exp() - 1.0 - log_ratio
+        })
+        .sum();
+    sum / b.n.max(1) as f64
 }
 
 /// One adaptation step `theta - lr * grad L_in(theta)` (also meta-test's update rule).
@@ -427,6 +449,12 @@ pub struct MamlMetrics {
     /// Mean episode return before adaptation (the first inner samples) and after.
     pub pre_adaptation_return: Option<f64>,
     pub post_adaptation_return: Option<f64>,
+    /// Mean over tasks of [`sampled_kl`] of the adapted theta' from psi on psi's own (first
+    /// inner) samples: how far the inner step moves the policy.
+    pub adaptation_kl: f64,
+    /// Mean over tasks of the baseline's explained variance of the first inner samples'
+    /// reward-to-go: how much of the return the inner step's advantages explain away.
+    pub baseline_explained_variance: f64,
     /// Outer surrogate at the first outer step; KL and clip fraction at the last step taken
     /// (measured before it).
     pub outer_loss: f64,
@@ -448,6 +476,8 @@ impl MamlMetrics {
             ("charts/outer_steps", self.outer_steps as f64),
             ("charts/log_std_mean", self.log_std_mean),
             ("charts/samples", self.samples as f64),
+            ("adaptation/inner_kl", self.adaptation_kl),
+            ("adaptation/baseline_explained_variance", self.baseline_explained_variance),
         ];
         if let Some(r) = self.pre_adaptation_return {
             v.push(("charts/pre_adaptation_return", r));
@@ -528,10 +558,12 @@ impl<T: Scalar> Maml<T> {
         self.cfg.hvp_step.unwrap_or_else(|| T::EPSILON.to_f64().cbrt())
     }
 
-    fn task_batch(&self, index: usize, norm: &ObsNormalizer, t: &Trajectory) -> Result<(Batch<T>, Vec<T>)> {
+    /// A task's batch, its advantages and the baseline's explained variance.
+    fn task_batch(&self, index: usize, norm: &ObsNormalizer, t: &Trajectory) -> Result<((Batch<T>, Vec<T>), f64)> {
         let b: Batch<T> = build_batch(&self.spec, norm, std::slice::from_ref(t)).map_err(|e| reindex(e, index))?;
-        let adv = baseline_advantages(&b, self.cfg.gamma, self.cfg.gae_lambda, self.cfg.normalize_adv)?;
-        Ok((b, to_scalar_f64(&adv)))
+        let (adv, ev) =
+            baseline_fit(&b, self.cfg.baseline, self.cfg.gamma, self.cfg.gae_lambda, self.cfg.normalize_adv)?;
+        Ok(((b, to_scalar_f64(&adv)), ev))
     }
 
     /// One meta-iteration: sample, adapt, sample, `outer_steps` meta-updates. All or nothing.
@@ -544,14 +576,16 @@ impl<T: Scalar> Maml<T> {
         let mut thetas: Vec<Vec<T>> = vec![self.psi.clone(); m];
         let mut tasks_inner: Vec<Vec<(Batch<T>, Vec<T>)>> = vec![Vec::new(); m];
         let mut pre_returns = Vec::new();
+        let mut baseline_ev = 0.0;
         let mut seen: Vec<Trajectory> = Vec::new();
         let mut samples = 0;
         for j in 0..self.cfg.inner_steps as u64 {
             let trajs = self.sample(sampler, &env_list, &thetas, stream::MAML_INNER, j, self.cfg.inner_length)?;
             for (i, t) in trajs.iter().enumerate() {
-                let (b, adv) = self.task_batch(i, &norm, t)?;
+                let ((b, adv), ev) = self.task_batch(i, &norm, t)?;
                 if j == 0 {
                     pre_returns.extend_from_slice(&b.episode_returns);
+                    baseline_ev += ev / m as f64;
                 }
                 samples += b.n;
                 thetas[i] = pg_step(&self.spec, &thetas[i], &b, &adv, self.cfg.inner_lr, &mut ws);
@@ -564,12 +598,18 @@ impl<T: Scalar> Maml<T> {
         let mut tasks = Vec::with_capacity(m);
         let mut post_returns = Vec::new();
         for (i, (t, inner)) in trajs.iter().zip(tasks_inner).enumerate() {
-            let outer = self.task_batch(i, &norm, t)?;
+            let (outer, _) = self.task_batch(i, &norm, t)?;
             post_returns.extend_from_slice(&outer.0.episode_returns);
             samples += outer.0.n;
             tasks.push(TaskData { inner, outer });
         }
         seen.extend(trajs);
+        let adaptation_kl = tasks
+            .iter()
+            .zip(&thetas)
+            .map(|(t, theta)| sampled_kl(&self.spec, theta, &t.inner[0].0, &mut ws))
+            .sum::<f64>()
+            / m.max(1) as f64;
 
         let (psi0, adam0) = (self.psi.clone(), self.adam.clone());
         let mut first_loss = 0.0;
@@ -619,6 +659,8 @@ impl<T: Scalar> Maml<T> {
             iteration: it,
             pre_adaptation_return: mean(&pre_returns),
             post_adaptation_return: mean(&post_returns),
+            adaptation_kl,
+            baseline_explained_variance: baseline_ev,
             outer_loss: first_loss,
             approx_kl: last.approx_kl,
             clip_frac: last.clip_frac,
@@ -734,9 +776,10 @@ pub struct MetaTestConfig {
     pub length: RolloutLength,
     /// The evaluation after the last update (Table 1: 50 episodes).
     pub eval_length: RolloutLength,
-    /// Discount and GAE lambda of the update's linear-baseline advantages (as MAML's inner step).
+    /// Discount, GAE lambda and baseline of the update's advantages (as MAML's inner step).
     pub gamma: f64,
     pub gae_lambda: f64,
+    pub baseline: Baseline,
     pub normalize_adv: bool,
 }
 
@@ -761,6 +804,7 @@ impl Default for MetaTestConfig {
             eval_length: RolloutLength::Episodes(50),
             gamma: 0.995,
             gae_lambda: 1.0,
+            baseline: Baseline::LinearFeature,
             normalize_adv: true,
         }
     }
@@ -775,6 +819,9 @@ pub struct MetaTestReport {
     pub returns: Vec<f64>,
     /// Per-episode returns of the final evaluation (for Table 1's mean and std).
     pub final_episode_returns: Vec<f64>,
+    /// `step_kl[u]`: [`sampled_kl`] of the parameters after update `u + 1` from those that
+    /// sampled its batch, on that batch.
+    pub step_kl: Vec<f64>,
     /// The fine-tuned policy (same normaliser, frozen, and critic as `init`).
     pub policy: PolicyBundle,
 }
@@ -792,6 +839,7 @@ pub fn meta_test<S: Sampler>(
     let mut theta: Vec<f64> = to_scalar(&init.policy.params);
     let mut ws = Workspace::default();
     let mut returns = Vec::with_capacity(cfg.updates + 1);
+    let mut step_kl = Vec::with_capacity(cfg.updates);
     for u in 0..=cfg.updates {
         let bundle = Arc::new(PolicyBundle {
             policy: PolicyNet { params: to_f32(&theta), ..init.policy.clone() },
@@ -812,11 +860,17 @@ pub fn meta_test<S: Sampler>(
         let b: Batch<f64> = build_batch(&spec, &init.normalizer, &trajs)?;
         returns.push(mean(&b.episode_returns).unwrap_or(f64::NAN));
         if u == cfg.updates {
-            return Ok(MetaTestReport { returns, final_episode_returns: b.episode_returns, policy: (*bundle).clone() });
+            return Ok(MetaTestReport {
+                returns,
+                final_episode_returns: b.episode_returns,
+                step_kl,
+                policy: (*bundle).clone(),
+            });
         }
-        let adv = baseline_advantages(&b, cfg.gamma, cfg.gae_lambda, cfg.normalize_adv)?;
+        let adv = baseline_advantages(&b, cfg.baseline, cfg.gamma, cfg.gae_lambda, cfg.normalize_adv)?;
         theta = pg_step(&spec, &theta, &b, &adv, cfg.lr, &mut ws);
         check_finite("fine-tuned parameters", &theta)?;
+        step_kl.push(sampled_kl(&spec, &theta, &b, &mut ws));
     }
     unreachable!("the loop returns at u == updates")
 }

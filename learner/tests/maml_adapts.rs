@@ -92,3 +92,25 @@ fn one_step_after_maml_beats_one_step_after_pretraining() {
     assert!(m1 > m0 + 1.0, "the adaptation step must help MAML's init: {m0:.2} -> {m1:.2}");
     assert!(m1 > p1 + 1.0, "one step after MAML {m1:.2} vs after pre-training {p1:.2}");
 }
+
+/// `adaptation/inner_kl` measures the inner step: nothing without one, growing with alpha
+/// (about as its square, a step being small); meta-test reports the same for each update.
+#[test]
+fn the_adaptation_kl_measures_the_inner_step() {
+    let kl_at = |inner_lr: f64| {
+        let cfg = MamlConfig { inner_lr, ..maml_cfg(MamlOrder::SecondOrder) };
+        let mut maml = Maml::<f64>::new(cfg, 2, Head::Gaussian { act_dim: 2 }).expect("valid");
+        maml.step(&mut ToySampler::default(), &nav).expect("toy data is valid").adaptation_kl
+    };
+    let (k0, k1, k2) = (kl_at(0.0), kl_at(0.01), kl_at(0.1));
+    // Actors record log-probs in f32: a zero step leaves only their rounding.
+    assert!(k0.abs() < 1e-9, "no step, KL {k0:e}");
+    assert!(k1 > 0.0 && k2 > 30.0 * k1 && k2 < 300.0 * k1, "alpha 0.01: {k1:e}, 0.1: {k2:e}");
+
+    let init = Maml::<f64>::new(maml_cfg(MamlOrder::SecondOrder), 2, Head::Gaussian { act_dim: 2 }).expect("valid");
+    let cfg = |lr: f64| MetaTestConfig { seed: 3, updates: 3, lr, gamma: 0.99, ..MetaTestConfig::default() };
+    let small = meta_test(&mut ToySampler::default(), &nav(9), &init.bundle(), &cfg(0.01)).expect("valid");
+    let large = meta_test(&mut ToySampler::default(), &nav(9), &init.bundle(), &cfg(0.1)).expect("valid");
+    assert_eq!(small.step_kl.len(), 3);
+    assert!(small.step_kl.iter().zip(&large.step_kl).all(|(s, l)| *s > 0.0 && l > s), "{small:?} {large:?}");
+}
