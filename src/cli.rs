@@ -549,6 +549,10 @@ pub struct LearnBenchArgs {
     /// Write each run's final policy to `<PREFIX>-<method>.safetensors`.
     #[arg(long)]
     pub policy_out: Option<PathBuf>,
+    /// MAML starts from this policy (e.g. a PPO skill's `--policy-out`) instead of from scratch;
+    /// the report's `maml.warm_start` names it. Not the paper's method: a labelled option.
+    #[arg(long)]
+    pub maml_warm_start: Option<PathBuf>,
     /// Rollout threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -618,6 +622,8 @@ fn bench_learn(a: &LearnBenchArgs) -> Result<()> {
                 clip = get("losses/clip_frac"),
                 ent = get("losses/entropy"),
                 len = get("charts/episodic_length"),
+                pre = get("charts/pre_adaptation_return"),
+                inner_kl = get("adaptation/inner_kl"),
                 "update"
             );
         }
@@ -675,7 +681,14 @@ fn bench_learn(a: &LearnBenchArgs) -> Result<()> {
             normalize_adv: maml_cfg.normalize_adv,
             ..job.hyperparameters.meta_test.clone()
         };
-        let r = train_maml(&setup, maml_cfg, a.maml_env_steps, mt, a.adapt_configs, progress("maml"))?;
+        let warm = match &a.maml_warm_start {
+            Some(p) => Some(
+                metahrl_coordinator::policy_file::load(p)
+                    .with_context(|| format!("--maml-warm-start: loading {}", p.display()))?,
+            ),
+            None => None,
+        };
+        let r = train_maml(&setup, maml_cfg, a.maml_env_steps, mt, a.adapt_configs, warm.as_ref(), progress("maml"))?;
         if let Some(p) = &a.curve {
             let path = with_suffix(p, "-maml.csv");
             metahrl_coordinator::bench_learn::write_curve(&path, &r.curve)
@@ -684,7 +697,12 @@ fn bench_learn(a: &LearnBenchArgs) -> Result<()> {
         if let (Some(p), Some(b)) = (&a.policy_out, &r.policy) {
             metahrl_coordinator::policy_file::save(&with_suffix(p, "-maml.safetensors"), b)?;
         }
-        out.insert("maml".into(), serde_json::to_value(&r)?);
+        let mut report = serde_json::to_value(&r)?;
+        report["warm_start"] = match &a.maml_warm_start {
+            Some(p) => p.display().to_string().into(),
+            None => serde_json::Value::Null,
+        };
+        out.insert("maml".into(), report);
     }
     out.insert("targets".into(), metahrl_coordinator::bench_learn::targets(&out).into());
     println!("{}", serde_json::Value::Object(out));

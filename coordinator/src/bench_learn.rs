@@ -262,7 +262,7 @@ pub struct MamlLearn {
     pub curve: Vec<CurveRow>,
 }
 
-/// Meta-trains MAML from scratch for at least `env_steps`, then evaluates the initialisation
+/// Meta-trains MAML from scratch (or from `warm_start`'s policy) for at least `env_steps`, then evaluates the initialisation
 /// before and after one adaptation (`meta_test_cfg` on `adapt_configs` fresh configurations).
 pub fn train_maml(
     setup: &LearnSetup,
@@ -270,11 +270,15 @@ pub fn train_maml(
     env_steps: u64,
     meta_test_cfg: metahrl_learner::MetaTestConfig,
     adapt_configs: u32,
+    warm_start: Option<&PolicyBundle>,
     mut on_update: impl FnMut(&CurveRow),
 ) -> Result<MamlLearn, LearnError> {
     let started = Instant::now();
     cfg.seed = setup.seed;
     let mut maml = Maml::<f32>::new(cfg.clone(), SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM }).map_err(err)?;
+    if let Some(init) = warm_start {
+        maml.warm_start(init).map_err(err)?;
+    }
     let mut sampler = LocalSampler::new(setup.threads);
     let envs = |seed: u64| setup.env(seed);
     let mut curve = Vec::new();

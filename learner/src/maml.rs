@@ -490,6 +490,11 @@ impl MamlMetrics {
     }
 }
 
+/// The weight a warm start's observation statistics enter with ([`Maml::warm_start`]): that
+/// of a million observations (about a dozen meta-iterations of 10 tasks x 8 episodes x 1,000
+/// steps), so MAML's own samples take over gradually rather than at once.
+pub const WARM_START_OBS_COUNT: f64 = 1e6;
+
 /// MAML's full state: psi, outer Adam, normaliser, iteration.
 #[derive(Debug, Clone)]
 pub struct Maml<T: Scalar> {
@@ -533,6 +538,43 @@ impl<T: Scalar> Maml<T> {
             obs_rms: RunningMeanStd::new(obs_dim),
             iteration: 0,
         })
+    }
+
+    /// Warm start: psi becomes `init`'s policy (a pre-trained skill, say) and the observation
+    /// statistics its normaliser's, before the first meta-iteration. An option a report must
+    /// label: MAML from scratch is the paper's method. The bundle carries no sample count, so the
+    /// statistics enter with the weight of `WARM_START_OBS_COUNT` observations.
+    pub fn warm_start(&mut self, init: &PolicyBundle) -> Result<()> {
+        let bad = |reason: String| Err(LearnerError::Config { field: "warm_start", reason });
+        if self.iteration != 0 {
+            return bad(format!("only before the first meta-iteration, not at {}", self.iteration));
+        }
+        if init.policy.shape != self.spec.shape || init.policy.head != self.spec.head {
+            return bad(format!(
+                "the policy is {:?} {:?}, this MAML's {:?} {:?}",
+                init.policy.shape, init.policy.head, self.spec.shape, self.spec.head
+            ));
+        }
+        if init.policy.params.len() != self.psi.len() {
+            return bad(format!("{} parameters, expected {}", init.policy.params.len(), self.psi.len()));
+        }
+        self.psi = to_scalar(&init.policy.params);
+        check_finite("warm-start parameters", &self.psi)?;
+        crate::nn::clamp_log_std(&self.spec, &mut self.psi, self.cfg.log_std_bounds);
+        let n = &init.normalizer;
+        if self.cfg.normalize_obs && n.mean.len() == self.spec.obs_dim() && n.inv_std.len() == n.mean.len() {
+            // Inverts `RunningMeanStd::frozen`, so the first bundle normalises as `init` did.
+            self.obs_rms = RunningMeanStd {
+                count: WARM_START_OBS_COUNT,
+                mean: n.mean.iter().map(|&m| f64::from(m)).collect(),
+                var: n
+                    .inv_std
+                    .iter()
+                    .map(|&s| (1.0 / (f64::from(s) * f64::from(s)) - RunningMeanStd::EPS).max(0.0))
+                    .collect(),
+            };
+        }
+        Ok(())
     }
 
     pub fn normalizer(&self) -> ObsNormalizer {

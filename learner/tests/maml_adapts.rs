@@ -114,3 +114,33 @@ fn the_adaptation_kl_measures_the_inner_step() {
     assert_eq!(small.step_kl.len(), 3);
     assert!(small.step_kl.iter().zip(&large.step_kl).all(|(s, l)| *s > 0.0 && l > s), "{small:?} {large:?}");
 }
+
+/// A warm start ships `init`'s policy and normaliser as MAML's first bundle, and refuses a
+/// policy of another shape or a MAML that has already stepped.
+#[test]
+fn a_warm_start_begins_from_the_given_policy() {
+    let mut sampler = ToySampler::default();
+    let cfg = PpoConfig { seed: 2, hidden: vec![32, 32], rollouts_per_update: 4, ..PpoConfig::default() };
+    let mut ppo = Ppo::<f32>::new(cfg, 2, Head::Gaussian { act_dim: 2 }).expect("valid");
+    for _ in 0..3 {
+        ppo.step(&mut sampler, &nav).expect("toy data is valid");
+    }
+    let init = ppo.bundle();
+    let mut cfg = maml_cfg(MamlOrder::SecondOrder);
+    cfg.normalize_obs = true;
+    let mut maml = Maml::<f64>::new(cfg.clone(), 2, Head::Gaussian { act_dim: 2 }).expect("valid");
+    assert_ne!(maml.bundle().policy.params, init.policy.params);
+    maml.warm_start(&init).expect("same shapes");
+    let b = maml.bundle();
+    assert_eq!(b.policy.params, init.policy.params);
+    for (x, y) in b.normalizer.inv_std.iter().zip(&init.normalizer.inv_std) {
+        assert!((x - y).abs() <= 1e-5 * y.abs(), "{x} vs {y}");
+    }
+    assert_eq!(b.normalizer.mean, init.normalizer.mean);
+
+    let wider = Maml::<f64>::new(MamlConfig { hidden: vec![16], ..cfg.clone() }, 2, Head::Gaussian { act_dim: 2 });
+    let e = wider.expect("valid").warm_start(&init).unwrap_err();
+    assert!(e.to_string().contains("warm_start"), "{e}");
+    maml.step(&mut sampler, &nav).expect("toy data is valid");
+    assert!(maml.warm_start(&init).unwrap_err().to_string().contains("warm_start"));
+}
