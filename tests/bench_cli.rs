@@ -62,3 +62,71 @@ fn bench_learn_reports_its_keys_and_names_bad_flags() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && stderr.contains("--ppo") && stderr.contains("target_kl"), "{stderr}");
 }
+
+/// `bench adapt` pairs its evaluations: a zero step leaves every figure exactly as it was, a
+/// real step moves the policy (KL above zero); and `bench learn --maml-warm-start` names the
+/// policy it started from.
+#[test]
+fn bench_adapt_pairs_before_and_after_and_warm_starts_are_labelled() {
+    let dir = tempfile::tempdir().expect("a temp dir");
+    let prefix = dir.path().join("tiny");
+    let run = |args: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_metahrl"))
+            .args(args)
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .output()
+            .expect("the metahrl binary runs");
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_slice::<serde_json::Value>(&out.stdout).expect("one JSON line")
+    };
+    let prefix_s = prefix.to_str().expect("a UTF-8 temp path");
+    let learn = ["bench", "learn", "--json", "--job", "examples/tiny.json", "--method", "ppo"];
+    run(&[&learn[..], &["--ppo-env-steps", "300", "--eval-episodes", "1", "--threads", "1", "--policy-out", prefix_s]]
+        .concat());
+    let policy = format!("{prefix_s}-ppo.safetensors");
+    let v = run(&[
+        "bench",
+        "adapt",
+        "--json",
+        "--job",
+        "examples/tiny.json",
+        "--policy",
+        &policy,
+        "--lrs",
+        "0,0.1",
+        "--configs",
+        "2",
+        "--eval-episodes",
+        "4",
+        "--threads",
+        "1",
+    ]);
+    let rows = v["rows"].as_array().expect("one row per step size");
+    assert_eq!(rows.len(), 2, "{v}");
+    assert_eq!(rows[0]["return_gain"].as_f64(), Some(0.0), "{v}");
+    assert_eq!(rows[0]["return_before"], rows[0]["return_after"], "{v}");
+    assert!(rows[0]["step_kl"].as_f64().unwrap().abs() < 1e-9, "{v}");
+    assert!(rows[1]["step_kl"].as_f64().unwrap() > 0.0, "{v}");
+    assert_eq!(rows[0]["return_before"], rows[1]["return_before"], "the same episodes before: {v}");
+
+    let v = run(&[
+        "bench",
+        "learn",
+        "--json",
+        "--job",
+        "examples/tiny.json",
+        "--method",
+        "maml",
+        "--maml-env-steps",
+        "300",
+        "--eval-episodes",
+        "2",
+        "--adapt-configs",
+        "1",
+        "--threads",
+        "1",
+        "--maml-warm-start",
+        &policy,
+    ]);
+    assert_eq!(v["maml"]["warm_start"].as_str(), Some(policy.as_str()), "{v}");
+}
