@@ -76,7 +76,10 @@ fn bench_adapt_pairs_before_and_after_and_warm_starts_are_labelled() {
             .current_dir(env!("CARGO_MANIFEST_DIR"))
             .output()
             .expect("the metahrl binary runs");
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let log = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{log}");
+        // stderr is a pipe here, as in a redirected `run.log`: plain text, no colour codes.
+        assert!(!log.is_empty() && !log.contains('\x1b'), "{log}");
         serde_json::from_slice::<serde_json::Value>(&out.stdout).expect("one JSON line")
     };
     let prefix_s = prefix.to_str().expect("a UTF-8 temp path");
