@@ -7,7 +7,8 @@
 //!   resumable after a restart.
 //! - [`store`]: the embedded redb database of jobs, stage state, results and metric rows.
 //! - [`results`]: the tables as data, the paper's numbers, `metrics.csv` and `report.md`.
-//! - [`report`] and [`plot`]: the job directory's files and its PNG plots.
+//! - [`report`] and [`plot`]: the job directory's files and its PNG plots; [`tensorboard`]: its
+//!   TensorBoard event files, one run per unit.
 //! - [`service`]: the gRPC job API `metahrl.v1.Coordinator`; [`auth`]: its bearer token.
 //! - [`hub`]: live progress for `WatchJob`; [`telemetry`]: the Prometheus `/metrics` endpoint.
 //! - [`run`]: the coordinator as a server on a listener you pass in, until a shutdown future
@@ -31,6 +32,7 @@ pub mod results;
 pub mod service;
 pub mod store;
 pub mod telemetry;
+pub mod tensorboard;
 pub mod trainer;
 
 use std::collections::HashMap;

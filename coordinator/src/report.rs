@@ -25,6 +25,8 @@ fn write_atomic(path: &Path, text: &str) -> std::io::Result<()> {
 pub fn write_all(dir: &Path, job: &JobRecord, metrics: &[MetricRow]) -> Result<Vec<String>, PlotError> {
     std::fs::create_dir_all(dir)?;
     write_atomic(&dir.join("metrics.csv"), &metrics_csv(metrics))?;
+    crate::tensorboard::write_job(&dir.join("tensorboard"), metrics)
+        .map_err(|e| PlotError::Io(std::io::Error::other(e)))?;
     let mut plots = Vec::new();
     for &preset in &job.spec.table1_presets {
         let series: Vec<Series> = job

@@ -61,6 +61,21 @@ async fn submit_watch_results_and_reports() {
     let csv = std::fs::read_to_string(jobdir.join("metrics.csv")).unwrap();
     assert!(csv.starts_with("unit_index,unit,stage,iteration,env_steps,unit_env_steps,metric,value\n"));
     assert!(csv.contains(",skills/+x/maml_second_order,skills,1,") && csv.contains("charts/episodic_return"));
+    // The same scalars as TensorBoard runs, one per unit.
+    let events = std::fs::read(
+        jobdir.join("tensorboard/skills/+x/maml_second_order").join(metahrl_coordinator::tensorboard::FILE_NAME),
+    )
+    .unwrap();
+    let events = metahrl_coordinator::tensorboard::decode(&events).unwrap();
+    let tags: Vec<String> = events
+        .iter()
+        .filter_map(|e| match &e.what {
+            Some(metahrl_proto::tensorboard::event::What::Summary(s)) => Some(s.value.iter().map(|v| v.tag.clone())),
+            _ => None,
+        })
+        .flatten()
+        .collect();
+    assert!(events.len() > 1 && tags.iter().any(|t| t == "charts/episodic_return"), "{tags:?}");
     for png in ["figure2_low_friction_big_torso.png", "figure2_asymmetric_ankles.png", "training_curves.png"] {
         let bytes = std::fs::read(jobdir.join(png)).unwrap();
         assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{png}");

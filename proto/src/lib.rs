@@ -8,6 +8,8 @@
 //!   from the core types, with packed little-endian arrays and digest-referenced policies.
 //! - [`job`]: the job a user submits ([`job::JobSpec`]: stages, skills, presets, variants,
 //!   seed, budgets), its validation and planned size, and its wire form (`coordinator.proto`).
+//! - [`tensorboard`]: TensorBoard's event messages (`proto/tensorboard/event.proto`), for the
+//!   event files every job writes beside `metrics.csv`.
 //! - [`FILE_DESCRIPTOR_SET`]: the encoded descriptors, served by gRPC reflection.
 
 pub mod convert;
@@ -18,6 +20,12 @@ pub mod rollout;
 pub mod pb {
     #![allow(clippy::all, missing_docs)]
     tonic::include_proto!("metahrl.v1");
+}
+
+/// Generated prost messages of TensorBoard's package `tensorboard` (scalar events only).
+pub mod tensorboard {
+    #![allow(clippy::all, missing_docs)]
+    tonic::include_proto!("tensorboard");
 }
 
 /// Encoded `FileDescriptorSet` of every `.proto` in this crate, for server reflection.
