@@ -195,7 +195,23 @@ fn embedded_digest(job: &Path, dir: &Path) -> String {
     assert!(out.status.success(), "metahrl run failed: {stdout}\n{}", String::from_utf8_lossy(&out.stderr));
     let line = stdout.lines().find_map(|l| l.strip_prefix("results_digest: ")).expect("run prints the digest");
     assert_eq!(line.len(), 64, "{line}");
+    check_tensorboard(&dir.join("jobs/job-000001/tensorboard"));
     line.to_owned()
+}
+
+/// The run's event files through TensorBoard's own reader, where `.venv-tb` exists
+/// (`scripts/setup_tensorboard.sh`; the Rust reader checks them in every run).
+fn check_tensorboard(dir: &Path) {
+    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv-tb/bin/python");
+    if !python.exists() {
+        eprintln!("check_tensorboard: no .venv-tb, TensorBoard's reader not run");
+        return;
+    }
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/check_tensorboard.py");
+    let out = Command::new(python).arg(script).arg(dir).output().expect("python starts");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.lines().any(|l| l.contains("skills/+x/") && l.contains("charts/episodic_return")), "{stdout}");
 }
 
 /// `metahrl meta-test` and `metahrl render --master-dir` on the files a finished run left in

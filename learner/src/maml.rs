@@ -198,6 +198,9 @@ impl MamlConfig {
     }
 }
 
+/// A batch and its advantages, in the learner's precision.
+pub type BatchAdv<T> = (Batch<T>, Vec<T>);
+
 /// One task's fixed data for the meta-gradient: the batch and advantages of every inner step,
 /// and of the post-adaptation samples (whose recorded log-probs are PPO's old policy).
 #[derive(Debug, Clone)]
@@ -601,7 +604,7 @@ impl<T: Scalar> Maml<T> {
     }
 
     /// A task's batch, its advantages and the baseline's explained variance.
-    fn task_batch(&self, index: usize, norm: &ObsNormalizer, t: &Trajectory) -> Result<((Batch<T>, Vec<T>), f64)> {
+    fn task_batch(&self, index: usize, norm: &ObsNormalizer, t: &Trajectory) -> Result<(BatchAdv<T>, f64)> {
         let b: Batch<T> = build_batch(&self.spec, norm, std::slice::from_ref(t)).map_err(|e| reindex(e, index))?;
         let (adv, ev) =
             baseline_fit(&b, self.cfg.baseline, self.cfg.gamma, self.cfg.gae_lambda, self.cfg.normalize_adv)?;
