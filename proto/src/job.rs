@@ -157,30 +157,76 @@ pub struct Budget {
     pub checkpoint_every: u32,
 }
 
+/// One factor of a planned quantity, multiplied in with overflow and the size cap checked.
+///
+/// Every planned quantity (env steps, episodes, iterations) is a product of positive job fields,
+/// and every partial product is at most the job's planned env steps (an episode has at least
+/// one step), so a partial product over [`MAX_PLANNED_ENV_STEPS`] already means the job is too
+/// large: it is refused there, naming the field whose factor crossed the cap, before `u64` could
+/// wrap (plain `*` wraps in release builds and once let a 1.2e21-step job be planned as 4.7e6).
+fn mul(acc: u64, factor: u64, field: &str, what: &str) -> Result<u64, WireError> {
+    acc.checked_mul(factor).filter(|&v| v <= MAX_PLANNED_ENV_STEPS).ok_or_else(|| too_large(field, what))
+}
+
+/// A sum of planned quantities, checked like [`mul`].
+fn add(acc: u64, term: u64, field: &str, what: &str) -> Result<u64, WireError> {
+    acc.checked_add(term).filter(|&v| v <= MAX_PLANNED_ENV_STEPS).ok_or_else(|| too_large(field, what))
+}
+
+fn too_large(field: &str, what: &str) -> WireError {
+    err(field, format!("makes {what} larger than the limit of {MAX_PLANNED_ENV_STEPS} env steps per job"))
+}
+
 impl Budget {
     /// Env steps of one MAML meta-iteration: K per inner step and K' after, per configuration.
+    ///
+    /// For a budget that [`Budget::checked_maml_iteration_env_steps`] refuses this saturates at
+    /// `u64::MAX` rather than wrapping; a validated job never gets there.
     pub fn maml_iteration_env_steps(&self) -> u64 {
-        u64::from(self.meta_batch)
-            * (u64::from(self.k) * u64::from(self.inner_steps) + u64::from(self.k_prime))
-            * u64::from(self.episode_length)
+        self.checked_maml_iteration_env_steps().unwrap_or(u64::MAX)
+    }
+
+    /// [`Budget::maml_iteration_env_steps`], or an error naming the field that makes it exceed
+    /// [`MAX_PLANNED_ENV_STEPS`].
+    pub fn checked_maml_iteration_env_steps(&self) -> Result<u64, WireError> {
+        let what = "one MAML meta-iteration (meta_batch x (k x inner_steps + k_prime) x episode_length)";
+        let episodes = self.checked_maml_iteration_episodes(what)?;
+        mul(episodes, self.episode_length.into(), "budget.episode_length", what)
+    }
+
+    /// Trajectories of one meta-iteration: meta_batch x (k x inner_steps + k_prime).
+    fn checked_maml_iteration_episodes(&self, what: &str) -> Result<u64, WireError> {
+        let inner = mul(self.k.into(), self.inner_steps.into(), "budget.inner_steps", what)?;
+        let per_config = add(inner, self.k_prime.into(), "budget.k_prime", what)?;
+        mul(per_config, self.meta_batch.into(), "budget.meta_batch", what)
     }
 
     /// PPO updates of the pre-trained baseline: as given, or matched to MAML's sample budget
     /// (in episodes, or in env steps when the PPO batch is `batch_env_steps`).
+    ///
+    /// Saturates at `u64::MAX` where [`Budget::checked_effective_pretrain_iterations`] refuses.
     pub fn effective_pretrain_iterations(&self, batch_env_steps: u32) -> u64 {
+        self.checked_effective_pretrain_iterations(batch_env_steps).unwrap_or(u64::MAX)
+    }
+
+    /// [`Budget::effective_pretrain_iterations`], or an error naming the field that makes the
+    /// matched sample budget exceed [`MAX_PLANNED_ENV_STEPS`].
+    pub fn checked_effective_pretrain_iterations(&self, batch_env_steps: u32) -> Result<u64, WireError> {
         if self.pretrain_iterations > 0 {
-            return u64::from(self.pretrain_iterations);
+            return Ok(u64::from(self.pretrain_iterations));
         }
-        let episodes = u64::from(self.meta_iterations)
-            * u64::from(self.meta_batch)
-            * (u64::from(self.k) * u64::from(self.inner_steps) + u64::from(self.k_prime));
+        let what = "the pre-training matched to MAML (meta_iterations x meta_batch x (k x inner_steps + k_prime))";
+        let per_iteration = self.checked_maml_iteration_episodes(what)?;
+        let episodes = mul(per_iteration, self.meta_iterations.into(), "budget.meta_iterations", what)?;
         if batch_env_steps > 0 {
-            return (episodes * u64::from(self.episode_length)).div_ceil(u64::from(batch_env_steps));
+            let steps = mul(episodes, self.episode_length.into(), "budget.episode_length", what)?;
+            return Ok(steps.div_ceil(u64::from(batch_env_steps)));
         }
-        episodes.div_ceil(u64::from(self.pretrain_episodes_per_update.max(1)))
+        Ok(episodes.div_ceil(u64::from(self.pretrain_episodes_per_update.max(1))))
     }
 
     /// Env steps of one PPO update of the pre-trained baseline (nominal: whole episodes).
+    /// Cannot overflow: a product of two `u32`s fits a `u64`.
     pub fn pretrain_batch_env_steps(&self, batch_env_steps: u32) -> u64 {
         if batch_env_steps > 0 {
             u64::from(batch_env_steps)
@@ -337,13 +383,8 @@ impl JobSpec {
         }
         self.validate_budget()?;
         self.hyperparameters.validate().map_err(|e| err(format!("hyperparameters.{}", e.path), e.reason))?;
-        let planned = self.planned_env_steps();
-        if planned.total > MAX_PLANNED_ENV_STEPS {
-            return Err(err(
-                "budget",
-                format!("the job plans {} env steps, more than the limit {MAX_PLANNED_ENV_STEPS}", planned.total),
-            ));
-        }
+        // Checked arithmetic: refuses a job over MAX_PLANNED_ENV_STEPS, naming the field.
+        self.checked_planned_env_steps()?;
         Ok(())
     }
 
@@ -395,34 +436,88 @@ impl JobSpec {
     }
 
     /// Nominal env steps per stage, for the plan shown to users and the size limit.
+    ///
+    /// Saturates at `u64::MAX` (in `total` and the stage over the cap) for a spec that
+    /// [`JobSpec::checked_planned_env_steps`] refuses; [`JobSpec::validate`] refuses such specs.
     pub fn planned_env_steps(&self) -> PlannedSteps {
+        self.checked_planned_env_steps().unwrap_or(PlannedSteps {
+            skills: u64::MAX,
+            meta_test: u64::MAX,
+            master: u64::MAX,
+            evaluate: u64::MAX,
+            total: u64::MAX,
+        })
+    }
+
+    /// [`JobSpec::planned_env_steps`] in checked arithmetic: an error naming the field whose
+    /// factor makes a stage, or the whole job, plan more than [`MAX_PLANNED_ENV_STEPS`].
+    /// Assumes positive counts (validation checks those first).
+    pub fn checked_planned_env_steps(&self) -> Result<PlannedSteps, WireError> {
         let b = &self.budget;
         let ep = u64::from(b.episode_length);
         let skills = self.skills.len() as u64;
         let inits = self.inits().len() as u64;
+        let variants = self.variants.len() as u64;
         let mut p = PlannedSteps::default();
         if self.runs(Stage::Skills) {
-            let maml = self.variants.len() as u64 * u64::from(b.meta_iterations) * b.maml_iteration_env_steps();
+            let what = "the skills stage";
+            let iteration = b.checked_maml_iteration_env_steps()?;
+            let per_variant = mul(iteration, b.meta_iterations.into(), "budget.meta_iterations", what)?;
+            let maml = mul(per_variant, variants, "variants", what)?;
             let batch = self.hyperparameters.skill_ppo.batch_env_steps;
-            let pretrain = b.effective_pretrain_iterations(batch) * b.pretrain_batch_env_steps(batch);
-            p.skills = skills * (maml + pretrain);
+            // Pre-training is as long as given, or else matched to MAML's meta_iterations.
+            let driver = if b.pretrain_iterations > 0 { "budget.pretrain_iterations" } else { "budget.meta_iterations" };
+            let pretrain =
+                mul(b.checked_effective_pretrain_iterations(batch)?, b.pretrain_batch_env_steps(batch), driver, what)?;
+            p.skills = mul(add(maml, pretrain, driver, what)?, skills, "skills", what)?;
         }
-        let fine_tune = u64::from(b.meta_test_updates) * u64::from(b.meta_test_episodes_per_update) * ep;
+        // Fine-tuning of one skill: meta_test_updates x meta_test_episodes_per_update episodes.
+        let fine_tune = |what: &str| -> Result<u64, WireError> {
+            let episodes = mul(
+                b.meta_test_updates.into(),
+                b.meta_test_episodes_per_update.into(),
+                "budget.meta_test_episodes_per_update",
+                what,
+            )?;
+            mul(episodes, ep, "budget.episode_length", what)
+        };
         if self.runs(Stage::MetaTest) {
-            let per = fine_tune + u64::from(b.meta_test_eval_episodes) * ep;
-            p.meta_test = self.table1_presets.len() as u64 * skills * inits * per;
+            let what = "the meta_test stage";
+            let eval = mul(b.meta_test_eval_episodes.into(), ep, "budget.meta_test_eval_episodes", what)?;
+            let per = add(fine_tune(what)?, eval, "budget.meta_test_eval_episodes", what)?;
+            let per_preset = mul(mul(per, skills, "skills", what)?, inits, "variants", what)?;
+            p.meta_test = mul(per_preset, self.table1_presets.len() as u64, "table1_presets", what)?;
         }
         let maze = u64::from(b.maze_episode_length);
         if self.runs(Stage::Master) {
-            let per =
-                skills * fine_tune + u64::from(b.master_iterations) * u64::from(b.master_episodes_per_update) * maze;
-            p.master = self.table2_presets.len() as u64 * inits * per;
+            let what = "the master stage";
+            let episodes = mul(
+                b.master_iterations.into(),
+                b.master_episodes_per_update.into(),
+                "budget.master_episodes_per_update",
+                what,
+            )?;
+            let master = mul(episodes, maze, "budget.maze_episode_length", what)?;
+            let per = add(mul(fine_tune(what)?, skills, "skills", what)?, master, "budget.master_iterations", what)?;
+            p.master = mul(mul(per, inits, "variants", what)?, self.table2_presets.len() as u64, "table2_presets", what)?;
         }
         if self.runs(Stage::Evaluate) {
-            p.evaluate = self.table2_presets.len() as u64 * inits * u64::from(b.eval_episodes) * maze;
+            let what = "the evaluate stage";
+            let per = mul(b.eval_episodes.into(), maze, "budget.eval_episodes", what)?;
+            p.evaluate = mul(mul(per, inits, "variants", what)?, self.table2_presets.len() as u64, "table2_presets", what)?;
         }
-        p.total = p.skills.saturating_add(p.meta_test).saturating_add(p.master).saturating_add(p.evaluate);
-        p
+        let what = "the job";
+        p.total = add(add(add(p.skills, p.meta_test, "budget", what)?, p.master, "budget", what)?, p.evaluate, "budget", what)?;
+        Ok(p)
+    }
+
+    /// SHA-256 (hex) of the spec as resolved (its JSON form, fields in declaration order): what
+    /// binds a job's directory and checkpoints to the spec they were made for. Any change to
+    /// the spec, including a hyperparameter default resolved into it, changes the digest.
+    pub fn digest(&self) -> String {
+        use sha2::Digest as _;
+        let json = serde_json::to_vec(self).expect("a JobSpec is plain data and always serialises");
+        sha2::Sha256::digest(json).iter().map(|b| format!("{b:02x}")).collect()
     }
 
     /// Parses and validates a JSON job file.
@@ -726,7 +821,10 @@ mod tests {
                 Box::new(|m| m.skill_reward.as_mut().unwrap().ctrl_cost_weight = f64::NAN),
                 "skill_reward.ctrl_cost_weight",
             ),
-            (Box::new(|m| m.budget.as_mut().unwrap().meta_iterations = i64::from(u32::MAX)), "budget"),
+            (
+                Box::new(|m| m.budget.as_mut().unwrap().meta_iterations = i64::from(u32::MAX)),
+                "budget.meta_iterations",
+            ),
         ];
         for (edit, field) in cases {
             let mut m = pb::JobSpec::from(&tiny());
@@ -734,6 +832,92 @@ mod tests {
             let e = JobSpec::try_from(&m).unwrap_err();
             assert_eq!(e.field, field, "{e}");
         }
+    }
+
+    /// Issue 17: this body wrapped in release builds (planned as 4,721,792 env steps, really
+    /// about 1.2e21) and was accepted; it must be refused naming a budget field.
+    #[test]
+    fn overflowing_budgets_are_refused_naming_the_field() {
+        let mut m = pb::JobSpec::from(&tiny());
+        let b = m.budget.as_mut().unwrap();
+        b.meta_batch = 524_288;
+        b.k = 1;
+        b.inner_steps = 4_294_967_295;
+        b.k_prime = 1;
+        b.episode_length = 65_536;
+        b.pretrain_iterations = 1;
+        let e = JobSpec::try_from(&m).unwrap_err();
+        assert!(e.field.starts_with("budget."), "{e}");
+        assert!(e.reason.contains("limit"), "{e}");
+        // The domain type is refused the same way, and the infallible accessors saturate
+        // rather than wrap.
+        let mut spec = tiny();
+        spec.budget = Budget::try_from(m.budget.as_ref().unwrap()).unwrap();
+        assert!(spec.validate().unwrap_err().field.starts_with("budget."));
+        assert_eq!(spec.budget.maml_iteration_env_steps(), u64::MAX);
+        assert_eq!(spec.planned_env_steps().total, u64::MAX);
+        assert!(spec.budget.checked_effective_pretrain_iterations(0).is_ok(), "pretrain_iterations is given");
+        spec.budget.pretrain_iterations = 0;
+        assert!(spec.budget.checked_effective_pretrain_iterations(0).is_err());
+        assert_eq!(spec.budget.effective_pretrain_iterations(1), u64::MAX);
+
+        // Every u32 field at its maximum: refused, never a panic (debug) or a wrap (release).
+        let mut spec = tiny();
+        let b = &mut spec.budget;
+        for v in [
+            &mut b.meta_iterations,
+            &mut b.meta_batch,
+            &mut b.k,
+            &mut b.k_prime,
+            &mut b.inner_steps,
+            &mut b.pretrain_iterations,
+            &mut b.pretrain_episodes_per_update,
+            &mut b.meta_test_updates,
+            &mut b.meta_test_episodes_per_update,
+            &mut b.meta_test_eval_episodes,
+            &mut b.master_iterations,
+            &mut b.master_episodes_per_update,
+            &mut b.eval_episodes,
+        ] {
+            *v = u32::MAX;
+        }
+        b.episode_length = MAX_EPISODE_LENGTH;
+        b.maze_episode_length = MAX_MAZE_EPISODE_LENGTH;
+        assert!(spec.checked_planned_env_steps().unwrap_err().field.starts_with("budget."));
+        // One stage at a time, each field alone: a large value in any factor is refused, by
+        // name, in checked arithmetic.
+        for (field, edit) in [
+            ("budget.pretrain_iterations", (|b: &mut Budget| b.pretrain_iterations = u32::MAX) as fn(&mut Budget)),
+            ("budget.meta_test_episodes_per_update", |b| {
+                b.meta_test_updates = u32::MAX;
+                b.meta_test_episodes_per_update = u32::MAX
+            }),
+            ("budget.master_episodes_per_update", |b| {
+                b.master_iterations = u32::MAX;
+                b.master_episodes_per_update = u32::MAX
+            }),
+        ] {
+            let mut spec = tiny();
+            edit(&mut spec.budget);
+            spec.budget.episode_length = MAX_EPISODE_LENGTH;
+            spec.budget.maze_episode_length = MAX_MAZE_EPISODE_LENGTH;
+            assert_eq!(spec.checked_planned_env_steps().unwrap_err().field, field);
+        }
+        // A job just under the cap is still accepted, and planned exactly.
+        let mut spec = tiny();
+        spec.budget.meta_iterations = 1000;
+        spec.validate().unwrap();
+        assert_eq!(spec.checked_planned_env_steps().unwrap(), spec.planned_env_steps());
+    }
+
+    #[test]
+    fn the_digest_changes_with_the_spec() {
+        let a = tiny();
+        assert_eq!(a.digest(), tiny().digest());
+        assert_eq!(a.digest().len(), 64);
+        let mut b = tiny();
+        b.seed += 1;
+        assert_ne!(a.digest(), b.digest());
     }
 
     #[test]
