@@ -9,6 +9,12 @@
 //! Every float is stored in binary, so a loaded learner continues bit-identically (the RNG
 //! streams are derived from the seed and the iteration, which `state.json` holds). Files are
 //! written to a temporary name and renamed, so a crash never leaves a torn checkpoint.
+//!
+//! Integrity: `state.json` (written last) holds the SHA-256 of both safetensors files
+//! (`files_sha256`), checked on load; a mismatch is an error naming the file, so a flipped bit
+//! in a weight never resumes silently. A checkpoint without digests (written before they
+//! existed) is refused (`missing field files_sha256`): checkpoints are a unit's transient resume
+//! point, so refusing costs at most a restarted unit, while trusting one could cost a result.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -16,6 +22,7 @@ use std::path::Path;
 use metahrl_core::policy::{Head, MlpShape, RunningMeanStd};
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
 
 use crate::error::{LearnerError, Result};
 use crate::maml::{Maml, MamlConfig};
@@ -52,14 +59,16 @@ impl TensorSet {
         self.add(format!("{name}.count"), vec![1], &[rms.count]);
     }
 
-    fn write(&self, path: &Path) -> Result<()> {
+    /// Writes the file; returns its SHA-256 (hex), for `state.json`.
+    fn write(&self, path: &Path) -> Result<String> {
         let views = self
             .entries
             .iter()
             .map(|(n, d, s, b)| Ok((n.clone(), TensorView::new(*d, s.clone(), b).map_err(ck)?)))
             .collect::<Result<Vec<_>>>()?;
         let bytes = safetensors::serialize(views, None).map_err(ck)?;
-        write_atomic(path, &bytes)
+        write_atomic(path, &bytes)?;
+        Ok(sha256_hex(&bytes))
     }
 }
 
@@ -77,15 +86,35 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     std::fs::rename(&tmp, path).map_err(io(path))
 }
 
+fn sha256_hex(bytes: &[u8]) -> String {
+    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// SHA-256 of the checkpoint's safetensors files, in `state.json`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FileDigests {
+    weights: String,
+    optimizer: String,
+}
+
 /// Tensors read back.
 struct Loaded {
     tensors: HashMap<String, (Dtype, Vec<usize>, Vec<u8>)>,
 }
 
 impl Loaded {
-    fn read(path: &Path) -> Result<Self> {
+    /// Reads `path` and checks it against the digest `state.json` recorded for it.
+    fn read(path: &Path, sha256: &str) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(io(path))?;
-        let st = SafeTensors::deserialize(&bytes).map_err(ck)?;
+        let actual = sha256_hex(&bytes);
+        if actual != sha256 {
+            return Err(ck(format!(
+                "{}: SHA-256 mismatch (state.json records {sha256}, the file has {actual}): the checkpoint is damaged",
+                path.display()
+            )));
+        }
+        let st = SafeTensors::deserialize(&bytes).map_err(|e| ck(format!("{}: {e}", path.display())))?;
         let tensors =
             st.tensors().into_iter().map(|(n, v)| (n, (v.dtype(), v.shape().to_vec(), v.data().to_vec()))).collect();
         Ok(Loaded { tensors })
@@ -157,6 +186,7 @@ struct PpoState {
     iteration: u64,
     adam_policy_step: u64,
     adam_critic_step: u64,
+    files_sha256: FileDigests,
 }
 
 impl<T: Scalar> Ppo<T> {
@@ -168,13 +198,13 @@ impl<T: Scalar> Ppo<T> {
         w.add_mlp("critic", &self.critic_shape, &self.critic);
         w.add_rms("obs_rms", &self.obs_rms);
         w.add_rms("ret_rms", &self.ret_rms);
-        w.write(&dir.join("weights.safetensors"))?;
+        let weights = w.write(&dir.join("weights.safetensors"))?;
         let mut o = TensorSet::default();
         o.add("adam.policy.m", vec![self.policy.len()], &self.adam_policy.m);
         o.add("adam.policy.v", vec![self.policy.len()], &self.adam_policy.v);
         o.add("adam.critic.m", vec![self.critic.len()], &self.adam_critic.m);
         o.add("adam.critic.v", vec![self.critic.len()], &self.adam_critic.v);
-        o.write(&dir.join("optimizer.safetensors"))?;
+        let optimizer = o.write(&dir.join("optimizer.safetensors"))?;
         write_json(
             &dir.join("state.json"),
             &PpoState {
@@ -185,6 +215,7 @@ impl<T: Scalar> Ppo<T> {
                 iteration: self.iteration,
                 adam_policy_step: self.adam_policy.step,
                 adam_critic_step: self.adam_critic.step,
+                files_sha256: FileDigests { weights, optimizer },
             },
         )
     }
@@ -196,12 +227,12 @@ impl<T: Scalar> Ppo<T> {
             return Err(ck(format!("state.json holds a {} checkpoint, not ppo", st.algorithm)));
         }
         let mut ppo = Ppo::<T>::new(st.config, st.obs_dim, st.head)?;
-        let w = Loaded::read(&dir.join("weights.safetensors"))?;
+        let w = Loaded::read(&dir.join("weights.safetensors"), &st.files_sha256.weights)?;
         ppo.policy = get_policy(&w, &ppo.spec)?;
         ppo.critic = w.get_mlp("critic", &ppo.critic_shape)?;
         ppo.obs_rms = w.get_rms("obs_rms", st.obs_dim)?;
         ppo.ret_rms = w.get_rms("ret_rms", 1)?;
-        let o = Loaded::read(&dir.join("optimizer.safetensors"))?;
+        let o = Loaded::read(&dir.join("optimizer.safetensors"), &st.files_sha256.optimizer)?;
         let (np, nc) = (ppo.policy.len(), ppo.critic.len());
         ppo.adam_policy =
             Adam { step: st.adam_policy_step, m: o.get("adam.policy.m", np)?, v: o.get("adam.policy.v", np)? };
@@ -221,6 +252,7 @@ struct MamlState {
     head: Head,
     iteration: u64,
     adam_step: u64,
+    files_sha256: FileDigests,
 }
 
 impl<T: Scalar> Maml<T> {
@@ -229,11 +261,11 @@ impl<T: Scalar> Maml<T> {
         let mut w = TensorSet::default();
         add_policy(&mut w, &self.spec, &self.psi);
         w.add_rms("obs_rms", &self.obs_rms);
-        w.write(&dir.join("weights.safetensors"))?;
+        let weights = w.write(&dir.join("weights.safetensors"))?;
         let mut o = TensorSet::default();
         o.add("adam.policy.m", vec![self.psi.len()], &self.adam.m);
         o.add("adam.policy.v", vec![self.psi.len()], &self.adam.v);
-        o.write(&dir.join("optimizer.safetensors"))?;
+        let optimizer = o.write(&dir.join("optimizer.safetensors"))?;
         write_json(
             &dir.join("state.json"),
             &MamlState {
@@ -243,6 +275,7 @@ impl<T: Scalar> Maml<T> {
                 head: self.spec.head,
                 iteration: self.iteration,
                 adam_step: self.adam.step,
+                files_sha256: FileDigests { weights, optimizer },
             },
         )
     }
@@ -253,13 +286,62 @@ impl<T: Scalar> Maml<T> {
             return Err(ck(format!("state.json holds a {} checkpoint, not maml", st.algorithm)));
         }
         let mut m = Maml::<T>::new(st.config, st.obs_dim, st.head)?;
-        let w = Loaded::read(&dir.join("weights.safetensors"))?;
+        let w = Loaded::read(&dir.join("weights.safetensors"), &st.files_sha256.weights)?;
         m.psi = get_policy(&w, &m.spec)?;
         m.obs_rms = w.get_rms("obs_rms", st.obs_dim)?;
-        let o = Loaded::read(&dir.join("optimizer.safetensors"))?;
+        let o = Loaded::read(&dir.join("optimizer.safetensors"), &st.files_sha256.optimizer)?;
         let n = m.psi.len();
         m.adam = Adam { step: st.adam_step, m: o.get("adam.policy.m", n)?, v: o.get("adam.policy.v", n)? };
         m.iteration = st.iteration;
         Ok(m)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tmp(name: &str) -> std::path::PathBuf {
+        let d = std::env::temp_dir().join(format!("metahrl-ckpt-integrity-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    }
+
+    /// Issue 17: one flipped bit in a checkpoint's weights used to resume silently.
+    #[test]
+    fn a_flipped_bit_in_either_file_fails_the_load_naming_it() {
+        let ppo = Ppo::<f32>::new(PpoConfig { hidden: vec![4], ..PpoConfig::default() }, 3, Head::Gaussian { act_dim: 2 })
+            .unwrap();
+        let maml = Maml::<f32>::new(MamlConfig { hidden: vec![4], ..MamlConfig::default() }, 3, Head::Gaussian { act_dim: 2 })
+            .unwrap();
+        for (algo, file) in [("ppo", "weights"), ("ppo", "optimizer"), ("maml", "weights"), ("maml", "optimizer")] {
+            let dir = tmp(&format!("{algo}-{file}"));
+            let load = |d: &Path| if algo == "ppo" { Ppo::<f32>::load(d).map(drop) } else { Maml::<f32>::load(d).map(drop) };
+            if algo == "ppo" { ppo.save(&dir).unwrap() } else { maml.save(&dir).unwrap() }
+            load(&dir).unwrap();
+            let path = dir.join(format!("{file}.safetensors"));
+            let mut bytes = std::fs::read(&path).unwrap();
+            let n = bytes.len();
+            bytes[n - 3] ^= 0x04;
+            std::fs::write(&path, bytes).unwrap();
+            let e = load(&dir).unwrap_err().to_string();
+            assert!(e.contains(&path.display().to_string()) && e.contains("SHA-256"), "{e}");
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+    }
+
+    #[test]
+    fn a_checkpoint_without_digests_is_refused() {
+        let ppo = Ppo::<f32>::new(PpoConfig { hidden: vec![4], ..PpoConfig::default() }, 3, Head::Categorical { n: 3 })
+            .unwrap();
+        let dir = tmp("old");
+        ppo.save(&dir).unwrap();
+        let state = dir.join("state.json");
+        let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&state).unwrap()).unwrap();
+        v.as_object_mut().unwrap().remove("files_sha256");
+        std::fs::write(&state, serde_json::to_vec(&v).unwrap()).unwrap();
+        let e = Ppo::<f32>::load(&dir).map(drop).unwrap_err().to_string();
+        assert!(e.contains("files_sha256") && e.contains("state.json"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }
