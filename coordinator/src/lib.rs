@@ -22,6 +22,7 @@ pub mod bench_learn;
 pub mod bench_train;
 pub mod embedded;
 pub mod hub;
+pub mod job_files;
 pub mod pipeline;
 pub mod plot;
 pub mod policy_file;
@@ -114,6 +115,18 @@ pub enum CoordinatorError {
     Store(#[from] StoreError),
     #[error("io: {0}")]
     Io(#[from] std::io::Error),
+    #[error("{0}: {1}")]
+    Path(String, std::io::Error),
+    #[error("{0}: {1}")]
+    Database(String, StoreError),
+    #[error(transparent)]
+    JobFile(#[from] job_files::JobFileError),
+    #[error(
+        "{dir}: job directory not in the database {db} ({count} such directories): the database was lost, \
+         emptied or replaced, and new jobs would reuse these ids; restore the database, or move the \
+         directories out of the data directory"
+    )]
+    StaleDataDir { dir: String, count: usize, db: String },
     #[error("gRPC server: {0}")]
     Transport(#[from] tonic::transport::Error),
 }
@@ -167,8 +180,23 @@ fn now_ms() -> u64 {
 impl Coordinator {
     /// Opens (or creates) the database under `data_dir`.
     pub fn open(data_dir: PathBuf, trainer: Arc<dyn Trainer>) -> Result<Arc<Coordinator>, CoordinatorError> {
-        std::fs::create_dir_all(&data_dir)?;
-        let store = Arc::new(Store::open(&data_dir.join("coordinator.redb"))?);
+        std::fs::create_dir_all(&data_dir).map_err(|e| CoordinatorError::Path(data_dir.display().to_string(), e))?;
+        let db_path = data_dir.join("coordinator.redb");
+        let store = Arc::new(
+            Store::open(&db_path).map_err(|e| CoordinatorError::Database(db_path.display().to_string(), e))?,
+        );
+        // Job ids are unique only within one database: a job directory the database does not
+        // know means the database was lost, truncated or replaced, and a new job would reuse the
+        // id and resume the old job's checkpoints. Refuse to start rather than guess.
+        let known: std::collections::HashSet<String> = store.list()?.into_iter().map(|j| j.id).collect();
+        let unknown = job_files::unknown_job_dirs(&data_dir, |id| known.contains(id))?;
+        if let Some(first) = unknown.first() {
+            return Err(CoordinatorError::StaleDataDir {
+                dir: first.display().to_string(),
+                count: unknown.len(),
+                db: db_path.display().to_string(),
+            });
+        }
         let hub = Arc::new(ProgressHub::default());
         let telemetry = Arc::new(Telemetry::default());
         let pipeline = Pipeline {

@@ -19,6 +19,7 @@ use metahrl_proto::job::{Init, JobSpec, Stage};
 use tracing::{info, warn};
 
 use crate::hub::ProgressHub;
+use crate::job_files::{self, CheckpointHeader, Owner};
 use crate::report;
 use crate::results::{Table1Row, Table2Row, mean_std};
 use crate::store::{JobRecord, JobStatus, MetricRow, ProgressSnapshot, Store, StoreError};
@@ -236,6 +237,7 @@ struct UnitContext<'a> {
     iterations_total: u64,
     base_env_steps: u64,
     checkpoint: PathBuf,
+    owner: &'a Owner,
     stop: &'a StopFlags,
     unit_env_steps: u64,
     last: Option<(Instant, u64)>,
@@ -302,42 +304,29 @@ impl Context for UnitContext<'_> {
         self.stop.stop_requested()
     }
 
+    /// Bound to this job, spec and unit, with a SHA-256 over the file (see [`job_files`]).
     fn save_checkpoint(&mut self, iteration: u64, state: &[u8]) -> Result<(), TrainError> {
-        if let Some(dir) = self.checkpoint.parent() {
-            std::fs::create_dir_all(dir)?;
-        }
-        let tmp = self.checkpoint.with_extension("tmp");
-        let mut bytes = Vec::with_capacity(16 + state.len());
-        bytes.extend_from_slice(&iteration.to_le_bytes());
-        bytes.extend_from_slice(&self.unit_env_steps.to_le_bytes());
-        bytes.extend_from_slice(state);
-        {
-            use std::io::Write as _;
-            let mut f = std::fs::File::create(&tmp)?;
-            f.write_all(&bytes)?;
-            // The rename below must never expose a checkpoint whose bytes are not on disk.
-            f.sync_all()?;
-        }
-        std::fs::rename(&tmp, &self.checkpoint)?;
-        Ok(())
+        let header = CheckpointHeader {
+            job_id: self.owner.job_id.clone(),
+            spec_digest: self.owner.spec_digest.clone(),
+            unit: self.unit_key.clone(),
+            iteration,
+            env_steps: self.unit_env_steps,
+        };
+        job_files::save_checkpoint(&self.checkpoint, &header, state).map_err(|e| TrainError::Failed(e.to_string()))
     }
 
+    /// The newest intact checkpoint of this unit; a checkpoint of another job, spec or unit
+    /// fails the unit (see [`job_files::load_checkpoint`]).
     fn load_checkpoint(&mut self) -> Result<Option<(u64, Vec<u8>)>, TrainError> {
-        let bytes = match std::fs::read(&self.checkpoint) {
-            Ok(b) => b,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            Err(e) => return Err(e.into()),
-        };
-        if bytes.len() < 16 {
-            return Err(TrainError::Failed(format!("checkpoint {} is truncated", self.checkpoint.display())));
-        }
-        let word =
-            |i: usize| u64::from_le_bytes(bytes[i..i + 8].try_into().expect("8-byte slice of a >= 16-byte buffer"));
-        let (iteration, env_steps) = (word(0), word(8));
-        // The unit continues counting from where the checkpoint was taken.
-        self.unit_env_steps = env_steps;
-        self.last = Some((Instant::now(), env_steps));
-        Ok(Some((iteration, bytes[16..].to_vec())))
+        let found = job_files::load_checkpoint(&self.checkpoint, &self.owner, &self.unit_key)
+            .map_err(|e| TrainError::Failed(e.to_string()))?;
+        Ok(found.map(|(header, state)| {
+            // The unit continues counting from where the checkpoint was taken.
+            self.unit_env_steps = header.env_steps;
+            self.last = Some((Instant::now(), header.env_steps));
+            (header.iteration, state)
+        }))
     }
 }
 
@@ -510,6 +499,20 @@ impl Pipeline {
         info!(job_id, next_unit = record.next_unit, units = units.len(), resumed, "job running");
         let dirs = JobDirs::new(&self.data_dir, job_id);
         let spec = record.spec.clone();
+        // The directory and every checkpoint in it belong to this job and spec; a directory of
+        // another (a lost or replaced database) fails the job rather than lending it results.
+        let owner = Owner { job_id: job_id.to_owned(), spec_digest: spec.digest() };
+        if let Err(e) = job_files::bind_job_dir(&dirs.root, &owner) {
+            warn!(job_id, error = %e, "job directory refused");
+            // Not `finish`: its reports would overwrite the other job's files in that directory.
+            let record = self.store.update(job_id, None, |r| {
+                r.status = JobStatus::Failed;
+                r.error = Some(e.to_string());
+                r.updated_unix_ms = now_ms();
+            })?;
+            self.hub.publish(&record);
+            return Ok(record.status);
+        }
         let mut completed_env_steps = record.completed_env_steps;
         for index in record.next_unit as usize..units.len() {
             let unit = &units[index];
@@ -528,6 +531,7 @@ impl Pipeline {
                 iterations_total: unit.iterations(&spec),
                 base_env_steps: completed_env_steps,
                 checkpoint: dirs.checkpoint(unit),
+                owner: &owner,
                 stop,
                 unit_env_steps: 0,
                 last: Some((Instant::now(), 0)),

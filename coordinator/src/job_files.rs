@@ -1,0 +1,336 @@
+//! A job directory's identity and its units' checkpoint files, bound to the job they belong to
+//! and checked for integrity on every load.
+//!
+//! Why: a job id is only unique within one database. If `coordinator.redb` is lost, the next
+//! job gets `job-000001` again; without a binding it would resume the dead job's checkpoints
+//! and report `succeeded` with results of neither run. And a flipped bit in a checkpoint used
+//! to resume silently. So:
+//!
+//! - every job directory holds `job-identity.json` (job id and spec digest), written when the
+//!   job first runs and compared on every later run;
+//! - every checkpoint carries the job id, the spec digest and the unit key, and a SHA-256 over
+//!   all of its bytes. A checkpoint of another job, spec or unit is refused (an error naming
+//!   the file: the data directory is not what the database says it is). A checkpoint that fails
+//!   its digest is damage, not confusion: it is set aside and the unit resumes from the
+//!   previous checkpoint (`checkpoint.prev`, kept at every save) or, if there is none, starts
+//!   over; a unit is a pure function of its request and checkpoint, so the result is the same.
+//!
+//! Checkpoint layout (`checkpoint.bin`): `MAGIC` (8 bytes), SHA-256 (32) of everything after
+//! it, header length (u32 LE), the JSON [`CheckpointHeader`], then the trainer's state.
+//! Checkpoints of the older layout (16 bytes of iteration and env steps, then the state) carry
+//! neither identity nor digest; they are treated like damaged ones (set aside with a warning,
+//! the unit starts over), never trusted.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+/// First bytes of a checkpoint file of this layout.
+pub const MAGIC: &[u8; 8] = b"MHRLCK02";
+/// File name of a job directory's identity.
+pub const IDENTITY_FILE: &str = "job-identity.json";
+const IDENTITY_FORMAT: &str = "metahrl.job-identity.v1";
+
+#[derive(Debug, thiserror::Error)]
+pub enum JobFileError {
+    #[error("{path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    /// The file is damaged (digest mismatch, truncated, unparsable) or of an unverifiable layout.
+    #[error("{path}: {reason}")]
+    Corrupt { path: String, reason: String },
+    /// The file is intact but belongs to another job, spec or unit.
+    #[error("{path}: {reason}")]
+    Foreign { path: String, reason: String },
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> JobFileError + '_ {
+    move |source| JobFileError::Io { path: path.display().to_string(), source }
+}
+
+fn corrupt(path: &Path, reason: impl Into<String>) -> JobFileError {
+    JobFileError::Corrupt { path: path.display().to_string(), reason: reason.into() }
+}
+
+fn foreign(path: &Path, reason: impl Into<String>) -> JobFileError {
+    JobFileError::Foreign { path: path.display().to_string(), reason: reason.into() }
+}
+
+/// Whose a checkpoint or job directory is.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Owner {
+    pub job_id: String,
+    /// [`metahrl_proto::job::JobSpec::digest`].
+    pub spec_digest: String,
+}
+
+/// `job-identity.json`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Identity {
+    format: String,
+    job_id: String,
+    spec_digest: String,
+}
+
+/// Binds `job_dir` to `owner`: writes the identity file if there is none (a new job, or a
+/// directory of a version before identities), else refuses a directory of another job or spec.
+pub fn bind_job_dir(job_dir: &Path, owner: &Owner) -> Result<(), JobFileError> {
+    let path = job_dir.join(IDENTITY_FILE);
+    match std::fs::read(&path) {
+        Ok(bytes) => {
+            let id: Identity = serde_json::from_slice(&bytes).map_err(|e| corrupt(&path, e.to_string()))?;
+            if id.format != IDENTITY_FORMAT {
+                return Err(corrupt(&path, format!("format {:?}, expected {IDENTITY_FORMAT}", id.format)));
+            }
+            if id.job_id != owner.job_id || id.spec_digest != owner.spec_digest {
+                return Err(foreign(
+                    &path,
+                    format!(
+                        "this directory belongs to job {} (spec {}), not to job {} (spec {}): \
+                         the database does not match the data directory; move the directory away",
+                        id.job_id, id.spec_digest, owner.job_id, owner.spec_digest
+                    ),
+                ));
+            }
+            Ok(())
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            std::fs::create_dir_all(job_dir).map_err(io(job_dir))?;
+            let id = Identity {
+                format: IDENTITY_FORMAT.into(),
+                job_id: owner.job_id.clone(),
+                spec_digest: owner.spec_digest.clone(),
+            };
+            let bytes = serde_json::to_vec_pretty(&id).expect("plain data serialises");
+            write_synced(&path, &bytes)
+        }
+        Err(e) => Err(io(&path)(e)),
+    }
+}
+
+/// What a checkpoint says about itself.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CheckpointHeader {
+    pub job_id: String,
+    pub spec_digest: String,
+    /// [`crate::pipeline::Unit::key`].
+    pub unit: String,
+    pub iteration: u64,
+    /// The unit's env steps when the checkpoint was taken.
+    pub env_steps: u64,
+}
+
+/// The bytes of a checkpoint file.
+pub fn encode_checkpoint(header: &CheckpointHeader, state: &[u8]) -> Vec<u8> {
+    let json = serde_json::to_vec(header).expect("plain data serialises");
+    let mut body = Vec::with_capacity(4 + json.len() + state.len());
+    body.extend_from_slice(&(json.len() as u32).to_le_bytes());
+    body.extend_from_slice(&json);
+    body.extend_from_slice(state);
+    let mut out = Vec::with_capacity(MAGIC.len() + 32 + body.len());
+    out.extend_from_slice(MAGIC);
+    out.extend_from_slice(&Sha256::digest(&body));
+    out.extend_from_slice(&body);
+    out
+}
+
+/// Parses a checkpoint file's bytes and checks them against their digest and against `owner`
+/// and `unit`; errors name `path`.
+pub fn decode_checkpoint(
+    path: &Path,
+    bytes: &[u8],
+    owner: &Owner,
+    unit: &str,
+) -> Result<(CheckpointHeader, Vec<u8>), JobFileError> {
+    let head = MAGIC.len() + 32;
+    if bytes.len() < head + 4 || &bytes[..MAGIC.len()] != MAGIC {
+        return Err(corrupt(path, "not a checkpoint of this version (no identity or digest)"));
+    }
+    let body = &bytes[head..];
+    if Sha256::digest(body)[..] != bytes[MAGIC.len()..head] {
+        return Err(corrupt(path, "SHA-256 mismatch: the checkpoint is damaged"));
+    }
+    let len = u32::from_le_bytes(body[..4].try_into().expect("4-byte slice")) as usize;
+    let json = body.get(4..4 + len).ok_or_else(|| corrupt(path, "header length past the end"))?;
+    let header: CheckpointHeader = serde_json::from_slice(json).map_err(|e| corrupt(path, e.to_string()))?;
+    if header.job_id != owner.job_id || header.spec_digest != owner.spec_digest || header.unit != unit {
+        return Err(foreign(
+            path,
+            format!(
+                "checkpoint of job {} (spec {}) unit {}, expected job {} (spec {}) unit {unit}: refusing to resume from it",
+                header.job_id, header.spec_digest, header.unit, owner.job_id, owner.spec_digest
+            ),
+        ));
+    }
+    Ok((header, body[4 + len..].to_vec()))
+}
+
+/// The previous checkpoint, kept beside `checkpoint` at every save.
+pub fn previous(checkpoint: &Path) -> PathBuf {
+    checkpoint.with_extension("prev")
+}
+
+/// Writes a checkpoint durably: to a temporary file, synced, then the current one becomes
+/// [`previous`] and the new one takes its name. A crash between the two renames leaves only
+/// the previous checkpoint, which [`load_checkpoint`] falls back to.
+pub fn save_checkpoint(path: &Path, header: &CheckpointHeader, state: &[u8]) -> Result<(), JobFileError> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(io(dir))?;
+    }
+    let tmp = path.with_extension("tmp");
+    write_synced(&tmp, &encode_checkpoint(header, state))?;
+    let prev = previous(path);
+    match std::fs::rename(path, &prev) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => return Err(io(path)(e)),
+    }
+    std::fs::rename(&tmp, path).map_err(io(path))
+}
+
+fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), JobFileError> {
+    use std::io::Write as _;
+    let mut f = std::fs::File::create(path).map_err(io(path))?;
+    f.write_all(bytes).map_err(io(path))?;
+    // A rename must never expose a file whose bytes are not on disk.
+    f.sync_all().map_err(io(path))
+}
+
+/// The newest good checkpoint of `unit` at `path` (or its [`previous`]), or None.
+///
+/// A damaged file is renamed to `*.corrupt` (kept for inspection, never read again) with a
+/// warning naming it, and the next older one is tried. A checkpoint of another job, spec or
+/// unit is an error: that is a data directory out of step with its database, which must not
+/// be papered over by starting afresh.
+pub fn load_checkpoint(
+    path: &Path,
+    owner: &Owner,
+    unit: &str,
+) -> Result<Option<(CheckpointHeader, Vec<u8>)>, JobFileError> {
+    for candidate in [path.to_path_buf(), previous(path)] {
+        let bytes = match std::fs::read(&candidate) {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => continue,
+            Err(e) => return Err(io(&candidate)(e)),
+        };
+        match decode_checkpoint(&candidate, &bytes, owner, unit) {
+            Ok(found) => return Ok(Some(found)),
+            Err(JobFileError::Corrupt { path: p, reason }) => {
+                let aside = candidate.with_extension("corrupt");
+                tracing::warn!(path = %p, %reason, moved_to = %aside.display(),
+                    "checkpoint fails its integrity check; set aside, trying the previous one");
+                std::fs::rename(&candidate, &aside).map_err(io(&candidate))?;
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(None)
+}
+
+/// Job directories under `data_dir/jobs` (names starting `job-`) that `known` does not
+/// recognise: the database that created them is gone, or is another one.
+pub fn unknown_job_dirs(data_dir: &Path, known: impl Fn(&str) -> bool) -> Result<Vec<PathBuf>, JobFileError> {
+    let jobs = data_dir.join("jobs");
+    let entries = match std::fs::read_dir(&jobs) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(io(&jobs)(e)),
+    };
+    let mut out = Vec::new();
+    for entry in entries {
+        let entry = entry.map_err(io(&jobs))?;
+        let name = entry.file_name();
+        let Some(name) = name.to_str() else { continue };
+        if name.starts_with("job-") && entry.path().is_dir() && !known(name) {
+            out.push(entry.path());
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn owner(id: &str) -> Owner {
+        Owner { job_id: id.into(), spec_digest: "d1".into() }
+    }
+
+    fn header(id: &str, unit: &str, iteration: u64) -> CheckpointHeader {
+        CheckpointHeader { job_id: id.into(), spec_digest: "d1".into(), unit: unit.into(), iteration, env_steps: 99 }
+    }
+
+    #[test]
+    fn a_flipped_bit_anywhere_is_caught_and_named() {
+        let bytes = encode_checkpoint(&header("job-000001", "skills/+x/pretrained", 3), b"state bytes");
+        let path = Path::new("/data/jobs/job-000001/checkpoints/u/checkpoint.bin");
+        let (h, state) = decode_checkpoint(path, &bytes, &owner("job-000001"), "skills/+x/pretrained").unwrap();
+        assert_eq!((h.iteration, h.env_steps, state.as_slice()), (3, 99, &b"state bytes"[..]));
+        for i in 0..bytes.len() {
+            let mut b = bytes.clone();
+            b[i] ^= 0x10;
+            let e = decode_checkpoint(path, &b, &owner("job-000001"), "skills/+x/pretrained").unwrap_err();
+            assert!(matches!(e, JobFileError::Corrupt { .. }), "byte {i}: {e}");
+            assert!(e.to_string().contains(&path.display().to_string()), "{e}");
+        }
+    }
+
+    #[test]
+    fn checkpoints_of_another_job_spec_or_unit_are_refused() {
+        let path = Path::new("c.bin");
+        let bytes = encode_checkpoint(&header("job-000001", "u1", 3), b"s");
+        for (o, unit) in [
+            (owner("job-000002"), "u1"),
+            (Owner { job_id: "job-000001".into(), spec_digest: "d2".into() }, "u1"),
+            (owner("job-000001"), "u2"),
+        ] {
+            let e = decode_checkpoint(path, &bytes, &o, unit).unwrap_err();
+            assert!(matches!(e, JobFileError::Foreign { .. }), "{e}");
+        }
+        // The layout before identities: never trusted.
+        let mut old = 3u64.to_le_bytes().to_vec();
+        old.extend_from_slice(&99u64.to_le_bytes());
+        old.extend_from_slice(b"state");
+        assert!(matches!(decode_checkpoint(path, &old, &owner("job-000001"), "u1"), Err(JobFileError::Corrupt { .. })));
+    }
+
+    #[test]
+    fn a_damaged_checkpoint_falls_back_to_the_previous_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ck").join("checkpoint.bin");
+        let o = owner("job-000001");
+        save_checkpoint(&path, &header("job-000001", "u", 1), b"one").unwrap();
+        save_checkpoint(&path, &header("job-000001", "u", 2), b"two").unwrap();
+        assert_eq!(load_checkpoint(&path, &o, "u").unwrap().unwrap().0.iteration, 2);
+        let mut bytes = std::fs::read(&path).unwrap();
+        let n = bytes.len();
+        bytes[n - 1] ^= 1;
+        std::fs::write(&path, bytes).unwrap();
+        let (h, state) = load_checkpoint(&path, &o, "u").unwrap().unwrap();
+        assert_eq!((h.iteration, state.as_slice()), (1, &b"one"[..]));
+        assert!(path.with_extension("corrupt").exists(), "the damaged file is kept aside");
+        // Both damaged: the unit starts over.
+        let prev = previous(&path);
+        let mut bytes = std::fs::read(&prev).unwrap();
+        bytes[50] ^= 1;
+        std::fs::write(&prev, bytes).unwrap();
+        assert!(load_checkpoint(&path, &o, "u").unwrap().is_none());
+    }
+
+    #[test]
+    fn a_job_dir_is_bound_to_its_job() {
+        let dir = tempfile::tempdir().unwrap();
+        let job = dir.path().join("jobs").join("job-000001");
+        bind_job_dir(&job, &owner("job-000001")).unwrap();
+        bind_job_dir(&job, &owner("job-000001")).unwrap();
+        let other = Owner { job_id: "job-000001".into(), spec_digest: "d2".into() };
+        let e = bind_job_dir(&job, &other).unwrap_err();
+        assert!(matches!(e, JobFileError::Foreign { .. }));
+        assert!(e.to_string().contains(IDENTITY_FILE), "{e}");
+        assert_eq!(unknown_job_dirs(dir.path(), |_| false).unwrap(), vec![job.clone()]);
+        assert!(unknown_job_dirs(dir.path(), |id| id == "job-000001").unwrap().is_empty());
+    }
+}

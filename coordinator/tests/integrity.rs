@@ -1,0 +1,141 @@
+//! Issue 17: nothing wrong reported as success. A lost database, a damaged checkpoint and a
+//! job directory of another spec must not lead to a `succeeded` job with wrong results; lists
+//! are paged and the queue is bounded.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+use common::{FakeTrainer, TestServer, authed, tiny_spec, watch_to_end};
+use metahrl_coordinator::{Coordinator, CoordinatorError};
+use metahrl_proto::pb;
+
+const TOKEN: &str = "s3cret";
+
+fn submit_req(spec: &metahrl_coordinator::JobSpec) -> pb::SubmitJobRequest {
+    pb::SubmitJobRequest { spec: Some(pb::JobSpec::from(spec)), preset: String::new() }
+}
+
+/// Submits `spec` and stops the server while the job's first unit is past `iteration`, so that
+/// its checkpoints are on disk. Returns the job id.
+async fn stop_mid_unit(dir: &Path, spec: &metahrl_coordinator::JobSpec, iteration: u64) -> String {
+    let server = TestServer::start(dir, Arc::new(FakeTrainer::new(Duration::from_millis(25))), Some(TOKEN)).await;
+    let mut c = server.client().await;
+    let id = c.submit_job(authed(submit_req(spec), TOKEN)).await.unwrap().into_inner().job_id;
+    let mut stream = c.watch_job(authed(pb::WatchJobRequest { job_id: id.clone() }, TOKEN)).await.unwrap().into_inner();
+    while let Some(p) = stream.message().await.unwrap() {
+        if p.unit_index == 0 && p.iteration >= iteration {
+            break;
+        }
+    }
+    drop(stream);
+    drop(c);
+    server.stop().await;
+    id
+}
+
+/// The one unit checkpoint under the job's directory.
+fn the_checkpoint(dir: &Path, id: &str) -> PathBuf {
+    let root = dir.join("jobs").join(id).join("checkpoints");
+    let found: Vec<PathBuf> = std::fs::read_dir(&root)
+        .unwrap()
+        .map(|e| e.unwrap().path().join("checkpoint.bin"))
+        .filter(|p| p.exists())
+        .collect();
+    assert_eq!(found.len(), 1, "{found:?}");
+    found[0].clone()
+}
+
+/// Issue 17 fault 2: deleting or truncating `coordinator.redb` made the next job reuse
+/// `job-000001`, resume the dead job's checkpoints and report `succeeded`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lost_database_is_refused_at_start_naming_the_job_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    let id = stop_mid_unit(dir.path(), &tiny_spec(5), 3).await;
+    let job_dir = dir.path().join("jobs").join(&id);
+    let db = dir.path().join("coordinator.redb");
+    for lose in ["delete", "truncate"] {
+        match lose {
+            "delete" => std::fs::remove_file(&db).unwrap(),
+            _ => std::fs::write(&db, b"").unwrap(),
+        }
+        let err = Coordinator::open(dir.path().into(), Arc::new(FakeTrainer::default())).unwrap_err();
+        assert!(matches!(err, CoordinatorError::StaleDataDir { .. }), "{lose}: {err}");
+        assert!(err.to_string().contains(&job_dir.display().to_string()), "{lose}: {err}");
+        // The server refuses to start too, before it takes a job.
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let config = metahrl_coordinator::CoordinatorConfig {
+            data_dir: dir.path().into(),
+            no_auth: true,
+            ..Default::default()
+        };
+        let err = metahrl_coordinator::run(config, listener, None, Arc::new(FakeTrainer::default()), async {})
+            .await
+            .unwrap_err();
+        assert!(err.to_string().contains(&job_dir.display().to_string()), "{lose}: {err}");
+    }
+    // Moving the old directory away is the documented way out.
+    std::fs::rename(&job_dir, dir.path().join("old-job-000001")).unwrap();
+    Coordinator::open(dir.path().into(), Arc::new(FakeTrainer::default())).unwrap();
+}
+
+/// Issue 17 fault 5: one flipped bit in a checkpoint resumed silently and finished `succeeded`
+/// with another digest. Now the damaged checkpoint is set aside, the unit resumes from the
+/// previous one, and the results are those of an undisturbed run.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_flipped_bit_in_a_checkpoint_never_changes_the_results() {
+    let spec = tiny_spec(13);
+    let undisturbed_dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start(undisturbed_dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
+    let mut c = server.client().await;
+    let id = c.submit_job(authed(submit_req(&spec), TOKEN)).await.unwrap().into_inner().job_id;
+    assert_eq!(watch_to_end(&mut c, &id, TOKEN).await.last().unwrap().status, "succeeded");
+    let undisturbed =
+        c.get_results(authed(pb::GetResultsRequest { job_id: id.clone() }, TOKEN)).await.unwrap().into_inner();
+    drop(c);
+    server.stop().await;
+
+    let dir = tempfile::tempdir().unwrap();
+    let id = stop_mid_unit(dir.path(), &spec, 3).await;
+    let ck = the_checkpoint(dir.path(), &id);
+    let mut bytes = std::fs::read(&ck).unwrap();
+    // A digit of the first weight in the fake trainer's state: still a valid number, so the
+    // damage is silent unless something checks.
+    let at = bytes.windows(5).position(|w| w == b"\"w\":[").expect("the fake's state") + 5;
+    let digit = (at..bytes.len()).find(|&i| bytes[i].is_ascii_digit() && bytes[i] != b'9').unwrap();
+    bytes[digit] ^= 0x01;
+    std::fs::write(&ck, &bytes).unwrap();
+
+    let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
+    let mut c = server.client().await;
+    assert_eq!(watch_to_end(&mut c, &id, TOKEN).await.last().unwrap().status, "succeeded");
+    let resumed =
+        c.get_results(authed(pb::GetResultsRequest { job_id: id.clone() }, TOKEN)).await.unwrap().into_inner();
+    assert_eq!(resumed.results_digest, undisturbed.results_digest);
+    drop(c);
+    server.stop().await;
+}
+
+/// A job directory bound to another spec (a replaced database whose ids collide) fails the job
+/// with a message naming the identity file; it never resumes the other job's checkpoints.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_directory_of_another_spec_fails_the_job() {
+    let dir = tempfile::tempdir().unwrap();
+    let id = stop_mid_unit(dir.path(), &tiny_spec(6), 3).await;
+    let identity = dir.path().join("jobs").join(&id).join(metahrl_coordinator::job_files::IDENTITY_FILE);
+    let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&identity).unwrap()).unwrap();
+    assert_eq!(v["job_id"], id.as_str());
+    assert_eq!(v["spec_digest"], tiny_spec(6).digest().as_str());
+    v["spec_digest"] = tiny_spec(7).digest().into();
+    std::fs::write(&identity, serde_json::to_vec(&v).unwrap()).unwrap();
+
+    let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
+    let mut c = server.client().await;
+    assert_eq!(watch_to_end(&mut c, &id, TOKEN).await.last().unwrap().status, "failed");
+    let job = c.get_job(authed(pb::GetJobRequest { job_id: id.clone() }, TOKEN)).await.unwrap().into_inner();
+    assert!(job.error.contains(&identity.display().to_string()), "{}", job.error);
+    drop(c);
+    server.stop().await;
+}
