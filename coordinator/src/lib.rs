@@ -85,7 +85,18 @@ pub struct CoordinatorConfig {
     /// Serve the job API without authentication (explicit opt-out).
     #[serde(default)]
     pub no_auth: bool,
+    /// Most unfinished (queued or running) jobs; a submission past it is refused with
+    /// `ResourceExhausted`, so the database and `ListJobs` cannot grow without bound.
+    #[serde(default = "default_max_queued_jobs")]
+    pub max_queued_jobs: usize,
 }
+
+fn default_max_queued_jobs() -> usize {
+    DEFAULT_MAX_QUEUED_JOBS
+}
+
+/// Default [`CoordinatorConfig::max_queued_jobs`]: far more than one machine runs in a month.
+pub const DEFAULT_MAX_QUEUED_JOBS: usize = 1000;
 
 fn default_listen() -> SocketAddr {
     SocketAddr::from(([127, 0, 0, 1], 50051))
@@ -103,6 +114,7 @@ impl Default for CoordinatorConfig {
             data_dir: default_data_dir(),
             token: None,
             no_auth: false,
+            max_queued_jobs: DEFAULT_MAX_QUEUED_JOBS,
         }
     }
 }
@@ -150,6 +162,8 @@ impl CoordinatorConfig {
 pub enum SubmitError {
     #[error("{0}")]
     Invalid(WireError),
+    #[error("the queue is full: {unfinished} jobs are queued or running (at most {limit}); retry when some finish")]
+    QueueFull { unfinished: usize, limit: usize },
     #[error(transparent)]
     Store(#[from] StoreError),
 }
@@ -165,6 +179,10 @@ pub struct Coordinator {
     cancels: Mutex<HashMap<String, Arc<AtomicBool>>>,
     shutdown: Arc<AtomicBool>,
     wake: Notify,
+    /// [`CoordinatorConfig::max_queued_jobs`]; submissions hold `submit_lock` so that two
+    /// concurrent ones cannot both pass the check.
+    max_queued: std::sync::atomic::AtomicUsize,
+    submit_lock: Mutex<()>,
 }
 
 impl std::fmt::Debug for Coordinator {
@@ -215,6 +233,8 @@ impl Coordinator {
             cancels: Mutex::new(HashMap::new()),
             shutdown: Arc::new(AtomicBool::new(false)),
             wake: Notify::new(),
+            max_queued: std::sync::atomic::AtomicUsize::new(DEFAULT_MAX_QUEUED_JOBS),
+            submit_lock: Mutex::new(()),
         }))
     }
 
@@ -228,10 +248,21 @@ impl Coordinator {
         map.entry(id.to_owned()).or_default().clone()
     }
 
+    /// Sets the most unfinished jobs [`Coordinator::submit`] accepts.
+    pub fn set_queue_limit(&self, limit: usize) {
+        self.max_queued.store(limit, Ordering::SeqCst);
+    }
+
     /// Validates and stores a job (queued); the scheduler picks it up.
     pub fn submit(&self, spec: JobSpec) -> Result<JobRecord, SubmitError> {
         spec.validate().map_err(SubmitError::Invalid)?;
         let units = pipeline::plan(&spec).len() as u32;
+        let _one_at_a_time = self.submit_lock.lock().unwrap_or_else(|p| p.into_inner());
+        let limit = self.max_queued.load(Ordering::SeqCst);
+        let unfinished = self.store.count_unfinished()?;
+        if unfinished >= limit {
+            return Err(SubmitError::QueueFull { unfinished, limit });
+        }
         let record = self.store.create_job(spec, now_ms(), units)?;
         info!(job_id = %record.id, units, "job submitted");
         self.hub.publish(&record);
@@ -369,6 +400,7 @@ pub async fn run(
 ) -> Result<(), CoordinatorError> {
     let auth = config.auth()?;
     let coordinator = Coordinator::open(config.data_dir.clone(), trainer)?;
+    coordinator.set_queue_limit(config.max_queued_jobs);
     let addr = listener.local_addr()?;
     info!(%addr, data_dir = %config.data_dir.display(), auth = auth.describe(), "coordinator listening");
 

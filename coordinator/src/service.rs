@@ -13,6 +13,11 @@ use tonic::{Request, Response, Status};
 use crate::store::{JobRecord, StoreError};
 use crate::{Coordinator, SubmitError};
 
+/// `ListJobs` page size when the request gives none, and the largest accepted: a page of 1000
+/// jobs is about 1 MB, well under the default 4 MiB client message limit.
+pub const DEFAULT_PAGE_SIZE: usize = 100;
+pub const MAX_PAGE_SIZE: usize = 1000;
+
 /// The tonic service over a shared [`Coordinator`].
 #[derive(Debug, Clone)]
 pub struct CoordinatorService {
@@ -162,6 +167,7 @@ impl pb::coordinator_server::Coordinator for CoordinatorService {
         match self.inner.submit(spec) {
             Ok(r) => Ok(Response::new(self.message(&r))),
             Err(SubmitError::Invalid(e)) => Err(Status::invalid_argument(e.to_string())),
+            Err(e @ SubmitError::QueueFull { .. }) => Err(Status::resource_exhausted(e.to_string())),
             Err(SubmitError::Store(e)) => Err(internal(e)),
         }
     }
@@ -171,12 +177,33 @@ impl pb::coordinator_server::Coordinator for CoordinatorService {
         Ok(Response::new(self.message(&r)))
     }
 
+    /// One page of jobs: the token is the last job id of the previous page (ids sort by
+    /// creation), so pages neither skip nor repeat jobs submitted meanwhile.
     async fn list_jobs(
         &self,
-        _request: Request<pb::ListJobsRequest>,
+        request: Request<pb::ListJobsRequest>,
     ) -> Result<Response<pb::ListJobsResponse>, Status> {
-        let jobs = self.inner.store.list().map_err(internal)?;
-        Ok(Response::new(pb::ListJobsResponse { jobs: jobs.iter().map(|r| self.message(r)).collect() }))
+        let req = request.into_inner();
+        let size = match req.page_size {
+            0 => DEFAULT_PAGE_SIZE,
+            n if n as usize > MAX_PAGE_SIZE => {
+                return Err(Status::invalid_argument(format!("page_size: {n} is too large (at most {MAX_PAGE_SIZE})")));
+            }
+            n => n as usize,
+        };
+        let after = if req.page_token.is_empty() {
+            None
+        } else {
+            check_id(&req.page_token)
+                .map_err(|_| Status::invalid_argument("page_token: not a token from a ListJobs response"))?;
+            Some(req.page_token.as_str())
+        };
+        let (jobs, more) = self.inner.store.list_page(after, size).map_err(internal)?;
+        let next_page_token = match (more, jobs.last()) {
+            (true, Some(last)) => last.id.clone(),
+            _ => String::new(),
+        };
+        Ok(Response::new(pb::ListJobsResponse { jobs: jobs.iter().map(|r| self.message(r)).collect(), next_page_token }))
     }
 
     type WatchJobStream = ProgressStream;

@@ -11,7 +11,7 @@
 
 use std::path::Path;
 
-use redb::{Database, ReadableDatabase, ReadableTable, TableDefinition};
+use redb::{Database, ReadableDatabase, ReadableTable, ReadableTableMetadata, TableDefinition};
 use serde::{Deserialize, Serialize};
 
 use crate::results::Results;
@@ -24,6 +24,9 @@ const JOBS: TableDefinition<&str, &[u8]> = TableDefinition::new("jobs");
 const METRICS: TableDefinition<(&str, u32, u64), &[u8]> = TableDefinition::new("metrics");
 /// Counters ("next_job").
 const META: TableDefinition<&str, u64> = TableDefinition::new("meta");
+/// Ids of the unfinished (queued or running) jobs: the queue limit counts them without reading
+/// every record. Rebuilt from JOBS at every open, so databases from before it need nothing.
+const UNFINISHED: TableDefinition<&str, ()> = TableDefinition::new("unfinished");
 
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
@@ -80,6 +83,12 @@ pub struct ProgressSnapshot {
     pub metrics: Vec<(String, f64)>,
 }
 
+/// A record with only its status parsed.
+#[derive(Deserialize)]
+struct StatusOnly {
+    status: JobStatus,
+}
+
 /// One job and its stage state.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct JobRecord {
@@ -134,6 +143,18 @@ impl Store {
         txn.open_table(JOBS).map_err(db)?;
         txn.open_table(METRICS).map_err(db)?;
         txn.open_table(META).map_err(db)?;
+        {
+            let jobs = txn.open_table(JOBS).map_err(db)?;
+            let mut unfinished = txn.open_table(UNFINISHED).map_err(db)?;
+            unfinished.retain(|_, _| false).map_err(db)?;
+            for entry in jobs.iter().map_err(db)? {
+                let (k, v) = entry.map_err(db)?;
+                let record: StatusOnly = serde_json::from_slice(v.value())?;
+                if !record.status.is_terminal() {
+                    unfinished.insert(k.value(), ()).map_err(db)?;
+                }
+            }
+        }
         txn.commit().map_err(db)?;
         Ok(Store { db: database })
     }
@@ -160,6 +181,7 @@ impl Store {
             };
             let mut jobs = txn.open_table(JOBS).map_err(db)?;
             jobs.insert(record.id.as_str(), serde_json::to_vec(&record)?.as_slice()).map_err(db)?;
+            txn.open_table(UNFINISHED).map_err(db)?.insert(record.id.as_str(), ()).map_err(db)?;
             record
         };
         txn.commit().map_err(db)?;
@@ -187,6 +209,34 @@ impl Store {
         Ok(out)
     }
 
+    /// Up to `limit` jobs after the id `after` (none = from the first), oldest first, and
+    /// whether more follow: one page of `ListJobs`, read without loading the others.
+    pub fn list_page(&self, after: Option<&str>, limit: usize) -> Result<(Vec<JobRecord>, bool), StoreError> {
+        use std::ops::Bound;
+        let txn = self.db.begin_read().map_err(db)?;
+        let jobs = txn.open_table(JOBS).map_err(db)?;
+        let lower = match after {
+            Some(id) => Bound::Excluded(id),
+            None => Bound::Unbounded,
+        };
+        let mut out = Vec::new();
+        let range: (Bound<&str>, Bound<&str>) = (lower, Bound::Unbounded);
+        for entry in jobs.range(range).map_err(db)? {
+            let (_, v) = entry.map_err(db)?;
+            if out.len() == limit {
+                return Ok((out, true));
+            }
+            out.push(serde_json::from_slice(v.value())?);
+        }
+        Ok((out, false))
+    }
+
+    /// Jobs that are queued or running (not finished), for the queue limit.
+    pub fn count_unfinished(&self) -> Result<usize, StoreError> {
+        let txn = self.db.begin_read().map_err(db)?;
+        Ok(txn.open_table(UNFINISHED).map_err(db)?.len().map_err(db)? as usize)
+    }
+
     /// Reads, changes and writes one job atomically, optionally with a metric row.
     pub fn update(
         &self,
@@ -203,6 +253,9 @@ impl Store {
             };
             change(&mut record);
             jobs.insert(id, serde_json::to_vec(&record)?.as_slice()).map_err(db)?;
+            if record.status.is_terminal() {
+                txn.open_table(UNFINISHED).map_err(db)?.remove(id).map_err(db)?;
+            }
             if let Some(row) = row {
                 let mut metrics = txn.open_table(METRICS).map_err(db)?;
                 metrics.insert((id, row.unit_index, row.iteration), serde_json::to_vec(row)?.as_slice()).map_err(db)?;

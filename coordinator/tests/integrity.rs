@@ -9,8 +9,11 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use common::{FakeTrainer, TestServer, authed, tiny_spec, watch_to_end};
-use metahrl_coordinator::{Coordinator, CoordinatorError};
+use metahrl_coordinator::service::CoordinatorService;
+use metahrl_coordinator::{Coordinator, CoordinatorError, SubmitError};
 use metahrl_proto::pb;
+use metahrl_proto::pb::coordinator_server::Coordinator as _;
+use tonic::Code;
 
 const TOKEN: &str = "s3cret";
 
@@ -138,4 +141,84 @@ async fn a_job_directory_of_another_spec_fails_the_job() {
     assert!(job.error.contains(&identity.display().to_string()), "{}", job.error);
     drop(c);
     server.stop().await;
+}
+
+/// Issue 17 fault 6: ListJobs returned every job in one message (4.9 MB after 6,000).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn list_jobs_is_paged() {
+    const JOBS: usize = 1234;
+    let dir = tempfile::tempdir().unwrap();
+    // No scheduler: the jobs stay queued, and the service is called in-process.
+    let coordinator = Coordinator::open(dir.path().into(), Arc::new(FakeTrainer::default())).unwrap();
+    coordinator.set_queue_limit(JOBS);
+    for i in 0..JOBS {
+        coordinator.submit(tiny_spec(i as u64)).unwrap();
+    }
+    let svc = CoordinatorService { inner: coordinator };
+    let list = |page_size: u32, page_token: String| {
+        let svc = svc.clone();
+        async move {
+            svc.list_jobs(tonic::Request::new(pb::ListJobsRequest { page_size, page_token }))
+                .await
+                .map(|r| r.into_inner())
+        }
+    };
+    // An old client (no fields): the first page of the default size, and a token for more.
+    let first = list(0, String::new()).await.unwrap();
+    assert_eq!(first.jobs.len(), metahrl_coordinator::service::DEFAULT_PAGE_SIZE);
+    assert_eq!(first.jobs[0].job_id, "job-000001");
+    assert!(!first.next_page_token.is_empty());
+    // Every job exactly once, in order, with the largest pages.
+    let mut seen = Vec::new();
+    let mut token = String::new();
+    let mut pages = 0;
+    loop {
+        let page = list(1000, token).await.unwrap();
+        pages += 1;
+        seen.extend(page.jobs.into_iter().map(|j| j.job_id));
+        if page.next_page_token.is_empty() {
+            break;
+        }
+        token = page.next_page_token;
+    }
+    assert_eq!(pages, 2);
+    let expected: Vec<String> = (1..=JOBS).map(|n| format!("job-{n:06}")).collect();
+    assert_eq!(seen, expected);
+    // A page that ends exactly at the last job says so.
+    let page = list(4, format!("job-{:06}", JOBS - 4)).await.unwrap();
+    assert_eq!(page.jobs.len(), 4);
+    assert!(page.next_page_token.is_empty());
+    for (size, token, field) in [(1001, String::new(), "page_size"), (10, "../x".to_owned(), "page_token")] {
+        let status = list(size, token).await.unwrap_err();
+        assert_eq!(status.code(), Code::InvalidArgument);
+        assert!(status.message().starts_with(field), "{}", status.message());
+    }
+}
+
+/// A bounded queue: past the limit a submission is refused with ResourceExhausted, and a
+/// finished (here cancelled) job frees its place.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_queue_is_bounded() {
+    let dir = tempfile::tempdir().unwrap();
+    let coordinator = Coordinator::open(dir.path().into(), Arc::new(FakeTrainer::default())).unwrap();
+    coordinator.set_queue_limit(3);
+    let ids: Vec<String> = (0..3).map(|i| coordinator.submit(tiny_spec(i)).unwrap().id).collect();
+    let err = coordinator.submit(tiny_spec(9)).unwrap_err();
+    assert!(matches!(err, SubmitError::QueueFull { unfinished: 3, limit: 3 }), "{err}");
+    let svc = CoordinatorService { inner: coordinator.clone() };
+    let status = svc.submit_job(tonic::Request::new(submit_req(&tiny_spec(9)))).await.unwrap_err();
+    assert_eq!(status.code(), Code::ResourceExhausted, "{status:?}");
+    coordinator.cancel(&ids[0]).unwrap();
+    coordinator.submit(tiny_spec(9)).unwrap();
+    drop(svc);
+    drop(coordinator);
+    // The limit survives a restart (the count is rebuilt from the records) and is configurable.
+    let coordinator = Coordinator::open(dir.path().into(), Arc::new(FakeTrainer::default())).unwrap();
+    coordinator.set_queue_limit(3);
+    assert!(matches!(coordinator.submit(tiny_spec(10)), Err(SubmitError::QueueFull { unfinished: 3, .. })));
+    let config: metahrl_coordinator::CoordinatorConfig =
+        serde_json::from_str(r#"{"no_auth": true, "max_queued_jobs": 7}"#).unwrap();
+    assert_eq!(config.max_queued_jobs, 7);
+    let config: metahrl_coordinator::CoordinatorConfig = serde_json::from_str(r#"{"no_auth": true}"#).unwrap();
+    assert_eq!(config.max_queued_jobs, metahrl_coordinator::DEFAULT_MAX_QUEUED_JOBS);
 }

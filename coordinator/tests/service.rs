@@ -38,7 +38,7 @@ async fn submit_watch_results_and_reports() {
     let got = c.get_job(authed(pb::GetJobRequest { job_id: job.job_id.clone() }, TOKEN)).await.unwrap().into_inner();
     assert_eq!(got.status, "succeeded");
     assert_eq!(metahrl_coordinator::JobSpec::try_from(got.spec.as_ref().unwrap()).unwrap(), spec);
-    let list = c.list_jobs(authed(pb::ListJobsRequest {}, TOKEN)).await.unwrap().into_inner();
+    let list = c.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)).await.unwrap().into_inner();
     assert_eq!(list.jobs.len(), 1);
 
     let res =
@@ -128,7 +128,7 @@ async fn invalid_specs_are_refused_by_field_and_nothing_is_created() {
     let status =
         c.submit_job(authed(pb::SubmitJobRequest { spec: Some(m), preset: String::new() }, TOKEN)).await.unwrap_err();
     assert_ne!(status.code(), Code::Ok);
-    let list = c.list_jobs(authed(pb::ListJobsRequest {}, TOKEN)).await.unwrap().into_inner();
+    let list = c.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)).await.unwrap().into_inner();
     assert!(list.jobs.is_empty(), "no job was created");
     assert!(!dir.path().join("jobs").exists(), "no job directory was created");
     let status = c.get_job(authed(pb::GetJobRequest { job_id: "job-999999".into() }, TOKEN)).await.unwrap_err();
@@ -144,13 +144,13 @@ async fn missing_or_wrong_token_is_unauthenticated() {
     let dir = tempfile::tempdir().unwrap();
     let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
     let mut c = server.client().await;
-    let status = c.list_jobs(pb::ListJobsRequest {}).await.unwrap_err();
+    let status = c.list_jobs(pb::ListJobsRequest::default()).await.unwrap_err();
     assert_eq!(status.code(), Code::Unauthenticated);
-    let status = c.list_jobs(authed(pb::ListJobsRequest {}, "wrong")).await.unwrap_err();
+    let status = c.list_jobs(authed(pb::ListJobsRequest::default(), "wrong")).await.unwrap_err();
     assert_eq!(status.code(), Code::Unauthenticated);
     let status = c.submit_job(authed(submit_req(&tiny_spec(1)), "s3cre")).await.unwrap_err();
     assert_eq!(status.code(), Code::Unauthenticated);
-    assert!(c.list_jobs(authed(pb::ListJobsRequest {}, TOKEN)).await.is_ok());
+    assert!(c.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)).await.is_ok());
     drop(c);
     server.stop().await;
     // A token is required unless authentication is disabled explicitly.
@@ -184,7 +184,7 @@ async fn cancel_running_and_queued_jobs() {
     let last = progress.last().unwrap();
     assert_eq!(last.status, "cancelled");
     assert!(last.unit_index < last.units_total);
-    let list = c.list_jobs(authed(pb::ListJobsRequest {}, TOKEN)).await.unwrap().into_inner();
+    let list = c.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)).await.unwrap().into_inner();
     assert!(list.jobs.iter().all(|j| j.status == "cancelled"));
     drop(c);
     server.stop().await;

@@ -233,6 +233,16 @@ pub struct TestServer {
 
 impl TestServer {
     pub async fn start(dir: &Path, trainer: Arc<dyn Trainer>, token: Option<&str>) -> TestServer {
+        Self::start_with(dir, trainer, token, |_| {}).await
+    }
+
+    /// [`TestServer::start`] with a changed configuration.
+    pub async fn start_with(
+        dir: &Path,
+        trainer: Arc<dyn Trainer>,
+        token: Option<&str>,
+        edit: impl FnOnce(&mut CoordinatorConfig),
+    ) -> TestServer {
         let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
         let metrics = TcpListener::bind("127.0.0.1:0").await.unwrap();
         let (addr, metrics_addr) = (listener.local_addr().unwrap(), metrics.local_addr().unwrap());
@@ -242,7 +252,10 @@ impl TestServer {
             data_dir: PathBuf::from(dir),
             token: token.map(str::to_owned),
             no_auth: token.is_none(),
+            ..CoordinatorConfig::default()
         };
+        let mut config = config;
+        edit(&mut config);
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
         let handle = tokio::spawn(metahrl_coordinator::run(config, listener, Some(metrics), trainer, async move {
             let _ = rx.await;
