@@ -80,10 +80,15 @@ pub fn results_message(r: &JobRecord) -> pb::JobResults {
 }
 
 /// The digest of the tables alone (not the job id or status): prost encodes fields in number
-/// order and floats bit for bit, so equal tables give equal bytes.
+/// order and floats bit for bit, so equal tables give equal bytes. Empty when there are no
+/// tables yet (a job of the skills stage only, or one that has not reached meta-test): the
+/// SHA-256 of nothing (`e3b0c442...`) would look like a result that every such job shares.
 pub fn results_digest(m: &pb::JobResults) -> String {
     use prost::Message as _;
     use sha2::Digest as _;
+    if m.table1.is_empty() && m.figure2.is_empty() && m.table2.is_empty() {
+        return String::new();
+    }
     let tables = pb::JobResults {
         table1: m.table1.clone(),
         figure2: m.figure2.clone(),
@@ -248,4 +253,23 @@ where
     let (tx, rx) = tokio::sync::mpsc::channel(16);
     tokio::spawn(f(tx));
     Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Issue 17: a job without tables reported e3b0c442..., the SHA-256 of nothing, as if it
+    /// were a results digest that every such job shares.
+    #[test]
+    fn no_tables_no_digest() {
+        assert_eq!(results_digest(&pb::JobResults::default()), "");
+        let one = pb::JobResults {
+            table2: vec![pb::Table2Row { episodes: 3, ..Default::default() }],
+            ..Default::default()
+        };
+        let d = results_digest(&one);
+        assert_eq!(d.len(), 64);
+        assert_ne!(d, "e3b0c44298fc1c149afbf4c8996fb92427ae41e4649b934ca495991b7852b855");
+    }
 }
