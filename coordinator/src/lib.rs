@@ -23,6 +23,7 @@ pub mod bench_train;
 pub mod embedded;
 pub mod hub;
 pub mod job_files;
+pub mod listen;
 pub mod pipeline;
 pub mod plot;
 pub mod policy_file;
@@ -89,7 +90,30 @@ pub struct CoordinatorConfig {
     /// `ResourceExhausted`, so the database and `ListJobs` cannot grow without bound.
     #[serde(default = "default_max_queued_jobs")]
     pub max_queued_jobs: usize,
+    /// Most open connections to the job API; past it new ones wait in the kernel's backlog.
+    /// Keep it well under the descriptor limit: the running job needs descriptors too.
+    #[serde(default = "default_max_connections")]
+    pub max_connections: usize,
+    /// Time a new connection has to start speaking HTTP/2 before it is closed (ms).
+    #[serde(default = "default_handshake_timeout_ms")]
+    pub handshake_timeout_ms: u64,
 }
+
+fn default_max_connections() -> usize {
+    DEFAULT_MAX_CONNECTIONS
+}
+
+fn default_handshake_timeout_ms() -> u64 {
+    DEFAULT_HANDSHAKE_TIMEOUT_MS
+}
+
+/// Default [`CoordinatorConfig::max_connections`]: a quarter of the usual 1024 descriptors.
+pub const DEFAULT_MAX_CONNECTIONS: usize = 256;
+/// Default [`CoordinatorConfig::handshake_timeout_ms`].
+pub const DEFAULT_HANDSHAKE_TIMEOUT_MS: u64 = 10_000;
+/// A unary call that takes longer than this is answered `Cancelled` (a WatchJob stream is
+/// not a long call: its handler returns the stream at once).
+pub const REQUEST_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(30);
 
 fn default_max_queued_jobs() -> usize {
     DEFAULT_MAX_QUEUED_JOBS
@@ -115,6 +139,8 @@ impl Default for CoordinatorConfig {
             token: None,
             no_auth: false,
             max_queued_jobs: DEFAULT_MAX_QUEUED_JOBS,
+            max_connections: DEFAULT_MAX_CONNECTIONS,
+            handshake_timeout_ms: DEFAULT_HANDSHAKE_TIMEOUT_MS,
         }
     }
 }
@@ -429,13 +455,26 @@ pub async fn run(
     })
     .max_decoding_message_size(MAX_REQUEST_BYTES);
     let api = tonic::service::interceptor::InterceptedService::new(api, auth::Interceptor::new(auth));
+    let api = listen::DecodeErrorsAreInvalid(api);
 
+    let limits = listen::Limits {
+        max_connections: config.max_connections,
+        handshake_timeout: std::time::Duration::from_millis(config.handshake_timeout_ms),
+        tcp_keepalive: std::time::Duration::from_secs(60),
+    };
     let mut server_stop = stop_rx.clone();
     let served = tonic::transport::Server::builder()
+        .timeout(REQUEST_TIMEOUT)
+        // Established connections: a peer that stops answering pings is dropped.
+        .http2_keepalive_interval(Some(std::time::Duration::from_secs(30)))
+        .http2_keepalive_timeout(Some(std::time::Duration::from_secs(10)))
+        .concurrency_limit_per_connection(64)
+        .max_concurrent_streams(Some(128))
+        .http2_max_header_list_size(Some(16 * 1024))
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(api)
-        .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), async move {
+        .serve_with_incoming_shutdown(listen::incoming(listener, limits, "job API"), async move {
             let _ = server_stop.wait_for(|s| *s).await;
         });
     tokio::pin!(served);

@@ -95,16 +95,25 @@ pub async fn serve_metrics(
     shutdown: impl std::future::Future<Output = ()>,
 ) {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    use tokio_stream::StreamExt as _;
     tokio::pin!(shutdown);
+    // Bounded, and accept errors back off (see crate::listen); each request has 5 s anyway.
+    let limits = crate::listen::Limits {
+        max_connections: 32,
+        handshake_timeout: std::time::Duration::from_secs(5),
+        tcp_keepalive: std::time::Duration::from_secs(60),
+    };
+    let mut incoming = crate::listen::incoming(listener, limits, "metrics");
     loop {
-        let (mut sock, _) = tokio::select! {
+        let mut sock = tokio::select! {
             _ = &mut shutdown => return,
-            accepted = listener.accept() => match accepted {
-                Ok(a) => a,
-                Err(e) => {
+            accepted = incoming.next() => match accepted {
+                Some(Ok(a)) => a,
+                Some(Err(e)) => {
                     tracing::warn!(error = %e, "metrics accept failed");
                     continue;
                 }
+                None => return,
             },
         };
         let telemetry = telemetry.clone();
