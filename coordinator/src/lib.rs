@@ -226,9 +226,8 @@ impl Coordinator {
     pub fn open(data_dir: PathBuf, trainer: Arc<dyn Trainer>) -> Result<Arc<Coordinator>, CoordinatorError> {
         std::fs::create_dir_all(&data_dir).map_err(|e| CoordinatorError::Path(data_dir.display().to_string(), e))?;
         let db_path = data_dir.join("coordinator.redb");
-        let store = Arc::new(
-            Store::open(&db_path).map_err(|e| CoordinatorError::Database(db_path.display().to_string(), e))?,
-        );
+        let store =
+            Arc::new(Store::open(&db_path).map_err(|e| CoordinatorError::Database(db_path.display().to_string(), e))?);
         // Job ids are unique only within one database: a job directory the database does not
         // know means the database was lost, truncated or replaced, and a new job would reuse the
         // id and resume the old job's checkpoints. Refuse to start rather than guess.

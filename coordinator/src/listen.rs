@@ -115,7 +115,8 @@ pub fn incoming(
     let (tx, rx) = tokio::sync::mpsc::channel(1);
     let places = Arc::new(Semaphore::new(limits.max_connections.max(1)));
     tokio::spawn(async move {
-        let mut accepted = TcpIncoming::from(listener).with_nodelay(Some(true)).with_keepalive(Some(limits.tcp_keepalive));
+        let mut accepted =
+            TcpIncoming::from(listener).with_nodelay(Some(true)).with_keepalive(Some(limits.tcp_keepalive));
         loop {
             let permit = match places.clone().try_acquire_owned() {
                 Ok(p) => p,
@@ -187,9 +188,9 @@ where
             let mut res = fut.await?;
             let headers = res.headers_mut();
             // prost's DecodeError text, percent-encoded by tonic in grpc-message.
-            let decode_error = headers
-                .get("grpc-message")
-                .is_some_and(|m| m.as_bytes().starts_with(b"failed to decode") || m.as_bytes().starts_with(b"failed%20to%20decode"));
+            let decode_error = headers.get("grpc-message").is_some_and(|m| {
+                m.as_bytes().starts_with(b"failed to decode") || m.as_bytes().starts_with(b"failed%20to%20decode")
+            });
             if decode_error && headers.get("grpc-status").is_some_and(|s| s.as_bytes() == b"13") {
                 headers.insert("grpc-status", tonic::codegen::http::HeaderValue::from_static("3"));
             }

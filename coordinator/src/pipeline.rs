@@ -319,7 +319,7 @@ impl Context for UnitContext<'_> {
     /// The newest intact checkpoint of this unit; a checkpoint of another job, spec or unit
     /// fails the unit (see [`job_files::load_checkpoint`]).
     fn load_checkpoint(&mut self) -> Result<Option<(u64, Vec<u8>)>, TrainError> {
-        let found = job_files::load_checkpoint(&self.checkpoint, &self.owner, &self.unit_key)
+        let found = job_files::load_checkpoint(&self.checkpoint, self.owner, &self.unit_key)
             .map_err(|e| TrainError::Failed(e.to_string()))?;
         Ok(found.map(|(header, state)| {
             // The unit continues counting from where the checkpoint was taken.

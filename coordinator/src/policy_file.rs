@@ -88,8 +88,7 @@ pub fn encode(bundle: &PolicyBundle) -> Vec<u8> {
             (name.clone(), view)
         })
         .collect();
-    let digest =
-        content_digest(views.iter().map(|(n, v)| (n.as_str(), v.dtype(), v.shape(), v.data())), &metadata);
+    let digest = content_digest(views.iter().map(|(n, v)| (n.as_str(), v.dtype(), v.shape(), v.data())), &metadata);
     metadata.insert(DIGEST_KEY.to_owned(), digest);
     safetensors::serialize(views, Some(metadata)).expect("serialising in-memory f32 tensors cannot fail")
 }

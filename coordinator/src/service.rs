@@ -184,10 +184,7 @@ impl pb::coordinator_server::Coordinator for CoordinatorService {
 
     /// One page of jobs: the token is the last job id of the previous page (ids sort by
     /// creation), so pages neither skip nor repeat jobs submitted meanwhile.
-    async fn list_jobs(
-        &self,
-        request: Request<pb::ListJobsRequest>,
-    ) -> Result<Response<pb::ListJobsResponse>, Status> {
+    async fn list_jobs(&self, request: Request<pb::ListJobsRequest>) -> Result<Response<pb::ListJobsResponse>, Status> {
         let req = request.into_inner();
         let size = match req.page_size {
             0 => DEFAULT_PAGE_SIZE,
@@ -208,7 +205,10 @@ impl pb::coordinator_server::Coordinator for CoordinatorService {
             (true, Some(last)) => last.id.clone(),
             _ => String::new(),
         };
-        Ok(Response::new(pb::ListJobsResponse { jobs: jobs.iter().map(|r| self.message(r)).collect(), next_page_token }))
+        Ok(Response::new(pb::ListJobsResponse {
+            jobs: jobs.iter().map(|r| self.message(r)).collect(),
+            next_page_token,
+        }))
     }
 
     type WatchJobStream = ProgressStream;
@@ -264,10 +264,8 @@ mod tests {
     #[test]
     fn no_tables_no_digest() {
         assert_eq!(results_digest(&pb::JobResults::default()), "");
-        let one = pb::JobResults {
-            table2: vec![pb::Table2Row { episodes: 3, ..Default::default() }],
-            ..Default::default()
-        };
+        let one =
+            pb::JobResults { table2: vec![pb::Table2Row { episodes: 3, ..Default::default() }], ..Default::default() };
         let d = results_digest(&one);
         assert_eq!(d.len(), 64);
         assert_ne!(d, "e3b0c44298fc1c149afbf4c8996fb92427ae41e4649b934ca495991b7852b855");

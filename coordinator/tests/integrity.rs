@@ -69,11 +69,8 @@ async fn a_lost_database_is_refused_at_start_naming_the_job_directory() {
         assert!(err.to_string().contains(&job_dir.display().to_string()), "{lose}: {err}");
         // The server refuses to start too, before it takes a job.
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let config = metahrl_coordinator::CoordinatorConfig {
-            data_dir: dir.path().into(),
-            no_auth: true,
-            ..Default::default()
-        };
+        let config =
+            metahrl_coordinator::CoordinatorConfig { data_dir: dir.path().into(), no_auth: true, ..Default::default() };
         let err = metahrl_coordinator::run(config, listener, None, Arc::new(FakeTrainer::default()), async {})
             .await
             .unwrap_err();
@@ -175,13 +172,15 @@ async fn list_jobs_is_paged() {
     loop {
         let page = list(1000, token).await.unwrap();
         pages += 1;
+        // The largest page stays far under the default 4 MiB client limit.
+        assert!(prost::Message::encoded_len(&page) < 2 << 20, "{} bytes", prost::Message::encoded_len(&page));
         seen.extend(page.jobs.into_iter().map(|j| j.job_id));
         if page.next_page_token.is_empty() {
             break;
         }
         token = page.next_page_token;
     }
-    assert_eq!(pages, 2);
+    assert_eq!(pages, JOBS.div_ceil(1000));
     let expected: Vec<String> = (1..=JOBS).map(|n| format!("job-{n:06}")).collect();
     assert_eq!(seen, expected);
     // A page that ends exactly at the last job says so.

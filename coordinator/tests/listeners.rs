@@ -18,16 +18,12 @@ const TOKEN: &str = "s3cret";
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn idle_connections_are_closed_and_cannot_starve_the_api() {
     let dir = tempfile::tempdir().unwrap();
-    let server = TestServer::start_with(
-        dir.path(),
-        Arc::new(FakeTrainer::new(Duration::from_millis(2))),
-        Some(TOKEN),
-        |c| {
+    let server =
+        TestServer::start_with(dir.path(), Arc::new(FakeTrainer::new(Duration::from_millis(2))), Some(TOKEN), |c| {
             c.max_connections = 8;
             c.handshake_timeout_ms = 300;
-        },
-    )
-    .await;
+        })
+        .await;
     let mut c = server.client().await;
     let spec = tiny_spec(4);
     let id = c
@@ -44,11 +40,12 @@ async fn idle_connections_are_closed_and_cannot_starve_the_api() {
     // A new client still gets an answer (it waits at most for the silent ones to time out).
     let started = Instant::now();
     let mut fresh = server.client().await;
-    let list = tokio::time::timeout(Duration::from_secs(20), fresh.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)))
-        .await
-        .expect("the API answers despite the idle connections")
-        .unwrap()
-        .into_inner();
+    let list =
+        tokio::time::timeout(Duration::from_secs(20), fresh.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)))
+            .await
+            .expect("the API answers despite the idle connections")
+            .unwrap()
+            .into_inner();
     assert_eq!(list.jobs.len(), 1);
     assert!(started.elapsed() < Duration::from_secs(20));
     // Every silent connection is closed by the server (EOF or reset; the server may send its
@@ -108,11 +105,13 @@ async fn an_undecodable_request_is_invalid_argument() {
     let dir = tempfile::tempdir().unwrap();
     let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
     let _ready = server.client().await;
-    let channel = tonic::transport::Channel::from_shared(format!("http://{}", server.addr)).unwrap().connect().await.unwrap();
+    let channel =
+        tonic::transport::Channel::from_shared(format!("http://{}", server.addr)).unwrap().connect().await.unwrap();
     let mut grpc = tonic::client::Grpc::new(channel);
     for method in ["SubmitJob", "ListJobs", "GetJob"] {
         grpc.ready().await.unwrap();
-        let path = tonic::codegen::http::uri::PathAndQuery::try_from(format!("/metahrl.v1.Coordinator/{method}")).unwrap();
+        let path =
+            tonic::codegen::http::uri::PathAndQuery::try_from(format!("/metahrl.v1.Coordinator/{method}")).unwrap();
         // Field 1 with wire type 7, which does not exist.
         let status = grpc.unary(authed(vec![0x0f, 0x01], TOKEN), path, RawCodec).await.unwrap_err();
         assert_eq!(status.code(), Code::InvalidArgument, "{method}: {status:?}");

@@ -310,14 +310,21 @@ mod tests {
     /// Issue 17: one flipped bit in a checkpoint's weights used to resume silently.
     #[test]
     fn a_flipped_bit_in_either_file_fails_the_load_naming_it() {
-        let ppo = Ppo::<f32>::new(PpoConfig { hidden: vec![4], ..PpoConfig::default() }, 3, Head::Gaussian { act_dim: 2 })
-            .unwrap();
-        let maml = Maml::<f32>::new(MamlConfig { hidden: vec![4], ..MamlConfig::default() }, 3, Head::Gaussian { act_dim: 2 })
-            .unwrap();
+        let ppo =
+            Ppo::<f32>::new(PpoConfig { hidden: vec![4], ..PpoConfig::default() }, 3, Head::Gaussian { act_dim: 2 })
+                .unwrap();
+        let maml =
+            Maml::<f32>::new(MamlConfig { hidden: vec![4], ..MamlConfig::default() }, 3, Head::Gaussian { act_dim: 2 })
+                .unwrap();
         for (algo, file) in [("ppo", "weights"), ("ppo", "optimizer"), ("maml", "weights"), ("maml", "optimizer")] {
             let dir = tmp(&format!("{algo}-{file}"));
-            let load = |d: &Path| if algo == "ppo" { Ppo::<f32>::load(d).map(drop) } else { Maml::<f32>::load(d).map(drop) };
-            if algo == "ppo" { ppo.save(&dir).unwrap() } else { maml.save(&dir).unwrap() }
+            let load =
+                |d: &Path| if algo == "ppo" { Ppo::<f32>::load(d).map(drop) } else { Maml::<f32>::load(d).map(drop) };
+            if algo == "ppo" {
+                ppo.save(&dir).unwrap()
+            } else {
+                maml.save(&dir).unwrap()
+            }
             load(&dir).unwrap();
             let path = dir.join(format!("{file}.safetensors"));
             let mut bytes = std::fs::read(&path).unwrap();

@@ -466,7 +466,8 @@ impl JobSpec {
             let maml = mul(per_variant, variants, "variants", what)?;
             let batch = self.hyperparameters.skill_ppo.batch_env_steps;
             // Pre-training is as long as given, or else matched to MAML's meta_iterations.
-            let driver = if b.pretrain_iterations > 0 { "budget.pretrain_iterations" } else { "budget.meta_iterations" };
+            let driver =
+                if b.pretrain_iterations > 0 { "budget.pretrain_iterations" } else { "budget.meta_iterations" };
             let pretrain =
                 mul(b.checked_effective_pretrain_iterations(batch)?, b.pretrain_batch_env_steps(batch), driver, what)?;
             p.skills = mul(add(maml, pretrain, driver, what)?, skills, "skills", what)?;
@@ -499,15 +500,22 @@ impl JobSpec {
             )?;
             let master = mul(episodes, maze, "budget.maze_episode_length", what)?;
             let per = add(mul(fine_tune(what)?, skills, "skills", what)?, master, "budget.master_iterations", what)?;
-            p.master = mul(mul(per, inits, "variants", what)?, self.table2_presets.len() as u64, "table2_presets", what)?;
+            p.master =
+                mul(mul(per, inits, "variants", what)?, self.table2_presets.len() as u64, "table2_presets", what)?;
         }
         if self.runs(Stage::Evaluate) {
             let what = "the evaluate stage";
             let per = mul(b.eval_episodes.into(), maze, "budget.eval_episodes", what)?;
-            p.evaluate = mul(mul(per, inits, "variants", what)?, self.table2_presets.len() as u64, "table2_presets", what)?;
+            p.evaluate =
+                mul(mul(per, inits, "variants", what)?, self.table2_presets.len() as u64, "table2_presets", what)?;
         }
         let what = "the job";
-        p.total = add(add(add(p.skills, p.meta_test, "budget", what)?, p.master, "budget", what)?, p.evaluate, "budget", what)?;
+        p.total = add(
+            add(add(p.skills, p.meta_test, "budget", what)?, p.master, "budget", what)?,
+            p.evaluate,
+            "budget",
+            what,
+        )?;
         Ok(p)
     }
 
@@ -821,10 +829,7 @@ mod tests {
                 Box::new(|m| m.skill_reward.as_mut().unwrap().ctrl_cost_weight = f64::NAN),
                 "skill_reward.ctrl_cost_weight",
             ),
-            (
-                Box::new(|m| m.budget.as_mut().unwrap().meta_iterations = i64::from(u32::MAX)),
-                "budget.meta_iterations",
-            ),
+            (Box::new(|m| m.budget.as_mut().unwrap().meta_iterations = i64::from(u32::MAX)), "budget.meta_iterations"),
         ];
         for (edit, field) in cases {
             let mut m = pb::JobSpec::from(&tiny());
