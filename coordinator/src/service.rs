@@ -13,10 +13,11 @@ use tonic::{Request, Response, Status};
 use crate::store::{JobRecord, StoreError};
 use crate::{Coordinator, SubmitError};
 
-/// `ListJobs` page size when the request gives none, and the largest accepted: a page of 1000
-/// jobs is about 1 MB, well under the default 4 MiB client message limit.
+/// `ListJobs` page size when the request gives none, and the largest accepted. A job message
+/// is at most about 7 KB (a 4 KiB description, a 128-byte name, the resolved hyperparameters),
+/// so a page of 500 stays under the default 4 MiB client message limit.
 pub const DEFAULT_PAGE_SIZE: usize = 100;
-pub const MAX_PAGE_SIZE: usize = 1000;
+pub const MAX_PAGE_SIZE: usize = 500;
 
 /// The tonic service over a shared [`Coordinator`].
 #[derive(Debug, Clone)]

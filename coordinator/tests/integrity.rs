@@ -149,7 +149,11 @@ async fn list_jobs_is_paged() {
     let coordinator = Coordinator::open(dir.path().into(), Arc::new(FakeTrainer::default())).unwrap();
     coordinator.set_queue_limit(JOBS);
     for i in 0..JOBS {
-        coordinator.submit(tiny_spec(i as u64)).unwrap();
+        // The largest job message: the longest name and description accepted.
+        let mut spec = tiny_spec(i as u64);
+        spec.name = "n".repeat(metahrl_proto::job::MAX_NAME_LEN);
+        spec.description = "d".repeat(metahrl_proto::job::MAX_DESCRIPTION_LEN);
+        coordinator.submit(spec).unwrap();
     }
     let svc = CoordinatorService { inner: coordinator };
     let list = |page_size: u32, page_token: String| {
@@ -166,28 +170,29 @@ async fn list_jobs_is_paged() {
     assert_eq!(first.jobs[0].job_id, "job-000001");
     assert!(!first.next_page_token.is_empty());
     // Every job exactly once, in order, with the largest pages.
+    let max = metahrl_coordinator::service::MAX_PAGE_SIZE as u32;
     let mut seen = Vec::new();
     let mut token = String::new();
     let mut pages = 0;
     loop {
-        let page = list(1000, token).await.unwrap();
+        let page = list(max, token).await.unwrap();
         pages += 1;
-        // The largest page stays far under the default 4 MiB client limit.
-        assert!(prost::Message::encoded_len(&page) < 2 << 20, "{} bytes", prost::Message::encoded_len(&page));
+        // The largest page of the largest jobs stays under the default 4 MiB client limit.
+        assert!(prost::Message::encoded_len(&page) < 4 << 20, "{} bytes", prost::Message::encoded_len(&page));
         seen.extend(page.jobs.into_iter().map(|j| j.job_id));
         if page.next_page_token.is_empty() {
             break;
         }
         token = page.next_page_token;
     }
-    assert_eq!(pages, JOBS.div_ceil(1000));
+    assert_eq!(pages, JOBS.div_ceil(max as usize));
     let expected: Vec<String> = (1..=JOBS).map(|n| format!("job-{n:06}")).collect();
     assert_eq!(seen, expected);
     // A page that ends exactly at the last job says so.
     let page = list(4, format!("job-{:06}", JOBS - 4)).await.unwrap();
     assert_eq!(page.jobs.len(), 4);
     assert!(page.next_page_token.is_empty());
-    for (size, token, field) in [(1001, String::new(), "page_size"), (10, "../x".to_owned(), "page_token")] {
+    for (size, token, field) in [(max + 1, String::new(), "page_size"), (10, "../x".to_owned(), "page_token")] {
         let status = list(size, token).await.unwrap_err();
         assert_eq!(status.code(), Code::InvalidArgument);
         assert!(status.message().starts_with(field), "{}", status.message());
