@@ -23,6 +23,8 @@ pub mod bench_learn;
 pub mod bench_train;
 pub mod embedded;
 pub mod hub;
+pub mod job_files;
+pub mod listen;
 pub mod pipeline;
 pub mod plot;
 pub mod policy_file;
@@ -86,7 +88,41 @@ pub struct CoordinatorConfig {
     /// Serve the job API without authentication (explicit opt-out).
     #[serde(default)]
     pub no_auth: bool,
+    /// Most unfinished (queued or running) jobs; a submission past it is refused with
+    /// `ResourceExhausted`, so the database and `ListJobs` cannot grow without bound.
+    #[serde(default = "default_max_queued_jobs")]
+    pub max_queued_jobs: usize,
+    /// Most open connections to the job API; past it new ones wait in the kernel's backlog.
+    /// Keep it well under the descriptor limit: the running job needs descriptors too.
+    #[serde(default = "default_max_connections")]
+    pub max_connections: usize,
+    /// Time a new connection has to start speaking HTTP/2 before it is closed (ms).
+    #[serde(default = "default_handshake_timeout_ms")]
+    pub handshake_timeout_ms: u64,
 }
+
+fn default_max_connections() -> usize {
+    DEFAULT_MAX_CONNECTIONS
+}
+
+fn default_handshake_timeout_ms() -> u64 {
+    DEFAULT_HANDSHAKE_TIMEOUT_MS
+}
+
+/// Default [`CoordinatorConfig::max_connections`]: a quarter of the usual 1024 descriptors.
+pub const DEFAULT_MAX_CONNECTIONS: usize = 256;
+/// Default [`CoordinatorConfig::handshake_timeout_ms`].
+pub const DEFAULT_HANDSHAKE_TIMEOUT_MS: u64 = 10_000;
+/// A unary call that takes longer than this is answered `Cancelled` (a WatchJob stream is
+/// not a long call: its handler returns the stream at once).
+pub const REQUEST_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(30);
+
+fn default_max_queued_jobs() -> usize {
+    DEFAULT_MAX_QUEUED_JOBS
+}
+
+/// Default [`CoordinatorConfig::max_queued_jobs`]: far more than one machine runs in a month.
+pub const DEFAULT_MAX_QUEUED_JOBS: usize = 1000;
 
 fn default_listen() -> SocketAddr {
     SocketAddr::from(([127, 0, 0, 1], 50051))
@@ -104,6 +140,9 @@ impl Default for CoordinatorConfig {
             data_dir: default_data_dir(),
             token: None,
             no_auth: false,
+            max_queued_jobs: DEFAULT_MAX_QUEUED_JOBS,
+            max_connections: DEFAULT_MAX_CONNECTIONS,
+            handshake_timeout_ms: DEFAULT_HANDSHAKE_TIMEOUT_MS,
         }
     }
 }
@@ -116,6 +155,18 @@ pub enum CoordinatorError {
     Store(#[from] StoreError),
     #[error("io: {0}")]
     Io(#[from] std::io::Error),
+    #[error("{0}: {1}")]
+    Path(String, std::io::Error),
+    #[error("{0}: {1}")]
+    Database(String, StoreError),
+    #[error(transparent)]
+    JobFile(#[from] job_files::JobFileError),
+    #[error(
+        "{dir}: job directory not in the database {db} ({count} such directories): the database was lost, \
+         emptied or replaced, and new jobs would reuse these ids; restore the database, or move the \
+         directories out of the data directory"
+    )]
+    StaleDataDir { dir: String, count: usize, db: String },
     #[error("gRPC server: {0}")]
     Transport(#[from] tonic::transport::Error),
 }
@@ -139,6 +190,8 @@ impl CoordinatorConfig {
 pub enum SubmitError {
     #[error("{0}")]
     Invalid(WireError),
+    #[error("the queue is full: {unfinished} jobs are queued or running (at most {limit}); retry when some finish")]
+    QueueFull { unfinished: usize, limit: usize },
     #[error(transparent)]
     Store(#[from] StoreError),
 }
@@ -154,6 +207,10 @@ pub struct Coordinator {
     cancels: Mutex<HashMap<String, Arc<AtomicBool>>>,
     shutdown: Arc<AtomicBool>,
     wake: Notify,
+    /// [`CoordinatorConfig::max_queued_jobs`]; submissions hold `submit_lock` so that two
+    /// concurrent ones cannot both pass the check.
+    max_queued: std::sync::atomic::AtomicUsize,
+    submit_lock: Mutex<()>,
 }
 
 impl std::fmt::Debug for Coordinator {
@@ -169,8 +226,22 @@ fn now_ms() -> u64 {
 impl Coordinator {
     /// Opens (or creates) the database under `data_dir`.
     pub fn open(data_dir: PathBuf, trainer: Arc<dyn Trainer>) -> Result<Arc<Coordinator>, CoordinatorError> {
-        std::fs::create_dir_all(&data_dir)?;
-        let store = Arc::new(Store::open(&data_dir.join("coordinator.redb"))?);
+        std::fs::create_dir_all(&data_dir).map_err(|e| CoordinatorError::Path(data_dir.display().to_string(), e))?;
+        let db_path = data_dir.join("coordinator.redb");
+        let store =
+            Arc::new(Store::open(&db_path).map_err(|e| CoordinatorError::Database(db_path.display().to_string(), e))?);
+        // Job ids are unique only within one database: a job directory the database does not
+        // know means the database was lost, truncated or replaced, and a new job would reuse the
+        // id and resume the old job's checkpoints. Refuse to start rather than guess.
+        let known: std::collections::HashSet<String> = store.list()?.into_iter().map(|j| j.id).collect();
+        let unknown = job_files::unknown_job_dirs(&data_dir, |id| known.contains(id))?;
+        if let Some(first) = unknown.first() {
+            return Err(CoordinatorError::StaleDataDir {
+                dir: first.display().to_string(),
+                count: unknown.len(),
+                db: db_path.display().to_string(),
+            });
+        }
         let hub = Arc::new(ProgressHub::default());
         let telemetry = Arc::new(Telemetry::default());
         let pipeline = Pipeline {
@@ -189,6 +260,8 @@ impl Coordinator {
             cancels: Mutex::new(HashMap::new()),
             shutdown: Arc::new(AtomicBool::new(false)),
             wake: Notify::new(),
+            max_queued: std::sync::atomic::AtomicUsize::new(DEFAULT_MAX_QUEUED_JOBS),
+            submit_lock: Mutex::new(()),
         }))
     }
 
@@ -202,10 +275,21 @@ impl Coordinator {
         map.entry(id.to_owned()).or_default().clone()
     }
 
+    /// Sets the most unfinished jobs [`Coordinator::submit`] accepts.
+    pub fn set_queue_limit(&self, limit: usize) {
+        self.max_queued.store(limit, Ordering::SeqCst);
+    }
+
     /// Validates and stores a job (queued); the scheduler picks it up.
     pub fn submit(&self, spec: JobSpec) -> Result<JobRecord, SubmitError> {
         spec.validate().map_err(SubmitError::Invalid)?;
         let units = pipeline::plan(&spec).len() as u32;
+        let _one_at_a_time = self.submit_lock.lock().unwrap_or_else(|p| p.into_inner());
+        let limit = self.max_queued.load(Ordering::SeqCst);
+        let unfinished = self.store.count_unfinished()?;
+        if unfinished >= limit {
+            return Err(SubmitError::QueueFull { unfinished, limit });
+        }
         let record = self.store.create_job(spec, now_ms(), units)?;
         info!(job_id = %record.id, units, "job submitted");
         self.hub.publish(&record);
@@ -343,6 +427,7 @@ pub async fn run(
 ) -> Result<(), CoordinatorError> {
     let auth = config.auth()?;
     let coordinator = Coordinator::open(config.data_dir.clone(), trainer)?;
+    coordinator.set_queue_limit(config.max_queued_jobs);
     let addr = listener.local_addr()?;
     info!(%addr, data_dir = %config.data_dir.display(), auth = auth.describe(), "coordinator listening");
 
@@ -371,13 +456,26 @@ pub async fn run(
     })
     .max_decoding_message_size(MAX_REQUEST_BYTES);
     let api = tonic::service::interceptor::InterceptedService::new(api, auth::Interceptor::new(auth));
+    let api = listen::DecodeErrorsAreInvalid(api);
 
+    let limits = listen::Limits {
+        max_connections: config.max_connections,
+        handshake_timeout: std::time::Duration::from_millis(config.handshake_timeout_ms),
+        tcp_keepalive: std::time::Duration::from_secs(60),
+    };
     let mut server_stop = stop_rx.clone();
     let served = tonic::transport::Server::builder()
+        .timeout(REQUEST_TIMEOUT)
+        // Established connections: a peer that stops answering pings is dropped.
+        .http2_keepalive_interval(Some(std::time::Duration::from_secs(30)))
+        .http2_keepalive_timeout(Some(std::time::Duration::from_secs(10)))
+        .concurrency_limit_per_connection(64)
+        .max_concurrent_streams(Some(128))
+        .http2_max_header_list_size(Some(16 * 1024))
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(api)
-        .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), async move {
+        .serve_with_incoming_shutdown(listen::incoming(listener, limits, "job API"), async move {
             let _ = server_stop.wait_for(|s| *s).await;
         });
     tokio::pin!(served);

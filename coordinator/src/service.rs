@@ -13,6 +13,12 @@ use tonic::{Request, Response, Status};
 use crate::store::{JobRecord, StoreError};
 use crate::{Coordinator, SubmitError};
 
+/// `ListJobs` page size when the request gives none, and the largest accepted. A job message
+/// is at most about 7 KB (a 4 KiB description, a 128-byte name, the resolved hyperparameters),
+/// so a page of 500 stays under the default 4 MiB client message limit.
+pub const DEFAULT_PAGE_SIZE: usize = 100;
+pub const MAX_PAGE_SIZE: usize = 500;
+
 /// The tonic service over a shared [`Coordinator`].
 #[derive(Debug, Clone)]
 pub struct CoordinatorService {
@@ -75,10 +81,15 @@ pub fn results_message(r: &JobRecord) -> pb::JobResults {
 }
 
 /// The digest of the tables alone (not the job id or status): prost encodes fields in number
-/// order and floats bit for bit, so equal tables give equal bytes.
+/// order and floats bit for bit, so equal tables give equal bytes. Empty when there are no
+/// tables yet (a job of the skills stage only, or one that has not reached meta-test): the
+/// SHA-256 of nothing (`e3b0c442...`) would look like a result that every such job shares.
 pub fn results_digest(m: &pb::JobResults) -> String {
     use prost::Message as _;
     use sha2::Digest as _;
+    if m.table1.is_empty() && m.figure2.is_empty() && m.table2.is_empty() {
+        return String::new();
+    }
     let tables = pb::JobResults {
         table1: m.table1.clone(),
         figure2: m.figure2.clone(),
@@ -162,6 +173,7 @@ impl pb::coordinator_server::Coordinator for CoordinatorService {
         match self.inner.submit(spec) {
             Ok(r) => Ok(Response::new(self.message(&r))),
             Err(SubmitError::Invalid(e)) => Err(Status::invalid_argument(e.to_string())),
+            Err(e @ SubmitError::QueueFull { .. }) => Err(Status::resource_exhausted(e.to_string())),
             Err(SubmitError::Store(e)) => Err(internal(e)),
         }
     }
@@ -171,12 +183,33 @@ impl pb::coordinator_server::Coordinator for CoordinatorService {
         Ok(Response::new(self.message(&r)))
     }
 
-    async fn list_jobs(
-        &self,
-        _request: Request<pb::ListJobsRequest>,
-    ) -> Result<Response<pb::ListJobsResponse>, Status> {
-        let jobs = self.inner.store.list().map_err(internal)?;
-        Ok(Response::new(pb::ListJobsResponse { jobs: jobs.iter().map(|r| self.message(r)).collect() }))
+    /// One page of jobs: the token is the last job id of the previous page (ids sort by
+    /// creation), so pages neither skip nor repeat jobs submitted meanwhile.
+    async fn list_jobs(&self, request: Request<pb::ListJobsRequest>) -> Result<Response<pb::ListJobsResponse>, Status> {
+        let req = request.into_inner();
+        let size = match req.page_size {
+            0 => DEFAULT_PAGE_SIZE,
+            n if n as usize > MAX_PAGE_SIZE => {
+                return Err(Status::invalid_argument(format!("page_size: {n} is too large (at most {MAX_PAGE_SIZE})")));
+            }
+            n => n as usize,
+        };
+        let after = if req.page_token.is_empty() {
+            None
+        } else {
+            check_id(&req.page_token)
+                .map_err(|_| Status::invalid_argument("page_token: not a token from a ListJobs response"))?;
+            Some(req.page_token.as_str())
+        };
+        let (jobs, more) = self.inner.store.list_page(after, size).map_err(internal)?;
+        let next_page_token = match (more, jobs.last()) {
+            (true, Some(last)) => last.id.clone(),
+            _ => String::new(),
+        };
+        Ok(Response::new(pb::ListJobsResponse {
+            jobs: jobs.iter().map(|r| self.message(r)).collect(),
+            next_page_token,
+        }))
     }
 
     type WatchJobStream = ProgressStream;
@@ -221,4 +254,21 @@ where
     let (tx, rx) = tokio::sync::mpsc::channel(16);
     tokio::spawn(f(tx));
     Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Issue 17: a job without tables reported e3b0c442..., the SHA-256 of nothing, as if it
+    /// were a results digest that every such job shares.
+    #[test]
+    fn no_tables_no_digest() {
+        assert_eq!(results_digest(&pb::JobResults::default()), "");
+        let one =
+            pb::JobResults { table2: vec![pb::Table2Row { episodes: 3, ..Default::default() }], ..Default::default() };
+        let d = results_digest(&one);
+        assert_eq!(d.len(), 64);
+        assert_ne!(d, "e3b0c44298fc1c149afbf4c8996fb92427ae41e4649b934ca495991b7852b855");
+    }
 }
