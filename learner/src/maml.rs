@@ -271,20 +271,10 @@ pub fn surrogate_loss<T: Scalar>(
     (loss / n, kl / n, clipped as f64 / n)
 }
 
-/// How far `theta` has moved from the policy that sampled `b`, on `b`'s samples: the mean of
-/// `r - 1 - log r`, `r = pi_theta(a|s) / pi_old(a|s)` (the estimator PPO's `approx_kl` uses).
-/// Read after an adaptation step, it says whether alpha moves the policy at all.
+/// [`crate::nn::sampled_kl`] of `theta` on `b`: read after an adaptation step, how far alpha
+/// moved the policy.
 pub fn sampled_kl<T: Scalar>(spec: &PolicySpec, theta: &[T], b: &Batch<T>, ws: &mut Workspace<T>) -> f64 {
-    let (logp, _) = policy_log_prob(spec, theta, &b.obs, &b.actions, b.n, &mut ws.tape);
-    let sum: f64 = logp
-        .iter()
-        .zip(&b.old_log_probs)
-        .map(|(&lp, &old)| {
-            let log_ratio = (lp - old).to_f64();
-            log_ratio.exp() - 1.0 - log_ratio
-        })
-        .sum();
-    sum / b.n.max(1) as f64
+    crate::nn::sampled_kl(spec, theta, &b.obs, &b.actions, &b.old_log_probs, &mut ws.tape)
 }
 
 /// One adaptation step `theta - lr * grad L_in(theta)` (also meta-test's update rule).

@@ -230,6 +230,30 @@ impl<T: Scalar> PolicyTape<T> {
     }
 }
 
+/// How far `params` is from the policy that sampled `actions` at `obs`, on those samples: the
+/// mean of `r - 1 - log r`, `r = pi(a|s) / pi_old(a|s)` with `old_log_probs` as recorded
+/// (Schulman's low-variance estimator; PPO's `approx_kl`, MAML's `adaptation/inner_kl`).
+pub fn sampled_kl<T: Scalar>(
+    spec: &PolicySpec,
+    params: &[T],
+    obs: &[T],
+    actions: &[T],
+    old_log_probs: &[T],
+    tape: &mut PolicyTape<T>,
+) -> f64 {
+    let n = old_log_probs.len();
+    let (logp, _) = policy_log_prob(spec, params, obs, actions, n, tape);
+    let sum: f64 = logp
+        .iter()
+        .zip(old_log_probs)
+        .map(|(&lp, &old)| {
+            let log_ratio = (lp - old).to_f64();
+            log_ratio.exp() - 1.0 - log_ratio
+        })
+        .sum();
+    sum / n.max(1) as f64
+}
+
 /// Log-probabilities of `actions` (`n x action_width`; categorical indices as floats, already
 /// validated) at normalised observations `obs` (`n x obs_dim`). Returns the mean entropy too.
 pub fn policy_log_prob<'t, T: Scalar>(

@@ -642,17 +642,14 @@ impl<T: Scalar> Ppo<T> {
 
     /// `mean(r - 1 - log r)` of the current policy against the batch's sampling policy.
     fn batch_kl(&mut self, batch: &Batch<T>) -> f64 {
-        let (logp, _) =
-            policy_log_prob(&self.spec, &self.policy, &batch.obs, &batch.actions, batch.n, &mut self.scratch.pi);
-        let kl: f64 = logp
-            .iter()
-            .zip(&batch.old_log_probs)
-            .map(|(&lp, &old)| {
-                let lr = (lp - old).to_f64();
-                lr.exp() - 1.0 - lr
-            })
-            .sum();
-        kl / batch.n as f64
+        crate::nn::sampled_kl(
+            &self.spec,
+            &self.policy,
+            &batch.obs,
+            &batch.actions,
+            &batch.old_log_probs,
+            &mut self.scratch.pi,
+        )
     }
 }
 
