@@ -160,12 +160,9 @@ mod tests {
         assert_eq!(s.value[1].tag, "losses/approx_kl");
         assert_eq!(s.value[1].value, Some(value::Value::SimpleValue(0.01)));
         // Castagnoli's CRC (check value 0xe3069283), not the IEEE one (0xcbf43926), masked as
-        // TensorFlow's `crc32c::Mask`: `((c >> 15) | (c << 17)) + 0xa282ead8`.
+        // TensorFlow's `crc32c::Mask`, `((c >> 15) | (c << 17)) + 0xa282ead8`, worked by hand.
         assert_eq!(crc32c::crc32c(b"123456789"), 0xe306_9283);
-        assert_eq!(
-            masked_crc(b"123456789"),
-            ((0xe306_9283u32 >> 15) | (0xe306_9283u32 << 17)).wrapping_add(0xa282_ead8)
-        );
+        assert_eq!(masked_crc(b"123456789"), 0xc78a_b0e5);
         for i in [3, 12, bytes.len() - 1] {
             let mut bad = bytes.clone();
             bad[i] ^= 1;
