@@ -22,6 +22,11 @@ pub struct RunArgs {
     /// Override the job's seed (e.g. the seeds of a Table 1 spread).
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Override one field of the job, validated as the job file is: `--set
+    /// budget.meta_iterations=50`, `--set hyperparameters.maml.outer_steps=20`. The value is
+    /// JSON (a number, `true`, `[1, 2]`, `"text"`) or else taken as a string. Repeatable.
+    #[arg(long = "set", value_name = "PATH=VALUE")]
+    pub set: Vec<String>,
 }
 
 #[derive(Args, Debug)]
@@ -963,9 +968,36 @@ impl ProgressLine {
     }
 }
 
+/// `spec` with `--set path=value` overrides applied to its JSON form, then parsed and validated
+/// as a job file is (unknown fields and bad values are errors naming them).
+fn apply_sets(spec: metahrl_coordinator::JobSpec, sets: &[String]) -> Result<metahrl_coordinator::JobSpec> {
+    use serde_json::Value;
+    if sets.is_empty() {
+        return Ok(spec);
+    }
+    let mut v = serde_json::to_value(&spec).context("the job as JSON")?;
+    for set in sets {
+        let (path, raw) = set
+            .split_once('=')
+            .ok_or_else(|| anyhow::anyhow!("--set {set}: expected PATH=VALUE, e.g. budget.meta_iterations=50"))?;
+        let value = serde_json::from_str(raw).unwrap_or_else(|_| Value::String(raw.to_owned()));
+        let mut node = &mut v;
+        for key in path.split('.') {
+            let Some(obj) = node.as_object_mut() else {
+                bail!("--set {set}: `{key}` is inside a value that is not an object");
+            };
+            // A key the job does not have is created here and refused by the parse below.
+            node = obj.entry(key).or_insert_with(|| Value::Object(Default::default()));
+        }
+        *node = value;
+    }
+    metahrl_coordinator::JobSpec::from_json(&v.to_string())
+        .map_err(|e| anyhow::anyhow!("--set {}: {e}", sets.join(" ")))
+}
+
 pub fn run(args: RunArgs) -> Result<()> {
     use std::io::IsTerminal as _;
-    let mut spec = load_job(&args.job)?;
+    let mut spec = apply_sets(load_job(&args.job)?, &args.set)?;
     if let Some(seed) = args.seed {
         spec.seed = seed;
     }

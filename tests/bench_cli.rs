@@ -133,3 +133,44 @@ fn bench_adapt_pairs_before_and_after_and_warm_starts_are_labelled() {
     ]);
     assert_eq!(v["maml"]["warm_start"].as_str(), Some(policy.as_str()), "{v}");
 }
+
+/// `metahrl run --set`: a field the job does not have, or a bad value, is refused naming it
+/// before anything runs; a good one is the job that runs.
+#[test]
+fn run_overrides_are_validated_and_applied() {
+    use std::io::BufRead as _;
+    let dir = tempfile::tempdir().expect("a temp dir");
+    let run = |set: &[&str]| {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_metahrl"));
+        cmd.args(["run", "--job", "examples/tiny.json", "--threads", "1", "--artifacts"])
+            .arg(dir.path())
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .env("RUST_BACKTRACE", "0");
+        for s in set {
+            cmd.args(["--set", s]);
+        }
+        cmd
+    };
+    for (set, named) in [
+        ("budget.bogus=1", "bogus"),
+        ("budget.meta_iterations=0", "budget.meta_iterations"),
+        ("budget.inner_lr=fast", "inner_lr"),
+        ("hyperparameters.maml.outer_stepz=3", "outer_stepz"),
+        ("budget", "PATH=VALUE"),
+    ] {
+        let out = run(&[set]).output().expect("the metahrl binary runs");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && stderr.contains("--set") && stderr.contains(named), "{set}: {stderr}");
+    }
+    // The first line `run` prints names the job it is running: the overridden one.
+    let mut child = run(&["name=renamed", "hyperparameters.maml.outer_steps=3"])
+        .stderr(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .expect("the metahrl binary runs");
+    let stderr = child.stderr.take().expect("piped");
+    let first = std::io::BufReader::new(stderr).lines().next().expect("a line").expect("UTF-8");
+    let _ = child.kill();
+    let _ = child.wait();
+    assert!(first.contains("job \"renamed\""), "{first}");
+}
