@@ -124,10 +124,10 @@ pub struct ActorArgs {
     #[arg(long)]
     pub workers: Option<usize>,
     /// Trajectory transport: grpc or iceoryx2 (same host as the pool) [default: grpc].
-    #[arg(long)]
+    #[arg(long, value_parser = ["grpc", "iceoryx2"])]
     pub transport: Option<String>,
     /// `ant` (MuJoCo) or `synthetic` (deterministic stand-in without physics, for transport tests).
-    #[arg(long, default_value = "ant")]
+    #[arg(long, value_parser = ["ant", "synthetic"], default_value = "ant")]
     pub rollout: String,
 }
 
@@ -145,7 +145,7 @@ pub struct TransportBenchArgs {
     /// Internal: `sender` is the child process the bench spawns.
     #[arg(long, hide = true, default_value = "receiver")]
     pub role: String,
-    #[arg(long, hide = true, default_value = "grpc")]
+    #[arg(long, value_parser = ["grpc", "iceoryx2"], hide = true, default_value = "grpc")]
     pub transport: String,
     #[arg(long, hide = true, default_value = "")]
     pub target: String,
@@ -161,7 +161,7 @@ pub struct RolloutBenchArgs {
     #[arg(long)]
     pub json: bool,
     /// grpc or iceoryx2.
-    #[arg(long, default_value = "grpc")]
+    #[arg(long, value_parser = ["grpc", "iceoryx2"], default_value = "grpc")]
     pub transport: String,
     /// Actor processes (one worker each).
     #[arg(long, default_value_t = 2)]
@@ -245,7 +245,7 @@ pub struct RenderArgs {
     #[arg(long, default_value = "maze.png")]
     pub maze_out: PathBuf,
     /// Which maze: `maze1` or `maze2`.
-    #[arg(long, default_value = "maze1")]
+    #[arg(long, value_parser = ["maze1", "maze2"], default_value = "maze1")]
     pub maze: String,
     /// Seed of the path's policies (when untrained) and of its reset noise and actions.
     #[arg(long, default_value_t = 0)]
@@ -285,7 +285,7 @@ pub struct MetaTestArgs {
     #[arg(long)]
     pub policy: PathBuf,
     /// The skill the policy was trained for: `+x`, `-x`, `+y` or `-y`.
-    #[arg(long)]
+    #[arg(long, value_parser = ["+x", "-x", "+y", "-y"], allow_hyphen_values = true)]
     pub skill: String,
     /// The Table 1 preset to adapt to.
     #[arg(long)]
@@ -307,7 +307,7 @@ pub struct EpisodesArgs {
     #[arg(long)]
     pub policy: PathBuf,
     /// The skill the policy was trained for: `+x`, `-x`, `+y` or `-y` (its reward is reported).
-    #[arg(long)]
+    #[arg(long, value_parser = ["+x", "-x", "+y", "-y"], allow_hyphen_values = true)]
     pub skill: String,
     /// A preset to run in; absent: a new configuration from the training distribution each
     /// episode, as the skills train.
@@ -518,10 +518,10 @@ pub struct LearnBenchArgs {
     #[arg(long, default_value = "quick")]
     pub job: String,
     /// Which learners: `ppo`, `maml` or `both`.
-    #[arg(long, default_value = "both")]
+    #[arg(long, value_parser = ["ppo", "maml", "both"], default_value = "both")]
     pub method: String,
     /// The skill to train: +x, -x, +y or -y.
-    #[arg(long, default_value = "+x", allow_hyphen_values = true)]
+    #[arg(long, value_parser = ["+x", "-x", "+y", "-y"], default_value = "+x", allow_hyphen_values = true)]
     pub skill: String,
     /// Train and report all four skills by PPO (the `skills` key; `--skill`'s run is also `ppo`).
     #[arg(long)]
@@ -533,7 +533,7 @@ pub struct LearnBenchArgs {
     #[arg(long, default_value_t = 10_000_000)]
     pub maml_env_steps: u64,
     /// `training` (a new configuration from the job's distribution every episode) or `nominal`.
-    #[arg(long, default_value = "training")]
+    #[arg(long, value_parser = ["training", "nominal"], default_value = "training")]
     pub config: String,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -725,10 +725,10 @@ pub struct AdaptBenchArgs {
     /// The job whose reward, training distribution, episode length and inner step to use.
     #[arg(long, default_value = "quick")]
     pub job: String,
-    #[arg(long, default_value = "+x", allow_hyphen_values = true)]
+    #[arg(long, value_parser = ["+x", "-x", "+y", "-y"], default_value = "+x", allow_hyphen_values = true)]
     pub skill: String,
     /// `training` or `nominal`.
-    #[arg(long, default_value = "training")]
+    #[arg(long, value_parser = ["training", "nominal"], default_value = "training")]
     pub config: String,
     /// Step sizes, comma-separated (default: the job's `inner_lr`).
     #[arg(long, value_delimiter = ',')]
@@ -1185,7 +1185,7 @@ pub struct MjcfArgs {
     #[arg(long)]
     pub config: Option<String>,
     /// Add a maze's walls (`maze1` or `maze2`), as the maze task compiles it.
-    #[arg(long)]
+    #[arg(long, value_parser = ["maze1", "maze2"])]
     pub maze: Option<String>,
 }
 

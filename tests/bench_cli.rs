@@ -174,3 +174,21 @@ fn run_overrides_are_validated_and_applied() {
     let _ = child.wait();
     assert!(first.contains("job \"renamed\""), "{first}");
 }
+
+/// Enum-like flags list their values in `--help` and name the flag and the values when given
+/// another.
+#[test]
+fn enum_like_flags_list_their_values() {
+    let cli = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_metahrl")).args(args).env("RUST_BACKTRACE", "0").output().expect("runs")
+    };
+    let help = String::from_utf8_lossy(&cli(&["bench", "learn", "--help"]).stdout).into_owned();
+    assert!(help.contains("[possible values: ppo, maml, both]"), "{help}");
+    assert!(help.contains("[possible values: +x, -x, +y, -y]"), "{help}");
+    let out = cli(&["bench", "adapt", "--policy", "p", "--config", "nominl"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("--config") && stderr.contains("training, nominal"), "{stderr}");
+    let out = cli(&["actor", "--transport", "shm"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("--transport") && stderr.contains("grpc, iceoryx2"), "{stderr}");
+}
