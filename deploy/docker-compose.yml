@@ -55,8 +55,8 @@ services:
       - "${METAHRL_PUBLISH_ADDR:-127.0.0.1}:${METAHRL_API_PORT-50051}:50051"
       - "${METAHRL_PUBLISH_ADDR:-127.0.0.1}:${METAHRL_COORDINATOR_METRICS_PORT-9101}:9101"
     healthcheck:
-      # No curl in the image: a TCP connect from bash says the gRPC listener is up.
-      test: ["CMD", "bash", "-c", "exec 3<>/dev/tcp/127.0.0.1/50051"]
+      # grpc.health.v1 (no token needed): SERVING while the job API accepts work.
+      test: ["CMD", "/usr/local/bin/metahrl", "health", "--addr", "http://127.0.0.1:50051", "--service", "metahrl.v1.Coordinator"]
       interval: 5s
       timeout: 3s
       retries: 6
@@ -91,8 +91,12 @@ services:
       - "${METAHRL_PUBLISH_ADDR:-127.0.0.1}:${METAHRL_ACTOR_PORT-50061}:50061"
       - "${METAHRL_PUBLISH_ADDR:-127.0.0.1}:${METAHRL_LEARNER_METRICS_PORT-9102}:9102"
     healthcheck:
-      # Both listeners: the coordinator link and the actors' pool.
-      test: ["CMD", "bash", "-c", "exec 3<>/dev/tcp/127.0.0.1/50052 4<>/dev/tcp/127.0.0.1/50061"]
+      # Both listeners: the coordinator link by grpc.health.v1, the actors' pool by a TCP connect.
+      test:
+        - CMD
+        - bash
+        - -c
+        - /usr/local/bin/metahrl health --addr http://127.0.0.1:50052 --service metahrl.v1.Learner && exec 3<>/dev/tcp/127.0.0.1/50061
       interval: 5s
       timeout: 3s
       retries: 6

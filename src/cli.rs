@@ -30,6 +30,32 @@ pub struct RunArgs {
 }
 
 #[derive(Args, Debug)]
+pub struct HealthArgs {
+    /// The server: a coordinator's job API or a learner.
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    pub addr: String,
+    /// The service to ask about ("" for the whole server, `metahrl.v1.Coordinator`,
+    /// `metahrl.v1.Learner`).
+    #[arg(long, default_value = "")]
+    pub service: String,
+    /// Give up after this many seconds.
+    #[arg(long, default_value_t = 5)]
+    pub timeout_s: u64,
+}
+
+pub fn health(args: HealthArgs) -> Result<()> {
+    let rt =
+        tokio::runtime::Builder::new_current_thread().enable_all().build().context("starting the tokio runtime")?;
+    let timeout = std::time::Duration::from_secs(args.timeout_s.max(1));
+    let status = rt.block_on(metahrl_coordinator::health::check(&args.addr, &args.service, timeout))?;
+    println!("{}", status.as_str_name());
+    if status != metahrl_coordinator::health::ServingStatus::Serving {
+        bail!("{} is {}", args.addr, status.as_str_name());
+    }
+    Ok(())
+}
+
+#[derive(Args, Debug)]
 pub struct ReportArgs {
     /// The data directory of `metahrl run` or the coordinator.
     #[arg(long, default_value = "artifacts")]

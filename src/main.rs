@@ -42,6 +42,9 @@ enum Command {
     Episodes(cli::EpisodesArgs),
     /// Print the generated MJCF of a configuration (a preset or an inline JSON one).
     Mjcf(cli::MjcfArgs),
+    /// Ask a coordinator or learner for its grpc.health.v1 status; exits 0 only if SERVING
+    /// (the compose healthchecks).
+    Health(cli::HealthArgs),
     /// Benchmarks; each prints one JSON line.
     Bench(cli::BenchArgs),
 }
@@ -59,6 +62,7 @@ fn main() -> Result<()> {
         Command::MetaTest(a) => cli::meta_test(a),
         Command::Episodes(a) => cli::episodes(a),
         Command::Mjcf(a) => cli::mjcf(a),
+        Command::Health(a) => cli::health(a),
         Command::Bench(a) => cli::bench(a),
     }
 }

@@ -305,6 +305,28 @@ fn distributed_job_through_grpcurl_equals_the_embedded_run() {
     let (ok, services, err) = c.grpcurl(&bin, None, "list", "");
     assert!(ok, "list: {err}");
     assert!(services.lines().any(|l| l == "metahrl.v1.Coordinator"), "{services}");
+    // grpc.health.v1 without a token, through reflection and through `metahrl health`, on the
+    // coordinator and the learner (compose's healthchecks are the latter).
+    assert!(services.lines().any(|l| l == "grpc.health.v1.Health"), "{services}");
+    let (ok, health, err) =
+        c.grpcurl(&bin, None, "grpc.health.v1.Health/Check", r#"{"service": "metahrl.v1.Coordinator"}"#);
+    assert!(ok && health.contains("SERVING"), "{health} {err}");
+    let learner = format!("http://127.0.0.1:{}", c.learner_port);
+    for (addr, service) in [(format!("http://{}", c.api), "metahrl.v1.Coordinator"), (learner, "metahrl.v1.Learner")] {
+        let deadline = Instant::now() + Duration::from_secs(30);
+        loop {
+            let out = Command::new(metahrl()).args(["health", "--addr", &addr, "--service", service]).output().unwrap();
+            if out.status.success() {
+                assert_eq!(String::from_utf8_lossy(&out.stdout).trim(), "SERVING");
+                break;
+            }
+            assert!(Instant::now() < deadline, "{addr}: {}", String::from_utf8_lossy(&out.stderr));
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+    let api = format!("http://{}", c.api);
+    let out = Command::new(metahrl()).args(["health", "--addr", &api, "--service", "nope"]).output().unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("nope"), "an unknown service");
 
     let body = std::fs::read_to_string(&job_file).unwrap();
     let (ok, _, err) = c.grpcurl(&bin, None, "metahrl.v1.Coordinator/SubmitJob", &body);

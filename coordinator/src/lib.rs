@@ -10,6 +10,7 @@
 //! - [`report`] and [`plot`]: the job directory's files and its PNG plots; [`tensorboard`]: its
 //!   TensorBoard event files, one run per unit.
 //! - [`service`]: the gRPC job API `metahrl.v1.Coordinator`; [`auth`]: its bearer token.
+//! - [`health`]: the `grpc.health.v1` check the servers answer (`metahrl health`).
 //! - [`hub`]: live progress for `WatchJob`; [`telemetry`]: the Prometheus `/metrics` endpoint.
 //! - [`run`]: the coordinator as a server on a listener you pass in, until a shutdown future
 //!   resolves.
@@ -22,6 +23,7 @@ pub mod auth;
 pub mod bench_learn;
 pub mod bench_train;
 pub mod embedded;
+pub mod health;
 pub mod hub;
 pub mod job_files;
 pub mod listen;
@@ -411,6 +413,8 @@ impl Trainer for UnavailableTrainer {
 
 /// The job API's full gRPC service name.
 pub const SERVICE_NAME: &str = "metahrl.v1.Coordinator";
+/// The standard health service every server here also answers (`metahrl health`).
+pub const HEALTH_SERVICE_NAME: &str = "grpc.health.v1.Health";
 
 /// Largest accepted request (bytes): a JobSpec is a few hundred bytes.
 pub const MAX_REQUEST_BYTES: usize = 64 * 1024;
@@ -440,17 +444,26 @@ pub async fn run(
         }))
     });
 
-    // The descriptor set also holds the learner's and actors' services; list only ours.
+    // The descriptor set also holds the learner's and actors' services; list only ours (and
+    // grpc.health.v1, so `grpcurl ... grpc.health.v1.Health/Check` needs no .proto either).
     let reflection_v1 = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(metahrl_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .with_service_name(SERVICE_NAME)
+        .with_service_name(HEALTH_SERVICE_NAME)
         .build_v1()
         .map_err(|e| CoordinatorError::Config(format!("reflection: {e}")))?;
     let reflection_v1alpha = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(metahrl_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .with_service_name(SERVICE_NAME)
+        .with_service_name(HEALTH_SERVICE_NAME)
         .build_v1alpha()
         .map_err(|e| CoordinatorError::Config(format!("reflection: {e}")))?;
+    // grpc.health.v1, without a token as health probes are (compose, Kubernetes,
+    // grpc_health_probe): SERVING for the server ("") and the job API until shutdown begins.
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_service_status(SERVICE_NAME, tonic_health::ServingStatus::Serving).await;
     let api = metahrl_proto::pb::coordinator_server::CoordinatorServer::new(service::CoordinatorService {
         inner: coordinator.clone(),
     })
@@ -474,6 +487,7 @@ pub async fn run(
         .http2_max_header_list_size(Some(16 * 1024))
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
+        .add_service(health_service)
         .add_service(api)
         .serve_with_incoming_shutdown(listen::incoming(listener, limits, "job API"), async move {
             let _ = server_stop.wait_for(|s| *s).await;
@@ -484,6 +498,9 @@ pub async fn run(
         r = &mut served => r,
         _ = &mut shutdown => {
             info!("shutting down");
+            for name in ["", SERVICE_NAME] {
+                health.set_service_status(name, tonic_health::ServingStatus::NotServing).await;
+            }
             let _ = stop_tx.send(true);
             served.await
         }

@@ -234,7 +234,11 @@ pub async fn serve_learner(
     let svc = LearnerServer::new(service)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    // grpc.health.v1 without a token (as the coordinator's): SERVING for "" and the learner.
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<LearnerServer<LearnerService>>().await;
     tonic::transport::Server::builder()
+        .add_service(health_service)
         .add_service(tonic::service::interceptor::InterceptedService::new(svc, Interceptor::new(auth)))
         .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), shutdown)
         .await
