@@ -832,7 +832,7 @@ fn bench_adapt(a: &AdaptBenchArgs) -> Result<()> {
         tracing::info!(lr, gain, gain_se, "adapted");
         rows.push(serde_json::json!({
             "lr": lr,
-            "step_kl": p.step_kl.iter().sum::<f64>() / p.step_kl.len().max(1) as f64,
+            "step_kl": p.mean_step_kl(),
             "return_before": avg(&p.before, |e| e.return_mean),
             "return_after": avg(&p.after, |e| e.return_mean),
             "return_gain": gain,

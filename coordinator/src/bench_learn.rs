@@ -309,7 +309,7 @@ pub fn train_maml(
         eval_adaptation_gain_return: gain_return,
         eval_adaptation_gain_return_se: gain_return_se,
         eval_adaptation_gain_forward_m_s: paired.gain(|e| e.forward_velocity_m_s).0,
-        eval_adaptation_step_kl: paired.step_kl.iter().sum::<f64>() / paired.step_kl.len().max(1) as f64,
+        eval_adaptation_step_kl: paired.mean_step_kl(),
         eval_before,
         eval_after,
         eval_init,
@@ -346,6 +346,11 @@ pub struct PairedAdaptation {
 }
 
 impl PairedAdaptation {
+    /// The step's KL, averaged over configurations.
+    pub fn mean_step_kl(&self) -> f64 {
+        self.step_kl.iter().sum::<f64>() / self.step_kl.len().max(1) as f64
+    }
+
     /// Mean and standard error over configurations of `after - before` of `f`.
     pub fn gain(&self, f: fn(&SkillEval) -> f64) -> (f64, f64) {
         let d: Vec<f64> = self.before.iter().zip(&self.after).map(|(b, a)| f(a) - f(b)).collect();
