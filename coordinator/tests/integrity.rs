@@ -87,15 +87,7 @@ async fn a_lost_database_is_refused_at_start_naming_the_job_directory() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_flipped_bit_in_a_checkpoint_never_changes_the_results() {
     let spec = tiny_spec(13);
-    let undisturbed_dir = tempfile::tempdir().unwrap();
-    let server = TestServer::start(undisturbed_dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
-    let mut c = server.client().await;
-    let id = c.submit_job(authed(submit_req(&spec), TOKEN)).await.unwrap().into_inner().job_id;
-    assert_eq!(watch_to_end(&mut c, &id, TOKEN).await.last().unwrap().status, "succeeded");
-    let undisturbed =
-        c.get_results(authed(pb::GetResultsRequest { job_id: id.clone() }, TOKEN)).await.unwrap().into_inner();
-    drop(c);
-    server.stop().await;
+    let undisturbed = common::undisturbed_results(submit_req(&spec), TOKEN).await;
 
     let dir = tempfile::tempdir().unwrap();
     let id = stop_mid_unit(dir.path(), &spec, 3).await;

@@ -58,15 +58,7 @@ async fn sigkill_mid_job_resumes_with_equal_results() {
     let spec = tiny_spec(5);
     let submit = pb::SubmitJobRequest { spec: Some(pb::JobSpec::from(&spec)), preset: String::new() };
 
-    let undisturbed_dir = tempfile::tempdir().unwrap();
-    let server = TestServer::start(undisturbed_dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
-    let mut c = server.client().await;
-    let id = c.submit_job(authed(submit.clone(), TOKEN)).await.unwrap().into_inner().job_id;
-    assert_eq!(watch_to_end(&mut c, &id, TOKEN).await.last().unwrap().status, "succeeded");
-    let undisturbed =
-        c.get_results(authed(pb::GetResultsRequest { job_id: id.clone() }, TOKEN)).await.unwrap().into_inner();
-    drop(c);
-    server.stop().await;
+    let undisturbed = common::undisturbed_results(submit.clone(), TOKEN).await;
 
     let dir = tempfile::tempdir().unwrap();
     let mut child = spawn_child(dir.path());

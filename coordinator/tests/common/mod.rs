@@ -311,3 +311,17 @@ pub async fn http_get(addr: SocketAddr, path: &str) -> String {
     s.read_to_string(&mut out).await.unwrap();
     out
 }
+
+/// `submit` run to the end on a fresh server in a directory of its own: the results a
+/// disturbed run of the same job (killed, corrupted, restarted) must equal.
+pub async fn undisturbed_results(submit: pb::SubmitJobRequest, token: &str) -> pb::JobResults {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(token)).await;
+    let mut c = server.client().await;
+    let id = c.submit_job(authed(submit, token)).await.unwrap().into_inner().job_id;
+    assert_eq!(watch_to_end(&mut c, &id, token).await.last().unwrap().status, "succeeded");
+    let results = c.get_results(authed(pb::GetResultsRequest { job_id: id }, token)).await.unwrap().into_inner();
+    drop(c);
+    server.stop().await;
+    results
+}
