@@ -46,7 +46,7 @@ enum Command {
     /// (the compose healthchecks).
     Health(cli::HealthArgs),
     /// Benchmarks; each prints one JSON line.
-    Bench(cli::BenchArgs),
+    Bench(metahrl_bench::BenchArgs),
 }
 
 fn main() -> Result<()> {
@@ -63,6 +63,6 @@ fn main() -> Result<()> {
         Command::Episodes(a) => cli::episodes(a),
         Command::Mjcf(a) => cli::mjcf(a),
         Command::Health(a) => cli::health(a),
-        Command::Bench(a) => cli::bench(a),
+        Command::Bench(a) => metahrl_bench::run(a, cli::load_job),
     }
 }

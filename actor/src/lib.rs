@@ -9,13 +9,12 @@
 //! - [`pool`]: the learner side: `Pool::run(tasks)` -> trajectories in task order, re-issuing
 //!   the tasks of dead or late actors, rejecting and counting bad chunks.
 //! - [`worker`]: the actor process (`metahrl actor`): register, pull, roll out, send, reconnect.
-//! - [`bench`]: `metahrl bench env` (env steps/s with and without a policy, beside bare `mj_step`).
-//! - [`bench_transport`]: `metahrl bench transport` and `metahrl bench rollout`.
+//! - [`fixtures`]: seeded skill tasks and `metahrl actor` processes, for the tests and the
+//!   benchmarks (the benchmarks themselves live in `metahrl-bench`).
 
-pub mod bench;
-pub mod bench_transport;
 pub mod env;
 pub mod eval;
+pub mod fixtures;
 pub mod pool;
 pub mod render;
 pub mod rollout;

@@ -20,8 +20,6 @@
 pub mod ant;
 pub mod ant_trainer;
 pub mod auth;
-pub mod bench_learn;
-pub mod bench_train;
 pub mod embedded;
 pub mod health;
 pub mod hub;

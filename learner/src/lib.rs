@@ -18,13 +18,12 @@
 //!   and meta-test fine-tuning.
 //! - [`hyper`]: every learning hyperparameter of a job in one place, merged over its defaults.
 //! - [`checkpoint`]: safetensors weights and optimiser/normaliser state; resume is bit-identical.
-//! - [`bench`]: `metahrl bench learner` (also `cargo run --release -p metahrl-learner
-//!   --example bench_learner`; `--example write_checkpoint DIR` writes a checkpoint to inspect;
-//!   `--example maml_step` and `--example gemm_shapes` are profiling aids).
+//! - Examples: `cargo run --release -p metahrl-learner --example write_checkpoint DIR` writes a
+//!   checkpoint to inspect; `--example gemm_shapes` is a profiling aid. The learner's benchmark
+//!   (`metahrl bench learner`) lives in `metahrl-bench`.
 //! - [`error`]: the one error type.
 
 pub mod batch;
-pub mod bench;
 pub mod checkpoint;
 pub mod error;
 pub mod gemm;

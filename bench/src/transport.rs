@@ -1,5 +1,4 @@
-//! `metahrl bench transport` and `metahrl bench rollout`, plus the task builders they share
-//! with the tests.
+//! `metahrl bench transport` and `metahrl bench rollout`.
 //!
 //! Transport: the parent process receives, a child process (the same binary, role `sender`)
 //! sends; 1 MiB `TrajectoryChunk`s for throughput (the receiver decodes every message and
@@ -16,55 +15,18 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use metahrl_core::layout::{ACT_DIM, HIDDEN, SKILL_OBS_DIM};
-use metahrl_core::policy::{Head, Mlp, MlpShape, ObsNormalizer, PolicyNet};
-use metahrl_core::rng::{Rng, derive_seed};
-use metahrl_core::task::{PolicyBundle, RolloutLength, SkillRewardOptions, TaskKind};
-use metahrl_core::{EnvConfig, RolloutTask, SkillDirection};
+use metahrl_actor::fixtures::{skill_tasks, spawn_actors};
+use metahrl_actor::pool::{Pool, PoolConfig, WINDOW};
+use metahrl_actor::transport::grpc::GrpcSender;
+use metahrl_actor::transport::shm::{ShmOptions, ShmReceiver, ShmSender};
+use metahrl_actor::transport::{ChunkReceiver, ChunkSender, ChunkSink, TransportKind};
+use metahrl_core::layout::{ACT_DIM, SKILL_OBS_DIM};
+use metahrl_core::rng::Rng;
 use metahrl_proto::pb;
 use metahrl_proto::pb::actor_gateway_server::{ActorGateway, ActorGatewayServer};
 use prost::Message;
 use serde::Serialize;
 use tonic::{Request, Response, Status};
-
-use crate::pool::{Pool, PoolConfig, WINDOW};
-use crate::transport::grpc::GrpcSender;
-use crate::transport::shm::{ShmOptions, ShmReceiver, ShmSender};
-use crate::transport::{ChunkReceiver, ChunkSender, ChunkSink, TransportKind};
-
-/// A skill policy bundle with the paper's 3x64 networks, seeded.
-pub fn skill_bundle(version: u64, seed: u64) -> PolicyBundle {
-    let shape = MlpShape::new(SKILL_OBS_DIM, &HIDDEN, ACT_DIM);
-    let mut rng = Rng::new(seed);
-    let mut params = shape.init(&mut rng, 0.01);
-    params.extend(std::iter::repeat_n(-0.5f32, ACT_DIM));
-    let cshape = MlpShape::new(SKILL_OBS_DIM, &HIDDEN, 1);
-    let critic = Mlp::new(cshape.clone(), cshape.init(&mut rng, 1.0)).expect("init yields the shape's parameter count");
-    PolicyBundle {
-        version,
-        policy: PolicyNet::new(shape, Head::Gaussian { act_dim: ACT_DIM }, params)
-            .expect("init yields the shape's parameter count"),
-        critic,
-        normalizer: ObsNormalizer::identity(SKILL_OBS_DIM),
-    }
-}
-
-/// `n` +x skill tasks sharing one policy, `steps` decisions each, seeds derived from `seed`.
-pub fn skill_tasks(n: usize, steps: u32, max_episode_steps: u32, seed: u64) -> Vec<RolloutTask> {
-    let policy = Arc::new(skill_bundle(1, seed));
-    (0..n as u64)
-        .map(|i| RolloutTask {
-            task_id: i,
-            seed: derive_seed(seed, &[i]),
-            env: EnvConfig::default(),
-            kind: TaskKind::Skill { direction: SkillDirection::PlusX, reward: SkillRewardOptions::default() },
-            policy: policy.clone(),
-            length: RolloutLength::Steps(steps),
-            max_episode_steps,
-            deterministic: false,
-        })
-        .collect()
-}
 
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -284,7 +246,8 @@ fn transport_once(
             (format!("http://{addr}"), Box::new(()))
         }
         TransportKind::Iceoryx2 => {
-            let name = crate::transport::shm::service_name(&format!("bench{}-{}", std::process::id(), now_ns()), 1);
+            let name =
+                metahrl_actor::transport::shm::service_name(&format!("bench{}-{}", std::process::id(), now_ns()), 1);
             let att = ShmReceiver::new(ShmOptions::default()).attach(1, &name, tally.sink()).map_err(setup)?;
             (name, Box::new(att))
         }
@@ -362,43 +325,6 @@ pub struct RolloutReport {
     pub efficiency: f64,
 }
 
-/// Spawns `metahrl actor` processes; killed on drop.
-pub struct ActorProcs(pub Vec<Child>);
-
-impl Drop for ActorProcs {
-    fn drop(&mut self) {
-        for c in &mut self.0 {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
-/// Starts `n` actor processes against `learner` (one worker each unless `workers` says more).
-pub fn spawn_actors(
-    exe: &Path,
-    learner: &str,
-    token: &str,
-    transport: TransportKind,
-    n: usize,
-    workers: usize,
-    extra: &[&str],
-) -> Result<ActorProcs, BenchError> {
-    let mut procs = ActorProcs(Vec::new());
-    for i in 0..n {
-        let child = Command::new(exe)
-            .args(["actor", "--learner", learner, "--token", token, "--transport", transport.name()])
-            .args(["--workers", &workers.to_string(), "--name", &format!("actor-{i}")])
-            .args(extra)
-            .env("RUST_LOG", "warn")
-            .stdin(Stdio::null())
-            .spawn()
-            .map_err(setup)?;
-        procs.0.push(child);
-    }
-    Ok(procs)
-}
-
 /// `metahrl bench rollout`.
 pub fn bench_rollout(
     exe: &Path,
@@ -409,8 +335,8 @@ pub fn bench_rollout(
     let (steps, tasks_per_batch) = (1000u32, (4 * actors).max(16));
     // Baseline: one thread, in process, the same kind of task.
     let base_tasks = skill_tasks(2, steps, 1000, 99);
-    let rollout = crate::worker::ant_rollout();
-    let mut cache = crate::rollout::ModelCache::default();
+    let rollout = metahrl_actor::worker::ant_rollout();
+    let mut cache = metahrl_actor::rollout::ModelCache::default();
     rollout(&base_tasks[0], &mut cache, &mut |_, _| {}).map_err(setup)?;
     let t0 = Instant::now();
     let traj = rollout(&base_tasks[1], &mut cache, &mut |_, _| {}).map_err(setup)?;
@@ -431,7 +357,7 @@ pub fn bench_rollout(
             .await
         })
     };
-    let _procs = spawn_actors(exe, &format!("http://{addr}"), &token, transport, actors, 1, &[])?;
+    let _procs = spawn_actors(exe, &format!("http://{addr}"), &token, transport, actors, 1, &[]).map_err(setup)?;
     let mut rates = Vec::new();
     for run in 0..=runs.max(1) {
         let tasks = skill_tasks(tasks_per_batch, steps, 1000, 1000 + run as u64);

@@ -13,9 +13,10 @@
 use std::path::Path;
 use std::time::Instant;
 
-use metahrl_actor::bench_transport::spawn_actors;
+use metahrl_actor::fixtures::spawn_actors;
 use metahrl_actor::pool::{Pool, PoolConfig};
 use metahrl_actor::transport::TransportKind;
+use metahrl_coordinator::ant::{AntEnv, LocalSampler, PoolSampler};
 use metahrl_core::config::TrainingDistribution;
 use metahrl_core::layout::{ACT_DIM, SKILL_OBS_DIM};
 use metahrl_core::policy::Head;
@@ -25,8 +26,6 @@ use metahrl_core::{SkillDirection, Trajectory};
 use metahrl_learner::sampler::{RolloutRequest, SampleError, Sampler};
 use metahrl_learner::{Ppo, PpoConfig};
 use serde::Serialize;
-
-use crate::ant::{AntEnv, LocalSampler, PoolSampler};
 
 #[derive(Debug, thiserror::Error)]
 #[error("bench train: {0}")]

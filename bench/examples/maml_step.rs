@@ -1,9 +1,9 @@
 //! Profiling aid for `perf record`: the bench's second-order MAML meta-step (f32, or f64 as the
 //! pipeline runs it), or its PPO update, ITERS times:
-//! `cargo run --release -p metahrl-learner --example maml_step [ITERS] [ppo|f64]`.
+//! `cargo run --release -p metahrl-bench --example maml_step [ITERS] [ppo|f64]`.
+use metahrl_bench::{maml_tasks, synthetic_trajectory};
 use metahrl_core::policy::{Actor, Head};
 use metahrl_core::rng::Rng;
-use metahrl_learner::bench::{maml_tasks, synthetic_trajectory};
 use metahrl_learner::{Maml, MamlConfig, Ppo, PpoConfig};
 
 fn main() -> Result<(), metahrl_learner::LearnerError> {

@@ -16,7 +16,7 @@ use metahrl_core::rng::Rng;
 use metahrl_core::task::{MazeId, SkillRewardOptions};
 use serde::Serialize;
 
-use crate::env::{Ant, Env, EnvError, EnvParams, MazeEnv, SkillEnv};
+use metahrl_actor::env::{Ant, Env, EnvError, EnvParams, MazeEnv, SkillEnv};
 
 /// Steps per round and rounds per measurement.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]

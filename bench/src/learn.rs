@@ -11,6 +11,7 @@
 use std::time::Instant;
 
 use metahrl_actor::eval::{SkillEval, evaluate_skill};
+use metahrl_coordinator::ant::{AntEnv, LocalSampler};
 use metahrl_core::config::TrainingDistribution;
 use metahrl_core::layout::{ACT_DIM, SKILL_OBS_DIM};
 use metahrl_core::policy::Head;
@@ -19,8 +20,6 @@ use metahrl_core::task::{PolicyBundle, SkillRewardOptions, TaskKind};
 use metahrl_core::{EnvConfig, SkillDirection};
 use metahrl_learner::{Maml, MamlConfig, Ppo, PpoConfig};
 use serde::Serialize;
-
-use crate::ant::{AntEnv, LocalSampler};
 
 #[derive(Debug, thiserror::Error)]
 #[error("bench learn: {0}")]

@@ -44,11 +44,11 @@ use metahrl_core::rng::Rng;
 use metahrl_core::trajectory::{EpisodeEnd, EpisodeSummary, Trajectory};
 use serde::Serialize;
 
-use crate::batch::{Baseline, Batch, baseline_advantages, build_batch};
-use crate::error::Result;
-use crate::maml::{HvpMethod, Maml, MamlConfig, MamlOrder, TaskData, Workspace, pg_step};
-use crate::ppo::{Ppo, PpoConfig};
-use crate::scalar::Scalar;
+use metahrl_learner::Result;
+use metahrl_learner::batch::{Baseline, Batch, baseline_advantages, build_batch};
+use metahrl_learner::maml::{HvpMethod, Maml, MamlConfig, MamlOrder, TaskData, Workspace, pg_step};
+use metahrl_learner::ppo::{Ppo, PpoConfig};
+use metahrl_learner::scalar::Scalar;
 
 /// One JSON line.
 #[derive(Debug, Clone, Serialize)]
@@ -209,10 +209,10 @@ fn maml_step_time<T: Scalar>(order: MamlOrder, hvp: HvpMethod, threads: usize, r
 fn simd_name() -> &'static str {
     #[cfg(target_arch = "x86_64")]
     {
-        if crate::gemm::has_avx512() {
+        if metahrl_learner::gemm::has_avx512() {
             return "avx512";
         }
-        if crate::gemm::has_avx2_fma() {
+        if metahrl_learner::gemm::has_avx2_fma() {
             return "avx2";
         }
     }
@@ -245,7 +245,7 @@ fn peak_loop<const CHAINS: usize>(iters: usize) -> (f64, f32) {
     #[cfg(target_arch = "x86_64")]
     {
         use std::arch::x86_64::*;
-        if crate::gemm::has_avx512() {
+        if metahrl_learner::gemm::has_avx512() {
             #[target_feature(enable = "avx512f")]
             fn chains<const C: usize>(iters: usize) -> f32 {
                 let (a, b) = (_mm512_set1_ps(0.999_9), _mm512_set1_ps(1e-4));
@@ -262,7 +262,7 @@ fn peak_loop<const CHAINS: usize>(iters: usize) -> (f64, f32) {
             let sink = unsafe { chains::<CHAINS>(iters) };
             return ((iters * CHAINS * 16 * 2) as f64, sink);
         }
-        if crate::gemm::has_avx2_fma() {
+        if metahrl_learner::gemm::has_avx2_fma() {
             #[target_feature(enable = "avx2,fma")]
             fn chains<const C: usize>(iters: usize) -> f32 {
                 let (a, b) = (_mm256_set1_ps(0.999_9), _mm256_set1_ps(1e-4));

@@ -1,0 +1,499 @@
+//! The `metahrl bench` subcommands: their arguments (clap), and [`run`], which measures and
+//! prints one JSON line. The binary only parses [`BenchArgs`] and calls [`run`].
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Subcommand};
+use metahrl_actor::transport::TransportKind;
+use metahrl_coordinator::JobSpec;
+
+use crate::learn::{CurveRow, LearnSetup, paired_adaptation, targets, train_maml, train_ppo, write_curve};
+
+/// Reads a `--job` argument (a preset name or a job file) into a job.
+pub type JobLoader = fn(&str) -> Result<JobSpec>;
+
+fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    #[command(subcommand)]
+    pub bench: Bench,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Bench {
+    /// Env steps/s: random actions, with a 3x64 policy, and the bare mj_step loop beside them.
+    Env(BenchCommon),
+    /// PPO update samples/s and MAML meta-step seconds (second and first order), optionally
+    /// beside the PyTorch reference.
+    Learner(LearnerBenchArgs),
+    /// gRPC and iceoryx2 throughput (1 MiB chunks) and small-message latency.
+    Transport(TransportBenchArgs),
+    /// End-to-end env steps/s of the rollout pool with N actors.
+    Rollout(RolloutBenchArgs),
+    /// PPO training of the +x skill end to end: env steps/s and where the time goes.
+    Train(TrainBenchArgs),
+    /// Learning: a skill trained from scratch by PPO and by MAML for a fixed budget, and how
+    /// fast the final policy walks (50-episode evaluation), with the run's KL, clip fraction,
+    /// entropy and return by tenths.
+    Learn(LearnBenchArgs),
+    /// Adaptation: a saved policy's paired evaluation before and after MAML's inner step on new
+    /// configurations, at each of several step sizes (a line search over alpha).
+    Adapt(AdaptBenchArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct LearnBenchArgs {
+    /// Print JSON (the only format; accepted for scripts that pass it).
+    #[arg(long)]
+    pub json: bool,
+    /// The job (preset name or file) whose reward, training distribution, episode length,
+    /// hyperparameters and meta-test rule to use.
+    #[arg(long, default_value = "quick")]
+    pub job: String,
+    /// Which learners: `ppo`, `maml` or `both`.
+    #[arg(long, value_parser = ["ppo", "maml", "both"], default_value = "both")]
+    pub method: String,
+    /// The skill to train: +x, -x, +y or -y.
+    #[arg(long, value_parser = ["+x", "-x", "+y", "-y"], default_value = "+x", allow_hyphen_values = true)]
+    pub skill: String,
+    /// Train and report all four skills by PPO (the `skills` key; `--skill`'s run is also `ppo`).
+    #[arg(long)]
+    pub all_skills: bool,
+    /// Env steps of the PPO run.
+    #[arg(long, default_value_t = 3_000_000)]
+    pub ppo_env_steps: u64,
+    /// Env steps of the MAML run.
+    #[arg(long, default_value_t = 10_000_000)]
+    pub maml_env_steps: u64,
+    /// `training` (a new configuration from the job's distribution every episode) or `nominal`.
+    #[arg(long, value_parser = ["training", "nominal"], default_value = "training")]
+    pub config: String,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 50)]
+    pub eval_episodes: u32,
+    /// MAML: adapt on this many evaluation configurations (the episodes split among them).
+    #[arg(long, default_value_t = 10)]
+    pub adapt_configs: u32,
+    /// JSON merged over the job's skill PPO settings, e.g. `{"normalize_reward": true}`.
+    #[arg(long)]
+    pub ppo: Option<String>,
+    /// JSON merged over the job's MAML settings, e.g. `{"outer_steps": 10}`.
+    #[arg(long)]
+    pub maml: Option<String>,
+    /// Write each run's per-update metrics to `<PREFIX>-<method>.csv`.
+    #[arg(long)]
+    pub curve: Option<PathBuf>,
+    /// Write each run's final policy to `<PREFIX>-<method>.safetensors`.
+    #[arg(long)]
+    pub policy_out: Option<PathBuf>,
+    /// MAML starts from this policy (e.g. a PPO skill's `--policy-out`) instead of from scratch;
+    /// the report's `maml.warm_start` names it. Not the paper's method: a labelled option.
+    #[arg(long)]
+    pub maml_warm_start: Option<PathBuf>,
+    /// Rollout threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+/// `base` with the JSON object `patch` (from flag `flag`) merged over it, strictly parsed.
+fn patched<T: serde::Serialize + serde::de::DeserializeOwned>(base: &T, patch: Option<&str>, flag: &str) -> Result<T> {
+    let Some(patch) = patch else { return Ok(serde_json::from_value(serde_json::to_value(base)?)?) };
+    let patch: serde_json::Value = serde_json::from_str(patch).with_context(|| format!("{flag}: not JSON"))?;
+    let mut v = serde_json::to_value(base)?;
+    metahrl_learner::hyper::merge_json(&mut v, &patch);
+    serde_json::from_value(v).with_context(|| flag.to_owned())
+}
+
+fn with_suffix(prefix: &std::path::Path, suffix: &str) -> PathBuf {
+    let mut s = prefix.as_os_str().to_owned();
+    s.push(suffix);
+    PathBuf::from(s)
+}
+
+fn bench_learn(a: &LearnBenchArgs, load_job: JobLoader) -> Result<()> {
+    let job = load_job(&a.job)?;
+    let skill = metahrl_core::SkillDirection::from_name(&a.skill)
+        .ok_or_else(|| anyhow::anyhow!("--skill: expected +x, -x, +y or -y, got {:?}", a.skill))?;
+    let distribution = learn_distribution(&job, &a.config)?;
+    let (ppo, maml) = match a.method.as_str() {
+        "ppo" => (true, false),
+        "maml" => (false, true),
+        "both" => (true, true),
+        other => bail!("--method: expected ppo, maml or both, got {other:?}"),
+    };
+    let setup = LearnSetup {
+        skill,
+        reward: job.skill_reward,
+        distribution,
+        episode_length: job.budget.episode_length,
+        seed: a.seed,
+        eval_episodes: a.eval_episodes.max(1),
+        threads: a.threads.unwrap_or_else(cores),
+    };
+    let b = &job.budget;
+    let ppo_cfg = metahrl_learner::PpoConfig {
+        rollouts_per_update: b.pretrain_episodes_per_update as usize,
+        ..patched(&job.hyperparameters.skill_ppo, a.ppo.as_deref(), "--ppo")?
+    };
+    ppo_cfg.validate_settings().context("--ppo")?;
+    // The sizes of Algorithm 1 come from the job's budget, as in the pipeline.
+    let maml_cfg = metahrl_learner::MamlConfig {
+        meta_batch: b.meta_batch as usize,
+        inner_length: metahrl_core::task::RolloutLength::Episodes(b.k),
+        outer_length: metahrl_core::task::RolloutLength::Episodes(b.k_prime),
+        inner_lr: b.inner_lr,
+        inner_steps: b.inner_steps as usize,
+        ..patched(&job.hyperparameters.maml, a.maml.as_deref(), "--maml")?
+    };
+    maml_cfg.validate().context("--maml")?;
+    let progress = |method: &'static str| {
+        move |r: &CurveRow| {
+            let get = |k: &str| r.metrics.iter().find(|(n, _)| n == k).map_or(f64::NAN, |&(_, v)| v);
+            tracing::info!(
+                method,
+                iteration = r.iteration,
+                env_steps = r.env_steps,
+                ret = get("charts/episodic_return"),
+                kl = get("losses/approx_kl"),
+                clip = get("losses/clip_frac"),
+                ent = get("losses/entropy"),
+                len = get("charts/episodic_length"),
+                pre = get("charts/pre_adaptation_return"),
+                inner_kl = get("adaptation/inner_kl"),
+                "update"
+            );
+        }
+    };
+    let mut out = serde_json::Map::new();
+    out.insert("skill".into(), skill.name().into());
+    out.insert("config".into(), a.config.clone().into());
+    out.insert("seed".into(), a.seed.into());
+    out.insert("skill_reward".into(), serde_json::to_value(job.skill_reward)?);
+    out.insert("episode_length".into(), job.budget.episode_length.into());
+    // With --all-skills every skill is trained once; `skill`'s run is also the `ppo` entry.
+    let skills = if a.all_skills { metahrl_core::SkillDirection::ALL.to_vec() } else { vec![skill] };
+    let mut per_skill = serde_json::Map::new();
+    for s in skills.into_iter().filter(|_| ppo) {
+        let setup = LearnSetup { skill: s, ..setup.clone() };
+        let r = train_ppo(&setup, ppo_cfg.clone(), a.ppo_env_steps, progress("ppo"))?;
+        let tag = if s == skill { String::new() } else { format!("-{}", s.name()) };
+        if let Some(p) = &a.curve {
+            let path = with_suffix(p, &format!("{tag}-ppo.csv"));
+            write_curve(&path, &r.curve).with_context(|| format!("writing {}", path.display()))?;
+        }
+        if let (Some(p), Some(b)) = (&a.policy_out, &r.policy) {
+            metahrl_coordinator::policy_file::save(&with_suffix(p, &format!("{tag}-ppo.safetensors")), b)?;
+        }
+        per_skill.insert(
+            s.name().into(),
+            serde_json::json!({
+                "forward_velocity_m_s": r.eval_forward_velocity_m_s,
+                "perp_velocity_m_s": r.eval_perp_velocity_m_s,
+                "perp_drift_m_s": r.eval.perp_drift_m_s,
+                "perp_over_forward": r.eval_perp_velocity_m_s / r.eval_forward_velocity_m_s,
+                "final_return": r.tenths.final_return,
+                "peak_return": r.tenths.peak_return,
+                "approx_kl_max_tenth": r.tenths.approx_kl_max_tenth,
+                "env_steps": r.env_steps,
+            }),
+        );
+        if s == skill {
+            out.insert("ppo".into(), serde_json::to_value(&r)?);
+        }
+    }
+    if a.all_skills && ppo {
+        out.insert("skills".into(), per_skill.into());
+    }
+    if maml {
+        // "After adaptation": Algorithm 1's own inner step (alpha, K episodes), as in training.
+        let mt = metahrl_learner::MetaTestConfig {
+            updates: b.inner_steps as usize,
+            lr: b.inner_lr,
+            length: metahrl_core::task::RolloutLength::Episodes(b.k),
+            gamma: maml_cfg.gamma,
+            gae_lambda: maml_cfg.gae_lambda,
+            baseline: maml_cfg.baseline,
+            normalize_adv: maml_cfg.normalize_adv,
+            ..job.hyperparameters.meta_test.clone()
+        };
+        let warm = match &a.maml_warm_start {
+            Some(p) => Some(
+                metahrl_coordinator::policy_file::load(p)
+                    .with_context(|| format!("--maml-warm-start: loading {}", p.display()))?,
+            ),
+            None => None,
+        };
+        let r = train_maml(&setup, maml_cfg, a.maml_env_steps, mt, a.adapt_configs, warm.as_ref(), progress("maml"))?;
+        if let Some(p) = &a.curve {
+            let path = with_suffix(p, "-maml.csv");
+            write_curve(&path, &r.curve).with_context(|| format!("writing {}", path.display()))?;
+        }
+        if let (Some(p), Some(b)) = (&a.policy_out, &r.policy) {
+            metahrl_coordinator::policy_file::save(&with_suffix(p, "-maml.safetensors"), b)?;
+        }
+        let mut report = serde_json::to_value(&r)?;
+        report["warm_start"] = match &a.maml_warm_start {
+            Some(p) => p.display().to_string().into(),
+            None => serde_json::Value::Null,
+        };
+        out.insert("maml".into(), report);
+    }
+    out.insert("targets".into(), targets(&out).into());
+    println!("{}", serde_json::Value::Object(out));
+    Ok(())
+}
+
+#[derive(Args, Debug)]
+pub struct AdaptBenchArgs {
+    /// Print JSON (the only format; accepted for scripts that pass it).
+    #[arg(long)]
+    pub json: bool,
+    /// The policy to adapt (`bench learn --policy-out`, `metahrl export`).
+    #[arg(long)]
+    pub policy: PathBuf,
+    /// The job whose reward, training distribution, episode length and inner step to use.
+    #[arg(long, default_value = "quick")]
+    pub job: String,
+    #[arg(long, value_parser = ["+x", "-x", "+y", "-y"], default_value = "+x", allow_hyphen_values = true)]
+    pub skill: String,
+    /// `training` or `nominal`.
+    #[arg(long, value_parser = ["training", "nominal"], default_value = "training")]
+    pub config: String,
+    /// Step sizes, comma-separated (default: the job's `inner_lr`).
+    #[arg(long, value_delimiter = ',')]
+    pub lrs: Vec<f64>,
+    /// Episodes per update (default: the job's K).
+    #[arg(long)]
+    pub k: Option<u32>,
+    /// Updates (default: the job's inner steps).
+    #[arg(long)]
+    pub updates: Option<usize>,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Evaluation episodes, split among `--configs` configurations.
+    #[arg(long, default_value_t = 50)]
+    pub eval_episodes: u32,
+    #[arg(long, default_value_t = 10)]
+    pub configs: u32,
+    /// Rollout threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+fn learn_distribution(job: &JobSpec, config: &str) -> Result<Option<metahrl_core::config::TrainingDistribution>> {
+    match config {
+        "training" => Ok(Some(job.training_distribution)),
+        "nominal" => Ok(None),
+        other => bail!("--config: expected training or nominal, got {other:?}"),
+    }
+}
+
+fn bench_adapt(a: &AdaptBenchArgs, load_job: JobLoader) -> Result<()> {
+    let job = load_job(&a.job)?;
+    let skill = metahrl_core::SkillDirection::from_name(&a.skill)
+        .ok_or_else(|| anyhow::anyhow!("--skill: expected +x, -x, +y or -y, got {:?}", a.skill))?;
+    let init =
+        metahrl_coordinator::policy_file::load(&a.policy).with_context(|| format!("loading {}", a.policy.display()))?;
+    let b = &job.budget;
+    let setup = LearnSetup {
+        skill,
+        reward: job.skill_reward,
+        distribution: learn_distribution(&job, &a.config)?,
+        episode_length: b.episode_length,
+        seed: a.seed,
+        eval_episodes: a.eval_episodes.max(1),
+        threads: a.threads.unwrap_or_else(cores),
+    };
+    let maml = &job.hyperparameters.maml;
+    let (k, updates) = (a.k.unwrap_or(b.k), a.updates.unwrap_or(b.inner_steps as usize));
+    let lrs = if a.lrs.is_empty() { vec![b.inner_lr] } else { a.lrs.clone() };
+    let mut sampler = metahrl_coordinator::ant::LocalSampler::new(setup.threads);
+    let mut rows = Vec::new();
+    for &lr in &lrs {
+        // The inner step exactly as Algorithm 1 takes it, at this step size.
+        let mt = metahrl_learner::MetaTestConfig {
+            updates,
+            lr,
+            length: metahrl_core::task::RolloutLength::Episodes(k),
+            gamma: maml.gamma,
+            gae_lambda: maml.gae_lambda,
+            baseline: maml.baseline,
+            normalize_adv: maml.normalize_adv,
+            ..job.hyperparameters.meta_test.clone()
+        };
+        mt.validate().with_context(|| format!("--lrs {lr}"))?;
+        let p = paired_adaptation(&setup, &mut sampler, &init, &mt, a.configs)?;
+        let (gain, gain_se) = p.gain(|e| e.return_mean);
+        let (fwd_gain, fwd_gain_se) = p.gain(|e| e.forward_velocity_m_s);
+        let avg = |v: &[metahrl_actor::eval::SkillEval], f: fn(&metahrl_actor::eval::SkillEval) -> f64| {
+            v.iter().map(f).sum::<f64>() / v.len().max(1) as f64
+        };
+        tracing::info!(lr, gain, gain_se, "adapted");
+        rows.push(serde_json::json!({
+            "lr": lr,
+            "step_kl": p.mean_step_kl(),
+            "return_before": avg(&p.before, |e| e.return_mean),
+            "return_after": avg(&p.after, |e| e.return_mean),
+            "return_gain": gain,
+            "return_gain_se": gain_se,
+            "forward_velocity_before_m_s": avg(&p.before, |e| e.forward_velocity_m_s),
+            "forward_velocity_after_m_s": avg(&p.after, |e| e.forward_velocity_m_s),
+            "forward_velocity_gain_m_s": fwd_gain,
+            "forward_velocity_gain_se_m_s": fwd_gain_se,
+        }));
+    }
+    let out = serde_json::json!({
+        "policy": a.policy.display().to_string(),
+        "skill": skill.name(),
+        "config": a.config,
+        "seed": a.seed,
+        "k": k,
+        "updates": updates,
+        "configs": a.configs,
+        "eval_episodes": a.eval_episodes,
+        "skill_reward": job.skill_reward,
+        "rows": rows,
+    });
+    println!("{out}");
+    Ok(())
+}
+
+#[derive(Args, Debug)]
+pub struct TrainBenchArgs {
+    /// Print JSON (the only format; accepted for scripts that pass it).
+    #[arg(long)]
+    pub json: bool,
+    /// Actor processes (one worker each); the in-process comparison uses as many threads.
+    #[arg(long, default_value_t = 2)]
+    pub actors: usize,
+    /// Timed runs; the report gives medians.
+    #[arg(long, default_value_t = 3)]
+    pub runs: usize,
+    /// PPO updates per run (each on `max(actors, 2)` episodes of 1000 steps).
+    #[arg(long, default_value_t = 10)]
+    pub updates: usize,
+}
+
+#[derive(Args, Debug)]
+pub struct LearnerBenchArgs {
+    /// Print JSON (the only format; accepted for scripts that pass it).
+    #[arg(long)]
+    pub json: bool,
+    /// Timed runs per figure (medians are reported), or rounds with `--torch`.
+    #[arg(long, default_value_t = 5)]
+    pub repeats: usize,
+    /// A Python with torch (`scripts/setup_torch.sh` makes `.venv-torch/bin/python`): run the
+    /// PyTorch reference of the same shapes in the same command, in rounds alternating with
+    /// ours, and report the ratios the targets are stated in.
+    #[arg(long)]
+    pub torch: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
+pub struct BenchCommon {
+    /// Print JSON (the only format; accepted for scripts that pass it).
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct TransportBenchArgs {
+    /// Print JSON (the only format; accepted for scripts that pass it).
+    #[arg(long)]
+    pub json: bool,
+    /// Runs per transport; the report gives medians.
+    #[arg(long, default_value_t = 5)]
+    pub runs: usize,
+    /// 1 MiB chunks per run.
+    #[arg(long, default_value_t = 1024)]
+    pub messages: u64,
+    /// Internal: `sender` is the child process the bench spawns.
+    #[arg(long, hide = true, default_value = "receiver")]
+    pub role: String,
+    #[arg(long, value_parser = ["grpc", "iceoryx2"], hide = true, default_value = "grpc")]
+    pub transport: String,
+    #[arg(long, hide = true, default_value = "")]
+    pub target: String,
+    #[arg(long, hide = true, default_value_t = 1 << 20)]
+    pub chunk_bytes: usize,
+    #[arg(long, hide = true, default_value_t = 0)]
+    pub small_messages: u64,
+}
+
+#[derive(Args, Debug)]
+pub struct RolloutBenchArgs {
+    /// Print JSON (the only format; accepted for scripts that pass it).
+    #[arg(long)]
+    pub json: bool,
+    /// grpc or iceoryx2.
+    #[arg(long, value_parser = ["grpc", "iceoryx2"], default_value = "grpc")]
+    pub transport: String,
+    /// Actor processes (one worker each).
+    #[arg(long, default_value_t = 2)]
+    pub actors: usize,
+    /// Timed batches after the warm-up; the report gives the median.
+    #[arg(long, default_value_t = 5)]
+    pub runs: usize,
+}
+
+fn bench_transport(a: TransportBenchArgs) -> Result<()> {
+    use crate::transport as b;
+    if a.role == "sender" {
+        let transport = TransportKind::from_name(&a.transport)
+            .ok_or_else(|| anyhow::anyhow!("--transport: expected grpc or iceoryx2, got {:?}", a.transport))?;
+        let spec = b::SenderSpec {
+            transport,
+            target: a.target,
+            messages: a.messages,
+            chunk_bytes: a.chunk_bytes,
+            small_messages: a.small_messages,
+        };
+        return Ok(b::run_sender(&spec)?);
+    }
+    let report = b::bench_transport(&std::env::current_exe()?, a.runs, a.messages)?;
+    println!("{}", serde_json::to_string(&report)?);
+    Ok(())
+}
+
+/// Runs the benchmark `args` names and prints its JSON line on stdout. `load_job` reads a
+/// `--job` argument (a preset name or a job file); the binary passes the one `metahrl run`
+/// uses, so both read jobs alike.
+pub fn run(args: BenchArgs, load_job: JobLoader) -> Result<()> {
+    match args.bench {
+        Bench::Env(_) => {
+            let report = crate::env::env_bench(&Default::default())?;
+            println!("{}", serde_json::to_string(&report)?);
+            Ok(())
+        }
+        Bench::Learner(a) => match &a.torch {
+            None => {
+                let report = crate::learner::run(a.repeats)?;
+                println!("{}", serde_json::to_string(&report)?);
+                Ok(())
+            }
+            Some(python) => crate::torch::beside_torch(python, a.repeats.max(1)),
+        },
+        Bench::Transport(a) => bench_transport(a),
+        Bench::Rollout(a) => {
+            let transport = TransportKind::from_name(&a.transport)
+                .ok_or_else(|| anyhow::anyhow!("--transport: expected grpc or iceoryx2, got {:?}", a.transport))?;
+            let exe = std::env::current_exe()?;
+            let report = crate::transport::bench_rollout(&exe, transport, a.actors.max(1), a.runs)?;
+            println!("{}", serde_json::to_string(&report)?);
+            Ok(())
+        }
+        Bench::Learn(a) => bench_learn(&a, load_job),
+        Bench::Adapt(a) => bench_adapt(&a, load_job),
+        Bench::Train(a) => {
+            let exe = std::env::current_exe()?;
+            let report = crate::train::run(&exe, a.actors.max(1), a.runs, a.updates.max(1))?;
+            println!("{}", serde_json::to_string(&report)?);
+            Ok(())
+        }
+    }
+}
