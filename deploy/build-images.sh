@@ -102,7 +102,7 @@ fi
 [ -n "$lib" ] || die "no .mujoco/lib/libmujoco.so.X.Y.Z after scripts/setup.sh"
 # A binary older than the last commit of the Rust sources is shipped as it is, but said, since
 # the image would not match the source. (Commits to deploy/ or docs do not count.)
-src_time="$(git -C "$root" log -1 --format=%ct -- Cargo.toml Cargo.lock src core actor learner coordinator proto 2>/dev/null || true)"
+src_time="$(git -C "$root" log -1 --format=%ct -- Cargo.toml Cargo.lock src core actor learner coordinator proto bench 2>/dev/null || true)"
 if [ -n "$src_time" ] && [ "$(stat -c %Y "$bin")" -lt "$src_time" ]; then
   log "note: $bin is older than the last commit to the Rust sources; rebuild it (make build) for an image that matches HEAD"
 fi
