@@ -4,7 +4,7 @@
 use std::fmt::Debug;
 use std::ops::{Add, AddAssign, Div, Mul, MulAssign, Neg, Sub, SubAssign};
 
-/// A real scalar with a GEMM kernel.
+/// A real scalar: the arithmetic the networks and [`crate::gemm`]'s kernels need.
 pub trait Scalar:
     Copy
     + Debug
@@ -47,35 +47,10 @@ pub trait Scalar:
     fn min(self, o: Self) -> Self;
     fn to_le_bytes_vec(v: &[Self]) -> Vec<u8>;
     fn from_le_bytes_slice(b: &[u8]) -> Vec<Self>;
-
-    /// `C = alpha * A B + beta * C` with A m x k, B k x n, C m x n, all given by row and column
-    /// strides (so transposes are free).
-    #[allow(clippy::too_many_arguments)]
-    fn gemm(
-        m: usize,
-        k: usize,
-        n: usize,
-        alpha: Self,
-        a: &[Self],
-        rsa: usize,
-        csa: usize,
-        b: &[Self],
-        rsb: usize,
-        csb: usize,
-        beta: Self,
-        c: &mut [Self],
-        rsc: usize,
-        csc: usize,
-    );
-}
-
-/// The largest index a strided m x n view touches, plus one.
-fn extent(m: usize, n: usize, rs: usize, cs: usize) -> usize {
-    if m == 0 || n == 0 { 0 } else { (m - 1) * rs + (n - 1) * cs + 1 }
 }
 
 macro_rules! impl_scalar {
-    ($t:ty, $kernel:path, $dtype:expr, $tanh:expr) => {
+    ($t:ty, $dtype:expr, $tanh:expr) => {
         impl Scalar for $t {
             #[inline(always)]
             fn tanh(self) -> Self {
@@ -142,56 +117,12 @@ macro_rules! impl_scalar {
                     .map(|c| <$t>::from_le_bytes(c.try_into().expect("chunks_exact yields N bytes")))
                     .collect()
             }
-            fn gemm(
-                m: usize,
-                k: usize,
-                n: usize,
-                alpha: Self,
-                a: &[Self],
-                rsa: usize,
-                csa: usize,
-                b: &[Self],
-                rsb: usize,
-                csb: usize,
-                beta: Self,
-                c: &mut [Self],
-                rsc: usize,
-                csc: usize,
-            ) {
-                // The kernel takes raw pointers; these bounds make every access in range.
-                assert!(a.len() >= extent(m, k, rsa, csa), "gemm: A too short");
-                assert!(b.len() >= extent(k, n, rsb, csb), "gemm: B too short");
-                assert!(c.len() >= extent(m, n, rsc, csc), "gemm: C too short");
-                if m == 0 || n == 0 {
-                    return;
-                }
-                // SAFETY: the asserts above keep every strided access inside the slices, and `c`
-                // is a unique borrow that does not alias `a` or `b`.
-                unsafe {
-                    $kernel(
-                        m,
-                        k,
-                        n,
-                        alpha,
-                        a.as_ptr(),
-                        rsa as isize,
-                        csa as isize,
-                        b.as_ptr(),
-                        rsb as isize,
-                        csb as isize,
-                        beta,
-                        c.as_mut_ptr(),
-                        rsc as isize,
-                        csc as isize,
-                    )
-                }
-            }
         }
     };
 }
 
-impl_scalar!(f32, matrixmultiply::sgemm, safetensors::Dtype::F32, metahrl_core::policy::tanh);
-impl_scalar!(f64, matrixmultiply::dgemm, safetensors::Dtype::F64, tanh_f64);
+impl_scalar!(f32, safetensors::Dtype::F32, metahrl_core::policy::tanh);
+impl_scalar!(f64, safetensors::Dtype::F64, tanh_f64);
 
 /// tanh in f64 without a libm call per element (libm's tanh was a third of MAML's time):
 /// `sign(x) (1 - 2 / (e^{2|x|} + 1))` with a branch-free exp. Absolute error below 1e-15
