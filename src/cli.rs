@@ -5,6 +5,14 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use metahrl_actor::transport::TransportKind;
+use metahrl_coordinator::embedded;
+use metahrl_coordinator::learner_client::RemoteTrainer;
+use metahrl_coordinator::store::JobStatus;
+use metahrl_core::SkillDirection;
+use metahrl_core::config::Preset;
+use metahrl_core::task::MazeId;
+use metahrl_serve::Auth;
+use metahrl_trainer::{AntTrainer, LearnerConfig, LocalSampler, PoolConfig, Sampling};
 
 #[derive(Args, Debug)]
 pub struct RunArgs {
@@ -47,9 +55,9 @@ pub fn health(args: HealthArgs) -> Result<()> {
     let rt =
         tokio::runtime::Builder::new_current_thread().enable_all().build().context("starting the tokio runtime")?;
     let timeout = std::time::Duration::from_secs(args.timeout_s.max(1));
-    let status = rt.block_on(metahrl_coordinator::health::check(&args.addr, &args.service, timeout))?;
+    let status = rt.block_on(metahrl_serve::health::check(&args.addr, &args.service, timeout))?;
     println!("{}", status.as_str_name());
-    if status != metahrl_coordinator::health::ServingStatus::Serving {
+    if status != metahrl_serve::health::ServingStatus::Serving {
         bail!("{} is {}", args.addr, status.as_str_name());
     }
     Ok(())
@@ -141,8 +149,8 @@ pub struct ActorArgs {
     #[arg(long, env = "METAHRL_ACTOR_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
     /// Connect without a token (only to a pool that has authentication disabled).
-    #[arg(long)]
-    pub auth_disabled: bool,
+    #[arg(long, alias = "auth-disabled")]
+    pub no_auth: bool,
     /// Name in the pool's logs [default: actor-<pid>].
     #[arg(long)]
     pub name: Option<String>,
@@ -211,7 +219,7 @@ pub fn actor(args: ActorArgs) -> Result<()> {
     if args.token.is_some() {
         config.token = args.token;
     }
-    config.auth_disabled |= args.auth_disabled;
+    config.no_auth |= args.no_auth;
     if let Some(n) = args.name {
         config.name = n;
     }
@@ -265,14 +273,14 @@ pub struct RenderArgs {
     #[arg(long, default_value = "ant.png")]
     pub out: PathBuf,
     /// Environment preset (`low_friction_big_torso`, `difficult`, ...); the nominal ant if absent.
-    #[arg(long)]
-    pub preset: Option<String>,
+    #[arg(long, value_parser = parse_preset)]
+    pub preset: Option<metahrl_core::config::Preset>,
     /// Output PNG of the top-down maze picture with the ant's path.
     #[arg(long, default_value = "maze.png")]
     pub maze_out: PathBuf,
     /// Which maze: `maze1` or `maze2`.
-    #[arg(long, value_parser = ["maze1", "maze2"], default_value = "maze1")]
-    pub maze: String,
+    #[arg(long, value_parser = parse_maze, default_value = "maze1")]
+    pub maze: metahrl_core::task::MazeId,
     /// Seed of the path's policies (when untrained) and of its reset noise and actions.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -311,11 +319,11 @@ pub struct MetaTestArgs {
     #[arg(long)]
     pub policy: PathBuf,
     /// The skill the policy was trained for: `+x`, `-x`, `+y` or `-y`.
-    #[arg(long, value_parser = ["+x", "-x", "+y", "-y"], allow_hyphen_values = true)]
-    pub skill: String,
+    #[arg(long, value_parser = parse_skill, allow_hyphen_values = true)]
+    pub skill: metahrl_core::SkillDirection,
     /// The Table 1 preset to adapt to.
-    #[arg(long)]
-    pub preset: String,
+    #[arg(long, value_parser = parse_preset)]
+    pub preset: metahrl_core::config::Preset,
     /// Step size of the updates; the job's `meta_test_lr` if absent.
     #[arg(long)]
     pub lr: Option<f64>,
@@ -333,12 +341,12 @@ pub struct EpisodesArgs {
     #[arg(long)]
     pub policy: PathBuf,
     /// The skill the policy was trained for: `+x`, `-x`, `+y` or `-y` (its reward is reported).
-    #[arg(long, value_parser = ["+x", "-x", "+y", "-y"], allow_hyphen_values = true)]
-    pub skill: String,
+    #[arg(long, value_parser = parse_skill, allow_hyphen_values = true)]
+    pub skill: metahrl_core::SkillDirection,
     /// A preset to run in; absent: a new configuration from the training distribution each
     /// episode, as the skills train.
-    #[arg(long)]
-    pub preset: Option<String>,
+    #[arg(long, value_parser = parse_preset)]
+    pub preset: Option<metahrl_core::config::Preset>,
     #[arg(long, default_value_t = 50)]
     pub episodes: u32,
     /// The episode's time limit (skills train on 1,000-step episodes).
@@ -352,158 +360,52 @@ pub struct EpisodesArgs {
     pub job: Option<String>,
 }
 
-/// `metahrl episodes`: how a policy's episodes end. The loop is the skill rollout's (reset
-/// from the episode's seeded RNG, sampled actions), watched from outside so that the torso's
-/// height at the end is seen: the trajectory only says "fell".
+/// `metahrl episodes`: how a policy's episodes end (`metahrl_actor::eval::episode_ends`).
 pub fn episodes(args: EpisodesArgs) -> Result<()> {
-    use metahrl_actor::env::{Env, EnvParams, SkillEnv};
-    use metahrl_core::layout::{ACT_DIM, SKILL_OBS_DIM};
-    use metahrl_core::policy::{Actor, Mlp, PolicyNet};
-    use metahrl_core::rng::{Rng, derive_seed};
-    use metahrl_core::trajectory::EpisodeEnd;
-
-    let skill = metahrl_core::SkillDirection::from_name(&args.skill)
-        .ok_or_else(|| anyhow::anyhow!("--skill: expected +x, -x, +y or -y, got {:?}", args.skill))?;
-    let preset = match &args.preset {
-        None => None,
-        Some(name) => Some(
-            metahrl_core::config::Preset::from_name(name)
-                .ok_or_else(|| anyhow::anyhow!("--preset: unknown preset {name:?}"))?,
-        ),
-    };
     if args.episodes == 0 || args.steps == 0 {
         bail!("--episodes and --steps must be positive");
     }
-    let b = metahrl_coordinator::policy_file::load(&args.policy)
-        .with_context(|| format!("loading {}", args.policy.display()))?;
-    let policy = PolicyNet::new(b.policy.shape.clone(), b.policy.head, b.policy.params.clone())?;
-    let critic = Mlp::new(b.critic.shape.clone(), b.critic.params.clone())?;
-    let mut actor = Actor::new(policy, critic, b.normalizer.clone())?;
-    let reward = match &args.job {
-        Some(job) => load_job(job)?.skill_reward,
-        None => Default::default(),
-    };
-    let params = EnvParams::default();
-    let band = params.termination.z_range;
+    let reward = args.job.as_deref().map(load_job).transpose()?.map(|j| j.skill_reward).unwrap_or_default();
+    let bundle = load_policy(&args.policy)?;
     let distribution = metahrl_core::config::TrainingDistribution::default();
-    let (mut time_limit, mut above, mut below, mut flipped, mut unstable) = (0u32, 0u32, 0u32, 0u32, 0u32);
-    let (mut steps, mut returns) = (Vec::new(), Vec::new());
-    for e in 0..args.episodes {
-        let mut rng = Rng::new(derive_seed(args.seed, &[u64::from(e)]));
-        let config = preset.map_or_else(|| distribution.sample(&mut rng), |p| p.config());
-        let mut env = SkillEnv::new(&config, &params, skill, reward, args.steps)?;
-        env.reset(&mut rng);
-        let (mut obs, mut action, mut ret) = ([0f32; SKILL_OBS_DIM], [0f32; ACT_DIM], 0.0);
-        env.observe(&mut obs);
-        let end = loop {
-            actor.act_gaussian(&obs, &mut rng, false, &mut action);
-            let step = env.step(&action);
-            ret += step.reward;
-            env.observe(&mut obs);
-            if let Some(end) = step.end {
-                break end;
-            }
-        };
-        let z = env.ant.torso_position()[2];
-        match end {
-            EpisodeEnd::Fell if z > band[1] => above += 1,
-            EpisodeEnd::Fell if z < band[0] => below += 1,
-            EpisodeEnd::Fell => flipped += 1,
-            EpisodeEnd::Unstable => unstable += 1,
-            _ => time_limit += 1,
-        }
-        steps.push(f64::from(env.steps()));
-        returns.push(ret);
-    }
-    let (mean_steps, _) = metahrl_coordinator::results::mean_std(&steps);
-    let (mean_return, std_return) = metahrl_coordinator::results::mean_std(&returns);
-    let line = serde_json::json!({
-        "policy": args.policy,
-        "skill": skill.name(),
-        "preset": preset.map_or("training_distribution", |p| p.name()),
-        "episodes": args.episodes,
-        "time_limit": args.steps,
-        "ends": {
-            "time_limit": time_limit,
-            "torso_above_band": above,
-            "torso_below_band": below,
-            "upside_down": flipped,
-            "unstable": unstable,
-        },
-        "mean_episode_steps": mean_steps,
-        "mean_return": mean_return,
-        "std_return": std_return,
-    });
+    let config = |rng: &mut metahrl_core::rng::Rng| args.preset.map_or_else(|| distribution.sample(rng), |p| p.config());
+    let ends = metahrl_actor::eval::episode_ends(&bundle, args.skill, reward, config, args.episodes, args.steps, args.seed)?;
+    let mut line = serde_json::to_value(ends)?;
+    line["policy"] = serde_json::json!(args.policy);
+    line["skill"] = args.skill.name().into();
+    line["preset"] = args.preset.map_or("training_distribution", |p| p.name()).into();
     println!("{line}");
     Ok(())
 }
 
-/// Accepts every report and keeps no checkpoint: a meta-test that runs once, for a person.
-struct Detached;
-
-impl metahrl_coordinator::trainer::Context for Detached {
-    fn report(
-        &mut self,
-        _: metahrl_coordinator::trainer::Progress,
-    ) -> Result<(), metahrl_coordinator::trainer::TrainError> {
-        Ok(())
-    }
-    fn stop_requested(&self) -> bool {
-        false
-    }
-    fn save_checkpoint(&mut self, _: u64, _: &[u8]) -> Result<(), metahrl_coordinator::trainer::TrainError> {
-        Ok(())
-    }
-    fn load_checkpoint(&mut self) -> Result<Option<(u64, Vec<u8>)>, metahrl_coordinator::trainer::TrainError> {
-        Ok(None)
-    }
-}
-
+/// `metahrl meta-test`: one meta-test as the pipeline runs it (`metahrl_trainer::meta_test_once`).
 pub fn meta_test(args: MetaTestArgs) -> Result<()> {
-    use metahrl_coordinator::Trainer as _;
-    use metahrl_core::config::Preset;
-
     let mut spec = load_job(&args.job)?;
     if let Some(lr) = args.lr {
+        // 0 is allowed here (no adaptation, a baseline) though a job's meta-test needs lr > 0.
         if !(lr.is_finite() && lr >= 0.0) {
             bail!("--lr: must be a finite number >= 0, got {lr}");
         }
         spec.budget.meta_test_lr = lr;
     }
-    let skill = metahrl_core::SkillDirection::from_name(&args.skill)
-        .ok_or_else(|| anyhow::anyhow!("--skill: expected +x, -x, +y or -y, got {:?}", args.skill))?;
-    let preset = Preset::from_name(&args.preset).ok_or_else(|| {
-        let names: Vec<&str> = Preset::ALL.iter().map(|p| p.name()).collect();
-        anyhow::anyhow!("--preset: unknown preset {:?}; expected one of {names:?}", args.preset)
-    })?;
-    let sampler = metahrl_coordinator::ant::LocalSampler::new(args.threads.unwrap_or_else(cores).max(1));
-    // Meta-test keeps no checkpoint, so the trainer's scratch directory is never created.
-    let trainer = metahrl_coordinator::ant_trainer::AntTrainer::new(sampler, std::env::temp_dir().join("metahrl"));
-    let job = metahrl_coordinator::trainer::MetaTest {
-        skill,
-        // Only the file matters to the trainer; the name is for reports.
-        init: metahrl_coordinator::Init::Pretrained,
-        preset,
-        env: preset.config(),
-        seed: args.seed,
-        reward: spec.skill_reward,
-        budget: spec.budget,
-        hyper: spec.hyperparameters.clone(),
-        initial: args.policy.clone(),
-    };
-    let outcome = trainer
-        .meta_test(&job, &mut Detached)
-        .map_err(|e| anyhow::anyhow!("meta-test of {}: {e}", args.policy.display()))?;
+    let threads = args.threads.unwrap_or_else(cores);
+    let outcome = metahrl_trainer::meta_test_once(&spec, &args.policy, args.skill, args.preset, args.seed, threads)
+        .with_context(|| format!("meta-test of {}", args.policy.display()))?;
     let line = serde_json::json!({
         "policy": args.policy,
-        "skill": skill.name(),
-        "preset": preset.name(),
+        "skill": args.skill.name(),
+        "preset": args.preset.name(),
         "lr": spec.budget.meta_test_lr,
         "seed": args.seed,
         "outcome": outcome,
     });
     println!("{line}");
     Ok(())
+}
+
+/// A policy file, integrity-checked (`metahrl_trainer::policy_file`).
+fn load_policy(path: &std::path::Path) -> Result<metahrl_core::task::PolicyBundle> {
+    metahrl_trainer::policy_file::load(path).with_context(|| format!("loading {}", path.display()))
 }
 
 #[derive(Args, Debug)]
@@ -933,67 +835,6 @@ fn load_job(job: &str) -> Result<metahrl_coordinator::JobSpec> {
     metahrl_coordinator::JobSpec::from_json(&spec_text).map_err(|e| anyhow::anyhow!("{job}: {e}"))
 }
 
-/// The terminal progress line of `metahrl run`: stage, unit, iterations, env steps/s, ETA.
-struct ProgressLine {
-    planned: u64,
-    started: std::time::Instant,
-    first_steps: Option<u64>,
-    last_draw: Option<std::time::Instant>,
-    tty: bool,
-}
-
-fn human(n: f64) -> String {
-    match n {
-        n if n >= 1e6 => format!("{:.2}M", n / 1e6),
-        n if n >= 1e3 => format!("{:.1}k", n / 1e3),
-        n => format!("{n:.0}"),
-    }
-}
-
-fn clock(s: f64) -> String {
-    let s = s.max(0.0) as u64;
-    format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
-}
-
-impl ProgressLine {
-    fn update(&mut self, r: &metahrl_coordinator::store::JobRecord) {
-        use std::io::Write as _;
-        let now = std::time::Instant::now();
-        // A terminal gets 5 redraws a second; a log file one line every 15 s.
-        let every = if self.tty { 0.2 } else { 15.0 };
-        if self.last_draw.is_some_and(|t| now.duration_since(t).as_secs_f64() < every) && !r.status.is_terminal() {
-            return;
-        }
-        self.last_draw = Some(now);
-        let p = &r.progress;
-        let first = *self.first_steps.get_or_insert(p.env_steps);
-        let elapsed = now.duration_since(self.started).as_secs_f64();
-        let rate = if elapsed > 1.0 { p.env_steps.saturating_sub(first) as f64 / elapsed } else { 0.0 };
-        let eta = if rate > 0.0 { clock(self.planned.saturating_sub(p.env_steps) as f64 / rate) } else { "-".into() };
-        let line = format!(
-            "[{}] unit {}/{} {} | iter {}/{} | {}/{} env steps | {} steps/s | elapsed {} | ETA {}",
-            if p.stage.is_empty() { r.status.name() } else { &p.stage },
-            (p.unit_index + 1).min(p.units_total.max(1)),
-            p.units_total,
-            p.unit,
-            p.iteration,
-            p.iterations_total,
-            human(p.env_steps as f64),
-            human(self.planned as f64),
-            human(rate),
-            clock(elapsed),
-            eta,
-        );
-        let mut err = std::io::stderr().lock();
-        if self.tty {
-            let _ = write!(err, "\r\x1b[2K{line}");
-        } else {
-            let _ = writeln!(err, "{line}");
-        }
-        let _ = err.flush();
-    }
-}
-
 /// `spec` with `--set path=value` overrides applied to its JSON form, then parsed and validated
 /// as a job file is (unknown fields and bad values are errors naming them).
 fn apply_sets(spec: metahrl_coordinator::JobSpec, sets: &[String]) -> Result<metahrl_coordinator::JobSpec> {
@@ -1022,107 +863,46 @@ fn apply_sets(spec: metahrl_coordinator::JobSpec, sets: &[String]) -> Result<met
 }
 
 pub fn run(args: RunArgs) -> Result<()> {
-    use std::io::IsTerminal as _;
     let mut spec = apply_sets(load_job(&args.job)?, &args.set)?;
     if let Some(seed) = args.seed {
         spec.seed = seed;
     }
     let threads = args.threads.unwrap_or_else(cores).max(1);
-    let planned = spec.planned_env_steps().total;
-    let sampler = metahrl_coordinator::ant::LocalSampler::new(threads);
-    let trainer = metahrl_coordinator::ant_trainer::AntTrainer::new(sampler, args.artifacts.join("scratch"));
-    eprintln!(
-        "metahrl run: job {:?}, {} units, {} planned env steps, {threads} rollout threads, artifacts in {}",
-        spec.name,
-        metahrl_coordinator::pipeline::plan(&spec).len(),
-        human(planned as f64),
-        args.artifacts.display()
-    );
-    let started = std::time::Instant::now();
-    let mut line =
-        ProgressLine { planned, started, first_steps: None, last_draw: None, tty: std::io::stderr().is_terminal() };
-    let rt = tokio::runtime::Runtime::new().context("starting the tokio runtime")?;
-    let result = rt.block_on(metahrl_coordinator::embedded::run(
-        spec,
-        args.artifacts.clone(),
-        trainer,
-        shutdown_signal(),
-        |r| line.update(r),
-    ));
-    eprintln!();
-    let (record, dir) = result?;
-    let wall = started.elapsed().as_secs_f64();
-    println!("job {} {} in {} (wall {wall:.0} s)", record.id, record.status.name(), clock(wall));
-    println!("results_digest: {}", metahrl_coordinator::service::results_message(&record).results_digest);
-    println!("report: {}", dir.join("report.md").display());
-    if let Ok(report) = std::fs::read_to_string(dir.join("report.md")) {
-        println!("\n{report}");
-    }
+    let trainer = AntTrainer::new(LocalSampler::new(threads), args.artifacts.join("scratch"));
+    let run = embedded::run_in_terminal(spec, args.artifacts, trainer, threads, shutdown_signal());
+    let record = runtime()?.block_on(run)?;
     match record.status {
-        metahrl_coordinator::store::JobStatus::Succeeded => Ok(()),
+        JobStatus::Succeeded => Ok(()),
         s => bail!("job {} ended {}: {}", record.id, s.name(), record.error.as_deref().unwrap_or("no error recorded")),
     }
 }
 
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Runtime::new().context("starting the tokio runtime")
+}
+
 pub fn learner(args: LearnerArgs) -> Result<()> {
-    use metahrl_coordinator::ant_trainer::AntTrainer;
-    use metahrl_coordinator::auth::Auth;
-    let auth = match (&args.token, args.no_auth) {
-        (Some(t), false) if !t.trim().is_empty() => Auth::Token(t.clone()),
-        (None, true) => Auth::Disabled,
-        (Some(_), true) => bail!("--token and --no-auth: choose one"),
-        _ => bail!("--token (or METAHRL_TOKEN) is required unless --no-auth"),
-    };
-    let rt = tokio::runtime::Runtime::new().context("starting the tokio runtime")?;
-    rt.block_on(async move {
-        let listener =
-            tokio::net::TcpListener::bind(args.listen).await.with_context(|| format!("binding {}", args.listen))?;
-        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-        let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
-            let _ = rx.wait_for(|s| *s).await;
-        };
-        let scratch = args.data_dir.clone();
-        let mut tasks = Vec::new();
-        let trainer: std::sync::Arc<dyn metahrl_coordinator::Trainer> = if args.local_workers > 0 {
-            AntTrainer::new(metahrl_coordinator::ant::LocalSampler::new(args.local_workers), scratch.clone())
+    let auth = Auth::new(args.token.as_deref(), args.no_auth).context("--token / --no-auth")?;
+    runtime()?.block_on(async move {
+        let listener = bind(args.listen).await?;
+        let sampling = if args.local_workers > 0 {
+            Sampling::Local { threads: args.local_workers }
         } else {
-            let pool_config = metahrl_actor::pool::PoolConfig {
-                token: if args.no_auth { None } else { args.actor_token.clone().or(args.token.clone()) },
-                auth_disabled: args.no_auth,
-                ..Default::default()
-            };
-            let pool = metahrl_actor::pool::Pool::new(pool_config)?;
-            let actor_listener = tokio::net::TcpListener::bind(args.actor_listen)
-                .await
-                .with_context(|| format!("binding {}", args.actor_listen))?;
-            tracing::info!(addr = %args.actor_listen, "actor gateway listening");
-            let (p, rx) = (pool.clone(), stop_rx.clone());
-            tasks.push(tokio::spawn(async move {
-                if let Err(e) = p.serve(actor_listener, stopped(rx)).await {
-                    tracing::error!(error = %e, "actor gateway stopped");
-                }
-            }));
-            let sampler = metahrl_coordinator::ant::PoolSampler::new(pool, tokio::runtime::Handle::current())
-                .with_shutdown(stop_rx.clone());
-            AntTrainer::new(sampler, scratch.clone())
+            let token = if args.no_auth { None } else { args.actor_token.or(args.token) };
+            let pool = PoolConfig { token, no_auth: args.no_auth, ..Default::default() };
+            Sampling::Actors { pool, listener: bind(args.actor_listen).await? }
         };
-        let service = metahrl_coordinator::remote::LearnerService::new(trainer, scratch, stop_rx.clone());
-        if let Some(addr) = args.metrics_listen {
-            let l = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))?;
-            let (t, rx) = (service.telemetry.clone(), stop_rx.clone());
-            tasks.push(tokio::spawn(metahrl_coordinator::telemetry::serve_metrics(l, t, stopped(rx))));
-        }
-        let shutdown = async move {
-            shutdown_signal().await;
-            tracing::info!("shutdown signal: stopping");
-            let _ = stop_tx.send(true);
+        let metrics = match args.metrics_listen {
+            Some(a) => Some(bind(a).await?),
+            None => None,
         };
-        metahrl_coordinator::remote::serve_learner(service, auth, listener, shutdown).await?;
-        for t in tasks {
-            let _ = t.await;
-        }
-        Ok(())
+        let config = LearnerConfig { auth, scratch: args.data_dir, sampling, metrics };
+        Ok(metahrl_trainer::run(config, listener, shutdown_signal()).await?)
     })
+}
+
+async fn bind(addr: std::net::SocketAddr) -> Result<tokio::net::TcpListener> {
+    tokio::net::TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))
 }
 
 /// Resolves when SIGINT or SIGTERM arrives.
@@ -1171,32 +951,23 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
     }
     config.no_auth |= args.no_auth;
     config.auth()?;
-    let rt = tokio::runtime::Runtime::new().context("starting the tokio runtime")?;
-    rt.block_on(async move {
-        let listener =
-            tokio::net::TcpListener::bind(config.listen).await.with_context(|| format!("binding {}", config.listen))?;
+    runtime()?.block_on(async move {
+        let listener = bind(config.listen).await?;
         let metrics = match config.metrics_listen {
-            Some(a) => Some(tokio::net::TcpListener::bind(a).await.with_context(|| format!("binding {a}"))?),
+            Some(a) => Some(bind(a).await?),
             None => None,
         };
-        let trainer: std::sync::Arc<dyn metahrl_coordinator::Trainer> = match &args.learner {
+        let trainer: std::sync::Arc<dyn metahrl_coordinator::Trainer> = match args.learner {
             Some(url) => {
-                let token = args.learner_token.clone().or(config.token.clone());
-                let remote = metahrl_coordinator::remote::RemoteTrainer::new(
-                    url.clone(),
-                    token,
-                    tokio::runtime::Handle::current(),
-                );
-                std::sync::Arc::new(remote)
+                let token = args.learner_token.or(config.token.clone());
+                std::sync::Arc::new(RemoteTrainer::new(url, token, tokio::runtime::Handle::current()))
             }
             None => {
                 let threads = args.local_workers.unwrap_or_else(cores).max(1);
-                let sampler = metahrl_coordinator::ant::LocalSampler::new(threads);
-                metahrl_coordinator::ant_trainer::AntTrainer::new(sampler, config.data_dir.join("scratch"))
+                AntTrainer::new(LocalSampler::new(threads), config.data_dir.join("scratch"))
             }
         };
-        metahrl_coordinator::run(config, listener, metrics, trainer, shutdown_signal()).await?;
-        Ok(())
+        Ok(metahrl_coordinator::run(config, listener, metrics, trainer, shutdown_signal()).await?)
     })
 }
 
@@ -1204,27 +975,21 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
 pub struct MjcfArgs {
     /// Environment preset (`low_friction_big_torso`, `difficult`, ...); the nominal ant if
     /// neither this nor `--config` is given.
-    #[arg(long, conflicts_with = "config")]
-    pub preset: Option<String>,
+    #[arg(long, conflicts_with = "config", value_parser = parse_preset)]
+    pub preset: Option<Preset>,
     /// An inline configuration as JSON (or a file holding it), e.g.
     /// `{"friction":[0.6,0.2],"torso_scale":0.9,"ankle_scale":[1,1,1,0.5],"ctrl_range":50}`.
     #[arg(long)]
     pub config: Option<String>,
     /// Add a maze's walls (`maze1` or `maze2`), as the maze task compiles it.
-    #[arg(long, value_parser = ["maze1", "maze2"])]
-    pub maze: Option<String>,
+    #[arg(long, value_parser = parse_maze)]
+    pub maze: Option<MazeId>,
 }
 
 /// An environment configuration from `--preset NAME` or `--config JSON|FILE` (nominal if neither).
-fn env_config_arg(preset: Option<&str>, config: Option<&str>) -> Result<metahrl_core::EnvConfig> {
-    use metahrl_core::config::Preset;
+fn env_config_arg(preset: Option<Preset>, config: Option<&str>) -> Result<metahrl_core::EnvConfig> {
     let c = match (preset, config) {
-        (Some(name), _) => Preset::from_name(name)
-            .ok_or_else(|| {
-                let names: Vec<&str> = Preset::ALL.iter().map(|p| p.name()).collect();
-                anyhow::anyhow!("--preset: unknown preset {name:?}; expected one of {names:?}")
-            })?
-            .config(),
+        (Some(p), _) => p.config(),
         (None, Some(text)) => {
             let text = if text.trim_start().starts_with('{') {
                 text.to_owned()
@@ -1239,23 +1004,37 @@ fn env_config_arg(preset: Option<&str>, config: Option<&str>) -> Result<metahrl_
     Ok(c)
 }
 
+/// `--skill`: `+x`, `-x`, `+y` or `-y`.
+fn parse_skill(s: &str) -> Result<SkillDirection, String> {
+    SkillDirection::from_name(s).ok_or_else(|| format!("expected +x, -x, +y or -y, got {s:?}"))
+}
+
+/// `--preset`: one of the paper's named configurations.
+fn parse_preset(s: &str) -> Result<Preset, String> {
+    Preset::from_name(s).ok_or_else(|| {
+        let names: Vec<&str> = Preset::ALL.iter().map(|p| p.name()).collect();
+        format!("unknown preset {s:?}; expected one of {names:?}")
+    })
+}
+
+/// `--maze`: `maze1` or `maze2`.
+fn parse_maze(s: &str) -> Result<MazeId, String> {
+    match s {
+        "maze1" => Ok(MazeId::Maze1),
+        "maze2" => Ok(MazeId::Maze2),
+        other => Err(format!("expected maze1 or maze2, got {other:?}")),
+    }
+}
+
 /// `metahrl mjcf`: the generated model of a configuration on stdout (for `python -m
 /// mujoco.viewer`, the SB3 reference, or any other MuJoCo tool).
 pub fn mjcf(args: MjcfArgs) -> Result<()> {
     use metahrl_actor::env::{EnvParams, Maze, mjcf};
-    use metahrl_core::task::MazeId;
-    let config = env_config_arg(args.preset.as_deref(), args.config.as_deref())?;
+    let config = env_config_arg(args.preset, args.config.as_deref())?;
     let params = EnvParams::default();
-    let walls = match args.maze.as_deref() {
+    let walls = match args.maze {
         None => Vec::new(),
-        Some(name) => {
-            let id = match name {
-                "maze1" => MazeId::Maze1,
-                "maze2" => MazeId::Maze2,
-                other => bail!("--maze: expected maze1 or maze2, got {other:?}"),
-            };
-            Maze::named(id, params.maze.scaling)?.walls(params.maze.wall_height)
-        }
+        Some(id) => Maze::named(id, params.maze.scaling)?.walls(params.maze.wall_height),
     };
     print!("{}", mjcf::ant_xml(&config, &params.ant, &walls));
     Ok(())
@@ -1263,115 +1042,38 @@ pub fn mjcf(args: MjcfArgs) -> Result<()> {
 
 pub fn render(args: RenderArgs) -> Result<()> {
     use metahrl_actor::render;
-    use metahrl_core::config::Preset;
-    use metahrl_core::task::MazeId;
-
-    let config = match &args.preset {
-        None => metahrl_core::EnvConfig::default(),
-        Some(name) => Preset::from_name(name)
-            .ok_or_else(|| {
-                let names: Vec<&str> = Preset::ALL.iter().map(|p| p.name()).collect();
-                anyhow::anyhow!("--preset: unknown preset {name:?}; expected one of {names:?}")
-            })?
-            .config(),
-    };
-    let maze = match args.maze.as_str() {
-        "maze1" => MazeId::Maze1,
-        "maze2" => MazeId::Maze2,
-        other => bail!("--maze: expected maze1 or maze2, got {other:?}"),
-    };
+    let config = args.preset.map_or_else(metahrl_core::EnvConfig::default, |p| p.config());
     if args.width == 0 || args.height == 0 || args.width > 1280 || args.height > 960 {
         bail!("--width/--height: {}x{} is outside 1x1..1280x960", args.width, args.height);
     }
-    if let Some(dir) = &args.master_dir {
-        return render_trained(&args, dir, config, maze);
-    }
-    let (grid, path) = render::random_hierarchy_path(&config, maze, args.seed, args.steps, args.skill_horizon)?;
-    render::render_maze_path(&grid, &path, &args.maze_out)?;
-    println!("wrote {} (top-down {maze:?}, {} path points)", args.maze_out.display(), path.len());
-    render::render_ant(&config, args.width, args.height, 25, &args.out)?;
-    println!("wrote {} (the ant, {})", args.out.display(), args.preset.as_deref().unwrap_or("nominal config"));
-    Ok(())
-}
-
-/// `metahrl render --master-dir`: episodes of a trained hierarchy, the first success and the
-/// first failure drawn from above.
-fn render_trained(
-    args: &RenderArgs,
-    dir: &std::path::Path,
-    config: metahrl_core::EnvConfig,
-    maze: metahrl_core::task::MazeId,
-) -> Result<()> {
-    use metahrl_core::task::{RolloutLength, RolloutTask, TaskKind};
-    use metahrl_core::trajectory::EpisodeEnd;
-    use std::sync::Arc;
-
     if args.skill_horizon == 0 || args.steps == 0 {
         bail!("--skill-horizon and --steps must be positive");
     }
-    let files = metahrl_coordinator::pipeline::MasterFiles::of(dir);
-    let load = |p: &std::path::Path| {
-        metahrl_coordinator::policy_file::load(p).map(Arc::new).with_context(|| format!("loading {}", p.display()))
-    };
-    let [px, mx, py, my] = files.skills();
-    let skills = [load(&px)?, load(&mx)?, load(&py)?, load(&my)?];
-    let master = load(&files.master)?;
-    let out = |what: &str| {
-        let stem = args.maze_out.file_stem().map_or("maze".into(), |s| s.to_string_lossy().into_owned());
-        let oracle = if args.oracle { "-oracle" } else { "" };
-        args.maze_out.with_file_name(format!("{stem}{oracle}-{what}.png"))
-    };
-    let (mut drawn_success, mut drawn_failure, mut successes) = (false, false, 0);
-    let mut run = 0;
-    while run < args.episodes && !(drawn_success && drawn_failure) {
-        let task = RolloutTask {
-            task_id: u64::from(run),
-            seed: metahrl_core::rng::derive_seed(args.seed, &[u64::from(run)]),
-            env: config,
-            kind: TaskKind::Maze {
-                maze,
-                skill_horizon: args.skill_horizon,
-                skills: skills.clone(),
-                deterministic_skills: false,
-            },
-            policy: master.clone(),
-            length: RolloutLength::Episodes(1),
-            max_episode_steps: args.steps,
-            deterministic: false,
+    if let Some(dir) = &args.master_dir {
+        let files = metahrl_job::MasterFiles::of(dir);
+        let [px, mx, py, my] = files.skills().map(|p| load_policy(&p).map(std::sync::Arc::new));
+        let trained = render::TrainedEpisodes {
+            config,
+            maze: args.maze,
+            skills: [px?, mx?, py?, my?],
+            master: std::sync::Arc::new(load_policy(&files.master)?),
+            seed: args.seed,
+            episodes: args.episodes,
+            max_steps: args.steps,
+            skill_horizon: args.skill_horizon,
+            oracle: args.oracle,
+            out: args.maze_out,
         };
-        let (success, env_steps, grid, path, choices) = if args.oracle {
-            let r = metahrl_actor::render::oracle_hierarchy_path(
-                &config,
-                maze,
-                &skills,
-                task.seed,
-                args.steps,
-                args.skill_horizon,
-            )?;
-            (r.reached_goal, r.env_steps, r.maze, r.path, r.choices)
-        } else {
-            let (traj, grid, path) = metahrl_actor::rollout::trace_maze(&task)?;
-            let episode = traj.episodes.first().context("a one-episode task returns its episode")?;
-            let choices = traj.actions.iter().map(|&a| a as usize).collect();
-            (episode.end == EpisodeEnd::Goal, episode.env_steps, grid, path, choices)
-        };
-        successes += usize::from(success);
-        let choices: Vec<String> = choices.iter().map(|c: &usize| c.to_string()).collect();
-        println!(
-            "episode {run}: {} after {env_steps} env steps; skills chosen (0 +x, 1 -x, 2 +y, 3 -y): {}",
-            if success { "goal" } else { "no goal" },
-            choices.join(" ")
-        );
-        let drawn = if success { &mut drawn_success } else { &mut drawn_failure };
-        if !*drawn {
-            let file = out(if success { "success" } else { "failure" });
-            metahrl_actor::render::render_maze_path(&grid, &path, &file)?;
-            println!("wrote {} (episode {run}, {} path points)", file.display(), path.len());
-            *drawn = true;
-        }
-        run += 1;
+        let (successes, run) = render::draw_trained_episodes(&trained, |line| println!("{line}"))?;
+        println!("{successes} of {run} episodes reached the goal");
+        return Ok(());
     }
-    println!("{successes} of {run} episodes reached the goal");
+    let (grid, path) = render::random_hierarchy_path(&config, args.maze, args.seed, args.steps, args.skill_horizon)?;
+    render::render_maze_path(&grid, &path, &args.maze_out)?;
+    println!("wrote {} (top-down {:?}, {} path points)", args.maze_out.display(), args.maze, path.len());
+    render::render_ant(&config, args.width, args.height, 25, &args.out)?;
+    let name = args.preset.map_or("nominal config", |p| p.name());
+    println!("wrote {} (the ant, {name})", args.out.display());
     Ok(())
 }
 

@@ -6,7 +6,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use metahrl_actor::bench_transport::{ActorProcs, skill_tasks, spawn_actors};
-use metahrl_actor::pool::{Pool, PoolConfig};
+use metahrl_trainer::pool::{Pool, PoolConfig};
 use metahrl_actor::transport::TransportKind;
 use metahrl_core::{RolloutTask, Trajectory};
 

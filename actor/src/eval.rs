@@ -54,7 +54,7 @@ pub fn evaluate_skill(
     seed: u64,
     deterministic: bool,
 ) -> Result<SkillEval, EnvError> {
-    let mut actor = Actor::new(bundle.policy.clone(), bundle.critic.clone(), bundle.normalizer.clone())
+    let mut actor = Actor::from_bundle(bundle)
         .map_err(|e| EnvError::Maze(format!("policy: {e}")))?;
     let params = EnvParams::default();
     let dt = params.ant.timestep;
@@ -100,5 +100,83 @@ pub fn evaluate_skill(
         return_std: var.sqrt(),
         episode_length_mean: lengths / n,
         time_limit_fraction: f64::from(time_limit) / n,
+    })
+}
+
+/// How a skill policy's episodes end (`metahrl episodes`): at the time limit, or with the torso
+/// leaving its height band (above or below), upside down, or numerically unstable.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct EpisodeEnds {
+    pub episodes: u32,
+    pub time_limit: u32,
+    pub ends: EndCounts,
+    pub mean_episode_steps: f64,
+    pub mean_return: f64,
+    pub std_return: f64,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct EndCounts {
+    pub time_limit: u32,
+    pub torso_above_band: u32,
+    pub torso_below_band: u32,
+    pub upside_down: u32,
+    pub unstable: u32,
+}
+
+/// Runs `episodes` episodes of `direction` with `bundle`, episode `e` in `config(e, rng)`
+/// (drawn from the episode's RNG before its reset) with time limit `max_steps`. The loop is
+/// the skill rollout's (reset from the episode's seeded RNG, sampled actions), watched from
+/// outside so that the torso's height at the end is seen: the trajectory only says "fell".
+pub fn episode_ends(
+    bundle: &PolicyBundle,
+    direction: SkillDirection,
+    reward: SkillRewardOptions,
+    config: impl Fn(&mut Rng) -> EnvConfig,
+    episodes: u32,
+    max_steps: u32,
+    seed: u64,
+) -> Result<EpisodeEnds, EnvError> {
+    let mut actor = Actor::from_bundle(bundle).map_err(|e| EnvError::Maze(format!("policy: {e}")))?;
+    let params = EnvParams::default();
+    let band = params.termination.z_range;
+    let mut ends = EndCounts::default();
+    let (mut steps, mut returns) = (Vec::new(), Vec::new());
+    for e in 0..episodes {
+        let mut rng = Rng::new(derive_seed(seed, &[u64::from(e)]));
+        let mut env = SkillEnv::new(&config(&mut rng), &params, direction, reward, max_steps)?;
+        env.reset(&mut rng);
+        let (mut obs, mut action, mut ret) = ([0f32; SKILL_OBS_DIM], [0f32; ACT_DIM], 0.0);
+        env.observe(&mut obs);
+        let end = loop {
+            actor.act_gaussian(&obs, &mut rng, false, &mut action);
+            let step = env.step(&action);
+            ret += step.reward;
+            env.observe(&mut obs);
+            if let Some(end) = step.end {
+                break end;
+            }
+        };
+        let z = env.ant.torso_position()[2];
+        match end {
+            EpisodeEnd::Fell if z > band[1] => ends.torso_above_band += 1,
+            EpisodeEnd::Fell if z < band[0] => ends.torso_below_band += 1,
+            EpisodeEnd::Fell => ends.upside_down += 1,
+            EpisodeEnd::Unstable => ends.unstable += 1,
+            _ => ends.time_limit += 1,
+        }
+        steps.push(f64::from(env.steps()));
+        returns.push(ret);
+    }
+    let mean = |v: &[f64]| if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 };
+    let (mean_return, mean_steps) = (mean(&returns), mean(&steps));
+    let std_return = (returns.iter().map(|r| (r - mean_return).powi(2)).sum::<f64>() / returns.len().max(1) as f64).sqrt();
+    Ok(EpisodeEnds {
+        episodes,
+        time_limit: max_steps,
+        ends,
+        mean_episode_steps: mean_steps,
+        mean_return,
+        std_return,
     })
 }

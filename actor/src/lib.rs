@@ -5,18 +5,12 @@
 //! - [`eval`]: how well a skill policy walks: velocity along and across its direction.
 //! - [`rollout`]: a rollout task in, a trajectory out (pure function of the task), and batches.
 //! - [`render`]: PNGs of the ant (MuJoCo offscreen, EGL) and of a maze with the ant's path.
-//! - [`transport`]: the one trait for trajectory chunks and its gRPC and iceoryx2 implementations.
-//! - [`pool`]: the learner side: `Pool::run(tasks)` -> trajectories in task order, re-issuing
-//!   the tasks of dead or late actors, rejecting and counting bad chunks.
+//! - [`transport`]: the one trait for trajectory chunks and its gRPC and iceoryx2 implementations
+//!   (both ends: the learner's gateway, `metahrl_trainer::pool`, receives through it).
 //! - [`worker`]: the actor process (`metahrl actor`): register, pull, roll out, send, reconnect.
-//! - [`bench`]: `metahrl bench env` (env steps/s with and without a policy, beside bare `mj_step`).
-//! - [`bench_transport`]: `metahrl bench transport` and `metahrl bench rollout`.
 
-pub mod bench;
-pub mod bench_transport;
 pub mod env;
 pub mod eval;
-pub mod pool;
 pub mod render;
 pub mod rollout;
 pub mod sim;

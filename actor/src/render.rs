@@ -212,15 +212,9 @@ pub fn oracle_hierarchy_path(
     env_steps: u32,
     skill_horizon: u32,
 ) -> Result<MazeRun, RenderError> {
-    use metahrl_core::policy::{Actor, Mlp, PolicyNet};
     let actors = skills
         .iter()
-        .map(|b| {
-            let p = &b.policy;
-            let policy = PolicyNet::new(p.shape.clone(), p.head, p.params.clone())?;
-            let critic = Mlp::new(b.critic.shape.clone(), b.critic.params.clone())?;
-            Actor::new(policy, critic, b.normalizer.clone())
-        })
+        .map(|b| metahrl_core::policy::Actor::from_bundle(b))
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| RenderError::Policy(e.to_string()))?;
     let maze = Maze::named(maze_id, EnvParams::default().maze.scaling)?;
@@ -312,4 +306,83 @@ fn hierarchy_path(
     }
     let env_steps = env.steps();
     Ok(MazeRun { maze: env.maze.clone(), path, reached_goal: end == Some(EpisodeEnd::Goal), env_steps, choices })
+}
+
+/// What [`draw_trained_episodes`] runs.
+#[derive(Debug, Clone)]
+pub struct TrainedEpisodes {
+    pub config: EnvConfig,
+    pub maze: metahrl_core::task::MazeId,
+    pub skills: [std::sync::Arc<metahrl_core::task::PolicyBundle>; 4],
+    pub master: std::sync::Arc<metahrl_core::task::PolicyBundle>,
+    pub seed: u64,
+    /// At most this many episodes, until one reaches the goal and one does not.
+    pub episodes: u32,
+    pub max_steps: u32,
+    pub skill_horizon: u32,
+    /// Sequence the skills by [`oracle_hierarchy_path`] instead of the master.
+    pub oracle: bool,
+    /// Where the first success and the first failure are drawn (`-success`/`-failure`, and
+    /// `-oracle` with the oracle, before `.png`).
+    pub out: std::path::PathBuf,
+}
+
+/// `metahrl render --master-dir`: episodes of a trained hierarchy (the master sampling skills
+/// every `skill_horizon` steps, as in evaluation: the rollout is exactly the actors'), the
+/// first success and the first failure drawn from above. `say` gets one line per episode and
+/// per picture. Returns (successes, episodes run).
+pub fn draw_trained_episodes(t: &TrainedEpisodes, mut say: impl FnMut(String)) -> Result<(u32, u32), RenderError> {
+    use metahrl_core::task::{RolloutLength, RolloutTask, TaskKind};
+    use metahrl_core::trajectory::EpisodeEnd;
+
+    let out = |what: &str| {
+        let stem = t.out.file_stem().map_or("maze".into(), |s| s.to_string_lossy().into_owned());
+        let oracle = if t.oracle { "-oracle" } else { "" };
+        t.out.with_file_name(format!("{stem}{oracle}-{what}.png"))
+    };
+    let (mut drawn_success, mut drawn_failure, mut successes) = (false, false, 0);
+    let mut run = 0;
+    while run < t.episodes && !(drawn_success && drawn_failure) {
+        let task = RolloutTask {
+            task_id: u64::from(run),
+            seed: metahrl_core::rng::derive_seed(t.seed, &[u64::from(run)]),
+            env: t.config,
+            kind: TaskKind::Maze {
+                maze: t.maze,
+                skill_horizon: t.skill_horizon,
+                skills: t.skills.clone(),
+                deterministic_skills: false,
+            },
+            policy: t.master.clone(),
+            length: RolloutLength::Episodes(1),
+            max_episode_steps: t.max_steps,
+            deterministic: false,
+        };
+        let (success, env_steps, grid, path, choices) = if t.oracle {
+            let r = oracle_hierarchy_path(&t.config, t.maze, &t.skills, task.seed, t.max_steps, t.skill_horizon)?;
+            (r.reached_goal, r.env_steps, r.maze, r.path, r.choices)
+        } else {
+            let (traj, grid, path) =
+                crate::rollout::trace_maze(&task).map_err(|e| RenderError::Policy(e.to_string()))?;
+            let episode = traj.episodes.first().ok_or_else(|| RenderError::Policy("no episode".into()))?;
+            let choices = traj.actions.iter().map(|&a| a as usize).collect();
+            (episode.end == EpisodeEnd::Goal, episode.env_steps, grid, path, choices)
+        };
+        successes += u32::from(success);
+        let choices: Vec<String> = choices.iter().map(|c: &usize| c.to_string()).collect();
+        say(format!(
+            "episode {run}: {} after {env_steps} env steps; skills chosen (0 +x, 1 -x, 2 +y, 3 -y): {}",
+            if success { "goal" } else { "no goal" },
+            choices.join(" ")
+        ));
+        let drawn = if success { &mut drawn_success } else { &mut drawn_failure };
+        if !*drawn {
+            let file = out(if success { "success" } else { "failure" });
+            render_maze_path(&grid, &path, &file)?;
+            say(format!("wrote {} (episode {run}, {} path points)", file.display(), path.len()));
+            *drawn = true;
+        }
+        run += 1;
+    }
+    Ok((successes, run))
 }

@@ -12,7 +12,7 @@ use std::collections::HashMap;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use metahrl_core::layout::{ACT_DIM, MASTER_OBS_DIM, N_SKILLS, SKILL_OBS_DIM};
-use metahrl_core::policy::{Actor, Head, PolicyNet, WeightError};
+use metahrl_core::policy::{Actor, Head, WeightError};
 use metahrl_core::rng::Rng;
 use metahrl_core::task::{MazeId, PolicyBundle, RolloutLength, TaskKind};
 use metahrl_core::trajectory::{EpisodeEnd, EpisodeSummary};
@@ -106,13 +106,10 @@ fn make_actor(
             reason: format!("{} inputs, the observation has {obs_dim}", p.shape.input()),
         }));
     }
-    let policy = PolicyNet::new(p.shape.clone(), p.head, p.params.clone()).map_err(err)?;
-    let critic =
-        metahrl_core::policy::Mlp::new(bundle.critic.shape.clone(), bundle.critic.params.clone()).map_err(err)?;
     if let Some(i) = bundle.normalizer.mean.iter().chain(&bundle.normalizer.inv_std).position(|x| !x.is_finite()) {
         return Err(err(WeightError::NonFinite { what: "normalizer", index: i }));
     }
-    Actor::new(policy, critic, bundle.normalizer.clone()).map_err(err)
+    Actor::from_bundle(bundle).map_err(err)
 }
 
 /// How many decisions and episodes a task asks for.

@@ -102,9 +102,9 @@ pub fn synthetic_streaming(task: &RolloutTask, progress: Progress<'_>) -> Trajec
 pub struct ActorConfig {
     /// The pool's gRPC address, e.g. `http://127.0.0.1:50061`.
     pub learner: String,
-    /// Shared token; required unless `auth_disabled`.
+    /// Shared token; required unless `no_auth`.
     pub token: Option<String>,
-    pub auth_disabled: bool,
+    pub no_auth: bool,
     /// For logs and for the pool's bookkeeping.
     pub name: String,
     /// Rollout workers (environments) in this process.
@@ -124,7 +124,7 @@ impl Default for ActorConfig {
         ActorConfig {
             learner: "http://127.0.0.1:50061".into(),
             token: None,
-            auth_disabled: false,
+            no_auth: false,
             name: format!("actor-{}", std::process::id()),
             worker_threads: 2,
             transport: TransportKind::Grpc,
@@ -140,8 +140,8 @@ impl Default for ActorConfig {
 impl ActorConfig {
     pub fn validate(&self) -> Result<(), ActorError> {
         let bad = |field, reason: &str| Err(ActorError::Config { field, reason: reason.to_string() });
-        if self.token.is_none() && !self.auth_disabled {
-            return bad("token", "required (set auth_disabled to connect without one)");
+        if let Err(e) = metahrl_serve::Auth::new(self.token.as_deref(), self.no_auth) {
+            return bad("token", &e.to_string());
         }
         let scheme = self.learner.starts_with("http://") || self.learner.starts_with("https://");
         if !scheme || Endpoint::from_shared(self.learner.clone()).is_err() {
@@ -241,8 +241,8 @@ async fn session(
         .map_err(|e| ActorError::Config { field: "learner", reason: e.to_string() })?
         .connect_timeout(Duration::from_secs(2))
         .tcp_nodelay(true)
-        .initial_stream_window_size(Some(crate::pool::WINDOW))
-        .initial_connection_window_size(Some(crate::pool::WINDOW));
+        .initial_stream_window_size(Some(crate::transport::grpc::WINDOW))
+        .initial_connection_window_size(Some(crate::transport::grpc::WINDOW));
     let channel = tokio::select! {
         c = endpoint.connect() => match c { Ok(c) => c, Err(e) => return lost(&e) },
         _ = shutdown.changed() => return Ok(SessionEnd::Shutdown),

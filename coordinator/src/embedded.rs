@@ -6,7 +6,7 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use metahrl_proto::job::JobSpec;
+use metahrl_job::JobSpec;
 use tracing::info;
 
 use crate::store::JobRecord;
@@ -68,6 +68,106 @@ pub async fn run(
     let _ = scheduler.await;
     let dir = coordinator.job_dir(&id);
     outcome.map(|r| (r, dir))
+}
+
+/// `metahrl run` at a terminal: [`run`] with a header and a progress line on stderr, and the
+/// outcome, results digest and report on stdout. Returns the final record.
+pub async fn run_in_terminal(
+    spec: JobSpec,
+    data_dir: PathBuf,
+    trainer: Arc<dyn Trainer>,
+    threads: usize,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> Result<JobRecord, EmbeddedError> {
+    let planned = spec.planned_env_steps().total;
+    eprintln!(
+        "metahrl run: job {:?}, {} units, {} planned env steps, {threads} rollout threads, artifacts in {}",
+        spec.name,
+        crate::pipeline::plan(&spec).len(),
+        human(planned as f64),
+        data_dir.display()
+    );
+    let mut line = ProgressLine::new(planned);
+    let result = run(spec, data_dir, trainer, shutdown, |r| line.update(r)).await;
+    eprintln!();
+    let (record, dir) = result?;
+    let wall = line.started.elapsed().as_secs_f64();
+    println!("job {} {} in {} (wall {wall:.0} s)", record.id, record.status.name(), clock(wall));
+    println!("results_digest: {}", crate::service::results_message(&record).results_digest);
+    println!("report: {}", dir.join("report.md").display());
+    if let Ok(report) = std::fs::read_to_string(dir.join("report.md")) {
+        println!("\n{report}");
+    }
+    Ok(record)
+}
+
+/// The terminal progress line of `metahrl run`: stage, unit, iterations, env steps/s, ETA.
+pub struct ProgressLine {
+    planned: u64,
+    started: std::time::Instant,
+    first_steps: Option<u64>,
+    last_draw: Option<std::time::Instant>,
+    tty: bool,
+}
+
+fn human(n: f64) -> String {
+    match n {
+        n if n >= 1e6 => format!("{:.2}M", n / 1e6),
+        n if n >= 1e3 => format!("{:.1}k", n / 1e3),
+        n => format!("{n:.0}"),
+    }
+}
+
+fn clock(s: f64) -> String {
+    let s = s.max(0.0) as u64;
+    format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
+}
+
+impl ProgressLine {
+    /// A line for a job of `planned` env steps, started now.
+    pub fn new(planned: u64) -> Self {
+        use std::io::IsTerminal as _;
+        let tty = std::io::stderr().is_terminal();
+        ProgressLine { planned, started: std::time::Instant::now(), first_steps: None, last_draw: None, tty }
+    }
+
+
+    pub fn update(&mut self, r: &JobRecord) {
+        use std::io::Write as _;
+        let now = std::time::Instant::now();
+        // A terminal gets 5 redraws a second; a log file one line every 15 s.
+        let every = if self.tty { 0.2 } else { 15.0 };
+        if self.last_draw.is_some_and(|t| now.duration_since(t).as_secs_f64() < every) && !r.status.is_terminal() {
+            return;
+        }
+        self.last_draw = Some(now);
+        let p = &r.progress;
+        let first = *self.first_steps.get_or_insert(p.env_steps);
+        let elapsed = now.duration_since(self.started).as_secs_f64();
+        let rate = if elapsed > 1.0 { p.env_steps.saturating_sub(first) as f64 / elapsed } else { 0.0 };
+        let eta = if rate > 0.0 { clock(self.planned.saturating_sub(p.env_steps) as f64 / rate) } else { "-".into() };
+        let line = format!(
+            "[{}] unit {}/{} {} | iter {}/{} | {}/{} env steps | {} steps/s | elapsed {} | ETA {}",
+            if p.stage.is_empty() { r.status.name() } else { &p.stage },
+            (p.unit_index + 1).min(p.units_total.max(1)),
+            p.units_total,
+            p.unit,
+            p.iteration,
+            p.iterations_total,
+            human(p.env_steps as f64),
+            human(self.planned as f64),
+            human(rate),
+            clock(elapsed),
+            eta,
+        );
+        let mut err = std::io::stderr().lock();
+        if self.tty {
+            let _ = write!(err, "\r\x1b[2K{line}");
+        } else {
+            let _ = writeln!(err, "{line}");
+        }
+        let _ = err.flush();
+    }
 }
 
 /// Rewrites every job's report files (report.md, results.json, metrics.csv, plots) from the

@@ -60,7 +60,7 @@ fn foreign(path: &Path, reason: impl Into<String>) -> JobFileError {
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Owner {
     pub job_id: String,
-    /// [`metahrl_proto::job::JobSpec::digest`].
+    /// [`metahrl_job::JobSpec::digest`].
     pub spec_digest: String,
 }
 

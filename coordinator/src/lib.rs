@@ -17,27 +17,17 @@
 //!
 //! The job type itself ([`JobSpec`]) and its wire conversion live in `metahrl_proto::job`.
 
-pub mod ant;
-pub mod ant_trainer;
-pub mod auth;
-pub mod bench_learn;
-pub mod bench_train;
 pub mod embedded;
-pub mod health;
 pub mod hub;
 pub mod job_files;
-pub mod listen;
+pub mod learner_client;
 pub mod pipeline;
 pub mod plot;
-pub mod policy_file;
-pub mod remote;
 pub mod report;
 pub mod results;
 pub mod service;
 pub mod store;
-pub mod telemetry;
 pub mod tensorboard;
-pub mod trainer;
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
@@ -45,8 +35,9 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 
-use metahrl_proto::convert::WireError;
-pub use metahrl_proto::job::{Budget, Init, JobSpec, Stage, Variant};
+use metahrl_job::FieldError;
+pub use metahrl_job::{Budget, Init, JobSpec, PRESETS, Stage, Trainer, Variant, builtin_preset};
+use metahrl_serve::{Telemetry, auth, listen, telemetry};
 use serde::{Deserialize, Serialize};
 use tokio::net::TcpListener;
 use tokio::sync::Notify;
@@ -55,21 +46,6 @@ use tracing::{error, info};
 use crate::hub::ProgressHub;
 use crate::pipeline::{Pipeline, StopFlags};
 use crate::store::{JobRecord, JobStatus, Store, StoreError};
-use crate::telemetry::Telemetry;
-pub use crate::trainer::Trainer;
-
-/// The built-in job presets (the files under `presets/`), by name.
-pub const PRESETS: [(&str, &str); 2] =
-    [("quick", include_str!("../../presets/quick.json")), ("paper", include_str!("../../presets/paper.json"))];
-
-/// The built-in job preset `name`, parsed and validated.
-pub fn builtin_preset(name: &str) -> Result<JobSpec, WireError> {
-    let (_, text) = PRESETS
-        .iter()
-        .find(|(n, _)| *n == name)
-        .ok_or_else(|| WireError::new("preset", format!("unknown job preset `{name}` (known: quick, paper)")))?;
-    JobSpec::from_json(text)
-}
 
 /// The coordinator's configuration (a JSON file and/or flags).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -176,22 +152,14 @@ pub enum CoordinatorError {
 impl CoordinatorConfig {
     /// The auth mode this config asks for; exactly one of a token and `no_auth` must be set.
     pub fn auth(&self) -> Result<auth::Auth, CoordinatorError> {
-        match (&self.token, self.no_auth) {
-            (Some(_), true) => Err(CoordinatorError::Config("token and no_auth are mutually exclusive".into())),
-            (Some(t), false) if t.trim().is_empty() => Err(CoordinatorError::Config("token: must not be empty".into())),
-            (Some(t), false) => Ok(auth::Auth::Token(t.clone())),
-            (None, true) => Ok(auth::Auth::Disabled),
-            (None, false) => Err(CoordinatorError::Config(
-                "token: required (or disable authentication explicitly with no_auth)".into(),
-            )),
-        }
+        auth::Auth::new(self.token.as_deref(), self.no_auth).map_err(|e| CoordinatorError::Config(format!("token: {e}")))
     }
 }
 
 #[derive(Debug, thiserror::Error)]
 pub enum SubmitError {
     #[error("{0}")]
-    Invalid(WireError),
+    Invalid(FieldError),
     #[error("the queue is full: {unfinished} jobs are queued or running (at most {limit}); retry when some finish")]
     QueueFull { unfinished: usize, limit: usize },
     #[error(transparent)]
@@ -368,46 +336,6 @@ impl Coordinator {
     pub fn begin_shutdown(&self) {
         self.shutdown.store(true, Ordering::SeqCst);
         self.wake.notify_one();
-    }
-}
-
-/// The trainer of a coordinator built without the learner: every unit fails with a clear
-/// message, so jobs can be submitted, validated, listed and cancelled but not trained.
-#[derive(Debug, Default)]
-pub struct UnavailableTrainer;
-
-impl UnavailableTrainer {
-    fn fail<T>() -> Result<T, trainer::TrainError> {
-        Err(trainer::TrainError::Failed(
-            "no trainer in this build: training arrives with the learner and actors".into(),
-        ))
-    }
-}
-
-impl Trainer for UnavailableTrainer {
-    fn train_skill(&self, _: &trainer::SkillTraining, _: &mut dyn trainer::Context) -> Result<(), trainer::TrainError> {
-        Self::fail()
-    }
-    fn meta_test(
-        &self,
-        _: &trainer::MetaTest,
-        _: &mut dyn trainer::Context,
-    ) -> Result<trainer::MetaTestOutcome, trainer::TrainError> {
-        Self::fail()
-    }
-    fn train_master(
-        &self,
-        _: &trainer::MasterTraining,
-        _: &mut dyn trainer::Context,
-    ) -> Result<(), trainer::TrainError> {
-        Self::fail()
-    }
-    fn evaluate_master(
-        &self,
-        _: &trainer::EvaluateMaster,
-        _: &mut dyn trainer::Context,
-    ) -> Result<trainer::EvaluationOutcome, trainer::TrainError> {
-        Self::fail()
     }
 }
 

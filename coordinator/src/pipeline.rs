@@ -15,7 +15,7 @@ use std::time::Instant;
 use metahrl_core::SkillDirection;
 use metahrl_core::config::Preset;
 use metahrl_core::rng::derive_seed;
-use metahrl_proto::job::{Init, JobSpec, Stage};
+use metahrl_job::{Init, JobSpec, MasterFiles, Stage};
 use tracing::{info, warn};
 
 use crate::hub::ProgressHub;
@@ -23,8 +23,8 @@ use crate::job_files::{self, CheckpointHeader, Owner};
 use crate::report;
 use crate::results::{Table1Row, Table2Row, mean_std};
 use crate::store::{JobRecord, JobStatus, MetricRow, ProgressSnapshot, Store, StoreError};
-use crate::telemetry::Telemetry;
-use crate::trainer::{
+use metahrl_serve::Telemetry;
+use metahrl_job::{
     Context, EvaluateMaster, MasterTraining, MetaTest, Progress, SkillMethod, SkillTraining, TrainError, Trainer,
 };
 
@@ -46,11 +46,6 @@ pub struct Unit {
 
 fn preset_code(p: Preset) -> u64 {
     Preset::ALL.iter().position(|&q| q == p).expect("Preset::ALL lists every preset") as u64
-}
-
-/// File-name form of a skill (`+x` -> `px`).
-fn skill_file(s: SkillDirection) -> String {
-    s.name().replace('+', "p").replace('-', "m")
 }
 
 impl Unit {
@@ -133,29 +128,6 @@ pub fn plan(spec: &JobSpec) -> Vec<Unit> {
     units
 }
 
-/// A trained hierarchy's directory (`policies/master/<setting>__<init>/`): the master and the
-/// four skills it chooses among, each fine-tuned on the setting.
-#[derive(Debug, Clone, PartialEq)]
-pub struct MasterFiles {
-    pub dir: PathBuf,
-    pub master: PathBuf,
-}
-
-impl MasterFiles {
-    pub fn of(dir: &Path) -> Self {
-        MasterFiles { dir: dir.to_path_buf(), master: dir.join("master.safetensors") }
-    }
-
-    pub fn skill(&self, skill: SkillDirection) -> PathBuf {
-        self.dir.join(format!("skill_{}.safetensors", skill_file(skill)))
-    }
-
-    /// The skills in the order of the master's actions.
-    pub fn skills(&self) -> [PathBuf; 4] {
-        SkillDirection::ALL.map(|s| self.skill(s))
-    }
-}
-
 /// Where a job's files live: `<data_dir>/jobs/<job id>/`.
 #[derive(Debug, Clone)]
 pub struct JobDirs {
@@ -168,7 +140,7 @@ impl JobDirs {
     }
 
     pub fn skill_policy(&self, skill: SkillDirection, init: Init) -> PathBuf {
-        self.root.join("policies").join("skills").join(format!("{}__{}.safetensors", skill_file(skill), init.name()))
+        self.root.join("policies").join("skills").join(format!("{}__{}.safetensors", metahrl_job::skill_file(skill), init.name()))
     }
 
     /// The master of `setting` and `init` with its fine-tuned skills: see [`MasterFiles`].

@@ -1,11 +1,12 @@
 //! The tables as data ([`Results`]), the paper's numbers beside them, and what users read:
 //! `metrics.csv` and `report.md` (Table 1 and Table 2 in the paper's layout).
 
+pub use metahrl_learner::mean_std;
 use std::fmt::Write as _;
 
 use metahrl_core::SkillDirection;
 use metahrl_core::config::Preset;
-use metahrl_proto::job::{Init, Variant};
+use metahrl_job::{Init, Variant};
 use serde::{Deserialize, Serialize};
 
 use crate::store::{JobRecord, MetricRow};
@@ -42,16 +43,6 @@ pub struct Results {
     pub table2: Vec<Table2Row>,
 }
 
-/// Mean and population standard deviation; (0, 0) for no values.
-pub fn mean_std(values: &[f64]) -> (f64, f64) {
-    if values.is_empty() {
-        return (0.0, 0.0);
-    }
-    let n = values.len() as f64;
-    let mean = values.iter().sum::<f64>() / n;
-    let var = values.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / n;
-    (mean, var.sqrt())
-}
 
 /// Table 1 row of the paper: (preset, pre-trained mean, std, MAML mean, std).
 pub const PAPER_TABLE1: [(Preset, f64, f64, f64, f64); 3] = [

@@ -1,11 +1,11 @@
 //! The gRPC job API `metahrl.v1.Coordinator`: wire messages in, validated domain values to the
 //! [`crate::Coordinator`], records back out. Authentication is an interceptor in front of it
-//! (see [`crate::auth`]).
+//! (see `metahrl_serve::auth`).
 
 use std::pin::Pin;
 use std::sync::Arc;
 
-use metahrl_proto::job::JobSpec;
+use metahrl_job::JobSpec;
 use metahrl_proto::pb;
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status};

@@ -15,7 +15,7 @@ use redb::{Database, ReadableDatabase, ReadableTable, ReadableTableMetadata, Tab
 use serde::{Deserialize, Serialize};
 
 use crate::results::Results;
-use metahrl_proto::job::JobSpec;
+use metahrl_job::JobSpec;
 
 /// job id -> JSON [`JobRecord`].
 const JOBS: TableDefinition<&str, &[u8]> = TableDefinition::new("jobs");

@@ -565,6 +565,14 @@ pub struct Actor {
 }
 
 impl Actor {
+    /// The one way a policy bundle (as trained, shipped and stored) becomes an acting policy.
+    pub fn from_bundle(bundle: &crate::task::PolicyBundle) -> Result<Self, WeightError> {
+        let p = &bundle.policy;
+        let policy = PolicyNet::new(p.shape.clone(), p.head, p.params.clone())?;
+        let critic = Mlp::new(bundle.critic.shape.clone(), bundle.critic.params.clone())?;
+        Actor::new(policy, critic, bundle.normalizer.clone())
+    }
+
     pub fn new(policy: PolicyNet, critic: Mlp, normalizer: ObsNormalizer) -> Result<Self, WeightError> {
         let dim = policy.shape.input();
         if critic.shape.input() != dim || critic.shape.output() != 1 {

@@ -21,6 +21,7 @@
 //! - [`bench`]: `metahrl bench learner` (also `cargo run --release -p metahrl-learner
 //!   --example bench_learner`; `--example write_checkpoint DIR` writes a checkpoint to inspect;
 //!   `--example maml_step` and `--example gemm_shapes` are profiling aids).
+//! - [`stats`]: the mean and standard deviation reports quote.
 //! - [`error`]: the one error type.
 
 pub mod batch;
@@ -36,9 +37,11 @@ pub mod ppo;
 pub mod rop;
 pub mod sampler;
 pub mod scalar;
+pub mod stats;
 
 pub use error::{LearnerError, Result};
 pub use hyper::Hyperparameters;
 pub use maml::{HvpMethod, Maml, MamlConfig, MamlOrder, MetaTestConfig, meta_test};
 pub use ppo::{Ppo, PpoConfig, PpoMetrics};
 pub use sampler::{EnvDistribution, RolloutRequest, SampleError, Sampler};
+pub use stats::mean_std;

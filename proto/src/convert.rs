@@ -1,46 +1,28 @@
 //! Wire messages to domain types and back. Every conversion from the wire validates: a field
-//! that is missing, of the wrong length or out of range is a [`WireError`] naming it, so a
+//! that is missing, of the wrong length or out of range is a [`FieldError`] naming it, so a
 //! service can answer `InvalidArgument` with a message a user can act on.
 
 use metahrl_core::EnvConfig;
 
 use crate::pb;
 
-/// A message that does not describe a valid domain value.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error("{field}: {reason}")]
-pub struct WireError {
-    /// Dotted path of the offending field, e.g. `env.ankle_scale`.
-    pub field: String,
-    pub reason: String,
-}
+pub use metahrl_job::FieldError;
 
-impl WireError {
-    pub fn new(field: impl Into<String>, reason: impl Into<String>) -> Self {
-        WireError { field: field.into(), reason: reason.into() }
-    }
-
-    /// The same error one message further out: `ankle_scale` inside `env` becomes `env.ankle_scale`.
-    pub fn within(self, parent: &str) -> Self {
-        WireError { field: format!("{parent}.{}", self.field), reason: self.reason }
-    }
-}
-
-fn fixed<const N: usize>(field: &str, v: &[f64]) -> Result<[f64; N], WireError> {
-    v.try_into().map_err(|_| WireError::new(field, format!("expected {N} values, got {}", v.len())))
+fn fixed<const N: usize>(field: &str, v: &[f64]) -> Result<[f64; N], FieldError> {
+    v.try_into().map_err(|_| FieldError::new(field, format!("expected {N} values, got {}", v.len())))
 }
 
 impl TryFrom<&pb::EnvConfig> for EnvConfig {
-    type Error = WireError;
+    type Error = FieldError;
 
-    fn try_from(m: &pb::EnvConfig) -> Result<Self, WireError> {
+    fn try_from(m: &pb::EnvConfig) -> Result<Self, FieldError> {
         let config = EnvConfig {
             friction: fixed("friction", &m.friction)?,
             torso_scale: m.torso_scale,
             ankle_scale: fixed("ankle_scale", &m.ankle_scale)?,
             ctrl_range: m.ctrl_range,
         };
-        config.validate().map_err(|e| WireError::new(e.field.clone(), e.to_string()))?;
+        config.validate().map_err(|e| FieldError::new(e.field.clone(), e.to_string()))?;
         Ok(config)
     }
 }

@@ -1,539 +1,16 @@
-//! The job a user submits: [`JobSpec`] (stages, skills, presets, MAML variants, seed, budgets),
-//! its validation, its planned size, and its wire form (`metahrl.v1.JobSpec`).
-//!
-//! The domain type lives here rather than in the coordinator so that the validating conversion
-//! from the wire sits beside the other conversions; JSON job files (`presets/*.json`) and the
-//! gRPC body (`examples/quick.json`) use the same field names. Every error is a [`WireError`]
-//! naming the field (`budget.k_prime`, `stages[2]`), whether it came from a file or the wire.
+//! The wire form of a job (`metahrl.v1.JobSpec`, `metahrl.v1.Budget`) and its validating
+//! conversion to [`metahrl_job::JobSpec`]: names are parsed, sizes checked, then the spec's own
+//! [`JobSpec::validate`] runs, so a bad field is a [`FieldError`] naming it either way.
 
 use metahrl_core::SkillDirection;
 use metahrl_core::config::{Preset, TrainingDistribution};
 use metahrl_core::task::SkillRewardOptions;
-use metahrl_learner::Hyperparameters;
-use serde::{Deserialize, Serialize};
+use metahrl_job::{Budget, FieldError, Hyperparameters, JobSpec, MAX_NAME_LEN, Stage, Variant};
 
-use crate::convert::WireError;
 use crate::pb;
 
-/// Longest accepted job name and description (bytes): a request is data, not a payload.
-pub const MAX_NAME_LEN: usize = 128;
-pub const MAX_DESCRIPTION_LEN: usize = 4096;
-/// Largest accepted planned size of one job (env steps). The paper preset is about 3e9.
-pub const MAX_PLANNED_ENV_STEPS: u64 = 1_000_000_000_000;
-/// Largest accepted skill episode, maze episode and episode count.
-pub const MAX_EPISODE_LENGTH: u32 = 100_000;
-pub const MAX_MAZE_EPISODE_LENGTH: u32 = 1_000_000;
-pub const MAX_EPISODES: u32 = 1_000_000;
-/// Largest accepted learning rate.
-pub const MAX_LR: f64 = 10.0;
-/// Largest weight of an rllab reward term (theirs are at most 0.05).
-pub const MAX_REWARD_WEIGHT: f64 = 10.0;
-
-/// The stages of the pipeline, in the order they always run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Stage {
-    /// Meta-train each skill by MAML and train its pre-trained baseline.
-    Skills,
-    /// Table 1 and Figure 2: k updates from each initialisation on each Table 1 preset.
-    MetaTest,
-    /// Table 2: fine-tune the four skills on each setting, freeze them, train the master.
-    Master,
-    /// Success fraction and steps of successful episodes of each master.
-    Evaluate,
-}
-
-impl Stage {
-    pub const ALL: [Stage; 4] = [Stage::Skills, Stage::MetaTest, Stage::Master, Stage::Evaluate];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Stage::Skills => "skills",
-            Stage::MetaTest => "meta_test",
-            Stage::Master => "master",
-            Stage::Evaluate => "evaluate",
-        }
-    }
-
-    pub fn from_name(name: &str) -> Option<Stage> {
-        Stage::ALL.into_iter().find(|s| s.name() == name)
-    }
-}
-
-/// How the MAML meta-gradient is taken.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Variant {
-    /// Exact: differentiate through the adaptation (Hessian-vector products), the paper.
-    SecondOrder,
-    /// FOMAML: drop the Hessian term.
-    FirstOrder,
-}
-
-impl Variant {
-    pub const ALL: [Variant; 2] = [Variant::SecondOrder, Variant::FirstOrder];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Variant::SecondOrder => "second_order",
-            Variant::FirstOrder => "first_order",
-        }
-    }
-
-    pub fn from_name(name: &str) -> Option<Variant> {
-        Variant::ALL.into_iter().find(|v| v.name() == name)
-    }
-}
-
-/// Where a skill's initial weights come from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Init {
-    Maml(Variant),
-    Pretrained,
-}
-
-impl Init {
-    pub fn name(self) -> &'static str {
-        match self {
-            Init::Maml(Variant::SecondOrder) => "maml_second_order",
-            Init::Maml(Variant::FirstOrder) => "maml_first_order",
-            Init::Pretrained => "pretrained",
-        }
-    }
-
-    pub fn from_name(name: &str) -> Option<Init> {
-        [Init::Maml(Variant::SecondOrder), Init::Maml(Variant::FirstOrder), Init::Pretrained]
-            .into_iter()
-            .find(|i| i.name() == name)
-    }
-
-    /// A small stable code, for seed derivation.
-    pub fn code(self) -> u64 {
-        match self {
-            Init::Maml(Variant::SecondOrder) => 0,
-            Init::Maml(Variant::FirstOrder) => 1,
-            Init::Pretrained => 2,
-        }
-    }
-}
-
-/// Sizes of every stage (see shared/spec/algorithms.md for the paper's values).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Budget {
-    /// MAML outer iterations per skill and variant.
-    pub meta_iterations: u32,
-    /// Configurations E_i per meta-iteration.
-    pub meta_batch: u32,
-    /// Trajectories per configuration before adaptation (per inner step).
-    pub k: u32,
-    /// Trajectories per configuration after adaptation.
-    pub k_prime: u32,
-    /// Skill episode length (env steps) while training and meta-testing skills.
-    pub episode_length: u32,
-    pub inner_steps: u32,
-    /// alpha of Algorithm 1.
-    pub inner_lr: f64,
-    /// PPO updates of the pre-trained baseline; 0 = the same sample budget as MAML.
-    pub pretrain_iterations: u32,
-    pub pretrain_episodes_per_update: u32,
-    /// Gradient updates of meta-test and of the fine-tuning before the maze (the paper: 4).
-    pub meta_test_updates: u32,
-    pub meta_test_lr: f64,
-    pub meta_test_episodes_per_update: u32,
-    /// Table 1 evaluation episodes after the updates (the paper: 50).
-    pub meta_test_eval_episodes: u32,
-    /// Master PPO updates per setting and initialisation.
-    pub master_iterations: u32,
-    pub master_episodes_per_update: u32,
-    /// h: env steps per master decision (the paper: 200).
-    pub skill_horizon: u32,
-    /// Maze episode limit in env steps (the paper: 10,000).
-    pub maze_episode_length: u32,
-    /// Table 2 evaluation episodes per setting and initialisation (the paper: 3,000).
-    pub eval_episodes: u32,
-    /// Training units save a checkpoint every this many iterations.
-    pub checkpoint_every: u32,
-}
-
-/// One factor of a planned quantity, multiplied in with overflow and the size cap checked.
-///
-/// Every planned quantity (env steps, episodes, iterations) is a product of positive job fields,
-/// and every partial product is at most the job's planned env steps (an episode has at least
-/// one step), so a partial product over [`MAX_PLANNED_ENV_STEPS`] already means the job is too
-/// large: it is refused there, naming the field whose factor crossed the cap, before `u64` could
-/// wrap (plain `*` wraps in release builds and once let a 1.2e21-step job be planned as 4.7e6).
-fn mul(acc: u64, factor: u64, field: &str, what: &str) -> Result<u64, WireError> {
-    acc.checked_mul(factor).filter(|&v| v <= MAX_PLANNED_ENV_STEPS).ok_or_else(|| too_large(field, what))
-}
-
-/// A sum of planned quantities, checked like [`mul`].
-fn add(acc: u64, term: u64, field: &str, what: &str) -> Result<u64, WireError> {
-    acc.checked_add(term).filter(|&v| v <= MAX_PLANNED_ENV_STEPS).ok_or_else(|| too_large(field, what))
-}
-
-fn too_large(field: &str, what: &str) -> WireError {
-    err(field, format!("makes {what} larger than the limit of {MAX_PLANNED_ENV_STEPS} env steps per job"))
-}
-
-impl Budget {
-    /// Env steps of one MAML meta-iteration: K per inner step and K' after, per configuration.
-    ///
-    /// For a budget that [`Budget::checked_maml_iteration_env_steps`] refuses this saturates at
-    /// `u64::MAX` rather than wrapping; a validated job never gets there.
-    pub fn maml_iteration_env_steps(&self) -> u64 {
-        self.checked_maml_iteration_env_steps().unwrap_or(u64::MAX)
-    }
-
-    /// [`Budget::maml_iteration_env_steps`], or an error naming the field that makes it exceed
-    /// [`MAX_PLANNED_ENV_STEPS`].
-    pub fn checked_maml_iteration_env_steps(&self) -> Result<u64, WireError> {
-        let what = "one MAML meta-iteration (meta_batch x (k x inner_steps + k_prime) x episode_length)";
-        let episodes = self.checked_maml_iteration_episodes(what)?;
-        mul(episodes, self.episode_length.into(), "budget.episode_length", what)
-    }
-
-    /// Trajectories of one meta-iteration: meta_batch x (k x inner_steps + k_prime).
-    fn checked_maml_iteration_episodes(&self, what: &str) -> Result<u64, WireError> {
-        let inner = mul(self.k.into(), self.inner_steps.into(), "budget.inner_steps", what)?;
-        let per_config = add(inner, self.k_prime.into(), "budget.k_prime", what)?;
-        mul(per_config, self.meta_batch.into(), "budget.meta_batch", what)
-    }
-
-    /// PPO updates of the pre-trained baseline: as given, or matched to MAML's sample budget
-    /// (in episodes, or in env steps when the PPO batch is `batch_env_steps`).
-    ///
-    /// Saturates at `u64::MAX` where [`Budget::checked_effective_pretrain_iterations`] refuses.
-    pub fn effective_pretrain_iterations(&self, batch_env_steps: u32) -> u64 {
-        self.checked_effective_pretrain_iterations(batch_env_steps).unwrap_or(u64::MAX)
-    }
-
-    /// [`Budget::effective_pretrain_iterations`], or an error naming the field that makes the
-    /// matched sample budget exceed [`MAX_PLANNED_ENV_STEPS`].
-    pub fn checked_effective_pretrain_iterations(&self, batch_env_steps: u32) -> Result<u64, WireError> {
-        if self.pretrain_iterations > 0 {
-            return Ok(u64::from(self.pretrain_iterations));
-        }
-        let what = "the pre-training matched to MAML (meta_iterations x meta_batch x (k x inner_steps + k_prime))";
-        let per_iteration = self.checked_maml_iteration_episodes(what)?;
-        let episodes = mul(per_iteration, self.meta_iterations.into(), "budget.meta_iterations", what)?;
-        if batch_env_steps > 0 {
-            let steps = mul(episodes, self.episode_length.into(), "budget.episode_length", what)?;
-            return Ok(steps.div_ceil(u64::from(batch_env_steps)));
-        }
-        Ok(episodes.div_ceil(u64::from(self.pretrain_episodes_per_update.max(1))))
-    }
-
-    /// Env steps of one PPO update of the pre-trained baseline (nominal: whole episodes).
-    /// Cannot overflow: a product of two `u32`s fits a `u64`.
-    pub fn pretrain_batch_env_steps(&self, batch_env_steps: u32) -> u64 {
-        if batch_env_steps > 0 {
-            u64::from(batch_env_steps)
-        } else {
-            u64::from(self.pretrain_episodes_per_update) * u64::from(self.episode_length)
-        }
-    }
-}
-
-/// Nominal env steps of a job, per stage (episodes that end early use fewer).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-pub struct PlannedSteps {
-    pub skills: u64,
-    pub meta_test: u64,
-    pub master: u64,
-    pub evaluate: u64,
-    pub total: u64,
-}
-
-/// One job: which of the paper's experiments to run, with which seed and sizes.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct JobSpec {
-    #[serde(default)]
-    pub name: String,
-    #[serde(default)]
-    pub description: String,
-    pub seed: u64,
-    pub stages: Vec<Stage>,
-    pub skills: Vec<SkillDirection>,
-    #[serde(default)]
-    pub table1_presets: Vec<Preset>,
-    #[serde(default)]
-    pub table2_presets: Vec<Preset>,
-    pub variants: Vec<Variant>,
-    pub budget: Budget,
-    #[serde(default)]
-    pub training_distribution: TrainingDistribution,
-    /// The rllab reward terms of the skill tasks (the authors' values by default).
-    #[serde(default)]
-    pub skill_reward: SkillRewardOptions,
-    /// Learning hyperparameters: a partial object merged over the defaults (see
-    /// [`metahrl_learner::hyper`]); serialised whole, as resolved.
-    #[serde(default)]
-    pub hyperparameters: Hyperparameters,
-}
-
-fn err(field: impl Into<String>, reason: impl Into<String>) -> WireError {
-    WireError::new(field, reason)
-}
-
-fn no_duplicates<T: PartialEq + Copy>(field: &str, items: &[T]) -> Result<(), WireError> {
-    for (i, a) in items.iter().enumerate() {
-        if items[..i].contains(a) {
-            return Err(err(format!("{field}[{i}]"), "is listed twice"));
-        }
-    }
-    Ok(())
-}
-
-fn positive(field: &str, v: u32) -> Result<(), WireError> {
-    if v == 0 { Err(err(format!("budget.{field}"), "must be positive")) } else { Ok(()) }
-}
-
-fn at_most(field: &str, v: u32, max: u32) -> Result<(), WireError> {
-    if v > max { Err(err(format!("budget.{field}"), format!("{v} is too large (at most {max})"))) } else { Ok(()) }
-}
-
-fn learning_rate(field: &str, v: f64) -> Result<(), WireError> {
-    if !v.is_finite() || v <= 0.0 || v > MAX_LR {
-        return Err(err(
-            format!("budget.{field}"),
-            format!("{v} must be a positive learning rate of at most {MAX_LR}"),
-        ));
-    }
-    Ok(())
-}
-
-impl JobSpec {
-    pub fn runs(&self, stage: Stage) -> bool {
-        self.stages.contains(&stage)
-    }
-
-    /// The initialisations the job compares: each MAML variant, then the pre-trained baseline.
-    pub fn inits(&self) -> Vec<Init> {
-        let mut v: Vec<Init> = self.variants.iter().map(|&v| Init::Maml(v)).collect();
-        v.push(Init::Pretrained);
-        v
-    }
-
-    /// Checks every field; the error names the first bad one.
-    pub fn validate(&self) -> Result<(), WireError> {
-        if self.name.len() > MAX_NAME_LEN {
-            return Err(err("name", format!("is {} bytes long (at most {MAX_NAME_LEN})", self.name.len())));
-        }
-        if self.description.len() > MAX_DESCRIPTION_LEN {
-            return Err(err("description", format!("is too long (at most {MAX_DESCRIPTION_LEN} bytes)")));
-        }
-        if self.stages.is_empty() {
-            return Err(err("stages", "must name at least one stage"));
-        }
-        no_duplicates("stages", &self.stages)?;
-        no_duplicates("skills", &self.skills)?;
-        no_duplicates("table1_presets", &self.table1_presets)?;
-        no_duplicates("table2_presets", &self.table2_presets)?;
-        no_duplicates("variants", &self.variants)?;
-        // Later stages consume earlier stages' artifacts from the same job.
-        for (stage, needs) in
-            [(Stage::MetaTest, Stage::Skills), (Stage::Master, Stage::Skills), (Stage::Evaluate, Stage::Master)]
-        {
-            if self.runs(stage) && !self.runs(needs) {
-                return Err(err("stages", format!("{} needs the {} stage", stage.name(), needs.name())));
-            }
-        }
-        if self.runs(Stage::Skills) {
-            if self.skills.is_empty() {
-                return Err(err("skills", "must name at least one skill"));
-            }
-            if self.variants.is_empty() {
-                return Err(err("variants", "must name at least one MAML variant"));
-            }
-        }
-        if self.runs(Stage::Master) && self.skills.len() != SkillDirection::ALL.len() {
-            return Err(err("skills", "the master stage chooses among all four skills: list +x, -x, +y, -y"));
-        }
-        if self.runs(Stage::MetaTest) == self.table1_presets.is_empty() {
-            let reason = if self.table1_presets.is_empty() {
-                "the meta_test stage needs at least one preset"
-            } else {
-                "are given but the meta_test stage is not run"
-            };
-            return Err(err("table1_presets", reason));
-        }
-        if self.runs(Stage::Master) == self.table2_presets.is_empty() {
-            let reason = if self.table2_presets.is_empty() {
-                "the master stage needs at least one setting"
-            } else {
-                "are given but the master stage is not run"
-            };
-            return Err(err("table2_presets", reason));
-        }
-        self.training_distribution
-            .validate()
-            .map_err(|e| err(format!("training_distribution.{}", e.field), e.to_string()))?;
-        let r = &self.skill_reward;
-        for (field, v) in [
-            ("ctrl_cost_weight", r.ctrl_cost_weight),
-            ("contact_cost_weight", r.contact_cost_weight),
-            ("survive_bonus", r.survive_bonus),
-        ] {
-            if !(v.is_finite() && (0.0..=MAX_REWARD_WEIGHT).contains(&v)) {
-                return Err(err(format!("skill_reward.{field}"), format!("{v} is outside 0..={MAX_REWARD_WEIGHT}")));
-            }
-        }
-        self.validate_budget()?;
-        self.hyperparameters.validate().map_err(|e| err(format!("hyperparameters.{}", e.path), e.reason))?;
-        // Checked arithmetic: refuses a job over MAX_PLANNED_ENV_STEPS, naming the field.
-        self.checked_planned_env_steps()?;
-        Ok(())
-    }
-
-    fn validate_budget(&self) -> Result<(), WireError> {
-        let b = &self.budget;
-        for (field, v) in [
-            ("meta_iterations", b.meta_iterations),
-            ("meta_batch", b.meta_batch),
-            ("k", b.k),
-            ("k_prime", b.k_prime),
-            ("episode_length", b.episode_length),
-            ("inner_steps", b.inner_steps),
-            ("pretrain_episodes_per_update", b.pretrain_episodes_per_update),
-            ("meta_test_updates", b.meta_test_updates),
-            ("meta_test_episodes_per_update", b.meta_test_episodes_per_update),
-            ("meta_test_eval_episodes", b.meta_test_eval_episodes),
-            ("master_iterations", b.master_iterations),
-            ("master_episodes_per_update", b.master_episodes_per_update),
-            ("skill_horizon", b.skill_horizon),
-            ("maze_episode_length", b.maze_episode_length),
-            ("eval_episodes", b.eval_episodes),
-            ("checkpoint_every", b.checkpoint_every),
-        ] {
-            positive(field, v)?;
-        }
-        at_most("episode_length", b.episode_length, MAX_EPISODE_LENGTH)?;
-        at_most("maze_episode_length", b.maze_episode_length, MAX_MAZE_EPISODE_LENGTH)?;
-        for (field, v) in [
-            ("k", b.k),
-            ("k_prime", b.k_prime),
-            ("meta_batch", b.meta_batch),
-            ("meta_test_eval_episodes", b.meta_test_eval_episodes),
-            ("eval_episodes", b.eval_episodes),
-            ("pretrain_episodes_per_update", b.pretrain_episodes_per_update),
-            ("meta_test_episodes_per_update", b.meta_test_episodes_per_update),
-            ("master_episodes_per_update", b.master_episodes_per_update),
-        ] {
-            at_most(field, v, MAX_EPISODES)?;
-        }
-        learning_rate("inner_lr", b.inner_lr)?;
-        learning_rate("meta_test_lr", b.meta_test_lr)?;
-        if b.skill_horizon > b.maze_episode_length {
-            return Err(err(
-                "budget.skill_horizon",
-                format!("{} is longer than the maze episode ({})", b.skill_horizon, b.maze_episode_length),
-            ));
-        }
-        Ok(())
-    }
-
-    /// Nominal env steps per stage, for the plan shown to users and the size limit.
-    ///
-    /// Saturates at `u64::MAX` (in `total` and the stage over the cap) for a spec that
-    /// [`JobSpec::checked_planned_env_steps`] refuses; [`JobSpec::validate`] refuses such specs.
-    pub fn planned_env_steps(&self) -> PlannedSteps {
-        self.checked_planned_env_steps().unwrap_or(PlannedSteps {
-            skills: u64::MAX,
-            meta_test: u64::MAX,
-            master: u64::MAX,
-            evaluate: u64::MAX,
-            total: u64::MAX,
-        })
-    }
-
-    /// [`JobSpec::planned_env_steps`] in checked arithmetic: an error naming the field whose
-    /// factor makes a stage, or the whole job, plan more than [`MAX_PLANNED_ENV_STEPS`].
-    /// Assumes positive counts (validation checks those first).
-    pub fn checked_planned_env_steps(&self) -> Result<PlannedSteps, WireError> {
-        let b = &self.budget;
-        let ep = u64::from(b.episode_length);
-        let skills = self.skills.len() as u64;
-        let inits = self.inits().len() as u64;
-        let variants = self.variants.len() as u64;
-        let mut p = PlannedSteps::default();
-        if self.runs(Stage::Skills) {
-            let what = "the skills stage";
-            let iteration = b.checked_maml_iteration_env_steps()?;
-            let per_variant = mul(iteration, b.meta_iterations.into(), "budget.meta_iterations", what)?;
-            let maml = mul(per_variant, variants, "variants", what)?;
-            let batch = self.hyperparameters.skill_ppo.batch_env_steps;
-            // Pre-training is as long as given, or else matched to MAML's meta_iterations.
-            let driver =
-                if b.pretrain_iterations > 0 { "budget.pretrain_iterations" } else { "budget.meta_iterations" };
-            let pretrain =
-                mul(b.checked_effective_pretrain_iterations(batch)?, b.pretrain_batch_env_steps(batch), driver, what)?;
-            p.skills = mul(add(maml, pretrain, driver, what)?, skills, "skills", what)?;
-        }
-        // Fine-tuning of one skill: meta_test_updates x meta_test_episodes_per_update episodes.
-        let fine_tune = |what: &str| -> Result<u64, WireError> {
-            let episodes = mul(
-                b.meta_test_updates.into(),
-                b.meta_test_episodes_per_update.into(),
-                "budget.meta_test_episodes_per_update",
-                what,
-            )?;
-            mul(episodes, ep, "budget.episode_length", what)
-        };
-        if self.runs(Stage::MetaTest) {
-            let what = "the meta_test stage";
-            let eval = mul(b.meta_test_eval_episodes.into(), ep, "budget.meta_test_eval_episodes", what)?;
-            let per = add(fine_tune(what)?, eval, "budget.meta_test_eval_episodes", what)?;
-            let per_preset = mul(mul(per, skills, "skills", what)?, inits, "variants", what)?;
-            p.meta_test = mul(per_preset, self.table1_presets.len() as u64, "table1_presets", what)?;
-        }
-        let maze = u64::from(b.maze_episode_length);
-        if self.runs(Stage::Master) {
-            let what = "the master stage";
-            let episodes = mul(
-                b.master_iterations.into(),
-                b.master_episodes_per_update.into(),
-                "budget.master_episodes_per_update",
-                what,
-            )?;
-            let master = mul(episodes, maze, "budget.maze_episode_length", what)?;
-            let per = add(mul(fine_tune(what)?, skills, "skills", what)?, master, "budget.master_iterations", what)?;
-            p.master =
-                mul(mul(per, inits, "variants", what)?, self.table2_presets.len() as u64, "table2_presets", what)?;
-        }
-        if self.runs(Stage::Evaluate) {
-            let what = "the evaluate stage";
-            let per = mul(b.eval_episodes.into(), maze, "budget.eval_episodes", what)?;
-            p.evaluate =
-                mul(mul(per, inits, "variants", what)?, self.table2_presets.len() as u64, "table2_presets", what)?;
-        }
-        let what = "the job";
-        p.total = add(
-            add(add(p.skills, p.meta_test, "budget", what)?, p.master, "budget", what)?,
-            p.evaluate,
-            "budget",
-            what,
-        )?;
-        Ok(p)
-    }
-
-    /// SHA-256 (hex) of the spec as resolved (its JSON form, fields in declaration order): what
-    /// binds a job's directory and checkpoints to the spec they were made for. Any change to
-    /// the spec, including a hyperparameter default resolved into it, changes the digest.
-    pub fn digest(&self) -> String {
-        use sha2::Digest as _;
-        let json = serde_json::to_vec(self).expect("a JobSpec is plain data and always serialises");
-        sha2::Sha256::digest(json).iter().map(|b| format!("{b:02x}")).collect()
-    }
-
-    /// Parses and validates a JSON job file.
-    pub fn from_json(text: &str) -> Result<JobSpec, WireError> {
-        let spec: JobSpec = serde_json::from_str(text).map_err(|e| err("job", e.to_string()))?;
-        spec.validate()?;
-        Ok(spec)
-    }
+fn err(field: impl Into<String>, reason: impl Into<String>) -> FieldError {
+    FieldError::new(field, reason)
 }
 
 fn names<T: Copy>(
@@ -541,7 +18,7 @@ fn names<T: Copy>(
     items: &[String],
     parse: impl Fn(&str) -> Option<T>,
     known: &str,
-) -> Result<Vec<T>, WireError> {
+) -> Result<Vec<T>, FieldError> {
     items
         .iter()
         .enumerate()
@@ -551,7 +28,7 @@ fn names<T: Copy>(
         .collect()
 }
 
-fn count(field: &str, v: i64, zero_ok: bool) -> Result<u32, WireError> {
+fn count(field: &str, v: i64, zero_ok: bool) -> Result<u32, FieldError> {
     let field = format!("budget.{field}");
     if v < 0 || (v == 0 && !zero_ok) {
         return Err(err(field, format!("{v} must be positive")));
@@ -559,15 +36,15 @@ fn count(field: &str, v: i64, zero_ok: bool) -> Result<u32, WireError> {
     u32::try_from(v).map_err(|_| err(field, format!("{v} is too large")))
 }
 
-fn range(field: &str, v: &[f64]) -> Result<[f64; 2], WireError> {
+fn range(field: &str, v: &[f64]) -> Result<[f64; 2], FieldError> {
     v.try_into()
         .map_err(|_| err(format!("training_distribution.{field}"), format!("expected 2 values, got {}", v.len())))
 }
 
 impl TryFrom<&pb::Budget> for Budget {
-    type Error = WireError;
+    type Error = FieldError;
 
-    fn try_from(m: &pb::Budget) -> Result<Self, WireError> {
+    fn try_from(m: &pb::Budget) -> Result<Self, FieldError> {
         Ok(Budget {
             meta_iterations: count("meta_iterations", m.meta_iterations, false)?,
             meta_batch: count("meta_batch", m.meta_batch, false)?,
@@ -623,10 +100,10 @@ impl From<&Budget> for pb::Budget {
 }
 
 impl TryFrom<&pb::JobSpec> for JobSpec {
-    type Error = WireError;
+    type Error = FieldError;
 
     /// Parses names and sizes, then runs [`JobSpec::validate`].
-    fn try_from(m: &pb::JobSpec) -> Result<Self, WireError> {
+    fn try_from(m: &pb::JobSpec) -> Result<Self, FieldError> {
         if m.name.len() > MAX_NAME_LEN {
             return Err(err("name", format!("is {} bytes long (at most {MAX_NAME_LEN})", m.name.len())));
         }

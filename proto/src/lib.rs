@@ -3,11 +3,13 @@
 //! - `proto/metahrl/v1/*.proto`: the services and messages, compiled at build time with protox
 //!   (no protoc) into [`pb`]. Generated code stays inside this crate's [`pb`] module.
 //! - [`convert`]: validating conversions between wire messages and `metahrl-core` domain
-//!   types; a bad message becomes a [`convert::WireError`] that names the offending field.
+//!   types; a bad message becomes a [`convert::FieldError`] that names the offending field.
 //! - [`rollout`]: rollout tasks, policy bundles and trajectory chunks (`actor.proto`) to and
 //!   from the core types, with packed little-endian arrays and digest-referenced policies.
-//! - [`job`]: the job a user submits ([`job::JobSpec`]: stages, skills, presets, variants,
-//!   seed, budgets), its validation and planned size, and its wire form (`coordinator.proto`).
+//! - [`job`]: the wire form of the job a user submits (`coordinator.proto`), converted to and
+//!   from `metahrl_job::JobSpec` with the field-naming validation.
+//! - [`unit`]: the learner service's messages (`learner.proto`) to and from the units of
+//!   `metahrl_job`.
 //! - [`tensorboard`]: TensorBoard's event messages (`proto/tensorboard/event.proto`), for the
 //!   event files every job writes beside `metrics.csv`.
 //! - [`FILE_DESCRIPTOR_SET`]: the encoded descriptors, served by gRPC reflection.
@@ -15,6 +17,9 @@
 pub mod convert;
 pub mod job;
 pub mod rollout;
+pub mod unit;
+
+pub use convert::FieldError;
 
 /// Generated prost messages and tonic services of package `metahrl.v1`.
 pub mod pb {

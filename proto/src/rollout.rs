@@ -15,7 +15,7 @@ use metahrl_core::{EnvConfig, RolloutTask, SkillDirection, Trajectory};
 use prost::Message;
 use sha2::{Digest, Sha256};
 
-use crate::convert::WireError;
+use crate::convert::FieldError;
 use crate::pb;
 
 /// Packs f32 values little-endian.
@@ -28,16 +28,16 @@ pub fn pack_f32(v: &[f32]) -> Bytes {
 }
 
 /// Unpacks little-endian f32 values, refusing a byte count that is not a multiple of 4.
-pub fn unpack_f32(field: &str, b: &[u8]) -> Result<Vec<f32>, WireError> {
+pub fn unpack_f32(field: &str, b: &[u8]) -> Result<Vec<f32>, FieldError> {
     if !b.len().is_multiple_of(4) {
-        return Err(WireError::new(field, format!("{} bytes is not a whole number of f32", b.len())));
+        return Err(FieldError::new(field, format!("{} bytes is not a whole number of f32", b.len())));
     }
     Ok(b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
 }
 
-fn finite(field: &str, v: &[f32]) -> Result<(), WireError> {
+fn finite(field: &str, v: &[f32]) -> Result<(), FieldError> {
     match v.iter().position(|x| !x.is_finite()) {
-        Some(i) => Err(WireError::new(format!("{field}[{i}]"), "not finite")),
+        Some(i) => Err(FieldError::new(format!("{field}[{i}]"), "not finite")),
         None => Ok(()),
     }
 }
@@ -46,9 +46,9 @@ fn mlp_to_wire(shape: &MlpShape, params: &[f32]) -> pb::MlpWeights {
     pb::MlpWeights { sizes: shape.sizes.iter().map(|&s| s as u32).collect(), params: pack_f32(params) }
 }
 
-fn shape_from_wire(field: &str, m: &pb::MlpWeights) -> Result<MlpShape, WireError> {
+fn shape_from_wire(field: &str, m: &pb::MlpWeights) -> Result<MlpShape, FieldError> {
     if m.sizes.len() < 2 || m.sizes.contains(&0) || m.sizes.iter().any(|&s| s > 65_536) {
-        return Err(WireError::new(format!("{field}.sizes"), format!("bad layer sizes {:?}", m.sizes)));
+        return Err(FieldError::new(format!("{field}.sizes"), format!("bad layer sizes {:?}", m.sizes)));
     }
     Ok(MlpShape { sizes: m.sizes.iter().map(|&s| s as usize).collect() })
 }
@@ -72,36 +72,36 @@ impl From<&PolicyBundle> for pb::PolicyBundle {
 }
 
 impl TryFrom<&pb::PolicyBundle> for PolicyBundle {
-    type Error = WireError;
+    type Error = FieldError;
 
-    fn try_from(m: &pb::PolicyBundle) -> Result<Self, WireError> {
-        let pm = m.policy.as_ref().ok_or_else(|| WireError::new("policy", "missing"))?;
+    fn try_from(m: &pb::PolicyBundle) -> Result<Self, FieldError> {
+        let pm = m.policy.as_ref().ok_or_else(|| FieldError::new("policy", "missing"))?;
         let head = match m.head {
             Some(pb::policy_bundle::Head::GaussianActDim(d)) => Head::Gaussian { act_dim: d as usize },
             Some(pb::policy_bundle::Head::CategoricalN(n)) => Head::Categorical { n: n as usize },
-            None => return Err(WireError::new("head", "missing")),
+            None => return Err(FieldError::new("head", "missing")),
         };
         let params = unpack_f32("policy.params", &pm.params)?;
         let policy = PolicyNet::new(shape_from_wire("policy", pm)?, head, params)
-            .map_err(|e| WireError::new("policy", e.to_string()))?;
-        let cm = m.critic.as_ref().ok_or_else(|| WireError::new("critic", "missing"))?;
+            .map_err(|e| FieldError::new("policy", e.to_string()))?;
+        let cm = m.critic.as_ref().ok_or_else(|| FieldError::new("critic", "missing"))?;
         let critic = Mlp::new(shape_from_wire("critic", cm)?, unpack_f32("critic.params", &cm.params)?)
-            .map_err(|e| WireError::new("critic", e.to_string()))?;
+            .map_err(|e| FieldError::new("critic", e.to_string()))?;
         let dim = policy.shape.input();
         if critic.shape.input() != dim || critic.shape.output() != 1 {
-            return Err(WireError::new("critic.sizes", format!("expected {dim} inputs and 1 output")));
+            return Err(FieldError::new("critic.sizes", format!("expected {dim} inputs and 1 output")));
         }
         let mean = unpack_f32("norm_mean", &m.norm_mean)?;
         let inv_std = unpack_f32("norm_inv_std", &m.norm_inv_std)?;
         for (field, v) in [("norm_mean", &mean), ("norm_inv_std", &inv_std)] {
             if v.len() != dim {
-                return Err(WireError::new(field, format!("expected {dim} values, got {}", v.len())));
+                return Err(FieldError::new(field, format!("expected {dim} values, got {}", v.len())));
             }
             finite(field, v)?;
         }
         // +inf is the identity normaliser's clip; NaN or a non-positive clip is not a normaliser.
         if m.norm_clip.is_nan() || m.norm_clip <= 0.0 {
-            return Err(WireError::new("norm_clip", format!("must be positive, got {}", m.norm_clip)));
+            return Err(FieldError::new("norm_clip", format!("must be positive, got {}", m.norm_clip)));
         }
         Ok(PolicyBundle {
             version: m.version,
@@ -123,7 +123,7 @@ pub fn resolve_slot(
     field: &str,
     slot: Option<&pb::PolicySlot>,
     cache: &mut dyn FnMut(&[u8]) -> Option<Arc<PolicyBundle>>,
-) -> Result<([u8; 32], Arc<PolicyBundle>), WireError> {
+) -> Result<([u8; 32], Arc<PolicyBundle>), FieldError> {
     match slot.and_then(|s| s.slot.as_ref()) {
         Some(pb::policy_slot::Slot::Bundle(b)) => {
             let bundle = PolicyBundle::try_from(b).map_err(|e| e.within(field))?;
@@ -131,12 +131,12 @@ pub fn resolve_slot(
         }
         Some(pb::policy_slot::Slot::CachedDigest(d)) => {
             let digest: [u8; 32] =
-                d[..].try_into().map_err(|_| WireError::new(format!("{field}.cached_digest"), "expected 32 bytes"))?;
+                d[..].try_into().map_err(|_| FieldError::new(format!("{field}.cached_digest"), "expected 32 bytes"))?;
             let bundle = cache(&digest)
-                .ok_or_else(|| WireError::new(format!("{field}.cached_digest"), "not in this actor's cache"))?;
+                .ok_or_else(|| FieldError::new(format!("{field}.cached_digest"), "not in this actor's cache"))?;
             Ok((digest, bundle))
         }
-        None => Err(WireError::new(field, "missing")),
+        None => Err(FieldError::new(field, "missing")),
     }
 }
 
@@ -188,10 +188,10 @@ pub fn task_from_wire(
     m: &pb::RolloutTask,
     cache: &mut dyn FnMut(&[u8]) -> Option<Arc<PolicyBundle>>,
     decoded: &mut dyn FnMut([u8; 32], &Arc<PolicyBundle>),
-) -> Result<RolloutTask, WireError> {
-    let env = EnvConfig::try_from(m.env.as_ref().ok_or_else(|| WireError::new("env", "missing"))?)
+) -> Result<RolloutTask, FieldError> {
+    let env = EnvConfig::try_from(m.env.as_ref().ok_or_else(|| FieldError::new("env", "missing"))?)
         .map_err(|e| e.within("env"))?;
-    let mut resolve = |field: &str, slot: Option<&pb::PolicySlot>| -> Result<Arc<PolicyBundle>, WireError> {
+    let mut resolve = |field: &str, slot: Option<&pb::PolicySlot>| -> Result<Arc<PolicyBundle>, FieldError> {
         let (digest, bundle) = resolve_slot(field, slot, cache)?;
         if matches!(slot.and_then(|s| s.slot.as_ref()), Some(pb::policy_slot::Slot::Bundle(_))) {
             decoded(digest, &bundle);
@@ -202,7 +202,7 @@ pub fn task_from_wire(
     let kind = match m.kind.as_ref() {
         Some(pb::rollout_task::Kind::Skill(s)) => {
             let direction = SkillDirection::from_name(&s.direction).ok_or_else(|| {
-                WireError::new("skill.direction", format!("expected +x, -x, +y or -y, got {:?}", s.direction))
+                FieldError::new("skill.direction", format!("expected +x, -x, +y or -y, got {:?}", s.direction))
             })?;
             let reward = SkillRewardOptions {
                 ctrl_cost_weight: s.ctrl_cost_weight,
@@ -215,11 +215,11 @@ pub fn task_from_wire(
                 ("skill.survive_bonus", reward.survive_bonus),
             ] {
                 if !v.is_finite() {
-                    return Err(WireError::new(f, "not finite"));
+                    return Err(FieldError::new(f, "not finite"));
                 }
             }
             if !matches!(policy.policy.head, Head::Gaussian { .. }) {
-                return Err(WireError::new("policy.head", "a skill task needs a Gaussian policy"));
+                return Err(FieldError::new("policy.head", "a skill task needs a Gaussian policy"));
             }
             TaskKind::Skill { direction, reward }
         }
@@ -227,20 +227,20 @@ pub fn task_from_wire(
             let maze = match mz.maze {
                 1 => MazeId::Maze1,
                 2 => MazeId::Maze2,
-                n => return Err(WireError::new("maze.maze", format!("expected 1 or 2, got {n}"))),
+                n => return Err(FieldError::new("maze.maze", format!("expected 1 or 2, got {n}"))),
             };
             if mz.skill_horizon == 0 {
-                return Err(WireError::new("maze.skill_horizon", "must be positive"));
+                return Err(FieldError::new("maze.skill_horizon", "must be positive"));
             }
             if mz.skills.len() != 4 {
-                return Err(WireError::new("maze.skills", format!("expected 4 skills, got {}", mz.skills.len())));
+                return Err(FieldError::new("maze.skills", format!("expected 4 skills, got {}", mz.skills.len())));
             }
             let mut skills = Vec::with_capacity(4);
             for (i, s) in mz.skills.iter().enumerate() {
                 skills.push(resolve(&format!("maze.skills[{i}]"), Some(s))?);
             }
             if !matches!(policy.policy.head, Head::Categorical { n: 4 }) {
-                return Err(WireError::new("policy.head", "a maze task needs a categorical master over 4 skills"));
+                return Err(FieldError::new("policy.head", "a maze task needs a categorical master over 4 skills"));
             }
             let skills: [Arc<PolicyBundle>; 4] = skills.try_into().expect("exactly 4 skills were checked above");
             TaskKind::Maze {
@@ -250,16 +250,16 @@ pub fn task_from_wire(
                 deterministic_skills: mz.deterministic_skills,
             }
         }
-        None => return Err(WireError::new("kind", "missing")),
+        None => return Err(FieldError::new("kind", "missing")),
     };
     let length = match m.length {
         Some(pb::rollout_task::Length::Episodes(n)) if n > 0 => RolloutLength::Episodes(n),
         Some(pb::rollout_task::Length::Steps(n)) if n > 0 => RolloutLength::Steps(n),
-        Some(_) => return Err(WireError::new("length", "must be positive")),
-        None => return Err(WireError::new("length", "missing")),
+        Some(_) => return Err(FieldError::new("length", "must be positive")),
+        None => return Err(FieldError::new("length", "missing")),
     };
     if m.max_episode_steps == 0 {
-        return Err(WireError::new("max_episode_steps", "must be positive"));
+        return Err(FieldError::new("max_episode_steps", "must be positive"));
     }
     Ok(RolloutTask {
         task_id: m.task_id,
@@ -413,16 +413,16 @@ pub fn trajectory_to_chunks(t: &Trajectory, h: ChunkHeader, max_chunk_bytes: usi
 
 /// Checks one chunk on its own: every array has the length its step count implies, and the
 /// values are finite. Returns the unpacked arrays.
-pub fn chunk_arrays(c: &pb::TrajectoryChunk) -> Result<ChunkArrays, WireError> {
+pub fn chunk_arrays(c: &pb::TrajectoryChunk) -> Result<ChunkArrays, FieldError> {
     let n = c.steps as usize;
     let (od, ad) = (c.obs_dim as usize, c.act_dim as usize);
     if od == 0 || od > 4096 || ad == 0 || ad > 4096 {
-        return Err(WireError::new("obs_dim", format!("bad dims {od} x {ad}")));
+        return Err(FieldError::new("obs_dim", format!("bad dims {od} x {ad}")));
     }
-    let take = |field: &str, b: &[u8], per_step: usize| -> Result<Vec<f32>, WireError> {
+    let take = |field: &str, b: &[u8], per_step: usize| -> Result<Vec<f32>, FieldError> {
         let v = unpack_f32(field, b)?;
         if v.len() != n * per_step {
-            return Err(WireError::new(
+            return Err(FieldError::new(
                 field,
                 format!("expected {} values for {n} steps, got {}", n * per_step, v.len()),
             ));
@@ -439,10 +439,10 @@ pub fn chunk_arrays(c: &pb::TrajectoryChunk) -> Result<ChunkArrays, WireError> {
         dones: c.dones.to_vec(),
     };
     if arrays.dones.len() != n {
-        return Err(WireError::new("dones", format!("expected {n} bytes, got {}", arrays.dones.len())));
+        return Err(FieldError::new("dones", format!("expected {n} bytes, got {}", arrays.dones.len())));
     }
     if arrays.dones.iter().any(|&d| d > 1) {
-        return Err(WireError::new("dones", "values must be 0 or 1"));
+        return Err(FieldError::new("dones", "values must be 0 or 1"));
     }
     Ok(arrays)
 }
@@ -459,14 +459,14 @@ pub struct ChunkArrays {
 }
 
 /// Episode summaries from the wire.
-pub fn episodes_from_wire(v: &[pb::EpisodeSummary]) -> Result<Vec<EpisodeSummary>, WireError> {
+pub fn episodes_from_wire(v: &[pb::EpisodeSummary]) -> Result<Vec<EpisodeSummary>, FieldError> {
     v.iter()
         .enumerate()
         .map(|(i, e)| {
             let end = u8::try_from(e.end)
                 .ok()
                 .and_then(EpisodeEnd::from_code)
-                .ok_or_else(|| WireError::new(format!("episodes[{i}].end"), format!("unknown code {}", e.end)))?;
+                .ok_or_else(|| FieldError::new(format!("episodes[{i}].end"), format!("unknown code {}", e.end)))?;
             Ok(EpisodeSummary {
                 start: e.start,
                 len: e.len,

@@ -9,6 +9,10 @@ use tonic::transport::Channel;
 
 use super::{Attachment, ChunkReceiver, ChunkSender, ChunkSink, TransportError};
 
+/// HTTP/2 flow-control window of both ends: the 64 KiB default caps a 1 MiB chunk stream at
+/// a fraction of the loopback bandwidth (one round trip per window).
+pub const WINDOW: u32 = 8 << 20;
+
 /// Metadata key carrying the job's shared token.
 pub const TOKEN_KEY: &str = "x-metahrl-token";
 

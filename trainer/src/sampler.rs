@@ -51,7 +51,7 @@ impl Sampler for LocalSampler {
 /// gateway and pull the tasks. Task ids keep growing across calls, so an actor's late answer
 /// to an earlier batch can never be mistaken for one of the current batch.
 pub struct PoolSampler {
-    pool: metahrl_actor::pool::Pool,
+    pool: crate::pool::Pool,
     runtime: tokio::runtime::Handle,
     next_task: u64,
     /// Set when the process shuts down: a batch waiting for actors gives up instead of
@@ -61,7 +61,7 @@ pub struct PoolSampler {
 
 impl PoolSampler {
     /// `runtime` drives the pool; `sample` blocks on it, so call it from a blocking thread.
-    pub fn new(pool: metahrl_actor::pool::Pool, runtime: tokio::runtime::Handle) -> Self {
+    pub fn new(pool: crate::pool::Pool, runtime: tokio::runtime::Handle) -> Self {
         PoolSampler { pool, runtime, next_task: 0, shutdown: None }
     }
 
@@ -94,9 +94,9 @@ impl Sampler for PoolSampler {
 }
 
 impl crate::ant_trainer::AntSampler for PoolSampler {
-    fn pool_stats(&self) -> Option<crate::trainer::PoolStats> {
+    fn pool_stats(&self) -> Option<metahrl_job::PoolStats> {
         let c = self.pool.counters();
-        Some(crate::trainer::PoolStats {
+        Some(metahrl_job::PoolStats {
             queue_depth: 0,
             actors_alive: self.pool.actors().len() as u64,
             tasks_reissued: c.tasks_reissued,

@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use metahrl_actor::bench_transport::skill_tasks;
-use metahrl_actor::pool::{Pool, PoolConfig, PoolError};
+use metahrl_trainer::pool::{Pool, PoolConfig, PoolError};
 use metahrl_actor::transport::TransportKind;
 use metahrl_actor::transport::grpc::request;
 use metahrl_actor::worker::{self, ActorConfig, ActorError, RolloutFn};

@@ -4,7 +4,7 @@
 use std::fmt::Write as _;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use crate::trainer::PoolStats;
+use metahrl_job::PoolStats;
 
 #[derive(Debug, Default)]
 pub struct Telemetry {

@@ -24,24 +24,22 @@ use metahrl_proto::rollout as wire;
 use prost::Message;
 use serde::{Deserialize, Serialize};
 use tokio::sync::Notify;
+use metahrl_serve::{Auth, AuthError};
 use tonic::{Request, Response, Status};
 
-use crate::transport::grpc::TOKEN_KEY;
-use crate::transport::shm::{self, ShmOptions};
-use crate::transport::{self, Attachment, ChunkSink, TransportKind};
+use metahrl_actor::transport::grpc::{TOKEN_KEY, WINDOW};
+use metahrl_actor::transport::shm::{self, ShmOptions};
+use metahrl_actor::transport::{self, Attachment, ChunkSink, TransportKind};
 
-/// HTTP/2 flow-control window of both ends: the 64 KiB default caps a 1 MiB chunk stream at
-/// a fraction of the loopback bandwidth (one round trip per window).
-pub const WINDOW: u32 = 8 << 20;
 
 /// How the pool treats actors. Every default is the spec's or a safe choice; all are config.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PoolConfig {
-    /// Shared token actors must present; required unless `auth_disabled`.
+    /// Shared token actors must present; required unless `no_auth`.
     pub token: Option<String>,
     /// Accept actors without a token. Only for closed test setups; never the default.
-    pub auth_disabled: bool,
+    pub no_auth: bool,
     pub heartbeat_interval_ms: u32,
     /// An actor silent this long is declared dead and its tasks are re-issued.
     pub heartbeat_timeout_ms: u64,
@@ -58,7 +56,7 @@ impl Default for PoolConfig {
     fn default() -> Self {
         PoolConfig {
             token: None,
-            auth_disabled: false,
+            no_auth: false,
             heartbeat_interval_ms: 500,
             heartbeat_timeout_ms: 3000,
             task_deadline_ms: 300_000,
@@ -70,15 +68,15 @@ impl Default for PoolConfig {
 }
 
 impl PoolConfig {
+    /// The token rule of every server (`metahrl_serve::auth`).
+    pub fn auth(&self) -> Result<Auth, AuthError> {
+        Auth::new(self.token.as_deref(), self.no_auth)
+    }
+
     pub fn validate(&self) -> Result<(), PoolError> {
         let bad = |field, reason: &str| Err(PoolError::Config { field, reason: reason.to_string() });
-        match (&self.token, self.auth_disabled) {
-            (None, false) => return bad("token", "required (set auth_disabled to run without one)"),
-            (Some(t), false) if t.is_empty() => return bad("token", "must not be empty"),
-            (Some(t), _) if t.parse::<tonic::metadata::MetadataValue<_>>().is_err() => {
-                return bad("token", "must be printable ASCII");
-            }
-            _ => {}
+        if let Err(e) = self.auth() {
+            return bad("token", &e.to_string());
         }
         if self.heartbeat_interval_ms == 0 {
             return bad("heartbeat_interval_ms", "must be positive");
@@ -195,6 +193,8 @@ struct State {
 
 struct Shared {
     config: PoolConfig,
+    /// The config's token rule, resolved once.
+    auth: Auth,
     /// Unique per pool, so concurrent pools on one host never share iceoryx2 services.
     shm_prefix: String,
     state: Mutex<State>,
@@ -231,11 +231,13 @@ fn dims(t: &RolloutTask) -> (usize, usize) {
 impl Pool {
     pub fn new(config: PoolConfig) -> Result<Self, PoolError> {
         config.validate()?;
+        let auth = config.auth().map_err(|e| PoolError::Config { field: "token", reason: e.to_string() })?;
         let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
         let shm_prefix = format!("p{}-{}", std::process::id(), nanos);
         Ok(Pool {
             shared: Arc::new(Shared {
                 config,
+                auth,
                 shm_prefix,
                 state: Mutex::new(State { next_actor: 1, next_attempt: 1, ..Default::default() }),
                 task_ready: Notify::new(),
@@ -552,14 +554,7 @@ impl Shared {
     }
 
     fn check_token<T>(&self, req: &Request<T>) -> Result<(), Status> {
-        if self.config.auth_disabled {
-            return Ok(());
-        }
-        let expected = self.config.token.as_deref().unwrap_or_default().as_bytes();
-        let got = req.metadata().get(TOKEN_KEY).map(|v| v.as_bytes()).unwrap_or_default();
-        // Compare without an early exit, so timing does not reveal a matching prefix.
-        let same = got.len() == expected.len() && got.iter().zip(expected).fold(0u8, |acc, (a, b)| acc | (a ^ b)) == 0;
-        if same {
+        if self.auth.accepts(req.metadata().get(TOKEN_KEY).map(|v| v.as_bytes())) {
             Ok(())
         } else {
             self.lock().counters.auth_refused += 1;
@@ -734,7 +729,7 @@ mod tests {
     fn config_needs_a_token_unless_disabled() {
         let err = PoolConfig::default().validate().unwrap_err();
         assert!(matches!(err, PoolError::Config { field: "token", .. }), "{err}");
-        PoolConfig { auth_disabled: true, ..Default::default() }.validate().unwrap();
+        PoolConfig { no_auth: true, ..Default::default() }.validate().unwrap();
         PoolConfig { token: Some("s3cret".into()), ..Default::default() }.validate().unwrap();
         let err = PoolConfig { token: Some(String::new()), ..Default::default() }.validate().unwrap_err();
         assert!(matches!(err, PoolError::Config { field: "token", .. }));

@@ -10,14 +10,15 @@
 //! it again later, with [`Context::load_checkpoint`] returning the last checkpoint saved; the
 //! unit's final outputs must equal those of an uninterrupted run.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use metahrl_core::config::{Preset, TrainingDistribution};
 use metahrl_core::task::SkillRewardOptions;
 use metahrl_core::{EnvConfig, SkillDirection};
 use metahrl_learner::Hyperparameters;
-use metahrl_proto::job::{Budget, Init, Variant};
 use serde::{Deserialize, Serialize};
+
+use crate::{Budget, Init, Variant};
 
 /// Why a unit did not finish.
 #[derive(Debug, thiserror::Error)]
@@ -167,7 +168,7 @@ pub trait Trainer: Send + Sync + 'static {
     fn evaluate_master(&self, job: &EvaluateMaster, ctx: &mut dyn Context) -> Result<EvaluationOutcome, TrainError>;
 }
 
-/// One unit's work as a value, for a trainer in another process (see [`crate::remote`]).
+/// One unit's work as a value, for a trainer in another process (the learner service).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum UnitRequest {
     TrainSkill(SkillTraining),
@@ -232,3 +233,32 @@ impl UnitRequest {
         })
     }
 }
+
+/// File-name form of a skill (`+x` -> `px`).
+pub fn skill_file(s: SkillDirection) -> String {
+    s.name().replace('+', "p").replace('-', "m")
+}
+
+/// A trained hierarchy's directory (`policies/master/<setting>__<init>/`): the master and the
+/// four skills it chooses among, each fine-tuned on the setting.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MasterFiles {
+    pub dir: PathBuf,
+    pub master: PathBuf,
+}
+
+impl MasterFiles {
+    pub fn of(dir: &Path) -> Self {
+        MasterFiles { dir: dir.to_path_buf(), master: dir.join("master.safetensors") }
+    }
+
+    pub fn skill(&self, skill: SkillDirection) -> PathBuf {
+        self.dir.join(format!("skill_{}.safetensors", skill_file(skill)))
+    }
+
+    /// The skills in the order of the master's actions.
+    pub fn skills(&self) -> [PathBuf; 4] {
+        SkillDirection::ALL.map(|s| self.skill(s))
+    }
+}
+

@@ -1,5 +1,5 @@
-//! The learner as a service (`metahrl.v1.Learner`), and the coordinator's [`RemoteTrainer`]
-//! that drives it.
+//! The learner as a service (`metahrl.v1.Learner`); the coordinator drives it through its
+//! `RemoteTrainer` (`metahrl_coordinator::learner_client`).
 //!
 //! The coordinator keeps every piece of state that matters; the learner keeps none. For each
 //! unit the coordinator sends the unit's request, the files it reads and its last checkpoint;
@@ -16,7 +16,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use metahrl_proto::pb;
 use metahrl_proto::pb::learner_server::{Learner, LearnerServer};
@@ -26,40 +26,10 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
 use tracing::{info, warn};
 
-use crate::auth::{Auth, Interceptor};
-use crate::telemetry::Telemetry;
-use crate::trainer::{Context, PoolStats, Progress, TrainError, Trainer, UnitOutcome, UnitRequest};
-
-/// Policies are ~100 KB and checkpoints ~1 MB; this leaves room for much larger networks.
-pub const MAX_MESSAGE_BYTES: usize = 256 << 20;
-
-fn to_wire_progress(p: &Progress) -> pb::UnitProgress {
-    pb::UnitProgress {
-        iteration: p.iteration,
-        env_steps: p.env_steps,
-        metrics: p.metrics.iter().map(|(name, value)| pb::Metric { name: name.clone(), value: *value }).collect(),
-        pool: p.pool.map(|s| pb::PoolStats {
-            queue_depth: s.queue_depth,
-            actors_alive: s.actors_alive,
-            tasks_reissued: s.tasks_reissued,
-            policy_version_lag: s.policy_version_lag,
-        }),
-    }
-}
-
-fn from_wire_progress(p: pb::UnitProgress) -> Progress {
-    Progress {
-        iteration: p.iteration,
-        env_steps: p.env_steps,
-        metrics: p.metrics.into_iter().map(|m| (m.name, m.value)).collect(),
-        pool: p.pool.map(|s| PoolStats {
-            queue_depth: s.queue_depth,
-            actors_alive: s.actors_alive,
-            tasks_reissued: s.tasks_reissued,
-            policy_version_lag: s.policy_version_lag,
-        }),
-    }
-}
+use metahrl_job::{Context, Progress, TrainError, Trainer, UnitRequest};
+use metahrl_proto::unit::MAX_MESSAGE_BYTES;
+use metahrl_serve::auth::{Auth, Interceptor};
+use metahrl_serve::Telemetry;
 
 type EventResult = Result<pb::UnitEvent, Status>;
 
@@ -103,7 +73,7 @@ impl Context for StreamContext {
             now_reissued = pool.tasks_reissued;
         }
         self.last = (now, progress.env_steps, now_reissued);
-        self.send(pb::unit_event::Event::Progress(to_wire_progress(&progress)))
+        self.send(pb::unit_event::Event::Progress(pb::UnitProgress::from(&progress)))
     }
 
     fn stop_requested(&self) -> bool {
@@ -224,7 +194,7 @@ impl Learner for LearnerService {
 }
 
 /// Serves `metahrl.v1.Learner` on `listener` until `shutdown` resolves.
-pub async fn serve_learner(
+pub async fn serve(
     service: LearnerService,
     auth: Auth,
     listener: TcpListener,
@@ -242,178 +212,4 @@ pub async fn serve_learner(
         .add_service(tonic::service::interceptor::InterceptedService::new(svc, Interceptor::new(auth)))
         .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), shutdown)
         .await
-}
-
-/// Why one attempt at a unit ended without an outcome.
-enum Attempt {
-    /// The unit itself failed, or the request is bad: retrying would fail the same way.
-    Fatal(TrainError),
-    /// The learner went away; retry from the newest checkpoint.
-    Retry(String),
-}
-
-/// A [`Trainer`] in another process: the coordinator's side of `metahrl.v1.Learner`.
-pub struct RemoteTrainer {
-    endpoint: String,
-    token: Option<String>,
-    runtime: tokio::runtime::Handle,
-    /// Pause between attempts when the learner is unreachable.
-    pub retry_delay: Duration,
-}
-
-impl RemoteTrainer {
-    /// `runtime` runs the gRPC client; units run on blocking threads, which wait on it.
-    pub fn new(endpoint: String, token: Option<String>, runtime: tokio::runtime::Handle) -> Self {
-        RemoteTrainer { endpoint, token, runtime, retry_delay: Duration::from_secs(1) }
-    }
-
-    fn run(&self, unit: UnitRequest, ctx: &mut dyn Context) -> Result<UnitOutcome, TrainError> {
-        let mut inputs = Vec::new();
-        for path in unit.inputs() {
-            let data = std::fs::read(path).map_err(|e| TrainError::Failed(format!("input {}: {e}", path.display())))?;
-            inputs.push(pb::UnitFile { name: path.display().to_string(), data: data.into() });
-        }
-        let outputs: HashMap<String, PathBuf> =
-            unit.outputs().into_iter().map(|p| (p.display().to_string(), p.clone())).collect();
-        let json = serde_json::to_string(&unit).map_err(|e| TrainError::Failed(format!("encoding the unit: {e}")))?;
-        let mut attempts = 0u32;
-        loop {
-            if ctx.stop_requested() {
-                return Err(TrainError::Stopped);
-            }
-            let checkpoint =
-                ctx.load_checkpoint()?.map(|(iteration, state)| pb::UnitCheckpoint { iteration, state: state.into() });
-            let request = pb::RunUnitRequest {
-                job_id: String::new(),
-                unit: unit_name(&unit),
-                request_json: json.clone(),
-                inputs: inputs.clone(),
-                checkpoint,
-            };
-            match self.runtime.block_on(self.attempt(request, &outputs, ctx)) {
-                Ok(outcome) => return Ok(outcome),
-                Err(Attempt::Fatal(e)) => return Err(e),
-                Err(Attempt::Retry(reason)) => {
-                    attempts += 1;
-                    warn!(endpoint = %self.endpoint, attempts, %reason, "learner unavailable; retrying the unit from its last checkpoint");
-                    // Sleep in short slices so a cancel or shutdown is seen promptly.
-                    let slices = (self.retry_delay.as_millis() / 50).max(1);
-                    for _ in 0..slices {
-                        if ctx.stop_requested() {
-                            return Err(TrainError::Stopped);
-                        }
-                        std::thread::sleep(self.retry_delay / slices as u32);
-                    }
-                }
-            }
-        }
-    }
-
-    async fn attempt(
-        &self,
-        request: pb::RunUnitRequest,
-        outputs: &HashMap<String, PathBuf>,
-        ctx: &mut dyn Context,
-    ) -> Result<UnitOutcome, Attempt> {
-        let channel = tonic::transport::Endpoint::from_shared(self.endpoint.clone())
-            .map_err(|e| Attempt::Fatal(TrainError::Failed(format!("learner endpoint {}: {e}", self.endpoint))))?
-            .connect_timeout(Duration::from_secs(5))
-            .connect()
-            .await
-            .map_err(|e| Attempt::Retry(format!("connecting: {e}")))?;
-        let mut client = pb::learner_client::LearnerClient::new(channel)
-            .max_decoding_message_size(MAX_MESSAGE_BYTES)
-            .max_encoding_message_size(MAX_MESSAGE_BYTES);
-        let mut req = Request::new(request);
-        if let Some(t) = &self.token {
-            let value = format!("Bearer {t}")
-                .parse()
-                .map_err(|_| Attempt::Fatal(TrainError::Failed("the learner token is not valid header text".into())))?;
-            req.metadata_mut().insert("authorization", value);
-        }
-        let status = |s: Status| match s.code() {
-            tonic::Code::Aborted | tonic::Code::InvalidArgument | tonic::Code::Unauthenticated => {
-                Attempt::Fatal(TrainError::Failed(format!("learner: {}", s.message())))
-            }
-            _ => Attempt::Retry(format!("{}: {}", s.code(), s.message())),
-        };
-        let mut stream = client.run_unit(req).await.map_err(status)?.into_inner();
-        let fatal = |e: TrainError| match e {
-            TrainError::Stopped => Attempt::Fatal(TrainError::Stopped),
-            e => Attempt::Fatal(e),
-        };
-        loop {
-            // Dropping `stream` on an early return closes it, which stops the unit remotely.
-            let Some(ev) = stream.message().await.map_err(status)? else {
-                return Err(Attempt::Retry("the stream ended without an outcome".into()));
-            };
-            match ev.event {
-                Some(pb::unit_event::Event::Progress(p)) => ctx.report(from_wire_progress(p)).map_err(fatal)?,
-                Some(pb::unit_event::Event::Checkpoint(c)) => {
-                    ctx.save_checkpoint(c.iteration, &c.state).map_err(fatal)?
-                }
-                Some(pb::unit_event::Event::Output(f)) => {
-                    let path = outputs.get(&f.name).ok_or_else(|| {
-                        Attempt::Fatal(TrainError::Failed(format!("learner sent an unexpected output {}", f.name)))
-                    })?;
-                    write_atomic(path, &f.data).map_err(|e| Attempt::Fatal(e.into()))?;
-                }
-                Some(pb::unit_event::Event::OutcomeJson(json)) => {
-                    return serde_json::from_str(&json)
-                        .map_err(|e| Attempt::Fatal(TrainError::Failed(format!("learner outcome: {e}"))));
-                }
-                None => return Err(Attempt::Fatal(TrainError::Failed("learner sent an empty event".into()))),
-            }
-        }
-    }
-}
-
-fn unit_name(unit: &UnitRequest) -> String {
-    match unit {
-        UnitRequest::TrainSkill(j) => format!("train_skill/{}", j.skill.name()),
-        UnitRequest::MetaTest(j) => format!("meta_test/{}/{}", j.preset.name(), j.skill.name()),
-        UnitRequest::Master(j) => format!("master/{}", j.setting.name()),
-        UnitRequest::Evaluate(j) => format!("evaluate/{}", j.setting.name()),
-    }
-}
-
-fn write_atomic(path: &Path, data: &[u8]) -> std::io::Result<()> {
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir)?;
-    }
-    let tmp = path.with_extension("part");
-    std::fs::write(&tmp, data)?;
-    std::fs::rename(&tmp, path)
-}
-
-impl Trainer for RemoteTrainer {
-    fn train_skill(&self, job: &crate::trainer::SkillTraining, ctx: &mut dyn Context) -> Result<(), TrainError> {
-        self.run(UnitRequest::TrainSkill(job.clone()), ctx).map(|_| ())
-    }
-
-    fn meta_test(
-        &self,
-        job: &crate::trainer::MetaTest,
-        ctx: &mut dyn Context,
-    ) -> Result<crate::trainer::MetaTestOutcome, TrainError> {
-        match self.run(UnitRequest::MetaTest(job.clone()), ctx)? {
-            UnitOutcome::MetaTest(o) => Ok(o),
-            other => Err(TrainError::Failed(format!("learner returned {other:?} for a meta-test"))),
-        }
-    }
-
-    fn train_master(&self, job: &crate::trainer::MasterTraining, ctx: &mut dyn Context) -> Result<(), TrainError> {
-        self.run(UnitRequest::Master(job.clone()), ctx).map(|_| ())
-    }
-
-    fn evaluate_master(
-        &self,
-        job: &crate::trainer::EvaluateMaster,
-        ctx: &mut dyn Context,
-    ) -> Result<crate::trainer::EvaluationOutcome, TrainError> {
-        match self.run(UnitRequest::Evaluate(job.clone()), ctx)? {
-            UnitOutcome::Evaluate(o) => Ok(o),
-            other => Err(TrainError::Failed(format!("learner returned {other:?} for an evaluation"))),
-        }
-    }
 }

@@ -1,0 +1,18 @@
+//! `metahrl-serve`: what the coordinator, the learner service and the actor gateway share as
+//! servers, so each rule exists once.
+//!
+//! - [`auth`]: the one token rule: a token or an explicit `no_auth`, compared in constant
+//!   time; the Bearer interceptor of the gRPC APIs and the shared-token check of the actor
+//!   gateway use it.
+//! - [`listen`]: listener hardening (bounded connections, a handshake deadline, keepalive,
+//!   accept errors that back off) and `InvalidArgument` for undecodable requests.
+//! - [`health`]: the client side of `grpc.health.v1` (`metahrl health`).
+//! - [`telemetry`]: the counters behind the Prometheus `/metrics` endpoint, and the endpoint.
+
+pub mod auth;
+pub mod health;
+pub mod listen;
+pub mod telemetry;
+
+pub use auth::{Auth, AuthError};
+pub use telemetry::{Telemetry, serve_metrics};

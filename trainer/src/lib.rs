@@ -1,0 +1,117 @@
+//! `metahrl-trainer`: the learner service, the process `metahrl learner` runs (and the trainer
+//! `metahrl run` embeds). It runs a job's units, one at a time, with the learner crate's
+//! algorithms, sampling Ant rollouts on worker threads or through the actor pool.
+//!
+//! - [`AntTrainer`] (`ant_trainer.rs`): the [`metahrl_job::Trainer`] of the MuJoCo Ant; its
+//!   units read top to bottom in one file each:
+//!   - `skills.rs`: Algorithm 1 (MAML) and the pre-trained baseline;
+//!   - `meta_test.rs`: Table 1 and Figure 2's fine-tuning and evaluation;
+//!   - `master.rs`: Algorithm 2 (fine-tune and freeze the skills, PPO on the master) and the
+//!     Table 2 evaluation.
+//! - [`sampler`]: the learner's `Sampler` over Ant rollouts: [`LocalSampler`] (threads in this
+//!   process) and [`PoolSampler`] (the actor pool).
+//! - [`pool`]: the actor gateway (`metahrl.v1.ActorGateway`): registration, task issue and
+//!   re-issue, chunk assembly over gRPC or shared memory.
+//! - [`policy_file`]: trained policies as safetensors files.
+//! - [`service`]: `metahrl.v1.Learner`, the gRPC face a coordinator drives; [`run`] serves it
+//!   (with the actor gateway and `/metrics`) until a shutdown future resolves.
+//! - [`meta_test_once`]: `metahrl meta-test`, one meta-test of a policy file for a person.
+
+mod ant_trainer;
+mod master;
+mod meta_test;
+pub mod policy_file;
+pub mod pool;
+pub mod sampler;
+pub mod service;
+mod skills;
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+pub use ant_trainer::{AntSampler, AntTrainer};
+pub use meta_test::meta_test_once;
+use metahrl_serve::Auth;
+pub use pool::{Pool, PoolConfig};
+pub use sampler::{AntEnv, LocalSampler, PoolSampler};
+pub use service::LearnerService;
+use tokio::net::TcpListener;
+use tracing::{error, info};
+
+/// How a learner process samples.
+#[derive(Debug)]
+pub enum Sampling {
+    /// Rollouts on this many threads in this process; no actor gateway.
+    Local { threads: usize },
+    /// Through actors attached to the gateway on `listener`.
+    Actors { pool: PoolConfig, listener: TcpListener },
+}
+
+/// What `metahrl learner` runs with.
+pub struct LearnerConfig {
+    /// Who may drive units (the coordinator's token).
+    pub auth: Auth,
+    /// Unit scratch files: inputs, outputs, the trainer's checkpoint staging.
+    pub scratch: PathBuf,
+    pub sampling: Sampling,
+    /// The Prometheus `/metrics` endpoint, if any.
+    pub metrics: Option<TcpListener>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum LearnerError {
+    #[error("actor gateway: {0}")]
+    Pool(#[from] pool::PoolError),
+    #[error("gRPC server: {0}")]
+    Transport(#[from] tonic::transport::Error),
+}
+
+/// Serves `metahrl.v1.Learner` on `listener` (and the actor gateway and `/metrics` when
+/// configured) until `shutdown` resolves. A unit running then stops at its next step and its
+/// stream ends `Unavailable`, so the coordinator runs it again from its last checkpoint.
+pub async fn run(
+    config: LearnerConfig,
+    listener: TcpListener,
+    shutdown: impl std::future::Future<Output = ()> + Send,
+) -> Result<(), LearnerError> {
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+        let _ = rx.wait_for(|s| *s).await;
+    };
+    let mut tasks = Vec::new();
+    let trainer: Arc<dyn metahrl_job::Trainer> = match config.sampling {
+        Sampling::Local { threads } => AntTrainer::new(LocalSampler::new(threads.max(1)), config.scratch.clone()),
+        Sampling::Actors { pool, listener: actors } => {
+            let pool = Pool::new(pool)?;
+            info!(addr = %local_addr(&actors), "actor gateway listening");
+            let (p, rx) = (pool.clone(), stop_rx.clone());
+            tasks.push(tokio::spawn(async move {
+                if let Err(e) = p.serve(actors, stopped(rx)).await {
+                    error!(error = %e, "actor gateway stopped");
+                }
+            }));
+            let sampler = PoolSampler::new(pool, tokio::runtime::Handle::current()).with_shutdown(stop_rx.clone());
+            AntTrainer::new(sampler, config.scratch.clone())
+        }
+    };
+    let service = LearnerService::new(trainer, config.scratch, stop_rx.clone());
+    if let Some(l) = config.metrics {
+        let (t, rx) = (service.telemetry.clone(), stop_rx.clone());
+        tasks.push(tokio::spawn(metahrl_serve::serve_metrics(l, t, stopped(rx))));
+    }
+    let shutdown = async move {
+        shutdown.await;
+        info!("shutdown signal: stopping");
+        let _ = stop_tx.send(true);
+    };
+    service::serve(service, config.auth, listener, shutdown).await?;
+    for t in tasks {
+        let _ = t.await;
+    }
+    Ok(())
+}
+
+fn local_addr(l: &TcpListener) -> String {
+    l.local_addr().map_or_else(|_| "?".to_owned(), |a: SocketAddr| a.to_string())
+}

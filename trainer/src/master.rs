@@ -1,0 +1,155 @@
+//! Algorithm 2 and Table 2: the master over four frozen skills on Maze 1.
+//!
+//! - **Train** (`run_master_training`): the four skills are fine-tuned on the setting's
+//!   configuration by the meta-test rule and frozen; the master is PPO (f32, categorical over
+//!   the skills, its own critic) on Maze 1, choosing a skill every h = `skill_horizon` steps
+//!   (the hierarchical rollout is `metahrl_actor::env::maze`), updating every
+//!   `master_episodes_per_update` episodes. The fine-tuned skills are saved next to the master.
+//! - **Evaluate** (`run_master_evaluation`): `eval_episodes` maze episodes with the sampled
+//!   (not arg-max) master and skills, as trained; success means the goal cell was reached
+//!   within the time limit.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use metahrl_core::SkillDirection;
+use metahrl_core::layout::MASTER_OBS_DIM;
+use metahrl_core::policy::Head;
+use metahrl_core::rng::derive_seed;
+use metahrl_core::task::{MazeId, PolicyBundle, RolloutLength, TaskKind};
+use metahrl_core::trajectory::EpisodeEnd;
+use metahrl_job::{Budget, Context, EvaluateMaster, EvaluationOutcome, MasterTraining, TrainError};
+use metahrl_learner::sampler::{RolloutRequest, Sampler};
+use metahrl_learner::{Ppo, PpoConfig, meta_test};
+
+use crate::ant_trainer::{AntSampler, AntTrainer, Counting, checkpoint, every, file, learner, progress, resume, skill_kind};
+use crate::meta_test::meta_test_config;
+use crate::policy_file;
+use crate::sampler::AntEnv;
+
+impl<S: AntSampler> AntTrainer<S> {
+    pub(crate) fn run_master_training(&self, job: &MasterTraining, ctx: &mut dyn Context) -> Result<(), TrainError> {
+        let b = &job.budget;
+        let dir = self.scratch_dir();
+        let resumed = resume(ctx, &dir)?;
+        let mut sampler = self.sampler();
+        let mut counting = Counting { inner: &mut *sampler, env_steps: 0 };
+        // Fine-tuning is a pure function of the unit seed, so a resumed unit redoes it (a few
+        // thousand steps) rather than storing four more bundles in every checkpoint.
+        let skills = self.fine_tune_skills(job, &mut counting)?;
+        let fine_tune_steps = counting.env_steps;
+        let cfg = PpoConfig {
+            seed: derive_seed(job.seed, &[2]),
+            rollouts_per_update: b.master_episodes_per_update as usize,
+            rollout_length: RolloutLength::Episodes(1),
+            total_updates: u64::from(b.master_iterations),
+            ..job.hyper.master_ppo.clone()
+        };
+        let (mut ppo, mut env_steps) = match resumed {
+            Some(steps) => (Ppo::<f32>::load(&dir).map_err(learner)?, steps),
+            None => {
+                (Ppo::<f32>::new(cfg, MASTER_OBS_DIM, Head::Categorical { n: 4 }).map_err(learner)?, fine_tune_steps)
+            }
+        };
+        let env = maze_env(job.env, b, skills);
+        let envs = |_seed: u64| env.clone();
+        let iterations = u64::from(b.master_iterations);
+        while ppo.iteration < iterations {
+            counting.env_steps = 0;
+            let m = ppo.step(&mut counting, &envs).map_err(learner)?;
+            env_steps += counting.env_steps;
+            if ppo.iteration % every(b) == 0 || ppo.iteration == iterations {
+                checkpoint(ctx, &dir, ppo.iteration, env_steps, |d| ppo.save(d))?;
+            }
+            let mut metrics = m.named();
+            // The maze pays 1 on reaching the goal and nothing else: the mean return of the
+            // batch's episodes is their success rate.
+            if let Some(r) = m.episodic_return {
+                metrics.push(("charts/success_rate", r));
+            }
+            ctx.report(progress(ppo.iteration, env_steps, metrics, counting.inner.pool_stats()))?;
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+        policy_file::save(&job.master, &ppo.bundle()).map_err(file)
+    }
+
+    pub(crate) fn run_master_evaluation(
+        &self,
+        job: &EvaluateMaster,
+        ctx: &mut dyn Context,
+    ) -> Result<EvaluationOutcome, TrainError> {
+        let b = &job.budget;
+        let load = |p: &PathBuf| policy_file::load(p).map(Arc::new).map_err(file);
+        let skills: [Arc<PolicyBundle>; 4] =
+            [load(&job.skills[0])?, load(&job.skills[1])?, load(&job.skills[2])?, load(&job.skills[3])?];
+        let master = load(&job.master)?;
+        let env = maze_env(job.env, b, skills);
+        let episodes = b.eval_episodes;
+        let mut sampler = self.sampler();
+        let mut counting = Counting { inner: &mut *sampler, env_steps: 0 };
+        let mut success_steps = Vec::new();
+        // Chunks keep the progress bar moving and every core busy (one episode per request).
+        const CHUNK: u32 = 16;
+        let mut done = 0;
+        while done < episodes {
+            let n = CHUNK.min(episodes - done);
+            let requests: Vec<_> = (done..done + n)
+                .map(|i| RolloutRequest {
+                    env: env.clone(),
+                    policy: master.clone(),
+                    seed: derive_seed(job.seed, &[u64::from(i)]),
+                    length: RolloutLength::Episodes(1),
+                    deterministic: false,
+                })
+                .collect();
+            let trajs = counting.sample(&requests).map_err(|e| TrainError::Failed(e.to_string()))?;
+            for t in &trajs {
+                for e in &t.episodes {
+                    if e.end == EpisodeEnd::Goal {
+                        success_steps.push(u64::from(e.env_steps));
+                    }
+                }
+            }
+            done += n;
+            let rate = success_steps.len() as f64 / f64::from(done);
+            let pool = counting.inner.pool_stats();
+            ctx.report(progress(u64::from(done), counting.env_steps, vec![("eval/success_rate", rate)], pool))?;
+        }
+        Ok(EvaluationOutcome { episodes, success_steps })
+    }
+
+    /// Fine-tunes the four skills on `env` (the meta-test rule); returns them in skill order.
+    fn fine_tune_skills(
+        &self,
+        job: &MasterTraining,
+        sampler: &mut Counting<'_, S>,
+    ) -> Result<[Arc<PolicyBundle>; 4], TrainError> {
+        let b = &job.budget;
+        let mut out = Vec::with_capacity(4);
+        for skill in SkillDirection::ALL {
+            let init = policy_file::load(&job.skills[skill.index()]).map_err(file)?;
+            let env =
+                AntEnv { config: job.env, kind: skill_kind(skill, job.reward), max_episode_steps: b.episode_length };
+            // The evaluation episode meta-test ends with is not used here; one keeps it cheap.
+            let cfg = meta_test_config(&job.hyper.meta_test, b, derive_seed(job.seed, &[1, skill.index() as u64]), 1);
+            let report = meta_test(sampler, &env, &init, &cfg).map_err(learner)?;
+            policy_file::save(&job.fine_tuned[skill.index()], &report.policy).map_err(file)?;
+            out.push(Arc::new(report.policy));
+        }
+        Ok(out.try_into().expect("one bundle per skill, four skills"))
+    }
+}
+
+fn maze_env(env: metahrl_core::EnvConfig, b: &Budget, skills: [Arc<PolicyBundle>; 4]) -> AntEnv {
+    AntEnv {
+        config: env,
+        kind: TaskKind::Maze {
+            maze: MazeId::Maze1,
+            skill_horizon: b.skill_horizon,
+            skills,
+            deterministic_skills: false,
+        },
+        max_episode_steps: b.maze_episode_length,
+    }
+}
+
