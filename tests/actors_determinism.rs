@@ -6,9 +6,9 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use metahrl_actor::fixtures::{ActorProcs, skill_tasks, spawn_actors};
-use metahrl_actor::pool::{Pool, PoolConfig};
 use metahrl_actor::transport::TransportKind;
 use metahrl_core::{RolloutTask, Trajectory};
+use metahrl_trainer::pool::{Pool, PoolConfig};
 
 const TOKEN: &str = "determinism-test-token";
 

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use metahrl_actor::transport::TransportKind;
-use metahrl_coordinator::JobSpec;
+use metahrl_job::JobSpec;
 
 use crate::learn::{CurveRow, LearnSetup, paired_adaptation, targets, train_maml, train_ppo, write_curve};
 
@@ -187,7 +187,7 @@ fn bench_learn(a: &LearnBenchArgs, load_job: JobLoader) -> Result<()> {
             write_curve(&path, &r.curve).with_context(|| format!("writing {}", path.display()))?;
         }
         if let (Some(p), Some(b)) = (&a.policy_out, &r.policy) {
-            metahrl_coordinator::policy_file::save(&with_suffix(p, &format!("{tag}-ppo.safetensors")), b)?;
+            metahrl_trainer::policy_file::save(&with_suffix(p, &format!("{tag}-ppo.safetensors")), b)?;
         }
         per_skill.insert(
             s.name().into(),
@@ -223,7 +223,7 @@ fn bench_learn(a: &LearnBenchArgs, load_job: JobLoader) -> Result<()> {
         };
         let warm = match &a.maml_warm_start {
             Some(p) => Some(
-                metahrl_coordinator::policy_file::load(p)
+                metahrl_trainer::policy_file::load(p)
                     .with_context(|| format!("--maml-warm-start: loading {}", p.display()))?,
             ),
             None => None,
@@ -234,7 +234,7 @@ fn bench_learn(a: &LearnBenchArgs, load_job: JobLoader) -> Result<()> {
             write_curve(&path, &r.curve).with_context(|| format!("writing {}", path.display()))?;
         }
         if let (Some(p), Some(b)) = (&a.policy_out, &r.policy) {
-            metahrl_coordinator::policy_file::save(&with_suffix(p, "-maml.safetensors"), b)?;
+            metahrl_trainer::policy_file::save(&with_suffix(p, "-maml.safetensors"), b)?;
         }
         let mut report = serde_json::to_value(&r)?;
         report["warm_start"] = match &a.maml_warm_start {
@@ -298,7 +298,7 @@ fn bench_adapt(a: &AdaptBenchArgs, load_job: JobLoader) -> Result<()> {
     let skill = metahrl_core::SkillDirection::from_name(&a.skill)
         .ok_or_else(|| anyhow::anyhow!("--skill: expected +x, -x, +y or -y, got {:?}", a.skill))?;
     let init =
-        metahrl_coordinator::policy_file::load(&a.policy).with_context(|| format!("loading {}", a.policy.display()))?;
+        metahrl_trainer::policy_file::load(&a.policy).with_context(|| format!("loading {}", a.policy.display()))?;
     let b = &job.budget;
     let setup = LearnSetup {
         skill,
@@ -312,7 +312,7 @@ fn bench_adapt(a: &AdaptBenchArgs, load_job: JobLoader) -> Result<()> {
     let maml = &job.hyperparameters.maml;
     let (k, updates) = (a.k.unwrap_or(b.k), a.updates.unwrap_or(b.inner_steps as usize));
     let lrs = if a.lrs.is_empty() { vec![b.inner_lr] } else { a.lrs.clone() };
-    let mut sampler = metahrl_coordinator::ant::LocalSampler::new(setup.threads);
+    let mut sampler = metahrl_trainer::sampler::LocalSampler::new(setup.threads);
     let mut rows = Vec::new();
     for &lr in &lrs {
         // The inner step exactly as Algorithm 1 takes it, at this step size.

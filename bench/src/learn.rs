@@ -11,7 +11,6 @@
 use std::time::Instant;
 
 use metahrl_actor::eval::{SkillEval, evaluate_skill};
-use metahrl_coordinator::ant::{AntEnv, LocalSampler};
 use metahrl_core::config::TrainingDistribution;
 use metahrl_core::layout::{ACT_DIM, SKILL_OBS_DIM};
 use metahrl_core::policy::Head;
@@ -19,6 +18,7 @@ use metahrl_core::rng::{Rng, derive_seed};
 use metahrl_core::task::{PolicyBundle, SkillRewardOptions, TaskKind};
 use metahrl_core::{EnvConfig, SkillDirection};
 use metahrl_learner::{Maml, MamlConfig, Ppo, PpoConfig};
+use metahrl_trainer::sampler::{AntEnv, LocalSampler};
 use serde::Serialize;
 
 #[derive(Debug, thiserror::Error)]

@@ -14,9 +14,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use metahrl_actor::fixtures::spawn_actors;
-use metahrl_actor::pool::{Pool, PoolConfig};
 use metahrl_actor::transport::TransportKind;
-use metahrl_coordinator::ant::{AntEnv, LocalSampler, PoolSampler};
 use metahrl_core::config::TrainingDistribution;
 use metahrl_core::layout::{ACT_DIM, SKILL_OBS_DIM};
 use metahrl_core::policy::Head;
@@ -25,6 +23,8 @@ use metahrl_core::task::{RolloutLength, SkillRewardOptions, TaskKind};
 use metahrl_core::{SkillDirection, Trajectory};
 use metahrl_learner::sampler::{RolloutRequest, SampleError, Sampler};
 use metahrl_learner::{Ppo, PpoConfig};
+use metahrl_trainer::pool::{Pool, PoolConfig};
+use metahrl_trainer::sampler::{AntEnv, LocalSampler, PoolSampler};
 use serde::Serialize;
 
 #[derive(Debug, thiserror::Error)]

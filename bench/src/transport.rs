@@ -16,14 +16,15 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use metahrl_actor::fixtures::{skill_tasks, spawn_actors};
-use metahrl_actor::pool::{Pool, PoolConfig, WINDOW};
 use metahrl_actor::transport::grpc::GrpcSender;
+use metahrl_actor::transport::grpc::WINDOW;
 use metahrl_actor::transport::shm::{ShmOptions, ShmReceiver, ShmSender};
 use metahrl_actor::transport::{ChunkReceiver, ChunkSender, ChunkSink, TransportKind};
 use metahrl_core::layout::{ACT_DIM, SKILL_OBS_DIM};
 use metahrl_core::rng::Rng;
 use metahrl_proto::pb;
 use metahrl_proto::pb::actor_gateway_server::{ActorGateway, ActorGatewayServer};
+use metahrl_trainer::pool::{Pool, PoolConfig};
 use prost::Message;
 use serde::Serialize;
 use tonic::{Request, Response, Status};

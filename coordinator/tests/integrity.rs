@@ -143,8 +143,8 @@ async fn list_jobs_is_paged() {
     for i in 0..JOBS {
         // The largest job message: the longest name and description accepted.
         let mut spec = tiny_spec(i as u64);
-        spec.name = "n".repeat(metahrl_proto::job::MAX_NAME_LEN);
-        spec.description = "d".repeat(metahrl_proto::job::MAX_DESCRIPTION_LEN);
+        spec.name = "n".repeat(metahrl_job::MAX_NAME_LEN);
+        spec.description = "d".repeat(metahrl_job::MAX_DESCRIPTION_LEN);
         coordinator.submit(spec).unwrap();
     }
     let svc = CoordinatorService { inner: coordinator };

@@ -13,14 +13,14 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
-use metahrl_coordinator::trainer::{
-    Context, EvaluateMaster, EvaluationOutcome, MasterTraining, MetaTest, MetaTestOutcome, PoolStats, Progress,
-    SkillMethod, SkillTraining, TrainError, Trainer,
-};
 use metahrl_coordinator::{Budget, CoordinatorConfig, CoordinatorError, JobSpec, Stage, Variant};
 use metahrl_core::SkillDirection;
 use metahrl_core::config::{Preset, TrainingDistribution};
 use metahrl_core::rng::Rng;
+use metahrl_job::{
+    Context, EvaluateMaster, EvaluationOutcome, MasterTraining, MetaTest, MetaTestOutcome, PoolStats, Progress,
+    SkillMethod, SkillTraining, TrainError, Trainer,
+};
 use metahrl_proto::pb;
 use metahrl_proto::pb::coordinator_client::CoordinatorClient;
 use serde::{Deserialize, Serialize};

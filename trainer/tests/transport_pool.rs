@@ -6,7 +6,6 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use metahrl_actor::fixtures::skill_tasks;
-use metahrl_actor::pool::{Pool, PoolConfig, PoolError};
 use metahrl_actor::transport::TransportKind;
 use metahrl_actor::transport::grpc::request;
 use metahrl_actor::worker::{self, ActorConfig, ActorError, RolloutFn};
@@ -14,6 +13,7 @@ use metahrl_core::{RolloutTask, Trajectory};
 use metahrl_proto::pb;
 use metahrl_proto::pb::actor_gateway_client::ActorGatewayClient;
 use metahrl_proto::rollout as wire;
+use metahrl_trainer::pool::{Pool, PoolConfig, PoolError};
 use tokio::sync::{oneshot, watch};
 
 /// An in-process actor, running on the harness's runtime.
