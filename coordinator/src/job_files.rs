@@ -103,7 +103,7 @@ pub fn bind_job_dir(job_dir: &Path, owner: &Owner) -> Result<(), JobFileError> {
                 spec_digest: owner.spec_digest.clone(),
             };
             let bytes = serde_json::to_vec_pretty(&id).expect("plain data serialises");
-            write_synced(&path, &bytes)
+            metahrl_core::fs::write_atomic(&path, &bytes).map_err(io(&path))
         }
         Err(e) => Err(io(&path)(e)),
     }
@@ -179,23 +179,17 @@ pub fn save_checkpoint(path: &Path, header: &CheckpointHeader, state: &[u8]) -> 
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(io(dir))?;
     }
-    let tmp = path.with_extension("tmp");
-    write_synced(&tmp, &encode_checkpoint(header, state))?;
+    let tmp = metahrl_core::fs::temporary(path);
+    // A rename must never expose a file whose bytes are not on disk.
+    metahrl_core::fs::write_synced(&tmp, &encode_checkpoint(header, state)).map_err(io(&tmp))?;
     let prev = previous(path);
     match std::fs::rename(path, &prev) {
         Ok(()) => {}
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
         Err(e) => return Err(io(path)(e)),
     }
-    std::fs::rename(&tmp, path).map_err(io(path))
-}
-
-fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), JobFileError> {
-    use std::io::Write as _;
-    let mut f = std::fs::File::create(path).map_err(io(path))?;
-    f.write_all(bytes).map_err(io(path))?;
-    // A rename must never expose a file whose bytes are not on disk.
-    f.sync_all().map_err(io(path))
+    std::fs::rename(&tmp, path).map_err(io(path))?;
+    metahrl_core::fs::sync_parent(path).map_err(io(path))
 }
 
 /// The newest good checkpoint of `unit` at `path` (or its [`previous`]), or None.

@@ -142,23 +142,21 @@ fn draw(buf: &mut [u8], size: (u32, u32), chart: &Chart, text: bool) -> Result<(
     Ok(())
 }
 
-/// Renders `chart` to a PNG at `path` (written to a temporary file, then renamed). Returns
-/// whether text could be drawn.
+/// Renders `chart` to a PNG at `path` (written atomically). Returns whether text could be drawn.
 pub fn write_png(path: &Path, chart: &Chart, size: (u32, u32)) -> Result<bool, PlotError> {
     let text = plotters::style::register_font(FAMILY, FontStyle::Normal, FONT).is_ok();
     let mut buf = vec![0u8; size.0 as usize * size.1 as usize * 3];
     draw(&mut buf, size, chart, text)?;
-    let tmp = path.with_extension("png.tmp");
+    let mut encoded = Vec::new();
     {
-        let file = std::io::BufWriter::new(std::fs::File::create(&tmp)?);
-        let mut enc = png::Encoder::new(file, size.0, size.1);
+        let mut enc = png::Encoder::new(&mut encoded, size.0, size.1);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
         let mut writer = enc.write_header()?;
         writer.write_image_data(&buf)?;
         writer.finish()?;
     }
-    std::fs::rename(&tmp, path)?;
+    metahrl_core::fs::write_atomic(path, &encoded)?;
     Ok(text)
 }
 

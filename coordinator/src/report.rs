@@ -16,9 +16,7 @@ const CURVE_BINS: usize = 100;
 pub const RETURN_METRIC: &str = "charts/episodic_return";
 
 fn write_atomic(path: &Path, text: &str) -> std::io::Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, text)?;
-    std::fs::rename(&tmp, path)
+    metahrl_core::fs::write_atomic(path, text.as_bytes())
 }
 
 /// Writes every file; returns the plot file names written.

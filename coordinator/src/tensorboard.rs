@@ -121,9 +121,7 @@ pub fn write_job(dir: &Path, metrics: &[MetricRow]) -> Result<Vec<PathBuf>, Even
         let unit_dir = dir.join(rel);
         std::fs::create_dir_all(&unit_dir).map_err(io(&unit_dir))?;
         let path = unit_dir.join(FILE_NAME);
-        let tmp = unit_dir.join(format!("{FILE_NAME}.tmp"));
-        std::fs::write(&tmp, encode_unit(&rows)).map_err(io(&tmp))?;
-        std::fs::rename(&tmp, &path).map_err(io(&path))?;
+        metahrl_core::fs::write_atomic(&path, &encode_unit(&rows)).map_err(io(&path))?;
         written.push(path);
     }
     Ok(written)

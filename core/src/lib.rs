@@ -12,10 +12,12 @@
 //!   categorical heads, the observation normaliser.
 //! - [`rng`]: the one seeded RNG ([`rng::Rng`]) and how seeds are derived from a job seed.
 //! - [`trajectory`]: what a rollout returns, and its digest.
+//! - [`fs`]: the one atomic, durable file write every crate replaces files with.
 //!
 //! Nothing here allocates per step or keeps global state.
 
 pub mod config;
+pub mod fs;
 pub mod layout;
 pub mod policy;
 pub mod rng;

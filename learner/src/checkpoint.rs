@@ -81,9 +81,7 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> LearnerError + '_ {
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(io(&tmp))?;
-    std::fs::rename(&tmp, path).map_err(io(path))
+    metahrl_core::fs::write_atomic(path, bytes).map_err(io(path))
 }
 
 fn sha256_hex(bytes: &[u8]) -> String {

@@ -121,15 +121,13 @@ pub fn content_digest<'a>(
     h.finalize().iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// Writes the file atomically (temporary name, then rename).
+/// Writes the file atomically and durably ([`metahrl_core::fs::write_atomic`]).
 pub fn save(path: &Path, bundle: &PolicyBundle) -> Result<(), PolicyFileError> {
     let io = |source| PolicyFileError::Io { path: path.display().to_string(), source };
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(io)?;
     }
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, encode(bundle)).map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)
+    metahrl_core::fs::write_atomic(path, &encode(bundle)).map_err(io)
 }
 
 /// Reads and checks a policy file; a digest mismatch is an error naming the file, a file
