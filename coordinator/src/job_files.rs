@@ -115,7 +115,7 @@ pub fn bind_job_dir(job_dir: &Path, owner: &Owner) -> Result<(), JobFileError> {
 pub struct CheckpointHeader {
     pub job_id: String,
     pub spec_digest: String,
-    /// [`crate::pipeline::Unit::key`].
+    /// the unit key (`Unit::key` in `pipeline.rs`).
     pub unit: String,
     pub iteration: u64,
     /// The unit's env steps when the checkpoint was taken.

@@ -1,29 +1,30 @@
-//! `metahrl-coordinator`: takes jobs, runs the paper's stages, tracks progress, writes reports.
+//! `metahrl-coordinator`: takes jobs, plans them into units, runs the units in order through a
+//! [`Trainer`] (in this process, or the learner service over gRPC), keeps every step durable,
+//! and writes the reports. It does no training itself: the trainer it is handed does.
 //!
-//! - [`ant`]: the learner's `Sampler` for the MuJoCo Ant, running rollouts in this process.
-//! - [`trainer`]: the one trait ([`Trainer`]) through which the pipeline asks for training:
-//!   skills by MAML or pre-training, meta-test, master, evaluation.
-//! - [`pipeline`]: plans a job into units and runs them in order, durably, cancellable and
+//! - `pipeline.rs`: plans a job into units and runs them in order, durably, cancellable and
 //!   resumable after a restart.
-//! - [`store`]: the embedded redb database of jobs, stage state, results and metric rows.
-//! - [`results`]: the tables as data, the paper's numbers, `metrics.csv` and `report.md`.
-//! - [`report`] and [`plot`]: the job directory's files and its PNG plots; [`tensorboard`]: its
+//! - [`store`]: the embedded redb database of jobs, stage state, results and metric rows;
+//!   [`job_files`]: what binds a job directory and its checkpoints to the job's spec.
+//! - [`results`]: the tables as data, the paper's numbers, `metrics.csv` and `report.md`;
+//!   `report.rs` and `plot.rs`: the job directory's files and PNG plots; [`tensorboard`]: its
 //!   TensorBoard event files, one run per unit.
-//! - [`service`]: the gRPC job API `metahrl.v1.Coordinator`; [`auth`]: its bearer token.
-//! - [`health`]: the `grpc.health.v1` check the servers answer (`metahrl health`).
-//! - [`hub`]: live progress for `WatchJob`; [`telemetry`]: the Prometheus `/metrics` endpoint.
+//! - [`service`]: the gRPC job API `metahrl.v1.Coordinator` (auth, limits and health from
+//!   `metahrl-serve`); `hub.rs`: live progress for `WatchJob`.
+//! - [`learner_client`]: [`learner_client::RemoteTrainer`], the trainer whose units run in the
+//!   learner service (`metahrl learner`).
 //! - [`run`]: the coordinator as a server on a listener you pass in, until a shutdown future
-//!   resolves.
+//!   resolves; [`embedded`]: `metahrl run`, the same coordinator without the network API.
 //!
-//! The job type itself ([`JobSpec`]) and its wire conversion live in `metahrl_proto::job`.
+//! The job itself ([`JobSpec`]) and the unit types live in `metahrl-job`.
 
 pub mod embedded;
-pub mod hub;
+mod hub;
 pub mod job_files;
 pub mod learner_client;
-pub mod pipeline;
-pub mod plot;
-pub mod report;
+mod pipeline;
+mod plot;
+mod report;
 pub mod results;
 pub mod service;
 pub mod store;
@@ -37,7 +38,7 @@ use std::sync::{Arc, Mutex};
 
 use metahrl_job::FieldError;
 pub use metahrl_job::{Budget, Init, JobSpec, PRESETS, Stage, Trainer, Variant, builtin_preset};
-use metahrl_serve::{Telemetry, auth, listen, telemetry};
+use metahrl_serve::{Telemetry, auth, listen, serve_metrics};
 use serde::{Deserialize, Serialize};
 use tokio::net::TcpListener;
 use tokio::sync::Notify;
@@ -368,7 +369,7 @@ pub async fn run(
     let scheduler = tokio::spawn(coordinator.clone().scheduler());
     let metrics = metrics_listener.map(|l| {
         let mut rx = stop_rx.clone();
-        tokio::spawn(telemetry::serve_metrics(l, coordinator.telemetry.clone(), async move {
+        tokio::spawn(serve_metrics(l, coordinator.telemetry.clone(), async move {
             let _ = rx.wait_for(|s| *s).await;
         }))
     });

@@ -12,31 +12,31 @@
 //! - [`batch`]: trajectories to training arrays (validation, normalisation), GAE, the linear
 //!   feature baseline.
 //! - [`sampler`]: the `Sampler` and `EnvDistribution` traits, rollout requests, seed streams.
-//! - [`rop`]: exact Hessian-vector products (Pearlmutter's R-operator) for MAML.
+//! - `rop.rs`: exact Hessian-vector products (Pearlmutter's R-operator) for MAML.
 //! - [`ppo`]: PPO (skills, pre-trained baseline, master).
 //! - [`maml`]: MAML with the meta-gradient through the adaptation (second and first order),
 //!   and meta-test fine-tuning.
 //! - [`hyper`]: every learning hyperparameter of a job in one place, merged over its defaults.
-//! - [`checkpoint`]: safetensors weights and optimiser/normaliser state; resume is bit-identical.
+//! - `checkpoint.rs`: safetensors weights and optimiser/normaliser state; resume is bit-identical.
 //! - Examples: `cargo run --release -p metahrl-learner --example write_checkpoint DIR` writes a
 //!   checkpoint to inspect; `--example gemm_shapes` is a profiling aid. The learner's benchmark
 //!   (`metahrl bench learner`) lives in `metahrl-bench`.
-//! - [`stats`]: the mean and standard deviation reports quote.
-//! - [`error`]: the one error type.
+//! - `stats.rs`: the mean and standard deviation reports quote.
+//! - `error.rs`: the one error type.
 
 pub mod batch;
-pub mod checkpoint;
-pub mod error;
+mod checkpoint;
+mod error;
 pub mod gemm;
 pub mod hyper;
 pub mod maml;
 pub mod nn;
 pub mod optim;
 pub mod ppo;
-pub mod rop;
+mod rop;
 pub mod sampler;
 pub mod scalar;
-pub mod stats;
+mod stats;
 
 pub use error::{LearnerError, Result};
 pub use hyper::Hyperparameters;

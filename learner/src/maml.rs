@@ -11,7 +11,7 @@
 //! the last step back, `H_j` the Hessian of the inner loss at `theta_j` (second order), or with
 //! the `H_j` terms dropped (first order, FOMAML).
 //!
-//! Hessian-vector products: exact, by Pearlmutter's R-operator ([`crate::rop`]): the tangent of
+//! Hessian-vector products: exact, by Pearlmutter's R-operator (`rop.rs`): the tangent of
 //! the inner gradient along `v`, carried through the forward and backward passes the adaptation
 //! step already made (their intermediates stay on the tape), so the product costs about two
 //! gradient passes and has no step size. Central differences of the gradient along the unit

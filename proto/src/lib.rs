@@ -6,7 +6,7 @@
 //!   types; a bad message becomes a [`convert::FieldError`] that names the offending field.
 //! - [`rollout`]: rollout tasks, policy bundles and trajectory chunks (`actor.proto`) to and
 //!   from the core types, with packed little-endian arrays and digest-referenced policies.
-//! - [`job`]: the wire form of the job a user submits (`coordinator.proto`), converted to and
+//! - `job.rs`: the wire form of the job a user submits (`coordinator.proto`), converted to and
 //!   from `metahrl_job::JobSpec` with the field-naming validation.
 //! - [`unit`]: the learner service's messages (`learner.proto`) to and from the units of
 //!   `metahrl_job`.
@@ -15,7 +15,7 @@
 //! - [`FILE_DESCRIPTOR_SET`]: the encoded descriptors, served by gRPC reflection.
 
 pub mod convert;
-pub mod job;
+mod job;
 pub mod rollout;
 pub mod unit;
 

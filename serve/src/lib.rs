@@ -7,12 +7,12 @@
 //! - [`listen`]: listener hardening (bounded connections, a handshake deadline, keepalive,
 //!   accept errors that back off) and `InvalidArgument` for undecodable requests.
 //! - [`health`]: the client side of `grpc.health.v1` (`metahrl health`).
-//! - [`telemetry`]: the counters behind the Prometheus `/metrics` endpoint, and the endpoint.
+//! - [`Telemetry`]: the counters behind the Prometheus `/metrics` endpoint, and [`serve_metrics`], the endpoint.
 
 pub mod auth;
 pub mod health;
 pub mod listen;
-pub mod telemetry;
+mod telemetry;
 
 pub use auth::{Auth, AuthError};
 pub use telemetry::{Telemetry, serve_metrics};

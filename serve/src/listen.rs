@@ -7,7 +7,7 @@
 //! `max_connections` are open at once (past it, new ones wait in the kernel's backlog and use
 //! no descriptor of ours), a connection that has not sent the HTTP/2 preface within
 //! `handshake_timeout` is closed, and a failed accept waits before the next try. Dead peers of
-//! established connections are found by HTTP/2 and TCP keepalives (see [`crate::run`]).
+//! established connections are found by HTTP/2 and TCP keepalives (see `metahrl_coordinator::run`).
 
 use std::io;
 use std::pin::Pin;

@@ -13,7 +13,7 @@
 //! - [`pool`]: the actor gateway (`metahrl.v1.ActorGateway`): registration, task issue and
 //!   re-issue, chunk assembly over gRPC or shared memory.
 //! - [`policy_file`]: trained policies as safetensors files.
-//! - [`service`]: `metahrl.v1.Learner`, the gRPC face a coordinator drives; [`run`] serves it
+//! - [`LearnerService`] (`service.rs`): `metahrl.v1.Learner`, the gRPC face a coordinator drives; [`run`] serves it
 //!   (with the actor gateway and `/metrics`) until a shutdown future resolves.
 //! - [`meta_test_once`]: `metahrl meta-test`, one meta-test of a policy file for a person.
 
@@ -23,7 +23,7 @@ mod meta_test;
 pub mod policy_file;
 pub mod pool;
 pub mod sampler;
-pub mod service;
+mod service;
 mod skills;
 
 use std::net::SocketAddr;
