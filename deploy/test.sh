@@ -259,6 +259,16 @@ faults_digest="$DIGEST"
   || die "result digests differ: calm $calm_digest, with faults $faults_digest"
 pass "result digest with faults = undisturbed run ($calm_digest)"
 
+# The tiny job's results are a pure function of the code and the job file: a refactoring must
+# leave them alone. A change meant to change results (a new default, a fixed bug) updates this
+# line in the same commit and says why. Another job file (METAHRL_TEST_JOB) has no reference.
+TINY_DIGEST=3b0547b6bd576e9118576d93c8815319d1cd49745614f843fd00e278be98f936
+if [ "$JOB_FILE" = "$deploy_dir/tiny-job.json" ]; then
+  [ "$calm_digest" = "$TINY_DIGEST" ] \
+    && pass "result digest = the recorded one of tiny-job.json" \
+    || soft_fail "result digest $calm_digest differs from the recorded $TINY_DIGEST of tiny-job.json"
+fi
+
 wall=$((SECONDS - started))
 echo "{\"test\":\"deploy\",\"wall_s\":$wall,\"job\":\"$(basename "$JOB_FILE")\",\"runs\":[$(IFS=,; echo "${summary_runs[*]}")]}"
 echo "deploy-test: wall time ${wall}s; digests: calm $calm_digest, faults $faults_digest"

@@ -11,7 +11,8 @@ use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::MjRenderer;
 
 use crate::env::maze::{Cell, Maze};
-use crate::env::{Env, EnvError, EnvParams, SkillEnv};
+use crate::env::{Env, EnvError, EnvParams, MazeEnv, SkillEnv};
+use crate::rollout::{ChooseBy, maze_episode};
 
 #[derive(Debug, thiserror::Error)]
 pub enum RenderError {
@@ -170,8 +171,9 @@ pub fn random_hierarchy_path(
     use metahrl_core::layout::{ACT_DIM, HIDDEN, SKILL_OBS_DIM};
     use metahrl_core::policy::{Actor, Head, Mlp, MlpShape, ObsNormalizer, PolicyNet};
 
-    let mut rng = Rng::derived(seed, &[0]);
-    let skills: Vec<Actor> = (0..4)
+    // The weights have their own stream; the episode's is the rollout's (episode 0 of `seed`).
+    let mut rng = Rng::derived(seed, &[1]);
+    let mut skills: Vec<Actor> = (0..4)
         .map(|_| {
             let shape = MlpShape::new(SKILL_OBS_DIM, &HIDDEN, ACT_DIM);
             let mut params = shape.init(&mut rng, 1.0);
@@ -183,8 +185,9 @@ pub fn random_hierarchy_path(
             Actor::new(policy, critic, ObsNormalizer::identity(SKILL_OBS_DIM)).expect("shapes are built to match")
         })
         .collect();
-    let run = hierarchy_path(config, maze_id, skills, rng, env_steps, skill_horizon, |_, rng| rng.below(4) as usize)?;
-    Ok((run.maze, run.path))
+    let mut random = ChooseBy(|_: &MazeEnv, rng: &mut Rng| rng.below(4) as usize);
+    let (_, maze, path) = maze_episode(config, maze_id, &mut skills, &mut random, seed, env_steps, skill_horizon)?;
+    Ok((maze, path))
 }
 
 /// One maze episode of [`oracle_hierarchy_path`].
@@ -203,7 +206,8 @@ pub struct MazeRun {
 /// the skill that points from the ant toward that cell's centre (the larger of the two
 /// offsets). It sees the ant's position, which the master does not; it answers whether the
 /// skills can carry the ant to the goal when chosen well, apart from whether a master learns
-/// to choose them. Episode `seed` draws reset noise and actions like a rollout would.
+/// to choose them. The episode is the rollout's loop (`rollout::maze_episode`) with the oracle
+/// in the master's place, seeded as a rollout of task seed `seed`.
 pub fn oracle_hierarchy_path(
     config: &EnvConfig,
     maze_id: metahrl_core::task::MazeId,
@@ -212,14 +216,14 @@ pub fn oracle_hierarchy_path(
     env_steps: u32,
     skill_horizon: u32,
 ) -> Result<MazeRun, RenderError> {
-    let actors = skills
+    let mut actors = skills
         .iter()
         .map(|b| metahrl_core::policy::Actor::from_bundle(b))
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| RenderError::Policy(e.to_string()))?;
     let maze = Maze::named(maze_id, EnvParams::default().maze.scaling)?;
     let distance = distances_to_goal(&maze);
-    let choose = move |env: &crate::env::MazeEnv, _: &mut Rng| {
+    let mut oracle = ChooseBy(move |env: &MazeEnv, _: &mut Rng| {
         let [x, y] = env.ant.com_position();
         let Some(here) = env.maze.cell_at(x, y) else { return 0 };
         let next = neighbours(&env.maze, here)
@@ -235,8 +239,16 @@ pub fn oracle_hierarchy_path(
             (false, _, true) => 2,
             (false, _, false) => 3,
         }
-    };
-    hierarchy_path(config, maze_id, actors, Rng::derived(seed, &[0]), env_steps, skill_horizon, choose)
+    });
+    let (traj, maze, path) = maze_episode(config, maze_id, &mut actors, &mut oracle, seed, env_steps, skill_horizon)?;
+    let episode = traj.episodes.first().ok_or_else(|| RenderError::Policy("the episode did not end".into()))?;
+    Ok(MazeRun {
+        maze,
+        path,
+        reached_goal: episode.end == metahrl_core::trajectory::EpisodeEnd::Goal,
+        env_steps: episode.env_steps,
+        choices: traj.actions.iter().map(|&a| a as usize).collect(),
+    })
 }
 
 /// Free (or goal) cells next to `c`, four-connected.
@@ -268,44 +280,6 @@ fn distances_to_goal(maze: &Maze) -> std::collections::HashMap<(usize, usize), u
         }
     }
     dist
-}
-
-/// One maze episode with `choose` picking a skill every `skill_horizon` steps.
-fn hierarchy_path(
-    config: &EnvConfig,
-    maze_id: metahrl_core::task::MazeId,
-    mut skills: Vec<metahrl_core::policy::Actor>,
-    mut rng: Rng,
-    env_steps: u32,
-    skill_horizon: u32,
-    mut choose: impl FnMut(&crate::env::MazeEnv, &mut Rng) -> usize,
-) -> Result<MazeRun, RenderError> {
-    use metahrl_core::layout::{ACT_DIM, MASTER_OBS_DIM, SKILL_OBS_DIM};
-    use metahrl_core::trajectory::EpisodeEnd;
-
-    let mut env = crate::env::MazeEnv::new(config, &EnvParams::default(), maze_id, env_steps.max(1))?;
-    env.reset(&mut rng);
-    let mut obs = [0.0f32; MASTER_OBS_DIM];
-    let mut action = [0.0f32; ACT_DIM];
-    env.observe(&mut obs);
-    let mut path = vec![env.ant.com_position()];
-    let (mut skill, mut choices, mut end) = (0, Vec::new(), None);
-    for t in 0..env_steps {
-        if t % skill_horizon.max(1) == 0 {
-            skill = choose(&env, &mut rng).min(skills.len() - 1);
-            choices.push(skill);
-        }
-        skills[skill].act_gaussian_no_value(&obs[..SKILL_OBS_DIM], &mut rng, false, &mut action);
-        let step = env.step(&action);
-        env.observe(&mut obs);
-        path.push(env.ant.com_position());
-        if step.end.is_some() {
-            end = step.end;
-            break;
-        }
-    }
-    let env_steps = env.steps();
-    Ok(MazeRun { maze: env.maze.clone(), path, reached_goal: end == Some(EpisodeEnd::Goal), env_steps, choices })
 }
 
 /// What [`draw_trained_episodes`] runs.

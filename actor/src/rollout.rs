@@ -12,7 +12,7 @@ use std::collections::HashMap;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use metahrl_core::layout::{ACT_DIM, MASTER_OBS_DIM, N_SKILLS, SKILL_OBS_DIM};
-use metahrl_core::policy::{Actor, Head, WeightError};
+use metahrl_core::policy::{Actor, Decision, Head, WeightError};
 use metahrl_core::rng::Rng;
 use metahrl_core::task::{MazeId, PolicyBundle, RolloutLength, TaskKind};
 use metahrl_core::trajectory::{EpisodeEnd, EpisodeSummary};
@@ -268,8 +268,9 @@ fn run_observed(
             let ant = cache.take(&task.env, Some((*maze, &grid)), params).map_err(env_err)?;
             let mut env = MazeEnv::with_ant(ant, grid, params, task.max_episode_steps).map_err(env_err)?;
             let opts = MasterOptions { horizon: *skill_horizon, deterministic_skills: *deterministic_skills };
-            let hierarchy = Hierarchy { master: &mut master, skills: &mut skill_actors };
-            let traj = maze_rollout(task, budget, &mut env, hierarchy, opts, progress, observe);
+            let mut chooser = Master { actor: &mut master, deterministic: task.deterministic };
+            let traj =
+                maze_rollout(task.seed, budget, &mut env, &mut chooser, &mut skill_actors, opts, progress, observe);
             cache.put(&task.env, Some(*maze), env.ant);
             Ok(traj)
         }
@@ -283,10 +284,9 @@ fn close_episode(
     env_steps: u32,
     ret: f64,
     end: EpisodeEnd,
-    actor: &mut Actor,
-    final_obs: &[f32],
+    critic: impl FnOnce() -> f32,
 ) {
-    let bootstrap_value = if end.is_terminal() { 0.0 } else { actor.value(final_obs) };
+    let bootstrap_value = if end.is_terminal() { 0.0 } else { critic() };
     traj.episodes.push(EpisodeSummary {
         start: start as u32,
         len: (traj.len() - start) as u32,
@@ -335,16 +335,51 @@ fn skill_rollout(
                 break EpisodeEnd::RolloutEnd;
             }
         };
-        close_episode(&mut traj, start, env.steps(), ret, end, actor, &obs);
+        close_episode(&mut traj, start, env.steps(), ret, end, || actor.value(&obs));
         episode += 1;
     }
     traj
 }
 
 /// The master and the frozen skills it chooses among.
-struct Hierarchy<'a> {
-    master: &'a mut Actor,
-    skills: &'a mut [Actor],
+/// Who picks the skill at each decision of a maze episode: in training and evaluation the
+/// master policy (Algorithm 2); in pictures a stand-in that knows the maze (an oracle) or
+/// chooses at random. All of them drive the one hierarchical loop, [`maze_rollout`].
+pub trait Chooser {
+    /// The skill (0 +x, 1 -x, 2 +y, 3 -y) for the decision at `obs`, the master observation,
+    /// with its log-probability and value (zeros for a chooser without a policy).
+    fn choose(&mut self, env: &MazeEnv, obs: &[f32], rng: &mut Rng) -> (usize, Decision);
+    /// The value that bootstraps an episode cut short by its time limit.
+    fn value(&mut self, obs: &[f32]) -> f32;
+}
+
+/// The trained master: a categorical policy over the skills, sampled (or its mode).
+struct Master<'a> {
+    actor: &'a mut Actor,
+    deterministic: bool,
+}
+
+impl Chooser for Master<'_> {
+    fn choose(&mut self, _: &MazeEnv, obs: &[f32], rng: &mut Rng) -> (usize, Decision) {
+        self.actor.act_categorical(obs, rng, self.deterministic)
+    }
+
+    fn value(&mut self, obs: &[f32]) -> f32 {
+        self.actor.value(obs)
+    }
+}
+
+/// A chooser without a policy: `f` sees the environment (and may draw from the episode's RNG).
+pub struct ChooseBy<F>(pub F);
+
+impl<F: FnMut(&MazeEnv, &mut Rng) -> usize> Chooser for ChooseBy<F> {
+    fn choose(&mut self, env: &MazeEnv, _: &[f32], rng: &mut Rng) -> (usize, Decision) {
+        ((self.0)(env, rng), Decision { log_prob: 0.0, value: 0.0 })
+    }
+
+    fn value(&mut self, _: &[f32]) -> f32 {
+        0.0
+    }
 }
 
 #[derive(Clone, Copy)]
@@ -353,23 +388,51 @@ struct MasterOptions {
     deterministic_skills: bool,
 }
 
+/// One maze episode of `skills` sequenced by `chooser`, every `skill_horizon` env steps, with
+/// the ant's centre-of-mass path (after the reset and after every step): the loop and seeding
+/// of a maze task's rollout (episode 0 of task seed `seed`), for pictures and diagnoses.
+pub fn maze_episode(
+    config: &EnvConfig,
+    maze: MazeId,
+    skills: &mut [Actor],
+    chooser: &mut dyn Chooser,
+    seed: u64,
+    max_episode_steps: u32,
+    skill_horizon: u32,
+) -> Result<(Trajectory, Maze, Vec<[f64; 2]>), EnvError> {
+    let params = EnvParams::default();
+    let mut env = MazeEnv::new(config, &params, maze, max_episode_steps.max(1))?;
+    let opts = MasterOptions { horizon: skill_horizon.max(1), deterministic_skills: false };
+    let budget = Budget { episodes: Some(1), steps: None };
+    let mut path = Vec::new();
+    let traj = maze_rollout(seed, budget, &mut env, chooser, skills, opts, &mut |_, _| {}, &mut |env| {
+        path.push(env.ant.com_position())
+    });
+    Ok((traj, env.maze.clone(), path))
+}
+
+/// Algorithm 2's rollout: every `opts.horizon` env steps `chooser` picks a skill from the master
+/// observation, and the skill acts on its own 27 values for that many steps (or until the
+/// episode ends); the decision's reward is the sum over its steps.
+#[allow(clippy::too_many_arguments)]
 fn maze_rollout(
-    task: &RolloutTask,
+    seed: u64,
     budget: Budget,
     env: &mut MazeEnv,
-    Hierarchy { master, skills }: Hierarchy<'_>,
+    chooser: &mut dyn Chooser,
+    skills: &mut [Actor],
     opts: MasterOptions,
     progress: Progress<'_>,
     observe: MazeObserver<'_>,
 ) -> Trajectory {
     let mut traj = Trajectory::new(MASTER_OBS_DIM, 1);
-    let per_episode = task.max_episode_steps.div_ceil(opts.horizon) as usize;
+    let per_episode = env.max_steps.div_ceil(opts.horizon) as usize;
     reserve(&mut traj, budget.steps.map_or(per_episode * budget.episodes.unwrap_or(1) as usize, |n| n as usize));
     let mut obs = [0.0f32; MASTER_OBS_DIM];
     let mut action = [0.0f32; ACT_DIM];
     let mut episode = 0u32;
     while budget.more_episodes(episode) && budget.step_budget_left(traj.len()) {
-        let mut rng = Rng::derived(task.seed, &[episode as u64]);
+        let mut rng = Rng::derived(seed, &[episode as u64]);
         env.reset(&mut rng);
         env.observe(&mut obs);
         observe(env);
@@ -378,7 +441,8 @@ fn maze_rollout(
         let end = 'episode: loop {
             // Every decision so far is final: the open episode went on past all of them.
             progress(&traj, traj.len());
-            let (choice, d) = master.act_categorical(&obs, &mut rng, task.deterministic);
+            let (choice, d) = chooser.choose(env, &obs, &mut rng);
+            let choice = choice.min(skills.len() - 1);
             traj.obs.extend_from_slice(&obs);
             traj.actions.push(choice as f32);
             traj.log_probs.push(d.log_prob);
@@ -407,7 +471,7 @@ fn maze_rollout(
                 break EpisodeEnd::RolloutEnd;
             }
         };
-        close_episode(&mut traj, start, env.steps(), ret, end, master, &obs);
+        close_episode(&mut traj, start, env.steps(), ret, end, || chooser.value(&obs));
         episode += 1;
     }
     traj
