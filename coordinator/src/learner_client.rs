@@ -50,7 +50,7 @@ impl RemoteTrainer {
         }
         let outputs: HashMap<String, PathBuf> =
             unit.outputs().into_iter().map(|p| (p.display().to_string(), p.clone())).collect();
-        let json = serde_json::to_string(&unit).map_err(|e| TrainError::Failed(format!("encoding the unit: {e}")))?;
+        let unit_request = pb::UnitRequest::from(&unit);
         let mut attempts = 0u32;
         loop {
             if ctx.stop_requested() {
@@ -61,7 +61,7 @@ impl RemoteTrainer {
             let request = pb::RunUnitRequest {
                 job_id: String::new(),
                 unit: unit_name(&unit),
-                request_json: json.clone(),
+                unit_request: Some(unit_request.clone()),
                 inputs: inputs.clone(),
                 checkpoint,
             };
@@ -133,9 +133,14 @@ impl RemoteTrainer {
                     })?;
                     write_atomic(path, &f.data).map_err(|e| Attempt::Fatal(e.into()))?;
                 }
-                Some(pb::unit_event::Event::OutcomeJson(json)) => {
-                    return serde_json::from_str(&json)
-                        .map_err(|e| Attempt::Fatal(TrainError::Failed(format!("learner outcome: {e}"))));
+                Some(pb::unit_event::Event::Outcome(o)) => {
+                    // A learner that sends a bad outcome would send it again: not retried.
+                    return UnitOutcome::try_from(&o).map_err(|e| {
+                        Attempt::Fatal(TrainError::Failed(format!(
+                            "learner sent a bad outcome: {}",
+                            e.within("outcome")
+                        )))
+                    });
                 }
                 None => return Err(Attempt::Fatal(TrainError::Failed("learner sent an empty event".into()))),
             }

@@ -37,8 +37,18 @@ fn count(field: &str, v: i64, zero_ok: bool) -> Result<u32, FieldError> {
 }
 
 fn range(field: &str, v: &[f64]) -> Result<[f64; 2], FieldError> {
-    v.try_into()
-        .map_err(|_| err(format!("training_distribution.{field}"), format!("expected 2 values, got {}", v.len())))
+    v.try_into().map_err(|_| err(field, format!("expected 2 values, got {}", v.len())))
+}
+
+/// The ranges of a `TrainingDistribution` message, sizes checked (not the values: that is
+/// [`TrainingDistribution::validate`]); the error names the field within the message.
+pub(crate) fn training_distribution(d: &pb::TrainingDistribution) -> Result<TrainingDistribution, FieldError> {
+    Ok(TrainingDistribution {
+        friction: range("friction", &d.friction)?,
+        torso_scale: range("torso_scale", &d.torso_scale)?,
+        ankle_scale: range("ankle_scale", &d.ankle_scale)?,
+        ctrl_range: d.ctrl_range,
+    })
 }
 
 impl TryFrom<&pb::Budget> for Budget {
@@ -124,12 +134,7 @@ impl TryFrom<&pb::JobSpec> for JobSpec {
         let budget = m.budget.as_ref().ok_or_else(|| err("budget", "is required"))?;
         let training_distribution = match &m.training_distribution {
             None => TrainingDistribution::default(),
-            Some(d) => TrainingDistribution {
-                friction: range("friction", &d.friction)?,
-                torso_scale: range("torso_scale", &d.torso_scale)?,
-                ankle_scale: range("ankle_scale", &d.ankle_scale)?,
-                ctrl_range: d.ctrl_range,
-            },
+            Some(d) => training_distribution(d).map_err(|e| e.within("training_distribution"))?,
         };
         let spec = JobSpec {
             name: m.name.clone(),

@@ -26,7 +26,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status};
 use tracing::{info, warn};
 
-use metahrl_job::{Context, Progress, TrainError, Trainer, UnitRequest};
+use metahrl_job::{Context, FieldError, Progress, TrainError, Trainer, UnitRequest};
 use metahrl_proto::unit::MAX_MESSAGE_BYTES;
 use metahrl_serve::Telemetry;
 use metahrl_serve::auth::{Auth, Interceptor};
@@ -144,8 +144,12 @@ impl Learner for LearnerService {
 
     async fn run_unit(&self, request: Request<pb::RunUnitRequest>) -> Result<Response<Self::RunUnitStream>, Status> {
         let r = request.into_inner();
-        let mut unit: UnitRequest = serde_json::from_str(&r.request_json)
-            .map_err(|e| Status::invalid_argument(format!("request_json: {e}")))?;
+        let mut unit = r
+            .unit_request
+            .as_ref()
+            .ok_or_else(|| FieldError::new("unit_request", "is required"))
+            .and_then(|m| UnitRequest::try_from(m).map_err(|e| e.within("unit_request")))
+            .map_err(|e| Status::invalid_argument(e.to_string()))?;
         let n = self.units.fetch_add(1, Ordering::Relaxed);
         let dir = self.scratch.join(format!("unit-{}-{n}", std::process::id()));
         let outputs = Self::localise(&mut unit, r.inputs, &dir)?;
@@ -168,8 +172,8 @@ impl Learner for LearnerService {
                         ctx.send(pb::unit_event::Event::Output(pb::UnitFile { name: name.clone(), data: data.into() }))
                             .map_err(|_| "stream closed".to_owned())?;
                     }
-                    let json = serde_json::to_string(&outcome).map_err(|e| e.to_string())?;
-                    ctx.send(pb::unit_event::Event::OutcomeJson(json)).map_err(|_| "stream closed".to_owned())
+                    ctx.send(pb::unit_event::Event::Outcome(pb::UnitOutcome::from(&outcome)))
+                        .map_err(|_| "stream closed".to_owned())
                 })(),
                 // Whatever the unit died of while the learner shuts down (a withdrawn batch, a
                 // refused report), the coordinator must retry it, not fail the job.
