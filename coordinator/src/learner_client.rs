@@ -161,9 +161,7 @@ fn write_atomic(path: &Path, data: &[u8]) -> std::io::Result<()> {
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir)?;
     }
-    let tmp = path.with_extension("part");
-    std::fs::write(&tmp, data)?;
-    std::fs::rename(&tmp, path)
+    metahrl_core::fs::write_atomic(path, data)
 }
 
 impl Trainer for RemoteTrainer {
