@@ -9,7 +9,7 @@ use metahrl_coordinator::embedded;
 use metahrl_coordinator::learner_client::RemoteTrainer;
 use metahrl_coordinator::store::JobStatus;
 use metahrl_core::SkillDirection;
-use metahrl_core::config::Preset;
+use metahrl_core::config::{Preset, TestConfig};
 use metahrl_core::task::MazeId;
 use metahrl_serve::Auth;
 use metahrl_trainer::{AntTrainer, LearnerConfig, LocalSampler, PoolConfig, Sampling};
@@ -213,9 +213,9 @@ pub struct RenderArgs {
     /// Output PNG of the ant (MuJoCo offscreen rendering through EGL).
     #[arg(long, default_value = "ant.png")]
     pub out: PathBuf,
-    /// Environment preset (`low_friction_big_torso`, `difficult`, ...); the nominal ant if absent.
-    #[arg(long, value_parser = parse_preset)]
-    pub preset: Option<metahrl_core::config::Preset>,
+    /// The body and floor (the nominal ant if neither is given).
+    #[command(flatten)]
+    pub env: ConfigArgs,
     /// Output PNG of the top-down maze picture with the ant's path.
     #[arg(long, default_value = "maze.png")]
     pub maze_out: PathBuf,
@@ -262,9 +262,9 @@ pub struct MetaTestArgs {
     /// The skill the policy was trained for: `+x`, `-x`, `+y` or `-y`.
     #[arg(long, value_parser = parse_skill, allow_hyphen_values = true)]
     pub skill: metahrl_core::SkillDirection,
-    /// The Table 1 preset to adapt to.
-    #[arg(long, value_parser = parse_preset)]
-    pub preset: metahrl_core::config::Preset,
+    /// The configuration to adapt to: a Table 1 preset, or your own (one of the two is required).
+    #[command(flatten)]
+    pub env: ConfigArgs,
     /// Step size of the updates; the job's `meta_test_lr` if absent.
     #[arg(long)]
     pub lr: Option<f64>,
@@ -284,10 +284,10 @@ pub struct EpisodesArgs {
     /// The skill the policy was trained for: `+x`, `-x`, `+y` or `-y` (its reward is reported).
     #[arg(long, value_parser = parse_skill, allow_hyphen_values = true)]
     pub skill: metahrl_core::SkillDirection,
-    /// A preset to run in; absent: a new configuration from the training distribution each
-    /// episode, as the skills train.
-    #[arg(long, value_parser = parse_preset)]
-    pub preset: Option<metahrl_core::config::Preset>,
+    /// The configuration to run in; neither: a new configuration from the training
+    /// distribution each episode, as the skills train.
+    #[command(flatten)]
+    pub env: ConfigArgs,
     #[arg(long, default_value_t = 50)]
     pub episodes: u32,
     /// The episode's time limit (skills train on 1,000-step episodes).
@@ -308,15 +308,19 @@ pub fn episodes(args: EpisodesArgs) -> Result<()> {
     }
     let reward = args.job.as_deref().map(load_job).transpose()?.map(|j| j.skill_reward).unwrap_or_default();
     let bundle = load_policy(&args.policy)?;
+    let fixed = args.env.get()?;
     let distribution = metahrl_core::config::TrainingDistribution::default();
     let config =
-        |rng: &mut metahrl_core::rng::Rng| args.preset.map_or_else(|| distribution.sample(rng), |p| p.config());
+        |rng: &mut metahrl_core::rng::Rng| fixed.as_ref().map_or_else(|| distribution.sample(rng), |c| c.config());
     let ends =
         metahrl_actor::eval::episode_ends(&bundle, args.skill, reward, config, args.episodes, args.steps, args.seed)?;
     let mut line = serde_json::to_value(ends)?;
     line["policy"] = serde_json::json!(args.policy);
     line["skill"] = args.skill.name().into();
-    line["preset"] = args.preset.map_or("training_distribution", |p| p.name()).into();
+    line["preset"] = fixed.as_ref().map_or("training_distribution", |c| c.name()).into();
+    if let Some(c) = fixed.as_ref().filter(|c| c.preset().is_none()) {
+        line["config"] = serde_json::to_value(c)?;
+    }
     println!("{line}");
     Ok(())
 }
@@ -332,12 +336,14 @@ pub fn meta_test(args: MetaTestArgs) -> Result<()> {
         spec.budget.meta_test_lr = lr;
     }
     let threads = args.threads.unwrap_or_else(cores);
-    let outcome = metahrl_trainer::meta_test_once(&spec, &args.policy, args.skill, args.preset, args.seed, threads)
+    let config = args.env.get()?.context("--preset or --config: the configuration to adapt to")?;
+    let outcome = metahrl_trainer::meta_test_once(&spec, &args.policy, args.skill, config.clone(), args.seed, threads)
         .with_context(|| format!("meta-test of {}", args.policy.display()))?;
     let line = serde_json::json!({
         "policy": args.policy,
         "skill": args.skill.name(),
-        "preset": args.preset.name(),
+        "preset": config.name(),
+        "config": config.config(),
         "lr": spec.budget.meta_test_lr,
         "seed": args.seed,
         "outcome": outcome,
@@ -525,35 +531,58 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
 
 #[derive(Args, Debug)]
 pub struct MjcfArgs {
-    /// Environment preset (`low_friction_big_torso`, `difficult`, ...); the nominal ant if
-    /// neither this nor `--config` is given.
-    #[arg(long, conflicts_with = "config", value_parser = parse_preset)]
-    pub preset: Option<Preset>,
-    /// An inline configuration as JSON (or a file holding it), e.g.
-    /// `{"friction":[0.6,0.2],"torso_scale":0.9,"ankle_scale":[1,1,1,0.5],"ctrl_range":50}`.
-    #[arg(long)]
-    pub config: Option<String>,
+    /// The body and floor (the nominal ant if neither is given).
+    #[command(flatten)]
+    pub env: ConfigArgs,
     /// Add a maze's walls (`maze1` or `maze2`), as the maze task compiles it.
     #[arg(long, value_parser = parse_maze)]
     pub maze: Option<MazeId>,
 }
 
-/// An environment configuration from `--preset NAME` or `--config JSON|FILE` (nominal if neither).
-fn env_config_arg(preset: Option<Preset>, config: Option<&str>) -> Result<metahrl_core::EnvConfig> {
-    let c = match (preset, config) {
-        (Some(p), _) => p.config(),
-        (None, Some(text)) => {
-            let text = if text.trim_start().starts_with('{') {
-                text.to_owned()
-            } else {
-                std::fs::read_to_string(text).with_context(|| format!("--config: reading {text}"))?
-            };
-            serde_json::from_str(&text).context("--config")?
+/// A body and floor: one of the paper's presets, or your own.
+#[derive(Args, Debug, Clone)]
+pub struct ConfigArgs {
+    /// A preset: `low_friction_big_torso`, `asymmetric_ankles`, `asymmetric_friction_big_torso`
+    /// (Table 1), `low_friction`, `asymmetric_friction`, `difficult` (Table 2).
+    #[arg(long, conflicts_with = "config", value_parser = parse_preset)]
+    pub preset: Option<Preset>,
+    /// Your own configuration as JSON, or a file holding it, e.g. `{"name": "my_robot",
+    /// "friction": [0.6, 0.2], "torso_scale": 0.9, "ankle_scale": [1, 1, 1, 0.5]}`
+    /// (`ctrl_range` optional, default 50; `name` optional here, default `custom`).
+    #[arg(long, value_name = "JSON|FILE")]
+    pub config: Option<String>,
+}
+
+impl ConfigArgs {
+    /// The configuration asked for, validated (errors name the field), or None.
+    fn get(&self) -> Result<Option<TestConfig>> {
+        if let Some(p) = self.preset {
+            return Ok(Some(p.into()));
         }
-        (None, None) => metahrl_core::EnvConfig::default(),
-    };
-    c.validate().context("--config")?;
-    Ok(c)
+        let Some(text) = &self.config else { return Ok(None) };
+        let text = if text.trim_start().starts_with('{') {
+            text.to_owned()
+        } else {
+            std::fs::read_to_string(text).with_context(|| format!("--config: reading {text}"))?
+        };
+        let mut value: serde_json::Value = serde_json::from_str(&text).context("--config: not JSON")?;
+        if let Some(object) = value.as_object_mut() {
+            object.entry("name").or_insert_with(|| "custom".into());
+        }
+        let c: TestConfig = serde_path_to_error::deserialize(value).map_err(|e| {
+            let path = e.path().to_string();
+            anyhow::anyhow!("--config{}: {}", if path == "." { String::new() } else { format!(" {path}") }, e.inner())
+        })?;
+        c.validate().map_err(|e| anyhow::anyhow!("--config {}: {e}", e.field))?;
+        Ok(Some(c))
+    }
+
+    /// The configuration asked for, or the nominal ant.
+    fn or_nominal(&self) -> Result<TestConfig> {
+        let nominal =
+            || TestConfig::custom("nominal", metahrl_core::EnvConfig::default()).expect("the nominal ant is valid");
+        Ok(self.get()?.unwrap_or_else(nominal))
+    }
 }
 
 /// `--skill`: `+x`, `-x`, `+y` or `-y`.
@@ -582,7 +611,7 @@ fn parse_maze(s: &str) -> Result<MazeId, String> {
 /// mujoco.viewer`, the SB3 reference, or any other MuJoCo tool).
 pub fn mjcf(args: MjcfArgs) -> Result<()> {
     use metahrl_actor::env::{EnvParams, Maze, mjcf};
-    let config = env_config_arg(args.preset, args.config.as_deref())?;
+    let config = args.env.or_nominal()?.config();
     let params = EnvParams::default();
     let walls = match args.maze {
         None => Vec::new(),
@@ -594,7 +623,8 @@ pub fn mjcf(args: MjcfArgs) -> Result<()> {
 
 pub fn render(args: RenderArgs) -> Result<()> {
     use metahrl_actor::render;
-    let config = args.preset.map_or_else(metahrl_core::EnvConfig::default, |p| p.config());
+    let chosen = args.env.or_nominal()?;
+    let config = chosen.config();
     if args.width == 0 || args.height == 0 || args.width > 1280 || args.height > 960 {
         bail!("--width/--height: {}x{} is outside 1x1..1280x960", args.width, args.height);
     }
@@ -624,7 +654,6 @@ pub fn render(args: RenderArgs) -> Result<()> {
     render::render_maze_path(&grid, &path, &args.maze_out)?;
     println!("wrote {} (top-down {:?}, {} path points)", args.maze_out.display(), args.maze, path.len());
     render::render_ant(&config, args.width, args.height, 25, &args.out)?;
-    let name = args.preset.map_or("nominal config", |p| p.name());
-    println!("wrote {} (the ant, {name})", args.out.display());
+    println!("wrote {} (the ant, {})", args.out.display(), metahrl_coordinator::results::config_label(&chosen));
     Ok(())
 }

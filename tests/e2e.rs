@@ -235,6 +235,17 @@ fn check_diagnosis_tools(job: &Path, dir: &Path) {
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--skill"));
     let out = meta_test(&["--skill=+x", "--preset", "moon"]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--preset"));
+    // Your own robot, inline (issue 20): named in the output with its values.
+    let mine = r#"{"name": "my_robot", "friction": [0.6, 0.2], "torso_scale": 0.9, "ankle_scale": [1, 1, 1, 0.5]}"#;
+    let out = meta_test(&["--skill=+x", "--config", mine]);
+    assert!(out.status.success(), "meta-test --config: {}", String::from_utf8_lossy(&out.stderr));
+    let line: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON line");
+    assert_eq!(line["preset"], "my_robot", "{line}");
+    assert_eq!(line["config"]["ankle_scale"], serde_json::json!([1.0, 1.0, 1.0, 0.5]), "{line}");
+    let out = meta_test(&["--skill=+x", "--config", &mine.replace("0.9", "-0.9")]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("torso_scale"));
+    let out = meta_test(&["--skill=+x"]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--config"));
 
     let out = Command::new(metahrl())
         .args(["episodes", "--policy", policies.join("skills/py__maml_second_order.safetensors").to_str().unwrap()])
@@ -270,6 +281,15 @@ fn check_diagnosis_tools(job: &Path, dir: &Path) {
         .expect("metahrl render starts");
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success() && stdout.contains("maze-oracle-"), "oracle: {stdout}");
+    // A user's maze setting: its hierarchy, drawn in its own configuration.
+    let sticky = r#"{"name": "sticky_x", "friction": [0.8, 0.1], "torso_scale": 1.0, "ankle_scale": [1, 1, 1, 1], "ctrl_range": 40}"#;
+    let out = Command::new(metahrl())
+        .args(["render", "--master-dir", policies.join("master/sticky_x__maml_second_order").to_str().unwrap()])
+        .args(["--config", sticky, "--steps", "100", "--skill-horizon", "50", "--episodes", "1"])
+        .args(["--maze-out", dir.join("sticky.png").to_str().unwrap()])
+        .output()
+        .expect("metahrl render starts");
+    assert!(out.status.success(), "render --config: {}", String::from_utf8_lossy(&out.stderr));
     let missing = Command::new(metahrl())
         .args(["render", "--master-dir", dir.join("nowhere").to_str().unwrap(), "--preset", "low_friction"])
         .output()
@@ -294,7 +314,18 @@ fn number(v: &serde_json::Value) -> u64 {
 fn distributed_job_through_grpcurl_equals_the_embedded_run() {
     let Some(bin) = grpcurl() else { return };
     let tmp = tempfile::tempdir().unwrap();
-    let job_file = repo().join("examples/tiny.json");
+    // tiny.json with a user's own configuration beside the preset in each table (issue 20):
+    // the same job file runs embedded and is the body submitted through grpcurl.
+    let mut job: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(repo().join("examples/tiny.json")).unwrap()).unwrap();
+    job["spec"]["table1_presets"] = serde_json::json!(["asymmetric_ankles", {
+        "name": "short_ankle", "friction": [0.6, 0.2], "torso_scale": 0.9, "ankle_scale": [1, 1, 1, 0.5]
+    }]);
+    job["spec"]["table2_presets"] = serde_json::json!([{
+        "name": "sticky_x", "friction": [0.8, 0.1], "torso_scale": 1.0, "ankle_scale": [1, 1, 1, 1], "ctrl_range": 40
+    }, "low_friction"]);
+    let job_file = tmp.path().join("mixed.json");
+    std::fs::write(&job_file, serde_json::to_string_pretty(&job).unwrap()).unwrap();
     let reference = embedded_digest(&job_file, &tmp.path().join("embedded"));
     check_diagnosis_tools(&job_file, &tmp.path().join("embedded"));
 
@@ -335,6 +366,10 @@ fn distributed_job_through_grpcurl_equals_the_embedded_run() {
     assert_ne!(bad, body);
     let (ok, _, err) = c.grpcurl(&bin, Some(TOKEN), "metahrl.v1.Coordinator/SubmitJob", &bad);
     assert!(!ok && err.contains("InvalidArgument") && err.contains("meta_batch"), "bad spec: {err}");
+    let mut bad: serde_json::Value = serde_json::from_str(&body).unwrap();
+    bad["spec"]["table1_presets"][1]["ankle_scale"][3] = serde_json::json!(0);
+    let (ok, _, err) = c.grpcurl(&bin, Some(TOKEN), "metahrl.v1.Coordinator/SubmitJob", &bad.to_string());
+    assert!(!ok && err.contains("InvalidArgument") && err.contains("table1_presets[1].ankle_scale[3]"), "{err}");
 
     let job = c.call(&bin, "metahrl.v1.Coordinator/SubmitJob", &body);
     let id = job["jobId"].as_str().expect("a job id").to_owned();
@@ -347,8 +382,13 @@ fn distributed_job_through_grpcurl_equals_the_embedded_run() {
     assert_eq!(job["status"], "succeeded", "{job}");
 
     let results = c.call(&bin, "metahrl.v1.Coordinator/GetResults", &format!(r#"{{"job_id": "{id}"}}"#));
-    assert_eq!(results["table1"].as_array().map(Vec::len), Some(8), "4 skills x 2 inits: {results}");
-    assert_eq!(results["table2"].as_array().map(Vec::len), Some(2), "{results}");
+    assert_eq!(results["table1"].as_array().map(Vec::len), Some(16), "2 configs x 4 skills x 2 inits: {results}");
+    assert_eq!(results["table2"].as_array().map(Vec::len), Some(4), "{results}");
+    let names: Vec<&str> =
+        results["table2"].as_array().unwrap().iter().map(|r| r["setting"].as_str().unwrap()).collect();
+    assert!(names.contains(&"sticky_x") && names.contains(&"low_friction"), "{names:?}");
+    let sticky = results["table2"].as_array().unwrap().iter().find(|r| r["setting"] == "sticky_x").unwrap();
+    assert_eq!(sticky["env"]["ctrlRange"], 40.0, "a user's configuration is named with its values: {sticky}");
     assert_eq!(results["resultsDigest"].as_str(), Some(reference.as_str()), "distributed vs embedded");
     let report = PathBuf::from(job["artifactsDir"].as_str().unwrap()).join("report.md");
     assert!(std::fs::read_to_string(&report).unwrap().contains("## Table 2"));

@@ -498,7 +498,7 @@ mod tests {
         assert_eq!(keys.len(), units.len());
         // A smaller job's units keep their seeds.
         let mut small = spec.clone();
-        small.table1_presets = vec![metahrl_core::config::Preset::AsymmetricAnkles];
+        small.table1_presets = vec![metahrl_core::config::Preset::AsymmetricAnkles.into()];
         let seed_of =
             |s: &JobSpec, key: &str| pipeline::plan(s).iter().find(|u| u.key() == key).map(|u| u.seed(s.seed));
         let key = "meta_test/asymmetric_ankles/-y/pretrained";

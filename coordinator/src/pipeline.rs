@@ -13,7 +13,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use metahrl_core::SkillDirection;
-use metahrl_core::config::Preset;
+use metahrl_core::config::TestConfig;
 use metahrl_core::rng::derive_seed;
 use metahrl_job::{Init, JobSpec, MasterFiles, Stage};
 use tracing::{info, warn};
@@ -29,29 +29,25 @@ use metahrl_job::{
 use metahrl_serve::Telemetry;
 
 /// What one unit does.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum UnitKind {
     TrainSkill { skill: SkillDirection, init: Init },
-    MetaTest { preset: Preset, skill: SkillDirection, init: Init },
-    Master { setting: Preset, init: Init },
-    Evaluate { setting: Preset, init: Init },
+    MetaTest { preset: TestConfig, skill: SkillDirection, init: Init },
+    Master { setting: TestConfig, init: Init },
+    Evaluate { setting: TestConfig, init: Init },
 }
 
 /// One step of the pipeline whose result is recorded as a whole.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Unit {
     pub stage: Stage,
     pub kind: UnitKind,
 }
 
-fn preset_code(p: Preset) -> u64 {
-    Preset::ALL.iter().position(|&q| q == p).expect("Preset::ALL lists every preset") as u64
-}
-
 impl Unit {
     /// Human-readable identity, e.g. `skills/+x/maml_second_order`.
     pub fn key(&self) -> String {
-        match self.kind {
+        match &self.kind {
             UnitKind::TrainSkill { skill, init } => format!("skills/{}/{}", skill.name(), init.name()),
             UnitKind::MetaTest { preset, skill, init } => {
                 format!("meta_test/{}/{}/{}", preset.name(), skill.name(), init.name())
@@ -63,13 +59,15 @@ impl Unit {
 
     /// The unit's seed: derived from the job seed and the unit's identity.
     pub fn seed(&self, job_seed: u64) -> u64 {
-        let path: Vec<u64> = match self.kind {
+        // A preset's code is its position in `Preset::ALL`, a user's configuration's a hash of
+        // its name and values (`TestConfig::seed_code`).
+        let path: Vec<u64> = match &self.kind {
             UnitKind::TrainSkill { skill, init } => vec![1, skill.index() as u64, init.code()],
             UnitKind::MetaTest { preset, skill, init } => {
-                vec![2, preset_code(preset), skill.index() as u64, init.code()]
+                vec![2, preset.seed_code(), skill.index() as u64, init.code()]
             }
-            UnitKind::Master { setting, init } => vec![3, preset_code(setting), init.code()],
-            UnitKind::Evaluate { setting, init } => vec![4, preset_code(setting), init.code()],
+            UnitKind::Master { setting, init } => vec![3, setting.seed_code(), init.code()],
+            UnitKind::Evaluate { setting, init } => vec![4, setting.seed_code(), init.code()],
         };
         derive_seed(job_seed, &path)
     }
@@ -77,7 +75,7 @@ impl Unit {
     /// Iterations the unit reports (for progress totals).
     pub fn iterations(&self, spec: &JobSpec) -> u64 {
         let b = &spec.budget;
-        match self.kind {
+        match &self.kind {
             UnitKind::TrainSkill { init: Init::Pretrained, .. } => {
                 b.effective_pretrain_iterations(spec.hyperparameters.skill_ppo.batch_env_steps)
             }
@@ -103,17 +101,19 @@ pub fn plan(spec: &JobSpec) -> Vec<Unit> {
                 }
             }
             Stage::MetaTest => {
-                for &preset in &spec.table1_presets {
+                for preset in &spec.table1_presets {
                     for &skill in &spec.skills {
                         for &init in &inits {
+                            let preset = preset.clone();
                             units.push(Unit { stage, kind: UnitKind::MetaTest { preset, skill, init } });
                         }
                     }
                 }
             }
             Stage::Master | Stage::Evaluate => {
-                for &setting in &spec.table2_presets {
+                for setting in &spec.table2_presets {
                     for &init in &inits {
+                        let setting = setting.clone();
                         let kind = if stage == Stage::Master {
                             UnitKind::Master { setting, init }
                         } else {
@@ -148,15 +148,15 @@ impl JobDirs {
     }
 
     /// The master of `setting` and `init` with its fine-tuned skills: see [`MasterFiles`].
-    pub fn master_dir(&self, setting: Preset, init: Init) -> PathBuf {
+    pub fn master_dir(&self, setting: &TestConfig, init: Init) -> PathBuf {
         self.root.join("policies").join("master").join(format!("{}__{}", setting.name(), init.name()))
     }
 
-    pub fn fine_tuned_skill(&self, setting: Preset, init: Init, skill: SkillDirection) -> PathBuf {
+    pub fn fine_tuned_skill(&self, setting: &TestConfig, init: Init, skill: SkillDirection) -> PathBuf {
         MasterFiles::of(&self.master_dir(setting, init)).skill(skill)
     }
 
-    pub fn master_policy(&self, setting: Preset, init: Init) -> PathBuf {
+    pub fn master_policy(&self, setting: &TestConfig, init: Init) -> PathBuf {
         MasterFiles::of(&self.master_dir(setting, init)).master
     }
 
@@ -325,7 +325,7 @@ impl Pipeline {
         let seed = unit.seed(spec.seed);
         let all_skills = |f: &dyn Fn(SkillDirection) -> PathBuf| SkillDirection::ALL.map(f);
         std::fs::create_dir_all(dirs.root.join("policies").join("skills"))?;
-        match unit.kind {
+        match unit.kind.clone() {
             UnitKind::TrainSkill { skill, init } => {
                 let method = match init {
                     Init::Maml(v) => SkillMethod::Maml(v),
@@ -349,8 +349,7 @@ impl Pipeline {
                 let job = MetaTest {
                     skill,
                     init,
-                    preset,
-                    env: preset.config(),
+                    preset: preset.clone(),
                     seed,
                     reward: spec.skill_reward,
                     budget: b,
@@ -377,31 +376,29 @@ impl Pipeline {
                 }))
             }
             UnitKind::Master { setting, init } => {
-                std::fs::create_dir_all(dirs.master_dir(setting, init))?;
+                std::fs::create_dir_all(dirs.master_dir(&setting, init))?;
                 let job = MasterTraining {
-                    setting,
-                    env: setting.config(),
+                    setting: setting.clone(),
                     init,
                     seed,
                     reward: spec.skill_reward,
                     budget: b,
                     hyper: spec.hyperparameters.clone(),
                     skills: all_skills(&|s| dirs.skill_policy(s, init)),
-                    fine_tuned: all_skills(&|s| dirs.fine_tuned_skill(setting, init, s)),
-                    master: dirs.master_policy(setting, init),
+                    fine_tuned: all_skills(&|s| dirs.fine_tuned_skill(&setting, init, s)),
+                    master: dirs.master_policy(&setting, init),
                 };
                 self.trainer.train_master(&job, ctx)?;
                 Ok(Outcome::Nothing)
             }
             UnitKind::Evaluate { setting, init } => {
                 let job = EvaluateMaster {
-                    setting,
-                    env: setting.config(),
+                    setting: setting.clone(),
                     init,
                     seed,
                     budget: b,
-                    skills: all_skills(&|s| dirs.fine_tuned_skill(setting, init, s)),
-                    master: dirs.master_policy(setting, init),
+                    skills: all_skills(&|s| dirs.fine_tuned_skill(&setting, init, s)),
+                    master: dirs.master_policy(&setting, init),
                 };
                 let o = self.trainer.evaluate_master(&job, ctx)?;
                 if o.episodes == 0 || o.success_steps.len() > o.episodes as usize {
@@ -538,11 +535,11 @@ impl Pipeline {
                             Outcome::Table1(row) => {
                                 r.results
                                     .table1
-                                    .retain(|x| (x.preset, x.skill, x.init) != (row.preset, row.skill, row.init));
+                                    .retain(|x| (&x.preset, x.skill, x.init) != (&row.preset, row.skill, row.init));
                                 r.results.table1.push(row);
                             }
                             Outcome::Table2(row) => {
-                                r.results.table2.retain(|x| (x.setting, x.init) != (row.setting, row.init));
+                                r.results.table2.retain(|x| (&x.setting, x.init) != (&row.setting, row.init));
                                 r.results.table2.push(row);
                             }
                         }

@@ -26,7 +26,7 @@ pub fn write_all(dir: &Path, job: &JobRecord, metrics: &[MetricRow]) -> Result<V
     crate::tensorboard::write_job(&dir.join("tensorboard"), metrics)
         .map_err(|e| PlotError::Io(std::io::Error::other(e)))?;
     let mut plots = Vec::new();
-    for &preset in &job.spec.table1_presets {
+    for preset in &job.spec.table1_presets {
         let series: Vec<Series> = job
             .spec
             .inits()
@@ -44,7 +44,7 @@ pub fn write_all(dir: &Path, job: &JobRecord, metrics: &[MetricRow]) -> Result<V
         }
         let name = format!("figure2_{}.png", preset.name());
         let chart = Chart {
-            title: format!("Figure 2: {}", preset.name()),
+            title: format!("Figure 2: {}", crate::results::config_label(preset)),
             x_label: "gradient updates".into(),
             y_label: "mean reward (over skills)".into(),
             series,

@@ -5,7 +5,7 @@ pub use metahrl_learner::mean_std;
 use std::fmt::Write as _;
 
 use metahrl_core::SkillDirection;
-use metahrl_core::config::Preset;
+use metahrl_core::config::{Preset, TestConfig};
 use metahrl_job::{Init, Variant};
 use serde::{Deserialize, Serialize};
 
@@ -14,7 +14,8 @@ use crate::store::{JobRecord, MetricRow};
 /// One initialisation of one skill on one Table 1 preset after meta-test.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Table1Row {
-    pub preset: Preset,
+    /// A preset (stored as its name, as before inline configurations) or a user's configuration.
+    pub preset: TestConfig,
     pub skill: SkillDirection,
     pub init: Init,
     /// Figure 2: mean reward after 0..k updates.
@@ -27,7 +28,7 @@ pub struct Table1Row {
 /// One initialisation on one Table 2 setting.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Table2Row {
-    pub setting: Preset,
+    pub setting: TestConfig,
     pub init: Init,
     pub episodes: u32,
     pub successes: u32,
@@ -58,10 +59,29 @@ pub const PAPER_TABLE2: [(Preset, f64, f64, f64, f64, f64, f64); 3] = [
     (Preset::Difficult, 0.61, 0.32, 2611.0, 1567.0, 5201.0, 2872.0),
 ];
 
+/// A configuration for a report: a preset by its name, a user's by its name and values
+/// (friction x,y; torso; ankles in leg order), since nobody else knows what it is.
+pub fn config_label(c: &TestConfig) -> String {
+    match c.preset() {
+        Some(p) => p.name().to_owned(),
+        None => {
+            let v = c.config();
+            format!(
+                "{} (friction {},{}; torso {}; ankles {})",
+                c.name(),
+                v.friction[0],
+                v.friction[1],
+                v.torso_scale,
+                list(&v.ankle_scale)
+            )
+        }
+    }
+}
+
 /// Table 1 cell of one (preset, init) over all skills: the mean of the skills' means and the
 /// pooled standard deviation of all their evaluation episodes (equal counts per skill).
-pub fn table1_cell(results: &Results, preset: Preset, init: Init) -> Option<(f64, f64)> {
-    let rows: Vec<&Table1Row> = results.table1.iter().filter(|r| r.preset == preset && r.init == init).collect();
+pub fn table1_cell(results: &Results, preset: &TestConfig, init: Init) -> Option<(f64, f64)> {
+    let rows: Vec<&Table1Row> = results.table1.iter().filter(|r| &r.preset == preset && r.init == init).collect();
     if rows.is_empty() {
         return None;
     }
@@ -72,8 +92,8 @@ pub fn table1_cell(results: &Results, preset: Preset, init: Init) -> Option<(f64
 }
 
 /// Figure 2 curve of one (preset, init), averaged over skills.
-pub fn figure2_curve(results: &Results, preset: Preset, init: Init) -> Option<Vec<f64>> {
-    let rows: Vec<&Table1Row> = results.table1.iter().filter(|r| r.preset == preset && r.init == init).collect();
+pub fn figure2_curve(results: &Results, preset: &TestConfig, init: Init) -> Option<Vec<f64>> {
+    let rows: Vec<&Table1Row> = results.table1.iter().filter(|r| &r.preset == preset && r.init == init).collect();
     let len = rows.first()?.reward_after_update.len();
     Some((0..len).map(|i| rows.iter().map(|r| r.reward_after_update[i]).sum::<f64>() / rows.len() as f64).collect())
 }
@@ -142,8 +162,8 @@ pub fn report_md(job: &JobRecord, plots: &[String]) -> String {
             spec.budget.meta_test_eval_episodes,
             spec.skills.iter().map(|s| s.name()).collect::<Vec<_>>().join(" ")
         );
-        let mut header = String::from("| Friction (x,y) | Torso size | Ankle size |");
-        let mut rule = String::from("| --- | --- | --- |");
+        let mut header = String::from("| Configuration | Friction (x,y) | Torso size | Ankle size |");
+        let mut rule = String::from("| --- | --- | --- | --- |");
         for init in &inits {
             let _ = write!(header, " {} mean | std |", init_label(*init));
             rule.push_str(" ---: | ---: |");
@@ -151,10 +171,16 @@ pub fn report_md(job: &JobRecord, plots: &[String]) -> String {
         header.push_str(" Paper pre-trained mean | std | Paper MAML mean | std |");
         rule.push_str(" ---: | ---: | ---: | ---: |");
         let _ = writeln!(md, "{header}\n{rule}");
-        for &preset in &spec.table1_presets {
+        for preset in &spec.table1_presets {
             let c = preset.config();
-            let mut line =
-                format!("| {},{} | {} | {} |", c.friction[0], c.friction[1], c.torso_scale, list(&c.ankle_scale));
+            let mut line = format!(
+                "| {} | {},{} | {} | {} |",
+                preset.name(),
+                c.friction[0],
+                c.friction[1],
+                c.torso_scale,
+                list(&c.ankle_scale)
+            );
             for &init in &inits {
                 match table1_cell(&job.results, preset, init) {
                     Some((m, s)) => {
@@ -163,7 +189,8 @@ pub fn report_md(job: &JobRecord, plots: &[String]) -> String {
                     None => line.push_str(" - | - |"),
                 }
             }
-            match PAPER_TABLE1.iter().find(|p| p.0 == preset) {
+            // The paper has numbers for its presets only; a user's configuration shows "-".
+            match PAPER_TABLE1.iter().find(|p| Some(p.0) == preset.preset()) {
                 Some(p) => {
                     let _ = write!(line, " {:.2} | {:.2} | {:.2} | {:.2} |", p.1, p.2, p.3, p.4);
                 }
@@ -194,9 +221,9 @@ pub fn report_md(job: &JobRecord, plots: &[String]) -> String {
         header.push_str(" Paper success MAML | Pre-trained | Paper steps MAML | Pre-trained |");
         rule.push_str(" ---: | ---: | ---: | ---: |");
         let _ = writeln!(md, "{header}\n{rule}");
-        for &setting in &spec.table2_presets {
-            let row = |init: Init| job.results.table2.iter().find(|r| r.setting == setting && r.init == init);
-            let mut line = format!("| {} |", setting.name());
+        for setting in &spec.table2_presets {
+            let row = |init: Init| job.results.table2.iter().find(|r| &r.setting == setting && r.init == init);
+            let mut line = format!("| {} |", config_label(setting));
             for &init in &inits {
                 match row(init) {
                     Some(r) => {
@@ -214,7 +241,7 @@ pub fn report_md(job: &JobRecord, plots: &[String]) -> String {
                     None => line.push_str(" - |"),
                 }
             }
-            match PAPER_TABLE2.iter().find(|p| p.0 == setting) {
+            match PAPER_TABLE2.iter().find(|p| Some(p.0) == setting.preset()) {
                 Some(p) => {
                     let _ =
                         write!(line, " {:.2} | {:.2} | {:.0} ± {:.0} | {:.0} ± {:.0} |", p.1, p.2, p.3, p.4, p.5, p.6);
@@ -244,7 +271,7 @@ pub fn report_md(job: &JobRecord, plots: &[String]) -> String {
             let _ = writeln!(
                 md,
                 "| {} | {} | {} | {curve} | {:.2} | {:.2} |",
-                r.preset.name(),
+                config_label(&r.preset),
                 r.skill.name(),
                 init_label(r.init),
                 r.mean,

@@ -19,7 +19,7 @@ mod unit;
 pub use metahrl_learner::Hyperparameters;
 pub use spec::{
     Budget, Init, JobSpec, MAX_DESCRIPTION_LEN, MAX_EPISODE_LENGTH, MAX_EPISODES, MAX_LR, MAX_MAZE_EPISODE_LENGTH,
-    MAX_NAME_LEN, MAX_PLANNED_ENV_STEPS, MAX_REWARD_WEIGHT, PlannedSteps, Stage, Variant,
+    MAX_NAME_LEN, MAX_PLANNED_ENV_STEPS, MAX_REWARD_WEIGHT, MAX_TEST_CONFIGS, PlannedSteps, Stage, Variant,
 };
 pub use unit::{
     Context, EvaluateMaster, EvaluationOutcome, MasterTraining, MetaTest, MetaTestOutcome, PoolStats, Progress,

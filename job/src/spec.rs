@@ -6,7 +6,7 @@
 //! field (`budget.k_prime`, `stages[2]`), whether it came from a file or the wire.
 
 use metahrl_core::SkillDirection;
-use metahrl_core::config::{Preset, TrainingDistribution};
+use metahrl_core::config::{TestConfig, TrainingDistribution};
 use metahrl_core::task::SkillRewardOptions;
 use metahrl_learner::Hyperparameters;
 use serde::{Deserialize, Serialize};
@@ -22,6 +22,8 @@ pub const MAX_PLANNED_ENV_STEPS: u64 = 1_000_000_000_000;
 pub const MAX_EPISODE_LENGTH: u32 = 100_000;
 pub const MAX_MAZE_EPISODE_LENGTH: u32 = 1_000_000;
 pub const MAX_EPISODES: u32 = 1_000_000;
+/// Most configurations in `table1_presets` or `table2_presets` (the six presets and user ones).
+pub const MAX_TEST_CONFIGS: usize = 16;
 /// Largest accepted learning rate.
 pub const MAX_LR: f64 = 10.0;
 /// Largest weight of an rllab reward term (theirs are at most 0.05).
@@ -255,10 +257,12 @@ pub struct JobSpec {
     pub seed: u64,
     pub stages: Vec<Stage>,
     pub skills: Vec<SkillDirection>,
+    /// Table 1's configurations: preset names or inline configurations ([`TestConfig`]).
     #[serde(default)]
-    pub table1_presets: Vec<Preset>,
+    pub table1_presets: Vec<TestConfig>,
+    /// Table 2's maze settings, likewise.
     #[serde(default)]
-    pub table2_presets: Vec<Preset>,
+    pub table2_presets: Vec<TestConfig>,
     pub variants: Vec<Variant>,
     pub budget: Budget,
     #[serde(default)]
@@ -328,8 +332,17 @@ impl JobSpec {
         }
         no_duplicates("stages", &self.stages)?;
         no_duplicates("skills", &self.skills)?;
-        no_duplicates("table1_presets", &self.table1_presets)?;
-        no_duplicates("table2_presets", &self.table2_presets)?;
+        for (field, list) in [("table1_presets", &self.table1_presets), ("table2_presets", &self.table2_presets)] {
+            if list.len() > MAX_TEST_CONFIGS {
+                return Err(err(field, format!("has {} entries (at most {MAX_TEST_CONFIGS})", list.len())));
+            }
+            for (i, c) in list.iter().enumerate() {
+                c.validate().map_err(|e| err(format!("{field}[{i}].{}", e.field), e.to_string()))?;
+                if list[..i].iter().any(|d| d.name() == c.name()) {
+                    return Err(err(format!("{field}[{i}]"), "is listed twice"));
+                }
+            }
+        }
         no_duplicates("variants", &self.variants)?;
         // Later stages consume earlier stages' artifacts from the same job.
         for (stage, needs) in
@@ -528,7 +541,12 @@ impl JobSpec {
 
     /// Parses and validates a JSON job file.
     pub fn from_json(text: &str) -> Result<JobSpec, FieldError> {
-        let spec: JobSpec = serde_json::from_str(text).map_err(|e| err("job", e.to_string()))?;
+        let de = &mut serde_json::Deserializer::from_str(text);
+        let spec: JobSpec = serde_path_to_error::deserialize(de).map_err(|e| {
+            // The path names the field (`table1_presets[2].ankle_scale`); "." is the whole job.
+            let path = e.path().to_string();
+            err(if path == "." { "job".to_owned() } else { path }, e.into_inner().to_string())
+        })?;
         spec.validate()?;
         Ok(spec)
     }

@@ -12,9 +12,9 @@
 
 use std::path::{Path, PathBuf};
 
-use metahrl_core::config::{Preset, TrainingDistribution};
+use metahrl_core::SkillDirection;
+use metahrl_core::config::{TestConfig, TrainingDistribution};
 use metahrl_core::task::SkillRewardOptions;
-use metahrl_core::{EnvConfig, SkillDirection};
 use metahrl_learner::Hyperparameters;
 use serde::{Deserialize, Serialize};
 
@@ -58,13 +58,13 @@ pub struct SkillTraining {
     pub output: PathBuf,
 }
 
-/// Meta-test one initialisation of one skill on one preset (Table 1, Figure 2).
+/// Meta-test one initialisation of one skill on one Table 1 configuration (Table 1, Figure 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MetaTest {
     pub skill: SkillDirection,
     pub init: Init,
-    pub preset: Preset,
-    pub env: EnvConfig,
+    /// A preset or a user's configuration: its name for reports, its values for the ant.
+    pub preset: TestConfig,
     pub seed: u64,
     pub reward: SkillRewardOptions,
     pub budget: Budget,
@@ -89,8 +89,8 @@ pub struct MetaTestOutcome {
 /// Fine-tune the four skills on a maze setting, freeze them, train the master (Algorithm 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MasterTraining {
-    pub setting: Preset,
-    pub env: EnvConfig,
+    /// The maze setting (a preset or a user's configuration).
+    pub setting: TestConfig,
     pub init: Init,
     pub seed: u64,
     /// The skills' reward while they are fine-tuned on the setting.
@@ -108,8 +108,7 @@ pub struct MasterTraining {
 /// Run the master with its frozen skills on the maze (Table 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvaluateMaster {
-    pub setting: Preset,
-    pub env: EnvConfig,
+    pub setting: TestConfig,
     pub init: Init,
     pub seed: u64,
     pub budget: Budget,

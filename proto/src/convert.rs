@@ -44,7 +44,7 @@ pub fn struct_to_json(s: &prost_types::Struct) -> serde_json::Value {
     serde_json::Value::Object(s.fields.iter().map(|(k, v)| (k.clone(), value_to_json(v))).collect())
 }
 
-fn value_to_json(v: &prost_types::Value) -> serde_json::Value {
+pub fn value_to_json(v: &prost_types::Value) -> serde_json::Value {
     use prost_types::value::Kind;
     match &v.kind {
         None | Some(Kind::NullValue(_)) => serde_json::Value::Null,
@@ -73,7 +73,7 @@ pub fn json_to_struct(v: &serde_json::Value) -> prost_types::Struct {
     }
 }
 
-fn json_to_value(v: &serde_json::Value) -> prost_types::Value {
+pub fn json_to_value(v: &serde_json::Value) -> prost_types::Value {
     use prost_types::value::Kind;
     let kind = match v {
         serde_json::Value::Null => Kind::NullValue(0),

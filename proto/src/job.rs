@@ -3,9 +3,9 @@
 //! [`JobSpec::validate`] runs, so a bad field is a [`FieldError`] naming it either way.
 
 use metahrl_core::SkillDirection;
-use metahrl_core::config::{Preset, TrainingDistribution};
+use metahrl_core::config::{AnkleRange, FrictionRange, TestConfig, TrainingDistribution};
 use metahrl_core::task::SkillRewardOptions;
-use metahrl_job::{Budget, FieldError, Hyperparameters, JobSpec, MAX_NAME_LEN, Stage, Variant};
+use metahrl_job::{Budget, FieldError, Hyperparameters, JobSpec, MAX_NAME_LEN, MAX_TEST_CONFIGS, Stage, Variant};
 
 use crate::pb;
 
@@ -40,15 +40,77 @@ fn range(field: &str, v: &[f64]) -> Result<[f64; 2], FieldError> {
     v.try_into().map_err(|_| err(field, format!("expected 2 values, got {}", v.len())))
 }
 
+/// `n` consecutive `[lo, hi]` ranges from a flat list of `2 n` values.
+fn ranges<const N: usize>(v: &[f64]) -> Option<[[f64; 2]; N]> {
+    let flat: &[f64] = v.get(..2 * N).filter(|_| v.len() == 2 * N)?;
+    Some(std::array::from_fn(|i| [flat[2 * i], flat[2 * i + 1]]))
+}
+
 /// The ranges of a `TrainingDistribution` message, sizes checked (not the values: that is
 /// [`TrainingDistribution::validate`]); the error names the field within the message.
+/// `friction` is 2 values (both axes draw from one range) or 4 (x's range, then y's);
+/// `ankle_scale` 2 (one draw for the four legs) or 8 (a range per leg, in leg order).
 pub(crate) fn training_distribution(d: &pb::TrainingDistribution) -> Result<TrainingDistribution, FieldError> {
+    let friction = match d.friction.len() {
+        4 => FrictionRange::PerAxis(ranges(&d.friction).expect("4 values")),
+        _ => FrictionRange::Shared(
+            range("friction", &d.friction)
+                .map_err(|_| err("friction", format!("expected 2 or 4 values, got {}", d.friction.len())))?,
+        ),
+    };
+    let ankle_scale = match d.ankle_scale.len() {
+        8 => AnkleRange::PerLeg(ranges(&d.ankle_scale).expect("8 values")),
+        _ => AnkleRange::Shared(
+            range("ankle_scale", &d.ankle_scale)
+                .map_err(|_| err("ankle_scale", format!("expected 2 or 8 values, got {}", d.ankle_scale.len())))?,
+        ),
+    };
     Ok(TrainingDistribution {
-        friction: range("friction", &d.friction)?,
+        friction,
         torso_scale: range("torso_scale", &d.torso_scale)?,
-        ankle_scale: range("ankle_scale", &d.ankle_scale)?,
+        ankle_scale,
         ctrl_range: d.ctrl_range,
     })
+}
+
+impl From<&TrainingDistribution> for pb::TrainingDistribution {
+    fn from(d: &TrainingDistribution) -> Self {
+        let flat = |r: &[[f64; 2]]| r.iter().flatten().copied().collect::<Vec<f64>>();
+        pb::TrainingDistribution {
+            friction: match &d.friction {
+                FrictionRange::Shared(r) => r.to_vec(),
+                FrictionRange::PerAxis(r) => flat(r),
+            },
+            torso_scale: d.torso_scale.to_vec(),
+            ankle_scale: match &d.ankle_scale {
+                AnkleRange::Shared(r) => r.to_vec(),
+                AnkleRange::PerLeg(r) => flat(r),
+            },
+            ctrl_range: d.ctrl_range,
+        }
+    }
+}
+
+/// A Table 1 or Table 2 list: preset names (strings) or inline configurations (objects),
+/// shapes checked here, values by [`JobSpec::validate`].
+fn test_configs(field: &str, values: &[prost_types::Value]) -> Result<Vec<TestConfig>, FieldError> {
+    values
+        .iter()
+        .enumerate()
+        .map(|(i, v)| {
+            let json = crate::convert::value_to_json(v);
+            serde_path_to_error::deserialize(json).map_err(|e| {
+                let path = e.path().to_string();
+                let at = if path == "." { format!("{field}[{i}]") } else { format!("{field}[{i}].{path}") };
+                err(at, e.into_inner().to_string())
+            })
+        })
+        .collect()
+}
+
+/// A preset as its name, a user's configuration as its object.
+fn test_config_value(c: &TestConfig) -> prost_types::Value {
+    crate::convert::json_to_value(&serde_json::to_value(c).expect("a configuration is plain data"))
 }
 
 impl TryFrom<&pb::Budget> for Budget {
@@ -122,15 +184,14 @@ impl TryFrom<&pb::JobSpec> for JobSpec {
         for (field, len, max) in [
             ("stages", m.stages.len(), Stage::ALL.len()),
             ("skills", m.skills.len(), SkillDirection::ALL.len()),
-            ("table1_presets", m.table1_presets.len(), Preset::ALL.len()),
-            ("table2_presets", m.table2_presets.len(), Preset::ALL.len()),
+            ("table1_presets", m.table1_presets.len(), MAX_TEST_CONFIGS),
+            ("table2_presets", m.table2_presets.len(), MAX_TEST_CONFIGS),
             ("variants", m.variants.len(), Variant::ALL.len()),
         ] {
             if len > max {
                 return Err(err(field, format!("has {len} entries (at most {max})")));
             }
         }
-        let preset_names = Preset::ALL.map(Preset::name).join(", ");
         let budget = m.budget.as_ref().ok_or_else(|| err("budget", "is required"))?;
         let training_distribution = match &m.training_distribution {
             None => TrainingDistribution::default(),
@@ -142,8 +203,8 @@ impl TryFrom<&pb::JobSpec> for JobSpec {
             seed: m.seed,
             stages: names("stages", &m.stages, Stage::from_name, "skills, meta_test, master, evaluate")?,
             skills: names("skills", &m.skills, SkillDirection::from_name, "+x, -x, +y, -y")?,
-            table1_presets: names("table1_presets", &m.table1_presets, Preset::from_name, &preset_names)?,
-            table2_presets: names("table2_presets", &m.table2_presets, Preset::from_name, &preset_names)?,
+            table1_presets: test_configs("table1_presets", &m.table1_presets)?,
+            table2_presets: test_configs("table2_presets", &m.table2_presets)?,
             variants: names("variants", &m.variants, Variant::from_name, "second_order, first_order")?,
             budget: Budget::try_from(budget)?,
             training_distribution,
@@ -172,16 +233,11 @@ impl From<&JobSpec> for pb::JobSpec {
             seed: s.seed,
             stages: s.stages.iter().map(|x| x.name().to_owned()).collect(),
             skills: s.skills.iter().map(|x| x.name().to_owned()).collect(),
-            table1_presets: s.table1_presets.iter().map(|x| x.name().to_owned()).collect(),
-            table2_presets: s.table2_presets.iter().map(|x| x.name().to_owned()).collect(),
+            table1_presets: s.table1_presets.iter().map(test_config_value).collect(),
+            table2_presets: s.table2_presets.iter().map(test_config_value).collect(),
             variants: s.variants.iter().map(|x| x.name().to_owned()).collect(),
             budget: Some(pb::Budget::from(&s.budget)),
-            training_distribution: Some(pb::TrainingDistribution {
-                friction: d.friction.to_vec(),
-                torso_scale: d.torso_scale.to_vec(),
-                ankle_scale: d.ankle_scale.to_vec(),
-                ctrl_range: d.ctrl_range,
-            }),
+            training_distribution: Some(pb::TrainingDistribution::from(d)),
             skill_reward: Some(pb::SkillReward {
                 ctrl_cost_weight: s.skill_reward.ctrl_cost_weight,
                 contact_cost_weight: s.skill_reward.contact_cost_weight,
@@ -197,6 +253,7 @@ impl From<&JobSpec> for pb::JobSpec {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use metahrl_core::config::Preset;
     use metahrl_job::{MAX_EPISODE_LENGTH, MAX_MAZE_EPISODE_LENGTH};
 
     fn tiny() -> JobSpec {
@@ -206,8 +263,8 @@ mod tests {
             seed: 7,
             stages: Stage::ALL.to_vec(),
             skills: SkillDirection::ALL.to_vec(),
-            table1_presets: Preset::TABLE1.to_vec(),
-            table2_presets: Preset::TABLE2.to_vec(),
+            table1_presets: Preset::TABLE1.map(TestConfig::from).to_vec(),
+            table2_presets: Preset::TABLE2.map(TestConfig::from).to_vec(),
             variants: Variant::ALL.to_vec(),
             budget: Budget {
                 meta_iterations: 2,
@@ -281,11 +338,89 @@ mod tests {
         assert_eq!(p.evaluate, 3 * 3 * 6 * 50);
     }
 
+    /// `tiny` with a user's configuration in each table, and per-axis and per-leg ranges.
+    fn mixed() -> JobSpec {
+        let mut spec = tiny();
+        let robot = metahrl_core::EnvConfig {
+            friction: [0.6, 0.2],
+            torso_scale: 0.9,
+            ankle_scale: [1.0, 1.0, 1.0, 0.5],
+            ..Default::default()
+        };
+        spec.table1_presets.insert(1, TestConfig::custom("my_robot", robot).unwrap());
+        spec.table2_presets
+            .push(TestConfig::custom("my_floor", metahrl_core::EnvConfig { friction: [0.3, 0.05], ..robot }).unwrap());
+        spec.training_distribution.friction = FrictionRange::PerAxis([[0.2, 0.8], [0.05, 0.3]]);
+        spec.training_distribution.ankle_scale =
+            AnkleRange::PerLeg([[0.5, 1.0], [0.75, 1.25], [0.75, 1.25], [1.0, 1.5]]);
+        spec
+    }
+
+    #[test]
+    fn inline_configurations_and_own_ranges_round_trip() {
+        let spec = mixed();
+        spec.validate().unwrap();
+        let wire = pb::JobSpec::from(&spec);
+        assert_eq!(wire.training_distribution.as_ref().unwrap().friction, vec![0.2, 0.8, 0.05, 0.3]);
+        assert_eq!(wire.training_distribution.as_ref().unwrap().ankle_scale.len(), 8);
+        assert_eq!(JobSpec::try_from(&wire).unwrap(), spec);
+        let json = serde_json::to_string(&spec).unwrap();
+        assert!(json.contains(r#""table1_presets":["low_friction_big_torso",{"name":"my_robot","#), "{json}");
+        assert_eq!(JobSpec::from_json(&json).unwrap(), spec);
+        // Presets alone serialise as names, as before there were inline configurations.
+        let presets = serde_json::to_value(tiny()).unwrap();
+        assert_eq!(presets["table2_presets"], serde_json::json!(["low_friction", "asymmetric_friction", "difficult"]));
+        assert_eq!(presets["training_distribution"]["friction"], serde_json::json!([0.1, 0.8]));
+    }
+
+    #[test]
+    fn bad_inline_values_are_named_in_job_files_and_on_the_wire() {
+        let json = serde_json::to_value(mixed()).unwrap();
+        let cases: Vec<(&str, serde_json::Value, &str)> = vec![
+            ("/table1_presets/1/ankle_scale/3", serde_json::json!(0.0), "table1_presets[1].ankle_scale[3]"),
+            ("/table1_presets/1/friction/0", serde_json::json!(-1.0), "table1_presets[1].friction[0]"),
+            ("/table2_presets/3/torso_scale", serde_json::json!(100.0), "table2_presets[3].torso_scale"),
+            ("/table2_presets/3/name", serde_json::json!("difficult"), "table2_presets[3].name"),
+            ("/table2_presets/3/name", serde_json::json!("low_friction"), "table2_presets[3].name"),
+            ("/table1_presets/1/name", serde_json::json!("a b"), "table1_presets[1].name"),
+            ("/table1_presets/1/ankle_scale", serde_json::json!([1, 1, 1]), "table1_presets[1].ankle_scale"),
+            ("/table1_presets/1/gravity", serde_json::json!(3), "table1_presets[1].gravity"),
+            ("/table1_presets/2", serde_json::json!("moon"), "table1_presets[2]"),
+            ("/training_distribution/friction/1/0", serde_json::json!(0.9), "training_distribution.friction[1][0]"),
+        ];
+        for (pointer, value, field) in cases {
+            let mut bad = json.clone();
+            match bad.pointer_mut(pointer) {
+                Some(v) => *v = value.clone(),
+                None => {
+                    let (parent, key) = pointer.rsplit_once('/').unwrap();
+                    bad.pointer_mut(parent).unwrap().as_object_mut().unwrap().insert(key.into(), value.clone());
+                }
+            }
+            let e = JobSpec::from_json(&bad.to_string()).unwrap_err();
+            assert_eq!(e.field, field, "job file, {pointer} = {value}: {e}");
+            // The same body over the wire (what grpcurl sends): same field, same name.
+            let mut wire = pb::JobSpec::from(&mixed());
+            wire.table1_presets =
+                bad["table1_presets"].as_array().unwrap().iter().map(crate::convert::json_to_value).collect();
+            wire.table2_presets =
+                bad["table2_presets"].as_array().unwrap().iter().map(crate::convert::json_to_value).collect();
+            if pointer.starts_with("/training_distribution") {
+                continue;
+            }
+            let e = JobSpec::try_from(&wire).unwrap_err();
+            assert_eq!(e.field, field, "wire, {pointer} = {value}: {e}");
+        }
+        let mut dup = mixed();
+        dup.table1_presets.push(dup.table1_presets[1].clone());
+        assert_eq!(dup.validate().unwrap_err().field, "table1_presets[4]");
+    }
+
     #[test]
     fn bad_fields_are_named() {
         type Edit = Box<dyn Fn(&mut pb::JobSpec)>;
         let cases: Vec<(Edit, &str)> = vec![
-            (Box::new(|m| m.table1_presets[1] = "moon".into()), "table1_presets[1]"),
+            (Box::new(|m| m.table1_presets[1] = crate::convert::json_to_value(&"moon".into())), "table1_presets[1]"),
             (Box::new(|m| m.stages.push("meta_test".into())), "stages"),
             (Box::new(|m| m.stages.retain(|s| s != "skills")), "stages"),
             (Box::new(|m| m.budget.as_mut().unwrap().k_prime = -3), "budget.k_prime"),

@@ -11,7 +11,7 @@
 
 use std::path::PathBuf;
 
-use metahrl_core::config::Preset;
+use metahrl_core::config::{Preset, TestConfig};
 use metahrl_core::task::SkillRewardOptions;
 use metahrl_core::{EnvConfig, SkillDirection};
 use metahrl_job::{
@@ -95,8 +95,18 @@ fn skill(field: &str, s: &str) -> Result<SkillDirection, FieldError> {
     named(field, s, SkillDirection::from_name, &SkillDirection::ALL.map(SkillDirection::name))
 }
 
-fn preset(field: &str, s: &str) -> Result<Preset, FieldError> {
-    named(field, s, Preset::from_name, &Preset::ALL.map(Preset::name))
+/// A configuration named `name` with values `env`: the preset of that name (whose values
+/// `env` must be), or a user's configuration, validated.
+fn test_config(field: &str, name: &str, m: &Option<pb::EnvConfig>) -> Result<TestConfig, FieldError> {
+    let config = env(m)?;
+    match Preset::from_name(name) {
+        Some(p) if p.config() == config => Ok(TestConfig::from(p)),
+        Some(p) => Err(err("env", format!("is not preset {}'s (a user's configuration needs its own name)", p.name()))),
+        None => TestConfig::custom(name, config).map_err(|e| {
+            let at = if e.field == "name" { field.to_owned() } else { format!("env.{}", e.field) };
+            err(at, e.to_string())
+        }),
+    }
 }
 
 fn init(field: &str, s: &str) -> Result<Init, FieldError> {
@@ -183,12 +193,7 @@ impl From<&SkillTraining> for pb::SkillTraining {
             skill: j.skill.name().to_owned(),
             method: method_name(j.method).to_owned(),
             seed: j.seed,
-            distribution: Some(pb::TrainingDistribution {
-                friction: d.friction.to_vec(),
-                torso_scale: d.torso_scale.to_vec(),
-                ankle_scale: d.ankle_scale.to_vec(),
-                ctrl_range: d.ctrl_range,
-            }),
+            distribution: Some(pb::TrainingDistribution::from(d)),
             reward: reward_pb(&j.reward),
             budget: Some(pb::Budget::from(&j.budget)),
             hyper: hyper_pb(&j.hyper),
@@ -225,7 +230,7 @@ impl From<&MetaTest> for pb::MetaTest {
             skill: j.skill.name().to_owned(),
             init: j.init.name().to_owned(),
             preset: j.preset.name().to_owned(),
-            env: Some(pb::EnvConfig::from(&j.env)),
+            env: Some(pb::EnvConfig::from(&j.preset.config())),
             seed: j.seed,
             reward: reward_pb(&j.reward),
             budget: Some(pb::Budget::from(&j.budget)),
@@ -242,8 +247,7 @@ impl TryFrom<&pb::MetaTest> for MetaTest {
         Ok(MetaTest {
             skill: skill("skill", &m.skill)?,
             init: init("init", &m.init)?,
-            preset: preset("preset", &m.preset)?,
-            env: env(&m.env)?,
+            preset: test_config("preset", &m.preset, &m.env)?,
             seed: m.seed,
             reward: reward(&m.reward)?,
             budget: budget(&m.budget)?,
@@ -257,7 +261,7 @@ impl From<&MasterTraining> for pb::MasterTraining {
     fn from(j: &MasterTraining) -> Self {
         pb::MasterTraining {
             setting: j.setting.name().to_owned(),
-            env: Some(pb::EnvConfig::from(&j.env)),
+            env: Some(pb::EnvConfig::from(&j.setting.config())),
             init: j.init.name().to_owned(),
             seed: j.seed,
             reward: reward_pb(&j.reward),
@@ -275,8 +279,7 @@ impl TryFrom<&pb::MasterTraining> for MasterTraining {
 
     fn try_from(m: &pb::MasterTraining) -> Result<Self, FieldError> {
         Ok(MasterTraining {
-            setting: preset("setting", &m.setting)?,
-            env: env(&m.env)?,
+            setting: test_config("setting", &m.setting, &m.env)?,
             init: init("init", &m.init)?,
             seed: m.seed,
             reward: reward(&m.reward)?,
@@ -293,7 +296,7 @@ impl From<&EvaluateMaster> for pb::EvaluateMaster {
     fn from(j: &EvaluateMaster) -> Self {
         pb::EvaluateMaster {
             setting: j.setting.name().to_owned(),
-            env: Some(pb::EnvConfig::from(&j.env)),
+            env: Some(pb::EnvConfig::from(&j.setting.config())),
             init: j.init.name().to_owned(),
             seed: j.seed,
             budget: Some(pb::Budget::from(&j.budget)),
@@ -308,8 +311,7 @@ impl TryFrom<&pb::EvaluateMaster> for EvaluateMaster {
 
     fn try_from(m: &pb::EvaluateMaster) -> Result<Self, FieldError> {
         Ok(EvaluateMaster {
-            setting: preset("setting", &m.setting)?,
-            env: env(&m.env)?,
+            setting: test_config("setting", &m.setting, &m.env)?,
             init: init("init", &m.init)?,
             seed: m.seed,
             budget: budget(&m.budget)?,
@@ -457,7 +459,10 @@ mod tests {
                 method,
                 // Beyond 2^53: seeds must not pass through a double.
                 seed: u64::MAX - 12_345,
-                distribution: TrainingDistribution { friction: [0.2, 0.6], ..TrainingDistribution::default() },
+                distribution: TrainingDistribution {
+                    friction: metahrl_core::config::FrictionRange::Shared([0.2, 0.6]),
+                    ..TrainingDistribution::default()
+                },
                 reward: SkillRewardOptions::RLLAB,
                 budget: budget(),
                 hyper: hyper.clone(),
@@ -468,8 +473,7 @@ mod tests {
         v.push(UnitRequest::MetaTest(MetaTest {
             skill: SkillDirection::MinusX,
             init: Init::Pretrained,
-            preset: Preset::AsymmetricAnkles,
-            env: Preset::AsymmetricAnkles.config(),
+            preset: Preset::AsymmetricAnkles.into(),
             seed: 42,
             reward: SkillRewardOptions::VELOCITY_ONLY,
             budget: budget(),
@@ -477,8 +481,7 @@ mod tests {
             initial: Path::new(JOB).join("policies/skills/mx__pretrained.safetensors"),
         }));
         v.push(UnitRequest::Master(MasterTraining {
-            setting: Preset::Difficult,
-            env: Preset::Difficult.config(),
+            setting: Preset::Difficult.into(),
             init: Init::Maml(Variant::SecondOrder),
             seed: 9,
             reward: SkillRewardOptions { survive_bonus: 1.0, ..SkillRewardOptions::RLLAB },
@@ -489,8 +492,7 @@ mod tests {
             master: master.master.clone(),
         }));
         v.push(UnitRequest::Evaluate(EvaluateMaster {
-            setting: Preset::Difficult,
-            env: Preset::Difficult.config(),
+            setting: Preset::Difficult.into(),
             init: Init::Maml(Variant::FirstOrder),
             seed: 10,
             budget: budget(),
@@ -502,8 +504,21 @@ mod tests {
 
     #[test]
     fn unit_requests_round_trip() {
-        let units = units();
+        let mut units = units();
         assert_eq!(units.len(), 6);
+        // A user's configuration travels as its name and values, and comes back as itself.
+        let robot = metahrl_core::EnvConfig { friction: [0.6, 0.2], torso_scale: 0.9, ..Default::default() };
+        let mine = TestConfig::custom("my_robot", robot).unwrap();
+        for u in units.clone() {
+            match u {
+                UnitRequest::MetaTest(j) => units.push(UnitRequest::MetaTest(MetaTest { preset: mine.clone(), ..j })),
+                UnitRequest::Evaluate(j) => {
+                    units.push(UnitRequest::Evaluate(EvaluateMaster { setting: mine.clone(), ..j }))
+                }
+                _ => {}
+            }
+        }
+        assert_eq!(units.len(), 8);
         for u in &units {
             let wire = pb::UnitRequest::from(u);
             assert_eq!(&UnitRequest::try_from(&wire).unwrap(), u);
@@ -673,10 +688,21 @@ mod tests {
                 meta_test,
                 Box::new(|u| {
                     if let Unit::MetaTest(j) = u {
-                        j.preset = "moon".into()
+                        // Not a preset, so a user's configuration: whose name must be usable.
+                        j.preset = "the moon".into()
                     }
                 }),
                 "meta_test.preset",
+            ),
+            (
+                meta_test,
+                Box::new(|u| {
+                    if let Unit::MetaTest(j) = u {
+                        // A preset's name with other values is neither.
+                        j.preset = "low_friction".into()
+                    }
+                }),
+                "meta_test.env",
             ),
             (
                 meta_test,
@@ -736,7 +762,7 @@ mod tests {
                 master,
                 Box::new(|u| {
                     if let Unit::Master(j) = u {
-                        j.setting = "maze".into()
+                        j.setting = "no/slash".into()
                     }
                 }),
                 "master.setting",

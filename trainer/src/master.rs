@@ -53,7 +53,7 @@ impl<S: AntSampler> AntTrainer<S> {
                 (Ppo::<f32>::new(cfg, MASTER_OBS_DIM, Head::Categorical { n: 4 }).map_err(learner)?, fine_tune_steps)
             }
         };
-        let env = maze_env(job.env, b, skills);
+        let env = maze_env(job.setting.config(), b, skills);
         let envs = |_seed: u64| env.clone();
         let iterations = u64::from(b.master_iterations);
         while ppo.iteration < iterations {
@@ -85,7 +85,7 @@ impl<S: AntSampler> AntTrainer<S> {
         let skills: [Arc<PolicyBundle>; 4] =
             [load(&job.skills[0])?, load(&job.skills[1])?, load(&job.skills[2])?, load(&job.skills[3])?];
         let master = load(&job.master)?;
-        let env = maze_env(job.env, b, skills);
+        let env = maze_env(job.setting.config(), b, skills);
         let episodes = b.eval_episodes;
         let mut sampler = self.sampler();
         let mut counting = Counting { inner: &mut *sampler, env_steps: 0 };
@@ -130,8 +130,11 @@ impl<S: AntSampler> AntTrainer<S> {
         let mut out = Vec::with_capacity(4);
         for skill in SkillDirection::ALL {
             let init = policy_file::load(&job.skills[skill.index()]).map_err(file)?;
-            let env =
-                AntEnv { config: job.env, kind: skill_kind(skill, job.reward), max_episode_steps: b.episode_length };
+            let env = AntEnv {
+                config: job.setting.config(),
+                kind: skill_kind(skill, job.reward),
+                max_episode_steps: b.episode_length,
+            };
             // The evaluation episode meta-test ends with is not used here; one keeps it cheap.
             let cfg = meta_test_config(&job.hyper.meta_test, b, derive_seed(job.seed, &[1, skill.index() as u64]), 1);
             let report = meta_test(sampler, &env, &init, &cfg).map_err(learner)?;

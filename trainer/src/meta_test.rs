@@ -6,7 +6,7 @@
 use std::path::Path;
 
 use metahrl_core::SkillDirection;
-use metahrl_core::config::Preset;
+use metahrl_core::config::TestConfig;
 use metahrl_core::task::RolloutLength;
 use metahrl_job::{Budget, Context, Init, JobSpec, MetaTest, MetaTestOutcome, Progress, TrainError};
 use metahrl_learner::{MetaTestConfig, meta_test};
@@ -31,8 +31,11 @@ impl<S: AntSampler> AntTrainer<S> {
     pub(crate) fn run_meta_test(&self, job: &MetaTest, ctx: &mut dyn Context) -> Result<MetaTestOutcome, TrainError> {
         let b = &job.budget;
         let init = policy_file::load(&job.initial).map_err(file)?;
-        let env =
-            AntEnv { config: job.env, kind: skill_kind(job.skill, job.reward), max_episode_steps: b.episode_length };
+        let env = AntEnv {
+            config: job.preset.config(),
+            kind: skill_kind(job.skill, job.reward),
+            max_episode_steps: b.episode_length,
+        };
         let cfg = meta_test_config(&job.hyper.meta_test, b, job.seed, b.meta_test_eval_episodes);
         let mut sampler = self.sampler();
         let mut counting = Counting { inner: &mut *sampler, env_steps: 0 };
@@ -71,14 +74,14 @@ impl Context for Detached {
     }
 }
 
-/// `metahrl meta-test`: one skill policy meta-tested on `preset` exactly as the pipeline's
-/// meta-test unit does it, with `spec`'s budget, reward and hyperparameters, on `threads`
-/// rollout threads in this process.
+/// `metahrl meta-test`: one skill policy meta-tested on `preset` (a paper's preset or the
+/// user's own configuration) exactly as the pipeline's meta-test unit does it, with `spec`'s
+/// budget, reward and hyperparameters, on `threads` rollout threads in this process.
 pub fn meta_test_once(
     spec: &JobSpec,
     policy: &Path,
     skill: SkillDirection,
-    preset: Preset,
+    preset: TestConfig,
     seed: u64,
     threads: usize,
 ) -> Result<MetaTestOutcome, TrainError> {
@@ -89,7 +92,6 @@ pub fn meta_test_once(
         // Only the file matters to the trainer; the name is for reports.
         init: Init::Pretrained,
         preset,
-        env: preset.config(),
         seed,
         reward: spec.skill_reward,
         budget: spec.budget,

@@ -125,7 +125,7 @@ impl Trainer for FakeTrainer {
         let w = read_weights(&job.initial)?;
         let b = &job.budget;
         let mut rng = Rng::new(job.seed);
-        let base = w.iter().sum::<f64>() * 10.0 + job.env.friction[0] * 100.0;
+        let base = w.iter().sum::<f64>() * 10.0 + job.preset.config().friction[0] * 100.0;
         let mut rewards = Vec::new();
         for u in 0..=b.meta_test_updates {
             rewards.push(base + 20.0 * f64::from(u) + rng.normal());
@@ -150,7 +150,7 @@ impl Trainer for FakeTrainer {
     fn train_master(&self, job: &MasterTraining, ctx: &mut dyn Context) -> Result<(), TrainError> {
         let mut total = 0.0;
         for (src, dst) in job.skills.iter().zip(&job.fine_tuned) {
-            let w: Vec<f64> = read_weights(src)?.iter().map(|x| x + job.env.friction[1]).collect();
+            let w: Vec<f64> = read_weights(src)?.iter().map(|x| x + job.setting.config().friction[1]).collect();
             total += w.iter().sum::<f64>();
             write_weights(dst, &w)?;
         }
@@ -194,8 +194,8 @@ pub fn tiny_spec(seed: u64) -> JobSpec {
         seed,
         stages: Stage::ALL.to_vec(),
         skills: SkillDirection::ALL.to_vec(),
-        table1_presets: vec![Preset::LowFrictionBigTorso, Preset::AsymmetricAnkles],
-        table2_presets: vec![Preset::LowFriction, Preset::Difficult],
+        table1_presets: vec![Preset::LowFrictionBigTorso.into(), Preset::AsymmetricAnkles.into()],
+        table2_presets: vec![Preset::LowFriction.into(), Preset::Difficult.into()],
         variants: Variant::ALL.to_vec(),
         budget: Budget {
             meta_iterations: 6,
