@@ -251,12 +251,13 @@ impl From<&JobSpec> for pb::JobSpec {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use metahrl_core::config::Preset;
     use metahrl_job::{MAX_EPISODE_LENGTH, MAX_MAZE_EPISODE_LENGTH};
 
-    fn tiny() -> JobSpec {
+    /// A small job of every stage, the fixture of this crate's tests.
+    pub(crate) fn tiny() -> JobSpec {
         JobSpec {
             name: "tiny".into(),
             description: String::new(),

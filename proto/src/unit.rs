@@ -414,28 +414,9 @@ mod tests {
 
     use super::*;
 
+    /// The job tests' tiny budget.
     fn budget() -> Budget {
-        Budget {
-            meta_iterations: 2,
-            meta_batch: 2,
-            k: 2,
-            k_prime: 3,
-            episode_length: 10,
-            inner_steps: 1,
-            inner_lr: 0.1,
-            pretrain_iterations: 0,
-            pretrain_episodes_per_update: 2,
-            meta_test_updates: 4,
-            meta_test_lr: 0.01,
-            meta_test_episodes_per_update: 2,
-            meta_test_eval_episodes: 5,
-            master_iterations: 3,
-            master_episodes_per_update: 4,
-            skill_horizon: 5,
-            maze_episode_length: 50,
-            eval_episodes: 6,
-            checkpoint_every: 1,
-        }
+        crate::job::tests::tiny().budget
     }
 
     const JOB: &str = "/data/jobs/job-000001";
