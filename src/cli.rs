@@ -244,7 +244,20 @@ pub struct RenderArgs {
     /// A diagnosis: can these skills reach the goal when chosen well?
     #[arg(long)]
     pub oracle: bool,
-    /// Image size of the ant picture, width x height pixels (at most 1280 x 960).
+    /// Film one episode of a trained skill policy (`--policy`, `--skill`, `--steps`) to this
+    /// animated PNG, the camera following the ant, instead of the pictures.
+    #[arg(long, value_name = "OUT.png", requires_all = ["policy", "skill"])]
+    pub video: Option<PathBuf>,
+    /// With `--video`: the skill policy file.
+    #[arg(long)]
+    pub policy: Option<PathBuf>,
+    /// With `--video`: the skill the policy was trained for (its reward and direction).
+    #[arg(long, value_parser = parse_skill, allow_hyphen_values = true)]
+    pub skill: Option<SkillDirection>,
+    /// With `--video`: one frame every this many env steps (0.02 s each).
+    #[arg(long, default_value_t = 5)]
+    pub every: u32,
+    /// Image size of the ant picture or the video, width x height pixels (at most 1280 x 960).
     #[arg(long, default_value_t = 640)]
     pub width: usize,
     #[arg(long, default_value_t = 480)]
@@ -630,6 +643,23 @@ pub fn render(args: RenderArgs) -> Result<()> {
     }
     if args.skill_horizon == 0 || args.steps == 0 {
         bail!("--skill-horizon and --steps must be positive");
+    }
+    if let (Some(out), Some(policy), Some(skill)) = (&args.video, &args.policy, args.skill) {
+        let video = render::SkillVideo {
+            config,
+            skill,
+            reward: Default::default(),
+            policy: std::sync::Arc::new(load_policy(policy)?),
+            seed: args.seed,
+            max_steps: args.steps,
+            every: args.every,
+            width: args.width,
+            height: args.height,
+            out: out.clone(),
+        };
+        let (frames, steps) = render::render_skill_video(&video)?;
+        println!("wrote {} ({frames} frames of a {steps}-step episode, {})", out.display(), chosen.name());
+        return Ok(());
     }
     if let Some(dir) = &args.master_dir {
         let files = metahrl_job::MasterFiles::of(dir);

@@ -281,6 +281,18 @@ fn check_diagnosis_tools(job: &Path, dir: &Path) {
         .expect("metahrl render starts");
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success() && stdout.contains("maze-oracle-"), "oracle: {stdout}");
+    // An episode of a trained skill, filmed (issue 18): an animated PNG of several frames.
+    let video = dir.join("px.png");
+    let out = Command::new(metahrl())
+        .args(["render", "--video", video.to_str().unwrap(), "--skill=+x", "--policy"])
+        .arg(policies.join("skills/px__maml_second_order.safetensors"))
+        .args(["--steps", "40", "--every", "10", "--width", "64", "--height", "48"])
+        .output()
+        .expect("metahrl render starts");
+    assert!(out.status.success(), "render --video: {}", String::from_utf8_lossy(&out.stderr));
+    let apng = std::fs::read(&video).unwrap();
+    let frames = apng.windows(4).filter(|w| w == b"fcTL").count();
+    assert!(apng.starts_with(b"\x89PNG") && apng.windows(4).any(|w| w == b"acTL") && frames >= 2, "{frames} frames");
     // A user's maze setting: its hierarchy, drawn in its own configuration.
     let sticky = r#"{"name": "sticky_x", "friction": [0.8, 0.1], "torso_scale": 1.0, "ankle_scale": [1, 1, 1, 1], "ctrl_range": 40}"#;
     let out = Command::new(metahrl())

@@ -360,3 +360,95 @@ pub fn draw_trained_episodes(t: &TrainedEpisodes, mut say: impl FnMut(String)) -
     }
     Ok((successes, run))
 }
+
+/// What [`render_skill_video`] films.
+#[derive(Debug, Clone)]
+pub struct SkillVideo {
+    pub config: EnvConfig,
+    pub skill: metahrl_core::SkillDirection,
+    pub reward: metahrl_core::task::SkillRewardOptions,
+    pub policy: std::sync::Arc<metahrl_core::task::PolicyBundle>,
+    /// The episode is the rollout's of a task with this seed (its reset noise and actions).
+    pub seed: u64,
+    /// Time limit of the episode (env steps); it may end earlier, when the ant falls.
+    pub max_steps: u32,
+    /// One frame every this many env steps (0.02 s each).
+    pub every: u32,
+    pub width: usize,
+    pub height: usize,
+    pub out: std::path::PathBuf,
+}
+
+/// `metahrl render --video`: one episode of a trained skill policy, filmed by MuJoCo's
+/// offscreen renderer with the camera following the torso, written as an animated PNG (APNG:
+/// plays in every browser, no codec needed) at the episode's real speed. The episode is the
+/// one a rollout of seed `seed` runs (`Rng::derived(seed, [0])`, sampled actions). Returns the
+/// frames written and the episode's env steps.
+pub fn render_skill_video(v: &SkillVideo) -> Result<(u32, u32), RenderError> {
+    use metahrl_core::layout::{ACT_DIM, SKILL_OBS_DIM};
+
+    let mut actor =
+        metahrl_core::policy::Actor::from_bundle(&v.policy).map_err(|e| RenderError::Policy(e.to_string()))?;
+    let params = EnvParams::default();
+    let mut env = SkillEnv::new(&v.config, &params, v.skill, v.reward, v.max_steps.max(1))?;
+    let mut rng = Rng::derived(v.seed, &[0]);
+    env.reset(&mut rng);
+    // The camera's own copy of the model: the episode's ant is stepped while frames are drawn.
+    let view = crate::env::compile_ant(&v.config, &params, &[])?;
+    let model = view.model();
+    let mut renderer = MjRenderer::new(model, v.width, v.height, 0).map_err(|e| RenderError::Gl(e.to_string()))?;
+    let mut data = MjData::new(model);
+    let mut frames: Vec<Vec<u8>> = Vec::new();
+    let mut film = |env: &SkillEnv, renderer: &mut MjRenderer, data: &mut MjData<_>| -> Result<(), RenderError> {
+        let [x, y, _] = env.ant.torso_position();
+        let cam = renderer.camera_mut();
+        cam.lookat = [x, y, 0.3];
+        cam.distance = 3.0 + v.config.torso_scale;
+        cam.azimuth = 120.0;
+        cam.elevation = -25.0;
+        data.qpos_mut().copy_from_slice(env.ant.data().qpos());
+        data.forward();
+        renderer.sync_data(data).map_err(|e| RenderError::Gl(e.to_string()))?;
+        renderer.render().map_err(|e| RenderError::Gl(e.to_string()))?;
+        frames.push(renderer.rgb_flat().ok_or_else(|| RenderError::Gl("RGB rendering is off".into()))?.to_vec());
+        Ok(())
+    };
+    film(&env, &mut renderer, &mut data)?;
+    let (mut obs, mut action) = ([0f32; SKILL_OBS_DIM], [0f32; ACT_DIM]);
+    env.observe(&mut obs);
+    let every = v.every.max(1);
+    loop {
+        actor.act_gaussian(&obs, &mut rng, false, &mut action);
+        let step = env.step(&action);
+        env.observe(&mut obs);
+        if env.steps() % every == 0 || step.end.is_some() {
+            film(&env, &mut renderer, &mut data)?;
+        }
+        if step.end.is_some() {
+            break;
+        }
+    }
+    let delay_ms = (f64::from(every) * params.ant.timestep * 1000.0).round() as u16;
+    write_apng(&v.out, &frames, v.width, v.height, delay_ms)?;
+    Ok((frames.len() as u32, env.steps()))
+}
+
+/// Frames of `width x height` RGB as an animated PNG that loops, `delay_ms` per frame.
+fn write_apng(out: &Path, frames: &[Vec<u8>], width: usize, height: usize, delay_ms: u16) -> Result<(), RenderError> {
+    let path = out.display().to_string();
+    let png_err = |source| RenderError::Png { path: path.clone(), source };
+    let mut bytes = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut bytes, width as u32, height as u32);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        enc.set_animated(frames.len() as u32, 0).map_err(png_err)?;
+        enc.set_frame_delay(delay_ms.max(1), 1000).map_err(png_err)?;
+        let mut writer = enc.write_header().map_err(png_err)?;
+        for f in frames {
+            writer.write_image_data(f).map_err(png_err)?;
+        }
+        writer.finish().map_err(png_err)?;
+    }
+    metahrl_core::fs::write_atomic(out, &bytes).map_err(|source| RenderError::Io { path, source })
+}
