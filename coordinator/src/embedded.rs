@@ -1,7 +1,8 @@
 //! `metahrl run`: the whole pipeline in one process. The same [`Coordinator`] as the service
 //! (database, runner, reports), with the trainer it is handed; no network API, so nothing needs
 //! a token. Running it again on the same data directory resumes the unfinished job of the same
-//! spec from its last checkpoint instead of starting another.
+//! spec from its last checkpoint instead of starting another; it runs that job only, so other
+//! unfinished jobs there stay as they are, each resumed by its own `metahrl run`.
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -46,7 +47,9 @@ pub async fn run(
     };
     let id = record.id.clone();
     let mut rx = coordinator.hub.subscribe(&record);
-    let scheduler = tokio::spawn(coordinator.clone().scheduler());
+    // This job only: another unfinished job in the same directory (an interrupted run of
+    // another spec or seed) waits for its own `metahrl run`, instead of running first.
+    let scheduler = tokio::spawn(coordinator.clone().scheduler_of(id.clone()));
     tokio::pin!(shutdown);
     let outcome = loop {
         let current = rx.borrow_and_update().clone();

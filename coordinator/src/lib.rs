@@ -288,27 +288,39 @@ impl Coordinator {
         Ok(record)
     }
 
-    /// The next job to run: a running one (resumed after a restart) first, else the oldest queued.
-    fn next_job(&self) -> Result<Option<String>, StoreError> {
+    /// The next job to run: a running one (resumed after a restart) first, else the oldest queued;
+    /// with `only`, that job while it is unfinished and no other.
+    fn next_job(&self, only: Option<&str>) -> Result<Option<String>, StoreError> {
         let jobs = self.store.list()?;
         let queued = jobs.iter().filter(|j| j.status == JobStatus::Queued).count() as u64;
         let running = jobs.iter().filter(|j| j.status == JobStatus::Running).count() as u64;
         self.telemetry.set_jobs(queued, running);
-        let next = jobs
-            .iter()
+        let candidates = || jobs.iter().filter(|j| only.is_none_or(|id| j.id == id));
+        let next = candidates()
             .find(|j| j.status == JobStatus::Running)
-            .or_else(|| jobs.iter().find(|j| j.status == JobStatus::Queued));
+            .or_else(|| candidates().find(|j| j.status == JobStatus::Queued));
         Ok(next.map(|j| j.id.clone()))
     }
 
     /// Runs jobs one at a time (the machine's cores belong to one job's actors) until shutdown.
     pub async fn scheduler(self: Arc<Self>) {
+        self.schedule(None).await
+    }
+
+    /// Runs job `id` alone until it finishes or shutdown, leaving every other unfinished job as
+    /// it is: `metahrl run --job B` runs B even when an interrupted A shares the data directory,
+    /// and A resumes when it is asked for.
+    pub async fn scheduler_of(self: Arc<Self>, id: String) {
+        self.schedule(Some(&id)).await
+    }
+
+    async fn schedule(self: Arc<Self>, only: Option<&str>) {
         loop {
             if self.shutdown.load(Ordering::SeqCst) {
                 return;
             }
             let notified = self.wake.notified();
-            match self.next_job() {
+            match self.next_job(only) {
                 Ok(Some(id)) => {
                     let me = self.clone();
                     let stop = StopFlags { cancel: self.cancel_flag(&id), shutdown: self.shutdown.clone() };
