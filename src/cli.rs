@@ -463,27 +463,44 @@ async fn bind(addr: std::net::SocketAddr) -> Result<tokio::net::TcpListener> {
     tokio::net::TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))
 }
 
-/// Resolves when SIGINT or SIGTERM arrives.
+/// Resolves at the first SIGINT or SIGTERM: the caller then stops at the unit's next recorded
+/// step, which can take a while (a long rollout or update). A second one exits at once, with
+/// 128 + the signal's number (130 for Ctrl-C) as a shell does: whoever presses Ctrl-C twice
+/// does not want to wait. That is as safe as a SIGKILL, which the job survives: database
+/// commits and checkpoint writes are atomic, so the next run resumes from the last checkpoint.
 async fn shutdown_signal() {
-    let ctrl_c = tokio::signal::ctrl_c();
     #[cfg(unix)]
     {
-        use tokio::signal::unix::{SignalKind, signal};
-        match signal(SignalKind::terminate()) {
-            Ok(mut term) => {
-                tokio::select! {
-                    _ = ctrl_c => {}
-                    _ = term.recv() => {}
-                }
-            }
-            Err(_) => {
-                let _ = ctrl_c.await;
+        use tokio::signal::unix::{Signal, SignalKind, signal};
+        async fn next(int: &mut Signal, term: &mut Signal) -> (&'static str, i32) {
+            tokio::select! {
+                _ = int.recv() => ("SIGINT", 130),
+                _ = term.recv() => ("SIGTERM", 143),
             }
         }
+        // Both handlers stay installed after the first signal (tokio never restores the default
+        // action), so the second one must be listened for or it would be swallowed.
+        let (mut int, mut term) = match (signal(SignalKind::interrupt()), signal(SignalKind::terminate())) {
+            (Ok(int), Ok(term)) => (int, term),
+            _ => {
+                let _ = tokio::signal::ctrl_c().await;
+                return;
+            }
+        };
+        let (first, _) = next(&mut int, &mut term).await;
+        eprintln!("\nmetahrl: {first}: stopping at the next step; press Ctrl-C again to exit at once");
+        tokio::spawn(async move {
+            let (second, code) = next(&mut int, &mut term).await;
+            eprintln!(
+                "\nmetahrl: second signal ({second}): exiting now without waiting for the step; \
+                 the next run resumes from the last checkpoint"
+            );
+            std::process::exit(code);
+        });
     }
     #[cfg(not(unix))]
     {
-        let _ = ctrl_c.await;
+        let _ = tokio::signal::ctrl_c().await;
     }
 }
 
