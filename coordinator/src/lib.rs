@@ -264,9 +264,31 @@ impl Coordinator {
         }
         let record = self.store.create_job(spec, now_ms(), units)?;
         info!(job_id = %record.id, units, "job submitted");
+        self.link_run_dir(&record);
         self.hub.publish(&record);
         self.wake.notify_one();
         Ok(record)
+    }
+
+    /// `runs/<name>-s<seed>-<id>` -> `../jobs/<id>`: a directory a person can find a run by, while
+    /// `jobs/<id>` stays the one place the files live (and what the database and checkpoints
+    /// name). Only a convenience, so a failure is logged and the job goes on.
+    fn link_run_dir(&self, record: &JobRecord) {
+        let runs = self.data_dir.join("runs");
+        let link = runs.join(run_link_name(&record.spec, &record.id));
+        let made = std::fs::create_dir_all(&runs).and_then(|()| {
+            // A link left by a lost database (whose job directories were moved away) is stale.
+            if link.symlink_metadata().is_ok() {
+                std::fs::remove_file(&link)?;
+            }
+            #[cfg(unix)]
+            return std::os::unix::fs::symlink(PathBuf::from("../jobs").join(&record.id), &link);
+            #[cfg(not(unix))]
+            return Ok(());
+        });
+        if let Err(e) = made {
+            tracing::warn!(job_id = %record.id, link = %link.display(), error = %e, "cannot link the run directory");
+        }
     }
 
     /// Cancels a job: a queued job at once, a running one at its next recorded step.
@@ -351,6 +373,20 @@ impl Coordinator {
         self.shutdown.store(true, Ordering::SeqCst);
         self.wake.notify_one();
     }
+}
+
+/// The name of a job's link under `<data dir>/runs/`: `<job name>-s<seed>-<job id>`, the name
+/// kept to letters, digits and `_-.` (others become `_`, at most 64 of them) so any job name
+/// is one safe path component.
+pub fn run_link_name(spec: &JobSpec, id: &str) -> String {
+    let name: String = spec
+        .name
+        .chars()
+        .take(64)
+        .map(|c| if c.is_ascii_alphanumeric() || "_-.".contains(c) { c } else { '_' })
+        .collect();
+    let name = if name.is_empty() { "job".to_owned() } else { name };
+    format!("{name}-s{}-{id}", spec.seed)
 }
 
 /// The job API's full gRPC service name.

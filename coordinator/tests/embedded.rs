@@ -82,3 +82,25 @@ async fn run_runs_the_job_it_was_asked_for_and_leaves_the_other_resumable() {
     assert_ne!(b_again.id, b_done.id);
     assert_eq!(Store::open(&dir.path().join("coordinator.redb")).unwrap().list().unwrap().len(), 3);
 }
+
+/// Every submitted job gets `runs/<name>-s<seed>-<id>` -> `../jobs/<id>`, through the job API
+/// and `metahrl run` alike; `jobs/<id>` stays where the files are.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn each_job_is_linked_under_runs_by_name_and_seed() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut spec = tiny_spec(3);
+    spec.name = "my job/../x".into();
+    let (done, _) = run_to_end(dir.path(), spec.clone()).await;
+    let link = dir.path().join("runs").join(format!("my_job_.._x-s3-{}", done.id));
+    assert_eq!(metahrl_coordinator::run_link_name(&spec, &done.id), format!("my_job_.._x-s3-{}", done.id));
+    assert_eq!(std::fs::read_link(&link).unwrap(), Path::new("../jobs").join(&done.id));
+    let through_link = std::fs::canonicalize(link.join("report.md")).unwrap();
+    assert_eq!(through_link, std::fs::canonicalize(dir.path().join("jobs").join(&done.id).join("report.md")).unwrap());
+
+    // A job submitted to the service (here queued, no scheduler) is linked at submission.
+    let coordinator =
+        metahrl_coordinator::Coordinator::open(dir.path().into(), Arc::new(FakeTrainer::default())).unwrap();
+    let queued = coordinator.submit(tiny_spec(4)).unwrap();
+    let link = dir.path().join("runs").join(format!("tiny-s4-{}", queued.id));
+    assert_eq!(std::fs::read_link(&link).unwrap(), Path::new("../jobs").join(&queued.id));
+}
