@@ -113,7 +113,7 @@ services:
       - ${METAHRL_ACTOR_LEARNER:-http://learner:50061}
       - --transport
       - ${METAHRL_ACTOR_TRANSPORT:-iceoryx2}
-      - --workers
+      - --threads
       - "${METAHRL_ACTOR_WORKERS:-1}"
     volumes:
       - shm:/dev/shm

@@ -20,10 +20,11 @@ pub struct RunArgs {
     /// body (`{"spec": {...}}` or `{"preset": "quick"}`) as in `examples/`.
     #[arg(long, default_value = "quick")]
     pub job: String,
-    /// Database and per-job artifacts (checkpoints, metrics, plots, report). Running again on
-    /// the same directory resumes the unfinished job of the same spec.
-    #[arg(long, default_value = "artifacts")]
-    pub artifacts: PathBuf,
+    /// Database and per-job artifacts (checkpoints, metrics, plots, report), as the
+    /// coordinator's. Running again on the same directory resumes the unfinished job of the
+    /// same spec. (`--artifacts`, its old name, still works.)
+    #[arg(long, alias = "artifacts", default_value = "artifacts")]
+    pub data_dir: PathBuf,
     /// Rollout worker threads [default: the number of cores].
     #[arg(long)]
     pub threads: Option<usize>,
@@ -65,13 +66,13 @@ pub fn health(args: HealthArgs) -> Result<()> {
 
 #[derive(Args, Debug)]
 pub struct ReportArgs {
-    /// The data directory of `metahrl run` or the coordinator.
-    #[arg(long, default_value = "artifacts")]
-    pub artifacts: PathBuf,
+    /// The data directory of `metahrl run` or the coordinator (old name `--artifacts`).
+    #[arg(long, alias = "artifacts", default_value = "artifacts")]
+    pub data_dir: PathBuf,
 }
 
 pub fn report(args: ReportArgs) -> Result<()> {
-    for dir in metahrl_coordinator::embedded::rewrite_reports(&args.artifacts)? {
+    for dir in metahrl_coordinator::embedded::rewrite_reports(&args.data_dir)? {
         println!("{}", dir.join("report.md").display());
     }
     Ok(())
@@ -100,9 +101,10 @@ pub struct LearnerArgs {
     /// Serve both the learner API and the actor gateway without authentication.
     #[arg(long)]
     pub no_auth: bool,
-    /// Sample on this many threads in this process instead of through actors (0 = actors).
-    #[arg(long, default_value_t = 0)]
-    pub local_workers: usize,
+    /// Rollout threads: sample on this many in this process instead of through actors (0, the
+    /// default: actors). (`--local-workers`, its old name, still works.)
+    #[arg(long, alias = "local-workers", default_value_t = 0)]
+    pub threads: usize,
 }
 
 #[derive(Args, Debug)]
@@ -132,9 +134,10 @@ pub struct CoordinatorArgs {
     /// Token for the learner [default: the job API's token].
     #[arg(long, env = "METAHRL_LEARNER_TOKEN", hide_env_values = true)]
     pub learner_token: Option<String>,
-    /// Rollout threads when training in this process [default: the number of cores].
-    #[arg(long)]
-    pub local_workers: Option<usize>,
+    /// Rollout threads when training in this process [default: the number of cores]
+    /// (`--local-workers`, its old name, still works).
+    #[arg(long, alias = "local-workers")]
+    pub threads: Option<usize>,
 }
 
 #[derive(Args, Debug)]
@@ -154,9 +157,9 @@ pub struct ActorArgs {
     /// Name in the pool's logs [default: actor-<pid>].
     #[arg(long)]
     pub name: Option<String>,
-    /// Rollout worker threads (environments) [default: 2].
-    #[arg(long)]
-    pub workers: Option<usize>,
+    /// Rollout threads (environments) [default: 2] (`--workers`, its old name, still works).
+    #[arg(long, alias = "workers")]
+    pub threads: Option<usize>,
     /// Trajectory transport: grpc or iceoryx2 (same host as the pool) [default: grpc].
     #[arg(long, value_parser = ["grpc", "iceoryx2"])]
     pub transport: Option<String>,
@@ -183,7 +186,7 @@ pub fn actor(args: ActorArgs) -> Result<()> {
     if let Some(n) = args.name {
         config.name = n;
     }
-    if let Some(w) = args.workers {
+    if let Some(w) = args.threads {
         config.worker_threads = w;
     }
     if let Some(t) = &args.transport {
@@ -426,8 +429,8 @@ pub fn run(args: RunArgs) -> Result<()> {
         spec.seed = seed;
     }
     let threads = args.threads.unwrap_or_else(cores).max(1);
-    let trainer = AntTrainer::new(LocalSampler::new(threads), args.artifacts.join("scratch"));
-    let run = embedded::run_in_terminal(spec, args.artifacts, trainer, threads, shutdown_signal());
+    let trainer = AntTrainer::new(LocalSampler::new(threads), args.data_dir.join("scratch"));
+    let run = embedded::run_in_terminal(spec, args.data_dir, trainer, threads, shutdown_signal());
     let record = runtime()?.block_on(run)?;
     match record.status {
         JobStatus::Succeeded => Ok(()),
@@ -443,8 +446,8 @@ pub fn learner(args: LearnerArgs) -> Result<()> {
     let auth = Auth::new(args.token.as_deref(), args.no_auth).context("--token / --no-auth")?;
     runtime()?.block_on(async move {
         let listener = bind(args.listen).await?;
-        let sampling = if args.local_workers > 0 {
-            Sampling::Local { threads: args.local_workers }
+        let sampling = if args.threads > 0 {
+            Sampling::Local { threads: args.threads }
         } else {
             let token = if args.no_auth { None } else { args.actor_token.or(args.token) };
             let pool = PoolConfig { token, no_auth: args.no_auth, ..Default::default() };
@@ -538,7 +541,7 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
                 std::sync::Arc::new(RemoteTrainer::new(url, token, tokio::runtime::Handle::current()))
             }
             None => {
-                let threads = args.local_workers.unwrap_or_else(cores).max(1);
+                let threads = args.threads.unwrap_or_else(cores).max(1);
                 AntTrainer::new(LocalSampler::new(threads), config.data_dir.join("scratch"))
             }
         };

@@ -142,7 +142,7 @@ fn run_overrides_are_validated_and_applied() {
     let dir = tempfile::tempdir().expect("a temp dir");
     let run = |set: &[&str]| {
         let mut cmd = Command::new(env!("CARGO_BIN_EXE_metahrl"));
-        cmd.args(["run", "--job", "examples/tiny.json", "--threads", "1", "--artifacts"])
+        cmd.args(["run", "--job", "examples/tiny.json", "--threads", "1", "--data-dir"])
             .arg(dir.path())
             .current_dir(env!("CARGO_MANIFEST_DIR"))
             .env("RUST_BACKTRACE", "0");

@@ -96,7 +96,7 @@ impl Cluster {
         for i in 0..2 {
             let name = format!("actor-{i}");
             let log = dir.join(format!("{name}.log"));
-            c._actors.push(spawn(&["actor", "--learner", &pool, "--workers", "1", "--name", &name], &log));
+            c._actors.push(spawn(&["actor", "--learner", &pool, "--threads", "1", "--name", &name], &log));
         }
         c.wait_for_api();
         c
@@ -188,7 +188,7 @@ impl Cluster {
 /// The embedded run's digest of the same job file.
 fn embedded_digest(job: &Path, dir: &Path) -> String {
     let out = Command::new(metahrl())
-        .args(["run", "--job", job.to_str().unwrap(), "--artifacts", dir.to_str().unwrap(), "--threads", "2"])
+        .args(["run", "--job", job.to_str().unwrap(), "--data-dir", dir.to_str().unwrap(), "--threads", "2"])
         .output()
         .expect("metahrl run starts");
     let stdout = String::from_utf8_lossy(&out.stdout);

@@ -16,7 +16,7 @@ fn start(artifacts: &Path) -> (Child, mpsc::Receiver<String>) {
         // always lands while the first waits for the step to end.
         .args(["--set", "budget.meta_iterations=1000", "--set", "budget.meta_batch=20", "--set", "budget.k=10"])
         .args(["--set", "budget.k_prime=10", "--set", "budget.episode_length=1000"])
-        .arg("--artifacts")
+        .arg("--data-dir")
         .arg(artifacts)
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .stdout(Stdio::null())
