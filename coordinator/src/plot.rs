@@ -5,6 +5,7 @@
 
 use std::path::Path;
 
+use plotters::element::DashedPathElement;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 
@@ -94,10 +95,108 @@ fn bounds(series: &[Series]) -> (f64, f64, f64, f64) {
     (x0, x1, y0 - margin, y1 + margin)
 }
 
+/// Ticks for an x axis of whole numbers spanning at most 20 (Figure 2's gradient updates 0..4):
+/// one label per integer, the range widened to whole numbers, where plotters would label 0.5
+/// steps. None for any other axis.
+fn integer_ticks(series: &[Series], x0: f64, x1: f64) -> Option<(f64, f64, usize)> {
+    let whole = series.iter().flat_map(|s| &s.points).all(|p| !p.0.is_finite() || p.0 == p.0.round());
+    let (lo, hi) = (x0.floor(), x1.ceil());
+    (whole && hi - lo <= 20.0).then(|| (lo, hi, (hi - lo) as usize + 1))
+}
+
+/// An integer axis labels whole numbers only.
+fn integer_label(v: &f64) -> String {
+    if (v - v.round()).abs() < 1e-6 { format!("{v:.0}") } else { String::new() }
+}
+
+/// A corner of the plot area, for the legend.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Corner {
+    UpperRight,
+    UpperLeft,
+    LowerRight,
+    LowerLeft,
+}
+
+impl Corner {
+    fn position(self) -> SeriesLabelPosition {
+        match self {
+            Corner::UpperRight => SeriesLabelPosition::UpperRight,
+            Corner::UpperLeft => SeriesLabelPosition::UpperLeft,
+            Corner::LowerRight => SeriesLabelPosition::LowerRight,
+            Corner::LowerLeft => SeriesLabelPosition::LowerLeft,
+        }
+    }
+}
+
+/// The first corner whose legend box (`w` x `h`, fractions of the plot area) no curve passes
+/// through, the lines between points sampled too; None if the curves cross every corner.
+fn free_corner(series: &[Series], (x0, x1, y0, y1): (f64, f64, f64, f64), w: f64, h: f64) -> Option<Corner> {
+    let mut samples = Vec::new();
+    for s in series {
+        let pts: Vec<(f64, f64)> = s.points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
+        let norm = |(x, y): (f64, f64)| ((x - x0) / (x1 - x0), (y - y0) / (y1 - y0));
+        samples.extend(pts.iter().map(|&p| norm(p)));
+        for pair in pts.windows(2) {
+            let (a, b) = (norm(pair[0]), norm(pair[1]));
+            samples.extend((1..20).map(|i| {
+                let t = f64::from(i) / 20.0;
+                (a.0 + t * (b.0 - a.0), a.1 + t * (b.1 - a.1))
+            }));
+        }
+    }
+    let inside = |corner: Corner, (x, y): (f64, f64)| {
+        let in_x = match corner {
+            Corner::UpperRight | Corner::LowerRight => x >= 1.0 - w,
+            Corner::UpperLeft | Corner::LowerLeft => x <= w,
+        };
+        let in_y = match corner {
+            Corner::UpperRight | Corner::UpperLeft => y >= 1.0 - h,
+            Corner::LowerRight | Corner::LowerLeft => y <= h,
+        };
+        in_x && in_y
+    };
+    [Corner::UpperRight, Corner::UpperLeft, Corner::LowerRight, Corner::LowerLeft]
+        .into_iter()
+        .find(|&c| !samples.iter().any(|&p| inside(c, p)))
+}
+
+/// Where the legend goes and the y range that leaves room for it: a corner no curve crosses,
+/// else the upper right of a y range raised so that the top `h` of the plot is empty. Either
+/// way the legend covers no curve.
+fn legend_layout(series: &[Series], b: (f64, f64, f64, f64), w: f64, h: f64) -> (Corner, (f64, f64)) {
+    match free_corner(series, b, w, h) {
+        Some(c) => (c, (b.2, b.3)),
+        None => {
+            let h = h.min(0.6);
+            (Corner::UpperRight, (b.2, b.2 + (b.3 - b.2) / (1.0 - h)))
+        }
+    }
+}
+
+/// Pixels around the plot area (margins, label areas, caption), for the legend's fractions.
+const LEGEND_ROW_PX: f64 = 20.0;
+const LEGEND_CHAR_PX: f64 = 8.5;
+
 fn draw(buf: &mut [u8], size: (u32, u32), chart: &Chart, text: bool) -> Result<(), PlotError> {
     let root = BitMapBackend::with_buffer(buf, size).into_drawing_area();
     root.fill(&WHITE).map_err(draw_err)?;
-    let (x0, x1, y0, y1) = bounds(&chart.series);
+    let (mut x0, mut x1, y0, y1) = bounds(&chart.series);
+    let ticks = integer_ticks(&chart.series, x0, x1);
+    if let Some((lo, hi, _)) = ticks {
+        (x0, x1) = (lo, hi);
+    }
+    // The legend's size as fractions of the plot area (about size less 110 x 140 px of
+    // margins, label areas and caption), with a little air.
+    let area = ((f64::from(size.0) - 110.0).max(1.0), (f64::from(size.1) - 140.0).max(1.0));
+    let longest = chart.series.iter().map(|s| s.label.chars().count()).max().unwrap_or(0) as f64;
+    let legend_w = (longest * LEGEND_CHAR_PX + 50.0) / area.0 + 0.02;
+    let legend_h = (chart.series.len() as f64 * LEGEND_ROW_PX + 15.0) / area.1 + 0.02;
+    let (corner, (y0, y1)) = if text && !chart.series.is_empty() {
+        legend_layout(&chart.series, (x0, x1, y0, y1), legend_w, legend_h)
+    } else {
+        (Corner::UpperRight, (y0, y1))
+    };
     let mut builder = ChartBuilder::on(&root);
     builder.margin(20).x_label_area_size(if text { 45 } else { 5 }).y_label_area_size(if text { 70 } else { 5 });
     if text {
@@ -110,21 +209,33 @@ fn draw(buf: &mut [u8], size: (u32, u32), chart: &Chart, text: bool) -> Result<(
             mesh.x_desc(chart.x_label.as_str())
                 .y_desc(chart.y_label.as_str())
                 .label_style((FAMILY, 14))
-                .x_label_formatter(&short_number)
                 .y_label_formatter(&short_number);
+            match ticks {
+                Some((_, _, n)) => mesh.x_labels(n).x_label_formatter(&integer_label),
+                None => mesh.x_label_formatter(&short_number),
+            };
         } else {
             mesh.x_labels(0).y_labels(0);
         }
         mesh.draw().map_err(draw_err)?;
     }
     for (i, s) in chart.series.iter().enumerate() {
+        // One colour per line, and the line style cycling with it, so that lines stay apart
+        // where colours are close (Palette99's later ones) or printed in grey.
         let color = Palette99::pick(i).to_rgba();
+        let style = color.stroke_width(2);
         let points: Vec<(f64, f64)> =
             s.points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
-        ctx.draw_series(LineSeries::new(points.clone(), color.stroke_width(2)))
-            .map_err(draw_err)?
-            .label(s.label.as_str())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+        let anno = match dash(i) {
+            None => ctx.draw_series(LineSeries::new(points.clone(), style)).map_err(draw_err)?,
+            Some((on, off)) => {
+                ctx.draw_series(DashedLineSeries::new(points.clone(), on, off, style)).map_err(draw_err)?
+            }
+        };
+        anno.label(s.label.as_str()).legend(move |(x, y)| match dash(i) {
+            None => DashedPathElement::new(vec![(x, y), (x + 20, y)], 20, 0, style),
+            Some((on, off)) => DashedPathElement::new(vec![(x, y), (x + 20, y)], on / 2, off / 2, style),
+        });
         if chart.markers {
             ctx.draw_series(points.iter().map(|&p| Circle::new(p, 4, color.filled()))).map_err(draw_err)?;
         }
@@ -134,12 +245,17 @@ fn draw(buf: &mut [u8], size: (u32, u32), chart: &Chart, text: bool) -> Result<(
             .background_style(WHITE.mix(0.85))
             .border_style(BLACK)
             .label_font((FAMILY, 14))
-            .position(SeriesLabelPosition::LowerRight)
+            .position(corner.position())
             .draw()
             .map_err(draw_err)?;
     }
     root.present().map_err(draw_err)?;
     Ok(())
+}
+
+/// The dash (on, off pixels) of line `i`: solid, long dashes, short dashes, in turn.
+fn dash(i: usize) -> Option<(i32, i32)> {
+    [None, Some((12, 6)), Some((4, 4))][i % 3]
 }
 
 /// Renders `chart` to a PNG at `path` (written atomically). Returns whether text could be drawn.
@@ -206,5 +322,50 @@ mod tests {
         let mut buf = vec![0u8; 320 * 240 * 3];
         draw(&mut buf, (320, 240), &chart(), false).unwrap();
         assert!(buf.iter().any(|&p| p < 200));
+    }
+
+    fn line(points: &[(f64, f64)]) -> Series {
+        Series { label: "l".into(), points: points.to_vec() }
+    }
+
+    /// Figure 2's x axis is gradient updates 0..4: one label per update, none between.
+    #[test]
+    fn update_counts_get_integer_ticks() {
+        let c = chart();
+        let (x0, x1, ..) = bounds(&c.series);
+        assert_eq!(integer_ticks(&c.series, x0, x1), Some((0.0, 4.0, 5)));
+        assert_eq!(integer_label(&2.0), "2");
+        assert_eq!(integer_label(&2.5), "");
+        // Env steps in the millions and fractional x values keep plotters' ticks.
+        assert_eq!(integer_ticks(&[line(&[(0.0, 1.0), (2e6, 2.0)])], 0.0, 2e6), None);
+        assert_eq!(integer_ticks(&[line(&[(0.0, 1.0), (0.5, 2.0)])], 0.0, 0.5), None);
+    }
+
+    /// The legend goes where no curve is; when every corner is crossed the y range grows so
+    /// that the top band is empty, and the legend sits there.
+    #[test]
+    fn the_legend_covers_no_curve() {
+        let b = (0.0, 10.0, 0.0, 10.0);
+        // A rising line crosses the lower left and upper right corners.
+        let rising = [line(&[(0.0, 0.0), (10.0, 10.0)])];
+        assert_eq!(free_corner(&rising, b, 0.3, 0.2), Some(Corner::UpperLeft));
+        // Only the segment between two far points enters the upper left: it is sampled.
+        let falling = [line(&[(0.0, 10.0), (10.0, 0.0)]), line(&[(0.0, 0.0), (10.0, 10.0)])];
+        assert_eq!(free_corner(&falling, b, 0.3, 0.2), None);
+        let (corner, (lo, hi)) = legend_layout(&falling, b, 0.3, 0.2);
+        assert_eq!(corner, Corner::UpperRight);
+        assert_eq!(lo, 0.0);
+        // The highest point (10) now sits at 80% of the plot height: below the legend's 20%.
+        assert!(((10.0 - lo) / (hi - lo) - 0.8).abs() < 1e-9, "{hi}");
+        // A free corner leaves the range alone.
+        assert_eq!(legend_layout(&rising, b, 0.3, 0.2), (Corner::UpperLeft, (0.0, 10.0)));
+    }
+
+    #[test]
+    fn lines_take_turns_in_style() {
+        assert_eq!(dash(0), None);
+        assert_ne!(dash(1), dash(2));
+        assert!(dash(1).is_some() && dash(2).is_some());
+        assert_eq!(dash(3), dash(0));
     }
 }
