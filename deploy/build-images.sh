@@ -9,14 +9,16 @@
 # Idempotent: a second run reuses the base image and docker's build cache. Users with a registry
 # build deploy/Dockerfile instead (see README, "## Docker").
 #
-# Usage: deploy/build-images.sh [all|base]   (base: only the Debian base image and the env file)
+# Usage: deploy/build-images.sh [all|base|env]   (base: only the Debian base image and the env
+# file; env: only the env file, no Docker needed, e.g. before `docker compose up --build` on a
+# machine with a registry)
 # Environment: METAHRL_IMAGE (runtime tag, default metahrl:local), METAHRL_BASE_IMAGE (default
 # metahrl/debian:bookworm), METAHRL_DEBIAN_MIRROR, METAHRL_REBUILD_BASE=1 to redo the base,
 # METAHRL_BIN (the binary to ship, default target/release/metahrl).
 set -euo pipefail
 
 what="${1:-all}"
-case "$what" in all|base) ;; *) echo "usage: $0 [all|base]" >&2; exit 2 ;; esac
+case "$what" in all|base|env) ;; *) echo "usage: $0 [all|base|env]" >&2; exit 2 ;; esac
 
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -33,8 +35,6 @@ INCLUDE="${METAHRL_BASE_INCLUDE:-}"
 log() { echo "build-images: $*" >&2; }
 die() { echo "build-images: error: $*" >&2; exit 1; }
 
-docker info >/dev/null 2>&1 || die "no Docker engine answers (\`docker info\` failed); start dockerd or set DOCKER_HOST"
-
 # --- tokens -------------------------------------------------------------------------------
 # The compose file reads the tokens from deploy/metahrl.env (git-ignored). A fresh checkout
 # gets random ones so that no two deployments share a token by accident.
@@ -49,6 +49,14 @@ if [ ! -f "$env_file" ]; then
   umask 022
   log "created deploy/metahrl.env with random tokens"
 fi
+
+# Compose cannot start without this file, whatever else is missing: it comes first, and alone
+# with `env`.
+if [ "$what" = env ]; then
+  exit 0
+fi
+
+docker info >/dev/null 2>&1 || die "no Docker engine answers (\`docker info\` failed); start dockerd or set DOCKER_HOST"
 
 # --- base image -----------------------------------------------------------------------------
 if [ "${METAHRL_REBUILD_BASE:-0}" != 1 ] && docker image inspect "$BASE_IMAGE" >/dev/null 2>&1; then

@@ -5,6 +5,14 @@
 #
 #   bash deploy/build-images.sh && docker-compose -f deploy/docker-compose.yml up -d
 #
+# On a fresh clone compose stops at `Couldn't find env file: .../deploy/metahrl.env` (or
+# `env file ... not found`): the one command to run first is `bash deploy/build-images.sh`,
+# which writes that file with random tokens and builds metahrl:local from local parts
+# (`bash deploy/build-images.sh env` writes only the file). An optional env file needs
+# Compose v2.24 (`required: false`), which Compose 1.29 refuses, hence the hard requirement.
+# With a registry, `docker compose up --build` builds the image from deploy/Dockerfile (the
+# `build:` key below); compose also builds it on `up` when the image does not exist yet.
+#
 # Settings, all optional, read by compose from the shell or a .env file beside this one:
 #   METAHRL_IMAGE            image of every service                     [metahrl:local]
 #   METAHRL_PUBLISH_ADDR     host address the ports are published on    [127.0.0.1]
@@ -28,6 +36,12 @@
 
 x-service: &service
   image: ${METAHRL_IMAGE:-metahrl:local}
+  # How the image appears when it does not exist: built from source with deploy/Dockerfile
+  # (needs a registry for its base images; hosts without one run deploy/build-images.sh, whose
+  # metahrl:local compose then uses as it is). `docker stack deploy` ignores this key.
+  build:
+    context: ..
+    dockerfile: deploy/Dockerfile
   # docker-init as PID 1 forwards SIGTERM to metahrl and reaps; metahrl itself finishes its
   # current work on SIGTERM and exits 0, so `docker-compose stop`/`down` are clean.
   init: true
