@@ -20,10 +20,11 @@ pub struct RunArgs {
     /// body (`{"spec": {...}}` or `{"preset": "quick"}`) as in `examples/`.
     #[arg(long, default_value = "quick")]
     pub job: String,
-    /// Database and per-job artifacts (checkpoints, metrics, plots, report). Running again on
-    /// the same directory resumes the unfinished job of the same spec.
-    #[arg(long, default_value = "artifacts")]
-    pub artifacts: PathBuf,
+    /// Database and per-job artifacts (checkpoints, metrics, plots, report), as the
+    /// coordinator's. Running again on the same directory resumes the unfinished job of the
+    /// same spec. (`--artifacts`, its old name, still works.)
+    #[arg(long, alias = "artifacts", default_value = "artifacts")]
+    pub data_dir: PathBuf,
     /// Rollout worker threads [default: the number of cores].
     #[arg(long)]
     pub threads: Option<usize>,
@@ -65,13 +66,13 @@ pub fn health(args: HealthArgs) -> Result<()> {
 
 #[derive(Args, Debug)]
 pub struct ReportArgs {
-    /// The data directory of `metahrl run` or the coordinator.
-    #[arg(long, default_value = "artifacts")]
-    pub artifacts: PathBuf,
+    /// The data directory of `metahrl run` or the coordinator (old name `--artifacts`).
+    #[arg(long, alias = "artifacts", default_value = "artifacts")]
+    pub data_dir: PathBuf,
 }
 
 pub fn report(args: ReportArgs) -> Result<()> {
-    for dir in metahrl_coordinator::embedded::rewrite_reports(&args.artifacts)? {
+    for dir in metahrl_coordinator::embedded::rewrite_reports(&args.data_dir)? {
         println!("{}", dir.join("report.md").display());
     }
     Ok(())
@@ -100,9 +101,10 @@ pub struct LearnerArgs {
     /// Serve both the learner API and the actor gateway without authentication.
     #[arg(long)]
     pub no_auth: bool,
-    /// Sample on this many threads in this process instead of through actors (0 = actors).
-    #[arg(long, default_value_t = 0)]
-    pub local_workers: usize,
+    /// Rollout threads: sample on this many in this process instead of through actors (0, the
+    /// default: actors). (`--local-workers`, its old name, still works.)
+    #[arg(long, alias = "local-workers", default_value_t = 0)]
+    pub threads: usize,
 }
 
 #[derive(Args, Debug)]
@@ -132,9 +134,10 @@ pub struct CoordinatorArgs {
     /// Token for the learner [default: the job API's token].
     #[arg(long, env = "METAHRL_LEARNER_TOKEN", hide_env_values = true)]
     pub learner_token: Option<String>,
-    /// Rollout threads when training in this process [default: the number of cores].
-    #[arg(long)]
-    pub local_workers: Option<usize>,
+    /// Rollout threads when training in this process [default: the number of cores]
+    /// (`--local-workers`, its old name, still works).
+    #[arg(long, alias = "local-workers")]
+    pub threads: Option<usize>,
 }
 
 #[derive(Args, Debug)]
@@ -154,9 +157,9 @@ pub struct ActorArgs {
     /// Name in the pool's logs [default: actor-<pid>].
     #[arg(long)]
     pub name: Option<String>,
-    /// Rollout worker threads (environments) [default: 2].
-    #[arg(long)]
-    pub workers: Option<usize>,
+    /// Rollout threads (environments) [default: 2] (`--workers`, its old name, still works).
+    #[arg(long, alias = "workers")]
+    pub threads: Option<usize>,
     /// Trajectory transport: grpc or iceoryx2 (same host as the pool) [default: grpc].
     #[arg(long, value_parser = ["grpc", "iceoryx2"])]
     pub transport: Option<String>,
@@ -183,7 +186,7 @@ pub fn actor(args: ActorArgs) -> Result<()> {
     if let Some(n) = args.name {
         config.name = n;
     }
-    if let Some(w) = args.workers {
+    if let Some(w) = args.threads {
         config.worker_threads = w;
     }
     if let Some(t) = &args.transport {
@@ -439,8 +442,8 @@ pub fn run(args: RunArgs) -> Result<()> {
         spec.seed = seed;
     }
     let threads = args.threads.unwrap_or_else(cores).max(1);
-    let trainer = AntTrainer::new(LocalSampler::new(threads), args.artifacts.join("scratch"));
-    let run = embedded::run_in_terminal(spec, args.artifacts, trainer, threads, shutdown_signal());
+    let trainer = AntTrainer::new(LocalSampler::new(threads), args.data_dir.join("scratch"));
+    let run = embedded::run_in_terminal(spec, args.data_dir, trainer, threads, shutdown_signal());
     let record = runtime()?.block_on(run)?;
     match record.status {
         JobStatus::Succeeded => Ok(()),
@@ -456,8 +459,8 @@ pub fn learner(args: LearnerArgs) -> Result<()> {
     let auth = Auth::new(args.token.as_deref(), args.no_auth).context("--token / --no-auth")?;
     runtime()?.block_on(async move {
         let listener = bind(args.listen).await?;
-        let sampling = if args.local_workers > 0 {
-            Sampling::Local { threads: args.local_workers }
+        let sampling = if args.threads > 0 {
+            Sampling::Local { threads: args.threads }
         } else {
             let token = if args.no_auth { None } else { args.actor_token.or(args.token) };
             let pool = PoolConfig { token, no_auth: args.no_auth, ..Default::default() };
@@ -476,27 +479,44 @@ async fn bind(addr: std::net::SocketAddr) -> Result<tokio::net::TcpListener> {
     tokio::net::TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))
 }
 
-/// Resolves when SIGINT or SIGTERM arrives.
+/// Resolves at the first SIGINT or SIGTERM: the caller then stops at the unit's next recorded
+/// step, which can take a while (a long rollout or update). A second one exits at once, with
+/// 128 + the signal's number (130 for Ctrl-C) as a shell does: whoever presses Ctrl-C twice
+/// does not want to wait. That is as safe as a SIGKILL, which the job survives: database
+/// commits and checkpoint writes are atomic, so the next run resumes from the last checkpoint.
 async fn shutdown_signal() {
-    let ctrl_c = tokio::signal::ctrl_c();
     #[cfg(unix)]
     {
-        use tokio::signal::unix::{SignalKind, signal};
-        match signal(SignalKind::terminate()) {
-            Ok(mut term) => {
-                tokio::select! {
-                    _ = ctrl_c => {}
-                    _ = term.recv() => {}
-                }
-            }
-            Err(_) => {
-                let _ = ctrl_c.await;
+        use tokio::signal::unix::{Signal, SignalKind, signal};
+        async fn next(int: &mut Signal, term: &mut Signal) -> (&'static str, i32) {
+            tokio::select! {
+                _ = int.recv() => ("SIGINT", 130),
+                _ = term.recv() => ("SIGTERM", 143),
             }
         }
+        // Both handlers stay installed after the first signal (tokio never restores the default
+        // action), so the second one must be listened for or it would be swallowed.
+        let (mut int, mut term) = match (signal(SignalKind::interrupt()), signal(SignalKind::terminate())) {
+            (Ok(int), Ok(term)) => (int, term),
+            _ => {
+                let _ = tokio::signal::ctrl_c().await;
+                return;
+            }
+        };
+        let (first, _) = next(&mut int, &mut term).await;
+        eprintln!("\nmetahrl: {first}: stopping at the next step; press Ctrl-C again to exit at once");
+        tokio::spawn(async move {
+            let (second, code) = next(&mut int, &mut term).await;
+            eprintln!(
+                "\nmetahrl: second signal ({second}): exiting now without waiting for the step; \
+                 the next run resumes from the last checkpoint"
+            );
+            std::process::exit(code);
+        });
     }
     #[cfg(not(unix))]
     {
-        let _ = ctrl_c.await;
+        let _ = tokio::signal::ctrl_c().await;
     }
 }
 
@@ -534,7 +554,7 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
                 std::sync::Arc::new(RemoteTrainer::new(url, token, tokio::runtime::Handle::current()))
             }
             None => {
-                let threads = args.local_workers.unwrap_or_else(cores).max(1);
+                let threads = args.threads.unwrap_or_else(cores).max(1);
                 AntTrainer::new(LocalSampler::new(threads), config.data_dir.join("scratch"))
             }
         };

@@ -264,9 +264,31 @@ impl Coordinator {
         }
         let record = self.store.create_job(spec, now_ms(), units)?;
         info!(job_id = %record.id, units, "job submitted");
+        self.link_run_dir(&record);
         self.hub.publish(&record);
         self.wake.notify_one();
         Ok(record)
+    }
+
+    /// `runs/<name>-s<seed>-<id>` -> `../jobs/<id>`: a directory a person can find a run by, while
+    /// `jobs/<id>` stays the one place the files live (and what the database and checkpoints
+    /// name). Only a convenience, so a failure is logged and the job goes on.
+    fn link_run_dir(&self, record: &JobRecord) {
+        let runs = self.data_dir.join("runs");
+        let link = runs.join(run_link_name(&record.spec, &record.id));
+        let made = std::fs::create_dir_all(&runs).and_then(|()| {
+            // A link left by a lost database (whose job directories were moved away) is stale.
+            if link.symlink_metadata().is_ok() {
+                std::fs::remove_file(&link)?;
+            }
+            #[cfg(unix)]
+            return std::os::unix::fs::symlink(PathBuf::from("../jobs").join(&record.id), &link);
+            #[cfg(not(unix))]
+            return Ok(());
+        });
+        if let Err(e) = made {
+            tracing::warn!(job_id = %record.id, link = %link.display(), error = %e, "cannot link the run directory");
+        }
     }
 
     /// Cancels a job: a queued job at once, a running one at its next recorded step.
@@ -288,27 +310,39 @@ impl Coordinator {
         Ok(record)
     }
 
-    /// The next job to run: a running one (resumed after a restart) first, else the oldest queued.
-    fn next_job(&self) -> Result<Option<String>, StoreError> {
+    /// The next job to run: a running one (resumed after a restart) first, else the oldest queued;
+    /// with `only`, that job while it is unfinished and no other.
+    fn next_job(&self, only: Option<&str>) -> Result<Option<String>, StoreError> {
         let jobs = self.store.list()?;
         let queued = jobs.iter().filter(|j| j.status == JobStatus::Queued).count() as u64;
         let running = jobs.iter().filter(|j| j.status == JobStatus::Running).count() as u64;
         self.telemetry.set_jobs(queued, running);
-        let next = jobs
-            .iter()
+        let candidates = || jobs.iter().filter(|j| only.is_none_or(|id| j.id == id));
+        let next = candidates()
             .find(|j| j.status == JobStatus::Running)
-            .or_else(|| jobs.iter().find(|j| j.status == JobStatus::Queued));
+            .or_else(|| candidates().find(|j| j.status == JobStatus::Queued));
         Ok(next.map(|j| j.id.clone()))
     }
 
     /// Runs jobs one at a time (the machine's cores belong to one job's actors) until shutdown.
     pub async fn scheduler(self: Arc<Self>) {
+        self.schedule(None).await
+    }
+
+    /// Runs job `id` alone until it finishes or shutdown, leaving every other unfinished job as
+    /// it is: `metahrl run --job B` runs B even when an interrupted A shares the data directory,
+    /// and A resumes when it is asked for.
+    pub async fn scheduler_of(self: Arc<Self>, id: String) {
+        self.schedule(Some(&id)).await
+    }
+
+    async fn schedule(self: Arc<Self>, only: Option<&str>) {
         loop {
             if self.shutdown.load(Ordering::SeqCst) {
                 return;
             }
             let notified = self.wake.notified();
-            match self.next_job() {
+            match self.next_job(only) {
                 Ok(Some(id)) => {
                     let me = self.clone();
                     let stop = StopFlags { cancel: self.cancel_flag(&id), shutdown: self.shutdown.clone() };
@@ -339,6 +373,20 @@ impl Coordinator {
         self.shutdown.store(true, Ordering::SeqCst);
         self.wake.notify_one();
     }
+}
+
+/// The name of a job's link under `<data dir>/runs/`: `<job name>-s<seed>-<job id>`, the name
+/// kept to letters, digits and `_-.` (others become `_`, at most 64 of them) so any job name
+/// is one safe path component.
+pub fn run_link_name(spec: &JobSpec, id: &str) -> String {
+    let name: String = spec
+        .name
+        .chars()
+        .take(64)
+        .map(|c| if c.is_ascii_alphanumeric() || "_-.".contains(c) { c } else { '_' })
+        .collect();
+    let name = if name.is_empty() { "job".to_owned() } else { name };
+    format!("{name}-s{}-{id}", spec.seed)
 }
 
 /// The job API's full gRPC service name.
