@@ -38,7 +38,7 @@ use std::sync::{Arc, Mutex};
 
 use metahrl_job::FieldError;
 pub use metahrl_job::{Budget, Init, JobSpec, PRESETS, Stage, Trainer, Variant, builtin_preset};
-use metahrl_serve::{Telemetry, auth, listen, serve_metrics};
+use metahrl_serve::{Api, Telemetry, auth, listen, serve_metrics};
 use serde::{Deserialize, Serialize};
 use tokio::net::TcpListener;
 use tokio::sync::Notify;
@@ -78,6 +78,11 @@ pub struct CoordinatorConfig {
     /// Time a new connection has to start speaking HTTP/2 before it is closed (ms).
     #[serde(default = "default_handshake_timeout_ms")]
     pub handshake_timeout_ms: u64,
+    /// The trainer runs in this process (no learner service): `/metrics` then exports the
+    /// training metrics too (env steps, updates, the pool), which a learner owns otherwise
+    /// (see `metahrl_serve::telemetry`). Set by whoever builds the trainer, not by the file.
+    #[serde(skip)]
+    pub trains_here: bool,
 }
 
 fn default_max_connections() -> usize {
@@ -122,6 +127,7 @@ impl Default for CoordinatorConfig {
             max_queued_jobs: DEFAULT_MAX_QUEUED_JOBS,
             max_connections: DEFAULT_MAX_CONNECTIONS,
             handshake_timeout_ms: DEFAULT_HANDSHAKE_TIMEOUT_MS,
+            trains_here: false,
         }
     }
 }
@@ -196,8 +202,18 @@ fn now_ms() -> u64 {
 }
 
 impl Coordinator {
-    /// Opens (or creates) the database under `data_dir`.
+    /// Opens (or creates) the database under `data_dir`, with the coordinator's metrics of a
+    /// coordinator whose trainer runs elsewhere ([`Telemetry::coordinator`]).
     pub fn open(data_dir: PathBuf, trainer: Arc<dyn Trainer>) -> Result<Arc<Coordinator>, CoordinatorError> {
+        Self::open_with(data_dir, trainer, Arc::new(Telemetry::coordinator(false)))
+    }
+
+    /// [`Coordinator::open`], feeding `telemetry`.
+    pub fn open_with(
+        data_dir: PathBuf,
+        trainer: Arc<dyn Trainer>,
+        telemetry: Arc<Telemetry>,
+    ) -> Result<Arc<Coordinator>, CoordinatorError> {
         std::fs::create_dir_all(&data_dir).map_err(|e| CoordinatorError::Path(data_dir.display().to_string(), e))?;
         let db_path = data_dir.join("coordinator.redb");
         let store =
@@ -215,7 +231,6 @@ impl Coordinator {
             });
         }
         let hub = Arc::new(ProgressHub::default());
-        let telemetry = Arc::new(Telemetry::default());
         let pipeline = Pipeline {
             store: store.clone(),
             trainer,
@@ -360,7 +375,8 @@ pub async fn run(
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), CoordinatorError> {
     let auth = config.auth()?;
-    let coordinator = Coordinator::open(config.data_dir.clone(), trainer)?;
+    let telemetry = Arc::new(Telemetry::coordinator(config.trains_here));
+    let coordinator = Coordinator::open_with(config.data_dir.clone(), trainer, telemetry)?;
     coordinator.set_queue_limit(config.max_queued_jobs);
     let addr = listener.local_addr()?;
     info!(%addr, data_dir = %config.data_dir.display(), auth = auth.describe(), "coordinator listening");
@@ -398,7 +414,8 @@ pub async fn run(
         inner: coordinator.clone(),
     })
     .max_decoding_message_size(MAX_REQUEST_BYTES);
-    let api = tonic::service::interceptor::InterceptedService::new(api, auth::Interceptor::new(auth));
+    let interceptor = auth::Interceptor::new(auth).with_refusals(coordinator.telemetry.refusals(Api::Jobs));
+    let api = tonic::service::interceptor::InterceptedService::new(api, interceptor);
     let api = listen::DecodeErrorsAreInvalid(api);
 
     let limits = listen::Limits {

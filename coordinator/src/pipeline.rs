@@ -26,7 +26,7 @@ use crate::store::{JobRecord, JobStatus, MetricRow, ProgressSnapshot, Store, Sto
 use metahrl_job::{
     Context, EvaluateMaster, MasterTraining, MetaTest, Progress, SkillMethod, SkillTraining, TrainError, Trainer,
 };
-use metahrl_serve::Telemetry;
+use metahrl_serve::{ProgressClock, Telemetry};
 
 /// What one unit does.
 #[derive(Debug, Clone, PartialEq)]
@@ -216,9 +216,11 @@ struct UnitContext<'a> {
     owner: &'a Owner,
     stop: &'a StopFlags,
     unit_env_steps: u64,
+    /// The previous report, for the rate the progress shows (WatchJob).
     last: Option<(Instant, u64)>,
     rate: f64,
-    last_reissued: u64,
+    /// The previous report, for the Prometheus counters and update times.
+    clock: ProgressClock,
 }
 
 impl Context for UnitContext<'_> {
@@ -231,16 +233,11 @@ impl Context for UnitContext<'_> {
                 let r = (p.env_steps - steps) as f64 / dt;
                 self.rate = if self.rate == 0.0 { r } else { 0.7 * self.rate + 0.3 * r };
             }
-            self.pipeline.telemetry.add_env_steps(p.env_steps.saturating_sub(steps));
         }
         self.last = Some((now, p.env_steps));
         self.unit_env_steps = p.env_steps;
-        self.pipeline.telemetry.set_env_steps_per_s(self.rate);
-        if let Some(pool) = p.pool {
-            self.pipeline.telemetry.set_pool(&pool);
-            self.pipeline.telemetry.add_tasks_reissued(pool.tasks_reissued.saturating_sub(self.last_reissued));
-            self.last_reissued = pool.tasks_reissued;
-        }
+        // Registered only when the trainer runs in this process (see metahrl_serve::telemetry).
+        self.pipeline.telemetry.report_progress(&mut self.clock, &p);
         let job_steps = self.base_env_steps + p.env_steps;
         let row = MetricRow {
             unit_index: self.unit_index,
@@ -301,6 +298,7 @@ impl Context for UnitContext<'_> {
             // The unit continues counting from where the checkpoint was taken.
             self.unit_env_steps = header.env_steps;
             self.last = Some((Instant::now(), header.env_steps));
+            self.clock.resumed_at(header.env_steps);
             (header.iteration, state)
         }))
     }
@@ -509,11 +507,17 @@ impl Pipeline {
                 unit_env_steps: 0,
                 last: Some((Instant::now(), 0)),
                 rate: 0.0,
-                last_reissued: 0,
+                clock: ProgressClock::start(),
             };
             let started = Instant::now();
             let outcome = self.execute(&spec, &dirs, unit, &mut ctx);
             let unit_env_steps = ctx.unit_env_steps;
+            let ended = match &outcome {
+                Ok(_) => "done",
+                Err(TrainError::Stopped) => "stopped",
+                Err(_) => "failed",
+            };
+            self.telemetry.observe_unit(unit.stage.name(), ended, started.elapsed());
             match outcome {
                 Ok(outcome) => {
                     completed_env_steps += unit_env_steps;

@@ -19,7 +19,9 @@ fn submit_req(spec: &metahrl_coordinator::JobSpec) -> pb::SubmitJobRequest {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn submit_watch_results_and_reports() {
     let dir = tempfile::tempdir().unwrap();
-    let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
+    // The fake trainer runs in this process, so this coordinator owns the training metrics.
+    let trains_here = |c: &mut metahrl_coordinator::CoordinatorConfig| c.trains_here = true;
+    let server = TestServer::start_with(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN), trains_here).await;
     let mut c = server.client().await;
     let spec = tiny_spec(3);
     let job = c.submit_job(authed(submit_req(&spec), TOKEN)).await.unwrap().into_inner();

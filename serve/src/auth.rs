@@ -63,15 +63,32 @@ fn same(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
-/// The Bearer check of a gRPC API, as a tonic interceptor.
+/// The Bearer check of a gRPC API, as a tonic interceptor; each refusal is logged and, with
+/// [`Interceptor::with_refusals`], counted (`metahrl_auth_refused_total{api=...}`).
 #[derive(Debug, Clone)]
 pub struct Interceptor {
     auth: Auth,
+    refused: Option<crate::telemetry::RefusalCounter>,
 }
 
 impl Interceptor {
     pub fn new(auth: Auth) -> Self {
-        Interceptor { auth }
+        Interceptor { auth, refused: None }
+    }
+
+    /// Counts every refused request on `counter` (from [`crate::Telemetry::refusals`]).
+    pub fn with_refusals(mut self, counter: crate::telemetry::RefusalCounter) -> Self {
+        self.refused = Some(counter);
+        self
+    }
+
+    fn refuse(&self, request: &Request<()>, status: Status) -> Status {
+        if let Some(c) = &self.refused {
+            c.inc();
+        }
+        let peer = request.remote_addr().map(|a| a.to_string()).unwrap_or_default();
+        tracing::warn!(%peer, reason = status.message(), "request refused: authentication");
+        status
     }
 }
 
@@ -89,14 +106,15 @@ impl tonic::service::Interceptor for Interceptor {
         if self.auth == Auth::Disabled {
             return Ok(request);
         }
-        match request.metadata().get("authorization") {
-            None => Err(Status::unauthenticated("missing authorization: Bearer <token>")),
+        let refused = match request.metadata().get("authorization") {
+            None => Status::unauthenticated("missing authorization: Bearer <token>"),
             Some(v) => match bearer_token(v.as_bytes()) {
-                Some(token) if self.auth.accepts(Some(token)) => Ok(request),
-                Some(_) => Err(Status::unauthenticated("invalid token")),
-                None => Err(Status::unauthenticated("authorization: expected the Bearer scheme (Bearer <token>)")),
+                Some(token) if self.auth.accepts(Some(token)) => return Ok(request),
+                Some(_) => Status::unauthenticated("invalid token"),
+                None => Status::unauthenticated("authorization: expected the Bearer scheme (Bearer <token>)"),
             },
-        }
+        };
+        Err(self.refuse(&request, refused))
     }
 }
 
@@ -123,6 +141,20 @@ mod tests {
             assert_eq!(call(Some(bad)), Err(tonic::Code::Unauthenticated), "{bad}");
         }
         assert_eq!(call(None), Err(tonic::Code::Unauthenticated));
+    }
+
+    #[test]
+    fn refusals_are_counted_and_admissions_are_not() {
+        let counter = crate::telemetry::RefusalCounter::default();
+        let mut i = Interceptor::new(Auth::Token("s3cret".into())).with_refusals(counter.clone());
+        for value in [Some("Bearer s3cret"), Some("Bearer nope"), None, Some("Basic s3cret"), Some("bearer s3cret")] {
+            let mut r = Request::new(());
+            if let Some(v) = value {
+                r.metadata_mut().insert("authorization", v.parse().unwrap());
+            }
+            let _ = i.call(r);
+        }
+        assert_eq!(counter.get(), 3);
     }
 
     #[test]

@@ -7,12 +7,13 @@
 //! - [`listen`]: listener hardening (bounded connections, a handshake deadline, keepalive,
 //!   accept errors that back off) and `InvalidArgument` for undecodable requests.
 //! - [`health`]: the client side of `grpc.health.v1` (`metahrl health`).
-//! - [`Telemetry`]: the counters behind the Prometheus `/metrics` endpoint, and [`serve_metrics`], the endpoint.
+//! - [`Telemetry`]: the Prometheus registry of a process (`prometheus-client`), which process
+//!   exports which metric, and [`serve_metrics`], the `/metrics` and `/healthz` endpoint.
 
 pub mod auth;
 pub mod health;
 pub mod listen;
-mod telemetry;
+pub mod telemetry;
 
 pub use auth::{Auth, AuthError};
-pub use telemetry::{Telemetry, serve_metrics};
+pub use telemetry::{Api, ProgressClock, Telemetry, serve_metrics};

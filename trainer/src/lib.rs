@@ -80,10 +80,12 @@ pub async fn run(
         let _ = rx.wait_for(|s| *s).await;
     };
     let mut tasks = Vec::new();
+    let mut pool_refusals = None;
     let trainer: Arc<dyn metahrl_job::Trainer> = match config.sampling {
         Sampling::Local { threads } => AntTrainer::new(LocalSampler::new(threads.max(1)), config.scratch.clone()),
         Sampling::Actors { pool, listener: actors } => {
             let pool = Pool::new(pool)?;
+            pool_refusals = Some(pool.clone());
             info!(addr = %local_addr(&actors), "actor gateway listening");
             let (p, rx) = (pool.clone(), stop_rx.clone());
             tasks.push(tokio::spawn(async move {
@@ -96,6 +98,13 @@ pub async fn run(
         }
     };
     let service = LearnerService::new(trainer, config.scratch, stop_rx.clone());
+    if let Some(pool) = pool_refusals {
+        // The pool counts the actor gateway's refusals itself; copied at each scrape.
+        let actors = service.telemetry.refusals(metahrl_serve::Api::Actors);
+        service.telemetry.on_scrape(move || {
+            actors.inner().fetch_max(pool.counters().auth_refused, std::sync::atomic::Ordering::Relaxed);
+        });
+    }
     if let Some(l) = config.metrics {
         let (t, rx) = (service.telemetry.clone(), stop_rx.clone());
         tasks.push(tokio::spawn(metahrl_serve::serve_metrics(l, t, stopped(rx))));

@@ -16,7 +16,6 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::time::Instant;
 
 use metahrl_proto::pb;
 use metahrl_proto::pb::learner_server::{Learner, LearnerServer};
@@ -28,8 +27,8 @@ use tracing::{info, warn};
 
 use metahrl_job::{Context, FieldError, Progress, TrainError, Trainer, UnitRequest};
 use metahrl_proto::unit::MAX_MESSAGE_BYTES;
-use metahrl_serve::Telemetry;
 use metahrl_serve::auth::{Auth, Interceptor};
+use metahrl_serve::{Api, ProgressClock, Telemetry};
 
 type EventResult = Result<pb::UnitEvent, Status>;
 
@@ -42,8 +41,8 @@ struct StreamContext {
     tx: mpsc::Sender<EventResult>,
     checkpoint: Option<pb::UnitCheckpoint>,
     telemetry: Arc<Telemetry>,
-    /// The previous report's time and counters, for the rate and the deltas.
-    last: (Instant, u64, u64),
+    /// The previous report, for the counters' deltas and the update times.
+    clock: ProgressClock,
     shutdown: watch::Receiver<bool>,
 }
 
@@ -58,21 +57,7 @@ impl StreamContext {
 
 impl Context for StreamContext {
     fn report(&mut self, progress: Progress) -> Result<(), TrainError> {
-        let (t, steps, reissued) = self.last;
-        let now = Instant::now();
-        let delta = progress.env_steps.saturating_sub(steps);
-        self.telemetry.add_env_steps(delta);
-        let dt = now.duration_since(t).as_secs_f64();
-        if dt > 0.0 {
-            self.telemetry.set_env_steps_per_s(delta as f64 / dt);
-        }
-        let mut now_reissued = reissued;
-        if let Some(pool) = &progress.pool {
-            self.telemetry.set_pool(pool);
-            self.telemetry.add_tasks_reissued(pool.tasks_reissued.saturating_sub(reissued));
-            now_reissued = pool.tasks_reissued;
-        }
-        self.last = (now, progress.env_steps, now_reissued);
+        self.telemetry.report_progress(&mut self.clock, &progress);
         self.send(pb::unit_event::Event::Progress(pb::UnitProgress::from(&progress)))
     }
 
@@ -85,7 +70,12 @@ impl Context for StreamContext {
     }
 
     fn load_checkpoint(&mut self) -> Result<Option<(u64, Vec<u8>)>, TrainError> {
-        Ok(self.checkpoint.take().map(|c| (c.iteration, c.state.to_vec())))
+        let resumed = self.checkpoint.take().map(|c| (c.iteration, c.state.to_vec()));
+        if resumed.is_some() {
+            // Its steps so far were counted by the attempt that made the checkpoint.
+            self.clock.resumed();
+        }
+        Ok(resumed)
     }
 }
 
@@ -94,7 +84,7 @@ pub struct LearnerService {
     trainer: Arc<dyn Trainer>,
     scratch: PathBuf,
     units: AtomicU64,
-    /// Fed from the units' progress, for the learner's `/metrics`.
+    /// The learner's `/metrics` ([`Telemetry::learner`]), fed from the units' progress.
     pub telemetry: Arc<Telemetry>,
     shutdown: watch::Receiver<bool>,
 }
@@ -105,7 +95,13 @@ impl LearnerService {
     /// from its last checkpoint. Give the sampler the same signal, so a unit waiting for
     /// rollouts stops too.
     pub fn new(trainer: Arc<dyn Trainer>, scratch: PathBuf, shutdown: watch::Receiver<bool>) -> Self {
-        LearnerService { trainer, scratch, units: AtomicU64::new(0), telemetry: Arc::default(), shutdown }
+        LearnerService {
+            trainer,
+            scratch,
+            units: AtomicU64::new(0),
+            telemetry: Arc::new(Telemetry::learner()),
+            shutdown,
+        }
     }
 
     /// Rewrites the request's paths into `dir` and writes its inputs there; returns the local
@@ -161,9 +157,14 @@ impl Learner for LearnerService {
         let (trainer, telemetry, shutdown) = (self.trainer.clone(), self.telemetry.clone(), self.shutdown.clone());
         let (job_id, unit_key) = (r.job_id, r.unit);
         tokio::task::spawn_blocking(move || {
-            let last = (Instant::now(), 0, 0);
-            let mut ctx =
-                StreamContext { tx: tx.clone(), checkpoint: r.checkpoint, telemetry, last, shutdown: shutdown.clone() };
+            let clock = ProgressClock::start();
+            let mut ctx = StreamContext {
+                tx: tx.clone(),
+                checkpoint: r.checkpoint,
+                telemetry,
+                clock,
+                shutdown: shutdown.clone(),
+            };
             let result = unit.run(&*trainer, &mut ctx);
             let sent = match result {
                 Ok(outcome) => (|| {
@@ -205,15 +206,17 @@ pub async fn serve(
     shutdown: impl std::future::Future<Output = ()> + Send,
 ) -> Result<(), tonic::transport::Error> {
     info!(addr = %listener.local_addr().map(|a| a.to_string()).unwrap_or_default(), auth = auth.describe(), "learner listening");
+    let refusals = service.telemetry.refusals(Api::Learner);
     let svc = LearnerServer::new(service)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
     // grpc.health.v1 without a token (as the coordinator's): SERVING for "" and the learner.
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<LearnerServer<LearnerService>>().await;
+    let interceptor = Interceptor::new(auth).with_refusals(refusals);
     tonic::transport::Server::builder()
         .add_service(health_service)
-        .add_service(tonic::service::interceptor::InterceptedService::new(svc, Interceptor::new(auth)))
+        .add_service(tonic::service::interceptor::InterceptedService::new(svc, interceptor))
         .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), shutdown)
         .await
 }
