@@ -189,6 +189,8 @@ pub struct Coordinator {
     /// concurrent ones cannot both pass the check.
     max_queued: std::sync::atomic::AtomicUsize,
     submit_lock: Mutex<()>,
+    /// Jobs the scheduler is running now (0 or 1), for `metahrl_jobs{state="running"}`.
+    running: Arc<std::sync::atomic::AtomicU64>,
 }
 
 impl std::fmt::Debug for Coordinator {
@@ -231,6 +233,16 @@ impl Coordinator {
             });
         }
         let hub = Arc::new(ProgressHub::default());
+        // Job states at each scrape: unfinished jobs are the database's (one counted read),
+        // running ones the scheduler's; the rest of the unfinished wait.
+        let running = Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let (s, r) = (store.clone(), running.clone());
+        telemetry.on_scrape(move |t| {
+            if let Ok(unfinished) = s.count_unfinished() {
+                let running = r.load(Ordering::SeqCst);
+                t.set_jobs((unfinished as u64).saturating_sub(running), running);
+            }
+        });
         let pipeline = Pipeline {
             store: store.clone(),
             trainer,
@@ -249,6 +261,7 @@ impl Coordinator {
             wake: Notify::new(),
             max_queued: std::sync::atomic::AtomicUsize::new(DEFAULT_MAX_QUEUED_JOBS),
             submit_lock: Mutex::new(()),
+            running,
         }))
     }
 
@@ -306,9 +319,6 @@ impl Coordinator {
     /// The next job to run: a running one (resumed after a restart) first, else the oldest queued.
     fn next_job(&self) -> Result<Option<String>, StoreError> {
         let jobs = self.store.list()?;
-        let queued = jobs.iter().filter(|j| j.status == JobStatus::Queued).count() as u64;
-        let running = jobs.iter().filter(|j| j.status == JobStatus::Running).count() as u64;
-        self.telemetry.set_jobs(queued, running);
         let next = jobs
             .iter()
             .find(|j| j.status == JobStatus::Running)
@@ -327,7 +337,9 @@ impl Coordinator {
                 Ok(Some(id)) => {
                     let me = self.clone();
                     let stop = StopFlags { cancel: self.cancel_flag(&id), shutdown: self.shutdown.clone() };
+                    self.running.store(1, Ordering::SeqCst);
                     let result = tokio::task::spawn_blocking(move || me.pipeline.run_job(&id, &stop)).await;
+                    self.running.store(0, Ordering::SeqCst);
                     match result {
                         Ok(Ok(status)) => info!(status = status.name(), "runner returned"),
                         Ok(Err(e)) => {

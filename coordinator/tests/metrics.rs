@@ -71,7 +71,15 @@ async fn bad_tokens_are_counted_and_the_endpoint_parses() {
         .unwrap()
         .into_inner();
     assert_eq!(watch_to_end(&mut c, &job.job_id, TOKEN).await.last().unwrap().status, "succeeded");
-    let done = scrape(server.metrics_addr).await;
+    // The scheduler lets go of the job just after its last update.
+    let mut done = scrape(server.metrics_addr).await;
+    for _ in 0..100 {
+        if value(&done, "metahrl_jobs", Some(("state", "running"))) == Some(0.0) {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        done = scrape(server.metrics_addr).await;
+    }
     assert_eq!(value(&done, "metahrl_jobs", Some(("state", "running"))), Some(0.0));
     assert_eq!(value(&done, "metahrl_jobs", Some(("state", "queued"))), Some(0.0));
     let units = done.samples.iter().filter(|x| x.metric == "metahrl_unit_seconds").count();

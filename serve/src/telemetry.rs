@@ -83,6 +83,7 @@ impl Api {
 }
 
 type Label = [(&'static str, &'static str); 1];
+type ScrapeHook = dyn Fn(&Telemetry) + Send + Sync;
 type UnitLabels = [(&'static str, String); 2];
 type HistogramFamily<L> = Family<L, Histogram, fn() -> Histogram>;
 
@@ -102,7 +103,7 @@ fn unit_histogram() -> Histogram {
 pub struct Telemetry {
     registry: Registry,
     /// Run before each encoding, to copy counters kept elsewhere (the actor pool's refusals).
-    scrape_hooks: Mutex<Vec<Box<dyn Fn() + Send + Sync>>>,
+    scrape_hooks: Mutex<Vec<Box<ScrapeHook>>>,
     jobs: Family<Label, Gauge>,
     unit_seconds: HistogramFamily<UnitLabels>,
     refused: Family<Label, Counter>,
@@ -245,8 +246,8 @@ impl Telemetry {
         self.refused.get_or_create_owned(&[("api", api.name())])
     }
 
-    /// Runs `hook` before each scrape (to bring a counter kept elsewhere up to date).
-    pub fn on_scrape(&self, hook: impl Fn() + Send + Sync + 'static) {
+    /// Runs `hook` before each scrape (to bring a counter or gauge kept elsewhere up to date).
+    pub fn on_scrape(&self, hook: impl Fn(&Telemetry) + Send + Sync + 'static) {
         self.scrape_hooks.lock().unwrap_or_else(|p| p.into_inner()).push(Box::new(hook));
     }
 
@@ -291,7 +292,7 @@ impl Telemetry {
 
     fn run_hooks(&self) {
         for hook in self.scrape_hooks.lock().unwrap_or_else(|p| p.into_inner()).iter() {
-            hook();
+            hook(self);
         }
     }
 
@@ -610,7 +611,7 @@ mod tests {
         let actors = t.refusals(Api::Actors);
         let kept_elsewhere = Arc::new(std::sync::atomic::AtomicU64::new(0));
         let k = kept_elsewhere.clone();
-        t.on_scrape(move || {
+        t.on_scrape(move |_| {
             actors
                 .inner()
                 .fetch_max(k.load(std::sync::atomic::Ordering::Relaxed), std::sync::atomic::Ordering::Relaxed);

@@ -101,7 +101,7 @@ pub async fn run(
     if let Some(pool) = pool_refusals {
         // The pool counts the actor gateway's refusals itself; copied at each scrape.
         let actors = service.telemetry.refusals(metahrl_serve::Api::Actors);
-        service.telemetry.on_scrape(move || {
+        service.telemetry.on_scrape(move |_| {
             actors.inner().fetch_max(pool.counters().auth_refused, std::sync::atomic::Ordering::Relaxed);
         });
     }
