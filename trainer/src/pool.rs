@@ -21,6 +21,7 @@ use metahrl_core::{RolloutTask, Trajectory};
 use metahrl_proto::pb;
 use metahrl_proto::pb::actor_gateway_server::{ActorGateway, ActorGatewayServer};
 use metahrl_proto::rollout as wire;
+use metahrl_serve::listen::{Limits, incoming};
 use metahrl_serve::{Auth, AuthError};
 use prost::Message;
 use serde::{Deserialize, Serialize};
@@ -49,6 +50,12 @@ pub struct PoolConfig {
     /// A task that fails this often (the rollout itself reports an error) fails the batch.
     pub max_task_failures: u32,
     pub shm: ShmOptions,
+    /// Most open connections to the gateway; past it new ones wait in the kernel's backlog.
+    /// Each actor holds one or two, so this bounds descriptors, not the useful pool size.
+    pub max_connections: usize,
+    /// Time a new connection has to start speaking HTTP/2 before it is closed (ms), so that
+    /// silent, unauthenticated connections cannot hold descriptors the learner needs.
+    pub handshake_timeout_ms: u64,
 }
 
 impl Default for PoolConfig {
@@ -62,6 +69,8 @@ impl Default for PoolConfig {
             max_chunk_bytes: 1 << 20,
             max_task_failures: 3,
             shm: ShmOptions::default(),
+            max_connections: 256,
+            handshake_timeout_ms: 10_000,
         }
     }
 }
@@ -94,6 +103,12 @@ impl PoolConfig {
         }
         if self.shm.buffer == 0 {
             return bad("shm.buffer", "must be positive");
+        }
+        if self.max_connections == 0 {
+            return bad("max_connections", "must be positive");
+        }
+        if self.handshake_timeout_ms == 0 {
+            return bad("handshake_timeout_ms", "must be positive");
         }
         Ok(())
     }
@@ -282,22 +297,29 @@ impl Pool {
         ActorGatewayServer::new(Gateway { shared: self.shared.clone() }).max_decoding_message_size(limit)
     }
 
-    /// Serves the gateway on `listener` until `shutdown` resolves.
+    /// Serves the gateway on `listener` until `shutdown` resolves, under the config's
+    /// connection limits: at most `max_connections` open, a silent one closed after
+    /// `handshake_timeout_ms`, dead peers found by HTTP/2 and TCP keepalives.
     pub async fn serve(
         &self,
         listener: tokio::net::TcpListener,
         shutdown: impl Future<Output = ()> + Send,
     ) -> Result<(), PoolError> {
+        let limits = Limits {
+            max_connections: self.shared.config.max_connections,
+            handshake_timeout: Duration::from_millis(self.shared.config.handshake_timeout_ms),
+            tcp_keepalive: Duration::from_secs(60),
+        };
+        // `incoming` sets TCP_NODELAY: without it, Nagle and delayed ACKs hold small replies
+        // (task pulls) back by up to 40 ms each.
         tonic::transport::Server::builder()
             .initial_stream_window_size(Some(WINDOW))
             .initial_connection_window_size(Some(WINDOW))
+            .http2_keepalive_interval(Some(Duration::from_secs(30)))
+            .http2_keepalive_timeout(Some(Duration::from_secs(10)))
+            .http2_max_header_list_size(Some(16 * 1024))
             .add_service(self.service())
-            .serve_with_incoming_shutdown(
-                // Without TCP_NODELAY, Nagle and delayed ACKs hold small replies (task pulls)
-                // back by up to 40 ms each.
-                tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)),
-                shutdown,
-            )
+            .serve_with_incoming_shutdown(incoming(listener, limits, "actor gateway"), shutdown)
             .await
             .map_err(|e| PoolError::Serve(e.to_string()))
     }

@@ -30,6 +30,7 @@ use metahrl_job::{Context, FieldError, Progress, TrainError, Trainer, UnitReques
 use metahrl_proto::unit::MAX_MESSAGE_BYTES;
 use metahrl_serve::Telemetry;
 use metahrl_serve::auth::{Auth, Interceptor};
+use metahrl_serve::listen::{Limits, incoming};
 
 type EventResult = Result<pb::UnitEvent, Status>;
 
@@ -197,14 +198,39 @@ impl Learner for LearnerService {
     }
 }
 
-/// Serves `metahrl.v1.Learner` on `listener` until `shutdown` resolves.
+/// Connection limits of the learner service: it has one client (the coordinator) and a few
+/// health checks, so a small bound leaves the descriptors to the running unit.
+pub const LIMITS: Limits = Limits {
+    max_connections: 64,
+    handshake_timeout: std::time::Duration::from_secs(10),
+    tcp_keepalive: std::time::Duration::from_secs(60),
+};
+
+/// Serves `metahrl.v1.Learner` on `listener` until `shutdown` resolves, under [`LIMITS`].
 pub async fn serve(
     service: LearnerService,
     auth: Auth,
     listener: TcpListener,
     shutdown: impl std::future::Future<Output = ()> + Send,
 ) -> Result<(), tonic::transport::Error> {
-    info!(addr = %listener.local_addr().map(|a| a.to_string()).unwrap_or_default(), auth = auth.describe(), "learner listening");
+    serve_with_limits(service, auth, listener, LIMITS, shutdown).await
+}
+
+/// [`serve`] under other limits. Silent connections need no token, so without a bound and a
+/// deadline a few hundred of them exhaust the learner's descriptors and fail the running unit.
+pub async fn serve_with_limits(
+    service: LearnerService,
+    auth: Auth,
+    listener: TcpListener,
+    limits: Limits,
+    shutdown: impl std::future::Future<Output = ()> + Send,
+) -> Result<(), tonic::transport::Error> {
+    info!(
+        addr = %listener.local_addr().map(|a| a.to_string()).unwrap_or_default(),
+        auth = auth.describe(),
+        max_connections = limits.max_connections,
+        "learner listening"
+    );
     let svc = LearnerServer::new(service)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
@@ -212,8 +238,13 @@ pub async fn serve(
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<LearnerServer<LearnerService>>().await;
     tonic::transport::Server::builder()
+        // A coordinator that vanished without closing its stream is found by the pings, and
+        // its unit stops instead of running for nobody.
+        .http2_keepalive_interval(Some(std::time::Duration::from_secs(30)))
+        .http2_keepalive_timeout(Some(std::time::Duration::from_secs(10)))
+        .http2_max_header_list_size(Some(16 * 1024))
         .add_service(health_service)
         .add_service(tonic::service::interceptor::InterceptedService::new(svc, Interceptor::new(auth)))
-        .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), shutdown)
+        .serve_with_incoming_shutdown(incoming(listener, limits, "learner"), shutdown)
         .await
 }

@@ -1,0 +1,73 @@
+//! Issue 17 fault 3 on the actor gateway: connections that never speak are closed and bounded,
+//! so they cannot starve the pool of descriptors or keep actors out; the batch still runs.
+
+use std::time::Duration;
+
+use metahrl_actor::fixtures::skill_tasks;
+use metahrl_actor::transport::TransportKind;
+use metahrl_actor::worker::{self, ActorConfig};
+use metahrl_trainer::pool::{Pool, PoolConfig};
+use tokio::io::AsyncReadExt;
+
+const LIMIT: Duration = Duration::from_secs(60);
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn idle_connections_are_closed_and_cannot_starve_the_actor_gateway() {
+    let pool = Pool::new(PoolConfig {
+        token: Some("tok".into()),
+        heartbeat_interval_ms: 100,
+        heartbeat_timeout_ms: 600,
+        max_connections: 8,
+        handshake_timeout_ms: 300,
+        ..Default::default()
+    })
+    .unwrap();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let p = pool.clone();
+    let server = tokio::spawn(async move {
+        p.serve(listener, async {
+            let _ = stop_rx.await;
+        })
+        .await
+    });
+    // Many more silent connections than the limit, before any actor arrives.
+    let mut idle = Vec::new();
+    for _ in 0..40 {
+        idle.push(tokio::net::TcpStream::connect(addr).await.unwrap());
+    }
+    // An actor still gets in (it waits at most for the silent ones to time out) and the batch
+    // completes with the right trajectories.
+    let (actor_stop, actor_rx) = tokio::sync::watch::channel(false);
+    let config = ActorConfig {
+        learner: format!("http://{addr}"),
+        token: Some("tok".into()),
+        name: "patient".into(),
+        worker_threads: 1,
+        transport: TransportKind::Grpc,
+        pull_wait_ms: 200,
+        reconnect_initial_ms: 20,
+        reconnect_max_ms: 200,
+        ..Default::default()
+    };
+    let actor = tokio::spawn(worker::run(config, worker::synthetic_rollout(), actor_rx));
+    let tasks = skill_tasks(3, 100, 100, 17);
+    let want: Vec<_> = tasks.iter().map(|t| worker::synthetic_trajectory(t).digest()).collect();
+    let got = tokio::time::timeout(LIMIT, pool.run(tasks))
+        .await
+        .expect("the batch completes despite the idle connections")
+        .unwrap();
+    assert_eq!(got.iter().map(|t| t.digest()).collect::<Vec<_>>(), want);
+    // Every silent connection is closed by the server (EOF or reset), none stays open.
+    for mut s in idle {
+        let mut buf = Vec::new();
+        let r = tokio::time::timeout(Duration::from_secs(20), s.read_to_end(&mut buf)).await;
+        assert!(r.is_ok(), "a silent connection is still open after 20 s");
+    }
+    actor_stop.send(true).unwrap();
+    let res = tokio::time::timeout(LIMIT, actor).await.unwrap().unwrap();
+    assert!(res.is_ok(), "{res:?}");
+    stop_tx.send(()).unwrap();
+    tokio::time::timeout(LIMIT, server).await.unwrap().unwrap().unwrap();
+}
