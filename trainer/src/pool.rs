@@ -312,16 +312,29 @@ impl Pool {
         };
         // `incoming` sets TCP_NODELAY: without it, Nagle and delayed ACKs hold small replies
         // (task pulls) back by up to 40 ms each.
-        tonic::transport::Server::builder()
+        let served = tonic::transport::Server::builder()
             .initial_stream_window_size(Some(WINDOW))
             .initial_connection_window_size(Some(WINDOW))
             .http2_keepalive_interval(Some(Duration::from_secs(30)))
             .http2_keepalive_timeout(Some(Duration::from_secs(10)))
             .http2_max_header_list_size(Some(16 * 1024))
             .add_service(self.service())
-            .serve_with_incoming_shutdown(incoming(listener, limits, "actor gateway"), shutdown)
-            .await
-            .map_err(|e| PoolError::Serve(e.to_string()))
+            .serve_with_incoming_shutdown(incoming(listener, limits, "actor gateway"), shutdown);
+        // run() reaps silent actors only while a batch runs; between batches (while the
+        // learner waits for the coordinator's next unit) a dead actor would otherwise stay
+        // registered, and `actors_alive` on /metrics would count it.
+        let reaper = async {
+            let mut tick = tokio::time::interval(self.shared.reap_tick());
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            loop {
+                tick.tick().await;
+                self.shared.reap_now();
+            }
+        };
+        tokio::select! {
+            r = served => r.map_err(|e| PoolError::Serve(e.to_string())),
+            _ = reaper => unreachable!("the reaper loops until the server ends"),
+        }
     }
 
     /// Runs a batch to completion: one trajectory per task, in the order of `tasks`.
@@ -368,7 +381,7 @@ impl Pool {
         }
         let _clear = ClearOnDrop(&self.shared);
         self.shared.task_ready.notify_waiters();
-        let tick = Duration::from_millis((self.shared.config.heartbeat_interval_ms as u64 / 2).clamp(10, 200));
+        let tick = self.shared.reap_tick();
         loop {
             let progressed = self.shared.progress.notified();
             {
@@ -404,6 +417,22 @@ impl Shared {
         self.state.lock().unwrap_or_else(|p| p.into_inner())
     }
 
+    /// How often silent actors and overdue tasks are looked for: half a heartbeat interval,
+    /// so a death is noticed within about `heartbeat_timeout_ms` plus that.
+    fn reap_tick(&self) -> Duration {
+        Duration::from_millis((self.config.heartbeat_interval_ms as u64 / 2).clamp(10, 200))
+    }
+
+    /// [`Shared::reap`] under the lock, waking actors waiting for tasks if any were re-queued.
+    fn reap_now(&self) {
+        let mut st = self.lock();
+        let requeued = self.reap(&mut st, Instant::now());
+        drop(st);
+        if requeued {
+            self.task_ready.notify_waiters();
+        }
+    }
+
     /// Declares silent actors dead and re-queues their tasks and overdue ones. True when
     /// anything was re-queued.
     fn reap(&self, st: &mut State, now: Instant) -> bool {
@@ -413,7 +442,14 @@ impl Shared {
             st.actors.iter().filter(|(_, a)| now.duration_since(a.last_seen) > timeout).map(|(id, _)| *id).collect();
         for id in &dead {
             if let Some(a) = st.actors.remove(id) {
-                tracing::warn!(actor_id = id, name = a.name, "actor stopped heartbeating; re-issuing its tasks");
+                let silent_ms = now.duration_since(a.last_seen).as_millis() as u64;
+                tracing::warn!(
+                    actor_id = id,
+                    name = a.name,
+                    silent_ms,
+                    batch_running = st.batch.is_some(),
+                    "actor stopped heartbeating; declared dead and its tasks re-issued"
+                );
             }
             st.counters.actors_lost += 1;
         }
@@ -574,13 +610,19 @@ impl Shared {
         Ingest::Completed
     }
 
-    fn check_token<T>(&self, req: &Request<T>) -> Result<(), Status> {
-        if self.auth.accepts(req.metadata().get(TOKEN_KEY).map(|v| v.as_bytes())) {
-            Ok(())
-        } else {
-            self.lock().counters.auth_refused += 1;
-            Err(Status::unauthenticated(format!("{TOKEN_KEY}: missing or wrong shared token")))
+    fn check_token<T>(&self, req: &Request<T>, call: &'static str) -> Result<(), Status> {
+        let presented = req.metadata().get(TOKEN_KEY).map(|v| v.as_bytes());
+        if self.auth.accepts(presented) {
+            return Ok(());
         }
+        self.lock().counters.auth_refused += 1;
+        // A refused actor never gets far enough to log anything useful itself; the operator
+        // needs to know who knocked (a misconfigured actor, or a scan) and why it was turned
+        // away. The token itself is never logged.
+        let reason = if presented.is_some() { "wrong shared token" } else { "missing shared token" };
+        let peer = req.remote_addr().map_or_else(|| "unknown".to_owned(), |a| a.to_string());
+        tracing::warn!(%peer, call, reason, "refused an actor");
+        Err(Status::unauthenticated(format!("{TOKEN_KEY}: missing or wrong shared token")))
     }
 }
 
@@ -604,7 +646,7 @@ pub struct Gateway {
 #[tonic::async_trait]
 impl ActorGateway for Gateway {
     async fn register(&self, req: Request<pb::RegisterRequest>) -> Result<Response<pb::RegisterReply>, Status> {
-        self.shared.check_token(&req)?;
+        self.shared.check_token(&req, "Register")?;
         let m = req.into_inner();
         let kind = TransportKind::from_wire(m.transport)
             .ok_or_else(|| Status::invalid_argument(format!("transport: unknown value {}", m.transport)))?;
@@ -642,7 +684,7 @@ impl ActorGateway for Gateway {
     }
 
     async fn heartbeat(&self, req: Request<pb::HeartbeatRequest>) -> Result<Response<pb::HeartbeatReply>, Status> {
-        self.shared.check_token(&req)?;
+        self.shared.check_token(&req, "Heartbeat")?;
         let id = req.into_inner().actor_id;
         let mut st = self.shared.lock();
         let known = match st.actors.get_mut(&id) {
@@ -656,7 +698,7 @@ impl ActorGateway for Gateway {
     }
 
     async fn pull_task(&self, req: Request<pb::PullTaskRequest>) -> Result<Response<pb::PullTaskReply>, Status> {
-        self.shared.check_token(&req)?;
+        self.shared.check_token(&req, "PullTask")?;
         let m = req.into_inner();
         let cached: HashSet<[u8; 32]> = m.cached_policies.iter().filter_map(|d| d[..].try_into().ok()).collect();
         let until = Instant::now() + Duration::from_millis(m.wait_ms.min(30_000) as u64);
@@ -685,7 +727,7 @@ impl ActorGateway for Gateway {
         &self,
         req: Request<tonic::Streaming<pb::TrajectoryChunk>>,
     ) -> Result<Response<pb::PushReply>, Status> {
-        self.shared.check_token(&req)?;
+        self.shared.check_token(&req, "PushChunks")?;
         let mut stream = req.into_inner();
         let before = self.shared.lock().counters;
         loop {
@@ -709,7 +751,7 @@ impl ActorGateway for Gateway {
     }
 
     async fn report_failure(&self, req: Request<pb::TaskFailure>) -> Result<Response<pb::PushReply>, Status> {
-        self.shared.check_token(&req)?;
+        self.shared.check_token(&req, "ReportFailure")?;
         let m = req.into_inner();
         let mut st = self.shared.lock();
         let max = self.shared.config.max_task_failures;

@@ -356,3 +356,23 @@ fn an_actor_dead_after_streaming_part_of_a_task_leaves_no_trace_in_the_batch() {
         drop(release_tx);
     }
 }
+
+#[test]
+fn a_dead_actor_is_noticed_between_batches() {
+    let h = Harness::new(pool_config("tok"));
+    let mut client = h.client();
+    let reg = pb::RegisterRequest {
+        actor_name: "ghost".into(),
+        transport: TransportKind::Grpc.to_wire() as i32,
+        ..Default::default()
+    };
+    let id = h.rt.block_on(client.register(request(reg, Some("tok")).unwrap())).unwrap().into_inner().actor_id;
+    assert_eq!(h.pool.actors(), vec![(id, "ghost".to_string())]);
+    // It never heartbeats and no batch runs: the pool still declares it dead.
+    wait_for("the silent actor to be expired", || h.pool.actors().is_empty());
+    assert_eq!(h.pool.counters().actors_lost, 1);
+    // Its id is gone for good: a late heartbeat is told so (the actor then re-registers).
+    let beat = pb::HeartbeatRequest { actor_id: id };
+    let reply = h.rt.block_on(client.heartbeat(request(beat, Some("tok")).unwrap())).unwrap().into_inner();
+    assert!(!reply.known);
+}
