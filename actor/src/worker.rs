@@ -190,6 +190,9 @@ impl PolicyCache {
 
 enum SessionEnd {
     Shutdown,
+    /// No registration: the pool could not be reached (or would not answer) this time.
+    Unreachable(String),
+    /// The session was registered and then broke.
     Lost(String),
 }
 
@@ -211,12 +214,28 @@ pub async fn run(
         let started = Instant::now();
         match session(&config, &rollout, &cache, shutdown.clone()).await {
             Ok(SessionEnd::Shutdown) => return Ok(()),
+            // Saying "lost" of a pool this actor never reached sends the operator looking for
+            // a crash instead of at the address or the network.
+            Ok(SessionEnd::Unreachable(reason)) => tracing::warn!(
+                name = config.name,
+                pool = config.learner,
+                reason,
+                retry_in_ms = backoff.as_millis() as u64,
+                "could not reach the pool at {}; retrying (the actor never gives up)",
+                config.learner
+            ),
             Ok(SessionEnd::Lost(reason)) => {
-                tracing::warn!(name = config.name, reason, "lost the pool; reconnecting");
                 // A session that worked for a while resets the backoff.
                 if started.elapsed() > 4 * max_backoff {
                     backoff = Duration::from_millis(config.reconnect_initial_ms);
                 }
+                tracing::warn!(
+                    name = config.name,
+                    pool = config.learner,
+                    reason,
+                    retry_in_ms = backoff.as_millis() as u64,
+                    "lost the pool; reconnecting"
+                );
             }
             Err(e @ ActorError::Refused(_)) => return Err(e),
             Err(e) => tracing::warn!(name = config.name, error = %e, "session failed; reconnecting"),
@@ -237,6 +256,7 @@ async fn session(
 ) -> Result<SessionEnd, ActorError> {
     let token = config.token.clone();
     let lost = |e: &dyn std::fmt::Display| Ok(SessionEnd::Lost(e.to_string()));
+    let unreachable = |e: &dyn std::fmt::Display| Ok(SessionEnd::Unreachable(e.to_string()));
     let endpoint = Endpoint::from_shared(config.learner.clone())
         .map_err(|e| ActorError::Config { field: "learner", reason: e.to_string() })?
         .connect_timeout(Duration::from_secs(2))
@@ -244,7 +264,7 @@ async fn session(
         .initial_stream_window_size(Some(crate::transport::grpc::WINDOW))
         .initial_connection_window_size(Some(crate::transport::grpc::WINDOW));
     let channel = tokio::select! {
-        c = endpoint.connect() => match c { Ok(c) => c, Err(e) => return lost(&e) },
+        c = endpoint.connect() => match c { Ok(c) => c, Err(e) => return unreachable(&e) },
         _ = shutdown.changed() => return Ok(SessionEnd::Shutdown),
     };
     let mut client = ActorGatewayClient::new(channel).max_decoding_message_size(256 << 20);
@@ -258,7 +278,7 @@ async fn session(
     let reply = match client.register(req).await {
         Ok(r) => r.into_inner(),
         Err(s) if s.code() == tonic::Code::Unauthenticated => return Err(ActorError::Refused(s.message().to_string())),
-        Err(s) => return lost(&s),
+        Err(s) => return unreachable(&s),
     };
     let actor_id = reply.actor_id;
     let max_chunk = reply.max_chunk_bytes as usize;
