@@ -124,6 +124,38 @@ pub struct MetricRow {
     pub metrics: Vec<(String, f64)>,
 }
 
+/// Opens (or creates) the file, saying so when redb had to repair it.
+///
+/// redb repairs a file that was not closed cleanly (a SIGKILL, a power cut, a failed commit):
+/// it rebuilds the allocator and, when the newest commit slot is torn or fails its checksum,
+/// rolls back to the previous commit. That silently drops the last committed change, so the
+/// operator must hear of it, with the file's name.
+fn open_database(path: &Path) -> Result<Database, StoreError> {
+    let repaired = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let seen = repaired.clone();
+    let file = path.display().to_string();
+    let database = Database::builder()
+        .set_repair_callback(move |session| {
+            // Called repeatedly while the repair runs; announce it once.
+            if !seen.swap(true, std::sync::atomic::Ordering::Relaxed) {
+                tracing::warn!(
+                    file,
+                    progress = session.progress(),
+                    "database was not closed cleanly; repairing it (a torn or corrupt newest commit is rolled back to the previous one)"
+                );
+            }
+        })
+        .create(path)
+        .map_err(db)?;
+    if repaired.load(std::sync::atomic::Ordering::Relaxed) {
+        tracing::warn!(
+            file = %path.display(),
+            "database repaired; the last change before the crash may have been rolled back"
+        );
+    }
+    Ok(database)
+}
+
 /// The coordinator's database.
 pub struct Store {
     db: Database,
@@ -138,7 +170,7 @@ impl std::fmt::Debug for Store {
 impl Store {
     /// Opens (or creates) the database; redb repairs an interrupted commit here.
     pub fn open(path: &Path) -> Result<Store, StoreError> {
-        let database = Database::create(path).map_err(db)?;
+        let database = open_database(path)?;
         let txn = database.begin_write().map_err(db)?;
         txn.open_table(JOBS).map_err(db)?;
         txn.open_table(METRICS).map_err(db)?;
