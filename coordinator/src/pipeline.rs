@@ -187,6 +187,61 @@ pub enum PipelineError {
     Store(#[from] StoreError),
     #[error("job {0} does not exist")]
     NoJob(String),
+    /// A full disk or another I/O failure outlasted the unit's retries; the job stays
+    /// `running` and resumes from its last checkpoint when the runner is called again.
+    #[error("job {job_id}: {error} (transient; the job stays running and is retried)")]
+    Transient { job_id: String, error: String },
+}
+
+/// Attempts of one unit within one call of the runner when it fails with a transient I/O
+/// error; the waits between them double from [`RETRY_FIRST_WAIT`].
+const UNIT_ATTEMPTS: u32 = 5;
+const RETRY_FIRST_WAIT: std::time::Duration = std::time::Duration::from_millis(500);
+
+/// Errors that say "the disk (or the descriptor table) is full now", not "this job is wrong":
+/// space may be freed, so the unit is retried rather than the job failed for good. The texts
+/// are matched because trainers and the learner client carry I/O errors as strings.
+fn is_transient_text(text: &str) -> bool {
+    const SIGNS: [&str; 5] = [
+        "No space left on device",
+        "Disk quota exceeded",
+        "Previous I/O error",
+        "Too many open files",
+        "Input/output error",
+    ];
+    SIGNS.iter().any(|s| text.contains(s))
+}
+
+fn is_transient(e: &TrainError) -> bool {
+    match e {
+        TrainError::Stopped => false,
+        // ENOSPC, EDQUOT, EMFILE, EIO.
+        TrainError::Io(io) if matches!(io.raw_os_error(), Some(28 | 122 | 24 | 5)) => true,
+        other => is_transient_text(&other.to_string()),
+    }
+}
+
+/// Sleeps `wait`, waking early when the job is cancelled or the coordinator shuts down.
+fn sleep_unless_stopped(wait: std::time::Duration, stop: &StopFlags) {
+    let until = Instant::now() + wait;
+    while Instant::now() < until && !stop.stop_requested() {
+        std::thread::sleep(std::time::Duration::from_millis(50).min(until.saturating_duration_since(Instant::now())));
+    }
+}
+
+/// Removes what a failed unit leaves behind: its checkpoint (and a half-written temporary
+/// beside it) and the trainer's scratch directories (`<data_dir>/scratch/ckpt-*`), which
+/// only a running unit uses (the runner runs one at a time).
+fn clean_failed_unit(data_dir: &Path, checkpoint: &Path, clean_checkpoint: bool) {
+    if clean_checkpoint && let Some(dir) = checkpoint.parent() {
+        let _ = std::fs::remove_dir_all(dir);
+    }
+    let Ok(entries) = std::fs::read_dir(data_dir.join("scratch")) else { return };
+    for entry in entries.flatten() {
+        if entry.file_name().to_string_lossy().starts_with("ckpt-") {
+            let _ = std::fs::remove_dir_all(entry.path());
+        }
+    }
 }
 
 fn now_ms() -> u64 {
@@ -476,6 +531,11 @@ impl Pipeline {
         // another (a lost or replaced database) fails the job rather than lending it results.
         let owner = Owner { job_id: job_id.to_owned(), spec_digest: spec.digest() };
         if let Err(e) = job_files::bind_job_dir(&dirs.root, &owner) {
+            // A full disk says nothing about this job: it stays running (so the queue behind
+            // it waits, rather than every queued job failing in turn) and is tried again.
+            if is_transient_text(&e.to_string()) {
+                return Err(PipelineError::Transient { job_id: job_id.to_owned(), error: e.to_string() });
+            }
             warn!(job_id, error = %e, "job directory refused");
             // Not `finish`: its reports would overwrite the other job's files in that directory.
             let record = self.store.update(job_id, None, |r| {
@@ -495,25 +555,55 @@ impl Pipeline {
             if stop.cancel.load(Ordering::SeqCst) {
                 return Ok(self.finish(job_id, JobStatus::Cancelled, None)?.status);
             }
-            let mut ctx = UnitContext {
-                pipeline: self,
-                job_id,
-                unit_index: index as u32,
-                unit_key: unit.key(),
-                stage: unit.stage,
-                iterations_total: unit.iterations(&spec),
-                base_env_steps: completed_env_steps,
-                checkpoint: dirs.checkpoint(unit),
-                owner: &owner,
-                stop,
-                unit_env_steps: 0,
-                last: Some((Instant::now(), 0)),
-                rate: 0.0,
-                last_reissued: 0,
-            };
             let started = Instant::now();
-            let outcome = self.execute(&spec, &dirs, unit, &mut ctx);
-            let unit_env_steps = ctx.unit_env_steps;
+            let mut attempt = 1;
+            let (outcome, unit_env_steps) = loop {
+                let mut ctx = UnitContext {
+                    pipeline: self,
+                    job_id,
+                    unit_index: index as u32,
+                    unit_key: unit.key(),
+                    stage: unit.stage,
+                    iterations_total: unit.iterations(&spec),
+                    base_env_steps: completed_env_steps,
+                    checkpoint: dirs.checkpoint(unit),
+                    owner: &owner,
+                    stop,
+                    unit_env_steps: 0,
+                    last: Some((Instant::now(), 0)),
+                    rate: 0.0,
+                    last_reissued: 0,
+                };
+                let outcome = self.execute(&spec, &dirs, unit, &mut ctx);
+                let steps = ctx.unit_env_steps;
+                match outcome {
+                    Err(e) if is_transient(&e) => {
+                        clean_failed_unit(&self.data_dir, &dirs.checkpoint(unit), false);
+                        if attempt >= UNIT_ATTEMPTS {
+                            warn!(job_id, unit = %unit.key(), attempts = attempt, error = %e, "unit still failing on I/O; the job stays running");
+                            return Err(PipelineError::Transient {
+                                job_id: job_id.to_owned(),
+                                error: format!("{}: {e}", unit.key()),
+                            });
+                        }
+                        let wait = RETRY_FIRST_WAIT * 2u32.pow(attempt - 1);
+                        warn!(
+                            job_id,
+                            unit = %unit.key(),
+                            attempt,
+                            retry_in_ms = wait.as_millis() as u64,
+                            error = %e,
+                            "unit hit a transient I/O failure; retrying from its last checkpoint"
+                        );
+                        sleep_unless_stopped(wait, stop);
+                        if stop.stop_requested() {
+                            break (Err(TrainError::Stopped), steps);
+                        }
+                        attempt += 1;
+                    }
+                    other => break (other, steps),
+                }
+            };
             match outcome {
                 Ok(outcome) => {
                     completed_env_steps += unit_env_steps;
@@ -569,6 +659,8 @@ impl Pipeline {
                 }
                 Err(e) => {
                     warn!(job_id, unit = %unit.key(), error = %e, "unit failed");
+                    // The job has failed for good: nothing will resume from these files.
+                    clean_failed_unit(&self.data_dir, &dirs.checkpoint(unit), true);
                     let msg = format!("{}: {e}", unit.key());
                     return Ok(self.finish(job_id, JobStatus::Failed, Some(msg))?.status);
                 }

@@ -9,7 +9,8 @@
 //! Each change is one write transaction: a job never exists half-created, and a unit's result
 //! lands together with the job's advance to the next unit.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::{RwLock, RwLockReadGuard};
 
 use redb::{Database, ReadableDatabase, ReadableTable, ReadableTableMetadata, TableDefinition};
 use serde::{Deserialize, Serialize};
@@ -157,8 +158,35 @@ fn open_database(path: &Path) -> Result<Database, StoreError> {
 }
 
 /// The coordinator's database.
+///
+/// After a failed commit (a full disk, an I/O error) redb refuses every later write with
+/// "Previous I/O error occurred. Please close and re-open the database.", also once space is
+/// free again; so the store does just that: it closes the database on such an error and
+/// opens it again (redb repairs it to the last good commit) on the next call. Until the
+/// reopen succeeds, every call answers with the error, and nothing is lost: the failed
+/// transaction never committed.
 pub struct Store {
-    db: Database,
+    path: PathBuf,
+    /// `None` between a failed write and the next successful reopen.
+    db: RwLock<Option<Database>>,
+}
+
+/// The open database, for one call.
+struct Open<'a>(RwLockReadGuard<'a, Option<Database>>);
+
+impl std::ops::Deref for Open<'_> {
+    type Target = Database;
+    fn deref(&self) -> &Database {
+        self.0.as_ref().expect("Store::db hands out only an open database")
+    }
+}
+
+impl StoreError {
+    /// An I/O failure (a full disk, EIO) or redb's refusal after one: the database must be
+    /// closed and reopened, and the operation may succeed later.
+    pub fn is_io(&self) -> bool {
+        matches!(self, StoreError::Db(redb::Error::Io(_) | redb::Error::PreviousIo))
+    }
 }
 
 impl std::fmt::Debug for Store {
@@ -188,12 +216,52 @@ impl Store {
             }
         }
         txn.commit().map_err(db)?;
-        Ok(Store { db: database })
+        Ok(Store { path: path.to_owned(), db: RwLock::new(Some(database)) })
+    }
+
+    /// The open database, reopened first if an I/O failure closed it.
+    fn db(&self) -> Result<Open<'_>, StoreError> {
+        {
+            let open = self.db.read().unwrap_or_else(|p| p.into_inner());
+            if open.is_some() {
+                return Ok(Open(open));
+            }
+        }
+        let mut slot = self.db.write().unwrap_or_else(|p| p.into_inner());
+        if slot.is_none() {
+            *slot = Some(open_database(&self.path)?);
+            tracing::info!(file = %self.path.display(), "database reopened after an I/O failure");
+        }
+        drop(slot);
+        Ok(Open(self.db.read().unwrap_or_else(|p| p.into_inner())))
+    }
+
+    /// Closes the database after an I/O failure, so that the next call reopens it.
+    fn after<T>(&self, r: Result<T, StoreError>) -> Result<T, StoreError> {
+        if let Err(e) = &r
+            && e.is_io()
+        {
+            let mut slot = self.db.write().unwrap_or_else(|p| p.into_inner());
+            if slot.take().is_some() {
+                tracing::warn!(
+                    file = %self.path.display(),
+                    error = %e,
+                    "database write failed; closing it, to reopen on the next call"
+                );
+            }
+        }
+        r
     }
 
     /// Stores a new job with the next id (`job-000001`, ...), in one transaction.
+    /// Stores a new job with the next id, reopening the database after an I/O failure.
     pub fn create_job(&self, spec: JobSpec, now_ms: u64, units_total: u32) -> Result<JobRecord, StoreError> {
-        let txn = self.db.begin_write().map_err(db)?;
+        let r = self.create_job_once(spec, now_ms, units_total);
+        self.after(r)
+    }
+
+    fn create_job_once(&self, spec: JobSpec, now_ms: u64, units_total: u32) -> Result<JobRecord, StoreError> {
+        let txn = self.db()?.begin_write().map_err(db)?;
         let record = {
             let mut meta = txn.open_table(META).map_err(db)?;
             let n = meta.get("next_job").map_err(db)?.map(|g| g.value()).unwrap_or(1);
@@ -221,7 +289,7 @@ impl Store {
     }
 
     pub fn get(&self, id: &str) -> Result<Option<JobRecord>, StoreError> {
-        let txn = self.db.begin_read().map_err(db)?;
+        let txn = self.db()?.begin_read().map_err(db)?;
         let jobs = txn.open_table(JOBS).map_err(db)?;
         match jobs.get(id).map_err(db)? {
             Some(g) => Ok(Some(serde_json::from_slice(g.value())?)),
@@ -231,7 +299,7 @@ impl Store {
 
     /// Every job, oldest first (ids sort by creation).
     pub fn list(&self) -> Result<Vec<JobRecord>, StoreError> {
-        let txn = self.db.begin_read().map_err(db)?;
+        let txn = self.db()?.begin_read().map_err(db)?;
         let jobs = txn.open_table(JOBS).map_err(db)?;
         let mut out = Vec::new();
         for entry in jobs.iter().map_err(db)? {
@@ -245,7 +313,7 @@ impl Store {
     /// whether more follow: one page of `ListJobs`, read without loading the others.
     pub fn list_page(&self, after: Option<&str>, limit: usize) -> Result<(Vec<JobRecord>, bool), StoreError> {
         use std::ops::Bound;
-        let txn = self.db.begin_read().map_err(db)?;
+        let txn = self.db()?.begin_read().map_err(db)?;
         let jobs = txn.open_table(JOBS).map_err(db)?;
         let lower = match after {
             Some(id) => Bound::Excluded(id),
@@ -265,7 +333,7 @@ impl Store {
 
     /// Jobs that are queued or running (not finished), for the queue limit.
     pub fn count_unfinished(&self) -> Result<usize, StoreError> {
-        let txn = self.db.begin_read().map_err(db)?;
+        let txn = self.db()?.begin_read().map_err(db)?;
         Ok(txn.open_table(UNFINISHED).map_err(db)?.len().map_err(db)? as usize)
     }
 
@@ -276,7 +344,17 @@ impl Store {
         row: Option<&MetricRow>,
         change: impl FnOnce(&mut JobRecord),
     ) -> Result<JobRecord, StoreError> {
-        let txn = self.db.begin_write().map_err(db)?;
+        let r = self.update_once(id, row, change);
+        self.after(r)
+    }
+
+    fn update_once(
+        &self,
+        id: &str,
+        row: Option<&MetricRow>,
+        change: impl FnOnce(&mut JobRecord),
+    ) -> Result<JobRecord, StoreError> {
+        let txn = self.db()?.begin_write().map_err(db)?;
         let record = {
             let mut jobs = txn.open_table(JOBS).map_err(db)?;
             let mut record: JobRecord = match jobs.get(id).map_err(db)? {
@@ -300,7 +378,7 @@ impl Store {
 
     /// The job's metric rows in (unit, iteration) order.
     pub fn metrics(&self, id: &str) -> Result<Vec<MetricRow>, StoreError> {
-        let txn = self.db.begin_read().map_err(db)?;
+        let txn = self.db()?.begin_read().map_err(db)?;
         let metrics = txn.open_table(METRICS).map_err(db)?;
         let mut out = Vec::new();
         for entry in metrics.range((id, 0u32, 0u64)..=(id, u32::MAX, u64::MAX)).map_err(db)? {

@@ -1,0 +1,81 @@
+//! Issue 17 fault 4: a full disk is transient. The running unit is retried with backoff from
+//! its last checkpoint instead of failing the job for good, the queued job behind it is not
+//! failed, and what the failed attempts left behind (`scratch/ckpt-*`) is cleaned up.
+
+mod common;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::Duration;
+
+use common::{FakeTrainer, TestServer, authed, tiny_spec, watch_to_end};
+use metahrl_job::{
+    Context, EvaluateMaster, EvaluationOutcome, MasterTraining, MetaTest, MetaTestOutcome, SkillTraining, TrainError,
+    Trainer,
+};
+use metahrl_proto::pb;
+
+const TOKEN: &str = "s3cret";
+
+/// The fake trainer on a disk that is full for its first `failures` skill units: each of them
+/// leaves a scratch directory behind (as the real trainer's checkpoint packing would) and fails
+/// with ENOSPC.
+struct FullDisk {
+    inner: FakeTrainer,
+    scratch: PathBuf,
+    failures: AtomicU32,
+}
+
+impl Trainer for FullDisk {
+    fn train_skill(&self, job: &SkillTraining, ctx: &mut dyn Context) -> Result<(), TrainError> {
+        let left = self.failures.load(Ordering::SeqCst);
+        if left > 0 {
+            self.failures.store(left - 1, Ordering::SeqCst);
+            let leftover = self.scratch.join(format!("ckpt-{}-{left}", std::process::id()));
+            std::fs::create_dir_all(&leftover).unwrap();
+            std::fs::write(leftover.join("state.bin"), b"half written").unwrap();
+            return Err(TrainError::Io(std::io::Error::from_raw_os_error(28)));
+        }
+        self.inner.train_skill(job, ctx)
+    }
+    fn meta_test(&self, job: &MetaTest, ctx: &mut dyn Context) -> Result<MetaTestOutcome, TrainError> {
+        self.inner.meta_test(job, ctx)
+    }
+    fn train_master(&self, job: &MasterTraining, ctx: &mut dyn Context) -> Result<(), TrainError> {
+        self.inner.train_master(job, ctx)
+    }
+    fn evaluate_master(&self, job: &EvaluateMaster, ctx: &mut dyn Context) -> Result<EvaluationOutcome, TrainError> {
+        self.inner.evaluate_master(job, ctx)
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_disk_is_retried_and_neither_the_job_nor_the_queue_fails() {
+    let dir = tempfile::tempdir().unwrap();
+    let scratch = dir.path().join("scratch");
+    // Three failures in a row: within the runner's attempts (the waits are 0.5, 1 and 2 s).
+    let trainer = FullDisk { inner: FakeTrainer::default(), scratch: scratch.clone(), failures: AtomicU32::new(3) };
+    let server = TestServer::start(dir.path(), Arc::new(trainer), Some(TOKEN)).await;
+    let mut c = server.client().await;
+    let mut ids = Vec::new();
+    for _ in 0..2 {
+        let spec = Some(pb::JobSpec::from(&tiny_spec(4)));
+        let r = c.submit_job(authed(pb::SubmitJobRequest { spec, preset: String::new() }, TOKEN)).await.unwrap();
+        ids.push(r.into_inner().job_id);
+    }
+    let mut digests = Vec::new();
+    for id in &ids {
+        let end = tokio::time::timeout(Duration::from_secs(120), watch_to_end(&mut c, id, TOKEN)).await.unwrap();
+        let last = end.last().unwrap();
+        assert_eq!(last.status, "succeeded", "{id}: {last:?}");
+        let r = c.get_results(authed(pb::GetResultsRequest { job_id: id.clone() }, TOKEN)).await.unwrap();
+        digests.push(r.into_inner().results_digest);
+    }
+    // The retried job's results are those of the undisturbed one with the same spec.
+    assert_eq!(digests[0], digests[1]);
+    let left: Vec<_> = std::fs::read_dir(&scratch).unwrap().flatten().map(|e| e.file_name()).collect();
+    assert!(left.is_empty(), "leftovers of the failed attempts: {left:?}");
+    drop(c);
+    server.stop().await;
+}
