@@ -21,6 +21,7 @@ use metahrl_core::{RolloutTask, Trajectory};
 use metahrl_proto::pb;
 use metahrl_proto::pb::actor_gateway_server::{ActorGateway, ActorGatewayServer};
 use metahrl_proto::rollout as wire;
+use metahrl_serve::listen::{Limits, incoming};
 use metahrl_serve::{Auth, AuthError};
 use prost::Message;
 use serde::{Deserialize, Serialize};
@@ -49,6 +50,12 @@ pub struct PoolConfig {
     /// A task that fails this often (the rollout itself reports an error) fails the batch.
     pub max_task_failures: u32,
     pub shm: ShmOptions,
+    /// Most open connections to the gateway; past it new ones wait in the kernel's backlog.
+    /// Each actor holds one or two, so this bounds descriptors, not the useful pool size.
+    pub max_connections: usize,
+    /// Time a new connection has to start speaking HTTP/2 before it is closed (ms), so that
+    /// silent, unauthenticated connections cannot hold descriptors the learner needs.
+    pub handshake_timeout_ms: u64,
 }
 
 impl Default for PoolConfig {
@@ -62,6 +69,8 @@ impl Default for PoolConfig {
             max_chunk_bytes: 1 << 20,
             max_task_failures: 3,
             shm: ShmOptions::default(),
+            max_connections: 256,
+            handshake_timeout_ms: 10_000,
         }
     }
 }
@@ -94,6 +103,12 @@ impl PoolConfig {
         }
         if self.shm.buffer == 0 {
             return bad("shm.buffer", "must be positive");
+        }
+        if self.max_connections == 0 {
+            return bad("max_connections", "must be positive");
+        }
+        if self.handshake_timeout_ms == 0 {
+            return bad("handshake_timeout_ms", "must be positive");
         }
         Ok(())
     }
@@ -282,24 +297,44 @@ impl Pool {
         ActorGatewayServer::new(Gateway { shared: self.shared.clone() }).max_decoding_message_size(limit)
     }
 
-    /// Serves the gateway on `listener` until `shutdown` resolves.
+    /// Serves the gateway on `listener` until `shutdown` resolves, under the config's
+    /// connection limits: at most `max_connections` open, a silent one closed after
+    /// `handshake_timeout_ms`, dead peers found by HTTP/2 and TCP keepalives.
     pub async fn serve(
         &self,
         listener: tokio::net::TcpListener,
         shutdown: impl Future<Output = ()> + Send,
     ) -> Result<(), PoolError> {
-        tonic::transport::Server::builder()
+        let limits = Limits {
+            max_connections: self.shared.config.max_connections,
+            handshake_timeout: Duration::from_millis(self.shared.config.handshake_timeout_ms),
+            tcp_keepalive: Duration::from_secs(60),
+        };
+        // `incoming` sets TCP_NODELAY: without it, Nagle and delayed ACKs hold small replies
+        // (task pulls) back by up to 40 ms each.
+        let served = tonic::transport::Server::builder()
             .initial_stream_window_size(Some(WINDOW))
             .initial_connection_window_size(Some(WINDOW))
+            .http2_keepalive_interval(Some(Duration::from_secs(30)))
+            .http2_keepalive_timeout(Some(Duration::from_secs(10)))
+            .http2_max_header_list_size(Some(16 * 1024))
             .add_service(self.service())
-            .serve_with_incoming_shutdown(
-                // Without TCP_NODELAY, Nagle and delayed ACKs hold small replies (task pulls)
-                // back by up to 40 ms each.
-                tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)),
-                shutdown,
-            )
-            .await
-            .map_err(|e| PoolError::Serve(e.to_string()))
+            .serve_with_incoming_shutdown(incoming(listener, limits, "actor gateway"), shutdown);
+        // run() reaps silent actors only while a batch runs; between batches (while the
+        // learner waits for the coordinator's next unit) a dead actor would otherwise stay
+        // registered, and `actors_alive` on /metrics would count it.
+        let reaper = async {
+            let mut tick = tokio::time::interval(self.shared.reap_tick());
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            loop {
+                tick.tick().await;
+                self.shared.reap_now();
+            }
+        };
+        tokio::select! {
+            r = served => r.map_err(|e| PoolError::Serve(e.to_string())),
+            _ = reaper => unreachable!("the reaper loops until the server ends"),
+        }
     }
 
     /// Runs a batch to completion: one trajectory per task, in the order of `tasks`.
@@ -346,7 +381,7 @@ impl Pool {
         }
         let _clear = ClearOnDrop(&self.shared);
         self.shared.task_ready.notify_waiters();
-        let tick = Duration::from_millis((self.shared.config.heartbeat_interval_ms as u64 / 2).clamp(10, 200));
+        let tick = self.shared.reap_tick();
         loop {
             let progressed = self.shared.progress.notified();
             {
@@ -382,6 +417,22 @@ impl Shared {
         self.state.lock().unwrap_or_else(|p| p.into_inner())
     }
 
+    /// How often silent actors and overdue tasks are looked for: half a heartbeat interval,
+    /// so a death is noticed within about `heartbeat_timeout_ms` plus that.
+    fn reap_tick(&self) -> Duration {
+        Duration::from_millis((self.config.heartbeat_interval_ms as u64 / 2).clamp(10, 200))
+    }
+
+    /// [`Shared::reap`] under the lock, waking actors waiting for tasks if any were re-queued.
+    fn reap_now(&self) {
+        let mut st = self.lock();
+        let requeued = self.reap(&mut st, Instant::now());
+        drop(st);
+        if requeued {
+            self.task_ready.notify_waiters();
+        }
+    }
+
     /// Declares silent actors dead and re-queues their tasks and overdue ones. True when
     /// anything was re-queued.
     fn reap(&self, st: &mut State, now: Instant) -> bool {
@@ -391,7 +442,14 @@ impl Shared {
             st.actors.iter().filter(|(_, a)| now.duration_since(a.last_seen) > timeout).map(|(id, _)| *id).collect();
         for id in &dead {
             if let Some(a) = st.actors.remove(id) {
-                tracing::warn!(actor_id = id, name = a.name, "actor stopped heartbeating; re-issuing its tasks");
+                let silent_ms = now.duration_since(a.last_seen).as_millis() as u64;
+                tracing::warn!(
+                    actor_id = id,
+                    name = a.name,
+                    silent_ms,
+                    batch_running = st.batch.is_some(),
+                    "actor stopped heartbeating; declared dead and its tasks re-issued"
+                );
             }
             st.counters.actors_lost += 1;
         }
@@ -552,13 +610,19 @@ impl Shared {
         Ingest::Completed
     }
 
-    fn check_token<T>(&self, req: &Request<T>) -> Result<(), Status> {
-        if self.auth.accepts(req.metadata().get(TOKEN_KEY).map(|v| v.as_bytes())) {
-            Ok(())
-        } else {
-            self.lock().counters.auth_refused += 1;
-            Err(Status::unauthenticated(format!("{TOKEN_KEY}: missing or wrong shared token")))
+    fn check_token<T>(&self, req: &Request<T>, call: &'static str) -> Result<(), Status> {
+        let presented = req.metadata().get(TOKEN_KEY).map(|v| v.as_bytes());
+        if self.auth.accepts(presented) {
+            return Ok(());
         }
+        self.lock().counters.auth_refused += 1;
+        // A refused actor never gets far enough to log anything useful itself; the operator
+        // needs to know who knocked (a misconfigured actor, or a scan) and why it was turned
+        // away. The token itself is never logged.
+        let reason = if presented.is_some() { "wrong shared token" } else { "missing shared token" };
+        let peer = req.remote_addr().map_or_else(|| "unknown".to_owned(), |a| a.to_string());
+        tracing::warn!(%peer, call, reason, "refused an actor");
+        Err(Status::unauthenticated(format!("{TOKEN_KEY}: missing or wrong shared token")))
     }
 }
 
@@ -582,7 +646,7 @@ pub struct Gateway {
 #[tonic::async_trait]
 impl ActorGateway for Gateway {
     async fn register(&self, req: Request<pb::RegisterRequest>) -> Result<Response<pb::RegisterReply>, Status> {
-        self.shared.check_token(&req)?;
+        self.shared.check_token(&req, "Register")?;
         let m = req.into_inner();
         let kind = TransportKind::from_wire(m.transport)
             .ok_or_else(|| Status::invalid_argument(format!("transport: unknown value {}", m.transport)))?;
@@ -620,7 +684,7 @@ impl ActorGateway for Gateway {
     }
 
     async fn heartbeat(&self, req: Request<pb::HeartbeatRequest>) -> Result<Response<pb::HeartbeatReply>, Status> {
-        self.shared.check_token(&req)?;
+        self.shared.check_token(&req, "Heartbeat")?;
         let id = req.into_inner().actor_id;
         let mut st = self.shared.lock();
         let known = match st.actors.get_mut(&id) {
@@ -634,7 +698,7 @@ impl ActorGateway for Gateway {
     }
 
     async fn pull_task(&self, req: Request<pb::PullTaskRequest>) -> Result<Response<pb::PullTaskReply>, Status> {
-        self.shared.check_token(&req)?;
+        self.shared.check_token(&req, "PullTask")?;
         let m = req.into_inner();
         let cached: HashSet<[u8; 32]> = m.cached_policies.iter().filter_map(|d| d[..].try_into().ok()).collect();
         let until = Instant::now() + Duration::from_millis(m.wait_ms.min(30_000) as u64);
@@ -663,7 +727,7 @@ impl ActorGateway for Gateway {
         &self,
         req: Request<tonic::Streaming<pb::TrajectoryChunk>>,
     ) -> Result<Response<pb::PushReply>, Status> {
-        self.shared.check_token(&req)?;
+        self.shared.check_token(&req, "PushChunks")?;
         let mut stream = req.into_inner();
         let before = self.shared.lock().counters;
         loop {
@@ -687,7 +751,7 @@ impl ActorGateway for Gateway {
     }
 
     async fn report_failure(&self, req: Request<pb::TaskFailure>) -> Result<Response<pb::PushReply>, Status> {
-        self.shared.check_token(&req)?;
+        self.shared.check_token(&req, "ReportFailure")?;
         let m = req.into_inner();
         let mut st = self.shared.lock();
         let max = self.shared.config.max_task_failures;

@@ -28,6 +28,7 @@ use tracing::{info, warn};
 use metahrl_job::{Context, FieldError, Progress, TrainError, Trainer, UnitRequest};
 use metahrl_proto::unit::MAX_MESSAGE_BYTES;
 use metahrl_serve::auth::{Auth, Interceptor};
+use metahrl_serve::listen::{Limits, incoming};
 use metahrl_serve::{Api, ProgressClock, Telemetry};
 
 type EventResult = Result<pb::UnitEvent, Status>;
@@ -198,14 +199,39 @@ impl Learner for LearnerService {
     }
 }
 
-/// Serves `metahrl.v1.Learner` on `listener` until `shutdown` resolves.
+/// Connection limits of the learner service: it has one client (the coordinator) and a few
+/// health checks, so a small bound leaves the descriptors to the running unit.
+pub const LIMITS: Limits = Limits {
+    max_connections: 64,
+    handshake_timeout: std::time::Duration::from_secs(10),
+    tcp_keepalive: std::time::Duration::from_secs(60),
+};
+
+/// Serves `metahrl.v1.Learner` on `listener` until `shutdown` resolves, under [`LIMITS`].
 pub async fn serve(
     service: LearnerService,
     auth: Auth,
     listener: TcpListener,
     shutdown: impl std::future::Future<Output = ()> + Send,
 ) -> Result<(), tonic::transport::Error> {
-    info!(addr = %listener.local_addr().map(|a| a.to_string()).unwrap_or_default(), auth = auth.describe(), "learner listening");
+    serve_with_limits(service, auth, listener, LIMITS, shutdown).await
+}
+
+/// [`serve`] under other limits. Silent connections need no token, so without a bound and a
+/// deadline a few hundred of them exhaust the learner's descriptors and fail the running unit.
+pub async fn serve_with_limits(
+    service: LearnerService,
+    auth: Auth,
+    listener: TcpListener,
+    limits: Limits,
+    shutdown: impl std::future::Future<Output = ()> + Send,
+) -> Result<(), tonic::transport::Error> {
+    info!(
+        addr = %listener.local_addr().map(|a| a.to_string()).unwrap_or_default(),
+        auth = auth.describe(),
+        max_connections = limits.max_connections,
+        "learner listening"
+    );
     let refusals = service.telemetry.refusals(Api::Learner);
     let svc = LearnerServer::new(service)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
@@ -215,8 +241,13 @@ pub async fn serve(
     health.set_serving::<LearnerServer<LearnerService>>().await;
     let interceptor = Interceptor::new(auth).with_refusals(refusals);
     tonic::transport::Server::builder()
+        // A coordinator that vanished without closing its stream is found by the pings, and
+        // its unit stops instead of running for nobody.
+        .http2_keepalive_interval(Some(std::time::Duration::from_secs(30)))
+        .http2_keepalive_timeout(Some(std::time::Duration::from_secs(10)))
+        .http2_max_header_list_size(Some(16 * 1024))
         .add_service(health_service)
         .add_service(tonic::service::interceptor::InterceptedService::new(svc, interceptor))
-        .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(listener), shutdown)
+        .serve_with_incoming_shutdown(incoming(listener, limits, "learner"), shutdown)
         .await
 }
