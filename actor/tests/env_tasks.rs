@@ -209,7 +209,7 @@ fn the_top_down_picture_shows_walls_goal_and_path() {
     render_maze_path(&maze, &[[0.0, 0.0], [4.0, 0.0], [4.0, 2.0]], &out).unwrap();
     let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&out).unwrap()));
     let mut reader = decoder.read_info().unwrap();
-    let mut buf = vec![0; reader.output_buffer_size()];
+    let mut buf = vec![0; reader.output_buffer_size().expect("a decoded header gives the frame size")];
     let info = reader.next_frame(&mut buf).unwrap();
     std::fs::remove_file(&out).unwrap();
     assert_eq!((info.width as usize, info.height as usize), (5 * CELL_PX, 5 * CELL_PX));

@@ -313,7 +313,7 @@ mod tests {
         assert!(write_png(&path, &chart(), (320, 240)).unwrap(), "the embedded font must load");
         let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&path).unwrap()));
         let mut reader = decoder.read_info().unwrap();
-        let mut pixels = vec![0; reader.output_buffer_size()];
+        let mut pixels = vec![0; reader.output_buffer_size().expect("a decoded header gives the frame size")];
         let info = reader.next_frame(&mut pixels).unwrap();
         assert_eq!((info.width, info.height), (320, 240));
         // Something other than the white background was drawn.
