@@ -55,7 +55,7 @@ services:
       - ${METAHRL_ACTOR_LEARNER:-http://learner:50061}
       - --transport
       - grpc
-      - --workers
+      - --threads
       - "${METAHRL_ACTOR_WORKERS:-1}"
     deploy:
       replicas: ${METAHRL_ACTORS:-2}
