@@ -542,6 +542,8 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
     }
     config.no_auth |= args.no_auth;
     config.auth()?;
+    // Without a learner the training happens in this process, which then exports its metrics.
+    config.trains_here = args.learner.is_none();
     runtime()?.block_on(async move {
         let listener = bind(config.listen).await?;
         let metrics = match config.metrics_listen {
