@@ -1,0 +1,205 @@
+#!/usr/bin/env bash
+# Issue 17 drills against the real binary, the ones that need a real file system or descriptor
+# limit and so cannot run in `cargo test`:
+#   disk    a full tmpfs under the coordinator's data dir, freed again: the service stays up,
+#           no job fails, and every job succeeds once there is space (fault 4);
+#   paging  6,000 submissions, then ListJobs paged to the end: every job exactly once and
+#           every page under the 4 MiB client limit (fault 6);
+#   flood   300 idle TCP connections under `ulimit -n 256`: the API still answers and the
+#           running job still succeeds (fault 3).
+# Usage: deploy/drills.sh [disk|paging|flood ...]   (default: all three)
+# Needs root (to mount the tmpfs); without it the script FAILS: a drill that cannot run must
+# not look like one that passed.
+set -euo pipefail
+source "$(dirname "$0")/lib.sh"
+
+[ "$(id -u)" = 0 ] || die "needs root, to mount a tmpfs for the full-disk drill (run as root, as CI does)"
+find_grpcurl
+BIN="${METAHRL_BIN:-$repo_root/target/release/metahrl}"
+[ -x "$BIN" ] || die "$BIN is missing: cargo build --release first"
+command -v python3 >/dev/null || die "python3 is needed to shape the job bodies"
+
+WORK="$(mktemp -d /tmp/metahrl-drills.XXXXXX)"
+COORD_PID=""
+cleanup() {
+  [ -n "$COORD_PID" ] && kill "$COORD_PID" 2>/dev/null && wait "$COORD_PID" 2>/dev/null
+  mountpoint -q "$WORK/disk" 2>/dev/null && umount "$WORK/disk"
+  # The coordinator's log outlives the work dir, for the post-mortem of a failed drill.
+  cp "$WORK/coordinator.log" /tmp/metahrl-drills-coordinator.log 2>/dev/null || true
+  rm -rf "$WORK"
+}
+trap cleanup EXIT
+
+# A tiny.json-sized job, smaller still (one iteration per stage but $2 meta-iterations,
+# default 1), so that a drill runs in seconds; $1 is the seed, so that jobs differ.
+job_body() {
+  python3 - "$repo_root/examples/tiny.json" "$1" "${2:-1}" <<'EOF'
+import json, sys
+body = json.load(open(sys.argv[1]))
+spec = body["spec"]
+spec["seed"] = int(sys.argv[2])
+spec["budget"].update(meta_iterations=int(sys.argv[3]), meta_test_updates=1, master_iterations=1, eval_episodes=2,
+                      meta_test_eval_episodes=2)
+print(json.dumps(body))
+EOF
+}
+
+# start_coordinator DATA_DIR PORT [extra config JSON fields]: a coordinator training in-process.
+start_coordinator() {
+  local data="$1" port="$2" extra="${3:-}"
+  ADDR="127.0.0.1:$port"
+  echo "{\"listen\": \"$ADDR\", \"data_dir\": \"$data\", \"no_auth\": true${extra:+, $extra}}" >"$WORK/config.json"
+  "$BIN" coordinator --config "$WORK/config.json" --local-workers 1 >>"$WORK/coordinator.log" 2>&1 &
+  COORD_PID=$!
+  for _ in $(seq 100); do
+    "$BIN" health --addr "http://$ADDR" >/dev/null 2>&1 && return 0
+    kill -0 "$COORD_PID" 2>/dev/null || die "the coordinator exited at start: $(tail -n 5 "$WORK/coordinator.log")"
+    sleep 0.1
+  done
+  die "the coordinator did not become SERVING on $ADDR"
+}
+
+stop_coordinator() {
+  kill "$COORD_PID" && wait "$COORD_PID" 2>/dev/null || true
+  COORD_PID=""
+}
+
+rpc() { "$GRPCURL" -plaintext -max-msg-sz 4194304 -d "$2" "$ADDR" "metahrl.v1.Coordinator/$1"; }
+submit() { rpc SubmitJob "$(job_body "$1" "${2:-1}")" | python3 -c 'import json,sys; print(json.load(sys.stdin)["jobId"])'; }
+status_of() { rpc GetJob "{\"job_id\": \"$1\"}" | python3 -c 'import json,sys; print(json.load(sys.stdin)["status"])'; }
+
+# wait_all_succeeded SECONDS ID...: every job ends succeeded; any other end fails the drill.
+wait_all_succeeded() {
+  local limit="$1"; shift
+  local until=$((SECONDS + limit)) id s
+  for id in "$@"; do
+    while :; do
+      s="$(status_of "$id" || echo unreachable)"
+      case "$s" in
+        succeeded) break ;;
+        queued | running | unreachable) ;;
+        *) die "$id ended $s: $(rpc GetJob "{\"job_id\": \"$id\"}" | grep -i error || true)" ;;
+      esac
+      [ "$SECONDS" -lt "$until" ] || die "$id is still $s after ${limit}s"
+      sleep 1
+    done
+  done
+}
+
+drill_disk() {
+  log "disk: a 48 MiB tmpfs as the data dir"
+  mkdir -p "$WORK/disk"
+  mount -t tmpfs -o size=48m tmpfs "$WORK/disk"
+  start_coordinator "$WORK/disk/data" 50391
+  # The first job trains long enough (40 meta-iterations per skill) to be mid-unit, writing
+  # progress rows and checkpoints, when the disk fills; the two behind it wait in the queue.
+  local ids=() i
+  ids+=("$(submit 1 40)")
+  for i in 2 3; do ids+=("$(submit "$i")"); done
+  sleep 3
+  log "disk: submitted ${ids[*]}; filling the disk"
+  dd if=/dev/zero of="$WORK/disk/fill" bs=1M status=none 2>/dev/null || true
+  [ "$(df --output=avail "$WORK/disk" | tail -n 1 | tr -d ' ')" -lt 1024 ] || die "the tmpfs did not fill"
+  # Long enough for the running unit to hit ENOSPC and for the queue to be tempted.
+  sleep 15
+  kill -0 "$COORD_PID" 2>/dev/null || die "the coordinator died on the full disk: $(tail -n 5 "$WORK/coordinator.log")"
+  "$BIN" health --addr "http://$ADDR" >/dev/null || die "the coordinator is not SERVING on the full disk"
+  for i in "${ids[@]}"; do
+    s="$(status_of "$i")"
+    [ "$s" != failed ] || die "$i failed while the disk was full: $(rpc GetJob "{\"job_id\": \"$i\"}" | grep -i error)"
+  done
+  grep -q "No space left on device" "$WORK/coordinator.log" || die "the disk never filled up for the coordinator"
+  log "disk: freeing the disk"
+  rm -f "$WORK/disk/fill"
+  local freed=$SECONDS extra
+  # Recovered = a write goes through again: a new job is accepted.
+  until extra="$(submit 9 2>/dev/null)"; do
+    [ $((SECONDS - freed)) -lt 60 ] || die "SubmitJob still fails 60 s after the disk was freed"
+    sleep 0.2
+  done
+  log "disk: writes work again $((SECONDS - freed)) s after the disk was freed"
+  wait_all_succeeded 600 "${ids[@]}" "$extra"
+  log "disk: all $((${#ids[@]} + 1)) jobs succeeded $((SECONDS - freed)) s after the disk was freed"
+  if find "$WORK/disk/data/scratch" -maxdepth 1 -name 'ckpt-*' 2>/dev/null | grep -q .; then
+    die "scratch/ckpt-* leftovers remain: $(ls "$WORK/disk/data/scratch")"
+  fi
+  stop_coordinator
+  umount "$WORK/disk"
+}
+
+drill_paging() {
+  local n=6000
+  log "paging: $n submissions"
+  start_coordinator "$WORK/paging" 50392 "\"max_queued_jobs\": 7000"
+  local body
+  body="$(job_body 1)"
+  seq "$n" | xargs -P 8 -I{} "$GRPCURL" -plaintext -d "$body" "$ADDR" metahrl.v1.Coordinator/SubmitJob >/dev/null ||
+    die "a submission failed"
+  local token="" pages=0 seen="$WORK/seen"
+  : >"$seen"
+  while :; do
+    rpc ListJobs "{\"page_size\": 1000, \"page_token\": \"$token\"}" >"$WORK/page.json"
+    [ "$(stat -c %s "$WORK/page.json")" -lt 4194304 ] || die "a ListJobs page is over 4 MiB"
+    token="$(python3 - "$WORK/page.json" "$seen" <<'EOF'
+import json, sys
+page = json.load(open(sys.argv[1]))
+with open(sys.argv[2], "a") as seen:
+    for job in page.get("jobs", []):
+        seen.write(job["jobId"] + "\n")
+print(page.get("nextPageToken", ""))
+EOF
+)"
+    pages=$((pages + 1))
+    [ -n "$token" ] || break
+    [ "$pages" -le $((n / 100)) ] || die "ListJobs does not end after $pages pages"
+  done
+  local total unique
+  total="$(wc -l <"$seen")"
+  unique="$(sort -u "$seen" | wc -l)"
+  [ "$total" = "$n" ] && [ "$unique" = "$n" ] || die "paged $total ids ($unique distinct), want $n"
+  log "paging: $n jobs in $pages pages, each exactly once"
+  stop_coordinator
+}
+
+drill_flood() {
+  log "flood: 300 idle connections under ulimit -n 256"
+  (
+    ulimit -n 256
+    start_coordinator "$WORK/flood" 50393
+    id="$(submit 3)"
+    python3 - "$ADDR" <<'EOF' &
+import socket, sys, time
+host, port = sys.argv[1].rsplit(":", 1)
+held = []
+for _ in range(300):
+    try:
+        held.append(socket.create_connection((host, int(port)), timeout=5))
+    except OSError:
+        pass
+time.sleep(60)
+EOF
+    flood=$!
+    sleep 2
+    for _ in 1 2 3; do
+      timeout 30 "$GRPCURL" -plaintext -d '{}' "$ADDR" metahrl.v1.Coordinator/ListJobs >/dev/null ||
+        die "ListJobs did not answer under the idle flood"
+    done
+    wait_all_succeeded 300 "$id"
+    kill "$flood" 2>/dev/null || true
+    grep -q "Too many open files" "$WORK/coordinator.log" && die "the coordinator ran out of descriptors"
+    stop_coordinator
+  )
+  log "flood: the API answered and the job succeeded"
+}
+
+drills=("$@")
+[ ${#drills[@]} -gt 0 ] || drills=(disk paging flood)
+for d in "${drills[@]}"; do
+  case "$d" in
+    disk) drill_disk ;;
+    paging) drill_paging ;;
+    flood) drill_flood ;;
+    *) die "unknown drill $d (disk, paging, flood)" ;;
+  esac
+done
+log "all drills passed: ${drills[*]}"
