@@ -48,6 +48,8 @@ EOF
 start_coordinator() {
   local data="$1" port="$2" extra="${3:-}"
   ADDR="127.0.0.1:$port"
+  # Another process's coordinator on the port would answer the health check for ours.
+  if (exec 3<>"/dev/tcp/127.0.0.1/$port") 2>/dev/null; then die "port $port is already in use"; fi
   echo "{\"listen\": \"$ADDR\", \"data_dir\": \"$data\", \"no_auth\": true${extra:+, $extra}}" >"$WORK/config.json"
   "$BIN" coordinator --config "$WORK/config.json" --local-workers 1 >>"$WORK/coordinator.log" 2>&1 &
   COORD_PID=$!
@@ -164,8 +166,13 @@ EOF
 drill_flood() {
   log "flood: 300 idle connections under ulimit -n 256"
   (
+    # The subshell's coordinator is not the outer cleanup's to stop.
+    trap 'if [ -n "$COORD_PID" ]; then kill "$COORD_PID" 2>/dev/null || true; fi
+          if [ -n "${flood:-}" ]; then kill "$flood" 2>/dev/null || true; fi' EXIT
     ulimit -n 256
-    start_coordinator "$WORK/flood" 50393
+    # Under a 256-descriptor limit the operator keeps the connection bound well below it
+    # (the default, 256, is for the usual 1024), so the job keeps descriptors for its files.
+    start_coordinator "$WORK/flood" 50393 '"max_connections": 128'
     id="$(submit 3)"
     python3 - "$ADDR" <<'EOF' &
 import socket, sys, time
@@ -186,7 +193,7 @@ EOF
     done
     wait_all_succeeded 300 "$id"
     kill "$flood" 2>/dev/null || true
-    grep -q "Too many open files" "$WORK/coordinator.log" && die "the coordinator ran out of descriptors"
+    if grep -q "Too many open files" "$WORK/coordinator.log"; then die "the coordinator ran out of descriptors"; fi
     stop_coordinator
   )
   log "flood: the API answered and the job succeeded"
