@@ -140,7 +140,7 @@ drill_paging() {
   local token="" pages=0 seen="$WORK/seen"
   : >"$seen"
   while :; do
-    rpc ListJobs "{\"page_size\": 1000, \"page_token\": \"$token\"}" >"$WORK/page.json"
+    rpc ListJobs "{\"page_size\": 500, \"page_token\": \"$token\"}" >"$WORK/page.json"
     [ "$(stat -c %s "$WORK/page.json")" -lt 4194304 ] || die "a ListJobs page is over 4 MiB"
     token="$(python3 - "$WORK/page.json" "$seen" <<'EOF'
 import json, sys
