@@ -36,17 +36,31 @@ pub trait AntSampler: Sampler<Env = AntEnv> + Send + 'static {
 
 impl AntSampler for crate::sampler::LocalSampler {}
 
-/// Counts the env steps of what passes through.
+/// The trainer's sampler as one unit uses it: locked for one batch at a time, so that while
+/// this unit updates, another unit's batches run on the same rollout workers. Counts the env
+/// steps of this unit's batches.
 pub(crate) struct Counting<'a, S> {
-    pub(crate) inner: &'a mut S,
+    shared: &'a Mutex<S>,
     pub(crate) env_steps: u64,
 }
 
-impl<S: Sampler> Sampler for Counting<'_, S> {
-    type Env = S::Env;
+impl<S: AntSampler> Counting<'_, S> {
+    fn lock(&self) -> std::sync::MutexGuard<'_, S> {
+        // A panic inside a sampler leaves nothing half-updated that the next batch reads:
+        // every call starts from its own requests.
+        self.shared.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
 
-    fn sample(&mut self, requests: &[RolloutRequest<S::Env>]) -> Result<Vec<Trajectory>, SampleError> {
-        let trajs = self.inner.sample(requests)?;
+    pub(crate) fn pool_stats(&self) -> Option<PoolStats> {
+        self.lock().pool_stats()
+    }
+}
+
+impl<S: AntSampler> Sampler for Counting<'_, S> {
+    type Env = AntEnv;
+
+    fn sample(&mut self, requests: &[RolloutRequest<AntEnv>]) -> Result<Vec<Trajectory>, SampleError> {
+        let trajs = self.lock().sample(requests)?;
         self.env_steps += trajs.iter().map(Trajectory::env_steps).sum::<u64>();
         Ok(trajs)
     }
@@ -153,10 +167,11 @@ impl<S: AntSampler> AntTrainer<S> {
         self.scratch.join(format!("ckpt-{}-{n}", std::process::id()))
     }
 
-    pub(crate) fn sampler(&self) -> std::sync::MutexGuard<'_, S> {
-        // A panic inside a sampler leaves nothing half-updated that the next unit reads: every
-        // call starts from its own requests.
-        self.sampler.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+    /// The shared sampler for one unit (see [`Counting`]); units running at once on this
+    /// trainer take turns batch by batch. Each rollout is a pure function of its request, so
+    /// the interleaving changes no result.
+    pub(crate) fn sampler(&self) -> Counting<'_, S> {
+        Counting { shared: &self.sampler, env_steps: 0 }
     }
 }
 

@@ -34,8 +34,7 @@ impl<S: AntSampler> AntTrainer<S> {
         let b = &job.budget;
         let dir = self.scratch_dir();
         let resumed = resume(ctx, &dir)?;
-        let mut sampler = self.sampler();
-        let mut counting = Counting { inner: &mut *sampler, env_steps: 0 };
+        let mut counting = self.sampler();
         // Fine-tuning is a pure function of the unit seed, so a resumed unit redoes it (a few
         // thousand steps) rather than storing four more bundles in every checkpoint.
         let skills = self.fine_tune_skills(job, &mut counting)?;
@@ -69,7 +68,7 @@ impl<S: AntSampler> AntTrainer<S> {
             if let Some(r) = m.episodic_return {
                 metrics.push(("charts/success_rate", r));
             }
-            ctx.report(progress(ppo.iteration, env_steps, metrics, counting.inner.pool_stats()))?;
+            ctx.report(progress(ppo.iteration, env_steps, metrics, counting.pool_stats()))?;
         }
         let _ = std::fs::remove_dir_all(&dir);
         policy_file::save(&job.master, &ppo.bundle()).map_err(file)
@@ -87,8 +86,7 @@ impl<S: AntSampler> AntTrainer<S> {
         let master = load(&job.master)?;
         let env = maze_env(job.setting.config(), b, skills);
         let episodes = b.eval_episodes;
-        let mut sampler = self.sampler();
-        let mut counting = Counting { inner: &mut *sampler, env_steps: 0 };
+        let mut counting = self.sampler();
         let mut success_steps = Vec::new();
         // Chunks keep the progress bar moving and every core busy (one episode per request).
         const CHUNK: u32 = 16;
@@ -114,7 +112,7 @@ impl<S: AntSampler> AntTrainer<S> {
             }
             done += n;
             let rate = success_steps.len() as f64 / f64::from(done);
-            let pool = counting.inner.pool_stats();
+            let pool = counting.pool_stats();
             ctx.report(progress(u64::from(done), counting.env_steps, vec![("eval/success_rate", rate)], pool))?;
         }
         Ok(EvaluationOutcome { episodes, success_steps })

@@ -11,7 +11,7 @@ use metahrl_core::task::RolloutLength;
 use metahrl_job::{Budget, Context, Init, JobSpec, MetaTest, MetaTestOutcome, Progress, TrainError};
 use metahrl_learner::{MetaTestConfig, meta_test};
 
-use crate::ant_trainer::{AntSampler, AntTrainer, Counting, file, learner, skill_kind};
+use crate::ant_trainer::{AntSampler, AntTrainer, file, learner, skill_kind};
 use crate::policy_file;
 use crate::sampler::{AntEnv, LocalSampler};
 
@@ -37,15 +37,14 @@ impl<S: AntSampler> AntTrainer<S> {
             max_episode_steps: b.episode_length,
         };
         let cfg = meta_test_config(&job.hyper.meta_test, b, job.seed, b.meta_test_eval_episodes);
-        let mut sampler = self.sampler();
-        let mut counting = Counting { inner: &mut *sampler, env_steps: 0 };
+        let mut counting = self.sampler();
         let report = meta_test(&mut counting, &env, &init, &cfg).map_err(learner)?;
         let (eval_mean, eval_std) = metahrl_learner::mean_std(&report.final_episode_returns);
         let mut metrics: Vec<(String, f64)> =
             report.returns.iter().enumerate().map(|(u, &r)| (format!("charts/reward_after_update_{u}"), r)).collect();
         metrics.push(("eval/mean_reward".into(), eval_mean));
         metrics.push(("eval/std_reward".into(), eval_std));
-        let pool = counting.inner.pool_stats();
+        let pool = counting.pool_stats();
         ctx.report(Progress { iteration: report.returns.len() as u64, env_steps: counting.env_steps, metrics, pool })?;
         Ok(MetaTestOutcome {
             reward_after_update: report.returns,

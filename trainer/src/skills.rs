@@ -21,11 +21,14 @@ use metahrl_job::{Context, SkillTraining, TrainError, Variant};
 use metahrl_learner::sampler::Sampler;
 use metahrl_learner::{Maml, MamlConfig, MamlOrder, Ppo, PpoConfig};
 
-use crate::ant_trainer::{
-    AntSampler, AntTrainer, Counting, checkpoint, every, file, learner, progress, resume, skill_kind,
-};
+use crate::ant_trainer::{AntSampler, AntTrainer, checkpoint, every, file, learner, progress, resume, skill_kind};
 use crate::policy_file;
 use crate::sampler::AntEnv;
+
+/// Threads of the MAML meta-step: the cores this process may use.
+fn meta_step_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
 
 /// What the skill-training loop needs of a learner: MAML and PPO both provide it.
 trait SkillLearner {
@@ -96,10 +99,17 @@ impl<S: AntSampler> AntTrainer<S> {
                 Variant::SecondOrder => MamlOrder::SecondOrder,
                 Variant::FirstOrder => MamlOrder::FirstOrder,
             },
+            // The meta-step's per-task gradients on every core of this process: it is the
+            // critical path once the rollouts are done, and they sum in task order, so the
+            // bits do not depend on the count.
+            threads: meta_step_threads(),
             ..job.hyper.maml.clone()
         };
         self.train_skill_with(job, ctx, |dir| match dir {
-            Some(dir) => Maml::<f32>::load(dir),
+            Some(dir) => Maml::<f32>::load(dir).map(|mut m| {
+                m.cfg.threads = cfg.threads;
+                m
+            }),
             None => Maml::<f32>::new(cfg.clone(), SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM }),
         })
     }
@@ -139,16 +149,15 @@ impl<S: AntSampler> AntTrainer<S> {
             kind: skill_kind(job.skill, job.reward),
             max_episode_steps: b.episode_length,
         };
-        let mut sampler = self.sampler();
         while learner_state.iteration() < job.iterations {
-            let mut counting = Counting { inner: &mut *sampler, env_steps: 0 };
+            let mut counting = self.sampler();
             let metrics = learner_state.step(&mut counting, &envs).map_err(learner)?;
             env_steps += counting.env_steps;
             let it = learner_state.iteration();
             if it % every(b) == 0 || it == job.iterations {
                 checkpoint(ctx, &dir, it, env_steps, |d| learner_state.save(d))?;
             }
-            ctx.report(progress(it, env_steps, metrics, sampler.pool_stats()))?;
+            ctx.report(progress(it, env_steps, metrics, counting.pool_stats()))?;
         }
         let _ = std::fs::remove_dir_all(&dir);
         policy_file::save(&job.output, &learner_state.bundle()).map_err(file)
