@@ -28,6 +28,10 @@ pub struct RunArgs {
     /// Rollout worker threads [default: the number of cores].
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Units of the job that run at once, sharing the rollout threads, so that one unit's
+    /// update overlaps another's rollouts; the results do not depend on it [default: 2].
+    #[arg(long, default_value_t = metahrl_coordinator::DEFAULT_CONCURRENT_UNITS)]
+    pub concurrent_units: usize,
     /// Override the job's seed (e.g. the seeds of a Table 1 spread).
     #[arg(long)]
     pub seed: Option<u64>,
@@ -138,6 +142,9 @@ pub struct CoordinatorArgs {
     /// (`--local-workers`, its old name, still works).
     #[arg(long, alias = "local-workers")]
     pub threads: Option<usize>,
+    /// Units of the running job that run at once [default: the config's, 2].
+    #[arg(long)]
+    pub concurrent_units: Option<usize>,
 }
 
 #[derive(Args, Debug)]
@@ -443,7 +450,8 @@ pub fn run(args: RunArgs) -> Result<()> {
     }
     let threads = args.threads.unwrap_or_else(cores).max(1);
     let trainer = AntTrainer::new(LocalSampler::new(threads), args.data_dir.join("scratch"));
-    let run = embedded::run_in_terminal(spec, args.data_dir, trainer, threads, shutdown_signal());
+    let run =
+        embedded::run_in_terminal(spec, args.data_dir, trainer, threads, args.concurrent_units, shutdown_signal());
     let record = runtime()?.block_on(run)?;
     match record.status {
         JobStatus::Succeeded => Ok(()),
@@ -541,6 +549,9 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
         config.token = args.token;
     }
     config.no_auth |= args.no_auth;
+    if let Some(n) = args.concurrent_units {
+        config.concurrent_units = n;
+    }
     config.auth()?;
     // Without a learner the training happens in this process, which then exports its metrics.
     config.trains_here = args.learner.is_none();

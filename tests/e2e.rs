@@ -185,10 +185,12 @@ impl Cluster {
     }
 }
 
-/// The embedded run's digest of the same job file.
-fn embedded_digest(job: &Path, dir: &Path) -> String {
+/// The embedded run's digest of the same job file, `units` units at once.
+fn embedded_digest(job: &Path, dir: &Path, units: u32) -> String {
+    let units = units.to_string();
+    let (job, data_dir) = (job.to_str().unwrap(), dir.to_str().unwrap());
     let out = Command::new(metahrl())
-        .args(["run", "--job", job.to_str().unwrap(), "--data-dir", dir.to_str().unwrap(), "--threads", "2"])
+        .args(["run", "--job", job, "--data-dir", data_dir, "--threads", "2", "--concurrent-units", &units])
         .output()
         .expect("metahrl run starts");
     let stdout = String::from_utf8_lossy(&out.stdout);
@@ -338,7 +340,8 @@ fn distributed_job_through_grpcurl_equals_the_embedded_run() {
     }, "low_friction"]);
     let job_file = tmp.path().join("mixed.json");
     std::fs::write(&job_file, serde_json::to_string_pretty(&job).unwrap()).unwrap();
-    let reference = embedded_digest(&job_file, &tmp.path().join("embedded"));
+    // One unit at a time, in plan order; the cluster runs two at once (the default).
+    let reference = embedded_digest(&job_file, &tmp.path().join("embedded"), 1);
     check_diagnosis_tools(&job_file, &tmp.path().join("embedded"));
 
     let cluster_dir = tmp.path().join("cluster");
@@ -423,7 +426,8 @@ fn killed_coordinator_and_learner_resume_to_the_same_results() {
     job["spec"]["table2_presets"] = serde_json::json!([]);
     let job_file = tmp.path().join("job.json");
     std::fs::write(&job_file, job.to_string()).unwrap();
-    let reference = embedded_digest(&job_file, &tmp.path().join("embedded"));
+    // Four units at once embedded; two (the default) in the cluster, through the kills.
+    let reference = embedded_digest(&job_file, &tmp.path().join("embedded"), 4);
 
     let cluster_dir = tmp.path().join("cluster");
     std::fs::create_dir_all(&cluster_dir).unwrap();

@@ -27,16 +27,19 @@ pub enum EmbeddedError {
     Interrupted,
 }
 
-/// Runs `spec` to its end (or resumes it), calling `on_progress` with every recorded step.
-/// Returns the final record, and the artifacts directory.
+/// Runs `spec` to its end (or resumes it), up to `concurrent_units` units at once, calling
+/// `on_progress` with every recorded step. Returns the final record, and the artifacts
+/// directory.
 pub async fn run(
     spec: JobSpec,
     data_dir: PathBuf,
     trainer: Arc<dyn Trainer>,
+    concurrent_units: usize,
     shutdown: impl std::future::Future<Output = ()>,
     mut on_progress: impl FnMut(&JobRecord),
 ) -> Result<(JobRecord, PathBuf), EmbeddedError> {
     let coordinator = Coordinator::open(data_dir, trainer)?;
+    coordinator.set_concurrent_units(concurrent_units);
     let unfinished = coordinator.store.list()?.into_iter().find(|j| !j.status.is_terminal() && j.spec == spec);
     let record = match unfinished {
         Some(r) => {
@@ -80,18 +83,19 @@ pub async fn run_in_terminal(
     data_dir: PathBuf,
     trainer: Arc<dyn Trainer>,
     threads: usize,
+    concurrent_units: usize,
     shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<JobRecord, EmbeddedError> {
     let planned = spec.planned_env_steps().total;
     eprintln!(
-        "metahrl run: job {:?}, {} units, {} planned env steps, {threads} rollout threads, artifacts in {}",
+        "metahrl run: job {:?}, {} units ({concurrent_units} at once), {} planned env steps, {threads} rollout threads, artifacts in {}",
         spec.name,
         crate::pipeline::plan(&spec).len(),
         human(planned as f64),
         data_dir.display()
     );
     let mut line = ProgressLine::new(planned);
-    let result = run(spec, data_dir, trainer, shutdown, |r| line.update(r)).await;
+    let result = run(spec, data_dir, trainer, concurrent_units, shutdown, |r| line.update(r)).await;
     eprintln!();
     let (record, dir) = result?;
     let wall = line.started.elapsed().as_secs_f64();
@@ -148,14 +152,22 @@ impl ProgressLine {
         let elapsed = now.duration_since(self.started).as_secs_f64();
         let rate = if elapsed > 1.0 { p.env_steps.saturating_sub(first) as f64 / elapsed } else { 0.0 };
         let eta = if rate > 0.0 { clock(self.planned.saturating_sub(p.env_steps) as f64 / rate) } else { "-".into() };
+        // Every running unit with its iteration; a record from before concurrent units has
+        // only the last reporting one.
+        let running = if p.running.is_empty() {
+            format!("{} {}/{}", p.unit, p.iteration, p.iterations_total)
+        } else {
+            let units: Vec<String> =
+                p.running.iter().map(|u| format!("{} {}/{}", u.unit, u.iteration, u.iterations_total)).collect();
+            units.join(", ")
+        };
+        let stage = if p.running.is_empty() { p.stage.clone() } else { stages(&p.running) };
         let line = format!(
-            "[{}] unit {}/{} {} | iter {}/{} | {}/{} env steps | {} steps/s | elapsed {} | ETA {}",
-            if p.stage.is_empty() { r.status.name() } else { &p.stage },
-            (p.unit_index + 1).min(p.units_total.max(1)),
+            "[{}] {}/{} units done | running {} | {}/{} env steps | {} steps/s | elapsed {} | ETA {}",
+            if stage.is_empty() { r.status.name() } else { &stage },
+            p.units_done,
             p.units_total,
-            p.unit,
-            p.iteration,
-            p.iterations_total,
+            running,
             human(p.env_steps as f64),
             human(self.planned as f64),
             human(rate),
@@ -170,6 +182,17 @@ impl ProgressLine {
         }
         let _ = err.flush();
     }
+}
+
+/// The stages of the running units, each once, in plan order (`skills+meta_test`).
+fn stages(running: &[crate::store::RunningUnit]) -> String {
+    let mut names: Vec<&str> = Vec::new();
+    for u in running {
+        if !names.contains(&u.stage.as_str()) {
+            names.push(&u.stage);
+        }
+    }
+    names.join("+")
 }
 
 /// Rewrites every job's report files (report.md, results.json, metrics.csv, plots) from the

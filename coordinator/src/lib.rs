@@ -39,6 +39,7 @@ use std::sync::{Arc, Mutex};
 use metahrl_job::FieldError;
 pub use metahrl_job::{Budget, Init, JobSpec, PRESETS, Stage, Trainer, Variant, builtin_preset};
 use metahrl_serve::{Api, Telemetry, auth, listen, serve_metrics};
+pub use pipeline::DEFAULT_CONCURRENT_UNITS;
 use serde::{Deserialize, Serialize};
 use tokio::net::TcpListener;
 use tokio::sync::Notify;
@@ -75,6 +76,11 @@ pub struct CoordinatorConfig {
     /// Keep it well under the descriptor limit: the running job needs descriptors too.
     #[serde(default = "default_max_connections")]
     pub max_connections: usize,
+    /// Most units of the running job that run at once: independent units (the skills, the
+    /// initialisations, the settings) overlap one's update with another's rollouts. The
+    /// results do not depend on it.
+    #[serde(default = "default_concurrent_units")]
+    pub concurrent_units: usize,
     /// Time a new connection has to start speaking HTTP/2 before it is closed (ms).
     #[serde(default = "default_handshake_timeout_ms")]
     pub handshake_timeout_ms: u64,
@@ -87,6 +93,10 @@ pub struct CoordinatorConfig {
 
 fn default_max_connections() -> usize {
     DEFAULT_MAX_CONNECTIONS
+}
+
+fn default_concurrent_units() -> usize {
+    pipeline::DEFAULT_CONCURRENT_UNITS
 }
 
 fn default_handshake_timeout_ms() -> u64 {
@@ -126,6 +136,7 @@ impl Default for CoordinatorConfig {
             no_auth: false,
             max_queued_jobs: DEFAULT_MAX_QUEUED_JOBS,
             max_connections: DEFAULT_MAX_CONNECTIONS,
+            concurrent_units: pipeline::DEFAULT_CONCURRENT_UNITS,
             handshake_timeout_ms: DEFAULT_HANDSHAKE_TIMEOUT_MS,
             trains_here: false,
         }
@@ -189,7 +200,7 @@ pub struct Coordinator {
     /// concurrent ones cannot both pass the check.
     max_queued: std::sync::atomic::AtomicUsize,
     submit_lock: Mutex<()>,
-    /// Jobs the scheduler is running now (0 or 1), for `metahrl_jobs{state="running"}`.
+    /// Jobs the scheduler is running now (0 or 1; a job may run several units), for `metahrl_jobs{state="running"}`.
     running: Arc<std::sync::atomic::AtomicU64>,
 }
 
@@ -249,6 +260,7 @@ impl Coordinator {
             data_dir: data_dir.clone(),
             hub: hub.clone(),
             telemetry: telemetry.clone(),
+            concurrent_units: Arc::new(std::sync::atomic::AtomicUsize::new(pipeline::DEFAULT_CONCURRENT_UNITS)),
         };
         Ok(Arc::new(Coordinator {
             store,
@@ -278,6 +290,11 @@ impl Coordinator {
     /// Sets the most unfinished jobs [`Coordinator::submit`] accepts.
     pub fn set_queue_limit(&self, limit: usize) {
         self.max_queued.store(limit, Ordering::SeqCst);
+    }
+
+    /// Sets the most units of a job that run at once (at least one).
+    pub fn set_concurrent_units(&self, units: usize) {
+        self.pipeline.concurrent_units.store(units.max(1), Ordering::SeqCst);
     }
 
     /// Validates and stores a job (queued); the scheduler picks it up.
@@ -438,6 +455,7 @@ pub async fn run(
     let telemetry = Arc::new(Telemetry::coordinator(config.trains_here));
     let coordinator = Coordinator::open_with(config.data_dir.clone(), trainer, telemetry)?;
     coordinator.set_queue_limit(config.max_queued_jobs);
+    coordinator.set_concurrent_units(config.concurrent_units);
     let addr = listener.local_addr()?;
     info!(%addr, data_dir = %config.data_dir.display(), auth = auth.describe(), "coordinator listening");
 

@@ -1,15 +1,22 @@
-//! The stage runner: walks one job through its units in a fixed order, records every step and
-//! every unit's result durably, stops when cancelled or shut down, and resumes after a restart
-//! from the first unfinished unit and that unit's last checkpoint.
+//! The stage runner: walks one job through its units, records every step and every unit's
+//! result durably, stops when cancelled or shut down, and resumes after a restart from the
+//! unfinished units and their last checkpoints.
 //!
 //! A job is planned ([`plan`]) into units: skills (each skill x each initialisation), meta-test
 //! (each Table 1 preset x skill x initialisation), master and evaluate (each Table 2 setting x
 //! initialisation). A unit's seed is derived from the job seed and the unit's identity, never
 //! from its position, so adding a preset to a job does not change the other units' results.
+//!
+//! Units run on up to [`Pipeline::concurrent_units`] workers, each taking the first unit in
+//! plan order whose inputs are done ([`Unit::reads_from`]): the four skills and the
+//! initialisations train side by side, a meta-test starts as soon as its skill is trained.
+//! With one worker the order is the plan's. The tables do not depend on the count: every unit
+//! is a pure function of its request, and its rows sit at its place in the plan.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::Instant;
 
 use metahrl_core::SkillDirection;
@@ -22,7 +29,7 @@ use crate::hub::ProgressHub;
 use crate::job_files::{self, CheckpointHeader, Owner};
 use crate::report;
 use crate::results::{Table1Row, Table2Row, mean_std};
-use crate::store::{JobRecord, JobStatus, MetricRow, ProgressSnapshot, Store, StoreError};
+use crate::store::{JobRecord, JobStatus, MetricRow, ProgressSnapshot, RunningUnit, Store, StoreError};
 use metahrl_job::{
     Context, EvaluateMaster, MasterTraining, MetaTest, Progress, SkillMethod, SkillTraining, TrainError, Trainer,
 };
@@ -70,6 +77,21 @@ impl Unit {
             UnitKind::Evaluate { setting, init } => vec![4, setting.seed_code(), init.code()],
         };
         derive_seed(job_seed, &path)
+    }
+
+    /// Whether this unit reads what `other` writes, and so must wait for it: a meta-test and
+    /// a master read the skills of their initialisation, an evaluation its master.
+    pub fn reads_from(&self, other: &Unit) -> bool {
+        match (&self.kind, &other.kind) {
+            (UnitKind::MetaTest { skill, init, .. }, UnitKind::TrainSkill { skill: s, init: i }) => {
+                skill == s && init == i
+            }
+            (UnitKind::Master { init, .. }, UnitKind::TrainSkill { init: i, .. }) => init == i,
+            (UnitKind::Evaluate { setting, init }, UnitKind::Master { setting: s, init: i }) => {
+                setting == s && init == i
+            }
+            _ => false,
+        }
     }
 
     /// Iterations the unit reports (for progress totals).
@@ -222,20 +244,17 @@ fn is_transient(e: &TrainError) -> bool {
 }
 
 /// Sleeps `wait`, waking early when the job is cancelled or the coordinator shuts down.
-fn sleep_unless_stopped(wait: std::time::Duration, stop: &StopFlags) {
+fn sleep_unless_stopped(wait: std::time::Duration, job: &JobRun<'_>) {
     let until = Instant::now() + wait;
-    while Instant::now() < until && !stop.stop_requested() {
+    while Instant::now() < until && !job.stop_requested() {
         std::thread::sleep(std::time::Duration::from_millis(50).min(until.saturating_duration_since(Instant::now())));
     }
 }
 
-/// Removes what a failed unit leaves behind: its checkpoint (and a half-written temporary
-/// beside it) and the trainer's scratch directories (`<data_dir>/scratch/ckpt-*`), which
-/// only a running unit uses (the runner runs one at a time).
-fn clean_failed_unit(data_dir: &Path, checkpoint: &Path, clean_checkpoint: bool) {
-    if clean_checkpoint && let Some(dir) = checkpoint.parent() {
-        let _ = std::fs::remove_dir_all(dir);
-    }
+/// Removes the trainer's scratch directories (`<data_dir>/scratch/ckpt-*`) that a failed unit
+/// may leave half-written. Every running unit has one there, so call it only when no other
+/// unit of the job runs.
+fn clean_scratch(data_dir: &Path) {
     let Ok(entries) = std::fs::read_dir(data_dir.join("scratch")) else { return };
     for entry in entries.flatten() {
         if entry.file_name().to_string_lossy().starts_with("ckpt-") {
@@ -256,20 +275,92 @@ pub struct Pipeline {
     pub data_dir: PathBuf,
     pub hub: Arc<ProgressHub>,
     pub telemetry: Arc<Telemetry>,
+    /// Most units of a job that run at once (see [`Pipeline::run_job`]); shared with the
+    /// coordinator, which sets it from its configuration.
+    pub concurrent_units: Arc<AtomicUsize>,
+}
+
+/// Default [`Pipeline::concurrent_units`]: two, so that on two cores one unit's update runs
+/// while another's rollouts do.
+pub const DEFAULT_CONCURRENT_UNITS: usize = 2;
+
+/// Why a job's workers stopped starting units.
+enum Ended {
+    /// Cancelled, or the coordinator is shutting down.
+    Stopped,
+    /// A unit failed for good: the job fails with this message.
+    Failed(String),
+    /// The runner cannot go on now (a unit still failing on I/O, the database): the job stays
+    /// running and is tried again.
+    Error(PipelineError),
+}
+
+/// Which of a job's units are done and running: what its workers share, under one lock.
+struct Schedule {
+    done: Vec<bool>,
+    /// Keyed by plan index, so the progress lists them in plan order.
+    running: BTreeMap<usize, RunningUnit>,
+    /// Env steps of the done units.
+    completed_env_steps: u64,
+    /// Set once: the first failure or stop. No unit starts after it.
+    ended: Option<Ended>,
+}
+
+impl Schedule {
+    /// Env steps of the whole job: the done units' and the running units' so far.
+    fn job_env_steps(&self) -> u64 {
+        self.completed_env_steps + self.running.values().map(|r| r.env_steps).sum::<u64>()
+    }
+
+    fn end(&mut self, why: Ended) {
+        if self.ended.is_none() {
+            self.ended = Some(why);
+        }
+    }
+}
+
+/// One job as its workers see it.
+struct JobRun<'a> {
+    job_id: &'a str,
+    spec: &'a JobSpec,
+    units: &'a [Unit],
+    dirs: &'a JobDirs,
+    owner: &'a Owner,
+    stop: &'a StopFlags,
+    /// Set when the job ends early (a unit failed): the other running units stop at their
+    /// next step.
+    abort: AtomicBool,
+    schedule: Mutex<Schedule>,
+    changed: Condvar,
+}
+
+impl JobRun<'_> {
+    fn lock(&self) -> MutexGuard<'_, Schedule> {
+        // A worker that panicked left the schedule as consistent as any step does (each change
+        // is one statement); the others still need it to finish.
+        self.schedule.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn stop_requested(&self) -> bool {
+        self.stop.stop_requested() || self.abort.load(Ordering::SeqCst)
+    }
+
+    /// Whether unit `i` can start: every unit whose outputs it reads is done.
+    fn ready(&self, s: &Schedule, i: usize) -> bool {
+        let unit = &self.units[i];
+        self.units[..i].iter().enumerate().all(|(j, u)| s.done[j] || !unit.reads_from(u))
+    }
 }
 
 /// The [`Context`] a unit runs in.
 struct UnitContext<'a> {
     pipeline: &'a Pipeline,
-    job_id: &'a str,
-    unit_index: u32,
+    job: &'a JobRun<'a>,
+    unit_index: usize,
     unit_key: String,
     stage: Stage,
     iterations_total: u64,
-    base_env_steps: u64,
     checkpoint: PathBuf,
-    owner: &'a Owner,
-    stop: &'a StopFlags,
     unit_env_steps: u64,
     /// The previous report, for the rate the progress shows (WatchJob).
     last: Option<(Instant, u64)>,
@@ -293,9 +384,17 @@ impl Context for UnitContext<'_> {
         self.unit_env_steps = p.env_steps;
         // Registered only when the trainer runs in this process (see metahrl_serve::telemetry).
         self.pipeline.telemetry.report_progress(&mut self.clock, &p);
-        let job_steps = self.base_env_steps + p.env_steps;
+        // Under the schedule's lock, so that snapshots of concurrent units land in order.
+        let mut s = self.job.lock();
+        if let Some(r) = s.running.get_mut(&self.unit_index) {
+            r.iteration = p.iteration;
+            r.env_steps = p.env_steps;
+            r.env_steps_per_s = self.rate;
+        }
+        let job_steps = s.job_env_steps();
+        let running: Vec<RunningUnit> = s.running.values().cloned().collect();
         let row = MetricRow {
-            unit_index: self.unit_index,
+            unit_index: self.unit_index as u32,
             unit: self.unit_key.clone(),
             stage: self.stage.name().to_owned(),
             iteration: p.iteration,
@@ -303,13 +402,12 @@ impl Context for UnitContext<'_> {
             unit_env_steps: p.env_steps,
             metrics: p.metrics.clone(),
         };
-        let rate = self.rate;
         let (unit_key, stage, total, unit_index) =
-            (self.unit_key.clone(), self.stage.name().to_owned(), self.iterations_total, self.unit_index);
+            (self.unit_key.clone(), self.stage.name().to_owned(), self.iterations_total, self.unit_index as u32);
         let record = self
             .pipeline
             .store
-            .update(self.job_id, Some(&row), |r| {
+            .update(self.job.job_id, Some(&row), |r| {
                 r.updated_unix_ms = now_ms();
                 r.progress = ProgressSnapshot {
                     stage,
@@ -319,24 +417,27 @@ impl Context for UnitContext<'_> {
                     iteration: p.iteration,
                     iterations_total: total,
                     env_steps: job_steps,
-                    env_steps_per_s: rate,
+                    env_steps_per_s: running.iter().map(|u| u.env_steps_per_s).sum(),
                     metrics: p.metrics,
+                    units_done: r.units_done(),
+                    running,
                 };
             })
             .map_err(|e| TrainError::Failed(format!("recording progress: {e}")))?;
         self.pipeline.hub.publish(&record);
-        if self.stop.stop_requested() { Err(TrainError::Stopped) } else { Ok(()) }
+        drop(s);
+        if self.stop_requested() { Err(TrainError::Stopped) } else { Ok(()) }
     }
 
     fn stop_requested(&self) -> bool {
-        self.stop.stop_requested()
+        self.job.stop_requested()
     }
 
     /// Bound to this job, spec and unit, with a SHA-256 over the file (see [`job_files`]).
     fn save_checkpoint(&mut self, iteration: u64, state: &[u8]) -> Result<(), TrainError> {
         let header = CheckpointHeader {
-            job_id: self.owner.job_id.clone(),
-            spec_digest: self.owner.spec_digest.clone(),
+            job_id: self.job.owner.job_id.clone(),
+            spec_digest: self.job.owner.spec_digest.clone(),
             unit: self.unit_key.clone(),
             iteration,
             env_steps: self.unit_env_steps,
@@ -347,7 +448,7 @@ impl Context for UnitContext<'_> {
     /// The newest intact checkpoint of this unit; a checkpoint of another job, spec or unit
     /// fails the unit (see [`job_files::load_checkpoint`]).
     fn load_checkpoint(&mut self) -> Result<Option<(u64, Vec<u8>)>, TrainError> {
-        let found = job_files::load_checkpoint(&self.checkpoint, self.owner, &self.unit_key)
+        let found = job_files::load_checkpoint(&self.checkpoint, self.job.owner, &self.unit_key)
             .map_err(|e| TrainError::Failed(e.to_string()))?;
         Ok(found.map(|(header, state)| {
             // The unit continues counting from where the checkpoint was taken.
@@ -359,6 +460,15 @@ impl Context for UnitContext<'_> {
     }
 }
 
+/// How one unit's run in this call of the runner ended.
+enum UnitEnd {
+    Done(Outcome),
+    /// Cancelled, shut down, or stopped because another unit of the job failed.
+    Stopped,
+    Failed(TrainError),
+    /// Still failing on I/O after [`UNIT_ATTEMPTS`].
+    Transient(TrainError),
+}
 /// What a finished unit adds to the job's results.
 enum Outcome {
     Nothing,
@@ -367,6 +477,11 @@ enum Outcome {
 }
 
 impl Pipeline {
+    /// [`Pipeline::concurrent_units`], at least one.
+    pub fn concurrent_units(&self) -> usize {
+        self.concurrent_units.load(Ordering::SeqCst).max(1)
+    }
+
     fn execute(
         &self,
         spec: &JobSpec,
@@ -504,6 +619,12 @@ impl Pipeline {
     }
 
     /// Runs (or resumes) a job until it ends or is stopped; returns its status afterwards.
+    ///
+    /// Up to [`Pipeline::concurrent_units`] units run at once, each as soon as the units whose
+    /// outputs it reads are done, so that one unit's update overlaps another's rollouts. Every
+    /// unit is a pure function of its inputs and seed, and its result lands in the tables at
+    /// its place in the plan, so the results do not depend on the count or on the order in
+    /// which units finish.
     pub fn run_job(&self, job_id: &str, stop: &StopFlags) -> Result<JobStatus, PipelineError> {
         let record = self.store.get(job_id)?.ok_or_else(|| PipelineError::NoJob(job_id.to_owned()))?;
         if record.status.is_terminal() {
@@ -519,10 +640,13 @@ impl Pipeline {
         let record = self.store.update(job_id, None, |r| {
             r.status = JobStatus::Running;
             r.progress.units_total = units.len() as u32;
+            r.progress.units_done = r.units_done();
+            r.progress.running.clear();
             r.updated_unix_ms = now_ms();
         })?;
         self.hub.publish(&record);
-        info!(job_id, next_unit = record.next_unit, units = units.len(), resumed, "job running");
+        let workers = self.concurrent_units().clamp(1, units.len().max(1));
+        info!(job_id, units_done = record.units_done(), units = units.len(), resumed, workers, "job running");
         let dirs = JobDirs::new(&self.data_dir, job_id);
         let spec = record.spec.clone();
         // The directory and every checkpoint in it belong to this job and spec; a directory of
@@ -544,132 +668,277 @@ impl Pipeline {
             self.hub.publish(&record);
             return Ok(record.status);
         }
-        let mut completed_env_steps = record.completed_env_steps;
-        for index in record.next_unit as usize..units.len() {
-            let unit = &units[index];
-            if stop.shutdown.load(Ordering::SeqCst) {
-                return Ok(JobStatus::Running);
+        let job = JobRun {
+            job_id,
+            spec: &spec,
+            units: &units,
+            dirs: &dirs,
+            owner: &owner,
+            stop,
+            abort: AtomicBool::new(false),
+            schedule: Mutex::new(Schedule {
+                done: (0..units.len()).map(|i| record.unit_done(i as u32)).collect(),
+                running: BTreeMap::new(),
+                completed_env_steps: record.completed_env_steps,
+                ended: None,
+            }),
+            changed: Condvar::new(),
+        };
+        std::thread::scope(|s| {
+            for w in 0..workers {
+                let job = &job;
+                std::thread::Builder::new()
+                    .name(format!("unit-worker-{w}"))
+                    .spawn_scoped(s, move || self.work(job))
+                    .expect("a worker thread spawns unless the process is out of threads");
             }
-            if stop.cancel.load(Ordering::SeqCst) {
-                return Ok(self.finish(job_id, JobStatus::Cancelled, None)?.status);
+        });
+        let schedule = job.schedule.into_inner().unwrap_or_else(|p| p.into_inner());
+        let all_done = schedule.done.iter().all(|&d| d);
+        // No unit runs now: what failed attempts left in the trainer's scratch can go.
+        clean_scratch(&self.data_dir);
+        match schedule.ended {
+            Some(Ended::Failed(msg)) => {
+                // The job has failed for good: nothing will resume from these files.
+                let _ = std::fs::remove_dir_all(dirs.root.join("checkpoints"));
+                Ok(self.finish(job_id, JobStatus::Failed, Some(msg))?.status)
             }
-            let started = Instant::now();
-            let mut attempt = 1;
-            let (outcome, unit_env_steps) = loop {
-                let mut ctx = UnitContext {
-                    pipeline: self,
-                    job_id,
-                    unit_index: index as u32,
-                    unit_key: unit.key(),
-                    stage: unit.stage,
-                    iterations_total: unit.iterations(&spec),
-                    base_env_steps: completed_env_steps,
-                    checkpoint: dirs.checkpoint(unit),
-                    owner: &owner,
-                    stop,
-                    unit_env_steps: 0,
-                    last: Some((Instant::now(), 0)),
-                    rate: 0.0,
-                    clock: ProgressClock::start(),
-                };
-                let outcome = self.execute(&spec, &dirs, unit, &mut ctx);
-                let steps = ctx.unit_env_steps;
-                match outcome {
-                    Err(e) if is_transient(&e) => {
-                        clean_failed_unit(&self.data_dir, &dirs.checkpoint(unit), false);
-                        if attempt >= UNIT_ATTEMPTS {
-                            warn!(job_id, unit = %unit.key(), attempts = attempt, error = %e, "unit still failing on I/O; the job stays running");
-                            return Err(PipelineError::Transient {
-                                job_id: job_id.to_owned(),
-                                error: format!("{}: {e}", unit.key()),
-                            });
-                        }
-                        let wait = RETRY_FIRST_WAIT * 2u32.pow(attempt - 1);
-                        warn!(
-                            job_id,
-                            unit = %unit.key(),
-                            attempt,
-                            retry_in_ms = wait.as_millis() as u64,
-                            error = %e,
-                            "unit hit a transient I/O failure; retrying from its last checkpoint"
-                        );
-                        sleep_unless_stopped(wait, stop);
-                        if stop.stop_requested() {
-                            break (Err(TrainError::Stopped), steps);
-                        }
-                        attempt += 1;
-                    }
-                    other => break (other, steps),
-                }
-            };
-            let ended = match &outcome {
-                Ok(_) => "done",
-                Err(TrainError::Stopped) => "stopped",
-                Err(_) => "failed",
-            };
-            self.telemetry.observe_unit(unit.stage.name(), ended, started.elapsed());
-            match outcome {
-                Ok(outcome) => {
-                    completed_env_steps += unit_env_steps;
-                    let next = index as u32 + 1;
-                    // This process's share of the unit: a resumed unit's earlier attempts are
-                    // not in it (their progress rows are).
-                    let timing = MetricRow {
-                        unit_index: index as u32,
-                        unit: unit.key(),
-                        stage: unit.stage.name().to_owned(),
-                        iteration: unit.iterations(&spec),
-                        env_steps: completed_env_steps,
-                        unit_env_steps,
-                        metrics: vec![("time/unit_wall_s".to_owned(), started.elapsed().as_secs_f64())],
-                    };
-                    let record = self.store.update(job_id, Some(&timing), |r| {
-                        match outcome {
-                            Outcome::Nothing => {}
-                            Outcome::Table1(row) => {
-                                r.results
-                                    .table1
-                                    .retain(|x| (&x.preset, x.skill, x.init) != (&row.preset, row.skill, row.init));
-                                r.results.table1.push(row);
-                            }
-                            Outcome::Table2(row) => {
-                                r.results.table2.retain(|x| (&x.setting, x.init) != (&row.setting, row.init));
-                                r.results.table2.push(row);
-                            }
-                        }
-                        r.next_unit = next;
-                        r.completed_env_steps = completed_env_steps;
-                        r.progress.unit_index = next;
-                        r.progress.env_steps = completed_env_steps;
-                        r.updated_unix_ms = now_ms();
-                    })?;
-                    self.hub.publish(&record);
-                    // The result is recorded; the checkpoint is no longer needed.
-                    if let Some(dir) = dirs.checkpoint(unit).parent() {
-                        let _ = std::fs::remove_dir_all(dir);
-                    }
-                    let stage_done = units.get(index + 1).is_none_or(|u| u.stage != unit.stage);
-                    if stage_done {
-                        info!(job_id, stage = unit.stage.name(), "stage done");
-                        self.write_reports(&record);
-                    }
-                }
-                Err(TrainError::Stopped) => {
-                    if stop.cancel.load(Ordering::SeqCst) {
-                        return Ok(self.finish(job_id, JobStatus::Cancelled, None)?.status);
-                    }
-                    info!(job_id, unit = %unit.key(), "stopped for shutdown; resumes on restart");
-                    return Ok(JobStatus::Running);
-                }
-                Err(e) => {
-                    warn!(job_id, unit = %unit.key(), error = %e, "unit failed");
-                    // The job has failed for good: nothing will resume from these files.
-                    clean_failed_unit(&self.data_dir, &dirs.checkpoint(unit), true);
-                    let msg = format!("{}: {e}", unit.key());
-                    return Ok(self.finish(job_id, JobStatus::Failed, Some(msg))?.status);
+            Some(Ended::Error(e)) => Err(e),
+            _ if stop.cancel.load(Ordering::SeqCst) => Ok(self.finish(job_id, JobStatus::Cancelled, None)?.status),
+            None if all_done => Ok(self.finish(job_id, JobStatus::Succeeded, None)?.status),
+            _ => {
+                info!(job_id, "stopped for shutdown; resumes on restart");
+                Ok(JobStatus::Running)
+            }
+        }
+    }
+
+    /// One worker of a job: takes the first ready unit in plan order, runs it, records it,
+    /// until none is left or the job ends.
+    fn work(&self, job: &JobRun<'_>) {
+        // A panicking trainer must not leave the other workers waiting for its unit forever.
+        struct EndOnPanic<'a, 'b>(&'a JobRun<'b>);
+        impl Drop for EndOnPanic<'_, '_> {
+            fn drop(&mut self) {
+                if std::thread::panicking() {
+                    self.0.lock().end(Ended::Failed("a unit's worker panicked".into()));
+                    self.0.abort.store(true, Ordering::SeqCst);
+                    self.0.changed.notify_all();
                 }
             }
         }
-        Ok(self.finish(job_id, JobStatus::Succeeded, None)?.status)
+        let _guard = EndOnPanic(job);
+        while let Some(index) = self.next_ready(job) {
+            let started = Instant::now();
+            let (end, steps) = self.run_unit(job, index);
+            self.record(job, index, end, steps, started);
+        }
+    }
+
+    /// The next unit to run, marked running; None when every unit is done or running
+    /// elsewhere with nothing left to wait for, or the job ended.
+    fn next_ready(&self, job: &JobRun<'_>) -> Option<usize> {
+        let mut s = job.lock();
+        loop {
+            if s.ended.is_some() {
+                return None;
+            }
+            if job.stop.stop_requested() {
+                s.end(Ended::Stopped);
+                job.changed.notify_all();
+                return None;
+            }
+            let ready = (0..job.units.len()).find(|&i| !s.done[i] && !s.running.contains_key(&i) && job.ready(&s, i));
+            if let Some(i) = ready {
+                let unit = &job.units[i];
+                s.running.insert(
+                    i,
+                    RunningUnit {
+                        unit: unit.key(),
+                        unit_index: i as u32,
+                        stage: unit.stage.name().to_owned(),
+                        iterations_total: unit.iterations(job.spec),
+                        ..RunningUnit::default()
+                    },
+                );
+                return Some(i);
+            }
+            if s.running.is_empty() {
+                return None;
+            }
+            // A running unit's end may make one ready; the timeout notices a stop.
+            s = job
+                .changed
+                .wait_timeout(s, std::time::Duration::from_millis(200))
+                .map_or_else(|p| p.into_inner().0, |r| r.0);
+        }
+    }
+
+    /// Runs unit `index`, retrying transient I/O failures from its last checkpoint; returns
+    /// how it ended and its env steps.
+    fn run_unit(&self, job: &JobRun<'_>, index: usize) -> (UnitEnd, u64) {
+        let unit = &job.units[index];
+        let mut attempt = 1;
+        loop {
+            let mut ctx = UnitContext {
+                pipeline: self,
+                job,
+                unit_index: index,
+                unit_key: unit.key(),
+                stage: unit.stage,
+                iterations_total: unit.iterations(job.spec),
+                checkpoint: job.dirs.checkpoint(unit),
+                unit_env_steps: 0,
+                last: Some((Instant::now(), 0)),
+                rate: 0.0,
+                clock: ProgressClock::start(),
+            };
+            let outcome = self.execute(job.spec, job.dirs, unit, &mut ctx);
+            let steps = ctx.unit_env_steps;
+            let e = match outcome {
+                Ok(o) => return (UnitEnd::Done(o), steps),
+                Err(TrainError::Stopped) => return (UnitEnd::Stopped, steps),
+                Err(e) if !is_transient(&e) => return (UnitEnd::Failed(e), steps),
+                Err(e) => e,
+            };
+            // The trainer's scratch directories belong to whichever units run; only the
+            // unit that runs alone may clear them.
+            if job.lock().running.len() == 1 {
+                clean_scratch(&self.data_dir);
+            }
+            if attempt >= UNIT_ATTEMPTS {
+                warn!(job_id = job.job_id, unit = %unit.key(), attempts = attempt, error = %e, "unit still failing on I/O; the job stays running");
+                return (UnitEnd::Transient(e), steps);
+            }
+            let wait = RETRY_FIRST_WAIT * 2u32.pow(attempt - 1);
+            warn!(
+                job_id = job.job_id,
+                unit = %unit.key(),
+                attempt,
+                retry_in_ms = wait.as_millis() as u64,
+                error = %e,
+                "unit hit a transient I/O failure; retrying from its last checkpoint"
+            );
+            sleep_unless_stopped(wait, job);
+            if job.stop_requested() {
+                return (UnitEnd::Stopped, steps);
+            }
+            attempt += 1;
+        }
+    }
+
+    /// Records how unit `index` ended: its result and the job's advance in one write, or the
+    /// reason the job ends.
+    fn record(&self, job: &JobRun<'_>, index: usize, end: UnitEnd, unit_env_steps: u64, started: Instant) {
+        let unit = &job.units[index];
+        let ended = match &end {
+            UnitEnd::Done(_) => "done",
+            UnitEnd::Stopped => "stopped",
+            UnitEnd::Failed(_) | UnitEnd::Transient(_) => "failed",
+        };
+        self.telemetry.observe_unit(unit.stage.name(), ended, started.elapsed());
+        let job_id = job.job_id;
+        let mut s = job.lock();
+        s.running.remove(&index);
+        let mut stage_done = None;
+        match end {
+            UnitEnd::Done(outcome) => {
+                let completed = s.completed_env_steps + unit_env_steps;
+                // This process's share of the unit: a resumed unit's earlier attempts are not
+                // in it (their progress rows are).
+                let timing = MetricRow {
+                    unit_index: index as u32,
+                    unit: unit.key(),
+                    stage: unit.stage.name().to_owned(),
+                    iteration: unit.iterations(job.spec),
+                    env_steps: completed,
+                    unit_env_steps,
+                    metrics: vec![("time/unit_wall_s".to_owned(), started.elapsed().as_secs_f64())],
+                };
+                let running: Vec<RunningUnit> = s.running.values().cloned().collect();
+                let job_steps = completed + running.iter().map(|r| r.env_steps).sum::<u64>();
+                let order = |u: &Unit| job.units.iter().position(|x| x == u).unwrap_or(usize::MAX);
+                let recorded = self.store.update(job_id, Some(&timing), |r| {
+                    // Rows sit in plan order whatever order the units finish in: the tables
+                    // (and their digest) are the same with any number of concurrent units.
+                    match outcome {
+                        Outcome::Nothing => {}
+                        Outcome::Table1(row) => {
+                            r.results
+                                .table1
+                                .retain(|x| (&x.preset, x.skill, x.init) != (&row.preset, row.skill, row.init));
+                            r.results.table1.push(row);
+                            r.results.table1.sort_by_key(|x| {
+                                order(&Unit {
+                                    stage: Stage::MetaTest,
+                                    kind: UnitKind::MetaTest { preset: x.preset.clone(), skill: x.skill, init: x.init },
+                                })
+                            });
+                        }
+                        Outcome::Table2(row) => {
+                            r.results.table2.retain(|x| (&x.setting, x.init) != (&row.setting, row.init));
+                            r.results.table2.push(row);
+                            r.results.table2.sort_by_key(|x| {
+                                order(&Unit {
+                                    stage: Stage::Evaluate,
+                                    kind: UnitKind::Evaluate { setting: x.setting.clone(), init: x.init },
+                                })
+                            });
+                        }
+                    }
+                    r.mark_unit_done(index as u32);
+                    r.completed_env_steps = completed;
+                    r.progress.units_done = r.units_done();
+                    // As before units ran concurrently: the first unit not done yet.
+                    r.progress.unit_index = r.next_unit;
+                    r.progress.running = running;
+                    r.progress.env_steps = job_steps;
+                    r.updated_unix_ms = now_ms();
+                });
+                match recorded {
+                    Ok(record) => {
+                        s.done[index] = true;
+                        s.completed_env_steps = completed;
+                        self.hub.publish(&record);
+                        // The result is recorded; the checkpoint is no longer needed.
+                        if let Some(dir) = job.dirs.checkpoint(unit).parent() {
+                            let _ = std::fs::remove_dir_all(dir);
+                        }
+                        let stage_units = || job.units.iter().enumerate().filter(|(_, u)| u.stage == unit.stage);
+                        if stage_units().all(|(j, _)| s.done[j]) {
+                            stage_done = Some(record);
+                        }
+                    }
+                    Err(e) => {
+                        s.end(Ended::Error(e.into()));
+                        job.abort.store(true, Ordering::SeqCst);
+                    }
+                }
+            }
+            UnitEnd::Stopped => {
+                if !job.abort.load(Ordering::SeqCst) {
+                    info!(job_id, unit = %unit.key(), "unit stopped; it resumes from its last checkpoint");
+                }
+                s.end(Ended::Stopped);
+            }
+            UnitEnd::Failed(e) => {
+                warn!(job_id, unit = %unit.key(), error = %e, "unit failed");
+                s.end(Ended::Failed(format!("{}: {e}", unit.key())));
+                job.abort.store(true, Ordering::SeqCst);
+            }
+            UnitEnd::Transient(e) => {
+                s.end(Ended::Error(PipelineError::Transient {
+                    job_id: job_id.to_owned(),
+                    error: format!("{}: {e}", unit.key()),
+                }));
+                job.abort.store(true, Ordering::SeqCst);
+            }
+        }
+        job.changed.notify_all();
+        drop(s);
+        if let Some(record) = stage_done {
+            info!(job_id, stage = unit.stage.name(), "stage done");
+            self.write_reports(&record);
+        }
     }
 }

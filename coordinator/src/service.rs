@@ -55,6 +55,20 @@ fn progress(r: &JobRecord) -> pb::JobProgress {
         env_steps: p.env_steps,
         env_steps_per_s: p.env_steps_per_s,
         metrics: p.metrics.iter().map(|(name, value)| pb::Metric { name: name.clone(), value: *value }).collect(),
+        units_done: p.units_done,
+        running: p
+            .running
+            .iter()
+            .map(|u| pb::RunningUnit {
+                unit: u.unit.clone(),
+                unit_index: u.unit_index,
+                stage: u.stage.clone(),
+                iteration: u.iteration,
+                iterations_total: u.iterations_total,
+                env_steps: u.env_steps,
+                env_steps_per_s: u.env_steps_per_s,
+            })
+            .collect(),
     }
 }
 

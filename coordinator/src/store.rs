@@ -82,6 +82,26 @@ pub struct ProgressSnapshot {
     pub env_steps: u64,
     pub env_steps_per_s: f64,
     pub metrics: Vec<(String, f64)>,
+    /// Units finished, of `units_total`.
+    #[serde(default)]
+    pub units_done: u32,
+    /// Every unit running now (several when the job runs units concurrently), in plan order;
+    /// the fields above are those of the unit that reported last.
+    #[serde(default)]
+    pub running: Vec<RunningUnit>,
+}
+
+/// Where one running unit is.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct RunningUnit {
+    pub unit: String,
+    pub unit_index: u32,
+    pub stage: String,
+    pub iteration: u64,
+    pub iterations_total: u64,
+    /// Env steps of this unit so far.
+    pub env_steps: u64,
+    pub env_steps_per_s: f64,
 }
 
 /// A record with only its status parsed.
@@ -101,6 +121,10 @@ pub struct JobRecord {
     pub updated_unix_ms: u64,
     /// Index of the first unit not yet completed; units before it have their results recorded.
     pub next_unit: u32,
+    /// Units after `next_unit` that are completed too (units run concurrently finish out of
+    /// order), ascending.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub done_units: Vec<u32>,
     /// Env steps of the completed units.
     pub completed_env_steps: u64,
     pub results: Results,
@@ -108,6 +132,31 @@ pub struct JobRecord {
     /// A user asked to cancel the running job; durable so that a restart honours it.
     #[serde(default)]
     pub cancel_requested: bool,
+}
+
+impl JobRecord {
+    /// Whether unit `index` of the job's plan has its result recorded.
+    pub fn unit_done(&self, index: u32) -> bool {
+        index < self.next_unit || self.done_units.binary_search(&index).is_ok()
+    }
+
+    /// Records unit `index` as done: `next_unit` moves past every done unit.
+    pub fn mark_unit_done(&mut self, index: u32) {
+        if let Err(at) = self.done_units.binary_search(&index) {
+            self.done_units.insert(at, index);
+        }
+        while let Some(at) = self.done_units.iter().position(|&u| u <= self.next_unit) {
+            if self.done_units[at] == self.next_unit {
+                self.next_unit += 1;
+            }
+            self.done_units.remove(at);
+        }
+    }
+
+    /// Units done, of the plan.
+    pub fn units_done(&self) -> u32 {
+        self.next_unit + self.done_units.len() as u32
+    }
 }
 
 /// One recorded step of one unit (a line of metrics.csv).
@@ -274,6 +323,7 @@ impl Store {
                 created_unix_ms: now_ms,
                 updated_unix_ms: now_ms,
                 next_unit: 0,
+                done_units: Vec::new(),
                 completed_env_steps: 0,
                 results: Results::default(),
                 progress: ProgressSnapshot { units_total, ..ProgressSnapshot::default() },

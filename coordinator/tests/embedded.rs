@@ -22,6 +22,7 @@ async fn interrupt_mid_unit(dir: &Path, spec: JobSpec, iteration: u64) -> String
         spec,
         dir.into(),
         trainer,
+        metahrl_coordinator::DEFAULT_CONCURRENT_UNITS,
         async {
             let _ = rx.await;
         },
@@ -40,9 +41,8 @@ async fn interrupt_mid_unit(dir: &Path, spec: JobSpec, iteration: u64) -> String
 /// Runs `spec` to its end; returns the final record and the ids of every record reported.
 async fn run_to_end(dir: &Path, spec: JobSpec) -> (JobRecord, Vec<String>) {
     let mut seen = Vec::new();
-    let run = embedded::run(spec, dir.into(), Arc::new(FakeTrainer::default()), std::future::pending(), |r| {
-        seen.push(r.id.clone())
-    });
+    let trainer = Arc::new(FakeTrainer::default());
+    let run = embedded::run(spec, dir.into(), trainer, 2, std::future::pending(), |r| seen.push(r.id.clone()));
     // A liveness bound, not a benchmark: the tiny job takes well under a second with the fake.
     let (record, _dir) = tokio::time::timeout(Duration::from_secs(60), run).await.expect("run finished").unwrap();
     (record, seen)

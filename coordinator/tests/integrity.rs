@@ -39,16 +39,12 @@ async fn stop_mid_unit(dir: &Path, spec: &metahrl_coordinator::JobSpec, iteratio
     id
 }
 
-/// The one unit checkpoint under the job's directory.
+/// The first unit's checkpoint under the job's directory (`skills/+x/maml_second_order`; the
+/// unit running beside it has one too).
 fn the_checkpoint(dir: &Path, id: &str) -> PathBuf {
-    let root = dir.join("jobs").join(id).join("checkpoints");
-    let found: Vec<PathBuf> = std::fs::read_dir(&root)
-        .unwrap()
-        .map(|e| e.unwrap().path().join("checkpoint.bin"))
-        .filter(|p| p.exists())
-        .collect();
-    assert_eq!(found.len(), 1, "{found:?}");
-    found[0].clone()
+    let ck = dir.join("jobs").join(id).join("checkpoints").join("skills__px__maml_second_order").join("checkpoint.bin");
+    assert!(ck.exists(), "{}", ck.display());
+    ck
 }
 
 /// Issue 17 fault 2: deleting or truncating `coordinator.redb` made the next job reuse

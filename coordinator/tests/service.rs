@@ -34,6 +34,10 @@ async fn submit_watch_results_and_reports() {
     // 4 skills x 3 inits, 2 presets x 4 skills x 3 inits, 2 settings x 3 inits twice.
     assert_eq!(last.units_total, 12 + 24 + 6 + 6);
     assert_eq!(last.unit_index, last.units_total);
+    assert_eq!(last.units_done, last.units_total);
+    assert!(last.running.is_empty(), "{:?}", last.running);
+    // Two units at once (the default): some report saw both running.
+    assert!(progress.iter().any(|p| p.running.len() == 2), "no two units ran at once");
     assert!(progress.windows(2).all(|w| w[0].env_steps <= w[1].env_steps), "env steps never go back");
     assert!(last.env_steps > 0);
 
