@@ -34,7 +34,8 @@ pub enum Bench {
     Transport(TransportBenchArgs),
     /// End-to-end env steps/s of the rollout pool with N actors.
     Rollout(RolloutBenchArgs),
-    /// PPO training of the +x skill end to end: env steps/s and where the time goes.
+    /// PPO and MAML skill units end to end through the pool, one alone and several at once,
+    /// against the two-core bound from this run's own single-thread costs.
     Train(TrainBenchArgs),
     /// Learning: a skill trained from scratch by PPO and by MAML for a fixed budget, and how
     /// fast the final policy walks (50-episode evaluation), with the run's KL, clip fraction,
@@ -368,15 +369,24 @@ pub struct TrainBenchArgs {
     /// Print JSON (the only format; accepted for scripts that pass it).
     #[arg(long)]
     pub json: bool,
-    /// Actor processes (one worker each); the in-process comparison uses as many threads.
+    /// Actor processes (one rollout thread each).
     #[arg(long, default_value_t = 2)]
     pub actors: usize,
+    /// Trajectory transport of the actors: grpc or iceoryx2.
+    #[arg(long, value_parser = ["grpc", "iceoryx2"], default_value = "grpc")]
+    pub transport: String,
     /// Timed runs; the report gives medians.
     #[arg(long, default_value_t = 3)]
     pub runs: usize,
-    /// PPO updates per run (each on `max(actors, 2)` episodes of 1000 steps).
+    /// Units at once in the concurrent measurement (the pipeline's default is 2).
+    #[arg(long, default_value_t = 2)]
+    pub units: usize,
+    /// PPO updates per unit (each on 2 episodes of 1000 steps, as `quick`'s pre-training).
     #[arg(long, default_value_t = 10)]
-    pub updates: usize,
+    pub updates: u64,
+    /// MAML meta-iterations per unit (each on `quick`'s 8 tasks, K = K' = 1).
+    #[arg(long, default_value_t = 2)]
+    pub maml_iterations: u64,
 }
 
 #[derive(Args, Debug)]
@@ -491,7 +501,17 @@ pub fn run(args: BenchArgs, load_job: JobLoader) -> Result<()> {
         Bench::Adapt(a) => bench_adapt(&a, load_job),
         Bench::Train(a) => {
             let exe = std::env::current_exe()?;
-            let report = crate::train::run(&exe, a.actors.max(1), a.runs, a.updates.max(1))?;
+            let transport = TransportKind::from_name(&a.transport)
+                .ok_or_else(|| anyhow::anyhow!("--transport: expected grpc or iceoryx2, got {:?}", a.transport))?;
+            let cfg = crate::train::TrainBenchConfig {
+                actors: a.actors.max(1),
+                transport,
+                runs: a.runs,
+                units: a.units.max(1),
+                ppo_updates: a.updates.max(1),
+                maml_iterations: a.maml_iterations.max(1),
+            };
+            let report = crate::train::run(&exe, &cfg)?;
             println!("{}", serde_json::to_string(&report)?);
             Ok(())
         }

@@ -1,16 +1,25 @@
-//! `metahrl bench train`: PPO training of the +x skill end to end, as a job runs it: actor
-//! processes pulling tasks from the pool over gRPC, the learner updating after every
-//! `rollouts_per_update` episodes of 1000 steps, and a checkpoint written after every update.
+//! `metahrl bench train`: skill training end to end as a job runs it, against the two-core
+//! bound computed from this run's own single-thread costs.
 //!
-//! The learner is synchronous (the paper's on-policy PPO): while it updates, the actors wait,
-//! and while they roll out, it waits. The report splits the learner's wall time into those
-//! parts, so the end-to-end rate reads against its two ceilings: the pool's rate alone
-//! (`rollout`), and the update's (`update`).
+//! Two kinds of unit, with `quick`'s budget and hyperparameters: PPO (the pre-trained skill,
+//! updates of 2 episodes of 1000 steps) and MAML (meta-iterations of 8 tasks, K = K' = 1,
+//! second order). For each:
 //!
-//! Beside it, the same training with rollouts on threads in this process (`LocalSampler`), so
-//! the cost of distribution shows in the same command on the same (noisy) machine.
+//! 1. **Costs.** One thread in this process, nothing else running: the CPU per env step of a
+//!    rollout (`rollout_us_per_env_step`) and of the learner (`learner_us_per_env_step`: the
+//!    PPO update, or MAML's adaptation and meta-step, per env step sampled). Two cores can do
+//!    no better than `2 / (rollout + learner)` env steps/s: `two_core_bound_env_steps_per_s`.
+//! 2. **One unit**: the trainer's unit (`AntTrainer`, checkpoints included) sampling through
+//!    the pool from actor processes, as a learner runs it alone.
+//! 3. **Concurrent units**: `units` of them at once on the same trainer and actors, as the
+//!    pipeline runs independent units: one unit's update overlaps another's rollouts.
+//!
+//! `*_fraction_of_2core_bound` is 2 or 3 over the bound of the same run; the medians over the
+//! runs are reported, each run's figures beside them. The machine is shared and noisy: read
+//! the ratios, not the absolute rates.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 use metahrl_actor::fixtures::spawn_actors;
@@ -19,12 +28,14 @@ use metahrl_core::config::TrainingDistribution;
 use metahrl_core::layout::{ACT_DIM, SKILL_OBS_DIM};
 use metahrl_core::policy::Head;
 use metahrl_core::rng::Rng;
-use metahrl_core::task::{RolloutLength, SkillRewardOptions, TaskKind};
+use metahrl_core::task::{RolloutLength, TaskKind};
 use metahrl_core::{SkillDirection, Trajectory};
+use metahrl_job::{Budget, Context, JobSpec, Progress, SkillMethod, SkillTraining, TrainError, Trainer, Variant};
 use metahrl_learner::sampler::{RolloutRequest, SampleError, Sampler};
-use metahrl_learner::{Ppo, PpoConfig};
+use metahrl_learner::{Maml, MamlConfig, MamlOrder, Ppo, PpoConfig};
 use metahrl_trainer::pool::{Pool, PoolConfig};
 use metahrl_trainer::sampler::{AntEnv, LocalSampler, PoolSampler};
+use metahrl_trainer::{AntSampler, AntTrainer};
 use serde::Serialize;
 
 #[derive(Debug, thiserror::Error)]
@@ -35,35 +46,69 @@ fn err(e: impl std::fmt::Display) -> BenchError {
     BenchError(e.to_string())
 }
 
-/// One measured training run.
+/// The cores the bound is stated for.
+const CORES: f64 = 2.0;
+
+/// What the bench runs.
+#[derive(Debug, Clone)]
+pub struct TrainBenchConfig {
+    /// Actor processes, one rollout thread each.
+    pub actors: usize,
+    pub transport: TransportKind,
+    /// Timed runs; medians are reported.
+    pub runs: usize,
+    /// Units at once in the concurrent measurement.
+    pub units: usize,
+    /// PPO updates per unit.
+    pub ppo_updates: u64,
+    /// MAML meta-iterations per unit.
+    pub maml_iterations: u64,
+}
+
+/// One run's figures for one kind of unit.
 #[derive(Debug, Clone, Serialize)]
-pub struct TrainRun {
-    pub env_steps: u64,
-    pub wall_s: f64,
-    pub env_steps_per_s: f64,
-    /// Shares of wall time: the learner waiting for rollouts, updating, checkpointing.
-    pub rollout_share: f64,
-    pub update_share: f64,
-    pub checkpoint_share: f64,
+pub struct UnitRun {
+    pub rollout_us_per_env_step: f64,
+    pub learner_us_per_env_step: f64,
+    pub two_core_bound_env_steps_per_s: f64,
+    pub one_unit_env_steps_per_s: f64,
+    pub concurrent_env_steps_per_s: f64,
+    pub one_unit_fraction_of_2core_bound: f64,
+    pub concurrent_fraction_of_2core_bound: f64,
+}
+
+/// Medians over the runs, and the runs.
+#[derive(Debug, Clone, Serialize)]
+pub struct UnitBench {
+    /// Env steps of one unit.
+    pub env_steps_per_unit: u64,
+    pub rollout_us_per_env_step: f64,
+    pub learner_us_per_env_step: f64,
+    pub two_core_bound_env_steps_per_s: f64,
+    pub one_unit_env_steps_per_s: f64,
+    pub one_unit_fraction_of_2core_bound: f64,
+    pub concurrent_env_steps_per_s: f64,
+    pub concurrent_fraction_of_2core_bound: f64,
+    pub runs: Vec<UnitRun>,
 }
 
 #[derive(Debug, Clone, Serialize)]
 pub struct TrainBench {
     pub actors: usize,
-    pub updates: usize,
-    pub rollouts_per_update: usize,
+    pub transport: String,
+    pub concurrent_units: usize,
+    pub ppo_updates_per_unit: u64,
+    pub ppo_episodes_per_update: u32,
+    pub maml_iterations_per_unit: u64,
+    pub maml_meta_batch: u32,
     pub episode_length: u32,
-    /// Medians over the runs, through the pool.
-    pub env_steps_per_s: f64,
-    pub rollout_share: f64,
-    pub update_share: f64,
-    pub checkpoint_share: f64,
-    /// The same training on `actors` threads in this process (no pool, no processes).
-    pub in_process_env_steps_per_s: f64,
+    /// The issue's targets, with concurrent units: at least 0.85 and 0.8.
+    pub ppo_fraction_of_2core_bound: f64,
+    pub maml_fraction_of_2core_bound: f64,
+    pub ppo: UnitBench,
+    pub maml: UnitBench,
     /// The reference the issue gives: stable-baselines3 PPO on Ant, these machines.
     pub sb3_env_steps_per_s: f64,
-    pub runs: Vec<TrainRun>,
-    pub in_process_runs: Vec<TrainRun>,
 }
 
 /// Times what passes through a sampler.
@@ -85,40 +130,139 @@ impl<S: Sampler> Sampler for Timed<'_, S> {
     }
 }
 
-fn train<S: Sampler<Env = AntEnv>>(
-    sampler: &mut S,
-    updates: usize,
-    rollouts_per_update: usize,
-    episode_length: u32,
-    checkpoint_dir: &Path,
-) -> Result<TrainRun, BenchError> {
-    let cfg =
-        PpoConfig { seed: 3, rollouts_per_update, rollout_length: RolloutLength::Episodes(1), ..PpoConfig::default() };
-    let mut ppo = Ppo::<f32>::new(cfg, SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM }).map_err(err)?;
-    let distribution = TrainingDistribution::default();
+/// A unit's context that keeps the last checkpoint in memory and counts env steps.
+#[derive(Default)]
+struct BenchContext {
+    env_steps: u64,
+    checkpoint: Option<(u64, Vec<u8>)>,
+}
+
+impl Context for BenchContext {
+    fn report(&mut self, p: Progress) -> Result<(), TrainError> {
+        self.env_steps = p.env_steps;
+        Ok(())
+    }
+    fn stop_requested(&self) -> bool {
+        false
+    }
+    fn save_checkpoint(&mut self, iteration: u64, state: &[u8]) -> Result<(), TrainError> {
+        self.checkpoint = Some((iteration, state.to_vec()));
+        Ok(())
+    }
+    fn load_checkpoint(&mut self) -> Result<Option<(u64, Vec<u8>)>, TrainError> {
+        Ok(None)
+    }
+}
+
+#[derive(Clone, Copy, PartialEq)]
+enum Kind {
+    Ppo,
+    Maml,
+}
+
+/// The job the units come from: `quick`, with the bench's iteration counts.
+fn job(cfg: &TrainBenchConfig) -> Result<JobSpec, BenchError> {
+    let mut spec = metahrl_job::builtin_preset("quick").map_err(err)?;
+    spec.budget.checkpoint_every = spec.budget.checkpoint_every.min(cfg.ppo_updates.max(1) as u32);
+    Ok(spec)
+}
+
+fn unit(spec: &JobSpec, kind: Kind, cfg: &TrainBenchConfig, i: usize, output: PathBuf) -> SkillTraining {
+    let (method, iterations) = match kind {
+        Kind::Ppo => (SkillMethod::Pretrain, cfg.ppo_updates),
+        Kind::Maml => (SkillMethod::Maml(Variant::SecondOrder), cfg.maml_iterations),
+    };
+    SkillTraining {
+        skill: SkillDirection::ALL[i % 4],
+        method,
+        seed: 100 + i as u64,
+        distribution: spec.training_distribution,
+        reward: spec.skill_reward,
+        budget: spec.budget,
+        hyper: spec.hyperparameters.clone(),
+        iterations,
+        output,
+    }
+}
+
+/// Step 1: single-thread costs per env step (rollout, learner), in microseconds.
+fn costs(spec: &JobSpec, kind: Kind, cfg: &TrainBenchConfig) -> Result<(f64, f64, u64), BenchError> {
+    let b: Budget = spec.budget;
+    let distribution: TrainingDistribution = spec.training_distribution;
     let envs = |seed: u64| AntEnv {
         config: distribution.sample(&mut Rng::new(seed)),
-        kind: TaskKind::Skill { direction: SkillDirection::PlusX, reward: SkillRewardOptions::default() },
-        max_episode_steps: episode_length,
+        kind: TaskKind::Skill { direction: SkillDirection::PlusX, reward: spec.skill_reward },
+        max_episode_steps: b.episode_length,
     };
-    let mut timed = Timed { inner: sampler, seconds: 0.0, env_steps: 0 };
-    let mut checkpoint_s = 0.0;
+    let mut local = LocalSampler::new(1);
+    let mut timed = Timed { inner: &mut local, seconds: 0.0, env_steps: 0 };
     let start = Instant::now();
-    for _ in 0..updates {
-        ppo.step(&mut timed, &envs).map_err(err)?;
-        let t = Instant::now();
-        ppo.save(checkpoint_dir).map_err(err)?;
-        checkpoint_s += t.elapsed().as_secs_f64();
+    match kind {
+        Kind::Ppo => {
+            let ppo_cfg = PpoConfig {
+                seed: 7,
+                rollouts_per_update: b.pretrain_episodes_per_update as usize,
+                rollout_length: RolloutLength::Episodes(1),
+                ..spec.hyperparameters.skill_ppo.clone()
+            };
+            let mut ppo = Ppo::<f32>::new(ppo_cfg, SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM }).map_err(err)?;
+            for _ in 0..cfg.ppo_updates {
+                ppo.step(&mut timed, &envs).map_err(err)?;
+            }
+        }
+        Kind::Maml => {
+            let maml_cfg = MamlConfig {
+                seed: 7,
+                meta_batch: b.meta_batch as usize,
+                inner_length: RolloutLength::Episodes(b.k),
+                outer_length: RolloutLength::Episodes(b.k_prime),
+                inner_lr: b.inner_lr,
+                inner_steps: b.inner_steps as usize,
+                order: MamlOrder::SecondOrder,
+                threads: 1,
+                ..spec.hyperparameters.maml.clone()
+            };
+            let mut maml =
+                Maml::<f32>::new(maml_cfg, SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM }).map_err(err)?;
+            for _ in 0..cfg.maml_iterations {
+                maml.step(&mut timed, &envs).map_err(err)?;
+            }
+        }
     }
-    let wall_s = start.elapsed().as_secs_f64();
-    Ok(TrainRun {
-        env_steps: timed.env_steps,
-        wall_s,
-        env_steps_per_s: timed.env_steps as f64 / wall_s,
-        rollout_share: timed.seconds / wall_s,
-        update_share: (wall_s - timed.seconds - checkpoint_s) / wall_s,
-        checkpoint_share: checkpoint_s / wall_s,
-    })
+    let wall = start.elapsed().as_secs_f64();
+    let steps = timed.env_steps.max(1) as f64;
+    Ok((timed.seconds / steps * 1e6, (wall - timed.seconds) / steps * 1e6, timed.env_steps))
+}
+
+/// Steps 2 and 3: `n` units at once on `trainer`; env steps/s of them all.
+fn units_at_once<S: AntSampler>(
+    trainer: &Arc<AntTrainer<S>>,
+    spec: &JobSpec,
+    kind: Kind,
+    cfg: &TrainBenchConfig,
+    n: usize,
+    dir: &Path,
+) -> Result<f64, BenchError> {
+    let start = Instant::now();
+    let results: Vec<Result<u64, BenchError>> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..n)
+            .map(|i| {
+                let job = unit(spec, kind, cfg, i, dir.join(format!("unit-{i}.safetensors")));
+                s.spawn(move || {
+                    let mut ctx = BenchContext::default();
+                    trainer.train_skill(&job, &mut ctx).map_err(err)?;
+                    Ok(ctx.env_steps)
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(BenchError("a unit panicked".into())))).collect()
+    });
+    let wall = start.elapsed().as_secs_f64();
+    let mut steps = 0;
+    for r in results {
+        steps += r?;
+    }
+    Ok(steps as f64 / wall)
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -126,9 +270,24 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+fn summarise(env_steps_per_unit: u64, runs: Vec<UnitRun>) -> UnitBench {
+    let m = |f: fn(&UnitRun) -> f64| median(runs.iter().map(f).collect());
+    UnitBench {
+        env_steps_per_unit,
+        rollout_us_per_env_step: m(|r| r.rollout_us_per_env_step),
+        learner_us_per_env_step: m(|r| r.learner_us_per_env_step),
+        two_core_bound_env_steps_per_s: m(|r| r.two_core_bound_env_steps_per_s),
+        one_unit_env_steps_per_s: m(|r| r.one_unit_env_steps_per_s),
+        one_unit_fraction_of_2core_bound: m(|r| r.one_unit_fraction_of_2core_bound),
+        concurrent_env_steps_per_s: m(|r| r.concurrent_env_steps_per_s),
+        concurrent_fraction_of_2core_bound: m(|r| r.concurrent_fraction_of_2core_bound),
+        runs,
+    }
+}
+
 /// `exe` is the `metahrl` binary (actor processes are started from it).
-pub fn run(exe: &Path, actors: usize, runs: usize, updates: usize) -> Result<TrainBench, BenchError> {
-    let (rollouts_per_update, episode_length) = (actors.max(2), 1000);
+pub fn run(exe: &Path, cfg: &TrainBenchConfig) -> Result<TrainBench, BenchError> {
+    let spec = job(cfg)?;
     let scratch = tempdir()?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(err)?;
     let token = "bench-train-token";
@@ -145,49 +304,56 @@ pub fn run(exe: &Path, actors: usize, runs: usize, updates: usize) -> Result<Tra
             .await;
     });
     let _procs =
-        spawn_actors(exe, &format!("http://{addr}"), token, TransportKind::Grpc, actors, 1, &[]).map_err(err)?;
-    let mut pooled = PoolSampler::new(pool, rt.handle().clone());
-    // Warm-up: actors register and load MuJoCo models before the clock starts.
-    train(&mut pooled, 1, rollouts_per_update, episode_length, &scratch.join("warmup"))?;
-    let mut pool_runs = Vec::new();
-    let mut local_runs = Vec::new();
-    for i in 0..runs.max(1) {
-        pool_runs.push(train(
-            &mut pooled,
-            updates,
-            rollouts_per_update,
-            episode_length,
-            &scratch.join(format!("p{i}")),
-        )?);
-        let mut local = LocalSampler::new(actors);
-        local_runs.push(train(
-            &mut local,
-            updates,
-            rollouts_per_update,
-            episode_length,
-            &scratch.join(format!("l{i}")),
-        )?);
+        spawn_actors(exe, &format!("http://{addr}"), token, cfg.transport, cfg.actors.max(1), 1, &[]).map_err(err)?;
+    let trainer = AntTrainer::new(PoolSampler::new(pool, rt.handle().clone()), scratch.join("trainer"));
+    // Warm-up: actors register and load MuJoCo models before any clock starts.
+    let warm = TrainBenchConfig { ppo_updates: 1, ..cfg.clone() };
+    units_at_once(&trainer, &spec, Kind::Ppo, &warm, 1, &scratch)?;
+
+    let mut per_kind = Vec::new();
+    for kind in [Kind::Ppo, Kind::Maml] {
+        let mut runs = Vec::new();
+        let mut steps_per_unit = 0;
+        for _ in 0..cfg.runs.max(1) {
+            let (rollout, learner, steps) = costs(&spec, kind, cfg)?;
+            steps_per_unit = steps;
+            let bound = CORES / (rollout + learner) * 1e6;
+            let one = units_at_once(&trainer, &spec, kind, cfg, 1, &scratch)?;
+            let many = units_at_once(&trainer, &spec, kind, cfg, cfg.units.max(1), &scratch)?;
+            runs.push(UnitRun {
+                rollout_us_per_env_step: rollout,
+                learner_us_per_env_step: learner,
+                two_core_bound_env_steps_per_s: bound,
+                one_unit_env_steps_per_s: one,
+                concurrent_env_steps_per_s: many,
+                one_unit_fraction_of_2core_bound: one / bound,
+                concurrent_fraction_of_2core_bound: many / bound,
+            });
+        }
+        per_kind.push(summarise(steps_per_unit, runs));
     }
     let _ = stop_tx.send(());
     let _ = std::fs::remove_dir_all(&scratch);
-    let m = |runs: &[TrainRun], f: fn(&TrainRun) -> f64| median(runs.iter().map(f).collect());
+    let maml = per_kind.pop().expect("two kinds were run");
+    let ppo = per_kind.pop().expect("two kinds were run");
     Ok(TrainBench {
-        actors,
-        updates,
-        rollouts_per_update,
-        episode_length,
-        env_steps_per_s: m(&pool_runs, |r| r.env_steps_per_s),
-        rollout_share: m(&pool_runs, |r| r.rollout_share),
-        update_share: m(&pool_runs, |r| r.update_share),
-        checkpoint_share: m(&pool_runs, |r| r.checkpoint_share),
-        in_process_env_steps_per_s: m(&local_runs, |r| r.env_steps_per_s),
+        actors: cfg.actors,
+        transport: cfg.transport.name().to_owned(),
+        concurrent_units: cfg.units,
+        ppo_updates_per_unit: cfg.ppo_updates,
+        ppo_episodes_per_update: spec.budget.pretrain_episodes_per_update,
+        maml_iterations_per_unit: cfg.maml_iterations,
+        maml_meta_batch: spec.budget.meta_batch,
+        episode_length: spec.budget.episode_length,
+        ppo_fraction_of_2core_bound: ppo.concurrent_fraction_of_2core_bound,
+        maml_fraction_of_2core_bound: maml.concurrent_fraction_of_2core_bound,
+        ppo,
+        maml,
         sb3_env_steps_per_s: 1000.0,
-        runs: pool_runs,
-        in_process_runs: local_runs,
     })
 }
 
-fn tempdir() -> Result<std::path::PathBuf, BenchError> {
+fn tempdir() -> Result<PathBuf, BenchError> {
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
     let dir = std::env::temp_dir().join(format!("metahrl-bench-train-{}-{nanos}", std::process::id()));
     std::fs::create_dir_all(&dir).map_err(err)?;
