@@ -170,9 +170,9 @@ drill_flood() {
     trap 'if [ -n "$COORD_PID" ]; then kill "$COORD_PID" 2>/dev/null || true; fi
           if [ -n "${flood:-}" ]; then kill "$flood" 2>/dev/null || true; fi' EXIT
     ulimit -n 256
-    # Under a 256-descriptor limit the operator keeps the connection bound well below it
-    # (the default, 256, is for the usual 1024), so the job keeps descriptors for its files.
-    start_coordinator "$WORK/flood" 50393 '"max_connections": 128'
+    # No max_connections: the default follows the descriptor limit (half of it, 128 here),
+    # so the job keeps descriptors for its files without the operator's help.
+    start_coordinator "$WORK/flood" 50393
     id="$(submit 3)"
     python3 - "$ADDR" <<'EOF' &
 import socket, sys, time

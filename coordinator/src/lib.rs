@@ -81,6 +81,11 @@ pub struct CoordinatorConfig {
     /// results do not depend on it.
     #[serde(default = "default_concurrent_units")]
     pub concurrent_units: usize,
+    /// Seconds a job's runner may keep failing on transient errors (a full disk, a database
+    /// that cannot commit) before the job fails with that error, so that the queue behind it
+    /// moves and the failure is reported instead of a job that stays `running` forever.
+    #[serde(default = "default_retry_limit_s")]
+    pub retry_limit_s: u64,
     /// Time a new connection has to start speaking HTTP/2 before it is closed (ms).
     #[serde(default = "default_handshake_timeout_ms")]
     pub handshake_timeout_ms: u64,
@@ -92,8 +97,16 @@ pub struct CoordinatorConfig {
 }
 
 fn default_max_connections() -> usize {
-    DEFAULT_MAX_CONNECTIONS
+    listen::connections_within_descriptors(DEFAULT_MAX_CONNECTIONS)
 }
+
+fn default_retry_limit_s() -> u64 {
+    DEFAULT_RETRY_LIMIT_S
+}
+
+/// Default [`CoordinatorConfig::retry_limit_s`]: half an hour, long enough for an operator to
+/// free space, short enough that a queue does not wait a night for nothing.
+pub const DEFAULT_RETRY_LIMIT_S: u64 = 1800;
 
 fn default_concurrent_units() -> usize {
     pipeline::DEFAULT_CONCURRENT_UNITS
@@ -103,7 +116,9 @@ fn default_handshake_timeout_ms() -> u64 {
     DEFAULT_HANDSHAKE_TIMEOUT_MS
 }
 
-/// Default [`CoordinatorConfig::max_connections`]: a quarter of the usual 1024 descriptors.
+/// Default [`CoordinatorConfig::max_connections`]: a quarter of the usual 1024 descriptors, or
+/// half the process's own limit when that is lower
+/// ([`metahrl_serve::listen::connections_within_descriptors`]).
 pub const DEFAULT_MAX_CONNECTIONS: usize = 256;
 /// Default [`CoordinatorConfig::handshake_timeout_ms`].
 pub const DEFAULT_HANDSHAKE_TIMEOUT_MS: u64 = 10_000;
@@ -135,8 +150,9 @@ impl Default for CoordinatorConfig {
             token: None,
             no_auth: false,
             max_queued_jobs: DEFAULT_MAX_QUEUED_JOBS,
-            max_connections: DEFAULT_MAX_CONNECTIONS,
+            max_connections: default_max_connections(),
             concurrent_units: pipeline::DEFAULT_CONCURRENT_UNITS,
+            retry_limit_s: DEFAULT_RETRY_LIMIT_S,
             handshake_timeout_ms: DEFAULT_HANDSHAKE_TIMEOUT_MS,
             trains_here: false,
         }
@@ -200,6 +216,8 @@ pub struct Coordinator {
     /// concurrent ones cannot both pass the check.
     max_queued: std::sync::atomic::AtomicUsize,
     submit_lock: Mutex<()>,
+    /// [`CoordinatorConfig::retry_limit_s`].
+    retry_limit_s: std::sync::atomic::AtomicU64,
     /// Jobs the scheduler is running now (0 or 1; a job may run several units), for `metahrl_jobs{state="running"}`.
     running: Arc<std::sync::atomic::AtomicU64>,
 }
@@ -273,6 +291,7 @@ impl Coordinator {
             wake: Notify::new(),
             max_queued: std::sync::atomic::AtomicUsize::new(DEFAULT_MAX_QUEUED_JOBS),
             submit_lock: Mutex::new(()),
+            retry_limit_s: std::sync::atomic::AtomicU64::new(DEFAULT_RETRY_LIMIT_S),
             running,
         }))
     }
@@ -290,6 +309,11 @@ impl Coordinator {
     /// Sets the most unfinished jobs [`Coordinator::submit`] accepts.
     pub fn set_queue_limit(&self, limit: usize) {
         self.max_queued.store(limit, Ordering::SeqCst);
+    }
+
+    /// Sets how long a job's runner may keep failing (a full disk) before the job fails.
+    pub fn set_retry_limit(&self, seconds: u64) {
+        self.retry_limit_s.store(seconds, Ordering::SeqCst);
     }
 
     /// Sets the most units of a job that run at once (at least one).
@@ -379,6 +403,8 @@ impl Coordinator {
     }
 
     async fn schedule(self: Arc<Self>, only: Option<&str>) {
+        // The job whose runner keeps failing (a disk that stays full), and since when.
+        let mut failing: Option<(String, std::time::Instant)> = None;
         loop {
             if self.shutdown.load(Ordering::SeqCst) {
                 return;
@@ -386,16 +412,36 @@ impl Coordinator {
             let notified = self.wake.notified();
             match self.next_job(only) {
                 Ok(Some(id)) => {
-                    let me = self.clone();
+                    let (me, job_id) = (self.clone(), id.clone());
                     let stop = StopFlags { cancel: self.cancel_flag(&id), shutdown: self.shutdown.clone() };
                     self.running.store(1, Ordering::SeqCst);
-                    let result = tokio::task::spawn_blocking(move || me.pipeline.run_job(&id, &stop)).await;
+                    let result = tokio::task::spawn_blocking(move || me.pipeline.run_job(&job_id, &stop)).await;
                     self.running.store(0, Ordering::SeqCst);
                     match result {
-                        Ok(Ok(status)) => info!(status = status.name(), "runner returned"),
+                        Ok(Ok(status)) => {
+                            failing = None;
+                            info!(status = status.name(), "runner returned");
+                        }
                         Ok(Err(e)) => {
-                            error!(error = %e, "runner failed; retrying in 1 s");
-                            tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+                            let since = match &failing {
+                                Some((j, t)) if *j == id => *t,
+                                _ => std::time::Instant::now(),
+                            };
+                            let limit = std::time::Duration::from_secs(self.retry_limit_s.load(Ordering::SeqCst));
+                            if since.elapsed() >= limit && !self.shutdown.load(Ordering::SeqCst) {
+                                // Retrying forever would hold every queued job behind this one
+                                // and tell nobody: the job fails, saying why, and the queue moves.
+                                error!(job_id = %id, error = %e, limit_s = limit.as_secs(), "the runner kept failing; the job fails");
+                                let msg = format!("gave up after {} s of failures: {e}", since.elapsed().as_secs());
+                                if let Err(e) = self.pipeline.fail(&id, msg) {
+                                    error!(job_id = %id, error = %e, "cannot record the failure either");
+                                }
+                                failing = None;
+                            } else {
+                                failing = Some((id, since));
+                                error!(error = %e, "runner failed; retrying in 1 s");
+                                tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+                            }
                         }
                         Err(e) => {
                             error!(error = %e, "runner panicked; retrying in 1 s");
@@ -456,6 +502,7 @@ pub async fn run(
     let coordinator = Coordinator::open_with(config.data_dir.clone(), trainer, telemetry)?;
     coordinator.set_queue_limit(config.max_queued_jobs);
     coordinator.set_concurrent_units(config.concurrent_units);
+    coordinator.set_retry_limit(config.retry_limit_s);
     let addr = listener.local_addr()?;
     info!(%addr, data_dir = %config.data_dir.display(), auth = auth.describe(), "coordinator listening");
 

@@ -592,7 +592,16 @@ impl Pipeline {
         }
     }
 
+    /// Fails a job for good with `error` (its runner kept failing).
+    pub fn fail(&self, job_id: &str, error: String) -> Result<JobRecord, PipelineError> {
+        let _ = std::fs::remove_dir_all(JobDirs::new(&self.data_dir, job_id).root.join("checkpoints"));
+        self.finish(job_id, JobStatus::Failed, Some(error))
+    }
+
     fn finish(&self, job_id: &str, status: JobStatus, error: Option<String>) -> Result<JobRecord, PipelineError> {
+        if status == JobStatus::Succeeded {
+            return self.succeed(job_id);
+        }
         let record = self.store.update(job_id, None, |r| {
             r.status = status;
             r.error = error;
@@ -603,19 +612,44 @@ impl Pipeline {
         Ok(record)
     }
 
-    /// Writes metrics.csv, report.md and the plots; a failure here is logged, never fatal.
-    pub fn write_reports(&self, record: &JobRecord) {
-        let dirs = JobDirs::new(&self.data_dir, &record.id);
-        let metrics = match self.store.metrics(&record.id) {
-            Ok(m) => m,
-            Err(e) => {
-                warn!(job_id = %record.id, error = %e, "cannot read metrics for the report");
-                return;
+    /// Ends a job `succeeded` only once its report is on disk: a job whose report.md,
+    /// results.json or plots are missing has not delivered what it promises. A full disk keeps
+    /// the job running, to be finished when space is back; any other failure fails it, naming
+    /// the file.
+    fn succeed(&self, job_id: &str) -> Result<JobRecord, PipelineError> {
+        let mut done = self.store.get(job_id)?.ok_or_else(|| PipelineError::NoJob(job_id.to_owned()))?;
+        done.status = JobStatus::Succeeded;
+        done.error = None;
+        if let Err(e) = self.try_write_reports(&done) {
+            if is_transient_text(&e) {
+                warn!(job_id, error = %e, "the report cannot be written yet; the job stays running");
+                return Err(PipelineError::Transient { job_id: job_id.to_owned(), error: format!("report: {e}") });
             }
-        };
-        if let Err(e) = report::write_all(&dirs.root, record, &metrics) {
+            warn!(job_id, error = %e, "the report cannot be written; the job fails");
+            return self.finish(job_id, JobStatus::Failed, Some(format!("writing the report: {e}")));
+        }
+        let record = self.store.update(job_id, None, |r| {
+            r.status = JobStatus::Succeeded;
+            r.error = None;
+            r.updated_unix_ms = now_ms();
+        })?;
+        self.hub.publish(&record);
+        Ok(record)
+    }
+
+    /// Writes metrics.csv, report.md and the plots; a failure here is logged. A job ends
+    /// `succeeded` only through [`Pipeline::try_write_reports`].
+    pub fn write_reports(&self, record: &JobRecord) {
+        if let Err(e) = self.try_write_reports(record) {
             warn!(job_id = %record.id, error = %e, "cannot write the report");
         }
+    }
+
+    /// [`Pipeline::write_reports`], saying what failed.
+    fn try_write_reports(&self, record: &JobRecord) -> Result<(), String> {
+        let dirs = JobDirs::new(&self.data_dir, &record.id);
+        let metrics = self.store.metrics(&record.id).map_err(|e| format!("reading the metrics: {e}"))?;
+        report::write_all(&dirs.root, record, &metrics).map(|_| ()).map_err(|e| e.to_string())
     }
 
     /// Runs (or resumes) a job until it ends or is stopped; returns its status afterwards.

@@ -15,8 +15,11 @@ const CURVE_BINS: usize = 100;
 /// The metric the training curves plot.
 pub const RETURN_METRIC: &str = "charts/episodic_return";
 
+/// Writes `path` whole or not at all; an error names the file (and keeps its kind, so that a
+/// full disk still reads as one).
 fn write_atomic(path: &Path, text: &str) -> std::io::Result<()> {
     metahrl_core::fs::write_atomic(path, text.as_bytes())
+        .map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", path.display())))
 }
 
 /// Writes every file; returns the plot file names written.

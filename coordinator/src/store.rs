@@ -180,12 +180,12 @@ pub struct MetricRow {
 /// it rebuilds the allocator and, when the newest commit slot is torn or fails its checksum,
 /// rolls back to the previous commit. That silently drops the last committed change, so the
 /// operator must hear of it, with the file's name.
-fn open_database(path: &Path) -> Result<Database, StoreError> {
+fn open_database(path: &Path, #[cfg(test)] backend: Option<&tests::Flaky>) -> Result<Database, StoreError> {
     let repaired = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let seen = repaired.clone();
     let file = path.display().to_string();
-    let database = Database::builder()
-        .set_repair_callback(move |session| {
+    let mut builder = Database::builder();
+    builder.set_repair_callback(move |session| {
             // Called repeatedly while the repair runs; announce it once.
             if !seen.swap(true, std::sync::atomic::Ordering::Relaxed) {
                 tracing::warn!(
@@ -194,9 +194,15 @@ fn open_database(path: &Path) -> Result<Database, StoreError> {
                     "database was not closed cleanly; repairing it (a torn or corrupt newest commit is rolled back to the previous one)"
                 );
             }
-        })
-        .create(path)
-        .map_err(db)?;
+        });
+    #[cfg(test)]
+    let database = match backend {
+        Some(b) => builder.create_with_backend(b.clone()),
+        None => builder.create(path),
+    };
+    #[cfg(not(test))]
+    let database = builder.create(path);
+    let database = database.map_err(db)?;
     if repaired.load(std::sync::atomic::Ordering::Relaxed) {
         tracing::warn!(
             file = %path.display(),
@@ -218,6 +224,9 @@ pub struct Store {
     path: PathBuf,
     /// `None` between a failed write and the next successful reopen.
     db: RwLock<Option<Database>>,
+    /// A storage that fails on demand, in place of the file (the reopen test).
+    #[cfg(test)]
+    backend: Option<tests::Flaky>,
 }
 
 /// The open database, for one call.
@@ -247,7 +256,19 @@ impl std::fmt::Debug for Store {
 impl Store {
     /// Opens (or creates) the database; redb repairs an interrupted commit here.
     pub fn open(path: &Path) -> Result<Store, StoreError> {
-        let database = open_database(path)?;
+        Self::open_in(
+            path,
+            #[cfg(test)]
+            None,
+        )
+    }
+
+    fn open_in(path: &Path, #[cfg(test)] backend: Option<tests::Flaky>) -> Result<Store, StoreError> {
+        let database = open_database(
+            path,
+            #[cfg(test)]
+            backend.as_ref(),
+        )?;
         let txn = database.begin_write().map_err(db)?;
         txn.open_table(JOBS).map_err(db)?;
         txn.open_table(METRICS).map_err(db)?;
@@ -265,7 +286,12 @@ impl Store {
             }
         }
         txn.commit().map_err(db)?;
-        Ok(Store { path: path.to_owned(), db: RwLock::new(Some(database)) })
+        Ok(Store {
+            path: path.to_owned(),
+            db: RwLock::new(Some(database)),
+            #[cfg(test)]
+            backend,
+        })
     }
 
     /// The open database, reopened first if an I/O failure closed it.
@@ -278,7 +304,11 @@ impl Store {
         }
         let mut slot = self.db.write().unwrap_or_else(|p| p.into_inner());
         if slot.is_none() {
-            *slot = Some(open_database(&self.path)?);
+            *slot = Some(open_database(
+                &self.path,
+                #[cfg(test)]
+                self.backend.as_ref(),
+            )?);
             tracing::info!(file = %self.path.display(), "database reopened after an I/O failure");
         }
         drop(slot);
@@ -436,5 +466,92 @@ impl Store {
             out.push(serde_json::from_slice(v.value())?);
         }
         Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::{Arc, Mutex};
+
+    use redb::{BackendError, StorageBackend};
+
+    use super::*;
+
+    /// Storage in memory that answers ENOSPC to every write while `full` is set, as a full
+    /// disk does; reads always work. Clones share the bytes, as reopening a file does.
+    #[derive(Debug, Clone, Default)]
+    pub(super) struct Flaky {
+        bytes: Arc<Mutex<Vec<u8>>>,
+        full: Arc<AtomicBool>,
+    }
+
+    impl Flaky {
+        fn check(&self) -> Result<(), BackendError> {
+            if self.full.load(Ordering::SeqCst) {
+                return Err(BackendError::Io(std::io::Error::from_raw_os_error(28)));
+            }
+            Ok(())
+        }
+        fn bytes(&self) -> std::sync::MutexGuard<'_, Vec<u8>> {
+            self.bytes.lock().unwrap_or_else(|p| p.into_inner())
+        }
+    }
+
+    impl StorageBackend for Flaky {
+        fn len(&self) -> Result<u64, BackendError> {
+            Ok(self.bytes().len() as u64)
+        }
+        fn read(&self, offset: u64, out: &mut [u8]) -> Result<(), BackendError> {
+            let b = self.bytes();
+            let at = offset as usize;
+            let src =
+                b.get(at..at + out.len()).ok_or_else(|| BackendError::Io(std::io::ErrorKind::UnexpectedEof.into()))?;
+            out.copy_from_slice(src);
+            Ok(())
+        }
+        fn set_len(&self, len: u64) -> Result<(), BackendError> {
+            if len > self.bytes().len() as u64 {
+                self.check()?;
+            }
+            self.bytes().resize(len as usize, 0);
+            Ok(())
+        }
+        fn sync_data(&self) -> Result<(), BackendError> {
+            self.check()
+        }
+        fn write(&self, offset: u64, data: &[u8]) -> Result<(), BackendError> {
+            self.check()?;
+            let mut b = self.bytes();
+            let end = offset as usize + data.len();
+            if b.len() < end {
+                b.resize(end, 0);
+            }
+            b[offset as usize..end].copy_from_slice(data);
+            Ok(())
+        }
+    }
+
+    /// Issue 17 fault 4: after one failed commit redb refuses every later write ("Previous I/O
+    /// error occurred") until the database is reopened, also once space is back. The store
+    /// reopens it by itself; the failed change is not there, the earlier ones are.
+    #[test]
+    fn a_failed_commit_closes_the_database_and_the_next_call_reopens_it() {
+        let disk = Flaky::default();
+        let store = Store::open_in(Path::new("flaky.redb"), Some(disk.clone())).unwrap();
+        let spec = metahrl_job::builtin_preset("quick").unwrap();
+        let job = store.create_job(spec.clone(), 1, 66).unwrap();
+
+        disk.full.store(true, Ordering::SeqCst);
+        let failed = store.update(&job.id, None, |r| r.updated_unix_ms = 2);
+        assert!(failed.as_ref().is_err_and(StoreError::is_io), "{failed:?}");
+        assert!(store.create_job(spec.clone(), 3, 66).is_err(), "the disk is still full");
+
+        disk.full.store(false, Ordering::SeqCst);
+        let updated = store.update(&job.id, None, |r| r.updated_unix_ms = 4).unwrap();
+        assert_eq!(updated.updated_unix_ms, 4);
+        let second = store.create_job(spec, 5, 66).unwrap();
+        assert_eq!(second.id, "job-000002", "the failed submission took no id");
+        assert_eq!(store.list().unwrap().len(), 2);
     }
 }

@@ -26,6 +26,15 @@ const PREFACE_LEN: usize = 24;
 /// Pause after a failed accept (e.g. EMFILE), so that it is not retried in a busy loop.
 const ACCEPT_BACKOFF: Duration = Duration::from_millis(100);
 
+/// A connection bound that leaves descriptors to the work: `wanted`, or half the process's
+/// open-file limit (`ulimit -n`) if that is lower, and never under 8. Under a limit of 256,
+/// 256 connections would take every descriptor the running job needs.
+pub fn connections_within_descriptors(wanted: usize) -> usize {
+    let soft = rustix::process::getrlimit(rustix::process::Resource::Nofile).current;
+    let half = soft.map_or(usize::MAX, |n| usize::try_from(n / 2).unwrap_or(usize::MAX));
+    wanted.min(half).max(8)
+}
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Limits {
     /// Most connections open at once.
@@ -196,5 +205,21 @@ where
             }
             Ok(res)
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_connection_bound_leaves_half_the_descriptors() {
+        let soft = rustix::process::getrlimit(rustix::process::Resource::Nofile).current;
+        let got = connections_within_descriptors(256);
+        assert!((8..=256).contains(&got), "{got}");
+        if let Some(n) = soft {
+            assert!(got as u64 <= (n / 2).max(8), "{got} connections under a limit of {n}");
+        }
+        assert_eq!(connections_within_descriptors(1), 8, "never below 8");
     }
 }
