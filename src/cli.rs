@@ -380,17 +380,58 @@ fn load_policy(path: &std::path::Path) -> Result<metahrl_core::task::PolicyBundl
     metahrl_trainer::policy_file::load(path).with_context(|| format!("loading {}", path.display()))
 }
 
-pub fn init_tracing(json: bool) {
+pub fn init_tracing(json: bool, bars: &indicatif::MultiProgress) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
     // Colour only for a person at a terminal: redirected logs (`run.log`, `docker logs`, CI)
     // stay plain text. NO_COLOR (no-color.org) turns it off at a terminal too.
     use std::io::IsTerminal as _;
     let ansi = std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none_or(|v| v.is_empty());
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi);
+    let writer = AroundBars(bars.clone());
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(writer).with_ansi(ansi);
     if json {
         builder.json().init();
     } else {
         builder.init();
+    }
+}
+
+/// Log lines to stderr around `metahrl run`'s progress bars: each event is written whole with
+/// the bars hidden, and they are drawn again below it, so a line never lands inside a bar.
+/// Without bars (every other command, or stderr not a terminal) it is plain stderr.
+struct AroundBars(indicatif::MultiProgress);
+
+/// One event's bytes, written when tracing drops the writer at the event's end.
+struct EventWriter {
+    bars: indicatif::MultiProgress,
+    line: Vec<u8>,
+}
+
+impl<'a> tracing_subscriber::fmt::MakeWriter<'a> for AroundBars {
+    type Writer = EventWriter;
+
+    fn make_writer(&'a self) -> EventWriter {
+        EventWriter { bars: self.0.clone(), line: Vec::new() }
+    }
+}
+
+impl std::io::Write for EventWriter {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.line.extend_from_slice(buf);
+        Ok(buf.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl Drop for EventWriter {
+    fn drop(&mut self) {
+        let line = std::mem::take(&mut self.line);
+        // A log line that cannot be written has nowhere else to go.
+        self.bars.suspend(|| {
+            let _ = std::io::Write::write_all(&mut std::io::stderr().lock(), &line);
+        });
     }
 }
 
@@ -443,15 +484,22 @@ fn apply_sets(spec: metahrl_coordinator::JobSpec, sets: &[String]) -> Result<met
         .map_err(|e| anyhow::anyhow!("--set {}: {e}", sets.join(" ")))
 }
 
-pub fn run(args: RunArgs) -> Result<()> {
+pub fn run(args: RunArgs, bars: indicatif::MultiProgress) -> Result<()> {
     let mut spec = apply_sets(load_job(&args.job)?, &args.set)?;
     if let Some(seed) = args.seed {
         spec.seed = seed;
     }
     let threads = args.threads.unwrap_or_else(cores).max(1);
     let trainer = AntTrainer::new(LocalSampler::new(threads), args.data_dir.join("scratch"));
-    let run =
-        embedded::run_in_terminal(spec, args.data_dir, trainer, threads, args.concurrent_units, shutdown_signal());
+    let run = embedded::run_in_terminal(
+        spec,
+        args.data_dir,
+        trainer,
+        threads,
+        args.concurrent_units,
+        bars,
+        shutdown_signal(),
+    );
     let record = runtime()?.block_on(run)?;
     match record.status {
         JobStatus::Succeeded => Ok(()),

@@ -51,9 +51,11 @@ enum Command {
 
 fn main() -> Result<()> {
     let args = Args::parse();
-    cli::init_tracing(args.log_json);
+    // `metahrl run`'s progress bars, which log lines are written around.
+    let bars = indicatif::MultiProgress::new();
+    cli::init_tracing(args.log_json, &bars);
     match args.command {
-        Command::Run(a) => cli::run(a),
+        Command::Run(a) => cli::run(a, bars),
         Command::Coordinator(a) => cli::coordinator(a),
         Command::Learner(a) => cli::learner(a),
         Command::Actor(a) => cli::actor(a),

@@ -76,14 +76,16 @@ pub async fn run(
     outcome.map(|r| (r, dir))
 }
 
-/// `metahrl run` at a terminal: [`run`] with a header and a progress line on stderr, and the
-/// outcome, results digest and report on stdout. Returns the final record.
+/// `metahrl run` at a terminal: [`run`] with a header and progress on stderr (bars in `bars`
+/// at a terminal, which the caller's log writer should print around; see [`ProgressLine`]),
+/// and the outcome, results digest and report on stdout. Returns the final record.
 pub async fn run_in_terminal(
     spec: JobSpec,
     data_dir: PathBuf,
     trainer: Arc<dyn Trainer>,
     threads: usize,
     concurrent_units: usize,
+    bars: indicatif::MultiProgress,
     shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<JobRecord, EmbeddedError> {
     let planned = spec.planned_env_steps().total;
@@ -94,7 +96,7 @@ pub async fn run_in_terminal(
         human(planned as f64),
         data_dir.display()
     );
-    let mut line = ProgressLine::new(planned);
+    let mut line = ProgressLine::new(planned, bars);
     let result = run(spec, data_dir, trainer, concurrent_units, shutdown, |r| line.update(r)).await;
     eprintln!();
     let (record, dir) = result?;
@@ -108,13 +110,19 @@ pub async fn run_in_terminal(
     Ok(record)
 }
 
-/// The terminal progress line of `metahrl run`: stage, unit, iterations, env steps/s, ETA.
+/// The progress of `metahrl run`. At a terminal, indicatif bars in `bars`: one for the job
+/// (env steps of the plan, units done, rate, ETA) and one per running unit (its iterations),
+/// which log lines written through the same `MultiProgress` (`MultiProgress::suspend`) print
+/// above instead of through. Redirected, one plain line every 15 s.
 pub struct ProgressLine {
     planned: u64,
     started: std::time::Instant,
     first_steps: Option<u64>,
     last_draw: Option<std::time::Instant>,
     tty: bool,
+    bars: indicatif::MultiProgress,
+    job: Option<indicatif::ProgressBar>,
+    units: std::collections::BTreeMap<u32, indicatif::ProgressBar>,
 }
 
 fn human(n: f64) -> String {
@@ -130,16 +138,33 @@ fn clock(s: f64) -> String {
     format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
 }
 
+fn style(template: &str) -> indicatif::ProgressStyle {
+    indicatif::ProgressStyle::with_template(template)
+        .expect("the templates are constants of this file, checked by its tests")
+        .progress_chars("=> ")
+}
+
+const JOB_TEMPLATE: &str = "[{prefix}] [{bar:30}] {msg}";
+const UNIT_TEMPLATE: &str = "  {prefix:40} [{bar:20}] {pos}/{len}";
+
 impl ProgressLine {
-    /// A line for a job of `planned` env steps, started now.
-    pub fn new(planned: u64) -> Self {
+    /// A display for a job of `planned` env steps, started now, drawn in `bars` at a terminal.
+    pub fn new(planned: u64, bars: indicatif::MultiProgress) -> Self {
         use std::io::IsTerminal as _;
         let tty = std::io::stderr().is_terminal();
-        ProgressLine { planned, started: std::time::Instant::now(), first_steps: None, last_draw: None, tty }
+        ProgressLine {
+            planned,
+            started: std::time::Instant::now(),
+            first_steps: None,
+            last_draw: None,
+            tty,
+            bars,
+            job: None,
+            units: Default::default(),
+        }
     }
 
     pub fn update(&mut self, r: &JobRecord) {
-        use std::io::Write as _;
         let now = std::time::Instant::now();
         // A terminal gets 5 redraws a second; a log file one line every 15 s.
         let every = if self.tty { 0.2 } else { 15.0 };
@@ -152,6 +177,22 @@ impl ProgressLine {
         let elapsed = now.duration_since(self.started).as_secs_f64();
         let rate = if elapsed > 1.0 { p.env_steps.saturating_sub(first) as f64 / elapsed } else { 0.0 };
         let eta = if rate > 0.0 { clock(self.planned.saturating_sub(p.env_steps) as f64 / rate) } else { "-".into() };
+        let stage = if p.running.is_empty() { p.stage.clone() } else { stages(&p.running) };
+        let stage = if stage.is_empty() || r.status.is_terminal() { r.status.name().to_owned() } else { stage };
+        let summary = format!(
+            "{}/{} units done | {}/{} env steps | {} steps/s | elapsed {} | ETA {}",
+            p.units_done,
+            p.units_total,
+            human(p.env_steps as f64),
+            human(self.planned as f64),
+            human(rate),
+            clock(elapsed),
+            eta,
+        );
+        if self.tty {
+            self.draw(r, stage, summary);
+            return;
+        }
         // Every running unit with its iteration; a record from before concurrent units has
         // only the last reporting one.
         let running = if p.running.is_empty() {
@@ -161,26 +202,46 @@ impl ProgressLine {
                 p.running.iter().map(|u| format!("{} {}/{}", u.unit, u.iteration, u.iterations_total)).collect();
             units.join(", ")
         };
-        let stage = if p.running.is_empty() { p.stage.clone() } else { stages(&p.running) };
-        let line = format!(
-            "[{}] {}/{} units done | running {} | {}/{} env steps | {} steps/s | elapsed {} | ETA {}",
-            if stage.is_empty() { r.status.name() } else { &stage },
-            p.units_done,
-            p.units_total,
-            running,
-            human(p.env_steps as f64),
-            human(self.planned as f64),
-            human(rate),
-            clock(elapsed),
-            eta,
-        );
-        let mut err = std::io::stderr().lock();
-        if self.tty {
-            let _ = write!(err, "\r\x1b[2K{line}");
-        } else {
-            let _ = writeln!(err, "{line}");
+        let line = format!("[{stage}] {summary} | running {running}");
+        // Through the bars, so that nothing interleaves with a log line being written.
+        self.bars.suspend(|| eprintln!("{line}"));
+    }
+
+    /// The bars: the job's, then one per running unit in plan order.
+    fn draw(&mut self, r: &JobRecord, stage: String, summary: String) {
+        let p = &r.progress;
+        let job = self.job.get_or_insert_with(|| {
+            let bar = self.bars.add(indicatif::ProgressBar::new(self.planned.max(1)));
+            bar.set_style(style(JOB_TEMPLATE));
+            bar
+        });
+        job.set_prefix(stage);
+        job.set_position(p.env_steps.min(self.planned));
+        job.set_message(summary);
+        let running: std::collections::BTreeMap<u32, &crate::store::RunningUnit> =
+            p.running.iter().map(|u| (u.unit_index, u)).collect();
+        self.units.retain(|index, bar| {
+            let keep = running.contains_key(index);
+            if !keep {
+                bar.finish_and_clear();
+            }
+            keep
+        });
+        for (index, u) in running {
+            let bar = self.units.entry(index).or_insert_with(|| {
+                let bar = self.bars.add(indicatif::ProgressBar::new(u.iterations_total.max(1)));
+                bar.set_style(style(UNIT_TEMPLATE));
+                bar.set_prefix(u.unit.clone());
+                bar
+            });
+            bar.set_position(u.iteration.min(u.iterations_total));
         }
-        let _ = err.flush();
+        if r.status.is_terminal() {
+            for bar in std::mem::take(&mut self.units).into_values() {
+                bar.finish_and_clear();
+            }
+            job.finish();
+        }
     }
 }
 
@@ -208,4 +269,14 @@ pub fn rewrite_reports(data_dir: &std::path::Path) -> Result<Vec<PathBuf>, Embed
         dirs.push(dir);
     }
     Ok(dirs)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_progress_templates_parse() {
+        for t in [super::JOB_TEMPLATE, super::UNIT_TEMPLATE] {
+            assert!(indicatif::ProgressStyle::with_template(t).is_ok(), "{t}");
+        }
+    }
 }
