@@ -435,6 +435,28 @@ impl Drop for EventWriter {
     }
 }
 
+/// The report's skill videos: `render --video`'s episode, on the nominal ant, small enough to
+/// keep (240 x 180, a frame every 10 steps).
+fn skill_film() -> metahrl_coordinator::SkillFilm {
+    use metahrl_actor::render;
+    std::sync::Arc::new(|clip: &metahrl_coordinator::SkillClip| {
+        let policy = metahrl_trainer::policy_file::load(&clip.policy).map_err(|e| e.to_string())?;
+        let video = render::SkillVideo {
+            config: metahrl_core::EnvConfig::default(),
+            skill: clip.skill,
+            reward: clip.reward,
+            policy: std::sync::Arc::new(policy),
+            seed: clip.seed,
+            max_steps: clip.max_steps,
+            every: 10,
+            width: 240,
+            height: 180,
+            out: clip.out.clone(),
+        };
+        render::render_skill_video(&video).map(|_| ()).map_err(|e| e.to_string())
+    })
+}
+
 fn cores() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
 }
@@ -491,15 +513,8 @@ pub fn run(args: RunArgs, bars: indicatif::MultiProgress) -> Result<()> {
     }
     let threads = args.threads.unwrap_or_else(cores).max(1);
     let trainer = AntTrainer::new(LocalSampler::new(threads), args.data_dir.join("scratch"));
-    let run = embedded::run_in_terminal(
-        spec,
-        args.data_dir,
-        trainer,
-        threads,
-        args.concurrent_units,
-        bars,
-        shutdown_signal(),
-    );
+    let options = embedded::RunOptions { concurrent_units: args.concurrent_units, film: Some(skill_film()) };
+    let run = embedded::run_in_terminal(spec, args.data_dir, trainer, threads, options, bars, shutdown_signal());
     let record = runtime()?.block_on(run)?;
     match record.status {
         JobStatus::Succeeded => Ok(()),
@@ -619,7 +634,7 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
                 AntTrainer::new(LocalSampler::new(threads), config.data_dir.join("scratch"))
             }
         };
-        Ok(metahrl_coordinator::run(config, listener, metrics, trainer, shutdown_signal()).await?)
+        Ok(metahrl_coordinator::run(config, listener, metrics, trainer, Some(skill_film()), shutdown_signal()).await?)
     })
 }
 

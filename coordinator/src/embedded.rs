@@ -27,19 +27,36 @@ pub enum EmbeddedError {
     Interrupted,
 }
 
-/// Runs `spec` to its end (or resumes it), up to `concurrent_units` units at once, calling
-/// `on_progress` with every recorded step. Returns the final record, and the artifacts
-/// directory.
+/// How [`run`] runs a job beside its spec; the results do not depend on it.
+#[derive(Clone)]
+pub struct RunOptions {
+    /// Units at once (see `CoordinatorConfig::concurrent_units`).
+    pub concurrent_units: usize,
+    /// Films each trained skill for the report.
+    pub film: Option<crate::SkillFilm>,
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        RunOptions { concurrent_units: crate::DEFAULT_CONCURRENT_UNITS, film: None }
+    }
+}
+
+/// Runs `spec` to its end (or resumes it), calling `on_progress` with every recorded step.
+/// Returns the final record, and the artifacts directory.
 pub async fn run(
     spec: JobSpec,
     data_dir: PathBuf,
     trainer: Arc<dyn Trainer>,
-    concurrent_units: usize,
+    options: RunOptions,
     shutdown: impl std::future::Future<Output = ()>,
     mut on_progress: impl FnMut(&JobRecord),
 ) -> Result<(JobRecord, PathBuf), EmbeddedError> {
     let coordinator = Coordinator::open(data_dir, trainer)?;
-    coordinator.set_concurrent_units(concurrent_units);
+    coordinator.set_concurrent_units(options.concurrent_units);
+    if let Some(film) = options.film {
+        coordinator.set_skill_film(film);
+    }
     let unfinished = coordinator.store.list()?.into_iter().find(|j| !j.status.is_terminal() && j.spec == spec);
     let record = match unfinished {
         Some(r) => {
@@ -84,20 +101,21 @@ pub async fn run_in_terminal(
     data_dir: PathBuf,
     trainer: Arc<dyn Trainer>,
     threads: usize,
-    concurrent_units: usize,
+    options: RunOptions,
     bars: indicatif::MultiProgress,
     shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<JobRecord, EmbeddedError> {
     let planned = spec.planned_env_steps().total;
     eprintln!(
-        "metahrl run: job {:?}, {} units ({concurrent_units} at once), {} planned env steps, {threads} rollout threads, artifacts in {}",
+        "metahrl run: job {:?}, {} units ({} at once), {} planned env steps, {threads} rollout threads, artifacts in {}",
         spec.name,
         crate::pipeline::plan(&spec).len(),
+        options.concurrent_units,
         human(planned as f64),
         data_dir.display()
     );
     let mut line = ProgressLine::new(planned, bars);
-    let result = run(spec, data_dir, trainer, concurrent_units, shutdown, |r| line.update(r)).await;
+    let result = run(spec, data_dir, trainer, options, shutdown, |r| line.update(r)).await;
     eprintln!();
     let (record, dir) = result?;
     let wall = line.started.elapsed().as_secs_f64();

@@ -39,7 +39,7 @@ use std::sync::{Arc, Mutex};
 use metahrl_job::FieldError;
 pub use metahrl_job::{Budget, Init, JobSpec, PRESETS, Stage, Trainer, Variant, builtin_preset};
 use metahrl_serve::{Api, Telemetry, auth, listen, serve_metrics};
-pub use pipeline::DEFAULT_CONCURRENT_UNITS;
+pub use pipeline::{DEFAULT_CONCURRENT_UNITS, SkillClip, SkillFilm};
 use serde::{Deserialize, Serialize};
 use tokio::net::TcpListener;
 use tokio::sync::Notify;
@@ -279,6 +279,7 @@ impl Coordinator {
             hub: hub.clone(),
             telemetry: telemetry.clone(),
             concurrent_units: Arc::new(std::sync::atomic::AtomicUsize::new(pipeline::DEFAULT_CONCURRENT_UNITS)),
+            film: Arc::new(std::sync::OnceLock::new()),
         };
         Ok(Arc::new(Coordinator {
             store,
@@ -309,6 +310,11 @@ impl Coordinator {
     /// Sets the most unfinished jobs [`Coordinator::submit`] accepts.
     pub fn set_queue_limit(&self, limit: usize) {
         self.max_queued.store(limit, Ordering::SeqCst);
+    }
+
+    /// Films each trained skill for the report (see [`SkillFilm`]); the first one set stays.
+    pub fn set_skill_film(&self, film: SkillFilm) {
+        let _ = self.pipeline.film.set(film);
     }
 
     /// Sets how long a job's runner may keep failing (a full disk) before the job fails.
@@ -495,6 +501,7 @@ pub async fn run(
     listener: TcpListener,
     metrics_listener: Option<TcpListener>,
     trainer: Arc<dyn Trainer>,
+    film: Option<SkillFilm>,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), CoordinatorError> {
     let auth = config.auth()?;
@@ -503,6 +510,9 @@ pub async fn run(
     coordinator.set_queue_limit(config.max_queued_jobs);
     coordinator.set_concurrent_units(config.concurrent_units);
     coordinator.set_retry_limit(config.retry_limit_s);
+    if let Some(film) = film {
+        coordinator.set_skill_film(film);
+    }
     let addr = listener.local_addr()?;
     info!(%addr, data_dir = %config.data_dir.display(), auth = auth.describe(), "coordinator listening");
 

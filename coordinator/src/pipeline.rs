@@ -278,11 +278,34 @@ pub struct Pipeline {
     /// Most units of a job that run at once (see [`Pipeline::run_job`]); shared with the
     /// coordinator, which sets it from its configuration.
     pub concurrent_units: Arc<AtomicUsize>,
+    /// Films each skill when the skills stage ends, for the report; set once by the binary.
+    pub film: Arc<std::sync::OnceLock<SkillFilm>>,
 }
 
 /// Default [`Pipeline::concurrent_units`]: two, so that on two cores one unit's update runs
 /// while another's rollouts do.
 pub const DEFAULT_CONCURRENT_UNITS: usize = 2;
+
+/// The job directory's folder of skill videos.
+pub const VIDEO_DIR: &str = "videos";
+
+/// One episode of a trained skill policy to film (see [`SkillFilm`]).
+#[derive(Debug, Clone)]
+pub struct SkillClip {
+    pub policy: PathBuf,
+    pub skill: SkillDirection,
+    pub reward: metahrl_core::task::SkillRewardOptions,
+    /// Time limit of the episode; it ends earlier when the ant falls.
+    pub max_steps: u32,
+    /// The episode's seed (reset noise and sampled actions).
+    pub seed: u64,
+    /// The animated PNG to write.
+    pub out: PathBuf,
+}
+
+/// Films a [`SkillClip`] into an animated PNG. The binary hands one over (MuJoCo's offscreen
+/// renderer, which needs EGL); this crate links neither, so without one there are no videos.
+pub type SkillFilm = Arc<dyn Fn(&SkillClip) -> Result<(), String> + Send + Sync>;
 
 /// Why a job's workers stopped starting units.
 enum Ended {
@@ -588,6 +611,38 @@ impl Pipeline {
                     steps_mean,
                     steps_std,
                 }))
+            }
+        }
+    }
+
+    /// One video per trained skill (the job's first initialisation) into `videos/`, for the
+    /// report to link. Optional: without a film, or when filming fails (no EGL), the job goes
+    /// on without them, and says so once.
+    fn film_skills(&self, job: &JobRun<'_>) {
+        let Some(film) = self.film.get() else { return };
+        let Some(&init) = job.spec.inits().first() else { return };
+        let dir = job.dirs.root.join(VIDEO_DIR);
+        if let Err(e) = std::fs::create_dir_all(&dir) {
+            warn!(job_id = job.job_id, dir = %dir.display(), error = %e, "no skill videos");
+            return;
+        }
+        for &skill in &job.spec.skills {
+            let policy = job.dirs.skill_policy(skill, init);
+            if !policy.exists() {
+                continue;
+            }
+            let clip = SkillClip {
+                out: dir.join(format!("{}__{}.png", metahrl_job::skill_file(skill), init.name())),
+                policy,
+                skill,
+                reward: job.spec.skill_reward,
+                // Ten seconds of walking at most: enough to see a gait, small enough to keep.
+                max_steps: job.spec.budget.episode_length.min(500),
+                seed: job.spec.seed,
+            };
+            if let Err(e) = film(&clip) {
+                warn!(job_id = job.job_id, error = %e, "no skill videos: filming failed");
+                return;
             }
         }
     }
@@ -972,6 +1027,9 @@ impl Pipeline {
         drop(s);
         if let Some(record) = stage_done {
             info!(job_id, stage = unit.stage.name(), "stage done");
+            if unit.stage == Stage::Skills {
+                self.film_skills(job);
+            }
             self.write_reports(&record);
         }
     }

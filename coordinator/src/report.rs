@@ -81,9 +81,23 @@ pub fn write_all(dir: &Path, job: &JobRecord, metrics: &[MetricRow]) -> Result<V
         write_png(&dir.join(file), &chart, SIZE)?;
         plots.push(file.to_owned());
     }
-    write_atomic(&dir.join("report.md"), &report_md(job, &plots))?;
+    write_atomic(&dir.join("report.md"), &report_md(job, &plots, &skill_videos(dir)))?;
     write_atomic(&dir.join("results.json"), &results_json(job, metrics))?;
     Ok(plots)
+}
+
+/// The skill videos the pipeline filmed (`videos/*.png`, see `Pipeline::film_skills`), as
+/// paths relative to the job directory, sorted.
+fn skill_videos(dir: &Path) -> Vec<String> {
+    let Ok(entries) = std::fs::read_dir(dir.join(crate::pipeline::VIDEO_DIR)) else { return Vec::new() };
+    let mut names: Vec<String> = entries
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".png"))
+        .map(|n| format!("{}/{n}", crate::pipeline::VIDEO_DIR))
+        .collect();
+    names.sort();
+    names
 }
 
 /// One series per unit of `stage`: `metric` against the unit's env steps.

@@ -128,7 +128,7 @@ pub fn metrics_csv(rows: &[MetricRow]) -> String {
 
 /// `report.md`: what ran, Table 1 and Table 2 in the paper's layout with the paper's numbers
 /// beside ours, links to the plots, and the per-skill details.
-pub fn report_md(job: &JobRecord, plots: &[String]) -> String {
+pub fn report_md(job: &JobRecord, plots: &[String], videos: &[String]) -> String {
     let spec = &job.spec;
     let inits = spec.inits();
     let mut md = String::new();
@@ -257,6 +257,19 @@ pub fn report_md(job: &JobRecord, plots: &[String]) -> String {
         let _ = writeln!(md, "## Plots\n");
         for p in plots {
             let _ = writeln!(md, "![{p}]({p})\n");
+        }
+    }
+
+    if !videos.is_empty() {
+        // Animated PNGs: a browser (or GitHub) plays them in place.
+        let _ = writeln!(md, "## Skill videos\n");
+        let _ = writeln!(
+            md,
+            "One episode of each trained skill (the first initialisation of the job) on the nominal ant, \
+             filmed by MuJoCo's offscreen renderer when the coordinator has EGL.\n"
+        );
+        for v in videos {
+            let _ = writeln!(md, "![{v}]({v})\n");
         }
     }
 

@@ -58,8 +58,12 @@ impl Trainer for Counted {
     }
 }
 
+fn options(concurrent_units: usize) -> embedded::RunOptions {
+    embedded::RunOptions { concurrent_units, film: None }
+}
+
 async fn run(dir: &Path, spec: JobSpec, trainer: Arc<dyn Trainer>, units: usize) -> JobRecord {
-    let run = embedded::run(spec, dir.into(), trainer, units, std::future::pending(), |_| {});
+    let run = embedded::run(spec, dir.into(), trainer, options(units), std::future::pending(), |_| {});
     // A liveness bound, not a benchmark.
     let (record, _) = tokio::time::timeout(Duration::from_secs(120), run).await.expect("run finished").unwrap();
     assert_eq!(record.status, JobStatus::Succeeded, "{:?}", record.error);
@@ -108,7 +112,7 @@ async fn a_job_stopped_with_two_units_running_resumes_to_the_same_results() {
         spec.clone(),
         dir.path().into(),
         trainer,
-        2,
+        options(2),
         async {
             let _ = rx.await;
         },

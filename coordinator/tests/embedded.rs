@@ -22,7 +22,7 @@ async fn interrupt_mid_unit(dir: &Path, spec: JobSpec, iteration: u64) -> String
         spec,
         dir.into(),
         trainer,
-        metahrl_coordinator::DEFAULT_CONCURRENT_UNITS,
+        Default::default(),
         async {
             let _ = rx.await;
         },
@@ -42,7 +42,9 @@ async fn interrupt_mid_unit(dir: &Path, spec: JobSpec, iteration: u64) -> String
 async fn run_to_end(dir: &Path, spec: JobSpec) -> (JobRecord, Vec<String>) {
     let mut seen = Vec::new();
     let trainer = Arc::new(FakeTrainer::default());
-    let run = embedded::run(spec, dir.into(), trainer, 2, std::future::pending(), |r| seen.push(r.id.clone()));
+    let run = embedded::run(spec, dir.into(), trainer, Default::default(), std::future::pending(), |r| {
+        seen.push(r.id.clone())
+    });
     // A liveness bound, not a benchmark: the tiny job takes well under a second with the fake.
     let (record, _dir) = tokio::time::timeout(Duration::from_secs(60), run).await.expect("run finished").unwrap();
     (record, seen)

@@ -67,7 +67,7 @@ async fn a_lost_database_is_refused_at_start_naming_the_job_directory() {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let config =
             metahrl_coordinator::CoordinatorConfig { data_dir: dir.path().into(), no_auth: true, ..Default::default() };
-        let err = metahrl_coordinator::run(config, listener, None, Arc::new(FakeTrainer::default()), async {})
+        let err = metahrl_coordinator::run(config, listener, None, Arc::new(FakeTrainer::default()), None, async {})
             .await
             .unwrap_err();
         assert!(err.to_string().contains(&job_dir.display().to_string()), "{lose}: {err}");

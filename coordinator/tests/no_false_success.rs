@@ -24,16 +24,23 @@ async fn a_job_whose_report_cannot_be_written_does_not_succeed() {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().to_path_buf();
     let mut blocked = false;
-    let run = embedded::run(tiny_spec(8), root.clone(), Arc::new(FakeTrainer::default()), 2, std::future::pending(), {
-        let root = root.clone();
-        move |r: &JobRecord| {
-            // A directory where report.md goes: no write there can succeed.
-            if !blocked && r.status == JobStatus::Running {
-                std::fs::create_dir_all(root.join("jobs").join(&r.id).join("report.md").join("x")).unwrap();
-                blocked = true;
+    let run = embedded::run(
+        tiny_spec(8),
+        root.clone(),
+        Arc::new(FakeTrainer::default()),
+        Default::default(),
+        std::future::pending(),
+        {
+            let root = root.clone();
+            move |r: &JobRecord| {
+                // A directory where report.md goes: no write there can succeed.
+                if !blocked && r.status == JobStatus::Running {
+                    std::fs::create_dir_all(root.join("jobs").join(&r.id).join("report.md").join("x")).unwrap();
+                    blocked = true;
+                }
             }
-        }
-    });
+        },
+    );
     // A liveness bound, not a benchmark.
     let (record, _) = tokio::time::timeout(Duration::from_secs(120), run).await.expect("run finished").unwrap();
     assert_eq!(record.status, JobStatus::Failed, "{record:?}");

@@ -177,8 +177,9 @@ async fn missing_or_wrong_token_is_unauthenticated() {
     // A token is required unless authentication is disabled explicitly.
     let config = metahrl_coordinator::CoordinatorConfig { data_dir: dir.path().into(), ..Default::default() };
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let err =
-        metahrl_coordinator::run(config, listener, None, Arc::new(FakeTrainer::default()), async {}).await.unwrap_err();
+    let err = metahrl_coordinator::run(config, listener, None, Arc::new(FakeTrainer::default()), None, async {})
+        .await
+        .unwrap_err();
     assert!(err.to_string().contains("token"), "{err}");
 }
 

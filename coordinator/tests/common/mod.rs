@@ -36,9 +36,24 @@ pub struct FakeTrainer {
 
 #[derive(Serialize, Deserialize)]
 struct State {
+    /// As bit patterns: serde_json's float parser can be one ulp off (without its
+    /// `float_roundtrip` feature), and a resumed unit must continue from the exact weights.
+    #[serde(with = "bits")]
     w: Vec<f64>,
     rng: [u64; 4],
     env_steps: u64,
+}
+
+mod bits {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(w: &[f64], s: S) -> Result<S::Ok, S::Error> {
+        w.iter().map(|x| x.to_bits()).collect::<Vec<u64>>().serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+        Ok(Vec::<u64>::deserialize(d)?.into_iter().map(f64::from_bits).collect())
+    }
 }
 
 fn read_weights(path: &Path) -> Result<Vec<f64>, TrainError> {
@@ -257,9 +272,10 @@ impl TestServer {
         let mut config = config;
         edit(&mut config);
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-        let handle = tokio::spawn(metahrl_coordinator::run(config, listener, Some(metrics), trainer, async move {
-            let _ = rx.await;
-        }));
+        let handle =
+            tokio::spawn(metahrl_coordinator::run(config, listener, Some(metrics), trainer, None, async move {
+                let _ = rx.await;
+            }));
         TestServer { addr, metrics_addr, stop: Some(tx), handle }
     }
 
