@@ -7,12 +7,15 @@
 //! - [`listen`]: listener hardening (bounded connections, a handshake deadline, keepalive,
 //!   accept errors that back off) and `InvalidArgument` for undecodable requests.
 //! - [`health`]: the client side of `grpc.health.v1` (`metahrl health`).
+//! - [`resolve`]: one server URL, several addresses (a scaled service's DNS name), re-resolved
+//!   on demand: how the coordinator finds its learners and an actor its pools.
 //! - [`Telemetry`]: the Prometheus registry of a process (`prometheus-client`), which process
 //!   exports which metric, and [`serve_metrics`], the `/metrics` and `/healthz` endpoint.
 
 pub mod auth;
 pub mod health;
 pub mod listen;
+pub mod resolve;
 pub mod telemetry;
 
 pub use auth::{Auth, AuthError};
