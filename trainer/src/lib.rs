@@ -75,6 +75,10 @@ pub async fn run(
     listener: TcpListener,
     shutdown: impl std::future::Future<Output = ()> + Send,
 ) -> Result<(), LearnerError> {
+    // Replicas of a scaled learner service share their scratch volume and, in containers,
+    // often their pid too: each process keeps its files in a directory of its own, removed
+    // when it stops.
+    let scratch = config.scratch.join(format!("learner-{}", pool::process_tag()));
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let stopped = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
         let _ = rx.wait_for(|s| *s).await;
@@ -82,7 +86,7 @@ pub async fn run(
     let mut tasks = Vec::new();
     let mut pool_refusals = None;
     let trainer: Arc<dyn metahrl_job::Trainer> = match config.sampling {
-        Sampling::Local { threads } => AntTrainer::new(LocalSampler::new(threads.max(1)), config.scratch.clone()),
+        Sampling::Local { threads } => AntTrainer::new(LocalSampler::new(threads.max(1)), scratch.clone()),
         Sampling::Actors { pool, listener: actors } => {
             let pool = Pool::new(pool)?;
             pool_refusals = Some(pool.clone());
@@ -94,10 +98,10 @@ pub async fn run(
                 }
             }));
             let sampler = PoolSampler::new(pool, tokio::runtime::Handle::current()).with_shutdown(stop_rx.clone());
-            AntTrainer::new(sampler, config.scratch.clone())
+            AntTrainer::new(sampler, scratch.clone())
         }
     };
-    let service = LearnerService::new(trainer, config.scratch, stop_rx.clone());
+    let service = LearnerService::new(trainer, scratch.clone(), stop_rx.clone());
     if let Some(pool) = pool_refusals {
         // The pool counts the actor gateway's refusals itself; copied at each scrape.
         let actors = service.telemetry.refusals(metahrl_serve::Api::Actors);
@@ -118,6 +122,7 @@ pub async fn run(
     for t in tasks {
         let _ = t.await;
     }
+    let _ = std::fs::remove_dir_all(&scratch);
     Ok(())
 }
 

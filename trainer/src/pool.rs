@@ -242,12 +242,23 @@ fn dims(t: &RolloutTask) -> (usize, usize) {
     }
 }
 
+/// A name part no other process or pool on the host has: the pid (containers often share
+/// one), the time, and a random number.
+pub fn process_tag() -> String {
+    use std::hash::{BuildHasher, Hasher};
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+    // std's hasher keys are random per instance: 64 random bits without a dependency.
+    let random = std::collections::hash_map::RandomState::new().build_hasher().finish();
+    format!("{}-{nanos}-{random:016x}", std::process::id())
+}
+
 impl Pool {
     pub fn new(config: PoolConfig) -> Result<Self, PoolError> {
         config.validate()?;
         let auth = config.auth().map_err(|e| PoolError::Config { field: "token", reason: e.to_string() })?;
-        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
-        let shm_prefix = format!("p{}-{}", std::process::id(), nanos);
+        // Two pools on one host (scaled learners sharing /dev/shm and /tmp/iceoryx2, or two
+        // pools in one process) must never name a service alike.
+        let shm_prefix = format!("p{}", process_tag());
         Ok(Pool {
             shared: Arc::new(Shared {
                 config,
