@@ -6,11 +6,18 @@
 //! connection (learner gone, heartbeat refused, transport closed) ends the session; the actor
 //! reconnects with exponential backoff. A refused token ends the actor: retrying cannot help.
 //!
+//! Several pools: `learner` may list URLs (commas), and a host name may resolve to several
+//! addresses (the replicas of a scaled learner service). The actor keeps one session per
+//! address, resolving the names again whenever a session ends and every
+//! [`RESOLVE_EVERY`], so learners that come and go are served; the sessions share the
+//! `worker_threads` rollout slots, so the actor never runs more rollouts at once than that.
+//!
 //! Actors keep no state that matters: an attempt cut short is simply issued again by the pool.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::net::SocketAddr;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use metahrl_core::layout::{ACT_DIM, MASTER_OBS_DIM, SKILL_OBS_DIM};
@@ -21,8 +28,10 @@ use metahrl_core::{RolloutTask, Trajectory};
 use metahrl_proto::pb;
 use metahrl_proto::pb::actor_gateway_client::ActorGatewayClient;
 use metahrl_proto::rollout as wire;
+use metahrl_serve::resolve::{ServerAddr, ServerUrl, resolve_all, split_urls};
 use serde::{Deserialize, Serialize};
 use tokio::sync::watch;
+use tokio::task::JoinSet;
 use tonic::transport::{Channel, Endpoint};
 
 use crate::env::EnvParams;
@@ -100,7 +109,8 @@ pub fn synthetic_streaming(task: &RolloutTask, progress: Progress<'_>) -> Trajec
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ActorConfig {
-    /// The pool's gRPC address, e.g. `http://127.0.0.1:50061`.
+    /// The pool's gRPC address, e.g. `http://127.0.0.1:50061`; several separated by commas.
+    /// A host name stands for every address it resolves to: one session per address.
     pub learner: String,
     /// Shared token; required unless `no_auth`.
     pub token: Option<String>,
@@ -143,9 +153,8 @@ impl ActorConfig {
         if let Err(e) = metahrl_serve::Auth::new(self.token.as_deref(), self.no_auth) {
             return bad("token", &e.to_string());
         }
-        let scheme = self.learner.starts_with("http://") || self.learner.starts_with("https://");
-        if !scheme || Endpoint::from_shared(self.learner.clone()).is_err() {
-            return bad("learner", "not a valid URI (e.g. http://127.0.0.1:50061)");
+        if let Err(e) = self.learner_urls() {
+            return bad("learner", &e.to_string());
         }
         if self.worker_threads == 0 || self.worker_threads > 256 {
             return bad("worker_threads", "must be between 1 and 256");
@@ -157,6 +166,22 @@ impl ActorConfig {
             return bad("policy_cache", "must be positive");
         }
         Ok(())
+    }
+
+    /// The pools' URLs, each checked.
+    pub fn learner_urls(&self) -> Result<Vec<ServerUrl>, ActorError> {
+        let bad = |reason: String| ActorError::Config { field: "learner", reason };
+        let urls = split_urls(&[&self.learner]);
+        if urls.is_empty() {
+            return Err(bad("not a valid URI (e.g. http://127.0.0.1:50061): empty".into()));
+        }
+        urls.iter()
+            .map(|u| {
+                Endpoint::from_shared(u.clone())
+                    .map_err(|e| bad(format!("{u:?} is not a valid URI (e.g. http://127.0.0.1:50061): {e}")))?;
+                ServerUrl::parse(u).map_err(|e| bad(e.to_string()))
+            })
+            .collect()
     }
 }
 
@@ -196,68 +221,231 @@ enum SessionEnd {
     Lost(String),
 }
 
-/// Runs the actor until `shutdown` turns true (or the token is refused).
-pub async fn run(
-    config: ActorConfig,
-    rollout: RolloutFn,
-    mut shutdown: watch::Receiver<bool>,
-) -> Result<(), ActorError> {
-    config.validate()?;
-    let cache =
-        Arc::new(Mutex::new(PolicyCache { cap: config.policy_cache, map: HashMap::new(), order: VecDeque::new() }));
-    let mut backoff = Duration::from_millis(config.reconnect_initial_ms);
-    let max_backoff = Duration::from_millis(config.reconnect_max_ms);
-    loop {
-        if *shutdown.borrow() {
-            return Ok(());
-        }
-        let started = Instant::now();
-        match session(&config, &rollout, &cache, shutdown.clone()).await {
-            Ok(SessionEnd::Shutdown) => return Ok(()),
-            // Saying "lost" of a pool this actor never reached sends the operator looking for
-            // a crash instead of at the address or the network.
-            Ok(SessionEnd::Unreachable(reason)) => tracing::warn!(
-                name = config.name,
-                pool = config.learner,
-                reason,
-                retry_in_ms = backoff.as_millis() as u64,
-                "could not reach the pool at {}; retrying (the actor never gives up)",
-                config.learner
-            ),
-            Ok(SessionEnd::Lost(reason)) => {
-                // A session that worked for a while resets the backoff.
-                if started.elapsed() > 4 * max_backoff {
-                    backoff = Duration::from_millis(config.reconnect_initial_ms);
-                }
-                tracing::warn!(
-                    name = config.name,
-                    pool = config.learner,
-                    reason,
-                    retry_in_ms = backoff.as_millis() as u64,
-                    "lost the pool; reconnecting"
-                );
+/// How often the pools' names are resolved again while every session runs, to find new
+/// learners; a session that ends triggers a resolution at once.
+pub const RESOLVE_EVERY: Duration = Duration::from_secs(5);
+
+/// The actor's rollout slots, `worker_threads` of them, shared by the sessions of every pool:
+/// a rollout runs only while it holds one.
+struct Slots {
+    free: Mutex<usize>,
+    freed: Condvar,
+}
+
+/// A held rollout slot; dropping it gives the slot back.
+struct Slot<'a>(&'a Slots);
+
+impl Slots {
+    fn new(n: usize) -> Self {
+        Slots { free: Mutex::new(n), freed: Condvar::new() }
+    }
+
+    /// Waits for a free slot; `None` once `stopped` says so.
+    fn take(&self, stopped: impl Fn() -> bool) -> Option<Slot<'_>> {
+        let mut free = self.free.lock().unwrap_or_else(|p| p.into_inner());
+        loop {
+            if stopped() {
+                return None;
             }
-            Err(e @ ActorError::Refused(_)) => return Err(e),
-            Err(e) => tracing::warn!(name = config.name, error = %e, "session failed; reconnecting"),
+            if *free > 0 {
+                *free -= 1;
+                return Some(Slot(self));
+            }
+            // Timed, so a session that ends is seen while waiting.
+            free = self.freed.wait_timeout(free, Duration::from_millis(50)).unwrap_or_else(|p| p.into_inner()).0;
         }
-        tokio::select! {
-            _ = tokio::time::sleep(backoff) => {}
-            _ = shutdown.changed() => {}
-        }
-        backoff = (backoff * 2).min(max_backoff);
     }
 }
 
+impl Drop for Slot<'_> {
+    fn drop(&mut self) {
+        *self.0.free.lock().unwrap_or_else(|p| p.into_inner()) += 1;
+        self.0.freed.notify_one();
+    }
+}
+
+/// What the actor shares across its sessions.
+struct Shared {
+    config: ActorConfig,
+    rollout: RolloutFn,
+    cache: Arc<Mutex<PolicyCache>>,
+    slots: Arc<Slots>,
+}
+
+/// One pool address: its session (running or not) and its reconnect backoff.
+struct Peer {
+    running: bool,
+    started: Instant,
+    backoff: Duration,
+    retry_at: Instant,
+}
+
+/// Runs the actor until `shutdown` turns true (or the token is refused).
+pub async fn run(config: ActorConfig, rollout: RolloutFn, shutdown: watch::Receiver<bool>) -> Result<(), ActorError> {
+    config.validate()?;
+    let urls = config.learner_urls()?;
+    if *shutdown.borrow() {
+        return Ok(());
+    }
+    let cache =
+        Arc::new(Mutex::new(PolicyCache { cap: config.policy_cache, map: HashMap::new(), order: VecDeque::new() }));
+    let slots = Arc::new(Slots::new(config.worker_threads));
+    let shared = Arc::new(Shared { config, rollout, cache, slots });
+    // Everything stops on `stop`: the caller's shutdown (or its sender dropped, as before),
+    // or a refused token in any session.
+    let (stop_tx, stop) = watch::channel(false);
+    let forward = {
+        let (mut shutdown, stop_tx) = (shutdown, stop_tx.clone());
+        tokio::spawn(async move {
+            let _ = shutdown.wait_for(|s| *s).await;
+            let _ = stop_tx.send(true);
+        })
+    };
+    let result = supervise(&shared, &urls, &stop_tx, stop).await;
+    forward.abort();
+    result
+}
+
+/// Keeps one session per resolved pool address until shutdown or a refused token.
+async fn supervise(
+    shared: &Arc<Shared>,
+    urls: &[ServerUrl],
+    stop_tx: &watch::Sender<bool>,
+    stop: watch::Receiver<bool>,
+) -> Result<(), ActorError> {
+    let mut stopping = stop.clone();
+    let config = &shared.config;
+    let initial = Duration::from_millis(config.reconnect_initial_ms);
+    let max_backoff = Duration::from_millis(config.reconnect_max_ms);
+    let mut peers: BTreeMap<SocketAddr, Peer> = BTreeMap::new();
+    let mut sessions: JoinSet<(ServerAddr, Result<SessionEnd, ActorError>)> = JoinSet::new();
+    let (mut next_resolve, mut resolve_backoff) = (Instant::now(), initial);
+    let mut refused = None;
+    loop {
+        if *stopping.borrow_and_update() || refused.is_some() {
+            break;
+        }
+        let now = Instant::now();
+        if now >= next_resolve {
+            let (addrs, errors) = resolve_all(urls).await;
+            for e in &errors {
+                // Said as before the actor resolved names itself: the address or the network.
+                tracing::warn!(
+                    name = config.name,
+                    pool = config.learner,
+                    reason = %e,
+                    retry_in_ms = resolve_backoff.as_millis() as u64,
+                    "could not reach the pool at {}; retrying (the actor never gives up)",
+                    config.learner
+                );
+            }
+            // Addresses gone from the names keep their session until it ends by itself.
+            peers.retain(|a, p| p.running || addrs.iter().any(|s| s.addr == *a));
+            for s in &addrs {
+                peers.entry(s.addr).or_insert(Peer { running: false, started: now, backoff: initial, retry_at: now });
+            }
+            if addrs.is_empty() {
+                next_resolve = now + resolve_backoff;
+                resolve_backoff = (resolve_backoff * 2).min(max_backoff);
+            } else {
+                next_resolve = now + RESOLVE_EVERY;
+                resolve_backoff = initial;
+            }
+            if peers.len() > 1 {
+                tracing::debug!(name = config.name, pools = peers.len(), "pool addresses resolved");
+            }
+            for (addr, peer) in peers.iter_mut().filter(|(_, p)| !p.running && p.retry_at <= now) {
+                let Some(target) = addrs.iter().find(|s| s.addr == *addr).cloned() else { continue };
+                peer.running = true;
+                peer.started = now;
+                let (shared, stop) = (shared.clone(), stop.clone());
+                sessions.spawn(async move {
+                    let end = session(&shared, &target, stop).await;
+                    (target, end)
+                });
+            }
+        }
+        let wake = peers
+            .values()
+            .filter(|p| !p.running)
+            .map(|p| p.retry_at)
+            .chain([next_resolve])
+            .min()
+            .unwrap_or(next_resolve);
+        tokio::select! {
+            ended = sessions.join_next(), if !sessions.is_empty() => {
+                let Some(ended) = ended else { continue };
+                let (target, end) = match ended {
+                    Ok(x) => x,
+                    Err(e) => {
+                        tracing::error!(name = config.name, error = %e, "a session task died");
+                        next_resolve = Instant::now();
+                        continue;
+                    }
+                };
+                let Some(peer) = peers.get_mut(&target.addr) else { continue };
+                peer.running = false;
+                let pool = &target.url;
+                match end {
+                    Ok(SessionEnd::Shutdown) => continue,
+                    Ok(SessionEnd::Unreachable(reason)) => tracing::warn!(
+                        name = config.name,
+                        pool,
+                        reason,
+                        retry_in_ms = peer.backoff.as_millis() as u64,
+                        "could not reach the pool at {pool}; retrying (the actor never gives up)"
+                    ),
+                    Ok(SessionEnd::Lost(reason)) => {
+                        // A session that worked for a while resets the backoff.
+                        if peer.started.elapsed() > 4 * max_backoff {
+                            peer.backoff = initial;
+                        }
+                        tracing::warn!(
+                            name = config.name,
+                            pool,
+                            reason,
+                            retry_in_ms = peer.backoff.as_millis() as u64,
+                            "lost the pool; reconnecting"
+                        );
+                    }
+                    Err(e @ ActorError::Refused(_)) => {
+                        refused = Some(e);
+                        continue;
+                    }
+                    Err(e) => tracing::warn!(name = config.name, pool, error = %e, "session failed; reconnecting"),
+                }
+                let now = Instant::now();
+                peer.retry_at = now + peer.backoff;
+                peer.backoff = (peer.backoff * 2).min(max_backoff);
+                // Is the address still one of the pools? Known at the next resolution, which
+                // comes no later than the reconnect.
+                next_resolve = next_resolve.min(peer.retry_at);
+            }
+            _ = tokio::time::sleep_until(wake.into()) => {}
+            // `stop_tx` lives as long as this loop, so this never fails.
+            _ = stopping.changed() => {}
+        }
+    }
+    // Every session sees `stop` and ends; wait for them, so no rollout outlives `run`.
+    let _ = stop_tx.send(true);
+    while sessions.join_next().await.is_some() {}
+    match refused {
+        Some(e) => Err(e),
+        None => Ok(()),
+    }
+}
+
+/// One registration with the pool at `pool`, until it breaks or `shutdown` turns true.
 async fn session(
-    config: &ActorConfig,
-    rollout: &RolloutFn,
-    cache: &Arc<Mutex<PolicyCache>>,
+    shared: &Shared,
+    pool: &ServerAddr,
     mut shutdown: watch::Receiver<bool>,
 ) -> Result<SessionEnd, ActorError> {
+    let (config, rollout, cache) = (&shared.config, &shared.rollout, &shared.cache);
     let token = config.token.clone();
     let lost = |e: &dyn std::fmt::Display| Ok(SessionEnd::Lost(e.to_string()));
     let unreachable = |e: &dyn std::fmt::Display| Ok(SessionEnd::Unreachable(e.to_string()));
-    let endpoint = Endpoint::from_shared(config.learner.clone())
+    let endpoint = Endpoint::from_shared(pool.url.clone())
         .map_err(|e| ActorError::Config { field: "learner", reason: e.to_string() })?
         .connect_timeout(Duration::from_secs(2))
         .tcp_nodelay(true)
@@ -282,7 +470,7 @@ async fn session(
     };
     let actor_id = reply.actor_id;
     let max_chunk = reply.max_chunk_bytes as usize;
-    tracing::info!(name = config.name, actor_id, transport = config.transport.name(), "registered");
+    tracing::info!(name = config.name, pool = %pool.addr, actor_id, transport = config.transport.name(), "registered");
     let rt = tokio::runtime::Handle::current();
     let sender: Arc<dyn ChunkSender> = match config.transport {
         TransportKind::Grpc => match GrpcSender::connect(&rt, client.clone(), token.as_deref(), max_chunk) {
@@ -334,6 +522,7 @@ async fn session(
             sender,
             cache: cache.clone(),
             rollout: rollout.clone(),
+            slots: shared.slots.clone(),
             is_dead: is_dead.clone(),
             shutdown: shutdown.clone(),
         };
@@ -374,6 +563,8 @@ struct WorkerCtx {
     sender: Arc<dyn ChunkSender>,
     cache: Arc<Mutex<PolicyCache>>,
     rollout: RolloutFn,
+    /// Shared with the sessions of the other pools.
+    slots: Arc<Slots>,
     is_dead: Arc<AtomicBool>,
     shutdown: watch::Receiver<bool>,
 }
@@ -418,6 +609,10 @@ impl WorkerCtx {
                 Some(Err(s)) => return Err(format!("pull: {s}")),
             };
             let Some(m) = reply.task else { continue };
+            // Held until the trajectory is sent: at most `worker_threads` rollouts run at
+            // once over every pool's session. A session that ends meanwhile drops the task,
+            // which its pool issues again.
+            let Some(_slot) = self.slots.take(|| self.stopped()) else { return Ok(()) };
             let task = {
                 let mut cache = self.cache();
                 let mut fresh = Vec::new();

@@ -1,8 +1,10 @@
 //! The pool and both transports, in process: identical bytes over gRPC and iceoryx2 (synthetic
 //! and real Ant rollouts), refused tokens, malformed chunks rejected and counted while the batch
-//! stays intact, a silent actor's task re-issued, and a failing task failing the batch.
+//! stays intact, a silent actor's task re-issued, a failing task failing the batch, and one
+//! actor serving two pools within its threads.
 
 use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
 use metahrl_actor::fixtures::skill_tasks;
@@ -271,6 +273,47 @@ fn actor_reconnects_with_backoff_after_losing_the_pool() {
     stop_tx.send(true).unwrap();
     let res = actor_rt.block_on(async { tokio::time::timeout(LIMIT, actor).await }).unwrap().unwrap();
     assert!(res.is_ok(), "{res:?}");
+}
+
+#[test]
+fn one_actor_serves_two_pools_within_its_threads() {
+    // The synthetic rollout, slowed down so that rollouts overlap, counting how many run at once.
+    let (running, peak) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
+    let counted: RolloutFn = {
+        let (running, peak, synthetic) = (running.clone(), peak.clone(), worker::synthetic_rollout());
+        Arc::new(move |task, cache, progress| {
+            let now = running.fetch_add(1, Ordering::SeqCst) + 1;
+            peak.fetch_max(now, Ordering::SeqCst);
+            std::thread::sleep(Duration::from_millis(20));
+            let traj = synthetic(task, cache, progress);
+            running.fetch_sub(1, Ordering::SeqCst);
+            traj
+        })
+    };
+    for transport in [TransportKind::Grpc, TransportKind::Iceoryx2] {
+        let (mut first, second) = (Harness::new(pool_config("tok")), Harness::new(pool_config("tok")));
+        let mut config = first.actor_config("both", transport, Some("tok"));
+        config.learner = format!("{},{}", first.addr, second.addr);
+        first.spawn_actor(config, counted.clone());
+        let (tasks_a, tasks_b) = (skill_tasks(8, 200, 100, 61), skill_tasks(8, 200, 100, 62));
+        let want = |ts: &[RolloutTask]| ts.iter().map(|t| worker::synthetic_trajectory(t).digest()).collect::<Vec<_>>();
+        let (want_a, want_b) = (want(&tasks_a), want(&tasks_b));
+        peak.store(0, Ordering::SeqCst);
+        // Both batches at once: each pool has only this actor, so it must serve both.
+        let (got_a, got_b) = std::thread::scope(|s| {
+            let a = s.spawn(|| first.run(tasks_a));
+            let b = s.spawn(|| second.run(tasks_b));
+            (a.join().unwrap().unwrap(), b.join().unwrap().unwrap())
+        });
+        assert_eq!(digests(&got_a), want_a, "{transport:?}: the first pool's batch");
+        assert_eq!(digests(&got_b), want_b, "{transport:?}: the second pool's batch");
+        for h in [&first, &second] {
+            assert_eq!(h.pool.actors().len(), 1, "{transport:?}: one session per pool");
+            assert_eq!(h.pool.counters().tasks_completed, 8, "{transport:?}");
+        }
+        let peak = peak.load(Ordering::SeqCst);
+        assert!((1..=2).contains(&peak), "{transport:?}: {peak} rollouts at once with 2 threads");
+    }
 }
 
 /// Waits (polling) until `ok` holds, for at most `LIMIT`.
