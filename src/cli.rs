@@ -128,9 +128,11 @@ pub struct CoordinatorArgs {
     /// Serve the job API without authentication.
     #[arg(long)]
     pub no_auth: bool,
-    /// The learner service (`http://host:50052`); absent = train in this process.
+    /// The learner service (`http://host:50052`); absent = train in this process. Repeat the
+    /// flag or separate URLs by commas for several learners; a host name that resolves to
+    /// several addresses (a scaled compose service) counts as one learner per address.
     #[arg(long)]
-    pub learner: Option<String>,
+    pub learner: Vec<String>,
     /// Token for the learner [default: the job API's token].
     #[arg(long, env = "METAHRL_LEARNER_TOKEN", hide_env_values = true)]
     pub learner_token: Option<String>,
@@ -145,9 +147,11 @@ pub struct ActorArgs {
     /// Configuration file (JSON `ActorConfig`, unknown fields refused). Flags override it.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// The rollout pool's gRPC address [default: http://127.0.0.1:50061].
+    /// The rollout pool's gRPC address [default: http://127.0.0.1:50061]. Repeat the flag or
+    /// separate URLs by commas for several learners; a host name that resolves to several
+    /// addresses (a scaled compose service) means a session with each.
     #[arg(long)]
-    pub learner: Option<String>,
+    pub learner: Vec<String>,
     /// Shared token the pool requires.
     #[arg(long, env = "METAHRL_ACTOR_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
@@ -176,8 +180,8 @@ pub fn actor(args: ActorArgs) -> Result<()> {
         }
         None => metahrl_actor::worker::ActorConfig::default(),
     };
-    if let Some(l) = args.learner {
-        config.learner = l;
+    if !args.learner.is_empty() {
+        config.learner = args.learner.join(",");
     }
     if args.token.is_some() {
         config.token = args.token;
@@ -543,22 +547,22 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
     config.no_auth |= args.no_auth;
     config.auth()?;
     // Without a learner the training happens in this process, which then exports its metrics.
-    config.trains_here = args.learner.is_none();
+    let learners = metahrl_serve::resolve::split_urls(&args.learner);
+    config.trains_here = learners.is_empty();
     runtime()?.block_on(async move {
         let listener = bind(config.listen).await?;
         let metrics = match config.metrics_listen {
             Some(a) => Some(bind(a).await?),
             None => None,
         };
-        let trainer: std::sync::Arc<dyn metahrl_coordinator::Trainer> = match args.learner {
-            Some(url) => {
-                let token = args.learner_token.or(config.token.clone());
-                std::sync::Arc::new(RemoteTrainer::new(url, token, tokio::runtime::Handle::current()))
-            }
-            None => {
-                let threads = args.threads.unwrap_or_else(cores).max(1);
-                AntTrainer::new(LocalSampler::new(threads), config.data_dir.join("scratch"))
-            }
+        let trainer: std::sync::Arc<dyn metahrl_coordinator::Trainer> = if learners.is_empty() {
+            let threads = args.threads.unwrap_or_else(cores).max(1);
+            AntTrainer::new(LocalSampler::new(threads), config.data_dir.join("scratch"))
+        } else {
+            let token = args.learner_token.or(config.token.clone());
+            let remote =
+                RemoteTrainer::new(&learners, token, tokio::runtime::Handle::current()).context("--learner")?;
+            std::sync::Arc::new(remote)
         };
         Ok(metahrl_coordinator::run(config, listener, metrics, trainer, shutdown_signal()).await?)
     })
