@@ -1,6 +1,8 @@
 # metahrl as three services: the coordinator (job API, job database, artifacts), the learner (PPO
 # and MAML updates, the rollout pool) and actors (MuJoCo rollouts), scalable with
-# `--scale actor=N`. The image is metahrl:local from deploy/build-images.sh (no registry needed),
+# `--scale actor=N` and `--scale learner=M`: the coordinator and every actor resolve `learner`
+# to all its replicas (Docker's DNS answers with each one's address), the coordinator hands
+# each unit to the least busy learner and every actor serves every learner. The image is metahrl:local from deploy/build-images.sh (no registry needed),
 # or whatever METAHRL_IMAGE names (e.g. one built from deploy/Dockerfile).
 #
 #   bash deploy/build-images.sh && docker-compose -f deploy/docker-compose.yml up -d
@@ -17,10 +19,16 @@
 #   METAHRL_IMAGE            image of every service                     [metahrl:local]
 #   METAHRL_PUBLISH_ADDR     host address the ports are published on    [127.0.0.1]
 #                            (0.0.0.0 for remote actors, see README "## Docker")
-#   METAHRL_API_PORT, METAHRL_LEARNER_PORT, METAHRL_ACTOR_PORT, METAHRL_COORDINATOR_METRICS_PORT,
-#   METAHRL_LEARNER_METRICS_PORT
-#                            host ports [50051, 50052, 50061, 9101, 9102]; set to an empty
+#   METAHRL_API_PORT, METAHRL_COORDINATOR_METRICS_PORT
+#                            the coordinator's host ports [50051, 9101]; set to an empty
 #                            string for a free port chosen by Docker (the tests do)
+#   METAHRL_LEARNER_PORT, METAHRL_ACTOR_PORT, METAHRL_LEARNER_METRICS_PORT
+#                            the learner's host ports (coordinator link 50052, actors' pool
+#                            50061, /metrics 9102) [free ports chosen by Docker]: fixed ones
+#                            would collide with `--scale learner=2`. `docker-compose port
+#                            [--index=N] learner 50061` tells which; a remote actor (README
+#                            "## Docker") takes them all, comma-separated, or run one learner
+#                            with METAHRL_ACTOR_PORT=50061 for a fixed address
 #   METAHRL_ACTOR_TRANSPORT  iceoryx2 (shared memory with the learner, same host) or grpc
 #                            [iceoryx2]
 #   METAHRL_ACTOR_WORKERS    rollout threads per actor container        [1]
@@ -100,10 +108,12 @@ services:
       # so the two would no longer see each other's segments. A volume outlives the restart.
       - shm:/dev/shm
       - iceoryx2:/tmp/iceoryx2
+    # Free host ports by default, so that replicas (`--scale learner=2`) do not collide; inside
+    # the project every service reaches each replica on the container ports.
     ports:
-      - "${METAHRL_PUBLISH_ADDR:-127.0.0.1}:${METAHRL_LEARNER_PORT-50052}:50052"
-      - "${METAHRL_PUBLISH_ADDR:-127.0.0.1}:${METAHRL_ACTOR_PORT-50061}:50061"
-      - "${METAHRL_PUBLISH_ADDR:-127.0.0.1}:${METAHRL_LEARNER_METRICS_PORT-9102}:9102"
+      - "${METAHRL_PUBLISH_ADDR:-127.0.0.1}:${METAHRL_LEARNER_PORT-}:50052"
+      - "${METAHRL_PUBLISH_ADDR:-127.0.0.1}:${METAHRL_ACTOR_PORT-}:50061"
+      - "${METAHRL_PUBLISH_ADDR:-127.0.0.1}:${METAHRL_LEARNER_METRICS_PORT-}:9102"
     healthcheck:
       # Both listeners: the coordinator link by grpc.health.v1, the actors' pool by a TCP connect.
       test:

@@ -35,6 +35,13 @@ services:
       - {target: 50052, published: "${METAHRL_LEARNER_PORT-50052}", mode: host}
       - {target: 50061, published: "${METAHRL_ACTOR_PORT-50061}", mode: host}
       - {target: 9102, published: "${METAHRL_LEARNER_METRICS_PORT-9102}", mode: host}
+      # The compose file publishes the learner on free host ports unless told otherwise (no
+      # published port, for `--scale learner=N`), which a stack merges into one ingress entry,
+      # and dnsrr refuses ingress: this host-mode entry with the same key (published 0) takes
+      # its place, one more /metrics port chosen by Docker. With METAHRL_LEARNER_METRICS_PORT
+      # set it merges with the entry above; `protocol` is spelled out only so that the two
+      # items differ, as the schema wants.
+      - {target: 9102, published: "${METAHRL_LEARNER_METRICS_PORT:-0}", mode: host, protocol: tcp}
     deploy:
       replicas: 1
       # Service names resolve to the task's own address instead of a virtual IP: a single
