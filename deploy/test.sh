@@ -11,7 +11,15 @@
 #      the unit must resume from its checkpoint (the learner logs resumed=true and the unit's
 #      iteration never falls below the checkpoint); the job must finish with the same digest
 #      as "calm";
-#   4. after each run: every actor registered with the transport asked for, the report is in
+#   4. run "scaled": the same job on a fresh project with `--scale learner=2 --scale actor=4`
+#      (iceoryx2: both learners share the host's shared memory with every actor): once two
+#      units run at the same time on different learners, one learner is SIGKILLed (`docker
+#      kill`); its unit must go again, from its checkpoint, to the other learner (the
+#      coordinator logs the assignment), every actor must have registered with both learners,
+#      and the job must finish with the same digest as "calm". Two units at once needs the
+#      coordinator's concurrent pipeline: without it the test kills the busy learner in a skills
+#      unit past its first checkpoint instead, checks the rest, and fails at the end saying so;
+#   5. after each run: every actor registered with the transport asked for, the report is in
 #      the coordinator's volume; SIGTERM stop (every container exits 0 within its grace
 #      period), then `down -v`, and no container, volume, network, /dev/shm or iceoryx2 file of
 #      the project is left.
@@ -249,15 +257,131 @@ run_job() {
   summary_runs+=("{\"run\":\"$name\",\"transport\":\"$transport\",\"actors\":\"$what\",\"job_s\":$JOB_S,\"run_s\":$((SECONDS - t_run)),\"digest\":\"$DIGEST\"}")
 }
 
-# --- 2. and 3. ------------------------------------------------------------------------------
+# learner_units CONTAINER: how many units the learner runs now, by its log ("unit starts" less
+# "unit done" and "unit ended early"; read whole, then counted, as above).
+learner_units() {
+  local logs started ended
+  logs="$(docker logs "$1" 2>&1)"
+  started="$(grep -c 'unit starts' <<<"$logs" || true)"
+  ended="$(grep -Ec 'unit done|unit ended early' <<<"$logs" || true)"
+  echo $((started - ended))
+}
+
+container_ip() {
+  docker inspect -f '{{range .NetworkSettings.Networks}}{{.IPAddress}} {{end}}' "$1" | awk '{print $1}'
+}
+
+# run_scaled: two learners, four actors (iceoryx2), one learner SIGKILLed while both run a unit;
+# sets DIGEST and JOB_S.
+run_scaled() {
+  local name=scaled transport=iceoryx2
+  local p="metahrl-test-$run_id-$name" t_run=$SECONDS
+  live_projects+=("$p")
+  export METAHRL_ACTOR_TRANSPORT="$transport"
+  log "[$name] compose up: 2 learners, 4 actors, transport $transport, project $p"
+  local out
+  out="$(compose "$p" up -d --scale learner=2 --scale actor=4 2>&1)" || die "compose up failed for $p: $out"
+  wait_project_healthy "$p" 120
+  local learners
+  read -r -a learners <<<"$(compose "$p" ps -q learner | sort | tr '\n' ' ')"
+  [ "${#learners[@]}" -eq 2 ] || die "[$name] ${#learners[@]} learner containers after --scale learner=2"
+  pass "[$name] all 7 containers healthy (2 learners, 4 actors)"
+
+  local addr; addr="$(api_addr "$p")"
+  wait_api "$addr" 60
+  local job; job="$(submit_job "$addr" "$JOB_FILE")"
+  local t_job=$SECONDS last_unit="" killed="" victim="" victim_ip="" victim_unit="" overlap=0 kill_since=""
+  local status stage unit uidx iter steps rate total busy0 busy1
+  while :; do
+    read -r status stage unit uidx iter steps rate total < <(job_state "$addr" "$job") \
+      || die "[$name] GetJob $job failed"
+    if [ "$unit" != "$last_unit" ]; then
+      log "[$name] $status $stage $unit (unit $uidx) env_steps=$steps"
+      last_unit="$unit"
+    fi
+    case "$status" in
+      succeeded) break ;;
+      failed|cancelled)
+        die "[$name] job $job ended $status: $(rpc "$addr" GetJob "{\"job_id\":\"$job\"}" | json_get error)" ;;
+    esac
+    [ $((SECONDS - t_job)) -lt "$JOB_TIMEOUT" ] \
+      || die "[$name] job $job not finished after ${JOB_TIMEOUT}s (last: $status $unit iteration $iter)"
+    if [ -z "$killed" ] && [ "$status" = running ]; then
+      busy0="$(learner_units "${learners[0]}")"
+      busy1="$(learner_units "${learners[1]}")"
+      if [ "$busy0" -gt 0 ] && [ "$busy1" -gt 0 ]; then
+        overlap=1
+        victim="${learners[1]}"
+      elif [ "$uidx" -ge 4 ] && [ "$stage" = skills ] && [ "$iter" -ge "$CHECKPOINT_EVERY" ] \
+           && [ "$iter" -lt $((total / 2)) ] && [ $((busy0 + busy1)) -gt 0 ]; then
+        # Still one unit at a time by the third skill (no concurrent pipeline): kill the busy
+        # learner in a unit past its first checkpoint, so the re-issue to the other learner and
+        # the resume are still tested.
+        if [ "$busy0" -gt 0 ]; then victim="${learners[0]}"; else victim="${learners[1]}"; fi
+      fi
+      if [ -n "$victim" ]; then
+        victim_ip="$(container_ip "$victim")"
+        victim_unit="$(docker logs "$victim" 2>&1 | grep 'unit starts' | tail -n 1 | sed -n 's/.* unit=\([^ ]*\).*/\1/p')"
+        killed="$(docker inspect -f '{{.Name}}' "$victim" | tr -d /)"
+        kill_since="$(date -u +%Y-%m-%dT%H:%M:%S)"
+        docker kill "$victim" >/dev/null || die "[$name] docker kill $killed failed"
+        pass "[$name] SIGKILLed learner $killed ($victim_ip) running $victim_unit (units running: $busy0 and $busy1)"
+      fi
+    fi
+    sleep 0.3
+  done
+  JOB_S=$((SECONDS - t_job))
+  pass "[$name] job $job succeeded in ${JOB_S}s"
+  [ -n "$killed" ] || die "[$name] the job ended before a learner was killed: make the job longer"
+
+  # The coordinator's word: the killed learner's unit went to the other one.
+  local coord_logs failed again
+  coord_logs="$(docker logs --since "$kill_since" "$(compose "$p" ps -q coordinator)" 2>&1)"
+  failed="$(grep 'learner unavailable' <<<"$coord_logs" | grep "unit=$victim_unit " | grep "learner=$victim_ip:" || true)"
+  [ -n "$failed" ] || die "[$name] the coordinator logged no failure of $victim_unit on $victim_ip after the kill"
+  again="$(grep 'unit assigned to a learner' <<<"$coord_logs" | grep "unit=$victim_unit " | grep -v "learner=$victim_ip:" || true)"
+  [ -n "$again" ] || die "[$name] the coordinator did not give $victim_unit to the other learner after the kill"
+  if grep -q 'resumed=true' <<<"$again"; then
+    log "[$name] $victim_unit resumed from its checkpoint on the other learner"
+  else
+    log "[$name] $victim_unit started over on the other learner (killed before its first checkpoint)"
+  fi
+  pass "[$name] $victim_unit went again to the other learner after the kill"
+
+  # Every actor served every learner: each learner logged four registrations.
+  local c regs n
+  for c in "${learners[@]}"; do
+    regs="$(docker logs "$c" 2>&1 | grep 'actor registered' || true)"
+    n="$(grep -o 'name="[^"]*"' <<<"$regs" | sort -u | wc -l)"
+    [ "$n" -ge 4 ] || die "[$name] learner $(container_ip "$c") saw $n of the 4 actors: $regs"
+    if grep -qv "transport=\"$transport\"" <<<"$regs"; then
+      die "[$name] actors registered with another transport than $transport: $regs"
+    fi
+  done
+  pass "[$name] all 4 actors registered with both learners over $transport"
+
+  DIGEST="$(results_digest "$addr" "$job" "$rows_t1" "$rows_f2" "$rows_t2")"
+  log "[$name] result digest $DIGEST"
+  stop_and_clean "$p" "$killed"
+  summary_runs+=("{\"run\":\"$name\",\"transport\":\"$transport\",\"actors\":\"2 learners, 4 actors, 1 learner killed\",\"job_s\":$JOB_S,\"run_s\":$((SECONDS - t_run)),\"digest\":\"$DIGEST\"}")
+  [ "$overlap" = 1 ] \
+    || soft_fail "[$name] no two units ran at the same time on different learners (the coordinator ran one unit at a time: is the concurrent pipeline in?)"
+}
+
+# --- 2., 3. and 4. --------------------------------------------------------------------------
 run_job calm grpc 2 0
 calm_digest="$DIGEST"
 run_job faults iceoryx2 1 1
 faults_digest="$DIGEST"
+run_scaled
+scaled_digest="$DIGEST"
 
 [ "$calm_digest" = "$faults_digest" ] \
   || die "result digests differ: calm $calm_digest, with faults $faults_digest"
 pass "result digest with faults = undisturbed run ($calm_digest)"
+[ "$calm_digest" = "$scaled_digest" ] \
+  || die "result digests differ: calm $calm_digest, two learners with one killed $scaled_digest"
+pass "result digest with two learners, one killed = undisturbed run ($calm_digest)"
 
 # The tiny job's results are a pure function of the code and the job file: a refactoring must
 # leave them alone. A change meant to change results (a new default, a fixed bug) updates this
@@ -271,7 +395,7 @@ fi
 
 wall=$((SECONDS - started))
 echo "{\"test\":\"deploy\",\"wall_s\":$wall,\"job\":\"$(basename "$JOB_FILE")\",\"runs\":[$(IFS=,; echo "${summary_runs[*]}")]}"
-echo "deploy-test: wall time ${wall}s; digests: calm $calm_digest, faults $faults_digest"
+echo "deploy-test: wall time ${wall}s; digests: calm $calm_digest, faults $faults_digest, scaled $scaled_digest"
 if [ "${#soft_failures[@]}" -gt 0 ]; then
   printf '[%s] FAIL: %s\n' "$script_name" "${soft_failures[@]}" >&2
   trap - EXIT
