@@ -205,12 +205,12 @@ run_job() {
             docker start "$learner" >/dev/null || die "[$name] docker start of the learner failed"
             phase=3
           fi ;;
-        3) # Until the unit ends: its iteration must never fall below the checkpoint.
+        3) # Until the job ends: whenever the progress is the restarted unit's, its iteration
+           # must not be below the checkpoint. (Units run concurrently, so the progress shows
+           # one unit and then another: another unit's does not mean this one ended.)
           if [ "$unit" = "$restart_unit" ]; then
             seen_after=$((seen_after + 1))
             if [ "$min_after" -lt 0 ] || [ "$iter" -lt "$min_after" ]; then min_after="$iter"; fi
-          else
-            phase=4
           fi ;;
       esac
     fi
