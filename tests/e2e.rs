@@ -2,7 +2,8 @@
 //! `metahrl actor`s on ephemeral loopback ports, driven with the installed grpcurl the way a
 //! user drives them. The reference for every result is `metahrl run` (the embedded pipeline)
 //! on the same job file: distributed and embedded must agree bit for bit, also when the
-//! coordinator and the learner are SIGKILLed mid-job and restarted.
+//! coordinator and the learner are SIGKILLed mid-job and restarted, and with two learners
+//! sharing the job's units, one of them SIGKILLed mid-unit.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -457,4 +458,92 @@ fn killed_coordinator_and_learner_resume_to_the_same_results() {
     let logs: String =
         std::fs::read_dir(&cluster_dir).unwrap().filter_map(|e| std::fs::read_to_string(e.ok()?.path()).ok()).collect();
     assert!(logs.contains("learner unavailable"), "the coordinator saw the learner go and retried");
+}
+
+#[test]
+fn two_learners_share_a_job_and_one_killed_changes_nothing() {
+    let Some(bin) = grpcurl() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    // Two skills with MAML units long enough to be running when a learner is killed.
+    let mut job: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(repo().join("examples/tiny.json")).unwrap()).unwrap();
+    job["spec"]["budget"]["meta_iterations"] = 20.into();
+    job["spec"]["budget"]["k"] = 2.into();
+    job["spec"]["budget"]["k_prime"] = 2.into();
+    job["spec"]["budget"]["episode_length"] = 100.into();
+    job["spec"]["budget"]["checkpoint_every"] = 2.into();
+    job["spec"]["stages"] = serde_json::json!(["skills", "meta_test"]);
+    job["spec"]["table2_presets"] = serde_json::json!([]);
+    let job_file = tmp.path().join("job.json");
+    std::fs::write(&job_file, job.to_string()).unwrap();
+    let reference = embedded_digest(&job_file, &tmp.path().join("embedded"), 1);
+
+    let dir = tmp.path().join("cluster");
+    std::fs::create_dir_all(&dir).unwrap();
+    // Both learners on one scratch directory, as replicas on one volume are.
+    let scratch = dir.join("learner");
+    let (learner_ports, actor_ports) = ([free_port(), free_port()], [free_port(), free_port()]);
+    let mut learners: Vec<Option<Proc>> = (0..2)
+        .map(|i| {
+            let (listen, actors) = (format!("127.0.0.1:{}", learner_ports[i]), format!("127.0.0.1:{}", actor_ports[i]));
+            let args =
+                ["learner", "--listen", &listen, "--actor-listen", &actors, "--data-dir", scratch.to_str().unwrap()];
+            Some(spawn(&args, &dir.join(format!("learner-{i}.log"))))
+        })
+        .collect();
+    // Each actor serves both pools (comma-separated); the coordinator takes the flag twice.
+    let pools = actor_ports.map(|p| format!("http://127.0.0.1:{p}")).join(",");
+    let _actors: Vec<Proc> = (0..2)
+        .map(|i| {
+            let name = format!("actor-{i}");
+            spawn(&["actor", "--learner", &pools, "--threads", "1", "--name", &name], &dir.join(format!("{name}.log")))
+        })
+        .collect();
+    let api = format!("127.0.0.1:{}", free_port());
+    let data = dir.join("coordinator");
+    let [l0, l1] = learner_ports.map(|p| format!("http://127.0.0.1:{p}"));
+    let args =
+        ["coordinator", "--listen", &api, "--data-dir", data.to_str().unwrap(), "--learner", &l0, "--learner", &l1];
+    let c = Cluster {
+        dir: dir.clone(),
+        api: api.clone(),
+        learner_port: learner_ports[0],
+        actor_port: actor_ports[0],
+        coordinator: Some(spawn(&args, &dir.join("coordinator.log"))),
+        learner: None,
+        _actors: Vec::new(),
+    };
+    c.wait_for_api();
+    let submitted = c.call(&bin, "metahrl.v1.Coordinator/SubmitJob", &job.to_string());
+    let id = submitted["jobId"].as_str().unwrap().to_owned();
+
+    // Two units at once go to different learners; kill the second while it runs one.
+    let log = |i: usize| std::fs::read_to_string(dir.join(format!("learner-{i}.log"))).unwrap_or_default();
+    let running = |i: usize| {
+        let l = log(i);
+        l.matches("unit starts").count() > l.matches("unit done").count() + l.matches("unit ended early").count()
+    };
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !(running(0) && running(1)) {
+        assert!(Instant::now() < deadline, "two units never ran at once:\n{}\n{}", log(0), log(1));
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    learners[1].take().unwrap().sigkill();
+
+    let done = c.wait(&bin, &id, Duration::from_secs(300), |j| j["status"] == "succeeded");
+    let results = c.call(&bin, "metahrl.v1.Coordinator/GetResults", &format!(r#"{{"job_id": "{id}"}}"#));
+    assert_eq!(results["resultsDigest"].as_str(), Some(reference.as_str()), "{done}");
+    let coordinator = std::fs::read_to_string(dir.join("coordinator.log")).unwrap();
+    let down = format!("learner=127.0.0.1:{}", learner_ports[1]);
+    assert!(
+        coordinator.lines().any(|l| l.contains("learner unavailable") && l.contains(&down)),
+        "the coordinator saw the killed learner go: {coordinator}"
+    );
+    for i in 0..2 {
+        let actor = std::fs::read_to_string(dir.join(format!("actor-{i}.log"))).unwrap();
+        for port in actor_ports {
+            let pool = format!("pool=127.0.0.1:{port}");
+            assert!(actor.lines().any(|l| l.contains("registered") && l.contains(&pool)), "actor-{i}, {pool}: {actor}");
+        }
+    }
 }
