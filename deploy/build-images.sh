@@ -5,7 +5,8 @@
 #                               mirror and imported with `docker import` (built once, then kept);
 #   2. metahrl:local            deploy/Dockerfile.local on top of it, with the host-built
 #                               target/release/metahrl and .mujoco/lib/libmujoco.so.*.
-# It also creates deploy/metahrl.env with random tokens if it does not exist yet.
+# It also creates deploy/metahrl.env with random tokens if it does not exist yet, and the .env
+# files (repository root, deploy/) whose METAHRL_ENV_FILE tells compose where it is.
 # Idempotent: a second run reuses the base image and docker's build cache. Users with a registry
 # build deploy/Dockerfile instead (see README, "## Docker").
 #
@@ -50,8 +51,21 @@ if [ ! -f "$env_file" ]; then
   log "created deploy/metahrl.env with random tokens"
 fi
 
-# Compose cannot start without this file, whatever else is missing: it comes first, and alone
-# with `env`.
+# Compose finds that file through METAHRL_ENV_FILE, a required variable (so that a fresh clone's
+# `docker compose up` fails naming this script): one line in the `.env` of each directory
+# compose runs from, the repository root and deploy/ (compose reads the one beside the first
+# compose file). A user's own settings in those files are kept.
+for dotenv in "$root/.env" "$root/deploy/.env"; do
+  if ! grep -qs '^METAHRL_ENV_FILE=' "$dotenv"; then
+    # A last line without its newline is finished first, not joined to ours.
+    if [ -s "$dotenv" ] && [ -n "$(tail -c 1 "$dotenv")" ]; then echo >> "$dotenv"; fi
+    echo "METAHRL_ENV_FILE=metahrl.env" >> "$dotenv"
+    log "wrote METAHRL_ENV_FILE=metahrl.env into ${dotenv#"$root/"}"
+  fi
+done
+
+# Compose cannot start without these files, whatever else is missing: they come first, and
+# alone with `env`.
 if [ "$what" = env ]; then
   exit 0
 fi

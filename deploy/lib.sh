@@ -41,11 +41,14 @@ find_grpcurl() {
   [ -x "$GRPCURL" ] || die "scripts/setup.sh did not install .tools/bin/grpcurl"
 }
 
-# ensure_env_file: deploy/metahrl.env with random tokens (build-images.sh makes the same file).
+# ensure_env_file: deploy/metahrl.env with random tokens, and the .env files naming it
+# (build-images.sh makes the same files).
 ensure_env_file() {
   ENV_FILE="$deploy_dir/metahrl.env"
   if [ ! -f "$ENV_FILE" ]; then
     bash "$deploy_dir/build-images.sh" base
+  else
+    bash "$deploy_dir/build-images.sh" env
   fi
   # Read, not sourced: the file is data for containers, and a stray shell construct in it must
   # not run here.

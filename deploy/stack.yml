@@ -1,10 +1,11 @@
 # Swarm overrides of docker-compose.yml: the same services as a stack, actors as a replicated
 # service spread over the nodes.
 #
-#   docker stack deploy -c deploy/docker-compose.yml -c deploy/stack.yml metahrl
+#   METAHRL_ENV_FILE=metahrl.env docker stack deploy -c deploy/docker-compose.yml -c deploy/stack.yml metahrl
 #   docker service scale metahrl_actor=8
 #
 # What a stack does differently (docker stack deploy warns about the keys it ignores):
+# - No `.env` file is read: METAHRL_ENV_FILE (and any other setting) comes from the shell.
 # - `restart` is ignored: restart policies are below, under `deploy`.
 # - Ports are published in host mode, on the node that runs the task, on all its interfaces
 #   (a stack cannot bind one address, so the compose file's 127.0.0.1 does not apply): clients

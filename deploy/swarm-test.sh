@@ -64,6 +64,8 @@ trap on_exit EXIT
 
 bash "$deploy_dir/build-images.sh"
 ensure_env_file
+# A stack reads no .env file: the tokens file's name comes from the shell (see stack.yml).
+export METAHRL_ENV_FILE=metahrl.env
 
 case "$(docker info -f '{{.Swarm.LocalNodeState}}')" in
   active) log "using the swarm this engine is already part of" ;;

@@ -77,6 +77,18 @@ bash "$deploy_dir/build-images.sh"
 ensure_env_file
 pass "images built"
 
+# A fresh clone has no .env: both compose files must stop at once, naming the one command to
+# run first (an empty --env-file stands in for the missing .env).
+no_env="$(mktemp)"
+for f in "$repo_root/docker-compose.yml" "$deploy_dir/docker-compose.yml"; do
+  out="$(cd "$(dirname "$f")" && env -u METAHRL_ENV_FILE "${COMPOSE[@]}" -f "$f" --env-file "$no_env" config 2>&1)" \
+    && { rm -f "$no_env"; die "${f#"$repo_root/"} parses without METAHRL_ENV_FILE; it must fail naming build-images.sh"; }
+  grep -q "bash deploy/build-images.sh" <<<"$out" \
+    || { rm -f "$no_env"; die "${f#"$repo_root/"} without .env fails without naming build-images.sh: $out"; }
+done
+rm -f "$no_env"
+pass "without .env compose says to run bash deploy/build-images.sh first"
+
 root_cfg="$(cd "$repo_root" && "${COMPOSE[@]}" config 2>&1 | sort)" || die "the root docker-compose.yml does not parse: $root_cfg"
 deploy_cfg="$(compose metahrl-test-config config 2>&1 | sort)" || die "deploy/docker-compose.yml does not parse: $deploy_cfg"
 [ "$root_cfg" = "$deploy_cfg" ] \
