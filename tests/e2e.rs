@@ -523,9 +523,24 @@ fn two_learners_share_a_job_and_one_killed_changes_nothing() {
         let l = log(i);
         l.matches("unit starts").count() > l.matches("unit done").count() + l.matches("unit ended early").count()
     };
+    // Both actors must have joined both pools before the kill, or the check below that each
+    // actor serves both would race the kill (an actor's reconnect backoff can outlast it).
+    let actor_log = |i: usize| std::fs::read_to_string(dir.join(format!("actor-{i}.log"))).unwrap_or_default();
+    let joined = |i: usize, port: u16| {
+        let pool = format!("pool=127.0.0.1:{port}");
+        actor_log(i).lines().any(|l| l.contains("registered") && l.contains(&pool))
+    };
+    let all_joined = || (0..2).all(|i| actor_ports.iter().all(|&p| joined(i, p)));
     let deadline = Instant::now() + Duration::from_secs(120);
-    while !(running(0) && running(1)) {
-        assert!(Instant::now() < deadline, "two units never ran at once:\n{}\n{}", log(0), log(1));
+    while !(all_joined() && running(0) && running(1)) {
+        assert!(
+            Instant::now() < deadline,
+            "two units never ran at once with both actors in both pools:\n{}\n{}\n{}\n{}",
+            log(0),
+            log(1),
+            actor_log(0),
+            actor_log(1)
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
     learners[1].take().unwrap().sigkill();
@@ -539,11 +554,4 @@ fn two_learners_share_a_job_and_one_killed_changes_nothing() {
         coordinator.lines().any(|l| l.contains("learner unavailable") && l.contains(&down)),
         "the coordinator saw the killed learner go: {coordinator}"
     );
-    for i in 0..2 {
-        let actor = std::fs::read_to_string(dir.join(format!("actor-{i}.log"))).unwrap();
-        for port in actor_ports {
-            let pool = format!("pool=127.0.0.1:{port}");
-            assert!(actor.lines().any(|l| l.contains("registered") && l.contains(&pool)), "actor-{i}, {pool}: {actor}");
-        }
-    }
 }
