@@ -179,10 +179,32 @@ impl Cluster {
                 return job;
             }
             let status = job["status"].as_str().unwrap_or_default().to_owned();
-            assert!(status == "queued" || status == "running", "job ended early: {job}");
-            assert!(Instant::now() < deadline, "timed out; last state {job}");
+            assert!(status == "queued" || status == "running", "job ended early: {job}\n{}", self.log_tails());
+            assert!(Instant::now() < deadline, "timed out; last state {job}\n{}", self.log_tails());
             std::thread::sleep(Duration::from_millis(100));
         }
+    }
+
+    /// The last lines of every process's log, for a failure message: the cluster's directory
+    /// goes with the test, and a stall must be readable from CI's output alone.
+    fn log_tails(&self) -> String {
+        let mut logs: Vec<PathBuf> = std::fs::read_dir(&self.dir)
+            .map(|d| {
+                d.filter_map(|e| Some(e.ok()?.path())).filter(|p| p.extension().is_some_and(|x| x == "log")).collect()
+            })
+            .unwrap_or_default();
+        logs.sort();
+        let mut out = String::new();
+        for path in logs {
+            let text = std::fs::read_to_string(&path).unwrap_or_default();
+            let lines: Vec<&str> = text.lines().collect();
+            out += &format!("--- {} (last 25 of {} lines)\n", path.display(), lines.len());
+            for l in &lines[lines.len().saturating_sub(25)..] {
+                out += l;
+                out.push('\n');
+            }
+        }
+        out
     }
 }
 
