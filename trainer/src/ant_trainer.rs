@@ -11,8 +11,8 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
 
 use metahrl_core::task::{SkillRewardOptions, TaskKind};
 use metahrl_core::{SkillDirection, Trajectory};
@@ -26,8 +26,10 @@ use metahrl_learner::sampler::{RolloutRequest, SampleError, Sampler};
 use crate::policy_file;
 use crate::sampler::AntEnv;
 
-/// A sampler of Ant rollouts the trainer can share between units.
-pub trait AntSampler: Sampler<Env = AntEnv> + Send + 'static {
+/// A sampler of Ant rollouts the trainer can share between units: each unit samples through
+/// its own clone, so units running at once have their batches in flight together (the pool
+/// serves them from the same actors; local threads share the cores).
+pub trait AntSampler: Sampler<Env = AntEnv> + Clone + Send + Sync + 'static {
     /// Pool health for the progress reports, where there is a pool.
     fn pool_stats(&self) -> Option<PoolStats> {
         None
@@ -36,31 +38,24 @@ pub trait AntSampler: Sampler<Env = AntEnv> + Send + 'static {
 
 impl AntSampler for crate::sampler::LocalSampler {}
 
-/// The trainer's sampler as one unit uses it: locked for one batch at a time, so that while
-/// this unit updates, another unit's batches run on the same rollout workers. Counts the env
-/// steps of this unit's batches.
-pub(crate) struct Counting<'a, S> {
-    shared: &'a Mutex<S>,
+/// The trainer's sampler as one unit uses it: its own clone, counting the env steps of this
+/// unit's batches.
+pub(crate) struct Counting<S> {
+    inner: S,
     pub(crate) env_steps: u64,
 }
 
-impl<S: AntSampler> Counting<'_, S> {
-    fn lock(&self) -> std::sync::MutexGuard<'_, S> {
-        // A panic inside a sampler leaves nothing half-updated that the next batch reads:
-        // every call starts from its own requests.
-        self.shared.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
-    }
-
+impl<S: AntSampler> Counting<S> {
     pub(crate) fn pool_stats(&self) -> Option<PoolStats> {
-        self.lock().pool_stats()
+        self.inner.pool_stats()
     }
 }
 
-impl<S: AntSampler> Sampler for Counting<'_, S> {
+impl<S: AntSampler> Sampler for Counting<S> {
     type Env = AntEnv;
 
     fn sample(&mut self, requests: &[RolloutRequest<AntEnv>]) -> Result<Vec<Trajectory>, SampleError> {
-        let trajs = self.lock().sample(requests)?;
+        let trajs = self.inner.sample(requests)?;
         self.env_steps += trajs.iter().map(Trajectory::env_steps).sum::<u64>();
         Ok(trajs)
     }
@@ -151,7 +146,7 @@ impl Archive {
 
 /// The trainer of the four stages on the Ant.
 pub struct AntTrainer<S> {
-    sampler: Mutex<S>,
+    sampler: S,
     /// Where learner checkpoints are unpacked and packed (one directory per call).
     scratch: PathBuf,
     calls: AtomicU64,
@@ -159,7 +154,7 @@ pub struct AntTrainer<S> {
 
 impl<S: AntSampler> AntTrainer<S> {
     pub fn new(sampler: S, scratch: PathBuf) -> Arc<Self> {
-        Arc::new(AntTrainer { sampler: Mutex::new(sampler), scratch, calls: AtomicU64::new(0) })
+        Arc::new(AntTrainer { sampler, scratch, calls: AtomicU64::new(0) })
     }
 
     pub(crate) fn scratch_dir(&self) -> PathBuf {
@@ -167,11 +162,10 @@ impl<S: AntSampler> AntTrainer<S> {
         self.scratch.join(format!("ckpt-{}-{n}", std::process::id()))
     }
 
-    /// The shared sampler for one unit (see [`Counting`]); units running at once on this
-    /// trainer take turns batch by batch. Each rollout is a pure function of its request, so
-    /// the interleaving changes no result.
-    pub(crate) fn sampler(&self) -> Counting<'_, S> {
-        Counting { shared: &self.sampler, env_steps: 0 }
+    /// The sampler for one unit (see [`Counting`]). Each rollout is a pure function of its
+    /// request, so how the batches of units running at once interleave changes no result.
+    pub(crate) fn sampler(&self) -> Counting<S> {
+        Counting { inner: self.sampler.clone(), env_steps: 0 }
     }
 }
 

@@ -122,7 +122,7 @@ impl<S: AntSampler> AntTrainer<S> {
     fn fine_tune_skills(
         &self,
         job: &MasterTraining,
-        sampler: &mut Counting<'_, S>,
+        sampler: &mut Counting<S>,
     ) -> Result<[Arc<PolicyBundle>; 4], TrainError> {
         let b = &job.budget;
         let mut out = Vec::with_capacity(4);

@@ -10,8 +10,13 @@
 //! attempt, never across attempts, and a result joins the batch only once it is complete and
 //! valid. Everything else (unknown actor or task, stale policy version, wrong lengths, oversized,
 //! duplicates, late arrivals) is rejected and counted in [`PoolCounters`].
+//!
+//! Several batches may run at once (units of a job running concurrently, each with its own
+//! sampler): actors take the oldest batch's queued tasks first, so one unit's straggling
+//! episode does not leave the other actors idle while another unit waits. Task ids must be
+//! unique across the batches running together ([`crate::PoolSampler`] numbers them so).
 
-use std::collections::{HashMap, HashSet, VecDeque};
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
@@ -200,7 +205,9 @@ struct State {
     actors: HashMap<u64, ActorEntry>,
     next_actor: u64,
     next_attempt: u64,
-    batch: Option<Batch>,
+    /// Running batches by submission order (see [`Pool::run`]).
+    batches: BTreeMap<u64, Batch>,
+    next_batch: u64,
     assemblies: HashMap<(u64, u64), Assembly>,
     counters: PoolCounters,
 }
@@ -214,13 +221,17 @@ struct Shared {
     state: Mutex<State>,
     task_ready: Notify,
     progress: Notify,
-    batch_lock: tokio::sync::Mutex<()>,
 }
 
 /// The rollout pool; cheap to clone (all clones are the same pool).
 #[derive(Clone)]
 pub struct Pool {
     shared: Arc<Shared>,
+}
+
+/// The running batch that holds `task_id`, and the task's slot in it.
+fn find_task(batches: &mut BTreeMap<u64, Batch>, task_id: u64) -> Option<(&mut Batch, usize)> {
+    batches.values_mut().find_map(|b| b.index.get(&task_id).copied().map(|i| (b, i)))
 }
 
 fn bundle_key(b: &Arc<PolicyBundle>) -> usize {
@@ -267,7 +278,6 @@ impl Pool {
                 state: Mutex::new(State { next_actor: 1, next_attempt: 1, ..Default::default() }),
                 task_ready: Notify::new(),
                 progress: Notify::new(),
-                batch_lock: tokio::sync::Mutex::new(()),
             }),
         })
     }
@@ -292,11 +302,9 @@ impl Pool {
     pub fn tasks_held_by(&self, actor_name: &str) -> Vec<u64> {
         let st = self.shared.lock();
         let ids: HashSet<u64> = st.actors.iter().filter(|(_, a)| a.name == actor_name).map(|(id, _)| *id).collect();
-        let Some(batch) = &st.batch else { return Vec::new() };
-        batch
-            .slots
-            .iter()
-            .zip(&batch.results)
+        st.batches
+            .values()
+            .flat_map(|batch| batch.slots.iter().zip(&batch.results))
             .filter(|(s, r)| r.is_none() && s.attempts.iter().any(|a| ids.contains(&a.actor_id)))
             .map(|(s, _)| s.task.task_id)
             .collect()
@@ -348,9 +356,9 @@ impl Pool {
         }
     }
 
-    /// Runs a batch to completion: one trajectory per task, in the order of `tasks`.
+    /// Runs a batch to completion: one trajectory per task, in the order of `tasks`. Batches
+    /// run concurrently share the actors, the oldest first.
     pub async fn run(&self, tasks: Vec<RolloutTask>) -> Result<Vec<Trajectory>, PoolError> {
-        let _one_batch_at_a_time = self.shared.batch_lock.lock().await;
         let n = tasks.len();
         let mut index = HashMap::with_capacity(n);
         let mut bundles = HashMap::new();
@@ -368,29 +376,40 @@ impl Pool {
         }
         let slots =
             tasks.into_iter().map(|task| Slot { task, attempts: Vec::new(), queued: true, failures: 0 }).collect();
-        {
+        let id = {
             let mut st = self.shared.lock();
-            st.assemblies.clear();
-            st.batch = Some(Batch {
-                slots,
-                index,
-                queue: (0..n).collect(),
-                results: (0..n).map(|_| None).collect(),
-                remaining: n,
-                bundles,
-                failed: None,
-            });
-        }
+            if let Some(&task) = index.keys().find(|t| st.batches.values().any(|b| b.index.contains_key(t))) {
+                return Err(PoolError::DuplicateTask(task));
+            }
+            // Steps of an earlier batch's attempt at a reused id can never complete.
+            st.assemblies.retain(|(t, _), _| !index.contains_key(t));
+            let id = st.next_batch;
+            st.next_batch += 1;
+            st.batches.insert(
+                id,
+                Batch {
+                    slots,
+                    index,
+                    queue: (0..n).collect(),
+                    results: (0..n).map(|_| None).collect(),
+                    remaining: n,
+                    bundles,
+                    failed: None,
+                },
+            );
+            id
+        };
         // Whatever happens to this future, the batch does not outlive it.
-        struct ClearOnDrop<'a>(&'a Shared);
+        struct ClearOnDrop<'a>(&'a Shared, u64);
         impl Drop for ClearOnDrop<'_> {
             fn drop(&mut self) {
                 let mut st = self.0.lock();
-                st.batch = None;
-                st.assemblies.clear();
+                if let Some(batch) = st.batches.remove(&self.1) {
+                    st.assemblies.retain(|(t, _), _| !batch.index.contains_key(t));
+                }
             }
         }
-        let _clear = ClearOnDrop(&self.shared);
+        let _clear = ClearOnDrop(&self.shared, id);
         self.shared.task_ready.notify_waiters();
         let tick = self.shared.reap_tick();
         loop {
@@ -398,7 +417,7 @@ impl Pool {
             {
                 let mut st = self.shared.lock();
                 let requeued = self.shared.reap(&mut st, Instant::now());
-                let batch = st.batch.as_mut().expect("only run() removes the batch");
+                let batch = st.batches.get_mut(&id).expect("only this run() removes its batch");
                 if let Some(e) = batch.failed.take() {
                     return Err(e);
                 }
@@ -458,34 +477,36 @@ impl Shared {
                     actor_id = id,
                     name = a.name,
                     silent_ms,
-                    batch_running = st.batch.is_some(),
+                    batches_running = st.batches.len(),
                     "actor stopped heartbeating; declared dead and its tasks re-issued"
                 );
             }
             st.counters.actors_lost += 1;
         }
         let dead: HashSet<u64> = dead.into_iter().collect();
-        let State { batch, assemblies, counters, .. } = st;
-        let Some(batch) = batch.as_mut() else { return false };
+        let State { batches, assemblies, counters, .. } = st;
         let mut requeued = false;
-        for (i, slot) in batch.slots.iter_mut().enumerate() {
-            if batch.results[i].is_some() || slot.queued {
-                continue;
-            }
-            let task_id = slot.task.task_id;
-            slot.attempts.retain(|a| {
-                let keep = !dead.contains(&a.actor_id);
-                if !keep {
-                    assemblies.remove(&(task_id, a.attempt));
+        for batch in batches.values_mut() {
+            for (i, slot) in batch.slots.iter_mut().enumerate() {
+                if batch.results[i].is_some() || slot.queued {
+                    continue;
                 }
-                keep
-            });
-            let overdue = slot.attempts.iter().map(|a| a.issued).max().is_none_or(|t| now.duration_since(t) > deadline);
-            if overdue {
-                slot.queued = true;
-                batch.queue.push_front(i);
-                counters.tasks_reissued += 1;
-                requeued = true;
+                let task_id = slot.task.task_id;
+                slot.attempts.retain(|a| {
+                    let keep = !dead.contains(&a.actor_id);
+                    if !keep {
+                        assemblies.remove(&(task_id, a.attempt));
+                    }
+                    keep
+                });
+                let overdue =
+                    slot.attempts.iter().map(|a| a.issued).max().is_none_or(|t| now.duration_since(t) > deadline);
+                if overdue {
+                    slot.queued = true;
+                    batch.queue.push_front(i);
+                    counters.tasks_reissued += 1;
+                    requeued = true;
+                }
             }
         }
         requeued
@@ -494,14 +515,17 @@ impl Shared {
     /// Hands the next queued task to `actor_id`, with policies it already has sent by digest.
     fn issue(&self, st: &mut State, actor_id: u64, cached: &HashSet<[u8; 32]>) -> Option<(pb::RolloutTask, u64)> {
         let attempt = st.next_attempt;
-        let batch = st.batch.as_mut()?;
-        let i = loop {
-            let i = batch.queue.pop_front()?;
-            batch.slots[i].queued = false;
-            if batch.results[i].is_none() {
-                break i;
-            }
-        };
+        // The oldest batch with a queued task.
+        let (batch, i) = st.batches.values_mut().find_map(|batch| {
+            let i = loop {
+                let i = batch.queue.pop_front()?;
+                batch.slots[i].queued = false;
+                if batch.results[i].is_none() {
+                    break i;
+                }
+            };
+            Some((batch, i))
+        })?;
         let slot = &mut batch.slots[i];
         slot.attempts.push(Attempt { attempt, actor_id, issued: Instant::now() });
         let bundles = &batch.bundles;
@@ -560,9 +584,8 @@ impl Shared {
         let Some(actor) = st.actors.get_mut(&c.actor_id) else { return Ingest::UnknownActor };
         // Data is as good as a heartbeat: a busy actor on a congested link stays alive.
         actor.last_seen = Instant::now();
-        let State { batch, assemblies, .. } = st;
-        let Some(batch) = batch.as_mut() else { return Ingest::UnknownTask };
-        let Some(&i) = batch.index.get(&c.task_id) else { return Ingest::UnknownTask };
+        let State { batches, assemblies, .. } = st;
+        let Some((batch, i)) = find_task(batches, c.task_id) else { return Ingest::UnknownTask };
         if batch.results[i].is_some() {
             return Ingest::Duplicate;
         }
@@ -766,9 +789,10 @@ impl ActorGateway for Gateway {
         let m = req.into_inner();
         let mut st = self.shared.lock();
         let max = self.shared.config.max_task_failures;
-        let State { batch, counters, assemblies, .. } = &mut *st;
-        let Some(batch) = batch.as_mut() else { return Ok(Response::new(pb::PushReply::default())) };
-        let Some(&i) = batch.index.get(&m.task_id) else { return Ok(Response::new(pb::PushReply::default())) };
+        let State { batches, counters, assemblies, .. } = &mut *st;
+        let Some((batch, i)) = find_task(batches, m.task_id) else {
+            return Ok(Response::new(pb::PushReply::default()));
+        };
         let slot = &mut batch.slots[i];
         let before = slot.attempts.len();
         slot.attempts.retain(|a| !(a.attempt == m.attempt && a.actor_id == m.actor_id));

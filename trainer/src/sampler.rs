@@ -48,12 +48,14 @@ impl Sampler for LocalSampler {
 }
 
 /// Runs rollouts on the actor pool: actors in other processes (or hosts) attach to the pool's
-/// gateway and pull the tasks. Task ids keep growing across calls, so an actor's late answer
-/// to an earlier batch can never be mistaken for one of the current batch.
+/// gateway and pull the tasks. Task ids keep growing across calls, and are shared by the
+/// clones (one per unit running at once), so an actor's late answer to an earlier batch can
+/// never be mistaken for one of a current batch.
+#[derive(Clone)]
 pub struct PoolSampler {
     pool: crate::pool::Pool,
     runtime: tokio::runtime::Handle,
-    next_task: u64,
+    next_task: std::sync::Arc<std::sync::atomic::AtomicU64>,
     /// Set when the process shuts down: a batch waiting for actors gives up instead of
     /// holding the shutdown until actors that are gone come back.
     shutdown: Option<tokio::sync::watch::Receiver<bool>>,
@@ -62,7 +64,7 @@ pub struct PoolSampler {
 impl PoolSampler {
     /// `runtime` drives the pool; `sample` blocks on it, so call it from a blocking thread.
     pub fn new(pool: crate::pool::Pool, runtime: tokio::runtime::Handle) -> Self {
-        PoolSampler { pool, runtime, next_task: 0, shutdown: None }
+        PoolSampler { pool, runtime, next_task: Default::default(), shutdown: None }
     }
 
     /// Gives up a batch (an error) as soon as `shutdown` reads true.
@@ -76,8 +78,7 @@ impl Sampler for PoolSampler {
     type Env = AntEnv;
 
     fn sample(&mut self, requests: &[RolloutRequest<AntEnv>]) -> Result<Vec<Trajectory>, SampleError> {
-        let first = self.next_task;
-        self.next_task += requests.len() as u64;
+        let first = self.next_task.fetch_add(requests.len() as u64, std::sync::atomic::Ordering::Relaxed);
         let tasks = requests.iter().zip(first..).map(|(r, task_id)| task(r, task_id)).collect();
         let run = self.pool.run(tasks);
         let Some(mut shutdown) = self.shutdown.clone() else {

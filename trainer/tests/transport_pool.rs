@@ -419,3 +419,51 @@ fn a_dead_actor_is_noticed_between_batches() {
     let reply = h.rt.block_on(client.heartbeat(request(beat, Some("tok")).unwrap())).unwrap().into_inner();
     assert!(!reply.known);
 }
+
+/// Issue 15: batches of units running at once are served together by the same actors, each
+/// gets its own trajectories in its own order, and a task id already running is refused.
+#[test]
+fn concurrent_batches_share_the_actors_and_keep_their_own_results() {
+    let mut h = Harness::new(pool_config("tok"));
+    h.spawn_actor(h.actor_config("a", TransportKind::Grpc, Some("tok")), worker::synthetic_rollout());
+    let first = skill_tasks(5, 200, 100, 31);
+    // The same seeds' shapes under other ids: ids, not contents, tell the batches apart.
+    let second: Vec<RolloutTask> = skill_tasks(4, 150, 50, 32)
+        .into_iter()
+        .map(|mut t| {
+            t.task_id += 100;
+            t
+        })
+        .collect();
+    let want =
+        |ts: &[RolloutTask]| -> Vec<[u8; 32]> { ts.iter().map(|t| worker::synthetic_trajectory(t).digest()).collect() };
+    let (got_first, got_second) = h.rt.block_on(async {
+        let run = |tasks: Vec<RolloutTask>| {
+            let pool = h.pool.clone();
+            async move { tokio::time::timeout(LIMIT, pool.run(tasks)).await.expect("batch timed out") }
+        };
+        tokio::join!(run(first.clone()), run(second.clone()))
+    });
+    assert_eq!(digests(&got_first.unwrap()), want(&first));
+    assert_eq!(digests(&got_second.unwrap()), want(&second));
+    assert_eq!(h.pool.counters().tasks_completed, 9);
+    assert_eq!(h.pool.counters().rejected(), 0);
+
+    // A batch whose ids collide with one in flight is refused (no actors here: the first
+    // batch stays in flight), and withdrawing the first frees its ids.
+    let h = Harness::new(pool_config("tok"));
+    let refused = h.rt.block_on(async {
+        let pool = h.pool.clone();
+        let waiting = tokio::spawn(async move { pool.run(skill_tasks(3, 20, 10, 33)).await });
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        let refused = h.pool.run(skill_tasks(1, 10, 10, 34)).await;
+        waiting.abort();
+        let _ = waiting.await;
+        refused
+    });
+    assert!(matches!(refused, Err(PoolError::DuplicateTask(0))), "{refused:?}");
+    let mut h = h;
+    h.spawn_actor(h.actor_config("b", TransportKind::Grpc, Some("tok")), worker::synthetic_rollout());
+    let again = skill_tasks(1, 10, 10, 34);
+    assert_eq!(digests(&h.run(again.clone()).unwrap()), want(&again));
+}
