@@ -432,12 +432,11 @@ fn distributed_job_through_grpcurl_equals_the_embedded_run() {
     assert!(std::fs::read_to_string(&report).unwrap().contains("## Table 2"));
 }
 
-#[test]
-fn killed_coordinator_and_learner_resume_to_the_same_results() {
-    let Some(bin) = grpcurl() else { return };
-    let tmp = tempfile::tempdir().unwrap();
-    // Longer MAML units than the tiny job, checkpointed every 2 iterations, so the kills land
-    // inside a unit and the resume goes through a checkpoint.
+/// tiny.json with longer MAML units (20 meta-iterations of 100-step episodes, K = K' = 2),
+/// checkpointed every 2 iterations and without the maze stages, so that a process killed
+/// mid-job lands inside a unit and its resume goes through a checkpoint. Returns the job and
+/// its file in `dir`.
+fn long_units_job(dir: &Path) -> (serde_json::Value, PathBuf) {
     let mut job: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(repo().join("examples/tiny.json")).unwrap()).unwrap();
     job["spec"]["budget"]["meta_iterations"] = 20.into();
@@ -447,8 +446,16 @@ fn killed_coordinator_and_learner_resume_to_the_same_results() {
     job["spec"]["budget"]["checkpoint_every"] = 2.into();
     job["spec"]["stages"] = serde_json::json!(["skills", "meta_test"]);
     job["spec"]["table2_presets"] = serde_json::json!([]);
-    let job_file = tmp.path().join("job.json");
+    let job_file = dir.join("job.json");
     std::fs::write(&job_file, job.to_string()).unwrap();
+    (job, job_file)
+}
+
+#[test]
+fn killed_coordinator_and_learner_resume_to_the_same_results() {
+    let Some(bin) = grpcurl() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let (job, job_file) = long_units_job(tmp.path());
     // Four units at once embedded; two (the default) in the cluster, through the kills.
     let reference = embedded_digest(&job_file, &tmp.path().join("embedded"), 4);
 
@@ -486,18 +493,7 @@ fn killed_coordinator_and_learner_resume_to_the_same_results() {
 fn two_learners_share_a_job_and_one_killed_changes_nothing() {
     let Some(bin) = grpcurl() else { return };
     let tmp = tempfile::tempdir().unwrap();
-    // Two skills with MAML units long enough to be running when a learner is killed.
-    let mut job: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(repo().join("examples/tiny.json")).unwrap()).unwrap();
-    job["spec"]["budget"]["meta_iterations"] = 20.into();
-    job["spec"]["budget"]["k"] = 2.into();
-    job["spec"]["budget"]["k_prime"] = 2.into();
-    job["spec"]["budget"]["episode_length"] = 100.into();
-    job["spec"]["budget"]["checkpoint_every"] = 2.into();
-    job["spec"]["stages"] = serde_json::json!(["skills", "meta_test"]);
-    job["spec"]["table2_presets"] = serde_json::json!([]);
-    let job_file = tmp.path().join("job.json");
-    std::fs::write(&job_file, job.to_string()).unwrap();
+    let (job, job_file) = long_units_job(tmp.path());
     let reference = embedded_digest(&job_file, &tmp.path().join("embedded"), 1);
 
     let dir = tmp.path().join("cluster");
