@@ -65,6 +65,8 @@ pub enum LearnerError {
     Pool(#[from] pool::PoolError),
     #[error("gRPC server: {0}")]
     Transport(#[from] tonic::transport::Error),
+    #[error("the actor gateway stopped while the learner ran: {0}")]
+    GatewayStopped(String),
 }
 
 /// Serves `metahrl.v1.Learner` on `listener` (and the actor gateway and `/metrics` when
@@ -85,6 +87,10 @@ pub async fn run(
     };
     let mut tasks = Vec::new();
     let mut pool_refusals = None;
+    // The actor gateway ending before the shutdown (an error, a panic) would leave units
+    // waiting for rollouts that can never arrive: the learner stops too, with an error, so
+    // that its units go to another learner or to this one restarted.
+    let (gateway_end_tx, gateway_end) = tokio::sync::oneshot::channel::<String>();
     let trainer: Arc<dyn metahrl_job::Trainer> = match config.sampling {
         Sampling::Local { threads } => AntTrainer::new(LocalSampler::new(threads.max(1)), scratch.clone()),
         Sampling::Actors { pool, listener: actors } => {
@@ -92,10 +98,15 @@ pub async fn run(
             pool_refusals = Some(pool.clone());
             info!(addr = %local_addr(&actors), "actor gateway listening");
             let (p, rx) = (pool.clone(), stop_rx.clone());
+            let gateway = tokio::spawn(async move { p.serve(actors, stopped(rx)).await });
             tasks.push(tokio::spawn(async move {
-                if let Err(e) = p.serve(actors, stopped(rx)).await {
-                    error!(error = %e, "actor gateway stopped");
-                }
+                let why = match gateway.await {
+                    Ok(Ok(())) => return,
+                    Ok(Err(e)) => e.to_string(),
+                    Err(e) => format!("its task failed: {e}"),
+                };
+                error!(reason = %why, "actor gateway stopped; the learner stops too");
+                let _ = gateway_end_tx.send(why);
             }));
             let sampler = PoolSampler::new(pool, tokio::runtime::Handle::current()).with_shutdown(stop_rx.clone());
             AntTrainer::new(sampler, scratch.clone())
@@ -113,17 +124,29 @@ pub async fn run(
         let (t, rx) = (service.telemetry.clone(), stop_rx.clone());
         tasks.push(tokio::spawn(metahrl_serve::serve_metrics(l, t, stopped(rx))));
     }
-    let shutdown = async move {
-        shutdown.await;
-        info!("shutdown signal: stopping");
-        let _ = stop_tx.send(true);
+    let gateway_failed = Arc::new(std::sync::Mutex::new(None));
+    let shutdown = {
+        let gateway_failed = gateway_failed.clone();
+        async move {
+            tokio::select! {
+                _ = shutdown => info!("shutdown signal: stopping"),
+                // Without a gateway the sender is gone at once and this branch is disabled.
+                Ok(why) = gateway_end => {
+                    *gateway_failed.lock().unwrap_or_else(|p| p.into_inner()) = Some(why);
+                }
+            }
+            let _ = stop_tx.send(true);
+        }
     };
     service::serve(service, config.auth, listener, shutdown).await?;
     for t in tasks {
         let _ = t.await;
     }
     let _ = std::fs::remove_dir_all(&scratch);
-    Ok(())
+    match gateway_failed.lock().unwrap_or_else(|p| p.into_inner()).take() {
+        Some(why) => Err(LearnerError::GatewayStopped(why)),
+        None => Ok(()),
+    }
 }
 
 fn local_addr(l: &TcpListener) -> String {

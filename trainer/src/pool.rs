@@ -212,6 +212,16 @@ struct State {
     counters: PoolCounters,
 }
 
+impl State {
+    /// Takes batch `id` out of the pool, with its attempts' partial trajectories; `None` when
+    /// it is gone already.
+    fn remove_batch(&mut self, id: u64) -> Option<Batch> {
+        let batch = self.batches.remove(&id)?;
+        self.assemblies.retain(|(t, _), _| !batch.index.contains_key(t));
+        Some(batch)
+    }
+}
+
 struct Shared {
     config: PoolConfig,
     /// The config's token rule, resolved once.
@@ -403,10 +413,7 @@ impl Pool {
         struct ClearOnDrop<'a>(&'a Shared, u64);
         impl Drop for ClearOnDrop<'_> {
             fn drop(&mut self) {
-                let mut st = self.0.lock();
-                if let Some(batch) = st.batches.remove(&self.1) {
-                    st.assemblies.retain(|(t, _), _| !batch.index.contains_key(t));
-                }
+                self.0.lock().remove_batch(self.1);
             }
         }
         let _clear = ClearOnDrop(&self.shared, id);
@@ -422,8 +429,11 @@ impl Pool {
                     return Err(e);
                 }
                 if batch.remaining == 0 {
-                    let results = std::mem::take(&mut batch.results);
-                    return Ok(results
+                    // Out of the pool under this same lock: the reaper and the other batches'
+                    // runs walk every batch, so none may be seen emptied.
+                    let batch = st.remove_batch(id).expect("looked up under this lock");
+                    return Ok(batch
+                        .results
                         .into_iter()
                         .map(|r| r.expect("remaining == 0 means every slot is filled"))
                         .collect());
