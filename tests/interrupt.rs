@@ -12,10 +12,11 @@ use std::time::{Duration, Instant};
 fn start(artifacts: &Path) -> (Child, mpsc::Receiver<String>) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_metahrl"))
         .args(["run", "--job", "examples/tiny.json", "--threads", "1"])
-        // Iterations of seconds (400 episodes of up to 1,000 steps each): a second SIGINT
-        // always lands while the first waits for the step to end.
-        .args(["--set", "budget.meta_iterations=1000", "--set", "budget.meta_batch=20", "--set", "budget.k=10"])
-        .args(["--set", "budget.k_prime=10", "--set", "budget.episode_length=1000"])
+        // Iterations of seconds (80 episodes of up to 1,000 steps each): a second SIGINT
+        // always lands while the first waits for the step to end, and one alone ends well
+        // within the bound below even when the two units at once each get one core.
+        .args(["--set", "budget.meta_iterations=1000", "--set", "budget.meta_batch=20", "--set", "budget.k=2"])
+        .args(["--set", "budget.k_prime=2", "--set", "budget.episode_length=1000"])
         .arg("--data-dir")
         .arg(artifacts)
         .current_dir(env!("CARGO_MANIFEST_DIR"))
