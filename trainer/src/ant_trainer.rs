@@ -12,7 +12,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use metahrl_core::task::{SkillRewardOptions, TaskKind};
 use metahrl_core::{SkillDirection, Trajectory};
@@ -150,37 +150,11 @@ pub struct AntTrainer<S> {
     /// Where learner checkpoints are unpacked and packed (one directory per call).
     scratch: PathBuf,
     calls: AtomicU64,
-    /// Units running on this trainer now (see [`AntTrainer::meta_step_threads`]).
-    running: AtomicUsize,
-}
-
-/// Counts a unit as running on the trainer until dropped.
-struct Running<'a>(&'a AtomicUsize);
-
-impl Drop for Running<'_> {
-    fn drop(&mut self) {
-        self.0.fetch_sub(1, Ordering::Relaxed);
-    }
 }
 
 impl<S: AntSampler> AntTrainer<S> {
     pub fn new(sampler: S, scratch: PathBuf) -> Arc<Self> {
-        Arc::new(AntTrainer { sampler, scratch, calls: AtomicU64::new(0), running: AtomicUsize::new(0) })
-    }
-
-    fn unit_running(&self) -> Running<'_> {
-        self.running.fetch_add(1, Ordering::Relaxed);
-        Running(&self.running)
-    }
-
-    /// Threads for a MAML meta-step starting now: this process's cores, shared by the units
-    /// running on the trainer, at least one each. Alone, the meta-step (the unit's critical
-    /// path once its rollouts are in) gets every core; beside other units each takes its share,
-    /// so that threads do not outnumber cores while the other units' updates and rollouts fill
-    /// them. The per-task gradients sum in task order, so the bits do not depend on the count.
-    pub(crate) fn meta_step_threads(&self) -> usize {
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        (cores / self.running.load(Ordering::Relaxed).max(1)).max(1)
+        Arc::new(AntTrainer { sampler, scratch, calls: AtomicU64::new(0) })
     }
 
     pub(crate) fn scratch_dir(&self) -> PathBuf {
@@ -236,7 +210,6 @@ pub(crate) fn resume(ctx: &mut dyn Context, dir: &Path) -> Result<Option<u64>, T
 
 impl<S: AntSampler> Trainer for AntTrainer<S> {
     fn train_skill(&self, job: &SkillTraining, ctx: &mut dyn Context) -> Result<(), TrainError> {
-        let _running = self.unit_running();
         match job.method {
             SkillMethod::Maml(v) => self.train_maml(job, v, ctx),
             SkillMethod::Pretrain => self.train_pretrained(job, ctx),
@@ -244,17 +217,14 @@ impl<S: AntSampler> Trainer for AntTrainer<S> {
     }
 
     fn meta_test(&self, job: &MetaTest, ctx: &mut dyn Context) -> Result<MetaTestOutcome, TrainError> {
-        let _running = self.unit_running();
         self.run_meta_test(job, ctx)
     }
 
     fn train_master(&self, job: &MasterTraining, ctx: &mut dyn Context) -> Result<(), TrainError> {
-        let _running = self.unit_running();
         self.run_master_training(job, ctx)
     }
 
     fn evaluate_master(&self, job: &EvaluateMaster, ctx: &mut dyn Context) -> Result<EvaluationOutcome, TrainError> {
-        let _running = self.unit_running();
         self.run_master_evaluation(job, ctx)
     }
 }

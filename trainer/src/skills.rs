@@ -25,11 +25,14 @@ use crate::ant_trainer::{AntSampler, AntTrainer, checkpoint, every, file, learne
 use crate::policy_file;
 use crate::sampler::AntEnv;
 
+/// Threads of the MAML meta-step: the cores this process may use.
+fn meta_step_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
 /// What the skill-training loop needs of a learner: MAML and PPO both provide it.
 trait SkillLearner {
     fn iteration(&self) -> u64;
-    /// Threads for the next step's update, where the learner uses several.
-    fn set_threads(&mut self, _threads: usize) {}
     fn step<S: Sampler<Env = AntEnv>>(
         &mut self,
         sampler: &mut S,
@@ -42,9 +45,6 @@ trait SkillLearner {
 impl SkillLearner for Maml<f32> {
     fn iteration(&self) -> u64 {
         self.iteration
-    }
-    fn set_threads(&mut self, threads: usize) {
-        self.cfg.threads = threads;
     }
     fn step<S: Sampler<Env = AntEnv>>(
         &mut self,
@@ -99,12 +99,17 @@ impl<S: AntSampler> AntTrainer<S> {
                 Variant::SecondOrder => MamlOrder::SecondOrder,
                 Variant::FirstOrder => MamlOrder::FirstOrder,
             },
-            // Set again before every step (see train_skill_with).
-            threads: 1,
+            // The meta-step's per-task gradients on every core of this process: it is the
+            // critical path once the rollouts are done, and they sum in task order, so the
+            // bits do not depend on the count.
+            threads: meta_step_threads(),
             ..job.hyper.maml.clone()
         };
         self.train_skill_with(job, ctx, |dir| match dir {
-            Some(dir) => Maml::<f32>::load(dir),
+            Some(dir) => Maml::<f32>::load(dir).map(|mut m| {
+                m.cfg.threads = cfg.threads;
+                m
+            }),
             None => Maml::<f32>::new(cfg.clone(), SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM }),
         })
     }
@@ -146,9 +151,6 @@ impl<S: AntSampler> AntTrainer<S> {
         };
         while learner_state.iteration() < job.iterations {
             let mut counting = self.sampler();
-            // The cores' share of this unit may change between steps as other units start
-            // and end.
-            learner_state.set_threads(self.meta_step_threads());
             let metrics = learner_state.step(&mut counting, &envs).map_err(learner)?;
             env_steps += counting.env_steps;
             let it = learner_state.iteration();
