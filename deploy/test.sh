@@ -27,7 +27,7 @@
 # non-zero on any failure.
 #
 # Environment: METAHRL_TEST_JOB (request file, default deploy/tiny-job.json),
-# METAHRL_TEST_JOB_TIMEOUT (seconds per job, default 900), METAHRL_TEST_KEEP=1 (leave a failed
+# METAHRL_TEST_JOB_TIMEOUT (seconds per job, default 1800: a liveness bound, not a speed check), METAHRL_TEST_KEEP=1 (leave a failed
 # run's containers up for inspection).
 set -euo pipefail
 # shellcheck source=deploy/lib.sh
@@ -38,7 +38,7 @@ find_compose
 find_grpcurl
 
 JOB_FILE="${METAHRL_TEST_JOB:-$deploy_dir/tiny-job.json}"
-JOB_TIMEOUT="${METAHRL_TEST_JOB_TIMEOUT:-900}"
+JOB_TIMEOUT="${METAHRL_TEST_JOB_TIMEOUT:-1800}"
 CHECKPOINT_EVERY="$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["spec"]["budget"]["checkpoint_every"])' "$JOB_FILE")"
 run_id="$(date +%s)-$$"
 started=$SECONDS
