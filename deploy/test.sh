@@ -135,6 +135,27 @@ stop_and_clean() {
   pass "$p: down -v left no container, volume, network, /dev/shm or iceoryx2 file"
 }
 
+# poll_job NAME ADDR JOB T_JOB: one GetJob of a job submitted at T_JOB ($SECONDS), read into the
+# caller's locals status stage unit uidx iter steps rate total (bash scopes dynamically) and
+# last_unit; logs each unit once. Dies if the job failed, was cancelled or is not done after
+# JOB_TIMEOUT; false once it succeeded, so a run's loop reads `while poll_job ...; do ...; done`.
+poll_job() {
+  local name="$1" addr="$2" job="$3" t_job="$4"
+  read -r status stage unit uidx iter steps rate total < <(job_state "$addr" "$job") \
+    || die "[$name] GetJob $job failed"
+  if [ "$unit" != "$last_unit" ]; then
+    log "[$name] $status $stage $unit (unit $uidx) env_steps=$steps rate=${rate}/s"
+    last_unit="$unit"
+  fi
+  case "$status" in
+    succeeded) return 1 ;;
+    failed|cancelled)
+      die "[$name] job $job ended $status: $(rpc "$addr" GetJob "{\"job_id\":\"$job\"}" | json_get error)" ;;
+  esac
+  [ $((SECONDS - t_job)) -lt "$JOB_TIMEOUT" ] \
+    || die "[$name] job $job not finished after ${JOB_TIMEOUT}s (last: $status $unit iteration $iter)"
+}
+
 # run_job NAME TRANSPORT ACTORS FAULTS(0|1): one project, one job; sets DIGEST and JOB_S.
 run_job() {
   local name="$1" transport="$2" actors="$3" faults="$4"
@@ -159,21 +180,7 @@ run_job() {
   local t_job=$SECONDS phase=0 killed="" last_unit="" scaled_steps=0
   local restart_unit="" restart_ckpt=0 min_after=-1 seen_after=0 restart_since=""
   local status stage unit uidx iter steps rate total learner t_stop code
-  while :; do
-    read -r status stage unit uidx iter steps rate total < <(job_state "$addr" "$job") \
-      || die "[$name] GetJob $job failed"
-    if [ "$unit" != "$last_unit" ]; then
-      log "[$name] $status $stage $unit (unit $uidx) env_steps=$steps rate=${rate}/s"
-      last_unit="$unit"
-    fi
-    case "$status" in
-      succeeded) break ;;
-      failed|cancelled)
-        die "[$name] job $job ended $status: $(rpc "$addr" GetJob "{\"job_id\":\"$job\"}" | json_get error)" ;;
-    esac
-    [ $((SECONDS - t_job)) -lt "$JOB_TIMEOUT" ] \
-      || die "[$name] job $job not finished after ${JOB_TIMEOUT}s (last: $status $unit iteration $iter)"
-
+  while poll_job "$name" "$addr" "$job" "$t_job"; do
     if [ "$faults" = 1 ] && [ "$status" = running ]; then
       case "$phase" in
         0) # Work is flowing: add three actors while it runs.
@@ -304,20 +311,7 @@ run_scaled() {
   local job; job="$(submit_job "$addr" "$JOB_FILE")"
   local t_job=$SECONDS last_unit="" killed="" victim="" victim_ip="" victim_unit="" overlap=0 kill_since=""
   local status stage unit uidx iter steps rate total busy0 busy1
-  while :; do
-    read -r status stage unit uidx iter steps rate total < <(job_state "$addr" "$job") \
-      || die "[$name] GetJob $job failed"
-    if [ "$unit" != "$last_unit" ]; then
-      log "[$name] $status $stage $unit (unit $uidx) env_steps=$steps"
-      last_unit="$unit"
-    fi
-    case "$status" in
-      succeeded) break ;;
-      failed|cancelled)
-        die "[$name] job $job ended $status: $(rpc "$addr" GetJob "{\"job_id\":\"$job\"}" | json_get error)" ;;
-    esac
-    [ $((SECONDS - t_job)) -lt "$JOB_TIMEOUT" ] \
-      || die "[$name] job $job not finished after ${JOB_TIMEOUT}s (last: $status $unit iteration $iter)"
+  while poll_job "$name" "$addr" "$job" "$t_job"; do
     if [ -z "$killed" ] && [ "$status" = running ]; then
       busy0="$(learner_units "${learners[0]}")"
       busy1="$(learner_units "${learners[1]}")"

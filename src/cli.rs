@@ -29,7 +29,7 @@ pub struct RunArgs {
     #[arg(long)]
     pub threads: Option<usize>,
     /// Units of the job that run at once, sharing the rollout threads, so that one unit's
-    /// update overlaps another's rollouts; the results do not depend on it [default: 2].
+    /// update overlaps another's rollouts; the results do not depend on it.
     #[arg(long, default_value_t = metahrl_coordinator::DEFAULT_CONCURRENT_UNITS)]
     pub concurrent_units: usize,
     /// Override the job's seed (e.g. the seeds of a Table 1 spread).
