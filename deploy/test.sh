@@ -137,7 +137,7 @@ stop_and_clean() {
 
 # poll_job NAME ADDR JOB T_JOB: one GetJob of a job submitted at T_JOB ($SECONDS), read into the
 # caller's locals status stage unit uidx iter steps rate total (bash scopes dynamically) and
-# last_unit; logs each unit once. Dies if the job failed, was cancelled or is not done after
+# last_unit; logs the unit whenever it differs from the last poll's. Dies if the job failed, was cancelled or is not done after
 # JOB_TIMEOUT; false once it succeeded, so a run's loop reads `while poll_job ...; do ...; done`.
 poll_job() {
   local name="$1" addr="$2" job="$3" t_job="$4"
