@@ -4,7 +4,7 @@
 //! over the four skills).
 //!
 //! What the best implementations add, each a [`PpoConfig`] field with a test of its behaviour
-//! (`tests/ppo_options.rs`): reward scaling by the running std of the discounted return (SB3's
+//! (`tests/it/ppo_options.rs`): reward scaling by the running std of the discounted return (SB3's
 //! VecNormalize), advantage normalisation per batch or per minibatch, a target-KL stop (SB3's
 //! rule), a linear learning-rate schedule (CleanRL's `anneal_lr`), orthogonal initialisation,
 //! log-std bounds, and a batch given in env steps. Which are on for the skills, and why, is in

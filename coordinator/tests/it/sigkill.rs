@@ -2,14 +2,12 @@
 //! re-executed, running `child_server`), is killed without warning mid-unit, and a new child
 //! on the same data directory finishes the job with the results of an undisturbed run.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
 use std::sync::Arc;
 use std::time::Duration;
 
-use common::{FakeTrainer, TestServer, authed, tiny_spec, watch_to_end};
+use crate::common::{FakeTrainer, TestServer, authed, tiny_spec, watch_to_end};
 use metahrl_proto::pb;
 use metahrl_proto::pb::coordinator_client::CoordinatorClient;
 
@@ -37,7 +35,7 @@ fn child_server() {
 fn spawn_child(dir: &Path) -> Child {
     let _ = std::fs::remove_file(dir.join("addr"));
     Command::new(std::env::current_exe().expect("test binary path"))
-        .args(["child_server", "--exact", "--ignored", "--nocapture"])
+        .args(["sigkill::child_server", "--exact", "--ignored", "--nocapture"])
         .env(DIR_ENV, dir)
         .spawn()
         .expect("spawn the child coordinator")
@@ -58,7 +56,7 @@ async fn sigkill_mid_job_resumes_with_equal_results() {
     let spec = tiny_spec(5);
     let submit = pb::SubmitJobRequest { spec: Some(pb::JobSpec::from(&spec)), preset: String::new() };
 
-    let undisturbed = common::undisturbed_results(submit.clone(), TOKEN).await;
+    let undisturbed = crate::common::undisturbed_results(submit.clone(), TOKEN).await;
 
     let dir = tempfile::tempdir().unwrap();
     let mut child = spawn_child(dir.path());

@@ -2,14 +2,12 @@
 //! The fake trainer is a pure function of its request and checkpoint, as the real one must be;
 //! its delay makes concurrent units overlap, so they finish out of plan order.
 
-mod common;
-
 use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::Duration;
 
-use common::{FakeTrainer, tiny_spec};
+use crate::common::{FakeTrainer, tiny_spec};
 use metahrl_coordinator::embedded::{self, EmbeddedError};
 use metahrl_coordinator::service::results_message;
 use metahrl_coordinator::store::{JobRecord, JobStatus};

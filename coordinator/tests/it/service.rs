@@ -1,12 +1,10 @@
 //! The job API end to end, in-process: a server on 127.0.0.1:0 with the fake trainer.
 
-mod common;
-
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
 
-use common::{FakeTrainer, TestServer, authed, http_get, tiny_spec, watch_to_end};
+use crate::common::{FakeTrainer, TestServer, authed, http_get, tiny_spec, watch_to_end};
 use metahrl_proto::pb;
 use tonic::Code;
 

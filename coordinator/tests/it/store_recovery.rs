@@ -1,8 +1,6 @@
 //! Issue 17: the job database after a crash. redb repairs a file that was not closed cleanly
 //! (rolling back a torn or corrupt newest commit); the coordinator says so, naming the file.
 
-mod common;
-
 use std::io::Write;
 use std::sync::{Arc, Mutex};
 
@@ -30,7 +28,7 @@ impl Write for Captured {
 fn child_abandons_an_open_database() {
     let Some(path) = std::env::var_os(CRASH_ENV) else { return };
     let store = Store::open(std::path::Path::new(&path)).unwrap();
-    store.create_job(common::tiny_spec(1), 0, 1).unwrap();
+    store.create_job(crate::common::tiny_spec(1), 0, 1).unwrap();
     std::process::exit(0);
 }
 
@@ -39,7 +37,7 @@ fn a_repair_on_open_is_logged_naming_the_file() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("coordinator.redb");
     let status = std::process::Command::new(std::env::current_exe().unwrap())
-        .args(["--exact", "child_abandons_an_open_database", "--test-threads", "1"])
+        .args(["--exact", "store_recovery::child_abandons_an_open_database", "--test-threads", "1"])
         .env(CRASH_ENV, &path)
         .status()
         .unwrap();

@@ -2,12 +2,10 @@
 //! job API's refused tokens counted, HEAD and `/healthz` answered, and no training counters
 //! when the trainer is another process's (the learner owns those).
 
-mod common;
-
 use std::net::SocketAddr;
 use std::sync::Arc;
 
-use common::{FakeTrainer, TestServer, authed, http_get, tiny_spec, watch_to_end};
+use crate::common::{FakeTrainer, TestServer, authed, http_get, tiny_spec, watch_to_end};
 use metahrl_proto::pb;
 use tonic::Code;
 

@@ -3,12 +3,10 @@
 //! failing on a disk that never clears fails after the retry limit, saying why, and the job
 //! queued behind it runs.
 
-mod common;
-
 use std::sync::Arc;
 use std::time::Duration;
 
-use common::{FakeTrainer, TestServer, authed, tiny_spec, watch_to_end};
+use crate::common::{FakeTrainer, TestServer, authed, tiny_spec, watch_to_end};
 use metahrl_coordinator::embedded;
 use metahrl_coordinator::store::{JobRecord, JobStatus};
 use metahrl_job::{

@@ -3,9 +3,7 @@
 //! normalisers stay frozen at evaluation, the project's skill defaults learn, and MAML's outer
 //! loop obeys its own KL stop and minibatches without depending on the thread count.
 
-mod common;
-
-use common::{ToyEnv, ToySampler, nav_goal};
+use crate::common::{ToyEnv, ToySampler, nav_goal};
 use metahrl_core::policy::Head;
 use metahrl_core::task::RolloutLength;
 use metahrl_learner::optim::AdamConfig;

@@ -1,10 +1,8 @@
 //! Save, load, continue: bit-identical to never having stopped (PPO and MAML).
 
-mod common;
-
 use std::path::PathBuf;
 
-use common::{ToyEnv, ToySampler, nav_goal};
+use crate::common::{ToyEnv, ToySampler, nav_goal};
 use metahrl_core::policy::Head;
 use metahrl_core::task::RolloutLength;
 use metahrl_learner::{Maml, MamlConfig, Ppo, PpoConfig};

@@ -1,9 +1,7 @@
 //! PPO learns the toy tasks: a 2-D point reaching an observed target (Gaussian head) and a
 //! 4-way choice from a 67-dim observation (categorical head, the master's shape).
 
-mod common;
-
-use common::{ToyEnv, ToySampler};
+use crate::common::{ToyEnv, ToySampler};
 use metahrl_core::policy::Head;
 use metahrl_core::rng::Rng;
 use metahrl_core::task::RolloutLength;

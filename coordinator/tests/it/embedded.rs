@@ -1,12 +1,10 @@
 //! Issue 18: `metahrl run` (`embedded::run`) on a data directory that other runs used.
 
-mod common;
-
 use std::path::Path;
 use std::sync::Arc;
 use std::time::Duration;
 
-use common::{FakeTrainer, tiny_spec};
+use crate::common::{FakeTrainer, tiny_spec};
 use metahrl_coordinator::embedded::{self, EmbeddedError};
 use metahrl_coordinator::store::{JobRecord, JobStatus, Store};
 use metahrl_coordinator::{JobSpec, Trainer};

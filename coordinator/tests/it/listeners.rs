@@ -1,13 +1,11 @@
 //! Issue 17 fault 3 and a nit: connections that never speak are closed and bounded, so they
 //! cannot starve the job API or the running job; an undecodable request is InvalidArgument.
 
-mod common;
-
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use crate::common::{FakeTrainer, TestServer, authed, tiny_spec, watch_to_end};
 use bytes::{Buf, BufMut};
-use common::{FakeTrainer, TestServer, authed, tiny_spec, watch_to_end};
 use metahrl_proto::pb;
 use tokio::io::AsyncReadExt;
 use tonic::Code;

@@ -1,8 +1,6 @@
 //! Bad input is an error naming what was wrong, and never leaves NaN (or changed) weights.
 
-mod common;
-
-use common::{ToyEnv, ToySampler, rollout};
+use crate::common::{ToyEnv, ToySampler, rollout};
 use metahrl_core::policy::Head;
 use metahrl_core::task::RolloutLength;
 use metahrl_core::trajectory::Trajectory;

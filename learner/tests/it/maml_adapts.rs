@@ -2,9 +2,7 @@
 //! distance): after meta-training, ONE adaptation step on new goals beats one step from a
 //! policy pre-trained with PPO on the same goal distribution (a new goal every episode).
 
-mod common;
-
-use common::{ToyEnv, ToySampler, nav_goal};
+use crate::common::{ToyEnv, ToySampler, nav_goal};
 use metahrl_core::policy::Head;
 use metahrl_core::task::RolloutLength;
 use metahrl_learner::optim::AdamConfig;

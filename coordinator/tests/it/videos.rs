@@ -1,12 +1,10 @@
 //! Issue 18: the report links one video per skill, filmed when the skills stage ends by the
 //! film the binary hands over; a film that fails (no EGL) leaves the job and report intact.
 
-mod common;
-
 use std::sync::Arc;
 use std::time::Duration;
 
-use common::{FakeTrainer, tiny_spec};
+use crate::common::{FakeTrainer, tiny_spec};
 use metahrl_coordinator::embedded::{self, RunOptions};
 use metahrl_coordinator::store::JobStatus;
 use metahrl_coordinator::{SkillClip, SkillFilm};

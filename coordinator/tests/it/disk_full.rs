@@ -2,14 +2,12 @@
 //! its last checkpoint instead of failing the job for good, the queued job behind it is not
 //! failed, and what the failed attempts left behind (`scratch/ckpt-*`) is cleaned up.
 
-mod common;
-
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::Duration;
 
-use common::{FakeTrainer, TestServer, authed, tiny_spec, watch_to_end};
+use crate::common::{FakeTrainer, TestServer, authed, tiny_spec, watch_to_end};
 use metahrl_job::{
     Context, EvaluateMaster, EvaluationOutcome, MasterTraining, MetaTest, MetaTestOutcome, SkillTraining, TrainError,
     Trainer,

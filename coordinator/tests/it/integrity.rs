@@ -2,13 +2,11 @@
 //! job directory of another spec must not lead to a `succeeded` job with wrong results; lists
 //! are paged and the queue is bounded.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
-use common::{FakeTrainer, TestServer, authed, tiny_spec, watch_to_end};
+use crate::common::{FakeTrainer, TestServer, authed, tiny_spec, watch_to_end};
 use metahrl_coordinator::service::CoordinatorService;
 use metahrl_coordinator::{Coordinator, CoordinatorError, SubmitError};
 use metahrl_proto::pb;
@@ -83,7 +81,7 @@ async fn a_lost_database_is_refused_at_start_naming_the_job_directory() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_flipped_bit_in_a_checkpoint_never_changes_the_results() {
     let spec = tiny_spec(13);
-    let undisturbed = common::undisturbed_results(submit_req(&spec), TOKEN).await;
+    let undisturbed = crate::common::undisturbed_results(submit_req(&spec), TOKEN).await;
 
     let dir = tempfile::tempdir().unwrap();
     let id = stop_mid_unit(dir.path(), &spec, 3).await;

@@ -2,13 +2,11 @@
 //! would drive it: list services without a token, submit `examples/quick.json` with `-d @`,
 //! and the error codes of a bad body and a missing token.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::Arc;
 
-use common::{FakeTrainer, TestServer};
+use crate::common::{FakeTrainer, TestServer};
 
 const TOKEN: &str = "tok";
 

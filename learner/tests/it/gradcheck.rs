@@ -1,9 +1,7 @@
 //! Gradients against central finite differences in f64 (relative error of the whole gradient
 //! vector < 1e-5, most are far below), and the batched forward pass against core's reference.
 
-mod common;
-
-use common::rel_err;
+use crate::common::rel_err;
 use metahrl_core::policy::{Head, MlpShape, Scratch, categorical_log_prob, forward, gaussian_log_prob};
 use metahrl_core::rng::Rng;
 use metahrl_core::trajectory::{EpisodeEnd, EpisodeSummary};

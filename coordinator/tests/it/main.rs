@@ -1,0 +1,16 @@
+//! The coordinator's integration tests, one module per subject, in one test binary (one link
+//! and one copy of `common` instead of one per file).
+
+mod common;
+mod concurrent_units;
+mod disk_full;
+mod embedded;
+mod grpcurl;
+mod integrity;
+mod listeners;
+mod metrics;
+mod no_false_success;
+mod service;
+mod sigkill;
+mod store_recovery;
+mod videos;
