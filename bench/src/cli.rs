@@ -382,10 +382,13 @@ pub struct TrainBenchArgs {
     #[arg(long, default_value_t = 2)]
     pub units: usize,
     /// PPO updates per unit (each on 2 episodes of 1000 steps, as `quick`'s pre-training).
-    #[arg(long, default_value_t = 10)]
+    /// `quick`'s units run 320 updates and 40 meta-iterations; the end of a measurement, when
+    /// one unit is left and its last update runs alone, weighs more the shorter the units, and
+    /// with 10 and 2 it left the cores 4-8% idle.
+    #[arg(long, default_value_t = 20)]
     pub updates: u64,
     /// MAML meta-iterations per unit (each on `quick`'s 8 tasks, K = K' = 1).
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = 4)]
     pub maml_iterations: u64,
 }
 

@@ -7,16 +7,23 @@
 //!
 //! 1. **Costs.** One thread in this process, nothing else running: the CPU per env step of a
 //!    rollout (`rollout_us_per_env_step`) and of the learner (`learner_us_per_env_step`: the
-//!    PPO update, or MAML's adaptation and meta-step, per env step sampled). Two cores can do
-//!    no better than `2 / (rollout + learner)` env steps/s: `two_core_bound_env_steps_per_s`.
+//!    PPO update, or MAML's adaptation and meta-step, per env step sampled), on the thread's
+//!    CPU clock, so that time the scheduler gives to other threads is not counted as cost.
+//!    Two cores can do no better than `2 / (rollout + learner)` env steps/s:
+//!    `two_core_bound_env_steps_per_s`.
 //! 2. **One unit**: the trainer's unit (`AntTrainer`, checkpoints included) sampling through
 //!    the pool from actor processes, as a learner runs it alone.
 //! 3. **Concurrent units**: `units` of them at once on the same trainer and actors, as the
 //!    pipeline runs independent units: one unit's update overlaps another's rollouts.
 //!
-//! `*_fraction_of_2core_bound` is 2 or 3 over the bound of the same run; the medians over the
-//! runs are reported, each run's figures beside them. The machine is shared and noisy: read
-//! the ratios, not the absolute rates.
+//! A run measures costs, one unit, costs, concurrent units, costs, and sets each rate against
+//! the mean of the costs on either side of it: on these machines the same single-thread work
+//! on the same CPU clock varies by tens of percent from one minute to the next, and a bound
+//! measured minutes away from its rate made the ratio swing by as much. `*_fraction_of_2core_bound`
+//! is 2 or 3 over its bracketing bound; the medians over the runs are reported, each run's
+//! figures beside them, with what the whole machine did meanwhile (`/proc/stat`: a busy share
+//! near 1 says the cores did not wait, so the rest of the gap is work costing more per env step
+//! than it did alone on one core: both cores busy at once, and the pool's own work). Read the ratios, not the absolute rates.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -68,13 +75,53 @@ pub struct TrainBenchConfig {
 /// One run's figures for one kind of unit.
 #[derive(Debug, Clone, Serialize)]
 pub struct UnitRun {
+    /// The means of the run's three cost measurements.
     pub rollout_us_per_env_step: f64,
     pub learner_us_per_env_step: f64,
+    /// Rollout plus learner CPU per env step as measured before the one unit, between it and
+    /// the concurrent units, and after them: the same work each time, so their spread is the
+    /// machine's speed drifting, which the brackets keep out of the ratios.
+    pub costs_us_per_env_step: [f64; 3],
+    /// The lowest CPU over wall time of the three (near 1: the costs ran undisturbed).
+    pub costs_cpu_over_wall: f64,
+    /// Bounds from the costs on either side of the measurement they are used for.
+    pub one_unit_two_core_bound_env_steps_per_s: f64,
     pub two_core_bound_env_steps_per_s: f64,
     pub one_unit_env_steps_per_s: f64,
     pub concurrent_env_steps_per_s: f64,
     pub one_unit_fraction_of_2core_bound: f64,
     pub concurrent_fraction_of_2core_bound: f64,
+    /// The whole machine while one unit ran, and while the units ran at once (`/proc/stat`;
+    /// absent where unreadable).
+    pub one_unit_cpu: Option<CpuShares>,
+    pub concurrent_cpu: Option<CpuShares>,
+}
+
+/// Shares of the machine's CPU time over an interval, from `/proc/stat`'s first line: what the
+/// cores did while the units ran. `idle` is cores waiting for work (idle and iowait);
+/// `steal` is time the hypervisor gave to other guests, which no code here can win back.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct CpuShares {
+    pub busy: f64,
+    pub idle: f64,
+    pub steal: f64,
+}
+
+/// Cumulative jiffies of the machine: (busy, idle + iowait, steal).
+fn cpu_jiffies() -> Option<[u64; 3]> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    let line = stat.lines().next()?.strip_prefix("cpu ")?;
+    // user nice system idle iowait irq softirq steal (guest time is already in user).
+    let f: Vec<u64> = line.split_whitespace().take(8).map(str::parse).collect::<Result<_, _>>().ok()?;
+    let [user, nice, system, idle, iowait, irq, softirq, steal] = f[..] else { return None };
+    Some([user + nice + system + irq + softirq, idle + iowait, steal])
+}
+
+fn cpu_shares(before: Option<[u64; 3]>, after: Option<[u64; 3]>) -> Option<CpuShares> {
+    let (b, a) = (before?, after?);
+    let d: Vec<f64> = (0..3).map(|i| a[i].saturating_sub(b[i]) as f64).collect();
+    let total = d.iter().sum::<f64>();
+    (total > 0.0).then(|| CpuShares { busy: d[0] / total, idle: d[1] / total, steal: d[2] / total })
 }
 
 /// Medians over the runs, and the runs.
@@ -111,10 +158,18 @@ pub struct TrainBench {
     pub sb3_env_steps_per_s: f64,
 }
 
-/// Times what passes through a sampler.
+/// CPU seconds of the calling thread, from the kernel's thread CPU clock. The costs run on one
+/// thread (a one-thread sampler rolls out on its caller, and the learner is given one thread),
+/// and the pool's own threads, which poll its transports, are not theirs to count.
+fn thread_cpu_seconds() -> f64 {
+    let t = rustix::time::clock_gettime(rustix::time::ClockId::ThreadCPUTime);
+    t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
+}
+
+/// Times what passes through a sampler, in CPU seconds of the calling thread.
 struct Timed<'a, S> {
     inner: &'a mut S,
-    seconds: f64,
+    cpu_seconds: f64,
     env_steps: u64,
 }
 
@@ -122,9 +177,9 @@ impl<S: Sampler> Sampler for Timed<'_, S> {
     type Env = S::Env;
 
     fn sample(&mut self, requests: &[RolloutRequest<S::Env>]) -> Result<Vec<Trajectory>, SampleError> {
-        let t = Instant::now();
+        let t = thread_cpu_seconds();
         let out = self.inner.sample(requests)?;
-        self.seconds += t.elapsed().as_secs_f64();
+        self.cpu_seconds += thread_cpu_seconds() - t;
         self.env_steps += out.iter().map(Trajectory::env_steps).sum::<u64>();
         Ok(out)
     }
@@ -195,8 +250,8 @@ fn costs(spec: &JobSpec, kind: Kind, cfg: &TrainBenchConfig) -> Result<(f64, f64
         max_episode_steps: b.episode_length,
     };
     let mut local = LocalSampler::new(1);
-    let mut timed = Timed { inner: &mut local, seconds: 0.0, env_steps: 0 };
-    let start = Instant::now();
+    let mut timed = Timed { inner: &mut local, cpu_seconds: 0.0, env_steps: 0 };
+    let start = thread_cpu_seconds();
     match kind {
         Kind::Ppo => {
             let ppo_cfg = PpoConfig {
@@ -229,9 +284,9 @@ fn costs(spec: &JobSpec, kind: Kind, cfg: &TrainBenchConfig) -> Result<(f64, f64
             }
         }
     }
-    let wall = start.elapsed().as_secs_f64();
+    let cpu = thread_cpu_seconds() - start;
     let steps = timed.env_steps.max(1) as f64;
-    Ok((timed.seconds / steps * 1e6, (wall - timed.seconds) / steps * 1e6, timed.env_steps))
+    Ok((timed.cpu_seconds / steps * 1e6, (cpu - timed.cpu_seconds) / steps * 1e6, timed.env_steps))
 }
 
 /// Steps 2 and 3: `n` units at once on `trainer`; env steps/s of them all.
@@ -315,19 +370,42 @@ pub fn run(exe: &Path, cfg: &TrainBenchConfig) -> Result<TrainBench, BenchError>
         let mut runs = Vec::new();
         let mut steps_per_unit = 0;
         for _ in 0..cfg.runs.max(1) {
-            let (rollout, learner, steps) = costs(&spec, kind, cfg)?;
-            steps_per_unit = steps;
-            let bound = CORES / (rollout + learner) * 1e6;
-            let one = units_at_once(&trainer, &spec, kind, cfg, 1, &scratch)?;
-            let many = units_at_once(&trainer, &spec, kind, cfg, cfg.units.max(1), &scratch)?;
+            // Costs, one unit, costs, concurrent units, costs: each rate is set against the
+            // costs measured just before and just after it, because this machine's speed
+            // drifts by tens of percent over minutes (same work, same CPU clock).
+            let mut timed_costs = || -> Result<(f64, f64, f64), BenchError> {
+                let t = Instant::now();
+                let (rollout, learner, steps) = costs(&spec, kind, cfg)?;
+                steps_per_unit = steps;
+                Ok((rollout, learner, (rollout + learner) * steps as f64 * 1e-6 / t.elapsed().as_secs_f64()))
+            };
+            let measured = |n: usize| -> Result<(f64, Option<CpuShares>), BenchError> {
+                let before = cpu_jiffies();
+                let rate = units_at_once(&trainer, &spec, kind, cfg, n, &scratch)?;
+                Ok((rate, cpu_shares(before, cpu_jiffies())))
+            };
+            let c0 = timed_costs()?;
+            let (one, one_unit_cpu) = measured(1)?;
+            let c1 = timed_costs()?;
+            let (many, concurrent_cpu) = measured(cfg.units.max(1))?;
+            let c2 = timed_costs()?;
+            let c = [c0, c1, c2];
+            let total = |i: usize| c[i].0 + c[i].1;
+            let one_bound = CORES / ((total(0) + total(1)) / 2.0) * 1e6;
+            let bound = CORES / ((total(1) + total(2)) / 2.0) * 1e6;
             runs.push(UnitRun {
-                rollout_us_per_env_step: rollout,
-                learner_us_per_env_step: learner,
+                rollout_us_per_env_step: c.iter().map(|x| x.0).sum::<f64>() / 3.0,
+                learner_us_per_env_step: c.iter().map(|x| x.1).sum::<f64>() / 3.0,
+                costs_us_per_env_step: [total(0), total(1), total(2)],
+                costs_cpu_over_wall: c.iter().map(|x| x.2).fold(f64::INFINITY, f64::min),
+                one_unit_two_core_bound_env_steps_per_s: one_bound,
                 two_core_bound_env_steps_per_s: bound,
                 one_unit_env_steps_per_s: one,
                 concurrent_env_steps_per_s: many,
-                one_unit_fraction_of_2core_bound: one / bound,
+                one_unit_fraction_of_2core_bound: one / one_bound,
                 concurrent_fraction_of_2core_bound: many / bound,
+                one_unit_cpu,
+                concurrent_cpu,
             });
         }
         per_kind.push(summarise(steps_per_unit, runs));
