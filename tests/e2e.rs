@@ -5,8 +5,10 @@
 //! coordinator and the learner are SIGKILLed mid-job and restarted, and with two learners
 //! sharing the job's units, one of them SIGKILLed mid-unit.
 
+use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 const TOKEN: &str = "e2e-job-token";
@@ -32,9 +34,28 @@ fn grpcurl() -> Option<PathBuf> {
     None
 }
 
-fn free_port() -> u16 {
-    // The port is free when the listener drops; the child binds it a moment later.
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+/// Ports for children to bind a moment later: free now, distinct from each other and from every
+/// port this test binary handed out before. A port that `bind(0)` returned and that was dropped
+/// can come back from the next `bind(0)` before its child has bound it (one run gave a learner's
+/// actor port to the other learner too), and the tests here run side by side.
+fn free_ports<const N: usize>() -> [u16; N] {
+    static HANDED_OUT: Mutex<BTreeSet<u16>> = Mutex::new(BTreeSet::new());
+    let mut handed_out = HANDED_OUT.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    // Held until all N are chosen, so the kernel cannot return one of them twice.
+    let mut held = Vec::new();
+    let mut ports = [0; N];
+    for port in &mut ports {
+        loop {
+            let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+            let p = listener.local_addr().unwrap().port();
+            held.push(listener);
+            if handed_out.insert(p) {
+                *port = p;
+                break;
+            }
+        }
+    }
+    ports
 }
 
 /// A child process that is killed when the test lets go of it.
@@ -81,12 +102,12 @@ struct Cluster {
 
 impl Cluster {
     fn start(dir: &Path) -> Cluster {
-        let api_port = free_port();
+        let [api_port, learner_port, actor_port] = free_ports();
         let mut c = Cluster {
             dir: dir.to_path_buf(),
             api: format!("127.0.0.1:{api_port}"),
-            learner_port: free_port(),
-            actor_port: free_port(),
+            learner_port,
+            actor_port,
             coordinator: None,
             learner: None,
             _actors: Vec::new(),
@@ -500,7 +521,8 @@ fn two_learners_share_a_job_and_one_killed_changes_nothing() {
     std::fs::create_dir_all(&dir).unwrap();
     // Both learners on one scratch directory, as replicas on one volume are.
     let scratch = dir.join("learner");
-    let (learner_ports, actor_ports) = ([free_port(), free_port()], [free_port(), free_port()]);
+    let [l0_port, l1_port, a0_port, a1_port, api_port] = free_ports();
+    let (learner_ports, actor_ports) = ([l0_port, l1_port], [a0_port, a1_port]);
     let mut learners: Vec<Option<Proc>> = (0..2)
         .map(|i| {
             let (listen, actors) = (format!("127.0.0.1:{}", learner_ports[i]), format!("127.0.0.1:{}", actor_ports[i]));
@@ -517,7 +539,7 @@ fn two_learners_share_a_job_and_one_killed_changes_nothing() {
             spawn(&["actor", "--learner", &pools, "--threads", "1", "--name", &name], &dir.join(format!("{name}.log")))
         })
         .collect();
-    let api = format!("127.0.0.1:{}", free_port());
+    let api = format!("127.0.0.1:{api_port}");
     let data = dir.join("coordinator");
     let [l0, l1] = learner_ports.map(|p| format!("http://127.0.0.1:{p}"));
     let args =
