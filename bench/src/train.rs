@@ -19,11 +19,12 @@
 //! A run measures costs, one unit, costs, concurrent units, costs, and sets each rate against
 //! the mean of the costs on either side of it: on these machines the same single-thread work
 //! on the same CPU clock varies by tens of percent from one minute to the next, and a bound
-//! measured minutes away from its rate made the ratio swing by as much. `*_fraction_of_2core_bound`
-//! is 2 or 3 over its bracketing bound; the medians over the runs are reported, each run's
-//! figures beside them, with what the whole machine did meanwhile (`/proc/stat`: a busy share
-//! near 1 says the cores did not wait, so the rest of the gap is work costing more per env step
-//! than it did alone on one core: both cores busy at once, and the pool's own work). Read the ratios, not the absolute rates.
+//! measured minutes away from its rate made the ratio swing by as much.
+//! `*_fraction_of_2core_bound` is 2 or 3 over its bracketing bound; the medians over the runs
+//! are reported, each run's figures beside them, with what the whole machine did meanwhile
+//! (`/proc/stat`: a busy share near 1 says the cores did not wait, so the rest of the gap is
+//! work costing more per env step than it did alone on one core: both cores busy at once, and
+//! the pool's own work). Read the ratios, not the absolute rates.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
