@@ -234,47 +234,58 @@ pub fn has_avx512() -> bool {
     std::arch::is_x86_feature_detected!("avx512f") && has_avx2_fma()
 }
 
+// Each build passes `blocks` a closure written in its own function: a closure is compiled with
+// the target features of the function it is written in, not of the one it is inlined into. With
+// the closure inside an `#[inline(always)]` helper the AVX2 build got no FMA, and every
+// `mul_add` in its tiles was a call into libm (about 70% of a meta-step's time on a CPU
+// without AVX-512, where this build is the one that runs).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn gemm_avx2<T: Scalar>(m: usize, k: usize, n: usize, t: Mats<T>, init: Init<T>) {
-    // SAFETY: forwarded from `gemm`.
-    unsafe { gemm_impl(m, k, n, t, init) }
+    // SAFETY: forwarded from `gemm`; `strip` stays within what `blocks` offers it.
+    unsafe { blocks(m, k, n, t, init, |mc, kc, w, t, acc| strip(mc, kc, w, t, acc)) }
 }
 
-/// The portable loop nest of [`gemm`] (also the AVX2 build's body).
+/// The portable build of [`gemm`]'s loop nest.
 ///
 /// # Safety
 /// The bounds asserted in [`gemm`] must hold.
-#[inline(always)]
 unsafe fn gemm_impl<T: Scalar>(m: usize, k: usize, n: usize, t: Mats<T>, init: Init<T>) {
-    // f32 has 8 lanes per AVX register, f64 4: a tile row is two registers either way.
+    // SAFETY: forwarded from `gemm`; `strip` stays within what `blocks` offers it.
+    unsafe { blocks(m, k, n, t, init, |mc, kc, w, t, acc| strip(mc, kc, w, t, acc)) }
+}
+
+/// One strip of the portable and AVX2 builds: at most `w` columns at the views' origin, in
+/// two-register tile rows (f32 has 8 lanes per AVX register, f64 4); returns the columns taken.
+///
+/// # Safety
+/// As [`blocks`]' `strip`: the views are valid for `mc` rows, `kc` of k and `w` columns.
+#[inline(always)]
+unsafe fn strip<T: Scalar>(mc: usize, kc: usize, w: usize, t: Mats<T>, acc: Init<T>) -> usize {
     let nr = if size_of::<T>() == 4 { 16 } else { 8 };
-    // SAFETY (all strips): `blocks` hands each strip views within the asserted extents, and
-    // each strip takes at most the `w` columns it is offered.
+    // SAFETY (all): each call takes at most the `w` columns offered.
     unsafe {
-        blocks(m, k, n, t, init, |mc, kc, w, t, acc| {
-            if w >= nr {
-                if nr == 16 {
-                    rows::<T, 16, 16>(mc, kc, t, acc);
-                } else {
-                    rows::<T, 8, 8>(mc, kc, t, acc);
-                }
-                nr
-            } else if w >= 8 {
-                rows::<T, 8, 8>(mc, kc, t, acc);
-                8
+        if w >= nr {
+            if nr == 16 {
+                rows::<T, 16, 16>(mc, kc, t, acc);
             } else {
-                // The last 1 to 7 columns (n = 27 or 1 at these shapes): 4-wide registers,
-                // zero-padded past the last column.
-                match w {
-                    1 => rows::<T, 4, 1>(mc, kc, t, acc),
-                    2 => rows::<T, 4, 2>(mc, kc, t, acc),
-                    3 => rows::<T, 4, 3>(mc, kc, t, acc),
-                    _ => rows::<T, 4, 4>(mc, kc, t, acc),
-                }
-                w.min(4)
+                rows::<T, 8, 8>(mc, kc, t, acc);
             }
-        })
+            nr
+        } else if w >= 8 {
+            rows::<T, 8, 8>(mc, kc, t, acc);
+            8
+        } else {
+            // The last 1 to 7 columns (n = 27 or 1 at these shapes): 4-wide registers,
+            // zero-padded past the last column.
+            match w {
+                1 => rows::<T, 4, 1>(mc, kc, t, acc),
+                2 => rows::<T, 4, 2>(mc, kc, t, acc),
+                3 => rows::<T, 4, 3>(mc, kc, t, acc),
+                _ => rows::<T, 4, 4>(mc, kc, t, acc),
+            }
+            w.min(4)
+        }
     }
 }
 
