@@ -63,6 +63,39 @@ fn bench_learn_reports_its_keys_and_names_bad_flags() {
     assert!(!out.status.success() && stderr.contains("--ppo") && stderr.contains("target_kl"), "{stderr}");
 }
 
+/// `metahrl bench train` on `tiny`'s 50-step episodes, units of two updates and one
+/// meta-iteration: both kinds report their rates against both bounds, from costs that were
+/// measured (positive and finite).
+#[test]
+fn bench_train_reports_both_bounds() {
+    let out = Command::new(env!("CARGO_BIN_EXE_metahrl"))
+        .args(["bench", "train", "--json", "--job", "examples/tiny.json", "--runs", "1"])
+        .args(["--updates", "2", "--maml-iterations", "1"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .expect("the metahrl binary runs");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON line");
+    let positive = |x: &serde_json::Value| x.as_f64().is_some_and(|f| f.is_finite() && f > 0.0);
+    for key in [
+        "ppo_fraction_of_2core_bound",
+        "maml_fraction_of_2core_bound",
+        "ppo_fraction_of_contended_bound",
+        "maml_fraction_of_contended_bound",
+    ] {
+        assert!(positive(&v[key]), "{key} in {v}");
+    }
+    for kind in ["ppo", "maml"] {
+        let run = &v[kind]["runs"][0];
+        for key in ["two_core_bound_env_steps_per_s", "contended_two_core_bound_env_steps_per_s", "both_cores_slowdown"]
+        {
+            assert!(positive(&run[key]), "{kind}.runs[0].{key} in {v}");
+        }
+        let contended = run["contended_costs_us_per_env_step"].as_array().expect("two contended costs");
+        assert!(contended.len() == 2 && contended.iter().all(positive), "{kind}: {contended:?}");
+    }
+}
+
 /// `bench adapt` pairs its evaluations: a zero step leaves every figure exactly as it was, a
 /// real step moves the policy (KL above zero); and `bench learn --maml-warm-start` names the
 /// policy it started from.

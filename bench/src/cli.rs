@@ -375,6 +375,10 @@ pub struct TrainBenchArgs {
     /// Trajectory transport of the actors: grpc or iceoryx2.
     #[arg(long, value_parser = ["grpc", "iceoryx2"], default_value = "grpc")]
     pub transport: String,
+    /// The job (preset name or file) whose budget (episode length, episodes per update,
+    /// meta-batch, K), reward, training distribution and hyperparameters the units use.
+    #[arg(long, default_value = "quick")]
+    pub job: String,
     /// Timed runs; the report gives medians.
     #[arg(long, default_value_t = 3)]
     pub runs: usize,
@@ -506,6 +510,7 @@ pub fn run(args: BenchArgs, load_job: JobLoader) -> Result<()> {
             let exe = std::env::current_exe()?;
             let transport = TransportKind::from_name(&a.transport)
                 .ok_or_else(|| anyhow::anyhow!("--transport: expected grpc or iceoryx2, got {:?}", a.transport))?;
+            let spec = load_job(&a.job)?;
             let cfg = crate::train::TrainBenchConfig {
                 actors: a.actors.max(1),
                 transport,
@@ -514,7 +519,7 @@ pub fn run(args: BenchArgs, load_job: JobLoader) -> Result<()> {
                 ppo_updates: a.updates.max(1),
                 maml_iterations: a.maml_iterations.max(1),
             };
-            let report = crate::train::run(&exe, &cfg)?;
+            let report = crate::train::run(&exe, &spec, &cfg)?;
             println!("{}", serde_json::to_string(&report)?);
             Ok(())
         }

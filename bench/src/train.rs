@@ -1,9 +1,9 @@
 //! `metahrl bench train`: skill training end to end as a job runs it, against the two-core
 //! bound computed from this run's own single-thread costs.
 //!
-//! Two kinds of unit, with `quick`'s budget and hyperparameters: PPO (the pre-trained skill,
-//! updates of 2 episodes of 1000 steps) and MAML (meta-iterations of 8 tasks, K = K' = 1,
-//! second order). For each:
+//! Two kinds of unit, with a job's budget and hyperparameters (`--job`, by default `quick`'s:
+//! PPO, the pre-trained skill, on updates of 2 episodes of 1000 steps, and second-order MAML on
+//! meta-iterations of 8 tasks, K = K' = 1). For each:
 //!
 //! 1. **Costs.** One thread in this process, nothing else running: the CPU per env step of a
 //!    rollout (`rollout_us_per_env_step`) and of the learner (`learner_us_per_env_step`: the
@@ -16,15 +16,22 @@
 //! 3. **Concurrent units**: `units` of them at once on the same trainer and actors, as the
 //!    pipeline runs independent units: one unit's update overlaps another's rollouts.
 //!
-//! A run measures costs, one unit, costs, concurrent units, costs, and sets each rate against
-//! the mean of the costs on either side of it: on these machines the same single-thread work
-//! on the same CPU clock varies by tens of percent from one minute to the next, and a bound
-//! measured minutes away from its rate made the ratio swing by as much.
-//! `*_fraction_of_2core_bound` is 2 or 3 over its bracketing bound; the medians over the runs
-//! are reported, each run's figures beside them, with what the whole machine did meanwhile
-//! (`/proc/stat`: a busy share near 1 says the cores did not wait, so the rest of the gap is
-//! work costing more per env step than it did alone on one core: both cores busy at once, and
-//! the pool's own work). Read the ratios, not the absolute rates.
+//! 4. **Contended costs**: the costs of step 1 on two threads at once, one per core. Two cores
+//!    busy at once each run slower than one alone (shared cache and memory, and on a shared
+//!    host whatever the hypervisor does with the other guests), so `2 / contended cost` is what
+//!    the machine can give when both cores work: `contended_two_core_bound_env_steps_per_s`.
+//!    Against it, the concurrent units' rate says how much of the gap to the bound of step 1
+//!    is ours (scheduling, transport, waiting) and how much is the machine.
+//!
+//! A run measures costs, one unit, costs, contended costs, concurrent units, contended costs,
+//! costs, and sets each rate against the mean of the measurements of each kind on either side
+//! of it: on these machines the same single-thread work on the same CPU clock varies by tens
+//! of percent from one minute to the next, and a bound measured minutes away from its rate
+//! made the ratio swing by as much. `*_fraction_of_2core_bound` is 2 or 3 over its bracketing
+//! bound (the issue's target is on this one), `*_fraction_of_contended_bound` is 3 over the
+//! bound of 4; the medians over the runs are reported, each run's figures beside them, with
+//! what the whole machine did meanwhile (`/proc/stat`: a busy share near 1 says the cores did
+//! not wait). Read the ratios, not the absolute rates.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -85,6 +92,12 @@ pub struct UnitRun {
     pub costs_us_per_env_step: [f64; 3],
     /// The lowest CPU over wall time of the three (near 1: the costs ran undisturbed).
     pub costs_cpu_over_wall: f64,
+    /// The same costs on two threads at once (the mean of the two), just before and just after
+    /// the concurrent units.
+    pub contended_costs_us_per_env_step: [f64; 2],
+    /// Contended over single-thread costs around the concurrent units: how much slower each
+    /// core works when both do (1 = not at all).
+    pub both_cores_slowdown: f64,
     /// Bounds from the costs on either side of the measurement they are used for.
     pub one_unit_two_core_bound_env_steps_per_s: f64,
     pub two_core_bound_env_steps_per_s: f64,
@@ -92,6 +105,9 @@ pub struct UnitRun {
     pub concurrent_env_steps_per_s: f64,
     pub one_unit_fraction_of_2core_bound: f64,
     pub concurrent_fraction_of_2core_bound: f64,
+    /// `2 / contended cost`, from the contended costs on either side of the concurrent units.
+    pub contended_two_core_bound_env_steps_per_s: f64,
+    pub concurrent_fraction_of_contended_bound: f64,
     /// The whole machine while one unit ran, and while the units ran at once (`/proc/stat`;
     /// absent where unreadable).
     pub one_unit_cpu: Option<CpuShares>,
@@ -137,6 +153,9 @@ pub struct UnitBench {
     pub one_unit_fraction_of_2core_bound: f64,
     pub concurrent_env_steps_per_s: f64,
     pub concurrent_fraction_of_2core_bound: f64,
+    pub both_cores_slowdown: f64,
+    pub contended_two_core_bound_env_steps_per_s: f64,
+    pub concurrent_fraction_of_contended_bound: f64,
     pub runs: Vec<UnitRun>,
 }
 
@@ -153,6 +172,9 @@ pub struct TrainBench {
     /// The issue's targets, with concurrent units: at least 0.85 and 0.8.
     pub ppo_fraction_of_2core_bound: f64,
     pub maml_fraction_of_2core_bound: f64,
+    /// The same rates against what the machine gives with both cores busy (module docs).
+    pub ppo_fraction_of_contended_bound: f64,
+    pub maml_fraction_of_contended_bound: f64,
     pub ppo: UnitBench,
     pub maml: UnitBench,
     /// The reference the issue gives: stable-baselines3 PPO on Ant, these machines.
@@ -216,11 +238,11 @@ enum Kind {
     Maml,
 }
 
-/// The job the units come from: `quick`, with the bench's iteration counts.
-fn job(cfg: &TrainBenchConfig) -> Result<JobSpec, BenchError> {
-    let mut spec = metahrl_job::builtin_preset("quick").map_err(err)?;
+/// The job the units come from (`quick` by default), checkpointing at least once per unit.
+fn job(spec: &JobSpec, cfg: &TrainBenchConfig) -> JobSpec {
+    let mut spec = spec.clone();
     spec.budget.checkpoint_every = spec.budget.checkpoint_every.min(cfg.ppo_updates.max(1) as u32);
-    Ok(spec)
+    spec
 }
 
 fn unit(spec: &JobSpec, kind: Kind, cfg: &TrainBenchConfig, i: usize, output: PathBuf) -> SkillTraining {
@@ -337,13 +359,17 @@ fn summarise(env_steps_per_unit: u64, runs: Vec<UnitRun>) -> UnitBench {
         one_unit_fraction_of_2core_bound: m(|r| r.one_unit_fraction_of_2core_bound),
         concurrent_env_steps_per_s: m(|r| r.concurrent_env_steps_per_s),
         concurrent_fraction_of_2core_bound: m(|r| r.concurrent_fraction_of_2core_bound),
+        both_cores_slowdown: m(|r| r.both_cores_slowdown),
+        contended_two_core_bound_env_steps_per_s: m(|r| r.contended_two_core_bound_env_steps_per_s),
+        concurrent_fraction_of_contended_bound: m(|r| r.concurrent_fraction_of_contended_bound),
         runs,
     }
 }
 
-/// `exe` is the `metahrl` binary (actor processes are started from it).
-pub fn run(exe: &Path, cfg: &TrainBenchConfig) -> Result<TrainBench, BenchError> {
-    let spec = job(cfg)?;
+/// `exe` is the `metahrl` binary (actor processes are started from it); the units come from
+/// `spec` (`bench train --job`, `quick` by default).
+pub fn run(exe: &Path, spec: &JobSpec, cfg: &TrainBenchConfig) -> Result<TrainBench, BenchError> {
+    let spec = job(spec, cfg);
     let scratch = tempdir()?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().map_err(err)?;
     let token = "bench-train-token";
@@ -380,6 +406,19 @@ pub fn run(exe: &Path, cfg: &TrainBenchConfig) -> Result<TrainBench, BenchError>
                 steps_per_unit = steps;
                 Ok((rollout, learner, (rollout + learner) * steps as f64 * 1e-6 / t.elapsed().as_secs_f64()))
             };
+            // Step 4: the same costs on one thread per core at once; their mean.
+            let contended_costs = || -> Result<f64, BenchError> {
+                let per_thread: Vec<f64> = std::thread::scope(|s| {
+                    let handles: Vec<_> = (0..CORES as usize)
+                        .map(|_| s.spawn(|| costs(&spec, kind, cfg).map(|(rollout, learner, _)| rollout + learner)))
+                        .collect();
+                    handles
+                        .into_iter()
+                        .map(|h| h.join().unwrap_or_else(|_| Err(BenchError("a cost thread panicked".into()))))
+                        .collect::<Result<_, _>>()
+                })?;
+                Ok(per_thread.iter().sum::<f64>() / per_thread.len() as f64)
+            };
             let measured = |n: usize| -> Result<(f64, Option<CpuShares>), BenchError> {
                 let before = cpu_jiffies();
                 let rate = units_at_once(&trainer, &spec, kind, cfg, n, &scratch)?;
@@ -388,23 +427,30 @@ pub fn run(exe: &Path, cfg: &TrainBenchConfig) -> Result<TrainBench, BenchError>
             let c0 = timed_costs()?;
             let (one, one_unit_cpu) = measured(1)?;
             let c1 = timed_costs()?;
+            let k1 = contended_costs()?;
             let (many, concurrent_cpu) = measured(cfg.units.max(1))?;
+            let k2 = contended_costs()?;
             let c2 = timed_costs()?;
             let c = [c0, c1, c2];
             let total = |i: usize| c[i].0 + c[i].1;
             let one_bound = CORES / ((total(0) + total(1)) / 2.0) * 1e6;
             let bound = CORES / ((total(1) + total(2)) / 2.0) * 1e6;
+            let contended_bound = CORES / ((k1 + k2) / 2.0) * 1e6;
             runs.push(UnitRun {
                 rollout_us_per_env_step: c.iter().map(|x| x.0).sum::<f64>() / 3.0,
                 learner_us_per_env_step: c.iter().map(|x| x.1).sum::<f64>() / 3.0,
                 costs_us_per_env_step: [total(0), total(1), total(2)],
                 costs_cpu_over_wall: c.iter().map(|x| x.2).fold(f64::INFINITY, f64::min),
+                contended_costs_us_per_env_step: [k1, k2],
+                both_cores_slowdown: bound / contended_bound,
                 one_unit_two_core_bound_env_steps_per_s: one_bound,
                 two_core_bound_env_steps_per_s: bound,
                 one_unit_env_steps_per_s: one,
                 concurrent_env_steps_per_s: many,
                 one_unit_fraction_of_2core_bound: one / one_bound,
                 concurrent_fraction_of_2core_bound: many / bound,
+                contended_two_core_bound_env_steps_per_s: contended_bound,
+                concurrent_fraction_of_contended_bound: many / contended_bound,
                 one_unit_cpu,
                 concurrent_cpu,
             });
@@ -426,6 +472,8 @@ pub fn run(exe: &Path, cfg: &TrainBenchConfig) -> Result<TrainBench, BenchError>
         episode_length: spec.budget.episode_length,
         ppo_fraction_of_2core_bound: ppo.concurrent_fraction_of_2core_bound,
         maml_fraction_of_2core_bound: maml.concurrent_fraction_of_2core_bound,
+        ppo_fraction_of_contended_bound: ppo.concurrent_fraction_of_contended_bound,
+        maml_fraction_of_contended_bound: maml.concurrent_fraction_of_contended_bound,
         ppo,
         maml,
         sb3_env_steps_per_s: 1000.0,
