@@ -16,8 +16,8 @@
 //! 3. **Concurrent units**: `units` of them at once on the same trainer and actors, as the
 //!    pipeline runs independent units: one unit's update overlaps another's rollouts.
 //!
-//! 4. **Contended costs**: the costs of step 1 on two threads at once, one per core. Two cores
-//!    busy at once each run slower than one alone (shared cache and memory, and on a shared
+//! 4. **Contended costs**: the costs of step 1 on two threads at once, one per core. With both
+//!    cores busy each may run slower than one alone (shared cache and memory, and on a shared
 //!    host whatever the hypervisor does with the other guests), so `2 / contended cost` is what
 //!    the machine can give when both cores work: `contended_two_core_bound_env_steps_per_s`.
 //!    Against it, the concurrent units' rate says how much of the gap to the bound of step 1
