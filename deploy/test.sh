@@ -33,6 +33,12 @@ set -euo pipefail
 # shellcheck source=deploy/lib.sh
 source "$(dirname "${BASH_SOURCE[0]}")/lib.sh"
 
+# die, remembering why: on_exit prints the services' logs after it, and a CI excerpt shows only
+# the end, so the closing line repeats the reason. (A die inside $(...) cannot set it; its
+# message is still on stderr above the logs.)
+fail_reason=""
+die() { fail_reason="$*"; echo "[$script_name] FAIL: $*" >&2; exit 1; }
+
 skip_without_docker
 find_compose
 find_grpcurl
@@ -67,7 +73,7 @@ on_exit() {
     compose "$p" down -v --remove-orphans -t 30 >/dev/null 2>&1 || true
   done
   if [ "$rc" != 0 ]; then
-    echo "deploy-test: $passed passed, 1 failed"
+    echo "deploy-test: $passed passed, 1 failed${fail_reason:+: $fail_reason}"
   fi
 }
 trap on_exit EXIT

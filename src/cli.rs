@@ -16,7 +16,7 @@ use metahrl_trainer::{AntTrainer, LearnerConfig, LocalSampler, PoolConfig, Sampl
 
 #[derive(Args, Debug)]
 pub struct RunArgs {
-    /// A built-in job preset (`quick`, `paper`) or a job file: a JSON JobSpec, or a SubmitJob
+    /// A built-in job preset (`quick`, `reproduce`, `paper`) or a job file: a JSON JobSpec, or a SubmitJob
     /// body (`{"spec": {...}}` or `{"preset": "quick"}`) as in `examples/`.
     #[arg(long, default_value = "quick")]
     pub job: String,

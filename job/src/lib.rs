@@ -48,14 +48,20 @@ impl FieldError {
 }
 
 /// The built-in job presets (the files under `presets/`), by name.
-pub const PRESETS: [(&str, &str); 2] =
-    [("quick", include_str!("../../presets/quick.json")), ("paper", include_str!("../../presets/paper.json"))];
+pub const PRESETS: [(&str, &str); 3] = [
+    ("quick", include_str!("../../presets/quick.json")),
+    ("reproduce", include_str!("../../presets/reproduce.json")),
+    ("paper", include_str!("../../presets/paper.json")),
+];
 
 /// The built-in job preset `name`, parsed and validated.
 pub fn builtin_preset(name: &str) -> Result<JobSpec, FieldError> {
     let (_, text) = PRESETS
         .iter()
         .find(|(n, _)| *n == name)
-        .ok_or_else(|| FieldError::new("preset", format!("unknown job preset `{name}` (known: quick, paper)")))?;
+        .ok_or_else(|| {
+            let known: Vec<&str> = PRESETS.iter().map(|(n, _)| *n).collect();
+            FieldError::new("preset", format!("unknown job preset `{name}` (known: {})", known.join(", ")))
+        })?;
     JobSpec::from_json(text)
 }
