@@ -621,16 +621,17 @@ mod tests {
         assert_eq!(paper.budget.eval_episodes, 3000);
         let reproduce = builtin_preset("reproduce").unwrap();
         let r = reproduce.planned_env_steps();
-        assert_eq!((r.skills, r.meta_test, r.master, r.evaluate), (80_000_000, 1_392_000, 7_392_000, 3_000_000));
-        assert_eq!(r.total, 91_784_000);
-        assert!(reproduce.description.contains("91.78M"));
+        assert_eq!((r.skills, r.meta_test, r.master, r.evaluate), (52_000_000, 1_392_000, 7_392_000, 3_000_000));
+        assert_eq!(r.total, 63_784_000);
+        assert!(reproduce.description.contains("63.78M"));
         // The paper's sizes where it states them and the run fits a session: 10,000-step mazes,
         // 50 meta-test episodes, meta-batch 20; second-order MAML against the matched baseline.
         assert_eq!(reproduce.budget.maze_episode_length, 10_000);
         assert_eq!(reproduce.budget.meta_test_eval_episodes, 50);
         assert_eq!(reproduce.budget.meta_batch, 20);
         assert_eq!(reproduce.variants, vec![Variant::SecondOrder]);
-        assert_eq!(reproduce.budget.pretrain_iterations, 0, "pre-training matched to MAML's samples");
+        // 3M env steps per pre-trained skill: 1500 updates of 2 episodes of 1000 steps.
+        assert_eq!(u64::from(reproduce.budget.pretrain_iterations) * 2 * 1000, 3_000_000);
         assert_eq!(builtin_preset("huge").unwrap_err().field, "preset");
         // examples/quick.json is the grpcurl body of the same job.
         let example: serde_json::Value = serde_json::from_str(include_str!("../../examples/quick.json")).unwrap();
