@@ -301,6 +301,11 @@ pub struct MetaTestArgs {
     /// Rollout threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Also run the fine-tuned policy for this many episodes of the job's skill episode length
+    /// in the same configuration and report how it walks (`walk`: its mean velocity along the
+    /// skill's direction and across it, from the centre of mass at every step).
+    #[arg(long)]
+    pub walk_episodes: Option<u32>,
 }
 
 #[derive(Args, Debug)]
@@ -364,9 +369,23 @@ pub fn meta_test(args: MetaTestArgs) -> Result<()> {
     }
     let threads = args.threads.unwrap_or_else(cores);
     let config = args.env.get()?.context("--preset or --config: the configuration to adapt to")?;
-    let outcome = metahrl_trainer::meta_test_once(&spec, &args.policy, args.skill, config.clone(), args.seed, threads)
-        .with_context(|| format!("meta-test of {}", args.policy.display()))?;
-    let line = serde_json::json!({
+    let (outcome, tuned) =
+        metahrl_trainer::meta_test_once(&spec, &args.policy, args.skill, config.clone(), args.seed, threads)
+            .with_context(|| format!("meta-test of {}", args.policy.display()))?;
+    let walk = match args.walk_episodes {
+        Some(0) => bail!("--walk-episodes must be positive"),
+        Some(episodes) => {
+            // Its own stream: the walk's episodes are none of the meta-test's.
+            let seed = metahrl_core::rng::derive_seed(args.seed, &[WALK_SEED_TAG]);
+            let (c, length) = (config.config(), spec.budget.episode_length);
+            let eval =
+                metahrl_actor::eval::evaluate_skill(&tuned, args.skill, spec.skill_reward, |_| c, episodes, length, seed, false)
+                    .context("the walk of the fine-tuned policy")?;
+            Some(eval)
+        }
+        None => None,
+    };
+    let mut line = serde_json::json!({
         "policy": args.policy,
         "skill": args.skill.name(),
         "preset": config.name(),
@@ -375,9 +394,15 @@ pub fn meta_test(args: MetaTestArgs) -> Result<()> {
         "seed": args.seed,
         "outcome": outcome,
     });
+    if let Some(walk) = walk {
+        line["walk"] = serde_json::to_value(walk)?;
+    }
     println!("{line}");
     Ok(())
 }
+
+/// `derive_seed(seed, [WALK_SEED_TAG])` seeds `metahrl meta-test --walk-episodes` ("walk").
+const WALK_SEED_TAG: u64 = 0x7761_6c6b;
 
 /// A policy file, integrity-checked (`metahrl_trainer::policy_file`).
 fn load_policy(path: &std::path::Path) -> Result<metahrl_core::task::PolicyBundle> {

@@ -277,6 +277,23 @@ fn check_diagnosis_tools(job: &Path, dir: &Path) {
     assert_eq!(line["outcome"]["reward_after_update"].as_array().map(Vec::len), Some(3), "{line}");
     assert_eq!(line["outcome"]["eval_episodes"], 4, "{line}");
     assert_eq!(line["lr"], 0.1, "{line}");
+    assert!(line.get("walk").is_none(), "no walk unless asked: {line}");
+    // How the fine-tuned policy walks (issue 16): the same outcome, and a pure function of the
+    // seed like the rest.
+    let walk_args = ["--skill=+x", "--preset", "asymmetric_ankles", "--lr", "0.1", "--walk-episodes", "3"];
+    let out = meta_test(&walk_args);
+    assert!(out.status.success(), "meta-test --walk-episodes: {}", String::from_utf8_lossy(&out.stderr));
+    let walked: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON line");
+    assert_eq!(walked["outcome"], line["outcome"], "the walk does not change the meta-test");
+    let walk = &walked["walk"];
+    assert_eq!(walk["episodes"], 3, "{walked}");
+    assert!(walk["forward_velocity_m_s"].as_f64().is_some_and(f64::is_finite), "{walked}");
+    assert!(walk["perp_velocity_m_s"].as_f64().is_some_and(|v| v.is_finite() && v >= 0.0), "{walked}");
+    let length = walk["episode_length_mean"].as_f64().unwrap();
+    assert!(length > 0.0 && length <= 50.0, "tiny.json's skill episodes are 50 steps: {walked}");
+    assert_eq!(meta_test(&walk_args).stdout, out.stdout, "the same seed, the same line");
+    let out = meta_test(&["--skill=+x", "--preset", "asymmetric_ankles", "--walk-episodes", "0"]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--walk-episodes"));
     let out = meta_test(&["--skill=+z", "--preset", "asymmetric_ankles"]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--skill"));
     let out = meta_test(&["--skill=+x", "--preset", "moon"]);

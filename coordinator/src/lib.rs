@@ -621,13 +621,14 @@ mod tests {
         assert_eq!(paper.budget.eval_episodes, 3000);
         let reproduce = builtin_preset("reproduce").unwrap();
         let r = reproduce.planned_env_steps();
-        assert_eq!((r.skills, r.meta_test, r.master, r.evaluate), (52_000_000, 1_392_000, 7_392_000, 3_000_000));
-        assert_eq!(r.total, 63_784_000);
-        assert!(reproduce.description.contains("63.78M"));
+        assert_eq!((r.skills, r.meta_test, r.master, r.evaluate), (52_000_000, 6_192_000, 7_392_000, 3_000_000));
+        assert_eq!(r.total, 68_584_000);
+        assert!(reproduce.description.contains("68.58M"));
         // The paper's sizes where it states them and the run fits a session: 10,000-step mazes,
         // 50 meta-test episodes, meta-batch 20; second-order MAML against the matched baseline.
         assert_eq!(reproduce.budget.maze_episode_length, 10_000);
         assert_eq!(reproduce.budget.meta_test_eval_episodes, 50);
+        assert!(reproduce.hyperparameters.meta_test.eval_every_update, "Figure 2 on 50 episodes at every point");
         assert_eq!(reproduce.budget.meta_batch, 20);
         assert_eq!(reproduce.variants, vec![Variant::SecondOrder]);
         // 3M env steps per pre-trained skill: 1500 updates of 2 episodes of 1000 steps.

@@ -275,6 +275,19 @@ pub fn report_md(job: &JobRecord, plots: &[String], videos: &[String]) -> String
 
     if !job.results.table1.is_empty() {
         let _ = writeln!(md, "## Meta-test per skill (Figure 2 data)\n");
+        let b = &spec.budget;
+        let points = if spec.hyperparameters.meta_test.eval_every_update {
+            format!("each a mean over {} evaluation episodes of its own", b.meta_test_eval_episodes)
+        } else {
+            format!("the means of the update batches, {} episodes each", b.meta_test_episodes_per_update)
+        };
+        let _ = writeln!(
+            md,
+            "Points 0 to {}: {points}; point {}: the Table 1 evaluation ({} episodes).\n",
+            b.meta_test_updates.saturating_sub(1),
+            b.meta_test_updates,
+            b.meta_test_eval_episodes
+        );
         let _ = writeln!(
             md,
             "| Preset | Skill | Initialisation | Reward after 0..k updates | Mean | Std |\n| --- | --- | --- | --- | ---: | ---: |"

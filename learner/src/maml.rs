@@ -811,6 +811,11 @@ pub struct MetaTestConfig {
     pub length: RolloutLength,
     /// The evaluation after the last update (Table 1: 50 episodes).
     pub eval_length: RolloutLength,
+    /// Also evaluate the parameters before each update on `eval_length` fresh episodes, so that
+    /// every point of Figure 2 is a mean over as many episodes as the last one. Off: the points
+    /// before the last are the means of the update batches (`length`: 2 episodes in the presets),
+    /// noise by construction. The updates train on the same batches either way.
+    pub eval_every_update: bool,
     /// Discount, GAE lambda and baseline of the update's advantages (as MAML's inner step).
     pub gamma: f64,
     pub gae_lambda: f64,
@@ -837,6 +842,7 @@ impl Default for MetaTestConfig {
             lr: 0.01,
             length: RolloutLength::Episodes(20),
             eval_length: RolloutLength::Episodes(50),
+            eval_every_update: false,
             gamma: 0.995,
             gae_lambda: 1.0,
             baseline: Baseline::LinearFeature,
@@ -849,8 +855,8 @@ impl Default for MetaTestConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MetaTestReport {
     /// `returns[u]`: mean episode return with the parameters after `u` updates, `u = 0..=k`
-    /// (for `u < k` these are the samples that update `u + 1` trains on; the last is the
-    /// evaluation sample).
+    /// (for `u < k` these are the samples that update `u + 1` trains on, or with
+    /// `eval_every_update` an evaluation sample of their own; the last is the evaluation sample).
     pub returns: Vec<f64>,
     /// Per-episode returns of the final evaluation (for Table 1's mean and std).
     pub final_episode_returns: Vec<f64>,
@@ -893,7 +899,22 @@ pub fn meta_test<S: Sampler>(
             return Err(LearnerError::SampleCount { expected: 1, got: trajs.len() });
         }
         let b: Batch<f64> = build_batch(&spec, &init.normalizer, &trajs)?;
-        returns.push(mean(&b.episode_returns).unwrap_or(f64::NAN));
+        if cfg.eval_every_update && u < cfg.updates {
+            // Seeds of their own: the update batches are those of the run without it.
+            let eval = RolloutRequest {
+                seed: derive_seed(cfg.seed, &[stream::META_TEST_EVAL, u as u64]),
+                length: cfg.eval_length,
+                ..request.clone()
+            };
+            let trajs = sampler.sample(std::slice::from_ref(&eval))?;
+            if trajs.len() != 1 {
+                return Err(LearnerError::SampleCount { expected: 1, got: trajs.len() });
+            }
+            let e: Batch<f64> = build_batch(&spec, &init.normalizer, &trajs)?;
+            returns.push(mean(&e.episode_returns).unwrap_or(f64::NAN));
+        } else {
+            returns.push(mean(&b.episode_returns).unwrap_or(f64::NAN));
+        }
         if u == cfg.updates {
             return Ok(MetaTestReport {
                 returns,

@@ -52,5 +52,6 @@ pub mod stream {
     pub const MAML_OUTER: u64 = 13;
     pub const MAML_OUTER_SHUFFLE: u64 = 14;
     pub const META_TEST: u64 = 21;
+    pub const META_TEST_EVAL: u64 = 22;
     pub const INIT: u64 = 31;
 }

@@ -20,7 +20,7 @@ use metahrl_core::task::{MazeId, PolicyBundle, RolloutLength, TaskKind};
 use metahrl_core::trajectory::EpisodeEnd;
 use metahrl_job::{Budget, Context, EvaluateMaster, EvaluationOutcome, MasterTraining, TrainError};
 use metahrl_learner::sampler::{RolloutRequest, Sampler};
-use metahrl_learner::{Ppo, PpoConfig, meta_test};
+use metahrl_learner::{MetaTestConfig, Ppo, PpoConfig, meta_test};
 
 use crate::ant_trainer::{
     AntSampler, AntTrainer, Counting, checkpoint, every, file, learner, progress, resume, skill_kind,
@@ -133,8 +133,12 @@ impl<S: AntSampler> AntTrainer<S> {
                 kind: skill_kind(skill, job.reward),
                 max_episode_steps: b.episode_length,
             };
-            // The evaluation episode meta-test ends with is not used here; one keeps it cheap.
-            let cfg = meta_test_config(&job.hyper.meta_test, b, derive_seed(job.seed, &[1, skill.index() as u64]), 1);
+            // The evaluation episode meta-test ends with is not used here; one keeps it cheap,
+            // and Figure 2's evaluation at every point is not drawn at all.
+            let cfg = MetaTestConfig {
+                eval_every_update: false,
+                ..meta_test_config(&job.hyper.meta_test, b, derive_seed(job.seed, &[1, skill.index() as u64]), 1)
+            };
             let report = meta_test(sampler, &env, &init, &cfg).map_err(learner)?;
             policy_file::save(&job.fine_tuned[skill.index()], &report.policy).map_err(file)?;
             out.push(Arc::new(report.policy));

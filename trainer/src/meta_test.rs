@@ -7,7 +7,7 @@ use std::path::Path;
 
 use metahrl_core::SkillDirection;
 use metahrl_core::config::TestConfig;
-use metahrl_core::task::RolloutLength;
+use metahrl_core::task::{PolicyBundle, RolloutLength};
 use metahrl_job::{Budget, Context, Init, JobSpec, MetaTest, MetaTestOutcome, Progress, TrainError};
 use metahrl_learner::{MetaTestConfig, meta_test};
 
@@ -29,6 +29,15 @@ pub(crate) fn meta_test_config(hyper: &MetaTestConfig, b: &Budget, seed: u64, ev
 
 impl<S: AntSampler> AntTrainer<S> {
     pub(crate) fn run_meta_test(&self, job: &MetaTest, ctx: &mut dyn Context) -> Result<MetaTestOutcome, TrainError> {
+        self.meta_test_keeping_policy(job, ctx).map(|(outcome, _)| outcome)
+    }
+
+    /// [`AntTrainer::run_meta_test`], also returning the fine-tuned policy.
+    fn meta_test_keeping_policy(
+        &self,
+        job: &MetaTest,
+        ctx: &mut dyn Context,
+    ) -> Result<(MetaTestOutcome, PolicyBundle), TrainError> {
         let b = &job.budget;
         let init = policy_file::load(&job.initial).map_err(file)?;
         let env = AntEnv {
@@ -46,12 +55,13 @@ impl<S: AntSampler> AntTrainer<S> {
         metrics.push(("eval/std_reward".into(), eval_std));
         let pool = counting.pool_stats();
         ctx.report(Progress { iteration: report.returns.len() as u64, env_steps: counting.env_steps, metrics, pool })?;
-        Ok(MetaTestOutcome {
+        let outcome = MetaTestOutcome {
             reward_after_update: report.returns,
             eval_mean,
             eval_std,
             eval_episodes: report.final_episode_returns.len() as u32,
-        })
+        };
+        Ok((outcome, report.policy))
     }
 }
 
@@ -75,7 +85,8 @@ impl Context for Detached {
 
 /// `metahrl meta-test`: one skill policy meta-tested on `preset` (a paper's preset or the
 /// user's own configuration) exactly as the pipeline's meta-test unit does it, with `spec`'s
-/// budget, reward and hyperparameters, on `threads` rollout threads in this process.
+/// budget, reward and hyperparameters, on `threads` rollout threads in this process. Returns the
+/// outcome and the fine-tuned policy (so that a person can watch how it walks).
 pub fn meta_test_once(
     spec: &JobSpec,
     policy: &Path,
@@ -83,7 +94,7 @@ pub fn meta_test_once(
     preset: TestConfig,
     seed: u64,
     threads: usize,
-) -> Result<MetaTestOutcome, TrainError> {
+) -> Result<(MetaTestOutcome, PolicyBundle), TrainError> {
     // Meta-test keeps no checkpoint, so the trainer's scratch directory is never created.
     let trainer = AntTrainer::new(LocalSampler::new(threads.max(1)), std::env::temp_dir().join("metahrl"));
     let job = MetaTest {
@@ -97,5 +108,5 @@ pub fn meta_test_once(
         hyper: spec.hyperparameters.clone(),
         initial: policy.to_path_buf(),
     };
-    trainer.run_meta_test(&job, &mut Detached)
+    trainer.meta_test_keeping_policy(&job, &mut Detached)
 }

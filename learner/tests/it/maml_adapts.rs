@@ -142,3 +142,34 @@ fn a_warm_start_begins_from_the_given_policy() {
     maml.step(&mut sampler, &nav).expect("toy data is valid");
     assert!(maml.warm_start(&init).unwrap_err().to_string().contains("warm_start"));
 }
+
+/// `eval_every_update` (Figure 2 on as many episodes at every point as at the last) evaluates
+/// each point on its own fresh episodes and changes nothing else: the same update batches, so
+/// the same fine-tuned policy, final evaluation and step KLs as without it.
+#[test]
+fn evaluating_every_update_leaves_the_updates_alone() {
+    let init = Maml::<f64>::new(maml_cfg(MamlOrder::SecondOrder), 2, Head::Gaussian { act_dim: 2 }).expect("valid");
+    let cfg = |every: bool| MetaTestConfig {
+        seed: 4,
+        updates: 3,
+        lr: 0.05,
+        length: RolloutLength::Episodes(2),
+        eval_length: RolloutLength::Episodes(30),
+        eval_every_update: every,
+        gamma: 0.99,
+        ..MetaTestConfig::default()
+    };
+    let mut counted = ToySampler::default();
+    let batches = meta_test(&mut counted, &nav(9), &init.bundle(), &cfg(false)).expect("valid");
+    let steps_batches = counted.steps;
+    let mut counted = ToySampler::default();
+    let every = meta_test(&mut counted, &nav(9), &init.bundle(), &cfg(true)).expect("valid");
+    assert_eq!(every.policy, batches.policy);
+    assert_eq!(every.final_episode_returns, batches.final_episode_returns);
+    assert_eq!(every.step_kl, batches.step_kl);
+    assert_eq!(every.returns.len(), 4);
+    assert_eq!(every.returns[3], batches.returns[3], "the last point is the evaluation either way");
+    assert!(every.returns[..3].iter().zip(&batches.returns[..3]).all(|(e, b)| e != b), "{every:?} {batches:?}");
+    // Each earlier point cost 30 more episodes of HORIZON steps (the toy's episodes never end early).
+    assert_eq!(counted.steps - steps_batches, 3 * 30 * u64::from(HORIZON));
+}
