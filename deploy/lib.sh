@@ -163,16 +163,32 @@ submit_job() {
 }
 
 # job_state ADDR JOB: one line
-# "status stage unit unit_index iteration env_steps env_steps_per_s iterations_total".
+# "status stage unit unit_index iteration env_steps env_steps_per_s iterations_total running".
+# unit and iteration are those of the unit that reported last; running lists every running
+# unit as unit:iteration,unit:iteration (or -), since with units running at once a fast one can
+# be the last reporter at nearly every poll.
 job_state() {
   rpc "$1" GetJob "{\"job_id\":\"$2\"}" | python3 -c '
 import json, sys
 j = json.load(sys.stdin)
 p = j.get("progress", {})
+running = ",".join("{}:{}".format(u.get("unit"), u.get("iteration", 0)) for u in p.get("running", [])) or "-"
 print(j.get("status", "?"), p.get("stage", "-") or "-", p.get("unit", "-") or "-",
       p.get("unitIndex", 0), p.get("iteration", 0), p.get("envSteps", 0), p.get("envStepsPerS", 0),
-      p.get("iterationsTotal", 0))
+      p.get("iterationsTotal", 0), running)
 '
+}
+
+# running_iteration RUNNING UNIT: UNIT's iteration in job_state's running field, or nothing
+# when it is not running.
+running_iteration() {
+  local entry
+  for entry in ${1//,/ }; do
+    if [ "${entry%:*}" = "$2" ]; then
+      echo "${entry##*:}"
+      return 0
+    fi
+  done
 }
 
 # results_digest ADDR JOB EXPECT_TABLE1 EXPECT_FIGURE2 EXPECT_TABLE2: prints the job's result

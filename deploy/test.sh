@@ -142,12 +142,12 @@ stop_and_clean() {
 }
 
 # poll_job NAME ADDR JOB T_JOB: one GetJob of a job submitted at T_JOB ($SECONDS), read into the
-# caller's locals status stage unit uidx iter steps rate total (bash scopes dynamically) and
+# caller's locals status stage unit uidx iter steps rate total running (bash scopes dynamically) and
 # last_unit; logs the unit whenever it differs from the last poll's. Dies if the job failed, was cancelled or is not done after
 # JOB_TIMEOUT; false once it succeeded, so a run's loop reads `while poll_job ...; do ...; done`.
 poll_job() {
   local name="$1" addr="$2" job="$3" t_job="$4"
-  read -r status stage unit uidx iter steps rate total < <(job_state "$addr" "$job") \
+  read -r status stage unit uidx iter steps rate total running < <(job_state "$addr" "$job") \
     || die "[$name] GetJob $job failed"
   if [ "$unit" != "$last_unit" ]; then
     log "[$name] $status $stage $unit (unit $uidx) env_steps=$steps rate=${rate}/s"
@@ -185,7 +185,7 @@ run_job() {
   local job; job="$(submit_job "$addr" "$JOB_FILE")"
   local t_job=$SECONDS phase=0 killed="" last_unit="" scaled_steps=0
   local restart_unit="" restart_ckpt=0 min_after=-1 seen_after=0 restart_since=""
-  local status stage unit uidx iter steps rate total learner t_stop code
+  local status stage unit uidx iter steps rate total running learner t_stop code it_now
   while poll_job "$name" "$addr" "$job" "$t_job"; do
     if [ "$faults" = 1 ] && [ "$status" = running ]; then
       case "$phase" in
@@ -230,12 +230,15 @@ run_job() {
             docker start "$learner" >/dev/null || die "[$name] docker start of the learner failed"
             phase=3
           fi ;;
-        3) # Until the job ends: whenever the progress is the restarted unit's, its iteration
-           # must not be below the checkpoint. (Units run concurrently, so the progress shows
-           # one unit and then another: another unit's does not mean this one ended.)
-          if [ "$unit" = "$restart_unit" ]; then
+        3) # Until the job ends: whenever the restarted unit is running, its iteration must not
+           # be below the checkpoint. Read from the list of running units, not from the last
+           # reporter: a pre-training unit beside it reports many times a second and would
+           # hide it from nearly every poll. (Iteration 0 is a unit assigned but not yet
+           # reporting.)
+          it_now="$(running_iteration "$running" "$restart_unit")"
+          if [ -n "$it_now" ] && [ "$it_now" -gt 0 ]; then
             seen_after=$((seen_after + 1))
-            if [ "$min_after" -lt 0 ] || [ "$iter" -lt "$min_after" ]; then min_after="$iter"; fi
+            if [ "$min_after" -lt 0 ] || [ "$it_now" -lt "$min_after" ]; then min_after="$it_now"; fi
           fi ;;
       esac
     fi
@@ -316,7 +319,7 @@ run_scaled() {
   wait_api "$addr" 60
   local job; job="$(submit_job "$addr" "$JOB_FILE")"
   local t_job=$SECONDS last_unit="" killed="" victim="" victim_ip="" victim_unit="" overlap=0 kill_since=""
-  local status stage unit uidx iter steps rate total busy0 busy1
+  local status stage unit uidx iter steps rate total running busy0 busy1
   while poll_job "$name" "$addr" "$job" "$t_job"; do
     if [ -z "$killed" ] && [ "$status" = running ]; then
       busy0="$(learner_units "${learners[0]}")"
