@@ -103,6 +103,80 @@ def main(dirs):
         cells = [spread(t1.get((p, i), [])) for i in inits]
         print(f"| {p} | {' | '.join(cells)} | {pp[2]:.0f} ± {pp[3]:.0f} | {pp[0]:.0f} ± {pp[1]:.0f} |")
     print()
+    # Table 1 as the paper gives it: mean ± std over every evaluation episode of the preset
+    # (the 4 skills' episodes pooled), per seed; then MAML's lead over the pre-trained baseline
+    # per seed, so the ordering can be read with its spread.
+    pooled = {}  # (seed, preset, init) -> (mean, std, episodes)
+    for res, _ in runs:
+        per = defaultdict(list)
+        for row in res["results"]["table1"]:
+            per[(row["preset"], init_name(row["init"]))].append(row)
+        for (p, i), rows in per.items():
+            n = sum(r["episodes"] for r in rows)
+            m = sum(r["mean"] * r["episodes"] for r in rows) / n
+            var = sum(r["episodes"] * (r["std"] ** 2 + (r["mean"] - m) ** 2) for r in rows) / n
+            pooled[(res["seed"], p, i)] = (m, var ** 0.5, n)
+    print("### Table 1, pooled (mean ± std over all evaluation episodes of the preset, each seed)")
+    print()
+    print(f"| Preset | seed | {head} | MAML minus pre-trained |")
+    print(f"| --- | ---: | {rule} | ---: |")
+    leads = defaultdict(list)
+    for p in presets:
+        for sd in seeds:
+            cells = []
+            for i in inits:
+                v = pooled.get((sd, p, i))
+                cells.append(f"{v[0]:.0f} ± {v[1]:.0f} ({v[2]})" if v else "-")
+            a, b = pooled.get((sd, p, "maml_second_order")), pooled.get((sd, p, "pretrained"))
+            lead = a[0] - b[0] if a and b else None
+            if lead is not None:
+                leads[p].append(lead)
+            print(f"| {p} | {sd} | {' | '.join(cells)} | {'-' if lead is None else f'{lead:+.0f}'} |")
+    print()
+    if leads:
+        print("MAML (second order) minus pre-trained, per preset: " + "; ".join(
+            f"{p}: {spread(v)} over {len(v)} seed(s), MAML ahead in {sum(x > 0 for x in v)}" for p, v in leads.items()))
+        print()
+
+    print("### Table 1 per skill (50-episode mean after the updates; mean ± std over seeds)")
+    print()
+    per_skill = defaultdict(list)
+    for res, _ in runs:
+        for row in res["results"]["table1"]:
+            per_skill[(row["preset"], row["skill"], init_name(row["init"]))].append(row["mean"])
+    skills = sorted({k[1] for k in per_skill}, key=["+x", "-x", "+y", "-y"].index)
+    print(f"| Preset | Skill | {head} |")
+    print(f"| --- | --- | {rule} |")
+    for p in presets:
+        for sk in skills:
+            print(f"| {p} | {sk} | {' | '.join(spread(per_skill.get((p, sk, i), [])) for i in inits)} |")
+    print()
+
+    # How the skills walk after meta-test (scripts/walk_sweep.py writes walk.jsonl).
+    walks = defaultdict(list)  # (preset, skill, init) -> [(along, across)]
+    for d in dirs:
+        for path in glob.glob(os.path.join(d, "jobs", "*", "walk.jsonl")):
+            with open(path) as f:
+                for line in f:
+                    w = json.loads(line)
+                    walks[(w["preset"], w["skill"], w["init"])].append(
+                        (w["walk"]["forward_velocity_m_s"], w["walk"]["perp_velocity_m_s"]))
+    if walks:
+        n_walk = len({d for d in dirs if glob.glob(os.path.join(d, "jobs", "*", "walk.jsonl"))})
+        print(f"### Velocity after meta-test (m/s along the skill's direction / across it; {n_walk} seed(s), scripts/walk_sweep.py)")
+        print()
+        print(f"| Preset | Skill | {head} |")
+        print(f"| --- | --- | {rule} |")
+        for p in presets:
+            for sk in skills:
+                cells = []
+                for i in inits:
+                    v = walks.get((p, sk, i))
+                    cells.append(
+                        f"{statistics.mean(x[0] for x in v):.2f} / {statistics.mean(x[1] for x in v):.2f}" if v else "-")
+                print(f"| {p} | {sk} | {' | '.join(cells)} |")
+        print()
+
     print("### Figure 2 data (mean reward after 0..k updates; mean over skills and seeds)")
     print()
     print("| Preset | Initialisation | after 0, 1, 2, ... updates |")
@@ -152,6 +226,24 @@ def main(dirs):
             cells.append(f"{statistics.mean(v):.2f} ({episodes[(s, i)]})" if v else "-")
         print(f"| {s} | {' | '.join(cells)} | {PAPER_T2[s][0]:.2f} | {PAPER_T2[s][1]:.2f} |")
     print()
+    if t2:
+        print("### Table 2 per seed (successes / episodes; env steps of the successful episodes, mean ± std)")
+        print()
+        print(f"| Setting | seed | {head} |")
+        print(f"| --- | ---: | {rule} |")
+        for s in PAPER_T2:
+            for res, _ in runs:
+                rows = {init_name(r["init"]): r for r in res["results"]["table2"] if r["setting"] == s}
+                cells = []
+                for i in inits:
+                    r = rows.get(i)
+                    if not r:
+                        cells.append("-")
+                        continue
+                    steps = f"; {r['steps_mean']:.0f} ± {r['steps_std']:.0f} steps" if r["successes"] else ""
+                    cells.append(f"{r['successes']}/{r['episodes']}{steps}")
+                print(f"| {s} | {res['seed']} | {' | '.join(cells)} |")
+        print()
 
     # Does MAML's inner step help? Pre- vs post-adaptation return, first and last 5 iterations.
     print("### Adaptation check: mean episode return before and after MAML's inner step (mean over skills and seeds)")

@@ -359,6 +359,9 @@ pub fn episodes(args: EpisodesArgs) -> Result<()> {
 
 /// `metahrl meta-test`: one meta-test as the pipeline runs it (`metahrl_trainer::meta_test_once`).
 pub fn meta_test(args: MetaTestArgs) -> Result<()> {
+    if args.walk_episodes == Some(0) {
+        bail!("--walk-episodes must be positive");
+    }
     let mut spec = load_job(&args.job)?;
     if let Some(lr) = args.lr {
         // 0 is allowed here (no adaptation, a baseline) though a job's meta-test needs lr > 0.
@@ -373,7 +376,6 @@ pub fn meta_test(args: MetaTestArgs) -> Result<()> {
         metahrl_trainer::meta_test_once(&spec, &args.policy, args.skill, config.clone(), args.seed, threads)
             .with_context(|| format!("meta-test of {}", args.policy.display()))?;
     let walk = match args.walk_episodes {
-        Some(0) => bail!("--walk-episodes must be positive"),
         Some(episodes) => {
             // Its own stream: the walk's episodes are none of the meta-test's.
             let seed = metahrl_core::rng::derive_seed(args.seed, &[WALK_SEED_TAG]);
