@@ -331,6 +331,10 @@ pub struct EpisodesArgs {
     /// authors' rllab terms).
     #[arg(long)]
     pub job: Option<String>,
+    /// Also run as many episodes again and report how the policy walks (`walk`: its mean
+    /// velocity along the skill's direction and across it), e.g. on the training distribution.
+    #[arg(long)]
+    pub walk: bool,
 }
 
 /// `metahrl episodes`: how a policy's episodes end (`metahrl_actor::eval::episode_ends`).
@@ -345,8 +349,31 @@ pub fn episodes(args: EpisodesArgs) -> Result<()> {
     let config =
         |rng: &mut metahrl_core::rng::Rng| fixed.as_ref().map_or_else(|| distribution.sample(rng), |c| c.config());
     let ends =
-        metahrl_actor::eval::episode_ends(&bundle, args.skill, reward, config, args.episodes, args.steps, args.seed)?;
+        metahrl_actor::eval::episode_ends(&bundle, args.skill, reward, &config, args.episodes, args.steps, args.seed)?;
+    let walk = if args.walk {
+        // Its own stream, configurations included: none of the episodes above.
+        let seed = metahrl_core::rng::derive_seed(args.seed, &[WALK_SEED_TAG]);
+        let config_of = |e: u64| {
+            let mut rng = metahrl_core::rng::Rng::new(metahrl_core::rng::derive_seed(seed, &[1, e]));
+            config(&mut rng)
+        };
+        Some(metahrl_actor::eval::evaluate_skill(
+            &bundle,
+            args.skill,
+            reward,
+            config_of,
+            args.episodes,
+            args.steps,
+            seed,
+            false,
+        )?)
+    } else {
+        None
+    };
     let mut line = serde_json::to_value(ends)?;
+    if let Some(walk) = walk {
+        line["walk"] = serde_json::to_value(walk)?;
+    }
     line["policy"] = serde_json::json!(args.policy);
     line["skill"] = args.skill.name().into();
     line["preset"] = fixed.as_ref().map_or("training_distribution", |c| c.name()).into();
@@ -380,9 +407,17 @@ pub fn meta_test(args: MetaTestArgs) -> Result<()> {
             // Its own stream: the walk's episodes are none of the meta-test's.
             let seed = metahrl_core::rng::derive_seed(args.seed, &[WALK_SEED_TAG]);
             let (c, length) = (config.config(), spec.budget.episode_length);
-            let eval =
-                metahrl_actor::eval::evaluate_skill(&tuned, args.skill, spec.skill_reward, |_| c, episodes, length, seed, false)
-                    .context("the walk of the fine-tuned policy")?;
+            let eval = metahrl_actor::eval::evaluate_skill(
+                &tuned,
+                args.skill,
+                spec.skill_reward,
+                |_| c,
+                episodes,
+                length,
+                seed,
+                false,
+            )
+            .context("the walk of the fine-tuned policy")?;
             Some(eval)
         }
         None => None,
@@ -403,7 +438,8 @@ pub fn meta_test(args: MetaTestArgs) -> Result<()> {
     Ok(())
 }
 
-/// `derive_seed(seed, [WALK_SEED_TAG])` seeds `metahrl meta-test --walk-episodes` ("walk").
+/// `derive_seed(seed, [WALK_SEED_TAG])` seeds `metahrl meta-test --walk-episodes` and
+/// `metahrl episodes --walk` ("walk").
 const WALK_SEED_TAG: u64 = 0x7761_6c6b;
 
 /// A policy file, integrity-checked (`metahrl_trainer::policy_file`).

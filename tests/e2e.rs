@@ -312,11 +312,13 @@ fn check_diagnosis_tools(job: &Path, dir: &Path) {
 
     let out = Command::new(metahrl())
         .args(["episodes", "--policy", policies.join("skills/py__maml_second_order.safetensors").to_str().unwrap()])
-        .args(["--skill=+y", "--episodes", "6", "--steps", "40"])
+        .args(["--skill=+y", "--episodes", "6", "--steps", "40", "--walk"])
         .output()
         .expect("metahrl episodes starts");
     assert!(out.status.success(), "episodes: {}", String::from_utf8_lossy(&out.stderr));
     let line: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON line");
+    assert_eq!(line["walk"]["episodes"], 6, "{line}");
+    assert!(line["walk"]["forward_velocity_m_s"].as_f64().is_some_and(f64::is_finite), "{line}");
     let ends: u64 = line["ends"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
     assert_eq!(ends, 6, "every episode ends one way: {line}");
     assert!(line["mean_episode_steps"].as_f64().unwrap() <= 40.0, "{line}");
