@@ -56,12 +56,9 @@ pub const PRESETS: [(&str, &str); 3] = [
 
 /// The built-in job preset `name`, parsed and validated.
 pub fn builtin_preset(name: &str) -> Result<JobSpec, FieldError> {
-    let (_, text) = PRESETS
-        .iter()
-        .find(|(n, _)| *n == name)
-        .ok_or_else(|| {
-            let known: Vec<&str> = PRESETS.iter().map(|(n, _)| *n).collect();
-            FieldError::new("preset", format!("unknown job preset `{name}` (known: {})", known.join(", ")))
-        })?;
+    let (_, text) = PRESETS.iter().find(|(n, _)| *n == name).ok_or_else(|| {
+        let known: Vec<&str> = PRESETS.iter().map(|(n, _)| *n).collect();
+        FieldError::new("preset", format!("unknown job preset `{name}` (known: {})", known.join(", ")))
+    })?;
     JobSpec::from_json(text)
 }

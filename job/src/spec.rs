@@ -496,7 +496,8 @@ impl JobSpec {
         if self.runs(Stage::MetaTest) {
             let what = "the meta_test stage";
             // Figure 2 evaluated at every point, or only after the last update.
-            let points = if self.hyperparameters.meta_test.eval_every_update { u64::from(b.meta_test_updates) + 1 } else { 1 };
+            let points =
+                if self.hyperparameters.meta_test.eval_every_update { u64::from(b.meta_test_updates) + 1 } else { 1 };
             let eval_episodes = mul(b.meta_test_eval_episodes.into(), points, "budget.meta_test_updates", what)?;
             let eval = mul(eval_episodes, ep, "budget.meta_test_eval_episodes", what)?;
             let per = add(fine_tune(what)?, eval, "budget.meta_test_eval_episodes", what)?;
