@@ -349,7 +349,7 @@ pub fn episodes(args: EpisodesArgs) -> Result<()> {
     let config =
         |rng: &mut metahrl_core::rng::Rng| fixed.as_ref().map_or_else(|| distribution.sample(rng), |c| c.config());
     let ends =
-        metahrl_actor::eval::episode_ends(&bundle, args.skill, reward, &config, args.episodes, args.steps, args.seed)?;
+        metahrl_actor::eval::episode_ends(&bundle, args.skill, reward, config, args.episodes, args.steps, args.seed)?;
     let walk = if args.walk {
         // Its own stream, configurations included: none of the episodes above.
         let seed = metahrl_core::rng::derive_seed(args.seed, &[WALK_SEED_TAG]);
