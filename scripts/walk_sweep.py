@@ -52,6 +52,9 @@ def main():
     if any(not isinstance(p, str) for p in spec["table1_presets"]):
         sys.exit("custom Table 1 configurations are not swept here: presets only")
 
+    # Only the fine-tuned policy matters here, and evaluating every Figure 2 point does not
+    # change it (the updates train on the same batches): skip those evaluations.
+    spec.setdefault("hyperparameters", {}).setdefault("meta_test", {})["eval_every_update"] = False
     with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
         json.dump(spec, f)
         job_file = f.name
