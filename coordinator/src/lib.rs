@@ -625,7 +625,7 @@ mod tests {
         assert_eq!(r.total, 68_584_000);
         assert!(reproduce.description.contains("68.58M"));
         // The paper's sizes where it states them and the run fits a session: 10,000-step mazes,
-        // 50 meta-test episodes, meta-batch 20; second-order MAML against the matched baseline.
+        // 50 meta-test episodes, meta-batch 20; second-order MAML against the pre-trained baseline.
         assert_eq!(reproduce.budget.maze_episode_length, 10_000);
         assert_eq!(reproduce.budget.meta_test_eval_episodes, 50);
         assert!(reproduce.hyperparameters.meta_test.eval_every_update, "Figure 2 on 50 episodes at every point");
