@@ -174,6 +174,19 @@ pub struct MetricRow {
     pub metrics: Vec<(String, f64)>,
 }
 
+impl MetricRow {
+    /// `newer` written over this row at the same (unit, iteration): its fields and the metrics it
+    /// names win, the metrics it does not name stay. A repeated iteration names the same metrics
+    /// (it replaces the row); a unit's closing timing row (`time/unit_wall_s`, at the unit's last
+    /// iteration) joins that iteration's metrics instead of erasing them.
+    fn merged_with(self, newer: &MetricRow) -> MetricRow {
+        let mut metrics: Vec<(String, f64)> =
+            self.metrics.into_iter().filter(|(name, _)| newer.metrics.iter().all(|(n, _)| n != name)).collect();
+        metrics.extend(newer.metrics.iter().cloned());
+        MetricRow { metrics, ..newer.clone() }
+    }
+}
+
 /// Opens (or creates) the file, saying so when redb had to repair it.
 ///
 /// redb repairs a file that was not closed cleanly (a SIGKILL, a power cut, a failed commit):
@@ -448,7 +461,13 @@ impl Store {
             }
             if let Some(row) = row {
                 let mut metrics = txn.open_table(METRICS).map_err(db)?;
-                metrics.insert((id, row.unit_index, row.iteration), serde_json::to_vec(row)?.as_slice()).map_err(db)?;
+                let key = (id, row.unit_index, row.iteration);
+                let earlier: Option<MetricRow> = match metrics.get(key).map_err(db)? {
+                    Some(g) => Some(serde_json::from_slice(g.value())?),
+                    None => None,
+                };
+                let merged = earlier.map(|e| e.merged_with(row));
+                metrics.insert(key, serde_json::to_vec(merged.as_ref().unwrap_or(row))?.as_slice()).map_err(db)?;
             }
             record
         };
@@ -530,6 +549,33 @@ mod tests {
             b[offset as usize..end].copy_from_slice(data);
             Ok(())
         }
+    }
+
+    /// A unit's closing timing row lands at its last iteration: it joins that iteration's
+    /// metrics (which it used to erase from metrics.csv), and a repeated iteration still replaces
+    /// its row.
+    #[test]
+    fn a_row_at_the_same_iteration_keeps_the_metrics_it_does_not_name() {
+        let store = Store::open_in(Path::new("merge.redb"), Some(Flaky::default())).unwrap();
+        let spec = metahrl_job::builtin_preset("quick").unwrap();
+        let job = store.create_job(spec, 1, 66).unwrap();
+        let row = |env_steps, metrics: &[(&str, f64)]| MetricRow {
+            unit_index: 0,
+            unit: "skills/+x/pretrained".into(),
+            stage: "skills".into(),
+            iteration: 7,
+            env_steps,
+            unit_env_steps: env_steps,
+            metrics: metrics.iter().map(|&(n, v)| (n.to_owned(), v)).collect(),
+        };
+        let write = |r: MetricRow| store.update(&job.id, Some(&r), |_| {}).unwrap();
+        write(row(10, &[("charts/episodic_return", 1.0), ("losses/approx_kl", 0.01)]));
+        write(row(10, &[("charts/episodic_return", 2.0), ("losses/approx_kl", 0.02)]));
+        write(row(12, &[("time/unit_wall_s", 3.5)]));
+        let rows = store.metrics(&job.id).unwrap();
+        let expected =
+            row(12, &[("charts/episodic_return", 2.0), ("losses/approx_kl", 0.02), ("time/unit_wall_s", 3.5)]);
+        assert_eq!(rows, vec![expected]);
     }
 
     /// Issue 17 fault 4: after one failed commit redb refuses every later write ("Previous I/O
