@@ -631,6 +631,11 @@ mod tests {
         assert!(reproduce.hyperparameters.meta_test.eval_every_update, "Figure 2 on 50 episodes at every point");
         assert_eq!(reproduce.budget.meta_batch, 20);
         assert_eq!(reproduce.variants, vec![Variant::SecondOrder]);
+        // Every skill of both initialisations must walk at the learning issue's 1.0 m/s on the
+        // training distribution, or is trained again: the tables are read on walking skills.
+        let gate = reproduce.hyperparameters.skill_gate;
+        assert_eq!((gate.attempts, gate.min_forward_velocity_m_s, gate.episodes), (3, 1.0, 20));
+        assert_eq!(quick.hyperparameters.skill_gate.attempts, 1, "quick trains each skill once");
         // 3M env steps per pre-trained skill: 1500 updates of 2 episodes of 1000 steps.
         assert_eq!(u64::from(reproduce.budget.pretrain_iterations) * 2 * 1000, 3_000_000);
         assert_eq!(builtin_preset("huge").unwrap_err().field, "preset");

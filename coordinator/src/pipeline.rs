@@ -12,6 +12,10 @@
 //! initialisations train side by side, a meta-test starts as soon as its skill is trained.
 //! With one worker the order is the plan's. The tables do not depend on the count: every unit
 //! is a pure function of its request, and its rows sit at its place in the plan.
+//!
+//! A skill unit under the job's skill gate (`hyperparameters.skill_gate`) may train its skill
+//! more than once, inside the one unit: its extra iterations and env steps come on top of the
+//! plan's.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -928,7 +932,9 @@ impl Pipeline {
         self.telemetry.observe_unit(unit.stage.name(), ended, started.elapsed());
         let job_id = job.job_id;
         let mut s = job.lock();
-        s.running.remove(&index);
+        // The unit's last iteration, for its timing row: more than its plan's when the skill
+        // gate trained it again (see `metahrl_learner::SkillGate`).
+        let last_iteration = s.running.remove(&index).map_or(0, |r| r.iteration).max(unit.iterations(job.spec));
         let mut stage_done = None;
         match end {
             UnitEnd::Done(outcome) => {
@@ -939,7 +945,7 @@ impl Pipeline {
                     unit_index: index as u32,
                     unit: unit.key(),
                     stage: unit.stage.name().to_owned(),
-                    iteration: unit.iterations(job.spec),
+                    iteration: last_iteration,
                     env_steps: completed,
                     unit_env_steps,
                     metrics: vec![("time/unit_wall_s".to_owned(), started.elapsed().as_secs_f64())],

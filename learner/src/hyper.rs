@@ -31,6 +31,55 @@ pub struct Hyperparameters {
     pub maml: MamlConfig,
     /// Meta-test (Table 1, Figure 2) and the fine-tuning of the skills before the maze.
     pub meta_test: MetaTestConfig,
+    /// The check every trained skill must pass before the later stages use it.
+    pub skill_gate: SkillGate,
+}
+
+/// The check a trained skill must pass (issue 16): its policy's mean velocity along its own
+/// direction, over `episodes` episodes from the training distribution (sampled actions, the
+/// job's episode length), at least `min_forward_velocity_m_s`. A skill that fails is trained
+/// again from scratch with a new seed, up to `attempts` trainings in all; the last one is kept
+/// whatever it reaches. Both initialisations pass the same check, and every attempt's velocity
+/// is recorded (`gate/*` in metrics.csv). The check reads the training distribution only, never
+/// a Table 1 or Table 2 setting.
+///
+/// The default (`attempts` 1) trains once and checks nothing: the results are those of a job
+/// without the gate. With more attempts the first is the same training, so a skill that passes
+/// at once gives the same bits as without the gate.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SkillGate {
+    /// Trainings per skill at most, the first included (1 to [`SkillGate::MAX_ATTEMPTS`]).
+    pub attempts: u32,
+    /// What the policy must reach along its direction (m/s); 1.0 is the learning issue's target.
+    pub min_forward_velocity_m_s: f64,
+    /// Episodes of the check, each in a new configuration (1 to [`SkillGate::MAX_EPISODES`]).
+    pub episodes: u32,
+}
+
+impl SkillGate {
+    pub const MAX_ATTEMPTS: u32 = 5;
+    pub const MAX_EPISODES: u32 = 100;
+
+    fn validate(&self) -> Result<()> {
+        let bad = |field: &'static str, reason: String| Err(LearnerError::Config { field, reason });
+        if !(1..=Self::MAX_ATTEMPTS).contains(&self.attempts) {
+            return bad("attempts", format!("must be 1 to {}, got {}", Self::MAX_ATTEMPTS, self.attempts));
+        }
+        if !(1..=Self::MAX_EPISODES).contains(&self.episodes) {
+            return bad("episodes", format!("must be 1 to {}, got {}", Self::MAX_EPISODES, self.episodes));
+        }
+        if !self.min_forward_velocity_m_s.is_finite() {
+            return bad("min_forward_velocity_m_s", format!("must be finite, got {}", self.min_forward_velocity_m_s));
+        }
+        Ok(())
+    }
+}
+
+impl Default for SkillGate {
+    fn default() -> Self {
+        SkillGate { attempts: 1, min_forward_velocity_m_s: 1.0, episodes: 10 }
+    }
 }
 
 /// The skills' PPO. The paper fixes Adam at 5e-4, gamma 0.995, 10 epochs and 2-episode
@@ -80,6 +129,7 @@ impl Default for Hyperparameters {
             master_ppo: default_master_ppo(),
             maml: default_maml(),
             meta_test: MetaTestConfig::default(),
+            skill_gate: SkillGate::default(),
         }
     }
 }
@@ -99,6 +149,7 @@ impl Serialize for Hyperparameters {
             "master_ppo": self.master_ppo,
             "maml": self.maml,
             "meta_test": self.meta_test,
+            "skill_gate": self.skill_gate,
         });
         for (section, fields) in TRAINER_OWNED {
             if let Some(m) = v.get_mut(section).and_then(serde_json::Value::as_object_mut) {
@@ -119,6 +170,7 @@ struct Strict {
     master_ppo: PpoConfig,
     maml: MamlConfig,
     meta_test: MetaTestConfig,
+    skill_gate: SkillGate,
 }
 
 /// `base` with every key of `patch` written over it, recursively into objects.
@@ -146,13 +198,20 @@ impl Hyperparameters {
             "master_ppo": d.master_ppo,
             "maml": d.maml,
             "meta_test": d.meta_test,
+            "skill_gate": d.skill_gate,
         });
         merge_json(&mut v, patch);
         let s: Strict = serde_path_to_error::deserialize(v).map_err(|e| PatchError {
             path: e.path().to_string().trim_start_matches('.').to_owned(),
             reason: e.inner().to_string(),
         })?;
-        Ok(Hyperparameters { skill_ppo: s.skill_ppo, master_ppo: s.master_ppo, maml: s.maml, meta_test: s.meta_test })
+        Ok(Hyperparameters {
+            skill_ppo: s.skill_ppo,
+            master_ppo: s.master_ppo,
+            maml: s.maml,
+            meta_test: s.meta_test,
+            skill_gate: s.skill_gate,
+        })
     }
 
     /// Each section's own checks, and the refusal of the fields the trainer sets. The error's
@@ -168,6 +227,7 @@ impl Hyperparameters {
         section("master_ppo", self.master_ppo.validate_settings())?;
         section("maml", self.maml.validate())?;
         section("meta_test", self.meta_test.validate())?;
+        section("skill_gate", self.skill_gate.validate())?;
         let d = Hyperparameters::default();
         let owned = |path: &str, same: bool, by: &str| {
             if same {
@@ -247,6 +307,7 @@ mod tests {
             (json!({"critic": {}}), "critic"),
             (json!({"maml": {"baseline": "critic"}}), "maml.baseline"),
             (json!({"meta_test": {"baseline": 1}}), "meta_test.baseline"),
+            (json!({"skill_gate": {"retries": 2}}), "skill_gate.retries"),
         ];
         for (patch, path) in cases {
             let e = Hyperparameters::from_patch(&patch).unwrap_err();
@@ -259,6 +320,8 @@ mod tests {
             (json!({"skill_ppo": {"seed": 4}}), "skill_ppo.seed"),
             (json!({"maml": {"meta_batch": 3}}), "maml.meta_batch"),
             (json!({"maml": {"outer_adam": {"beta1": 1.0}}}), "maml.outer_adam.beta1"),
+            (json!({"skill_gate": {"attempts": 0}}), "skill_gate.attempts"),
+            (json!({"skill_gate": {"episodes": 101}}), "skill_gate.episodes"),
         ];
         for (patch, path) in invalid {
             let e = Hyperparameters::from_patch(&patch).unwrap().validate().unwrap_err();

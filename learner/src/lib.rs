@@ -39,7 +39,7 @@ pub mod scalar;
 mod stats;
 
 pub use error::{LearnerError, Result};
-pub use hyper::Hyperparameters;
+pub use hyper::{Hyperparameters, SkillGate};
 pub use maml::{HvpMethod, Maml, MamlConfig, MamlOrder, MetaTestConfig, meta_test};
 pub use ppo::{Ppo, PpoConfig, PpoMetrics};
 pub use sampler::{EnvDistribution, RolloutRequest, SampleError, Sampler};
