@@ -122,6 +122,22 @@ fn results_json(job: &JobRecord, metrics: &[MetricRow]) -> String {
             Some(serde_json::json!({ "unit": r.unit, "wall_s": s }))
         })
         .collect();
+    // Every check of the skill gate (`hyperparameters.skill_gate`), in unit and attempt order:
+    // which skills were trained again, and how fast each attempt walked.
+    let skill_gate: Vec<serde_json::Value> = metrics
+        .iter()
+        .filter_map(|r| {
+            let get = |k: &str| r.metrics.iter().find(|(n, _)| n == k).map(|&(_, v)| v);
+            Some(serde_json::json!({
+                "unit": r.unit,
+                "attempt": get("gate/attempt")?,
+                "forward_velocity_m_s": get("gate/forward_velocity_m_s"),
+                "perp_velocity_m_s": get("gate/perp_velocity_m_s"),
+                "return": get("gate/return"),
+                "passed": get("gate/passed") == Some(1.0),
+            }))
+        })
+        .collect();
     let value = serde_json::json!({
         "job_id": job.id,
         "status": job.status.name(),
@@ -130,6 +146,7 @@ fn results_json(job: &JobRecord, metrics: &[MetricRow]) -> String {
         "results_digest": crate::service::results_message(job).results_digest,
         "results": job.results,
         "unit_wall_s": unit_wall_s,
+        "skill_gate": skill_gate,
         // The whole job as submitted, so that the numbers can be read against their budget.
         "spec": job.spec,
     });
