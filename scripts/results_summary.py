@@ -152,6 +152,37 @@ def main(dirs):
             print(f"| {p} | {sk} | {' | '.join(spread(per_skill.get((p, sk, i), [])) for i in inits)} |")
     print()
 
+    # How the skills walk on the training distribution (issue 16's condition): the 20 episodes of
+    # `metahrl episodes --walk` (walk-training.jsonl) and, for runs with the skill gate, each
+    # training's check (results.json's skill_gate).
+    print("### Skills on the training distribution (m/s along the skill's direction / across it, per seed)")
+    print()
+    print(f"| Skill | seed | {' | '.join(f'{HEADS[i]}: walk; gate checks' for i in inits)} |")
+    print(f"| --- | ---: | {' | '.join('---' for _ in inits)} |")
+    short = {"+x": "px", "-x": "mx", "+y": "py", "-y": "my"}
+    for sk in skills:
+        for d, (res, _) in zip(dirs, runs):
+            walked = {}
+            for path in glob.glob(os.path.join(d, "jobs", "*", "walk-training.jsonl")):
+                with open(path) as f:
+                    for line in f:
+                        w = json.loads(line)
+                        name = os.path.basename(w["policy"]).removesuffix(".safetensors")
+                        walked[name] = w["walk"]
+            cells = []
+            for i in inits:
+                w = walked.get(f"{short[sk]}__{i}")
+                cell = f"{w['forward_velocity_m_s']:.2f} / {w['perp_velocity_m_s']:.2f}" if w else "-"
+                checks = [g for g in res.get("skill_gate", []) if g["unit"] == f"skills/{sk}/{i}"]
+                if checks:
+                    cell += "; " + ", ".join(
+                        f"{g['forward_velocity_m_s']:.2f}{'' if g['passed'] else ' (retrained)'}" for g in checks)
+                else:
+                    cell += "; no gate"
+                cells.append(cell)
+            print(f"| {sk} | {res['seed']} | {' | '.join(cells)} |")
+    print()
+
     # How the skills walk after meta-test (scripts/walk_sweep.py writes walk.jsonl).
     walks = defaultdict(list)  # (preset, skill, init) -> [(along, across)]
     for d in dirs:
