@@ -221,6 +221,28 @@ def main(dirs):
             print(f"| {p} | {i} | {', '.join(f'{v:.1f}' for v in mean_curve)} |")
     print()
 
+    # What the updates add, seed by seed: the 4-skill mean after the last update minus before
+    # any, with its standard error. The same skills sit at both points, so only the episodes'
+    # spread within a skill counts (each point has its own 50 episodes per skill; the rows
+    # keep the final point's std, used for both).
+    print("### Figure 2: after the last update minus before any (4-skill mean ± standard error, per seed)")
+    print()
+    print(f"| Preset | seed | {head} |")
+    print(f"| --- | ---: | {rule} |")
+    for p in presets:
+        for res, _ in runs:
+            cells = []
+            for i in inits:
+                rows = [r for r in res["results"]["table1"] if r["preset"] == p and init_name(r["init"]) == i]
+                if not rows:
+                    cells.append("-")
+                    continue
+                delta = statistics.mean(r["reward_after_update"][-1] - r["reward_after_update"][0] for r in rows)
+                se = (sum(2 * r["std"] ** 2 / r["episodes"] for r in rows)) ** 0.5 / len(rows)
+                cells.append(f"{delta:+.0f} ± {se:.0f}")
+            print(f"| {p} | {res['seed']} | {' | '.join(cells)} |")
+    print()
+
     # Meta-training wall time per variant: skills units, summed over the four skills.
     print("### Skill-training wall time (s, sum over the 4 skills; mean ± std over seeds)")
     print()

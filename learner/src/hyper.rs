@@ -1,5 +1,6 @@
 //! Every learning hyperparameter of a job, in one place: the learners' own configurations
-//! ([`PpoConfig`], [`MamlConfig`], [`MetaTestConfig`]), each field documented where it is
+//! ([`PpoConfig`], [`MamlConfig`], [`MetaTestConfig`]) and the check a trained skill must
+//! pass ([`SkillGate`]), each field documented where it is
 //! defined, with the defaults of this project (see each section's `default_*` function for
 //! where the values come from).
 //!
