@@ -64,12 +64,12 @@ def preset_spec(name):
         return json.load(f)
 
 
-def spread(values):
+def spread(values, digits=1):
     if not values:
         return "-"
     if len(values) == 1:
-        return f"{values[0]:.1f}"
-    return f"{statistics.mean(values):.1f} ± {statistics.stdev(values):.1f}"
+        return f"{values[0]:.{digits}f}"
+    return f"{statistics.mean(values):.{digits}f} ± {statistics.stdev(values):.{digits}f}"
 
 
 def main(dirs):
@@ -229,6 +229,7 @@ def main(dirs):
     print()
     print(f"| Preset | seed | {head} |")
     print(f"| --- | ---: | {rule} |")
+    gains = defaultdict(list)  # (preset, init) -> [per-seed gain]
     for p in presets:
         for res, _ in runs:
             cells = []
@@ -239,9 +240,20 @@ def main(dirs):
                     continue
                 delta = statistics.mean(r["reward_after_update"][-1] - r["reward_after_update"][0] for r in rows)
                 se = (sum(2 * r["std"] ** 2 / r["episodes"] for r in rows)) ** 0.5 / len(rows)
+                gains[(p, i)].append(delta)
                 cells.append(f"{delta:+.0f} ± {se:.0f}")
             print(f"| {p} | {res['seed']} | {' | '.join(cells)} |")
     print()
+    # The paper's Figure 2 claim is that MAML gains more from the updates than the baseline:
+    # the difference of the two gains, seed by seed, with its spread across seeds.
+    if any(gains.get((p, "maml_second_order")) and gains.get((p, "pretrained")) for p in presets):
+        print("Gain over seeds (mean ± std), and MAML's gain minus the pre-trained one: " + "; ".join(
+            f"{p}: MAML {spread(gains[(p, 'maml_second_order')], 0)}, pre-trained {spread(gains[(p, 'pretrained')], 0)}, "
+            f"difference {spread([a - b for a, b in zip(gains[(p, 'maml_second_order')], gains[(p, 'pretrained')])], 0)}, "
+            f"MAML gains more in {sum(a > b for a, b in zip(gains[(p, 'maml_second_order')], gains[(p, 'pretrained')]))}"
+            f" of {len(gains[(p, 'pretrained')])} seed(s)"
+            for p in presets if gains.get((p, "maml_second_order")) and gains.get((p, "pretrained"))))
+        print()
 
     # Meta-training wall time per variant: skills units, summed over the four skills.
     print("### Skill-training wall time (s, sum over the 4 skills; mean ± std over seeds)")
@@ -276,9 +288,16 @@ def main(dirs):
         cells = []
         for i in inits:
             v = t2.get((s, i))
-            cells.append(f"{statistics.mean(v):.2f} ({episodes[(s, i)]})" if v else "-")
+            cells.append(f"{spread(v, 2)} ({episodes[(s, i)]})" if v else "-")
         print(f"| {s} | {' | '.join(cells)} | {PAPER_T2[s][0]:.2f} | {PAPER_T2[s][1]:.2f} |")
     print()
+    t2_leads = {s: [a - b for a, b in zip(t2[(s, "maml_second_order")], t2[(s, "pretrained")])]
+                for s in PAPER_T2 if t2.get((s, "maml_second_order")) and t2.get((s, "pretrained"))}
+    if t2_leads:
+        print("MAML (second order) minus pre-trained success fraction, per setting: " + "; ".join(
+            f"{s}: {spread(v, 2)} over {len(v)} seed(s), MAML ahead in {sum(x > 0 for x in v)}, level in "
+            f"{sum(x == 0 for x in v)}" for s, v in t2_leads.items()))
+        print()
     if t2:
         print("### Table 2 per seed (successes / episodes; env steps of the successful episodes, mean ± std)")
         print()
