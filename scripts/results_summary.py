@@ -246,13 +246,15 @@ def main(dirs):
     print()
     # The paper's Figure 2 claim is that MAML gains more from the updates than the baseline:
     # the difference of the two gains, seed by seed, with its spread across seeds.
-    if any(gains.get((p, "maml_second_order")) and gains.get((p, "pretrained")) for p in presets):
-        print("Gain over seeds (mean ± std), and MAML's gain minus the pre-trained one: " + "; ".join(
-            f"{p}: MAML {spread(gains[(p, 'maml_second_order')], 0)}, pre-trained {spread(gains[(p, 'pretrained')], 0)}, "
-            f"difference {spread([a - b for a, b in zip(gains[(p, 'maml_second_order')], gains[(p, 'pretrained')])], 0)}, "
-            f"MAML gains more in {sum(a > b for a, b in zip(gains[(p, 'maml_second_order')], gains[(p, 'pretrained')]))}"
-            f" of {len(gains[(p, 'pretrained')])} seed(s)"
-            for p in presets if gains.get((p, "maml_second_order")) and gains.get((p, "pretrained"))))
+    both = [p for p in presets if gains.get((p, "maml_second_order")) and gains.get((p, "pretrained"))]
+    if both:
+        parts = []
+        for p in both:
+            maml, pre = gains[(p, "maml_second_order")], gains[(p, "pretrained")]
+            diff = [a - b for a, b in zip(maml, pre)]
+            parts.append(f"{p}: MAML {spread(maml, 0)}, pre-trained {spread(pre, 0)}, difference {spread(diff, 0)}, "
+                         f"MAML gains more in {sum(d > 0 for d in diff)} of {len(diff)} seed(s)")
+        print("Gain over seeds (mean ± std), and MAML's gain minus the pre-trained one: " + "; ".join(parts))
         print()
 
     # Meta-training wall time per variant: skills units, summed over the four skills.
