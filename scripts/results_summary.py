@@ -5,9 +5,12 @@ Usage: python3 scripts/results_summary.py artifacts/quick-s1 artifacts/quick-s2 
 
 Reads each directory's jobs/<id>/results.json and metrics.csv or metrics.csv.gz (written by the run, or by
 `metahrl report --artifacts DIR` for runs made before those files existed) and prints Markdown:
-Table 1 across seeds, Figure 2 data, first- vs second-order MAML (reward and meta-training wall
-time), Table 2 across seeds, the adaptation check (return before vs after MAML's inner step) and the
-episode length while the skills train (do they stay up?).
+Table 1 across seeds (pooled per seed with MAML's lead and its standard error, per skill with the
+count of cells MAML leads), the skills' velocities on the training distribution and after
+meta-test (walk-training.jsonl, walk.jsonl), Figure 2 data and gains, first- vs second-order MAML
+(reward and meta-training wall time), Table 2 across seeds (and all seeds' episodes together), the
+adaptation check (return before vs after MAML's inner step) and the episode length while the
+skills train (do they stay up?). scripts/figure2_svg.py draws Figure 2 from the same files.
 Only the standard library: the numbers must regenerate on a bare machine.
 """
 
@@ -118,7 +121,7 @@ def main(dirs):
             pooled[(res["seed"], p, i)] = (m, var ** 0.5, n)
     print("### Table 1, pooled (mean ± std over all evaluation episodes of the preset, each seed)")
     print()
-    print(f"| Preset | seed | {head} | MAML minus pre-trained |")
+    print(f"| Preset | seed | {head} | MAML minus pre-trained (± standard error) |")
     print(f"| --- | ---: | {rule} | ---: |")
     leads = defaultdict(list)
     for p in presets:
@@ -129,9 +132,12 @@ def main(dirs):
                 cells.append(f"{v[0]:.0f} ± {v[1]:.0f} ({v[2]})" if v else "-")
             a, b = pooled.get((sd, p, "maml_second_order")), pooled.get((sd, p, "pretrained"))
             lead = a[0] - b[0] if a and b else None
+            cell = "-"
             if lead is not None:
                 leads[p].append(lead)
-            print(f"| {p} | {sd} | {' | '.join(cells)} | {'-' if lead is None else f'{lead:+.0f}'} |")
+                # The standard error of a difference of two independent means.
+                cell = f"{lead:+.0f} ± {(a[1] ** 2 / a[2] + b[1] ** 2 / b[2]) ** 0.5:.0f}"
+            print(f"| {p} | {sd} | {' | '.join(cells)} | {cell} |")
     print()
     if leads:
         print("MAML (second order) minus pre-trained, per preset: " + "; ".join(
@@ -151,6 +157,13 @@ def main(dirs):
         for sk in skills:
             print(f"| {p} | {sk} | {' | '.join(spread(per_skill.get((p, sk, i), [])) for i in inits)} |")
     print()
+    # Skill by skill and seed by seed (the seeds' lists are in run order for every key).
+    cells = [(a, b) for (p, sk, i), a_list in per_skill.items() if i == "maml_second_order"
+             for a, b in zip(a_list, per_skill.get((p, sk, "pretrained"), []))]
+    if cells:
+        print(f"MAML (second order) ahead of pre-trained in {sum(a > b for a, b in cells)} of {len(cells)} "
+              "(preset, skill, seed) cells")
+        print()
 
     # How the skills walk on the training distribution (issue 16's condition): the 20 episodes of
     # `metahrl episodes --walk` (walk-training.jsonl) and, for runs with the skill gate, each
@@ -194,7 +207,8 @@ def main(dirs):
                         (w["walk"]["forward_velocity_m_s"], w["walk"]["perp_velocity_m_s"]))
     if walks:
         n_walk = len({d for d in dirs if glob.glob(os.path.join(d, "jobs", "*", "walk.jsonl"))})
-        print(f"### Velocity after meta-test (m/s along the skill's direction / across it; {n_walk} seed(s), scripts/walk_sweep.py)")
+        print(f"### Velocity after meta-test (m/s along the skill's direction / across it, mean over {n_walk} seed(s); "
+              "the slowest seed's along in brackets; scripts/walk_sweep.py)")
         print()
         print(f"| Preset | Skill | {head} |")
         print(f"| --- | --- | {rule} |")
@@ -203,10 +217,18 @@ def main(dirs):
                 cells = []
                 for i in inits:
                     v = walks.get((p, sk, i))
-                    cells.append(
-                        f"{statistics.mean(x[0] for x in v):.2f} / {statistics.mean(x[1] for x in v):.2f}" if v else "-")
+                    # The slowest seed shows whether the skill walks in every seed, not only on average.
+                    cells.append(f"{statistics.mean(x[0] for x in v):.2f} / {statistics.mean(x[1] for x in v):.2f}"
+                                 f" ({min(x[0] for x in v):.2f})" if v else "-")
                 print(f"| {p} | {sk} | {' | '.join(cells)} |")
         print()
+        pairs = [(a[0], b[0]) for (p, sk, i), v in walks.items() if i == "maml_second_order"
+                 for a, b in zip(v, walks.get((p, sk, "pretrained"), []))]
+        if pairs:
+            print(f"MAML (second order) faster than pre-trained in {sum(a > b for a, b in pairs)} of {len(pairs)} "
+                  f"(preset, skill, seed) cells; slowest along: MAML {min(a for a, _ in pairs):.2f}, "
+                  f"pre-trained {min(b for _, b in pairs):.2f} m/s")
+            print()
 
     print("### Figure 2 data (mean reward after 0..k updates; mean over skills and seeds)")
     print()
@@ -317,6 +339,14 @@ def main(dirs):
                     steps = f"; {r['steps_mean']:.0f} ± {r['steps_std']:.0f} steps" if r["successes"] else ""
                     cells.append(f"{r['successes']}/{r['episodes']}{steps}")
                 print(f"| {s} | {res['seed']} | {' | '.join(cells)} |")
+            # All seeds' evaluation episodes together: the success count a reader can weigh.
+            tot = {i: [0, 0] for i in inits}
+            for res, _ in runs:
+                for r in res["results"]["table2"]:
+                    if r["setting"] == s and init_name(r["init"]) in tot:
+                        tot[init_name(r["init"])][0] += r["successes"]
+                        tot[init_name(r["init"])][1] += r["episodes"]
+            print(f"| {s} | all | {' | '.join(f'{k}/{n}' if n else '-' for k, n in tot.values())} |")
         print()
 
     # Does MAML's inner step help? Pre- vs post-adaptation return, first and last 5 iterations.
