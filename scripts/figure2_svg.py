@@ -20,6 +20,9 @@ import statistics
 import sys
 from collections import defaultdict
 
+# The paper's Table 1 and the initialisations' names are results_summary's (this directory).
+from results_summary import PAPER_T1, init_name
+
 COLOURS = {"maml_second_order": "#1f77b4", "maml_first_order": "#2ca02c", "pretrained": "#d62728"}
 LABELS = {"maml_second_order": "MAML (2nd order)", "maml_first_order": "MAML (1st order)", "pretrained": "pre-trained"}
 TITLES = {
@@ -27,18 +30,8 @@ TITLES = {
     "asymmetric_ankles": "asymmetric ankles",
     "asymmetric_friction_big_torso": "asymmetric friction, big torso",
 }
-# The paper's Table 1 (the reward after its 4 updates): drawn as hollow diamonds at the last update.
-PAPER_T1 = {
-    "low_friction_big_torso": {"maml_second_order": 1562.55, "pretrained": 654.45},
-    "asymmetric_ankles": {"maml_second_order": 1205.53, "pretrained": 285.43},
-    "asymmetric_friction_big_torso": {"maml_second_order": 1644.79, "pretrained": 568.51},
-}
 W, H = 640, 420
 LEFT, RIGHT, TOP, BOTTOM = 70, 20, 40, 80  # plot margins, px
-
-
-def init_name(init):
-    return "pretrained" if init == "pretrained" else "maml_" + init["maml"]
 
 
 def load_curves(dirs):
@@ -77,7 +70,9 @@ def svg(preset, curves, seeds):
         stats[i] = (cs, mean, std)
     values = [v for cs, m, s in stats.values() for c in cs for v in c]
     values += [m[u] + k * s[u] for _, m, s in stats.values() for u in range(len(m)) for k in (-1, 1)]
-    paper = {i: v for i, v in PAPER_T1.get(preset, {}).items() if i in stats}
+    # The paper's Table 1 (its reward after the same 4 updates): hollow diamonds at the last update.
+    pp = PAPER_T1.get(preset)
+    paper = {i: v for i, v in (("maml_second_order", pp[2]), ("pretrained", pp[0])) if i in stats} if pp else {}
     values += list(paper.values())
     y0, y1, ystep = nice_range(min(values), max(values))
     n = max(len(m) for _, m, _ in stats.values())
