@@ -10,7 +10,7 @@ use metahrl_coordinator::learner_client::RemoteTrainer;
 use metahrl_coordinator::store::JobStatus;
 use metahrl_core::SkillDirection;
 use metahrl_core::config::{Preset, TestConfig};
-use metahrl_core::task::MazeId;
+use metahrl_core::maze::{MazeLayout, MazeSpec};
 use metahrl_serve::Auth;
 use metahrl_trainer::{AntTrainer, LearnerConfig, LocalSampler, PoolConfig, Sampling};
 
@@ -233,9 +233,9 @@ pub struct RenderArgs {
     /// Output PNG of the top-down maze picture with the ant's path.
     #[arg(long, default_value = "maze.png")]
     pub maze_out: PathBuf,
-    /// Which maze: `maze1` or `maze2`.
-    #[arg(long, value_parser = parse_maze, default_value = "maze1")]
-    pub maze: metahrl_core::task::MazeId,
+    /// The maze: its layout, cell size and wall height.
+    #[command(flatten)]
+    pub maze: MazeArgs,
     /// Seed of the path's policies (when untrained) and of its reset noise and actions.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -710,9 +710,34 @@ pub struct MjcfArgs {
     /// The body and floor (the nominal ant if neither is given).
     #[command(flatten)]
     pub env: ConfigArgs,
-    /// Add a maze's walls (`maze1` or `maze2`), as the maze task compiles it.
-    #[arg(long, value_parser = parse_maze)]
-    pub maze: Option<MazeId>,
+    /// Add the walls of this maze, as the maze task compiles it.
+    #[arg(long)]
+    pub with_maze: bool,
+    #[command(flatten)]
+    pub maze: MazeArgs,
+}
+
+/// A maze: a layout with its geometry (a job's `maze` section, from flags).
+#[derive(Args, Debug, Clone)]
+pub struct MazeArgs {
+    /// `maze1`, `maze2`, or a file of grid rows (`1` wall, `0` free, `r` start, `g` goal).
+    #[arg(long, value_parser = parse_maze, default_value = "maze1")]
+    pub maze: MazeLayout,
+    /// Side of a cell, m (the authors': 2).
+    #[arg(long, default_value_t = 2.0)]
+    pub cell_size: f64,
+    /// Height of the walls, m (the authors': 1).
+    #[arg(long, default_value_t = 1.0)]
+    pub wall_height: f64,
+}
+
+impl MazeArgs {
+    /// The maze asked for, validated (errors name the flag's field).
+    fn spec(&self) -> Result<MazeSpec> {
+        let spec = MazeSpec { layout: self.maze.clone(), cell_size: self.cell_size, wall_height: self.wall_height };
+        spec.validate().map_err(|e| anyhow::anyhow!("--maze {e}"))?;
+        Ok(spec)
+    }
 }
 
 /// A body and floor: one of the paper's presets, or your own.
@@ -774,24 +799,30 @@ fn parse_preset(s: &str) -> Result<Preset, String> {
     })
 }
 
-/// `--maze`: `maze1` or `maze2`.
-fn parse_maze(s: &str) -> Result<MazeId, String> {
+/// `--maze`: `maze1`, `maze2`, or a file of grid rows.
+fn parse_maze(s: &str) -> Result<MazeLayout, String> {
     match s {
-        "maze1" => Ok(MazeId::Maze1),
-        "maze2" => Ok(MazeId::Maze2),
-        other => Err(format!("expected maze1 or maze2, got {other:?}")),
+        "maze1" => Ok(MazeLayout::Maze1),
+        "maze2" => Ok(MazeLayout::Maze2),
+        file => {
+            let text = std::fs::read_to_string(file)
+                .map_err(|e| format!("expected maze1, maze2 or a file of grid rows; reading {file:?}: {e}"))?;
+            Ok(MazeLayout::Grid(text.lines().filter(|l| !l.trim().is_empty()).map(str::to_owned).collect()))
+        }
     }
 }
 
 /// `metahrl mjcf`: the generated model of a configuration on stdout (for `python -m
 /// mujoco.viewer`, the SB3 reference, or any other MuJoCo tool).
 pub fn mjcf(args: MjcfArgs) -> Result<()> {
-    use metahrl_actor::env::{EnvParams, Maze, mjcf};
+    use metahrl_actor::env::{EnvParams, maze, mjcf};
     let config = args.env.or_nominal()?.config();
     let params = EnvParams::default();
-    let walls = match args.maze {
-        None => Vec::new(),
-        Some(id) => Maze::named(id, params.maze.scaling)?.walls(params.maze.wall_height),
+    let walls = if args.with_maze {
+        let spec = args.maze.spec()?;
+        maze::walls(&spec.grid().map_err(|e| anyhow::anyhow!("--maze {e}"))?, spec.wall_height)
+    } else {
+        Vec::new()
     };
     print!("{}", mjcf::ant_xml(&config, &params.ant, &walls));
     Ok(())
@@ -829,7 +860,7 @@ pub fn render(args: RenderArgs) -> Result<()> {
         let [px, mx, py, my] = files.skills().map(|p| load_policy(&p).map(std::sync::Arc::new));
         let trained = render::TrainedEpisodes {
             config,
-            maze: args.maze,
+            maze: args.maze.spec()?,
             skills: [px?, mx?, py?, my?],
             master: std::sync::Arc::new(load_policy(&files.master)?),
             seed: args.seed,
@@ -843,9 +874,10 @@ pub fn render(args: RenderArgs) -> Result<()> {
         println!("{successes} of {run} episodes reached the goal");
         return Ok(());
     }
-    let (grid, path) = render::random_hierarchy_path(&config, args.maze, args.seed, args.steps, args.skill_horizon)?;
+    let spec = args.maze.spec()?;
+    let (grid, path) = render::random_hierarchy_path(&config, &spec, args.seed, args.steps, args.skill_horizon)?;
     render::render_maze_path(&grid, &path, &args.maze_out)?;
-    println!("wrote {} (top-down {:?}, {} path points)", args.maze_out.display(), args.maze, path.len());
+    println!("wrote {} (top-down {}, {} path points)", args.maze_out.display(), spec.label(), path.len());
     render::render_ant(&config, args.width, args.height, 25, &args.out)?;
     println!("wrote {} (the ant, {})", args.out.display(), metahrl_coordinator::results::config_label(&chosen));
     Ok(())

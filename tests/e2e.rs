@@ -614,3 +614,58 @@ fn two_learners_share_a_job_and_one_killed_changes_nothing() {
         "the coordinator saw the killed learner go: {coordinator}"
     );
 }
+
+/// A user's own maze as a job field, end to end: tiny.json with a 3 x 4 grid of 3 m cells and
+/// low walls, and skills trained partly from random starts, runs through every stage; the
+/// resolved job keeps both; `bench maze` measures the run's hierarchy with both oracles and its
+/// master; a bad grid is refused before anything runs, naming the field.
+#[test]
+fn a_users_maze_runs_end_to_end_and_the_maze_bench_reads_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut job: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(repo().join("examples/tiny.json")).unwrap()).unwrap();
+    let grid = serde_json::json!(["1 1 1 1", "1 r 0 1", "1 1 g 1", "1 1 1 1"]);
+    job["spec"]["maze"] = serde_json::json!({"layout": {"grid": grid}, "cell_size": 3.0, "wall_height": 0.5});
+    job["spec"]["hyperparameters"] =
+        serde_json::json!({"skill_start": {"fraction": 0.5, "heading_range": 0.5, "speed": 1.0}});
+    let file = dir.path().join("my-maze.json");
+    std::fs::write(&file, job.to_string()).unwrap();
+    let data = dir.path().join("data");
+    embedded_digest(&file, &data, 1);
+    let job_dir = data.join("jobs/job-000001");
+    let results: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(job_dir.join("results.json")).unwrap()).unwrap();
+    assert_eq!(results["spec"]["maze"]["layout"]["grid"], grid, "the resolved job keeps the maze");
+    assert_eq!(results["spec"]["maze"]["cell_size"], 3.0);
+    assert_eq!(results["spec"]["hyperparameters"]["skill_start"]["fraction"], 0.5);
+    assert!(results["results"]["table2"].as_array().is_some_and(|t| !t.is_empty()), "{results}");
+
+    let out = Command::new(metahrl())
+        .args(["bench", "maze", "--json", "--run", data.to_str().unwrap(), "--episodes", "3", "--threads", "2"])
+        .output()
+        .expect("metahrl bench maze starts");
+    assert!(out.status.success(), "bench maze: {}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON line");
+    assert_eq!(report["maze"], "grid 4x4, 3 m cells, 0.5 m walls", "{report}");
+    for arm in ["cell-oracle", "waypoint-oracle", "master"] {
+        let cell = &report["arms"][arm]["low_friction"]["maml_second_order"];
+        assert_eq!(cell["episodes"], 3, "{arm}: {report}");
+        let ends: u64 = cell["ends"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).sum();
+        assert_eq!(ends, 3, "every episode ends one way: {cell}");
+        // r, the free cell, g: three cells on the path.
+        assert_eq!(cell["furthest_cell"]["path_cells"], 3, "{cell}");
+        assert_eq!(cell["skills"], "kept", "the run kept its fine-tuned skills: {cell}");
+    }
+
+    job["spec"]["maze"]["layout"]["grid"] = serde_json::json!(["1 1 1 1", "1 r 0 1", "1 g g 1"]);
+    std::fs::write(&file, job.to_string()).unwrap();
+    let out = Command::new(metahrl())
+        .args(["run", "--job", file.to_str().unwrap(), "--data-dir", dir.path().join("bad").to_str().unwrap()])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("maze.layout.grid[2]") && stderr.contains("second goal"),
+        "{stderr}"
+    );
+}

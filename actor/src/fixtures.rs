@@ -38,7 +38,11 @@ pub fn skill_tasks(n: usize, steps: u32, max_episode_steps: u32, seed: u64) -> V
             task_id: i,
             seed: derive_seed(seed, &[i]),
             env: EnvConfig::default(),
-            kind: TaskKind::Skill { direction: SkillDirection::PlusX, reward: SkillRewardOptions::default() },
+            kind: TaskKind::Skill {
+                direction: SkillDirection::PlusX,
+                reward: SkillRewardOptions::default(),
+                start: metahrl_core::task::SkillStart::RESET,
+            },
             policy: policy.clone(),
             length: RolloutLength::Steps(steps),
             max_episode_steps,

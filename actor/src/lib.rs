@@ -3,6 +3,8 @@
 //! - [`sim`]: the link to MuJoCo (through mujoco-rs): compiling models, stepping them.
 //! - [`env`]: the Ant environments: MJCF generator, skill and maze tasks, ray sensor.
 //! - [`eval`]: how well a skill policy walks: velocity along and across its direction.
+//! - [`hierarchy`]: maze episodes of frozen skills sequenced by an oracle or the master, and
+//!   how far each got (the maze task measured apart from the master).
 //! - [`rollout`]: a rollout task in, a trajectory out (pure function of the task), and batches.
 //! - [`render`]: PNGs of the ant (MuJoCo offscreen, EGL) and of a maze with the ant's path.
 //! - [`transport`]: the one trait for trajectory chunks and its gRPC and iceoryx2 implementations
@@ -14,6 +16,7 @@
 pub mod env;
 pub mod eval;
 pub mod fixtures;
+pub mod hierarchy;
 pub mod render;
 pub mod rollout;
 pub mod sim;

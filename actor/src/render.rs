@@ -163,7 +163,7 @@ pub fn render_maze_path(maze: &Maze, path: &[[f64; 2]], out: &Path) -> Result<()
 /// give purposeful paths; this only shows the machinery.
 pub fn random_hierarchy_path(
     config: &EnvConfig,
-    maze_id: metahrl_core::task::MazeId,
+    maze: &metahrl_core::maze::MazeSpec,
     seed: u64,
     env_steps: u32,
     skill_horizon: u32,
@@ -186,107 +186,15 @@ pub fn random_hierarchy_path(
         })
         .collect();
     let mut random = ChooseBy(|_: &MazeEnv, rng: &mut Rng| rng.below(4) as usize);
-    let (_, maze, path) = maze_episode(config, maze_id, &mut skills, &mut random, seed, env_steps, skill_horizon)?;
+    let (_, maze, path) = maze_episode(config, maze, &mut skills, &mut random, seed, env_steps, skill_horizon)?;
     Ok((maze, path))
-}
-
-/// One maze episode of [`oracle_hierarchy_path`].
-pub struct MazeRun {
-    pub maze: Maze,
-    /// Centre of mass, from the reset on, one point per env step.
-    pub path: Vec<[f64; 2]>,
-    pub reached_goal: bool,
-    pub env_steps: u32,
-    /// Skill chosen at each decision (0 +x, 1 -x, 2 +y, 3 -y).
-    pub choices: Vec<usize>,
-}
-
-/// Trained skills sequenced by an oracle instead of a master: every `skill_horizon` steps it
-/// looks up the ant's cell, finds the next cell on the shortest path to the goal, and picks
-/// the skill that points from the ant toward that cell's centre (the larger of the two
-/// offsets). It sees the ant's position, which the master does not; it answers whether the
-/// skills can carry the ant to the goal when chosen well, apart from whether a master learns
-/// to choose them. The episode is the rollout's loop (`rollout::maze_episode`) with the oracle
-/// in the master's place, seeded as a rollout of task seed `seed`.
-pub fn oracle_hierarchy_path(
-    config: &EnvConfig,
-    maze_id: metahrl_core::task::MazeId,
-    skills: &[std::sync::Arc<metahrl_core::task::PolicyBundle>; 4],
-    seed: u64,
-    env_steps: u32,
-    skill_horizon: u32,
-) -> Result<MazeRun, RenderError> {
-    let mut actors = skills
-        .iter()
-        .map(|b| metahrl_core::policy::Actor::from_bundle(b))
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| RenderError::Policy(e.to_string()))?;
-    let maze = Maze::named(maze_id, EnvParams::default().maze.scaling)?;
-    let distance = distances_to_goal(&maze);
-    let mut oracle = ChooseBy(move |env: &MazeEnv, _: &mut Rng| {
-        let [x, y] = env.ant.com_position();
-        let Some(here) = env.maze.cell_at(x, y) else { return 0 };
-        let next = neighbours(&env.maze, here)
-            .into_iter()
-            .filter_map(|c| distance.get(&c).map(|d| (*d, c)))
-            .min()
-            .map_or(env.maze.goal, |(_, c)| c);
-        let [tx, ty] = env.maze.cell_center(next);
-        let (dx, dy) = (tx - x, ty - y);
-        match (dx.abs() >= dy.abs(), dx >= 0.0, dy >= 0.0) {
-            (true, true, _) => 0,
-            (true, false, _) => 1,
-            (false, _, true) => 2,
-            (false, _, false) => 3,
-        }
-    });
-    let (traj, maze, path) = maze_episode(config, maze_id, &mut actors, &mut oracle, seed, env_steps, skill_horizon)?;
-    let episode = traj.episodes.first().ok_or_else(|| RenderError::Policy("the episode did not end".into()))?;
-    Ok(MazeRun {
-        maze,
-        path,
-        reached_goal: episode.end == metahrl_core::trajectory::EpisodeEnd::Goal,
-        env_steps: episode.env_steps,
-        choices: traj.actions.iter().map(|&a| a as usize).collect(),
-    })
-}
-
-/// Free (or goal) cells next to `c`, four-connected.
-fn neighbours(maze: &Maze, (i, j): (usize, usize)) -> Vec<(usize, usize)> {
-    let mut out = Vec::with_capacity(4);
-    for (di, dj) in [(1i64, 0i64), (-1, 0), (0, 1), (0, -1)] {
-        let (a, b) = (i as i64 + di, j as i64 + dj);
-        if a >= 0 && b >= 0 && (a as usize) < maze.rows() && (b as usize) < maze.cols() {
-            let c = (a as usize, b as usize);
-            if maze.cells[c.0][c.1] != Cell::Wall {
-                out.push(c);
-            }
-        }
-    }
-    out
-}
-
-/// Steps from every reachable cell to the goal (breadth first).
-fn distances_to_goal(maze: &Maze) -> std::collections::HashMap<(usize, usize), u32> {
-    let mut dist = std::collections::HashMap::from([(maze.goal, 0u32)]);
-    let mut queue = std::collections::VecDeque::from([maze.goal]);
-    while let Some(c) = queue.pop_front() {
-        let d = dist[&c];
-        for n in neighbours(maze, c) {
-            if let std::collections::hash_map::Entry::Vacant(e) = dist.entry(n) {
-                e.insert(d + 1);
-                queue.push_back(n);
-            }
-        }
-    }
-    dist
 }
 
 /// What [`draw_trained_episodes`] runs.
 #[derive(Debug, Clone)]
 pub struct TrainedEpisodes {
     pub config: EnvConfig,
-    pub maze: metahrl_core::task::MazeId,
+    pub maze: metahrl_core::maze::MazeSpec,
     pub skills: [std::sync::Arc<metahrl_core::task::PolicyBundle>; 4],
     pub master: std::sync::Arc<metahrl_core::task::PolicyBundle>,
     pub seed: u64,
@@ -294,7 +202,8 @@ pub struct TrainedEpisodes {
     pub episodes: u32,
     pub max_steps: u32,
     pub skill_horizon: u32,
-    /// Sequence the skills by [`oracle_hierarchy_path`] instead of the master.
+    /// Sequence the skills by the cell oracle ([`crate::hierarchy::Arm::CellOracle`]) instead
+    /// of the master.
     pub oracle: bool,
     /// Where the first success and the first failure are drawn (`-success`/`-failure`, and
     /// `-oracle` with the oracle, before `.png`).
@@ -322,7 +231,7 @@ pub fn draw_trained_episodes(t: &TrainedEpisodes, mut say: impl FnMut(String)) -
             seed: metahrl_core::rng::derive_seed(t.seed, &[u64::from(run)]),
             env: t.config,
             kind: TaskKind::Maze {
-                maze: t.maze,
+                maze: t.maze.clone(),
                 skill_horizon: t.skill_horizon,
                 skills: t.skills.clone(),
                 deterministic_skills: false,
@@ -333,8 +242,17 @@ pub fn draw_trained_episodes(t: &TrainedEpisodes, mut say: impl FnMut(String)) -
             deterministic: false,
         };
         let (success, env_steps, grid, path, choices) = if t.oracle {
-            let r = oracle_hierarchy_path(&t.config, t.maze, &t.skills, task.seed, t.max_steps, t.skill_horizon)?;
-            (r.reached_goal, r.env_steps, r.maze, r.path, r.choices)
+            let h = crate::hierarchy::Hierarchy {
+                config: t.config,
+                maze: t.maze.clone(),
+                skills: t.skills.clone(),
+                master: None,
+                skill_horizon: t.skill_horizon,
+                max_steps: t.max_steps,
+            };
+            let r = crate::hierarchy::run_episode(&h, crate::hierarchy::Arm::CellOracle, task.seed)
+                .map_err(|e| RenderError::Policy(e.to_string()))?;
+            (r.reached_goal(), r.env_steps, r.maze, r.path, r.choices)
         } else {
             let (traj, grid, path) =
                 crate::rollout::trace_maze(&task).map_err(|e| RenderError::Policy(e.to_string()))?;

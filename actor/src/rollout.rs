@@ -12,13 +12,14 @@ use std::collections::HashMap;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use metahrl_core::layout::{ACT_DIM, MASTER_OBS_DIM, N_SKILLS, SKILL_OBS_DIM};
+use metahrl_core::maze::MazeSpec;
 use metahrl_core::policy::{Actor, Decision, Head, WeightError};
 use metahrl_core::rng::Rng;
-use metahrl_core::task::{MazeId, PolicyBundle, RolloutLength, TaskKind};
+use metahrl_core::task::{PolicyBundle, RolloutLength, TaskKind};
 use metahrl_core::trajectory::{EpisodeEnd, EpisodeSummary};
 use metahrl_core::{EnvConfig, RolloutTask, Trajectory};
 
-use crate::env::maze::Maze;
+use crate::env::maze::{self, Maze};
 use crate::env::{Ant, Env, EnvError, EnvParams, MazeEnv, SkillEnv, compile_ant};
 
 /// A task that cannot be run; the message names what is wrong.
@@ -58,25 +59,37 @@ fn config_key(c: &EnvConfig) -> [u64; 8] {
     ]
 }
 
+/// The bit pattern of a maze's walls: the model cache key's maze part.
+type MazeKey = (metahrl_core::maze::MazeLayout, u64, u64);
+
+fn maze_key(spec: &MazeSpec) -> MazeKey {
+    (spec.layout.clone(), spec.cell_size.to_bits(), spec.wall_height.to_bits())
+}
+
 /// Compiled ants kept by one worker: keyed by config and maze (none for the open floor).
 #[derive(Default)]
 pub struct ModelCache {
-    ants: HashMap<([u64; 8], Option<MazeId>), Ant>,
+    ants: HashMap<([u64; 8], Option<MazeKey>), Ant>,
 }
 
 impl ModelCache {
     /// Takes the cached ant for (config, maze), compiling it on first use.
-    fn take(&mut self, config: &EnvConfig, maze: Option<(MazeId, &Maze)>, params: &EnvParams) -> Result<Ant, EnvError> {
-        let key = (config_key(config), maze.map(|m| m.0));
+    fn take(
+        &mut self,
+        config: &EnvConfig,
+        maze: Option<(&MazeSpec, &Maze)>,
+        params: &EnvParams,
+    ) -> Result<Ant, EnvError> {
+        let key = (config_key(config), maze.map(|m| maze_key(m.0)));
         if let Some(ant) = self.ants.remove(&key) {
             return Ok(ant);
         }
-        let walls = maze.map(|(_, m)| m.walls(params.maze.wall_height)).unwrap_or_default();
+        let walls = maze.map(|(spec, m)| maze::walls(m, spec.wall_height)).unwrap_or_default();
         compile_ant(config, params, &walls)
     }
 
-    fn put(&mut self, config: &EnvConfig, maze: Option<MazeId>, ant: Ant) {
-        self.ants.insert((config_key(config), maze), ant);
+    fn put(&mut self, config: &EnvConfig, maze: Option<&MazeSpec>, ant: Ant) {
+        self.ants.insert((config_key(config), maze.map(maze_key)), ant);
     }
 }
 
@@ -220,8 +233,9 @@ pub fn trace_maze(task: &RolloutTask) -> Result<(Trajectory, Maze, Vec<[f64; 2]>
         path.push(env.ant.com_position())
     })?;
     let maze = match &task.kind {
-        TaskKind::Maze { maze, .. } => Maze::named(*maze, params.maze.scaling)
-            .map_err(|source| RolloutError::Env { task_id: task.task_id, source })?,
+        TaskKind::Maze { maze: spec, .. } => {
+            maze::grid(spec).map_err(|source| RolloutError::Env { task_id: task.task_id, source })?
+        }
         TaskKind::Skill { .. } => return Err(invalid(task, "kind", "a skill task has no maze to trace")),
     };
     Ok((traj, maze, path))
@@ -244,11 +258,13 @@ fn run_observed(
     }
     let budget = Budget::of(task)?;
     match &task.kind {
-        TaskKind::Skill { direction, reward } => {
+        TaskKind::Skill { direction, reward, start } => {
+            start.validate().map_err(|(field, reason)| invalid(task, field, reason))?;
             let mut actor =
                 make_actor(task, "policy", &task.policy, SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM })?;
             let ant = cache.take(&task.env, None, params).map_err(env_err)?;
             let mut env = SkillEnv::with_ant(ant, params, *direction, *reward, task.max_episode_steps);
+            env.start = *start;
             let traj = skill_rollout(task, budget, &mut env, &mut actor, progress);
             cache.put(&task.env, None, env.ant);
             Ok(traj)
@@ -264,14 +280,14 @@ fn run_observed(
                 let what = format!("skills[{k}]");
                 skill_actors.push(make_actor(task, &what, s, SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM })?);
             }
-            let grid = Maze::named(*maze, params.maze.scaling).map_err(env_err)?;
-            let ant = cache.take(&task.env, Some((*maze, &grid)), params).map_err(env_err)?;
+            let grid = maze::grid(maze).map_err(env_err)?;
+            let ant = cache.take(&task.env, Some((maze, &grid)), params).map_err(env_err)?;
             let mut env = MazeEnv::with_ant(ant, grid, params, task.max_episode_steps).map_err(env_err)?;
             let opts = MasterOptions { horizon: *skill_horizon, deterministic_skills: *deterministic_skills };
             let mut chooser = Master { actor: &mut master, deterministic: task.deterministic };
             let traj =
                 maze_rollout(task.seed, budget, &mut env, &mut chooser, &mut skill_actors, opts, progress, observe);
-            cache.put(&task.env, Some(*maze), env.ant);
+            cache.put(&task.env, Some(maze), env.ant);
             Ok(traj)
         }
     }
@@ -351,6 +367,11 @@ pub trait Chooser {
     fn choose(&mut self, env: &MazeEnv, obs: &[f32], rng: &mut Rng) -> (usize, Decision);
     /// The value that bootstraps an episode cut short by its time limit.
     fn value(&mut self, obs: &[f32]) -> f32;
+    /// Asked after every env step of a decision: whether to decide again now rather than after
+    /// the full h steps. The master never does (Algorithm 2's fixed horizon); an oracle may.
+    fn decide_again(&mut self, _env: &MazeEnv) -> bool {
+        false
+    }
 }
 
 /// The trained master: a categorical policy over the skills, sampled (or its mode).
@@ -367,6 +388,11 @@ impl Chooser for Master<'_> {
     fn value(&mut self, obs: &[f32]) -> f32 {
         self.actor.value(obs)
     }
+}
+
+/// The trained master as a [`Chooser`], sampled or by its mode.
+pub fn master_chooser(actor: &mut Actor, deterministic: bool) -> impl Chooser + '_ {
+    Master { actor, deterministic }
 }
 
 /// A chooser without a policy: `f` sees the environment (and may draw from the episode's RNG).
@@ -393,7 +419,7 @@ struct MasterOptions {
 /// of a maze task's rollout (episode 0 of task seed `seed`), for pictures and diagnoses.
 pub fn maze_episode(
     config: &EnvConfig,
-    maze: MazeId,
+    maze: &MazeSpec,
     skills: &mut [Actor],
     chooser: &mut dyn Chooser,
     seed: u64,
@@ -459,6 +485,9 @@ fn maze_rollout(
                 observe(env);
                 if step.end.is_some() {
                     end = step.end;
+                    break;
+                }
+                if chooser.decide_again(env) {
                     break;
                 }
             }

@@ -44,6 +44,148 @@ pub enum Bench {
     /// Adaptation: a saved policy's paired evaluation before and after MAML's inner step on new
     /// configurations, at each of several step sizes (a line search over alpha).
     Adapt(AdaptBenchArgs),
+    /// The maze task apart from the master: a run's skills sequenced by the cell oracle, the
+    /// waypoint oracle and its trained master, per Table 2 setting and initialisation (success,
+    /// steps to the goal, how episodes end, how far they get), paired seeds across arms.
+    Maze(MazeBenchArgs),
+    /// Whether the skills take over from each other: each skill's velocity on the open floor
+    /// after another skill ran h steps, beside its velocity from the reset pose.
+    Switch(SwitchBenchArgs),
+}
+
+/// Which of a run's skills a maze or switch bench uses.
+#[derive(Args, Debug)]
+pub struct RunSkillArgs {
+    /// A job's data directory (a `reproduce` run's `--data-dir`, or its `jobs/<id>/`).
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Only these Table 2 settings of the job (comma-separated names; default: all).
+    #[arg(long, value_delimiter = ',')]
+    pub settings: Vec<String>,
+    /// Only these initialisations (`maml_second_order`, `maml_first_order`, `pretrained`).
+    #[arg(long, value_delimiter = ',')]
+    pub inits: Vec<String>,
+    /// The initialisations as trained, not fine-tuned on the setting.
+    #[arg(long)]
+    pub raw: bool,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+#[derive(Args, Debug)]
+pub struct MazeBenchArgs {
+    /// Print JSON (the only format; accepted for scripts that pass it).
+    #[arg(long)]
+    pub json: bool,
+    #[command(flatten)]
+    pub skills: RunSkillArgs,
+    /// Who chooses the skills: `cell-oracle`, `waypoint-oracle`, `master` (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "cell-oracle,waypoint-oracle,master")]
+    pub arms: Vec<String>,
+    /// Episodes per (arm, setting, initialisation).
+    #[arg(long, default_value_t = 50)]
+    pub episodes: u32,
+    /// h, env steps per decision (default: the job's).
+    #[arg(long)]
+    pub skill_horizon: Option<u32>,
+    /// Episode limit in env steps (default: the job's maze episode length).
+    #[arg(long)]
+    pub max_steps: Option<u32>,
+    /// Another maze than the job's, as a job's `maze` JSON, e.g. `{"cell_size": 3}`.
+    #[arg(long)]
+    pub maze: Option<String>,
+}
+
+#[derive(Args, Debug)]
+pub struct SwitchBenchArgs {
+    /// Print JSON (the only format; accepted for scripts that pass it).
+    #[arg(long)]
+    pub json: bool,
+    #[command(flatten)]
+    pub skills: RunSkillArgs,
+    #[arg(long, default_value_t = 20)]
+    pub episodes: u32,
+    /// Env steps of the first skill before the switch (the maze's h).
+    #[arg(long, default_value_t = 200)]
+    pub before: u32,
+    /// Env steps of the second skill after it.
+    #[arg(long, default_value_t = 200)]
+    pub after: u32,
+}
+
+fn inits(names: &[String]) -> Result<Vec<metahrl_job::Init>> {
+    names
+        .iter()
+        .map(|n| {
+            metahrl_job::Init::from_name(n).ok_or_else(|| {
+                anyhow::anyhow!("--inits: expected maml_second_order, maml_first_order or pretrained, got {n:?}")
+            })
+        })
+        .collect()
+}
+
+fn bench_maze(a: &MazeBenchArgs) -> Result<()> {
+    use metahrl_actor::hierarchy::Arm;
+    let arms = a
+        .arms
+        .iter()
+        .map(|n| {
+            Arm::from_name(n)
+                .ok_or_else(|| anyhow::anyhow!("--arms: expected cell-oracle, waypoint-oracle or master, got {n:?}"))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let maze = match &a.maze {
+        None => None,
+        Some(text) => {
+            let run = crate::maze::Run::open(&a.skills.run)?;
+            let patch: serde_json::Value = serde_json::from_str(text).context("--maze: not JSON")?;
+            let mut v = serde_json::to_value(&run.spec.maze)?;
+            metahrl_learner::hyper::merge_json(&mut v, &patch);
+            let spec: metahrl_core::maze::MazeSpec = serde_json::from_value(v).context("--maze")?;
+            spec.validate().map_err(|e| anyhow::anyhow!("--maze {e}"))?;
+            Some(spec)
+        }
+    };
+    if a.episodes == 0 {
+        bail!("--episodes must be positive");
+    }
+    let b = crate::maze::MazeBench {
+        run: a.skills.run.clone(),
+        arms,
+        episodes: a.episodes,
+        skill_horizon: a.skill_horizon,
+        maze,
+        max_steps: a.max_steps,
+        settings: a.skills.settings.clone(),
+        inits: inits(&a.skills.inits)?,
+        raw: a.skills.raw,
+        seed: a.skills.seed,
+        threads: a.skills.threads.unwrap_or_else(cores),
+    };
+    println!("{}", serde_json::to_string(&crate::maze::bench_maze(&b)?)?);
+    Ok(())
+}
+
+fn bench_switch(a: &SwitchBenchArgs) -> Result<()> {
+    if a.episodes == 0 || a.after == 0 {
+        bail!("--episodes and --after must be positive");
+    }
+    let b = crate::maze::SwitchBench {
+        run: a.skills.run.clone(),
+        episodes: a.episodes,
+        before: a.before,
+        after: a.after,
+        settings: a.skills.settings.clone(),
+        inits: inits(&a.skills.inits)?,
+        raw: a.skills.raw,
+        seed: a.skills.seed,
+        threads: a.skills.threads.unwrap_or_else(cores),
+    };
+    println!("{}", serde_json::to_string(&crate::maze::bench_switch(&b)?)?);
+    Ok(())
 }
 
 #[derive(Args, Debug)]
@@ -132,6 +274,7 @@ fn bench_learn(a: &LearnBenchArgs, load_job: JobLoader) -> Result<()> {
         reward: job.skill_reward,
         distribution,
         episode_length: job.budget.episode_length,
+        start: job.hyperparameters.skill_start,
         seed: a.seed,
         eval_episodes: a.eval_episodes.max(1),
         threads: a.threads.unwrap_or_else(cores),
@@ -306,6 +449,7 @@ fn bench_adapt(a: &AdaptBenchArgs, load_job: JobLoader) -> Result<()> {
         reward: job.skill_reward,
         distribution: learn_distribution(&job, &a.config)?,
         episode_length: b.episode_length,
+        start: job.hyperparameters.skill_start,
         seed: a.seed,
         eval_episodes: a.eval_episodes.max(1),
         threads: a.threads.unwrap_or_else(cores),
@@ -506,6 +650,8 @@ pub fn run(args: BenchArgs, load_job: JobLoader) -> Result<()> {
         }
         Bench::Learn(a) => bench_learn(&a, load_job),
         Bench::Adapt(a) => bench_adapt(&a, load_job),
+        Bench::Maze(a) => bench_maze(&a),
+        Bench::Switch(a) => bench_switch(&a),
         Bench::Train(a) => {
             let exe = std::env::current_exe()?;
             let transport = TransportKind::from_name(&a.transport)

@@ -13,7 +13,7 @@ use metahrl_core::SkillDirection;
 use metahrl_core::layout::{ACT_DIM, HIDDEN, MASTER_OBS_DIM, SKILL_OBS_DIM};
 use metahrl_core::policy::{Actor, Head, Mlp, MlpShape, ObsNormalizer, PolicyNet};
 use metahrl_core::rng::Rng;
-use metahrl_core::task::{MazeId, SkillRewardOptions};
+use metahrl_core::task::SkillRewardOptions;
 use serde::Serialize;
 
 use metahrl_actor::env::{Ant, Env, EnvError, EnvParams, MazeEnv, SkillEnv};
@@ -168,7 +168,7 @@ pub fn env_bench(cfg: &EnvBenchConfig) -> Result<EnvBench, EnvError> {
     let params = EnvParams::default();
     let mut skill = SkillEnv::new(&config, &params, SkillDirection::PlusX, SkillRewardOptions::default(), 1000)?;
     let s = measure(&mut skill, |e| &mut e.ant, true, config.ctrl_range, cfg);
-    let mut maze = MazeEnv::new(&config, &params, MazeId::Maze1, 10_000)?;
+    let mut maze = MazeEnv::new(&config, &params, &metahrl_core::maze::MazeSpec::default(), 10_000)?;
     debug_assert_eq!(maze.obs_dim(), MASTER_OBS_DIM);
     let m = measure(&mut maze, |e| &mut e.ant, false, config.ctrl_range, cfg);
     Ok(EnvBench {

@@ -37,6 +37,9 @@ pub struct LearnSetup {
     /// A new configuration from this distribution every episode; None: the nominal ant.
     pub distribution: Option<TrainingDistribution>,
     pub episode_length: u32,
+    /// Where training episodes start (the job's `hyperparameters.skill_start`); the evaluation
+    /// starts from the reset pose.
+    pub start: metahrl_core::task::SkillStart,
     pub seed: u64,
     pub eval_episodes: u32,
     pub threads: usize,
@@ -53,7 +56,7 @@ impl LearnSetup {
     fn env(&self, seed: u64) -> AntEnv {
         AntEnv {
             config: self.config(seed),
-            kind: TaskKind::Skill { direction: self.skill, reward: self.reward },
+            kind: TaskKind::Skill { direction: self.skill, reward: self.reward, start: self.start },
             max_episode_steps: self.episode_length,
         }
     }
@@ -393,7 +396,11 @@ pub fn paired_adaptation(
         let config = setup.config(derive_seed(eval_seed, &[1, c]));
         let env = AntEnv {
             config,
-            kind: TaskKind::Skill { direction: setup.skill, reward: setup.reward },
+            kind: TaskKind::Skill {
+                direction: setup.skill,
+                reward: setup.reward,
+                start: metahrl_core::task::SkillStart::RESET,
+            },
             max_episode_steps: setup.episode_length,
         };
         let cfg = metahrl_learner::MetaTestConfig {

@@ -13,6 +13,8 @@
 //! - `train`: `bench train`: whole PPO updates through the pool, and where the time goes.
 //! - `learn`: `bench learn` and `bench adapt`: a skill trained from scratch by PPO and MAML,
 //!   evaluated; a saved policy before and after MAML's inner step, paired.
+//! - `maze`: `bench maze` (a run's skills in the maze under the oracles and its master) and
+//!   `bench switch` (each skill taking over from another on the open floor).
 //!
 //! The public surface is [`run`] and its arguments, and what the examples need:
 //! [`learner_bench`] (`cargo run --release -p metahrl-bench --example bench_learner`), and
@@ -22,6 +24,7 @@ mod cli;
 mod env;
 mod learn;
 mod learner;
+mod maze;
 mod torch;
 mod train;
 mod transport;

@@ -269,7 +269,11 @@ fn costs(spec: &JobSpec, kind: Kind, cfg: &TrainBenchConfig) -> Result<(f64, f64
     let distribution: TrainingDistribution = spec.training_distribution;
     let envs = |seed: u64| AntEnv {
         config: distribution.sample(&mut Rng::new(seed)),
-        kind: TaskKind::Skill { direction: SkillDirection::PlusX, reward: spec.skill_reward },
+        kind: TaskKind::Skill {
+            direction: SkillDirection::PlusX,
+            reward: spec.skill_reward,
+            start: metahrl_core::task::SkillStart::RESET,
+        },
         max_episode_steps: b.episode_length,
     };
     let mut local = LocalSampler::new(1);

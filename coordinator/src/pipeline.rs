@@ -166,16 +166,12 @@ impl JobDirs {
     }
 
     pub fn skill_policy(&self, skill: SkillDirection, init: Init) -> PathBuf {
-        self.root.join("policies").join("skills").join(format!(
-            "{}__{}.safetensors",
-            metahrl_job::skill_file(skill),
-            init.name()
-        ))
+        metahrl_job::skill_policy_path(&self.root, skill, init)
     }
 
     /// The master of `setting` and `init` with its fine-tuned skills: see [`MasterFiles`].
     pub fn master_dir(&self, setting: &TestConfig, init: Init) -> PathBuf {
-        self.root.join("policies").join("master").join(format!("{}__{}", setting.name(), init.name()))
+        metahrl_job::master_dir_path(&self.root, setting.name(), init)
     }
 
     pub fn fine_tuned_skill(&self, setting: &TestConfig, init: Init, skill: SkillDirection) -> PathBuf {
@@ -578,6 +574,7 @@ impl Pipeline {
                     seed,
                     reward: spec.skill_reward,
                     budget: b,
+                    maze: spec.maze.clone(),
                     hyper: spec.hyperparameters.clone(),
                     skills: all_skills(&|s| dirs.skill_policy(s, init)),
                     fine_tuned: all_skills(&|s| dirs.fine_tuned_skill(&setting, init, s)),
@@ -592,6 +589,7 @@ impl Pipeline {
                     init,
                     seed,
                     budget: b,
+                    maze: spec.maze.clone(),
                     skills: all_skills(&|s| dirs.fine_tuned_skill(&setting, init, s)),
                     master: dirs.master_policy(&setting, init),
                 };

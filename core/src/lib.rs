@@ -7,7 +7,9 @@
 //! - [`layout`]: observation and action sizes of the skill and master policies.
 //! - [`config`]: [`EnvConfig`] (friction, torso and ankle sizes, control range), its
 //!   validation, the paper's named presets and the training distribution.
-//! - [`task`]: what a rollout is asked to do: [`RolloutTask`], skill directions, maze ids.
+//! - [`task`]: what a rollout is asked to do: [`RolloutTask`], skill directions and starts.
+//! - [`maze`]: the maze task's layout and geometry ([`maze::MazeSpec`]), its parsed grid,
+//!   shortest path and the oracles that choose skills from the ant's position.
 //! - [`policy`]: MLP layout, flat weight vectors, the forward pass actors run, Gaussian and
 //!   categorical heads, the observation normaliser.
 //! - [`rng`]: the one seeded RNG ([`rng::Rng`]) and how seeds are derived from a job seed.
@@ -19,6 +21,7 @@
 pub mod config;
 pub mod fs;
 pub mod layout;
+pub mod maze;
 pub mod policy;
 pub mod rng;
 pub mod task;

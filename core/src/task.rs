@@ -6,6 +6,7 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 
 use crate::config::EnvConfig;
+use crate::maze::MazeSpec;
 use crate::policy::{Mlp, ObsNormalizer, PolicyNet};
 
 /// The four skills, in the order the master indexes them.
@@ -52,14 +53,6 @@ impl SkillDirection {
             SkillDirection::MinusY => -vy - 2.0 * vx.abs(),
         }
     }
-}
-
-/// The two mazes of the paper's Figure 1 (Maze 2 is Maze 1 reflected).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum MazeId {
-    Maze1,
-    Maze2,
 }
 
 /// A policy as shipped to actors: versioned weights, critic and frozen normaliser.
@@ -115,14 +108,83 @@ impl Default for SkillRewardOptions {
     }
 }
 
+/// Where a skill episode starts. The default is the spec's reset pose (standing, heading +x,
+/// at rest, small noise) for every episode. A hierarchy starts each skill from wherever the
+/// previous one left the ant (moving, turned, mid-stride), a state a skill trained from the
+/// reset pose alone has never seen; with `fraction > 0` that share of episodes starts instead
+/// from a random state of that kind, drawn after the reset noise from the episode's RNG.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SkillStart {
+    /// Share of episodes (0 to 1) that start from a random state rather than the reset pose.
+    pub fraction: f64,
+    /// Heading (yaw) uniform in `[-heading_range, heading_range]` rad.
+    pub heading_range: f64,
+    /// Planar velocity of the torso: speed uniform in `[0, speed]` m/s, direction uniform.
+    pub speed: f64,
+    /// Hinge angles uniform within this share (0 to 1) of each joint's range around its
+    /// middle, hinge velocities uniform in `[-joint_speed, joint_speed]` rad/s.
+    pub joint_spread: f64,
+    pub joint_speed: f64,
+}
+
+impl SkillStart {
+    /// The reset pose only (the spec; the default).
+    pub const RESET: SkillStart =
+        SkillStart { fraction: 0.0, heading_range: 0.0, speed: 0.0, joint_spread: 0.0, joint_speed: 0.0 };
+
+    pub fn is_reset(&self) -> bool {
+        self.fraction == 0.0
+    }
+
+    /// Checks each field; the error names it (`fraction`).
+    pub fn validate(&self) -> Result<(), (&'static str, String)> {
+        let fields = [
+            ("fraction", self.fraction, 1.0),
+            ("heading_range", self.heading_range, std::f64::consts::PI),
+            ("speed", self.speed, 10.0),
+            ("joint_spread", self.joint_spread, 1.0),
+            ("joint_speed", self.joint_speed, 50.0),
+        ];
+        for (field, v, max) in fields {
+            if !(v.is_finite() && (0.0..=max).contains(&v)) {
+                return Err((field, format!("{v} is outside 0..={max}")));
+            }
+        }
+        Ok(())
+    }
+
+    /// `reset pose` or the fields, for reports.
+    pub fn label(&self) -> String {
+        if self.is_reset() {
+            "reset pose".into()
+        } else {
+            format!(
+                "{:.0}% random starts (heading +-{} rad, speed <= {} m/s, joints {} of range, <= {} rad/s)",
+                self.fraction * 100.0,
+                self.heading_range,
+                self.speed,
+                self.joint_spread,
+                self.joint_speed
+            )
+        }
+    }
+}
+
+impl Default for SkillStart {
+    fn default() -> Self {
+        Self::RESET
+    }
+}
+
 /// What the environment is.
 #[derive(Debug, Clone, PartialEq)]
 pub enum TaskKind {
     /// A locomotion skill on the empty floor; the task's policy is a Gaussian skill policy.
-    Skill { direction: SkillDirection, reward: SkillRewardOptions },
+    Skill { direction: SkillDirection, reward: SkillRewardOptions, start: SkillStart },
     /// The maze; the task's policy is the categorical master over the four frozen skills
     /// (indexed by [`SkillDirection::index`]), each run for `skill_horizon` env steps.
-    Maze { maze: MazeId, skill_horizon: u32, skills: [Arc<PolicyBundle>; 4], deterministic_skills: bool },
+    Maze { maze: MazeSpec, skill_horizon: u32, skills: [Arc<PolicyBundle>; 4], deterministic_skills: bool },
 }
 
 /// How much to collect.

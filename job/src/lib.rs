@@ -25,7 +25,7 @@ pub use unit::{
     Context, EvaluateMaster, EvaluationOutcome, MasterTraining, MetaTest, MetaTestOutcome, PoolStats, Progress,
     SkillMethod, SkillTraining, TrainError, Trainer, UnitOutcome, UnitRequest,
 };
-pub use unit::{MasterFiles, skill_file};
+pub use unit::{MasterFiles, master_dir_path, skill_file, skill_policy_path};
 
 /// A value that does not describe a valid job, unit or wire message.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -7,6 +7,7 @@
 
 use metahrl_core::SkillDirection;
 use metahrl_core::config::{TestConfig, TrainingDistribution};
+use metahrl_core::maze::MazeSpec;
 use metahrl_core::task::SkillRewardOptions;
 use metahrl_learner::Hyperparameters;
 use serde::{Deserialize, Serialize};
@@ -263,6 +264,13 @@ pub struct JobSpec {
     /// Table 2's maze settings, likewise.
     #[serde(default)]
     pub table2_presets: Vec<TestConfig>,
+    /// The maze of the master and evaluate stages: its layout (Maze 1, Maze 2 or a user's grid),
+    /// cell size and wall height. Default: the authors' Maze 1 with 2 m cells and 1 m walls.
+    /// Left out of the resolved form when it is the default, so that older jobs keep their
+    /// digests. h, the maze episode length and the master's updates are in `budget`; the
+    /// master's PPO is `hyperparameters.master_ppo`.
+    #[serde(default, skip_serializing_if = "MazeSpec::is_default")]
+    pub maze: MazeSpec,
     pub variants: Vec<Variant>,
     pub budget: Budget,
     #[serde(default)]
@@ -344,6 +352,7 @@ impl JobSpec {
             }
         }
         no_duplicates("variants", &self.variants)?;
+        self.maze.validate().map_err(|e| err(format!("maze.{}", e.field), e.reason))?;
         // Later stages consume earlier stages' artifacts from the same job.
         for (stage, needs) in
             [(Stage::MetaTest, Stage::Skills), (Stage::Master, Stage::Skills), (Stage::Evaluate, Stage::Master)]

@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 
 use metahrl_core::SkillDirection;
 use metahrl_core::config::{TestConfig, TrainingDistribution};
+use metahrl_core::maze::MazeSpec;
 use metahrl_core::task::SkillRewardOptions;
 use metahrl_learner::Hyperparameters;
 use serde::{Deserialize, Serialize};
@@ -96,6 +97,8 @@ pub struct MasterTraining {
     /// The skills' reward while they are fine-tuned on the setting.
     pub reward: SkillRewardOptions,
     pub budget: Budget,
+    /// The maze the master learns in.
+    pub maze: MazeSpec,
     /// The job's resolved hyperparameters (`meta_test` for fine-tuning, `master_ppo`).
     pub hyper: Hyperparameters,
     /// Initial skills, indexed by [`SkillDirection::index`].
@@ -112,6 +115,8 @@ pub struct EvaluateMaster {
     pub init: Init,
     pub seed: u64,
     pub budget: Budget,
+    /// The maze the master was trained in.
+    pub maze: MazeSpec,
     pub skills: [PathBuf; 4],
     pub master: PathBuf,
 }
@@ -236,6 +241,18 @@ impl UnitRequest {
 /// File-name form of a skill (`+x` -> `px`).
 pub fn skill_file(s: SkillDirection) -> String {
     s.name().replace('+', "p").replace('-', "m")
+}
+
+/// Where a job directory keeps a trained skill initialisation:
+/// `policies/skills/<px|mx|py|my>__<init>.safetensors`.
+pub fn skill_policy_path(job_dir: &Path, skill: SkillDirection, init: Init) -> PathBuf {
+    job_dir.join("policies").join("skills").join(format!("{}__{}.safetensors", skill_file(skill), init.name()))
+}
+
+/// Where a job directory keeps the hierarchy of one maze setting and initialisation (its
+/// [`MasterFiles`]): `policies/master/<setting>__<init>/`.
+pub fn master_dir_path(job_dir: &Path, setting: &str, init: Init) -> PathBuf {
+    job_dir.join("policies").join("master").join(format!("{setting}__{}", init.name()))
 }
 
 /// A trained hierarchy's directory (`policies/master/<setting>__<init>/`): the master and the

@@ -14,6 +14,7 @@
 //! MAML variant) are set by the trainer for every unit; [`Hyperparameters::validate`] refuses
 //! them here so that no setting is silently overridden.
 
+use metahrl_core::task::SkillStart;
 use serde::{Deserialize, Deserializer, Serialize};
 
 use crate::error::{LearnerError, Result};
@@ -34,6 +35,11 @@ pub struct Hyperparameters {
     pub meta_test: MetaTestConfig,
     /// The check every trained skill must pass before the later stages use it.
     pub skill_gate: SkillGate,
+    /// Where the skills' training episodes start (MAML's and the pre-trained baseline's): the
+    /// reset pose by default, or a share of random states like those a switch of skill leaves
+    /// ([`SkillStart`]). Meta-test, the fine-tuning before the maze and the skill gate always
+    /// start from the reset pose, so Table 1 is measured as the paper measures it.
+    pub skill_start: SkillStart,
 }
 
 /// The check a trained skill must pass (issue 16): its policy's mean velocity along its own
@@ -131,6 +137,7 @@ impl Default for Hyperparameters {
             maml: default_maml(),
             meta_test: MetaTestConfig::default(),
             skill_gate: SkillGate::default(),
+            skill_start: SkillStart::RESET,
         }
     }
 }
@@ -152,6 +159,10 @@ impl Serialize for Hyperparameters {
             "meta_test": self.meta_test,
             "skill_gate": self.skill_gate,
         });
+        // Written only when set, so a job without it resolves (and digests) as it always did.
+        if !self.skill_start.is_reset() {
+            v["skill_start"] = serde_json::json!(self.skill_start);
+        }
         for (section, fields) in TRAINER_OWNED {
             if let Some(m) = v.get_mut(section).and_then(serde_json::Value::as_object_mut) {
                 for f in fields {
@@ -172,6 +183,8 @@ struct Strict {
     maml: MamlConfig,
     meta_test: MetaTestConfig,
     skill_gate: SkillGate,
+    #[serde(default)]
+    skill_start: SkillStart,
 }
 
 /// `base` with every key of `patch` written over it, recursively into objects.
@@ -212,6 +225,7 @@ impl Hyperparameters {
             maml: s.maml,
             meta_test: s.meta_test,
             skill_gate: s.skill_gate,
+            skill_start: s.skill_start,
         })
     }
 
@@ -229,6 +243,9 @@ impl Hyperparameters {
         section("maml", self.maml.validate())?;
         section("meta_test", self.meta_test.validate())?;
         section("skill_gate", self.skill_gate.validate())?;
+        self.skill_start
+            .validate()
+            .map_err(|(field, reason)| PatchError { path: format!("skill_start.{field}"), reason })?;
         let d = Hyperparameters::default();
         let owned = |path: &str, same: bool, by: &str| {
             if same {
@@ -298,6 +315,10 @@ mod tests {
         assert_eq!(serde_json::from_value::<Hyperparameters>(v.clone()).unwrap(), h);
         assert!(v["skill_ppo"].get("seed").is_none() && v["maml"].get("meta_batch").is_none(), "{v}");
         assert_eq!(v["skill_ppo"]["target_kl"], serde_json::json!(0.02));
+        assert!(v.get("skill_start").is_none(), "the reset pose is not written: {v}");
+        let r = Hyperparameters::from_patch(&json!({"skill_start": {"fraction": 0.5, "speed": 2.0}})).unwrap();
+        assert_eq!(r.skill_start.fraction, 0.5);
+        assert_eq!(serde_json::from_value::<Hyperparameters>(serde_json::to_value(&r).unwrap()).unwrap(), r);
     }
 
     #[test]
@@ -309,6 +330,7 @@ mod tests {
             (json!({"maml": {"baseline": "critic"}}), "maml.baseline"),
             (json!({"meta_test": {"baseline": 1}}), "meta_test.baseline"),
             (json!({"skill_gate": {"retries": 2}}), "skill_gate.retries"),
+            (json!({"skill_start": {"yaw": 1}}), "skill_start.yaw"),
         ];
         for (patch, path) in cases {
             let e = Hyperparameters::from_patch(&patch).unwrap_err();
@@ -323,6 +345,8 @@ mod tests {
             (json!({"maml": {"outer_adam": {"beta1": 1.0}}}), "maml.outer_adam.beta1"),
             (json!({"skill_gate": {"attempts": 0}}), "skill_gate.attempts"),
             (json!({"skill_gate": {"episodes": 101}}), "skill_gate.episodes"),
+            (json!({"skill_start": {"fraction": 1.5}}), "skill_start.fraction"),
+            (json!({"skill_start": {"speed": -1.0}}), "skill_start.speed"),
         ];
         for (patch, path) in invalid {
             let e = Hyperparameters::from_patch(&patch).unwrap().validate().unwrap_err();

@@ -38,6 +38,29 @@ impl From<&EnvConfig> for pb::EnvConfig {
     }
 }
 
+/// A maze in its job-file JSON form (`{"layout": "maze1", "cell_size": 2.0}`), as a protobuf
+/// `Value`.
+pub fn maze_value(m: &metahrl_core::maze::MazeSpec) -> prost_types::Value {
+    json_to_value(&serde_json::to_value(m).expect("a maze spec is plain data and always serialises"))
+}
+
+/// The maze in `v` (absent: the default), parsed strictly and validated; errors name
+/// `field.layout.grid[2]` and the like.
+pub fn maze_from_value(
+    field: &str,
+    v: Option<&prost_types::Value>,
+) -> Result<metahrl_core::maze::MazeSpec, FieldError> {
+    let Some(v) = v else { return Ok(metahrl_core::maze::MazeSpec::default()) };
+    let json = value_to_json(v);
+    let spec: metahrl_core::maze::MazeSpec = serde_path_to_error::deserialize(json).map_err(|e| {
+        let path = e.path().to_string();
+        let at = if path == "." { field.to_owned() } else { format!("{field}.{path}") };
+        FieldError::new(at, e.into_inner().to_string())
+    })?;
+    spec.validate().map_err(|e| FieldError::new(format!("{field}.{}", e.field), e.reason))?;
+    Ok(spec)
+}
+
 /// A `google.protobuf.Struct` (what grpcurl makes of a JSON object) as JSON. Protobuf has one
 /// number type, so an integral number becomes a JSON integer: `10` must stay a valid count.
 pub fn struct_to_json(s: &prost_types::Struct) -> serde_json::Value {

@@ -218,6 +218,7 @@ impl TryFrom<&pb::JobSpec> for JobSpec {
                 Some(st) => Hyperparameters::from_patch(&crate::convert::struct_to_json(st))
                     .map_err(|e| err(format!("hyperparameters.{}", e.path).trim_end_matches('.'), e.reason))?,
             },
+            maze: crate::convert::maze_from_value("maze", m.maze.as_ref())?,
         };
         spec.validate()?;
         Ok(spec)
@@ -246,6 +247,7 @@ impl From<&JobSpec> for pb::JobSpec {
             hyperparameters: Some(crate::convert::json_to_struct(
                 &serde_json::to_value(&s.hyperparameters).expect("plain data serialises"),
             )),
+            maze: (!s.maze.is_default()).then(|| crate::convert::maze_value(&s.maze)),
         }
     }
 }
@@ -291,6 +293,7 @@ pub(crate) mod tests {
             training_distribution: TrainingDistribution::default(),
             skill_reward: SkillRewardOptions::default(),
             hyperparameters: Hyperparameters::default(),
+            maze: metahrl_core::maze::MazeSpec::default(),
         }
     }
 
@@ -323,6 +326,58 @@ pub(crate) mod tests {
         let mut wire = pb::JobSpec::from(&tiny());
         wire.skill_reward = None;
         assert_eq!(JobSpec::try_from(&wire).unwrap().skill_reward, SkillRewardOptions::default());
+    }
+
+    #[test]
+    fn the_maze_and_skill_starts_round_trip_and_bad_ones_are_named() {
+        use metahrl_core::maze::{MazeLayout, MazeSpec};
+        let mut spec = tiny();
+        // The default maze is left out of the resolved job, so older jobs keep their digest.
+        assert!(serde_json::to_value(&spec).unwrap().get("maze").is_none());
+        assert!(pb::JobSpec::from(&spec).maze.is_none());
+        spec.maze = MazeSpec {
+            layout: MazeLayout::Grid(vec![
+                "1 1 1 1 1".into(),
+                "1 r 0 0 1".into(),
+                "1 1 1 g 1".into(),
+                "1 1 1 1 1".into(),
+            ]),
+            cell_size: 4.0,
+            wall_height: 0.5,
+        };
+        spec.hyperparameters =
+            Hyperparameters::from_patch(&serde_json::json!({"skill_start": {"fraction": 0.5, "heading_range": 2.5}}))
+                .unwrap();
+        spec.validate().unwrap();
+        assert_eq!(JobSpec::try_from(&pb::JobSpec::from(&spec)).unwrap(), spec);
+        assert_eq!(JobSpec::from_json(&serde_json::to_string(&spec).unwrap()).unwrap(), spec);
+        let maze2 = JobSpec { maze: MazeSpec { layout: MazeLayout::Maze2, ..MazeSpec::default() }, ..tiny() };
+        assert_eq!(JobSpec::try_from(&pb::JobSpec::from(&maze2)).unwrap(), maze2);
+        // Bad values, in a job file and over the wire, name the field.
+        let cases = [
+            (serde_json::json!({"layout": {"grid": ["1 1 1", "1 0 g", "1 1 1"]}}), "maze.layout.grid", "no start"),
+            (serde_json::json!({"layout": {"grid": ["r 0 g", "0 g 0"]}}), "maze.layout.grid[1]", "second goal"),
+            (serde_json::json!({"layout": {"grid": ["r 0 g", "0 0"]}}), "maze.layout.grid[1]", "row 0 has 3"),
+            (serde_json::json!({"cell_size": 0}), "maze.cell_size", "outside"),
+            (serde_json::json!({"wall_height": -1}), "maze.wall_height", "outside"),
+            (serde_json::json!({"layout": "maze3"}), "maze.layout", "unknown variant"),
+            (serde_json::json!({"cells": 3}), "maze.cells", "unknown field"),
+        ];
+        for (maze, field, reason) in cases {
+            let mut file = serde_json::to_value(tiny()).unwrap();
+            file["maze"] = maze.clone();
+            let e = JobSpec::from_json(&file.to_string()).unwrap_err();
+            assert_eq!(e.field, field, "job file {maze}: {e}");
+            assert!(e.to_string().contains(reason), "job file {maze}: {e}");
+            let mut wire = pb::JobSpec::from(&tiny());
+            wire.maze = Some(crate::convert::json_to_value(&maze));
+            let e = JobSpec::try_from(&wire).unwrap_err();
+            assert_eq!(e.field, field, "wire {maze}: {e}");
+        }
+        let mut wire = pb::JobSpec::from(&tiny());
+        wire.hyperparameters =
+            Some(crate::convert::json_to_struct(&serde_json::json!({"skill_start": {"joint_spread": 2.0}})));
+        assert_eq!(JobSpec::try_from(&wire).unwrap_err().field, "hyperparameters.skill_start.joint_spread");
     }
 
     #[test]

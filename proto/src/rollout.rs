@@ -8,8 +8,9 @@
 use std::sync::Arc;
 
 use bytes::Bytes;
+use metahrl_core::maze::{MazeLayout, MazeSpec};
 use metahrl_core::policy::{Head, Mlp, MlpShape, ObsNormalizer, PolicyNet};
-use metahrl_core::task::{MazeId, PolicyBundle, RolloutLength, SkillRewardOptions, TaskKind};
+use metahrl_core::task::{PolicyBundle, RolloutLength, SkillRewardOptions, SkillStart, TaskKind};
 use metahrl_core::trajectory::{EpisodeEnd, EpisodeSummary};
 use metahrl_core::{EnvConfig, RolloutTask, SkillDirection, Trajectory};
 use prost::Message;
@@ -143,21 +144,33 @@ pub fn resolve_slot(
 /// The wire form of a task with every policy inlined or referenced: `slot` decides per bundle.
 pub fn task_to_wire(t: &RolloutTask, slot: &mut dyn FnMut(&PolicyBundle) -> pb::PolicySlot) -> pb::RolloutTask {
     let kind = match &t.kind {
-        TaskKind::Skill { direction, reward } => pb::rollout_task::Kind::Skill(pb::SkillKind {
+        TaskKind::Skill { direction, reward, start } => pb::rollout_task::Kind::Skill(pb::SkillKind {
             direction: direction.name().to_string(),
             ctrl_cost_weight: reward.ctrl_cost_weight,
             contact_cost_weight: reward.contact_cost_weight,
             survive_bonus: reward.survive_bonus,
+            start: (!start.is_reset()).then_some(pb::SkillStart {
+                fraction: start.fraction,
+                heading_range: start.heading_range,
+                speed: start.speed,
+                joint_spread: start.joint_spread,
+                joint_speed: start.joint_speed,
+            }),
         }),
         TaskKind::Maze { maze, skill_horizon, skills, deterministic_skills } => {
+            let (id, grid) = match &maze.layout {
+                MazeLayout::Maze1 => (1, Vec::new()),
+                MazeLayout::Maze2 => (2, Vec::new()),
+                MazeLayout::Grid(rows) => (3, rows.clone()),
+            };
             pb::rollout_task::Kind::Maze(pb::MazeKind {
-                maze: match maze {
-                    MazeId::Maze1 => 1,
-                    MazeId::Maze2 => 2,
-                },
+                maze: id,
                 skill_horizon: *skill_horizon,
                 skills: skills.iter().map(|s| slot(s)).collect(),
                 deterministic_skills: *deterministic_skills,
+                grid,
+                cell_size: maze.cell_size,
+                wall_height: maze.wall_height,
             })
         }
     };
@@ -221,14 +234,37 @@ pub fn task_from_wire(
             if !matches!(policy.policy.head, Head::Gaussian { .. }) {
                 return Err(FieldError::new("policy.head", "a skill task needs a Gaussian policy"));
             }
-            TaskKind::Skill { direction, reward }
+            let start = match &s.start {
+                None => SkillStart::RESET,
+                Some(p) => {
+                    let start = SkillStart {
+                        fraction: p.fraction,
+                        heading_range: p.heading_range,
+                        speed: p.speed,
+                        joint_spread: p.joint_spread,
+                        joint_speed: p.joint_speed,
+                    };
+                    start.validate().map_err(|(f, reason)| FieldError::new(format!("skill.start.{f}"), reason))?;
+                    start
+                }
+            };
+            TaskKind::Skill { direction, reward, start }
         }
         Some(pb::rollout_task::Kind::Maze(mz)) => {
-            let maze = match mz.maze {
-                1 => MazeId::Maze1,
-                2 => MazeId::Maze2,
-                n => return Err(FieldError::new("maze.maze", format!("expected 1 or 2, got {n}"))),
+            let layout = match mz.maze {
+                1 => MazeLayout::Maze1,
+                2 => MazeLayout::Maze2,
+                3 => MazeLayout::Grid(mz.grid.clone()),
+                n => return Err(FieldError::new("maze.maze", format!("expected 1, 2 or 3, got {n}"))),
             };
+            if mz.maze != 3 && !mz.grid.is_empty() {
+                return Err(FieldError::new("maze.grid", "is only read for maze 3 (a user's grid)"));
+            }
+            let maze = MazeSpec { layout, cell_size: mz.cell_size, wall_height: mz.wall_height };
+            maze.validate().map_err(|e| {
+                let field = if e.field.starts_with("layout.") { e.field.replacen("layout.", "", 1) } else { e.field };
+                FieldError::new(format!("maze.{field}"), e.reason)
+            })?;
             if mz.skill_horizon == 0 {
                 return Err(FieldError::new("maze.skill_horizon", "must be positive"));
             }
@@ -506,7 +542,11 @@ mod tests {
             task_id: 7,
             seed: 99,
             env: EnvConfig::default(),
-            kind: TaskKind::Skill { direction: SkillDirection::MinusY, reward: SkillRewardOptions::default() },
+            kind: TaskKind::Skill {
+                direction: SkillDirection::MinusY,
+                reward: SkillRewardOptions::default(),
+                start: SkillStart::RESET,
+            },
             policy: Arc::new(bundle(3, Head::Gaussian { act_dim: 2 }, 2)),
             length: RolloutLength::Steps(10),
             max_episode_steps: 1000,
@@ -537,7 +577,7 @@ mod tests {
         let skill = Arc::new(bundle(1, Head::Gaussian { act_dim: 2 }, 2));
         let maze = RolloutTask {
             kind: TaskKind::Maze {
-                maze: MazeId::Maze2,
+                maze: MazeSpec { layout: MazeLayout::Maze2, cell_size: 3.0, wall_height: 0.5 },
                 skill_horizon: 200,
                 skills: [skill.clone(), skill.clone(), skill.clone(), skill],
                 deterministic_skills: true,
@@ -547,6 +587,57 @@ mod tests {
         };
         let wire = task_to_wire(&maze, &mut inline_slot);
         assert_eq!(task_from_wire(&wire, &mut |_| None, &mut |_, _| {}).unwrap(), maze);
+        // A user's grid, and a skill task with random starts, cross the wire as they are.
+        let mut grid = maze.clone();
+        if let TaskKind::Maze { maze: spec, .. } = &mut grid.kind {
+            spec.layout = MazeLayout::Grid(vec!["1 1 1 1".into(), "1 r g 1".into(), "1 1 1 1".into()]);
+        }
+        let wire = task_to_wire(&grid, &mut inline_slot);
+        assert_eq!(task_from_wire(&wire, &mut |_| None, &mut |_, _| {}).unwrap(), grid);
+        let start = SkillStart { fraction: 0.5, heading_range: 3.0, speed: 2.0, joint_spread: 1.0, joint_speed: 4.0 };
+        let mut random = skill_task();
+        random.kind = TaskKind::Skill { direction: SkillDirection::PlusX, reward: SkillRewardOptions::RLLAB, start };
+        let wire = task_to_wire(&random, &mut inline_slot);
+        assert_eq!(task_from_wire(&wire, &mut |_| None, &mut |_, _| {}).unwrap(), random);
+    }
+
+    #[test]
+    fn bad_mazes_and_starts_name_the_field() {
+        let master = Arc::new(bundle(4, Head::Categorical { n: 4 }, 4));
+        let skill = Arc::new(bundle(1, Head::Gaussian { act_dim: 2 }, 2));
+        let maze = RolloutTask {
+            kind: TaskKind::Maze {
+                maze: MazeSpec::default(),
+                skill_horizon: 200,
+                skills: [skill.clone(), skill.clone(), skill.clone(), skill],
+                deterministic_skills: false,
+            },
+            policy: master,
+            ..skill_task()
+        };
+        let base = task_to_wire(&maze, &mut inline_slot);
+        let with = |f: &dyn Fn(&mut pb::MazeKind)| {
+            let mut m = base.clone();
+            if let Some(pb::rollout_task::Kind::Maze(mz)) = m.kind.as_mut() {
+                f(mz);
+            }
+            task_from_wire(&m, &mut |_| None, &mut |_, _| {}).unwrap_err().field
+        };
+        assert_eq!(with(&|m| m.cell_size = 0.0), "maze.cell_size");
+        assert_eq!(with(&|m| m.wall_height = f64::INFINITY), "maze.wall_height");
+        assert_eq!(with(&|m| m.maze = 9), "maze.maze");
+        assert_eq!(
+            with(&|m| {
+                m.maze = 3;
+                m.grid = vec!["r 0 0".into(), "0 0".into()];
+            }),
+            "maze.grid[1]"
+        );
+        let mut m = task_to_wire(&skill_task(), &mut inline_slot);
+        if let Some(pb::rollout_task::Kind::Skill(s)) = m.kind.as_mut() {
+            s.start = Some(pb::SkillStart { fraction: 2.0, ..Default::default() });
+        }
+        assert_eq!(task_from_wire(&m, &mut |_| None, &mut |_, _| {}).unwrap_err().field, "skill.start.fraction");
     }
 
     #[test]

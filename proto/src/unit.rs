@@ -270,6 +270,7 @@ impl From<&MasterTraining> for pb::MasterTraining {
             skills: j.skills.iter().map(|p| path_str(p)).collect(),
             fine_tuned: j.fine_tuned.iter().map(|p| path_str(p)).collect(),
             master: path_str(&j.master),
+            maze: Some(crate::convert::maze_value(&j.maze)),
         }
     }
 }
@@ -285,6 +286,7 @@ impl TryFrom<&pb::MasterTraining> for MasterTraining {
             reward: reward(&m.reward)?,
             budget: budget(&m.budget)?,
             hyper: hyper(&m.hyper)?,
+            maze: crate::convert::maze_from_value("maze", Some(required("maze", &m.maze)?))?,
             skills: four_paths("skills", &m.skills)?,
             fine_tuned: four_paths("fine_tuned", &m.fine_tuned)?,
             master: path("master", &m.master)?,
@@ -302,6 +304,7 @@ impl From<&EvaluateMaster> for pb::EvaluateMaster {
             budget: Some(pb::Budget::from(&j.budget)),
             skills: j.skills.iter().map(|p| path_str(p)).collect(),
             master: path_str(&j.master),
+            maze: Some(crate::convert::maze_value(&j.maze)),
         }
     }
 }
@@ -315,6 +318,7 @@ impl TryFrom<&pb::EvaluateMaster> for EvaluateMaster {
             init: init("init", &m.init)?,
             seed: m.seed,
             budget: budget(&m.budget)?,
+            maze: crate::convert::maze_from_value("maze", Some(required("maze", &m.maze)?))?,
             skills: four_paths("skills", &m.skills)?,
             master: path("master", &m.master)?,
         })
@@ -413,6 +417,7 @@ mod tests {
     use metahrl_job::MasterFiles;
 
     use super::*;
+    use metahrl_core::maze::{MazeLayout, MazeSpec};
 
     /// The job tests' tiny budget.
     fn budget() -> Budget {
@@ -468,6 +473,11 @@ mod tests {
             reward: SkillRewardOptions { survive_bonus: 1.0, ..SkillRewardOptions::RLLAB },
             budget: budget(),
             hyper: Hyperparameters::default(),
+            maze: MazeSpec {
+                layout: MazeLayout::Grid(vec!["1 1 1 1".into(), "1 r g 1".into(), "1 1 1 1".into()]),
+                cell_size: 3.5,
+                wall_height: 0.5,
+            },
             skills: skills.clone(),
             fine_tuned: master.skills(),
             master: master.master.clone(),
@@ -477,6 +487,7 @@ mod tests {
             init: Init::Maml(Variant::FirstOrder),
             seed: 10,
             budget: budget(),
+            maze: MazeSpec { layout: MazeLayout::Maze2, ..MazeSpec::default() },
             skills: master.skills(),
             master: master.master,
         }));

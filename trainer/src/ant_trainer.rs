@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use metahrl_core::task::{SkillRewardOptions, TaskKind};
+use metahrl_core::task::{SkillRewardOptions, SkillStart, TaskKind};
 use metahrl_core::{SkillDirection, Trajectory};
 use metahrl_job::{
     Budget, Context, EvaluateMaster, EvaluationOutcome, MasterTraining, MetaTest, MetaTestOutcome, PoolStats, Progress,
@@ -169,8 +169,9 @@ impl<S: AntSampler> AntTrainer<S> {
     }
 }
 
+/// A skill task from the reset pose: meta-test, fine-tuning and the gate measure skills there.
 pub(crate) fn skill_kind(direction: SkillDirection, reward: SkillRewardOptions) -> TaskKind {
-    TaskKind::Skill { direction, reward }
+    TaskKind::Skill { direction, reward, start: SkillStart::RESET }
 }
 
 pub(crate) fn every(b: &Budget) -> u64 {

@@ -1,8 +1,8 @@
-//! Algorithm 2 and Table 2: the master over four frozen skills on Maze 1.
+//! Algorithm 2 and Table 2: the master over four frozen skills in the job's maze.
 //!
 //! - **Train** (`run_master_training`): the four skills are fine-tuned on the setting's
 //!   configuration by the meta-test rule and frozen; the master is PPO (f32, categorical over
-//!   the skills, its own critic) on Maze 1, choosing a skill every h = `skill_horizon` steps
+//!   the skills, its own critic) on the job's maze (Maze 1 by default), choosing a skill every h = `skill_horizon` steps
 //!   (the hierarchical rollout is `metahrl_actor::env::maze`), updating every
 //!   `master_episodes_per_update` episodes. The fine-tuned skills are saved next to the master.
 //! - **Evaluate** (`run_master_evaluation`): `eval_episodes` maze episodes with the sampled
@@ -13,21 +13,24 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use metahrl_core::SkillDirection;
+use metahrl_core::config::TestConfig;
 use metahrl_core::layout::MASTER_OBS_DIM;
+use metahrl_core::maze::MazeSpec;
 use metahrl_core::policy::Head;
 use metahrl_core::rng::derive_seed;
-use metahrl_core::task::{MazeId, PolicyBundle, RolloutLength, TaskKind};
+use metahrl_core::task::SkillRewardOptions;
+use metahrl_core::task::{PolicyBundle, RolloutLength, TaskKind};
 use metahrl_core::trajectory::EpisodeEnd;
-use metahrl_job::{Budget, Context, EvaluateMaster, EvaluationOutcome, MasterTraining, TrainError};
+use metahrl_job::{Budget, Context, EvaluateMaster, EvaluationOutcome, JobSpec, MasterTraining, TrainError};
 use metahrl_learner::sampler::{RolloutRequest, Sampler};
-use metahrl_learner::{MetaTestConfig, Ppo, PpoConfig, meta_test};
+use metahrl_learner::{Hyperparameters, MetaTestConfig, Ppo, PpoConfig, meta_test};
 
 use crate::ant_trainer::{
     AntSampler, AntTrainer, Counting, checkpoint, every, file, learner, progress, resume, skill_kind,
 };
 use crate::meta_test::meta_test_config;
 use crate::policy_file;
-use crate::sampler::AntEnv;
+use crate::sampler::{AntEnv, LocalSampler};
 
 impl<S: AntSampler> AntTrainer<S> {
     pub(crate) fn run_master_training(&self, job: &MasterTraining, ctx: &mut dyn Context) -> Result<(), TrainError> {
@@ -52,7 +55,7 @@ impl<S: AntSampler> AntTrainer<S> {
                 (Ppo::<f32>::new(cfg, MASTER_OBS_DIM, Head::Categorical { n: 4 }).map_err(learner)?, fine_tune_steps)
             }
         };
-        let env = maze_env(job.setting.config(), b, skills);
+        let env = maze_env(job.setting.config(), &job.maze, b, skills);
         let envs = |_seed: u64| env.clone();
         let iterations = u64::from(b.master_iterations);
         while ppo.iteration < iterations {
@@ -84,7 +87,7 @@ impl<S: AntSampler> AntTrainer<S> {
         let skills: [Arc<PolicyBundle>; 4] =
             [load(&job.skills[0])?, load(&job.skills[1])?, load(&job.skills[2])?, load(&job.skills[3])?];
         let master = load(&job.master)?;
-        let env = maze_env(job.setting.config(), b, skills);
+        let env = maze_env(job.setting.config(), &job.maze, b, skills);
         let episodes = b.eval_episodes;
         let mut counting = self.sampler();
         let mut success_steps = Vec::new();
@@ -118,40 +121,67 @@ impl<S: AntSampler> AntTrainer<S> {
         Ok(EvaluationOutcome { episodes, success_steps })
     }
 
-    /// Fine-tunes the four skills on `env` (the meta-test rule); returns them in skill order.
+    /// Fine-tunes the four skills on the setting (the meta-test rule) and saves them to
+    /// `job.fine_tuned`; returns them in skill order.
     fn fine_tune_skills(
         &self,
         job: &MasterTraining,
         sampler: &mut Counting<S>,
     ) -> Result<[Arc<PolicyBundle>; 4], TrainError> {
-        let b = &job.budget;
-        let mut out = Vec::with_capacity(4);
-        for skill in SkillDirection::ALL {
-            let init = policy_file::load(&job.skills[skill.index()]).map_err(file)?;
-            let env = AntEnv {
-                config: job.setting.config(),
-                kind: skill_kind(skill, job.reward),
-                max_episode_steps: b.episode_length,
-            };
-            // The evaluation episode meta-test ends with is not used here; one keeps it cheap,
-            // and Figure 2's evaluation at every point is not drawn at all.
-            let cfg = MetaTestConfig {
-                eval_every_update: false,
-                ..meta_test_config(&job.hyper.meta_test, b, derive_seed(job.seed, &[1, skill.index() as u64]), 1)
-            };
-            let report = meta_test(sampler, &env, &init, &cfg).map_err(learner)?;
-            policy_file::save(&job.fine_tuned[skill.index()], &report.policy).map_err(file)?;
-            out.push(Arc::new(report.policy));
+        let initial = job.skills.each_ref().map(|p| policy_file::load(p).map_err(file));
+        let [a, b, c, d] = initial;
+        let tuned = fine_tune(sampler, &job.setting, job.reward, &job.budget, &job.hyper, job.seed, [a?, b?, c?, d?])?;
+        for (skill, policy) in SkillDirection::ALL.into_iter().zip(&tuned) {
+            policy_file::save(&job.fine_tuned[skill.index()], policy).map_err(file)?;
         }
-        Ok(out.try_into().expect("one bundle per skill, four skills"))
+        Ok(tuned.map(Arc::new))
     }
 }
 
-fn maze_env(env: metahrl_core::EnvConfig, b: &Budget, skills: [Arc<PolicyBundle>; 4]) -> AntEnv {
+/// The master stage's first step: each of the four skill initialisations (in skill order)
+/// fine-tuned on `setting` by the meta-test rule (`budget.meta_test_*`, `hyper.meta_test`),
+/// skill k's updates seeded from `derive_seed(seed, [1, k])`. The evaluation meta-test ends with
+/// is not used here; one episode keeps it cheap, and Figure 2's evaluation at every point is not
+/// drawn at all.
+pub fn fine_tune(
+    sampler: &mut impl Sampler<Env = AntEnv>,
+    setting: &TestConfig,
+    reward: SkillRewardOptions,
+    b: &Budget,
+    hyper: &Hyperparameters,
+    seed: u64,
+    initial: [PolicyBundle; 4],
+) -> Result<[PolicyBundle; 4], TrainError> {
+    let mut out = Vec::with_capacity(4);
+    for (skill, init) in SkillDirection::ALL.into_iter().zip(initial) {
+        let env =
+            AntEnv { config: setting.config(), kind: skill_kind(skill, reward), max_episode_steps: b.episode_length };
+        let cfg = MetaTestConfig {
+            eval_every_update: false,
+            ..meta_test_config(&hyper.meta_test, b, derive_seed(seed, &[1, skill.index() as u64]), 1)
+        };
+        out.push(meta_test(sampler, &env, &init, &cfg).map_err(learner)?.policy);
+    }
+    Ok(out.try_into().expect("one bundle per skill, four skills"))
+}
+
+/// [`fine_tune`] for a person or a bench, on `threads` rollout threads in this process.
+pub fn fine_tune_once(
+    spec: &JobSpec,
+    setting: &TestConfig,
+    initial: [PolicyBundle; 4],
+    seed: u64,
+    threads: usize,
+) -> Result<[PolicyBundle; 4], TrainError> {
+    let mut sampler = LocalSampler::new(threads.max(1));
+    fine_tune(&mut sampler, setting, spec.skill_reward, &spec.budget, &spec.hyperparameters, seed, initial)
+}
+
+fn maze_env(env: metahrl_core::EnvConfig, maze: &MazeSpec, b: &Budget, skills: [Arc<PolicyBundle>; 4]) -> AntEnv {
     AntEnv {
         config: env,
         kind: TaskKind::Maze {
-            maze: MazeId::Maze1,
+            maze: maze.clone(),
             skill_horizon: b.skill_horizon,
             skills,
             deterministic_skills: false,

@@ -134,7 +134,11 @@ mod tests {
     fn skill_env(seed: u64) -> AntEnv {
         AntEnv {
             config: TrainingDistribution::default().sample(&mut Rng::new(seed)),
-            kind: TaskKind::Skill { direction: SkillDirection::PlusX, reward: SkillRewardOptions::default() },
+            kind: TaskKind::Skill {
+                direction: SkillDirection::PlusX,
+                reward: SkillRewardOptions::default(),
+                start: metahrl_core::task::SkillStart::RESET,
+            },
             max_episode_steps: 60,
         }
     }
@@ -204,7 +208,11 @@ mod logprob_tests {
         let mut ppo = Ppo::<f32>::new(cfg, SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM }).unwrap();
         let env = |_s: u64| AntEnv {
             config: EnvConfig::default(),
-            kind: TaskKind::Skill { direction: SkillDirection::PlusX, reward: SkillRewardOptions::default() },
+            kind: TaskKind::Skill {
+                direction: SkillDirection::PlusX,
+                reward: SkillRewardOptions::default(),
+                start: metahrl_core::task::SkillStart::RESET,
+            },
             max_episode_steps: 1000,
         };
         let mut sampler = LocalSampler::new(1);

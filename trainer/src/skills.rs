@@ -18,13 +18,13 @@ use std::path::Path;
 use metahrl_core::layout::{ACT_DIM, SKILL_OBS_DIM};
 use metahrl_core::policy::Head;
 use metahrl_core::rng::{Rng, derive_seed};
-use metahrl_core::task::{PolicyBundle, RolloutLength};
+use metahrl_core::task::{PolicyBundle, RolloutLength, TaskKind};
 use metahrl_job::{Context, SkillTraining, TrainError, Variant};
 use metahrl_learner::sampler::Sampler;
 use metahrl_learner::{LearnerError, Maml, MamlConfig, MamlOrder, Ppo, PpoConfig, SkillGate};
 use tracing::warn;
 
-use crate::ant_trainer::{AntSampler, AntTrainer, checkpoint, every, file, learner, progress, resume, skill_kind};
+use crate::ant_trainer::{AntSampler, AntTrainer, checkpoint, every, file, learner, progress, resume};
 use crate::policy_file;
 use crate::sampler::AntEnv;
 
@@ -186,7 +186,9 @@ impl<S: AntSampler> AntTrainer<S> {
         // A new configuration for every draw: MAML draws per task, PPO per episode and update.
         let envs = |seed: u64| AntEnv {
             config: job.distribution.sample(&mut Rng::new(seed)),
-            kind: skill_kind(job.skill, job.reward),
+            // Training episodes start where the job says (the reset pose unless it asks for
+            // random starts); everything that measures a skill starts from the reset pose.
+            kind: TaskKind::Skill { direction: job.skill, reward: job.reward, start: job.hyper.skill_start },
             max_episode_steps: b.episode_length,
         };
         let kept = loop {

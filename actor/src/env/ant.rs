@@ -11,6 +11,7 @@ use std::sync::Arc;
 
 use metahrl_core::layout::{ACT_DIM, SKILL_OBS_DIM};
 use metahrl_core::rng::Rng;
+use metahrl_core::task::SkillStart;
 use mujoco_rs::mujoco_c as ffi;
 use mujoco_rs::prelude::*;
 
@@ -95,6 +96,37 @@ impl Ant {
         let mut qvel = [0.0; Self::NV];
         for v in qvel.iter_mut() {
             *v = reset.qvel_noise * rng.normal();
+        }
+        self.set_state(&qpos, &qvel);
+    }
+
+    /// Turns the reset state into a random one of the kind another skill leaves behind
+    /// ([`SkillStart`]): the heading turned, the torso moving, the legs anywhere in their
+    /// joints' ranges. Draws 5 + 16 values from `rng` (after the reset's), so a task without
+    /// random starts draws exactly what it always did.
+    pub fn randomize_start(&mut self, rng: &mut Rng, start: &SkillStart) {
+        let mut qpos = [0.0; Self::NQ];
+        qpos.copy_from_slice(&self.data.qpos()[..Self::NQ]);
+        let mut qvel = [0.0; Self::NV];
+        qvel.copy_from_slice(&self.data.qvel()[..Self::NV]);
+        // Heading: rotate the torso's quaternion (w, x, y, z) about the world z axis.
+        let yaw = start.heading_range * (2.0 * rng.next_f64() - 1.0);
+        let (c, s) = ((yaw / 2.0).cos(), (yaw / 2.0).sin());
+        let [w, x, y, z] = [qpos[3], qpos[4], qpos[5], qpos[6]];
+        [qpos[3], qpos[4], qpos[5], qpos[6]] = [c * w - s * z, c * x - s * y, c * y + s * x, c * z + s * w];
+        let speed = start.speed * rng.next_f64();
+        let direction = std::f64::consts::TAU * rng.next_f64();
+        qvel[0] += speed * direction.cos();
+        qvel[1] += speed * direction.sin();
+        // Two draws reserved so the joint draws stay where they are if the torso gets more.
+        let _ = (rng.next_f64(), rng.next_f64());
+        let ranges = self.model.jnt_range();
+        for k in 0..8 {
+            // Hinge k is joint k + 1 (joint 0 is the free joint), qpos 7 + k, qvel 6 + k.
+            let [lo, hi] = ranges[k + 1];
+            let (mid, half) = ((lo + hi) / 2.0, (hi - lo) / 2.0);
+            qpos[7 + k] = mid + start.joint_spread * half * (2.0 * rng.next_f64() - 1.0);
+            qvel[6 + k] += start.joint_speed * (2.0 * rng.next_f64() - 1.0);
         }
         self.set_state(&qpos, &qvel);
     }

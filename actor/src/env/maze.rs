@@ -1,14 +1,11 @@
-//! The Locomotion + Maze task: a grid of cells (`1` wall, `0` free, `r` start, `g` goal),
-//! walls built from it, success when the ant's centre of mass enters the goal cell.
-//!
-//! Coordinates: rows run along +y, columns along +x; cell (i, j) is centred at
-//! `(j s - x_r, i s - y_r)` where `(x_r, y_r)` is the start cell's `(j s, i s)`, so the ant
-//! starts at the origin.
+//! The Locomotion + Maze task at the ant level: walls built from the grid
+//! ([`metahrl_core::maze`] parses it and holds its geometry), success when the ant's centre of
+//! mass enters the goal cell, and the ray sensor's view.
 
 use metahrl_core::EnvConfig;
 use metahrl_core::layout::{ACT_DIM, MASTER_OBS_DIM, SENSOR_DIM, SKILL_OBS_DIM};
+pub use metahrl_core::maze::{Cell, MAZE1, Maze, MazeSpec};
 use metahrl_core::rng::Rng;
-use metahrl_core::task::MazeId;
 use metahrl_core::trajectory::EpisodeEnd;
 
 use super::mjcf::WallBox;
@@ -16,16 +13,11 @@ use super::sensor::{RaySensor, SensorParams};
 use super::skill::check_terminal;
 use super::{Ant, Env, EnvError, EnvParams, ResetParams, Step, TerminationParams, compile_ant};
 
-/// Maze 1 of the paper's Figure 1, first row at the lowest y.
-pub const MAZE1: &str = "1 1 1 1 1\n1 r 0 0 1\n1 1 1 0 1\n1 g 0 0 1\n1 1 1 1 1";
-
-/// Maze geometry; defaults from the spec.
+/// What the maze task adds besides its grid and geometry (which come with each task as a
+/// [`MazeSpec`]); defaults from the spec.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MazeParams {
-    /// Side of one cell (`maze_scaling`).
-    pub scaling: f64,
-    pub wall_height: f64,
     /// Reward for reaching the goal.
     pub goal_reward: f64,
     pub sensor: SensorParams,
@@ -33,137 +25,29 @@ pub struct MazeParams {
 
 impl Default for MazeParams {
     fn default() -> Self {
-        MazeParams { scaling: 2.0, wall_height: 1.0, goal_reward: 1.0, sensor: SensorParams::default() }
+        MazeParams { goal_reward: 1.0, sensor: SensorParams::default() }
     }
 }
 
-/// One grid cell.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Cell {
-    Free,
-    Wall,
-    Goal,
+/// The spec's grid, or an error naming the maze field.
+pub fn grid(spec: &MazeSpec) -> Result<Maze, EnvError> {
+    spec.grid().map_err(|e| EnvError::Maze(e.to_string()))
 }
 
-/// A parsed maze in world coordinates.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Maze {
-    /// `cells[i][j]`: row i (along +y), column j (along +x).
-    pub cells: Vec<Vec<Cell>>,
-    pub start: (usize, usize),
-    pub goal: (usize, usize),
-    pub scaling: f64,
-}
-
-impl Maze {
-    /// Parses whitespace-separated rows; exactly one `r` and one `g`, rows of equal length.
-    pub fn parse(text: &str, scaling: f64) -> Result<Maze, EnvError> {
-        if !(scaling.is_finite() && scaling > 0.0) {
-            return Err(EnvError::Maze(format!("scaling = {scaling}: must be positive")));
-        }
-        let (mut start, mut goal) = (None, None);
-        let mut cells = Vec::new();
-        for (i, line) in text.lines().filter(|l| !l.trim().is_empty()).enumerate() {
-            let mut row = Vec::new();
-            for (j, tok) in line.split_whitespace().enumerate() {
-                let cell = match tok {
-                    "1" => Cell::Wall,
-                    "0" => Cell::Free,
-                    "r" => {
-                        if start.replace((i, j)).is_some() {
-                            return Err(EnvError::Maze("more than one start cell `r`".into()));
-                        }
-                        Cell::Free
-                    }
-                    "g" => {
-                        if goal.replace((i, j)).is_some() {
-                            return Err(EnvError::Maze("more than one goal cell `g`".into()));
-                        }
-                        Cell::Goal
-                    }
-                    other => return Err(EnvError::Maze(format!("row {i}, column {j}: unknown cell `{other}`"))),
-                };
-                row.push(cell);
-            }
-            if let Some(first) = cells.first().map(Vec::len)
-                && first != row.len()
-            {
-                return Err(EnvError::Maze(format!("row {i} has {} cells, row 0 has {first}", row.len())));
-            }
-            cells.push(row);
-        }
-        let start = start.ok_or_else(|| EnvError::Maze("no start cell `r`".into()))?;
-        let goal = goal.ok_or_else(|| EnvError::Maze("no goal cell `g`".into()))?;
-        Ok(Maze { cells, start, goal, scaling })
-    }
-
-    /// Maze 1, or Maze 2 = Maze 1 with its rows reversed.
-    pub fn named(id: MazeId, scaling: f64) -> Result<Maze, EnvError> {
-        let maze = Maze::parse(MAZE1, scaling)?;
-        Ok(match id {
-            MazeId::Maze1 => maze,
-            MazeId::Maze2 => maze.reflected(),
-        })
-    }
-
-    /// The maze with its rows reversed (start and goal swap ends).
-    pub fn reflected(&self) -> Maze {
-        let n = self.cells.len();
-        let mut cells = self.cells.clone();
-        cells.reverse();
-        Maze {
-            cells,
-            start: (n - 1 - self.start.0, self.start.1),
-            goal: (n - 1 - self.goal.0, self.goal.1),
-            scaling: self.scaling,
-        }
-    }
-
-    pub fn rows(&self) -> usize {
-        self.cells.len()
-    }
-
-    pub fn cols(&self) -> usize {
-        self.cells.first().map_or(0, Vec::len)
-    }
-
-    /// World (x, y) of a cell's centre.
-    pub fn cell_center(&self, (i, j): (usize, usize)) -> [f64; 2] {
-        let s = self.scaling;
-        [(j as f64 - self.start.1 as f64) * s, (i as f64 - self.start.0 as f64) * s]
-    }
-
-    /// The cell containing world point (x, y), if inside the grid.
-    pub fn cell_at(&self, x: f64, y: f64) -> Option<(usize, usize)> {
-        let s = self.scaling;
-        let u = (x / s + self.start.1 as f64 + 0.5).floor();
-        let v = (y / s + self.start.0 as f64 + 0.5).floor();
-        (u >= 0.0 && v >= 0.0 && (v as usize) < self.rows() && (u as usize) < self.cols())
-            .then_some((v as usize, u as usize))
-    }
-
-    /// Whether (x, y) lies inside the goal cell's square (edges included).
-    pub fn in_goal(&self, x: f64, y: f64) -> bool {
-        let [gx, gy] = self.cell_center(self.goal);
-        let h = self.scaling / 2.0;
-        (x - gx).abs() <= h && (y - gy).abs() <= h
-    }
-
-    /// One box per wall cell, standing on the floor. (Merging runs of cells into longer boxes
-    /// was measured slower: a longer box has a larger bounding sphere, so more ant geoms reach
-    /// the exact box-capsule test.)
-    pub fn walls(&self, height: f64) -> Vec<WallBox> {
-        let h = self.scaling / 2.0;
-        let mut out = Vec::new();
-        for (i, row) in self.cells.iter().enumerate() {
-            for (j, &c) in row.iter().enumerate() {
-                if c == Cell::Wall {
-                    out.push(WallBox { center: self.cell_center((i, j)), half: [h, h, height / 2.0] });
-                }
+/// One box per wall cell of `maze`, `height` tall, standing on the floor. (Merging runs of
+/// cells into longer boxes was measured slower: a longer box has a larger bounding sphere, so
+/// more ant geoms reach the exact box-capsule test.)
+pub fn walls(maze: &Maze, height: f64) -> Vec<WallBox> {
+    let h = maze.scaling / 2.0;
+    let mut out = Vec::new();
+    for (i, row) in maze.cells.iter().enumerate() {
+        for (j, &c) in row.iter().enumerate() {
+            if c == Cell::Wall {
+                out.push(WallBox { center: maze.cell_center((i, j)), half: [h, h, height / 2.0] });
             }
         }
-        out
     }
+    out
 }
 
 /// The maze task at the ant level: 8-value actions, 67-value observations, reward +1 on
@@ -180,9 +64,9 @@ pub struct MazeEnv {
 }
 
 impl MazeEnv {
-    pub fn new(config: &EnvConfig, params: &EnvParams, id: MazeId, max_steps: u32) -> Result<Self, EnvError> {
-        let maze = Maze::named(id, params.maze.scaling)?;
-        let ant = compile_ant(config, params, &maze.walls(params.maze.wall_height))?;
+    pub fn new(config: &EnvConfig, params: &EnvParams, spec: &MazeSpec, max_steps: u32) -> Result<Self, EnvError> {
+        let maze = grid(spec)?;
+        let ant = compile_ant(config, params, &walls(&maze, spec.wall_height))?;
         Self::with_ant(ant, maze, params, max_steps)
     }
 

@@ -5,7 +5,7 @@
 
 use metahrl_core::layout::{ACT_DIM, SKILL_OBS_DIM};
 use metahrl_core::rng::Rng;
-use metahrl_core::task::SkillRewardOptions;
+use metahrl_core::task::{SkillRewardOptions, SkillStart};
 use metahrl_core::trajectory::EpisodeEnd;
 use metahrl_core::{EnvConfig, SkillDirection};
 
@@ -51,6 +51,8 @@ pub struct SkillEnv {
     pub direction: SkillDirection,
     pub reward: SkillRewardOptions,
     pub reset_params: ResetParams,
+    /// Where episodes start: the reset pose, or a share of random states ([`SkillStart`]).
+    pub start: SkillStart,
     pub termination: TerminationParams,
     pub max_steps: u32,
     steps: u32,
@@ -83,6 +85,7 @@ impl SkillEnv {
             direction,
             reward,
             reset_params: params.reset,
+            start: SkillStart::RESET,
             termination: params.termination,
             max_steps,
             steps: 0,
@@ -109,6 +112,10 @@ impl Env for SkillEnv {
 
     fn reset(&mut self, rng: &mut Rng) {
         self.ant.reset(rng, &self.reset_params);
+        // Only a task with random starts draws more, so the reset-pose draws stay as they were.
+        if !self.start.is_reset() && rng.next_f64() < self.start.fraction {
+            self.ant.randomize_start(rng, &self.start);
+        }
         self.steps = 0;
     }
 

@@ -5,9 +5,10 @@ use std::sync::Arc;
 
 use metahrl_actor::rollout;
 use metahrl_core::layout::{ACT_DIM, HIDDEN, MASTER_OBS_DIM, N_SKILLS, SKILL_OBS_DIM};
+use metahrl_core::maze::{MazeLayout, MazeSpec};
 use metahrl_core::policy::{Head, Mlp, MlpShape, ObsNormalizer, PolicyNet};
 use metahrl_core::rng::Rng;
-use metahrl_core::task::{MazeId, PolicyBundle, RolloutLength, SkillRewardOptions, TaskKind};
+use metahrl_core::task::{PolicyBundle, RolloutLength, SkillRewardOptions, TaskKind};
 use metahrl_core::trajectory::EpisodeEnd;
 use metahrl_core::{EnvConfig, RolloutTask, SkillDirection};
 
@@ -37,7 +38,11 @@ fn skill_task(seed: u64) -> RolloutTask {
         task_id: 7,
         seed,
         env: EnvConfig { friction: [0.3, 0.6], torso_scale: 1.1, ankle_scale: [0.9; 4], ctrl_range: 50.0 },
-        kind: TaskKind::Skill { direction: SkillDirection::PlusY, reward: SkillRewardOptions::default() },
+        kind: TaskKind::Skill {
+            direction: SkillDirection::PlusY,
+            reward: SkillRewardOptions::default(),
+            start: metahrl_core::task::SkillStart::RESET,
+        },
         policy: skill_bundle(1),
         length: RolloutLength::Steps(250),
         max_episode_steps: 100,
@@ -51,7 +56,7 @@ fn maze_task(seed: u64) -> RolloutTask {
         seed,
         env: EnvConfig::default(),
         kind: TaskKind::Maze {
-            maze: MazeId::Maze2,
+            maze: MazeSpec { layout: MazeLayout::Maze2, ..MazeSpec::default() },
             skill_horizon: 25,
             skills: [skill_bundle(2), skill_bundle(3), skill_bundle(4), skill_bundle(5)],
             deterministic_skills: false,

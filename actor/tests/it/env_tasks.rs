@@ -7,8 +7,9 @@ use metahrl_actor::env::maze::{Cell, MAZE1, Maze};
 use metahrl_actor::env::sensor::{Hit, RaySensor, SensorParams, cast};
 use metahrl_actor::env::{Ant, Env, EnvParams, MazeEnv, SkillEnv};
 use metahrl_core::layout::{MASTER_OBS_DIM, N_RAYS};
+use metahrl_core::maze::{MazeLayout, MazeSpec};
 use metahrl_core::rng::Rng;
-use metahrl_core::task::{MazeId, SkillRewardOptions};
+use metahrl_core::task::SkillRewardOptions;
 use metahrl_core::trajectory::EpisodeEnd;
 use metahrl_core::{EnvConfig, SkillDirection};
 
@@ -74,12 +75,12 @@ fn a_step_rewards_the_velocity_after_the_step() {
 
 #[test]
 fn maze_1_parses_and_maze_2_is_its_reflection() {
-    let m1 = Maze::named(MazeId::Maze1, 2.0).unwrap();
+    let m1 = MazeSpec::default().grid().unwrap();
     assert_eq!((m1.start, m1.goal), ((1, 1), (3, 1)));
     assert_eq!(m1.cell_center(m1.start), [0.0, 0.0]);
     assert_eq!(m1.cell_center(m1.goal), [0.0, 4.0]);
     // The wall boxes cover exactly the 18 wall cells.
-    let walls = m1.walls(1.0);
+    let walls = metahrl_actor::env::maze::walls(&m1, 1.0);
     assert_eq!(walls.len(), 18);
     let mut wall_cells = 0;
     for i in 0..5 {
@@ -95,7 +96,7 @@ fn maze_1_parses_and_maze_2_is_its_reflection() {
     assert_eq!(wall_cells, 18);
     let area: f64 = walls.iter().map(|w| 4.0 * w.half[0] * w.half[1]).sum();
     assert_eq!(area, 18.0 * 4.0);
-    let m2 = Maze::named(MazeId::Maze2, 2.0).unwrap();
+    let m2 = MazeSpec { layout: MazeLayout::Maze2, ..MazeSpec::default() }.grid().unwrap();
     assert_eq!((m2.start, m2.goal), ((3, 1), (1, 1)));
     for i in 0..5 {
         assert_eq!(m2.cells[i], m1.cells[4 - i]);
@@ -113,9 +114,10 @@ fn bad_grids_are_named() {
     for (text, needle) in [
         ("1 1\n1 g", "no start"),
         ("r 0\n0 0", "no goal"),
-        ("r g r", "more than one start"),
-        ("r g\n0", "row 1 has 1 cells"),
-        ("r g x", "unknown cell `x`"),
+        ("r g r", "a second start"),
+        ("r g\n0", "has 1 cells, row 0 has 2"),
+        ("r g x", "unknown cell \"x\""),
+        ("r 1 g", "cannot be reached"),
     ] {
         let err = Maze::parse(text, 2.0).unwrap_err().to_string();
         assert!(err.contains(needle), "{text:?}: {err}");
@@ -129,7 +131,7 @@ fn ray_angle(k: usize) -> f64 {
 
 #[test]
 fn sensor_readings_match_hand_computed_values_in_maze_1() {
-    let mut env = MazeEnv::new(&EnvConfig::default(), &EnvParams::default(), MazeId::Maze1, 10_000).unwrap();
+    let mut env = MazeEnv::new(&EnvConfig::default(), &EnvParams::default(), &MazeSpec::default(), 10_000).unwrap();
     let mut out = [0.0f32; 2 * N_RAYS];
 
     // At the start, facing +x: ray 10 (pi/40 left of the heading) runs along the start row and
@@ -168,7 +170,7 @@ fn sensor_readings_match_hand_computed_values_in_maze_1() {
 
 #[test]
 fn the_master_observation_is_the_skill_observation_then_the_sensors() {
-    let mut env = MazeEnv::new(&EnvConfig::default(), &EnvParams::default(), MazeId::Maze1, 10_000).unwrap();
+    let mut env = MazeEnv::new(&EnvConfig::default(), &EnvParams::default(), &MazeSpec::default(), 10_000).unwrap();
     env.reset(&mut Rng::new(5));
     let mut obs = [0.0f32; MASTER_OBS_DIM];
     env.observe(&mut obs);
@@ -182,7 +184,7 @@ fn the_master_observation_is_the_skill_observation_then_the_sensors() {
 
 #[test]
 fn entering_the_goal_cell_ends_the_maze_episode_with_reward_1() {
-    let mut env = MazeEnv::new(&EnvConfig::default(), &EnvParams::default(), MazeId::Maze1, 10_000).unwrap();
+    let mut env = MazeEnv::new(&EnvConfig::default(), &EnvParams::default(), &MazeSpec::default(), 10_000).unwrap();
     // Just outside the goal cell's east face, sliding west into it.
     let (qpos, qvel) = pose(1.3, 4.0, 0.0, -3.0, 0.0);
     env.ant.set_state(&qpos, &qvel);
@@ -203,7 +205,7 @@ fn entering_the_goal_cell_ends_the_maze_episode_with_reward_1() {
 #[test]
 fn the_top_down_picture_shows_walls_goal_and_path() {
     use metahrl_actor::render::{CELL_PX, render_maze_path};
-    let maze = Maze::named(MazeId::Maze1, 2.0).unwrap();
+    let maze = MazeSpec::default().grid().unwrap();
     let out = std::env::temp_dir().join(format!("metahrl_env_maze_{}.png", std::process::id()));
     // From the start east along its row, then north up the right-hand corridor.
     render_maze_path(&maze, &[[0.0, 0.0], [4.0, 0.0], [4.0, 2.0]], &out).unwrap();
@@ -225,4 +227,76 @@ fn the_top_down_picture_shows_walls_goal_and_path() {
     assert_eq!(px(2.0, 0.0), [220, 40, 40], "the path along the start row");
     assert_eq!(px(4.0, 1.0), [220, 40, 40], "the path up the corridor");
     assert_eq!(px(2.0, 4.0), [240, 240, 240], "a free cell off the path");
+}
+
+/// Random starts: a share of episodes start turned, moving and mid-stride, drawn from the
+/// episode's own stream (the same seed, the same start); the reset pose is untouched by them.
+#[test]
+fn random_skill_starts_are_seeded_and_within_their_ranges() {
+    use metahrl_core::rng::Rng;
+    use metahrl_core::task::SkillStart;
+    let start = SkillStart { fraction: 1.0, heading_range: 0.5, speed: 2.0, joint_spread: 0.5, joint_speed: 2.0 };
+    let mut env = SkillEnv::new(
+        &EnvConfig::default(),
+        &EnvParams::default(),
+        SkillDirection::PlusX,
+        SkillRewardOptions::default(),
+        100,
+    )
+    .unwrap();
+    let observe = |env: &mut SkillEnv, seed: u64| {
+        env.reset(&mut Rng::new(seed));
+        let mut obs = [0f32; 27];
+        env.observe(&mut obs);
+        (obs, env.ant.heading(), env.ant.com_velocity())
+    };
+    let (reset_obs, reset_heading, _) = observe(&mut env, 3);
+    env.start = start;
+    let (a, heading, v) = observe(&mut env, 3);
+    let (b, _, _) = observe(&mut env, 3);
+    assert_eq!(a, b, "the same seed, the same start");
+    assert_ne!(a, reset_obs, "a random start is not the reset pose");
+    assert!(heading.abs() <= 0.5 + 0.05 && (heading - reset_heading).abs() > 1e-6, "heading {heading}");
+    assert!(v[0].hypot(v[1]) <= 2.5, "planar speed {v:?}");
+    // The first 13 + 14 values stay finite and the ant stands: the start is a physical state.
+    assert!(a.iter().all(|x| x.is_finite()) && (0.2..1.0).contains(&env.ant.torso_position()[2]));
+    env.start = SkillStart::RESET;
+    assert_eq!(observe(&mut env, 3).0, reset_obs, "without random starts the reset is as it was");
+}
+
+/// The waypoint oracle decides again mid-way through a skill's h steps, the cell oracle only
+/// every h steps; both run the rollout's loop and report how far along the path the ant got.
+#[test]
+fn oracle_arms_run_hierarchy_episodes() {
+    use metahrl_actor::hierarchy::{Arm, Hierarchy, run_episode};
+    use metahrl_core::policy::{Head, Mlp, MlpShape, ObsNormalizer, PolicyNet};
+    use metahrl_core::task::PolicyBundle;
+    let skill = |seed: u64| {
+        let mut rng = metahrl_core::rng::Rng::new(seed);
+        let shape = MlpShape::new(27, &[8], 8);
+        let mut params = shape.init(&mut rng, 0.5);
+        params.extend([-1.0f32; 8]);
+        let cshape = MlpShape::new(27, &[8], 1);
+        std::sync::Arc::new(PolicyBundle {
+            version: 1,
+            policy: PolicyNet::new(shape, Head::Gaussian { act_dim: 8 }, params).unwrap(),
+            critic: Mlp::new(cshape.clone(), vec![0.0; cshape.n_params()]).unwrap(),
+            normalizer: ObsNormalizer::identity(27),
+        })
+    };
+    let h = Hierarchy {
+        config: EnvConfig::default(),
+        maze: MazeSpec::default(),
+        skills: [skill(1), skill(2), skill(3), skill(4)],
+        master: None,
+        skill_horizon: 100,
+        max_steps: 300,
+    };
+    let cell = run_episode(&h, Arm::CellOracle, 5).unwrap();
+    assert!(cell.choices.len() <= 3 && cell.env_steps <= 300, "{:?}", cell.choices);
+    assert!(cell.choices.iter().all(|&c| c < 4) && cell.furthest_cell < 7);
+    assert_eq!(cell.path.len() as u32, cell.env_steps + 1);
+    let again = run_episode(&h, Arm::CellOracle, 5).unwrap();
+    assert_eq!((again.env_steps, again.choices), (cell.env_steps, cell.choices), "a pure function of the seed");
+    assert!(matches!(run_episode(&h, Arm::Master, 5), Err(metahrl_actor::hierarchy::HierarchyError::NoMaster)));
 }

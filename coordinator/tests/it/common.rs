@@ -236,6 +236,7 @@ pub fn tiny_spec(seed: u64) -> JobSpec {
         training_distribution: TrainingDistribution::default(),
         skill_reward: Default::default(),
         hyperparameters: Default::default(),
+        maze: Default::default(),
     }
 }
 

@@ -1,0 +1,515 @@
+//! `bench maze` and `bench switch`: the maze task measured apart from the master.
+//!
+//! - `bench maze`: for a job directory's skills (a `reproduce` run), each Table 2 setting and
+//!   initialisation, episodes of the hierarchy with the cell oracle, the waypoint oracle and
+//!   the trained master choosing ([`metahrl_actor::hierarchy`]): success fraction, env steps to
+//!   the goal, how episodes end and how far along the shortest path they get. Episode i of
+//!   every arm has the same seed, so arms are paired.
+//! - `bench switch`: on the open floor, each skill's velocity along its direction when it
+//!   starts from the state another skill left after h steps, beside its velocity from the reset
+//!   pose: whether the skills can take over from each other at all, with no wall involved.
+//!
+//! Skills come from the run as kept: the fine-tuned skills of `policies/master/<setting>__<init>/`
+//! where the run kept them, or else the initialisations of `policies/skills/`, fine-tuned here
+//! by the job's own meta-test rule (`metahrl_trainer::fine_tune`, seeded from the bench seed);
+//! `--raw` uses the initialisations as they are.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{Context, Result, bail};
+use metahrl_actor::env::{Env, EnvParams, SkillEnv};
+use metahrl_actor::eval::along_across;
+use metahrl_actor::hierarchy::{Arm, Hierarchy, MazeRun, run_episodes};
+use metahrl_core::config::TestConfig;
+use metahrl_core::layout::{ACT_DIM, SKILL_OBS_DIM};
+use metahrl_core::maze::MazeSpec;
+use metahrl_core::policy::Actor;
+use metahrl_core::rng::{Rng, derive_seed};
+use metahrl_core::task::PolicyBundle;
+use metahrl_core::trajectory::EpisodeEnd;
+use metahrl_core::{EnvConfig, SkillDirection};
+use metahrl_job::{Init, JobSpec, MasterFiles, master_dir_path, skill_policy_path};
+use serde::Serialize;
+
+/// A job directory and the job it ran.
+pub struct Run {
+    pub dir: PathBuf,
+    pub spec: JobSpec,
+}
+
+impl Run {
+    /// `dir` is a job's directory (it holds `results.json`), or a `metahrl run --data-dir`
+    /// directory holding exactly one job under `jobs/`.
+    pub fn open(dir: &Path) -> Result<Run> {
+        let job_dir = if dir.join("results.json").is_file() {
+            dir.to_path_buf()
+        } else {
+            let jobs: Vec<PathBuf> = std::fs::read_dir(dir.join("jobs"))
+                .with_context(|| format!("--run {}: no results.json and no jobs/ directory", dir.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.join("results.json").is_file())
+                .collect();
+            match jobs.as_slice() {
+                [one] => one.clone(),
+                [] => bail!("--run {}: no job under jobs/ has a results.json", dir.display()),
+                _ => bail!("--run {}: several jobs under jobs/; name one job's directory", dir.display()),
+            }
+        };
+        let text = std::fs::read_to_string(job_dir.join("results.json"))
+            .with_context(|| format!("reading {}", job_dir.join("results.json").display()))?;
+        let results: serde_json::Value = serde_json::from_str(&text).context("results.json: not JSON")?;
+        let spec = results.get("spec").context("results.json has no `spec`")?;
+        let spec = JobSpec::from_json(&spec.to_string()).map_err(|e| anyhow::anyhow!("results.json spec: {e}"))?;
+        Ok(Run { dir: job_dir, spec })
+    }
+
+    fn load(path: &Path) -> Result<Arc<PolicyBundle>> {
+        metahrl_trainer::policy_file::load(path).map(Arc::new).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+    }
+
+    /// The initialisations of `init`, in skill order.
+    pub fn initial_skills(&self, init: Init) -> Result<[Arc<PolicyBundle>; 4]> {
+        let [a, b, c, d] = SkillDirection::ALL.map(|s| Self::load(&skill_policy_path(&self.dir, s, init)));
+        Ok([a?, b?, c?, d?])
+    }
+
+    /// The hierarchy the run kept for (setting, init), if it kept one: its fine-tuned skills,
+    /// and its master if that was kept too.
+    pub fn kept_hierarchy(&self, setting: &str, init: Init) -> Result<Option<Skills>> {
+        let files = MasterFiles::of(&master_dir_path(&self.dir, setting, init));
+        if !files.skills().iter().all(|p| p.is_file()) {
+            return Ok(None);
+        }
+        let [a, b, c, d] = files.skills().map(|p| Self::load(&p));
+        let master = if files.master.is_file() { Some(Self::load(&files.master)?) } else { None };
+        Ok(Some(Skills { skills: [a?, b?, c?, d?], master, source: SkillSource::Kept }))
+    }
+}
+
+/// Which skills a cell of the report used.
+#[derive(Debug, Clone, Copy, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum SkillSource {
+    /// The fine-tuned skills the run kept beside its master.
+    Kept,
+    /// The run's initialisations, fine-tuned by the bench with the job's meta-test rule.
+    FineTunedHere,
+    /// The initialisations, not fine-tuned (`--raw`).
+    Raw,
+}
+
+/// The skills (and master, where kept) of one (setting, init), as the report's cells use them.
+pub struct Skills {
+    pub skills: [Arc<PolicyBundle>; 4],
+    pub master: Option<Arc<PolicyBundle>>,
+    pub source: SkillSource,
+}
+
+/// The skills for (setting, init): kept, else fine-tuned here from the initialisations by the
+/// job's rule (seed `derive_seed(seed, [setting index, init code])`), or raw.
+pub fn skills_for(
+    run: &Run,
+    setting: &TestConfig,
+    index: usize,
+    init: Init,
+    raw: bool,
+    seed: u64,
+    threads: usize,
+) -> Result<Skills> {
+    if raw {
+        return Ok(Skills { skills: run.initial_skills(init)?, master: None, source: SkillSource::Raw });
+    }
+    if let Some(kept) = run.kept_hierarchy(setting.name(), init)? {
+        return Ok(kept);
+    }
+    let initial = run.initial_skills(init)?.map(|b| (*b).clone());
+    let seed = derive_seed(seed, &[index as u64, init.code()]);
+    let tuned = metahrl_trainer::fine_tune_once(&run.spec, setting, initial, seed, threads)
+        .map_err(|e| anyhow::anyhow!("fine-tuning the {} skills on {}: {e}", init.name(), setting.name()))?;
+    Ok(Skills { skills: tuned.map(Arc::new), master: None, source: SkillSource::FineTunedHere })
+}
+
+/// How the episodes of one report cell ended.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct Ends {
+    pub goal: u32,
+    pub time_limit: u32,
+    pub fell: u32,
+    pub unstable: u32,
+}
+
+/// How far the episodes got along the shortest path.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct Furthest {
+    /// Cells on the path, start and goal included.
+    pub path_cells: usize,
+    /// Mean over episodes of the furthest path index reached (0 = start, path_cells - 1 = goal).
+    pub mean: f64,
+    /// Episodes whose furthest cell was path index k, for k = 0..path_cells.
+    pub histogram: Vec<u32>,
+}
+
+/// One (arm, setting, init) cell of the report.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Cell {
+    pub success_fraction: f64,
+    pub episodes: u32,
+    /// Median env steps of the successful episodes (null when none succeeded).
+    pub median_steps_to_goal: Option<f64>,
+    pub ends: Ends,
+    pub furthest_cell: Furthest,
+    /// The skill decisions per episode, mean (the master and cell oracle: env steps / h).
+    pub decisions_mean: f64,
+    pub skills: SkillSource,
+}
+
+fn median(v: &mut [f64]) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    Some(if n % 2 == 1 { v[n / 2] } else { (v[n / 2 - 1] + v[n / 2]) / 2.0 })
+}
+
+/// The report cell of `runs`.
+pub fn summarise(runs: &[MazeRun], source: SkillSource) -> Cell {
+    let n = runs.len() as u32;
+    let mut ends = Ends::default();
+    let mut steps = Vec::new();
+    let path_cells = runs.first().and_then(|r| r.maze.shortest_path()).map_or(1, |p| p.len());
+    let mut histogram = vec![0u32; path_cells];
+    for r in runs {
+        match r.end {
+            EpisodeEnd::Goal => {
+                ends.goal += 1;
+                steps.push(f64::from(r.env_steps));
+            }
+            EpisodeEnd::Fell => ends.fell += 1,
+            EpisodeEnd::Unstable => ends.unstable += 1,
+            _ => ends.time_limit += 1,
+        }
+        histogram[r.furthest_cell.min(path_cells - 1)] += 1;
+    }
+    let mean = |f: &dyn Fn(&MazeRun) -> f64| if n == 0 { 0.0 } else { runs.iter().map(f).sum::<f64>() / f64::from(n) };
+    Cell {
+        success_fraction: if n == 0 { 0.0 } else { f64::from(ends.goal) / f64::from(n) },
+        episodes: n,
+        median_steps_to_goal: median(&mut steps),
+        furthest_cell: Furthest { path_cells, mean: mean(&|r| r.furthest_cell as f64), histogram },
+        decisions_mean: mean(&|r| r.choices.len() as f64),
+        ends,
+        skills: source,
+    }
+}
+
+/// What `bench maze` measures.
+pub struct MazeBench {
+    pub run: PathBuf,
+    pub arms: Vec<Arm>,
+    pub episodes: u32,
+    /// h; `None` = the job's `budget.skill_horizon`.
+    pub skill_horizon: Option<u32>,
+    /// The maze; `None` = the job's.
+    pub maze: Option<MazeSpec>,
+    /// Episode limit; `None` = the job's `budget.maze_episode_length`.
+    pub max_steps: Option<u32>,
+    /// Only these settings (names) and initialisations; empty = all of the job's.
+    pub settings: Vec<String>,
+    pub inits: Vec<Init>,
+    pub raw: bool,
+    pub seed: u64,
+    pub threads: usize,
+}
+
+/// The report: `{"run", "maze", "skill_horizon", ..., "arms": {ARM: {SETTING: {INIT: Cell}}}}`.
+#[derive(Debug, Serialize)]
+pub struct MazeReport {
+    pub run: String,
+    pub maze: String,
+    pub skill_horizon: u32,
+    pub max_steps: u32,
+    pub seed: u64,
+    pub arms: BTreeMap<String, BTreeMap<String, BTreeMap<String, Cell>>>,
+    /// (arm, setting, init) cells left out, with the reason (a master arm where the run kept
+    /// no master).
+    pub skipped: Vec<String>,
+}
+
+/// The settings (with their index in the job's Table 2) and initialisations a bench covers.
+struct Plan {
+    settings: Vec<(usize, TestConfig)>,
+    inits: Vec<Init>,
+}
+
+fn plan(run: &Run, settings: &[String], inits: &[Init]) -> Result<Plan> {
+    let all: Vec<(usize, TestConfig)> = run.spec.table2_presets.iter().cloned().enumerate().collect();
+    let chosen: Vec<(usize, TestConfig)> =
+        all.iter().filter(|(_, c)| settings.is_empty() || settings.iter().any(|s| s == c.name())).cloned().collect();
+    if chosen.is_empty() {
+        let names: Vec<&str> = all.iter().map(|(_, c)| c.name()).collect();
+        bail!("--settings: the job's Table 2 settings are {names:?}");
+    }
+    let run_inits = run.spec.inits();
+    let inits: Vec<Init> = if inits.is_empty() { run_inits } else { inits.to_vec() };
+    Ok(Plan { settings: chosen, inits })
+}
+
+pub fn bench_maze(b: &MazeBench) -> Result<MazeReport> {
+    let run = Run::open(&b.run)?;
+    let maze = b.maze.clone().unwrap_or_else(|| run.spec.maze.clone());
+    maze.validate().map_err(|e| anyhow::anyhow!("maze {e}"))?;
+    let h = b.skill_horizon.unwrap_or(run.spec.budget.skill_horizon).max(1);
+    let max_steps = b.max_steps.unwrap_or(run.spec.budget.maze_episode_length).max(1);
+    let Plan { settings, inits } = plan(&run, &b.settings, &b.inits)?;
+    let mut report = MazeReport {
+        run: b.run.display().to_string(),
+        maze: maze.label(),
+        skill_horizon: h,
+        max_steps,
+        seed: b.seed,
+        arms: BTreeMap::new(),
+        skipped: Vec::new(),
+    };
+    for (index, setting) in &settings {
+        for &init in &inits {
+            let s = skills_for(&run, setting, *index, init, b.raw, b.seed, b.threads)?;
+            let hierarchy = Hierarchy {
+                config: setting.config(),
+                maze: maze.clone(),
+                skills: s.skills.clone(),
+                master: s.master.clone(),
+                skill_horizon: h,
+                max_steps,
+            };
+            for &arm in &b.arms {
+                if arm == Arm::Master && s.master.is_none() {
+                    report.skipped.push(format!(
+                        "{} {} {}: the run kept no master",
+                        arm.name(),
+                        setting.name(),
+                        init.name()
+                    ));
+                    continue;
+                }
+                // Episode i has the same seed in every arm (paired), and in every setting.
+                let runs =
+                    run_episodes(&hierarchy, arm, b.episodes, |i| derive_seed(b.seed, &[u64::from(i)]), b.threads)?;
+                report
+                    .arms
+                    .entry(arm.name().to_owned())
+                    .or_default()
+                    .entry(setting.name().to_owned())
+                    .or_default()
+                    .insert(init.name().to_owned(), summarise(&runs, s.source));
+            }
+        }
+    }
+    Ok(report)
+}
+
+/// What `bench switch` measures.
+pub struct SwitchBench {
+    pub run: PathBuf,
+    pub episodes: u32,
+    /// Env steps the first skill runs before the switch, and the second after it.
+    pub before: u32,
+    pub after: u32,
+    pub settings: Vec<String>,
+    pub inits: Vec<Init>,
+    pub raw: bool,
+    pub seed: u64,
+    pub threads: usize,
+}
+
+/// One skill after a given predecessor (or from the reset pose), over the bench's episodes.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct Takeover {
+    /// Mean centre-of-mass velocity along the skill's direction over its steps (m/s).
+    pub along_m_s: f64,
+    /// Mean |velocity across| over its steps (m/s).
+    pub across_m_s: f64,
+    /// Share of episodes in which the skill made less than 0.2 m/s along its direction: it
+    /// stalled (or fell).
+    pub stalled_fraction: f64,
+    /// Torso height at the end (m); the stalls of the maze crouch at about 0.37.
+    pub final_z: f64,
+    /// Share of episodes that fell before the skill's steps were over.
+    pub fell_fraction: f64,
+}
+
+#[derive(Debug, Serialize)]
+pub struct SwitchCell {
+    pub skills: SkillSource,
+    /// `from_reset[B]`: skill B from the reset pose.
+    pub from_reset: BTreeMap<String, Takeover>,
+    /// `after[A][B]`: skill B after skill A ran `before` steps from the reset pose.
+    pub after: BTreeMap<String, BTreeMap<String, Takeover>>,
+    /// Mean of `after[A][B].along_m_s` over A != B, per B, against `from_reset[B]`.
+    pub takeover_ratio: BTreeMap<String, f64>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct SwitchReport {
+    pub run: String,
+    pub before: u32,
+    pub after: u32,
+    pub episodes: u32,
+    pub seed: u64,
+    /// `{SETTING: {INIT: SwitchCell}}`.
+    pub settings: BTreeMap<String, BTreeMap<String, SwitchCell>>,
+}
+
+/// What the second skill of one takeover episode did.
+struct EpisodeTakeover {
+    along: f64,
+    across: f64,
+    final_z: f64,
+    fell: bool,
+}
+
+/// Skill `first` (if any) for `before` steps, then `second` for `after` steps, on the open
+/// floor in `config`; the second skill's velocities.
+fn takeover_episode(
+    config: &EnvConfig,
+    skills: &mut [Actor],
+    first: Option<usize>,
+    second: usize,
+    before: u32,
+    after: u32,
+    seed: u64,
+) -> Result<EpisodeTakeover> {
+    let params = EnvParams::default();
+    let direction = SkillDirection::ALL[second];
+    let mut env = SkillEnv::new(config, &params, direction, Default::default(), before + after + 1)?;
+    let mut rng = Rng::derived(seed, &[0]);
+    env.reset(&mut rng);
+    let (mut obs, mut action) = ([0f32; SKILL_OBS_DIM], [0f32; ACT_DIM]);
+    env.observe(&mut obs);
+    if let Some(a) = first {
+        for _ in 0..before {
+            skills[a].act_gaussian_no_value(&obs, &mut rng, false, &mut action);
+            if env.step(&action).end.is_some() {
+                return Ok(EpisodeTakeover {
+                    along: 0.0,
+                    across: 0.0,
+                    final_z: env.ant.torso_position()[2],
+                    fell: true,
+                });
+            }
+            env.observe(&mut obs);
+        }
+    }
+    let (mut along, mut across) = (0.0, 0.0);
+    for t in 0..after {
+        skills[second].act_gaussian_no_value(&obs, &mut rng, false, &mut action);
+        let step = env.step(&action);
+        let (a, c) = along_across(direction, env.ant.com_velocity());
+        along += a;
+        across += c.abs();
+        if step.end.is_some() {
+            let n = f64::from(t + 1);
+            let final_z = env.ant.torso_position()[2];
+            return Ok(EpisodeTakeover { along: along / f64::from(after), across: across / n, final_z, fell: true });
+        }
+        env.observe(&mut obs);
+    }
+    let n = f64::from(after.max(1));
+    Ok(EpisodeTakeover { along: along / n, across: across / n, final_z: env.ant.torso_position()[2], fell: false })
+}
+
+fn takeovers(
+    config: &EnvConfig,
+    skills: &[Arc<PolicyBundle>; 4],
+    first: Option<usize>,
+    second: usize,
+    b: &SwitchBench,
+) -> Result<Takeover> {
+    let n = b.episodes.max(1);
+    let next = std::sync::atomic::AtomicU32::new(0);
+    let results = std::sync::Mutex::new(Vec::new());
+    std::thread::scope(|s| -> Result<()> {
+        let workers: Vec<_> = (0..b.threads.clamp(1, n as usize))
+            .map(|_| {
+                s.spawn(|| -> Result<()> {
+                    let mut actors = skills
+                        .iter()
+                        .map(|p| Actor::from_bundle(p))
+                        .collect::<Result<Vec<_>, _>>()
+                        .map_err(|e| anyhow::anyhow!("skill policy: {e}"))?;
+                    loop {
+                        let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        if i >= n {
+                            return Ok(());
+                        }
+                        // The same seeds for every (first, second): paired across the matrix.
+                        let seed = derive_seed(b.seed, &[u64::from(i)]);
+                        let r = takeover_episode(config, &mut actors, first, second, b.before, b.after, seed)?;
+                        results.lock().expect("no worker panics while holding the lock").push((i, r));
+                    }
+                })
+            })
+            .collect();
+        for w in workers {
+            w.join().expect("takeover worker panicked")?;
+        }
+        Ok(())
+    })?;
+    let mut rs = results.into_inner().expect("the workers are done");
+    rs.sort_by_key(|(i, _)| *i);
+    let k = rs.len() as f64;
+    let mean = |f: &dyn Fn(&EpisodeTakeover) -> f64| rs.iter().map(|(_, r)| f(r)).sum::<f64>() / k;
+    Ok(Takeover {
+        along_m_s: mean(&|r| r.along),
+        across_m_s: mean(&|r| r.across),
+        stalled_fraction: mean(&|r| f64::from(u8::from(r.along < 0.2))),
+        final_z: mean(&|r| r.final_z),
+        fell_fraction: mean(&|r| f64::from(u8::from(r.fell))),
+    })
+}
+
+pub fn bench_switch(b: &SwitchBench) -> Result<SwitchReport> {
+    let run = Run::open(&b.run)?;
+    let Plan { settings, inits } = plan(&run, &b.settings, &b.inits)?;
+    let mut report = SwitchReport {
+        run: b.run.display().to_string(),
+        before: b.before,
+        after: b.after,
+        episodes: b.episodes,
+        seed: b.seed,
+        settings: BTreeMap::new(),
+    };
+    for (index, setting) in &settings {
+        for &init in &inits {
+            let s = skills_for(&run, setting, *index, init, b.raw, b.seed, b.threads)?;
+            let config = setting.config();
+            let mut from_reset = BTreeMap::new();
+            let mut after: BTreeMap<String, BTreeMap<String, Takeover>> = BTreeMap::new();
+            let mut takeover_ratio = BTreeMap::new();
+            for second in 0..4 {
+                let name = SkillDirection::ALL[second].name().to_owned();
+                let reset = takeovers(&config, &s.skills, None, second, b)?;
+                let mut others = Vec::new();
+                for first in 0..4 {
+                    let t = takeovers(&config, &s.skills, Some(first), second, b)?;
+                    if first != second {
+                        others.push(t.along_m_s);
+                    }
+                    after.entry(SkillDirection::ALL[first].name().to_owned()).or_default().insert(name.clone(), t);
+                }
+                let mean_after = others.iter().sum::<f64>() / others.len() as f64;
+                takeover_ratio
+                    .insert(name.clone(), if reset.along_m_s > 0.0 { mean_after / reset.along_m_s } else { 0.0 });
+                from_reset.insert(name, reset);
+            }
+            report
+                .settings
+                .entry(setting.name().to_owned())
+                .or_default()
+                .insert(init.name().to_owned(), SwitchCell { skills: s.source, from_reset, after, takeover_ratio });
+        }
+    }
+    Ok(report)
+}

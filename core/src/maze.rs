@@ -1,0 +1,454 @@
+//! The Locomotion + Maze task's grid, as data: which layout, how large its cells and walls are,
+//! the parsed grid in world coordinates, its shortest path, and the two oracles that choose a
+//! skill from the ant's position along that path.
+//!
+//! Everything here is geometry and pure functions of it, so the job (validation), the wire
+//! (tasks), the actors (walls, success, sensors) and the benches (oracles) share one reading.
+//!
+//! Coordinates: rows run along +y, columns along +x; cell (i, j) is centred at
+//! `((j - j_r) s, (i - i_r) s)` where `(i_r, j_r)` is the start cell, so the ant starts at the
+//! origin.
+
+use std::collections::VecDeque;
+
+use serde::{Deserialize, Serialize};
+
+/// Maze 1 of the paper's Figure 1, first row at the lowest y.
+pub const MAZE1: &str = "1 1 1 1 1\n1 r 0 0 1\n1 1 1 0 1\n1 g 0 0 1\n1 1 1 1 1";
+
+/// Largest accepted grid side (cells), so that a job cannot ask for a million wall boxes.
+pub const MAX_GRID_SIDE: usize = 64;
+/// Accepted cell sizes and wall heights (m): a cell must hold the ant, and neither may be absurd.
+pub const CELL_SIZE_RANGE: [f64; 2] = [0.5, 100.0];
+pub const WALL_HEIGHT_RANGE: [f64; 2] = [0.05, 100.0];
+
+/// Which grid a maze task uses.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MazeLayout {
+    /// The paper's Figure 1 maze ([`MAZE1`]).
+    Maze1,
+    /// Maze 1 reflected: its rows reversed, so start and goal swap ends (the paper's Maze 2).
+    Maze2,
+    /// A user's own grid, one string per row (the first row at the lowest y), cells separated
+    /// by spaces: `1` wall, `0` free, `r` the start, `g` the goal.
+    Grid(Vec<String>),
+}
+
+impl MazeLayout {
+    /// A short label for reports: `maze1`, `maze2` or `grid RxC`.
+    pub fn label(&self) -> String {
+        match self {
+            MazeLayout::Maze1 => "maze1".into(),
+            MazeLayout::Maze2 => "maze2".into(),
+            MazeLayout::Grid(rows) => {
+                format!("grid {}x{}", rows.len(), rows.first().map_or(0, |r| r.split_whitespace().count()))
+            }
+        }
+    }
+}
+
+/// A maze task's grid and geometry. The defaults are the authors' final setting: Maze 1, 2 m
+/// cells, 1 m walls (rllab's `MazeEnv` defaults).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MazeSpec {
+    pub layout: MazeLayout,
+    /// Side of one square cell, m (rllab's `maze_scaling`).
+    pub cell_size: f64,
+    /// Height of the wall boxes, m.
+    pub wall_height: f64,
+}
+
+impl Default for MazeSpec {
+    fn default() -> Self {
+        MazeSpec { layout: MazeLayout::Maze1, cell_size: 2.0, wall_height: 1.0 }
+    }
+}
+
+impl MazeSpec {
+    pub fn is_default(&self) -> bool {
+        *self == MazeSpec::default()
+    }
+
+    /// `maze1, 2 m cells, 1 m walls`: the geometry named in every report.
+    pub fn label(&self) -> String {
+        format!("{}, {} m cells, {} m walls", self.layout.label(), self.cell_size, self.wall_height)
+    }
+
+    /// Checks the geometry and parses the grid; the error names the field (`cell_size`,
+    /// `layout.grid[2]`).
+    pub fn validate(&self) -> Result<(), MazeError> {
+        self.grid().map(|_| ())
+    }
+
+    /// The parsed grid in world coordinates.
+    pub fn grid(&self) -> Result<Maze, MazeError> {
+        for (field, v, [lo, hi]) in
+            [("cell_size", self.cell_size, CELL_SIZE_RANGE), ("wall_height", self.wall_height, WALL_HEIGHT_RANGE)]
+        {
+            if !(v.is_finite() && (lo..=hi).contains(&v)) {
+                return Err(MazeError::new(field, format!("{v} is outside {lo}..={hi} m")));
+            }
+        }
+        let maze = match &self.layout {
+            MazeLayout::Maze1 => Maze::parse(MAZE1, self.cell_size),
+            MazeLayout::Maze2 => Maze::parse(MAZE1, self.cell_size).map(|m| m.reflected()),
+            MazeLayout::Grid(rows) => Maze::parse_rows(rows.iter().map(String::as_str), self.cell_size)
+                .map_err(|e| MazeError::new(format!("layout.grid{}", e.field), e.reason)),
+        }?;
+        Ok(maze)
+    }
+}
+
+/// A maze that cannot be built; `field` is relative to the maze (`cell_size`, `layout.grid[1]`).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field}: {reason}")]
+pub struct MazeError {
+    pub field: String,
+    pub reason: String,
+}
+
+impl MazeError {
+    fn new(field: impl Into<String>, reason: impl Into<String>) -> Self {
+        MazeError { field: field.into(), reason: reason.into() }
+    }
+}
+
+/// One grid cell.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Cell {
+    Free,
+    Wall,
+    Goal,
+}
+
+/// A parsed maze in world coordinates.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Maze {
+    /// `cells[i][j]`: row i (along +y), column j (along +x).
+    pub cells: Vec<Vec<Cell>>,
+    pub start: (usize, usize),
+    pub goal: (usize, usize),
+    pub scaling: f64,
+}
+
+impl Maze {
+    /// Parses newline-separated rows ([`Maze::parse_rows`]).
+    pub fn parse(text: &str, scaling: f64) -> Result<Maze, MazeError> {
+        Self::parse_rows(text.lines().filter(|l| !l.trim().is_empty()), scaling)
+            .map_err(|e| MazeError::new(format!("row{}", e.field), e.reason))
+    }
+
+    /// Parses rows of whitespace-separated cells: exactly one `r` and one `g`, every row as
+    /// long as the first, the goal reachable from the start. An error's field is the row
+    /// index in brackets (`[2]`), or empty for the grid as a whole.
+    pub fn parse_rows<'a>(rows: impl IntoIterator<Item = &'a str>, scaling: f64) -> Result<Maze, MazeError> {
+        if !(scaling.is_finite() && scaling > 0.0) {
+            return Err(MazeError::new("", format!("cell size {scaling}: must be positive")));
+        }
+        let (mut start, mut goal) = (None, None);
+        let mut cells: Vec<Vec<Cell>> = Vec::new();
+        for (i, line) in rows.into_iter().enumerate() {
+            let at = format!("[{i}]");
+            if i >= MAX_GRID_SIDE {
+                return Err(MazeError::new(at, format!("the grid has more than {MAX_GRID_SIDE} rows")));
+            }
+            let mut row = Vec::new();
+            for (j, tok) in line.split_whitespace().enumerate() {
+                let cell = match tok {
+                    "1" => Cell::Wall,
+                    "0" => Cell::Free,
+                    "r" if start.replace((i, j)).is_some() => {
+                        return Err(MazeError::new(at, "a second start cell `r` (exactly one is allowed)"));
+                    }
+                    "r" => Cell::Free,
+                    "g" if goal.replace((i, j)).is_some() => {
+                        return Err(MazeError::new(at, "a second goal cell `g` (exactly one is allowed)"));
+                    }
+                    "g" => Cell::Goal,
+                    other => {
+                        return Err(MazeError::new(
+                            at,
+                            format!("column {j}: unknown cell {other:?} (use 1, 0, r or g)"),
+                        ));
+                    }
+                };
+                row.push(cell);
+            }
+            if row.len() > MAX_GRID_SIDE {
+                return Err(MazeError::new(at, format!("{} cells (at most {MAX_GRID_SIDE})", row.len())));
+            }
+            if let Some(first) = cells.first().map(Vec::len)
+                && first != row.len()
+            {
+                return Err(MazeError::new(at, format!("has {} cells, row 0 has {first}", row.len())));
+            }
+            cells.push(row);
+        }
+        let start = start.ok_or_else(|| MazeError::new("", "no start cell `r`"))?;
+        let goal = goal.ok_or_else(|| MazeError::new("", "no goal cell `g`"))?;
+        let maze = Maze { cells, start, goal, scaling };
+        if maze.shortest_path().is_none() {
+            return Err(MazeError::new("", "the goal cannot be reached from the start"));
+        }
+        Ok(maze)
+    }
+
+    /// The maze with its rows reversed (start and goal swap ends).
+    pub fn reflected(&self) -> Maze {
+        let n = self.cells.len();
+        let mut cells = self.cells.clone();
+        cells.reverse();
+        Maze {
+            cells,
+            start: (n - 1 - self.start.0, self.start.1),
+            goal: (n - 1 - self.goal.0, self.goal.1),
+            scaling: self.scaling,
+        }
+    }
+
+    pub fn rows(&self) -> usize {
+        self.cells.len()
+    }
+
+    pub fn cols(&self) -> usize {
+        self.cells.first().map_or(0, Vec::len)
+    }
+
+    /// World (x, y) of a cell's centre.
+    pub fn cell_center(&self, (i, j): (usize, usize)) -> [f64; 2] {
+        let s = self.scaling;
+        [(j as f64 - self.start.1 as f64) * s, (i as f64 - self.start.0 as f64) * s]
+    }
+
+    /// The cell containing world point (x, y), if inside the grid.
+    pub fn cell_at(&self, x: f64, y: f64) -> Option<(usize, usize)> {
+        let s = self.scaling;
+        let u = (x / s + self.start.1 as f64 + 0.5).floor();
+        let v = (y / s + self.start.0 as f64 + 0.5).floor();
+        (u >= 0.0 && v >= 0.0 && (v as usize) < self.rows() && (u as usize) < self.cols())
+            .then_some((v as usize, u as usize))
+    }
+
+    /// Whether (x, y) lies inside the goal cell's square (edges included).
+    pub fn in_goal(&self, x: f64, y: f64) -> bool {
+        let [gx, gy] = self.cell_center(self.goal);
+        let h = self.scaling / 2.0;
+        (x - gx).abs() <= h && (y - gy).abs() <= h
+    }
+
+    /// Free (or goal) cells next to `c`, four-connected.
+    pub fn neighbours(&self, (i, j): (usize, usize)) -> Vec<(usize, usize)> {
+        let mut out = Vec::with_capacity(4);
+        for (di, dj) in [(1i64, 0i64), (-1, 0), (0, 1), (0, -1)] {
+            let (a, b) = (i as i64 + di, j as i64 + dj);
+            if a >= 0 && b >= 0 && (a as usize) < self.rows() && (b as usize) < self.cols() {
+                let c = (a as usize, b as usize);
+                if self.cells[c.0][c.1] != Cell::Wall {
+                    out.push(c);
+                }
+            }
+        }
+        out
+    }
+
+    /// Steps (cells) from every cell that can reach the goal, breadth first; `None` for walls
+    /// and cut-off cells. Indexed `[i][j]`.
+    pub fn distances_to_goal(&self) -> Vec<Vec<Option<u32>>> {
+        let mut dist = vec![vec![None; self.cols()]; self.rows()];
+        dist[self.goal.0][self.goal.1] = Some(0);
+        let mut queue = VecDeque::from([self.goal]);
+        while let Some(c) = queue.pop_front() {
+            let d = dist[c.0][c.1].expect("queued cells have a distance");
+            for n in self.neighbours(c) {
+                if dist[n.0][n.1].is_none() {
+                    dist[n.0][n.1] = Some(d + 1);
+                    queue.push_back(n);
+                }
+            }
+        }
+        dist
+    }
+
+    /// The cells of a shortest path from the start to the goal, both included (ties broken in
+    /// [`Maze::neighbours`]' order), or `None` if the goal cannot be reached.
+    pub fn shortest_path(&self) -> Option<Vec<(usize, usize)>> {
+        let dist = self.distances_to_goal();
+        let mut here = self.start;
+        let mut d = dist[here.0][here.1]?;
+        let mut path = vec![here];
+        while d > 0 {
+            here = self.neighbours(here).into_iter().find(|n| dist[n.0][n.1] == Some(d - 1))?;
+            d -= 1;
+            path.push(here);
+        }
+        Some(path)
+    }
+}
+
+/// The skill (0 +x, 1 -x, 2 +y, 3 -y) that points from `from` toward `to`: along the axis of
+/// the larger offset.
+pub fn skill_toward(from: [f64; 2], to: [f64; 2]) -> usize {
+    let (dx, dy) = (to[0] - from[0], to[1] - from[1]);
+    match (dx.abs() >= dy.abs(), dx >= 0.0, dy >= 0.0) {
+        (true, true, _) => 0,
+        (true, false, _) => 1,
+        (false, _, true) => 2,
+        (false, _, false) => 3,
+    }
+}
+
+/// The cell oracle: from the ant's cell, the skill toward the centre of the next cell on a
+/// shortest path to the goal (toward the goal's centre from the goal cell or outside the grid
+/// of reachable cells). It knows the ant's position, which the master does not: it measures
+/// whether the skills can carry the ant to the goal when chosen well.
+pub fn cell_oracle(maze: &Maze, dist: &[Vec<Option<u32>>], at: [f64; 2]) -> usize {
+    let next = maze
+        .cell_at(at[0], at[1])
+        .and_then(|here| {
+            maze.neighbours(here).into_iter().filter_map(|c| dist[c.0][c.1].map(|d| (d, c))).min().map(|(_, c)| c)
+        })
+        .unwrap_or(maze.goal);
+    skill_toward(at, maze.cell_center(next))
+}
+
+/// The waypoint oracle's state: the centres of the path's cells (on the corridors' centre
+/// lines), and which one the ant is heading for. It picks the skill toward the current
+/// waypoint and moves on to the next one as soon as the ant has come within `reach` of it
+/// along the leg's axis, so it can decide again mid-way through a skill's h steps: it separates
+/// a limit of timing (h too long for the cells) from a limit of the skills.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WaypointOracle {
+    pub waypoints: Vec<[f64; 2]>,
+    /// Index into `waypoints` of the one being approached.
+    pub next: usize,
+    /// Distance (m, along the leg's axis) at which a waypoint counts as reached.
+    pub reach: f64,
+}
+
+impl WaypointOracle {
+    /// Waypoints of `maze`'s shortest path after the start cell; reached at a tenth of a cell.
+    pub fn new(maze: &Maze) -> Self {
+        let path = maze.shortest_path().unwrap_or_else(|| vec![maze.goal]);
+        let waypoints = path.iter().skip(1).map(|&c| maze.cell_center(c)).collect();
+        WaypointOracle { waypoints, next: 0, reach: 0.1 * maze.scaling }
+    }
+
+    /// Advances past every waypoint the ant at `at` has reached; true if it moved on.
+    pub fn advance(&mut self, at: [f64; 2]) -> bool {
+        let before = self.next;
+        while self.next + 1 < self.waypoints.len() {
+            let w = self.waypoints[self.next];
+            let from = if self.next == 0 { [0.0, 0.0] } else { self.waypoints[self.next - 1] };
+            // The leg's axis: the one along which the path moves from the previous waypoint.
+            let along_x = (w[0] - from[0]).abs() >= (w[1] - from[1]).abs();
+            let (remaining, sign) = if along_x {
+                (w[0] - at[0], (w[0] - from[0]).signum())
+            } else {
+                (w[1] - at[1], (w[1] - from[1]).signum())
+            };
+            // Reached when within `reach` of the waypoint, or past it, along the leg's axis.
+            if remaining * sign <= self.reach {
+                self.next += 1;
+            } else {
+                break;
+            }
+        }
+        self.next != before
+    }
+
+    /// The skill toward the current waypoint.
+    pub fn choose(&mut self, at: [f64; 2]) -> usize {
+        self.advance(at);
+        skill_toward(at, self.waypoints[self.next])
+    }
+}
+
+/// How far along `path` the point `at` is: the index of its cell in the path, if it is on it.
+pub fn path_index(maze: &Maze, path: &[(usize, usize)], at: [f64; 2]) -> Option<usize> {
+    let c = maze.cell_at(at[0], at[1])?;
+    path.iter().position(|&p| p == c)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn maze1() -> Maze {
+        MazeSpec::default().grid().unwrap()
+    }
+
+    #[test]
+    fn maze1_path_goes_round_two_corners() {
+        let m = maze1();
+        assert_eq!(m.shortest_path().unwrap(), vec![(1, 1), (1, 2), (1, 3), (2, 3), (3, 3), (3, 2), (3, 1)]);
+        assert_eq!(m.cell_center((3, 1)), [0.0, 4.0]);
+        let m2 = MazeSpec { layout: MazeLayout::Maze2, ..MazeSpec::default() }.grid().unwrap();
+        assert_eq!(m2.cell_center(m2.goal), [0.0, -4.0]);
+    }
+
+    #[test]
+    fn waypoint_oracle_follows_maze1() {
+        let m = maze1();
+        let mut o = WaypointOracle::new(&m);
+        // Hand-placed positions along the path and the skill each should get.
+        let route = [
+            ([0.0, 0.0], 0),   // start: +x toward (2, 0)
+            ([1.5, 0.1], 0),   // still short of (2, 0) by more than 0.2
+            ([1.85, 0.1], 0),  // (2, 0) reached: on to (4, 0), still +x
+            ([3.85, -0.2], 2), // corner reached: +y toward (4, 2)
+            ([4.3, 1.0], 2),   // drifted in x, still +y
+            ([4.1, 3.9], 1),   // second corner (4, 4) reached: -x toward (2, 4)
+            ([1.0, 4.2], 1),   // (2, 4) passed: -x toward the goal (0, 4)
+        ];
+        for (at, skill) in route {
+            assert_eq!(o.choose(at), skill, "at {at:?}");
+        }
+        assert_eq!(o.next, o.waypoints.len() - 1);
+    }
+
+    #[test]
+    fn cell_oracle_looks_one_cell_ahead() {
+        let m = maze1();
+        let d = m.distances_to_goal();
+        assert_eq!(cell_oracle(&m, &d, [0.0, 0.0]), 0);
+        assert_eq!(cell_oracle(&m, &d, [4.5, 0.0]), 2, "in the corner cell: toward (4, 2)");
+        assert_eq!(cell_oracle(&m, &d, [4.0, 4.0]), 1);
+    }
+
+    #[test]
+    fn bad_grids_name_the_row() {
+        let grid = |rows: &[&str]| MazeSpec {
+            layout: MazeLayout::Grid(rows.iter().map(|s| s.to_string()).collect()),
+            ..MazeSpec::default()
+        };
+        let cases: [(&[&str], &str); 5] = [
+            (&["1 1 1", "1 0 g", "1 1 1"], "no start"),
+            (&["r 0 g", "0 0 g"], "second goal"),
+            (&["r 0 g", "0 0"], "row 0 has 3"),
+            (&["r 1 g"], "cannot be reached"),
+            (&["r x g"], "unknown cell"),
+        ];
+        for (rows, want) in cases {
+            let e = grid(rows).validate().unwrap_err();
+            assert!(e.field.starts_with("layout.grid"), "{e}");
+            assert!(e.reason.contains(want), "{rows:?}: {e}");
+        }
+        assert_eq!(grid(&["r 0 g", "0 0"]).validate().unwrap_err().field, "layout.grid[1]");
+        let zero = MazeSpec { cell_size: 0.0, ..MazeSpec::default() };
+        assert_eq!(zero.validate().unwrap_err().field, "cell_size");
+        let tall = MazeSpec { wall_height: f64::NAN, ..MazeSpec::default() };
+        assert_eq!(tall.validate().unwrap_err().field, "wall_height");
+    }
+
+    #[test]
+    fn layouts_serialise_plainly() {
+        let s: MazeSpec = serde_json::from_str(r#"{"layout": {"grid": ["r 0 g"]}, "cell_size": 3}"#).unwrap();
+        assert_eq!(s.layout, MazeLayout::Grid(vec!["r 0 g".into()]));
+        assert_eq!(s.wall_height, 1.0);
+        let d: MazeSpec = serde_json::from_str(r#"{"layout": "maze2"}"#).unwrap();
+        assert_eq!(d.layout, MazeLayout::Maze2);
+        assert!(serde_json::from_str::<MazeSpec>(r#"{"cells": 3}"#).is_err());
+    }
+}
