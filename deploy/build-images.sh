@@ -51,8 +51,8 @@ if [ ! -f "$env_file" ]; then
   log "created deploy/metahrl.env with random tokens"
 fi
 
-# Compose finds that file through METAHRL_ENV_FILE, a required variable (so that a fresh clone's
-# `docker compose up` fails naming this script): one line in the `.env` of each directory
+# Compose finds that file through METAHRL_ENV_FILE, whose default is a message (so that a fresh
+# clone's `docker compose up` fails naming this script): one line in the `.env` of each directory
 # compose runs from, the repository root and deploy/ (compose reads the one beside the first
 # compose file). A user's own settings in those files are kept.
 for dotenv in "$root/.env" "$root/deploy/.env"; do

@@ -7,14 +7,17 @@
 #
 #   bash deploy/build-images.sh && docker-compose -f deploy/docker-compose.yml up -d
 #
-# On a fresh clone compose stops at once with "Missing mandatory value for "env_file" ...: run
-# 'bash deploy/build-images.sh' first": that is the one command to run first. It writes the
-# tokens file deploy/metahrl.env (random tokens), the `.env` files (here and at the repository
-# root) that name it as METAHRL_ENV_FILE, and builds metahrl:local from local parts
-# (`bash deploy/build-images.sh env` writes only the files). The env file's name is a required
-# variable so that compose fails with that message rather than with "Couldn't find env file";
-# an optional env file would need Compose v2.24 (`required: false`), which Compose 1.29 refuses.
-# `docker stack deploy` reads no `.env`: see stack.yml.
+# On a fresh clone compose stops at once with "Couldn't find env file: .../deploy/metahrl.env,
+# written by 'bash deploy/build-images.sh' (run it first; ...)": that is the one command to run
+# first. It writes the tokens file deploy/metahrl.env (random tokens), the `.env` files (here
+# and at the repository root) that name it as METAHRL_ENV_FILE, and builds metahrl:local from
+# local parts (`bash deploy/build-images.sh env` writes only the files). That message is the
+# default of METAHRL_ENV_FILE, so the missing file's name says what makes it. It is not a
+# required variable (`${METAHRL_ENV_FILE:?message}`): docker stack deploy's loader (Docker 20.10
+# to at least 28) reads a message with a `-` in it as `${NAME-default}` and opens a file named
+# after the rest of the message, while `:-` is read alike by Compose 1.29, Compose v2 and the
+# stack loader. An optional env file would need Compose v2.24 (`required: false`), which Compose
+# 1.29 refuses. `docker stack deploy` reads no `.env`: see stack.yml.
 # With a registry, `docker compose up --build` builds the image from deploy/Dockerfile (the
 # `build:` key below); compose also builds it on `up` when the image does not exist yet.
 #
@@ -37,7 +40,7 @@
 #   METAHRL_ACTOR_WORKERS    rollout threads per actor container        [1]
 #   METAHRL_SHM_SIZE         size of the shared-memory tmpfs            [1g]
 # The tokens come from deploy/metahrl.env (see metahrl.env.example; METAHRL_ENV_FILE names it,
-# required, set by the .env files build-images.sh writes); the coordinator's own
+# set by the .env files build-images.sh writes, its default a message); the coordinator's own
 # settings from config/coordinator.json, mounted read-only.
 #
 # This file is written for Compose 1.27+ and Compose v2 (the Compose Specification, no `version`
@@ -58,8 +61,9 @@ x-service: &service
   # current work on SIGTERM and exits 0, so `docker-compose stop`/`down` are clean.
   init: true
   stop_signal: SIGTERM
-  # metahrl.env, named by the .env files build-images.sh writes (relative to this directory).
-  env_file: "${METAHRL_ENV_FILE:?run 'bash deploy/build-images.sh' first (it writes deploy/metahrl.env, the tokens, and the .env files that name it)}"
+  # metahrl.env, named by the .env files build-images.sh writes (relative to this directory);
+  # the default is the fresh-clone message (see the top of this file): no `}` in it.
+  env_file: "${METAHRL_ENV_FILE:-metahrl.env, written by 'bash deploy/build-images.sh' (run it first; docker stack deploy also needs METAHRL_ENV_FILE=metahrl.env in the shell)}"
   environment:
     # Plain log lines for `docker logs` and log shippers (tracing-subscriber honours NO_COLOR).
     NO_COLOR: "1"
