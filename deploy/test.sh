@@ -101,6 +101,60 @@ deploy_cfg="$(compose metahrl-test-config config 2>&1 | sort)" || die "deploy/do
   || die "the root docker-compose.yml and deploy/docker-compose.yml differ: $(diff <(echo "$root_cfg") <(echo "$deploy_cfg") | head -20)"
 pass "root docker-compose.yml = deploy/docker-compose.yml"
 
+# The same file as `docker stack deploy` reads it: the stack loader is another implementation
+# of the Compose format (it once opened a file named after the fresh-clone message), so its
+# rendering must be compose's, up to how each spells the same thing. Its own keys (deploy,
+# host-mode ports) come from stack.yml, which must render too. Tokens stay out of the output.
+if docker stack config --help >/dev/null 2>&1; then
+  no_env_out="$(cd "$deploy_dir" && env -u METAHRL_ENV_FILE docker stack config -c docker-compose.yml 2>&1)" \
+    && die "docker stack config reads deploy/docker-compose.yml without METAHRL_ENV_FILE; it must fail naming build-images.sh"
+  grep -q "bash deploy/build-images.sh" <<<"$no_env_out" \
+    || die "docker stack config without METAHRL_ENV_FILE fails without naming build-images.sh: $no_env_out"
+  stack_cfg="$(METAHRL_ENV_FILE=metahrl.env docker stack config -c "$deploy_dir/docker-compose.yml" 2>/dev/null)" \
+    || die "docker stack config cannot read deploy/docker-compose.yml: $(METAHRL_ENV_FILE=metahrl.env docker stack config -c "$deploy_dir/docker-compose.yml" 2>&1 >/dev/null | grep -v level=warning)"
+  METAHRL_ENV_FILE=metahrl.env docker stack config -c "$deploy_dir/docker-compose.yml" -c "$deploy_dir/stack.yml" >/dev/null 2>&1 \
+    || die "docker stack config cannot read docker-compose.yml with stack.yml: $(METAHRL_ENV_FILE=metahrl.env docker stack config -c "$deploy_dir/docker-compose.yml" -c "$deploy_dir/stack.yml" 2>&1 >/dev/null | grep -v level=warning)"
+  # normal_form: every service as both loaders agree to spell it: `$$` unescaped (Compose 1.29
+  # keeps the escape in its output), volumes and ports in one syntax, the host address of a
+  # port dropped (a stack cannot bind one, see stack.yml); build and env_file left out (a stack
+  # ignores build; both inline env_file into environment).
+  normal_form() {
+    python3 -c '
+import json, re, sys, yaml
+def unescape(v):
+    if isinstance(v, str): return v.replace("$$", "$")
+    if isinstance(v, list): return [unescape(x) for x in v]
+    if isinstance(v, dict): return {k: unescape(x) for k, x in v.items()}
+    return v
+def volume(v):
+    if isinstance(v, dict):
+        return [v.get("source"), v["target"], bool(v.get("read_only"))]
+    src, dst, *mode = v.split(":")
+    return [src, dst, mode == ["ro"]]
+def port(p):
+    if isinstance(p, dict):
+        return [str(p.get("published", "")), int(p["target"]), p.get("protocol", "tcp")]
+    m = re.fullmatch(r"(?:(?:[^:]*):)?([0-9]*):([0-9]+)(?:/(\w+))?", p)
+    return [m.group(1), int(m.group(2)), m.group(3) or "tcp"]
+cfg = yaml.safe_load(sys.stdin)
+out = {}
+for name, svc in cfg["services"].items():
+    svc = {k: unescape(v) for k, v in svc.items() if k not in ("build", "env_file")}
+    svc["volumes"] = sorted(volume(v) for v in svc.get("volumes", []))
+    svc["ports"] = sorted(port(p) for p in svc.get("ports", []))
+    out[name] = svc
+print(json.dumps(out, indent=1, sort_keys=True))
+' | sed -E 's/[0-9a-f]{64}/<token>/g'
+  }
+  compose_nf="$(compose metahrl-test-config config 2>/dev/null | normal_form)" || die "could not read compose's rendering"
+  stack_nf="$(normal_form <<<"$stack_cfg")" || die "could not read the stack's rendering"
+  [ "$compose_nf" = "$stack_nf" ] \
+    || die "docker stack config and compose render deploy/docker-compose.yml differently: $(diff <(echo "$compose_nf") <(echo "$stack_nf") | head -20)"
+  pass "docker stack config = compose config for deploy/docker-compose.yml (and stack.yml renders)"
+else
+  log "not checked: this docker CLI has no \`docker stack config\` (20.10+); deploy/swarm-test.sh deploys the stack instead"
+fi
+
 read -r rows_t1 rows_f2 rows_t2 < <(expected_rows "$JOB_FILE")
 shm_before="$(host_shm_snapshot)"
 use_free_ports
@@ -398,10 +452,8 @@ pass "result digest with faults = undisturbed run ($calm_digest)"
   || die "result digests differ: calm $calm_digest, two learners with one killed $scaled_digest"
 pass "result digest with two learners, one killed = undisturbed run ($calm_digest)"
 
-# The tiny job's results are a pure function of the code and the job file: a refactoring must
-# leave them alone. A change meant to change results (a new default, a fixed bug) updates this
-# line in the same commit and says why. Another job file (METAHRL_TEST_JOB) has no reference.
-TINY_DIGEST=3b0547b6bd576e9118576d93c8815319d1cd49745614f843fd00e278be98f936
+# The recorded digest of tiny-job.json (TINY_DIGEST, in lib.sh, which says when it changes).
+# Another job file (METAHRL_TEST_JOB) has no reference.
 if [ "$JOB_FILE" = "$deploy_dir/tiny-job.json" ]; then
   [ "$calm_digest" = "$TINY_DIGEST" ] \
     && pass "result digest = the recorded one of tiny-job.json" \
