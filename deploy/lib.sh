@@ -12,6 +12,11 @@ die() { echo "[$script_name] FAIL: $*" >&2; exit 1; }
 set -E
 trap 'echo "[$script_name] FAIL: \`$BASH_COMMAND\` exited $? (${BASH_SOURCE[0]##*/} line $LINENO)" >&2' ERR
 
+# The tiny job's results are a pure function of the code and the job file: a refactoring must
+# leave them alone, under compose (test.sh) and as a stack (swarm-test.sh). A change meant to
+# change results (a new default, a fixed bug) updates this line in the same commit and says why.
+TINY_DIGEST=3b0547b6bd576e9118576d93c8815319d1cd49745614f843fd00e278be98f936
+
 # skip_without_docker: the tests need a Docker engine; without one they say why and pass, so
 # that `.ci/run` works on machines that have none.
 skip_without_docker() {

@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
 # The compose file as a Docker Swarm stack on a one-node swarm on loopback: stack deploy
 # (docker-compose.yml + stack.yml), `grpcurl list`, the tiny job with actors scaled from 2 to 3
-# while it runs, to the end; then stack rm, its volumes removed, and the swarm left again if
-# this script initialised it. Skips like deploy/test.sh when no Docker engine answers.
+# while it runs, to the end, its result digest the recorded one; then stack rm, its volumes
+# removed, and the swarm left again if this script initialised it. Skips like deploy/test.sh
+# when no Docker engine answers. The images are deploy/test.sh's when it ran before (as in
+# .ci/run): build-images.sh reuses the base image and docker's build cache (about 2 s).
 #
 # Environment: METAHRL_TEST_JOB (default deploy/tiny-job.json), METAHRL_TEST_JOB_TIMEOUT
-# (seconds, default 900).
+# (seconds, default 1800: a liveness bound, not a speed check), METAHRL_IMAGE.
 set -euo pipefail
 # shellcheck source=deploy/lib.sh
 source "$(dirname "${BASH_SOURCE[0]}")/lib.sh"
@@ -14,7 +16,7 @@ skip_without_docker
 find_grpcurl
 
 JOB_FILE="${METAHRL_TEST_JOB:-$deploy_dir/tiny-job.json}"
-JOB_TIMEOUT="${METAHRL_TEST_JOB_TIMEOUT:-900}"
+JOB_TIMEOUT="${METAHRL_TEST_JOB_TIMEOUT:-1800}"
 stack="metahrl-swarm-$$"
 started=$SECONDS
 passed=0
@@ -138,6 +140,11 @@ done
 read -r rows_t1 rows_f2 rows_t2 < <(expected_rows "$JOB_FILE")
 digest="$(results_digest "$addr" "$job" "$rows_t1" "$rows_f2" "$rows_t2")"
 pass "job $job succeeded in $((SECONDS - t_job))s, digest $digest"
+if [ "$JOB_FILE" = "$deploy_dir/tiny-job.json" ]; then
+  [ "$digest" = "$TINY_DIGEST" ] \
+    || die "result digest $digest under the stack differs from the recorded $TINY_DIGEST of tiny-job.json"
+  pass "result digest = the recorded one of tiny-job.json"
+fi
 
 cleanup_stack
 [ -z "$(stack_containers)" ] || die "containers of $stack left after stack rm"
