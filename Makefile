@@ -1,6 +1,6 @@
 # Each target installs what it needs first (scripts/setup.sh is idempotent), so any of them
 # works as the first command on a fresh clone.
-.PHONY: setup build run test bench bench-torch fmt lint
+.PHONY: setup build run test python bench bench-torch fmt lint
 
 CARGO ?= cargo
 JOB ?= quick
@@ -17,8 +17,14 @@ run: build
 
 # Every test, in release mode: one optimised build serves the binary and the tests, and the
 # learning tests run in seconds rather than minutes.
-test: build
+test: build python
 	$(CARGO) test --release --workspace --no-fail-fast
+	.venv-py/bin/python -m pytest -q python/tests
+
+# The Python package (python/): builds the abi3 wheel and installs it, with Gymnasium, into
+# the git-ignored .venv-py; then `.venv-py/bin/python -c "import metahrl"` works.
+python: setup
+	bash python/build.sh
 
 bench: build
 	./target/release/metahrl bench env --json

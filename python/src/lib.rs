@@ -1,0 +1,751 @@
+//! `metahrl._native`: the Rust half of the `metahrl` Python package (PyO3). The Gymnasium
+//! classes live in Python (`python/metahrl/`); each wraps one of the cores here, which hold
+//! the project's own environments (`metahrl_actor::env`) and nothing re-implemented.
+//!
+//! - [`SkillCore`]: one skill task (+x, -x, +y, -y) on the open floor, 27 values in, 8 out.
+//! - [`AntMazeCore`]: the maze at the ant level (67 values, 8-value actions).
+//! - [`MazeCore`]: the master's view of the maze: one step is one skill decision, the frozen
+//!   skill acting for `skill_horizon` env steps exactly as the rollout's hierarchical loop.
+//! - [`SkillVecCore`]: N skill envs stepped together on worker threads, without the GIL.
+//! - [`sample_config`], [`parse_config`]: the training distribution and the job's config JSON.
+//! - `_rollout_skill`, `_maze_episode`, `_write_test_skill`: the Rust rollouts themselves, for
+//!   the parity tests (same config, seed and actions give the same values, bit for bit).
+//!
+//! Seeding follows the rollout's: `reset(seed=s)` starts episode 0 of seed `s`, whose reset
+//! noise (and, in the master's view, the skills' actions) come from `Rng::derived(s, [0])`;
+//! every later `reset()` without a seed starts the next episode, `Rng::derived(s, [e])`.
+//!
+//! Bad input raises `ValueError` naming the field (`config.ankle_scale[3] = -1: ...`); a Rust
+//! panic would surface as `pyo3_runtime.PanicException`, never abort the interpreter.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use metahrl_actor::env::maze::Maze;
+use metahrl_actor::env::{Env, EnvParams, MazeEnv, SkillEnv, compile_ant};
+use metahrl_actor::eval::along_across;
+use metahrl_actor::rollout::{self, ChooseBy};
+use metahrl_core::config::{TestConfig, TrainingDistribution};
+use metahrl_core::layout::{ACT_DIM, MASTER_OBS_DIM, N_SKILLS, SKILL_OBS_DIM};
+use metahrl_core::policy::Actor;
+use metahrl_core::rng::Rng;
+use metahrl_core::task::{MazeId, RolloutLength, SkillRewardOptions, TaskKind};
+use metahrl_core::trajectory::EpisodeEnd;
+use metahrl_core::{EnvConfig, RolloutTask, SkillDirection};
+use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::PyBytes;
+use rayon::prelude::*;
+
+fn value_error(field: &str, msg: impl std::fmt::Display) -> PyErr {
+    PyValueError::new_err(format!("{field}: {msg}"))
+}
+
+/// A config as a job's JSON gives it: a preset's name, `"nominal"`, or an inline object
+/// (`name` optional here, `ctrl_range` optional as in jobs). Errors name the field.
+fn config_from(text: Option<&str>) -> PyResult<EnvConfig> {
+    config_named(text, "config")
+}
+
+/// [`config_from`], with errors naming the field under `prefix` (`configs[2].friction[0]`).
+fn config_named(text: Option<&str>, prefix: &str) -> PyResult<EnvConfig> {
+    let Some(text) = text.map(str::trim) else { return Ok(EnvConfig::default()) };
+    if text == "nominal" {
+        return Ok(EnvConfig::default());
+    }
+    let mut value: serde_json::Value = if text.starts_with('{') {
+        serde_json::from_str(text).map_err(|e| value_error("config", format!("not JSON: {e}")))?
+    } else {
+        serde_json::Value::String(text.to_owned())
+    };
+    if let Some(object) = value.as_object_mut() {
+        object.entry("name").or_insert_with(|| "custom".into());
+    }
+    let c: TestConfig = serde_path_to_error::deserialize(value).map_err(|e| {
+        let path = e.path().to_string();
+        let field = if path == "." { prefix.to_owned() } else { format!("{prefix}.{path}") };
+        value_error(&field, e.inner())
+    })?;
+    c.validate().map_err(|e| PyValueError::new_err(format!("{prefix}.{} = {}: {}", e.field, e.value, e.reason)))?;
+    Ok(c.config())
+}
+
+fn reward_from(text: Option<&str>) -> PyResult<SkillRewardOptions> {
+    match text.map(str::trim) {
+        None | Some("rllab") => Ok(SkillRewardOptions::RLLAB),
+        Some("velocity_only") => Ok(SkillRewardOptions::VELOCITY_ONLY),
+        Some(t) if t.starts_with('{') => {
+            let mut de = serde_json::Deserializer::from_str(t);
+            let r: SkillRewardOptions = serde_path_to_error::deserialize(&mut de)
+                .map_err(|e| value_error(&format!("reward.{}", e.path()), e.inner()))?;
+            for (name, v) in [
+                ("ctrl_cost_weight", r.ctrl_cost_weight),
+                ("contact_cost_weight", r.contact_cost_weight),
+                ("survive_bonus", r.survive_bonus),
+            ] {
+                if !v.is_finite() {
+                    return Err(value_error(&format!("reward.{name}"), format!("{v} must be finite")));
+                }
+            }
+            Ok(r)
+        }
+        Some(t) => Err(value_error(
+            "reward",
+            format!("unknown `{t}` (\"rllab\", \"velocity_only\" or an object of the three weights)"),
+        )),
+    }
+}
+
+fn skill_from(name: &str) -> PyResult<SkillDirection> {
+    SkillDirection::from_name(name)
+        .ok_or_else(|| value_error("skill", format!("unknown `{name}` (one of +x, -x, +y, -y)")))
+}
+
+fn max_steps_from(n: i64) -> PyResult<u32> {
+    u32::try_from(n)
+        .ok()
+        .filter(|&n| n > 0)
+        .ok_or_else(|| value_error("max_episode_steps", format!("{n} must be a positive integer below 2^32")))
+}
+
+/// `maze1`, `maze2`, or a grid of `1 0 r g` rows (the spec's maze text).
+fn maze_from(text: &str, params: &EnvParams) -> PyResult<Maze> {
+    let scaling = params.maze.scaling;
+    let m = match text.trim() {
+        "maze1" => Maze::named(MazeId::Maze1, scaling),
+        "maze2" => Maze::named(MazeId::Maze2, scaling),
+        grid => Maze::parse(grid, scaling),
+    };
+    m.map_err(|e| value_error("maze", e))
+}
+
+fn env_error(e: impl std::fmt::Display) -> PyErr {
+    PyValueError::new_err(e.to_string())
+}
+
+/// Reads 8 little-endian f32 actions; non-finite values are refused (naming the index).
+fn action_from(bytes: &[u8], out: &mut [f32; ACT_DIM]) -> PyResult<()> {
+    if bytes.len() != ACT_DIM * 4 {
+        return Err(value_error("action", format!("expected {ACT_DIM} float32 values, got {} bytes", bytes.len())));
+    }
+    for (i, (o, c)) in out.iter_mut().zip(bytes.chunks_exact(4)).enumerate() {
+        *o = f32::from_le_bytes(c.try_into().expect("chunks_exact(4) yields 4 bytes"));
+        if !o.is_finite() {
+            return Err(value_error(&format!("action[{i}]"), format!("{o} is not finite")));
+        }
+    }
+    Ok(())
+}
+
+fn f32_bytes<'py>(py: Python<'py>, v: &[f32]) -> Bound<'py, PyBytes> {
+    let mut b = Vec::with_capacity(v.len() * 4);
+    for x in v {
+        b.extend_from_slice(&x.to_le_bytes());
+    }
+    PyBytes::new(py, &b)
+}
+
+fn f64_bytes<'py>(py: Python<'py>, v: &[f64]) -> Bound<'py, PyBytes> {
+    let mut b = Vec::with_capacity(v.len() * 8);
+    for x in v {
+        b.extend_from_slice(&x.to_le_bytes());
+    }
+    PyBytes::new(py, &b)
+}
+
+/// Which episode of which seed comes next, as the rollout numbers them.
+#[derive(Default)]
+struct Episodes {
+    seed: Option<u64>,
+    episode: u64,
+}
+
+impl Episodes {
+    fn next(&mut self, seed: Option<u64>) -> PyResult<Rng> {
+        match seed {
+            Some(s) => {
+                self.seed = Some(s);
+                self.episode = 0;
+            }
+            None => self.episode += 1,
+        }
+        let s = self.seed.ok_or_else(|| value_error("seed", "the first reset needs a seed"))?;
+        Ok(Rng::derived(s, &[self.episode]))
+    }
+}
+
+/// Where an episode stands between steps.
+#[derive(Clone, Copy, PartialEq)]
+enum Phase {
+    NotReset,
+    Running,
+    Ended,
+}
+
+fn check_running(phase: Phase) -> PyResult<()> {
+    match phase {
+        Phase::Running => Ok(()),
+        Phase::NotReset => Err(PyRuntimeError::new_err("step() before reset()")),
+        Phase::Ended => Err(PyRuntimeError::new_err("step() after the episode ended: call reset()")),
+    }
+}
+
+fn end_name(end: Option<EpisodeEnd>) -> Option<&'static str> {
+    end.map(EpisodeEnd::name)
+}
+
+/// One skill task: `step` returns (obs bytes, reward, terminated, truncated, end, along,
+/// across, vx, vy).
+#[pyclass(module = "metahrl._native")]
+pub struct SkillCore {
+    env: SkillEnv,
+    episodes: Episodes,
+    phase: Phase,
+    obs: [f32; SKILL_OBS_DIM],
+    action: [f32; ACT_DIM],
+}
+
+type SkillStep<'py> = (Bound<'py, PyBytes>, f64, bool, bool, Option<&'static str>, f64, f64, f64, f64);
+
+#[pymethods]
+impl SkillCore {
+    #[new]
+    #[pyo3(signature = (skill, config=None, reward=None, max_episode_steps=1000))]
+    fn new(skill: &str, config: Option<&str>, reward: Option<&str>, max_episode_steps: i64) -> PyResult<Self> {
+        let direction = skill_from(skill)?;
+        let config = config_from(config)?;
+        let reward = reward_from(reward)?;
+        let max = max_steps_from(max_episode_steps)?;
+        let env = SkillEnv::new(&config, &EnvParams::default(), direction, reward, max).map_err(env_error)?;
+        Ok(SkillCore {
+            env,
+            episodes: Episodes::default(),
+            phase: Phase::NotReset,
+            obs: [0.0; SKILL_OBS_DIM],
+            action: [0.0; ACT_DIM],
+        })
+    }
+
+    #[pyo3(signature = (seed=None))]
+    fn reset<'py>(&mut self, py: Python<'py>, seed: Option<u64>) -> PyResult<Bound<'py, PyBytes>> {
+        let mut rng = self.episodes.next(seed)?;
+        self.env.reset(&mut rng);
+        self.env.observe(&mut self.obs);
+        self.phase = Phase::Running;
+        Ok(f32_bytes(py, &self.obs))
+    }
+
+    fn step<'py>(&mut self, py: Python<'py>, action: &[u8]) -> PyResult<SkillStep<'py>> {
+        check_running(self.phase)?;
+        action_from(action, &mut self.action)?;
+        let step = self.env.step(&self.action);
+        self.env.observe(&mut self.obs);
+        if step.end.is_some() {
+            self.phase = Phase::Ended;
+        }
+        let v = self.env.ant.com_velocity();
+        let (along, across) = along_across(self.env.direction, v);
+        let terminated = step.end.is_some_and(EpisodeEnd::is_terminal);
+        let truncated = step.end.is_some() && !terminated;
+        Ok((
+            f32_bytes(py, &self.obs),
+            step.reward,
+            terminated,
+            truncated,
+            end_name(step.end),
+            along,
+            across,
+            v[0],
+            v[1],
+        ))
+    }
+
+    /// The torso's (x, y, z).
+    fn torso_position(&self) -> [f64; 3] {
+        self.env.ant.torso_position()
+    }
+}
+
+fn maze_env(config: Option<&str>, maze: &str, max_episode_steps: i64) -> PyResult<MazeEnv> {
+    let config = config_from(config)?;
+    let params = EnvParams::default();
+    let grid = maze_from(maze, &params)?;
+    let max = max_steps_from(max_episode_steps)?;
+    let ant = compile_ant(&config, &params, &grid.walls(params.maze.wall_height)).map_err(env_error)?;
+    MazeEnv::with_ant(ant, grid, &params, max).map_err(env_error)
+}
+
+/// The maze at the ant level: `step` returns (obs bytes, reward, terminated, truncated, end,
+/// x, y, vx, vy) with (x, y) the centre of mass.
+#[pyclass(module = "metahrl._native")]
+pub struct AntMazeCore {
+    env: MazeEnv,
+    episodes: Episodes,
+    phase: Phase,
+    obs: [f32; MASTER_OBS_DIM],
+    action: [f32; ACT_DIM],
+}
+
+type MazeStep<'py> = (Bound<'py, PyBytes>, f64, bool, bool, Option<&'static str>, f64, f64, f64, f64);
+
+#[pymethods]
+impl AntMazeCore {
+    #[new]
+    #[pyo3(signature = (config=None, maze="maze1", max_episode_steps=10000))]
+    fn new(config: Option<&str>, maze: &str, max_episode_steps: i64) -> PyResult<Self> {
+        let env = maze_env(config, maze, max_episode_steps)?;
+        Ok(AntMazeCore {
+            env,
+            episodes: Episodes::default(),
+            phase: Phase::NotReset,
+            obs: [0.0; MASTER_OBS_DIM],
+            action: [0.0; ACT_DIM],
+        })
+    }
+
+    #[pyo3(signature = (seed=None))]
+    fn reset<'py>(&mut self, py: Python<'py>, seed: Option<u64>) -> PyResult<Bound<'py, PyBytes>> {
+        let mut rng = self.episodes.next(seed)?;
+        self.env.reset(&mut rng);
+        self.env.observe(&mut self.obs);
+        self.phase = Phase::Running;
+        Ok(f32_bytes(py, &self.obs))
+    }
+
+    fn step<'py>(&mut self, py: Python<'py>, action: &[u8]) -> PyResult<MazeStep<'py>> {
+        check_running(self.phase)?;
+        action_from(action, &mut self.action)?;
+        let step = self.env.step(&self.action);
+        self.env.observe(&mut self.obs);
+        if step.end.is_some() {
+            self.phase = Phase::Ended;
+        }
+        let [x, y] = self.env.ant.com_position();
+        let v = self.env.ant.com_velocity();
+        let terminated = step.end.is_some_and(EpisodeEnd::is_terminal);
+        let truncated = step.end.is_some() && !terminated;
+        Ok((f32_bytes(py, &self.obs), step.reward, terminated, truncated, end_name(step.end), x, y, v[0], v[1]))
+    }
+}
+
+fn load_skills(paths: &[String]) -> PyResult<Vec<Actor>> {
+    if paths.len() != N_SKILLS {
+        return Err(value_error(
+            "skills",
+            format!("expected {N_SKILLS} policy files (+x, -x, +y, -y), got {}", paths.len()),
+        ));
+    }
+    paths
+        .iter()
+        .enumerate()
+        .map(|(k, p)| {
+            let field = format!("skills[{k}]");
+            let bundle = metahrl_trainer::policy_file::load(Path::new(p)).map_err(|e| value_error(&field, e))?;
+            if bundle.policy.shape.input() != SKILL_OBS_DIM || bundle.policy.out_dim() != ACT_DIM {
+                return Err(value_error(
+                    &field,
+                    format!("{p}: not a skill policy ({SKILL_OBS_DIM} inputs, {ACT_DIM} actions)"),
+                ));
+            }
+            Actor::from_bundle(&bundle).map_err(|e| value_error(&field, e))
+        })
+        .collect()
+}
+
+/// The master's view: `step(k)` runs skill k for up to `skill_horizon` env steps, its actions
+/// drawn from the episode's RNG after the reset noise, as the rollout's hierarchical loop does.
+/// Returns (obs bytes, summed reward, terminated, truncated, end, env steps taken, x, y).
+#[pyclass(module = "metahrl._native")]
+pub struct MazeCore {
+    env: MazeEnv,
+    skills: Vec<Actor>,
+    horizon: u32,
+    deterministic_skills: bool,
+    episodes: Episodes,
+    rng: Rng,
+    phase: Phase,
+    obs: [f32; MASTER_OBS_DIM],
+}
+
+type MasterStep<'py> = (Bound<'py, PyBytes>, f64, bool, bool, Option<&'static str>, u32, f64, f64);
+
+#[pymethods]
+impl MazeCore {
+    #[new]
+    #[pyo3(signature = (skills, config=None, maze="maze1", skill_horizon=200, max_episode_steps=10000, deterministic_skills=false))]
+    fn new(
+        skills: Vec<String>,
+        config: Option<&str>,
+        maze: &str,
+        skill_horizon: i64,
+        max_episode_steps: i64,
+        deterministic_skills: bool,
+    ) -> PyResult<Self> {
+        let horizon = u32::try_from(skill_horizon)
+            .ok()
+            .filter(|&h| h > 0)
+            .ok_or_else(|| value_error("skill_horizon", format!("{skill_horizon} must be a positive integer")))?;
+        let skills = load_skills(&skills)?;
+        let env = maze_env(config, maze, max_episode_steps)?;
+        Ok(MazeCore {
+            env,
+            skills,
+            horizon,
+            deterministic_skills,
+            episodes: Episodes::default(),
+            rng: Rng::new(0),
+            phase: Phase::NotReset,
+            obs: [0.0; MASTER_OBS_DIM],
+        })
+    }
+
+    #[pyo3(signature = (seed=None))]
+    fn reset<'py>(&mut self, py: Python<'py>, seed: Option<u64>) -> PyResult<Bound<'py, PyBytes>> {
+        self.rng = self.episodes.next(seed)?;
+        self.env.reset(&mut self.rng);
+        self.env.observe(&mut self.obs);
+        self.phase = Phase::Running;
+        Ok(f32_bytes(py, &self.obs))
+    }
+
+    fn step<'py>(&mut self, py: Python<'py>, skill: i64) -> PyResult<MasterStep<'py>> {
+        check_running(self.phase)?;
+        let k = usize::try_from(skill)
+            .ok()
+            .filter(|&k| k < N_SKILLS)
+            .ok_or_else(|| value_error("action", format!("{skill} is not a skill index (0 +x, 1 -x, 2 +y, 3 -y)")))?;
+        let mut action = [0.0f32; ACT_DIM];
+        let mut reward = 0.0;
+        let mut end = None;
+        let start = self.env.steps();
+        for _ in 0..self.horizon {
+            // The skill sees only its own 27 values, the head of the master observation.
+            self.skills[k].act_gaussian_no_value(
+                &self.obs[..SKILL_OBS_DIM],
+                &mut self.rng,
+                self.deterministic_skills,
+                &mut action,
+            );
+            let step = self.env.step(&action);
+            reward += step.reward;
+            self.env.observe(&mut self.obs);
+            if step.end.is_some() {
+                end = step.end;
+                break;
+            }
+        }
+        if end.is_some() {
+            self.phase = Phase::Ended;
+        }
+        let [x, y] = self.env.ant.com_position();
+        let terminated = end.is_some_and(EpisodeEnd::is_terminal);
+        let truncated = end.is_some() && !terminated;
+        Ok((f32_bytes(py, &self.obs), reward, terminated, truncated, end_name(end), self.env.steps() - start, x, y))
+    }
+}
+
+/// One env of the vector and its episode numbering.
+struct Slot {
+    env: SkillEnv,
+    episodes: Episodes,
+    /// The last step ended the episode: the next step resets instead (Gymnasium's next-step
+    /// autoreset).
+    ended: bool,
+}
+
+/// What one env's step left behind, gathered in env order.
+#[derive(Default, Clone, Copy)]
+struct SlotOut {
+    reward: f64,
+    end: Option<EpisodeEnd>,
+    along: f64,
+    across: f64,
+}
+
+/// N skill envs on `threads` worker threads; `step` releases the GIL while they run.
+/// Autoreset is Gymnasium's next-step mode: the step after an episode ended resets that env
+/// (its action is ignored, reward 0, neither terminated nor truncated).
+#[pyclass(module = "metahrl._native")]
+pub struct SkillVecCore {
+    slots: Vec<Slot>,
+    pool: Arc<rayon::ThreadPool>,
+    obs: Vec<f32>,
+    actions: Vec<f32>,
+    out: Vec<SlotOut>,
+    started: bool,
+}
+
+/// (obs bytes, rewards bytes f64, end codes bytes (255: none), along bytes f64, across bytes f64)
+type VecStep<'py> =
+    (Bound<'py, PyBytes>, Bound<'py, PyBytes>, Bound<'py, PyBytes>, Bound<'py, PyBytes>, Bound<'py, PyBytes>);
+
+#[pymethods]
+impl SkillVecCore {
+    #[new]
+    #[pyo3(signature = (skill, configs, reward=None, max_episode_steps=1000, threads=0))]
+    fn new(
+        skill: &str,
+        configs: Vec<Option<String>>,
+        reward: Option<&str>,
+        max_episode_steps: i64,
+        threads: usize,
+    ) -> PyResult<Self> {
+        if configs.is_empty() {
+            return Err(value_error("num_envs", "must be at least 1"));
+        }
+        let direction = skill_from(skill)?;
+        let reward = reward_from(reward)?;
+        let max = max_steps_from(max_episode_steps)?;
+        let params = EnvParams::default();
+        let mut slots = Vec::with_capacity(configs.len());
+        for (i, c) in configs.iter().enumerate() {
+            let config = config_named(c.as_deref(), &format!("configs[{i}]"))?;
+            let env = SkillEnv::new(&config, &params, direction, reward, max).map_err(env_error)?;
+            slots.push(Slot { env, episodes: Episodes::default(), ended: false });
+        }
+        let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads.min(slots.len()))
+            .thread_name(|i| format!("metahrl-vec-{i}"))
+            .build()
+            .map_err(|e| PyRuntimeError::new_err(format!("worker threads: {e}")))?;
+        let n = slots.len();
+        Ok(SkillVecCore {
+            slots,
+            pool: Arc::new(pool),
+            obs: vec![0.0; n * SKILL_OBS_DIM],
+            actions: vec![0.0; n * ACT_DIM],
+            out: vec![SlotOut::default(); n],
+            started: false,
+        })
+    }
+
+    #[getter]
+    fn num_envs(&self) -> usize {
+        self.slots.len()
+    }
+
+    /// Resets every env: env i with `seeds[i]` (None continues its episode numbering).
+    fn reset<'py>(&mut self, py: Python<'py>, seeds: Vec<Option<u64>>) -> PyResult<Bound<'py, PyBytes>> {
+        if seeds.len() != self.slots.len() {
+            return Err(value_error("seed", format!("expected {} seeds, got {}", self.slots.len(), seeds.len())));
+        }
+        for (i, (slot, seed)) in self.slots.iter_mut().zip(&seeds).enumerate() {
+            let mut rng = slot
+                .episodes
+                .next(*seed)
+                .map_err(|_| value_error(&format!("seed[{i}]"), "the first reset needs a seed"))?;
+            slot.env.reset(&mut rng);
+            slot.env.observe(&mut self.obs[i * SKILL_OBS_DIM..(i + 1) * SKILL_OBS_DIM]);
+            slot.ended = false;
+        }
+        self.started = true;
+        Ok(f32_bytes(py, &self.obs))
+    }
+
+    fn step<'py>(&mut self, py: Python<'py>, actions: &[u8]) -> PyResult<VecStep<'py>> {
+        if !self.started {
+            return Err(PyRuntimeError::new_err("step() before reset()"));
+        }
+        let n = self.slots.len();
+        if actions.len() != n * ACT_DIM * 4 {
+            return Err(value_error(
+                "actions",
+                format!("expected {n}x{ACT_DIM} float32 values, got {} bytes", actions.len()),
+            ));
+        }
+        for (i, (a, c)) in self.actions.iter_mut().zip(actions.chunks_exact(4)).enumerate() {
+            *a = f32::from_le_bytes(c.try_into().expect("chunks_exact(4) yields 4 bytes"));
+            if !a.is_finite() {
+                return Err(value_error(
+                    &format!("actions[{}][{}]", i / ACT_DIM, i % ACT_DIM),
+                    format!("{a} is not finite"),
+                ));
+            }
+        }
+        let (slots, obs, acts, out, pool) = (&mut self.slots, &mut self.obs, &self.actions, &mut self.out, &self.pool);
+        py.detach(|| {
+            pool.install(|| {
+                slots
+                    .par_iter_mut()
+                    .zip(obs.par_chunks_mut(SKILL_OBS_DIM))
+                    .zip(acts.par_chunks(ACT_DIM))
+                    .zip(out.par_iter_mut())
+                    .for_each(|(((slot, obs), action), out)| step_slot(slot, obs, action, out));
+            })
+        });
+        let rewards: Vec<f64> = self.out.iter().map(|o| o.reward).collect();
+        let ends: Vec<u8> = self.out.iter().map(|o| o.end.map_or(255, EpisodeEnd::code)).collect();
+        let along: Vec<f64> = self.out.iter().map(|o| o.along).collect();
+        let across: Vec<f64> = self.out.iter().map(|o| o.across).collect();
+        Ok((
+            f32_bytes(py, &self.obs),
+            f64_bytes(py, &rewards),
+            PyBytes::new(py, &ends),
+            f64_bytes(py, &along),
+            f64_bytes(py, &across),
+        ))
+    }
+}
+
+fn step_slot(slot: &mut Slot, obs: &mut [f32], action: &[f32], out: &mut SlotOut) {
+    if slot.ended {
+        let mut rng = slot.episodes.next(None).expect("an env that ended was seeded by its first reset");
+        slot.env.reset(&mut rng);
+        slot.env.observe(obs);
+        slot.ended = false;
+        *out = SlotOut::default();
+        return;
+    }
+    let step = slot.env.step(action);
+    slot.env.observe(obs);
+    slot.ended = step.end.is_some();
+    let (along, across) = along_across(slot.env.direction, slot.env.ant.com_velocity());
+    *out = SlotOut { reward: step.reward, end: step.end, along, across };
+}
+
+/// The names of the episode-end codes `SkillVecCore.step` returns, by code.
+#[pyfunction]
+fn episode_end_names() -> Vec<(u8, &'static str, bool)> {
+    [EpisodeEnd::TimeLimit, EpisodeEnd::RolloutEnd, EpisodeEnd::Fell, EpisodeEnd::Unstable, EpisodeEnd::Goal]
+        .into_iter()
+        .map(|e| (e.code(), e.name(), e.is_terminal()))
+        .collect()
+}
+
+/// One draw of the training distribution p(E) (the default one, or `distribution` as a job's
+/// JSON gives it) from `Rng::new(seed)`, as the skill trainer draws its configurations; JSON
+/// of the inline config.
+#[pyfunction]
+#[pyo3(signature = (seed, distribution=None))]
+fn sample_config(seed: u64, distribution: Option<&str>) -> PyResult<String> {
+    let dist: TrainingDistribution = match distribution {
+        None => TrainingDistribution::default(),
+        Some(t) => {
+            let mut de = serde_json::Deserializer::from_str(t);
+            serde_path_to_error::deserialize(&mut de)
+                .map_err(|e| value_error(&format!("distribution.{}", e.path()), e.inner()))?
+        }
+    };
+    dist.validate()
+        .map_err(|e| PyValueError::new_err(format!("distribution.{} = {}: {}", e.field, e.value, e.reason)))?;
+    let c = dist.sample(&mut Rng::new(seed));
+    Ok(serde_json::to_string(&c).expect("an EnvConfig serialises"))
+}
+
+/// The config a job's JSON names, checked, as the inline JSON object (no name).
+#[pyfunction]
+#[pyo3(signature = (config=None))]
+fn parse_config(config: Option<&str>) -> PyResult<String> {
+    Ok(serde_json::to_string(&config_from(config)?).expect("an EnvConfig serialises"))
+}
+
+/// The preset names a config may be.
+#[pyfunction]
+fn presets() -> Vec<&'static str> {
+    metahrl_core::config::Preset::ALL.iter().map(|p| p.name()).collect()
+}
+
+/// A skill rollout's obs, actions, rewards and episodes (start, len, end, return).
+type SkillRollout<'py> =
+    (Bound<'py, PyBytes>, Bound<'py, PyBytes>, Bound<'py, PyBytes>, Vec<(u32, u32, &'static str, f64)>);
+
+/// The Rust skill rollout itself (`metahrl_actor::rollout::run`) with a seeded test policy
+/// (the fixtures' 3x64 one): (obs f32, actions f32, rewards f32, [(start, len, end, return)]).
+#[pyfunction]
+#[pyo3(signature = (skill, config, reward, max_episode_steps, seed, steps, policy_seed))]
+#[allow(clippy::too_many_arguments)]
+fn _rollout_skill<'py>(
+    py: Python<'py>,
+    skill: &str,
+    config: Option<&str>,
+    reward: Option<&str>,
+    max_episode_steps: i64,
+    seed: u64,
+    steps: u32,
+    policy_seed: u64,
+) -> PyResult<SkillRollout<'py>> {
+    let task = RolloutTask {
+        task_id: 0,
+        seed,
+        env: config_from(config)?,
+        kind: TaskKind::Skill { direction: skill_from(skill)?, reward: reward_from(reward)? },
+        policy: Arc::new(metahrl_actor::fixtures::skill_bundle(1, policy_seed)),
+        length: RolloutLength::Steps(steps),
+        max_episode_steps: max_steps_from(max_episode_steps)?,
+        deterministic: false,
+    };
+    let t = rollout::run(&task).map_err(env_error)?;
+    let eps = t.episodes.iter().map(|e| (e.start, e.len, e.end.name(), e.ret)).collect();
+    Ok((f32_bytes(py, &t.obs), f32_bytes(py, &t.actions), f32_bytes(py, &t.rewards), eps))
+}
+
+/// One maze episode through the Rust hierarchical loop (`rollout::maze_episode`) with the
+/// skills in `skills` chosen in the order `choices` gives (then the last one):
+/// (obs f32, rewards f32, [(start, len, env_steps, end, return)]).
+#[pyfunction]
+#[pyo3(signature = (skills, config, maze, choices, seed, max_episode_steps, skill_horizon))]
+#[allow(clippy::too_many_arguments, clippy::type_complexity)]
+fn _maze_episode<'py>(
+    py: Python<'py>,
+    skills: Vec<String>,
+    config: Option<&str>,
+    maze: &str,
+    choices: Vec<usize>,
+    seed: u64,
+    max_episode_steps: u32,
+    skill_horizon: u32,
+) -> PyResult<(Bound<'py, PyBytes>, Bound<'py, PyBytes>, Vec<(u32, u32, u32, &'static str, f64)>)> {
+    let mut actors = load_skills(&skills)?;
+    let id = match maze {
+        "maze1" => MazeId::Maze1,
+        "maze2" => MazeId::Maze2,
+        other => return Err(value_error("maze", format!("`{other}`: the Rust episode takes maze1 or maze2"))),
+    };
+    let mut k = 0usize;
+    let mut chooser = ChooseBy(|_: &MazeEnv, _: &mut Rng| {
+        let c = choices.get(k).or(choices.last()).copied().unwrap_or(0);
+        k += 1;
+        c
+    });
+    let (t, _, _) = rollout::maze_episode(
+        &config_from(config)?,
+        id,
+        &mut actors,
+        &mut chooser,
+        seed,
+        max_episode_steps,
+        skill_horizon,
+    )
+    .map_err(env_error)?;
+    let eps = t.episodes.iter().map(|e| (e.start, e.len, e.env_steps, e.end.name(), e.ret)).collect();
+    Ok((f32_bytes(py, &t.obs), f32_bytes(py, &t.rewards), eps))
+}
+
+/// Writes a seeded skill policy file (the fixtures' 3x64 policy), for tests and examples that
+/// need skills without training them.
+#[pyfunction]
+fn _write_test_skill(path: &str, seed: u64) -> PyResult<()> {
+    metahrl_trainer::policy_file::save(Path::new(path), &metahrl_actor::fixtures::skill_bundle(1, seed))
+        .map_err(|e| value_error("path", e))
+}
+
+#[pymodule]
+fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<SkillCore>()?;
+    m.add_class::<AntMazeCore>()?;
+    m.add_class::<MazeCore>()?;
+    m.add_class::<SkillVecCore>()?;
+    m.add_function(wrap_pyfunction!(sample_config, m)?)?;
+    m.add_function(wrap_pyfunction!(parse_config, m)?)?;
+    m.add_function(wrap_pyfunction!(presets, m)?)?;
+    m.add_function(wrap_pyfunction!(episode_end_names, m)?)?;
+    m.add_function(wrap_pyfunction!(_rollout_skill, m)?)?;
+    m.add_function(wrap_pyfunction!(_maze_episode, m)?)?;
+    m.add_function(wrap_pyfunction!(_write_test_skill, m)?)?;
+    m.add("SKILL_OBS_DIM", SKILL_OBS_DIM)?;
+    m.add("MASTER_OBS_DIM", MASTER_OBS_DIM)?;
+    m.add("ACT_DIM", ACT_DIM)?;
+    m.add("N_SKILLS", N_SKILLS)?;
+    Ok(())
+}
