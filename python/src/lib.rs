@@ -35,7 +35,6 @@ use metahrl_core::{EnvConfig, RolloutTask, SkillDirection};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyBytes;
-use rayon::prelude::*;
 
 fn value_error(field: &str, msg: impl std::fmt::Display) -> PyErr {
     PyValueError::new_err(format!("{field}: {msg}"))
@@ -468,7 +467,10 @@ struct SlotOut {
 #[pyclass(module = "metahrl._native")]
 pub struct SkillVecCore {
     slots: Vec<Slot>,
-    pool: Arc<rayon::ThreadPool>,
+    /// Workers besides the calling thread (none for one thread).
+    pool: Option<rayon::ThreadPool>,
+    /// Envs per thread.
+    chunk: usize,
     obs: Vec<f32>,
     actions: Vec<f32>,
     out: Vec<SlotOut>,
@@ -504,15 +506,23 @@ impl SkillVecCore {
             slots.push(Slot { env, episodes: Episodes::default(), ended: false });
         }
         let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads.min(slots.len()))
-            .thread_name(|i| format!("metahrl-vec-{i}"))
-            .build()
-            .map_err(|e| PyRuntimeError::new_err(format!("worker threads: {e}")))?;
+        let threads = threads.clamp(1, slots.len());
+        let pool = if threads == 1 {
+            None
+        } else {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads - 1)
+                .thread_name(|i| format!("metahrl-vec-{i}"))
+                .build()
+                .map_err(|e| PyRuntimeError::new_err(format!("worker threads: {e}")))?;
+            Some(pool)
+        };
+        let chunk = slots.len().div_ceil(threads);
         let n = slots.len();
         Ok(SkillVecCore {
             slots,
-            pool: Arc::new(pool),
+            pool,
+            chunk,
             obs: vec![0.0; n * SKILL_OBS_DIM],
             actions: vec![0.0; n * ACT_DIM],
             out: vec![SlotOut::default(); n],
@@ -564,15 +574,33 @@ impl SkillVecCore {
             }
         }
         let (slots, obs, acts, out, pool) = (&mut self.slots, &mut self.obs, &self.actions, &mut self.out, &self.pool);
+        let chunk = self.chunk;
         py.detach(|| {
-            pool.install(|| {
-                slots
-                    .par_iter_mut()
-                    .zip(obs.par_chunks_mut(SKILL_OBS_DIM))
-                    .zip(acts.par_chunks(ACT_DIM))
-                    .zip(out.par_iter_mut())
-                    .for_each(|(((slot, obs), action), out)| step_slot(slot, obs, action, out));
-            })
+            // Contiguous chunks of envs: the calling thread steps the first itself (a hand-off
+            // to a sleeping worker costs a scheduler wake-up, dear on a busy machine), the pool's
+            // workers the others.
+            let mut parts = slots
+                .chunks_mut(chunk)
+                .zip(obs.chunks_mut(chunk * SKILL_OBS_DIM))
+                .zip(acts.chunks(chunk * ACT_DIM))
+                .zip(out.chunks_mut(chunk));
+            let first = parts.next().expect("a vector has at least one env");
+            let step_part = |(((slots, obs), acts), out): (((&mut [Slot], &mut [f32]), &[f32]), &mut [SlotOut])| {
+                for (((slot, obs), action), out) in
+                    slots.iter_mut().zip(obs.chunks_mut(SKILL_OBS_DIM)).zip(acts.chunks(ACT_DIM)).zip(out.iter_mut())
+                {
+                    step_slot(slot, obs, action, out);
+                }
+            };
+            match pool {
+                Some(pool) => pool.in_place_scope(|s| {
+                    for part in parts {
+                        s.spawn(move |_| step_part(part));
+                    }
+                    step_part(first);
+                }),
+                None => step_part(first),
+            }
         });
         let rewards: Vec<f64> = self.out.iter().map(|o| o.reward).collect();
         let ends: Vec<u8> = self.out.iter().map(|o| o.end.map_or(255, EpisodeEnd::code)).collect();

@@ -1,0 +1,83 @@
+#!/usr/bin/env python3
+"""Env steps/s from Python beside `metahrl bench env`'s single-thread rate, in the same command.
+
+Rounds alternate: the Rust bench (its random-action skill rate, `env_steps_per_s`), then
+`SkillEnv` from Python with a random policy (actions drawn by numpy each step, as an agent's
+would be), then `SkillVectorEnv` (`--num-envs` envs on 1 and on 2 threads). Medians over the
+rounds and the ratios the targets are stated in (Python / Rust >= 0.8; vector on 2 threads /
+one SkillEnv >= 1.6) are printed as one JSON line. A benchmark, not a test: nothing asserts.
+
+    .venv-py/bin/python python/benches/env_rate.py --rounds 5
+"""
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+import metahrl
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def rust_rate(binary):
+    out = subprocess.run([binary, "bench", "env", "--json"], check=True, capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])["env_steps_per_s"]
+
+
+def python_rate(steps, seed):
+    env = metahrl.SkillEnv(skill="+x")
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    start = time.perf_counter()
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = env.step(rng.uniform(-1.0, 1.0, 8).astype(np.float32))
+        if terminated or truncated:
+            env.reset()
+    return steps / (time.perf_counter() - start)
+
+
+def vector_rate(steps, num_envs, threads, seed):
+    env = metahrl.SkillVectorEnv(num_envs, skill="+x", threads=threads)
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    calls = max(1, steps // num_envs)
+    start = time.perf_counter()
+    for _ in range(calls):
+        env.step(rng.uniform(-1.0, 1.0, (num_envs, 8)).astype(np.float32))
+    return calls * num_envs / (time.perf_counter() - start)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--steps", type=int, default=10_000, help="env steps per measurement (the Rust bench's)")
+    ap.add_argument("--num-envs", type=int, default=8)
+    ap.add_argument("--binary", default=os.path.join(ROOT, "target", "release", "metahrl"))
+    args = ap.parse_args()
+    rows = {"rust_bench_env": [], "python_skill_env": [], "vector_1_thread": [], "vector_2_threads": []}
+    python_rate(args.steps // 4, 0)  # warm-up: the model compiled, caches warm
+    for r in range(args.rounds):
+        rows["rust_bench_env"].append(rust_rate(args.binary))
+        rows["python_skill_env"].append(python_rate(args.steps, r))
+        rows["vector_1_thread"].append(vector_rate(args.steps, args.num_envs, 1, r))
+        rows["vector_2_threads"].append(vector_rate(args.steps, args.num_envs, 2, r))
+        print(f"round {r}: " + ", ".join(f"{k} {v[-1]:.0f}" for k, v in rows.items()), file=sys.stderr, flush=True)
+    med = {k: statistics.median(v) for k, v in rows.items()}
+    print(json.dumps({
+        "rounds": args.rounds, "steps_per_measurement": args.steps, "num_envs": args.num_envs,
+        "median_env_steps_per_s": med, "runs": rows,
+        "python_over_rust": med["python_skill_env"] / med["rust_bench_env"],
+        "vector_2_threads_over_one_env": med["vector_2_threads"] / med["python_skill_env"],
+        "vector_2_threads_over_1_thread": med["vector_2_threads"] / med["vector_1_thread"],
+        "load_average": os.getloadavg(),
+    }))
+
+
+if __name__ == "__main__":
+    main()
