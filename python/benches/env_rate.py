@@ -2,10 +2,13 @@
 """Env steps/s from Python beside `metahrl bench env`'s single-thread rate, in the same command.
 
 Rounds alternate: the Rust bench (its random-action skill rate, `env_steps_per_s`), then
-`SkillEnv` from Python with a random policy (actions drawn by numpy each step, as an agent's
-would be), then `SkillVectorEnv` (`--num-envs` envs on 1 and on 2 threads). Medians over the
-rounds and the ratios the targets are stated in (Python / Rust >= 0.8; vector on 2 threads /
-one SkillEnv >= 1.6) are printed as one JSON line. A benchmark, not a test: nothing asserts.
+`SkillEnv` from Python with a random policy, then `SkillVectorEnv` (`--num-envs` envs on 1
+and on 2 threads). The random policy draws its uniform actions with numpy in blocks of 1000
+steps (`python_skill_env`, the target's figure: what the env costs from Python) and, shown
+beside it, one numpy draw per step (`python_skill_env_draw_per_step`: numpy's per-call cost
+included, as a naive random agent pays it). Medians over the rounds and the ratios the
+targets are stated in (Python / Rust >= 0.8; vector on 2 threads / one SkillEnv >= 1.6) are
+printed as one JSON line. A benchmark, not a test: nothing asserts.
 
     .venv-py/bin/python python/benches/env_rate.py --rounds 5
 """
@@ -30,13 +33,15 @@ def rust_rate(binary):
     return json.loads(out.strip().splitlines()[-1])["env_steps_per_s"]
 
 
-def python_rate(steps, seed):
+def python_rate(steps, seed, block=1000):
     env = metahrl.SkillEnv(skill="+x")
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
     start = time.perf_counter()
-    for _ in range(steps):
-        _, _, terminated, truncated, _ = env.step(rng.uniform(-1.0, 1.0, 8).astype(np.float32))
+    for t in range(steps):
+        if t % block == 0:
+            actions = rng.uniform(-1.0, 1.0, (block, 8)).astype(np.float32)
+        _, _, terminated, truncated, _ = env.step(actions[t % block])
         if terminated or truncated:
             env.reset()
     return steps / (time.perf_counter() - start)
@@ -60,11 +65,13 @@ def main():
     ap.add_argument("--num-envs", type=int, default=8)
     ap.add_argument("--binary", default=os.path.join(ROOT, "target", "release", "metahrl"))
     args = ap.parse_args()
-    rows = {"rust_bench_env": [], "python_skill_env": [], "vector_1_thread": [], "vector_2_threads": []}
+    rows = {"rust_bench_env": [], "python_skill_env": [], "python_skill_env_draw_per_step": [], "vector_1_thread": [],
+            "vector_2_threads": []}
     python_rate(args.steps // 4, 0)  # warm-up: the model compiled, caches warm
     for r in range(args.rounds):
         rows["rust_bench_env"].append(rust_rate(args.binary))
         rows["python_skill_env"].append(python_rate(args.steps, r))
+        rows["python_skill_env_draw_per_step"].append(python_rate(args.steps, r, block=1))
         rows["vector_1_thread"].append(vector_rate(args.steps, args.num_envs, 1, r))
         rows["vector_2_threads"].append(vector_rate(args.steps, args.num_envs, 2, r))
         print(f"round {r}: " + ", ".join(f"{k} {v[-1]:.0f}" for k, v in rows.items()), file=sys.stderr, flush=True)
@@ -73,6 +80,7 @@ def main():
         "rounds": args.rounds, "steps_per_measurement": args.steps, "num_envs": args.num_envs,
         "median_env_steps_per_s": med, "runs": rows,
         "python_over_rust": med["python_skill_env"] / med["rust_bench_env"],
+        "python_draw_per_step_over_rust": med["python_skill_env_draw_per_step"] / med["rust_bench_env"],
         "vector_2_threads_over_one_env": med["vector_2_threads"] / med["python_skill_env"],
         "vector_2_threads_over_1_thread": med["vector_2_threads"] / med["vector_1_thread"],
         "load_average": os.getloadavg(),

@@ -78,7 +78,26 @@ def _obs(buf):
 
 
 class _Base(gymnasium.Env):
-    metadata = {"render_modes": [], "render_fps": 50}
+    # One env step is 0.02 s of simulated time.
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+
+    def _init_render(self, render_mode, config, maze, width, height):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode: {render_mode!r} (only None or \"rgb_array\")")
+        self.render_mode = render_mode
+        self._render_args = (config, maze, int(width), int(height))
+        self._renderer = None
+
+    def render(self):
+        """An RGB picture (height, width, 3) of the ant, the camera following it, when made with
+        render_mode="rgb_array" (MuJoCo's offscreen renderer: needs EGL, RuntimeError without)."""
+        if self.render_mode is None:
+            gymnasium.logger.warn("render() without a render_mode: make the env with render_mode=\"rgb_array\"")
+            return None
+        if self._renderer is None:
+            self._renderer = _native.RenderCore(*self._render_args)
+        _, _, w, h = self._render_args
+        return np.frombuffer(self._renderer.render(self._core.qpos()), np.uint8).reshape(h, w, 3).copy()
 
     def _seed_for_reset(self, seed):
         """Gymnasium's seeding (np_random) and the Rust episode numbering: a given seed starts
@@ -105,15 +124,14 @@ class SkillEnv(_Base):
     info: velocity_along / velocity_across the skill's direction, x_velocity, y_velocity (m/s,
     the centre of mass after the step) and episode_end."""
 
-    def __init__(self, skill="+x", config=None, reward=None, max_episode_steps=1000, render_mode=None):
-        if render_mode is not None:
-            raise ValueError(f"render_mode: {render_mode!r} is not available (no renderer in this build)")
+    def __init__(self, skill="+x", config=None, reward=None, max_episode_steps=1000, render_mode=None, width=480,
+                 height=480):
         self._core = _native.SkillCore(skill, _config_text(config), _reward_text(reward), int(max_episode_steps))
         self.skill = skill
         self.max_episode_steps = int(max_episode_steps)
         self.observation_space = spaces.Box(-np.inf, np.inf, (_native.SKILL_OBS_DIM,), np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (_native.ACT_DIM,), np.float32)
-        self.render_mode = None
+        self._init_render(render_mode, _config_text(config), None, width, height)
         self._seeded = False
 
     def reset(self, *, seed=None, options=None):
@@ -133,14 +151,12 @@ class AntMazeEnv(_Base):
     `maze`: "maze1", "maze2" or a grid of `1 0 r g` rows. info: x, y (centre of mass),
     x_velocity, y_velocity, episode_end."""
 
-    def __init__(self, config=None, maze="maze1", max_episode_steps=10000, render_mode=None):
-        if render_mode is not None:
-            raise ValueError(f"render_mode: {render_mode!r} is not available (no renderer in this build)")
+    def __init__(self, config=None, maze="maze1", max_episode_steps=10000, render_mode=None, width=480, height=480):
         self._core = _native.AntMazeCore(_config_text(config), maze, int(max_episode_steps))
         self.max_episode_steps = int(max_episode_steps)
         self.observation_space = spaces.Box(-np.inf, np.inf, (_native.MASTER_OBS_DIM,), np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (_native.ACT_DIM,), np.float32)
-        self.render_mode = None
+        self._init_render(render_mode, _config_text(config), maze, width, height)
         self._seeded = False
 
     def reset(self, *, seed=None, options=None):
@@ -161,9 +177,7 @@ class MazeEnv(_Base):
     info: env_steps (taken by this decision), x, y, episode_end."""
 
     def __init__(self, skills, config=None, maze="maze1", skill_horizon=200, max_episode_steps=10000,
-                 deterministic_skills=False, render_mode=None):
-        if render_mode is not None:
-            raise ValueError(f"render_mode: {render_mode!r} is not available (no renderer in this build)")
+                 deterministic_skills=False, render_mode=None, width=480, height=480):
         if isinstance(skills, (str, bytes)):
             raise ValueError("skills: expected a list of 4 policy files, got one string")
         self._core = _native.MazeCore([str(s) for s in skills], _config_text(config), maze, int(skill_horizon),
@@ -172,7 +186,7 @@ class MazeEnv(_Base):
         self.max_episode_steps = int(max_episode_steps)
         self.observation_space = spaces.Box(-np.inf, np.inf, (_native.MASTER_OBS_DIM,), np.float32)
         self.action_space = spaces.Discrete(_native.N_SKILLS)
-        self.render_mode = None
+        self._init_render(render_mode, _config_text(config), maze, width, height)
         self._seeded = False
 
     def reset(self, *, seed=None, options=None):

@@ -32,6 +32,8 @@ use metahrl_core::rng::Rng;
 use metahrl_core::task::{MazeId, RolloutLength, SkillRewardOptions, TaskKind};
 use metahrl_core::trajectory::EpisodeEnd;
 use metahrl_core::{EnvConfig, RolloutTask, SkillDirection};
+use mujoco_rs::prelude::*;
+use mujoco_rs::renderer::MjRenderer;
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyBytes;
@@ -208,6 +210,11 @@ type SkillStep<'py> = (Bound<'py, PyBytes>, f64, bool, bool, Option<&'static str
 
 #[pymethods]
 impl SkillCore {
+    /// The ant's generalised positions (15: free joint, then the 8 hinges), for pictures.
+    fn qpos(&self) -> Vec<f64> {
+        self.env.ant.data().qpos().to_vec()
+    }
+
     #[new]
     #[pyo3(signature = (skill, config=None, reward=None, max_episode_steps=1000))]
     fn new(skill: &str, config: Option<&str>, reward: Option<&str>, max_episode_steps: i64) -> PyResult<Self> {
@@ -289,6 +296,11 @@ type MazeStep<'py> = (Bound<'py, PyBytes>, f64, bool, bool, Option<&'static str>
 
 #[pymethods]
 impl AntMazeCore {
+    /// The ant's generalised positions (15: free joint, then the 8 hinges), for pictures.
+    fn qpos(&self) -> Vec<f64> {
+        self.env.ant.data().qpos().to_vec()
+    }
+
     #[new]
     #[pyo3(signature = (config=None, maze="maze1", max_episode_steps=10000))]
     fn new(config: Option<&str>, maze: &str, max_episode_steps: i64) -> PyResult<Self> {
@@ -370,6 +382,11 @@ type MasterStep<'py> = (Bound<'py, PyBytes>, f64, bool, bool, Option<&'static st
 
 #[pymethods]
 impl MazeCore {
+    /// The ant's generalised positions (15: free joint, then the 8 hinges), for pictures.
+    fn qpos(&self) -> Vec<f64> {
+        self.env.ant.data().qpos().to_vec()
+    }
+
     #[new]
     #[pyo3(signature = (skills, config=None, maze="maze1", skill_horizon=200, max_episode_steps=10000, deterministic_skills=false))]
     fn new(
@@ -585,7 +602,7 @@ impl SkillVecCore {
                 .zip(acts.chunks(chunk * ACT_DIM))
                 .zip(out.chunks_mut(chunk));
             let first = parts.next().expect("a vector has at least one env");
-            let step_part = |(((slots, obs), acts), out): (((&mut [Slot], &mut [f32]), &[f32]), &mut [SlotOut])| {
+            let step_part = |(((slots, obs), acts), out): Part<'_>| {
                 for (((slot, obs), action), out) in
                     slots.iter_mut().zip(obs.chunks_mut(SKILL_OBS_DIM)).zip(acts.chunks(ACT_DIM)).zip(out.iter_mut())
                 {
@@ -616,6 +633,9 @@ impl SkillVecCore {
     }
 }
 
+/// One thread's share of a vector step: its envs, their observations, actions and outputs.
+type Part<'a> = (((&'a mut [Slot], &'a mut [f32]), &'a [f32]), &'a mut [SlotOut]);
+
 fn step_slot(slot: &mut Slot, obs: &mut [f32], action: &[f32], out: &mut SlotOut) {
     if slot.ended {
         let mut rng = slot.episodes.next(None).expect("an env that ended was seeded by its first reset");
@@ -630,6 +650,63 @@ fn step_slot(slot: &mut Slot, obs: &mut [f32], action: &[f32], out: &mut SlotOut
     slot.ended = step.end.is_some();
     let (along, across) = along_across(slot.env.direction, slot.env.ant.com_velocity());
     *out = SlotOut { reward: step.reward, end: step.end, along, across };
+}
+
+/// Offscreen pictures of an env's ant (MuJoCo's renderer through EGL, as `metahrl render`):
+/// a model of its own compiled from the same config (and walls), posed from the env's qpos.
+/// Made and used on one thread (a GL context is), hence `unsendable`.
+#[pyclass(module = "metahrl._native", unsendable)]
+pub struct RenderCore {
+    data: MjData<Arc<MjModel>>,
+    renderer: MjRenderer,
+    distance: f64,
+    elevation: f64,
+}
+
+#[pymethods]
+impl RenderCore {
+    /// `maze`: None for the open floor, else as the maze envs take it. Raises RuntimeError
+    /// where EGL cannot make a context.
+    #[new]
+    #[pyo3(signature = (config=None, maze=None, width=480, height=480))]
+    fn new(config: Option<&str>, maze: Option<&str>, width: usize, height: usize) -> PyResult<Self> {
+        if !(1..=4096).contains(&width) || !(1..=4096).contains(&height) {
+            return Err(value_error("width, height", format!("{width}x{height}: each must be 1 to 4096")));
+        }
+        let config = config_from(config)?;
+        let params = EnvParams::default();
+        let walls = match maze {
+            Some(m) => maze_from(m, &params)?.walls(params.maze.wall_height),
+            None => Vec::new(),
+        };
+        let xml = metahrl_actor::env::mjcf::ant_xml(&config, &params.ant, &walls);
+        let model = Arc::new(metahrl_actor::sim::compile(&xml).map_err(env_error)?);
+        let renderer = MjRenderer::new(&model, width, height, 0)
+            .map_err(|e| PyRuntimeError::new_err(format!("render: MuJoCo offscreen rendering needs EGL: {e}")))?;
+        let data = MjData::new(model);
+        let (distance, elevation) = if maze.is_some() { (9.0, -55.0) } else { (2.2 + config.torso_scale, -25.0) };
+        Ok(RenderCore { data, renderer, distance, elevation })
+    }
+
+    /// An RGB picture (height x width x 3 bytes, top row first) of the ant at `qpos`, the
+    /// camera following the torso.
+    fn render<'py>(&mut self, py: Python<'py>, qpos: Vec<f64>) -> PyResult<Bound<'py, PyBytes>> {
+        if qpos.len() != self.data.qpos().len() || qpos.iter().any(|q| !q.is_finite()) {
+            return Err(value_error("qpos", format!("expected {} finite values", self.data.qpos().len())));
+        }
+        self.data.qpos_mut().copy_from_slice(&qpos);
+        self.data.forward();
+        let cam = self.renderer.camera_mut();
+        cam.lookat = [qpos[0], qpos[1], 0.3];
+        cam.distance = self.distance;
+        cam.azimuth = 120.0;
+        cam.elevation = self.elevation;
+        let gl = |e: mujoco_rs::renderer::RendererError| PyRuntimeError::new_err(format!("render: {e}"));
+        self.renderer.sync_data(&mut self.data).map_err(gl)?;
+        self.renderer.render().map_err(gl)?;
+        let rgb = self.renderer.rgb_flat().ok_or_else(|| PyRuntimeError::new_err("render: no RGB image"))?;
+        Ok(PyBytes::new(py, rgb))
+    }
 }
 
 /// The names of the episode-end codes `SkillVecCore.step` returns, by code.
@@ -764,6 +841,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<AntMazeCore>()?;
     m.add_class::<MazeCore>()?;
     m.add_class::<SkillVecCore>()?;
+    m.add_class::<RenderCore>()?;
     m.add_function(wrap_pyfunction!(sample_config, m)?)?;
     m.add_function(wrap_pyfunction!(parse_config, m)?)?;
     m.add_function(wrap_pyfunction!(presets, m)?)?;

@@ -134,3 +134,27 @@ def test_maze_goal_reward_and_info(skill_files):
             break
     assert info["episode_end"] in ("time_limit", "fell", "unstable")
     assert {"x", "y", "x_velocity", "y_velocity"} <= set(info)
+
+
+@pytest.mark.parametrize("make", [
+    lambda: metahrl.SkillEnv(config="difficult", render_mode="rgb_array", width=96, height=64),
+    lambda: metahrl.AntMazeEnv(maze="maze1", render_mode="rgb_array", width=96, height=64),
+])
+def test_rgb_array_render(make):
+    """MuJoCo's offscreen renderer through EGL (Debian's libegl1/libegl-mesa0, as `metahrl
+    render` needs): a picture of the ant that changes as it moves."""
+    env = make()
+    env.reset(seed=0)
+    first = env.render()
+    assert first.shape == (64, 96, 3) and first.dtype == np.uint8
+    assert first.std() > 1.0, "a blank picture"
+    for _ in range(30):
+        env.step(np.ones(8, np.float32))
+    assert not np.array_equal(env.render(), first)
+
+
+def test_render_mode_is_checked():
+    with pytest.raises(ValueError, match="render_mode"):
+        metahrl.SkillEnv(render_mode="human")
+    with pytest.warns(UserWarning, match="render_mode"):
+        assert metahrl.SkillEnv().render() is None
