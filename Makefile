@@ -1,6 +1,6 @@
 # Each target installs what it needs first (scripts/setup.sh is idempotent), so any of them
 # works as the first command on a fresh clone.
-.PHONY: setup build run test python bench bench-torch fmt lint
+.PHONY: setup build run test python bench bench-python bench-torch fmt lint
 
 CARGO ?= cargo
 JOB ?= quick
@@ -30,6 +30,10 @@ bench: build
 	./target/release/metahrl bench env --json
 	./target/release/metahrl bench learner --json
 	./target/release/metahrl bench transport --json
+
+# Env steps/s from Python (SkillEnv, SkillVectorEnv) beside `metahrl bench env`, in rounds.
+bench-python: build python
+	.venv-py/bin/python python/benches/env_rate.py --rounds 5
 
 # The learner bench in rounds beside its PyTorch reference, the ratios the targets are stated in.
 # Installs torch into .venv-torch first (PyPI's wheel with its CUDA libraries: about 3.5 GB).
