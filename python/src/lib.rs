@@ -28,9 +28,10 @@ use metahrl_actor::eval::along_across;
 use metahrl_actor::rollout::{self, ChooseBy};
 use metahrl_core::config::{TestConfig, TrainingDistribution};
 use metahrl_core::layout::{ACT_DIM, MASTER_OBS_DIM, N_SKILLS, SKILL_OBS_DIM};
+use metahrl_core::maze::{MazeLayout, MazeSpec};
 use metahrl_core::policy::Actor;
 use metahrl_core::rng::Rng;
-use metahrl_core::task::{MazeId, RolloutLength, SkillRewardOptions, TaskKind};
+use metahrl_core::task::{RolloutLength, SkillRewardOptions, SkillStart, TaskKind};
 use metahrl_core::trajectory::EpisodeEnd;
 use metahrl_core::{EnvConfig, RolloutTask, SkillDirection};
 use mujoco_rs::prelude::*;
@@ -110,15 +111,28 @@ fn max_steps_from(n: i64) -> PyResult<u32> {
         .ok_or_else(|| value_error("max_episode_steps", format!("{n} must be a positive integer below 2^32")))
 }
 
-/// `maze1`, `maze2`, or a grid of `1 0 r g` rows (the spec's maze text).
-fn maze_from(text: &str, params: &EnvParams) -> PyResult<Maze> {
-    let scaling = params.maze.scaling;
-    let m = match text.trim() {
-        "maze1" => Maze::named(MazeId::Maze1, scaling),
-        "maze2" => Maze::named(MazeId::Maze2, scaling),
-        grid => Maze::parse(grid, scaling),
+/// `maze1`, `maze2`, a grid of `1 0 r g` rows, or a job's `maze` JSON object
+/// (`{"layout": {"grid": [...]}, "cell_size": 3}`), validated.
+fn maze_spec_from(text: &str) -> PyResult<MazeSpec> {
+    let spec = match text.trim() {
+        "maze1" => MazeSpec::default(),
+        "maze2" => MazeSpec { layout: MazeLayout::Maze2, ..MazeSpec::default() },
+        json if json.starts_with('{') => serde_json::from_str(json).map_err(|e| value_error("maze", e))?,
+        grid => MazeSpec {
+            layout: MazeLayout::Grid(grid.lines().filter(|l| !l.trim().is_empty()).map(str::to_owned).collect()),
+            ..MazeSpec::default()
+        },
     };
-    m.map_err(|e| value_error("maze", e))
+    spec.validate().map_err(|e| value_error("maze", e))?;
+    Ok(spec)
+}
+
+/// The grid of [`maze_spec_from`] and its wall boxes.
+fn maze_from(text: &str) -> PyResult<(Maze, Vec<metahrl_actor::env::mjcf::WallBox>)> {
+    let spec = maze_spec_from(text)?;
+    let grid = spec.grid().map_err(|e| value_error("maze", e))?;
+    let walls = metahrl_actor::env::maze::walls(&grid, spec.wall_height);
+    Ok((grid, walls))
 }
 
 fn env_error(e: impl std::fmt::Display) -> PyErr {
@@ -276,9 +290,9 @@ impl SkillCore {
 fn maze_env(config: Option<&str>, maze: &str, max_episode_steps: i64) -> PyResult<MazeEnv> {
     let config = config_from(config)?;
     let params = EnvParams::default();
-    let grid = maze_from(maze, &params)?;
+    let (grid, walls) = maze_from(maze)?;
     let max = max_steps_from(max_episode_steps)?;
-    let ant = compile_ant(&config, &params, &grid.walls(params.maze.wall_height)).map_err(env_error)?;
+    let ant = compile_ant(&config, &params, &walls).map_err(env_error)?;
     MazeEnv::with_ant(ant, grid, &params, max).map_err(env_error)
 }
 
@@ -677,7 +691,7 @@ impl RenderCore {
         let config = config_from(config)?;
         let params = EnvParams::default();
         let walls = match maze {
-            Some(m) => maze_from(m, &params)?.walls(params.maze.wall_height),
+            Some(m) => maze_from(m)?.1,
             None => Vec::new(),
         };
         let xml = metahrl_actor::env::mjcf::ant_xml(&config, &params.ant, &walls);
@@ -775,7 +789,7 @@ fn _rollout_skill<'py>(
         task_id: 0,
         seed,
         env: config_from(config)?,
-        kind: TaskKind::Skill { direction: skill_from(skill)?, reward: reward_from(reward)? },
+        kind: TaskKind::Skill { direction: skill_from(skill)?, reward: reward_from(reward)?, start: SkillStart::RESET },
         policy: Arc::new(metahrl_actor::fixtures::skill_bundle(1, policy_seed)),
         length: RolloutLength::Steps(steps),
         max_episode_steps: max_steps_from(max_episode_steps)?,
@@ -803,11 +817,7 @@ fn _maze_episode<'py>(
     skill_horizon: u32,
 ) -> PyResult<(Bound<'py, PyBytes>, Bound<'py, PyBytes>, Vec<(u32, u32, u32, &'static str, f64)>)> {
     let mut actors = load_skills(&skills)?;
-    let id = match maze {
-        "maze1" => MazeId::Maze1,
-        "maze2" => MazeId::Maze2,
-        other => return Err(value_error("maze", format!("`{other}`: the Rust episode takes maze1 or maze2"))),
-    };
+    let spec = maze_spec_from(maze)?;
     let mut k = 0usize;
     let mut chooser = ChooseBy(|_: &MazeEnv, _: &mut Rng| {
         let c = choices.get(k).or(choices.last()).copied().unwrap_or(0);
@@ -816,7 +826,7 @@ fn _maze_episode<'py>(
     });
     let (t, _, _) = rollout::maze_episode(
         &config_from(config)?,
-        id,
+        &spec,
         &mut actors,
         &mut chooser,
         seed,
