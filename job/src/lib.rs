@@ -8,11 +8,14 @@
 //!   and the one seam between the coordinator and the training code: the [`Trainer`] trait
 //!   and the [`Context`] a running unit reports through; where a trained hierarchy's files are
 //!   ([`MasterFiles`]).
+//! - [`limits`]: the documented maxima of the fields that scale a job's memory and compute, and
+//!   the estimate of both that a coordinator checks against its configured [`limits::CostLimits`].
 //! - [`FieldError`]: a value that is not valid, naming the field (`budget.k_prime`).
 //!
 //! No I/O and no async: the coordinator plans and records units, the learner service
 //! (`metahrl-trainer`) runs them, the wire crate (`metahrl-proto`) converts both.
 
+pub mod limits;
 mod spec;
 mod unit;
 

@@ -396,6 +396,7 @@ impl JobSpec {
         self.hyperparameters.validate().map_err(|e| err(format!("hyperparameters.{}", e.path), e.reason))?;
         // Checked arithmetic: refuses a job over MAX_PLANNED_ENV_STEPS, naming the field.
         self.checked_planned_env_steps()?;
+        crate::limits::check_maxima(self)?;
         Ok(())
     }
 
