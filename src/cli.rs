@@ -147,6 +147,11 @@ pub struct CoordinatorArgs {
     /// Units of the running job that run at once [default: the config's, 2].
     #[arg(long)]
     pub concurrent_units: Option<usize>,
+    /// Cancel job JOB in the data directory and exit, without serving: for a job that takes
+    /// the coordinator down every time it starts. Refused while a coordinator holds the
+    /// directory (use the API's CancelJob then).
+    #[arg(long, value_name = "JOB")]
+    pub cancel: Option<String>,
 }
 
 #[derive(Args, Debug)]
@@ -681,6 +686,12 @@ pub fn coordinator(args: CoordinatorArgs) -> Result<()> {
     config.no_auth |= args.no_auth;
     if let Some(n) = args.concurrent_units {
         config.concurrent_units = n;
+    }
+    if let Some(job) = &args.cancel {
+        let record = metahrl_coordinator::cancel_offline(config.data_dir.clone(), job)
+            .with_context(|| format!("cancelling {job} in {}", config.data_dir.display()))?;
+        println!("{} {}", record.id, record.status.name());
+        return Ok(());
     }
     config.auth()?;
     // Without a learner the training happens in this process, which then exports its metrics.

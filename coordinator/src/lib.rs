@@ -89,6 +89,14 @@ pub struct CoordinatorConfig {
     /// Time a new connection has to start speaking HTTP/2 before it is closed (ms).
     #[serde(default = "default_handshake_timeout_ms")]
     pub handshake_timeout_ms: u64,
+    /// Largest estimated peak memory of a job (bytes), its concurrent units together; a job
+    /// over it is refused at submit (see `metahrl_job::limits`), since a unit that runs out of
+    /// memory aborts the process that runs it.
+    #[serde(default = "default_max_job_memory_bytes")]
+    pub max_job_memory_bytes: u64,
+    /// Largest estimated compute of a job (floating-point operations, simulation included).
+    #[serde(default = "default_max_job_compute_flop")]
+    pub max_job_compute_flop: f64,
     /// The trainer runs in this process (no learner service): `/metrics` then exports the
     /// training metrics too (env steps, updates, the pool), which a learner owns otherwise
     /// (see `metahrl_serve::telemetry`). Set by whoever builds the trainer, not by the file.
@@ -98,6 +106,14 @@ pub struct CoordinatorConfig {
 
 fn default_max_connections() -> usize {
     listen::connections_within_descriptors(DEFAULT_MAX_CONNECTIONS)
+}
+
+fn default_max_job_memory_bytes() -> u64 {
+    metahrl_job::limits::DEFAULT_MAX_MEMORY_BYTES
+}
+
+fn default_max_job_compute_flop() -> f64 {
+    metahrl_job::limits::DEFAULT_MAX_COMPUTE_FLOP
 }
 
 fn default_retry_limit_s() -> u64 {
@@ -154,6 +170,8 @@ impl Default for CoordinatorConfig {
             concurrent_units: pipeline::DEFAULT_CONCURRENT_UNITS,
             retry_limit_s: DEFAULT_RETRY_LIMIT_S,
             handshake_timeout_ms: DEFAULT_HANDSHAKE_TIMEOUT_MS,
+            max_job_memory_bytes: metahrl_job::limits::DEFAULT_MAX_MEMORY_BYTES,
+            max_job_compute_flop: metahrl_job::limits::DEFAULT_MAX_COMPUTE_FLOP,
             trains_here: false,
         }
     }
@@ -218,6 +236,8 @@ pub struct Coordinator {
     submit_lock: Mutex<()>,
     /// [`CoordinatorConfig::retry_limit_s`].
     retry_limit_s: std::sync::atomic::AtomicU64,
+    /// [`CoordinatorConfig::max_job_memory_bytes`] and `max_job_compute_flop`.
+    cost_limits: Mutex<metahrl_job::limits::CostLimits>,
     /// Jobs the scheduler is running now (0 or 1; a job may run several units), for `metahrl_jobs{state="running"}`.
     running: Arc<std::sync::atomic::AtomicU64>,
 }
@@ -293,6 +313,7 @@ impl Coordinator {
             max_queued: std::sync::atomic::AtomicUsize::new(DEFAULT_MAX_QUEUED_JOBS),
             submit_lock: Mutex::new(()),
             retry_limit_s: std::sync::atomic::AtomicU64::new(DEFAULT_RETRY_LIMIT_S),
+            cost_limits: Mutex::new(metahrl_job::limits::CostLimits::default()),
             running,
         }))
     }
@@ -322,14 +343,28 @@ impl Coordinator {
         self.retry_limit_s.store(seconds, Ordering::SeqCst);
     }
 
+    /// Sets the largest estimated peak memory (bytes) and compute (flop) of a job
+    /// [`Coordinator::submit`] accepts.
+    pub fn set_cost_limits(&self, max_memory_bytes: u64, max_compute_flop: f64) {
+        let mut l = self.cost_limits.lock().unwrap_or_else(|p| p.into_inner());
+        l.max_memory_bytes = max_memory_bytes;
+        l.max_compute_flop = max_compute_flop;
+    }
+
     /// Sets the most units of a job that run at once (at least one).
     pub fn set_concurrent_units(&self, units: usize) {
         self.pipeline.concurrent_units.store(units.max(1), Ordering::SeqCst);
     }
 
-    /// Validates and stores a job (queued); the scheduler picks it up.
+    /// Validates and stores a job (queued); the scheduler picks it up. A job whose estimated
+    /// memory or compute is over the coordinator's limits is refused here, naming the field.
     pub fn submit(&self, spec: JobSpec) -> Result<JobRecord, SubmitError> {
         spec.validate().map_err(SubmitError::Invalid)?;
+        let limits = metahrl_job::limits::CostLimits {
+            concurrent_units: self.pipeline.concurrent_units(),
+            ..*self.cost_limits.lock().unwrap_or_else(|p| p.into_inner())
+        };
+        metahrl_job::limits::check_cost(&spec, &limits).map_err(SubmitError::Invalid)?;
         let units = pipeline::plan(&spec).len() as u32;
         let _one_at_a_time = self.submit_lock.lock().unwrap_or_else(|p| p.into_inner());
         let limit = self.max_queued.load(Ordering::SeqCst);
@@ -383,6 +418,21 @@ impl Coordinator {
             self.pipeline.write_reports(&record);
         }
         Ok(record)
+    }
+
+    /// Cancels a job with no coordinator serving the data directory (`metahrl coordinator
+    /// --cancel JOB`): for a job that cannot be cancelled through the API because every start
+    /// of the coordinator dies running it. A running job is cancelled at once, since nothing
+    /// runs it now; its checkpoints stay, as after any cancel.
+    pub fn cancel_offline(&self, id: &str) -> Result<JobRecord, CoordinatorError> {
+        if self.store.get(id)?.is_none() {
+            return Err(CoordinatorError::Config(format!("no job {id} in {}", self.data_dir.display())));
+        }
+        let record = self.cancel(id)?;
+        if record.status != JobStatus::Running {
+            return Ok(record);
+        }
+        Ok(self.pipeline.cancel_now(id).map_err(|e| CoordinatorError::Config(e.to_string()))?)
     }
 
     /// The next job to run: a running one (resumed after a restart) first, else the oldest queued;
@@ -485,6 +535,47 @@ pub fn run_link_name(spec: &JobSpec, id: &str) -> String {
     format!("{name}-s{}-{id}", spec.seed)
 }
 
+/// `metahrl coordinator --cancel JOB`: opens the data directory's database (which fails if
+/// a coordinator holds it: then use `CancelJob`), cancels the job, and closes it again.
+pub fn cancel_offline(data_dir: PathBuf, id: &str) -> Result<JobRecord, CoordinatorError> {
+    let coordinator = Coordinator::open(data_dir, Arc::new(NoTrainer))?;
+    coordinator.cancel_offline(id)
+}
+
+/// The trainer of a coordinator that runs nothing (an offline command).
+struct NoTrainer;
+
+impl Trainer for NoTrainer {
+    fn train_skill(
+        &self,
+        _: &metahrl_job::SkillTraining,
+        _: &mut dyn metahrl_job::Context,
+    ) -> Result<(), metahrl_job::TrainError> {
+        Err(metahrl_job::TrainError::Stopped)
+    }
+    fn meta_test(
+        &self,
+        _: &metahrl_job::MetaTest,
+        _: &mut dyn metahrl_job::Context,
+    ) -> Result<metahrl_job::MetaTestOutcome, metahrl_job::TrainError> {
+        Err(metahrl_job::TrainError::Stopped)
+    }
+    fn train_master(
+        &self,
+        _: &metahrl_job::MasterTraining,
+        _: &mut dyn metahrl_job::Context,
+    ) -> Result<(), metahrl_job::TrainError> {
+        Err(metahrl_job::TrainError::Stopped)
+    }
+    fn evaluate_master(
+        &self,
+        _: &metahrl_job::EvaluateMaster,
+        _: &mut dyn metahrl_job::Context,
+    ) -> Result<metahrl_job::EvaluationOutcome, metahrl_job::TrainError> {
+        Err(metahrl_job::TrainError::Stopped)
+    }
+}
+
 /// The job API's full gRPC service name.
 pub const SERVICE_NAME: &str = "metahrl.v1.Coordinator";
 /// The standard health service every server here also answers (`metahrl health`).
@@ -510,6 +601,7 @@ pub async fn run(
     coordinator.set_queue_limit(config.max_queued_jobs);
     coordinator.set_concurrent_units(config.concurrent_units);
     coordinator.set_retry_limit(config.retry_limit_s);
+    coordinator.set_cost_limits(config.max_job_memory_bytes, config.max_job_compute_flop);
     if let Some(film) = film {
         coordinator.set_skill_film(film);
     }

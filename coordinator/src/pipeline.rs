@@ -27,7 +27,7 @@ use metahrl_core::SkillDirection;
 use metahrl_core::config::TestConfig;
 use metahrl_core::rng::derive_seed;
 use metahrl_job::{Init, JobSpec, MasterFiles, Stage};
-use tracing::{info, warn};
+use tracing::{error, info, warn};
 
 use crate::hub::ProgressHub;
 use crate::job_files::{self, CheckpointHeader, Owner};
@@ -222,6 +222,26 @@ pub enum PipelineError {
 /// Attempts of one unit within one call of the runner when it fails with a transient I/O
 /// error; the waits between them double from [`RETRY_FIRST_WAIT`].
 const UNIT_ATTEMPTS: u32 = 5;
+/// Runs of a job that may die without progress (see `JobRecord::starts_without_progress`)
+/// before the next start fails it: the run, then two resumes. One death is a kill or a power
+/// cut; a resume that dies again, twice, with nothing done in between, is the job itself.
+pub const MAX_STARTS_WITHOUT_PROGRESS: u32 = 3;
+
+/// Counts a run of a job out when it returns, by any path, panics included: only a run the
+/// process died under stays counted.
+struct CountedOut<'a> {
+    pipeline: &'a Pipeline,
+    job_id: &'a str,
+}
+
+impl Drop for CountedOut<'_> {
+    fn drop(&mut self) {
+        let reset = self.pipeline.store.update(self.job_id, None, |r| r.starts_without_progress = 0);
+        if let Err(e) = reset {
+            warn!(job_id = self.job_id, error = %e, "cannot record that the run returned");
+        }
+    }
+}
 const RETRY_FIRST_WAIT: std::time::Duration = std::time::Duration::from_millis(500);
 
 /// Errors that say "the disk (or the descriptor table) is full now", not "this job is wrong":
@@ -436,6 +456,7 @@ impl Context for UnitContext<'_> {
             .store
             .update(self.job.job_id, Some(&row), |r| {
                 r.updated_unix_ms = now_ms();
+                r.starts_without_progress = 0;
                 r.progress = ProgressSnapshot {
                     stage,
                     unit: unit_key,
@@ -651,6 +672,11 @@ impl Pipeline {
         }
     }
 
+    /// Cancels a job that no runner runs now (an offline cancel).
+    pub fn cancel_now(&self, job_id: &str) -> Result<JobRecord, PipelineError> {
+        self.finish(job_id, JobStatus::Cancelled, None)
+    }
+
     /// Fails a job for good with `error` (its runner kept failing).
     pub fn fail(&self, job_id: &str, error: String) -> Result<JobRecord, PipelineError> {
         let _ = std::fs::remove_dir_all(JobDirs::new(&self.data_dir, job_id).root.join("checkpoints"));
@@ -730,13 +756,32 @@ impl Pipeline {
         }
         let units = plan(&record.spec);
         let resumed = record.status == JobStatus::Running;
+        // Each run counts itself in before it starts and out when it returns or progresses
+        // (see `JobRecord::starts_without_progress`). A job whose earlier runs died twice
+        // without either did so from something it does itself, an abort no code can catch
+        // (a failed allocation, a stack overflow in the trainer): resuming it would abort
+        // the process again, every restart, and take the queue down with it.
+        if record.starts_without_progress >= MAX_STARTS_WITHOUT_PROGRESS {
+            let pending = (0..units.len() as u32)
+                .find(|&i| !record.unit_done(i))
+                .map_or_else(String::new, |i| format!(" (the first unit not done: {})", units[i as usize].key()));
+            let msg = format!(
+                "the process running this job died {} times in a row before any unit made progress{pending}, \
+                 as a unit does that exhausts memory; failed rather than resumed into the same failure",
+                record.starts_without_progress
+            );
+            error!(job_id, starts = record.starts_without_progress, "the job failed on resume; it is failed");
+            return Ok(self.fail(job_id, msg)?.status);
+        }
         let record = self.store.update(job_id, None, |r| {
+            r.starts_without_progress += 1;
             r.status = JobStatus::Running;
             r.progress.units_total = units.len() as u32;
             r.progress.units_done = r.units_done();
             r.progress.running.clear();
             r.updated_unix_ms = now_ms();
         })?;
+        let _counted = CountedOut { pipeline: self, job_id };
         self.hub.publish(&record);
         let workers = self.concurrent_units().clamp(1, units.len().max(1));
         info!(job_id, units_done = record.units_done(), units = units.len(), resumed, workers, "job running");
@@ -982,6 +1027,7 @@ impl Pipeline {
                         }
                     }
                     r.mark_unit_done(index as u32);
+                    r.starts_without_progress = 0;
                     r.completed_env_steps = completed;
                     r.progress.units_done = r.units_done();
                     // As before units ran concurrently: the first unit not done yet.

@@ -132,6 +132,15 @@ pub struct JobRecord {
     /// A user asked to cancel the running job; durable so that a restart honours it.
     #[serde(default)]
     pub cancel_requested: bool,
+    /// Runs of this job that started and neither returned nor recorded any progress: the
+    /// process died under them (killed, or aborted by a failed allocation). Reset by every
+    /// progress report and every run that returns; see `MAX_STARTS_WITHOUT_PROGRESS`.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub starts_without_progress: u32,
+}
+
+fn is_zero(v: &u32) -> bool {
+    *v == 0
 }
 
 impl JobRecord {
@@ -371,6 +380,7 @@ impl Store {
                 results: Results::default(),
                 progress: ProgressSnapshot { units_total, ..ProgressSnapshot::default() },
                 cancel_requested: false,
+                starts_without_progress: 0,
             };
             let mut jobs = txn.open_table(JOBS).map_err(db)?;
             jobs.insert(record.id.as_str(), serde_json::to_vec(&record)?.as_slice()).map_err(db)?;

@@ -10,6 +10,7 @@ mod integrity;
 mod listeners;
 mod metrics;
 mod no_false_success;
+mod poison;
 mod service;
 mod sigkill;
 mod store_recovery;
