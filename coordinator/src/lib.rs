@@ -9,6 +9,9 @@
 //! - [`results`]: the tables as data, the paper's numbers, `metrics.csv` and `report.md`;
 //!   `report.rs` and `plot.rs`: the job directory's files and PNG plots; [`tensorboard`]: its
 //!   TensorBoard event files, one run per unit.
+//! - `admit.rs`: what a job must pass at submit beyond its own validation: a name, a cost
+//!   within [`CoordinatorConfig::max_job_memory_bytes`] and `max_job_compute_flop`, and a
+//!   MuJoCo model that compiles for each of the user's own configurations.
 //! - [`service`]: the gRPC job API `metahrl.v1.Coordinator` (auth, limits and health from
 //!   `metahrl-serve`); `hub.rs`: live progress for `WatchJob`.
 //! - [`learner_client`]: [`learner_client::RemoteTrainer`], the trainer whose units run in the
@@ -18,6 +21,7 @@
 //!
 //! The job itself ([`JobSpec`]) and the unit types live in `metahrl-job`.
 
+mod admit;
 pub mod embedded;
 mod hub;
 pub mod job_files;
@@ -364,7 +368,9 @@ impl Coordinator {
             concurrent_units: self.pipeline.concurrent_units(),
             ..*self.cost_limits.lock().unwrap_or_else(|p| p.into_inner())
         };
+        admit::check_name(&spec).map_err(SubmitError::Invalid)?;
         metahrl_job::limits::check_cost(&spec, &limits).map_err(SubmitError::Invalid)?;
+        admit::check_models(&spec).map_err(SubmitError::Invalid)?;
         let units = pipeline::plan(&spec).len() as u32;
         let _one_at_a_time = self.submit_lock.lock().unwrap_or_else(|p| p.into_inner());
         let limit = self.max_queued.load(Ordering::SeqCst);

@@ -16,6 +16,7 @@
 //! (`metahrl-trainer`) runs them, the wire crate (`metahrl-proto`) converts both.
 
 pub mod limits;
+mod shown;
 mod spec;
 mod unit;
 

@@ -337,7 +337,7 @@ impl JobSpec {
                 return Err(err(field, format!("has {} entries (at most {MAX_TEST_CONFIGS})", list.len())));
             }
             for (i, c) in list.iter().enumerate() {
-                c.validate().map_err(|e| err(format!("{field}[{i}].{}", e.field), e.to_string()))?;
+                c.validate().map_err(|e| crate::shown::test_config_error(field, i, c, e))?;
                 if list[..i].iter().any(|d| d.name() == c.name()) {
                     return Err(err(format!("{field}[{i}]"), "is listed twice"));
                 }
@@ -379,9 +379,7 @@ impl JobSpec {
             };
             return Err(err("table2_presets", reason));
         }
-        self.training_distribution
-            .validate()
-            .map_err(|e| err(format!("training_distribution.{}", e.field), e.to_string()))?;
+        self.training_distribution.validate().map_err(crate::shown::distribution_error)?;
         let r = &self.skill_reward;
         for (field, v) in [
             ("ctrl_cost_weight", r.ctrl_cost_weight),

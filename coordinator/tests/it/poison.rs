@@ -219,3 +219,44 @@ async fn a_job_is_cancelled_offline_on_the_data_directory() {
     server.stop().await;
 }
 
+/// A user's own configuration that is in range but does not make a MuJoCo model, refused at
+/// submit instead of failing the job after its skills trained; an empty name is refused; the
+/// value is shown as given.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn what_a_unit_will_need_is_checked_at_submit() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
+    let mut c = server.client().await;
+    let inline = |name: &str, friction: [f64; 2], ankle: f64| -> metahrl_core::config::TestConfig {
+        let v = serde_json::json!({
+            "name": name, "friction": friction, "torso_scale": 1.0, "ankle_scale": [ankle, ankle, ankle, ankle],
+        });
+        serde_json::from_value(v).expect("the shape of an inline configuration")
+    };
+    let wire = |edit: &dyn Fn(&mut metahrl_coordinator::JobSpec)| {
+        let mut spec = tiny_spec(1);
+        edit(&mut spec);
+        pb::JobSpec::from(&spec)
+    };
+    let cases = [
+        (wire(&|s| s.table1_presets.push(inline("slippery", [5e-324, 1.0], 1.0))), "table1_presets[2]", "5e-324"),
+        (wire(&|s| s.table2_presets.push(inline("thin", [1.0, 1.0], 1e-300))), "table2_presets[2]", "1e-300"),
+        (wire(&|s| s.name = String::new()), "name", "empty"),
+        (wire(&|s| s.name = "  ".into()), "name", "empty"),
+        (wire(&|s| s.table1_presets.push(inline("", [1.0, 1.0], 1.0))), "table1_presets[2].name", "\"\""),
+    ];
+    for (spec, field, shown) in cases {
+        let req = pb::SubmitJobRequest { spec: Some(spec), preset: String::new() };
+        let status = c.submit_job(authed(req, TOKEN)).await.unwrap_err();
+        assert_eq!(status.code(), Code::InvalidArgument, "{field}: {status:?}");
+        assert!(status.message().starts_with(&format!("{field}:")), "{field}: {}", status.message());
+        assert!(status.message().contains(shown), "{field}: {}", status.message());
+        assert!(!status.message().contains("NaN"), "{field}: {}", status.message());
+    }
+    // A configuration of the user's that compiles is accepted.
+    let m = wire(&|s| s.table2_presets.push(inline("sticky", [0.9, 0.9], 0.9)));
+    let req = pb::SubmitJobRequest { spec: Some(m), preset: String::new() };
+    c.submit_job(authed(req, TOKEN)).await.expect("a valid own configuration");
+    drop(c);
+    server.stop().await;
+}

@@ -1,0 +1,70 @@
+//! What a job must pass, beyond its own validation, before this coordinator accepts it: a
+//! name, a cost within the configured limits (`metahrl_job::limits`), and a MuJoCo model that
+//! compiles for every configuration a unit of it will build.
+//!
+//! The values of a user's own configuration can each be in range and still not make a model
+//! (friction 5e-324 is under MuJoCo's `mjMINVAL`): found at submit, that is one
+//! `InvalidArgument`; found by the unit that needs it, it was the whole skills stage trained for
+//! nothing and a failed job. Presets are the paper's and always compile; only the user's own
+//! configurations (and a non-default training distribution's extremes) are compiled, once each.
+
+use metahrl_actor::env::{EnvParams, MazeEnv, compile_ant};
+use metahrl_core::EnvConfig;
+use metahrl_core::config::{TestConfig, TrainingDistribution};
+use metahrl_core::task::MazeId;
+use metahrl_job::{FieldError, JobSpec};
+
+/// The job's name: what its run directory and reports are called.
+pub fn check_name(spec: &JobSpec) -> Result<(), FieldError> {
+    if spec.name.trim().is_empty() {
+        return Err(FieldError::new("name", format!("{:?} is empty: name the job", spec.name)));
+    }
+    Ok(())
+}
+
+fn show(c: &EnvConfig) -> String {
+    format!(
+        "friction {:?}, torso_scale {:?}, ankle_scale {:?}, ctrl_range {:?}",
+        c.friction, c.torso_scale, c.ankle_scale, c.ctrl_range
+    )
+}
+
+/// Compiles the model of every configuration of `spec` a unit will build and that is not a
+/// preset: Table 1's as the meta-test builds it (no walls), Table 2's with the maze's walls,
+/// and the two extreme corners of a training distribution that is not the default.
+pub fn check_models(spec: &JobSpec) -> Result<(), FieldError> {
+    let params = EnvParams::default();
+    let own = |c: &TestConfig| c.preset().is_none();
+    for (i, c) in spec.table1_presets.iter().enumerate().filter(|(_, c)| own(c)) {
+        let config = c.config();
+        compile_ant(&config, &params, &[]).map_err(|e| {
+            FieldError::new(format!("table1_presets[{i}]"), format!("{:?} ({}): {e}", c.name(), show(&config)))
+        })?;
+    }
+    for (i, c) in spec.table2_presets.iter().enumerate().filter(|(_, c)| own(c)) {
+        let config = c.config();
+        MazeEnv::new(&config, &params, MazeId::Maze1, spec.budget.maze_episode_length).map_err(|e| {
+            FieldError::new(format!("table2_presets[{i}]"), format!("{:?} ({}): {e}", c.name(), show(&config)))
+        })?;
+    }
+    let d = &spec.training_distribution;
+    if *d != TrainingDistribution::default() {
+        for (k, end) in ["lower", "upper"].into_iter().enumerate() {
+            let config = corner(d, k);
+            compile_ant(&config, &params, &[]).map_err(|e| {
+                FieldError::new("training_distribution", format!("its {end} bounds ({}): {e}", show(&config)))
+            })?;
+        }
+    }
+    Ok(())
+}
+
+/// The configuration at bound `k` (0 lower, 1 upper) of every range of `d`.
+fn corner(d: &TrainingDistribution, k: usize) -> EnvConfig {
+    EnvConfig {
+        friction: [d.friction.axis(0)[k], d.friction.axis(1)[k]],
+        torso_scale: d.torso_scale[k],
+        ankle_scale: [0, 1, 2, 3].map(|i| d.ankle_scale.leg(i)[k]),
+        ctrl_range: d.ctrl_range,
+    }
+}
