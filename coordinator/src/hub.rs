@@ -41,4 +41,10 @@ impl ProgressHub {
         }
         tx.subscribe()
     }
+
+    /// Receivers of the job's channel alive now: one per open `WatchJob` stream.
+    pub fn watchers(&self, id: &str) -> usize {
+        let map = self.channels.lock().unwrap_or_else(|p| p.into_inner());
+        map.get(id).map_or(0, |tx| tx.receiver_count())
+    }
 }

@@ -13,11 +13,13 @@ use tonic::{Request, Response, Status};
 use crate::store::{JobRecord, StoreError};
 use crate::{Coordinator, SubmitError};
 
-/// `ListJobs` page size when the request gives none, and the largest accepted. A job message
-/// is at most about 7 KB (a 4 KiB description, a 128-byte name, the resolved hyperparameters),
-/// so a page of 500 stays under the default 4 MiB client message limit.
+/// `ListJobs` page size when the request gives none, and the largest accepted. A maximal job
+/// message is about 19 KB (a 4 KiB description, a 128-byte name, 16 inline configurations in
+/// each table, the resolved hyperparameters, an error); a page of 150 of them is 2.8 MiB,
+/// within the default 4 MiB client message limit with room for fields still to come
+/// (`maximal_pages_fit_a_default_client` measures it).
 pub const DEFAULT_PAGE_SIZE: usize = 100;
-pub const MAX_PAGE_SIZE: usize = 500;
+pub const MAX_PAGE_SIZE: usize = 150;
 
 /// The tonic service over a shared [`Coordinator`].
 #[derive(Debug, Clone)]
@@ -211,8 +213,13 @@ impl pb::coordinator_server::Coordinator for CoordinatorService {
         let after = if req.page_token.is_empty() {
             None
         } else {
-            check_id(&req.page_token)
-                .map_err(|_| Status::invalid_argument("page_token: not a token from a ListJobs response"))?;
+            // A token is the last job id of a page: one that names no job is not ours, and
+            // read as a position it would silently restart the listing or skip jobs.
+            let bad = || Status::invalid_argument("page_token: not a token from a ListJobs response");
+            check_id(&req.page_token).map_err(|_| bad())?;
+            if self.inner.store.get(&req.page_token).map_err(internal)?.is_none() {
+                return Err(bad());
+            }
             Some(req.page_token.as_str())
         };
         let (jobs, more) = self.inner.store.list_page(after, size).map_err(internal)?;
@@ -238,8 +245,11 @@ impl pb::coordinator_server::Coordinator for CoordinatorService {
                 if tx.send(Ok(progress(&record))).await.is_err() || done {
                     return;
                 }
-                if rx.changed().await.is_err() {
-                    return;
+                // A client that went away must free its stream now, not at the job's next
+                // change: a stalled job has none, and every abandoned watcher stayed.
+                tokio::select! {
+                    changed = rx.changed() => if changed.is_err() { return },
+                    () = tx.closed() => return,
                 }
             }
         });
@@ -273,6 +283,105 @@ where
 #[cfg(test)]
 mod tests {
     use super::*;
+    use pb::coordinator_server::Coordinator as _;
+
+    fn maximal_spec() -> JobSpec {
+        let mut spec = crate::builtin_preset("quick").unwrap();
+        spec.name = "n".repeat(metahrl_job::MAX_NAME_LEN);
+        spec.description = "d".repeat(metahrl_job::MAX_DESCRIPTION_LEN);
+        let own = |t: usize, i: usize| -> metahrl_core::config::TestConfig {
+            let name = format!("{t}{i:0>63}");
+            let v = serde_json::json!({"name": name, "friction": [0.123456789012345, 0.987654321098765],
+                "torso_scale": 1.23456789012345, "ankle_scale": [0.1234567890123, 0.2345678901234,
+                0.3456789012345, 0.4567890123456], "ctrl_range": 49.876543210987});
+            serde_json::from_value(v).unwrap()
+        };
+        spec.table1_presets = (0..metahrl_job::MAX_TEST_CONFIGS).map(|i| own(1, i)).collect();
+        spec.table2_presets = (0..metahrl_job::MAX_TEST_CONFIGS).map(|i| own(2, i)).collect();
+        spec.validate().expect("maximal, still valid");
+        spec
+    }
+
+    /// The adversarial round: a page of 300 maximal jobs was 4.2 MB and of 500 5.7 MB, over the
+    /// 4 MiB a default gRPC client accepts, though the proto promised a page stays under it.
+    #[test]
+    fn maximal_pages_fit_a_default_client() {
+        use prost::Message as _;
+        let dir = tempfile::tempdir().unwrap();
+        let store = crate::store::Store::open(&dir.path().join("db.redb")).unwrap();
+        let mut record = store.create_job(maximal_spec(), u64::MAX, u32::MAX).unwrap();
+        record.id = "job-999999".into();
+        record.error = Some("e".repeat(1024));
+        record.progress.metrics = (0..64).map(|i| (format!("metric/{i:0>40}"), f64::MAX)).collect();
+        let one = job_message(&record, "a".repeat(256));
+        let page = pb::ListJobsResponse { jobs: vec![one; MAX_PAGE_SIZE], next_page_token: "job-999999".into() };
+        let bytes = page.encoded_len();
+        assert!(bytes < 4 * 1024 * 1024, "a page of {MAX_PAGE_SIZE} maximal jobs is {bytes} bytes");
+    }
+
+    /// A page token that names no job was read as a position: `aaa` restarted the listing.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_page_token_that_names_no_job_is_invalid() {
+        let dir = tempfile::tempdir().unwrap();
+        let coordinator = Coordinator::open(dir.path().to_path_buf(), std::sync::Arc::new(crate::NoTrainer)).unwrap();
+        let first = coordinator.submit(crate::builtin_preset("quick").unwrap()).unwrap().id;
+        coordinator.submit(crate::builtin_preset("quick").unwrap()).unwrap();
+        let service = CoordinatorService { inner: coordinator };
+        let list = |token: &str| {
+            let req = Request::new(pb::ListJobsRequest { page_size: 1, page_token: token.into() });
+            service.list_jobs(req)
+        };
+        for bad in ["aaa", "job-999999", "zzz", "../x"] {
+            let status = list(bad).await.unwrap_err();
+            assert_eq!(status.code(), tonic::Code::InvalidArgument, "{bad}");
+            assert!(status.message().starts_with("page_token:"), "{bad}: {}", status.message());
+        }
+        let page = list(&first).await.unwrap().into_inner();
+        assert_eq!(page.jobs.len(), 1);
+        assert_ne!(page.jobs[0].job_id, first);
+        let status = service
+            .list_jobs(Request::new(pb::ListJobsRequest {
+                page_size: MAX_PAGE_SIZE as u32 + 1,
+                page_token: String::new(),
+            }))
+            .await
+            .unwrap_err();
+        assert_eq!(status.code(), tonic::Code::InvalidArgument);
+    }
+
+    /// Abandoned WatchJob streams on a job that does not change kept their task and channel
+    /// until the job ended (6.3 MB per 800 in the adversarial round).
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn abandoned_watchers_of_a_stalled_job_are_freed() {
+        let dir = tempfile::tempdir().unwrap();
+        let coordinator = Coordinator::open(dir.path().to_path_buf(), std::sync::Arc::new(crate::NoTrainer)).unwrap();
+        // Nothing runs it: the job stays queued and its channel never changes.
+        let id = coordinator.submit(crate::builtin_preset("quick").unwrap()).unwrap().id;
+        let service = CoordinatorService { inner: coordinator.clone() };
+        for _ in 0..1000 {
+            let req = Request::new(pb::WatchJobRequest { job_id: id.clone() });
+            let mut stream = service.watch_job(req).await.unwrap().into_inner();
+            use tokio_stream::StreamExt as _;
+            assert_eq!(stream.next().await.unwrap().unwrap().status, "queued");
+            drop(stream);
+        }
+        let mut left = coordinator.hub.watchers(&id);
+        for _ in 0..200 {
+            if left == 0 {
+                break;
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+            left = coordinator.hub.watchers(&id);
+        }
+        assert_eq!(left, 0, "watchers of 1000 closed streams still alive");
+        // A watcher that stays open still sees the job's next change.
+        let mut stream =
+            service.watch_job(Request::new(pb::WatchJobRequest { job_id: id.clone() })).await.unwrap().into_inner();
+        use tokio_stream::StreamExt as _;
+        stream.next().await.unwrap().unwrap();
+        coordinator.cancel(&id).unwrap();
+        assert_eq!(stream.next().await.unwrap().unwrap().status, "cancelled");
+    }
 
     /// Issue 17: a job without tables reported e3b0c442..., the SHA-256 of nothing, as if it
     /// were a results digest that every such job shares.
