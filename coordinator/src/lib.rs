@@ -438,7 +438,7 @@ impl Coordinator {
         if record.status != JobStatus::Running {
             return Ok(record);
         }
-        Ok(self.pipeline.cancel_now(id).map_err(|e| CoordinatorError::Config(e.to_string()))?)
+        self.pipeline.cancel_now(id).map_err(|e| CoordinatorError::Config(e.to_string()))
     }
 
     /// The next job to run: a running one (resumed after a restart) first, else the oldest queued;

@@ -319,7 +319,7 @@ pub fn check_cost(spec: &JobSpec, limits: &CostLimits) -> Result<Cost, FieldErro
     let cost = estimate(spec);
     let concurrent = limits.concurrent_units.max(1);
     let peak = cost.peak_bytes(concurrent);
-    if !(peak <= limits.max_memory_bytes as f64) {
+    if peak.is_nan() || peak > limits.max_memory_bytes as f64 {
         return Err(err(
             cost.memory_field,
             format!(
@@ -333,7 +333,7 @@ pub fn check_cost(spec: &JobSpec, limits: &CostLimits) -> Result<Cost, FieldErro
             ),
         ));
     }
-    if !(cost.compute_flop <= limits.max_compute_flop) {
+    if cost.compute_flop.is_nan() || cost.compute_flop > limits.max_compute_flop {
         return Err(err(
             cost.compute_field,
             format!(
