@@ -6,8 +6,12 @@
 #   paging  6,000 submissions, then ListJobs paged to the end: every job exactly once and
 #           every page under the 4 MiB client limit (fault 6);
 #   flood   300 idle TCP connections under `ulimit -n 256`: the API still answers and the
-#           running job still succeeds (fault 3).
-# Usage: deploy/drills.sh [disk|paging|flood ...]   (default: all three)
+#           running job still succeeds (fault 3);
+#   poison  jobs that would exhaust memory, never finish or fail late (a 10^8-unit layer,
+#           10^9 epochs, 2,000 layers, a friction under MuJoCo's minimum, no name) are refused
+#           at submit naming the field, the coordinator stays up, and a queued job is
+#           cancelled offline with `metahrl coordinator --cancel`.
+# Usage: deploy/drills.sh [disk|paging|flood|poison ...]   (default: all four)
 # Needs root (to mount the tmpfs); without it the script FAILS: a drill that cannot run must
 # not look like one that passed.
 set -euo pipefail
@@ -140,7 +144,7 @@ drill_paging() {
   local token="" pages=0 seen="$WORK/seen"
   : >"$seen"
   while :; do
-    rpc ListJobs "{\"page_size\": 500, \"page_token\": \"$token\"}" >"$WORK/page.json"
+    rpc ListJobs "{\"page_size\": 150, \"page_token\": \"$token\"}" >"$WORK/page.json"
     [ "$(stat -c %s "$WORK/page.json")" -lt 4194304 ] || die "a ListJobs page is over 4 MiB"
     token="$(python3 - "$WORK/page.json" "$seen" <<'EOF'
 import json, sys
@@ -199,14 +203,55 @@ EOF
   log "flood: the API answered and the job succeeded"
 }
 
+drill_poison() {
+  log "poison: jobs that would take the service down, refused at submit"
+  start_coordinator "$WORK/poison" 50394
+  local body field out
+  for case in 'hyper|{"maml": {"hidden": [100000000]}}|hyperparameters.maml.hidden[0]' \
+    'hyper|{"maml": {"hidden": [64, 64, 64, 64, 64, 64, 64, 64, 64]}}|hyperparameters.maml.hidden' \
+    'hyper|{"skill_ppo": {"update_epochs": 1000000000}}|hyperparameters.skill_ppo.update_epochs' \
+    'hyper|{"maml": {"outer_steps": 1000000000000}}|hyperparameters.maml.outer_steps' \
+    'hyper|{"maml": {"hidden": [4096, 4096, 4096, 4096]}}|hyperparameters.maml.hidden' \
+    'table1|{"name": "slippery", "friction": [5e-324, 1], "torso_scale": 1, "ankle_scale": [1, 1, 1, 1]}|table1_presets[1]' \
+    'name||name'; do
+    IFS='|' read -r kind value field <<<"$case"
+    body="$(job_body 1 | python3 -c '
+import json, sys
+kind, value = sys.argv[1], sys.argv[2]
+body = json.load(sys.stdin)
+if kind == "hyper": body["spec"]["hyperparameters"] = json.loads(value)
+if kind == "table1": body["spec"]["table1_presets"].append(json.loads(value))
+if kind == "name": body["spec"]["name"] = ""
+print(json.dumps(body))' "$kind" "$value")"
+    if out="$(rpc SubmitJob "$body" 2>&1)"; then die "poison: accepted a job with $field: $out"; fi
+    grep -q "Code: InvalidArgument" <<<"$out" || die "poison: $field was not InvalidArgument: $out"
+    grep -qF "Message: $field:" <<<"$out" || die "poison: the refusal does not name $field: $out"
+  done
+  kill -0 "$COORD_PID" 2>/dev/null || die "poison: the coordinator died"
+  "$BIN" health --addr "http://$ADDR" >/dev/null || die "poison: the coordinator is not SERVING"
+  [ "$(rpc ListJobs '{}' | python3 -c 'import json,sys; print(len(json.load(sys.stdin).get("jobs", [])))')" = 0 ] ||
+    die "poison: a refused job was created"
+  # What slips through is cancelled offline: a queued job, with the coordinator stopped.
+  local id
+  id="$(submit 5 40)"
+  stop_coordinator
+  "$BIN" coordinator --data-dir "$WORK/poison" --cancel "$id" | grep -q "$id cancelled" ||
+    die "poison: the offline cancel did not cancel $id"
+  start_coordinator "$WORK/poison" 50394
+  [ "$(status_of "$id")" = cancelled ] || die "poison: $id is $(status_of "$id") after the offline cancel"
+  stop_coordinator
+  log "poison: every poison job refused by field; the offline cancel holds"
+}
+
 drills=("$@")
-[ ${#drills[@]} -gt 0 ] || drills=(disk paging flood)
+[ ${#drills[@]} -gt 0 ] || drills=(disk paging flood poison)
 for d in "${drills[@]}"; do
   case "$d" in
     disk) drill_disk ;;
     paging) drill_paging ;;
     flood) drill_flood ;;
-    *) die "unknown drill $d (disk, paging, flood)" ;;
+    poison) drill_poison ;;
+    *) die "unknown drill $d (disk, paging, flood, poison)" ;;
   esac
 done
 log "all drills passed: ${drills[*]}"

@@ -304,6 +304,7 @@ impl Coordinator {
             telemetry: telemetry.clone(),
             concurrent_units: Arc::new(std::sync::atomic::AtomicUsize::new(pipeline::DEFAULT_CONCURRENT_UNITS)),
             film: Arc::new(std::sync::OnceLock::new()),
+            blocked: Arc::new(Mutex::new(HashMap::new())),
         };
         Ok(Arc::new(Coordinator {
             store,
@@ -320,6 +321,11 @@ impl Coordinator {
             cost_limits: Mutex::new(metahrl_job::limits::CostLimits::default()),
             running,
         }))
+    }
+
+    /// What keeps job `id` from proceeding now (a transient fault it is retrying), if anything.
+    pub fn blocked(&self, id: &str) -> Option<String> {
+        self.pipeline.blocked(id)
     }
 
     /// The job's artifacts directory.
@@ -481,6 +487,7 @@ impl Coordinator {
                     self.running.store(0, Ordering::SeqCst);
                     match result {
                         Ok(Ok(status)) => {
+                            self.pipeline.clear_blocked(&id);
                             failing = None;
                             info!(status = status.name(), "runner returned");
                         }
@@ -499,7 +506,15 @@ impl Coordinator {
                                     error!(job_id = %id, error = %e, "cannot record the failure either");
                                 }
                                 failing = None;
+                                self.pipeline.clear_blocked(&id);
                             } else {
+                                let left = limit.saturating_sub(since.elapsed()).as_secs();
+                                self.pipeline.set_blocked(
+                                    &id,
+                                    format!(
+                                        "blocked: {e}; retrying every 1 s, the job fails if this lasts {left} s more"
+                                    ),
+                                );
                                 failing = Some((id, since));
                                 error!(error = %e, "runner failed; retrying in 1 s");
                                 tokio::time::sleep(std::time::Duration::from_secs(1)).await;

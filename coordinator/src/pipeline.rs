@@ -17,7 +17,7 @@
 //! more than once, inside the one unit: its extra iterations and env steps come on top of the
 //! plan's.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
@@ -304,6 +304,30 @@ pub struct Pipeline {
     pub concurrent_units: Arc<AtomicUsize>,
     /// Films each skill when the skills stage ends, for the report; set once by the binary.
     pub film: Arc<std::sync::OnceLock<SkillFilm>>,
+    /// Jobs that cannot proceed now for a transient fault (a full disk), with what and until
+    /// when: shown by `GetJob` as the job's error while it stays `running`. In memory, as the
+    /// fault is often one that stops the database from committing too.
+    pub blocked: Arc<Mutex<HashMap<String, String>>>,
+}
+
+impl Pipeline {
+    /// Records that `job_id` is blocked by `why` (shown until it makes progress again).
+    pub fn set_blocked(&self, job_id: &str, why: String) {
+        self.blocked.lock().unwrap_or_else(|p| p.into_inner()).insert(job_id.to_owned(), why);
+    }
+
+    /// The job made progress, or ended: it is no longer blocked.
+    pub fn clear_blocked(&self, job_id: &str) {
+        let mut b = self.blocked.lock().unwrap_or_else(|p| p.into_inner());
+        if !b.is_empty() {
+            b.remove(job_id);
+        }
+    }
+
+    /// What blocks `job_id` now, if anything.
+    pub fn blocked(&self, job_id: &str) -> Option<String> {
+        self.blocked.lock().unwrap_or_else(|p| p.into_inner()).get(job_id).cloned()
+    }
 }
 
 /// Default [`Pipeline::concurrent_units`]: two, so that on two cores one unit's update runs
@@ -474,6 +498,7 @@ impl Context for UnitContext<'_> {
             .map_err(|e| TrainError::Failed(format!("recording progress: {e}")))?;
         self.pipeline.hub.publish(&record);
         drop(s);
+        self.pipeline.clear_blocked(self.job.job_id);
         if self.stop_requested() { Err(TrainError::Stopped) } else { Ok(()) }
     }
 
@@ -949,6 +974,15 @@ impl Pipeline {
                 return (UnitEnd::Transient(e), steps);
             }
             let wait = RETRY_FIRST_WAIT * 2u32.pow(attempt - 1);
+            self.set_blocked(
+                job.job_id,
+                format!(
+                    "blocked: {}: {e}; retrying from its last checkpoint in {} ms (attempt {} of {UNIT_ATTEMPTS})",
+                    unit.key(),
+                    wait.as_millis(),
+                    attempt + 1
+                ),
+            );
             warn!(
                 job_id = job.job_id,
                 unit = %unit.key(),

@@ -167,8 +167,17 @@ impl CoordinatorService {
         self.inner.store.get(id).map_err(internal)?.ok_or_else(|| Status::not_found(format!("no job {id}")))
     }
 
+    /// The job as the API shows it: a running job blocked by a transient fault says so in
+    /// `error` (with when it retries), so that `running` with no error means it is moving.
     fn message(&self, r: &JobRecord) -> pb::Job {
-        job_message(r, self.inner.job_dir(&r.id).display().to_string())
+        let mut m = job_message(r, self.inner.job_dir(&r.id).display().to_string());
+        if r.status == crate::store::JobStatus::Running
+            && m.error.is_empty()
+            && let Some(why) = self.inner.blocked(&r.id)
+        {
+            m.error = why;
+        }
+        m
     }
 }
 

@@ -77,3 +77,36 @@ async fn a_full_disk_is_retried_and_neither_the_job_nor_the_queue_fails() {
     drop(c);
     server.stop().await;
 }
+
+/// A job blocked by a full disk showed `running` with no error in GetJob, as if it were
+/// moving: it says what blocks it and when it retries, and the error is gone once it moves.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_blocked_by_a_full_disk_says_so_until_it_moves() {
+    let dir = tempfile::tempdir().unwrap();
+    let scratch = dir.path().join("scratch");
+    // Two failures: the waits are 0.5 and 1 s.
+    let trainer = FullDisk { inner: FakeTrainer::default(), scratch, failures: AtomicU32::new(2) };
+    let server = TestServer::start(dir.path(), Arc::new(trainer), Some(TOKEN)).await;
+    let mut c = server.client().await;
+    let req = pb::SubmitJobRequest { spec: Some(pb::JobSpec::from(&tiny_spec(4))), preset: String::new() };
+    let id = c.submit_job(authed(req, TOKEN)).await.unwrap().into_inner().job_id;
+    let mut shown = None;
+    for _ in 0..600 {
+        let job = c.get_job(authed(pb::GetJobRequest { job_id: id.clone() }, TOKEN)).await.unwrap().into_inner();
+        if !job.error.is_empty() {
+            shown = Some(job);
+            break;
+        }
+        assert_ne!(job.status, "succeeded", "never showed the fault");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let job = shown.expect("GetJob shows the fault while the job is blocked");
+    assert_eq!(job.status, "running");
+    assert!(job.error.contains("No space left on device"), "{}", job.error);
+    assert!(job.error.contains("retrying"), "{}", job.error);
+    assert_eq!(watch_to_end(&mut c, &id, TOKEN).await.last().unwrap().status, "succeeded");
+    let job = c.get_job(authed(pb::GetJobRequest { job_id: id.clone() }, TOKEN)).await.unwrap().into_inner();
+    assert!(job.error.is_empty(), "{}", job.error);
+    drop(c);
+    server.stop().await;
+}
