@@ -11,7 +11,6 @@
 use metahrl_actor::env::{EnvParams, MazeEnv, compile_ant};
 use metahrl_core::EnvConfig;
 use metahrl_core::config::{TestConfig, TrainingDistribution};
-use metahrl_core::task::MazeId;
 use metahrl_job::{FieldError, JobSpec};
 
 /// The job's name: what its run directory and reports are called.
@@ -30,8 +29,9 @@ fn show(c: &EnvConfig) -> String {
 }
 
 /// Compiles the model of every configuration of `spec` a unit will build and that is not a
-/// preset: Table 1's as the meta-test builds it (no walls), Table 2's with the maze's walls,
-/// and the two extreme corners of a training distribution that is not the default.
+/// preset: Table 1's as the meta-test builds it (no walls), Table 2's with the job's maze's walls
+/// (every setting's, presets too, when the maze is not the default one), and the two extreme
+/// corners of a training distribution that is not the default.
 pub fn check_models(spec: &JobSpec) -> Result<(), FieldError> {
     let params = EnvParams::default();
     let own = |c: &TestConfig| c.preset().is_none();
@@ -41,9 +41,10 @@ pub fn check_models(spec: &JobSpec) -> Result<(), FieldError> {
             FieldError::new(format!("table1_presets[{i}]"), format!("{:?} ({}): {e}", c.name(), show(&config)))
         })?;
     }
-    for (i, c) in spec.table2_presets.iter().enumerate().filter(|(_, c)| own(c)) {
+    let own_maze = !spec.maze.is_default();
+    for (i, c) in spec.table2_presets.iter().enumerate().filter(|(_, c)| own(c) || own_maze) {
         let config = c.config();
-        MazeEnv::new(&config, &params, MazeId::Maze1, spec.budget.maze_episode_length).map_err(|e| {
+        MazeEnv::new(&config, &params, &spec.maze, spec.budget.maze_episode_length).map_err(|e| {
             FieldError::new(format!("table2_presets[{i}]"), format!("{:?} ({}): {e}", c.name(), show(&config)))
         })?;
     }
