@@ -15,7 +15,7 @@ use metahrl_core::layout::{ACT_DIM, MASTER_OBS_DIM, N_SKILLS, SKILL_OBS_DIM};
 use metahrl_core::maze::MazeSpec;
 use metahrl_core::policy::{Actor, Decision, Head, WeightError};
 use metahrl_core::rng::Rng;
-use metahrl_core::task::{PolicyBundle, RolloutLength, TaskKind};
+use metahrl_core::task::{PolicyBundle, RolloutLength, TaskKind, Takeover};
 use metahrl_core::trajectory::{EpisodeEnd, EpisodeSummary};
 use metahrl_core::{EnvConfig, RolloutTask, Trajectory};
 
@@ -258,14 +258,24 @@ fn run_observed(
     }
     let budget = Budget::of(task)?;
     match &task.kind {
-        TaskKind::Skill { direction, reward, start } => {
+        TaskKind::Skill { direction, reward, start, takeover } => {
             start.validate().map_err(|(field, reason)| invalid(task, field, reason))?;
-            let mut actor =
-                make_actor(task, "policy", &task.policy, SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM })?;
+            let gaussian = Head::Gaussian { act_dim: ACT_DIM };
+            let mut actor = make_actor(task, "policy", &task.policy, SKILL_OBS_DIM, gaussian)?;
+            let mut prefix = None;
+            if let Some(t) = takeover {
+                t.validate().map_err(|(field, reason)| invalid(task, field, reason))?;
+                let mut actors = Vec::with_capacity(t.skills.len());
+                for (k, s) in t.skills.iter().enumerate() {
+                    actors.push(make_actor(task, &format!("takeover.skills[{k}]"), s, SKILL_OBS_DIM, gaussian)?);
+                }
+                prefix = Some((&**t, actors));
+            }
             let ant = cache.take(&task.env, None, params).map_err(env_err)?;
             let mut env = SkillEnv::with_ant(ant, params, *direction, *reward, task.max_episode_steps);
             env.start = *start;
-            let traj = skill_rollout(task, budget, &mut env, &mut actor, progress);
+            let prefix = prefix.as_mut().map(|(t, actors)| (*t, actors.as_mut_slice()));
+            let traj = skill_rollout(task, budget, &mut env, &mut actor, prefix, progress);
             cache.put(&task.env, None, env.ant);
             Ok(traj)
         }
@@ -313,11 +323,31 @@ fn close_episode(
     });
 }
 
+/// A takeover before the episode (see [`Takeover`]): with probability `fraction` a frozen
+/// skill runs its prefix from the reset state; a prefix that falls is replaced by a new reset.
+fn take_over(env: &mut SkillEnv, takeover: &Takeover, skills: &mut [Actor], rng: &mut Rng) {
+    // A zero share draws nothing, so it gives the rollout of a task without a takeover.
+    if skills.is_empty() || takeover.fraction == 0.0 || rng.next_f64() >= takeover.fraction {
+        return;
+    }
+    let k = rng.below(skills.len() as u64) as usize;
+    let [lo, hi] = takeover.steps;
+    let n = lo + rng.below(u64::from(hi - lo) + 1) as u32;
+    let skill = &mut skills[k];
+    let mut act = |obs: &[f32], action: &mut [f32]| {
+        skill.act_gaussian_no_value(obs, rng, false, action);
+    };
+    if !env.run_prefix(n, &mut act) {
+        env.reset(rng);
+    }
+}
+
 fn skill_rollout(
     task: &RolloutTask,
     budget: Budget,
     env: &mut SkillEnv,
     actor: &mut Actor,
+    mut prefix: Option<(&Takeover, &mut [Actor])>,
     progress: Progress<'_>,
 ) -> Trajectory {
     let mut traj = Trajectory::new(SKILL_OBS_DIM, ACT_DIM);
@@ -329,6 +359,9 @@ fn skill_rollout(
     while budget.more_episodes(episode) && budget.step_budget_left(traj.len()) {
         let mut rng = Rng::derived(task.seed, &[episode as u64]);
         env.reset(&mut rng);
+        if let Some((takeover, skills)) = prefix.as_mut() {
+            take_over(env, takeover, skills, &mut rng);
+        }
         env.observe(&mut obs);
         let start = traj.len();
         let mut ret = 0.0;

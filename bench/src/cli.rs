@@ -238,6 +238,22 @@ pub struct LearnBenchArgs {
     /// the report's `maml.warm_start` names it. Not the paper's method: a labelled option.
     #[arg(long)]
     pub maml_warm_start: Option<PathBuf>,
+    /// PPO starts each skill from this run's trained skill (policy, critic, normaliser) of
+    /// `--from-init` instead of from scratch, and `--takeover-fraction` draws its frozen skills
+    /// from it: a job's data directory, as `bench maze --run` reads it.
+    #[arg(long)]
+    pub from_run: Option<PathBuf>,
+    /// The initialisation `--from-run` supplies: `pretrained`, `maml_second_order` or
+    /// `maml_first_order`.
+    #[arg(long, default_value = "pretrained")]
+    pub from_init: String,
+    /// Share of training episodes that start where one of the other three skills of
+    /// `--from-run` (frozen, as trained) left the ant after `--takeover-steps` env steps.
+    #[arg(long, default_value_t = 0.0)]
+    pub takeover_fraction: f64,
+    /// The prefix's length in env steps, uniform in `MIN,MAX`.
+    #[arg(long, default_value = "50,300", value_delimiter = ',')]
+    pub takeover_steps: Vec<u32>,
     /// Rollout threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -275,10 +291,22 @@ fn bench_learn(a: &LearnBenchArgs, load_job: JobLoader) -> Result<()> {
         distribution,
         episode_length: job.budget.episode_length,
         start: job.hyperparameters.skill_start,
+        takeover: None,
         seed: a.seed,
         eval_episodes: a.eval_episodes.max(1),
         threads: a.threads.unwrap_or_else(cores),
     };
+    let from = match &a.from_run {
+        Some(dir) => {
+            let init = metahrl_job::Init::from_name(&a.from_init)
+                .ok_or_else(|| anyhow::anyhow!("--from-init: unknown initialisation {:?}", a.from_init))?;
+            Some(crate::maze::Run::open(dir)?.initial_skills(init).context("--from-run")?)
+        }
+        None => None,
+    };
+    if a.takeover_fraction != 0.0 && from.is_none() {
+        bail!("--takeover-fraction needs --from-run, whose skills run the prefixes");
+    }
     let b = &job.budget;
     let ppo_cfg = metahrl_learner::PpoConfig {
         rollouts_per_update: b.pretrain_episodes_per_update as usize,
@@ -319,12 +347,32 @@ fn bench_learn(a: &LearnBenchArgs, load_job: JobLoader) -> Result<()> {
     out.insert("seed".into(), a.seed.into());
     out.insert("skill_reward".into(), serde_json::to_value(job.skill_reward)?);
     out.insert("episode_length".into(), job.budget.episode_length.into());
+    if let Some(dir) = &a.from_run {
+        out.insert("from_run".into(), dir.display().to_string().into());
+        out.insert("from_init".into(), a.from_init.clone().into());
+        out.insert(
+            "takeover".into(),
+            serde_json::json!({"fraction": a.takeover_fraction, "steps": a.takeover_steps}),
+        );
+    }
     // With --all-skills every skill is trained once; `skill`'s run is also the `ppo` entry.
     let skills = if a.all_skills { metahrl_core::SkillDirection::ALL.to_vec() } else { vec![skill] };
     let mut per_skill = serde_json::Map::new();
     for s in skills.into_iter().filter(|_| ppo) {
-        let setup = LearnSetup { skill: s, ..setup.clone() };
-        let r = train_ppo(&setup, ppo_cfg.clone(), a.ppo_env_steps, progress("ppo"))?;
+        // The other three skills run the prefixes: a skill never takes over from itself.
+        let takeover = match &from {
+            Some(skills) if a.takeover_fraction > 0.0 => {
+                let [lo, hi] = a.takeover_steps[..] else { bail!("--takeover-steps: expected MIN,MAX") };
+                let others = (0..4).filter(|&k| k != s.index()).map(|k| skills[k].clone()).collect();
+                let t = metahrl_core::task::Takeover { fraction: a.takeover_fraction, steps: [lo, hi], skills: others };
+                t.validate().map_err(|(field, reason)| anyhow::anyhow!("--takeover-{field}: {reason}"))?;
+                Some(std::sync::Arc::new(t))
+            }
+            _ => None,
+        };
+        let setup = LearnSetup { skill: s, takeover, ..setup.clone() };
+        let warm = from.as_ref().map(|skills| &*skills[s.index()]);
+        let r = train_ppo(&setup, ppo_cfg.clone(), a.ppo_env_steps, warm, progress("ppo"))?;
         let tag = if s == skill { String::new() } else { format!("-{}", s.name()) };
         if let Some(p) = &a.curve {
             let path = with_suffix(p, &format!("{tag}-ppo.csv"));
@@ -450,6 +498,7 @@ fn bench_adapt(a: &AdaptBenchArgs, load_job: JobLoader) -> Result<()> {
         distribution: learn_distribution(&job, &a.config)?,
         episode_length: b.episode_length,
         start: job.hyperparameters.skill_start,
+        takeover: None,
         seed: a.seed,
         eval_episodes: a.eval_episodes.max(1),
         threads: a.threads.unwrap_or_else(cores),

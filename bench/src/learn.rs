@@ -40,6 +40,9 @@ pub struct LearnSetup {
     /// Where training episodes start (the job's `hyperparameters.skill_start`); the evaluation
     /// starts from the reset pose.
     pub start: metahrl_core::task::SkillStart,
+    /// Training episodes that start where a frozen skill left the ant (`--takeover-fraction`);
+    /// the evaluation starts from the reset pose.
+    pub takeover: Option<std::sync::Arc<metahrl_core::task::Takeover>>,
     pub seed: u64,
     pub eval_episodes: u32,
     pub threads: usize,
@@ -56,7 +59,12 @@ impl LearnSetup {
     fn env(&self, seed: u64) -> AntEnv {
         AntEnv {
             config: self.config(seed),
-            kind: TaskKind::Skill { direction: self.skill, reward: self.reward, start: self.start },
+            kind: TaskKind::Skill {
+                direction: self.skill,
+                reward: self.reward,
+                start: self.start,
+                takeover: self.takeover.clone(),
+            },
             max_episode_steps: self.episode_length,
         }
     }
@@ -165,11 +173,13 @@ pub struct PpoLearn {
     pub curve: Vec<CurveRow>,
 }
 
-/// Trains PPO from scratch for at least `env_steps` env steps, then evaluates.
+/// Trains PPO from scratch (or from `warm_start`'s policy and critic) for at least `env_steps`
+/// env steps, then evaluates.
 pub fn train_ppo(
     setup: &LearnSetup,
     mut cfg: PpoConfig,
     env_steps: u64,
+    warm_start: Option<&PolicyBundle>,
     mut on_update: impl FnMut(&CurveRow),
 ) -> Result<PpoLearn, LearnError> {
     let started = Instant::now();
@@ -179,6 +189,9 @@ pub fn train_ppo(
         cfg.total_updates = env_steps.div_ceil(batch.max(1));
     }
     let mut ppo = Ppo::<f32>::new(cfg.clone(), SKILL_OBS_DIM, Head::Gaussian { act_dim: ACT_DIM }).map_err(err)?;
+    if let Some(init) = warm_start {
+        ppo.warm_start(init).map_err(err)?;
+    }
     let mut sampler = LocalSampler::new(setup.threads);
     let envs = |seed: u64| setup.env(seed);
     let mut curve = Vec::new();
@@ -400,6 +413,7 @@ pub fn paired_adaptation(
                 direction: setup.skill,
                 reward: setup.reward,
                 start: metahrl_core::task::SkillStart::RESET,
+                takeover: None,
             },
             max_episode_steps: setup.episode_length,
         };

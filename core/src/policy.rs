@@ -509,6 +509,17 @@ impl RunningMeanStd {
         self.count = total;
     }
 
+    /// Statistics that freeze to `n` again (the inverse of [`RunningMeanStd::frozen`]), weighted
+    /// as `count` observations: a warm start's normaliser from a shipped policy, which carries
+    /// no sample count of its own.
+    pub fn thawed(n: &ObsNormalizer, count: f64) -> Self {
+        RunningMeanStd {
+            count,
+            mean: n.mean.iter().map(|&m| f64::from(m)).collect(),
+            var: n.inv_std.iter().map(|&s| (1.0 / (f64::from(s) * f64::from(s)) - Self::EPS).max(0.0)).collect(),
+        }
+    }
+
     /// The normaliser actors apply, frozen at the current statistics.
     pub fn frozen(&self) -> ObsNormalizer {
         if self.count == 0.0 {

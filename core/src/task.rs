@@ -177,11 +177,56 @@ impl Default for SkillStart {
     }
 }
 
+/// Episodes that start where another skill left the ant. In a hierarchy a skill takes over
+/// from whatever state the previous skill's gait leaves behind (moving, turned, mid-stride,
+/// often crouched); random states ([`SkillStart`]) are not those states. With a takeover, a
+/// share `fraction` of episodes begins with a frozen skill drawn uniformly from `skills`
+/// acting (sampled actions) for a number of env steps uniform in `steps`; the trained skill's
+/// episode, its reward, time limit and recorded steps start from the state that prefix left.
+/// A prefix that ends in a fall is dropped and the episode starts from a fresh reset pose.
+/// All draws come from the episode's RNG after the reset (and the random start, if any), so a
+/// task without a takeover draws exactly what it always did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Takeover {
+    pub fraction: f64,
+    /// Prefix length in env steps, uniform in `[steps[0], steps[1]]`.
+    pub steps: [u32; 2],
+    /// The frozen skills that run the prefixes (Gaussian policies on the skill observation).
+    pub skills: Vec<Arc<PolicyBundle>>,
+}
+
+impl Takeover {
+    /// The longest prefix accepted: ten 1,000-step skill episodes.
+    pub const MAX_STEPS: u32 = 10_000;
+
+    /// Checks each field; the error names it (`steps`).
+    pub fn validate(&self) -> Result<(), (&'static str, String)> {
+        if !(self.fraction.is_finite() && (0.0..=1.0).contains(&self.fraction)) {
+            return Err(("fraction", format!("{} is outside 0..=1", self.fraction)));
+        }
+        let [lo, hi] = self.steps;
+        if lo == 0 || lo > hi || hi > Self::MAX_STEPS {
+            return Err(("steps", format!("[{lo}, {hi}]: expected 1 <= min <= max <= {}", Self::MAX_STEPS)));
+        }
+        if self.skills.is_empty() && self.fraction > 0.0 {
+            return Err(("skills", "no frozen skill to run the prefixes".into()));
+        }
+        Ok(())
+    }
+}
+
 /// What the environment is.
 #[derive(Debug, Clone, PartialEq)]
 pub enum TaskKind {
     /// A locomotion skill on the empty floor; the task's policy is a Gaussian skill policy.
-    Skill { direction: SkillDirection, reward: SkillRewardOptions, start: SkillStart },
+    Skill {
+        direction: SkillDirection,
+        reward: SkillRewardOptions,
+        start: SkillStart,
+        /// Episodes that start after another frozen skill ran (none: every episode starts
+        /// from the reset pose or `start`'s random state).
+        takeover: Option<Arc<Takeover>>,
+    },
     /// The maze; the task's policy is the categorical master over the four frozen skills
     /// (indexed by [`SkillDirection::index`]), each run for `skill_horizon` env steps.
     Maze { maze: MazeSpec, skill_horizon: u32, skills: [Arc<PolicyBundle>; 4], deterministic_skills: bool },

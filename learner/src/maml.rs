@@ -556,16 +556,8 @@ impl<T: Scalar> Maml<T> {
         crate::nn::clamp_log_std(&self.spec, &mut self.psi, self.cfg.log_std_bounds);
         let n = &init.normalizer;
         if self.cfg.normalize_obs && n.mean.len() == self.spec.obs_dim() && n.inv_std.len() == n.mean.len() {
-            // Inverts `RunningMeanStd::frozen`, so the first bundle normalises as `init` did.
-            self.obs_rms = RunningMeanStd {
-                count: WARM_START_OBS_COUNT,
-                mean: n.mean.iter().map(|&m| f64::from(m)).collect(),
-                var: n
-                    .inv_std
-                    .iter()
-                    .map(|&s| (1.0 / (f64::from(s) * f64::from(s)) - RunningMeanStd::EPS).max(0.0))
-                    .collect(),
-            };
+            // The first bundle normalises as `init` did.
+            self.obs_rms = RunningMeanStd::thawed(n, WARM_START_OBS_COUNT);
         }
         Ok(())
     }

@@ -445,6 +445,40 @@ impl<T: Scalar> Ppo<T> {
         })
     }
 
+    /// Warm start before the first update: the policy, its observation statistics and, where
+    /// the shapes match, its critic become `init`'s (a trained skill continued under another
+    /// start distribution, say). A critic of another shape (MAML ships a zero critic of no
+    /// hidden layers) keeps this learner's fresh one. Adam starts fresh and so does the return
+    /// normaliser, which a bundle does not carry; the observation statistics enter with the
+    /// weight of [`crate::maml::WARM_START_OBS_COUNT`] observations.
+    pub fn warm_start(&mut self, init: &PolicyBundle) -> Result<()> {
+        let bad = |reason: String| Err(LearnerError::Config { field: "warm_start", reason });
+        if self.iteration != 0 {
+            return bad(format!("only before the first update, not at {}", self.iteration));
+        }
+        if init.policy.shape != self.spec.shape || init.policy.head != self.spec.head {
+            return bad(format!(
+                "the policy is {:?} {:?}, this PPO's {:?} {:?}",
+                init.policy.shape, init.policy.head, self.spec.shape, self.spec.head
+            ));
+        }
+        if init.policy.params.len() != self.policy.len() {
+            return bad(format!("{} parameters, expected {}", init.policy.params.len(), self.policy.len()));
+        }
+        if init.policy.params.iter().chain(&init.critic.params).any(|x| !x.is_finite()) {
+            return bad("non-finite parameters".into());
+        }
+        self.policy = init.policy.params.iter().map(|&x| T::from_f32(x)).collect();
+        if init.critic.shape == self.critic_shape && init.critic.params.len() == self.critic.len() {
+            self.critic = init.critic.params.iter().map(|&x| T::from_f32(x)).collect();
+        }
+        let n = &init.normalizer;
+        if self.cfg.normalize_obs && n.mean.len() == self.spec.obs_dim() && n.inv_std.len() == n.mean.len() {
+            self.obs_rms = RunningMeanStd::thawed(n, crate::maml::WARM_START_OBS_COUNT);
+        }
+        Ok(())
+    }
+
     /// The normaliser actors apply (identity when normalisation is off).
     pub fn normalizer(&self) -> ObsNormalizer {
         if self.cfg.normalize_obs { self.obs_rms.frozen() } else { ObsNormalizer::identity(self.spec.obs_dim()) }

@@ -10,7 +10,7 @@ use std::sync::Arc;
 use bytes::Bytes;
 use metahrl_core::maze::{MazeLayout, MazeSpec};
 use metahrl_core::policy::{Head, Mlp, MlpShape, ObsNormalizer, PolicyNet};
-use metahrl_core::task::{PolicyBundle, RolloutLength, SkillRewardOptions, SkillStart, TaskKind};
+use metahrl_core::task::{PolicyBundle, RolloutLength, SkillRewardOptions, SkillStart, Takeover, TaskKind};
 use metahrl_core::trajectory::{EpisodeEnd, EpisodeSummary};
 use metahrl_core::{EnvConfig, RolloutTask, SkillDirection, Trajectory};
 use prost::Message;
@@ -144,7 +144,7 @@ pub fn resolve_slot(
 /// The wire form of a task with every policy inlined or referenced: `slot` decides per bundle.
 pub fn task_to_wire(t: &RolloutTask, slot: &mut dyn FnMut(&PolicyBundle) -> pb::PolicySlot) -> pb::RolloutTask {
     let kind = match &t.kind {
-        TaskKind::Skill { direction, reward, start } => pb::rollout_task::Kind::Skill(pb::SkillKind {
+        TaskKind::Skill { direction, reward, start, takeover } => pb::rollout_task::Kind::Skill(pb::SkillKind {
             direction: direction.name().to_string(),
             ctrl_cost_weight: reward.ctrl_cost_weight,
             contact_cost_weight: reward.contact_cost_weight,
@@ -155,6 +155,12 @@ pub fn task_to_wire(t: &RolloutTask, slot: &mut dyn FnMut(&PolicyBundle) -> pb::
                 speed: start.speed,
                 joint_spread: start.joint_spread,
                 joint_speed: start.joint_speed,
+            }),
+            takeover: takeover.as_ref().map(|t| pb::Takeover {
+                fraction: t.fraction,
+                min_steps: t.steps[0],
+                max_steps: t.steps[1],
+                skills: t.skills.iter().map(|s| slot(s)).collect(),
             }),
         }),
         TaskKind::Maze { maze, skill_horizon, skills, deterministic_skills } => {
@@ -248,7 +254,26 @@ pub fn task_from_wire(
                     start
                 }
             };
-            TaskKind::Skill { direction, reward, start }
+            let takeover = match &s.takeover {
+                None => None,
+                Some(t) => {
+                    let mut skills = Vec::with_capacity(t.skills.len());
+                    for (i, slot) in t.skills.iter().enumerate() {
+                        let bundle = resolve(&format!("skill.takeover.skills[{i}]"), Some(slot))?;
+                        if !matches!(bundle.policy.head, Head::Gaussian { .. }) {
+                            return Err(FieldError::new(
+                                format!("skill.takeover.skills[{i}].head"),
+                                "a takeover skill needs a Gaussian policy",
+                            ));
+                        }
+                        skills.push(bundle);
+                    }
+                    let takeover = Takeover { fraction: t.fraction, steps: [t.min_steps, t.max_steps], skills };
+                    takeover.validate().map_err(|(f, reason)| FieldError::new(format!("skill.takeover.{f}"), reason))?;
+                    Some(Arc::new(takeover))
+                }
+            };
+            TaskKind::Skill { direction, reward, start, takeover }
         }
         Some(pb::rollout_task::Kind::Maze(mz)) => {
             let layout = match mz.maze {
@@ -546,6 +571,7 @@ mod tests {
                 direction: SkillDirection::MinusY,
                 reward: SkillRewardOptions::default(),
                 start: SkillStart::RESET,
+                takeover: None,
             },
             policy: Arc::new(bundle(3, Head::Gaussian { act_dim: 2 }, 2)),
             length: RolloutLength::Steps(10),
@@ -596,9 +622,23 @@ mod tests {
         assert_eq!(task_from_wire(&wire, &mut |_| None, &mut |_, _| {}).unwrap(), grid);
         let start = SkillStart { fraction: 0.5, heading_range: 3.0, speed: 2.0, joint_spread: 1.0, joint_speed: 4.0 };
         let mut random = skill_task();
-        random.kind = TaskKind::Skill { direction: SkillDirection::PlusX, reward: SkillRewardOptions::RLLAB, start };
+        random.kind =
+            TaskKind::Skill { direction: SkillDirection::PlusX, reward: SkillRewardOptions::RLLAB, start, takeover: None };
         let wire = task_to_wire(&random, &mut inline_slot);
         assert_eq!(task_from_wire(&wire, &mut |_| None, &mut |_, _| {}).unwrap(), random);
+        // A takeover carries its frozen skills like the maze does, inline or by digest.
+        let frozen: Vec<_> = (10..13).map(|v| Arc::new(bundle(v, Head::Gaussian { act_dim: 2 }, 2))).collect();
+        let mut takeover = skill_task();
+        takeover.kind = TaskKind::Skill {
+            direction: SkillDirection::MinusX,
+            reward: SkillRewardOptions::default(),
+            start: SkillStart::RESET,
+            takeover: Some(Arc::new(Takeover { fraction: 0.5, steps: [50, 300], skills: frozen })),
+        };
+        let wire = task_to_wire(&takeover, &mut inline_slot);
+        let mut inlined = 0;
+        assert_eq!(task_from_wire(&wire, &mut |_| None, &mut |_, _| inlined += 1).unwrap(), takeover);
+        assert_eq!(inlined, 4, "the policy and the three frozen skills");
     }
 
     #[test]
@@ -638,6 +678,21 @@ mod tests {
             s.start = Some(pb::SkillStart { fraction: 2.0, ..Default::default() });
         }
         assert_eq!(task_from_wire(&m, &mut |_| None, &mut |_, _| {}).unwrap_err().field, "skill.start.fraction");
+        let takeover = |t: pb::Takeover| {
+            let mut m = task_to_wire(&skill_task(), &mut inline_slot);
+            if let Some(pb::rollout_task::Kind::Skill(s)) = m.kind.as_mut() {
+                s.takeover = Some(t);
+            }
+            task_from_wire(&m, &mut |_| None, &mut |_, _| {}).unwrap_err().field
+        };
+        let frozen = inline_slot(&bundle(5, Head::Gaussian { act_dim: 2 }, 2));
+        let ok = pb::Takeover { fraction: 0.5, min_steps: 1, max_steps: 10, skills: vec![frozen] };
+        assert_eq!(takeover(pb::Takeover { fraction: f64::NAN, ..ok.clone() }), "skill.takeover.fraction");
+        assert_eq!(takeover(pb::Takeover { min_steps: 0, ..ok.clone() }), "skill.takeover.steps");
+        assert_eq!(takeover(pb::Takeover { min_steps: 20, ..ok.clone() }), "skill.takeover.steps");
+        assert_eq!(takeover(pb::Takeover { skills: vec![], ..ok.clone() }), "skill.takeover.skills");
+        let master = inline_slot(&bundle(6, Head::Categorical { n: 4 }, 4));
+        assert_eq!(takeover(pb::Takeover { skills: vec![master], ..ok }), "skill.takeover.skills[0].head");
     }
 
     #[test]

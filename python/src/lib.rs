@@ -789,7 +789,12 @@ fn _rollout_skill<'py>(
         task_id: 0,
         seed,
         env: config_from(config)?,
-        kind: TaskKind::Skill { direction: skill_from(skill)?, reward: reward_from(reward)?, start: SkillStart::RESET },
+        kind: TaskKind::Skill {
+            direction: skill_from(skill)?,
+            reward: reward_from(reward)?,
+            start: SkillStart::RESET,
+            takeover: None,
+        },
         policy: Arc::new(metahrl_actor::fixtures::skill_bundle(1, policy_seed)),
         length: RolloutLength::Steps(steps),
         max_episode_steps: max_steps_from(max_episode_steps)?,

@@ -171,7 +171,7 @@ impl<S: AntSampler> AntTrainer<S> {
 
 /// A skill task from the reset pose: meta-test, fine-tuning and the gate measure skills there.
 pub(crate) fn skill_kind(direction: SkillDirection, reward: SkillRewardOptions) -> TaskKind {
-    TaskKind::Skill { direction, reward, start: SkillStart::RESET }
+    TaskKind::Skill { direction, reward, start: SkillStart::RESET, takeover: None }
 }
 
 pub(crate) fn every(b: &Budget) -> u64 {

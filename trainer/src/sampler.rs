@@ -138,6 +138,7 @@ mod tests {
                 direction: SkillDirection::PlusX,
                 reward: SkillRewardOptions::default(),
                 start: metahrl_core::task::SkillStart::RESET,
+                takeover: None,
             },
             max_episode_steps: 60,
         }
@@ -212,6 +213,7 @@ mod logprob_tests {
                 direction: SkillDirection::PlusX,
                 reward: SkillRewardOptions::default(),
                 start: metahrl_core::task::SkillStart::RESET,
+                takeover: None,
             },
             max_episode_steps: 1000,
         };

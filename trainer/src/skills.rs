@@ -188,7 +188,12 @@ impl<S: AntSampler> AntTrainer<S> {
             config: job.distribution.sample(&mut Rng::new(seed)),
             // Training episodes start where the job says (the reset pose unless it asks for
             // random starts); everything that measures a skill starts from the reset pose.
-            kind: TaskKind::Skill { direction: job.skill, reward: job.reward, start: job.hyper.skill_start },
+            kind: TaskKind::Skill {
+                direction: job.skill,
+                reward: job.reward,
+                start: job.hyper.skill_start,
+                takeover: None,
+            },
             max_episode_steps: b.episode_length,
         };
         let kept = loop {

@@ -105,6 +105,26 @@ impl SkillEnv {
     }
 }
 
+impl SkillEnv {
+    /// Runs the ant for `n` env steps outside the episode, with actions from `act` on the
+    /// skill observation: a takeover's prefix. Neither reward nor time limit counts it, so the
+    /// episode that follows starts its clock at the state the prefix left. False if the ant
+    /// fell (or the state went non-finite) during the prefix.
+    pub fn run_prefix(&mut self, n: u32, act: &mut dyn FnMut(&[f32], &mut [f32])) -> bool {
+        let (mut obs, mut action) = ([0f32; SKILL_OBS_DIM], [0f32; ACT_DIM]);
+        for _ in 0..n {
+            self.ant.observe(&mut obs);
+            act(&obs, &mut action);
+            let healthy = self.ant.step(&action);
+            if check_terminal(&self.ant, healthy, &self.termination).is_some() {
+                return false;
+            }
+        }
+        self.steps = 0;
+        true
+    }
+}
+
 impl Env for SkillEnv {
     fn obs_dim(&self) -> usize {
         SKILL_OBS_DIM

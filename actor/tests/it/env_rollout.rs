@@ -8,7 +8,7 @@ use metahrl_core::layout::{ACT_DIM, HIDDEN, MASTER_OBS_DIM, N_SKILLS, SKILL_OBS_
 use metahrl_core::maze::{MazeLayout, MazeSpec};
 use metahrl_core::policy::{Head, Mlp, MlpShape, ObsNormalizer, PolicyNet};
 use metahrl_core::rng::Rng;
-use metahrl_core::task::{PolicyBundle, RolloutLength, SkillRewardOptions, TaskKind};
+use metahrl_core::task::{PolicyBundle, RolloutLength, SkillRewardOptions, Takeover, TaskKind};
 use metahrl_core::trajectory::EpisodeEnd;
 use metahrl_core::{EnvConfig, RolloutTask, SkillDirection};
 
@@ -42,6 +42,7 @@ fn skill_task(seed: u64) -> RolloutTask {
             direction: SkillDirection::PlusY,
             reward: SkillRewardOptions::default(),
             start: metahrl_core::task::SkillStart::RESET,
+            takeover: None,
         },
         policy: skill_bundle(1),
         length: RolloutLength::Steps(250),
@@ -92,6 +93,58 @@ fn a_skill_rollout_is_bit_identical_twice_and_differs_with_the_seed() {
     assert_ne!(a.digest(), c.digest());
     // Episode 0 and episode 1 start from different noise.
     assert_ne!(a.obs[..SKILL_OBS_DIM], a.obs[100 * SKILL_OBS_DIM..101 * SKILL_OBS_DIM]);
+}
+
+fn with_takeover(task: &RolloutTask, fraction: f64, steps: [u32; 2]) -> RolloutTask {
+    let TaskKind::Skill { direction, reward, start, .. } = task.kind.clone() else { panic!("a skill task") };
+    let skills = vec![skill_bundle(31), skill_bundle(32), skill_bundle(33)];
+    let takeover = Some(Arc::new(Takeover { fraction, steps, skills }));
+    RolloutTask { kind: TaskKind::Skill { direction, reward, start, takeover }, ..task.clone() }
+}
+
+/// Takeovers: every episode starts where a frozen skill's prefix left the ant, the same for
+/// the same seed; the episode's clock, reward and recorded steps start after the prefix; a zero
+/// share draws nothing, so the rollout is the one without a takeover.
+#[test]
+fn takeover_episodes_start_after_a_frozen_skills_prefix() {
+    let task = skill_task(11);
+    let plain = rollout::run(&task).unwrap();
+    let none = rollout::run(&with_takeover(&task, 0.0, [50, 60])).unwrap();
+    assert_eq!(none.digest(), plain.digest(), "a zero share changes nothing");
+    let t = with_takeover(&task, 1.0, [50, 60]);
+    let a = rollout::run(&t).unwrap();
+    let b = rollout::run(&t).unwrap();
+    a.validate().unwrap();
+    assert_eq!(a.digest(), b.digest(), "the same seed, the same prefixes");
+    assert_eq!(a.len(), plain.len(), "the prefix is not recorded");
+    for e in &a.episodes {
+        assert!(e.env_steps == e.len && e.len <= task.max_episode_steps, "the clock starts after the prefix: {e:?}");
+    }
+    // The reset draws are the same, so a start that differs is the prefix's doing: the ant has
+    // moved (its joints and velocities are not those of the reset pose any more).
+    let first = |tr: &metahrl_core::Trajectory, e: usize| {
+        let s = tr.episodes[e].start as usize * SKILL_OBS_DIM;
+        tr.obs[s..s + SKILL_OBS_DIM].to_vec()
+    };
+    for e in 0..a.episodes.len().min(plain.episodes.len()) {
+        assert_ne!(first(&a, e), first(&plain, e), "episode {e} starts from the reset pose");
+    }
+    let other = rollout::run(&with_takeover(&task, 1.0, [200, 300])).unwrap();
+    assert_ne!(other.digest(), a.digest(), "longer prefixes leave other states");
+}
+
+#[test]
+fn bad_takeovers_are_named() {
+    let task = skill_task(11);
+    assert!(error_of(&with_takeover(&task, 1.0, [0, 10])).contains("steps"));
+    assert!(error_of(&with_takeover(&task, 1.5, [1, 10])).contains("fraction"));
+    let mut master_prefix = with_takeover(&task, 1.0, [1, 10]);
+    if let TaskKind::Skill { takeover: Some(t), .. } = &mut master_prefix.kind {
+        let mut t2 = (**t).clone();
+        t2.skills[1] = bundle(MASTER_OBS_DIM, Head::Categorical { n: N_SKILLS }, 5);
+        *t = Arc::new(t2);
+    }
+    assert!(error_of(&master_prefix).contains("takeover.skills[1]"));
 }
 
 #[test]

@@ -264,6 +264,29 @@ fn random_skill_starts_are_seeded_and_within_their_ranges() {
     assert_eq!(observe(&mut env, 3).0, reset_obs, "without random starts the reset is as it was");
 }
 
+/// A takeover's prefix runs outside the episode: the clock starts after it, and a prefix in
+/// which the ant falls reports it, so the rollout can start again from a reset.
+#[test]
+fn a_prefix_restarts_the_clock_and_reports_a_fall() {
+    use metahrl_core::rng::Rng;
+    let mut env = SkillEnv::new(
+        &EnvConfig::default(),
+        &EnvParams::default(),
+        SkillDirection::PlusX,
+        SkillRewardOptions::default(),
+        100,
+    )
+    .unwrap();
+    env.reset(&mut Rng::new(4));
+    let still = |_: &[f32], a: &mut [f32]| a.fill(0.0);
+    assert!(env.run_prefix(150, &mut { still }), "a standing ant does not fall");
+    assert_eq!(env.steps(), 0, "the prefix is not on the episode's clock");
+    // With the healthy band above the standing torso, the first prefix step is a fall.
+    env.termination.z_range = [0.9, 1.0];
+    env.reset(&mut Rng::new(4));
+    assert!(!env.run_prefix(10, &mut { still }));
+}
+
 /// The waypoint oracle decides again mid-way through a skill's h steps, the cell oracle only
 /// every h steps; both run the rollout's loop and report how far along the path the ant got.
 #[test]
