@@ -15,7 +15,7 @@ use metahrl_core::layout::{ACT_DIM, MASTER_OBS_DIM, N_SKILLS, SKILL_OBS_DIM};
 use metahrl_core::maze::MazeSpec;
 use metahrl_core::policy::{Actor, Decision, Head, WeightError};
 use metahrl_core::rng::Rng;
-use metahrl_core::task::{PolicyBundle, RolloutLength, TaskKind, Takeover};
+use metahrl_core::task::{PolicyBundle, RolloutLength, Takeover, TaskKind};
 use metahrl_core::trajectory::{EpisodeEnd, EpisodeSummary};
 use metahrl_core::{EnvConfig, RolloutTask, Trajectory};
 

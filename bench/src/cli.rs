@@ -350,10 +350,7 @@ fn bench_learn(a: &LearnBenchArgs, load_job: JobLoader) -> Result<()> {
     if let Some(dir) = &a.from_run {
         out.insert("from_run".into(), dir.display().to_string().into());
         out.insert("from_init".into(), a.from_init.clone().into());
-        out.insert(
-            "takeover".into(),
-            serde_json::json!({"fraction": a.takeover_fraction, "steps": a.takeover_steps}),
-        );
+        out.insert("takeover".into(), serde_json::json!({"fraction": a.takeover_fraction, "steps": a.takeover_steps}));
     }
     // With --all-skills every skill is trained once; `skill`'s run is also the `ppo` entry.
     let skills = if a.all_skills { metahrl_core::SkillDirection::ALL.to_vec() } else { vec![skill] };

@@ -269,7 +269,9 @@ pub fn task_from_wire(
                         skills.push(bundle);
                     }
                     let takeover = Takeover { fraction: t.fraction, steps: [t.min_steps, t.max_steps], skills };
-                    takeover.validate().map_err(|(f, reason)| FieldError::new(format!("skill.takeover.{f}"), reason))?;
+                    takeover
+                        .validate()
+                        .map_err(|(f, reason)| FieldError::new(format!("skill.takeover.{f}"), reason))?;
                     Some(Arc::new(takeover))
                 }
             };
@@ -622,8 +624,12 @@ mod tests {
         assert_eq!(task_from_wire(&wire, &mut |_| None, &mut |_, _| {}).unwrap(), grid);
         let start = SkillStart { fraction: 0.5, heading_range: 3.0, speed: 2.0, joint_spread: 1.0, joint_speed: 4.0 };
         let mut random = skill_task();
-        random.kind =
-            TaskKind::Skill { direction: SkillDirection::PlusX, reward: SkillRewardOptions::RLLAB, start, takeover: None };
+        random.kind = TaskKind::Skill {
+            direction: SkillDirection::PlusX,
+            reward: SkillRewardOptions::RLLAB,
+            start,
+            takeover: None,
+        };
         let wire = task_to_wire(&random, &mut inline_slot);
         assert_eq!(task_from_wire(&wire, &mut |_| None, &mut |_, _| {}).unwrap(), random);
         // A takeover carries its frozen skills like the maze does, inline or by digest.

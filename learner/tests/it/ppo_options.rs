@@ -216,3 +216,43 @@ fn maml_outer_kl_stop_and_minibatches() {
         .unwrap_err();
     assert!(err.to_string().contains("outer_minibatches"), "{err}");
 }
+
+/// A PPO warm start ships `init`'s policy, critic and normaliser as its first bundle, keeps
+/// its own critic when `init`'s has another shape, and refuses a policy of another shape or a
+/// learner that has already updated.
+#[test]
+fn a_ppo_warm_start_continues_the_given_policy() {
+    let mut sampler = ToySampler::default();
+    let on_nav = |cfg: PpoConfig| Ppo::<f32>::new(cfg, 2, Head::Gaussian { act_dim: 2 }).expect("valid config");
+    let cfg = PpoConfig { normalize_obs: true, ..base(2) };
+    let mut trained = on_nav(cfg.clone());
+    for _ in 0..3 {
+        trained.step(&mut sampler, &nav).expect("toy data is valid");
+    }
+    let init = trained.bundle();
+    let mut ppo = on_nav(PpoConfig { seed: 9, ..cfg.clone() });
+    assert_ne!(ppo.bundle().policy.params, init.policy.params);
+    ppo.warm_start(&init).expect("same shapes");
+    let b = ppo.bundle();
+    assert_eq!(
+        (&b.policy.params, &b.critic.params, &b.normalizer.mean),
+        (&init.policy.params, &init.critic.params, &init.normalizer.mean)
+    );
+    for (x, y) in b.normalizer.inv_std.iter().zip(&init.normalizer.inv_std) {
+        assert!((x - y).abs() <= 1e-5 * y.abs(), "{x} vs {y}");
+    }
+    // A critic of another shape (MAML ships a zero critic) leaves the fresh one in place.
+    let mut other = init.clone();
+    other.critic = metahrl_core::policy::Mlp::new(metahrl_core::policy::MlpShape::new(2, &[], 1), vec![0.0; 3])
+        .expect("2 weights and a bias");
+    let mut fresh = on_nav(PpoConfig { seed: 9, ..cfg.clone() });
+    let critic_before = fresh.bundle().critic.params;
+    fresh.warm_start(&other).expect("the policy fits");
+    assert_eq!(fresh.bundle().critic.params, critic_before);
+    assert_eq!(fresh.bundle().policy.params, init.policy.params);
+
+    let wider = Ppo::<f32>::new(PpoConfig { hidden: vec![16], ..cfg }, 2, Head::Gaussian { act_dim: 2 });
+    assert!(wider.expect("valid").warm_start(&init).unwrap_err().to_string().contains("warm_start"));
+    ppo.step(&mut sampler, &nav).expect("toy data is valid");
+    assert!(ppo.warm_start(&init).unwrap_err().to_string().contains("warm_start"));
+}
