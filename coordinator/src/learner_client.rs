@@ -29,6 +29,9 @@ use metahrl_serve::resolve::{ResolveError, ServerAddr, ServerUrl, resolve_all};
 use tonic::{Request, Status};
 use tracing::{info, warn};
 
+/// How often a unit waiting for the learner's next event looks for a cancel or shutdown.
+const STOP_POLL: Duration = Duration::from_millis(100);
+
 /// Why one attempt at a unit ended without an outcome.
 enum Attempt {
     /// The unit itself failed, or the request is bad: retrying would fail the same way.
@@ -266,8 +269,22 @@ impl RemoteTrainer {
             e => Attempt::Fatal(e),
         };
         loop {
-            // Dropping `stream` on an early return closes it, which stops the unit remotely.
-            let Some(ev) = stream.message().await.map_err(status)? else {
+            // Dropping `stream` on an early return closes it, which stops the unit remotely
+            // (the learner checks for a closed stream inside its long loops, too). Not only at
+            // the next event: a unit may go minutes between events (a meta-test reports once),
+            // so a cancel or shutdown is looked for while waiting.
+            let next = loop {
+                tokio::select! {
+                    // Cancel-safe: the stream keeps any partly read message.
+                    m = stream.message() => break m,
+                    _ = tokio::time::sleep(STOP_POLL) => {
+                        if ctx.stop_requested() {
+                            return Err(Attempt::Fatal(TrainError::Stopped));
+                        }
+                    }
+                }
+            };
+            let Some(ev) = next.map_err(status)? else {
                 return Err(Attempt::Retry("the stream ended without an outcome".into()));
             };
             match ev.event {

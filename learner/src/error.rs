@@ -28,6 +28,10 @@ pub enum LearnerError {
     Config { field: &'static str, reason: String },
     #[error("checkpoint: {0}")]
     Checkpoint(String),
+    /// The caller's stop check said to give up (a cancelled job, a shutdown): not a failure.
+    /// The learner's state is as before the call that returned it.
+    #[error("interrupted: the caller asked the learner to stop")]
+    Interrupted,
     #[error("checkpoint {path}: {source}")]
     Io {
         path: String,

@@ -40,7 +40,25 @@ mod stats;
 
 pub use error::{LearnerError, Result};
 pub use hyper::{Hyperparameters, SkillGate};
-pub use maml::{HvpMethod, Maml, MamlConfig, MamlOrder, MetaTestConfig, meta_test};
+pub use maml::{HvpMethod, Maml, MamlConfig, MamlOrder, MetaTestConfig, meta_test, meta_test_or_stop};
 pub use ppo::{Ppo, PpoConfig, PpoMetrics};
 pub use sampler::{EnvDistribution, RolloutRequest, SampleError, Sampler};
 pub use stats::mean_std;
+
+/// Asked inside the learner's long loops (before each of PPO's minibatch steps, each of MAML's
+/// inner and outer steps, each meta-test update) whether to give up, so that a cancelled unit
+/// stops within one such step however large its budget or hyperparameters are. True makes the
+/// call return [`LearnerError::Interrupted`] with the learner's state as before the call; the
+/// unit resumes from its last checkpoint, so stopping changes no result. Called on the
+/// learner's own thread only.
+pub type StopCheck<'a> = &'a dyn Fn() -> bool;
+
+/// The [`StopCheck`] of a caller that never stops the learner early.
+pub fn never_stop() -> bool {
+    false
+}
+
+/// [`LearnerError::Interrupted`] when `stop` says so.
+pub(crate) fn check_stop(stop: StopCheck<'_>) -> Result<()> {
+    if stop() { Err(LearnerError::Interrupted) } else { Ok(()) }
+}

@@ -44,6 +44,7 @@ use crate::ppo::mean;
 use crate::rop::{RopScratch, policy_log_prob_hvp};
 use crate::sampler::{EnvDistribution, RolloutRequest, Sampler, stream};
 use crate::scalar::{Scalar, axpy, norm};
+use crate::{StopCheck, check_stop};
 
 /// Which meta-gradient.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -603,6 +604,18 @@ impl<T: Scalar> Maml<T> {
 
     /// One meta-iteration: sample, adapt, sample, `outer_steps` meta-updates. All or nothing.
     pub fn step<S: Sampler>(&mut self, sampler: &mut S, envs: &impl EnvDistribution<S::Env>) -> Result<MamlMetrics> {
+        self.step_or_stop(sampler, envs, &crate::never_stop)
+    }
+
+    /// [`Maml::step`], giving up (state unchanged) when `stop` says so: before each inner
+    /// step's sampling, before the outer sampling and before each outer minibatch step (see
+    /// [`crate::StopCheck`]).
+    pub fn step_or_stop<S: Sampler>(
+        &mut self,
+        sampler: &mut S,
+        envs: &impl EnvDistribution<S::Env>,
+        stop: StopCheck<'_>,
+    ) -> Result<MamlMetrics> {
         let (it, seed, m) = (self.iteration, self.cfg.seed, self.cfg.meta_batch);
         let norm = self.normalizer();
         let env_list: Vec<S::Env> =
@@ -615,6 +628,7 @@ impl<T: Scalar> Maml<T> {
         let mut seen: Vec<Trajectory> = Vec::new();
         let mut samples = 0;
         for j in 0..self.cfg.inner_steps as u64 {
+            check_stop(stop)?;
             let trajs = self.sample(sampler, &env_list, &thetas, stream::MAML_INNER, j, self.cfg.inner_length)?;
             for (i, t) in trajs.iter().enumerate() {
                 let ((b, adv), ev) = self.task_batch(i, &norm, t)?;
@@ -629,6 +643,7 @@ impl<T: Scalar> Maml<T> {
             }
             seen.extend(trajs);
         }
+        check_stop(stop)?;
         let trajs = self.sample(sampler, &env_list, &thetas, stream::MAML_OUTER, 0, self.cfg.outer_length)?;
         let mut tasks = Vec::with_capacity(m);
         let mut post_returns = Vec::new();
@@ -658,6 +673,12 @@ impl<T: Scalar> Maml<T> {
                 shuffle.shuffle(&mut order);
             }
             for ids in order.chunks(group) {
+                // `outer_steps` x `outer_minibatches` meta-gradients may take minutes: a stop
+                // is seen within one of them, and leaves psi and Adam as they were.
+                if let Err(e) = check_stop(stop) {
+                    (self.psi, self.adam) = (psi0, adam0);
+                    return Err(e);
+                }
                 let (g, stats) = match self.meta_grad_mean_of(&tasks, ids) {
                     Ok(v) => v,
                     Err(e) => {
@@ -867,14 +888,25 @@ pub struct MetaTestReport {
     pub policy: PolicyBundle,
 }
 
-/// Fine-tunes `init` on `env`: `updates` times, sample fresh trajectories and take MAML's inner
-/// step (`theta - lr grad(-mean(logp A))`, linear-baseline advantages) at `lr`; then evaluate.
-/// The normaliser stays frozen. Computed in f64. Seeds: `(cfg.seed, META_TEST, u)`.
+/// [`meta_test_or_stop`] that never stops early.
 pub fn meta_test<S: Sampler>(
     sampler: &mut S,
     env: &S::Env,
     init: &PolicyBundle,
     cfg: &MetaTestConfig,
+) -> Result<MetaTestReport> {
+    meta_test_or_stop(sampler, env, init, cfg, &crate::never_stop)
+}
+
+/// Fine-tunes `init` on `env`: `updates` times, sample fresh trajectories and take MAML's inner
+/// step (`theta - lr grad(-mean(logp A))`, linear-baseline advantages) at `lr`; then evaluate.
+/// The normaliser stays frozen. Computed in f64. Seeds: `(cfg.seed, META_TEST, u)`.
+pub fn meta_test_or_stop<S: Sampler>(
+    sampler: &mut S,
+    env: &S::Env,
+    init: &PolicyBundle,
+    cfg: &MetaTestConfig,
+    stop: StopCheck<'_>,
 ) -> Result<MetaTestReport> {
     let spec = PolicySpec { shape: init.policy.shape.clone(), head: init.policy.head };
     let mut theta: Vec<f64> = to_scalar(&init.policy.params);
@@ -882,6 +914,8 @@ pub fn meta_test<S: Sampler>(
     let mut returns = Vec::with_capacity(cfg.updates + 1);
     let mut step_kl = Vec::with_capacity(cfg.updates);
     for u in 0..=cfg.updates {
+        // Up to a thousand updates, each with its own episodes: a stop is seen before each.
+        check_stop(stop)?;
         let bundle = Arc::new(PolicyBundle {
             policy: PolicyNet { params: to_f32(&theta), ..init.policy.clone() },
             ..init.clone()

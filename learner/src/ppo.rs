@@ -23,6 +23,7 @@ use metahrl_core::task::{PolicyBundle, RolloutLength};
 use metahrl_core::trajectory::Trajectory;
 use serde::{Deserialize, Serialize};
 
+use crate::StopCheck;
 use crate::batch::{Batch, build_batch, critic_bootstrap, gae, normalize_advantages};
 use crate::error::{LearnerError, Result, check_counts, check_finite, check_hidden, check_log_std, check_non_negative};
 use crate::nn::{MlpTape, PolicySpec, PolicyTape, mlp_backward, mlp_forward, policy_backward, policy_log_prob, to_f32};
@@ -462,6 +463,17 @@ impl<T: Scalar> Ppo<T> {
 
     /// Samples one batch with the current policy and updates on it.
     pub fn step<S: Sampler>(&mut self, sampler: &mut S, envs: &impl EnvDistribution<S::Env>) -> Result<PpoMetrics> {
+        self.step_or_stop(sampler, envs, &crate::never_stop)
+    }
+
+    /// [`Ppo::step`], giving up when `stop` says so: after the batch is sampled and before
+    /// each minibatch step (see [`crate::StopCheck`]).
+    pub fn step_or_stop<S: Sampler>(
+        &mut self,
+        sampler: &mut S,
+        envs: &impl EnvDistribution<S::Env>,
+        stop: StopCheck<'_>,
+    ) -> Result<PpoMetrics> {
         let bundle = Arc::new(self.bundle());
         let it = self.iteration;
         let length = self.rollout_length();
@@ -478,7 +490,7 @@ impl<T: Scalar> Ppo<T> {
         if trajs.len() != requests.len() {
             return Err(LearnerError::SampleCount { expected: requests.len(), got: trajs.len() });
         }
-        self.update(&trajs, &bundle.normalizer)
+        self.update_or_stop(&trajs, &bundle.normalizer, stop)
     }
 
     /// What each rollout of an update collects (see [`PpoConfig::batch_env_steps`]).
@@ -492,6 +504,17 @@ impl<T: Scalar> Ppo<T> {
     /// One PPO update on trajectories collected with the current policy under `normalizer`.
     /// All or nothing: on error the state is unchanged (never NaN weights).
     pub fn update(&mut self, trajs: &[Trajectory], normalizer: &ObsNormalizer) -> Result<PpoMetrics> {
+        self.update_or_stop(trajs, normalizer, &crate::never_stop)
+    }
+
+    /// [`Ppo::update`], giving up (state unchanged) when `stop` says so before a minibatch step.
+    pub fn update_or_stop(
+        &mut self,
+        trajs: &[Trajectory],
+        normalizer: &ObsNormalizer,
+        stop: StopCheck<'_>,
+    ) -> Result<PpoMetrics> {
+        crate::check_stop(stop)?;
         let mut batch: Batch<T> = build_batch(&self.spec, normalizer, trajs)?;
         let ret_rms_before = self.ret_rms.clone();
         if self.cfg.normalize_reward {
@@ -508,7 +531,7 @@ impl<T: Scalar> Ppo<T> {
         }
         let explained_variance = explained_variance(&batch.values, &ret);
         let backup = (self.policy.clone(), self.critic.clone(), self.adam_policy.clone(), self.adam_critic.clone());
-        match self.epochs(&batch, &adv, &ret) {
+        match self.epochs(&batch, &adv, &ret, stop) {
             Ok(mut m) => {
                 if self.cfg.normalize_obs {
                     for t in trajs {
@@ -549,7 +572,7 @@ impl<T: Scalar> Ppo<T> {
         }
     }
 
-    fn epochs(&mut self, batch: &Batch<T>, adv: &[f64], ret: &[f64]) -> Result<PpoMetrics> {
+    fn epochs(&mut self, batch: &Batch<T>, adv: &[f64], ret: &[f64], stop: StopCheck<'_>) -> Result<PpoMetrics> {
         let n = batch.n;
         let (od, aw) = (batch.obs_dim, self.spec.action_width());
         let mut rng = Rng::derived(self.cfg.seed, &[stream::PPO_SHUFFLE, self.iteration]);
@@ -566,6 +589,9 @@ impl<T: Scalar> Ppo<T> {
         'epochs: for _ in 0..self.cfg.update_epochs {
             rng.shuffle(&mut idx);
             for chunk in idx.chunks(self.cfg.minibatch_size) {
+                // `update_epochs` x minibatches may be thousands of steps: a stop is seen
+                // within one of them (the caller restores the state from before the update).
+                crate::check_stop(stop)?;
                 mb.n = chunk.len();
                 mb.obs.clear();
                 mb.actions.clear();

@@ -62,7 +62,11 @@ impl<S: AntSampler> Sampler for Counting<S> {
 }
 
 pub(crate) fn learner(e: LearnerError) -> TrainError {
-    TrainError::Failed(e.to_string())
+    match e {
+        // The unit's stop check said so (see `metahrl_learner::StopCheck`).
+        LearnerError::Interrupted => TrainError::Stopped,
+        e => TrainError::Failed(e.to_string()),
+    }
 }
 
 pub(crate) fn file(e: policy_file::PolicyFileError) -> TrainError {

@@ -23,7 +23,7 @@ use metahrl_core::task::{PolicyBundle, RolloutLength, TaskKind};
 use metahrl_core::trajectory::EpisodeEnd;
 use metahrl_job::{Budget, Context, EvaluateMaster, EvaluationOutcome, JobSpec, MasterTraining, TrainError};
 use metahrl_learner::sampler::{RolloutRequest, Sampler};
-use metahrl_learner::{Hyperparameters, MetaTestConfig, Ppo, PpoConfig, meta_test};
+use metahrl_learner::{Hyperparameters, MetaTestConfig, Ppo, PpoConfig, StopCheck, meta_test_or_stop};
 
 use crate::ant_trainer::{
     AntSampler, AntTrainer, Counting, checkpoint, every, file, learner, progress, resume, skill_kind,
@@ -40,7 +40,8 @@ impl<S: AntSampler> AntTrainer<S> {
         let mut counting = self.sampler();
         // Fine-tuning is a pure function of the unit seed, so a resumed unit redoes it (a few
         // thousand steps) rather than storing four more bundles in every checkpoint.
-        let skills = self.fine_tune_skills(job, &mut counting)?;
+        // Four meta-tests before the first report: a cancel is seen before each of their updates.
+        let skills = self.fine_tune_skills(job, &mut counting, &|| ctx.stop_requested())?;
         let fine_tune_steps = counting.env_steps;
         let cfg = PpoConfig {
             seed: derive_seed(job.seed, &[2]),
@@ -60,7 +61,7 @@ impl<S: AntSampler> AntTrainer<S> {
         let iterations = u64::from(b.master_iterations);
         while ppo.iteration < iterations {
             counting.env_steps = 0;
-            let m = ppo.step(&mut counting, &envs).map_err(learner)?;
+            let m = ppo.step_or_stop(&mut counting, &envs, &|| ctx.stop_requested()).map_err(learner)?;
             env_steps += counting.env_steps;
             if ppo.iteration % every(b) == 0 || ppo.iteration == iterations {
                 checkpoint(ctx, &dir, ppo.iteration, env_steps, |d| ppo.save(d))?;
@@ -127,10 +128,13 @@ impl<S: AntSampler> AntTrainer<S> {
         &self,
         job: &MasterTraining,
         sampler: &mut Counting<S>,
+        stop: StopCheck<'_>,
     ) -> Result<[Arc<PolicyBundle>; 4], TrainError> {
         let initial = job.skills.each_ref().map(|p| policy_file::load(p).map_err(file));
         let [a, b, c, d] = initial;
-        let tuned = fine_tune(sampler, &job.setting, job.reward, &job.budget, &job.hyper, job.seed, [a?, b?, c?, d?])?;
+        let initial = [a?, b?, c?, d?];
+        let tuned =
+            fine_tune_or_stop(sampler, &job.setting, job.reward, &job.budget, &job.hyper, job.seed, initial, stop)?;
         for (skill, policy) in SkillDirection::ALL.into_iter().zip(&tuned) {
             policy_file::save(&job.fine_tuned[skill.index()], policy).map_err(file)?;
         }
@@ -152,6 +156,21 @@ pub fn fine_tune(
     seed: u64,
     initial: [PolicyBundle; 4],
 ) -> Result<[PolicyBundle; 4], TrainError> {
+    fine_tune_or_stop(sampler, setting, reward, b, hyper, seed, initial, &metahrl_learner::never_stop)
+}
+
+/// [`fine_tune`], giving up ([`TrainError::Stopped`]) when `stop` says so before an update.
+#[allow(clippy::too_many_arguments)]
+fn fine_tune_or_stop(
+    sampler: &mut impl Sampler<Env = AntEnv>,
+    setting: &TestConfig,
+    reward: SkillRewardOptions,
+    b: &Budget,
+    hyper: &Hyperparameters,
+    seed: u64,
+    initial: [PolicyBundle; 4],
+    stop: StopCheck<'_>,
+) -> Result<[PolicyBundle; 4], TrainError> {
     let mut out = Vec::with_capacity(4);
     for (skill, init) in SkillDirection::ALL.into_iter().zip(initial) {
         let env =
@@ -160,7 +179,7 @@ pub fn fine_tune(
             eval_every_update: false,
             ..meta_test_config(&hyper.meta_test, b, derive_seed(seed, &[1, skill.index() as u64]), 1)
         };
-        out.push(meta_test(sampler, &env, &init, &cfg).map_err(learner)?.policy);
+        out.push(meta_test_or_stop(sampler, &env, &init, &cfg, stop).map_err(learner)?.policy);
     }
     Ok(out.try_into().expect("one bundle per skill, four skills"))
 }

@@ -9,7 +9,7 @@ use metahrl_core::SkillDirection;
 use metahrl_core::config::TestConfig;
 use metahrl_core::task::{PolicyBundle, RolloutLength};
 use metahrl_job::{Budget, Context, Init, JobSpec, MetaTest, MetaTestOutcome, Progress, TrainError};
-use metahrl_learner::{MetaTestConfig, meta_test};
+use metahrl_learner::{MetaTestConfig, meta_test_or_stop};
 
 use crate::ant_trainer::{AntSampler, AntTrainer, file, learner, skill_kind};
 use crate::policy_file;
@@ -47,7 +47,9 @@ impl<S: AntSampler> AntTrainer<S> {
         };
         let cfg = meta_test_config(&job.hyper.meta_test, b, job.seed, b.meta_test_eval_episodes);
         let mut counting = self.sampler();
-        let report = meta_test(&mut counting, &env, &init, &cfg).map_err(learner)?;
+        // Meta-test reports once, at its end: a cancel is seen before each of its updates.
+        let stop = || ctx.stop_requested();
+        let report = meta_test_or_stop(&mut counting, &env, &init, &cfg, &stop).map_err(learner)?;
         let (eval_mean, eval_std) = metahrl_learner::mean_std(&report.final_episode_returns);
         let mut metrics: Vec<(String, f64)> =
             report.returns.iter().enumerate().map(|(u, &r)| (format!("charts/reward_after_update_{u}"), r)).collect();

@@ -21,7 +21,7 @@ use metahrl_core::rng::{Rng, derive_seed};
 use metahrl_core::task::{PolicyBundle, RolloutLength, TaskKind};
 use metahrl_job::{Context, SkillTraining, TrainError, Variant};
 use metahrl_learner::sampler::Sampler;
-use metahrl_learner::{LearnerError, Maml, MamlConfig, MamlOrder, Ppo, PpoConfig, SkillGate};
+use metahrl_learner::{LearnerError, Maml, MamlConfig, MamlOrder, Ppo, PpoConfig, SkillGate, StopCheck};
 use tracing::warn;
 
 use crate::ant_trainer::{AntSampler, AntTrainer, checkpoint, every, file, learner, progress, resume};
@@ -71,6 +71,7 @@ trait SkillLearner {
         &mut self,
         sampler: &mut S,
         envs: &impl Fn(u64) -> AntEnv,
+        stop: StopCheck<'_>,
     ) -> metahrl_learner::Result<Vec<(&'static str, f64)>>;
     fn save(&self, dir: &Path) -> metahrl_learner::Result<()>;
     fn bundle(&self) -> PolicyBundle;
@@ -84,8 +85,9 @@ impl SkillLearner for Maml<f32> {
         &mut self,
         sampler: &mut S,
         envs: &impl Fn(u64) -> AntEnv,
+        stop: StopCheck<'_>,
     ) -> metahrl_learner::Result<Vec<(&'static str, f64)>> {
-        Maml::step(self, sampler, envs).map(|m| m.named())
+        Maml::step_or_stop(self, sampler, envs, stop).map(|m| m.named())
     }
     fn save(&self, dir: &Path) -> metahrl_learner::Result<()> {
         Maml::save(self, dir)
@@ -103,8 +105,9 @@ impl SkillLearner for Ppo<f32> {
         &mut self,
         sampler: &mut S,
         envs: &impl Fn(u64) -> AntEnv,
+        stop: StopCheck<'_>,
     ) -> metahrl_learner::Result<Vec<(&'static str, f64)>> {
-        Ppo::step(self, sampler, envs).map(|m| m.named())
+        Ppo::step_or_stop(self, sampler, envs, stop).map(|m| m.named())
     }
     fn save(&self, dir: &Path) -> metahrl_learner::Result<()> {
         Ppo::save(self, dir)
@@ -197,7 +200,9 @@ impl<S: AntSampler> AntTrainer<S> {
             let offset = u64::from(attempt) * job.iterations;
             while learner_state.iteration() < job.iterations {
                 let mut counting = self.sampler();
-                let metrics = learner_state.step(&mut counting, &envs).map_err(learner)?;
+                // A cancel is seen inside the iteration too, not only at its report.
+                let stop = || ctx.stop_requested();
+                let metrics = learner_state.step(&mut counting, &envs, &stop).map_err(learner)?;
                 env_steps += counting.env_steps;
                 let it = learner_state.iteration();
                 if it % every(b) == 0 || it == job.iterations {

@@ -8,3 +8,4 @@ mod gradcheck;
 mod maml_adapts;
 mod ppo_learns;
 mod ppo_options;
+mod stop;
