@@ -181,20 +181,23 @@ pub fn save_checkpoint(path: &Path, header: &CheckpointHeader, state: &[u8]) -> 
     }
     let tmp = metahrl_core::fs::temporary(path);
     // A rename must never expose a file whose bytes are not on disk.
-    metahrl_core::fs::write_synced(&tmp, &encode_checkpoint(header, state)).map_err(io(&tmp))?;
+    metahrl_core::fs::write_synced(&tmp, &encode_checkpoint(header, state))
+        .inspect_err(|_| metahrl_core::fs::remove_temporary(&tmp))
+        .map_err(io(&tmp))?;
     let prev = previous(path);
     match std::fs::rename(path, &prev) {
         Ok(()) => {}
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
         Err(e) => return Err(io(path)(e)),
     }
-    std::fs::rename(&tmp, path).map_err(io(path))?;
+    std::fs::rename(&tmp, path).inspect_err(|_| metahrl_core::fs::remove_temporary(&tmp)).map_err(io(path))?;
     metahrl_core::fs::sync_parent(path).map_err(io(path))
 }
 
 /// The newest good checkpoint of `unit` at `path` (or its [`previous`]), or None.
 ///
-/// A damaged file is renamed to `*.corrupt` (kept for inspection, never read again) with a
+/// A damaged file is moved to `*.corrupt.<n>` (kept for inspection, never read again, never
+/// overwriting one set aside before: see [`metahrl_core::fs::set_aside`]) with a
 /// warning naming it, and the next older one is tried. A checkpoint of another job, spec or
 /// unit is an error: that is a data directory out of step with its database, which must not
 /// be papered over by starting afresh.
@@ -212,10 +215,9 @@ pub fn load_checkpoint(
         match decode_checkpoint(&candidate, &bytes, owner, unit) {
             Ok(found) => return Ok(Some(found)),
             Err(JobFileError::Corrupt { path: p, reason }) => {
-                let aside = candidate.with_extension("corrupt");
+                let aside = metahrl_core::fs::set_aside(&candidate).map_err(io(&candidate))?;
                 tracing::warn!(path = %p, %reason, moved_to = %aside.display(),
                     "checkpoint fails its integrity check; set aside, trying the previous one");
-                std::fs::rename(&candidate, &aside).map_err(io(&candidate))?;
             }
             Err(e) => return Err(e),
         }
@@ -305,13 +307,17 @@ mod tests {
         std::fs::write(&path, bytes).unwrap();
         let (h, state) = load_checkpoint(&path, &o, "u").unwrap().unwrap();
         assert_eq!((h.iteration, state.as_slice()), (1, &b"one"[..]));
-        assert!(path.with_extension("corrupt").exists(), "the damaged file is kept aside");
-        // Both damaged: the unit starts over.
+        let first = path.with_extension("corrupt.1");
+        assert!(first.exists(), "the damaged file is kept aside");
+        let first_bytes = std::fs::read(&first).unwrap();
+        // Both damaged: the unit starts over, and both damaged files are kept, numbered.
         let prev = previous(&path);
         let mut bytes = std::fs::read(&prev).unwrap();
         bytes[50] ^= 1;
-        std::fs::write(&prev, bytes).unwrap();
+        std::fs::write(&prev, &bytes).unwrap();
         assert!(load_checkpoint(&path, &o, "u").unwrap().is_none());
+        assert_eq!(std::fs::read(&first).unwrap(), first_bytes, "the first one set aside was overwritten");
+        assert_eq!(std::fs::read(path.with_extension("corrupt.2")).unwrap(), bytes);
     }
 
     #[test]

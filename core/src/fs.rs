@@ -12,9 +12,36 @@ use std::path::{Path, PathBuf};
 /// file or the new one; a crash leaves at most a stray `.tmp` beside them.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let tmp = temporary(path);
-    write_synced(&tmp, bytes)?;
-    std::fs::rename(&tmp, path)?;
+    write_synced(&tmp, bytes).and_then(|()| std::fs::rename(&tmp, path)).inspect_err(|_| remove_temporary(&tmp))?;
     sync_parent(path)
+}
+
+/// Removes a temporary that a failed write left (a full disk leaves a 0-byte or partial one):
+/// a stray `.tmp` says nothing true about the job, and holds the space the retry needs. Best
+/// effort: the write's own error is the one to report.
+pub fn remove_temporary(tmp: &Path) {
+    let _ = std::fs::remove_file(tmp);
+}
+
+/// Moves a damaged `path` aside for inspection, as `<stem>.corrupt.<n>` beside it with the
+/// first `n` from 1 not taken: every damaged file is kept, none overwrites another (a damaged
+/// checkpoint and then its damaged previous one become `.corrupt.1` and `.corrupt.2`).
+/// Returns where it went.
+pub fn set_aside(path: &Path) -> std::io::Result<PathBuf> {
+    for n in 1u32.. {
+        let aside = path.with_extension(format!("corrupt.{n}"));
+        // A hard link never replaces an existing file, so a number taken is skipped, not lost.
+        match std::fs::hard_link(path, &aside) {
+            Ok(()) => {
+                std::fs::remove_file(path)?;
+                sync_parent(path)?;
+                return Ok(aside);
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+            Err(e) => return Err(e),
+        }
+    }
+    unreachable!("fewer than 2^32 files are set aside beside one path")
 }
 
 /// Writes `bytes` to `path` and syncs them to disk before returning.
@@ -60,5 +87,42 @@ mod tests {
         assert!(!temporary(&path).exists());
         assert_eq!(temporary(&path), dir.join("a.json.tmp"));
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_failed_write_leaves_no_temporary() {
+        let dir = tempfile_dir("tmp");
+        // A rename onto a non-empty directory fails after the temporary was written.
+        let path = dir.join("taken");
+        std::fs::create_dir_all(path.join("inside")).unwrap();
+        assert!(write_atomic(&path, b"bytes").is_err());
+        assert!(!temporary(&path).exists(), "the failed write left {}", temporary(&path).display());
+        // A temporary that cannot be written at all (its directory is gone) is no better.
+        let gone = dir.join("no-such-dir").join("a.json");
+        assert!(write_atomic(&gone, b"bytes").is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn files_set_aside_are_numbered_and_never_overwritten() {
+        let dir = tempfile_dir("aside");
+        let (bin, prev) = (dir.join("checkpoint.bin"), dir.join("checkpoint.prev"));
+        std::fs::write(&bin, b"first damaged").unwrap();
+        std::fs::write(&prev, b"second damaged").unwrap();
+        assert_eq!(set_aside(&bin).unwrap(), dir.join("checkpoint.corrupt.1"));
+        assert_eq!(set_aside(&prev).unwrap(), dir.join("checkpoint.corrupt.2"));
+        std::fs::write(&bin, b"third damaged").unwrap();
+        assert_eq!(set_aside(&bin).unwrap(), dir.join("checkpoint.corrupt.3"));
+        assert_eq!(std::fs::read(dir.join("checkpoint.corrupt.1")).unwrap(), b"first damaged");
+        assert_eq!(std::fs::read(dir.join("checkpoint.corrupt.2")).unwrap(), b"second damaged");
+        assert!(!bin.exists() && !prev.exists());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    fn tempfile_dir(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("metahrl-fs-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
     }
 }
