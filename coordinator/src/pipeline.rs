@@ -664,33 +664,44 @@ impl Pipeline {
     }
 
     /// One video per trained skill (the job's first initialisation) into `videos/`, for the
-    /// report to link. Optional: without a film, or when filming fails (no EGL), the job goes
-    /// on without them, and says so once.
-    fn film_skills(&self, job: &JobRun<'_>) {
+    /// report to link. Optional: without a film there are no videos. A video that is already
+    /// there is not filmed again; one whose filming fails (no EGL, a full disk) gets a
+    /// `<video>.missing` file beside it saying why, which the report shows, and is tried again
+    /// before the job succeeds: a job never reports success with a video silently missing.
+    fn film_skills(&self, job_id: &str, spec: &JobSpec, dirs: &JobDirs) {
         let Some(film) = self.film.get() else { return };
-        let Some(&init) = job.spec.inits().first() else { return };
-        let dir = job.dirs.root.join(VIDEO_DIR);
+        let Some(&init) = spec.inits().first() else { return };
+        let dir = dirs.root.join(VIDEO_DIR);
         if let Err(e) = std::fs::create_dir_all(&dir) {
-            warn!(job_id = job.job_id, dir = %dir.display(), error = %e, "no skill videos");
+            warn!(job_id, dir = %dir.display(), error = %e, "no skill videos");
             return;
         }
-        for &skill in &job.spec.skills {
-            let policy = job.dirs.skill_policy(skill, init);
-            if !policy.exists() {
+        for &skill in &spec.skills {
+            let policy = dirs.skill_policy(skill, init);
+            let out = dir.join(format!("{}__{}.png", metahrl_job::skill_file(skill), init.name()));
+            if !policy.exists() || out.exists() {
                 continue;
             }
+            let missing = report::missing_marker(&out);
             let clip = SkillClip {
-                out: dir.join(format!("{}__{}.png", metahrl_job::skill_file(skill), init.name())),
+                out,
                 policy,
                 skill,
-                reward: job.spec.skill_reward,
+                reward: spec.skill_reward,
                 // Ten seconds of walking at most: enough to see a gait, small enough to keep.
-                max_steps: job.spec.budget.episode_length.min(500),
-                seed: job.spec.seed,
+                max_steps: spec.budget.episode_length.min(500),
+                seed: spec.seed,
             };
-            if let Err(e) = film(&clip) {
-                warn!(job_id = job.job_id, error = %e, "no skill videos: filming failed");
-                return;
+            match film(&clip) {
+                Ok(()) => {
+                    let _ = std::fs::remove_file(&missing);
+                }
+                Err(e) => {
+                    warn!(job_id, video = %clip.out.display(), error = %e, "a skill video could not be filmed; the report says so");
+                    // Best effort: on a full disk the report cannot be written either, and the
+                    // job waits (running) until it can, filming again first.
+                    let _ = metahrl_core::fs::write_atomic(&missing, e.as_bytes());
+                }
             }
         }
     }
@@ -726,6 +737,10 @@ impl Pipeline {
     /// the file.
     fn succeed(&self, job_id: &str) -> Result<JobRecord, PipelineError> {
         let mut done = self.store.get(job_id)?.ok_or_else(|| PipelineError::NoJob(job_id.to_owned()))?;
+        // Videos that failed when the skills stage ended (a full disk since freed) get another try.
+        if done.spec.runs(Stage::Skills) {
+            self.film_skills(job_id, &done.spec, &JobDirs::new(&self.data_dir, job_id));
+        }
         done.status = JobStatus::Succeeded;
         done.error = None;
         if let Err(e) = self.try_write_reports(&done) {
@@ -1112,7 +1127,7 @@ impl Pipeline {
         if let Some(record) = stage_done {
             info!(job_id, stage = unit.stage.name(), "stage done");
             if unit.stage == Stage::Skills {
-                self.film_skills(job);
+                self.film_skills(job.job_id, job.spec, job.dirs);
             }
             self.write_reports(&record);
         }

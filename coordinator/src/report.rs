@@ -81,7 +81,7 @@ pub fn write_all(dir: &Path, job: &JobRecord, metrics: &[MetricRow]) -> Result<V
         write_png(&dir.join(file), &chart, SIZE)?;
         plots.push(file.to_owned());
     }
-    write_atomic(&dir.join("report.md"), &report_md(job, &plots, &skill_videos(dir)))?;
+    write_atomic(&dir.join("report.md"), &report_md(job, &plots, &skill_videos(dir), &missing_videos(dir)))?;
     write_atomic(&dir.join("results.json"), &results_json(job, metrics))?;
     Ok(plots)
 }
@@ -98,6 +98,34 @@ fn skill_videos(dir: &Path) -> Vec<String> {
         .collect();
     names.sort();
     names
+}
+
+/// The file beside a skill video that says why it could not be filmed.
+pub fn missing_marker(video: &Path) -> std::path::PathBuf {
+    let mut name = video.as_os_str().to_owned();
+    name.push(".missing");
+    std::path::PathBuf::from(name)
+}
+
+/// The skill videos that could not be filmed (a `<video>.missing` beside no video), with why,
+/// sorted: the report names each, so a job never succeeds with a video silently missing.
+fn missing_videos(dir: &Path) -> Vec<(String, String)> {
+    let videos = dir.join(crate::pipeline::VIDEO_DIR);
+    let Ok(entries) = std::fs::read_dir(&videos) else { return Vec::new() };
+    let mut out: Vec<(String, String)> = entries
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let video = name.strip_suffix(".missing")?.to_owned();
+            if videos.join(&video).exists() {
+                return None;
+            }
+            let why = std::fs::read_to_string(e.path()).unwrap_or_else(|e| format!("(its reason cannot be read: {e})"));
+            Some((format!("{}/{video}", crate::pipeline::VIDEO_DIR), why))
+        })
+        .collect();
+    out.sort();
+    out
 }
 
 /// One series per unit of `stage`: `metric` against the unit's env steps.

@@ -128,7 +128,8 @@ pub fn metrics_csv(rows: &[MetricRow]) -> String {
 
 /// `report.md`: what ran, Table 1 and Table 2 in the paper's layout with the paper's numbers
 /// beside ours, links to the plots, and the per-skill details.
-pub fn report_md(job: &JobRecord, plots: &[String], videos: &[String]) -> String {
+/// `missing`: skill videos that could not be filmed, with why.
+pub fn report_md(job: &JobRecord, plots: &[String], videos: &[String], missing: &[(String, String)]) -> String {
     let spec = &job.spec;
     let inits = spec.inits();
     let mut md = String::new();
@@ -260,7 +261,7 @@ pub fn report_md(job: &JobRecord, plots: &[String], videos: &[String]) -> String
         }
     }
 
-    if !videos.is_empty() {
+    if !videos.is_empty() || !missing.is_empty() {
         // Animated PNGs: a browser (or GitHub) plays them in place.
         let _ = writeln!(md, "## Skill videos\n");
         let _ = writeln!(
@@ -270,6 +271,9 @@ pub fn report_md(job: &JobRecord, plots: &[String], videos: &[String]) -> String
         );
         for v in videos {
             let _ = writeln!(md, "![{v}]({v})\n");
+        }
+        for (v, why) in missing {
+            let _ = writeln!(md, "- **missing**: `{v}` could not be filmed: {}\n", why.trim());
         }
     }
 

@@ -1,5 +1,6 @@
 //! Issue 18: the report links one video per skill, filmed when the skills stage ends by the
-//! film the binary hands over; a film that fails (no EGL) leaves the job and report intact.
+//! film the binary hands over; a film that fails (no EGL) leaves the job intact and the report
+//! names the missing videos; a video that failed once is filmed again before the job succeeds.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -42,9 +43,45 @@ async fn the_report_links_one_video_per_skill() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_film_that_fails_leaves_the_job_and_the_report_without_videos() {
+async fn a_film_that_fails_leaves_the_job_intact_and_the_report_says_which_videos_are_missing() {
     let film: SkillFilm = Arc::new(|_: &SkillClip| Err("MuJoCo offscreen rendering failed (no EGL)".into()));
     let dir = run_with(film).await;
     let report = std::fs::read_to_string(dir.join("report.md")).unwrap();
-    assert!(!report.contains("## Skill videos"), "{report}");
+    for skill in ["px", "mx", "py", "my"] {
+        let video = format!("videos/{skill}__maml_second_order.png");
+        assert!(!dir.join(&video).exists(), "{video}");
+        let line = format!("- **missing**: `{video}` could not be filmed: MuJoCo offscreen rendering failed (no EGL)");
+        assert!(report.contains(&line), "{report}");
+        assert!(!report.contains(&format!("![{video}]")), "{report}");
+    }
+}
+
+/// A video whose filming failed when the skills stage ended (a full disk, since freed) is
+/// filmed again before the job succeeds: the job does not succeed with one video missing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_video_that_failed_once_is_filmed_again_before_the_job_succeeds() {
+    let failed = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let once = failed.clone();
+    let film: SkillFilm = Arc::new(move |clip: &SkillClip| {
+        if clip.skill.name() == "-x" && !once.swap(true, std::sync::atomic::Ordering::SeqCst) {
+            return Err("writing the video: No space left on device (os error 28)".into());
+        }
+        std::fs::write(&clip.out, clip.skill.name()).map_err(|e| e.to_string())
+    });
+    let dir = run_with(film).await;
+    assert!(failed.load(std::sync::atomic::Ordering::SeqCst), "the film failed once");
+    let report = std::fs::read_to_string(dir.join("report.md")).unwrap();
+    for skill in ["px", "mx", "py", "my"] {
+        let video = format!("videos/{skill}__maml_second_order.png");
+        assert!(dir.join(&video).exists(), "{video} was not filmed again");
+        assert!(report.contains(&format!("![{video}]({video})")), "{report}");
+    }
+    assert!(!report.contains("**missing**"), "{report}");
+    let left: Vec<_> = std::fs::read_dir(dir.join("videos"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| !n.ends_with(".png"))
+        .collect();
+    assert!(left.is_empty(), "files left beside the videos: {left:?}");
 }
