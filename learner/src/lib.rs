@@ -14,6 +14,7 @@
 //! - [`sampler`]: the `Sampler` and `EnvDistribution` traits, rollout requests, seed streams.
 //! - `rop.rs`: exact Hessian-vector products (Pearlmutter's R-operator) for MAML.
 //! - [`ppo`]: PPO (skills, pre-trained baseline, master).
+//! - [`inner`]: MAML's inner step rules (vanilla, KL-normalised, Meta-SGD).
 //! - [`maml`]: MAML with the meta-gradient through the adaptation (second and first order),
 //!   and meta-test fine-tuning.
 //! - [`hyper`]: every learning hyperparameter of a job in one place, merged over its defaults.
@@ -29,6 +30,7 @@ mod checkpoint;
 mod error;
 pub mod gemm;
 pub mod hyper;
+pub mod inner;
 pub mod maml;
 pub mod nn;
 pub mod optim;
@@ -40,6 +42,7 @@ mod stats;
 
 pub use error::{LearnerError, Result};
 pub use hyper::{Hyperparameters, SkillGate};
+pub use inner::InnerRule;
 pub use maml::{HvpMethod, Maml, MamlConfig, MamlOrder, MetaTestConfig, meta_test};
 pub use ppo::{Ppo, PpoConfig, PpoMetrics};
 pub use sampler::{EnvDistribution, RolloutRequest, SampleError, Sampler};

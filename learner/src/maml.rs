@@ -38,6 +38,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::batch::{Baseline, Batch, baseline_advantages, baseline_fit, build_batch};
 use crate::error::{LearnerError, Result, check_counts, check_finite, check_hidden, check_log_std, check_non_negative};
+use crate::inner::{InnerRule, KlScratch, Step, Taken, gaussian_kl, kl_normalized_lr};
 use crate::nn::{PolicySpec, PolicyTape, policy_backward, policy_log_prob, to_f32, to_scalar};
 use crate::optim::{Adam, AdamConfig};
 use crate::ppo::mean;
@@ -79,9 +80,15 @@ pub struct MamlConfig {
     /// What each task samples before each inner step (K trajectories) and after adapting (K').
     pub inner_length: RolloutLength,
     pub outer_length: RolloutLength,
-    /// Inner learning rate alpha (the job's `budget.inner_lr`).
+    /// Inner learning rate alpha (the job's `budget.inner_lr`); with Meta-SGD, the learned
+    /// rates' start.
     pub inner_lr: f64,
     pub inner_steps: usize,
+    /// How each inner step sizes itself ([`InnerRule`]); left out of the serialised form when
+    /// it is the paper's vanilla step, so the jobs and checkpoints that never set it read as
+    /// before.
+    #[serde(skip_serializing_if = "InnerRule::is_vanilla")]
+    pub inner_rule: InnerRule,
     /// Outer Adam: ProMP's lr 1e-3 (the spec's 5e-4 with 5 steps hardly moves psi: see
     /// `docs/learning.md`).
     pub outer_adam: AdamConfig,
@@ -127,6 +134,7 @@ impl Default for MamlConfig {
             outer_length: RolloutLength::Episodes(20),
             inner_lr: 0.1,
             inner_steps: 1,
+            inner_rule: InnerRule::Vanilla,
             outer_adam: AdamConfig { lr: 5e-4, ..AdamConfig::default() },
             outer_steps: 5,
             outer_minibatches: 1,
@@ -183,6 +191,7 @@ impl MamlConfig {
             return bad("gae_lambda", "must be at most 1");
         }
         check_log_std(self.log_std_bounds, self.init_log_std)?;
+        self.inner_rule.validate()?;
         self.outer_adam.validate().map_err(|e| match e {
             LearnerError::Config { field, reason } => LearnerError::Config {
                 field: match field {
@@ -217,6 +226,7 @@ pub struct Workspace<T> {
     /// The forward and backward pass of each inner step, kept for the R-operator.
     inner: Vec<PolicyTape<T>>,
     rop: RopScratch<T>,
+    kl: KlScratch<T>,
 }
 
 /// Inner loss `-mean(logp A)`; adds its gradient to `grad`.
@@ -293,6 +303,56 @@ pub fn pg_step<T: Scalar>(
     out
 }
 
+/// One inner step from `theta` by `step`'s rule on batch `b` (also meta-test's update rule);
+/// returns the new parameters and what the step took.
+pub fn inner_step<T: Scalar>(
+    spec: &PolicySpec,
+    theta: &[T],
+    b: &Batch<T>,
+    adv: &[T],
+    step: Step<'_, T>,
+    ws: &mut Workspace<T>,
+) -> (Vec<T>, Taken) {
+    if let Step::Vanilla(lr) = step {
+        return (pg_step(spec, theta, b, adv, lr, ws), Taken::Fixed);
+    }
+    let mut g = vec![T::ZERO; theta.len()];
+    pg_loss(spec, theta, b, adv, ws, &mut g);
+    apply_step(spec, theta, &g, b, step, &mut ws.kl)
+}
+
+/// `theta` moved along `-g` by the rule (`g` the inner gradient at `theta` on `b`).
+fn apply_step<T: Scalar>(
+    spec: &PolicySpec,
+    theta: &[T],
+    g: &[T],
+    b: &Batch<T>,
+    step: Step<'_, T>,
+    kl: &mut KlScratch<T>,
+) -> (Vec<T>, Taken) {
+    let mut next = theta.to_vec();
+    let taken = match step {
+        Step::Vanilla(lr) => {
+            axpy(T::from_f64(-lr), g, &mut next);
+            Taken::Fixed
+        }
+        Step::MetaSgd(lrs) => {
+            for ((x, &gi), &a) in next.iter_mut().zip(g).zip(lrs) {
+                *x -= a * gi;
+            }
+            Taken::Fixed
+        }
+        Step::KlNormalized { kl_target, max_lr } => {
+            let taken = kl_normalized_lr(spec, theta, g, &b.obs, b.n, kl_target, max_lr, kl);
+            if let Taken::Kl { lr, .. } = taken {
+                axpy(T::from_f64(-lr), g, &mut next);
+            }
+            taken
+        }
+    };
+    (next, taken)
+}
+
 /// The chain `theta_0 = psi, theta_{j+1} = theta_j - alpha grad L_in_j(theta_j)`, all of it.
 pub fn adapt<T: Scalar>(
     spec: &PolicySpec,
@@ -301,9 +361,20 @@ pub fn adapt<T: Scalar>(
     alpha: f64,
     ws: &mut Workspace<T>,
 ) -> Vec<Vec<T>> {
+    adapt_with(spec, psi, task, Step::Vanilla(alpha), ws)
+}
+
+/// [`adapt`] by any inner step rule.
+pub fn adapt_with<T: Scalar>(
+    spec: &PolicySpec,
+    psi: &[T],
+    task: &TaskData<T>,
+    step: Step<'_, T>,
+    ws: &mut Workspace<T>,
+) -> Vec<Vec<T>> {
     let mut thetas = vec![psi.to_vec()];
     for (b, adv) in &task.inner {
-        let next = pg_step(spec, thetas.last().expect("the chain starts with psi"), b, adv, alpha, ws);
+        let (next, _) = inner_step(spec, thetas.last().expect("the chain starts with psi"), b, adv, step, ws);
         thetas.push(next);
     }
     thetas
@@ -359,8 +430,19 @@ pub fn hvp_exact<T: Scalar>(
 
 /// The whole meta-objective of one task, `L_out(theta_n(psi))`, for finite-difference checks.
 pub fn meta_objective<T: Scalar>(spec: &PolicySpec, psi: &[T], task: &TaskData<T>, alpha: f64, clip: f64) -> f64 {
+    meta_objective_with(spec, psi, task, Step::Vanilla(alpha), clip)
+}
+
+/// [`meta_objective`] by any inner step rule (with Meta-SGD, a function of the rates too).
+pub fn meta_objective_with<T: Scalar>(
+    spec: &PolicySpec,
+    psi: &[T],
+    task: &TaskData<T>,
+    step: Step<'_, T>,
+    clip: f64,
+) -> f64 {
     let mut ws = Workspace::default();
-    let thetas = adapt(spec, psi, task, alpha, &mut ws);
+    let thetas = adapt_with(spec, psi, task, step, &mut ws);
     let mut g = vec![T::ZERO; psi.len()];
     let theta_n = thetas.last().expect("the chain starts with psi");
     surrogate_loss(spec, theta_n, &task.outer.0, &task.outer.1, clip, &mut ws, &mut g).0
@@ -403,36 +485,107 @@ pub fn meta_gradient_with<T: Scalar>(
     hvp_step: f64,
     ws: &mut Workspace<T>,
 ) -> (Vec<T>, MetaGradStats) {
-    // The adaptation chain as [`adapt`] computes it, each step's tape kept for the R-operator.
+    let (g, _, stats) = meta_gradient_rule(spec, psi, task, Step::Vanilla(alpha), clip, order, method, hvp_step, ws);
+    (g, stats)
+}
+
+/// `d L_out(theta_n(psi)) / d psi` for one task with any inner step rule, and (Meta-SGD) the
+/// gradient in the per-parameter rates (empty for the other rules).
+///
+/// Backwards from `v = grad L_out(theta_n)`, one vector-Jacobian product per step, last first:
+/// vanilla `v <- v - alpha H v`; Meta-SGD `grad_alpha -= g (.) v`, then
+/// `v <- v - H (alpha (.) v)`; KL-normalised (see [`crate::inner`]) `v <- v - a H (v - c K2)
+/// - c (K1 + K2)` with `c = (g . v) / (g . K2)`, or `v - a H v` where the rate was capped.
+/// First order drops every `H` term and the KL rate's dependence on psi.
+#[allow(clippy::too_many_arguments)]
+pub fn meta_gradient_rule<T: Scalar>(
+    spec: &PolicySpec,
+    psi: &[T],
+    task: &TaskData<T>,
+    step: Step<'_, T>,
+    clip: f64,
+    order: MamlOrder,
+    method: HvpMethod,
+    hvp_step: f64,
+    ws: &mut Workspace<T>,
+) -> (Vec<T>, Vec<T>, MetaGradStats) {
+    // The adaptation chain as [`adapt_with`] computes it, each step's tape kept for the
+    // R-operator.
     let mut thetas = vec![psi.to_vec()];
     ws.inner.resize_with(task.inner.len(), PolicyTape::new);
     let mut weights = Vec::with_capacity(task.inner.len());
+    let mut grads = Vec::with_capacity(task.inner.len());
+    let mut taken = Vec::with_capacity(task.inner.len());
     for (j, (b, adv)) in task.inner.iter().enumerate() {
         let mut g = vec![T::ZERO; psi.len()];
         pg_loss_on(spec, &thetas[j], b, adv, &mut ws.inner[j], &mut ws.d_logp, &mut g);
         weights.push(ws.d_logp.clone());
-        let mut next = thetas[j].clone();
-        axpy(T::from_f64(-alpha), &g, &mut next);
+        let (next, t) = apply_step(spec, &thetas[j], &g, b, step, &mut ws.kl);
         thetas.push(next);
+        taken.push(t);
+        grads.push(g);
     }
     let mut g = vec![T::ZERO; psi.len()];
     let theta_n = thetas.last().expect("the chain starts with psi");
     let (loss, approx_kl, clip_frac) = surrogate_loss(spec, theta_n, &task.outer.0, &task.outer.1, clip, ws, &mut g);
-    if order == MamlOrder::SecondOrder {
-        // v <- (I - alpha H_j) v, from the last inner step back to the first.
-        for (j, (b, adv)) in task.inner.iter().enumerate().rev() {
-            let hv = match method {
+    let mut g_lrs = match step {
+        Step::MetaSgd(lrs) => vec![T::ZERO; lrs.len()],
+        _ => Vec::new(),
+    };
+    let second = order == MamlOrder::SecondOrder;
+    for (j, (b, adv)) in task.inner.iter().enumerate().rev() {
+        // H u of the inner loss at theta_j.
+        let hvp_of = |u: &[T], ws: &mut Workspace<T>| -> Vec<T> {
+            match method {
                 HvpMethod::ROperator => {
-                    let mut hv = vec![T::ZERO; g.len()];
-                    policy_log_prob_hvp(spec, &thetas[j], &ws.inner[j], &weights[j], &g, &mut ws.rop, &mut hv);
+                    let mut hv = vec![T::ZERO; u.len()];
+                    policy_log_prob_hvp(spec, &thetas[j], &ws.inner[j], &weights[j], u, &mut ws.rop, &mut hv);
                     hv
                 }
-                HvpMethod::CentralDifferences => hvp(spec, &thetas[j], b, adv, &g, hvp_step, ws),
-            };
-            axpy(T::from_f64(-alpha), &hv, &mut g);
+                HvpMethod::CentralDifferences => hvp(spec, &thetas[j], b, adv, u, hvp_step, ws),
+            }
+        };
+        match (step, taken[j]) {
+            (Step::Vanilla(alpha), _) => {
+                if second {
+                    let hv = hvp_of(&g, ws);
+                    axpy(T::from_f64(-alpha), &hv, &mut g);
+                }
+            }
+            (Step::MetaSgd(lrs), _) => {
+                for ((d, &gj), &v) in g_lrs.iter_mut().zip(&grads[j]).zip(&g) {
+                    *d -= gj * v;
+                }
+                if second {
+                    let u: Vec<T> = lrs.iter().zip(&g).map(|(&a, &v)| a * v).collect();
+                    let hv = hvp_of(&u, ws);
+                    axpy(-T::ONE, &hv, &mut g);
+                }
+            }
+            (Step::KlNormalized { .. }, Taken::Kl { lr, capped }) => {
+                if !second {
+                    continue;
+                }
+                if capped {
+                    let hv = hvp_of(&g, ws);
+                    axpy(T::from_f64(-lr), &hv, &mut g);
+                    continue;
+                }
+                let (mut k1, mut k2) = (vec![T::ZERO; g.len()], vec![T::ZERO; g.len()]);
+                gaussian_kl(spec, &thetas[j], &thetas[j + 1], &b.obs, b.n, &mut ws.kl, Some(&mut k1), Some(&mut k2));
+                let dot = |x: &[T], y: &[T]| x.iter().zip(y).map(|(&a, &b)| a.to_f64() * b.to_f64()).sum::<f64>();
+                let c = dot(&grads[j], &g) / dot(&grads[j], &k2);
+                let mut u = g.clone();
+                axpy(T::from_f64(-c), &k2, &mut u);
+                let hu = hvp_of(&u, ws);
+                axpy(T::from_f64(-lr), &hu, &mut g);
+                axpy(T::from_f64(-c), &k1, &mut g);
+                axpy(T::from_f64(-c), &k2, &mut g);
+            }
+            (Step::KlNormalized { .. }, Taken::Fixed) => unreachable!("the KL rule's steps record their rate"),
         }
     }
-    (g, MetaGradStats { loss, approx_kl, clip_frac })
+    (g, g_lrs, MetaGradStats { loss, approx_kl, clip_frac })
 }
 
 /// Per-iteration report.

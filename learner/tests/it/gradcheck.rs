@@ -6,9 +6,10 @@ use metahrl_core::policy::{Head, MlpShape, Scratch, categorical_log_prob, forwar
 use metahrl_core::rng::Rng;
 use metahrl_core::trajectory::{EpisodeEnd, EpisodeSummary};
 use metahrl_learner::batch::Batch;
+use metahrl_learner::inner::{KlScratch, Step, Taken, gaussian_kl};
 use metahrl_learner::maml::{
-    HvpMethod, MamlOrder, TaskData, Workspace, adapt, hvp, hvp_exact, meta_gradient, meta_gradient_with,
-    meta_objective, pg_loss, surrogate_loss,
+    HvpMethod, MamlOrder, TaskData, Workspace, adapt, adapt_with, hvp, hvp_exact, inner_step, meta_gradient,
+    meta_gradient_rule, meta_gradient_with, meta_objective, meta_objective_with, pg_loss, surrogate_loss,
 };
 use metahrl_learner::nn::{
     MlpTape, PolicySpec, PolicyTape, mlp_backward, mlp_forward, policy_backward, policy_log_prob,
@@ -341,5 +342,157 @@ fn r_operator_hessian_vector_product_matches_central_differences() {
         let hv32: Vec<f64> = hv32.iter().map(|&x| x as f64).collect();
         let e = rel_err(&hv32, &exact);
         assert!(e < 1e-4, "{head:?}: f32 R-operator vs f64 rel err {e}");
+    }
+}
+
+/// [`tiny_task`] whose outer old log-probs are those of the chain the rule `step` adapts.
+fn tiny_task_with(spec: &PolicySpec, psi: &[f64], inner_steps: usize, step: Step<'_, f64>, seed: u64) -> TaskData<f64> {
+    let mut task = tiny_task(spec, psi, inner_steps, 0.1, seed);
+    let mut rng = Rng::new(seed ^ 0x5eed);
+    let theta = adapt_with(spec, psi, &task, step, &mut Workspace::default()).pop().expect("chain is non-empty");
+    let b = &task.outer.0;
+    let mut tape = PolicyTape::new();
+    let (lp, _) = policy_log_prob(spec, &theta, &b.obs, &b.actions, b.n, &mut tape);
+    task.outer.0.old_log_probs = lp.iter().map(|l| l + rng.uniform(-0.4, 0.4)).collect();
+    task
+}
+
+#[test]
+fn gaussian_kl_and_its_gradients_match_finite_differences() {
+    let spec = tiny_spec();
+    let mut rng = Rng::new(40);
+    let from = randv(&mut rng, spec.n_params(), 0.6);
+    let to: Vec<f64> = from.iter().map(|x| x + 0.2 * rng.normal()).collect();
+    let b = random_batch(&mut rng, 12, 2, 2);
+    let mut s = KlScratch::default();
+    let zero = gaussian_kl(&spec, &from, &from, &b.obs, b.n, &mut s, None, None);
+    assert!(zero.abs() < 1e-15, "KL of a policy to itself: {zero}");
+    let (mut g1, mut g2) = (vec![0.0; from.len()], vec![0.0; from.len()]);
+    let kl = gaussian_kl(&spec, &from, &to, &b.obs, b.n, &mut s, Some(&mut g1), Some(&mut g2));
+    assert!(kl > 0.0, "{kl}");
+    let num1 = fd(&from, 1e-6, |p| gaussian_kl(&spec, p, &to, &b.obs, b.n, &mut KlScratch::default(), None, None));
+    let num2 = fd(&to, 1e-6, |p| gaussian_kl(&spec, &from, p, &b.obs, b.n, &mut KlScratch::default(), None, None));
+    let (e1, e2) = (rel_err(&g1, &num1), rel_err(&g2, &num2));
+    assert!(e1 < 1e-7 && e2 < 1e-7, "KL gradient rel err {e1} (from), {e2} (to)");
+}
+
+#[test]
+fn kl_normalized_step_lands_on_its_target() {
+    let spec = tiny_spec();
+    for (kl_target, seed) in [(0.01, 41), (0.05, 42), (0.3, 43)] {
+        let mut rng = Rng::new(seed);
+        let psi = randv(&mut rng, spec.n_params(), 0.6);
+        let b = random_batch(&mut rng, 12, 2, 2);
+        let adv = randv(&mut rng, 12, 1.0);
+        let mut ws = Workspace::default();
+        let step = Step::KlNormalized { kl_target, max_lr: 10.0 };
+        let (theta, taken) = inner_step(&spec, &psi, &b, &adv, step, &mut ws);
+        let Taken::Kl { lr, capped: false } = taken else { panic!("{kl_target}: the target is reachable: {taken:?}") };
+        let kl = gaussian_kl(&spec, &psi, &theta, &b.obs, b.n, &mut KlScratch::default(), None, None);
+        assert!((kl - kl_target).abs() < 1e-12 * kl_target, "target {kl_target}: KL {kl} at lr {lr}");
+        // A cap below the root is taken as the cap, and the KL stays under the target.
+        let (capped, taken) =
+            inner_step(&spec, &psi, &b, &adv, Step::KlNormalized { kl_target, max_lr: lr / 2.0 }, &mut ws);
+        assert_eq!(taken, Taken::Kl { lr: lr / 2.0, capped: true });
+        let kl = gaussian_kl(&spec, &psi, &capped, &b.obs, b.n, &mut KlScratch::default(), None, None);
+        assert!(kl < kl_target, "capped step's KL {kl}");
+    }
+}
+
+/// The KL-normalised and Meta-SGD rules, like the vanilla step above: the second-order
+/// meta-gradient (both Hessian-vector products) against central differences of the whole
+/// objective, through 1 to 3 inner steps; Meta-SGD also in its rates.
+#[test]
+fn inner_rules_meta_gradients_match_finite_differences_of_the_whole_objective() {
+    let spec = tiny_spec();
+    let clip = 0.2;
+    for (inner_steps, seed) in [(1, 50), (2, 51), (3, 52)] {
+        let mut rng = Rng::new(seed);
+        let psi = randv(&mut rng, spec.n_params(), 0.6);
+        // A target the first step reaches and one it does not (capped: the rate is constant).
+        for (kl_target, max_lr) in [(0.02, 10.0), (0.05, 10.0), (0.02, 0.03)] {
+            let step = Step::KlNormalized { kl_target, max_lr };
+            let task = tiny_task_with(&spec, &psi, inner_steps, step, seed + 100);
+            let (b, adv) = &task.inner[0];
+            let (_, first) = inner_step(&spec, &psi, b, adv, step, &mut Workspace::default());
+            assert_eq!(matches!(first, Taken::Kl { capped: true, .. }), max_lr < 1.0, "{first:?}");
+            let num = fd(&psi, 1e-5, |p| meta_objective_with(&spec, p, &task, step, clip));
+            for method in [HvpMethod::ROperator, HvpMethod::CentralDifferences] {
+                let (g, g_lrs, stats) = meta_gradient_rule(
+                    &spec,
+                    &psi,
+                    &task,
+                    step,
+                    clip,
+                    MamlOrder::SecondOrder,
+                    method,
+                    f64::EPSILON.cbrt(),
+                    &mut Workspace::default(),
+                );
+                assert!(g_lrs.is_empty());
+                assert!(stats.clip_frac > 0.0 && stats.clip_frac < 1.0, "both branches: {}", stats.clip_frac);
+                let e = rel_err(&g, &num);
+                assert!(e < 1e-5, "KL {kl_target} cap {max_lr}, {inner_steps} steps, {method:?}: rel err {e}");
+            }
+            // Holding the rate fixed (first order's treatment of it) is visibly wrong.
+            let (fo, _, _) = meta_gradient_rule(
+                &spec,
+                &psi,
+                &task,
+                step,
+                clip,
+                MamlOrder::FirstOrder,
+                HvpMethod::ROperator,
+                0.0,
+                &mut Workspace::default(),
+            );
+            assert!(rel_err(&fo, &num) > 1e-2, "first order should not match the full gradient");
+        }
+
+        let lrs: Vec<f64> = (0..spec.n_params()).map(|_| rng.uniform(0.05, 0.15)).collect();
+        let task = tiny_task_with(&spec, &psi, inner_steps, Step::MetaSgd(&lrs), seed + 200);
+        let (g, g_lrs, stats) = meta_gradient_rule(
+            &spec,
+            &psi,
+            &task,
+            Step::MetaSgd(&lrs),
+            clip,
+            MamlOrder::SecondOrder,
+            HvpMethod::ROperator,
+            0.0,
+            &mut Workspace::default(),
+        );
+        assert!(stats.clip_frac > 0.0 && stats.clip_frac < 1.0, "both branches: {}", stats.clip_frac);
+        let num = fd(&psi, 1e-5, |p| meta_objective_with(&spec, p, &task, Step::MetaSgd(&lrs), clip));
+        let e = rel_err(&g, &num);
+        assert!(e < 1e-5, "Meta-SGD, {inner_steps} steps: psi rel err {e}");
+        let num = fd(&lrs, 1e-5, |a| meta_objective_with(&spec, &psi, &task, Step::MetaSgd(a), clip));
+        let e = rel_err(&g_lrs, &num);
+        assert!(e < 1e-5, "Meta-SGD, {inner_steps} steps: rates rel err {e}");
+        // Equal rates are the vanilla rule, to rounding.
+        let same = vec![0.1; spec.n_params()];
+        let (gs, _, _) = meta_gradient_rule(
+            &spec,
+            &psi,
+            &task,
+            Step::MetaSgd(&same),
+            clip,
+            MamlOrder::SecondOrder,
+            HvpMethod::ROperator,
+            0.0,
+            &mut Workspace::default(),
+        );
+        let (gv, _) = meta_gradient_with(
+            &spec,
+            &psi,
+            &task,
+            0.1,
+            clip,
+            MamlOrder::SecondOrder,
+            HvpMethod::ROperator,
+            0.0,
+            &mut Workspace::default(),
+        );
+        assert!(rel_err(&gs, &gv) < 1e-12, "Meta-SGD at equal rates vs vanilla");
     }
 }
