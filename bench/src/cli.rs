@@ -354,8 +354,15 @@ fn bench_learn(a: &LearnBenchArgs, load_job: JobLoader) -> Result<()> {
         out.insert("skills".into(), per_skill.into());
     }
     if maml {
-        // "After adaptation": Algorithm 1's own inner step (alpha, K episodes), as in training.
+        // "After adaptation": Algorithm 1's own inner step (alpha, K episodes), as in training,
+        // by the training's rule where a meta-test can take it (Meta-SGD's learned rates do not
+        // leave the learner: its evaluation steps at alpha).
+        let rule = match maml_cfg.inner_rule {
+            r @ metahrl_learner::InnerRule::KlNormalized { .. } => r,
+            _ => metahrl_learner::InnerRule::Vanilla,
+        };
         let mt = metahrl_learner::MetaTestConfig {
+            inner_rule: rule,
             updates: b.inner_steps as usize,
             lr: b.inner_lr,
             length: metahrl_core::task::RolloutLength::Episodes(b.k),
@@ -482,6 +489,8 @@ fn bench_adapt(a: &AdaptBenchArgs, load_job: JobLoader) -> Result<()> {
         rows.push(serde_json::json!({
             "lr": lr,
             "step_kl": p.mean_step_kl(),
+            "step_kl_exact": p.mean_step_kl_exact(),
+            "step_lr": p.mean_step_lr(),
             "return_before": avg(&p.before, |e| e.return_mean),
             "return_after": avg(&p.after, |e| e.return_mean),
             "return_gain": gain,
@@ -502,6 +511,7 @@ fn bench_adapt(a: &AdaptBenchArgs, load_job: JobLoader) -> Result<()> {
         "configs": a.configs,
         "eval_episodes": a.eval_episodes,
         "skill_reward": job.skill_reward,
+        "inner_rule": job.hyperparameters.meta_test.inner_rule,
         "rows": rows,
     });
     println!("{out}");

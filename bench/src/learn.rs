@@ -249,6 +249,13 @@ pub struct MamlLearn {
     /// The inner step's KL from psi (`adaptation/inner_kl`), first and last tenth.
     pub adaptation_kl_first_tenth: f64,
     pub adaptation_kl_last_tenth: f64,
+    /// Rules that size their steps: the first step's closed-form KL (`adaptation/inner_kl_exact`,
+    /// KL-normalised) and learning rate (`adaptation/inner_lr`), first and last tenth; NaN
+    /// (null) for the vanilla step, which reports neither.
+    pub adaptation_kl_exact_first_tenth: f64,
+    pub adaptation_kl_exact_last_tenth: f64,
+    pub adaptation_lr_first_tenth: f64,
+    pub adaptation_lr_last_tenth: f64,
     pub approx_kl_first_tenth: f64,
     pub approx_kl_last_tenth: f64,
     pub approx_kl_max_tenth: f64,
@@ -302,6 +309,8 @@ pub fn train_maml(
     let post = tenths(&curve, "charts/post_adaptation_return");
     let kl = tenths(&curve, "losses/approx_kl");
     let inner_kl = tenths(&curve, "adaptation/inner_kl");
+    let inner_kl_exact = tenths(&curve, "adaptation/inner_kl_exact");
+    let inner_lr = tenths(&curve, "adaptation/inner_lr");
     let (gain, gain_se) = mean_and_se(&last_tenth_gains(&curve));
     let (gain_return, gain_return_se) = paired.gain(|e| e.return_mean);
     Ok(MamlLearn {
@@ -323,6 +332,10 @@ pub fn train_maml(
         adaptation_gain_last_tenth_se: gain_se,
         adaptation_kl_first_tenth: inner_kl[0],
         adaptation_kl_last_tenth: inner_kl[9],
+        adaptation_kl_exact_first_tenth: inner_kl_exact[0],
+        adaptation_kl_exact_last_tenth: inner_kl_exact[9],
+        adaptation_lr_first_tenth: inner_lr[0],
+        adaptation_lr_last_tenth: inner_lr[9],
         approx_kl_first_tenth: kl[0],
         approx_kl_last_tenth: kl[9],
         approx_kl_max_tenth: max_finite(&kl),
@@ -345,12 +358,26 @@ pub struct PairedAdaptation {
     pub after: Vec<SkillEval>,
     /// Per configuration: the mean over updates of the step's KL from the policy that sampled it.
     pub step_kl: Vec<f64>,
+    /// Per configuration: the mean over updates of the step's closed-form KL over its batch's
+    /// states (what the KL-normalised rule sets to its target) and of its learning rate.
+    pub step_kl_exact: Vec<f64>,
+    pub step_lr: Vec<f64>,
 }
 
 impl PairedAdaptation {
     /// The step's KL, averaged over configurations.
     pub fn mean_step_kl(&self) -> f64 {
         self.step_kl.iter().sum::<f64>() / self.step_kl.len().max(1) as f64
+    }
+
+    /// The mean over configurations of [`PairedAdaptation::step_kl_exact`].
+    pub fn mean_step_kl_exact(&self) -> f64 {
+        self.step_kl_exact.iter().sum::<f64>() / self.step_kl_exact.len().max(1) as f64
+    }
+
+    /// The mean over configurations of [`PairedAdaptation::step_lr`].
+    pub fn mean_step_lr(&self) -> f64 {
+        self.step_lr.iter().sum::<f64>() / self.step_lr.len().max(1) as f64
     }
 
     /// Mean and standard error over configurations of `after - before` of `f`.
@@ -391,7 +418,13 @@ pub fn paired_adaptation(
 ) -> Result<PairedAdaptation, LearnError> {
     let eval_seed = derive_seed(setup.seed, &[0xada9]);
     let per = (setup.eval_episodes / configs.max(1)).max(1);
-    let mut out = PairedAdaptation { before: Vec::new(), after: Vec::new(), step_kl: Vec::new() };
+    let mut out = PairedAdaptation {
+        before: Vec::new(),
+        after: Vec::new(),
+        step_kl: Vec::new(),
+        step_kl_exact: Vec::new(),
+        step_lr: Vec::new(),
+    };
     for c in 0..u64::from(configs.max(1)) {
         let config = setup.config(derive_seed(eval_seed, &[1, c]));
         let env = AntEnv {
@@ -416,7 +449,10 @@ pub fn paired_adaptation(
         };
         out.before.push(eval(init)?);
         out.after.push(eval(&report.policy)?);
-        out.step_kl.push(report.step_kl.iter().sum::<f64>() / report.step_kl.len().max(1) as f64);
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+        out.step_kl.push(mean(&report.step_kl));
+        out.step_kl_exact.push(mean(&report.step_kl_exact));
+        out.step_lr.push(mean(&report.step_lr));
     }
     Ok(out)
 }

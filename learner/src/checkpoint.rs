@@ -250,6 +250,10 @@ struct MamlState {
     head: Head,
     iteration: u64,
     adam_step: u64,
+    /// Meta-SGD's Adam step over the inner rates; absent under the other rules, so their
+    /// checkpoints read as before.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    adam_lrs_step: Option<u64>,
     files_sha256: FileDigests,
 }
 
@@ -259,10 +263,18 @@ impl<T: Scalar> Maml<T> {
         let mut w = TensorSet::default();
         add_policy(&mut w, &self.spec, &self.psi);
         w.add_rms("obs_rms", &self.obs_rms);
+        let meta_sgd = !self.inner_lrs.is_empty();
+        if meta_sgd {
+            w.add("meta_sgd.inner_lrs", vec![self.inner_lrs.len()], &self.inner_lrs);
+        }
         let weights = w.write(&dir.join("weights.safetensors"))?;
         let mut o = TensorSet::default();
         o.add("adam.policy.m", vec![self.psi.len()], &self.adam.m);
         o.add("adam.policy.v", vec![self.psi.len()], &self.adam.v);
+        if meta_sgd {
+            o.add("adam.inner_lrs.m", vec![self.inner_lrs.len()], &self.adam_lrs.m);
+            o.add("adam.inner_lrs.v", vec![self.inner_lrs.len()], &self.adam_lrs.v);
+        }
         let optimizer = o.write(&dir.join("optimizer.safetensors"))?;
         write_json(
             &dir.join("state.json"),
@@ -273,6 +285,7 @@ impl<T: Scalar> Maml<T> {
                 head: self.spec.head,
                 iteration: self.iteration,
                 adam_step: self.adam.step,
+                adam_lrs_step: meta_sgd.then_some(self.adam_lrs.step),
                 files_sha256: FileDigests { weights, optimizer },
             },
         )
@@ -290,6 +303,13 @@ impl<T: Scalar> Maml<T> {
         let o = Loaded::read(&dir.join("optimizer.safetensors"), &st.files_sha256.optimizer)?;
         let n = m.psi.len();
         m.adam = Adam { step: st.adam_step, m: o.get("adam.policy.m", n)?, v: o.get("adam.policy.v", n)? };
+        // Maml::new sized the rates by the rule: Meta-SGD's must all be there.
+        let k = m.inner_lrs.len();
+        if k > 0 {
+            m.inner_lrs = w.get("meta_sgd.inner_lrs", k)?;
+            let step = st.adam_lrs_step.ok_or_else(|| ck("state.json: a Meta-SGD checkpoint without adam_lrs_step"))?;
+            m.adam_lrs = Adam { step, m: o.get("adam.inner_lrs.m", k)?, v: o.get("adam.inner_lrs.v", k)? };
+        }
         m.iteration = st.iteration;
         Ok(m)
     }

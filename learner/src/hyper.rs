@@ -321,6 +321,31 @@ mod tests {
         assert_eq!(serde_json::from_value::<Hyperparameters>(serde_json::to_value(&r).unwrap()).unwrap(), r);
     }
 
+    /// The rules are job fields; the vanilla step, the default, is never written, so a job
+    /// that leaves it out resolves (and digests) as before the rules existed.
+    #[test]
+    fn inner_rules_parse_and_the_default_is_not_written() {
+        use crate::inner::InnerRule;
+        let d = serde_json::to_value(Hyperparameters::default()).unwrap();
+        assert!(d["maml"].get("inner_rule").is_none() && d["meta_test"].get("inner_rule").is_none(), "{d}");
+        let h = Hyperparameters::from_patch(&json!({
+            "maml": {"inner_rule": {"rule": "kl_normalized", "kl_target": 0.01}},
+            "meta_test": {"inner_rule": {"rule": "kl_normalized", "kl_target": 0.02, "max_lr": 1.0}},
+        }))
+        .unwrap();
+        h.validate().unwrap();
+        assert_eq!(h.maml.inner_rule, InnerRule::KlNormalized { kl_target: 0.01, max_lr: 10.0 });
+        assert_eq!(h.meta_test.inner_rule, InnerRule::KlNormalized { kl_target: 0.02, max_lr: 1.0 });
+        let v = serde_json::to_value(&h).unwrap();
+        assert_eq!(v["maml"]["inner_rule"], json!({"rule": "kl_normalized", "kl_target": 0.01, "max_lr": 10.0}));
+        assert_eq!(serde_json::from_value::<Hyperparameters>(v).unwrap(), h);
+        let s = Hyperparameters::from_patch(&json!({"maml": {"inner_rule": {"rule": "meta_sgd"}}})).unwrap();
+        s.validate().unwrap();
+        assert_eq!(s.maml.inner_rule, InnerRule::MetaSgd);
+        let v = Hyperparameters::from_patch(&json!({"maml": {"inner_rule": {"rule": "vanilla"}}})).unwrap();
+        assert_eq!(v, Hyperparameters::default(), "vanilla written out is the default");
+    }
+
     #[test]
     fn bad_fields_are_named_by_path() {
         let cases = [
@@ -331,6 +356,13 @@ mod tests {
             (json!({"meta_test": {"baseline": 1}}), "meta_test.baseline"),
             (json!({"skill_gate": {"retries": 2}}), "skill_gate.retries"),
             (json!({"skill_start": {"yaw": 1}}), "skill_start.yaw"),
+            (json!({"maml": {"inner_rule": {"rule": "natural"}}}), "maml.inner_rule.rule"),
+            (json!({"maml": {"inner_rule": {"rule": "kl_normalized"}}}), "maml.inner_rule"),
+            (json!({"maml": {"inner_rule": {"rule": "kl_normalized", "kl_target": 0.01, "lr": 1}}}), "maml.inner_rule"),
+            (
+                json!({"meta_test": {"inner_rule": {"rule": "kl_normalized", "kl_target": "big"}}}),
+                "meta_test.inner_rule",
+            ),
         ];
         for (patch, path) in cases {
             let e = Hyperparameters::from_patch(&patch).unwrap_err();
@@ -347,6 +379,16 @@ mod tests {
             (json!({"skill_gate": {"episodes": 101}}), "skill_gate.episodes"),
             (json!({"skill_start": {"fraction": 1.5}}), "skill_start.fraction"),
             (json!({"skill_start": {"speed": -1.0}}), "skill_start.speed"),
+            (json!({"maml": {"inner_rule": {"rule": "kl_normalized", "kl_target": 0.0}}}), "maml.inner_rule.kl_target"),
+            (
+                json!({"maml": {"inner_rule": {"rule": "kl_normalized", "kl_target": 0.01, "max_lr": -1.0}}}),
+                "maml.inner_rule.max_lr",
+            ),
+            (
+                json!({"meta_test": {"inner_rule": {"rule": "kl_normalized", "kl_target": -0.01}}}),
+                "meta_test.inner_rule.kl_target",
+            ),
+            (json!({"meta_test": {"inner_rule": {"rule": "meta_sgd"}}}), "meta_test.inner_rule"),
         ];
         for (patch, path) in invalid {
             let e = Hyperparameters::from_patch(&patch).unwrap().validate().unwrap_err();

@@ -598,6 +598,14 @@ pub struct MamlMetrics {
     /// Mean over tasks of [`sampled_kl`] of the adapted theta' from psi on psi's own (first
     /// inner) samples: how far the inner step moves the policy.
     pub adaptation_kl: f64,
+    /// Rules that size their steps: the mean over tasks of the first step's learning rate
+    /// (KL-normalised), or the mean of the learned rates (Meta-SGD). None for the vanilla step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inner_lr: Option<f64>,
+    /// KL-normalised rule: the mean over tasks of the closed-form KL of the first step (what
+    /// the rule sets to its target). None otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inner_kl_exact: Option<f64>,
     /// Mean over tasks of the baseline's explained variance of the first inner samples'
     /// reward-to-go: how much of the return the inner step's advantages explain away.
     pub baseline_explained_variance: f64,
@@ -625,6 +633,12 @@ impl MamlMetrics {
             ("adaptation/inner_kl", self.adaptation_kl),
             ("adaptation/baseline_explained_variance", self.baseline_explained_variance),
         ];
+        if let Some(x) = self.inner_lr {
+            v.push(("adaptation/inner_lr", x));
+        }
+        if let Some(x) = self.inner_kl_exact {
+            v.push(("adaptation/inner_kl_exact", x));
+        }
         if let Some(r) = self.pre_adaptation_return {
             v.push(("charts/pre_adaptation_return", r));
         }
@@ -648,6 +662,10 @@ pub struct Maml<T: Scalar> {
     pub spec: PolicySpec,
     pub psi: Vec<T>,
     pub adam: Adam<T>,
+    /// Meta-SGD's per-parameter inner learning rates, meta-learned with psi (empty under the
+    /// other rules), and their own Adam state (the outer optimiser's settings).
+    pub inner_lrs: Vec<T>,
+    pub adam_lrs: Adam<T>,
     pub obs_rms: RunningMeanStd,
     pub iteration: u64,
 }
@@ -662,6 +680,7 @@ pub fn zero_critic(obs_dim: usize) -> Mlp {
 impl<T: Scalar> Maml<T> {
     pub fn new(cfg: MamlConfig, obs_dim: usize, head: Head) -> Result<Self> {
         cfg.validate()?;
+        cfg.inner_rule.check_head(head)?;
         let out = match head {
             Head::Gaussian { act_dim } => act_dim,
             Head::Categorical { n } => n,
@@ -676,7 +695,10 @@ impl<T: Scalar> Maml<T> {
             psi.extend(std::iter::repeat_n(cfg.init_log_std as f32, act_dim));
         }
         let n = psi.len();
+        let n_lrs = if cfg.inner_rule == InnerRule::MetaSgd { n } else { 0 };
         Ok(Maml {
+            inner_lrs: vec![T::from_f64(cfg.inner_lr); n_lrs],
+            adam_lrs: Adam::new(n_lrs),
             cfg,
             spec,
             psi: to_scalar(&psi),
@@ -742,6 +764,15 @@ impl<T: Scalar> Maml<T> {
         self.bundle_with(&self.psi)
     }
 
+    /// The job's inner rule with its values.
+    pub fn step_rule(&self) -> Step<'_, T> {
+        match self.cfg.inner_rule {
+            InnerRule::Vanilla => Step::Vanilla(self.cfg.inner_lr),
+            InnerRule::KlNormalized { kl_target, max_lr } => Step::KlNormalized { kl_target, max_lr },
+            InnerRule::MetaSgd => Step::MetaSgd(&self.inner_lrs),
+        }
+    }
+
     fn hvp_step(&self) -> f64 {
         self.cfg.hvp_step.unwrap_or_else(|| T::EPSILON.to_f64().cbrt())
     }
@@ -767,6 +798,7 @@ impl<T: Scalar> Maml<T> {
         let mut baseline_ev = 0.0;
         let mut seen: Vec<Trajectory> = Vec::new();
         let mut samples = 0;
+        let mut first_lrs = Vec::with_capacity(m);
         for j in 0..self.cfg.inner_steps as u64 {
             let trajs = self.sample(sampler, &env_list, &thetas, stream::MAML_INNER, j, self.cfg.inner_length)?;
             for (i, t) in trajs.iter().enumerate() {
@@ -776,7 +808,11 @@ impl<T: Scalar> Maml<T> {
                     baseline_ev += ev / m as f64;
                 }
                 samples += b.n;
-                thetas[i] = pg_step(&self.spec, &thetas[i], &b, &adv, self.cfg.inner_lr, &mut ws);
+                let (next, taken) = inner_step(&self.spec, &thetas[i], &b, &adv, self.step_rule(), &mut ws);
+                if let (0, Taken::Kl { lr, .. }) = (j, taken) {
+                    first_lrs.push(lr);
+                }
+                thetas[i] = next;
                 check_finite("adapted parameters", &thetas[i])?;
                 tasks_inner[i].push((b, adv));
             }
@@ -798,8 +834,32 @@ impl<T: Scalar> Maml<T> {
             .map(|(t, theta)| sampled_kl(&self.spec, theta, &t.inner[0].0, &mut ws))
             .sum::<f64>()
             / m.max(1) as f64;
+        // The rules that size their steps also say which size they took, and (KL) how far the
+        // step went by the closed form the rule aims at: the sampled estimate above is noisy.
+        let (inner_lr, inner_kl_exact) = match self.cfg.inner_rule {
+            InnerRule::Vanilla => (None, None),
+            InnerRule::MetaSgd => (mean(&self.inner_lrs.iter().map(|x| x.to_f64()).collect::<Vec<_>>()), None),
+            InnerRule::KlNormalized { .. } => {
+                let exact = tasks
+                    .iter()
+                    .zip(&thetas)
+                    .map(|(t, theta)| {
+                        let b = &t.inner[0].0;
+                        let theta1 = if self.cfg.inner_steps == 1 {
+                            theta.clone()
+                        } else {
+                            inner_step(&self.spec, &self.psi, b, &t.inner[0].1, self.step_rule(), &mut ws).0
+                        };
+                        gaussian_kl(&self.spec, &self.psi, &theta1, &b.obs, b.n, &mut ws.kl, None, None)
+                    })
+                    .sum::<f64>()
+                    / m.max(1) as f64;
+                (mean(&first_lrs), Some(exact))
+            }
+        };
 
         let (psi0, adam0) = (self.psi.clone(), self.adam.clone());
+        let (lrs0, adam_lrs0) = (self.inner_lrs.clone(), self.adam_lrs.clone());
         let mut first_loss = 0.0;
         let mut last = MetaGradStats::default();
         let mut steps_taken = 0;
@@ -811,10 +871,10 @@ impl<T: Scalar> Maml<T> {
                 shuffle.shuffle(&mut order);
             }
             for ids in order.chunks(group) {
-                let (g, stats) = match self.meta_grad_mean_of(&tasks, ids) {
+                let (g, g_lrs, stats) = match self.meta_grad_mean_full(&tasks, ids) {
                     Ok(v) => v,
                     Err(e) => {
-                        (self.psi, self.adam) = (psi0, adam0);
+                        (self.psi, self.adam, self.inner_lrs, self.adam_lrs) = (psi0, adam0, lrs0, adam_lrs0);
                         return Err(e);
                     }
                 };
@@ -830,12 +890,17 @@ impl<T: Scalar> Maml<T> {
                     break 'epochs;
                 }
                 self.adam.update(&self.cfg.outer_adam, &mut self.psi, &g);
+                if !g_lrs.is_empty() {
+                    self.adam_lrs.update(&self.cfg.outer_adam, &mut self.inner_lrs, &g_lrs);
+                }
                 crate::nn::clamp_log_std(&self.spec, &mut self.psi, self.cfg.log_std_bounds);
                 steps_taken += 1;
             }
         }
-        if let Err(e) = check_finite("meta parameters", &self.psi) {
-            (self.psi, self.adam) = (psi0, adam0);
+        if let Err(e) = check_finite("meta parameters", &self.psi)
+            .and_then(|()| check_finite("Meta-SGD inner learning rates", &self.inner_lrs))
+        {
+            (self.psi, self.adam, self.inner_lrs, self.adam_lrs) = (psi0, adam0, lrs0, adam_lrs0);
             return Err(e);
         }
         if self.cfg.normalize_obs {
@@ -848,6 +913,8 @@ impl<T: Scalar> Maml<T> {
             pre_adaptation_return: mean(&pre_returns),
             post_adaptation_return: mean(&post_returns),
             adaptation_kl,
+            inner_lr,
+            inner_kl_exact,
             baseline_explained_variance: baseline_ev,
             outer_loss: first_loss,
             approx_kl: last.approx_kl,
@@ -897,13 +964,19 @@ impl<T: Scalar> Maml<T> {
 
     /// [`Maml::meta_grad_mean`] over the tasks `ids` (summed in the order given).
     pub fn meta_grad_mean_of(&self, tasks: &[TaskData<T>], ids: &[usize]) -> Result<(Vec<T>, MetaGradStats)> {
+        self.meta_grad_mean_full(tasks, ids).map(|(g, _, stats)| (g, stats))
+    }
+
+    /// [`Maml::meta_grad_mean_of`] with, under Meta-SGD, the mean gradient in the inner rates
+    /// (empty otherwise).
+    pub fn meta_grad_mean_full(&self, tasks: &[TaskData<T>], ids: &[usize]) -> Result<(Vec<T>, Vec<T>, MetaGradStats)> {
         let tasks: Vec<&TaskData<T>> = ids.iter().map(|&i| &tasks[i]).collect();
-        let (alpha, clip, order, h) = (self.cfg.inner_lr, self.cfg.clip_coef, self.cfg.order, self.hvp_step());
+        let (step, clip, order, h) = (self.step_rule(), self.cfg.clip_coef, self.cfg.order, self.hvp_step());
         let method = self.cfg.hvp;
         let one = |task: &TaskData<T>, ws: &mut Workspace<T>| {
-            meta_gradient_with(&self.spec, &self.psi, task, alpha, clip, order, method, h, ws)
+            meta_gradient_rule(&self.spec, &self.psi, task, step, clip, order, method, h, ws)
         };
-        let per_task: Vec<(Vec<T>, MetaGradStats)> = if self.cfg.threads <= 1 || tasks.len() <= 1 {
+        let per_task: Vec<(Vec<T>, Vec<T>, MetaGradStats)> = if self.cfg.threads <= 1 || tasks.len() <= 1 {
             let mut ws = Workspace::default();
             tasks.iter().map(|t| one(t, &mut ws)).collect()
         } else {
@@ -923,17 +996,21 @@ impl<T: Scalar> Maml<T> {
         };
         let n = tasks.len().max(1) as f64;
         let mut g = vec![T::ZERO; self.psi.len()];
+        let mut g_lrs = vec![T::ZERO; self.inner_lrs.len()];
         let mut stats = MetaGradStats::default();
-        for (gi, s) in &per_task {
+        for (gi, gl, s) in &per_task {
             axpy(T::ONE, gi, &mut g);
+            axpy(T::ONE, gl, &mut g_lrs);
             stats.loss += s.loss / n;
             stats.approx_kl += s.approx_kl / n;
             stats.clip_frac += s.clip_frac / n;
         }
         let inv = T::from_f64(1.0 / n);
         g.iter_mut().for_each(|x| *x *= inv);
+        g_lrs.iter_mut().for_each(|x| *x *= inv);
         check_finite("meta-gradient", &g)?;
-        Ok((g, stats))
+        check_finite("meta-gradient of the inner rates", &g_lrs)?;
+        Ok((g, g_lrs, stats))
     }
 }
 
@@ -960,6 +1037,11 @@ pub struct MetaTestConfig {
     pub updates: usize,
     /// Their step size (the job's `budget.meta_test_lr`; the paper: 0.01).
     pub lr: f64,
+    /// How each update sizes its step ([`InnerRule`]; the paper's vanilla step at `lr` by
+    /// default, left out of the serialised form then). `kl_normalized` ignores `lr`.
+    /// `meta_sgd` is refused: the learned rates do not travel with a policy file.
+    #[serde(skip_serializing_if = "InnerRule::is_vanilla")]
+    pub inner_rule: InnerRule,
     /// Fresh samples for each update.
     pub length: RolloutLength,
     /// The evaluation after the last update (Table 1: 50 episodes).
@@ -979,6 +1061,15 @@ pub struct MetaTestConfig {
 impl MetaTestConfig {
     pub fn validate(&self) -> Result<()> {
         check_non_negative(&[("lr", self.lr), ("gamma", self.gamma), ("gae_lambda", self.gae_lambda)])?;
+        self.inner_rule.validate()?;
+        if self.inner_rule == InnerRule::MetaSgd {
+            return Err(LearnerError::Config {
+                field: "inner_rule",
+                reason: "meta_sgd is not available at meta-test: the meta-learned rates are not stored with the \
+                         policy file (use vanilla or kl_normalized)"
+                    .into(),
+            });
+        }
         if self.gamma > 1.0 || self.gae_lambda > 1.0 {
             let field = if self.gamma > 1.0 { "gamma" } else { "gae_lambda" };
             return Err(LearnerError::Config { field, reason: "must be at most 1".into() });
@@ -993,6 +1084,7 @@ impl Default for MetaTestConfig {
             seed: 0,
             updates: 4,
             lr: 0.01,
+            inner_rule: InnerRule::Vanilla,
             length: RolloutLength::Episodes(20),
             eval_length: RolloutLength::Episodes(50),
             eval_every_update: false,
@@ -1016,12 +1108,18 @@ pub struct MetaTestReport {
     /// `step_kl[u]`: [`sampled_kl`] of the parameters after update `u + 1` from those that
     /// sampled its batch, on that batch.
     pub step_kl: Vec<f64>,
+    /// `step_lr[u]`: the learning rate update `u + 1` took (`lr`, or the KL rule's).
+    pub step_lr: Vec<f64>,
+    /// `step_kl_exact[u]`: the closed-form mean KL of update `u + 1` over its batch's states
+    /// (Gaussian policies; empty for a categorical one): what the KL rule sets to its target.
+    pub step_kl_exact: Vec<f64>,
     /// The fine-tuned policy (same normaliser, frozen, and critic as `init`).
     pub policy: PolicyBundle,
 }
 
 /// Fine-tunes `init` on `env`: `updates` times, sample fresh trajectories and take MAML's inner
-/// step (`theta - lr grad(-mean(logp A))`, linear-baseline advantages) at `lr`; then evaluate.
+/// step (`theta - lr grad(-mean(logp A))`, linear-baseline advantages) at `lr`, or by the
+/// configured [`InnerRule`]; then evaluate.
 /// The normaliser stays frozen. Computed in f64. Seeds: `(cfg.seed, META_TEST, u)`.
 pub fn meta_test<S: Sampler>(
     sampler: &mut S,
@@ -1029,11 +1127,20 @@ pub fn meta_test<S: Sampler>(
     init: &PolicyBundle,
     cfg: &MetaTestConfig,
 ) -> Result<MetaTestReport> {
+    cfg.validate()?;
+    cfg.inner_rule.check_head(init.policy.head)?;
     let spec = PolicySpec { shape: init.policy.shape.clone(), head: init.policy.head };
+    let step: Step<'_, f64> = match cfg.inner_rule {
+        InnerRule::KlNormalized { kl_target, max_lr } => Step::KlNormalized { kl_target, max_lr },
+        // validate() refuses Meta-SGD.
+        InnerRule::Vanilla | InnerRule::MetaSgd => Step::Vanilla(cfg.lr),
+    };
     let mut theta: Vec<f64> = to_scalar(&init.policy.params);
     let mut ws = Workspace::default();
     let mut returns = Vec::with_capacity(cfg.updates + 1);
     let mut step_kl = Vec::with_capacity(cfg.updates);
+    let mut step_lr = Vec::with_capacity(cfg.updates);
+    let mut step_kl_exact = Vec::with_capacity(cfg.updates);
     for u in 0..=cfg.updates {
         let bundle = Arc::new(PolicyBundle {
             policy: PolicyNet { params: to_f32(&theta), ..init.policy.clone() },
@@ -1073,12 +1180,22 @@ pub fn meta_test<S: Sampler>(
                 returns,
                 final_episode_returns: b.episode_returns,
                 step_kl,
+                step_lr,
+                step_kl_exact,
                 policy: (*bundle).clone(),
             });
         }
         let adv = baseline_advantages(&b, cfg.baseline, cfg.gamma, cfg.gae_lambda, cfg.normalize_adv)?;
-        theta = pg_step(&spec, &theta, &b, &adv, cfg.lr, &mut ws);
-        check_finite("fine-tuned parameters", &theta)?;
+        let (next, taken) = inner_step(&spec, &theta, &b, &adv, step, &mut ws);
+        check_finite("fine-tuned parameters", &next)?;
+        step_lr.push(match taken {
+            Taken::Kl { lr, .. } => lr,
+            Taken::Fixed => cfg.lr,
+        });
+        if let Head::Gaussian { .. } = spec.head {
+            step_kl_exact.push(gaussian_kl(&spec, &theta, &next, &b.obs, b.n, &mut ws.kl, None, None));
+        }
+        theta = next;
         step_kl.push(sampled_kl(&spec, &theta, &b, &mut ws));
     }
     unreachable!("the loop returns at u == updates")

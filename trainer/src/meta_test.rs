@@ -110,3 +110,27 @@ pub fn meta_test_once(
     };
     trainer.meta_test_keeping_policy(&job, &mut Detached)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use metahrl_learner::InnerRule;
+
+    /// The adaptation study's axes reach the meta-test from a job file: episodes per update
+    /// (the budget's) and the update rule (the hyperparameters'), here from the pilot's files.
+    #[test]
+    fn a_job_file_sets_the_meta_tests_sample_size_and_rule() {
+        let files = [
+            (2, include_str!("../../docs/experiments/adaptation/pilot-adapt-kl-k2.json")),
+            (10, include_str!("../../docs/experiments/adaptation/pilot-adapt-kl-k10.json")),
+            (20, include_str!("../../docs/experiments/adaptation/pilot-adapt-kl-k20.json")),
+        ];
+        for (k, text) in files {
+            let spec = JobSpec::from_json(text).expect("a valid job");
+            let cfg = meta_test_config(&spec.hyperparameters.meta_test, &spec.budget, 5, 50);
+            assert_eq!(cfg.length, RolloutLength::Episodes(k));
+            assert_eq!(cfg.inner_rule, InnerRule::KlNormalized { kl_target: 0.01, max_lr: 10.0 });
+            cfg.validate().expect("valid");
+        }
+    }
+}

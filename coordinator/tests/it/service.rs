@@ -133,6 +133,14 @@ async fn invalid_specs_are_refused_by_field_and_nothing_is_created() {
     cases.push((hyper(serde_json::json!({"maml": {"outer_steps": 0}})), "hyperparameters.maml.outer_steps"));
     cases.push((hyper(serde_json::json!({"master_ppo": {"seed": 3}})), "hyperparameters.master_ppo.seed"));
     cases.push((hyper(serde_json::json!({"meta_test": {"gamma": 2.0}})), "hyperparameters.meta_test.gamma"));
+    cases.push((
+        hyper(serde_json::json!({"maml": {"inner_rule": {"rule": "kl_normalized", "kl_target": -1.0}}})),
+        "hyperparameters.maml.inner_rule.kl_target",
+    ));
+    cases.push((
+        hyper(serde_json::json!({"meta_test": {"inner_rule": {"rule": "meta_sgd"}}})),
+        "hyperparameters.meta_test.inner_rule",
+    ));
     cases.push((pb::SubmitJobRequest { spec: None, preset: "huge".into() }, "preset"));
     cases.push((pb::SubmitJobRequest { spec: Some(base.clone()), preset: "quick".into() }, "preset"));
     cases.push((pb::SubmitJobRequest { spec: None, preset: String::new() }, "spec"));

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use crate::common::{ToyEnv, ToySampler, nav_goal};
 use metahrl_core::policy::Head;
 use metahrl_core::task::RolloutLength;
-use metahrl_learner::{Maml, MamlConfig, Ppo, PpoConfig};
+use metahrl_learner::{InnerRule, Maml, MamlConfig, Ppo, PpoConfig};
 
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("metahrl-learner-{name}-{}", std::process::id()));
@@ -66,39 +66,51 @@ fn ppo_resume_is_bit_identical() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Under every inner rule (Meta-SGD's learned rates and their Adam state included).
 #[test]
 fn maml_resume_is_bit_identical() {
-    let cfg = MamlConfig {
-        seed: 3,
-        hidden: vec![8],
-        meta_batch: 3,
-        inner_length: RolloutLength::Episodes(3),
-        outer_length: RolloutLength::Episodes(3),
-        outer_steps: 2,
-        ..MamlConfig::default()
-    };
-    let mut s = ToySampler::default();
-    let mut straight = Maml::<f64>::new(cfg.clone(), 2, Head::Gaussian { act_dim: 2 }).expect("valid");
-    for _ in 0..4 {
-        straight.step(&mut s, &nav).expect("valid data");
+    let rules = [InnerRule::Vanilla, InnerRule::KlNormalized { kl_target: 0.02, max_lr: 10.0 }, InnerRule::MetaSgd];
+    for (r, inner_rule) in rules.into_iter().enumerate() {
+        let cfg = MamlConfig {
+            seed: 3,
+            hidden: vec![8],
+            meta_batch: 3,
+            inner_length: RolloutLength::Episodes(3),
+            outer_length: RolloutLength::Episodes(3),
+            outer_steps: 2,
+            inner_rule,
+            ..MamlConfig::default()
+        };
+        let mut s = ToySampler::default();
+        let mut straight = Maml::<f64>::new(cfg.clone(), 2, Head::Gaussian { act_dim: 2 }).expect("valid");
+        for _ in 0..4 {
+            straight.step(&mut s, &nav).expect("valid data");
+        }
+        let mut first = Maml::<f64>::new(cfg, 2, Head::Gaussian { act_dim: 2 }).expect("valid");
+        for _ in 0..2 {
+            first.step(&mut s, &nav).expect("valid data");
+        }
+        let dir = tmp(&format!("maml-{r}"));
+        first.save(&dir).expect("save");
+        let mut resumed = Maml::<f64>::load(&dir).expect("load");
+        for _ in 0..2 {
+            resumed.step(&mut s, &nav).expect("valid data");
+        }
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&straight.psi), bits(&resumed.psi), "{inner_rule:?}: psi");
+        assert_eq!(bits(&straight.adam.m), bits(&resumed.adam.m), "adam m");
+        assert_eq!(bits(&straight.adam.v), bits(&resumed.adam.v), "adam v");
+        assert_eq!(bits(&straight.inner_lrs), bits(&resumed.inner_lrs), "{inner_rule:?}: inner rates");
+        assert_eq!(straight.adam_lrs, resumed.adam_lrs, "{inner_rule:?}: the rates' Adam");
+        assert_eq!(straight.obs_rms, resumed.obs_rms, "normaliser");
+        assert_eq!(straight.iteration, resumed.iteration);
+        assert_eq!(straight.inner_lrs.is_empty(), inner_rule != InnerRule::MetaSgd, "{inner_rule:?}");
+        // The vanilla rule's state.json is as it was before the rules existed.
+        let state = std::fs::read_to_string(dir.join("state.json")).expect("written");
+        assert_eq!(state.contains("inner_rule"), inner_rule != InnerRule::Vanilla, "{state}");
+        assert_eq!(state.contains("adam_lrs_step"), inner_rule == InnerRule::MetaSgd, "{state}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
-    let mut first = Maml::<f64>::new(cfg, 2, Head::Gaussian { act_dim: 2 }).expect("valid");
-    for _ in 0..2 {
-        first.step(&mut s, &nav).expect("valid data");
-    }
-    let dir = tmp("maml");
-    first.save(&dir).expect("save");
-    let mut resumed = Maml::<f64>::load(&dir).expect("load");
-    for _ in 0..2 {
-        resumed.step(&mut s, &nav).expect("valid data");
-    }
-    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-    assert_eq!(bits(&straight.psi), bits(&resumed.psi), "psi");
-    assert_eq!(bits(&straight.adam.m), bits(&resumed.adam.m), "adam m");
-    assert_eq!(bits(&straight.adam.v), bits(&resumed.adam.v), "adam v");
-    assert_eq!(straight.obs_rms, resumed.obs_rms, "normaliser");
-    assert_eq!(straight.iteration, resumed.iteration);
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]

@@ -173,3 +173,50 @@ fn evaluating_every_update_leaves_the_updates_alone() {
     // Each earlier point cost 30 more episodes of HORIZON steps (the toy's episodes never end early).
     assert_eq!(counted.steps - steps_batches, 3 * 30 * u64::from(HORIZON));
 }
+
+/// Each rule runs in meta-training and meta-test: the KL-normalised step lands on its target
+/// (closed-form KL of the first step, every task) in both, with a rate of its own per task;
+/// Meta-SGD's rates start at the inner learning rate and move with the outer steps.
+#[test]
+fn the_inner_rules_do_what_they_say_in_training_and_meta_test() {
+    use metahrl_learner::InnerRule;
+    let kl_target = 0.01;
+    let rule = InnerRule::KlNormalized { kl_target, max_lr: 10.0 };
+    let cfg = MamlConfig { inner_rule: rule, ..maml_cfg(MamlOrder::SecondOrder) };
+    let mut maml = Maml::<f64>::new(cfg, 2, Head::Gaussian { act_dim: 2 }).expect("valid");
+    let mut sampler = ToySampler::default();
+    for _ in 0..3 {
+        let m = maml.step(&mut sampler, &nav).expect("toy data is valid");
+        let exact = m.inner_kl_exact.expect("the KL rule reports its KL");
+        assert!((exact - kl_target).abs() < 1e-9, "training step KL {exact}");
+        assert!(m.inner_lr.is_some_and(|lr| lr > 0.0 && lr < 10.0), "{m:?}");
+        assert!(m.named().iter().any(|(k, _)| *k == "adaptation/inner_kl_exact"));
+    }
+    let cfg = MetaTestConfig { seed: 3, updates: 3, gamma: 0.99, inner_rule: rule, ..MetaTestConfig::default() };
+    let rep = meta_test(&mut ToySampler::default(), &nav(9), &maml.bundle(), &cfg).expect("valid");
+    assert_eq!(rep.step_kl_exact.len(), 3);
+    assert!(rep.step_kl_exact.iter().all(|k| (k - kl_target).abs() < 1e-9), "{:?}", rep.step_kl_exact);
+    assert!(rep.step_lr.iter().all(|&lr| lr != cfg.lr), "the rule's own rates: {:?}", rep.step_lr);
+    // The vanilla meta-test takes `lr` and reports no rule metric in training.
+    let plain = MetaTestConfig { inner_rule: InnerRule::Vanilla, ..cfg.clone() };
+    let rep = meta_test(&mut ToySampler::default(), &nav(9), &maml.bundle(), &plain).expect("valid");
+    assert_eq!(rep.step_lr, vec![plain.lr; 3]);
+    let mut vanilla = Maml::<f64>::new(maml_cfg(MamlOrder::SecondOrder), 2, Head::Gaussian { act_dim: 2 }).expect("ok");
+    let m = vanilla.step(&mut ToySampler::default(), &nav).expect("toy data is valid");
+    assert!(m.inner_lr.is_none() && m.inner_kl_exact.is_none());
+    // Meta-SGD at meta-test is refused (its rates are not in a policy file).
+    let sgd = MetaTestConfig { inner_rule: InnerRule::MetaSgd, ..cfg };
+    let e = meta_test(&mut ToySampler::default(), &nav(9), &maml.bundle(), &sgd).unwrap_err();
+    assert!(e.to_string().contains("inner_rule"), "{e}");
+
+    let cfg = MamlConfig { inner_rule: InnerRule::MetaSgd, ..maml_cfg(MamlOrder::SecondOrder) };
+    let mut sgd = Maml::<f64>::new(cfg, 2, Head::Gaussian { act_dim: 2 }).expect("valid");
+    assert_eq!(sgd.inner_lrs, vec![0.1; sgd.psi.len()]);
+    let m = sgd.step(&mut ToySampler::default(), &nav).expect("toy data is valid");
+    assert!(sgd.inner_lrs.iter().all(|&a| a != 0.1), "every rate moved");
+    assert!(m.inner_lr.is_some());
+    // A categorical policy cannot take the Gaussian KL rule.
+    let cat = MamlConfig { inner_rule: rule, ..maml_cfg(MamlOrder::SecondOrder) };
+    let e = Maml::<f64>::new(cat, 2, Head::Categorical { n: 3 }).unwrap_err();
+    assert!(e.to_string().contains("inner_rule"), "{e}");
+}
