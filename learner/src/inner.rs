@@ -133,6 +133,7 @@ pub struct KlScratch<T> {
 /// Gaussian policy (closed form per state:
 /// `sum_d l2 - l1 + (e^{2 l1} + (m1 - m2)^2) / (2 e^{2 l2}) - 1/2`). With `grads`, adds its
 /// gradient in `from` to the first and in `to` to the second (either may be `None`).
+#[allow(clippy::too_many_arguments)]
 pub fn gaussian_kl<T: Scalar>(
     spec: &PolicySpec,
     from: &[T],
