@@ -27,6 +27,10 @@
 //! `adaptation/inner_kl` (how far the step moves the policy) and
 //! `adaptation/baseline_explained_variance` (how well the baseline fits) say what the step did.
 //! Meta-test uses exactly the inner step, at its own learning rate ([`meta_test`]).
+//!
+//! The step above is the paper's (the vanilla rule); [`crate::inner`] has the others (a
+//! KL-normalised step, Meta-SGD's learned per-parameter rates), each differentiated exactly by
+//! [`meta_gradient_rule`].
 
 use std::sync::Arc;
 
