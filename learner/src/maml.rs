@@ -27,6 +27,10 @@
 //! `adaptation/inner_kl` (how far the step moves the policy) and
 //! `adaptation/baseline_explained_variance` (how well the baseline fits) say what the step did.
 //! Meta-test uses exactly the inner step, at its own learning rate ([`meta_test`]).
+//!
+//! The step above is the paper's (the vanilla rule); [`crate::inner`] has the others (a
+//! KL-normalised step, Meta-SGD's learned per-parameter rates), each differentiated exactly by
+//! [`meta_gradient_rule`].
 
 use std::sync::Arc;
 
@@ -38,6 +42,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::batch::{Baseline, Batch, baseline_advantages, baseline_fit, build_batch};
 use crate::error::{LearnerError, Result, check_counts, check_finite, check_hidden, check_log_std, check_non_negative};
+use crate::inner::{InnerRule, KlScratch, Step, Taken, gaussian_kl, kl_normalized_lr};
 use crate::nn::{PolicySpec, PolicyTape, policy_backward, policy_log_prob, to_f32, to_scalar};
 use crate::optim::{Adam, AdamConfig};
 use crate::ppo::mean;
@@ -80,9 +85,15 @@ pub struct MamlConfig {
     /// What each task samples before each inner step (K trajectories) and after adapting (K').
     pub inner_length: RolloutLength,
     pub outer_length: RolloutLength,
-    /// Inner learning rate alpha (the job's `budget.inner_lr`).
+    /// Inner learning rate alpha (the job's `budget.inner_lr`); with Meta-SGD, the learned
+    /// rates' start.
     pub inner_lr: f64,
     pub inner_steps: usize,
+    /// How each inner step sizes itself ([`InnerRule`]); left out of the serialised form when
+    /// it is the paper's vanilla step, so the jobs and checkpoints that never set it read as
+    /// before.
+    #[serde(skip_serializing_if = "InnerRule::is_vanilla")]
+    pub inner_rule: InnerRule,
     /// Outer Adam: ProMP's lr 1e-3 (the spec's 5e-4 with 5 steps hardly moves psi: see
     /// `docs/learning.md`).
     pub outer_adam: AdamConfig,
@@ -128,6 +139,7 @@ impl Default for MamlConfig {
             outer_length: RolloutLength::Episodes(20),
             inner_lr: 0.1,
             inner_steps: 1,
+            inner_rule: InnerRule::Vanilla,
             outer_adam: AdamConfig { lr: 5e-4, ..AdamConfig::default() },
             outer_steps: 5,
             outer_minibatches: 1,
@@ -184,6 +196,7 @@ impl MamlConfig {
             return bad("gae_lambda", "must be at most 1");
         }
         check_log_std(self.log_std_bounds, self.init_log_std)?;
+        self.inner_rule.validate()?;
         self.outer_adam.validate().map_err(|e| match e {
             LearnerError::Config { field, reason } => LearnerError::Config {
                 field: match field {
@@ -218,6 +231,7 @@ pub struct Workspace<T> {
     /// The forward and backward pass of each inner step, kept for the R-operator.
     inner: Vec<PolicyTape<T>>,
     rop: RopScratch<T>,
+    kl: KlScratch<T>,
 }
 
 /// Inner loss `-mean(logp A)`; adds its gradient to `grad`.
@@ -294,6 +308,56 @@ pub fn pg_step<T: Scalar>(
     out
 }
 
+/// One inner step from `theta` by `step`'s rule on batch `b` (also meta-test's update rule);
+/// returns the new parameters and what the step took.
+pub fn inner_step<T: Scalar>(
+    spec: &PolicySpec,
+    theta: &[T],
+    b: &Batch<T>,
+    adv: &[T],
+    step: Step<'_, T>,
+    ws: &mut Workspace<T>,
+) -> (Vec<T>, Taken) {
+    if let Step::Vanilla(lr) = step {
+        return (pg_step(spec, theta, b, adv, lr, ws), Taken::Fixed);
+    }
+    let mut g = vec![T::ZERO; theta.len()];
+    pg_loss(spec, theta, b, adv, ws, &mut g);
+    apply_step(spec, theta, &g, b, step, &mut ws.kl)
+}
+
+/// `theta` moved along `-g` by the rule (`g` the inner gradient at `theta` on `b`).
+fn apply_step<T: Scalar>(
+    spec: &PolicySpec,
+    theta: &[T],
+    g: &[T],
+    b: &Batch<T>,
+    step: Step<'_, T>,
+    kl: &mut KlScratch<T>,
+) -> (Vec<T>, Taken) {
+    let mut next = theta.to_vec();
+    let taken = match step {
+        Step::Vanilla(lr) => {
+            axpy(T::from_f64(-lr), g, &mut next);
+            Taken::Fixed
+        }
+        Step::MetaSgd(lrs) => {
+            for ((x, &gi), &a) in next.iter_mut().zip(g).zip(lrs) {
+                *x -= a * gi;
+            }
+            Taken::Fixed
+        }
+        Step::KlNormalized { kl_target, max_lr } => {
+            let taken = kl_normalized_lr(spec, theta, g, &b.obs, b.n, kl_target, max_lr, kl);
+            if let Taken::Kl { lr, .. } = taken {
+                axpy(T::from_f64(-lr), g, &mut next);
+            }
+            taken
+        }
+    };
+    (next, taken)
+}
+
 /// The chain `theta_0 = psi, theta_{j+1} = theta_j - alpha grad L_in_j(theta_j)`, all of it.
 pub fn adapt<T: Scalar>(
     spec: &PolicySpec,
@@ -302,9 +366,20 @@ pub fn adapt<T: Scalar>(
     alpha: f64,
     ws: &mut Workspace<T>,
 ) -> Vec<Vec<T>> {
+    adapt_with(spec, psi, task, Step::Vanilla(alpha), ws)
+}
+
+/// [`adapt`] by any inner step rule.
+pub fn adapt_with<T: Scalar>(
+    spec: &PolicySpec,
+    psi: &[T],
+    task: &TaskData<T>,
+    step: Step<'_, T>,
+    ws: &mut Workspace<T>,
+) -> Vec<Vec<T>> {
     let mut thetas = vec![psi.to_vec()];
     for (b, adv) in &task.inner {
-        let next = pg_step(spec, thetas.last().expect("the chain starts with psi"), b, adv, alpha, ws);
+        let (next, _) = inner_step(spec, thetas.last().expect("the chain starts with psi"), b, adv, step, ws);
         thetas.push(next);
     }
     thetas
@@ -360,8 +435,19 @@ pub fn hvp_exact<T: Scalar>(
 
 /// The whole meta-objective of one task, `L_out(theta_n(psi))`, for finite-difference checks.
 pub fn meta_objective<T: Scalar>(spec: &PolicySpec, psi: &[T], task: &TaskData<T>, alpha: f64, clip: f64) -> f64 {
+    meta_objective_with(spec, psi, task, Step::Vanilla(alpha), clip)
+}
+
+/// [`meta_objective`] by any inner step rule (with Meta-SGD, a function of the rates too).
+pub fn meta_objective_with<T: Scalar>(
+    spec: &PolicySpec,
+    psi: &[T],
+    task: &TaskData<T>,
+    step: Step<'_, T>,
+    clip: f64,
+) -> f64 {
     let mut ws = Workspace::default();
-    let thetas = adapt(spec, psi, task, alpha, &mut ws);
+    let thetas = adapt_with(spec, psi, task, step, &mut ws);
     let mut g = vec![T::ZERO; psi.len()];
     let theta_n = thetas.last().expect("the chain starts with psi");
     surrogate_loss(spec, theta_n, &task.outer.0, &task.outer.1, clip, &mut ws, &mut g).0
@@ -404,36 +490,107 @@ pub fn meta_gradient_with<T: Scalar>(
     hvp_step: f64,
     ws: &mut Workspace<T>,
 ) -> (Vec<T>, MetaGradStats) {
-    // The adaptation chain as [`adapt`] computes it, each step's tape kept for the R-operator.
+    let (g, _, stats) = meta_gradient_rule(spec, psi, task, Step::Vanilla(alpha), clip, order, method, hvp_step, ws);
+    (g, stats)
+}
+
+/// `d L_out(theta_n(psi)) / d psi` for one task with any inner step rule, and (Meta-SGD) the
+/// gradient in the per-parameter rates (empty for the other rules).
+///
+/// Backwards from `v = grad L_out(theta_n)`, one vector-Jacobian product per step, last first:
+/// vanilla `v <- v - alpha H v`; Meta-SGD `grad_alpha -= g (.) v`, then
+/// `v <- v - H (alpha (.) v)`; KL-normalised (see [`crate::inner`]) `v <- v - a H (v - c K2)
+/// - c (K1 + K2)` with `c = (g . v) / (g . K2)`, or `v - a H v` where the rate was capped.
+/// First order drops every `H` term and the KL rate's dependence on psi.
+#[allow(clippy::too_many_arguments)]
+pub fn meta_gradient_rule<T: Scalar>(
+    spec: &PolicySpec,
+    psi: &[T],
+    task: &TaskData<T>,
+    step: Step<'_, T>,
+    clip: f64,
+    order: MamlOrder,
+    method: HvpMethod,
+    hvp_step: f64,
+    ws: &mut Workspace<T>,
+) -> (Vec<T>, Vec<T>, MetaGradStats) {
+    // The adaptation chain as [`adapt_with`] computes it, each step's tape kept for the
+    // R-operator.
     let mut thetas = vec![psi.to_vec()];
     ws.inner.resize_with(task.inner.len(), PolicyTape::new);
     let mut weights = Vec::with_capacity(task.inner.len());
+    let mut grads = Vec::with_capacity(task.inner.len());
+    let mut taken = Vec::with_capacity(task.inner.len());
     for (j, (b, adv)) in task.inner.iter().enumerate() {
         let mut g = vec![T::ZERO; psi.len()];
         pg_loss_on(spec, &thetas[j], b, adv, &mut ws.inner[j], &mut ws.d_logp, &mut g);
         weights.push(ws.d_logp.clone());
-        let mut next = thetas[j].clone();
-        axpy(T::from_f64(-alpha), &g, &mut next);
+        let (next, t) = apply_step(spec, &thetas[j], &g, b, step, &mut ws.kl);
         thetas.push(next);
+        taken.push(t);
+        grads.push(g);
     }
     let mut g = vec![T::ZERO; psi.len()];
     let theta_n = thetas.last().expect("the chain starts with psi");
     let (loss, approx_kl, clip_frac) = surrogate_loss(spec, theta_n, &task.outer.0, &task.outer.1, clip, ws, &mut g);
-    if order == MamlOrder::SecondOrder {
-        // v <- (I - alpha H_j) v, from the last inner step back to the first.
-        for (j, (b, adv)) in task.inner.iter().enumerate().rev() {
-            let hv = match method {
+    let mut g_lrs = match step {
+        Step::MetaSgd(lrs) => vec![T::ZERO; lrs.len()],
+        _ => Vec::new(),
+    };
+    let second = order == MamlOrder::SecondOrder;
+    for (j, (b, adv)) in task.inner.iter().enumerate().rev() {
+        // H u of the inner loss at theta_j.
+        let hvp_of = |u: &[T], ws: &mut Workspace<T>| -> Vec<T> {
+            match method {
                 HvpMethod::ROperator => {
-                    let mut hv = vec![T::ZERO; g.len()];
-                    policy_log_prob_hvp(spec, &thetas[j], &ws.inner[j], &weights[j], &g, &mut ws.rop, &mut hv);
+                    let mut hv = vec![T::ZERO; u.len()];
+                    policy_log_prob_hvp(spec, &thetas[j], &ws.inner[j], &weights[j], u, &mut ws.rop, &mut hv);
                     hv
                 }
-                HvpMethod::CentralDifferences => hvp(spec, &thetas[j], b, adv, &g, hvp_step, ws),
-            };
-            axpy(T::from_f64(-alpha), &hv, &mut g);
+                HvpMethod::CentralDifferences => hvp(spec, &thetas[j], b, adv, u, hvp_step, ws),
+            }
+        };
+        match (step, taken[j]) {
+            (Step::Vanilla(alpha), _) => {
+                if second {
+                    let hv = hvp_of(&g, ws);
+                    axpy(T::from_f64(-alpha), &hv, &mut g);
+                }
+            }
+            (Step::MetaSgd(lrs), _) => {
+                for ((d, &gj), &v) in g_lrs.iter_mut().zip(&grads[j]).zip(&g) {
+                    *d -= gj * v;
+                }
+                if second {
+                    let u: Vec<T> = lrs.iter().zip(&g).map(|(&a, &v)| a * v).collect();
+                    let hv = hvp_of(&u, ws);
+                    axpy(-T::ONE, &hv, &mut g);
+                }
+            }
+            (Step::KlNormalized { .. }, Taken::Kl { lr, capped }) => {
+                if !second {
+                    continue;
+                }
+                if capped {
+                    let hv = hvp_of(&g, ws);
+                    axpy(T::from_f64(-lr), &hv, &mut g);
+                    continue;
+                }
+                let (mut k1, mut k2) = (vec![T::ZERO; g.len()], vec![T::ZERO; g.len()]);
+                gaussian_kl(spec, &thetas[j], &thetas[j + 1], &b.obs, b.n, &mut ws.kl, Some(&mut k1), Some(&mut k2));
+                let dot = |x: &[T], y: &[T]| x.iter().zip(y).map(|(&a, &b)| a.to_f64() * b.to_f64()).sum::<f64>();
+                let c = dot(&grads[j], &g) / dot(&grads[j], &k2);
+                let mut u = g.clone();
+                axpy(T::from_f64(-c), &k2, &mut u);
+                let hu = hvp_of(&u, ws);
+                axpy(T::from_f64(-lr), &hu, &mut g);
+                axpy(T::from_f64(-c), &k1, &mut g);
+                axpy(T::from_f64(-c), &k2, &mut g);
+            }
+            (Step::KlNormalized { .. }, Taken::Fixed) => unreachable!("the KL rule's steps record their rate"),
         }
     }
-    (g, MetaGradStats { loss, approx_kl, clip_frac })
+    (g, g_lrs, MetaGradStats { loss, approx_kl, clip_frac })
 }
 
 /// Per-iteration report.
@@ -446,6 +603,14 @@ pub struct MamlMetrics {
     /// Mean over tasks of [`sampled_kl`] of the adapted theta' from psi on psi's own (first
     /// inner) samples: how far the inner step moves the policy.
     pub adaptation_kl: f64,
+    /// Rules that size their steps: the mean over tasks of the first step's learning rate
+    /// (KL-normalised), or the mean of the learned rates (Meta-SGD). None for the vanilla step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inner_lr: Option<f64>,
+    /// KL-normalised rule: the mean over tasks of the closed-form KL of the first step (what
+    /// the rule sets to its target). None otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inner_kl_exact: Option<f64>,
     /// Mean over tasks of the baseline's explained variance of the first inner samples'
     /// reward-to-go: how much of the return the inner step's advantages explain away.
     pub baseline_explained_variance: f64,
@@ -473,6 +638,12 @@ impl MamlMetrics {
             ("adaptation/inner_kl", self.adaptation_kl),
             ("adaptation/baseline_explained_variance", self.baseline_explained_variance),
         ];
+        if let Some(x) = self.inner_lr {
+            v.push(("adaptation/inner_lr", x));
+        }
+        if let Some(x) = self.inner_kl_exact {
+            v.push(("adaptation/inner_kl_exact", x));
+        }
         if let Some(r) = self.pre_adaptation_return {
             v.push(("charts/pre_adaptation_return", r));
         }
@@ -496,6 +667,10 @@ pub struct Maml<T: Scalar> {
     pub spec: PolicySpec,
     pub psi: Vec<T>,
     pub adam: Adam<T>,
+    /// Meta-SGD's per-parameter inner learning rates, meta-learned with psi (empty under the
+    /// other rules), and their own Adam state (the outer optimiser's settings).
+    pub inner_lrs: Vec<T>,
+    pub adam_lrs: Adam<T>,
     pub obs_rms: RunningMeanStd,
     pub iteration: u64,
 }
@@ -510,6 +685,7 @@ pub fn zero_critic(obs_dim: usize) -> Mlp {
 impl<T: Scalar> Maml<T> {
     pub fn new(cfg: MamlConfig, obs_dim: usize, head: Head) -> Result<Self> {
         cfg.validate()?;
+        cfg.inner_rule.check_head(head)?;
         let out = match head {
             Head::Gaussian { act_dim } => act_dim,
             Head::Categorical { n } => n,
@@ -524,7 +700,10 @@ impl<T: Scalar> Maml<T> {
             psi.extend(std::iter::repeat_n(cfg.init_log_std as f32, act_dim));
         }
         let n = psi.len();
+        let n_lrs = if cfg.inner_rule == InnerRule::MetaSgd { n } else { 0 };
         Ok(Maml {
+            inner_lrs: vec![T::from_f64(cfg.inner_lr); n_lrs],
+            adam_lrs: Adam::new(n_lrs),
             cfg,
             spec,
             psi: to_scalar(&psi),
@@ -582,6 +761,15 @@ impl<T: Scalar> Maml<T> {
         self.bundle_with(&self.psi)
     }
 
+    /// The job's inner rule with its values.
+    pub fn step_rule(&self) -> Step<'_, T> {
+        match self.cfg.inner_rule {
+            InnerRule::Vanilla => Step::Vanilla(self.cfg.inner_lr),
+            InnerRule::KlNormalized { kl_target, max_lr } => Step::KlNormalized { kl_target, max_lr },
+            InnerRule::MetaSgd => Step::MetaSgd(&self.inner_lrs),
+        }
+    }
+
     fn hvp_step(&self) -> f64 {
         self.cfg.hvp_step.unwrap_or_else(|| T::EPSILON.to_f64().cbrt())
     }
@@ -619,6 +807,7 @@ impl<T: Scalar> Maml<T> {
         let mut baseline_ev = 0.0;
         let mut seen: Vec<Trajectory> = Vec::new();
         let mut samples = 0;
+        let mut first_lrs = Vec::with_capacity(m);
         for j in 0..self.cfg.inner_steps as u64 {
             check_stop(stop)?;
             let trajs = self.sample(sampler, &env_list, &thetas, stream::MAML_INNER, j, self.cfg.inner_length)?;
@@ -629,7 +818,11 @@ impl<T: Scalar> Maml<T> {
                     baseline_ev += ev / m as f64;
                 }
                 samples += b.n;
-                thetas[i] = pg_step(&self.spec, &thetas[i], &b, &adv, self.cfg.inner_lr, &mut ws);
+                let (next, taken) = inner_step(&self.spec, &thetas[i], &b, &adv, self.step_rule(), &mut ws);
+                if let (0, Taken::Kl { lr, .. }) = (j, taken) {
+                    first_lrs.push(lr);
+                }
+                thetas[i] = next;
                 check_finite("adapted parameters", &thetas[i])?;
                 tasks_inner[i].push((b, adv));
             }
@@ -652,8 +845,32 @@ impl<T: Scalar> Maml<T> {
             .map(|(t, theta)| sampled_kl(&self.spec, theta, &t.inner[0].0, &mut ws))
             .sum::<f64>()
             / m.max(1) as f64;
+        // The rules that size their steps also say which size they took, and (KL) how far the
+        // step went by the closed form the rule aims at: the sampled estimate above is noisy.
+        let (inner_lr, inner_kl_exact) = match self.cfg.inner_rule {
+            InnerRule::Vanilla => (None, None),
+            InnerRule::MetaSgd => (mean(&self.inner_lrs.iter().map(|x| x.to_f64()).collect::<Vec<_>>()), None),
+            InnerRule::KlNormalized { .. } => {
+                let exact = tasks
+                    .iter()
+                    .zip(&thetas)
+                    .map(|(t, theta)| {
+                        let b = &t.inner[0].0;
+                        let theta1 = if self.cfg.inner_steps == 1 {
+                            theta.clone()
+                        } else {
+                            inner_step(&self.spec, &self.psi, b, &t.inner[0].1, self.step_rule(), &mut ws).0
+                        };
+                        gaussian_kl(&self.spec, &self.psi, &theta1, &b.obs, b.n, &mut ws.kl, None, None)
+                    })
+                    .sum::<f64>()
+                    / m.max(1) as f64;
+                (mean(&first_lrs), Some(exact))
+            }
+        };
 
         let (psi0, adam0) = (self.psi.clone(), self.adam.clone());
+        let (lrs0, adam_lrs0) = (self.inner_lrs.clone(), self.adam_lrs.clone());
         let mut first_loss = 0.0;
         let mut last = MetaGradStats::default();
         let mut steps_taken = 0;
@@ -666,15 +883,15 @@ impl<T: Scalar> Maml<T> {
             }
             for ids in order.chunks(group) {
                 // `outer_steps` x `outer_minibatches` meta-gradients may take minutes: a stop
-                // is seen within one of them, and leaves psi and Adam as they were.
+                // is seen within one of them, and leaves psi, the rates and Adam as they were.
                 if let Err(e) = check_stop(stop) {
-                    (self.psi, self.adam) = (psi0, adam0);
+                    (self.psi, self.adam, self.inner_lrs, self.adam_lrs) = (psi0, adam0, lrs0, adam_lrs0);
                     return Err(e);
                 }
-                let (g, stats) = match self.meta_grad_mean_of(&tasks, ids) {
+                let (g, g_lrs, stats) = match self.meta_grad_mean_full(&tasks, ids) {
                     Ok(v) => v,
                     Err(e) => {
-                        (self.psi, self.adam) = (psi0, adam0);
+                        (self.psi, self.adam, self.inner_lrs, self.adam_lrs) = (psi0, adam0, lrs0, adam_lrs0);
                         return Err(e);
                     }
                 };
@@ -690,12 +907,17 @@ impl<T: Scalar> Maml<T> {
                     break 'epochs;
                 }
                 self.adam.update(&self.cfg.outer_adam, &mut self.psi, &g);
+                if !g_lrs.is_empty() {
+                    self.adam_lrs.update(&self.cfg.outer_adam, &mut self.inner_lrs, &g_lrs);
+                }
                 crate::nn::clamp_log_std(&self.spec, &mut self.psi, self.cfg.log_std_bounds);
                 steps_taken += 1;
             }
         }
-        if let Err(e) = check_finite("meta parameters", &self.psi) {
-            (self.psi, self.adam) = (psi0, adam0);
+        if let Err(e) = check_finite("meta parameters", &self.psi)
+            .and_then(|()| check_finite("Meta-SGD inner learning rates", &self.inner_lrs))
+        {
+            (self.psi, self.adam, self.inner_lrs, self.adam_lrs) = (psi0, adam0, lrs0, adam_lrs0);
             return Err(e);
         }
         if self.cfg.normalize_obs {
@@ -708,6 +930,8 @@ impl<T: Scalar> Maml<T> {
             pre_adaptation_return: mean(&pre_returns),
             post_adaptation_return: mean(&post_returns),
             adaptation_kl,
+            inner_lr,
+            inner_kl_exact,
             baseline_explained_variance: baseline_ev,
             outer_loss: first_loss,
             approx_kl: last.approx_kl,
@@ -757,13 +981,19 @@ impl<T: Scalar> Maml<T> {
 
     /// [`Maml::meta_grad_mean`] over the tasks `ids` (summed in the order given).
     pub fn meta_grad_mean_of(&self, tasks: &[TaskData<T>], ids: &[usize]) -> Result<(Vec<T>, MetaGradStats)> {
+        self.meta_grad_mean_full(tasks, ids).map(|(g, _, stats)| (g, stats))
+    }
+
+    /// [`Maml::meta_grad_mean_of`] with, under Meta-SGD, the mean gradient in the inner rates
+    /// (empty otherwise).
+    pub fn meta_grad_mean_full(&self, tasks: &[TaskData<T>], ids: &[usize]) -> Result<(Vec<T>, Vec<T>, MetaGradStats)> {
         let tasks: Vec<&TaskData<T>> = ids.iter().map(|&i| &tasks[i]).collect();
-        let (alpha, clip, order, h) = (self.cfg.inner_lr, self.cfg.clip_coef, self.cfg.order, self.hvp_step());
+        let (step, clip, order, h) = (self.step_rule(), self.cfg.clip_coef, self.cfg.order, self.hvp_step());
         let method = self.cfg.hvp;
         let one = |task: &TaskData<T>, ws: &mut Workspace<T>| {
-            meta_gradient_with(&self.spec, &self.psi, task, alpha, clip, order, method, h, ws)
+            meta_gradient_rule(&self.spec, &self.psi, task, step, clip, order, method, h, ws)
         };
-        let per_task: Vec<(Vec<T>, MetaGradStats)> = if self.cfg.threads <= 1 || tasks.len() <= 1 {
+        let per_task: Vec<(Vec<T>, Vec<T>, MetaGradStats)> = if self.cfg.threads <= 1 || tasks.len() <= 1 {
             let mut ws = Workspace::default();
             tasks.iter().map(|t| one(t, &mut ws)).collect()
         } else {
@@ -783,17 +1013,21 @@ impl<T: Scalar> Maml<T> {
         };
         let n = tasks.len().max(1) as f64;
         let mut g = vec![T::ZERO; self.psi.len()];
+        let mut g_lrs = vec![T::ZERO; self.inner_lrs.len()];
         let mut stats = MetaGradStats::default();
-        for (gi, s) in &per_task {
+        for (gi, gl, s) in &per_task {
             axpy(T::ONE, gi, &mut g);
+            axpy(T::ONE, gl, &mut g_lrs);
             stats.loss += s.loss / n;
             stats.approx_kl += s.approx_kl / n;
             stats.clip_frac += s.clip_frac / n;
         }
         let inv = T::from_f64(1.0 / n);
         g.iter_mut().for_each(|x| *x *= inv);
+        g_lrs.iter_mut().for_each(|x| *x *= inv);
         check_finite("meta-gradient", &g)?;
-        Ok((g, stats))
+        check_finite("meta-gradient of the inner rates", &g_lrs)?;
+        Ok((g, g_lrs, stats))
     }
 }
 
@@ -820,6 +1054,11 @@ pub struct MetaTestConfig {
     pub updates: usize,
     /// Their step size (the job's `budget.meta_test_lr`; the paper: 0.01).
     pub lr: f64,
+    /// How each update sizes its step ([`InnerRule`]; the paper's vanilla step at `lr` by
+    /// default, left out of the serialised form then). `kl_normalized` ignores `lr`.
+    /// `meta_sgd` is refused: the learned rates do not travel with a policy file.
+    #[serde(skip_serializing_if = "InnerRule::is_vanilla")]
+    pub inner_rule: InnerRule,
     /// Fresh samples for each update.
     pub length: RolloutLength,
     /// The evaluation after the last update (Table 1: 50 episodes).
@@ -839,6 +1078,15 @@ pub struct MetaTestConfig {
 impl MetaTestConfig {
     pub fn validate(&self) -> Result<()> {
         check_non_negative(&[("lr", self.lr), ("gamma", self.gamma), ("gae_lambda", self.gae_lambda)])?;
+        self.inner_rule.validate()?;
+        if self.inner_rule == InnerRule::MetaSgd {
+            return Err(LearnerError::Config {
+                field: "inner_rule",
+                reason: "meta_sgd is not available at meta-test: the meta-learned rates are not stored with the \
+                         policy file (use vanilla or kl_normalized)"
+                    .into(),
+            });
+        }
         if self.gamma > 1.0 || self.gae_lambda > 1.0 {
             let field = if self.gamma > 1.0 { "gamma" } else { "gae_lambda" };
             return Err(LearnerError::Config { field, reason: "must be at most 1".into() });
@@ -853,6 +1101,7 @@ impl Default for MetaTestConfig {
             seed: 0,
             updates: 4,
             lr: 0.01,
+            inner_rule: InnerRule::Vanilla,
             length: RolloutLength::Episodes(20),
             eval_length: RolloutLength::Episodes(50),
             eval_every_update: false,
@@ -876,6 +1125,11 @@ pub struct MetaTestReport {
     /// `step_kl[u]`: [`sampled_kl`] of the parameters after update `u + 1` from those that
     /// sampled its batch, on that batch.
     pub step_kl: Vec<f64>,
+    /// `step_lr[u]`: the learning rate update `u + 1` took (`lr`, or the KL rule's).
+    pub step_lr: Vec<f64>,
+    /// `step_kl_exact[u]`: the closed-form mean KL of update `u + 1` over its batch's states
+    /// (Gaussian policies; empty for a categorical one): what the KL rule sets to its target.
+    pub step_kl_exact: Vec<f64>,
     /// The fine-tuned policy (same normaliser, frozen, and critic as `init`).
     pub policy: PolicyBundle,
 }
@@ -891,7 +1145,8 @@ pub fn meta_test<S: Sampler>(
 }
 
 /// Fine-tunes `init` on `env`: `updates` times, sample fresh trajectories and take MAML's inner
-/// step (`theta - lr grad(-mean(logp A))`, linear-baseline advantages) at `lr`; then evaluate.
+/// step (`theta - lr grad(-mean(logp A))`, linear-baseline advantages) at `lr`, or by the
+/// configured [`InnerRule`]; then evaluate.
 /// The normaliser stays frozen. Computed in f64. Seeds: `(cfg.seed, META_TEST, u)`.
 pub fn meta_test_or_stop<S: Sampler>(
     sampler: &mut S,
@@ -900,11 +1155,20 @@ pub fn meta_test_or_stop<S: Sampler>(
     cfg: &MetaTestConfig,
     stop: StopCheck<'_>,
 ) -> Result<MetaTestReport> {
+    cfg.validate()?;
+    cfg.inner_rule.check_head(init.policy.head)?;
     let spec = PolicySpec { shape: init.policy.shape.clone(), head: init.policy.head };
+    let step: Step<'_, f64> = match cfg.inner_rule {
+        InnerRule::KlNormalized { kl_target, max_lr } => Step::KlNormalized { kl_target, max_lr },
+        // validate() refuses Meta-SGD.
+        InnerRule::Vanilla | InnerRule::MetaSgd => Step::Vanilla(cfg.lr),
+    };
     let mut theta: Vec<f64> = to_scalar(&init.policy.params);
     let mut ws = Workspace::default();
     let mut returns = Vec::with_capacity(cfg.updates + 1);
     let mut step_kl = Vec::with_capacity(cfg.updates);
+    let mut step_lr = Vec::with_capacity(cfg.updates);
+    let mut step_kl_exact = Vec::with_capacity(cfg.updates);
     for u in 0..=cfg.updates {
         // Up to a thousand updates, each with its own episodes: a stop is seen before each.
         check_stop(stop)?;
@@ -946,12 +1210,22 @@ pub fn meta_test_or_stop<S: Sampler>(
                 returns,
                 final_episode_returns: b.episode_returns,
                 step_kl,
+                step_lr,
+                step_kl_exact,
                 policy: (*bundle).clone(),
             });
         }
         let adv = baseline_advantages(&b, cfg.baseline, cfg.gamma, cfg.gae_lambda, cfg.normalize_adv)?;
-        theta = pg_step(&spec, &theta, &b, &adv, cfg.lr, &mut ws);
-        check_finite("fine-tuned parameters", &theta)?;
+        let (next, taken) = inner_step(&spec, &theta, &b, &adv, step, &mut ws);
+        check_finite("fine-tuned parameters", &next)?;
+        step_lr.push(match taken {
+            Taken::Kl { lr, .. } => lr,
+            Taken::Fixed => cfg.lr,
+        });
+        if let Head::Gaussian { .. } = spec.head {
+            step_kl_exact.push(gaussian_kl(&spec, &theta, &next, &b.obs, b.n, &mut ws.kl, None, None));
+        }
+        theta = next;
         step_kl.push(sampled_kl(&spec, &theta, &b, &mut ws));
     }
     unreachable!("the loop returns at u == updates")
