@@ -234,6 +234,11 @@ pub struct LearnBenchArgs {
     /// Write each run's final policy to `<PREFIX>-<method>.safetensors`.
     #[arg(long)]
     pub policy_out: Option<PathBuf>,
+    /// With `--all-skills`: also write the four PPO skills as a job directory of the
+    /// pre-trained initialisation (`results.json` holding the job, `policies/skills/`), which
+    /// `bench maze --run` and `bench switch --run` read like a `reproduce` run's.
+    #[arg(long)]
+    pub run_out: Option<PathBuf>,
     /// MAML starts from this policy (e.g. a PPO skill's `--policy-out`) instead of from scratch;
     /// the report's `maml.warm_start` names it. Not the paper's method: a labelled option.
     #[arg(long)]
@@ -304,6 +309,16 @@ fn bench_learn(a: &LearnBenchArgs, load_job: JobLoader) -> Result<()> {
         }
         None => None,
     };
+    if a.run_out.is_some() && !(a.all_skills && ppo) {
+        bail!("--run-out needs --all-skills and a PPO method: a run directory holds all four skills");
+    }
+    if let Some(dir) = &a.run_out {
+        // Written first, so a run that is stopped part-way is still a readable job directory.
+        std::fs::create_dir_all(dir).with_context(|| format!("--run-out: creating {}", dir.display()))?;
+        let results = serde_json::json!({"spec": job, "source": "metahrl bench learn --all-skills"});
+        std::fs::write(dir.join("results.json"), serde_json::to_string_pretty(&results)?)
+            .with_context(|| format!("--run-out: writing {}", dir.join("results.json").display()))?;
+    }
     if a.takeover_fraction != 0.0 && from.is_none() {
         bail!("--takeover-fraction needs --from-run, whose skills run the prefixes");
     }
@@ -377,6 +392,12 @@ fn bench_learn(a: &LearnBenchArgs, load_job: JobLoader) -> Result<()> {
         }
         if let (Some(p), Some(b)) = (&a.policy_out, &r.policy) {
             metahrl_trainer::policy_file::save(&with_suffix(p, &format!("{tag}-ppo.safetensors")), b)?;
+        }
+        if let (Some(dir), Some(b)) = (&a.run_out, &r.policy) {
+            let path = metahrl_job::skill_policy_path(dir, s, metahrl_job::Init::Pretrained);
+            std::fs::create_dir_all(path.parent().expect("a skill policy path has a parent directory"))
+                .with_context(|| format!("--run-out: creating {}", dir.display()))?;
+            metahrl_trainer::policy_file::save(&path, b)?;
         }
         per_skill.insert(
             s.name().into(),

@@ -46,11 +46,16 @@ impl SkillDirection {
     /// The paper's reward: velocity along the direction minus twice the drift across it.
     /// `r_+x = v_x - 2|v_y|`, `r_-x = -v_x - 2|v_y|`, `r_+y = v_y - 2|v_x|`, `r_-y = -v_y - 2|v_x|`.
     pub fn reward(self, vx: f64, vy: f64) -> f64 {
+        self.reward_with_drift(vx, vy, PAPER_DRIFT_WEIGHT)
+    }
+
+    /// The velocity reward with another weight on the drift across the direction.
+    pub fn reward_with_drift(self, vx: f64, vy: f64, drift_weight: f64) -> f64 {
         match self {
-            SkillDirection::PlusX => vx - 2.0 * vy.abs(),
-            SkillDirection::MinusX => -vx - 2.0 * vy.abs(),
-            SkillDirection::PlusY => vy - 2.0 * vx.abs(),
-            SkillDirection::MinusY => -vy - 2.0 * vx.abs(),
+            SkillDirection::PlusX => vx - drift_weight * vy.abs(),
+            SkillDirection::MinusX => -vx - drift_weight * vy.abs(),
+            SkillDirection::PlusY => vy - drift_weight * vx.abs(),
+            SkillDirection::MinusY => -vy - drift_weight * vx.abs(),
         }
     }
 }
@@ -77,27 +82,53 @@ pub struct SkillRewardOptions {
     pub contact_cost_weight: f64,
     /// rllab: 0.05 per step alive.
     pub survive_bonus: f64,
+    /// Weight of the drift across the direction in the velocity term: the paper writes 2
+    /// (`v_x - 2|v_y|`), the authors' published PPO code uses 3. Left out of the serialised form
+    /// at the paper's value, so that jobs written before the field keep their digests.
+    #[serde(skip_serializing_if = "is_paper_drift_weight")]
+    pub drift_weight: f64,
+}
+
+/// The paper's weight on the drift across a skill's direction.
+pub const PAPER_DRIFT_WEIGHT: f64 = 2.0;
+
+fn is_paper_drift_weight(w: &f64) -> bool {
+    *w == PAPER_DRIFT_WEIGHT
 }
 
 impl SkillRewardOptions {
     /// rllab's Ant terms, as the authors kept them (the default).
-    pub const RLLAB: SkillRewardOptions =
-        SkillRewardOptions { ctrl_cost_weight: 0.005, contact_cost_weight: 0.0005, survive_bonus: 0.05 };
+    pub const RLLAB: SkillRewardOptions = SkillRewardOptions {
+        ctrl_cost_weight: 0.005,
+        contact_cost_weight: 0.0005,
+        survive_bonus: 0.05,
+        drift_weight: PAPER_DRIFT_WEIGHT,
+    };
     /// The paper's velocity formula alone (a narrower reading; label it wherever it is used).
-    pub const VELOCITY_ONLY: SkillRewardOptions =
-        SkillRewardOptions { ctrl_cost_weight: 0.0, contact_cost_weight: 0.0, survive_bonus: 0.0 };
+    pub const VELOCITY_ONLY: SkillRewardOptions = SkillRewardOptions {
+        ctrl_cost_weight: 0.0,
+        contact_cost_weight: 0.0,
+        survive_bonus: 0.0,
+        drift_weight: PAPER_DRIFT_WEIGHT,
+    };
 
     /// A short label for reports: `rllab`, `velocity only` or the three weights.
     pub fn label(&self) -> String {
-        if *self == Self::RLLAB {
+        let terms = Self { drift_weight: PAPER_DRIFT_WEIGHT, ..*self };
+        let label = if terms == Self::RLLAB {
             "rllab terms (the authors')".into()
-        } else if *self == Self::VELOCITY_ONLY {
+        } else if terms == Self::VELOCITY_ONLY {
             "velocity only (no rllab terms)".into()
         } else {
             format!(
                 "custom: ctrl {}, contact {}, survive {}",
                 self.ctrl_cost_weight, self.contact_cost_weight, self.survive_bonus
             )
+        };
+        if self.drift_weight == PAPER_DRIFT_WEIGHT {
+            label
+        } else {
+            format!("{label}, drift weight {} (the paper's 2)", self.drift_weight)
         }
     }
 }
@@ -264,12 +295,31 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_drift_weight_is_left_out_at_the_papers_value_and_labelled_otherwise() {
+        let paper = SkillRewardOptions::RLLAB;
+        assert!(!serde_json::to_string(&paper).unwrap().contains("drift_weight"));
+        assert_eq!(paper.label(), "rllab terms (the authors')");
+        let three = SkillRewardOptions { drift_weight: 3.0, ..paper };
+        let json = serde_json::to_string(&three).unwrap();
+        assert!(json.contains("\"drift_weight\":3.0"), "{json}");
+        assert_eq!(serde_json::from_str::<SkillRewardOptions>(&json).unwrap(), three);
+        assert_eq!(serde_json::from_str::<SkillRewardOptions>(r#"{"drift_weight": 3}"#).unwrap(), three);
+        assert!(three.label().contains("drift weight 3"), "{}", three.label());
+    }
+
+    #[test]
     fn rewards_follow_the_paper() {
         let (vx, vy) = (0.7, -0.2);
         assert_eq!(SkillDirection::PlusX.reward(vx, vy), 0.7 - 0.4);
         assert_eq!(SkillDirection::MinusX.reward(vx, vy), -0.7 - 0.4);
         assert_eq!(SkillDirection::PlusY.reward(vx, vy), -0.2 - 1.4);
         assert_eq!(SkillDirection::MinusY.reward(vx, vy), 0.2 - 1.4);
+        // The authors' code weights the drift by 3; the paper's formula is the weight-2 case.
+        assert_eq!(SkillDirection::PlusX.reward_with_drift(vx, vy, 3.0), 0.7 - 3.0 * 0.2);
+        assert_eq!(SkillDirection::MinusY.reward_with_drift(vx, vy, 3.0), 0.2 - 3.0 * 0.7);
+        for d in SkillDirection::ALL {
+            assert_eq!(d.reward_with_drift(vx, vy, PAPER_DRIFT_WEIGHT), d.reward(vx, vy));
+        }
         for d in SkillDirection::ALL {
             assert_eq!(SkillDirection::from_name(d.name()), Some(d));
             assert_eq!(SkillDirection::ALL[d.index()], d);

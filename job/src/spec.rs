@@ -394,6 +394,7 @@ impl JobSpec {
             ("ctrl_cost_weight", r.ctrl_cost_weight),
             ("contact_cost_weight", r.contact_cost_weight),
             ("survive_bonus", r.survive_bonus),
+            ("drift_weight", r.drift_weight),
         ] {
             if !(v.is_finite() && (0.0..=MAX_REWARD_WEIGHT).contains(&v)) {
                 return Err(err(format!("skill_reward.{field}"), format!("{v} is outside 0..={MAX_REWARD_WEIGHT}")));

@@ -4,7 +4,7 @@
 
 use metahrl_core::SkillDirection;
 use metahrl_core::config::{AnkleRange, FrictionRange, TestConfig, TrainingDistribution};
-use metahrl_core::task::SkillRewardOptions;
+use metahrl_core::task::{PAPER_DRIFT_WEIGHT, SkillRewardOptions};
 use metahrl_job::{Budget, FieldError, Hyperparameters, JobSpec, MAX_NAME_LEN, MAX_TEST_CONFIGS, Stage, Variant};
 
 use crate::pb;
@@ -212,6 +212,7 @@ impl TryFrom<&pb::JobSpec> for JobSpec {
                 ctrl_cost_weight: r.ctrl_cost_weight,
                 contact_cost_weight: r.contact_cost_weight,
                 survive_bonus: r.survive_bonus,
+                drift_weight: r.drift_weight.unwrap_or(PAPER_DRIFT_WEIGHT),
             }),
             hyperparameters: match &m.hyperparameters {
                 None => Hyperparameters::default(),
@@ -222,6 +223,17 @@ impl TryFrom<&pb::JobSpec> for JobSpec {
         };
         spec.validate()?;
         Ok(spec)
+    }
+}
+
+/// The reward terms on the wire; the drift weight only where it is not the paper's, so that a
+/// job written before the field reads and digests as before.
+pub(crate) fn skill_reward_pb(r: &SkillRewardOptions) -> pb::SkillReward {
+    pb::SkillReward {
+        ctrl_cost_weight: r.ctrl_cost_weight,
+        contact_cost_weight: r.contact_cost_weight,
+        survive_bonus: r.survive_bonus,
+        drift_weight: (r.drift_weight != PAPER_DRIFT_WEIGHT).then_some(r.drift_weight),
     }
 }
 
@@ -239,11 +251,7 @@ impl From<&JobSpec> for pb::JobSpec {
             variants: s.variants.iter().map(|x| x.name().to_owned()).collect(),
             budget: Some(pb::Budget::from(&s.budget)),
             training_distribution: Some(pb::TrainingDistribution::from(d)),
-            skill_reward: Some(pb::SkillReward {
-                ctrl_cost_weight: s.skill_reward.ctrl_cost_weight,
-                contact_cost_weight: s.skill_reward.contact_cost_weight,
-                survive_bonus: s.skill_reward.survive_bonus,
-            }),
+            skill_reward: Some(skill_reward_pb(&s.skill_reward)),
             hyperparameters: Some(crate::convert::json_to_struct(
                 &serde_json::to_value(&s.hyperparameters).expect("plain data serialises"),
             )),
@@ -300,8 +308,11 @@ pub(crate) mod tests {
     #[test]
     fn wire_round_trip_and_json_round_trip() {
         let mut spec = tiny();
-        for reward in [SkillRewardOptions::default(), SkillRewardOptions { survive_bonus: 0.05, ..Default::default() }]
-        {
+        for reward in [
+            SkillRewardOptions::default(),
+            SkillRewardOptions { survive_bonus: 0.05, ..Default::default() },
+            SkillRewardOptions { drift_weight: 3.0, ..Default::default() },
+        ] {
             spec.skill_reward = reward;
             spec.validate().unwrap();
             assert_eq!(JobSpec::try_from(&pb::JobSpec::from(&spec)).unwrap(), spec);
@@ -502,6 +513,11 @@ pub(crate) mod tests {
             (
                 Box::new(|m| m.skill_reward.as_mut().unwrap().ctrl_cost_weight = f64::NAN),
                 "skill_reward.ctrl_cost_weight",
+            ),
+            (Box::new(|m| m.skill_reward.as_mut().unwrap().drift_weight = Some(-1.0)), "skill_reward.drift_weight"),
+            (
+                Box::new(|m| m.skill_reward.as_mut().unwrap().drift_weight = Some(f64::INFINITY)),
+                "skill_reward.drift_weight",
             ),
             (Box::new(|m| m.budget.as_mut().unwrap().meta_iterations = i64::from(u32::MAX)), "budget.meta_iterations"),
         ];

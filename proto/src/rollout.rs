@@ -10,7 +10,9 @@ use std::sync::Arc;
 use bytes::Bytes;
 use metahrl_core::maze::{MazeLayout, MazeSpec};
 use metahrl_core::policy::{Head, Mlp, MlpShape, ObsNormalizer, PolicyNet};
-use metahrl_core::task::{PolicyBundle, RolloutLength, SkillRewardOptions, SkillStart, Takeover, TaskKind};
+use metahrl_core::task::{
+    PAPER_DRIFT_WEIGHT, PolicyBundle, RolloutLength, SkillRewardOptions, SkillStart, Takeover, TaskKind,
+};
 use metahrl_core::trajectory::{EpisodeEnd, EpisodeSummary};
 use metahrl_core::{EnvConfig, RolloutTask, SkillDirection, Trajectory};
 use prost::Message;
@@ -149,6 +151,7 @@ pub fn task_to_wire(t: &RolloutTask, slot: &mut dyn FnMut(&PolicyBundle) -> pb::
             ctrl_cost_weight: reward.ctrl_cost_weight,
             contact_cost_weight: reward.contact_cost_weight,
             survive_bonus: reward.survive_bonus,
+            drift_weight: (reward.drift_weight != PAPER_DRIFT_WEIGHT).then_some(reward.drift_weight),
             start: (!start.is_reset()).then_some(pb::SkillStart {
                 fraction: start.fraction,
                 heading_range: start.heading_range,
@@ -227,11 +230,13 @@ pub fn task_from_wire(
                 ctrl_cost_weight: s.ctrl_cost_weight,
                 contact_cost_weight: s.contact_cost_weight,
                 survive_bonus: s.survive_bonus,
+                drift_weight: s.drift_weight.unwrap_or(PAPER_DRIFT_WEIGHT),
             };
             for (f, v) in [
                 ("skill.ctrl_cost_weight", reward.ctrl_cost_weight),
                 ("skill.contact_cost_weight", reward.contact_cost_weight),
                 ("skill.survive_bonus", reward.survive_bonus),
+                ("skill.drift_weight", reward.drift_weight),
             ] {
                 if !v.is_finite() {
                     return Err(FieldError::new(f, "not finite"));
@@ -632,6 +637,15 @@ mod tests {
         };
         let wire = task_to_wire(&random, &mut inline_slot);
         assert_eq!(task_from_wire(&wire, &mut |_| None, &mut |_, _| {}).unwrap(), random);
+        // The drift weight travels only where it is not the paper's 2.
+        let Some(pb::rollout_task::Kind::Skill(s)) = &wire.kind else { panic!("a skill task") };
+        assert_eq!(s.drift_weight, None);
+        let mut drift = skill_task();
+        if let TaskKind::Skill { reward, .. } = &mut drift.kind {
+            reward.drift_weight = 3.0;
+        }
+        let wire = task_to_wire(&drift, &mut inline_slot);
+        assert_eq!(task_from_wire(&wire, &mut |_| None, &mut |_, _| {}).unwrap(), drift);
         // A takeover carries its frozen skills like the maze does, inline or by digest.
         let frozen: Vec<_> = (10..13).map(|v| Arc::new(bundle(v, Head::Gaussian { act_dim: 2 }, 2))).collect();
         let mut takeover = skill_task();

@@ -12,7 +12,7 @@
 use std::path::PathBuf;
 
 use metahrl_core::config::{Preset, TestConfig};
-use metahrl_core::task::SkillRewardOptions;
+use metahrl_core::task::{PAPER_DRIFT_WEIGHT, SkillRewardOptions};
 use metahrl_core::{EnvConfig, SkillDirection};
 use metahrl_job::{
     Budget, EvaluateMaster, EvaluationOutcome, FieldError, Hyperparameters, Init, MAX_REWARD_WEIGHT, MasterTraining,
@@ -153,6 +153,7 @@ fn reward(m: &Option<pb::SkillReward>) -> Result<SkillRewardOptions, FieldError>
         ("ctrl_cost_weight", r.ctrl_cost_weight),
         ("contact_cost_weight", r.contact_cost_weight),
         ("survive_bonus", r.survive_bonus),
+        ("drift_weight", r.drift_weight.unwrap_or(PAPER_DRIFT_WEIGHT)),
     ] {
         if !(v.is_finite() && (0.0..=MAX_REWARD_WEIGHT).contains(&v)) {
             return Err(err(format!("reward.{field}"), format!("{v} is outside 0..={MAX_REWARD_WEIGHT}")));
@@ -162,15 +163,12 @@ fn reward(m: &Option<pb::SkillReward>) -> Result<SkillRewardOptions, FieldError>
         ctrl_cost_weight: r.ctrl_cost_weight,
         contact_cost_weight: r.contact_cost_weight,
         survive_bonus: r.survive_bonus,
+        drift_weight: r.drift_weight.unwrap_or(PAPER_DRIFT_WEIGHT),
     })
 }
 
 fn reward_pb(r: &SkillRewardOptions) -> Option<pb::SkillReward> {
-    Some(pb::SkillReward {
-        ctrl_cost_weight: r.ctrl_cost_weight,
-        contact_cost_weight: r.contact_cost_weight,
-        survive_bonus: r.survive_bonus,
-    })
+    Some(crate::job::skill_reward_pb(r))
 }
 
 /// The resolved hyperparameters, whole, as `JobSpec.hyperparameters` carries them.

@@ -85,6 +85,7 @@ fn reward_from(text: Option<&str>) -> PyResult<SkillRewardOptions> {
                 ("ctrl_cost_weight", r.ctrl_cost_weight),
                 ("contact_cost_weight", r.contact_cost_weight),
                 ("survive_bonus", r.survive_bonus),
+                ("drift_weight", r.drift_weight),
             ] {
                 if !v.is_finite() {
                     return Err(value_error(&format!("reward.{name}"), format!("{v} must be finite")));
@@ -94,7 +95,7 @@ fn reward_from(text: Option<&str>) -> PyResult<SkillRewardOptions> {
         }
         Some(t) => Err(value_error(
             "reward",
-            format!("unknown `{t}` (\"rllab\", \"velocity_only\" or an object of the three weights)"),
+            format!("unknown `{t}` (\"rllab\", \"velocity_only\" or an object of the weights)"),
         )),
     }
 }

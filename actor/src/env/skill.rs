@@ -94,7 +94,7 @@ impl SkillEnv {
 
     /// The reward for a centre-of-mass velocity and the action that produced it.
     pub fn reward_for(&self, v: [f64; 2], action: &[f32]) -> f64 {
-        let mut r = self.direction.reward(v[0], v[1]);
+        let mut r = self.direction.reward_with_drift(v[0], v[1], self.reward.drift_weight);
         if self.reward.ctrl_cost_weight != 0.0 {
             r -= self.reward.ctrl_cost_weight * ctrl_cost(action);
         }

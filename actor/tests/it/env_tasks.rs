@@ -48,10 +48,14 @@ fn each_skill_reward_is_the_papers_formula_of_the_com_velocity() {
     }
     // The optional rllab terms, on clipped actions.
     env.direction = SkillDirection::PlusY;
-    env.reward = SkillRewardOptions { ctrl_cost_weight: 0.005, contact_cost_weight: 0.0, survive_bonus: 0.05 };
+    env.reward = SkillRewardOptions { contact_cost_weight: 0.0, ..SkillRewardOptions::RLLAB };
     let a = [0.5, -2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1];
     let cost = 0.005 * (0.25 + 1.0 + 0.01);
     let want = vy - 2.0 * vx.abs() - cost + 0.05;
+    assert!((env.reward_for(v, &a) - want).abs() < 1e-7);
+    // The authors' drift weight of 3 in place of the paper's 2.
+    env.reward.drift_weight = 3.0;
+    let want = vy - 3.0 * vx.abs() - cost + 0.05;
     assert!((env.reward_for(v, &a) - want).abs() < 1e-7);
 }
 
