@@ -93,6 +93,18 @@ pub struct CoordinatorConfig {
     /// Time a new connection has to start speaking HTTP/2 before it is closed (ms).
     #[serde(default = "default_handshake_timeout_ms")]
     pub handshake_timeout_ms: u64,
+    /// Time a job API connection may stay open with no call in progress before it is closed
+    /// (ms); clients reconnect on their next call. Keepalive pings are no call.
+    #[serde(default = "default_idle_timeout_ms")]
+    pub idle_timeout_ms: u64,
+    /// Most job API connections of one IP address that have not yet made an authenticated
+    /// call; past it the peer's oldest idle one is closed to make room.
+    #[serde(default = "default_max_connections_per_peer")]
+    pub max_connections_per_peer: usize,
+    /// Job API connections kept for clients that authenticated (at most half of
+    /// `max_connections`): connections without a valid token never hold them.
+    #[serde(default = "default_reserved_connections")]
+    pub reserved_connections: usize,
     /// Largest estimated peak memory of a job (bytes), its concurrent units together; a job
     /// over it is refused at submit (see `metahrl_job::limits`), since a unit that runs out of
     /// memory aborts the process that runs it.
@@ -136,6 +148,28 @@ fn default_handshake_timeout_ms() -> u64 {
     DEFAULT_HANDSHAKE_TIMEOUT_MS
 }
 
+fn default_idle_timeout_ms() -> u64 {
+    DEFAULT_IDLE_TIMEOUT_MS
+}
+
+fn default_max_connections_per_peer() -> usize {
+    DEFAULT_MAX_CONNECTIONS_PER_PEER
+}
+
+fn default_reserved_connections() -> usize {
+    DEFAULT_RESERVED_CONNECTIONS
+}
+
+/// Default [`CoordinatorConfig::idle_timeout_ms`]: five minutes, long past a client's pause
+/// between calls, short enough that forgotten connections give their places back.
+pub const DEFAULT_IDLE_TIMEOUT_MS: u64 = 300_000;
+/// Default [`CoordinatorConfig::max_connections_per_peer`]: a machine's clients need a few
+/// connections; a flood from one address holds at most this many places.
+pub const DEFAULT_MAX_CONNECTIONS_PER_PEER: usize = 32;
+/// Default [`CoordinatorConfig::reserved_connections`], as Postgres keeps a few places for its
+/// superusers.
+pub const DEFAULT_RESERVED_CONNECTIONS: usize = 16;
+
 /// Default [`CoordinatorConfig::max_connections`]: a quarter of the usual 1024 descriptors, or
 /// half the process's own limit when that is lower
 /// ([`metahrl_serve::listen::connections_within_descriptors`]).
@@ -174,6 +208,9 @@ impl Default for CoordinatorConfig {
             concurrent_units: pipeline::DEFAULT_CONCURRENT_UNITS,
             retry_limit_s: DEFAULT_RETRY_LIMIT_S,
             handshake_timeout_ms: DEFAULT_HANDSHAKE_TIMEOUT_MS,
+            idle_timeout_ms: DEFAULT_IDLE_TIMEOUT_MS,
+            max_connections_per_peer: DEFAULT_MAX_CONNECTIONS_PER_PEER,
+            reserved_connections: DEFAULT_RESERVED_CONNECTIONS,
             max_job_memory_bytes: metahrl_job::limits::DEFAULT_MAX_MEMORY_BYTES,
             max_job_compute_flop: metahrl_job::limits::DEFAULT_MAX_COMPUTE_FLOP,
             trains_here: false,
@@ -617,6 +654,9 @@ pub async fn run(
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), CoordinatorError> {
     let auth = config.auth()?;
+    if config.idle_timeout_ms == 0 {
+        return Err(CoordinatorError::Config("idle_timeout_ms must be positive".into()));
+    }
     let telemetry = Arc::new(Telemetry::coordinator(config.trains_here));
     let coordinator = Coordinator::open_with(config.data_dir.clone(), trainer, telemetry)?;
     coordinator.set_queue_limit(config.max_queued_jobs);
@@ -671,6 +711,12 @@ pub async fn run(
         handshake_timeout: std::time::Duration::from_millis(config.handshake_timeout_ms),
         tcp_keepalive: std::time::Duration::from_secs(60),
     };
+    let fairness = listen::Fairness {
+        idle_timeout: std::time::Duration::from_millis(config.idle_timeout_ms),
+        max_connections_per_peer: config.max_connections_per_peer,
+        reserved_connections: config.reserved_connections,
+    };
+    let connections = listen::Connections::new(limits, fairness, "job API");
     let mut server_stop = stop_rx.clone();
     let served = tonic::transport::Server::builder()
         .timeout(REQUEST_TIMEOUT)
@@ -680,11 +726,12 @@ pub async fn run(
         .concurrency_limit_per_connection(64)
         .max_concurrent_streams(Some(128))
         .http2_max_header_list_size(Some(16 * 1024))
+        .layer(connections.layer())
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(health_service)
         .add_service(api)
-        .serve_with_incoming_shutdown(listen::incoming(listener, limits, "job API"), async move {
+        .serve_with_incoming_shutdown(connections.incoming(listener), async move {
             let _ = server_stop.wait_for(|s| *s).await;
         });
     tokio::pin!(served);

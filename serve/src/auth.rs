@@ -103,13 +103,21 @@ fn bearer_token(value: &[u8]) -> Option<&[u8]> {
 
 impl tonic::service::Interceptor for Interceptor {
     fn call(&mut self, request: Request<()>) -> Result<Request<()>, Status> {
+        // A connection that passed the check may use the places kept for authenticated
+        // clients and is not closed to make room (see `crate::listen::Connections`).
+        let admit = |request: Request<()>| {
+            if let Some(c) = request.extensions().get::<crate::listen::Connection>() {
+                c.authenticated();
+            }
+            Ok(request)
+        };
         if self.auth == Auth::Disabled {
-            return Ok(request);
+            return admit(request);
         }
         let refused = match request.metadata().get("authorization") {
             None => Status::unauthenticated("missing authorization: Bearer <token>"),
             Some(v) => match bearer_token(v.as_bytes()) {
-                Some(token) if self.auth.accepts(Some(token)) => return Ok(request),
+                Some(token) if self.auth.accepts(Some(token)) => return admit(request),
                 Some(_) => Status::unauthenticated("invalid token"),
                 None => Status::unauthenticated("authorization: expected the Bearer scheme (Bearer <token>)"),
             },

@@ -1,5 +1,6 @@
 //! Listener hardening: a bounded number of connections, a deadline for a connection's first
-//! bytes, TCP keepalive, and accept errors that back off instead of spinning.
+//! bytes, TCP keepalive, accept errors that back off instead of spinning, and (with
+//! [`Connections`]) places that idle or anonymous connections cannot hoard.
 //!
 //! Why: connections that never speak were never closed and needed no token; 300 of them with a
 //! descriptor limit of 256 made the coordinator stop answering, spin at 100% CPU on `accept`
@@ -8,16 +9,40 @@
 //! no descriptor of ours), a connection that has not sent the HTTP/2 preface within
 //! `handshake_timeout` is closed, and a failed accept waits before the next try. Dead peers of
 //! established connections are found by HTTP/2 and TCP keepalives (see `metahrl_coordinator::run`).
+//!
+//! A peer that sends the preface and then nothing passes all of that, and 257 of them held every
+//! place of the job API for as long as they liked. [`Connections`] adds what etcd, grpc-go and
+//! Postgres promise their users:
+//!
+//! - an idle timeout: a connection with no open stream for [`Fairness::idle_timeout`] is closed
+//!   (grpc-go's `MaxConnectionIdle`; keepalive pings do not count as use);
+//! - a per-peer cap: at most [`Fairness::max_connections_per_peer`] connections of one IP
+//!   address that have not authenticated;
+//! - places kept for authenticated clients: anonymous connections hold at most
+//!   `max_connections - reserved_connections` places (Postgres'
+//!   `superuser_reserved_connections`).
+//!
+//! A connection counts as authenticated from its first request that passed the token check
+//! ([`Connection::authenticated`], called by [`crate::auth::Interceptor`]). When a new connection
+//! would go past a bound, the oldest idle anonymous connection (of that peer, for the per-peer
+//! cap) is closed to make room; a new client connects and sends its request at once, so it is
+//! the newest and is never the one closed. When no idle anonymous connection is left to close,
+//! the new one is refused (closed at once) rather than left to wait behind them. Authenticated
+//! connections and ones with an open stream are never closed to make room.
 
+use std::collections::HashMap;
 use std::io;
+use std::net::{IpAddr, SocketAddr};
 use std::pin::Pin;
-use std::sync::Arc;
-use std::task::{Context, Poll};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::task::{Context, Poll, Waker};
 use std::time::Duration;
 
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
+use tokio::time::Instant;
 use tokio_stream::StreamExt as _;
 use tonic::transport::server::{Connected, TcpConnectInfo, TcpIncoming};
 
@@ -45,13 +70,216 @@ pub struct Limits {
     pub tcp_keepalive: Duration,
 }
 
+/// How [`Connections`] shares its places (see the module documentation).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Fairness {
+    /// A connection with no open stream for this long is closed.
+    pub idle_timeout: Duration,
+    /// Most connections of one IP address that have not authenticated.
+    pub max_connections_per_peer: usize,
+    /// Places that only authenticated connections may take; at most half of
+    /// [`Limits::max_connections`] is kept, so that a new client always has a place to
+    /// authenticate in.
+    pub reserved_connections: usize,
+}
+
+/// One open connection as the accept loop and the server's layers see it.
+#[derive(Debug)]
+struct Conn {
+    /// In accept order: the smallest is the oldest.
+    id: u64,
+    peer: IpAddr,
+    streams: AtomicUsize,
+    authenticated: AtomicBool,
+    /// Closed to make room; its next read fails.
+    evicted: AtomicBool,
+    /// When its last stream ended (or it was accepted): the start of its idle time.
+    idle_since: Mutex<Instant>,
+    /// The connection's reader, woken when the conditions of its reads change.
+    reader: Mutex<Option<Waker>>,
+}
+
+impl Conn {
+    fn wake(&self) {
+        if let Some(w) = self.reader.lock().unwrap_or_else(|p| p.into_inner()).take() {
+            w.wake();
+        }
+    }
+
+    fn idle(&self) -> bool {
+        self.streams.load(Ordering::SeqCst) == 0
+    }
+}
+
+/// The open connections of one listener, by remote address.
+#[derive(Debug)]
+struct Registry {
+    name: &'static str,
+    limits: Limits,
+    fairness: Fairness,
+    next_id: AtomicU64,
+    open: Mutex<HashMap<SocketAddr, Arc<Conn>>>,
+}
+
+impl Registry {
+    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<SocketAddr, Arc<Conn>>> {
+        self.open.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Places anonymous connections may hold together.
+    fn anonymous_share(&self) -> usize {
+        let max = self.limits.max_connections.max(1);
+        max - self.fairness.reserved_connections.min(max / 2)
+    }
+
+    /// Closes the oldest idle anonymous connection that `which` selects; false if none.
+    fn evict_oldest(
+        &self,
+        open: &mut HashMap<SocketAddr, Arc<Conn>>,
+        which: impl Fn(&Conn) -> bool,
+        why: &'static str,
+    ) -> bool {
+        let victim = open
+            .iter()
+            .filter(|(_, c)| !c.authenticated.load(Ordering::SeqCst) && c.idle() && which(c))
+            .min_by_key(|(_, c)| c.id)
+            .map(|(a, _)| *a);
+        let Some(addr) = victim else { return false };
+        let conn = open.remove(&addr).expect("the victim was just found in the map");
+        tracing::info!(listener = self.name, peer = %addr, why, "closed an idle anonymous connection to make room");
+        conn.evicted.store(true, Ordering::SeqCst);
+        conn.wake();
+        true
+    }
+
+    /// Registers a new connection from `addr`, first making room under the per-peer cap and
+    /// the anonymous share; `None`: no room can be made, refuse it.
+    fn admit(&self, addr: SocketAddr) -> Option<Arc<Conn>> {
+        let mut open = self.lock();
+        let anonymous =
+            |c: &Conn, ip: Option<IpAddr>| !c.authenticated.load(Ordering::SeqCst) && ip.is_none_or(|ip| c.peer == ip);
+        let ip = addr.ip();
+        let of_peer = open.values().filter(|c| anonymous(c, Some(ip))).count();
+        if of_peer >= self.fairness.max_connections_per_peer.max(1)
+            && !self.evict_oldest(&mut open, |c| c.peer == ip, "per-peer connection cap")
+        {
+            tracing::warn!(listener = self.name, peer = %addr, "connection refused: per-peer cap of anonymous connections");
+            return None;
+        }
+        let all = open.values().filter(|c| anonymous(c, None)).count();
+        if all >= self.anonymous_share()
+            && !self.evict_oldest(&mut open, |_| true, "places kept for authenticated clients")
+        {
+            tracing::warn!(listener = self.name, peer = %addr, "connection refused: every anonymous place is busy");
+            return None;
+        }
+        let conn = Arc::new(Conn {
+            id: self.next_id.fetch_add(1, Ordering::SeqCst),
+            peer: ip,
+            streams: AtomicUsize::new(0),
+            authenticated: AtomicBool::new(false),
+            evicted: AtomicBool::new(false),
+            idle_since: Mutex::new(Instant::now()),
+            reader: Mutex::new(None),
+        });
+        open.insert(addr, conn.clone());
+        Some(conn)
+    }
+
+    fn remove(&self, addr: SocketAddr, conn: &Arc<Conn>) {
+        let mut open = self.lock();
+        if open.get(&addr).is_some_and(|c| Arc::ptr_eq(c, conn)) {
+            open.remove(&addr);
+        }
+    }
+}
+
+/// The connection a request came on, in the request's extensions (put there by
+/// [`Connections::layer`]).
+#[derive(Debug, Clone)]
+pub struct Connection(Arc<Conn>);
+
+impl Connection {
+    /// The connection's client passed the token check: it may use the reserved places, and it
+    /// is never closed to make room.
+    pub fn authenticated(&self) {
+        self.0.authenticated.store(true, Ordering::SeqCst);
+    }
+
+    /// An open stream: the connection is not idle until the returned guard is dropped.
+    pub fn open_stream(&self) -> OpenStream {
+        self.0.streams.fetch_add(1, Ordering::SeqCst);
+        OpenStream(self.0.clone())
+    }
+}
+
+/// A stream of a [`Connection`], open until dropped.
+#[derive(Debug)]
+pub struct OpenStream(Arc<Conn>);
+
+impl Drop for OpenStream {
+    fn drop(&mut self) {
+        if self.0.streams.fetch_sub(1, Ordering::SeqCst) == 1 {
+            *self.0.idle_since.lock().unwrap_or_else(|p| p.into_inner()) = Instant::now();
+            // The reader may be waiting with no idle timer armed; it arms one now.
+            self.0.wake();
+        }
+    }
+}
+
 /// One accepted connection: holds its place under [`Limits::max_connections`] until dropped,
-/// and fails its reads if the peer has not spoken within the handshake timeout.
+/// and fails its reads if the peer has not spoken within the handshake timeout, or (under
+/// [`Connections`]) has had no open stream for the idle timeout, or was closed to make room.
 pub struct Guarded {
     inner: TcpStream,
     deadline: Option<Pin<Box<tokio::time::Sleep>>>,
     read: usize,
+    tracked: Option<Tracked>,
     _permit: OwnedSemaphorePermit,
+}
+
+struct Tracked {
+    conn: Arc<Conn>,
+    addr: SocketAddr,
+    registry: Arc<Registry>,
+    idle: Pin<Box<tokio::time::Sleep>>,
+}
+
+impl Drop for Guarded {
+    fn drop(&mut self) {
+        if let Some(t) = &self.tracked {
+            t.registry.remove(t.addr, &t.conn);
+        }
+    }
+}
+
+impl Guarded {
+    /// The connection as a [`Connection`] (for a server that is not tonic's); `None` when it
+    /// came from the plain [`incoming`].
+    pub fn connection(&self) -> Option<Connection> {
+        self.tracked.as_ref().map(|t| Connection(t.conn.clone()))
+    }
+
+    /// Whether the connection must be closed now: evicted, or idle past its timeout.
+    fn must_close(&mut self, cx: &mut Context<'_>) -> Option<io::Error> {
+        let t = self.tracked.as_mut()?;
+        *t.conn.reader.lock().unwrap_or_else(|p| p.into_inner()) = Some(cx.waker().clone());
+        if t.conn.evicted.load(Ordering::SeqCst) {
+            return Some(io::Error::new(io::ErrorKind::ConnectionAborted, "closed to make room for a new connection"));
+        }
+        if !t.conn.idle() {
+            return None;
+        }
+        let due = *t.conn.idle_since.lock().unwrap_or_else(|p| p.into_inner()) + t.registry.fairness.idle_timeout;
+        if t.idle.deadline() != due {
+            t.idle.as_mut().reset(due);
+        }
+        t.idle
+            .as_mut()
+            .poll(cx)
+            .is_ready()
+            .then(|| io::Error::new(io::ErrorKind::TimedOut, "no open stream within the idle timeout"))
+    }
 }
 
 impl Connected for Guarded {
@@ -82,7 +310,10 @@ impl AsyncRead for Guarded {
                         "the peer sent no HTTP/2 preface within the handshake timeout",
                     )));
                 }
-                Poll::Pending
+                match this.must_close(cx) {
+                    Some(e) => Poll::Ready(Err(e)),
+                    None => Poll::Pending,
+                }
             }
         }
     }
@@ -114,13 +345,44 @@ impl AsyncWrite for Guarded {
     }
 }
 
+/// The stream of accepted connections, for `serve_with_incoming_shutdown`.
+pub type Incoming = tokio_stream::wrappers::ReceiverStream<Result<Guarded, io::Error>>;
+
 /// The connections of `listener` under `limits`, for `serve_with_incoming_shutdown`. The
-/// accept loop ends (and closes the listener) when the stream is dropped.
-pub fn incoming(
-    listener: TcpListener,
-    limits: Limits,
-    name: &'static str,
-) -> tokio_stream::wrappers::ReceiverStream<Result<Guarded, io::Error>> {
+/// accept loop ends (and closes the listener) when the stream is dropped. No idle timeout,
+/// per-peer cap or reserved places: those need to know a connection's streams, see
+/// [`Connections`].
+pub fn incoming(listener: TcpListener, limits: Limits, name: &'static str) -> Incoming {
+    accept_loop(listener, limits, None, name)
+}
+
+/// A listener's connections under [`Limits`] and [`Fairness`]. A tonic server adds
+/// [`Connections::layer`], which counts each connection's open streams and puts its
+/// [`Connection`] into each request, and serves [`Connections::incoming`].
+#[derive(Debug, Clone)]
+pub struct Connections {
+    registry: Arc<Registry>,
+}
+
+impl Connections {
+    pub fn new(limits: Limits, fairness: Fairness, name: &'static str) -> Self {
+        let registry =
+            Registry { name, limits, fairness, next_id: AtomicU64::new(0), open: Mutex::new(HashMap::new()) };
+        Connections { registry: Arc::new(registry) }
+    }
+
+    /// The tower layer of the server that serves [`Connections::incoming`]: without it every
+    /// connection looks idle.
+    pub fn layer(&self) -> StreamsLayer {
+        StreamsLayer { registry: self.registry.clone() }
+    }
+
+    pub fn incoming(&self, listener: TcpListener) -> Incoming {
+        accept_loop(listener, self.registry.limits, Some(self.registry.clone()), self.registry.name)
+    }
+}
+
+fn accept_loop(listener: TcpListener, limits: Limits, registry: Option<Arc<Registry>>, name: &'static str) -> Incoming {
     let (tx, rx) = tokio::sync::mpsc::channel(1);
     let places = Arc::new(Semaphore::new(limits.max_connections.max(1)));
     tokio::spawn(async move {
@@ -130,11 +392,17 @@ pub fn incoming(
             let permit = match places.clone().try_acquire_owned() {
                 Ok(p) => p,
                 Err(_) => {
-                    tracing::warn!(
-                        listener = name,
-                        max_connections = limits.max_connections,
-                        "connection limit reached; new connections wait until one closes"
-                    );
+                    // An idle anonymous connection gives its place to whoever comes next.
+                    let freed = registry
+                        .as_ref()
+                        .is_some_and(|r| r.evict_oldest(&mut r.lock(), |_| true, "connection limit reached"));
+                    if !freed {
+                        tracing::warn!(
+                            listener = name,
+                            max_connections = limits.max_connections,
+                            "connection limit reached; new connections wait until one closes"
+                        );
+                    }
                     tokio::select! {
                         p = places.clone().acquire_owned() => p.expect("the semaphore is never closed"),
                         _ = tx.closed() => return,
@@ -148,10 +416,20 @@ pub fn incoming(
             match next {
                 None => return,
                 Some(Ok(inner)) => {
+                    let tracked = match &registry {
+                        None => None,
+                        Some(r) => {
+                            let Ok(addr) = inner.peer_addr() else { continue };
+                            let Some(conn) = r.admit(addr) else { continue };
+                            let idle = Box::pin(tokio::time::sleep(r.fairness.idle_timeout));
+                            Some(Tracked { conn, addr, registry: r.clone(), idle })
+                        }
+                    };
                     let guarded = Guarded {
                         inner,
                         deadline: Some(Box::pin(tokio::time::sleep(limits.handshake_timeout))),
                         read: 0,
+                        tracked,
                         _permit: permit,
                     };
                     if tx.send(Ok(guarded)).await.is_err() {
@@ -166,6 +444,84 @@ pub fn incoming(
         }
     });
     tokio_stream::wrappers::ReceiverStream::new(rx)
+}
+
+/// See [`Connections::layer`].
+#[derive(Debug, Clone)]
+pub struct StreamsLayer {
+    registry: Arc<Registry>,
+}
+
+impl<S> tower_layer::Layer<S> for StreamsLayer {
+    type Service = Streams<S>;
+
+    fn layer(&self, inner: S) -> Streams<S> {
+        Streams { inner, registry: self.registry.clone() }
+    }
+}
+
+/// Counts each request as an open stream of its connection until its response body ends.
+#[derive(Debug, Clone)]
+pub struct Streams<S> {
+    inner: S,
+    registry: Arc<Registry>,
+}
+
+type HttpRequest<B> = tonic::codegen::http::Request<B>;
+type HttpResponse<B> = tonic::codegen::http::Response<B>;
+
+impl<S, B, R> tonic::codegen::Service<HttpRequest<B>> for Streams<S>
+where
+    S: tonic::codegen::Service<HttpRequest<B>, Response = HttpResponse<R>>,
+    S::Future: Send + 'static,
+{
+    type Response = HttpResponse<StreamBody<R>>;
+    type Error = S::Error;
+    type Future = Pin<Box<dyn std::future::Future<Output = Result<Self::Response, S::Error>> + Send>>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), S::Error>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, mut req: HttpRequest<B>) -> Self::Future {
+        let remote = req.extensions().get::<TcpConnectInfo>().and_then(|i| i.remote_addr());
+        let conn = remote.and_then(|a| self.registry.lock().get(&a).cloned()).map(Connection);
+        let open = conn.as_ref().map(Connection::open_stream);
+        if let Some(c) = conn {
+            req.extensions_mut().insert(c);
+        }
+        let fut = self.inner.call(req);
+        Box::pin(async move {
+            let res = fut.await?;
+            Ok(res.map(|body| StreamBody { body: Box::pin(body), _open: open }))
+        })
+    }
+}
+
+/// A response body that keeps its stream open until it ends (is dropped).
+pub struct StreamBody<B> {
+    body: Pin<Box<B>>,
+    _open: Option<OpenStream>,
+}
+
+impl<B: http_body::Body> http_body::Body for StreamBody<B> {
+    type Data = B::Data;
+    type Error = B::Error;
+
+    fn poll_frame(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<http_body::Frame<B::Data>, B::Error>>> {
+        self.body.as_mut().poll_frame(cx)
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.body.is_end_stream()
+    }
+
+    fn size_hint(&self) -> http_body::SizeHint {
+        self.body.size_hint()
+    }
 }
 
 /// tonic answers a request body that is not valid protobuf with `Internal`; it is the

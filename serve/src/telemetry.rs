@@ -467,6 +467,12 @@ fn answer(telemetry: &Telemetry, req: &Request) -> String {
     response("200 OK", content_type, &body, head_only, "")
 }
 
+/// Most open connections of a `/metrics` endpoint.
+pub const METRICS_MAX_CONNECTIONS: usize = 32;
+/// Most connections of one peer to a `/metrics` endpoint that have not sent their request; a
+/// scraper or probe uses one at a time.
+pub const METRICS_MAX_CONNECTIONS_PER_PEER: usize = 8;
+
 /// Serves `/metrics` and `/healthz` until `shutdown` resolves; a request that does not arrive
 /// within a few seconds is dropped.
 pub async fn serve_metrics(
@@ -478,12 +484,20 @@ pub async fn serve_metrics(
     use tokio_stream::StreamExt as _;
     tokio::pin!(shutdown);
     // Bounded, and accept errors back off (see crate::listen); each request has 5 s anyway.
+    // A connection is idle until its request has arrived, so that a flood of silent ones
+    // from one peer closes its own oldest instead of locking out scrapes and `/healthz`.
     let limits = crate::listen::Limits {
-        max_connections: 32,
+        max_connections: METRICS_MAX_CONNECTIONS,
         handshake_timeout: Duration::from_secs(5),
         tcp_keepalive: Duration::from_secs(60),
     };
-    let mut incoming = crate::listen::incoming(listener, limits, "metrics");
+    let fairness = crate::listen::Fairness {
+        idle_timeout: Duration::from_secs(5),
+        max_connections_per_peer: METRICS_MAX_CONNECTIONS_PER_PEER,
+        // The endpoint has no token: nobody could use a reserved place.
+        reserved_connections: 0,
+    };
+    let mut incoming = crate::listen::Connections::new(limits, fairness, "metrics").incoming(listener);
     loop {
         let mut sock = tokio::select! {
             _ = &mut shutdown => return,
@@ -500,6 +514,8 @@ pub async fn serve_metrics(
         tokio::spawn(async move {
             let read = tokio::time::timeout(Duration::from_secs(5), read_request(&mut sock)).await;
             let Ok(Some(req)) = read else { return };
+            // Answering: not idle, so not closed to make room for a newer connection.
+            let _answering = sock.connection().map(|c| c.open_stream());
             let response = answer(&telemetry, &req);
             let _ = sock.write_all(response.as_bytes()).await;
             let _ = sock.shutdown().await;

@@ -1,5 +1,6 @@
-//! Issue 17 fault 3 and a nit: connections that never speak are closed and bounded, so they
-//! cannot starve the job API or the running job; an undecodable request is InvalidArgument.
+//! Connections that never speak, or speak HTTP/2 and then sit idle, are closed and bounded, so
+//! they cannot starve the job API, `/healthz` or the running job; an undecodable request is
+//! InvalidArgument.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -7,7 +8,7 @@ use std::time::{Duration, Instant};
 use crate::common::{FakeTrainer, TestServer, authed, tiny_spec, watch_to_end};
 use bytes::{Buf, BufMut};
 use metahrl_proto::pb;
-use tokio::io::AsyncReadExt;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tonic::Code;
 use tonic::codec::{Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
 
@@ -57,6 +58,117 @@ async fn idle_connections_are_closed_and_cannot_starve_the_api() {
     assert_eq!(watch_to_end(&mut c, &id, TOKEN).await.last().unwrap().status, "succeeded");
     drop(c);
     drop(fresh);
+    server.stop().await;
+}
+
+/// The HTTP/2 client preface: a connection that sent it has passed the handshake deadline.
+const PREFACE: &[u8] = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n";
+
+/// A fresh client's call and a fresh `/healthz`, each on a new connection, timed.
+async fn fresh_calls(server: &TestServer) -> (Duration, Duration) {
+    let started = Instant::now();
+    let call = async {
+        let mut c = pb::coordinator_client::CoordinatorClient::connect(format!("http://{}", server.addr)).await?;
+        c.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)).await.map_err(|s| s.to_string().into())
+    };
+    let answer: Result<_, Box<dyn std::error::Error + Send + Sync>> =
+        tokio::time::timeout(Duration::from_secs(10), call).await.expect("the job API answers a fresh client");
+    answer.expect("ListJobs succeeds");
+    let api = started.elapsed();
+    let started = Instant::now();
+    let health =
+        tokio::time::timeout(Duration::from_secs(10), crate::common::http_get(server.metrics_addr, "/healthz"))
+            .await
+            .expect("/healthz answers a fresh connection");
+    assert!(health.starts_with("HTTP/1.1 200 OK"), "{health}");
+    (api, started.elapsed())
+}
+
+/// 257 connections that send the HTTP/2 preface and then sit idle (and as many silent ones on
+/// the metrics port) once held every place of a coordinator under `ulimit -n 256` (128
+/// connections): new clients waited, `/healthz` too. Now a peer's anonymous connections are
+/// capped and its oldest idle one makes room, so a fresh client is answered at once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_preface_flood_locks_out_neither_the_api_nor_healthz() {
+    let dir = tempfile::tempdir().unwrap();
+    let server =
+        TestServer::start_with(dir.path(), Arc::new(FakeTrainer::new(Duration::from_millis(2))), Some(TOKEN), |c| {
+            // What the default comes to under `ulimit -n 256`; the rest are defaults.
+            c.max_connections = 128;
+        })
+        .await;
+    let mut c = server.client().await;
+    let spec = tiny_spec(4);
+    let id = c
+        .submit_job(authed(pb::SubmitJobRequest { spec: Some(pb::JobSpec::from(&spec)), preset: String::new() }, TOKEN))
+        .await
+        .unwrap()
+        .into_inner()
+        .job_id;
+    let mut flood = Vec::new();
+    for _ in 0..257 {
+        let mut s = tokio::net::TcpStream::connect(server.addr).await.unwrap();
+        // The server may already have closed it to make room for a later one.
+        let _ = s.write_all(PREFACE).await;
+        flood.push(s);
+        flood.push(tokio::net::TcpStream::connect(server.metrics_addr).await.unwrap());
+    }
+    // Throughout the flood (the flood's connections are all still held on our side).
+    for _ in 0..3 {
+        let (api, health) = fresh_calls(&server).await;
+        // "Within a second", with slack for a loaded machine.
+        assert!(api < Duration::from_secs(3), "ListJobs took {api:?} under the flood");
+        assert!(health < Duration::from_secs(3), "/healthz took {health:?} under the flood");
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    }
+    // The client that authenticated before the flood was never closed to make room.
+    assert_eq!(watch_to_end(&mut c, &id, TOKEN).await.last().unwrap().status, "succeeded");
+    c.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN))
+        .await
+        .expect("the first client's connection still works");
+    drop(flood);
+    drop(c);
+    server.stop().await;
+}
+
+/// A connection with no open stream is closed after the idle timeout, even one that
+/// authenticated; one with a stream open (WatchJob) is not, however long the stream is quiet.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn connections_without_an_open_stream_are_closed_when_idle() {
+    let dir = tempfile::tempdir().unwrap();
+    // A unit long enough that the WatchJob stream below stays open past the idle timeout.
+    let server =
+        TestServer::start_with(dir.path(), Arc::new(FakeTrainer::new(Duration::from_millis(40))), Some(TOKEN), |c| {
+            c.idle_timeout_ms = 500;
+        })
+        .await;
+    let mut idle = tokio::net::TcpStream::connect(server.addr).await.unwrap();
+    idle.write_all(PREFACE).await.unwrap();
+    let mut c = server.client().await;
+    let spec = tiny_spec(4);
+    let id = c
+        .submit_job(authed(pb::SubmitJobRequest { spec: Some(pb::JobSpec::from(&spec)), preset: String::new() }, TOKEN))
+        .await
+        .unwrap()
+        .into_inner()
+        .job_id;
+    let started = Instant::now();
+    let watched = watch_to_end(&mut c, &id, TOKEN).await;
+    assert_eq!(watched.last().unwrap().status, "succeeded");
+    assert!(started.elapsed() > Duration::from_secs(1), "the job ran longer than the idle timeout");
+    let mut buf = Vec::new();
+    let closed = tokio::time::timeout(Duration::from_secs(10), idle.read_to_end(&mut buf)).await;
+    assert!(closed.is_ok(), "an idle connection that sent the preface is still open");
+    // The authenticated connection, idle now, is closed too; the client reconnects on its own.
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let again = c.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)).await;
+    let again = match again {
+        Ok(r) => r,
+        // A call that raced the close is retried, as any client would.
+        Err(_) => c.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)).await.unwrap(),
+    };
+    assert_eq!(again.into_inner().jobs.len(), 1);
+    drop(c);
     server.stop().await;
 }
 
