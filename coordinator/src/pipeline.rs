@@ -13,11 +13,16 @@
 //! With one worker the order is the plan's. The tables do not depend on the count: every unit
 //! is a pure function of its request, and its rows sit at its place in the plan.
 //!
+//! A finished file is trusted only as far as it loads: a unit that fails on one of its inputs
+//! (its error names a file a done unit wrote) sets that file aside as `.corrupt.N` and the unit
+//! that wrote it runs again, once per run, before the reader is tried again; the job fails
+//! only if the file is damaged again.
+//!
 //! A skill unit under the job's skill gate (`hyperparameters.skill_gate`) may train its skill
 //! more than once, inside the one unit: its extra iterations and env steps come on top of the
 //! plan's.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
@@ -95,6 +100,17 @@ impl Unit {
                 setting == s && init == i
             }
             _ => false,
+        }
+    }
+
+    /// The files the unit writes for later units to read.
+    pub fn outputs(&self, dirs: &JobDirs) -> Vec<PathBuf> {
+        match &self.kind {
+            UnitKind::TrainSkill { skill, init } => vec![dirs.skill_policy(*skill, *init)],
+            UnitKind::Master { setting, init } => std::iter::once(dirs.master_policy(setting, *init))
+                .chain(SkillDirection::ALL.map(|s| dirs.fine_tuned_skill(setting, *init, s)))
+                .collect(),
+            UnitKind::MetaTest { .. } | UnitKind::Evaluate { .. } => Vec::new(),
         }
     }
 
@@ -371,6 +387,9 @@ struct Schedule {
     completed_env_steps: u64,
     /// Set once: the first failure or stop. No unit starts after it.
     ended: Option<Ended>,
+    /// Units run again in this run because a later unit found their output damaged; each
+    /// only once, so a unit whose output is damaged again fails the job instead of looping.
+    rerun: BTreeSet<usize>,
 }
 
 impl Schedule {
@@ -402,6 +421,15 @@ struct JobRun<'a> {
 }
 
 impl JobRun<'_> {
+    /// The done unit whose output unit `i` failed on, and that file: `error` names one of the
+    /// files `i` reads (the trainers name the file they cannot load or verify, and transient
+    /// I/O failures were retried before this).
+    fn damaged_input(&self, i: usize, error: &str) -> Option<(usize, PathBuf)> {
+        let unit = &self.units[i];
+        self.units[..i].iter().enumerate().filter(|(_, u)| unit.reads_from(u)).find_map(|(j, u)| {
+            u.outputs(self.dirs).into_iter().find(|p| error.contains(&p.display().to_string())).map(|p| (j, p))
+        })
+    }
     fn lock(&self) -> MutexGuard<'_, Schedule> {
         // A worker that panicked left the schedule as consistent as any step does (each change
         // is one statement); the others still need it to finish.
@@ -857,6 +885,7 @@ impl Pipeline {
                 running: BTreeMap::new(),
                 completed_env_steps: record.completed_env_steps,
                 ended: None,
+                rerun: BTreeSet::new(),
             }),
             changed: Condvar::new(),
         };
@@ -1012,6 +1041,33 @@ impl Pipeline {
         }
     }
 
+    /// Sets the damaged `path` aside (kept, numbered: [`metahrl_core::fs::set_aside`]) and
+    /// records unit `index`, which wrote it, as not done, so that it runs again (with its
+    /// seed, so to the same file).
+    fn rerun_unit(&self, job: &JobRun<'_>, index: usize, path: &Path) -> Result<(), PipelineError> {
+        match metahrl_core::fs::set_aside(path) {
+            Ok(aside) => {
+                info!(job_id = job.job_id, file = %path.display(), aside = %aside.display(), "damaged file set aside")
+            }
+            // Missing rather than damaged: nothing to keep.
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => {
+                return Err(PipelineError::Transient {
+                    job_id: job.job_id.to_owned(),
+                    error: format!("{}: {e}", path.display()),
+                });
+            }
+        }
+        let record = self.store.update(job.job_id, None, |r| {
+            r.unmark_unit_done(index as u32);
+            r.progress.units_done = r.units_done();
+            r.progress.unit_index = r.next_unit;
+            r.updated_unix_ms = now_ms();
+        })?;
+        self.hub.publish(&record);
+        Ok(())
+    }
+
     /// Records how unit `index` ended: its result and the job's advance in one write, or the
     /// reason the job ends.
     fn record(&self, job: &JobRun<'_>, index: usize, end: UnitEnd, unit_env_steps: u64, started: Instant) {
@@ -1109,11 +1165,28 @@ impl Pipeline {
                 }
                 s.end(Ended::Stopped);
             }
-            UnitEnd::Failed(e) => {
-                warn!(job_id, unit = %unit.key(), error = %e, "unit failed");
-                s.end(Ended::Failed(format!("{}: {e}", unit.key())));
-                job.abort.store(true, Ordering::SeqCst);
-            }
+            UnitEnd::Failed(e) => match job.damaged_input(index, &e.to_string()) {
+                // Another unit found the same file first: its unit is being made again, and
+                // this one runs once it is done.
+                Some((producer, _)) if !s.done[producer] => {
+                    info!(job_id, unit = %unit.key(), error = %e, "unit waits for its input to be made again");
+                }
+                Some((producer, path)) if s.rerun.insert(producer) => {
+                    let producer_key = job.units[producer].key();
+                    warn!(job_id, unit = %unit.key(), error = %e, rerun = %producer_key, "a finished file is damaged; the unit that wrote it runs again");
+                    if let Err(e) = self.rerun_unit(job, producer, &path) {
+                        s.end(Ended::Error(e));
+                        job.abort.store(true, Ordering::SeqCst);
+                    } else {
+                        s.done[producer] = false;
+                    }
+                }
+                _ => {
+                    warn!(job_id, unit = %unit.key(), error = %e, "unit failed");
+                    s.end(Ended::Failed(format!("{}: {e}", unit.key())));
+                    job.abort.store(true, Ordering::SeqCst);
+                }
+            },
             UnitEnd::Transient(e) => {
                 s.end(Ended::Error(PipelineError::Transient {
                     job_id: job_id.to_owned(),

@@ -163,6 +163,17 @@ impl JobRecord {
     }
 
     /// Units done, of the plan.
+    /// Records unit `index` as not done: its output was found damaged and it runs again.
+    pub fn unmark_unit_done(&mut self, index: u32) {
+        if index < self.next_unit {
+            // Every unit after it in the prefix stays done, now past `next_unit`.
+            self.done_units.splice(0..0, index + 1..self.next_unit);
+            self.next_unit = index;
+        } else if let Ok(at) = self.done_units.binary_search(&index) {
+            self.done_units.remove(at);
+        }
+    }
+
     pub fn units_done(&self) -> u32 {
         self.next_unit + self.done_units.len() as u32
     }

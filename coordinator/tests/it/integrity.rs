@@ -104,6 +104,51 @@ async fn a_flipped_bit_in_a_checkpoint_never_changes_the_results() {
     server.stop().await;
 }
 
+/// A finished skill policy damaged before the units that read it ran once failed the job. Now
+/// the reader's failure sets the file aside as `.corrupt.1`, the skill unit that wrote it runs
+/// again, and the job succeeds with the results of an undisturbed run.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_damaged_finished_policy_reruns_the_unit_that_wrote_it() {
+    let spec = tiny_spec(21);
+    let undisturbed = crate::common::undisturbed_results(submit_req(&spec), TOKEN).await;
+
+    let dir = tempfile::tempdir().unwrap();
+    // Stopped once a skill is trained, long before the masters (which read every skill) start.
+    let server =
+        TestServer::start(dir.path(), Arc::new(FakeTrainer::new(Duration::from_millis(25))), Some(TOKEN)).await;
+    let mut c = server.client().await;
+    let id = c.submit_job(authed(submit_req(&spec), TOKEN)).await.unwrap().into_inner().job_id;
+    let mut stream = c.watch_job(authed(pb::WatchJobRequest { job_id: id.clone() }, TOKEN)).await.unwrap().into_inner();
+    while let Some(p) = stream.message().await.unwrap() {
+        if p.units_done >= 1 {
+            break;
+        }
+    }
+    drop(stream);
+    drop(c);
+    server.stop().await;
+    let skills = dir.path().join("jobs").join(&id).join("policies").join("skills");
+    let damaged: Vec<PathBuf> = std::fs::read_dir(&skills).unwrap().map(|e| e.unwrap().path()).collect();
+    assert!(!damaged.is_empty(), "a skill policy is written");
+    for p in &damaged {
+        std::fs::write(p, b"damaged").unwrap();
+    }
+
+    let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
+    let mut c = server.client().await;
+    let end = watch_to_end(&mut c, &id, TOKEN).await.pop().unwrap();
+    assert_eq!(end.status, "succeeded");
+    let resumed =
+        c.get_results(authed(pb::GetResultsRequest { job_id: id.clone() }, TOKEN)).await.unwrap().into_inner();
+    assert_eq!(resumed.results_digest, undisturbed.results_digest);
+    for p in &damaged {
+        assert_eq!(std::fs::read(p.with_extension("corrupt.1")).unwrap(), b"damaged", "{} set aside", p.display());
+        assert_ne!(std::fs::read(p).unwrap(), b"damaged", "{} written again", p.display());
+    }
+    drop(c);
+    server.stop().await;
+}
+
 /// A job directory bound to another spec (a replaced database whose ids collide) fails the job
 /// with a message naming the identity file; it never resumes the other job's checkpoints.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
