@@ -10,8 +10,13 @@
 #   poison  jobs that would exhaust memory, never finish or fail late (a 10^8-unit layer,
 #           10^9 epochs, 2,000 layers, a friction under MuJoCo's minimum, no name) are refused
 #           at submit naming the field, the coordinator stays up, and a queued job is
-#           cancelled offline with `metahrl coordinator --cancel`.
-# Usage: deploy/drills.sh [disk|paging|flood|poison ...]   (default: all four)
+#           cancelled offline with `metahrl coordinator --cancel`;
+#   preface 257 connections that send the HTTP/2 preface and then sit idle (and 257 silent
+#           ones on the metrics port) against a coordinator under `ulimit -n 256`: ListJobs and
+#           `/healthz` answer within a second throughout, and the running job succeeds;
+#   churn   300 WatchJob streams opened and dropped mid-stream while a job runs: the job
+#           succeeds and the coordinator holds no more descriptors than before.
+# Usage: deploy/drills.sh [disk|paging|flood|poison|preface|churn ...]   (default: all six)
 # Needs root (to mount the tmpfs); without it the script FAILS: a drill that cannot run must
 # not look like one that passed.
 set -euo pipefail
@@ -25,7 +30,9 @@ command -v python3 >/dev/null || die "python3 is needed to shape the job bodies"
 
 WORK="$(mktemp -d /tmp/metahrl-drills.XXXXXX)"
 COORD_PID=""
+FLOOD_PID=""
 cleanup() {
+  [ -n "$FLOOD_PID" ] && kill "$FLOOD_PID" 2>/dev/null
   [ -n "$COORD_PID" ] && kill "$COORD_PID" 2>/dev/null && wait "$COORD_PID" 2>/dev/null
   mountpoint -q "$WORK/disk" 2>/dev/null && umount "$WORK/disk"
   # The coordinator's log outlives the work dir, for the post-mortem of a failed drill.
@@ -55,7 +62,11 @@ start_coordinator() {
   # Another process's coordinator on the port would answer the health check for ours.
   if (exec 3<>"/dev/tcp/127.0.0.1/$port") 2>/dev/null; then die "port $port is already in use"; fi
   echo "{\"listen\": \"$ADDR\", \"data_dir\": \"$data\", \"no_auth\": true${extra:+, $extra}}" >"$WORK/config.json"
-  "$BIN" coordinator --config "$WORK/config.json" --local-workers 1 >>"$WORK/coordinator.log" 2>&1 &
+  # COORD_NOFILE: the coordinator's own descriptor limit, leaving the drill's clients theirs.
+  (
+    if [ -n "${COORD_NOFILE:-}" ]; then ulimit -n "$COORD_NOFILE"; fi
+    exec "$BIN" coordinator --config "$WORK/config.json" --local-workers 1
+  ) >>"$WORK/coordinator.log" 2>&1 &
   COORD_PID=$!
   for _ in $(seq 100); do
     "$BIN" health --addr "http://$ADDR" >/dev/null 2>&1 && return 0
@@ -243,15 +254,94 @@ print(json.dumps(body))' "$kind" "$value")"
   log "poison: every poison job refused by field; the offline cancel holds"
 }
 
+# healthz HOST:PORT: /healthz answers 200 within a second.
+healthz() {
+  python3 - "$1" <<'EOF'
+import socket, sys
+host, port = sys.argv[1].rsplit(":", 1)
+with socket.create_connection((host, int(port)), timeout=1) as s:
+    s.settimeout(1)
+    s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+    reply = b""
+    while chunk := s.recv(4096):
+        reply += chunk
+sys.exit(0 if reply.startswith(b"HTTP/1.1 200") else 1)
+EOF
+}
+
+drill_preface() {
+  log "preface: 257 idle HTTP/2 connections against a coordinator under ulimit -n 256"
+  local metrics=127.0.0.1:50396 ready="$WORK/preface.ready" id i
+  # No max_connections: the default follows the descriptor limit (128 here).
+  COORD_NOFILE=256 start_coordinator "$WORK/preface" 50395 "\"metrics_listen\": \"$metrics\""
+  id="$(submit 4 20)"
+  python3 - "$ADDR" "$metrics" "$ready" <<'EOF' &
+import socket, sys, time
+api, metrics, ready = sys.argv[1:4]
+def addr(a):
+    host, port = a.rsplit(":", 1)
+    return host, int(port)
+held = []
+for _ in range(257):
+    s = socket.create_connection(addr(api), timeout=5)
+    try:
+        s.sendall(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n")
+    except OSError:
+        pass  # closed at once to make room for a later one: what the drill is about
+    held.append(s)
+    held.append(socket.create_connection(addr(metrics), timeout=5))
+open(ready, "w").close()
+time.sleep(120)
+EOF
+  FLOOD_PID=$!
+  for _ in $(seq 100); do [ -e "$ready" ] && break; sleep 0.1; done
+  [ -e "$ready" ] || die "preface: the flood did not connect"
+  for i in $(seq 15); do
+    "$GRPCURL" -plaintext -max-time 1 -d '{}' "$ADDR" metahrl.v1.Coordinator/ListJobs >/dev/null ||
+      die "preface: ListJobs did not answer within a second under the flood (try $i)"
+    healthz "$metrics" || die "preface: /healthz did not answer within a second under the flood (try $i)"
+    sleep 1
+  done
+  wait_all_succeeded 300 "$id"
+  kill "$FLOOD_PID" 2>/dev/null || true
+  wait "$FLOOD_PID" 2>/dev/null || true
+  FLOOD_PID=""
+  if grep -q "Too many open files" "$WORK/coordinator.log"; then die "preface: the coordinator ran out of descriptors"; fi
+  stop_coordinator
+  log "preface: ListJobs and /healthz answered within a second throughout; the job succeeded"
+}
+
+drill_churn() {
+  log "churn: 300 WatchJob streams opened and dropped while a job runs"
+  start_coordinator "$WORK/churn" 50397
+  local id before after
+  id="$(submit 6 20)"
+  before="$(ls "/proc/$COORD_PID/fd" | wc -l)"
+  # Each watcher is killed mid-stream, as a client that goes away without a word.
+  seq 300 | xargs -P 8 -I{} timeout 0.5 "$GRPCURL" -plaintext -d "{\"job_id\": \"$id\"}" "$ADDR" \
+    metahrl.v1.Coordinator/WatchJob >/dev/null 2>&1 || true
+  kill -0 "$COORD_PID" 2>/dev/null || die "churn: the coordinator died"
+  rpc GetJob "{\"job_id\": \"$id\"}" >/dev/null || die "churn: GetJob failed after the churn"
+  wait_all_succeeded 300 "$id"
+  # The dropped streams' connections are closed by now (HTTP/2 resets, TCP FINs).
+  sleep 2
+  after="$(ls "/proc/$COORD_PID/fd" | wc -l)"
+  [ "$after" -le $((before + 8)) ] || die "churn: $before descriptors before the churn, $after after"
+  stop_coordinator
+  log "churn: the job succeeded; descriptors $before before, $after after"
+}
+
 drills=("$@")
-[ ${#drills[@]} -gt 0 ] || drills=(disk paging flood poison)
+[ ${#drills[@]} -gt 0 ] || drills=(disk paging flood poison preface churn)
 for d in "${drills[@]}"; do
   case "$d" in
     disk) drill_disk ;;
     paging) drill_paging ;;
     flood) drill_flood ;;
     poison) drill_poison ;;
-    *) die "unknown drill $d (disk, paging, flood, poison)" ;;
+    preface) drill_preface ;;
+    churn) drill_churn ;;
+    *) die "unknown drill $d (disk, paging, flood, poison, preface, churn)" ;;
   esac
 done
 log "all drills passed: ${drills[*]}"
