@@ -568,6 +568,63 @@ where
 mod tests {
     use super::*;
 
+    fn registry(max_connections: usize, per_peer: usize, reserved: usize) -> Registry {
+        let limits = Limits {
+            max_connections,
+            handshake_timeout: Duration::from_secs(1),
+            tcp_keepalive: Duration::from_secs(1),
+        };
+        let fairness = Fairness {
+            idle_timeout: Duration::from_secs(1),
+            max_connections_per_peer: per_peer,
+            reserved_connections: reserved,
+        };
+        Registry { name: "test", limits, fairness, next_id: AtomicU64::new(0), open: Mutex::new(HashMap::new()) }
+    }
+
+    fn addr(host: u8, port: u16) -> SocketAddr {
+        SocketAddr::from(([127, 0, 0, host], port))
+    }
+
+    #[tokio::test]
+    async fn a_peer_past_its_cap_closes_its_own_oldest_idle_connection() {
+        let r = registry(100, 2, 0);
+        let first = r.admit(addr(1, 1)).unwrap();
+        let second = r.admit(addr(1, 2)).unwrap();
+        let other = r.admit(addr(2, 1)).unwrap();
+        let _third = r.admit(addr(1, 3)).unwrap();
+        assert!(first.evicted.load(Ordering::SeqCst), "the peer's oldest makes room");
+        assert!(!second.evicted.load(Ordering::SeqCst) && !other.evicted.load(Ordering::SeqCst));
+        // Busy and authenticated connections are never closed to make room: a new one is
+        // refused instead.
+        let _busy = Connection(second.clone()).open_stream();
+        Connection(r.lock()[&addr(1, 3)].clone()).authenticated();
+        let fourth = r.admit(addr(1, 4)).expect("the authenticated one does not count against the cap");
+        let _busy_too = Connection(fourth).open_stream();
+        assert!(!second.evicted.load(Ordering::SeqCst));
+        assert!(r.admit(addr(1, 5)).is_none(), "every anonymous connection of the peer is busy");
+    }
+
+    #[tokio::test]
+    async fn anonymous_connections_never_take_the_reserved_places() {
+        // 4 places, 2 kept for authenticated clients.
+        let r = registry(4, 100, 2);
+        let a = r.admit(addr(1, 1)).unwrap();
+        let b = r.admit(addr(2, 1)).unwrap();
+        let c = r.admit(addr(3, 1)).unwrap();
+        assert!(a.evicted.load(Ordering::SeqCst), "a third anonymous one closes the oldest");
+        Connection(b.clone()).authenticated();
+        Connection(c.clone()).authenticated();
+        let d = r.admit(addr(4, 1)).unwrap();
+        let e = r.admit(addr(5, 1)).unwrap();
+        assert!(!d.evicted.load(Ordering::SeqCst) && !e.evicted.load(Ordering::SeqCst));
+        let _f = r.admit(addr(6, 1)).unwrap();
+        assert!(d.evicted.load(Ordering::SeqCst), "anonymous ones share what is not reserved");
+        assert!(!b.evicted.load(Ordering::SeqCst) && !c.evicted.load(Ordering::SeqCst));
+        // Never more than half is reserved: a new client always has a place to authenticate in.
+        assert_eq!(registry(4, 100, 100).anonymous_share(), 2);
+    }
+
     #[test]
     fn the_connection_bound_leaves_half_the_descriptors() {
         let soft = rustix::process::getrlimit(rustix::process::Resource::Nofile).current;
