@@ -146,7 +146,8 @@ impl Registry {
             .map(|(a, _)| *a);
         let Some(addr) = victim else { return false };
         let conn = open.remove(&addr).expect("the victim was just found in the map");
-        tracing::info!(listener = self.name, peer = %addr, why, "closed an idle anonymous connection to make room");
+        // Debug: a flood closes one per connection it opens.
+        tracing::debug!(listener = self.name, peer = %addr, why, "closed an idle anonymous connection to make room");
         conn.evicted.store(true, Ordering::SeqCst);
         conn.wake();
         true
