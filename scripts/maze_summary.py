@@ -42,6 +42,20 @@ def switch_table(r):
             for a in skills:
                 row = c["after"][a]
                 print(f"| {a} | " + " | ".join(f"{row[s]['along_m_s']:.2f} ({row[s]['stalled_fraction']:.1f})" for s in skills) + " |")
+            turns = [c["after"][a][b]["stalled_fraction"] for a in skills for b in skills if a != b]
+            print(f"\nstalled after a switch: {sum(turns) / len(turns):.2f} of episodes, mean over the "
+                  f"{len(turns)} switches (turns alone {turn_share(c, skills, True):.2f}, reversals alone "
+                  f"{turn_share(c, skills, False):.2f})")
+
+
+OPPOSITE = {"+x": "-x", "-x": "+x", "+y": "-y", "-y": "+y"}
+
+
+def turn_share(c, skills, turns):
+    """Mean stalled share over the 90-degree turns (turns=True) or the reversals."""
+    v = [c["after"][a][b]["stalled_fraction"] for a in skills for b in skills
+         if a != b and (OPPOSITE[a] != b) == turns]
+    return sum(v) / len(v)
 
 
 def main(paths):
