@@ -47,3 +47,19 @@ for arm in takeover-reset:0 takeover-half:0.5; do
 done
 wait
 benches takeover-reset 2 4 & benches takeover-half 2 4 & wait
+
+# Second seeds (31) of the two leads. Drift weight 3: all four skills, only to count the
+# trainings that stand still. Torque limit: the four skills as separate runs (two at a time),
+# gathered into a job directory, then the maze at 8 and 4 m.
+$B bench learn --json --job "$repo/docs/experiments/maze/reproduce-drift3.json" --method ppo --all-skills \
+  --ppo-env-steps 3000000 --seed 31 --threads 1 --run-out drift3-s31 > drift3-s31-learn.json
+mkdir -p torque25-s31/policies/skills && cp torque25/results.json torque25-s31/
+for s in px:+x mx:-x py:+y my:-y; do
+  $B bench learn --json --job "$repo/docs/experiments/maze/reproduce-torque25.json" --method ppo --skill "${s#*:}" \
+    --ppo-env-steps 3000000 --seed 31 --threads 1 --policy-out "torque25-s31-${s%%:*}" > "torque25-s31-${s%%:*}-learn.json"
+  cp "torque25-s31-${s%%:*}-ppo.safetensors" "torque25-s31/policies/skills/${s%%:*}__pretrained.safetensors"
+done
+for c in 8 4; do
+  $B bench maze --json --run torque25-s31 --inits pretrained --arms cell-oracle,waypoint-oracle --episodes 20 \
+    --threads 1 --maze "{\"cell_size\": $c}" > "torque25-s31-cell$c.json"
+done
