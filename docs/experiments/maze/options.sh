@@ -63,3 +63,4 @@ for c in 8 4; do
   $B bench maze --json --run torque25-s31 --inits pretrained --arms cell-oracle,waypoint-oracle --episodes 20 \
     --threads 1 --maze "{\"cell_size\": $c}" > "torque25-s31-cell$c.json"
 done
+# The torque limit's third seed (41): as seed 31 with 31 replaced by 41.
