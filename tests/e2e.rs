@@ -657,6 +657,36 @@ fn a_users_maze_runs_end_to_end_and_the_maze_bench_reads_it() {
         assert_eq!(cell["skills"], "kept", "the run kept its fine-tuned skills: {cell}");
     }
 
+    // A master trained apart from the pipeline, in a larger maze: its curve has a row per
+    // update, and the directory it writes is a run whose master `bench maze` evaluates there.
+    let masters = dir.path().join("masters");
+    let out = Command::new(metahrl())
+        .args(["bench", "master", "--json", "--run", data.to_str().unwrap(), "--out", masters.to_str().unwrap()])
+        .args(["--settings", "low_friction", "--inits", "maml_second_order", "--updates", "2"])
+        .args(["--episodes-per-update", "2", "--max-steps", "300", "--maze", r#"{"cell_size": 4}"#, "--threads", "2"])
+        .output()
+        .expect("metahrl bench master starts");
+    assert!(out.status.success(), "bench master: {}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON line");
+    let cell = &report["settings"]["low_friction"]["maml_second_order"];
+    let curve = cell["curve"].as_array().expect("a curve");
+    assert_eq!(curve.len(), 2, "{report}");
+    for row in curve {
+        let s = row["success_rate"].as_f64().expect("every update ends its 2 episodes");
+        assert!((0.0..=1.0).contains(&s) && row["entropy"].as_f64().unwrap() <= 4f64.ln() + 1e-6, "{row}");
+    }
+    assert!(cell["env_steps"].as_u64().unwrap() >= 2, "{cell}");
+    let out = Command::new(metahrl())
+        .args(["bench", "maze", "--json", "--run", masters.to_str().unwrap(), "--arms", "master,waypoint-oracle"])
+        .args(["--episodes", "2", "--max-steps", "300", "--threads", "2"])
+        .output()
+        .expect("metahrl bench maze starts");
+    assert!(out.status.success(), "bench maze on the masters: {}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON line");
+    assert_eq!(report["maze"], "grid 4x4, 4 m cells, 0.5 m walls", "the directory keeps the maze trained on: {report}");
+    let cell = &report["arms"]["master"]["low_friction"]["maml_second_order"];
+    assert_eq!((cell["episodes"].as_u64(), cell["skills"].as_str()), (Some(2), Some("kept")), "{report}");
+
     job["spec"]["maze"]["layout"]["grid"] = serde_json::json!(["1 1 1 1", "1 r 0 1", "1 g g 1"]);
     std::fs::write(&file, job.to_string()).unwrap();
     let out = Command::new(metahrl())

@@ -43,6 +43,7 @@ pub fn skill_tasks(n: usize, steps: u32, max_episode_steps: u32, seed: u64) -> V
                 reward: SkillRewardOptions::default(),
                 start: metahrl_core::task::SkillStart::RESET,
                 takeover: None,
+                arena: None,
             },
             policy: policy.clone(),
             length: RolloutLength::Steps(steps),

@@ -258,7 +258,7 @@ fn run_observed(
     }
     let budget = Budget::of(task)?;
     match &task.kind {
-        TaskKind::Skill { direction, reward, start, takeover } => {
+        TaskKind::Skill { direction, reward, start, takeover, arena } => {
             start.validate().map_err(|(field, reason)| invalid(task, field, reason))?;
             let gaussian = Head::Gaussian { act_dim: ACT_DIM };
             let mut actor = make_actor(task, "policy", &task.policy, SKILL_OBS_DIM, gaussian)?;
@@ -271,12 +271,16 @@ fn run_observed(
                 }
                 prefix = Some((&**t, actors));
             }
-            let ant = cache.take(&task.env, None, params).map_err(env_err)?;
+            // An arena's walls are compiled into the model like a maze's, its start cell at the
+            // origin where the ant is reset.
+            let grid = arena.as_ref().map(|a| maze::grid(a).map_err(env_err)).transpose()?;
+            let walls = arena.as_ref().zip(grid.as_ref());
+            let ant = cache.take(&task.env, walls, params).map_err(env_err)?;
             let mut env = SkillEnv::with_ant(ant, params, *direction, *reward, task.max_episode_steps);
             env.start = *start;
             let prefix = prefix.as_mut().map(|(t, actors)| (*t, actors.as_mut_slice()));
             let traj = skill_rollout(task, budget, &mut env, &mut actor, prefix, progress);
-            cache.put(&task.env, None, env.ant);
+            cache.put(&task.env, arena.as_ref(), env.ant);
             Ok(traj)
         }
         TaskKind::Maze { maze, skill_horizon, skills, deterministic_skills } => {

@@ -51,6 +51,10 @@ pub enum Bench {
     /// Whether the skills take over from each other: each skill's velocity on the open floor
     /// after another skill ran h steps, beside its velocity from the reset pose.
     Switch(SwitchBenchArgs),
+    /// The master trained on a run's skills (any maze, h and budget), with its success rate
+    /// and PPO diagnostics per update; the masters are written as a job directory that
+    /// `bench maze --run` evaluates.
+    Master(MasterBenchArgs),
 }
 
 /// Which of a run's skills a maze or switch bench uses.
@@ -116,6 +120,71 @@ pub struct SwitchBenchArgs {
     pub after: u32,
 }
 
+#[derive(Args, Debug)]
+pub struct MasterBenchArgs {
+    /// Print JSON (the only format; accepted for scripts that pass it).
+    #[arg(long)]
+    pub json: bool,
+    #[command(flatten)]
+    pub skills: RunSkillArgs,
+    /// The job directory to write: `results.json` (the job as trained here), the run's
+    /// initialisations, and `policies/master/<setting>__<init>/` (master and fine-tuned skills).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Master updates (default: the job's `budget.master_iterations`).
+    #[arg(long)]
+    pub updates: Option<u64>,
+    /// Maze episodes per update (default: the job's `budget.master_episodes_per_update`).
+    #[arg(long)]
+    pub episodes_per_update: Option<u32>,
+    /// JSON merged over the job's `hyperparameters.master_ppo`, e.g. `{"target_kl": 0.02}`.
+    #[arg(long)]
+    pub ppo: Option<String>,
+    /// h, env steps per decision (default: the job's).
+    #[arg(long)]
+    pub skill_horizon: Option<u32>,
+    /// Episode limit in env steps (default: the job's maze episode length).
+    #[arg(long)]
+    pub max_steps: Option<u32>,
+    /// Another maze than the job's, as a job's `maze` JSON, e.g. `{"cell_size": 8}`.
+    #[arg(long)]
+    pub maze: Option<String>,
+}
+
+/// `--maze`: the job's maze with the JSON object `text` merged over it, validated.
+fn maze_patch(run: &std::path::Path, text: Option<&str>) -> Result<Option<metahrl_core::maze::MazeSpec>> {
+    let Some(text) = text else { return Ok(None) };
+    let run = crate::maze::Run::open(run)?;
+    let spec: metahrl_core::maze::MazeSpec = patched(&run.spec.maze, Some(text), "--maze")?;
+    spec.validate().map_err(|e| anyhow::anyhow!("--maze {e}"))?;
+    Ok(Some(spec))
+}
+
+fn bench_master(a: &MasterBenchArgs) -> Result<()> {
+    if a.updates == Some(0) || a.episodes_per_update == Some(0) {
+        bail!("--updates and --episodes-per-update must be positive");
+    }
+    let run = crate::maze::Run::open(&a.skills.run)?;
+    let ppo = patched(&run.spec.hyperparameters.master_ppo, a.ppo.as_deref(), "--ppo")?;
+    let b = crate::master::MasterBench {
+        run: a.skills.run.clone(),
+        out: a.out.clone(),
+        maze: maze_patch(&a.skills.run, a.maze.as_deref())?,
+        skill_horizon: a.skill_horizon,
+        max_steps: a.max_steps,
+        updates: a.updates,
+        episodes_per_update: a.episodes_per_update,
+        ppo,
+        settings: a.skills.settings.clone(),
+        inits: inits(&a.skills.inits)?,
+        raw: a.skills.raw,
+        seed: a.skills.seed,
+        threads: a.skills.threads.unwrap_or_else(cores),
+    };
+    println!("{}", serde_json::to_string(&crate::master::bench_master(&b)?)?);
+    Ok(())
+}
+
 fn inits(names: &[String]) -> Result<Vec<metahrl_job::Init>> {
     names
         .iter()
@@ -137,18 +206,7 @@ fn bench_maze(a: &MazeBenchArgs) -> Result<()> {
                 .ok_or_else(|| anyhow::anyhow!("--arms: expected cell-oracle, waypoint-oracle or master, got {n:?}"))
         })
         .collect::<Result<Vec<_>>>()?;
-    let maze = match &a.maze {
-        None => None,
-        Some(text) => {
-            let run = crate::maze::Run::open(&a.skills.run)?;
-            let patch: serde_json::Value = serde_json::from_str(text).context("--maze: not JSON")?;
-            let mut v = serde_json::to_value(&run.spec.maze)?;
-            metahrl_learner::hyper::merge_json(&mut v, &patch);
-            let spec: metahrl_core::maze::MazeSpec = serde_json::from_value(v).context("--maze")?;
-            spec.validate().map_err(|e| anyhow::anyhow!("--maze {e}"))?;
-            Some(spec)
-        }
-    };
+    let maze = maze_patch(&a.skills.run, a.maze.as_deref())?;
     if a.episodes == 0 {
         bail!("--episodes must be positive");
     }
@@ -259,6 +317,15 @@ pub struct LearnBenchArgs {
     /// The prefix's length in env steps, uniform in `MIN,MAX`.
     #[arg(long, default_value = "50,300", value_delimiter = ',')]
     pub takeover_steps: Vec<u32>,
+    /// Train among walls: every training episode (and takeover prefix) runs in a corridor
+    /// along its skill's direction, this many cells long and one cell wide, closed behind the
+    /// start (see [`crate::learn::corridor`]); 0: the open floor. The evaluation stays on the
+    /// open floor.
+    #[arg(long, default_value_t = 0)]
+    pub corridor_cells: usize,
+    /// The corridor's cell size in m (default: the job's maze cell size).
+    #[arg(long)]
+    pub corridor_cell_size: Option<f64>,
     /// Rollout threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -297,6 +364,7 @@ fn bench_learn(a: &LearnBenchArgs, load_job: JobLoader) -> Result<()> {
         episode_length: job.budget.episode_length,
         start: job.hyperparameters.skill_start,
         takeover: None,
+        arena: None,
         seed: a.seed,
         eval_episodes: a.eval_episodes.max(1),
         threads: a.threads.unwrap_or_else(cores),
@@ -367,6 +435,10 @@ fn bench_learn(a: &LearnBenchArgs, load_job: JobLoader) -> Result<()> {
         out.insert("from_init".into(), a.from_init.clone().into());
         out.insert("takeover".into(), serde_json::json!({"fraction": a.takeover_fraction, "steps": a.takeover_steps}));
     }
+    if a.corridor_cells > 0 {
+        let size = a.corridor_cell_size.unwrap_or(job.maze.cell_size);
+        out.insert("corridor".into(), serde_json::json!({"cells": a.corridor_cells, "cell_size": size}));
+    }
     // With --all-skills every skill is trained once; `skill`'s run is also the `ppo` entry.
     let skills = if a.all_skills { metahrl_core::SkillDirection::ALL.to_vec() } else { vec![skill] };
     let mut per_skill = serde_json::Map::new();
@@ -382,7 +454,14 @@ fn bench_learn(a: &LearnBenchArgs, load_job: JobLoader) -> Result<()> {
             }
             _ => None,
         };
-        let setup = LearnSetup { skill: s, takeover, ..setup.clone() };
+        let arena = (a.corridor_cells > 0).then(|| {
+            let size = a.corridor_cell_size.unwrap_or(job.maze.cell_size);
+            crate::learn::corridor(s, a.corridor_cells, size, job.maze.wall_height)
+        });
+        if let Some(arena) = &arena {
+            arena.validate().map_err(|e| anyhow::anyhow!("--corridor-cell-size: {e}"))?;
+        }
+        let setup = LearnSetup { skill: s, takeover, arena, ..setup.clone() };
         let warm = from.as_ref().map(|skills| &*skills[s.index()]);
         let r = train_ppo(&setup, ppo_cfg.clone(), a.ppo_env_steps, warm, progress("ppo"))?;
         let tag = if s == skill { String::new() } else { format!("-{}", s.name()) };
@@ -524,6 +603,7 @@ fn bench_adapt(a: &AdaptBenchArgs, load_job: JobLoader) -> Result<()> {
         episode_length: b.episode_length,
         start: job.hyperparameters.skill_start,
         takeover: None,
+        arena: None,
         seed: a.seed,
         eval_episodes: a.eval_episodes.max(1),
         threads: a.threads.unwrap_or_else(cores),
@@ -729,6 +809,7 @@ pub fn run(args: BenchArgs, load_job: JobLoader) -> Result<()> {
         Bench::Adapt(a) => bench_adapt(&a, load_job),
         Bench::Maze(a) => bench_maze(&a),
         Bench::Switch(a) => bench_switch(&a),
+        Bench::Master(a) => bench_master(&a),
         Bench::Train(a) => {
             let exe = std::env::current_exe()?;
             let transport = TransportKind::from_name(&a.transport)

@@ -43,9 +43,42 @@ pub struct LearnSetup {
     /// Training episodes that start where a frozen skill left the ant (`--takeover-fraction`);
     /// the evaluation starts from the reset pose.
     pub takeover: Option<std::sync::Arc<metahrl_core::task::Takeover>>,
+    /// Walls around the training episodes and their prefixes (`--corridor-cells`); the
+    /// evaluation is on the open floor.
+    pub arena: Option<metahrl_core::maze::MazeSpec>,
     pub seed: u64,
     pub eval_episodes: u32,
     pub threads: usize,
+}
+
+/// A corridor along `skill` for its training episodes: `cells` free cells of `cell_size` ahead
+/// of the start cell, one cell wide (walls half a cell to either side), closed by a wall one
+/// half-cell behind the start and open at the far end. A prefix skill that walks across the
+/// direction meets a side wall, as at a corner of the maze, and one that walks against it meets
+/// the end wall, as in a dead end.
+pub fn corridor(skill: SkillDirection, cells: usize, cell_size: f64, wall_height: f64) -> metahrl_core::maze::MazeSpec {
+    let n = cells.max(1);
+    let walls = vec!["1"; n + 2].join(" ");
+    let mut free = vec!["1", "r"];
+    free.extend(std::iter::repeat_n("0", n - 1));
+    free.push("g");
+    let (along_x, forward) = match skill {
+        SkillDirection::PlusX => (true, true),
+        SkillDirection::MinusX => (true, false),
+        SkillDirection::PlusY => (false, true),
+        SkillDirection::MinusY => (false, false),
+    };
+    if !forward {
+        free.reverse();
+    }
+    // Rows run along x, the first at the lowest y: along x the corridor is one row between two
+    // rows of wall; along y it is one column between two columns of wall.
+    let rows = if along_x {
+        vec![walls.clone(), free.join(" "), walls]
+    } else {
+        free.iter().map(|c| format!("1 {c} 1")).collect()
+    };
+    metahrl_core::maze::MazeSpec { layout: metahrl_core::maze::MazeLayout::Grid(rows), cell_size, wall_height }
 }
 
 impl LearnSetup {
@@ -64,6 +97,7 @@ impl LearnSetup {
                 reward: self.reward,
                 start: self.start,
                 takeover: self.takeover.clone(),
+                arena: self.arena.clone(),
             },
             max_episode_steps: self.episode_length,
         }
@@ -447,6 +481,7 @@ pub fn paired_adaptation(
                 reward: setup.reward,
                 start: metahrl_core::task::SkillStart::RESET,
                 takeover: None,
+                arena: None,
             },
             max_episode_steps: setup.episode_length,
         };
@@ -549,4 +584,39 @@ pub fn targets(out: &serde_json::Map<String, serde_json::Value>) -> serde_json::
         t.insert("all_skills_at_least_1_with_perp_at_most_0.2_of_it".into(), ok.into());
     }
     t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Each skill's corridor, read back in world coordinates: free ahead of the start, walls
+    /// half a cell behind it and to either side, open at the far end.
+    #[test]
+    fn a_corridor_runs_along_its_skill_and_is_closed_behind_the_start() {
+        use metahrl_core::maze::Cell;
+        for skill in SkillDirection::ALL {
+            let maze = corridor(skill, 5, 2.0, 1.0).grid().unwrap();
+            let (dx, dy) = match skill {
+                SkillDirection::PlusX => (1.0, 0.0),
+                SkillDirection::MinusX => (-1.0, 0.0),
+                SkillDirection::PlusY => (0.0, 1.0),
+                SkillDirection::MinusY => (0.0, -1.0),
+            };
+            let cell = |along: f64, side: f64| {
+                let (x, y) = (2.0 * (along * dx - side * dy), 2.0 * (along * dy + side * dx));
+                maze.cell_at(x, y).map(|(i, j)| maze.cells[i][j])
+            };
+            assert_eq!(maze.cell_center(maze.start), [0.0, 0.0], "{skill:?}: the ant starts at the origin");
+            for k in 1..=5 {
+                assert_ne!(cell(f64::from(k), 0.0), Some(Cell::Wall), "{skill:?}: free {k} cells ahead");
+            }
+            assert_eq!(cell(-1.0, 0.0), Some(Cell::Wall), "{skill:?}: closed behind");
+            for side in [-1.0, 1.0] {
+                assert_eq!(cell(0.0, side), Some(Cell::Wall), "{skill:?}: walls beside the start");
+                assert_eq!(cell(3.0, side), Some(Cell::Wall), "{skill:?}: and along the corridor");
+            }
+            assert_eq!(cell(7.0, 0.0), None, "{skill:?}: open at the far end");
+        }
+    }
 }

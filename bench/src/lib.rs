@@ -15,6 +15,8 @@
 //!   evaluated; a saved policy before and after MAML's inner step, paired.
 //! - `maze`: `bench maze` (a run's skills in the maze under the oracles and its master) and
 //!   `bench switch` (each skill taking over from another on the open floor).
+//! - `master`: `bench master`: a master trained on a run's skills in any maze, with its
+//!   success curve and PPO diagnostics, written as a job directory `bench maze` reads.
 //!
 //! The public surface is [`run`] and its arguments, and what the examples need:
 //! [`learner_bench`] (`cargo run --release -p metahrl-bench --example bench_learner`), and
@@ -24,6 +26,7 @@ mod cli;
 mod env;
 mod learn;
 mod learner;
+mod master;
 mod maze;
 mod torch;
 mod train;

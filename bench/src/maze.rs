@@ -239,12 +239,12 @@ pub struct MazeReport {
 }
 
 /// The settings (with their index in the job's Table 2) and initialisations a bench covers.
-struct Plan {
-    settings: Vec<(usize, TestConfig)>,
-    inits: Vec<Init>,
+pub(crate) struct Plan {
+    pub(crate) settings: Vec<(usize, TestConfig)>,
+    pub(crate) inits: Vec<Init>,
 }
 
-fn plan(run: &Run, settings: &[String], inits: &[Init]) -> Result<Plan> {
+pub(crate) fn plan(run: &Run, settings: &[String], inits: &[Init]) -> Result<Plan> {
     let all: Vec<(usize, TestConfig)> = run.spec.table2_presets.iter().cloned().enumerate().collect();
     let chosen: Vec<(usize, TestConfig)> =
         all.iter().filter(|(_, c)| settings.is_empty() || settings.iter().any(|s| s == c.name())).cloned().collect();

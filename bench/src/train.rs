@@ -274,6 +274,7 @@ fn costs(spec: &JobSpec, kind: Kind, cfg: &TrainBenchConfig) -> Result<(f64, f64
             reward: spec.skill_reward,
             start: metahrl_core::task::SkillStart::RESET,
             takeover: None,
+            arena: None,
         },
         max_episode_steps: b.episode_length,
     };

@@ -249,7 +249,8 @@ impl Takeover {
 /// What the environment is.
 #[derive(Debug, Clone, PartialEq)]
 pub enum TaskKind {
-    /// A locomotion skill on the empty floor; the task's policy is a Gaussian skill policy.
+    /// A locomotion skill on the empty floor (or among `arena`'s walls); the task's policy is a
+    /// Gaussian skill policy.
     Skill {
         direction: SkillDirection,
         reward: SkillRewardOptions,
@@ -257,6 +258,10 @@ pub enum TaskKind {
         /// Episodes that start after another frozen skill ran (none: every episode starts
         /// from the reset pose or `start`'s random state).
         takeover: Option<Arc<Takeover>>,
+        /// Walls around every episode of the task (and its takeover prefixes): a maze's wall
+        /// cells, the ant starting at the centre of its start cell; the goal plays no part.
+        /// None: the open floor of the paper's skills.
+        arena: Option<MazeSpec>,
     },
     /// The maze; the task's policy is the categorical master over the four frozen skills
     /// (indexed by [`SkillDirection::index`]), each run for `skill_horizon` env steps.

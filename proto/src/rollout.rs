@@ -143,10 +143,45 @@ pub fn resolve_slot(
     }
 }
 
+/// A maze layout on the wire: 1 (Maze 1), 2 (Maze 2) or 3 with the grid's rows.
+fn layout_to_wire(layout: &MazeLayout) -> (u32, Vec<String>) {
+    match layout {
+        MazeLayout::Maze1 => (1, Vec::new()),
+        MazeLayout::Maze2 => (2, Vec::new()),
+        MazeLayout::Grid(rows) => (3, rows.clone()),
+    }
+}
+
+/// A maze's geometry from the wire, validated; errors name the field under `prefix`
+/// (`maze.grid[2]`, `skill.arena.cell_size`).
+fn maze_from_wire(
+    prefix: &str,
+    id: u32,
+    grid: &[String],
+    cell_size: f64,
+    wall_height: f64,
+) -> Result<MazeSpec, FieldError> {
+    let layout = match id {
+        1 => MazeLayout::Maze1,
+        2 => MazeLayout::Maze2,
+        3 => MazeLayout::Grid(grid.to_vec()),
+        n => return Err(FieldError::new(format!("{prefix}.maze"), format!("expected 1, 2 or 3, got {n}"))),
+    };
+    if id != 3 && !grid.is_empty() {
+        return Err(FieldError::new(format!("{prefix}.grid"), "is only read for maze 3 (a user's grid)"));
+    }
+    let maze = MazeSpec { layout, cell_size, wall_height };
+    maze.validate().map_err(|e| {
+        let field = if e.field.starts_with("layout.") { e.field.replacen("layout.", "", 1) } else { e.field };
+        FieldError::new(format!("{prefix}.{field}"), e.reason)
+    })?;
+    Ok(maze)
+}
+
 /// The wire form of a task with every policy inlined or referenced: `slot` decides per bundle.
 pub fn task_to_wire(t: &RolloutTask, slot: &mut dyn FnMut(&PolicyBundle) -> pb::PolicySlot) -> pb::RolloutTask {
     let kind = match &t.kind {
-        TaskKind::Skill { direction, reward, start, takeover } => pb::rollout_task::Kind::Skill(pb::SkillKind {
+        TaskKind::Skill { direction, reward, start, takeover, arena } => pb::rollout_task::Kind::Skill(pb::SkillKind {
             direction: direction.name().to_string(),
             ctrl_cost_weight: reward.ctrl_cost_weight,
             contact_cost_weight: reward.contact_cost_weight,
@@ -165,13 +200,13 @@ pub fn task_to_wire(t: &RolloutTask, slot: &mut dyn FnMut(&PolicyBundle) -> pb::
                 max_steps: t.steps[1],
                 skills: t.skills.iter().map(|s| slot(s)).collect(),
             }),
+            arena: arena.as_ref().map(|a| {
+                let (maze, grid) = layout_to_wire(&a.layout);
+                pb::Arena { maze, grid, cell_size: a.cell_size, wall_height: a.wall_height }
+            }),
         }),
         TaskKind::Maze { maze, skill_horizon, skills, deterministic_skills } => {
-            let (id, grid) = match &maze.layout {
-                MazeLayout::Maze1 => (1, Vec::new()),
-                MazeLayout::Maze2 => (2, Vec::new()),
-                MazeLayout::Grid(rows) => (3, rows.clone()),
-            };
+            let (id, grid) = layout_to_wire(&maze.layout);
             pb::rollout_task::Kind::Maze(pb::MazeKind {
                 maze: id,
                 skill_horizon: *skill_horizon,
@@ -280,23 +315,14 @@ pub fn task_from_wire(
                     Some(Arc::new(takeover))
                 }
             };
-            TaskKind::Skill { direction, reward, start, takeover }
+            let arena = match &s.arena {
+                None => None,
+                Some(a) => Some(maze_from_wire("skill.arena", a.maze, &a.grid, a.cell_size, a.wall_height)?),
+            };
+            TaskKind::Skill { direction, reward, start, takeover, arena }
         }
         Some(pb::rollout_task::Kind::Maze(mz)) => {
-            let layout = match mz.maze {
-                1 => MazeLayout::Maze1,
-                2 => MazeLayout::Maze2,
-                3 => MazeLayout::Grid(mz.grid.clone()),
-                n => return Err(FieldError::new("maze.maze", format!("expected 1, 2 or 3, got {n}"))),
-            };
-            if mz.maze != 3 && !mz.grid.is_empty() {
-                return Err(FieldError::new("maze.grid", "is only read for maze 3 (a user's grid)"));
-            }
-            let maze = MazeSpec { layout, cell_size: mz.cell_size, wall_height: mz.wall_height };
-            maze.validate().map_err(|e| {
-                let field = if e.field.starts_with("layout.") { e.field.replacen("layout.", "", 1) } else { e.field };
-                FieldError::new(format!("maze.{field}"), e.reason)
-            })?;
+            let maze = maze_from_wire("maze", mz.maze, &mz.grid, mz.cell_size, mz.wall_height)?;
             if mz.skill_horizon == 0 {
                 return Err(FieldError::new("maze.skill_horizon", "must be positive"));
             }
@@ -579,6 +605,7 @@ mod tests {
                 reward: SkillRewardOptions::default(),
                 start: SkillStart::RESET,
                 takeover: None,
+                arena: None,
             },
             policy: Arc::new(bundle(3, Head::Gaussian { act_dim: 2 }, 2)),
             length: RolloutLength::Steps(10),
@@ -634,6 +661,7 @@ mod tests {
             reward: SkillRewardOptions::RLLAB,
             start,
             takeover: None,
+            arena: None,
         };
         let wire = task_to_wire(&random, &mut inline_slot);
         assert_eq!(task_from_wire(&wire, &mut |_| None, &mut |_, _| {}).unwrap(), random);
@@ -654,11 +682,26 @@ mod tests {
             reward: SkillRewardOptions::default(),
             start: SkillStart::RESET,
             takeover: Some(Arc::new(Takeover { fraction: 0.5, steps: [50, 300], skills: frozen })),
+            arena: None,
         };
         let wire = task_to_wire(&takeover, &mut inline_slot);
         let mut inlined = 0;
         assert_eq!(task_from_wire(&wire, &mut |_| None, &mut |_, _| inlined += 1).unwrap(), takeover);
         assert_eq!(inlined, 4, "the policy and the three frozen skills");
+        // An arena's walls cross the wire as a maze's do, and are left out when there are none.
+        let Some(pb::rollout_task::Kind::Skill(s)) = &wire.kind else { panic!("a skill task") };
+        assert_eq!(s.arena, None);
+        let mut walled = skill_task();
+        let corridor = MazeSpec {
+            layout: MazeLayout::Grid(vec!["1 1 1 1".into(), "1 r 0 g".into(), "1 1 1 1".into()]),
+            cell_size: 2.0,
+            wall_height: 1.0,
+        };
+        if let TaskKind::Skill { arena, .. } = &mut walled.kind {
+            *arena = Some(corridor);
+        }
+        let wire = task_to_wire(&walled, &mut inline_slot);
+        assert_eq!(task_from_wire(&wire, &mut |_| None, &mut |_, _| {}).unwrap(), walled);
     }
 
     #[test]
@@ -713,6 +756,17 @@ mod tests {
         assert_eq!(takeover(pb::Takeover { skills: vec![], ..ok.clone() }), "skill.takeover.skills");
         let master = inline_slot(&bundle(6, Head::Categorical { n: 4 }, 4));
         assert_eq!(takeover(pb::Takeover { skills: vec![master], ..ok }), "skill.takeover.skills[0].head");
+        let arena = |a: pb::Arena| {
+            let mut m = task_to_wire(&skill_task(), &mut inline_slot);
+            if let Some(pb::rollout_task::Kind::Skill(s)) = m.kind.as_mut() {
+                s.arena = Some(a);
+            }
+            task_from_wire(&m, &mut |_| None, &mut |_, _| {}).unwrap_err().field
+        };
+        let ok = pb::Arena { maze: 3, grid: vec!["1 r 0 g".into()], cell_size: 2.0, wall_height: 1.0 };
+        assert_eq!(arena(pb::Arena { cell_size: 0.0, ..ok.clone() }), "skill.arena.cell_size");
+        assert_eq!(arena(pb::Arena { maze: 0, ..ok.clone() }), "skill.arena.maze");
+        assert_eq!(arena(pb::Arena { grid: vec!["1 0 0 g".into()], ..ok }), "skill.arena.grid");
     }
 
     #[test]

@@ -795,6 +795,7 @@ fn _rollout_skill<'py>(
             reward: reward_from(reward)?,
             start: SkillStart::RESET,
             takeover: None,
+            arena: None,
         },
         policy: Arc::new(metahrl_actor::fixtures::skill_bundle(1, policy_seed)),
         length: RolloutLength::Steps(steps),

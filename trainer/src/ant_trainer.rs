@@ -41,7 +41,7 @@ impl AntSampler for crate::sampler::LocalSampler {}
 /// The trainer's sampler as one unit uses it: its own clone, counting the env steps of this
 /// unit's batches.
 pub(crate) struct Counting<S> {
-    inner: S,
+    pub(crate) inner: S,
     pub(crate) env_steps: u64,
 }
 
@@ -175,7 +175,7 @@ impl<S: AntSampler> AntTrainer<S> {
 
 /// A skill task from the reset pose: meta-test, fine-tuning and the gate measure skills there.
 pub(crate) fn skill_kind(direction: SkillDirection, reward: SkillRewardOptions) -> TaskKind {
-    TaskKind::Skill { direction, reward, start: SkillStart::RESET, takeover: None }
+    TaskKind::Skill { direction, reward, start: SkillStart::RESET, takeover: None, arena: None }
 }
 
 pub(crate) fn every(b: &Budget) -> u64 {

@@ -31,7 +31,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 pub use ant_trainer::{AntSampler, AntTrainer};
-pub use master::{fine_tune, fine_tune_once};
+pub use master::{MasterRun, fine_tune, fine_tune_once, train_master_once};
 pub use meta_test::meta_test_once;
 use metahrl_serve::Auth;
 pub use pool::{Pool, PoolConfig};

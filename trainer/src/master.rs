@@ -196,6 +196,59 @@ pub fn fine_tune_once(
     fine_tune(&mut sampler, setting, spec.skill_reward, &spec.budget, &spec.hyperparameters, seed, initial)
 }
 
+/// The master of Algorithm 2 trained on four frozen skills, for a person or a bench: what
+/// [`train_master_once`] needs beyond the job's master PPO settings.
+pub struct MasterRun {
+    /// The setting's configuration, the one the skills were fine-tuned on.
+    pub config: metahrl_core::EnvConfig,
+    pub maze: MazeSpec,
+    /// The frozen skills, in skill order.
+    pub skills: [Arc<PolicyBundle>; 4],
+    /// h, env steps per skill decision.
+    pub skill_horizon: u32,
+    /// The maze episode's limit in env steps.
+    pub max_steps: u32,
+    pub updates: u64,
+    pub episodes_per_update: u32,
+    pub seed: u64,
+    pub threads: usize,
+}
+
+/// Trains a master by PPO (`ppo`, the job's `hyperparameters.master_ppo` with its sizes from
+/// `run`) as the pipeline's master stage does, on `run.threads` rollout threads in this
+/// process; `on_update` sees every update's metrics and the env steps so far.
+pub fn train_master_once(
+    ppo: &PpoConfig,
+    run: &MasterRun,
+    on_update: &mut dyn FnMut(&metahrl_learner::PpoMetrics, u64),
+) -> Result<PolicyBundle, TrainError> {
+    let cfg = PpoConfig {
+        seed: run.seed,
+        rollouts_per_update: run.episodes_per_update as usize,
+        rollout_length: RolloutLength::Episodes(1),
+        total_updates: run.updates,
+        ..ppo.clone()
+    };
+    let mut master = Ppo::<f32>::new(cfg, MASTER_OBS_DIM, Head::Categorical { n: 4 }).map_err(learner)?;
+    let env = AntEnv {
+        config: run.config,
+        kind: TaskKind::Maze {
+            maze: run.maze.clone(),
+            skill_horizon: run.skill_horizon,
+            skills: run.skills.clone(),
+            deterministic_skills: false,
+        },
+        max_episode_steps: run.max_steps,
+    };
+    let envs = |_seed: u64| env.clone();
+    let mut sampler = Counting { inner: LocalSampler::new(run.threads.max(1)), env_steps: 0 };
+    while master.iteration < run.updates {
+        let m = master.step(&mut sampler, &envs).map_err(learner)?;
+        on_update(&m, sampler.env_steps);
+    }
+    Ok(master.bundle())
+}
+
 fn maze_env(env: metahrl_core::EnvConfig, maze: &MazeSpec, b: &Budget, skills: [Arc<PolicyBundle>; 4]) -> AntEnv {
     AntEnv {
         config: env,

@@ -139,6 +139,7 @@ mod tests {
                 reward: SkillRewardOptions::default(),
                 start: metahrl_core::task::SkillStart::RESET,
                 takeover: None,
+                arena: None,
             },
             max_episode_steps: 60,
         }
@@ -214,6 +215,7 @@ mod logprob_tests {
                 reward: SkillRewardOptions::default(),
                 start: metahrl_core::task::SkillStart::RESET,
                 takeover: None,
+                arena: None,
             },
             max_episode_steps: 1000,
         };

@@ -196,6 +196,7 @@ impl<S: AntSampler> AntTrainer<S> {
                 reward: job.reward,
                 start: job.hyper.skill_start,
                 takeover: None,
+                arena: None,
             },
             max_episode_steps: b.episode_length,
         };

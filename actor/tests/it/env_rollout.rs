@@ -43,6 +43,7 @@ fn skill_task(seed: u64) -> RolloutTask {
             reward: SkillRewardOptions::default(),
             start: metahrl_core::task::SkillStart::RESET,
             takeover: None,
+            arena: None,
         },
         policy: skill_bundle(1),
         length: RolloutLength::Steps(250),
@@ -99,7 +100,29 @@ fn with_takeover(task: &RolloutTask, fraction: f64, steps: [u32; 2]) -> RolloutT
     let TaskKind::Skill { direction, reward, start, .. } = task.kind.clone() else { panic!("a skill task") };
     let skills = vec![skill_bundle(31), skill_bundle(32), skill_bundle(33)];
     let takeover = Some(Arc::new(Takeover { fraction, steps, skills }));
-    RolloutTask { kind: TaskKind::Skill { direction, reward, start, takeover }, ..task.clone() }
+    RolloutTask { kind: TaskKind::Skill { direction, reward, start, takeover, arena: None }, ..task.clone() }
+}
+
+/// An arena's walls are in the skill task's model: a room whose walls stand within the ant's
+/// reach changes the rollout, the same way for the same seed, and without an arena the rollout
+/// is the open floor's.
+#[test]
+fn an_arenas_walls_act_on_the_skill_episodes() {
+    let task = skill_task(11);
+    let plain = rollout::run(&task).unwrap();
+    let mut walled = task.clone();
+    if let TaskKind::Skill { arena, .. } = &mut walled.kind {
+        // 1 m cells: the walls stand half a metre from the start, inside the legs' 0.8 m reach.
+        let rows = vec!["1 1 1 1".into(), "1 r g 1".into(), "1 1 1 1".into()];
+        *arena = Some(MazeSpec { layout: MazeLayout::Grid(rows), cell_size: 1.0, wall_height: 1.0 });
+    }
+    let a = rollout::run(&walled).unwrap();
+    let b = rollout::run(&walled).unwrap();
+    a.validate().unwrap();
+    assert_eq!(a.digest(), b.digest(), "the same seed, the same walls, the same rollout");
+    assert_ne!(a.digest(), plain.digest(), "the walls touch the ant");
+    // The reset pose is the open floor's: the walls act only once the ant moves into them.
+    assert_eq!(a.obs[..SKILL_OBS_DIM], plain.obs[..SKILL_OBS_DIM]);
 }
 
 /// Takeovers: every episode starts where a frozen skill's prefix left the ant, the same for
