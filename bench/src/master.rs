@@ -156,8 +156,8 @@ pub fn bench_master(b: &MasterBench) -> Result<MasterReport> {
         seed: b.seed,
         settings: BTreeMap::new(),
     };
-    for &init in &plan.inits {
-        // The initialisations go along, so the new directory is a run `bench maze` can read whole.
+    for init in run.spec.inits() {
+        // Every initialisation goes along, so the new directory is a run `bench maze` reads whole.
         for skill in SkillDirection::ALL {
             let (from, to) = (skill_policy_path(&run.dir, skill, init), skill_policy_path(&b.out, skill, init));
             std::fs::create_dir_all(to.parent().expect("a skill policy path has a parent directory"))?;
