@@ -199,17 +199,25 @@ pub fn estimate(spec: &JobSpec) -> Cost {
         // each inner step, the inner gradient, the Hessian-vector tangent and its meta-gradient.
         let tasks = f(b.meta_batch);
         let per_task = (f(b.k) * f(b.inner_steps) + f(b.k_prime)) * ep;
-        let params = 8.0 * maml_p * (4.0 + tasks * (f(b.inner_steps) + 3.0));
+        let shared = 8.0 * maml_p * 4.0;
+        let per_task_params = 8.0 * maml_p * tasks * (f(b.inner_steps) + 3.0);
         let batch = tasks * per_task * skill_sample;
         let activations = ASSUMED_THREADS.min(tasks) * per_task * width_sum(&h.maml.hidden) * 8.0 * 2.0 * order_factor;
-        let field = if params >= batch.max(activations) {
+        // The per-task copies of the parameters are a product of the network's size and the
+        // tasks: they are the network's doing only when it is wider than the paper's by far,
+        // otherwise the meta-batch's (524288 tasks of the default network were once refused
+        // naming `maml.hidden`, a field the job never set).
+        let wide = maml_p > mlp_params(SKILL_OBS_DIM, &[64, 64, 64], ACT_DIM) * 4.0;
+        let (of_hidden, of_tasks) =
+            if wide { (shared + per_task_params, batch) } else { (shared, per_task_params + batch) };
+        let field = if of_hidden >= of_tasks.max(activations) {
             "hyperparameters.maml.hidden"
-        } else if batch >= activations {
+        } else if of_tasks >= activations {
             "budget.meta_batch"
         } else {
             "budget.k_prime"
         };
-        peak = larger(peak, Peak { bytes: params + batch + activations, field });
+        peak = larger(peak, Peak { bytes: shared + per_task_params + batch + activations, field });
         // PPO of the baseline: actor and critic, gradients and Adam moments, one batch, one
         // minibatch's activations.
         let samples = b.pretrain_batch_env_steps(ppo.batch_env_steps) as f64;
@@ -416,6 +424,17 @@ mod tests {
         let e = check_cost(&epochs, &big).expect_err("1e19 flop");
         assert!(e.reason.contains("max_job_compute_flop"), "{e}");
         assert!(e.field.starts_with("hyperparameters.skill_ppo."), "{e}");
+
+        // Many tasks of the default network: the per-task copies of its parameters dominate,
+        // and the field that makes them many is the meta-batch, not the network the job never set.
+        let mut many = builtin_preset("quick").unwrap();
+        many.budget.meta_batch = 524_288;
+        many.budget.k = 2;
+        // Short episodes: the tasks' samples weigh less than their copies of the parameters.
+        many.budget.episode_length = 100;
+        many.validate().expect("within the planned-size cap");
+        let e = check_cost(&many, &CostLimits::default()).expect_err("hundreds of GiB");
+        assert_eq!(e.field, "budget.meta_batch", "{e}");
 
         // A tighter coordinator refuses what the default accepts, and says its own limit.
         let quick = builtin_preset("quick").unwrap();
