@@ -389,10 +389,17 @@ mod tests {
                 "meta_test.inner_rule.kl_target",
             ),
             (json!({"meta_test": {"inner_rule": {"rule": "meta_sgd"}}}), "meta_test.inner_rule"),
+            // Finite and positive, and still far past any step size Adam can use.
+            (json!({"skill_ppo": {"adam": {"lr": 1e308}}}), "skill_ppo.adam.lr"),
+            (json!({"master_ppo": {"adam": {"lr": 2.0}}}), "master_ppo.adam.lr"),
+            (json!({"maml": {"outer_adam": {"lr": 1e308}}}), "maml.outer_adam.lr"),
         ];
         for (patch, path) in invalid {
             let e = Hyperparameters::from_patch(&patch).unwrap().validate().unwrap_err();
             assert_eq!(e.path, path, "{e}");
+            if path.ends_with("adam.lr") && !e.to_string().contains("non-negative") {
+                assert!(e.to_string().contains("at most 1"), "{e}");
+            }
         }
     }
 }

@@ -16,6 +16,11 @@ pub struct AdamConfig {
 }
 
 impl AdamConfig {
+    /// Largest accepted `lr`. Adam moves each parameter by about `lr` a step whatever the
+    /// gradient's scale, so a step size past 1 throws the weights of a tanh network past any
+    /// useful range in one update; 1e308 was accepted and trained a whole budget of NaNs.
+    pub const MAX_LR: f64 = 1.0;
+
     /// Refuses a step size or moment rate that cannot work; the error names the field.
     pub fn validate(&self) -> crate::error::Result<()> {
         let bad = |field: &'static str, reason: &str| {
@@ -23,6 +28,12 @@ impl AdamConfig {
         };
         if !(self.lr.is_finite() && self.lr >= 0.0) {
             return bad("adam.lr", "must be finite and non-negative");
+        }
+        if self.lr > Self::MAX_LR {
+            return Err(crate::error::LearnerError::Config {
+                field: "adam.lr",
+                reason: format!("{} is too large (at most {})", self.lr, Self::MAX_LR),
+            });
         }
         for (field, b) in [("adam.beta1", self.beta1), ("adam.beta2", self.beta2)] {
             if !(0.0..1.0).contains(&b) {
