@@ -22,6 +22,11 @@
 //!   `max_connections - reserved_connections` places (Postgres'
 //!   `superuser_reserved_connections`).
 //!
+//! A `grpc.health.v1.Health/Watch` stream is not use: it needs no token and never ends by
+//! itself, so a connection whose only open streams are watches is idle, closed after the idle
+//! timeout (the watcher reconnects, as after grpc-go's GOAWAY) or to make room. A health probe
+//! that must not be closed uses `Health/Check`.
+//!
 //! A connection counts as authenticated from its first request that passed the token check
 //! ([`Connection::authenticated`], called by [`crate::auth::Interceptor`]). When a new connection
 //! would go past a bound, the oldest idle anonymous connection (of that peer, for the per-peer
@@ -48,6 +53,9 @@ use tonic::transport::server::{Connected, TcpConnectInfo, TcpIncoming};
 
 /// Length of the HTTP/2 client preface; a connection that has sent it has begun to speak.
 const PREFACE_LEN: usize = 24;
+/// `grpc.health.v1.Health/Watch`: a stream that does not count as use of its connection (see
+/// [`Streams`]).
+pub const HEALTH_WATCH_PATH: &str = "/grpc.health.v1.Health/Watch";
 /// Pause after a failed accept (e.g. EMFILE), so that it is not retried in a busy loop.
 const ACCEPT_BACKOFF: Duration = Duration::from_millis(100);
 
@@ -461,7 +469,8 @@ impl<S> tower_layer::Layer<S> for StreamsLayer {
     }
 }
 
-/// Counts each request as an open stream of its connection until its response body ends.
+/// Counts each request as an open stream of its connection until its response body ends (a
+/// health watch excepted, see [`HEALTH_WATCH_PATH`]).
 #[derive(Debug, Clone)]
 pub struct Streams<S> {
     inner: S,
@@ -487,7 +496,12 @@ where
     fn call(&mut self, mut req: HttpRequest<B>) -> Self::Future {
         let remote = req.extensions().get::<TcpConnectInfo>().and_then(|i| i.remote_addr());
         let conn = remote.and_then(|a| self.registry.lock().get(&a).cloned()).map(Connection);
-        let open = conn.as_ref().map(Connection::open_stream);
+        // A health watch needs no token and never ends by itself: counted as use, 32 of them
+        // per peer held every place anonymous clients may take, and the job API and health
+        // checks were refused behind them. It does not count as use, so a connection whose
+        // only open streams are watches is idle: it is closed after the idle timeout (the
+        // watcher reconnects and is told the current status at once) or to make room.
+        let open = conn.as_ref().filter(|_| req.uri().path() != HEALTH_WATCH_PATH).map(Connection::open_stream);
         if let Some(c) = conn {
             req.extensions_mut().insert(c);
         }

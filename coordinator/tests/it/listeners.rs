@@ -232,3 +232,52 @@ async fn an_undecodable_request_is_invalid_argument() {
     grpc.unary(authed(Vec::new(), TOKEN), path, RawCodec).await.unwrap();
     server.stop().await;
 }
+
+/// Opens a `grpc.health.v1.Health/Watch` stream on a connection of its own, as a watcher that
+/// never authenticates would; `None` if the server refused the connection.
+async fn health_watch(addr: std::net::SocketAddr) -> Option<tonic::Streaming<tonic_health::pb::HealthCheckResponse>> {
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}")).ok()?.connect().await.ok()?;
+    let mut h = tonic_health::pb::health_client::HealthClient::new(channel);
+    let mut s = h.watch(tonic_health::pb::HealthCheckRequest { service: String::new() }).await.ok()?.into_inner();
+    // The first message is the current status: the stream is open on the server.
+    s.message().await.ok()??;
+    Some(s)
+}
+
+/// Health watches need no token and never end by themselves; counted as use, they once held
+/// every anonymous place (8 peers of 32 watches each) and ListJobs and `metahrl health` were
+/// refused behind them. A connection whose only streams are watches is idle now: it makes room
+/// for a new client and is closed after the idle timeout.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn health_watches_hold_no_places() {
+    let dir = tempfile::tempdir().unwrap();
+    let server =
+        TestServer::start_with(dir.path(), Arc::new(FakeTrainer::new(Duration::from_millis(2))), Some(TOKEN), |c| {
+            // 8 places for anonymous connections (8 more kept for authenticated ones).
+            c.max_connections = 16;
+            c.idle_timeout_ms = 2000;
+        })
+        .await;
+    let mut watches = Vec::new();
+    for _ in 0..24 {
+        if let Some(w) = health_watch(server.addr).await {
+            watches.push(w);
+        }
+    }
+    assert!(watches.len() >= 8, "only {} watches were opened", watches.len());
+    for _ in 0..3 {
+        let (api, _) = fresh_calls(&server).await;
+        assert!(api < Duration::from_secs(3), "ListJobs took {api:?} behind the watches");
+        let status = metahrl_serve::health::check(&format!("http://{}", server.addr), "", Duration::from_secs(5))
+            .await
+            .expect("a health check is answered behind the watches");
+        assert_eq!(status, metahrl_serve::health::ServingStatus::Serving);
+    }
+    // Every watch ends: closed to make room or after the idle timeout (the watcher reconnects).
+    for mut w in watches {
+        let ended =
+            tokio::time::timeout(Duration::from_secs(20), async { while let Ok(Some(_)) = w.message().await {} }).await;
+        assert!(ended.is_ok(), "a watch-only connection is still open after 20 s");
+    }
+    server.stop().await;
+}
