@@ -736,8 +736,31 @@ pub async fn run(
         });
     tokio::pin!(served);
     tokio::pin!(shutdown);
+    // A data directory deleted or replaced under the process is found by the next call or
+    // commit, and here within a second when nothing else happens: the coordinator stops, and
+    // exits non-zero, rather than accept work it cannot keep.
+    let watched = coordinator.store.clone();
+    let lost = async move {
+        loop {
+            tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+            if let Err(e) = watched.verify() {
+                return e;
+            }
+        }
+    };
+    tokio::pin!(lost);
+    let mut lost_store = None;
     let result = tokio::select! {
         r = &mut served => r,
+        e = &mut lost => {
+            error!(error = %e, "data directory lost; shutting down");
+            lost_store = Some(e);
+            for name in ["", SERVICE_NAME] {
+                health.set_service_status(name, tonic_health::ServingStatus::NotServing).await;
+            }
+            let _ = stop_tx.send(true);
+            served.await
+        }
         _ = &mut shutdown => {
             info!("shutting down");
             for name in ["", SERVICE_NAME] {
@@ -756,7 +779,11 @@ pub async fn run(
         let _ = m.await;
     }
     drop(coordinator);
-    result.map_err(CoordinatorError::from)
+    result.map_err(CoordinatorError::from)?;
+    match lost_store {
+        Some(e) => Err(CoordinatorError::Store(e)),
+        None => Ok(()),
+    }
 }
 
 #[cfg(test)]

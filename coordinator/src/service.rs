@@ -27,9 +27,18 @@ pub struct CoordinatorService {
     pub inner: Arc<Coordinator>,
 }
 
+/// A database failure as the API answers it: a lost data directory is `FailedPrecondition`
+/// (nothing works until an operator restores it), a full disk or another I/O failure
+/// `Unavailable` (the database reopens and the call may succeed when retried), the rest
+/// `Internal`.
 fn internal(e: StoreError) -> Status {
     tracing::error!(error = %e, "store error");
-    Status::internal(format!("coordinator database: {e}"))
+    let message = format!("coordinator database: {e}");
+    match &e {
+        StoreError::Lost { .. } => Status::failed_precondition(message),
+        e if e.is_io() => Status::unavailable(message),
+        _ => Status::internal(message),
+    }
 }
 
 /// Job ids are short and printable; anything else cannot name a job.

@@ -37,6 +37,13 @@ pub enum StoreError {
     Json(#[from] serde_json::Error),
     #[error("no job {0}")]
     NotFound(String),
+    /// The database file or its directory is not the one opened (deleted, moved or replaced
+    /// under the running process): a commit would go to a file nobody will read again.
+    #[error(
+        "{file}: {why}; the database this process opened is no longer the data directory's, so nothing it \
+         commits is durable: refusing all work (restore the data directory and restart)"
+    )]
+    Lost { file: String, why: String },
 }
 
 fn db<E: Into<redb::Error>>(e: E) -> StoreError {
@@ -255,11 +262,35 @@ fn open_database(path: &Path, #[cfg(test)] backend: Option<&tests::Flaky>) -> Re
 /// transaction never committed.
 pub struct Store {
     path: PathBuf,
+    /// Device and inode of the database file and of its directory when opened; `None` for a
+    /// storage that is not a file (tests).
+    identity: Option<Identity>,
+    /// Set once the identity was found changed: every later call fails with [`StoreError::Lost`].
+    lost: std::sync::Mutex<Option<String>>,
     /// `None` between a failed write and the next successful reopen.
     db: RwLock<Option<Database>>,
     /// A storage that fails on demand, in place of the file (the reopen test).
     #[cfg(test)]
     backend: Option<tests::Flaky>,
+}
+
+/// Which file and directory a path names: (device, inode) of each.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Identity {
+    file: (u64, u64),
+    dir: (u64, u64),
+}
+
+impl Identity {
+    fn of(path: &Path) -> std::io::Result<Identity> {
+        use std::os::unix::fs::MetadataExt as _;
+        let id = |m: std::fs::Metadata| (m.dev(), m.ino());
+        let dir = match path.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p,
+            _ => Path::new("."),
+        };
+        Ok(Identity { file: id(std::fs::metadata(path)?), dir: id(std::fs::metadata(dir)?) })
+    }
 }
 
 /// The open database, for one call.
@@ -319,16 +350,53 @@ impl Store {
             }
         }
         txn.commit().map_err(db)?;
+        #[cfg(test)]
+        let identity = if backend.is_some() {
+            None
+        } else {
+            Some(Identity::of(path).map_err(|e| StoreError::Db(redb::Error::Io(e)))?)
+        };
+        #[cfg(not(test))]
+        let identity = Some(Identity::of(path).map_err(|e| StoreError::Db(redb::Error::Io(e)))?);
         Ok(Store {
             path: path.to_owned(),
+            identity,
+            lost: std::sync::Mutex::new(None),
             db: RwLock::new(Some(database)),
             #[cfg(test)]
             backend,
         })
     }
 
+    /// Fails with [`StoreError::Lost`] if the database file or its directory is no longer the
+    /// one opened (`rm -rf` of the data directory, a file moved or replaced under the running
+    /// process). redb keeps writing to the open, deleted file, and the process would report as
+    /// done what vanishes at the next start; so every call checks first, and every commit
+    /// after, and once lost the store stays lost. Two `stat`s a call: nothing beside a commit.
+    pub fn verify(&self) -> Result<(), StoreError> {
+        let lost = || self.lost.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(why) = lost().as_ref() {
+            return Err(StoreError::Lost { file: self.path.display().to_string(), why: why.clone() });
+        }
+        let Some(opened) = self.identity else { return Ok(()) };
+        let why = match Identity::of(&self.path) {
+            Ok(now) if now == opened => return Ok(()),
+            Ok(now) if now.dir != opened.dir => "its directory was replaced".to_owned(),
+            Ok(_) => "the file was replaced".to_owned(),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => "the file or its directory was deleted".to_owned(),
+            // Cannot tell (EIO, EACCES): not proof of loss; the call goes on and fails or
+            // succeeds on its own.
+            Err(_) => return Ok(()),
+        };
+        tracing::error!(file = %self.path.display(), why, "the database was deleted or replaced under the running coordinator; refusing all work");
+        *lost() = Some(why.clone());
+        Err(StoreError::Lost { file: self.path.display().to_string(), why })
+    }
+
     /// The open database, reopened first if an I/O failure closed it.
     fn db(&self) -> Result<Open<'_>, StoreError> {
+        // Before a reopen too: reopening a deleted file would create an empty database.
+        self.verify()?;
         {
             let open = self.db.read().unwrap_or_else(|p| p.into_inner());
             if open.is_some() {
@@ -399,6 +467,9 @@ impl Store {
             record
         };
         txn.commit().map_err(db)?;
+        // Committed to the file this process opened: durable only if it is still the data
+        // directory's.
+        self.verify()?;
         Ok(record)
     }
 
@@ -493,6 +564,7 @@ impl Store {
             record
         };
         txn.commit().map_err(db)?;
+        self.verify()?;
         Ok(record)
     }
 

@@ -301,6 +301,13 @@ impl TestServer {
     }
 }
 
+impl TestServer {
+    /// Waits (at most `within`) for the server to end by itself, and returns how it ended.
+    pub async fn ended_by_itself(self, within: Duration) -> Result<(), CoordinatorError> {
+        tokio::time::timeout(within, self.handle).await.expect("the server ends by itself").unwrap()
+    }
+}
+
 pub fn authed<T>(msg: T, token: &str) -> tonic::Request<T> {
     let mut r = tonic::Request::new(msg);
     r.metadata_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());

@@ -96,3 +96,32 @@ async fn a_disk_that_never_clears_fails_the_job_after_the_retry_limit_and_the_qu
     drop(c);
     server.stop().await;
 }
+
+/// `rm -rf` of the data directory under a running coordinator: it once kept committing to the
+/// deleted database, accepted a new job and reported it `succeeded`, and after a restart both
+/// jobs were gone. Now it refuses the job (`FailedPrecondition`, saying why) and exits with an
+/// error instead of working on state that is not durable.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_deleted_data_directory_is_refused_not_reported_as_success() {
+    let parent = tempfile::tempdir().unwrap();
+    let data = parent.path().join("data");
+    let server = TestServer::start(&data, Arc::new(FakeTrainer::new(Duration::from_millis(2))), Some(TOKEN)).await;
+    let mut c = server.client().await;
+    let submit = || pb::SubmitJobRequest { spec: Some(pb::JobSpec::from(&tiny_spec(4))), preset: String::new() };
+    let id = c.submit_job(authed(submit(), TOKEN)).await.unwrap().into_inner().job_id;
+    assert_eq!(watch_to_end(&mut c, &id, TOKEN).await.last().unwrap().status, "succeeded");
+
+    std::fs::remove_dir_all(&data).unwrap();
+    match c.submit_job(authed(submit(), TOKEN)).await {
+        Ok(r) => panic!("a job was accepted into a deleted database: {:?}", r.into_inner()),
+        // The server may already have stopped (its watch saw the loss first).
+        Err(s) if s.code() == tonic::Code::Unavailable && !s.message().contains("database") => {}
+        Err(s) => {
+            assert_eq!(s.code(), tonic::Code::FailedPrecondition, "{s:?}");
+            assert!(s.message().contains("deleted"), "{s:?}");
+        }
+    }
+    let ended = server.ended_by_itself(Duration::from_secs(20)).await;
+    let e = ended.expect_err("the coordinator exits with an error");
+    assert!(e.to_string().contains("durable"), "{e}");
+}
