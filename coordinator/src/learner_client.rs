@@ -188,11 +188,16 @@ impl RemoteTrainer {
                 Err(reason) => {
                     attempts += 1;
                     warn!(unit = %name, attempts, %reason, "no learner available; waiting for one");
+                    ctx.waiting(Some(format!(
+                        "no learner available ({reason}); retrying every {} ms (attempt {attempts})",
+                        self.retry_delay.as_millis()
+                    )));
                     self.pause(ctx)?;
                     continue;
                 }
             };
             let learner = &assignment.learner;
+            ctx.waiting(None);
             // Re-read on every attempt: the newest checkpoint, whichever learner made it.
             let checkpoint =
                 ctx.load_checkpoint()?.map(|(iteration, state)| pb::UnitCheckpoint { iteration, state: state.into() });
@@ -225,6 +230,10 @@ impl RemoteTrainer {
                         down_ms = self.down_for.as_millis() as u64,
                         "learner unavailable; marked down, the unit goes again from its last checkpoint"
                     );
+                    ctx.waiting(Some(format!(
+                        "learner {} unavailable ({reason}); the unit goes again from its last checkpoint (attempt {attempts})",
+                        learner.addr
+                    )));
                 }
             }
         }

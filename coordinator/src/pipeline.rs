@@ -530,6 +530,13 @@ impl Context for UnitContext<'_> {
         self.job.stop_requested()
     }
 
+    fn waiting(&mut self, why: Option<String>) {
+        match why {
+            Some(why) => self.pipeline.set_blocked(self.job.job_id, format!("blocked: {}: {why}", self.unit_key)),
+            None => self.pipeline.clear_blocked(self.job.job_id),
+        }
+    }
+
     /// Bound to this job, spec and unit, with a SHA-256 over the file (see [`job_files`]).
     fn save_checkpoint(&mut self, iteration: u64, state: &[u8]) -> Result<(), TrainError> {
         let header = CheckpointHeader {

@@ -162,6 +162,10 @@ pub trait Context {
     fn save_checkpoint(&mut self, iteration: u64, state: &[u8]) -> Result<(), TrainError>;
     /// The last checkpoint of this unit, if an earlier run of it saved one.
     fn load_checkpoint(&mut self) -> Result<Option<(u64, Vec<u8>)>, TrainError>;
+    /// The unit cannot proceed now for a transient reason it is retrying (`Some`: e.g. no
+    /// learner is reachable), or proceeds again (`None`). The pipeline shows it as the job's
+    /// error while the job stays `running`, so that `running` with no error means it moves.
+    fn waiting(&mut self, _why: Option<String>) {}
 }
 
 /// The training work of the pipeline's four stages.

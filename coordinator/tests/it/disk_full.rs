@@ -110,3 +110,39 @@ async fn a_job_blocked_by_a_full_disk_says_so_until_it_moves() {
     drop(c);
     server.stop().await;
 }
+
+/// A job whose learner cannot be reached showed `running` with an empty error for as long as
+/// it waited (the log alone said "no learner available"): it says so in GetJob, as a job
+/// blocked by a full disk does.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_waiting_for_an_unreachable_learner_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    // A port nobody listens on: connections to it are refused at once.
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let trainer = metahrl_coordinator::learner_client::RemoteTrainer::new(
+        &[format!("http://127.0.0.1:{port}")],
+        None,
+        tokio::runtime::Handle::current(),
+    )
+    .unwrap();
+    let server = TestServer::start(dir.path(), Arc::new(trainer), Some(TOKEN)).await;
+    let mut c = server.client().await;
+    let req = pb::SubmitJobRequest { spec: Some(pb::JobSpec::from(&tiny_spec(4))), preset: String::new() };
+    let id = c.submit_job(authed(req, TOKEN)).await.unwrap().into_inner().job_id;
+    let mut shown = None;
+    for _ in 0..300 {
+        let job = c.get_job(authed(pb::GetJobRequest { job_id: id.clone() }, TOKEN)).await.unwrap().into_inner();
+        if !job.error.is_empty() {
+            shown = Some(job);
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let job = shown.expect("GetJob shows that no learner is reachable within 15 s");
+    assert_eq!(job.status, "running");
+    assert!(job.error.contains("learner"), "{}", job.error);
+    assert!(job.error.contains("retrying") || job.error.contains("goes again"), "{}", job.error);
+    c.cancel_job(authed(pb::CancelJobRequest { job_id: id.clone() }, TOKEN)).await.unwrap();
+    drop(c);
+    server.stop().await;
+}
