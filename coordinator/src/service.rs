@@ -17,9 +17,16 @@ use crate::{Coordinator, SubmitError};
 /// message is about 19 KB (a 4 KiB description, a 128-byte name, 16 inline configurations in
 /// each table, the resolved hyperparameters, an error); a page of 150 of them is 2.8 MiB,
 /// within the default 4 MiB client message limit with room for fields still to come
-/// (`maximal_pages_fit_a_default_client` measures it).
+/// (`maximal_pages_fit_a_default_client` measures it). A job with a large maze grid is bigger;
+/// [`MAX_PAGE_BYTES`] bounds those pages.
 pub const DEFAULT_PAGE_SIZE: usize = 100;
 pub const MAX_PAGE_SIZE: usize = 150;
+/// Most encoded bytes of the jobs of one `ListJobs` page: a page ends early (with a
+/// `next_page_token`) rather than pass it, whatever `page_size` says. The count alone did not
+/// bound it: a 64x64 grid padded with spaces makes a spec of 63.5 KB, and a default page of
+/// such jobs was 5.5 MB. A MiB under the 4 MiB a default client accepts, for the framing and
+/// fields still to come; a page always holds at least one job (a spec is at most 64 KiB).
+pub const MAX_PAGE_BYTES: usize = 3 * 1024 * 1024;
 
 /// The tonic service over a shared [`Coordinator`].
 #[derive(Debug, Clone)]
@@ -240,15 +247,27 @@ impl pb::coordinator_server::Coordinator for CoordinatorService {
             }
             Some(req.page_token.as_str())
         };
-        let (jobs, more) = self.inner.store.list_page(after, size).map_err(internal)?;
-        let next_page_token = match (more, jobs.last()) {
-            (true, Some(last)) => last.id.clone(),
+        let (records, mut more) = self.inner.store.list_page(after, size).map_err(internal)?;
+        let (mut jobs, mut bytes, mut last) = (Vec::with_capacity(records.len()), 0usize, None);
+        for r in &records {
+            use prost::Message as _;
+            let m = self.message(r);
+            // As a repeated field: the message, its length prefix and its tag.
+            let len = m.encoded_len();
+            let framed = len + prost::length_delimiter_len(len) + 1;
+            if !jobs.is_empty() && bytes + framed > MAX_PAGE_BYTES {
+                more = true;
+                break;
+            }
+            bytes += framed;
+            jobs.push(m);
+            last = Some(r.id.as_str());
+        }
+        let next_page_token = match (more, last) {
+            (true, Some(last)) => last.to_owned(),
             _ => String::new(),
         };
-        Ok(Response::new(pb::ListJobsResponse {
-            jobs: jobs.iter().map(|r| self.message(r)).collect(),
-            next_page_token,
-        }))
+        Ok(Response::new(pb::ListJobsResponse { jobs, next_page_token }))
     }
 
     type WatchJobStream = ProgressStream;
@@ -335,6 +354,42 @@ mod tests {
         let page = pb::ListJobsResponse { jobs: vec![one; MAX_PAGE_SIZE], next_page_token: "job-999999".into() };
         let bytes = page.encoded_len();
         assert!(bytes < 4 * 1024 * 1024, "a page of {MAX_PAGE_SIZE} maximal jobs is {bytes} bytes");
+    }
+
+    /// A default page of maximal jobs (a spec of 63.5 KB each: a 64x64 grid padded with
+    /// spaces) was 5.5 MB, over the 4 MiB a default client accepts: a page ends early by size,
+    /// and the pages together still list every job once.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_page_of_large_jobs_ends_early_under_the_message_limit() {
+        use prost::Message as _;
+        let dir = tempfile::tempdir().unwrap();
+        let coordinator = Coordinator::open(dir.path().to_path_buf(), std::sync::Arc::new(crate::NoTrainer)).unwrap();
+        let mut spec = maximal_spec();
+        // As large as an accepted spec gets, in its longest field.
+        spec.description = "d".repeat(60 * 1024);
+        let total = DEFAULT_PAGE_SIZE + 10;
+        for _ in 0..total {
+            coordinator.store.create_job(spec.clone(), 0, 1).unwrap();
+        }
+        let service = CoordinatorService { inner: coordinator };
+        let (mut seen, mut token, mut pages) = (Vec::new(), String::new(), 0);
+        loop {
+            let req = Request::new(pb::ListJobsRequest { page_size: 0, page_token: token.clone() });
+            let page = service.list_jobs(req).await.unwrap().into_inner();
+            let bytes = page.encoded_len();
+            assert!(bytes < 4 * 1024 * 1024, "a page of {} large jobs is {bytes} bytes", page.jobs.len());
+            assert!(!page.jobs.is_empty());
+            seen.extend(page.jobs.into_iter().map(|j| j.job_id));
+            pages += 1;
+            if page.next_page_token.is_empty() {
+                break;
+            }
+            token = page.next_page_token;
+        }
+        assert!(pages > 2, "{pages} pages");
+        let mut unique = seen.clone();
+        unique.dedup();
+        assert_eq!((seen.len(), unique.len()), (total, total));
     }
 
     /// A page token that names no job was read as a position: `aaa` restarted the listing.
