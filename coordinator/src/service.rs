@@ -392,6 +392,18 @@ mod tests {
         assert_eq!((seen.len(), unique.len()), (total, total));
     }
 
+    /// SubmitJob on a full disk answered `Internal`, as if the service were broken: a failed
+    /// commit is retryable (the database reopens), and a lost data directory needs an operator.
+    #[test]
+    fn database_failures_say_whether_a_retry_can_help() {
+        let full = StoreError::Db(redb::Error::Io(std::io::Error::from_raw_os_error(28)));
+        assert_eq!(internal(full).code(), tonic::Code::Unavailable);
+        assert_eq!(internal(StoreError::Db(redb::Error::PreviousIo)).code(), tonic::Code::Unavailable);
+        let lost = StoreError::Lost { file: "coordinator.redb".into(), why: "deleted".into() };
+        assert_eq!(internal(lost).code(), tonic::Code::FailedPrecondition);
+        assert_eq!(internal(StoreError::NotFound("job-1".into())).code(), tonic::Code::Internal);
+    }
+
     /// A page token that names no job was read as a position: `aaa` restarted the listing.
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn a_page_token_that_names_no_job_is_invalid() {
