@@ -157,9 +157,13 @@ pub fn bench_master(b: &MasterBench) -> Result<MasterReport> {
         settings: BTreeMap::new(),
     };
     for init in run.spec.inits() {
-        // Every initialisation goes along, so the new directory is a run `bench maze` reads whole.
+        // The run's initialisations go along (those it has: a `bench learn --run-out` directory
+        // holds only the pre-trained one), so the new directory reads as the run does.
         for skill in SkillDirection::ALL {
             let (from, to) = (skill_policy_path(&run.dir, skill, init), skill_policy_path(&b.out, skill, init));
+            if !from.is_file() {
+                continue;
+            }
             std::fs::create_dir_all(to.parent().expect("a skill policy path has a parent directory"))?;
             std::fs::copy(&from, &to).with_context(|| format!("copying {} to {}", from.display(), to.display()))?;
         }
