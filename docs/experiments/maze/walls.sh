@@ -1,0 +1,61 @@
+#!/usr/bin/env bash
+# Walls and the skills (docs/results.md, "Walls stop the skills on a straight corridor"): the
+# torque-limit arm's seed 41 (the best oracle of the options) is trained again, measured in a
+# straight corridor and trained among walls. One core per command; run the pairs side by side.
+#   bash docs/experiments/maze/walls.sh OUT_DIR
+# Reports land in OUT_DIR (docs/data/maze/walls/).
+set -euo pipefail
+repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/../../.." && pwd)
+out=${1:?OUT_DIR}; mkdir -p "$out"; cd "$out"
+B=$repo/target/release/metahrl
+J=$repo/docs/experiments/maze/reproduce-torque25.json
+
+# Seed 41 of the torque limit, as in options.sh (bit-identical to its kept learn reports), as a
+# job directory; results.json comes from a run-out of a few steps (the job as resolved).
+mkdir -p t41/policies/skills
+$B bench learn --json --job "$J" --method ppo --all-skills --ppo-env-steps 100 --eval-episodes 1 --threads 1 \
+  --run-out spec-only > /dev/null
+cp spec-only/results.json t41/
+one() { # FILE SKILL
+  $B bench learn --json --job "$J" --method ppo --skill "$2" --ppo-env-steps 3000000 --seed 41 --threads 1 \
+    --policy-out "s41-$1" > "s41-$1-learn.json"
+  cp "s41-$1-ppo.safetensors" "t41/policies/skills/$1__pretrained.safetensors"
+}
+(one px +x; one py +y) & (one mx -x; one my -y) & wait
+
+# A straight corridor of 12 free cells along +x, closed behind the start: the cell oracle
+# chooses +x at every decision, so how far the ant gets in one skill episode (1000 steps) is
+# what the walls leave of its walk. At 2, 4 and 8 m cells, and seed 2's reproduce skills at 2 m.
+G='["1 1 1 1 1 1 1 1 1 1 1 1 1 1", "1 r 0 0 0 0 0 0 0 0 0 0 0 g", "1 1 1 1 1 1 1 1 1 1 1 1 1 1"]'
+straight() { # RUN CELL_SIZE
+  $B bench maze --json --run "$1" --inits pretrained --arms cell-oracle --episodes 20 --max-steps 1000 --threads 1 \
+    --maze "{\"layout\": {\"grid\": $G}, \"cell_size\": $2}"
+}
+for c in 2 4 8; do straight t41 "$c" > "torque25-s41-straight$c.json"; done
+straight "$repo/docs/data/reproduce-s2" 2 > reproduce-s2-straight2.json
+
+# Among walls: 1M more env steps per skill from seed 41's, half the episodes after another
+# frozen skill's 50-300-step prefix, every episode (and prefix) in a 6-cell corridor of 2 m
+# cells along the skill; the control the same on the open floor.
+common=(bench learn --json --job "$J" --method ppo --all-skills --from-run t41 --from-init pretrained
+  --ppo-env-steps 1000000 --seed 21 --threads 1 --takeover-fraction 0.5 --takeover-steps 50,300)
+$B "${common[@]}" --corridor-cells 6 --corridor-cell-size 2 --run-out corridor > corridor-learn.json &
+$B "${common[@]}" --run-out open > open-learn.json &
+wait
+for arm in corridor open; do
+  (
+    straight "$arm" 2 > "$arm-straight2.json"
+    for c in 2 4; do
+      $B bench maze --json --run "$arm" --inits pretrained --arms cell-oracle,waypoint-oracle --episodes 20 \
+        --threads 1 --maze "{\"cell_size\": $c}" > "$arm-cell$c.json"
+    done
+  ) &
+done
+wait
+
+# The master where an oracle passes: seed 41's skills, Maze 1 at 8 m cells, asymmetric
+# friction, 100 updates of 4 episodes, then evaluated beside both oracles on 50 paired episodes.
+$B bench master --json --run t41 --out masters8 --maze '{"cell_size": 8}' --settings asymmetric_friction_torque25 \
+  --inits pretrained --updates 100 --episodes-per-update 4 --threads 1 > master8-asym.json
+$B bench maze --json --run masters8 --settings asymmetric_friction_torque25 --inits pretrained --episodes 50 \
+  --threads 1 > master8-asym-maze.json
