@@ -54,8 +54,12 @@ done
 wait
 
 # The master where an oracle passes: seed 41's skills, Maze 1 at 8 m cells, asymmetric
-# friction, 100 updates of 4 episodes, then evaluated beside both oracles on 50 paired episodes.
-$B bench master --json --run t41 --out masters8 --maze '{"cell_size": 8}' --settings asymmetric_friction_torque25 \
-  --inits pretrained --updates 100 --episodes-per-update 4 --threads 1 > master8-asym.json
-$B bench maze --json --run masters8 --settings asymmetric_friction_torque25 --inits pretrained --episodes 50 \
-  --threads 1 > master8-asym-maze.json
+# friction and difficult, 100 updates of 4 episodes, then evaluated beside both oracles on 50
+# paired episodes.
+for s in asym:asymmetric_friction_torque25 diff:difficult_torque25; do
+  tag=${s%%:*}; setting=${s#*:}; dir=masters8; [ "$tag" = asym ] || dir=masters8-$tag
+  $B bench master --json --run t41 --out "$dir" --maze '{"cell_size": 8}' --settings "$setting" \
+    --inits pretrained --updates 100 --episodes-per-update 4 --threads 1 > "master8-$tag.json"
+  $B bench maze --json --run "$dir" --settings "$setting" --inits pretrained --episodes 50 \
+    --threads 1 > "master8-$tag-maze.json"
+done
