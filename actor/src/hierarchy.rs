@@ -33,16 +33,20 @@ pub enum Arm {
     CellOracle,
     WaypointOracle,
     Master,
+    /// A skill drawn uniformly every h steps: what an untrained master finds by chance, the
+    /// floor its exploration starts from.
+    Random,
 }
 
 impl Arm {
-    pub const ALL: [Arm; 3] = [Arm::CellOracle, Arm::WaypointOracle, Arm::Master];
+    pub const ALL: [Arm; 4] = [Arm::CellOracle, Arm::WaypointOracle, Arm::Master, Arm::Random];
 
     pub fn name(self) -> &'static str {
         match self {
             Arm::CellOracle => "cell-oracle",
             Arm::WaypointOracle => "waypoint-oracle",
             Arm::Master => "master",
+            Arm::Random => "random",
         }
     }
 
@@ -128,10 +132,12 @@ pub fn run_episode(h: &Hierarchy, arm: Arm, seed: u64) -> Result<MazeRun, Hierar
     let dist = maze.distances_to_goal();
     let mut cell = ChooseBy(|env: &MazeEnv, _: &mut Rng| grid::cell_oracle(&env.maze, &dist, env.ant.com_position()));
     let mut waypoints = Waypoints(WaypointOracle::new(&maze));
+    let mut random = ChooseBy(|_: &MazeEnv, rng: &mut Rng| rng.below(4) as usize);
     let mut trained;
     let chooser: &mut dyn Chooser = match arm {
         Arm::CellOracle => &mut cell,
         Arm::WaypointOracle => &mut waypoints,
+        Arm::Random => &mut random,
         Arm::Master => {
             trained = master_chooser(master.as_mut().expect("the master arm was given a master above"), false);
             &mut trained

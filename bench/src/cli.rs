@@ -86,19 +86,27 @@ pub struct MazeBenchArgs {
     pub json: bool,
     #[command(flatten)]
     pub skills: RunSkillArgs,
-    /// Who chooses the skills: `cell-oracle`, `waypoint-oracle`, `master` (comma-separated).
+    /// Who chooses the skills: `cell-oracle`, `waypoint-oracle`, `master`, `random` (a skill drawn
+    /// uniformly every h steps: what an untrained master finds by chance); comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "cell-oracle,waypoint-oracle,master")]
     pub arms: Vec<String>,
     /// Episodes per (arm, setting, initialisation).
     #[arg(long, default_value_t = 50)]
     pub episodes: u32,
+    #[command(flatten)]
+    pub task: MazeTaskArgs,
+}
+
+/// The maze task a maze or master bench runs, the job's unless overridden.
+#[derive(Args, Debug)]
+pub struct MazeTaskArgs {
     /// h, env steps per decision (default: the job's).
     #[arg(long)]
     pub skill_horizon: Option<u32>,
     /// Episode limit in env steps (default: the job's maze episode length).
     #[arg(long)]
     pub max_steps: Option<u32>,
-    /// Another maze than the job's, as a job's `maze` JSON, e.g. `{"cell_size": 3}`.
+    /// Another maze than the job's, as a job's `maze` JSON, e.g. `{"cell_size": 8}`.
     #[arg(long)]
     pub maze: Option<String>,
 }
@@ -140,15 +148,8 @@ pub struct MasterBenchArgs {
     /// JSON merged over the job's `hyperparameters.master_ppo`, e.g. `{"target_kl": 0.02}`.
     #[arg(long)]
     pub ppo: Option<String>,
-    /// h, env steps per decision (default: the job's).
-    #[arg(long)]
-    pub skill_horizon: Option<u32>,
-    /// Episode limit in env steps (default: the job's maze episode length).
-    #[arg(long)]
-    pub max_steps: Option<u32>,
-    /// Another maze than the job's, as a job's `maze` JSON, e.g. `{"cell_size": 8}`.
-    #[arg(long)]
-    pub maze: Option<String>,
+    #[command(flatten)]
+    pub task: MazeTaskArgs,
 }
 
 /// `--maze`: the job's maze with the JSON object `text` merged over it, validated.
@@ -169,9 +170,9 @@ fn bench_master(a: &MasterBenchArgs) -> Result<()> {
     let b = crate::master::MasterBench {
         run: a.skills.run.clone(),
         out: a.out.clone(),
-        maze: maze_patch(&a.skills.run, a.maze.as_deref())?,
-        skill_horizon: a.skill_horizon,
-        max_steps: a.max_steps,
+        maze: maze_patch(&a.skills.run, a.task.maze.as_deref())?,
+        skill_horizon: a.task.skill_horizon,
+        max_steps: a.task.max_steps,
         updates: a.updates,
         episodes_per_update: a.episodes_per_update,
         ppo,
@@ -202,11 +203,12 @@ fn bench_maze(a: &MazeBenchArgs) -> Result<()> {
         .arms
         .iter()
         .map(|n| {
-            Arm::from_name(n)
-                .ok_or_else(|| anyhow::anyhow!("--arms: expected cell-oracle, waypoint-oracle or master, got {n:?}"))
+            Arm::from_name(n).ok_or_else(|| {
+                anyhow::anyhow!("--arms: expected cell-oracle, waypoint-oracle, master or random, got {n:?}")
+            })
         })
         .collect::<Result<Vec<_>>>()?;
-    let maze = maze_patch(&a.skills.run, a.maze.as_deref())?;
+    let maze = maze_patch(&a.skills.run, a.task.maze.as_deref())?;
     if a.episodes == 0 {
         bail!("--episodes must be positive");
     }
@@ -214,9 +216,9 @@ fn bench_maze(a: &MazeBenchArgs) -> Result<()> {
         run: a.skills.run.clone(),
         arms,
         episodes: a.episodes,
-        skill_horizon: a.skill_horizon,
+        skill_horizon: a.task.skill_horizon,
         maze,
-        max_steps: a.max_steps,
+        max_steps: a.task.max_steps,
         settings: a.skills.settings.clone(),
         inits: inits(&a.skills.inits)?,
         raw: a.skills.raw,

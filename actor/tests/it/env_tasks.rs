@@ -326,4 +326,11 @@ fn oracle_arms_run_hierarchy_episodes() {
     let again = run_episode(&h, Arm::CellOracle, 5).unwrap();
     assert_eq!((again.env_steps, again.choices), (cell.env_steps, cell.choices), "a pure function of the seed");
     assert!(matches!(run_episode(&h, Arm::Master, 5), Err(metahrl_actor::hierarchy::HierarchyError::NoMaster)));
+    // The random arm draws every skill over 30 decisions, from the episode's seed alone.
+    let h = Hierarchy { skill_horizon: 10, ..h };
+    let random = run_episode(&h, Arm::Random, 5).unwrap();
+    assert_eq!(random.choices.len(), 30, "{:?}", random.choices);
+    assert!((0..4).all(|k| random.choices.contains(&k)), "{:?}", random.choices);
+    assert_eq!(run_episode(&h, Arm::Random, 5).unwrap().choices, random.choices, "a pure function of the seed");
+    assert_ne!(run_episode(&h, Arm::Random, 6).unwrap().choices, random.choices, "another seed, other draws");
 }
