@@ -124,9 +124,13 @@ pub fn default_maml() -> MamlConfig {
     }
 }
 
-/// The master's PPO: the spec's settings (every 4 episodes, Adam 5e-4, gamma 0.995).
+/// The master's PPO: the spec's settings (every 4 episodes, Adam 5e-4, gamma 0.995), and a
+/// batch without reward trains the critic only. The maze pays 1 at the goal and nothing
+/// else, so before its first success every batch is silent; stepping the policy on those
+/// (learner/tests/it/sparse.rs, measured in `docs/results.md`) closed the choice to an entropy
+/// of 0.46 on `difficult` without a single success, where a uniform choice is 1.39.
 pub fn default_master_ppo() -> PpoConfig {
-    PpoConfig::default()
+    PpoConfig { policy_step_without_reward: false, ..PpoConfig::default() }
 }
 
 impl Default for Hyperparameters {

@@ -93,6 +93,14 @@ pub struct PpoConfig {
     pub vf_coef: f64,
     /// Entropy bonus (0: the spec's choice, as SB3's default on MuJoCo).
     pub ent_coef: f64,
+    /// When false, a batch in which every reward is exactly 0 trains the critic only: the
+    /// policy and its Adam state stay as they were. Such a batch says nothing about which action
+    /// is better (every return is the critic's own bootstrap), yet its advantages are the
+    /// critic's errors, which batch normalisation scales to unit size and Adam steps on at full
+    /// rate whatever their size: on a sparse reward before the first success, a hundred such
+    /// updates make a uniform choice nearly deterministic with nothing learned. True (every
+    /// batch steps the policy) is what SB3 and CleanRL do.
+    pub policy_step_without_reward: bool,
     /// Joint gradient-norm clip of actor and critic (0.5, as CleanRL and SB3).
     pub max_grad_norm: f64,
     pub norm_adv: AdvantageNorm,
@@ -138,6 +146,7 @@ impl Default for PpoConfig {
             target_kl: None,
             vf_coef: 0.5,
             ent_coef: 0.0,
+            policy_step_without_reward: true,
             max_grad_norm: 0.5,
             norm_adv: AdvantageNorm::Batch,
             rollouts_per_update: 2,
@@ -238,6 +247,9 @@ pub struct PpoMetrics {
     /// Minibatch steps taken (fewer than epochs x minibatches after a target-KL stop).
     pub minibatch_steps: usize,
     pub stopped_early: bool,
+    /// Whether the policy was stepped (false for a batch without reward when
+    /// [`PpoConfig::policy_step_without_reward`] is off: the critic alone trained).
+    pub policy_stepped: bool,
     /// Mean of the Gaussian head's log-std after the update (0 for a categorical head).
     pub log_std_mean: f64,
     /// Mean return and length of the episodes in the batch that ended (None if none did),
@@ -259,6 +271,7 @@ impl PpoMetrics {
             ("charts/learning_rate", self.learning_rate),
             ("charts/minibatch_steps", self.minibatch_steps as f64),
             ("charts/stopped_early", f64::from(u8::from(self.stopped_early))),
+            ("charts/policy_stepped", f64::from(u8::from(self.policy_stepped))),
             ("charts/log_std_mean", self.log_std_mean),
             ("charts/samples", self.samples as f64),
         ];
@@ -564,8 +577,9 @@ impl<T: Scalar> Ppo<T> {
             check_finite("advantages", &adv)?;
         }
         let explained_variance = explained_variance(&batch.values, &ret);
+        let step_policy = self.cfg.policy_step_without_reward || batch.rewards.iter().any(|&r| r != 0.0);
         let backup = (self.policy.clone(), self.critic.clone(), self.adam_policy.clone(), self.adam_critic.clone());
-        match self.epochs(&batch, &adv, &ret, stop) {
+        match self.epochs(&batch, &adv, &ret, step_policy, stop) {
             Ok(mut m) => {
                 if self.cfg.normalize_obs {
                     for t in trajs {
@@ -606,7 +620,14 @@ impl<T: Scalar> Ppo<T> {
         }
     }
 
-    fn epochs(&mut self, batch: &Batch<T>, adv: &[f64], ret: &[f64], stop: StopCheck<'_>) -> Result<PpoMetrics> {
+    fn epochs(
+        &mut self,
+        batch: &Batch<T>,
+        adv: &[f64],
+        ret: &[f64],
+        step_policy: bool,
+        stop: StopCheck<'_>,
+    ) -> Result<PpoMetrics> {
         let n = batch.n;
         let (od, aw) = (batch.obs_dim, self.spec.action_width());
         let mut rng = Rng::derived(self.cfg.seed, &[stream::PPO_SHUFFLE, self.iteration]);
@@ -666,10 +687,14 @@ impl<T: Scalar> Ppo<T> {
                 }
                 check_finite("policy gradient", &g_pi)?;
                 check_finite("critic gradient", &g_v)?;
-                clip_grad_norm(&mut [&mut g_pi, &mut g_v], self.cfg.max_grad_norm);
-                self.adam_policy.update(&adam, &mut self.policy, &g_pi);
+                if step_policy {
+                    clip_grad_norm(&mut [&mut g_pi, &mut g_v], self.cfg.max_grad_norm);
+                    self.adam_policy.update(&adam, &mut self.policy, &g_pi);
+                    crate::nn::clamp_log_std(&self.spec, &mut self.policy, self.cfg.log_std_bounds);
+                } else {
+                    clip_grad_norm(&mut [&mut g_v], self.cfg.max_grad_norm);
+                }
                 self.adam_critic.update(&adam, &mut self.critic, &g_v);
-                crate::nn::clamp_log_std(&self.spec, &mut self.policy, self.cfg.log_std_bounds);
                 sum.policy += loss.policy;
                 sum.value += loss.value;
                 sum.entropy += loss.entropy;
@@ -694,6 +719,7 @@ impl<T: Scalar> Ppo<T> {
             learning_rate: lr,
             minibatch_steps: steps,
             stopped_early,
+            policy_stepped: step_policy,
             log_std_mean: crate::nn::log_std_mean(&self.spec, &self.policy),
             episodic_return: None,
             episodic_length: None,

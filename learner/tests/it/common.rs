@@ -20,6 +20,9 @@ pub enum ToyEnv {
     /// Categorical: obs of `dim` noise values, reward 1 when the choice is the arg-max of the
     /// first `n` entries. `horizon` steps.
     Choice { dim: usize, n: usize, horizon: u32 },
+    /// Categorical with no reward at all: obs of `dim` noise values, reward 0 whatever the
+    /// choice (a sparse-reward task before its first success). `horizon` steps.
+    Silent { dim: usize, horizon: u32 },
 }
 
 struct State {
@@ -35,7 +38,7 @@ impl ToyEnv {
                 State { pos, obs: vec![pos[0], pos[1], target[0], target[1]] }
             }
             ToyEnv::Nav { .. } => State { pos: [0.0, 0.0], obs: vec![0.0, 0.0] },
-            ToyEnv::Choice { dim, .. } => {
+            ToyEnv::Choice { dim, .. } | ToyEnv::Silent { dim, .. } => {
                 let mut obs = vec![0.0; *dim];
                 rng.fill_normal(&mut obs);
                 State { pos: [0.0; 2], obs }
@@ -45,7 +48,10 @@ impl ToyEnv {
 
     fn horizon(&self) -> u32 {
         match self {
-            ToyEnv::Point { horizon, .. } | ToyEnv::Nav { horizon, .. } | ToyEnv::Choice { horizon, .. } => *horizon,
+            ToyEnv::Point { horizon, .. }
+            | ToyEnv::Nav { horizon, .. }
+            | ToyEnv::Choice { horizon, .. }
+            | ToyEnv::Silent { horizon, .. } => *horizon,
         }
     }
 
@@ -73,6 +79,10 @@ impl ToyEnv {
                 let r = if action[0] as usize == best { 1.0 } else { 0.0 };
                 rng.fill_normal(&mut s.obs);
                 r
+            }
+            ToyEnv::Silent { .. } => {
+                rng.fill_normal(&mut s.obs);
+                0.0
             }
         }
     }

@@ -8,4 +8,5 @@ mod gradcheck;
 mod maml_adapts;
 mod ppo_learns;
 mod ppo_options;
+mod sparse;
 mod stop;

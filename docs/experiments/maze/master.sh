@@ -1,0 +1,62 @@
+#!/usr/bin/env bash
+# The master on sparse reward (docs/results.md, "The master on a batch without reward"): seed 41
+# of the torque limit (walls.sh trains it; its t41 directory is reused when OUT_DIR has one),
+# Maze 1 at 8 m cells, where both oracles pass every setting.
+#   bash docs/experiments/maze/master.sh OUT_DIR
+# One core per command; the pairs run side by side. Reports land in OUT_DIR
+# (docs/data/maze/master/).
+set -euo pipefail
+repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/../../.." && pwd)
+out=${1:?OUT_DIR}; mkdir -p "$out"; cd "$out"
+B=$repo/target/release/metahrl
+J=$repo/docs/experiments/maze/reproduce-torque25.json
+M='{"cell_size": 8}'
+
+# Seed 41's skills, as walls.sh trains them (bit-identical to its kept learn reports).
+if [ ! -f t41/policies/skills/my__pretrained.safetensors ]; then
+  mkdir -p t41/policies/skills
+  $B bench learn --json --job "$J" --method ppo --all-skills --ppo-env-steps 100 --eval-episodes 1 --threads 1 \
+    --run-out spec-only > /dev/null
+  cp spec-only/results.json t41/
+  one() { # FILE SKILL
+    $B bench learn --json --job "$J" --method ppo --skill "$2" --ppo-env-steps 3000000 --seed 41 --threads 1 \
+      --policy-out "s41-$1" > "s41-$1-learn.json"
+    cp "s41-$1-ppo.safetensors" "t41/policies/skills/$1__pretrained.safetensors"
+  }
+  (one px +x; one py +y) & (one mx -x; one my -y) & wait
+fi
+
+# What chance finds: a skill drawn uniformly every h steps, beside both oracles, on 50 paired
+# episodes per setting: the success an untrained master starts from.
+S=asymmetric_friction_torque25,difficult_torque25,low_friction_torque25
+$B bench maze --json --run t41 --maze "$M" --settings "$S" --inits pretrained \
+  --arms random,cell-oracle,waypoint-oracle --episodes 50 --threads 1 > floor8.json
+
+# The master's PPO on no reward (learner/tests/it/sparse.rs, a 4-way choice that never pays):
+# stepping the policy on batch-normalised advantages, the entropy of the choice falls from 1.39
+# to 0.32 in 100 updates, as it fell on difficult at 8 m (1.32 to 0.46, no goal found);
+# advantages left in the reward's units (norm_adv none) 0.72, an entropy bonus of 0.01 0.40
+# (Adam steps at full rate whatever the gradient's size), both 1.38; not stepping the policy
+# on a batch without reward (policy_step_without_reward false) leaves it where it was.
+master() { # TAG SETTING PPO_JSON
+  $B bench master --json --run t41 --out "masters-$1" --maze "$M" --settings "$2" --inits pretrained \
+    --updates 100 --episodes-per-update 4 --ppo "$3" --threads 1 > "master-$1.json"
+  $B bench maze --json --run "masters-$1" --settings "$2" --inits pretrained --arms master --episodes 50 \
+    --threads 1 > "master-$1-maze.json"
+}
+# (a) Both stabilisers of the toy (norm_adv none and ent_coef 0.01), on the three settings.
+P='{"norm_adv": "none", "ent_coef": 0.01}'
+master diff-none-ent difficult_torque25 "$P" &
+master asym-none-ent asymmetric_friction_torque25 "$P" &
+wait
+master low-none-ent low_friction_torque25 "$P"
+# (b) The new default, one change against the job's master_ppo of walls.sh: no policy step on a
+# batch without reward.
+P='{"policy_step_without_reward": false}'
+master diff-skip difficult_torque25 "$P" &
+master asym-skip asymmetric_friction_torque25 "$P" &
+wait
+master low-skip low_friction_torque25 "$P" &
+# The job's master_ppo on low friction, as walls.sh ran it on the other two settings.
+master low-job low_friction_torque25 '{}' &
+wait
