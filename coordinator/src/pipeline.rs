@@ -896,15 +896,23 @@ impl Pipeline {
             }),
             changed: Condvar::new(),
         };
-        std::thread::scope(|s| {
-            for w in 0..workers {
-                let job = &job;
-                std::thread::Builder::new()
-                    .name(format!("unit-worker-{w}"))
-                    .spawn_scoped(s, move || self.work(job))
-                    .expect("a worker thread spawns unless the process is out of threads");
+        loop {
+            std::thread::scope(|s| {
+                for w in 0..workers {
+                    let job = &job;
+                    std::thread::Builder::new()
+                        .name(format!("unit-worker-{w}"))
+                        .spawn_scoped(s, move || self.work(job))
+                        .expect("a worker thread spawns unless the process is out of threads");
+                }
+            });
+            // Every unit done is not yet every file there: a policy lost since its unit
+            // finished (deleted, or on a disk that lost it) would make a `succeeded` job that
+            // lacks what it lists. Its unit runs again first.
+            if !self.remake_missing_outputs(&job) {
+                break;
             }
-        });
+        }
         let schedule = job.schedule.into_inner().unwrap_or_else(|p| p.into_inner());
         let all_done = schedule.done.iter().all(|&d| d);
         // No unit runs now: what failed attempts left in the trainer's scratch can go.
@@ -1046,6 +1054,41 @@ impl Pipeline {
             }
             attempt += 1;
         }
+    }
+
+    /// When every unit of `job` is done and nothing ended it, finds the files the units wrote
+    /// that are not on disk and records each file's unit as not done, to run again (with its
+    /// seed, so to the same file); true if there are such units. A unit already run again in
+    /// this run whose file is missing again ends the job failed, naming the file: a job never
+    /// succeeds without a file it lists.
+    fn remake_missing_outputs(&self, job: &JobRun<'_>) -> bool {
+        let mut s = job.lock();
+        // Not skipped on a stop: a job stopped with a file missing must not end `succeeded`;
+        // its unit is marked to run again, and the workers see the stop and start nothing.
+        if s.ended.is_some() || !s.done.iter().all(|&d| d) {
+            return false;
+        }
+        let mut again = false;
+        for (i, unit) in job.units.iter().enumerate() {
+            let Some(missing) = unit.outputs(job.dirs).into_iter().find(|p| !p.exists()) else { continue };
+            if !s.rerun.insert(i) {
+                error!(job_id = job.job_id, unit = %unit.key(), file = %missing.display(), "a finished file is missing again after its unit ran again");
+                s.end(Ended::Failed(format!(
+                    "{}: {} is missing after the unit that writes it ran again",
+                    unit.key(),
+                    missing.display()
+                )));
+                return false;
+            }
+            warn!(job_id = job.job_id, unit = %unit.key(), file = %missing.display(), "a finished file is missing; the unit that wrote it runs again");
+            if let Err(e) = self.rerun_unit(job, i, &missing) {
+                s.end(Ended::Error(e));
+                return false;
+            }
+            s.done[i] = false;
+            again = true;
+        }
+        again
     }
 
     /// Sets the damaged `path` aside (kept, numbered: [`metahrl_core::fs::set_aside`]) and

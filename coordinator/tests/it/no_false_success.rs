@@ -125,3 +125,95 @@ async fn a_deleted_data_directory_is_refused_not_reported_as_success() {
     let e = ended.expect_err("the coordinator exits with an error");
     assert!(e.to_string().contains("durable"), "{e}");
 }
+
+/// The fake trainer, except that a finished skill policy is lost: with `lose_after_masters`
+/// of N, the first evaluation that runs once N masters are trained (none reads the skill
+/// policies again) deletes the first skill policy, as a user or a failing disk might after
+/// the units that read it; `never_writes` is a skill whose training never leaves its policy on
+/// disk.
+#[derive(Default)]
+struct LosesAPolicy {
+    inner: FakeTrainer,
+    lose_after_masters: Option<u32>,
+    never_writes: Option<metahrl_core::SkillDirection>,
+    written: std::sync::Mutex<Vec<std::path::PathBuf>>,
+    skill_runs: std::sync::atomic::AtomicU32,
+    masters_done: std::sync::atomic::AtomicU32,
+    lost: std::sync::atomic::AtomicBool,
+}
+
+impl Trainer for LosesAPolicy {
+    fn train_skill(&self, job: &SkillTraining, ctx: &mut dyn Context) -> Result<(), TrainError> {
+        self.skill_runs.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        self.inner.train_skill(job, ctx)?;
+        if self.never_writes == Some(job.skill) {
+            std::fs::remove_file(&job.output)?;
+        }
+        self.written.lock().unwrap().push(job.output.clone());
+        Ok(())
+    }
+    fn meta_test(&self, job: &MetaTest, ctx: &mut dyn Context) -> Result<MetaTestOutcome, TrainError> {
+        self.inner.meta_test(job, ctx)
+    }
+    fn train_master(&self, job: &MasterTraining, ctx: &mut dyn Context) -> Result<(), TrainError> {
+        self.inner.train_master(job, ctx)?;
+        self.masters_done.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        Ok(())
+    }
+    fn evaluate_master(&self, job: &EvaluateMaster, ctx: &mut dyn Context) -> Result<EvaluationOutcome, TrainError> {
+        use std::sync::atomic::Ordering::SeqCst;
+        let outcome = self.inner.evaluate_master(job, ctx)?;
+        let all_masters = self.lose_after_masters.is_some_and(|n| self.masters_done.load(SeqCst) == n);
+        if all_masters && !self.lost.swap(true, SeqCst) {
+            let first = self.written.lock().unwrap().first().cloned().expect("the skills ran before");
+            std::fs::remove_file(first)?;
+        }
+        Ok(outcome)
+    }
+}
+
+/// Every unit done, a skill policy gone since its unit finished: the job reported `succeeded`
+/// without a file it lists. Now the unit that writes the file runs again (to the same file,
+/// with its seed) before the job succeeds.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_policy_lost_after_its_unit_finished_is_made_again_before_the_job_succeeds() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = tiny_spec(31);
+    let masters = (spec.table2_presets.len() * spec.inits().len()) as u32;
+    let trainer = Arc::new(LosesAPolicy { lose_after_masters: Some(masters), ..Default::default() });
+    let run =
+        embedded::run(spec, dir.path().into(), trainer.clone(), Default::default(), std::future::pending(), |_| {});
+    // A liveness bound, not a benchmark.
+    let (record, _) = tokio::time::timeout(Duration::from_secs(120), run).await.expect("run finished").unwrap();
+    assert_eq!(record.status, JobStatus::Succeeded, "{:?}", record.error);
+    assert_eq!(record.units_done(), record.progress.units_total);
+    assert!(trainer.lost.load(std::sync::atomic::Ordering::SeqCst), "a policy was lost");
+    let written = trainer.written.lock().unwrap().clone();
+    for p in &written {
+        assert!(p.exists(), "{} is missing from a succeeded job", p.display());
+    }
+    let skills = tiny_spec(31).skills.len() * tiny_spec(31).inits().len();
+    assert_eq!(trainer.skill_runs.load(std::sync::atomic::Ordering::SeqCst) as usize, skills + 1, "one unit ran again");
+}
+
+/// A policy that its unit never leaves on disk, in a job no later unit reads it in: the job
+/// fails naming the file, after one more try, instead of succeeding without it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_policy_missing_again_after_its_unit_ran_again_fails_the_job_naming_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut spec = tiny_spec(32);
+    spec.stages = vec![metahrl_coordinator::Stage::Skills];
+    spec.table1_presets.clear();
+    spec.table2_presets.clear();
+    let trainer =
+        Arc::new(LosesAPolicy { never_writes: Some(metahrl_core::SkillDirection::ALL[1]), ..Default::default() });
+    let run = embedded::run(spec, dir.path().into(), trainer, Default::default(), std::future::pending(), |_| {});
+    // A liveness bound, not a benchmark.
+    let (record, _) = tokio::time::timeout(Duration::from_secs(120), run).await.expect("run finished").unwrap();
+    assert_eq!(record.status, JobStatus::Failed, "{record:?}");
+    let error = record.error.unwrap_or_default();
+    assert!(
+        error.contains("is missing after the unit that writes it ran again") && error.contains(".safetensors"),
+        "{error}"
+    );
+}
