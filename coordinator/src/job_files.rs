@@ -196,13 +196,15 @@ pub fn save_checkpoint(path: &Path, header: &CheckpointHeader, state: &[u8]) -> 
 
 /// The newest good checkpoint of `unit` at `path` (or its [`previous`]), or None.
 ///
-/// A damaged file is moved to `*.corrupt.<n>` (kept for inspection, never read again, never
-/// overwriting one set aside before: see [`metahrl_core::fs::set_aside`]) with a
-/// warning naming it, and the next older one is tried. A checkpoint of another job, spec or
+/// A damaged file is moved to `aside/*.corrupt.<n>` (kept for inspection, never read again,
+/// never overwriting one set aside before: see [`metahrl_core::fs::set_aside_in`]) with a
+/// warning naming it, and the next older one is tried. `aside` is outside the checkpoint's
+/// directory, which goes when the unit is done: what was set aside outlives the unit. A checkpoint of another job, spec or
 /// unit is an error: that is a data directory out of step with its database, which must not
 /// be papered over by starting afresh.
 pub fn load_checkpoint(
     path: &Path,
+    aside: &Path,
     owner: &Owner,
     unit: &str,
 ) -> Result<Option<(CheckpointHeader, Vec<u8>)>, JobFileError> {
@@ -215,7 +217,7 @@ pub fn load_checkpoint(
         match decode_checkpoint(&candidate, &bytes, owner, unit) {
             Ok(found) => return Ok(Some(found)),
             Err(JobFileError::Corrupt { path: p, reason }) => {
-                let aside = metahrl_core::fs::set_aside(&candidate).map_err(io(&candidate))?;
+                let aside = metahrl_core::fs::set_aside_in(&candidate, aside).map_err(io(&candidate))?;
                 tracing::warn!(path = %p, %reason, moved_to = %aside.display(),
                     "checkpoint fails its integrity check; set aside, trying the previous one");
             }
@@ -297,17 +299,18 @@ mod tests {
     fn a_damaged_checkpoint_falls_back_to_the_previous_one() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("ck").join("checkpoint.bin");
+        let aside = dir.path().join("set-aside").join("ck");
         let o = owner("job-000001");
         save_checkpoint(&path, &header("job-000001", "u", 1), b"one").unwrap();
         save_checkpoint(&path, &header("job-000001", "u", 2), b"two").unwrap();
-        assert_eq!(load_checkpoint(&path, &o, "u").unwrap().unwrap().0.iteration, 2);
+        assert_eq!(load_checkpoint(&path, &aside, &o, "u").unwrap().unwrap().0.iteration, 2);
         let mut bytes = std::fs::read(&path).unwrap();
         let n = bytes.len();
         bytes[n - 1] ^= 1;
         std::fs::write(&path, bytes).unwrap();
-        let (h, state) = load_checkpoint(&path, &o, "u").unwrap().unwrap();
+        let (h, state) = load_checkpoint(&path, &aside, &o, "u").unwrap().unwrap();
         assert_eq!((h.iteration, state.as_slice()), (1, &b"one"[..]));
-        let first = path.with_extension("corrupt.1");
+        let first = aside.join("checkpoint.corrupt.1");
         assert!(first.exists(), "the damaged file is kept aside");
         let first_bytes = std::fs::read(&first).unwrap();
         // Both damaged: the unit starts over, and both damaged files are kept, numbered.
@@ -315,9 +318,9 @@ mod tests {
         let mut bytes = std::fs::read(&prev).unwrap();
         bytes[50] ^= 1;
         std::fs::write(&prev, &bytes).unwrap();
-        assert!(load_checkpoint(&path, &o, "u").unwrap().is_none());
+        assert!(load_checkpoint(&path, &aside, &o, "u").unwrap().is_none());
         assert_eq!(std::fs::read(&first).unwrap(), first_bytes, "the first one set aside was overwritten");
-        assert_eq!(std::fs::read(path.with_extension("corrupt.2")).unwrap(), bytes);
+        assert_eq!(std::fs::read(aside.join("checkpoint.corrupt.2")).unwrap(), bytes);
     }
 
     #[test]

@@ -43,7 +43,7 @@ use std::sync::{Arc, Mutex};
 use metahrl_job::FieldError;
 pub use metahrl_job::{Budget, Init, JobSpec, PRESETS, Stage, Trainer, Variant, builtin_preset};
 use metahrl_serve::{Api, Telemetry, auth, listen, serve_metrics};
-pub use pipeline::{DEFAULT_CONCURRENT_UNITS, SkillClip, SkillFilm};
+pub use pipeline::{DEFAULT_CONCURRENT_UNITS, SET_ASIDE_DIR, SkillClip, SkillFilm};
 use serde::{Deserialize, Serialize};
 use tokio::net::TcpListener;
 use tokio::sync::Notify;

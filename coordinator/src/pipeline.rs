@@ -199,8 +199,18 @@ impl JobDirs {
     }
 
     pub fn checkpoint(&self, unit: &Unit) -> PathBuf {
-        let name = unit.key().replace('/', "__").replace('+', "p").replace('-', "m");
-        self.root.join("checkpoints").join(name).join("checkpoint.bin")
+        self.root.join("checkpoints").join(Self::unit_dir_name(unit)).join("checkpoint.bin")
+    }
+
+    /// Where the damaged checkpoints of `unit` are kept: `set-aside/checkpoints/<unit>/`, not
+    /// in the unit's checkpoint directory, which is removed when the unit is done or the job
+    /// fails.
+    pub fn set_aside_checkpoints(&self, unit: &Unit) -> PathBuf {
+        self.root.join(SET_ASIDE_DIR).join("checkpoints").join(Self::unit_dir_name(unit))
+    }
+
+    fn unit_dir_name(unit: &Unit) -> String {
+        unit.key().replace('/', "__").replace('+', "p").replace('-', "m")
     }
 }
 
@@ -345,6 +355,9 @@ impl Pipeline {
 /// Default [`Pipeline::concurrent_units`]: two, so that on two cores one unit's update runs
 /// while another's rollouts do.
 pub const DEFAULT_CONCURRENT_UNITS: usize = 2;
+
+/// The job directory's folder of damaged files kept for inspection (see [`JobDirs::set_aside_checkpoints`]).
+pub const SET_ASIDE_DIR: &str = "set-aside";
 
 /// The job directory's folder of skill videos.
 pub const VIDEO_DIR: &str = "videos";
@@ -552,7 +565,8 @@ impl Context for UnitContext<'_> {
     /// The newest intact checkpoint of this unit; a checkpoint of another job, spec or unit
     /// fails the unit (see [`job_files::load_checkpoint`]).
     fn load_checkpoint(&mut self) -> Result<Option<(u64, Vec<u8>)>, TrainError> {
-        let found = job_files::load_checkpoint(&self.checkpoint, self.job.owner, &self.unit_key)
+        let aside = self.job.dirs.set_aside_checkpoints(&self.job.units[self.unit_index]);
+        let found = job_files::load_checkpoint(&self.checkpoint, &aside, self.job.owner, &self.unit_key)
             .map_err(|e| TrainError::Failed(e.to_string()))?;
         Ok(found.map(|(header, state)| {
             // The unit continues counting from where the checkpoint was taken.

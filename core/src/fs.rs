@@ -28,12 +28,28 @@ pub fn remove_temporary(tmp: &Path) {
 /// checkpoint and then its damaged previous one become `.corrupt.1` and `.corrupt.2`).
 /// Returns where it went.
 pub fn set_aside(path: &Path) -> std::io::Result<PathBuf> {
+    let beside = path.parent().map_or_else(PathBuf::new, Path::to_path_buf);
+    set_aside_in(path, &beside)
+}
+
+/// [`set_aside`] into `dir` (created if need be) instead of beside `path`: for a file whose
+/// own directory is removed later (a unit's checkpoints go when the unit is done), so that
+/// what was set aside outlives it. `dir` must be on the same file system as `path`.
+pub fn set_aside_in(path: &Path, dir: &Path) -> std::io::Result<PathBuf> {
+    let name = path.file_name().ok_or_else(|| {
+        std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("{}: no file name", path.display()))
+    })?;
+    if !dir.as_os_str().is_empty() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let base = dir.join(name);
     for n in 1u32.. {
-        let aside = path.with_extension(format!("corrupt.{n}"));
+        let aside = base.with_extension(format!("corrupt.{n}"));
         // A hard link never replaces an existing file, so a number taken is skipped, not lost.
         match std::fs::hard_link(path, &aside) {
             Ok(()) => {
                 std::fs::remove_file(path)?;
+                sync_parent(&aside)?;
                 sync_parent(path)?;
                 return Ok(aside);
             }
@@ -41,7 +57,7 @@ pub fn set_aside(path: &Path) -> std::io::Result<PathBuf> {
             Err(e) => return Err(e),
         }
     }
-    unreachable!("fewer than 2^32 files are set aside beside one path")
+    unreachable!("fewer than 2^32 files are set aside in one directory under one name")
 }
 
 /// Writes `bytes` to `path` and syncs them to disk before returning.
@@ -116,6 +132,23 @@ mod tests {
         assert_eq!(std::fs::read(dir.join("checkpoint.corrupt.1")).unwrap(), b"first damaged");
         assert_eq!(std::fs::read(dir.join("checkpoint.corrupt.2")).unwrap(), b"second damaged");
         assert!(!bin.exists() && !prev.exists());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn files_set_aside_elsewhere_are_numbered_there_and_leave_their_directory() {
+        let dir = tempfile_dir("aside-in");
+        let (unit, kept) = (dir.join("unit"), dir.join("kept").join("unit"));
+        std::fs::create_dir_all(&unit).unwrap();
+        let (bin, prev) = (unit.join("checkpoint.bin"), unit.join("checkpoint.prev"));
+        std::fs::write(&bin, b"first damaged").unwrap();
+        std::fs::write(&prev, b"second damaged").unwrap();
+        assert_eq!(set_aside_in(&bin, &kept).unwrap(), kept.join("checkpoint.corrupt.1"));
+        assert_eq!(set_aside_in(&prev, &kept).unwrap(), kept.join("checkpoint.corrupt.2"));
+        // The unit's directory goes; what was set aside stays.
+        std::fs::remove_dir_all(&unit).unwrap();
+        assert_eq!(std::fs::read(kept.join("checkpoint.corrupt.1")).unwrap(), b"first damaged");
+        assert_eq!(std::fs::read(kept.join("checkpoint.corrupt.2")).unwrap(), b"second damaged");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -75,11 +75,23 @@ async fn a_lost_database_is_refused_at_start_naming_the_job_directory() {
     Coordinator::open(dir.path().into(), Arc::new(FakeTrainer::default())).unwrap();
 }
 
+/// Every file under `dir`, recursively.
+fn files_under(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir).unwrap().flatten() {
+        let path = entry.path();
+        if path.is_dir() { out.extend(files_under(&path)) } else { out.push(path) }
+    }
+    out
+}
+
 /// Issue 17 fault 5: one flipped bit in a checkpoint resumed silently and finished `succeeded`
 /// with another digest. Now the damaged checkpoint is set aside, the unit resumes from the
-/// previous one, and the results are those of an undisturbed run.
+/// previous one, and the results are those of an undisturbed run. The damaged file is kept
+/// for inspection after its unit is done (it was set aside in the unit's checkpoint
+/// directory, removed with it).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_flipped_bit_in_a_checkpoint_never_changes_the_results() {
+async fn a_flipped_bit_in_a_checkpoint_never_changes_the_results_and_the_damaged_file_is_kept() {
     let spec = tiny_spec(13);
     let undisturbed = crate::common::undisturbed_results(submit_req(&spec), TOKEN).await;
 
@@ -102,6 +114,16 @@ async fn a_flipped_bit_in_a_checkpoint_never_changes_the_results() {
     assert_eq!(resumed.results_digest, undisturbed.results_digest);
     drop(c);
     server.stop().await;
+    let job_dir = dir.path().join("jobs").join(&id);
+    let kept: Vec<PathBuf> =
+        files_under(&job_dir).into_iter().filter(|p| std::fs::read(p).is_ok_and(|b| b == bytes)).collect();
+    let expected = job_dir
+        .join(metahrl_coordinator::SET_ASIDE_DIR)
+        .join("checkpoints")
+        .join("skills__px__maml_second_order")
+        .join("checkpoint.corrupt.1");
+    assert_eq!(kept, vec![expected], "the damaged checkpoint, kept once, where the README says");
+    assert!(!ck.parent().unwrap().exists(), "the done unit's checkpoints are removed");
 }
 
 /// A finished skill policy damaged before the units that read it ran once failed the job. Now
