@@ -26,7 +26,7 @@ use metahrl_core::{RolloutTask, Trajectory};
 use metahrl_proto::pb;
 use metahrl_proto::pb::actor_gateway_server::{ActorGateway, ActorGatewayServer};
 use metahrl_proto::rollout as wire;
-use metahrl_serve::listen::{Limits, incoming};
+use metahrl_serve::listen::{Connection, Connections, Fairness, Limits};
 use metahrl_serve::{Auth, AuthError};
 use prost::Message;
 use serde::{Deserialize, Serialize};
@@ -61,6 +61,16 @@ pub struct PoolConfig {
     /// Time a new connection has to start speaking HTTP/2 before it is closed (ms), so that
     /// silent, unauthenticated connections cannot hold descriptors the learner needs.
     pub handshake_timeout_ms: u64,
+    /// Time a gateway connection may stay open with no call in progress before it is closed
+    /// (ms): one that sent the HTTP/2 preface and then nothing would otherwise hold its place
+    /// for ever. Actors call every heartbeat, so theirs never idle; keepalive pings are no call.
+    pub idle_timeout_ms: u64,
+    /// Most gateway connections of one IP address that have not yet made a call with the
+    /// shared token; past it the peer's oldest idle one is closed to make room.
+    pub max_connections_per_peer: usize,
+    /// Gateway connections kept for actors that presented the token (at most half of
+    /// `max_connections`): connections without it never hold them.
+    pub reserved_connections: usize,
 }
 
 impl Default for PoolConfig {
@@ -76,6 +86,9 @@ impl Default for PoolConfig {
             shm: ShmOptions::default(),
             max_connections: 256,
             handshake_timeout_ms: 10_000,
+            idle_timeout_ms: 300_000,
+            max_connections_per_peer: 32,
+            reserved_connections: 16,
         }
     }
 }
@@ -114,6 +127,12 @@ impl PoolConfig {
         }
         if self.handshake_timeout_ms == 0 {
             return bad("handshake_timeout_ms", "must be positive");
+        }
+        if self.idle_timeout_ms == 0 {
+            return bad("idle_timeout_ms", "must be positive");
+        }
+        if self.max_connections_per_peer == 0 {
+            return bad("max_connections_per_peer", "must be positive");
         }
         Ok(())
     }
@@ -328,7 +347,10 @@ impl Pool {
 
     /// Serves the gateway on `listener` until `shutdown` resolves, under the config's
     /// connection limits: at most `max_connections` open, a silent one closed after
-    /// `handshake_timeout_ms`, dead peers found by HTTP/2 and TCP keepalives.
+    /// `handshake_timeout_ms`, one with no call in progress after `idle_timeout_ms`, at most
+    /// `max_connections_per_peer` of one address before it presents the token, and
+    /// `reserved_connections` kept for actors that did (see `metahrl_serve::listen`); dead
+    /// peers found by HTTP/2 and TCP keepalives.
     pub async fn serve(
         &self,
         listener: tokio::net::TcpListener,
@@ -339,16 +361,24 @@ impl Pool {
             handshake_timeout: Duration::from_millis(self.shared.config.handshake_timeout_ms),
             tcp_keepalive: Duration::from_secs(60),
         };
-        // `incoming` sets TCP_NODELAY: without it, Nagle and delayed ACKs hold small replies
-        // (task pulls) back by up to 40 ms each.
+        let fairness = Fairness {
+            idle_timeout: Duration::from_millis(self.shared.config.idle_timeout_ms),
+            max_connections_per_peer: self.shared.config.max_connections_per_peer,
+            reserved_connections: self.shared.config.reserved_connections,
+        };
+        let connections = Connections::new(limits, fairness, "actor gateway");
+        // The accept loop sets TCP_NODELAY: without it, Nagle and delayed ACKs hold small
+        // replies (task pulls) back by up to 40 ms each.
         let served = tonic::transport::Server::builder()
             .initial_stream_window_size(Some(WINDOW))
             .initial_connection_window_size(Some(WINDOW))
             .http2_keepalive_interval(Some(Duration::from_secs(30)))
             .http2_keepalive_timeout(Some(Duration::from_secs(10)))
             .http2_max_header_list_size(Some(16 * 1024))
+            // Counts each connection's open streams; the token check marks it authenticated.
+            .layer(connections.layer())
             .add_service(self.service())
-            .serve_with_incoming_shutdown(incoming(listener, limits, "actor gateway"), shutdown);
+            .serve_with_incoming_shutdown(connections.incoming(listener), shutdown);
         // run() reaps silent actors only while a batch runs; between batches (while the
         // learner waits for the coordinator's next unit) a dead actor would otherwise stay
         // registered, and `actors_alive` on /metrics would count it.
@@ -657,6 +687,11 @@ impl Shared {
     fn check_token<T>(&self, req: &Request<T>, call: &'static str) -> Result<(), Status> {
         let presented = req.metadata().get(TOKEN_KEY).map(|v| v.as_bytes());
         if self.auth.accepts(presented) {
+            // An actor's connection may use the places kept for authenticated clients and is
+            // never closed to make room for anonymous ones.
+            if let Some(c) = req.extensions().get::<Connection>() {
+                c.authenticated();
+            }
             return Ok(());
         }
         self.lock().counters.auth_refused += 1;

@@ -28,7 +28,7 @@ use tracing::{info, warn};
 use metahrl_job::{Context, FieldError, Progress, TrainError, Trainer, UnitRequest};
 use metahrl_proto::unit::MAX_MESSAGE_BYTES;
 use metahrl_serve::auth::{Auth, Interceptor};
-use metahrl_serve::listen::{Limits, incoming};
+use metahrl_serve::listen::{Connections, Fairness, Limits};
 use metahrl_serve::{Api, ProgressClock, Telemetry};
 
 type EventResult = Result<pb::UnitEvent, Status>;
@@ -207,31 +207,49 @@ pub const LIMITS: Limits = Limits {
     tcp_keepalive: std::time::Duration::from_secs(60),
 };
 
-/// Serves `metahrl.v1.Learner` on `listener` until `shutdown` resolves, under [`LIMITS`].
+/// How the learner shares its connection places (see `metahrl_serve::listen::Connections`):
+/// a connection that sent the HTTP/2 preface and then nothing passes [`LIMITS`], and 64 of
+/// them held every place, locking the coordinator out of its learner. Idle for five minutes
+/// (no unit stream open: the coordinator's channel reconnects for its next unit), closed;
+/// one address holds at most 16 connections before it authenticates; 16 places are kept for
+/// clients that did (the coordinator).
+pub const FAIRNESS: Fairness = Fairness {
+    idle_timeout: std::time::Duration::from_secs(300),
+    max_connections_per_peer: 16,
+    reserved_connections: 16,
+};
+
+/// Serves `metahrl.v1.Learner` on `listener` until `shutdown` resolves, under [`LIMITS`] and
+/// [`FAIRNESS`].
 pub async fn serve(
     service: LearnerService,
     auth: Auth,
     listener: TcpListener,
     shutdown: impl std::future::Future<Output = ()> + Send,
 ) -> Result<(), tonic::transport::Error> {
-    serve_with_limits(service, auth, listener, LIMITS, shutdown).await
+    serve_with_limits(service, auth, listener, LIMITS, FAIRNESS, shutdown).await
 }
 
 /// [`serve`] under other limits. Silent connections need no token, so without a bound and a
-/// deadline a few hundred of them exhaust the learner's descriptors and fail the running unit.
+/// deadline a few hundred of them exhaust the learner's descriptors and fail the running unit;
+/// without `fairness`, idle ones that sent the preface hold every place for as long as they
+/// like.
 pub async fn serve_with_limits(
     service: LearnerService,
     auth: Auth,
     listener: TcpListener,
     limits: Limits,
+    fairness: Fairness,
     shutdown: impl std::future::Future<Output = ()> + Send,
 ) -> Result<(), tonic::transport::Error> {
     info!(
         addr = %listener.local_addr().map(|a| a.to_string()).unwrap_or_default(),
         auth = auth.describe(),
         max_connections = limits.max_connections,
+        idle_timeout_s = fairness.idle_timeout.as_secs(),
         "learner listening"
     );
+    let connections = Connections::new(limits, fairness, "learner");
     let refusals = service.telemetry.refusals(Api::Learner);
     let svc = LearnerServer::new(service)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
@@ -246,8 +264,104 @@ pub async fn serve_with_limits(
         .http2_keepalive_interval(Some(std::time::Duration::from_secs(30)))
         .http2_keepalive_timeout(Some(std::time::Duration::from_secs(10)))
         .http2_max_header_list_size(Some(16 * 1024))
+        // Counts each connection's open streams and hands the token check its connection.
+        .layer(connections.layer())
         .add_service(health_service)
         .add_service(tonic::service::interceptor::InterceptedService::new(svc, interceptor))
-        .serve_with_incoming_shutdown(incoming(listener, limits, "learner"), shutdown)
+        .serve_with_incoming_shutdown(connections.incoming(listener), shutdown)
         .await
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use metahrl_job::{EvaluateMaster, EvaluationOutcome, MasterTraining, MetaTest, MetaTestOutcome, SkillTraining};
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+    /// The listener is under test, not the units: none is run.
+    struct NoUnits;
+
+    impl Trainer for NoUnits {
+        fn train_skill(&self, _: &SkillTraining, _: &mut dyn Context) -> Result<(), TrainError> {
+            Err(TrainError::Failed("no units here".into()))
+        }
+        fn meta_test(&self, _: &MetaTest, _: &mut dyn Context) -> Result<MetaTestOutcome, TrainError> {
+            Err(TrainError::Failed("no units here".into()))
+        }
+        fn train_master(&self, _: &MasterTraining, _: &mut dyn Context) -> Result<(), TrainError> {
+            Err(TrainError::Failed("no units here".into()))
+        }
+        fn evaluate_master(&self, _: &EvaluateMaster, _: &mut dyn Context) -> Result<EvaluationOutcome, TrainError> {
+            Err(TrainError::Failed("no units here".into()))
+        }
+    }
+
+    /// The HTTP/2 client preface: a connection that sent it has passed the handshake deadline.
+    const PREFACE: &[u8] = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n";
+    /// A liveness bound, not a benchmark.
+    const LIVENESS: std::time::Duration = std::time::Duration::from_secs(20);
+
+    /// A learner on 127.0.0.1:0 under `limits` and `fairness`; its address, and what stops it.
+    async fn learner(limits: Limits, fairness: Fairness) -> (std::net::SocketAddr, tokio::sync::oneshot::Sender<()>) {
+        let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let (stop_units, shutdown) = watch::channel(false);
+        let scratch = std::env::temp_dir().join(format!("metahrl-learner-listener-{}", std::process::id()));
+        let service = LearnerService::new(Arc::new(NoUnits), scratch, shutdown);
+        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        let auth = Auth::Token("tok".into());
+        tokio::spawn(async move {
+            // Held while the server runs: a dropped sender is no stop, but say so plainly.
+            let _units_run_on = stop_units;
+            serve_with_limits(service, auth, listener, limits, fairness, async {
+                let _ = rx.await;
+            })
+            .await
+        });
+        (addr, tx)
+    }
+
+    async fn preface(addr: std::net::SocketAddr) -> tokio::net::TcpStream {
+        let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+        // The server may already have closed it to make room for a later one.
+        let _ = s.write_all(PREFACE).await;
+        s
+    }
+
+    /// Whether the server closes `s` (EOF or reset; it may send its HTTP/2 settings first)
+    /// within the liveness bound.
+    async fn closed(mut s: tokio::net::TcpStream) -> bool {
+        let mut buf = Vec::new();
+        tokio::time::timeout(LIVENESS, s.read_to_end(&mut buf)).await.is_ok()
+    }
+
+    /// Connections that sent the preface and then nothing passed the learner's handshake
+    /// deadline and held all its places for as long as they liked: the coordinator (and a
+    /// health check) waited behind them. Now one address holds at most its cap of anonymous
+    /// connections, its oldest idle one making room, so a new client is answered.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_preface_flood_cannot_hold_the_learner() {
+        let limits = Limits { max_connections: 16, ..LIMITS };
+        let fairness = Fairness { max_connections_per_peer: 4, ..FAIRNESS };
+        let (addr, stop) = learner(limits, fairness).await;
+        let mut flood = Vec::new();
+        for _ in 0..40 {
+            flood.push(preface(addr).await);
+        }
+        let status = metahrl_serve::health::check(&format!("http://{addr}"), "", LIVENESS)
+            .await
+            .expect("a health check is answered through the flood");
+        assert_eq!(status, metahrl_serve::health::ServingStatus::Serving);
+        assert!(closed(flood.remove(0)).await, "the oldest idle connection of the peer still holds its place");
+        let _ = stop.send(());
+    }
+
+    /// A connection with no open stream is closed after the idle timeout.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn an_idle_connection_to_the_learner_is_closed() {
+        let fairness = Fairness { idle_timeout: std::time::Duration::from_millis(300), ..FAIRNESS };
+        let (addr, stop) = learner(LIMITS, fairness).await;
+        assert!(closed(preface(addr).await).await, "an idle connection that sent the preface is still open");
+        let _ = stop.send(());
+    }
 }

@@ -71,3 +71,92 @@ async fn idle_connections_are_closed_and_cannot_starve_the_actor_gateway() {
     stop_tx.send(()).unwrap();
     tokio::time::timeout(LIMIT, server).await.unwrap().unwrap().unwrap();
 }
+
+/// The HTTP/2 client preface: a connection that sent it has passed the handshake deadline.
+const PREFACE: &[u8] = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n";
+
+/// Connections that sent the preface and then nothing passed the gateway's handshake deadline
+/// and held every place for as long as they liked: actors waited behind them and the batch
+/// never ran. Now one address holds at most its cap of connections that have not presented the
+/// token (its oldest idle one making room), idle ones are closed, and an actor gets in.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_preface_flood_cannot_hold_the_actor_gateway() {
+    use tokio::io::AsyncWriteExt;
+    let pool = Pool::new(PoolConfig {
+        token: Some("tok".into()),
+        heartbeat_interval_ms: 100,
+        heartbeat_timeout_ms: 600,
+        max_connections: 16,
+        max_connections_per_peer: 4,
+        ..Default::default()
+    })
+    .unwrap();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let p = pool.clone();
+    let server = tokio::spawn(async move {
+        p.serve(listener, async {
+            let _ = stop_rx.await;
+        })
+        .await
+    });
+    let mut flood = Vec::new();
+    for _ in 0..40 {
+        let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+        // The server may already have closed it to make room for a later one.
+        let _ = s.write_all(PREFACE).await;
+        flood.push(s);
+    }
+    let (actor_stop, actor_rx) = tokio::sync::watch::channel(false);
+    let config = ActorConfig {
+        learner: format!("http://{addr}"),
+        token: Some("tok".into()),
+        name: "behind-the-flood".into(),
+        worker_threads: 1,
+        transport: TransportKind::Grpc,
+        pull_wait_ms: 200,
+        reconnect_initial_ms: 20,
+        reconnect_max_ms: 200,
+        ..Default::default()
+    };
+    let actor = tokio::spawn(worker::run(config, worker::synthetic_rollout(), actor_rx));
+    let tasks = skill_tasks(3, 100, 100, 19);
+    let want: Vec<_> = tasks.iter().map(|t| worker::synthetic_trajectory(t).digest()).collect();
+    let got =
+        tokio::time::timeout(LIMIT, pool.run(tasks)).await.expect("the batch completes through the flood").unwrap();
+    assert_eq!(got.iter().map(|t| t.digest()).collect::<Vec<_>>(), want);
+    // The oldest of the flood made room; the actor, which presented the token, was not closed.
+    let mut buf = Vec::new();
+    let oldest = tokio::time::timeout(Duration::from_secs(20), flood[0].read_to_end(&mut buf)).await;
+    assert!(oldest.is_ok(), "the oldest idle connection of the peer still holds its place");
+    actor_stop.send(true).unwrap();
+    let res = tokio::time::timeout(LIMIT, actor).await.unwrap().unwrap();
+    assert!(res.is_ok(), "{res:?}");
+    stop_tx.send(()).unwrap();
+    tokio::time::timeout(LIMIT, server).await.unwrap().unwrap().unwrap();
+}
+
+/// A gateway connection with no call in progress is closed after the idle timeout.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_idle_connection_to_the_actor_gateway_is_closed() {
+    use tokio::io::AsyncWriteExt;
+    let pool = Pool::new(PoolConfig { token: Some("tok".into()), idle_timeout_ms: 300, ..Default::default() }).unwrap();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let p = pool.clone();
+    let server = tokio::spawn(async move {
+        p.serve(listener, async {
+            let _ = stop_rx.await;
+        })
+        .await
+    });
+    let mut idle = tokio::net::TcpStream::connect(addr).await.unwrap();
+    idle.write_all(PREFACE).await.unwrap();
+    let mut buf = Vec::new();
+    let closed = tokio::time::timeout(Duration::from_secs(20), idle.read_to_end(&mut buf)).await;
+    assert!(closed.is_ok(), "an idle connection that sent the preface is still open");
+    stop_tx.send(()).unwrap();
+    tokio::time::timeout(LIMIT, server).await.unwrap().unwrap().unwrap();
+}
