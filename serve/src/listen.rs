@@ -539,10 +539,47 @@ impl<B: http_body::Body> http_body::Body for StreamBody<B> {
     }
 }
 
-/// tonic answers a request body that is not valid protobuf with `Internal`; it is the
-/// client's error, so the job API says `InvalidArgument` (the message stays tonic's).
+/// tonic answers a request body that is not valid protobuf, a body cut off inside its gRPC
+/// frame (or shorter than a frame header), a unary call with no message and a frame with an
+/// unknown compression flag with `Internal`; each is the client's error, so the job API says
+/// `InvalidArgument` (the message stays tonic's). Internal errors of the server's own, and a
+/// compressed flag without `grpc-encoding` (which the gRPC spec says must be `Internal`), are
+/// left as they are.
 #[derive(Debug, Clone)]
 pub struct DecodeErrorsAreInvalid<S>(pub S);
+
+/// The starts of tonic's `grpc-message` for a request the client got wrong (see
+/// [`DecodeErrorsAreInvalid`]).
+const CLIENT_FAULTS: [&str; 4] = [
+    // prost's DecodeError.
+    "failed to decode",
+    // The body ended inside a frame.
+    "Unexpected EOF decoding stream",
+    // A unary call whose body held no message.
+    "Missing request message",
+    "protocol error: received message with invalid compression flag",
+];
+
+/// Whether a `grpc-message` value (percent-encoded by tonic) is one of [`CLIENT_FAULTS`].
+fn is_client_fault(message: &[u8]) -> bool {
+    let mut text = Vec::with_capacity(message.len());
+    let mut i = 0;
+    while i < message.len() {
+        let hex = |b: u8| char::from(b).to_digit(16);
+        match (message[i], message.get(i + 1).copied().and_then(hex), message.get(i + 2).copied().and_then(hex)) {
+            (b'%', Some(hi), Some(lo)) => {
+                // Two hex digits make one byte.
+                text.push((hi * 16 + lo) as u8);
+                i += 3;
+            }
+            (b, _, _) => {
+                text.push(b);
+                i += 1;
+            }
+        }
+    }
+    CLIENT_FAULTS.iter().any(|f| text.starts_with(f.as_bytes()))
+}
 
 impl<S: tonic::server::NamedService> tonic::server::NamedService for DecodeErrorsAreInvalid<S> {
     const NAME: &'static str = S::NAME;
@@ -567,11 +604,8 @@ where
         Box::pin(async move {
             let mut res = fut.await?;
             let headers = res.headers_mut();
-            // prost's DecodeError text, percent-encoded by tonic in grpc-message.
-            let decode_error = headers.get("grpc-message").is_some_and(|m| {
-                m.as_bytes().starts_with(b"failed to decode") || m.as_bytes().starts_with(b"failed%20to%20decode")
-            });
-            if decode_error && headers.get("grpc-status").is_some_and(|s| s.as_bytes() == b"13") {
+            let client_fault = headers.get("grpc-message").is_some_and(|m| is_client_fault(m.as_bytes()));
+            if client_fault && headers.get("grpc-status").is_some_and(|s| s.as_bytes() == b"13") {
                 headers.insert("grpc-status", tonic::codegen::http::HeaderValue::from_static("3"));
             }
             Ok(res)
@@ -638,6 +672,17 @@ mod tests {
         assert!(!b.evicted.load(Ordering::SeqCst) && !c.evicted.load(Ordering::SeqCst));
         // Never more than half is reserved: a new client always has a place to authenticate in.
         assert_eq!(registry(4, 100, 100).anonymous_share(), 2);
+    }
+
+    #[test]
+    fn client_faults_are_told_from_the_servers_own_errors() {
+        assert!(is_client_fault(b"failed%20to%20decode%20Protobuf%20message"));
+        assert!(is_client_fault(b"Unexpected%20EOF%20decoding%20stream."));
+        assert!(is_client_fault(b"Missing request message."));
+        assert!(!is_client_fault(b"protocol%20error:%20received%20message%20with%20compressed-flag%20but%20no%20grpc-encoding%20was%20specified"));
+        assert!(!is_client_fault(b"recording%20progress:%20database%20full"));
+        // A stray percent sign is kept as it is.
+        assert!(!is_client_fault(b"100%"));
     }
 
     #[test]

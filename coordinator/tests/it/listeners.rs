@@ -281,3 +281,53 @@ async fn health_watches_hold_no_places() {
     }
     server.stop().await;
 }
+
+/// The gRPC status of a call to `method` whose request body is exactly `body` (its frame
+/// header included, so it may be cut short), from the headers or the trailers.
+async fn raw_call(channel: &mut tonic::transport::Channel, method: &str, body: Vec<u8>) -> Code {
+    use tonic::codegen::{Body as _, Service as _, http};
+    let request = http::Request::builder()
+        .method("POST")
+        .uri(format!("http://localhost/metahrl.v1.Coordinator/{method}"))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .header("authorization", format!("Bearer {TOKEN}"))
+        .body(tonic::body::Body::new(String::from_utf8(body).expect("the test bodies are ASCII")))
+        .unwrap();
+    std::future::poll_fn(|cx| channel.poll_ready(cx)).await.unwrap();
+    let response = channel.call(request).await.unwrap();
+    if let Some(status) = tonic::Status::from_header_map(response.headers()) {
+        return status.code();
+    }
+    let mut body = std::pin::pin!(response.into_body());
+    while let Some(frame) = std::future::poll_fn(|cx| body.as_mut().poll_frame(cx)).await {
+        if let Some(status) = frame.unwrap().trailers_ref().and_then(tonic::Status::from_header_map) {
+            return status.code();
+        }
+    }
+    panic!("{method}: no grpc-status in the response");
+}
+
+/// A body cut off inside its gRPC frame, one shorter than a frame header and one with no
+/// message at all were `Internal`, as if the server had failed; they are the client's error.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_truncated_request_is_invalid_argument() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
+    let _ready = server.client().await;
+    let mut channel =
+        tonic::transport::Channel::from_shared(format!("http://{}", server.addr)).unwrap().connect().await.unwrap();
+    // A frame header that promises 100 bytes, and 3 of them.
+    let cut_in_the_message = vec![0, 0, 0, 0, 100, b'a', b'b', b'c'];
+    let cut_in_the_header = vec![0, 0, 0];
+    for method in ["SubmitJob", "ListJobs", "GetJob"] {
+        for (what, body) in [("cut in its message", &cut_in_the_message), ("cut in its header", &cut_in_the_header)] {
+            let code = raw_call(&mut channel, method, body.clone()).await;
+            assert_eq!(code, Code::InvalidArgument, "{method}, a body {what}");
+        }
+        assert_eq!(raw_call(&mut channel, method, Vec::new()).await, Code::InvalidArgument, "{method}, no message");
+    }
+    // A whole, empty message is still a good ListJobs.
+    assert_eq!(raw_call(&mut channel, "ListJobs", vec![0, 0, 0, 0, 0]).await, Code::Ok);
+    server.stop().await;
+}
