@@ -562,6 +562,40 @@ const CLIENT_FAULTS: [&str; 4] = [
 
 /// Whether a `grpc-message` value (percent-encoded by tonic) is one of [`CLIENT_FAULTS`].
 fn is_client_fault(message: &[u8]) -> bool {
+    let text = percent_decoded(message);
+    CLIENT_FAULTS.iter().any(|f| text.starts_with(f.as_bytes()))
+}
+
+/// prost's nesting limit: messages (a `google.protobuf.Value` list or object counts as two)
+/// nested deeper than this are refused.
+const DECODER_NESTING_LIMIT: u32 = 100;
+
+/// For prost's "recursion limit reached", which lists every level it passed (a hundred
+/// `Value.kind: ListValue.values:`), a message that names the field of the request it is in,
+/// as the spec's own checks do (`table1_presets: ...`), and the limit.
+fn nesting_message(message: &[u8]) -> Option<String> {
+    let text = String::from_utf8(percent_decoded(message)).ok()?;
+    let levels = text.strip_prefix("failed to decode Protobuf message: ")?.strip_suffix("recursion limit reached")?;
+    // Innermost first: the request's own fields are the last ones, up to the first
+    // well-known type, where the user's nested value begins.
+    let fields: Vec<&str> = levels
+        .rsplit(": ")
+        .filter(|l| !l.is_empty())
+        .take_while(|l| !["Value.", "ListValue.", "Struct."].iter().any(|t| l.starts_with(t)))
+        .filter_map(|l| l.split_once('.').map(|(_, field)| field))
+        .collect();
+    // The spec's fields are named as in the spec, as every other refusal of a job names them.
+    let path = fields.join(".");
+    let path = path.strip_prefix("spec.").unwrap_or(&path);
+    let field = if path.is_empty() { "request" } else { path };
+    Some(format!(
+        "{field}: nested more than {DECODER_NESTING_LIMIT} levels deep (each list or object in it counts as two), \
+         past the request decoder's limit"
+    ))
+}
+
+/// `message` with its `%XX` escapes decoded (tonic percent-encodes `grpc-message`).
+fn percent_decoded(message: &[u8]) -> Vec<u8> {
     let mut text = Vec::with_capacity(message.len());
     let mut i = 0;
     while i < message.len() {
@@ -578,7 +612,7 @@ fn is_client_fault(message: &[u8]) -> bool {
             }
         }
     }
-    CLIENT_FAULTS.iter().any(|f| text.starts_with(f.as_bytes()))
+    text
 }
 
 impl<S: tonic::server::NamedService> tonic::server::NamedService for DecodeErrorsAreInvalid<S> {
@@ -607,6 +641,11 @@ where
             let client_fault = headers.get("grpc-message").is_some_and(|m| is_client_fault(m.as_bytes()));
             if client_fault && headers.get("grpc-status").is_some_and(|s| s.as_bytes() == b"13") {
                 headers.insert("grpc-status", tonic::codegen::http::HeaderValue::from_static("3"));
+                let nesting = headers.get("grpc-message").and_then(|m| nesting_message(m.as_bytes()));
+                // Plain ASCII without `%`, which reads the same percent-decoded.
+                if let Some(v) = nesting.and_then(|m| tonic::codegen::http::HeaderValue::from_str(&m).ok()) {
+                    headers.insert("grpc-message", v);
+                }
             }
             Ok(res)
         })
@@ -683,6 +722,17 @@ mod tests {
         assert!(!is_client_fault(b"recording%20progress:%20database%20full"));
         // A stray percent sign is kept as it is.
         assert!(!is_client_fault(b"100%"));
+    }
+
+    #[test]
+    fn a_nesting_refusal_names_the_field_of_the_request() {
+        let prost = "failed to decode Protobuf message: ListValue.values: Value.kind: ListValue.values: Value.kind: \
+                     JobSpec.table1_presets: SubmitJobRequest.spec: recursion limit reached";
+        let got = nesting_message(prost.replace(' ', "%20").as_bytes()).unwrap();
+        assert!(got.starts_with("table1_presets: nested more than 100 levels deep"), "{got}");
+        let got = nesting_message(b"failed to decode Protobuf message: Value.kind: recursion limit reached").unwrap();
+        assert!(got.starts_with("request: "), "{got}");
+        assert_eq!(nesting_message(b"failed to decode Protobuf message: invalid varint"), None);
     }
 
     #[test]

@@ -331,3 +331,49 @@ async fn a_truncated_request_is_invalid_argument() {
     assert_eq!(raw_call(&mut channel, "ListJobs", vec![0, 0, 0, 0, 0]).await, Code::Ok);
     server.stop().await;
 }
+
+/// `field` of `number` with wire type 2 (length-delimited) holding `bytes`, as protobuf
+/// encodes it.
+fn length_delimited(number: u64, bytes: &[u8]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(bytes.len() + 8);
+    prost::encoding::encode_key(number as u32, prost::encoding::WireType::LengthDelimited, &mut out);
+    prost::encoding::encode_varint(bytes.len() as u64, &mut out);
+    out.extend_from_slice(bytes);
+    out
+}
+
+/// A SubmitJob body whose first Table 1 entry is `depth` lists nested in one another, encoded
+/// by hand (prost would recurse as deep to build and encode it).
+fn nested_submit(depth: usize) -> Vec<u8> {
+    // google.protobuf.Value: list_value = 6; ListValue: values = 1.
+    let mut value = Vec::new();
+    for _ in 0..depth {
+        value = length_delimited(6, &length_delimited(1, &value));
+    }
+    // SubmitJobRequest.spec = 1; JobSpec.table1_presets = 13.
+    length_delimited(1, &length_delimited(13, &value))
+}
+
+/// Thousands of nested lists in a job field were refused with the decoder's own message, a
+/// hundred `Value.kind: ListValue.values:` long; the refusal names the field and the limit.
+/// (10,000 of them make a body past the job API's 64 KiB: `OutOfRange`, saying so.)
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_deeply_nested_job_field_is_refused_naming_the_field_and_the_limit() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
+    let _ready = server.client().await;
+    let channel =
+        tonic::transport::Channel::from_shared(format!("http://{}", server.addr)).unwrap().connect().await.unwrap();
+    let mut grpc = tonic::client::Grpc::new(channel);
+    let path = tonic::codegen::http::uri::PathAndQuery::from_static("/metahrl.v1.Coordinator/SubmitJob");
+    for depth in [5_000, 200] {
+        grpc.ready().await.unwrap();
+        let status = grpc.unary(authed(nested_submit(depth), TOKEN), path.clone(), RawCodec).await.unwrap_err();
+        assert_eq!(status.code(), Code::InvalidArgument, "{depth}: {status:?}");
+        let message = status.message();
+        assert!(message.starts_with("table1_presets: "), "{depth}: {message}");
+        assert!(message.contains("nested more than 100 levels deep"), "{depth}: {message}");
+        assert!(message.len() < 300, "{depth}: {message}");
+    }
+    server.stop().await;
+}
