@@ -284,6 +284,9 @@ pub struct JobSpec {
     pub hyperparameters: Hyperparameters,
 }
 
+/// serde_json's nesting limit (arrays and objects in one another) when it parses a job file.
+const JSON_NESTING_LIMIT: u32 = 128;
+
 fn err(field: impl Into<String>, reason: impl Into<String>) -> FieldError {
     FieldError::new(field, reason)
 }
@@ -558,7 +561,20 @@ impl JobSpec {
         let spec: JobSpec = serde_path_to_error::deserialize(de).map_err(|e| {
             // The path names the field (`table1_presets[2].ankle_scale`); "." is the whole job.
             let path = e.path().to_string();
-            err(if path == "." { "job".to_owned() } else { path }, e.into_inner().to_string())
+            let reason = e.into_inner().to_string();
+            // serde_json stops at 128 levels; the path then runs 127 levels deep
+            // (`table1_presets[0][0]...`) and the reason is the parser's: name the job's field
+            // the nesting is in, and the limit.
+            if reason.starts_with("recursion limit exceeded") {
+                let field = path.split(['[', '.']).next().filter(|f| !f.is_empty()).unwrap_or("job");
+                return err(
+                    field,
+                    format!(
+                        "nested more than {JSON_NESTING_LIMIT} levels deep, past the job file parser's limit ({reason})"
+                    ),
+                );
+            }
+            err(if path == "." { "job".to_owned() } else { path }, reason)
         })?;
         spec.validate()?;
         Ok(spec)

@@ -625,4 +625,18 @@ pub(crate) mod tests {
         v["budget"]["k"] = 0.into();
         assert_eq!(JobSpec::from_json(&v.to_string()).unwrap_err().field, "budget.k");
     }
+
+    /// 10,000 nested objects in a free-form field of a job file were refused with serde_json's
+    /// "recursion limit exceeded" under a field path 127 levels long.
+    #[test]
+    fn a_deeply_nested_field_of_a_job_file_is_named_with_the_limit() {
+        let nested = format!("{}1{}", "{\"a\":".repeat(10_000), "}".repeat(10_000));
+        let mut v = serde_json::to_value(tiny()).unwrap();
+        v["hyperparameters"] = "NESTED HERE".into();
+        let bad = v.to_string().replace("\"NESTED HERE\"", &nested);
+        let e = JobSpec::from_json(&bad).unwrap_err();
+        assert_eq!(e.field, "hyperparameters", "{e}");
+        assert!(e.reason.starts_with("nested more than 128 levels deep"), "{e}");
+        assert!(e.to_string().len() < 200, "{e}");
+    }
 }
