@@ -50,8 +50,14 @@ fn ranges<const N: usize>(v: &[f64]) -> Option<[[f64; 2]; N]> {
 /// [`TrainingDistribution::validate`]); the error names the field within the message.
 /// `friction` is 2 values (both axes draw from one range) or 4 (x's range, then y's);
 /// `ankle_scale` 2 (one draw for the four legs) or 8 (a range per leg, in leg order).
+///
+/// A field not set (an empty list, `ctrl_range` 0, which proto3 cannot tell from absent)
+/// is the default's, as in a job file: a message that sets only `friction` was refused
+/// naming `torso_scale`, a field the user never gave.
 pub(crate) fn training_distribution(d: &pb::TrainingDistribution) -> Result<TrainingDistribution, FieldError> {
+    let default = TrainingDistribution::default();
     let friction = match d.friction.len() {
+        0 => default.friction,
         4 => FrictionRange::PerAxis(ranges(&d.friction).expect("4 values")),
         _ => FrictionRange::Shared(
             range("friction", &d.friction)
@@ -59,6 +65,7 @@ pub(crate) fn training_distribution(d: &pb::TrainingDistribution) -> Result<Trai
         ),
     };
     let ankle_scale = match d.ankle_scale.len() {
+        0 => default.ankle_scale,
         8 => AnkleRange::PerLeg(ranges(&d.ankle_scale).expect("8 values")),
         _ => AnkleRange::Shared(
             range("ankle_scale", &d.ankle_scale)
@@ -67,9 +74,9 @@ pub(crate) fn training_distribution(d: &pb::TrainingDistribution) -> Result<Trai
     };
     Ok(TrainingDistribution {
         friction,
-        torso_scale: range("torso_scale", &d.torso_scale)?,
+        torso_scale: if d.torso_scale.is_empty() { default.torso_scale } else { range("torso_scale", &d.torso_scale)? },
         ankle_scale,
-        ctrl_range: d.ctrl_range,
+        ctrl_range: if d.ctrl_range == 0.0 { default.ctrl_range } else { d.ctrl_range },
     })
 }
 
@@ -624,6 +631,35 @@ pub(crate) mod tests {
         let mut v = serde_json::to_value(tiny()).unwrap();
         v["budget"]["k"] = 0.into();
         assert_eq!(JobSpec::from_json(&v.to_string()).unwrap_err().field, "budget.k");
+    }
+
+    /// A training distribution given in part over the wire (what grpcurl sends for
+    /// `{"training_distribution": {"friction": [...]}}`) was refused naming `torso_scale`,
+    /// which the user never set. The fields not given are the defaults, as in a job file, and
+    /// a bad value given is refused naming its own field, as given.
+    #[test]
+    fn a_partial_training_distribution_is_completed_and_refusals_name_the_field_given() {
+        let default = TrainingDistribution::default();
+        let only = |d: pb::TrainingDistribution| {
+            let mut wire = pb::JobSpec::from(&tiny());
+            wire.training_distribution = Some(d);
+            JobSpec::try_from(&wire).and_then(|s| s.validate().map(|()| s))
+        };
+        let friction = pb::TrainingDistribution { friction: vec![0.2, 0.6], ..Default::default() };
+        let got = only(friction).unwrap().training_distribution;
+        assert_eq!(got, TrainingDistribution { friction: FrictionRange::Shared([0.2, 0.6]), ..default });
+        let torso = pb::TrainingDistribution { torso_scale: vec![0.9, 1.1], ..Default::default() };
+        assert_eq!(only(torso).unwrap().training_distribution.torso_scale, [0.9, 1.1]);
+        // A bad value given is named as given, not a field left out.
+        let bad = pb::TrainingDistribution { friction: vec![0.9, 0.1], ..Default::default() };
+        let e = only(bad).unwrap_err();
+        assert!(e.field.starts_with("training_distribution.friction"), "{e}");
+        assert!(e.to_string().contains("0.9"), "{e}");
+        let bad = pb::TrainingDistribution { ankle_scale: vec![1.0, 1.0, 1.0], ..Default::default() };
+        let e = only(bad).unwrap_err();
+        assert_eq!(e.field, "training_distribution.ankle_scale", "{e}");
+        // An empty message is the whole default.
+        assert_eq!(only(pb::TrainingDistribution::default()).unwrap().training_distribution, default);
     }
 
     /// 10,000 nested objects in a free-form field of a job file were refused with serde_json's
