@@ -267,6 +267,11 @@ pub struct Store {
     identity: Option<Identity>,
     /// Set once the identity was found changed: every later call fails with [`StoreError::Lost`].
     lost: std::sync::Mutex<Option<String>>,
+    /// The file's length after the last commit (`None` for a storage that is not a file). An
+    /// in place truncation (`truncate -s 0`, `: > file`) keeps the device and inode; a file
+    /// shorter than what was committed has lost commits. Held across each commit and each
+    /// check, so that a check never sees a commit half done (redb may shrink the file).
+    committed_len: std::sync::Mutex<Option<u64>>,
     /// `None` between a failed write and the next successful reopen.
     db: RwLock<Option<Database>>,
     /// A storage that fails on demand, in place of the file (the reopen test).
@@ -358,10 +363,15 @@ impl Store {
         };
         #[cfg(not(test))]
         let identity = Some(Identity::of(path).map_err(|e| StoreError::Db(redb::Error::Io(e)))?);
+        let committed_len = match identity {
+            Some(_) => Some(std::fs::metadata(path).map_err(|e| StoreError::Db(redb::Error::Io(e)))?.len()),
+            None => None,
+        };
         Ok(Store {
             path: path.to_owned(),
             identity,
             lost: std::sync::Mutex::new(None),
+            committed_len: std::sync::Mutex::new(committed_len),
             db: RwLock::new(Some(database)),
             #[cfg(test)]
             backend,
@@ -380,7 +390,10 @@ impl Store {
         }
         let Some(opened) = self.identity else { return Ok(()) };
         let why = match Identity::of(&self.path) {
-            Ok(now) if now == opened => return Ok(()),
+            Ok(now) if now == opened => match self.truncated() {
+                None => return Ok(()),
+                Some(why) => why,
+            },
             Ok(now) if now.dir != opened.dir => "its directory was replaced".to_owned(),
             Ok(_) => "the file was replaced".to_owned(),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => "the file or its directory was deleted".to_owned(),
@@ -391,6 +404,28 @@ impl Store {
         tracing::error!(file = %self.path.display(), why, "the database was deleted or replaced under the running coordinator; refusing all work");
         *lost() = Some(why.clone());
         Err(StoreError::Lost { file: self.path.display().to_string(), why })
+    }
+
+    /// Why the file is shorter than its last commit left it, if it is.
+    fn truncated(&self) -> Option<String> {
+        let committed = self.committed_len.lock().unwrap_or_else(|p| p.into_inner());
+        let was = (*committed)?;
+        // Cannot tell: not proof of loss (see `verify`).
+        let now = std::fs::metadata(&self.path).ok()?.len();
+        (now < was).then(|| format!("the file was truncated in place ({now} bytes, {was} when last committed)"))
+    }
+
+    /// Commits `txn` and records the file's length after it (see [`Store::committed_len`]).
+    fn commit(&self, txn: redb::WriteTransaction) -> Result<(), StoreError> {
+        let mut committed = self.committed_len.lock().unwrap_or_else(|p| p.into_inner());
+        txn.commit().map_err(db)?;
+        if committed.is_some() {
+            // A file that cannot be measured now keeps the last length known.
+            if let Ok(m) = std::fs::metadata(&self.path) {
+                *committed = Some(m.len());
+            }
+        }
+        Ok(())
     }
 
     /// The open database, reopened first if an I/O failure closed it.
@@ -411,6 +446,14 @@ impl Store {
                 self.backend.as_ref(),
             )?);
             tracing::info!(file = %self.path.display(), "database reopened after an I/O failure");
+            // The repair may have rolled back to the last good commit: that is now the file's
+            // committed length.
+            let mut committed = self.committed_len.lock().unwrap_or_else(|p| p.into_inner());
+            if committed.is_some()
+                && let Ok(m) = std::fs::metadata(&self.path)
+            {
+                *committed = Some(m.len());
+            }
         }
         drop(slot);
         Ok(Open(self.db.read().unwrap_or_else(|p| p.into_inner())))
@@ -466,7 +509,7 @@ impl Store {
             txn.open_table(UNFINISHED).map_err(db)?.insert(record.id.as_str(), ()).map_err(db)?;
             record
         };
-        txn.commit().map_err(db)?;
+        self.commit(txn)?;
         // Committed to the file this process opened: durable only if it is still the data
         // directory's.
         self.verify()?;
@@ -563,7 +606,7 @@ impl Store {
             }
             record
         };
-        txn.commit().map_err(db)?;
+        self.commit(txn)?;
         self.verify()?;
         Ok(record)
     }
@@ -692,5 +735,32 @@ mod tests {
         let second = store.create_job(spec, 5, 66).unwrap();
         assert_eq!(second.id, "job-000002", "the failed submission took no id");
         assert_eq!(store.list().unwrap().len(), 2);
+    }
+
+    /// A database file truncated in place keeps its device and inode, and was not noticed:
+    /// the coordinator went on over a file that had lost its commits. A file shorter than its
+    /// last commit left it is lost, as a deleted one is, and stays so.
+    #[test]
+    fn a_database_truncated_in_place_is_lost() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("coordinator.redb");
+        let store = Store::open(&path).unwrap();
+        let spec = metahrl_job::builtin_preset("quick").unwrap();
+        let job = store.create_job(spec, 1, 66).unwrap();
+        store.update(&job.id, None, |r| r.updated_unix_ms = 2).unwrap();
+        store.verify().unwrap();
+        let len = std::fs::metadata(&path).unwrap().len();
+        // Same inode, fewer bytes: what `truncate -s` or `: > coordinator.redb` does.
+        std::fs::OpenOptions::new().write(true).open(&path).unwrap().set_len(len / 2).unwrap();
+        for (call, result) in [
+            ("verify", store.verify().map(drop)),
+            ("get", store.get(&job.id).map(drop)),
+            ("update", store.update(&job.id, None, |r| r.updated_unix_ms = 3).map(drop)),
+        ] {
+            match result {
+                Err(StoreError::Lost { why, .. }) => assert!(why.contains("truncated in place"), "{call}: {why}"),
+                other => panic!("{call}: {other:?}"),
+            }
+        }
     }
 }
