@@ -44,19 +44,22 @@ master() { # TAG SETTING PPO_JSON
   $B bench maze --json --run "masters-$1" --settings "$2" --inits pretrained --arms master --episodes 50 \
     --threads 1 > "master-$1-maze.json"
 }
-# (a) Both stabilisers of the toy (norm_adv none and ent_coef 0.01), on the three settings.
-P='{"norm_adv": "none", "ent_coef": 0.01}'
+# (a) Both stabilisers of the toy (norm_adv none and ent_coef 0.01), stepping on every batch as
+# the job's master_ppo did then, on the three settings.
+P='{"norm_adv": "none", "ent_coef": 0.01, "policy_step_without_reward": true}'
 master diff-none-ent difficult_torque25 "$P" &
 master asym-none-ent asymmetric_friction_torque25 "$P" &
 wait
 master low-none-ent low_friction_torque25 "$P"
 # (b) The new default, one change against the job's master_ppo of walls.sh: no policy step on a
-# batch without reward.
+# batch without reward. (difficult was stopped at update 17 for the session's time; its log is
+# kept as master-diff-skip-stopped-at-17.log.)
 P='{"policy_step_without_reward": false}'
 master diff-skip difficult_torque25 "$P" &
 master asym-skip asymmetric_friction_torque25 "$P" &
 wait
 master low-skip low_friction_torque25 "$P" &
-# The job's master_ppo on low friction, as walls.sh ran it on the other two settings.
-master low-job low_friction_torque25 '{}' &
+# The job's master_ppo as walls.sh ran it on the other two settings (every batch steps the
+# policy), on low friction.
+master low-job low_friction_torque25 '{"policy_step_without_reward": true}' &
 wait

@@ -55,11 +55,13 @@ wait
 
 # The master where an oracle passes: seed 41's skills, Maze 1 at 8 m cells, asymmetric
 # friction and difficult, 100 updates of 4 episodes, then evaluated beside both oracles on 50
-# paired episodes.
+# paired episodes. The master's PPO as it was then: every batch stepped the policy (master.sh
+# measures the default that replaced it).
 for s in asym:asymmetric_friction_torque25 diff:difficult_torque25; do
   tag=${s%%:*}; setting=${s#*:}; dir=masters8; [ "$tag" = asym ] || dir=masters8-$tag
   $B bench master --json --run t41 --out "$dir" --maze '{"cell_size": 8}' --settings "$setting" \
-    --inits pretrained --updates 100 --episodes-per-update 4 --threads 1 > "master8-$tag.json"
+    --inits pretrained --updates 100 --episodes-per-update 4 --threads 1 \
+    --ppo '{"policy_step_without_reward": true}' > "master8-$tag.json"
   $B bench maze --json --run "$dir" --settings "$setting" --inits pretrained --episodes 50 \
     --threads 1 > "master8-$tag-maze.json"
 done
