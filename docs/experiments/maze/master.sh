@@ -52,8 +52,7 @@ master asym-none-ent asymmetric_friction_torque25 "$P" &
 wait
 master low-none-ent low_friction_torque25 "$P"
 # (b) The new default, one change against the job's master_ppo of walls.sh: no policy step on a
-# batch without reward. (difficult was stopped at update 17 for the session's time; its log is
-# kept as master-diff-skip-stopped-at-17.log.)
+# batch without reward.
 P='{"policy_step_without_reward": false}'
 master diff-skip difficult_torque25 "$P" &
 master asym-skip asymmetric_friction_torque25 "$P" &
