@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# The master on sparse reward (docs/results.md, "The master on a batch without reward"): seed 41
-# of the torque limit (walls.sh trains it; its t41 directory is reused when OUT_DIR has one),
-# Maze 1 at 8 m cells, where both oracles pass every setting.
+# The master on sparse reward (docs/results.md, "The master on batches without reward"): seed 41
+# of the torque limit (seed41.sh trains it; a t41 directory in OUT_DIR is reused), Maze 1 at
+# 8 m cells, where both oracles pass on asymmetric friction and difficult.
 #   bash docs/experiments/maze/master.sh OUT_DIR
 # One core per command; the pairs run side by side. Reports land in OUT_DIR
 # (docs/data/maze/master/).
@@ -12,19 +12,10 @@ B=$repo/target/release/metahrl
 J=$repo/docs/experiments/maze/reproduce-torque25.json
 M='{"cell_size": 8}'
 
-# Seed 41's skills, as walls.sh trains them (bit-identical to its kept learn reports).
-if [ ! -f t41/policies/skills/my__pretrained.safetensors ]; then
-  mkdir -p t41/policies/skills
-  $B bench learn --json --job "$J" --method ppo --all-skills --ppo-env-steps 100 --eval-episodes 1 --threads 1 \
-    --run-out spec-only > /dev/null
-  cp spec-only/results.json t41/
-  one() { # FILE SKILL
-    $B bench learn --json --job "$J" --method ppo --skill "$2" --ppo-env-steps 3000000 --seed 41 --threads 1 \
-      --policy-out "s41-$1" > "s41-$1-learn.json"
-    cp "s41-$1-ppo.safetensors" "t41/policies/skills/$1__pretrained.safetensors"
-  }
-  (one px +x; one py +y) & (one mx -x; one my -y) & wait
-fi
+# Seed 41's skills, as walls.sh trains them, unless t41/ has them already.
+# shellcheck source=seed41.sh
+source "$repo/docs/experiments/maze/seed41.sh"
+train_t41 "$B" "$J"
 
 # What chance finds: a skill drawn uniformly every h steps, beside both oracles, on 50 paired
 # episodes per setting: the success an untrained master starts from.

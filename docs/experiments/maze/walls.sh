@@ -10,18 +10,10 @@ out=${1:?OUT_DIR}; mkdir -p "$out"; cd "$out"
 B=$repo/target/release/metahrl
 J=$repo/docs/experiments/maze/reproduce-torque25.json
 
-# Seed 41 of the torque limit, as in options.sh (bit-identical to its kept learn reports), as a
-# job directory; results.json comes from a run-out of a few steps (the job as resolved).
-mkdir -p t41/policies/skills
-$B bench learn --json --job "$J" --method ppo --all-skills --ppo-env-steps 100 --eval-episodes 1 --threads 1 \
-  --run-out spec-only > /dev/null
-cp spec-only/results.json t41/
-one() { # FILE SKILL
-  $B bench learn --json --job "$J" --method ppo --skill "$2" --ppo-env-steps 3000000 --seed 41 --threads 1 \
-    --policy-out "s41-$1" > "s41-$1-learn.json"
-  cp "s41-$1-ppo.safetensors" "t41/policies/skills/$1__pretrained.safetensors"
-}
-(one px +x; one py +y) & (one mx -x; one my -y) & wait
+# Seed 41 of the torque limit as a job directory, t41/.
+# shellcheck source=seed41.sh
+source "$repo/docs/experiments/maze/seed41.sh"
+train_t41 "$B" "$J"
 
 # A straight corridor of 12 free cells along +x, closed behind the start: the cell oracle
 # chooses +x at every decision, so how far the ant gets in one skill episode (1000 steps) is
