@@ -29,9 +29,9 @@ $B bench maze --json --run t41 --maze "$M" --settings "$S" --inits pretrained \
 # advantages left in the reward's units (norm_adv none) 0.72, an entropy bonus of 0.01 0.40
 # (Adam steps at full rate whatever the gradient's size), both 1.38; not stepping the policy
 # on a batch without reward (policy_step_without_reward false) leaves it where it was.
-master() { # TAG SETTING PPO_JSON
+master() { # TAG SETTING PPO_JSON [UPDATES, default 100]
   $B bench master --json --run t41 --out "masters-$1" --maze "$M" --settings "$2" --inits pretrained \
-    --updates 100 --episodes-per-update 4 --ppo "$3" --threads 1 > "master-$1.json"
+    --updates "${4:-100}" --episodes-per-update 4 --ppo "$3" --threads 1 > "master-$1.json"
   $B bench maze --json --run "masters-$1" --settings "$2" --inits pretrained --arms master --episodes 50 \
     --threads 1 > "master-$1-maze.json"
 }
@@ -53,3 +53,6 @@ master low-skip low_friction_torque25 "$P" &
 # policy), on low friction.
 master low-job low_friction_torque25 '{"policy_step_without_reward": true}' &
 wait
+# The budget from the curve: asymmetric friction under the new rule for 200 updates (its first
+# 100 are those of asym-skip, bit for bit).
+master asym-skip-200 asymmetric_friction_torque25 "$P" 200
