@@ -210,14 +210,22 @@ impl Codec for RawCodec {
     }
 }
 
+/// A plain channel to the server's job API, with no client-side checks of its own.
+async fn channel_to(server: &TestServer) -> tonic::transport::Channel {
+    tonic::transport::Channel::from_shared(format!("http://{}", server.addr)).unwrap().connect().await.unwrap()
+}
+
+/// A gRPC client over [`channel_to`], for requests a generated client cannot send.
+async fn raw_grpc(server: &TestServer) -> tonic::client::Grpc<tonic::transport::Channel> {
+    tonic::client::Grpc::new(channel_to(server).await)
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_undecodable_request_is_invalid_argument() {
     let dir = tempfile::tempdir().unwrap();
     let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
     let _ready = server.client().await;
-    let channel =
-        tonic::transport::Channel::from_shared(format!("http://{}", server.addr)).unwrap().connect().await.unwrap();
-    let mut grpc = tonic::client::Grpc::new(channel);
+    let mut grpc = raw_grpc(&server).await;
     for method in ["SubmitJob", "ListJobs", "GetJob"] {
         grpc.ready().await.unwrap();
         let path =
@@ -315,8 +323,7 @@ async fn a_truncated_request_is_invalid_argument() {
     let dir = tempfile::tempdir().unwrap();
     let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
     let _ready = server.client().await;
-    let mut channel =
-        tonic::transport::Channel::from_shared(format!("http://{}", server.addr)).unwrap().connect().await.unwrap();
+    let mut channel = channel_to(&server).await;
     // A frame header that promises 100 bytes, and 3 of them.
     let cut_in_the_message = vec![0, 0, 0, 0, 100, b'a', b'b', b'c'];
     let cut_in_the_header = vec![0, 0, 0];
@@ -362,9 +369,7 @@ async fn a_deeply_nested_job_field_is_refused_naming_the_field_and_the_limit() {
     let dir = tempfile::tempdir().unwrap();
     let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
     let _ready = server.client().await;
-    let channel =
-        tonic::transport::Channel::from_shared(format!("http://{}", server.addr)).unwrap().connect().await.unwrap();
-    let mut grpc = tonic::client::Grpc::new(channel);
+    let mut grpc = raw_grpc(&server).await;
     let path = tonic::codegen::http::uri::PathAndQuery::from_static("/metahrl.v1.Coordinator/SubmitJob");
     for depth in [5_000, 200] {
         grpc.ready().await.unwrap();

@@ -1,15 +1,45 @@
-//! Issue 17 fault 3 on the actor gateway: connections that never speak are closed and bounded,
-//! so they cannot starve the pool of descriptors or keep actors out; the batch still runs.
+//! The actor gateway's connection rules: connections that never speak, or speak and then sit
+//! idle, are closed and bounded, so they cannot starve the pool of descriptors or keep actors
+//! out; the batch still runs.
 
 use std::time::Duration;
 
 use metahrl_actor::fixtures::skill_tasks;
 use metahrl_actor::transport::TransportKind;
 use metahrl_actor::worker::{self, ActorConfig};
-use metahrl_trainer::pool::{Pool, PoolConfig};
+use metahrl_trainer::pool::{Pool, PoolConfig, PoolError};
 use tokio::io::AsyncReadExt;
 
 const LIMIT: Duration = Duration::from_secs(60);
+
+/// `pool` serving on 127.0.0.1:0 until [`Gateway::stop`].
+struct Gateway {
+    addr: std::net::SocketAddr,
+    stop: tokio::sync::oneshot::Sender<()>,
+    server: tokio::task::JoinHandle<Result<(), PoolError>>,
+}
+
+impl Gateway {
+    async fn start(pool: &Pool) -> Gateway {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let (stop, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let p = pool.clone();
+        let server = tokio::spawn(async move {
+            p.serve(listener, async {
+                let _ = stop_rx.await;
+            })
+            .await
+        });
+        Gateway { addr, stop, server }
+    }
+
+    /// Stops the server and checks that it ended cleanly.
+    async fn stop(self) {
+        self.stop.send(()).unwrap();
+        tokio::time::timeout(LIMIT, self.server).await.unwrap().unwrap().unwrap();
+    }
+}
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn idle_connections_are_closed_and_cannot_starve_the_actor_gateway() {
@@ -22,16 +52,8 @@ async fn idle_connections_are_closed_and_cannot_starve_the_actor_gateway() {
         ..Default::default()
     })
     .unwrap();
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let p = pool.clone();
-    let server = tokio::spawn(async move {
-        p.serve(listener, async {
-            let _ = stop_rx.await;
-        })
-        .await
-    });
+    let gateway = Gateway::start(&pool).await;
+    let addr = gateway.addr;
     // Many more silent connections than the limit, before any actor arrives.
     let mut idle = Vec::new();
     for _ in 0..40 {
@@ -68,8 +90,7 @@ async fn idle_connections_are_closed_and_cannot_starve_the_actor_gateway() {
     actor_stop.send(true).unwrap();
     let res = tokio::time::timeout(LIMIT, actor).await.unwrap().unwrap();
     assert!(res.is_ok(), "{res:?}");
-    stop_tx.send(()).unwrap();
-    tokio::time::timeout(LIMIT, server).await.unwrap().unwrap().unwrap();
+    gateway.stop().await;
 }
 
 /// The HTTP/2 client preface: a connection that sent it has passed the handshake deadline.
@@ -91,16 +112,8 @@ async fn a_preface_flood_cannot_hold_the_actor_gateway() {
         ..Default::default()
     })
     .unwrap();
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let p = pool.clone();
-    let server = tokio::spawn(async move {
-        p.serve(listener, async {
-            let _ = stop_rx.await;
-        })
-        .await
-    });
+    let gateway = Gateway::start(&pool).await;
+    let addr = gateway.addr;
     let mut flood = Vec::new();
     for _ in 0..40 {
         let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
@@ -133,8 +146,7 @@ async fn a_preface_flood_cannot_hold_the_actor_gateway() {
     actor_stop.send(true).unwrap();
     let res = tokio::time::timeout(LIMIT, actor).await.unwrap().unwrap();
     assert!(res.is_ok(), "{res:?}");
-    stop_tx.send(()).unwrap();
-    tokio::time::timeout(LIMIT, server).await.unwrap().unwrap().unwrap();
+    gateway.stop().await;
 }
 
 /// A gateway connection with no call in progress is closed after the idle timeout.
@@ -142,21 +154,12 @@ async fn a_preface_flood_cannot_hold_the_actor_gateway() {
 async fn an_idle_connection_to_the_actor_gateway_is_closed() {
     use tokio::io::AsyncWriteExt;
     let pool = Pool::new(PoolConfig { token: Some("tok".into()), idle_timeout_ms: 300, ..Default::default() }).unwrap();
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let p = pool.clone();
-    let server = tokio::spawn(async move {
-        p.serve(listener, async {
-            let _ = stop_rx.await;
-        })
-        .await
-    });
+    let gateway = Gateway::start(&pool).await;
+    let addr = gateway.addr;
     let mut idle = tokio::net::TcpStream::connect(addr).await.unwrap();
     idle.write_all(PREFACE).await.unwrap();
     let mut buf = Vec::new();
     let closed = tokio::time::timeout(Duration::from_secs(20), idle.read_to_end(&mut buf)).await;
     assert!(closed.is_ok(), "an idle connection that sent the preface is still open");
-    stop_tx.send(()).unwrap();
-    tokio::time::timeout(LIMIT, server).await.unwrap().unwrap().unwrap();
+    gateway.stop().await;
 }
