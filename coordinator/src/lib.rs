@@ -76,8 +76,10 @@ pub struct CoordinatorConfig {
     /// `ResourceExhausted`, so the database and `ListJobs` cannot grow without bound.
     #[serde(default = "default_max_queued_jobs")]
     pub max_queued_jobs: usize,
-    /// Most open connections to the job API; past it new ones wait in the kernel's backlog.
-    /// Keep it well under the descriptor limit: the running job needs descriptors too.
+    /// Most open connections to the job API; past it the oldest idle one is closed for a new
+    /// one (see `metahrl_serve::listen`), and while every one has a call in progress new ones
+    /// wait in the kernel's backlog. Keep it well under the descriptor limit: the running job
+    /// needs descriptors too.
     #[serde(default = "default_max_connections")]
     pub max_connections: usize,
     /// Most units of the running job that run at once: independent units (the skills, the

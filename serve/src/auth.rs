@@ -104,7 +104,8 @@ fn bearer_token(value: &[u8]) -> Option<&[u8]> {
 impl tonic::service::Interceptor for Interceptor {
     fn call(&mut self, request: Request<()>) -> Result<Request<()>, Status> {
         // A connection that passed the check may use the places kept for authenticated
-        // clients and is not closed to make room (see `crate::listen::Connections`).
+        // clients, and when idle it is closed to make room only after every idle anonymous one
+        // (see `crate::listen::Connections`).
         let admit = |request: Request<()>| {
             if let Some(c) = request.extensions().get::<crate::listen::Connection>() {
                 c.authenticated();

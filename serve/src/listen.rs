@@ -29,11 +29,25 @@
 //!
 //! A connection counts as authenticated from its first request that passed the token check
 //! ([`Connection::authenticated`], called by [`crate::auth::Interceptor`]). When a new connection
-//! would go past a bound, the oldest idle anonymous connection (of that peer, for the per-peer
-//! cap) is closed to make room; a new client connects and sends its request at once, so it is
-//! the newest and is never the one closed. When no idle anonymous connection is left to close,
-//! the new one is refused (closed at once) rather than left to wait behind them. Authenticated
-//! connections and ones with an open stream are never closed to make room.
+//! would go past a bound, an idle connection (no open stream) is closed to make room: closing
+//! one loses nothing, its client reconnects on its next call as after grpc-go's GOAWAY or
+//! `MaxConnectionIdle`. A new client connects and sends its request at once, so it is the
+//! newest and is never the one closed.
+//!
+//! - Past the per-peer cap or the anonymous share, the oldest idle anonymous connection (of
+//!   that peer, for the per-peer cap) is closed: closing an authenticated one would not bring
+//!   the anonymous count under its bound.
+//! - Past `max_connections`, the oldest idle anonymous connection is closed, or if none is
+//!   idle, the oldest idle authenticated one. Sparing authenticated ones once let 127 idle
+//!   connections that had each made one call lock every new client out for the whole idle
+//!   timeout. Only a connection that is actually waiting makes room, and while nothing is idle
+//!   it waits (the accept loop with it, so later ones wait in the kernel's backlog) until a
+//!   connection closes or becomes idle.
+//!
+//! When no idle anonymous connection is left to close under the per-peer cap or the anonymous
+//! share, the new one is refused (closed at once) rather than left to wait behind them. A
+//! connection with an open stream is never closed to make room: a request in progress is
+//! bounded by the server's own deadlines instead (the coordinator's request body deadline).
 
 use std::collections::HashMap;
 use std::io;
@@ -46,7 +60,7 @@ use std::time::Duration;
 
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::{OwnedSemaphorePermit, Semaphore};
+use tokio::sync::{Notify, OwnedSemaphorePermit, Semaphore};
 use tokio::time::Instant;
 use tokio_stream::StreamExt as _;
 use tonic::transport::server::{Connected, TcpConnectInfo, TcpIncoming};
@@ -105,6 +119,8 @@ struct Conn {
     idle_since: Mutex<Instant>,
     /// The connection's reader, woken when the conditions of its reads change.
     reader: Mutex<Option<Waker>>,
+    /// The registry's [`Registry::became_idle`].
+    became_idle: Arc<Notify>,
 }
 
 impl Conn {
@@ -117,6 +133,10 @@ impl Conn {
     fn idle(&self) -> bool {
         self.streams.load(Ordering::SeqCst) == 0
     }
+
+    fn is_authenticated(&self) -> bool {
+        self.authenticated.load(Ordering::SeqCst)
+    }
 }
 
 /// The open connections of one listener, by remote address.
@@ -127,9 +147,23 @@ struct Registry {
     fairness: Fairness,
     next_id: AtomicU64,
     open: Mutex<HashMap<SocketAddr, Arc<Conn>>>,
+    /// Told whenever a connection's last stream ends: a new connection waiting for a place
+    /// (see [`Registry::place_for`]) looks again for one to close.
+    became_idle: Arc<Notify>,
 }
 
 impl Registry {
+    fn new(name: &'static str, limits: Limits, fairness: Fairness) -> Self {
+        Registry {
+            name,
+            limits,
+            fairness,
+            next_id: AtomicU64::new(0),
+            open: Mutex::new(HashMap::new()),
+            became_idle: Arc::new(Notify::new()),
+        }
+    }
+
     fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<SocketAddr, Arc<Conn>>> {
         self.open.lock().unwrap_or_else(|p| p.into_inner())
     }
@@ -140,22 +174,31 @@ impl Registry {
         max - self.fairness.reserved_connections.min(max / 2)
     }
 
-    /// Closes the oldest idle anonymous connection that `which` selects; false if none.
+    /// Closes the oldest idle connection that `which` selects: anonymous ones first and, with
+    /// [`Victims::AnyIdle`], authenticated ones when no anonymous one is idle; false if none.
     fn evict_oldest(
         &self,
         open: &mut HashMap<SocketAddr, Arc<Conn>>,
         which: impl Fn(&Conn) -> bool,
+        victims: Victims,
         why: &'static str,
     ) -> bool {
         let victim = open
             .iter()
-            .filter(|(_, c)| !c.authenticated.load(Ordering::SeqCst) && c.idle() && which(c))
-            .min_by_key(|(_, c)| c.id)
+            .filter(|(_, c)| c.idle() && which(c) && (victims == Victims::AnyIdle || !c.is_authenticated()))
+            // `false` (anonymous) sorts before `true`, then the oldest first.
+            .min_by_key(|(_, c)| (c.is_authenticated(), c.id))
             .map(|(a, _)| *a);
         let Some(addr) = victim else { return false };
         let conn = open.remove(&addr).expect("the victim was just found in the map");
         // Debug: a flood closes one per connection it opens.
-        tracing::debug!(listener = self.name, peer = %addr, why, "closed an idle anonymous connection to make room");
+        tracing::debug!(
+            listener = self.name,
+            peer = %addr,
+            authenticated = conn.is_authenticated(),
+            why,
+            "closed an idle connection to make room"
+        );
         conn.evicted.store(true, Ordering::SeqCst);
         conn.wake();
         true
@@ -170,14 +213,14 @@ impl Registry {
         let ip = addr.ip();
         let of_peer = open.values().filter(|c| anonymous(c, Some(ip))).count();
         if of_peer >= self.fairness.max_connections_per_peer.max(1)
-            && !self.evict_oldest(&mut open, |c| c.peer == ip, "per-peer connection cap")
+            && !self.evict_oldest(&mut open, |c| c.peer == ip, Victims::Anonymous, "per-peer connection cap")
         {
             tracing::warn!(listener = self.name, peer = %addr, "connection refused: per-peer cap of anonymous connections");
             return None;
         }
         let all = open.values().filter(|c| anonymous(c, None)).count();
         if all >= self.anonymous_share()
-            && !self.evict_oldest(&mut open, |_| true, "places kept for authenticated clients")
+            && !self.evict_oldest(&mut open, |_| true, Victims::Anonymous, "places kept for authenticated clients")
         {
             tracing::warn!(listener = self.name, peer = %addr, "connection refused: every anonymous place is busy");
             return None;
@@ -190,9 +233,45 @@ impl Registry {
             evicted: AtomicBool::new(false),
             idle_since: Mutex::new(Instant::now()),
             reader: Mutex::new(None),
+            became_idle: self.became_idle.clone(),
         });
         open.insert(addr, conn.clone());
         Some(conn)
+    }
+
+    /// A place under [`Limits::max_connections`] for `newcomer`, admitted and waiting: a free
+    /// one, or the one of the oldest idle connection (anonymous first, then authenticated),
+    /// closed for it. While every other connection has an open stream it waits for one to close
+    /// or to become idle.
+    async fn place_for(&self, newcomer: &Conn, places: &Arc<Semaphore>) -> OwnedSemaphorePermit {
+        let mut warned = false;
+        loop {
+            if let Ok(p) = places.clone().try_acquire_owned() {
+                return p;
+            }
+            // Enabled before looking, so that a stream that ends in between is not missed.
+            let became_idle = self.became_idle.notified();
+            tokio::pin!(became_idle);
+            became_idle.as_mut().enable();
+            let others = |c: &Conn| c.id != newcomer.id;
+            if self.evict_oldest(&mut self.lock(), others, Victims::AnyIdle, "connection limit reached") {
+                // The closed connection gives its place back once its task drops it.
+                return places.clone().acquire_owned().await.expect("the semaphore is never closed");
+            }
+            if !warned {
+                warned = true;
+                tracing::warn!(
+                    listener = self.name,
+                    max_connections = self.limits.max_connections,
+                    "connection limit reached and every connection has an open stream; \
+                     the new connection waits until one closes or becomes idle"
+                );
+            }
+            tokio::select! {
+                p = places.clone().acquire_owned() => return p.expect("the semaphore is never closed"),
+                _ = became_idle => {}
+            }
+        }
     }
 
     fn remove(&self, addr: SocketAddr, conn: &Arc<Conn>) {
@@ -201,6 +280,16 @@ impl Registry {
             open.remove(&addr);
         }
     }
+}
+
+/// Which idle connections [`Registry::evict_oldest`] may close.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Victims {
+    /// Under the per-peer cap and the anonymous share, which count anonymous connections:
+    /// closing an authenticated one would not bring the count down.
+    Anonymous,
+    /// Under [`Limits::max_connections`], which counts every connection.
+    AnyIdle,
 }
 
 /// The connection a request came on, in the request's extensions (put there by
@@ -232,6 +321,7 @@ impl Drop for OpenStream {
             *self.0.idle_since.lock().unwrap_or_else(|p| p.into_inner()) = Instant::now();
             // The reader may be waiting with no idle timer armed; it arms one now.
             self.0.wake();
+            self.0.became_idle.notify_waiters();
         }
     }
 }
@@ -375,9 +465,7 @@ pub struct Connections {
 
 impl Connections {
     pub fn new(limits: Limits, fairness: Fairness, name: &'static str) -> Self {
-        let registry =
-            Registry { name, limits, fairness, next_id: AtomicU64::new(0), open: Mutex::new(HashMap::new()) };
-        Connections { registry: Arc::new(registry) }
+        Connections { registry: Arc::new(Registry::new(name, limits, fairness)) }
     }
 
     /// The tower layer of the server that serves [`Connections::incoming`]: without it every
@@ -398,24 +486,30 @@ fn accept_loop(listener: TcpListener, limits: Limits, registry: Option<Arc<Regis
         let mut accepted =
             TcpIncoming::from(listener).with_nodelay(Some(true)).with_keepalive(Some(limits.tcp_keepalive));
         loop {
-            let permit = match places.clone().try_acquire_owned() {
-                Ok(p) => p,
-                Err(_) => {
-                    // An idle anonymous connection gives its place to whoever comes next.
-                    let freed = registry
-                        .as_ref()
-                        .is_some_and(|r| r.evict_oldest(&mut r.lock(), |_| true, "connection limit reached"));
-                    if !freed {
-                        tracing::warn!(
-                            listener = name,
-                            max_connections = limits.max_connections,
-                            "connection limit reached; new connections wait until one closes"
-                        );
-                    }
-                    tokio::select! {
-                        p = places.clone().acquire_owned() => p.expect("the semaphore is never closed"),
-                        _ = tx.closed() => return,
-                    }
+            // Without a registry no connection can be closed to make room: a place is taken
+            // before accepting, so that past the limit new connections wait in the kernel's
+            // backlog and use no descriptor of ours. With one, a connection is accepted first
+            // and makes room (see `Registry::place_for`): an idle connection is closed only
+            // for a new one that is actually there.
+            // Ok: the place taken; Err: the registry that makes one after the accept.
+            let place = match &registry {
+                Some(r) => Err(r.clone()),
+                None => {
+                    let permit = match places.clone().try_acquire_owned() {
+                        Ok(p) => p,
+                        Err(_) => {
+                            tracing::warn!(
+                                listener = name,
+                                max_connections = limits.max_connections,
+                                "connection limit reached; new connections wait until one closes"
+                            );
+                            tokio::select! {
+                                p = places.clone().acquire_owned() => p.expect("the semaphore is never closed"),
+                                _ = tx.closed() => return,
+                            }
+                        }
+                    };
+                    Ok(permit)
                 }
             };
             let next = tokio::select! {
@@ -425,13 +519,17 @@ fn accept_loop(listener: TcpListener, limits: Limits, registry: Option<Arc<Regis
             match next {
                 None => return,
                 Some(Ok(inner)) => {
-                    let tracked = match &registry {
-                        None => None,
-                        Some(r) => {
+                    let (permit, tracked) = match place {
+                        Ok(permit) => (permit, None),
+                        Err(r) => {
                             let Ok(addr) = inner.peer_addr() else { continue };
                             let Some(conn) = r.admit(addr) else { continue };
+                            let permit = tokio::select! {
+                                p = r.place_for(&conn, &places) => p,
+                                _ = tx.closed() => return,
+                            };
                             let idle = Box::pin(tokio::time::sleep(r.fairness.idle_timeout));
-                            Some(Tracked { conn, addr, registry: r.clone(), idle })
+                            (permit, Some(Tracked { conn, addr, registry: r, idle }))
                         }
                     };
                     let guarded = Guarded {
@@ -667,7 +765,7 @@ mod tests {
             max_connections_per_peer: per_peer,
             reserved_connections: reserved,
         };
-        Registry { name: "test", limits, fairness, next_id: AtomicU64::new(0), open: Mutex::new(HashMap::new()) }
+        Registry::new("test", limits, fairness)
     }
 
     fn addr(host: u8, port: u16) -> SocketAddr {
@@ -711,6 +809,51 @@ mod tests {
         assert!(!b.evicted.load(Ordering::SeqCst) && !c.evicted.load(Ordering::SeqCst));
         // Never more than half is reserved: a new client always has a place to authenticate in.
         assert_eq!(registry(4, 100, 100).anonymous_share(), 2);
+    }
+
+    #[tokio::test]
+    async fn past_the_connection_limit_idle_connections_make_room_anonymous_ones_first() {
+        let r = registry(100, 100, 0);
+        let old = r.admit(addr(1, 1)).unwrap();
+        Connection(old.clone()).authenticated();
+        let young = r.admit(addr(2, 1)).unwrap();
+        Connection(young.clone()).authenticated();
+        let anonymous = r.admit(addr(3, 1)).unwrap();
+        let busy = r.admit(addr(4, 1)).unwrap();
+        Connection(busy.clone()).authenticated();
+        let _open = Connection(busy.clone()).open_stream();
+        let newcomer = r.admit(addr(5, 1)).unwrap();
+        let evict = || r.evict_oldest(&mut r.lock(), |c| c.id != newcomer.id, Victims::AnyIdle, "test");
+        let evicted = |c: &Conn| c.evicted.load(Ordering::SeqCst);
+        assert!(evict() && evicted(&anonymous), "the anonymous one goes first, though it is younger");
+        assert!(evict() && evicted(&old) && !evicted(&young), "then the oldest authenticated one");
+        assert!(evict() && evicted(&young));
+        assert!(!evict(), "one with an open stream, and the newcomer itself, are never closed");
+        assert!(!evicted(&busy) && !evicted(&newcomer));
+    }
+
+    #[tokio::test]
+    async fn a_waiting_connection_takes_the_place_of_one_that_becomes_idle() {
+        let r = registry(2, 100, 0);
+        let places = Arc::new(Semaphore::new(2));
+        let a = r.admit(addr(1, 1)).unwrap();
+        let a_place = places.clone().try_acquire_owned().unwrap();
+        let b = r.admit(addr(2, 1)).unwrap();
+        let _b_place = places.clone().try_acquire_owned().unwrap();
+        Connection(a.clone()).authenticated();
+        Connection(b.clone()).authenticated();
+        let a_stream = Connection(a.clone()).open_stream();
+        let _b_stream = Connection(b.clone()).open_stream();
+        let newcomer = r.admit(addr(3, 1)).unwrap();
+        let place = r.place_for(&newcomer, &places);
+        tokio::pin!(place);
+        let short = Duration::from_millis(50);
+        assert!(tokio::time::timeout(short, place.as_mut()).await.is_err(), "every other connection is busy");
+        drop(a_stream);
+        assert!(tokio::time::timeout(short, place.as_mut()).await.is_err(), "the place is back once a is dropped");
+        assert!(a.evicted.load(Ordering::SeqCst) && !b.evicted.load(Ordering::SeqCst));
+        drop(a_place);
+        let _place = tokio::time::timeout(Duration::from_secs(5), place).await.expect("a's place goes to the newcomer");
     }
 
     #[test]

@@ -687,8 +687,8 @@ impl Shared {
     fn check_token<T>(&self, req: &Request<T>, call: &'static str) -> Result<(), Status> {
         let presented = req.metadata().get(TOKEN_KEY).map(|v| v.as_bytes());
         if self.auth.accepts(presented) {
-            // An actor's connection may use the places kept for authenticated clients and is
-            // never closed to make room for anonymous ones.
+            // An actor's connection may use the places kept for authenticated clients, and when
+            // idle it is closed to make room only after every idle anonymous one.
             if let Some(c) = req.extensions().get::<Connection>() {
                 c.authenticated();
             }

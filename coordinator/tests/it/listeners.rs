@@ -382,3 +382,55 @@ async fn a_deeply_nested_job_field_is_refused_naming_the_field_and_the_limit() {
     }
     server.stop().await;
 }
+
+/// A fresh client's ListJobs on a new connection, which fails the test if it is not answered
+/// within 5 s ("within a second", with slack for a loaded host); the client, kept or dropped.
+async fn fresh_list_jobs(
+    addr: std::net::SocketAddr,
+) -> pb::coordinator_client::CoordinatorClient<tonic::transport::Channel> {
+    let call = async {
+        let mut c = pb::coordinator_client::CoordinatorClient::connect(format!("http://{addr}")).await.unwrap();
+        c.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)).await.map(|_| c)
+    };
+    let answer = tokio::time::timeout(Duration::from_secs(5), call).await;
+    answer.expect("a fresh client's ListJobs is answered within 5 s").expect("ListJobs succeeds")
+}
+
+/// Connections that had each made one authenticated call and then sat idle once held every
+/// place: room was made only by closing anonymous ones, so a new client waited for the whole
+/// idle timeout (300 s). An idle connection is closed for it now, whoever it belongs to; its
+/// client reconnects on its next call.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn idle_authenticated_connections_make_room_for_a_new_client() {
+    const MAX_CONNECTIONS: usize = 8;
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start_with(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN), |c| {
+        c.max_connections = MAX_CONNECTIONS
+    })
+    .await;
+    drop(server.client().await);
+    // Every place but one, each held by a client that made one authenticated call and keeps
+    // its connection, idle.
+    let mut idle = Vec::new();
+    for _ in 1..MAX_CONNECTIONS {
+        let mut c = pb::coordinator_client::CoordinatorClient::new(channel_to(&server).await);
+        c.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)).await.unwrap();
+        idle.push(c);
+    }
+    // New clients that keep their connections too: the first takes the last place, every later
+    // one finds only idle authenticated connections to make room.
+    for _ in 0..3 {
+        idle.push(fresh_list_jobs(server.addr).await);
+    }
+    // The clients whose connections were closed to make room reconnect on their next call.
+    for c in &mut idle {
+        let again = match c.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)).await {
+            Ok(r) => r,
+            // A call that raced the close is retried, as any client would.
+            Err(_) => c.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)).await.unwrap(),
+        };
+        assert!(again.into_inner().jobs.is_empty());
+    }
+    drop(idle);
+    server.stop().await;
+}
