@@ -42,7 +42,7 @@ use std::sync::{Arc, Mutex};
 
 use metahrl_job::FieldError;
 pub use metahrl_job::{Budget, Init, JobSpec, PRESETS, Stage, Trainer, Variant, builtin_preset};
-use metahrl_serve::{Api, Telemetry, auth, listen, serve_metrics};
+use metahrl_serve::{Api, Telemetry, auth, deadline, listen, serve_metrics};
 pub use pipeline::{DEFAULT_CONCURRENT_UNITS, SET_ASIDE_DIR, SkillClip, SkillFilm};
 use serde::{Deserialize, Serialize};
 use tokio::net::TcpListener;
@@ -99,6 +99,11 @@ pub struct CoordinatorConfig {
     /// (ms); clients reconnect on their next call. Keepalive pings are no call.
     #[serde(default = "default_idle_timeout_ms")]
     pub idle_timeout_ms: u64,
+    /// Time a call's request body has to arrive whole, from the call's start (ms); a call
+    /// whose body has not is answered `DeadlineExceeded`, so that a client that sends part of
+    /// a request and then nothing holds neither the stream nor, through it, a connection.
+    #[serde(default = "default_request_body_timeout_ms")]
+    pub request_body_timeout_ms: u64,
     /// Most job API connections of one IP address that have not yet made an authenticated
     /// call; past it the peer's oldest idle one is closed to make room.
     #[serde(default = "default_max_connections_per_peer")]
@@ -154,6 +159,10 @@ fn default_idle_timeout_ms() -> u64 {
     DEFAULT_IDLE_TIMEOUT_MS
 }
 
+fn default_request_body_timeout_ms() -> u64 {
+    DEFAULT_REQUEST_BODY_TIMEOUT_MS
+}
+
 fn default_max_connections_per_peer() -> usize {
     DEFAULT_MAX_CONNECTIONS_PER_PEER
 }
@@ -165,6 +174,11 @@ fn default_reserved_connections() -> usize {
 /// Default [`CoordinatorConfig::idle_timeout_ms`]: five minutes, long past a client's pause
 /// between calls, short enough that forgotten connections give their places back.
 pub const DEFAULT_IDLE_TIMEOUT_MS: u64 = 300_000;
+/// Default [`CoordinatorConfig::request_body_timeout_ms`]: the largest request (64 KiB, see
+/// [`MAX_REQUEST_BYTES`]) takes about 5 s at 100 kbit/s, and every call of the job API sends
+/// its one message at once; as long as a new connection has for its preface
+/// ([`DEFAULT_HANDSHAKE_TIMEOUT_MS`]), the other wait for a client that has begun and stopped.
+pub const DEFAULT_REQUEST_BODY_TIMEOUT_MS: u64 = 10_000;
 /// Default [`CoordinatorConfig::max_connections_per_peer`]: a machine's clients need a few
 /// connections; a flood from one address holds at most this many places.
 pub const DEFAULT_MAX_CONNECTIONS_PER_PEER: usize = 32;
@@ -211,6 +225,7 @@ impl Default for CoordinatorConfig {
             retry_limit_s: DEFAULT_RETRY_LIMIT_S,
             handshake_timeout_ms: DEFAULT_HANDSHAKE_TIMEOUT_MS,
             idle_timeout_ms: DEFAULT_IDLE_TIMEOUT_MS,
+            request_body_timeout_ms: DEFAULT_REQUEST_BODY_TIMEOUT_MS,
             max_connections_per_peer: DEFAULT_MAX_CONNECTIONS_PER_PEER,
             reserved_connections: DEFAULT_RESERVED_CONNECTIONS,
             max_job_memory_bytes: metahrl_job::limits::DEFAULT_MAX_MEMORY_BYTES,
@@ -644,6 +659,17 @@ pub const HEALTH_SERVICE_NAME: &str = "grpc.health.v1.Health";
 /// Largest accepted request (bytes): a JobSpec is a few hundred bytes.
 pub const MAX_REQUEST_BYTES: usize = 64 * 1024;
 
+/// Most open streams (calls in progress, WatchJob streams included) of one job API connection.
+pub const MAX_STREAMS_PER_CONNECTION: u32 = 64;
+
+/// The client-streaming calls the job API's server answers (gRPC reflection, which `grpcurl`
+/// uses): their request stream stays open between messages, so the request body deadline
+/// leaves them out. Every other call (the job API's, `grpc.health.v1`'s) sends one message.
+const STREAMING_REQUESTS: &[&str] = &[
+    "/grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
+    "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo",
+];
+
 /// Serves the job API on `listener` (and `/metrics` on `metrics_listener`) and runs jobs, until
 /// `shutdown` resolves; then stops the running unit at its next step, waits for it, and returns
 /// with the database closed.
@@ -658,6 +684,9 @@ pub async fn run(
     let auth = config.auth()?;
     if config.idle_timeout_ms == 0 {
         return Err(CoordinatorError::Config("idle_timeout_ms must be positive".into()));
+    }
+    if config.request_body_timeout_ms == 0 {
+        return Err(CoordinatorError::Config("request_body_timeout_ms must be positive".into()));
     }
     let telemetry = Arc::new(Telemetry::coordinator(config.trains_here));
     let coordinator = Coordinator::open_with(config.data_dir.clone(), trainer, telemetry)?;
@@ -720,15 +749,26 @@ pub async fn run(
     };
     let connections = listen::Connections::new(limits, fairness, "job API");
     let mut server_stop = stop_rx.clone();
+    let body_deadline =
+        deadline::BodyDeadlineLayer::new(std::time::Duration::from_millis(config.request_body_timeout_ms))
+            .except(STREAMING_REQUESTS);
     let served = tonic::transport::Server::builder()
         .timeout(REQUEST_TIMEOUT)
         // Established connections: a peer that stops answering pings is dropped.
         .http2_keepalive_interval(Some(std::time::Duration::from_secs(30)))
         .http2_keepalive_timeout(Some(std::time::Duration::from_secs(10)))
-        .concurrency_limit_per_connection(64)
-        .max_concurrent_streams(Some(128))
+        // The one bound of a connection's streams, and no `concurrency_limit_per_connection`:
+        // HTTP/2 tells the client this limit (SETTINGS_MAX_CONCURRENT_STREAMS), so a client
+        // queues its further calls itself and one that ignores it has them refused
+        // (REFUSED_STREAM). tonic's limit instead queued calls past it in the server, before
+        // any deadline starts (`REQUEST_TIMEOUT` and the body deadline both run inside it), so
+        // with 64 of them and 128 streams a connection held 64 streams no deadline bounded.
+        // 64 is far more than a client of the job API keeps open (a call at a time, a few
+        // watches).
+        .max_concurrent_streams(Some(MAX_STREAMS_PER_CONNECTION))
         .http2_max_header_list_size(Some(16 * 1024))
         .layer(connections.layer())
+        .layer(body_deadline)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(health_service)

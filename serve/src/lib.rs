@@ -6,6 +6,8 @@
 //!   gateway use it.
 //! - [`listen`]: listener hardening (bounded connections, a handshake deadline, keepalive,
 //!   accept errors that back off) and `InvalidArgument` for undecodable requests.
+//! - [`deadline`]: a deadline for a request body to arrive whole, so that a stalled call ends
+//!   and its connection can be closed to make room.
 //! - [`health`]: the client side of `grpc.health.v1` (`metahrl health`).
 //! - [`resolve`]: one server URL, several addresses (a scaled service's DNS name), re-resolved
 //!   on demand: how the coordinator finds its learners and an actor its pools.
@@ -13,6 +15,7 @@
 //!   exports which metric, and [`serve_metrics`], the `/metrics` and `/healthz` endpoint.
 
 pub mod auth;
+pub mod deadline;
 pub mod health;
 pub mod listen;
 pub mod resolve;

@@ -293,6 +293,16 @@ async fn health_watches_hold_no_places() {
 /// The gRPC status of a call to `method` whose request body is exactly `body` (its frame
 /// header included, so it may be cut short), from the headers or the trailers.
 async fn raw_call(channel: &mut tonic::transport::Channel, method: &str, body: Vec<u8>) -> Code {
+    let body = tonic::body::Body::new(String::from_utf8(body).expect("the test bodies are ASCII"));
+    raw_call_with(channel, method, body).await.unwrap()
+}
+
+/// [`raw_call`] with any request body; an error if the connection failed first.
+async fn raw_call_with(
+    channel: &mut tonic::transport::Channel,
+    method: &str,
+    body: tonic::body::Body,
+) -> Result<Code, Box<dyn std::error::Error + Send + Sync>> {
     use tonic::codegen::{Body as _, Service as _, http};
     let request = http::Request::builder()
         .method("POST")
@@ -300,20 +310,20 @@ async fn raw_call(channel: &mut tonic::transport::Channel, method: &str, body: V
         .header("content-type", "application/grpc")
         .header("te", "trailers")
         .header("authorization", format!("Bearer {TOKEN}"))
-        .body(tonic::body::Body::new(String::from_utf8(body).expect("the test bodies are ASCII")))
+        .body(body)
         .unwrap();
-    std::future::poll_fn(|cx| channel.poll_ready(cx)).await.unwrap();
-    let response = channel.call(request).await.unwrap();
+    std::future::poll_fn(|cx| channel.poll_ready(cx)).await?;
+    let response = channel.call(request).await?;
     if let Some(status) = tonic::Status::from_header_map(response.headers()) {
-        return status.code();
+        return Ok(status.code());
     }
     let mut body = std::pin::pin!(response.into_body());
     while let Some(frame) = std::future::poll_fn(|cx| body.as_mut().poll_frame(cx)).await {
-        if let Some(status) = frame.unwrap().trailers_ref().and_then(tonic::Status::from_header_map) {
-            return status.code();
+        if let Some(status) = frame?.trailers_ref().and_then(tonic::Status::from_header_map) {
+            return Ok(status.code());
         }
     }
-    panic!("{method}: no grpc-status in the response");
+    Err(format!("{method}: no grpc-status in the response").into())
 }
 
 /// A body cut off inside its gRPC frame, one shorter than a frame header and one with no
@@ -432,5 +442,73 @@ async fn idle_authenticated_connections_make_room_for_a_new_client() {
         assert!(again.into_inner().jobs.is_empty());
     }
     drop(idle);
+    server.stop().await;
+}
+
+/// A request body that sends `first` and then nothing, as a stalled client does.
+struct Stalled(Option<bytes::Bytes>);
+
+impl tonic::codegen::Body for Stalled {
+    type Data = bytes::Bytes;
+    type Error = tonic::Status;
+
+    fn poll_frame(
+        mut self: std::pin::Pin<&mut Self>,
+        _: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Option<Result<http_body::Frame<bytes::Bytes>, tonic::Status>>> {
+        match self.0.take() {
+            Some(b) => std::task::Poll::Ready(Some(Ok(http_body::Frame::data(b)))),
+            // Never woken: the body holds for as long as the call lasts.
+            None => std::task::Poll::Pending,
+        }
+    }
+}
+
+/// Calls whose SubmitJob body never finished (the frame header and part of the message sent,
+/// then nothing) held their streams, and through them their connections, which are never
+/// closed to make room: a few on every connection place kept ListJobs and health checks from
+/// new clients until `REQUEST_TIMEOUT`, and then, their connections authenticated and idle,
+/// for the idle timeout. Each ends at the body deadline now, `DeadlineExceeded`, and its
+/// connection, idle, makes room.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stalled_request_bodies_end_at_their_deadline_and_lock_no_one_out() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start_with(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN), |c| {
+        c.max_connections = 8;
+        c.request_body_timeout_ms = 500;
+    })
+    .await;
+    drop(server.client().await);
+    let addr = server.addr;
+    // Every place, each connection with several stalled calls.
+    const STALLS_PER_CONNECTION: usize = 4;
+    let mut stalls = Vec::new();
+    for _ in 0..8 {
+        let channel = channel_to(&server).await;
+        for _ in 0..STALLS_PER_CONNECTION {
+            let mut channel = channel.clone();
+            // A frame header that promises 100 bytes, and 3 of them.
+            let body =
+                tonic::body::Body::new(Stalled(Some(bytes::Bytes::from_static(&[0, 0, 0, 0, 100, b'a', b'b', b'c']))));
+            stalls.push(tokio::spawn(async move { raw_call_with(&mut channel, "SubmitJob", body).await }));
+        }
+    }
+    // A new client arrives while they hold.
+    let fresh = tokio::spawn(async move { drop(fresh_list_jobs(addr).await) });
+    let mut deadline_exceeded = 0;
+    for s in stalls {
+        let ended = tokio::time::timeout(Duration::from_secs(5), s)
+            .await
+            .expect("a stalled call ends within 5 s")
+            .expect("the stalled call's task does not panic");
+        deadline_exceeded += usize::from(matches!(ended, Ok(Code::DeadlineExceeded)));
+    }
+    // The connection closed for the new client may go before its answers reach the client.
+    assert!(deadline_exceeded >= 7 * STALLS_PER_CONNECTION, "only {deadline_exceeded} calls ended DeadlineExceeded");
+    fresh.await.expect("the fresh client is answered");
+    let status = metahrl_serve::health::check(&format!("http://{}", server.addr), "", Duration::from_secs(5))
+        .await
+        .expect("a health check is answered after the stalled calls");
+    assert_eq!(status, metahrl_serve::health::ServingStatus::Serving);
     server.stop().await;
 }
