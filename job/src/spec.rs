@@ -335,6 +335,13 @@ impl JobSpec {
         if self.name.len() > MAX_NAME_LEN {
             return Err(err("name", format!("is {} bytes long (at most {MAX_NAME_LEN})", self.name.len())));
         }
+        // The name is printed in reports, logs and the CLI's tables, where a newline or an
+        // escape sequence would forge or garble lines.
+        if let Some(c) = self.name.chars().find(|c| c.is_control()) {
+            let reason =
+                format!("{:?} holds the control character U+{:04X}; use printable characters", self.name, u32::from(c));
+            return Err(err("name", reason));
+        }
         if self.description.len() > MAX_DESCRIPTION_LEN {
             return Err(err("description", format!("is too long (at most {MAX_DESCRIPTION_LEN} bytes)")));
         }
@@ -578,5 +585,26 @@ impl JobSpec {
         })?;
         spec.validate()?;
         Ok(spec)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_name_with_a_control_character_is_refused_naming_the_field() {
+        let mut spec = JobSpec::from_json(crate::PRESETS[0].1).unwrap();
+        for bad in ["a\nb", "tab\there", "bell\u{7}", "esc\u{1b}[31m", "del\u{7f}", "c1\u{85}"] {
+            spec.name = bad.into();
+            let e = spec.validate().unwrap_err();
+            assert_eq!(e.field, "name", "{bad:?}");
+            assert!(e.reason.contains("control character U+"), "{bad:?}: {}", e.reason);
+        }
+        // Printable text of any script is a name.
+        for good in ["quick run", "Läufe 2", "実験", "a\u{200d}b"] {
+            spec.name = good.into();
+            assert_eq!(spec.validate(), Ok(()), "{good:?}");
+        }
     }
 }

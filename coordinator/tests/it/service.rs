@@ -119,6 +119,12 @@ async fn invalid_specs_are_refused_by_field_and_nothing_is_created() {
     let mut m = base.clone();
     m.name = "x".repeat(10_000);
     cases.push((pb::SubmitJobRequest { spec: Some(m), preset: String::new() }, "name"));
+    // A newline or an escape sequence would forge lines of the logs and reports it is shown in.
+    for name in ["two\nlines", "red\u{1b}[31m"] {
+        let mut m = base.clone();
+        m.name = name.into();
+        cases.push((pb::SubmitJobRequest { spec: Some(m), preset: String::new() }, "name"));
+    }
     let mut m = base.clone();
     m.stages = vec!["evaluate".into()];
     cases.push((pb::SubmitJobRequest { spec: Some(m), preset: String::new() }, "stages"));
