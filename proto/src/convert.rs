@@ -51,6 +51,9 @@ pub fn maze_from_value(
     v: Option<&prost_types::Value>,
 ) -> Result<metahrl_core::maze::MazeSpec, FieldError> {
     let Some(v) = v else { return Ok(metahrl_core::maze::MazeSpec::default()) };
+    if let Some((at, x)) = non_finite(v) {
+        return Err(non_finite_error(format!("{field}{at}"), x));
+    }
     let json = value_to_json(v);
     let spec: metahrl_core::maze::MazeSpec = serde_path_to_error::deserialize(json).map_err(|e| {
         let path = e.path().to_string();
@@ -59,6 +62,33 @@ pub fn maze_from_value(
     })?;
     spec.validate().map_err(|e| FieldError::new(format!("{field}.{}", e.field), e.reason))?;
     Ok(spec)
+}
+
+/// The first number in `v` that JSON cannot hold (NaN or an infinity), with its path below `v`
+/// (`.friction[1]`; empty for `v` itself). A protobuf `Value` holds any double and JSON only
+/// finite ones, so [`value_to_json`] makes such a number `null`, and the field was refused as
+/// "invalid type: null", a value the user never sent; callers refuse it first, as it was sent.
+pub fn non_finite(v: &prost_types::Value) -> Option<(String, f64)> {
+    use prost_types::value::Kind;
+    match &v.kind {
+        Some(Kind::NumberValue(x)) if !x.is_finite() => Some((String::new(), *x)),
+        Some(Kind::StructValue(s)) => non_finite_in_struct(s),
+        Some(Kind::ListValue(l)) => {
+            l.values.iter().enumerate().find_map(|(i, v)| non_finite(v).map(|(at, x)| (format!("[{i}]{at}"), x)))
+        }
+        _ => None,
+    }
+}
+
+/// [`non_finite`] of a `Struct`, its fields in key order.
+pub fn non_finite_in_struct(s: &prost_types::Struct) -> Option<(String, f64)> {
+    s.fields.iter().find_map(|(k, v)| non_finite(v).map(|(at, x)| (format!(".{k}{at}"), x)))
+}
+
+/// The refusal of a number [`non_finite`] found at `field` (`NaN`, `inf` or `-inf`, as Rust
+/// and most JSON writers that allow them spell them).
+pub fn non_finite_error(field: String, x: f64) -> FieldError {
+    FieldError::new(field, format!("{x} is not a finite number (JSON has no NaN or infinity)"))
 }
 
 /// A `google.protobuf.Struct` (what grpcurl makes of a JSON object) as JSON. Protobuf has one

@@ -105,6 +105,9 @@ fn test_configs(field: &str, values: &[prost_types::Value]) -> Result<Vec<TestCo
         .iter()
         .enumerate()
         .map(|(i, v)| {
+            if let Some((at, x)) = crate::convert::non_finite(v) {
+                return Err(crate::convert::non_finite_error(format!("{field}[{i}]{at}"), x));
+            }
             let json = crate::convert::value_to_json(v);
             serde_path_to_error::deserialize(json).map_err(|e| {
                 let path = e.path().to_string();
@@ -223,8 +226,13 @@ impl TryFrom<&pb::JobSpec> for JobSpec {
             }),
             hyperparameters: match &m.hyperparameters {
                 None => Hyperparameters::default(),
-                Some(st) => Hyperparameters::from_patch(&crate::convert::struct_to_json(st))
-                    .map_err(|e| err(format!("hyperparameters.{}", e.path).trim_end_matches('.'), e.reason))?,
+                Some(st) => {
+                    if let Some((at, x)) = crate::convert::non_finite_in_struct(st) {
+                        return Err(crate::convert::non_finite_error(format!("hyperparameters{at}"), x));
+                    }
+                    Hyperparameters::from_patch(&crate::convert::struct_to_json(st))
+                        .map_err(|e| err(format!("hyperparameters.{}", e.path).trim_end_matches('.'), e.reason))?
+                }
             },
             maze: crate::convert::maze_from_value("maze", m.maze.as_ref())?,
         };
@@ -309,6 +317,41 @@ pub(crate) mod tests {
             skill_reward: SkillRewardOptions::default(),
             hyperparameters: Hyperparameters::default(),
             maze: metahrl_core::maze::MazeSpec::default(),
+        }
+    }
+
+    #[test]
+    fn a_non_finite_number_in_a_structured_field_is_refused_as_it_was_sent() {
+        use prost_types::value::Kind;
+        fn number(x: f64) -> prost_types::Value {
+            prost_types::Value { kind: Some(Kind::NumberValue(x)) }
+        }
+        fn object(fields: Vec<(&str, prost_types::Value)>) -> prost_types::Struct {
+            prost_types::Struct { fields: fields.into_iter().map(|(k, v)| (k.to_owned(), v)).collect() }
+        }
+        fn nested(k: &str, s: prost_types::Struct) -> (&str, prost_types::Value) {
+            (k, prost_types::Value { kind: Some(Kind::StructValue(s)) })
+        }
+        for (x, shown) in [(f64::NAN, "NaN"), (f64::INFINITY, "inf"), (f64::NEG_INFINITY, "-inf")] {
+            let mut m = pb::JobSpec::from(&tiny());
+            m.hyperparameters =
+                Some(object(vec![nested("skill_ppo", object(vec![nested("adam", object(vec![("lr", number(x))]))]))]));
+            let e = JobSpec::try_from(&m).unwrap_err();
+            assert_eq!(e.field, "hyperparameters.skill_ppo.adam.lr");
+            assert!(e.reason.starts_with(&format!("{shown} is not a finite number")), "{}", e.reason);
+
+            let mut m = pb::JobSpec::from(&tiny());
+            let friction = prost_types::Value {
+                kind: Some(Kind::ListValue(prost_types::ListValue { values: vec![number(1.0), number(x)] })),
+            };
+            let config = object(vec![
+                ("name", prost_types::Value { kind: Some(Kind::StringValue("mine".into())) }),
+                ("friction", friction),
+            ]);
+            m.table1_presets[1] = prost_types::Value { kind: Some(Kind::StructValue(config)) };
+            let e = JobSpec::try_from(&m).unwrap_err();
+            assert_eq!(e.field, "table1_presets[1].friction[1]");
+            assert!(e.reason.starts_with(&format!("{shown} is not")), "{}", e.reason);
         }
     }
 
