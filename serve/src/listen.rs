@@ -642,7 +642,8 @@ impl<B: http_body::Body> http_body::Body for StreamBody<B> {
 /// unknown compression flag with `Internal`; each is the client's error, so the job API says
 /// `InvalidArgument` (the message stays tonic's). Internal errors of the server's own, and a
 /// compressed flag without `grpc-encoding` (which the gRPC spec says must be `Internal`), are
-/// left as they are.
+/// left as they are. A request past the decoder's size limit stays `OutOfRange`, with a message
+/// that says which limit and that the whole request was refused ([`too_large_message`]).
 #[derive(Debug, Clone)]
 pub struct DecodeErrorsAreInvalid<S>(pub S);
 
@@ -689,6 +690,21 @@ fn nesting_message(message: &[u8]) -> Option<String> {
     Some(format!(
         "{field}: nested more than {DECODER_NESTING_LIMIT} levels deep (each list or object in it counts as two), \
          past the request decoder's limit"
+    ))
+}
+
+/// For tonic's "decoded message length too large: found N bytes, the limit is: M bytes", which
+/// names neither the limit nor what was refused, a message that does. It names no field: a
+/// request past the limit is refused before it is decoded, so which of its fields made it that
+/// large is not known.
+fn too_large_message(message: &[u8]) -> Option<String> {
+    let text = String::from_utf8(percent_decoded(message)).ok()?;
+    let rest = text.strip_prefix("Error, decoded message length too large: found ")?;
+    let (found, limit) = rest.strip_suffix(" bytes")?.split_once(" bytes, the limit is: ")?;
+    let (found, limit): (u64, u64) = (found.parse().ok()?, limit.parse().ok()?);
+    Some(format!(
+        "request: {found} bytes, over the server's limit of {limit} bytes for a whole request; \
+         the request was refused whole, before it was decoded, so no field of it can be named"
     ))
 }
 
@@ -742,6 +758,13 @@ where
                 let nesting = headers.get("grpc-message").and_then(|m| nesting_message(m.as_bytes()));
                 // Plain ASCII without `%`, which reads the same percent-decoded.
                 if let Some(v) = nesting.and_then(|m| tonic::codegen::http::HeaderValue::from_str(&m).ok()) {
+                    headers.insert("grpc-message", v);
+                }
+            }
+            if headers.get("grpc-status").is_some_and(|s| s.as_bytes() == b"11") {
+                let too_large = headers.get("grpc-message").and_then(|m| too_large_message(m.as_bytes()));
+                // Plain ASCII without `%`, as above.
+                if let Some(v) = too_large.and_then(|m| tonic::codegen::http::HeaderValue::from_str(&m).ok()) {
                     headers.insert("grpc-message", v);
                 }
             }
@@ -876,6 +899,16 @@ mod tests {
         let got = nesting_message(b"failed to decode Protobuf message: Value.kind: recursion limit reached").unwrap();
         assert!(got.starts_with("request: "), "{got}");
         assert_eq!(nesting_message(b"failed to decode Protobuf message: invalid varint"), None);
+    }
+
+    #[test]
+    fn a_request_past_the_size_limit_is_told_with_the_limit_and_no_field() {
+        let tonic = "Error, decoded message length too large: found 65614 bytes, the limit is: 65536 bytes";
+        let got = too_large_message(tonic.replace(' ', "%20").as_bytes()).unwrap();
+        assert!(got.starts_with("request: 65614 bytes, over the server's limit of 65536 bytes"), "{got}");
+        assert!(got.contains("refused whole"), "{got}");
+        assert_eq!(too_large_message(b"Error, encoded message length too large"), None);
+        assert_eq!(too_large_message(b"out of range"), None);
     }
 
     #[test]

@@ -160,7 +160,11 @@ async fn invalid_specs_are_refused_by_field_and_nothing_is_created() {
     m.description = "x".repeat(metahrl_coordinator::MAX_REQUEST_BYTES + 1);
     let status =
         c.submit_job(authed(pb::SubmitJobRequest { spec: Some(m), preset: String::new() }, TOKEN)).await.unwrap_err();
-    assert_ne!(status.code(), Code::Ok);
+    assert_eq!(status.code(), Code::OutOfRange);
+    // It says which limit, and that no field can be named: the request was not decoded.
+    let limit = format!("over the server's limit of {} bytes", metahrl_coordinator::MAX_REQUEST_BYTES);
+    assert!(status.message().starts_with("request: ") && status.message().contains(&limit), "{}", status.message());
+    assert!(status.message().contains("refused whole"), "{}", status.message());
     let list = c.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)).await.unwrap().into_inner();
     assert!(list.jobs.is_empty(), "no job was created");
     assert!(!dir.path().join("jobs").exists(), "no job directory was created");
