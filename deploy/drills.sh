@@ -15,8 +15,11 @@
 #           ones on the metrics port) against a coordinator under `ulimit -n 256`: ListJobs and
 #           `/healthz` answer within a second throughout, and the running job succeeds;
 #   churn   300 WatchJob streams opened and dropped mid-stream while a job runs: the job
-#           succeeds and the coordinator holds no more descriptors than before.
-# Usage: deploy/drills.sh [disk|paging|flood|poison|preface|churn ...]   (default: all six)
+#           succeeds and the coordinator holds no more descriptors than before;
+#   idle    128 connections that each make one call (authenticated: the drills run without a
+#           token, so every call passes the check) and then sit idle, every place under
+#           `ulimit -n 256`: ListJobs from a new client answers within a second throughout.
+# Usage: deploy/drills.sh [disk|paging|flood|poison|preface|churn|idle ...]   (default: all seven)
 # Needs root (to mount the tmpfs); without it the script FAILS: a drill that cannot run must
 # not look like one that passed.
 set -euo pipefail
@@ -331,8 +334,69 @@ drill_churn() {
   log "churn: the job succeeded; descriptors $before before, $after after"
 }
 
+drill_idle() {
+  log "idle: 128 connections that made one call each and sit idle, under ulimit -n 256"
+  local ready="$WORK/idle.ready" i
+  # No max_connections: the default follows the descriptor limit (128 here).
+  COORD_NOFILE=256 start_coordinator "$WORK/idle" 50398
+  # Raw HTTP/2, as no HTTP/2 library is assumed: per connection the preface, SETTINGS, one
+  # ListJobs (HPACK literals without indexing or Huffman) and its answer, then nothing.
+  python3 - "$ADDR" "$ready" <<'EOF' &
+import socket, struct, sys, time
+api, ready = sys.argv[1:3]
+host, port = api.rsplit(":", 1)
+def frame(kind, flags, stream, payload=b""):
+    return struct.pack(">I", len(payload))[1:] + bytes([kind, flags]) + struct.pack(">I", stream) + payload
+def literal(name, value):
+    return b"\x00" + bytes([len(name)]) + name + bytes([len(value)]) + value
+headers = b"".join(literal(n, v) for n, v in [
+    (b":method", b"POST"), (b":scheme", b"http"), (b":path", b"/metahrl.v1.Coordinator/ListJobs"),
+    (b":authority", api.encode()), (b"content-type", b"application/grpc"), (b"te", b"trailers")])
+def read_exact(s, n):
+    out = b""
+    while len(out) < n:
+        chunk = s.recv(n - len(out))
+        if not chunk:
+            raise OSError("closed by the server before its answer")
+        out += chunk
+    return out
+def one_call(s):
+    s.sendall(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + frame(4, 0, 0)
+              + frame(1, 4, 1, headers) + frame(0, 1, 1, b"\x00" * 5))
+    while True:  # until the HEADERS that end stream 1 (the trailers, or a trailers-only answer)
+        head = read_exact(s, 9)
+        length, kind, flags = int.from_bytes(head[:3], "big"), head[3], head[4]
+        stream = int.from_bytes(head[5:], "big") & 0x7FFFFFFF
+        read_exact(s, length)
+        if kind == 4 and not flags & 1:
+            s.sendall(frame(4, 1, 0))  # SETTINGS ACK
+        if kind == 1 and stream == 1 and flags & 1:
+            return
+held = []
+for _ in range(128):
+    s = socket.create_connection((host, int(port)), timeout=10)
+    one_call(s)
+    held.append(s)
+open(ready, "w").close()
+time.sleep(120)
+EOF
+  FLOOD_PID=$!
+  for _ in $(seq 300); do [ -e "$ready" ] && break; kill -0 "$FLOOD_PID" 2>/dev/null || break; sleep 0.1; done
+  [ -e "$ready" ] || die "idle: the flood did not make its calls"
+  for i in $(seq 5); do
+    "$GRPCURL" -plaintext -max-time 1 -d '{}' "$ADDR" metahrl.v1.Coordinator/ListJobs >/dev/null ||
+      die "idle: ListJobs did not answer within a second behind the idle connections (try $i)"
+    sleep 0.5
+  done
+  kill "$FLOOD_PID" 2>/dev/null || true
+  wait "$FLOOD_PID" 2>/dev/null || true
+  FLOOD_PID=""
+  stop_coordinator
+  log "idle: ListJobs answered within a second behind 128 idle connections that had made a call"
+}
+
 drills=("$@")
-[ ${#drills[@]} -gt 0 ] || drills=(disk paging flood poison preface churn)
+[ ${#drills[@]} -gt 0 ] || drills=(disk paging flood poison preface churn idle)
 for d in "${drills[@]}"; do
   case "$d" in
     disk) drill_disk ;;
@@ -341,7 +405,8 @@ for d in "${drills[@]}"; do
     poison) drill_poison ;;
     preface) drill_preface ;;
     churn) drill_churn ;;
-    *) die "unknown drill $d (disk, paging, flood, poison, preface, churn)" ;;
+    idle) drill_idle ;;
+    *) die "unknown drill $d (disk, paging, flood, poison, preface, churn, idle)" ;;
   esac
 done
 log "all drills passed: ${drills[*]}"
