@@ -293,6 +293,16 @@ async fn health_watches_hold_no_places() {
 /// The gRPC status of a call to `method` whose request body is exactly `body` (its frame
 /// header included, so it may be cut short), from the headers or the trailers.
 async fn raw_call(channel: &mut tonic::transport::Channel, method: &str, body: Vec<u8>) -> Code {
+    let body = tonic::body::Body::new(String::from_utf8(body).expect("the test bodies are ASCII"));
+    raw_call_with(channel, method, body).await.unwrap()
+}
+
+/// [`raw_call`] with any request body; an error if the connection failed first.
+async fn raw_call_with(
+    channel: &mut tonic::transport::Channel,
+    method: &str,
+    body: tonic::body::Body,
+) -> Result<Code, Box<dyn std::error::Error + Send + Sync>> {
     use tonic::codegen::{Body as _, Service as _, http};
     let request = http::Request::builder()
         .method("POST")
@@ -300,20 +310,20 @@ async fn raw_call(channel: &mut tonic::transport::Channel, method: &str, body: V
         .header("content-type", "application/grpc")
         .header("te", "trailers")
         .header("authorization", format!("Bearer {TOKEN}"))
-        .body(tonic::body::Body::new(String::from_utf8(body).expect("the test bodies are ASCII")))
+        .body(body)
         .unwrap();
-    std::future::poll_fn(|cx| channel.poll_ready(cx)).await.unwrap();
-    let response = channel.call(request).await.unwrap();
+    std::future::poll_fn(|cx| channel.poll_ready(cx)).await?;
+    let response = channel.call(request).await?;
     if let Some(status) = tonic::Status::from_header_map(response.headers()) {
-        return status.code();
+        return Ok(status.code());
     }
     let mut body = std::pin::pin!(response.into_body());
     while let Some(frame) = std::future::poll_fn(|cx| body.as_mut().poll_frame(cx)).await {
-        if let Some(status) = frame.unwrap().trailers_ref().and_then(tonic::Status::from_header_map) {
-            return status.code();
+        if let Some(status) = frame?.trailers_ref().and_then(tonic::Status::from_header_map) {
+            return Ok(status.code());
         }
     }
-    panic!("{method}: no grpc-status in the response");
+    Err(format!("{method}: no grpc-status in the response").into())
 }
 
 /// A body cut off inside its gRPC frame, one shorter than a frame header and one with no
@@ -380,5 +390,125 @@ async fn a_deeply_nested_job_field_is_refused_naming_the_field_and_the_limit() {
         assert!(message.contains("nested more than 100 levels deep"), "{depth}: {message}");
         assert!(message.len() < 300, "{depth}: {message}");
     }
+    server.stop().await;
+}
+
+/// A fresh client's ListJobs on a new connection, which fails the test if it is not answered
+/// within 5 s ("within a second", with slack for a loaded host); the client, kept or dropped.
+async fn fresh_list_jobs(
+    addr: std::net::SocketAddr,
+) -> pb::coordinator_client::CoordinatorClient<tonic::transport::Channel> {
+    let call = async {
+        let mut c = pb::coordinator_client::CoordinatorClient::connect(format!("http://{addr}")).await.unwrap();
+        c.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)).await.map(|_| c)
+    };
+    let answer = tokio::time::timeout(Duration::from_secs(5), call).await;
+    answer.expect("a fresh client's ListJobs is answered within 5 s").expect("ListJobs succeeds")
+}
+
+/// Connections that had each made one authenticated call and then sat idle once held every
+/// place: room was made only by closing anonymous ones, so a new client waited for the whole
+/// idle timeout (300 s). An idle connection is closed for it now, whoever it belongs to; its
+/// client reconnects on its next call.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn idle_authenticated_connections_make_room_for_a_new_client() {
+    const MAX_CONNECTIONS: usize = 8;
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start_with(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN), |c| {
+        c.max_connections = MAX_CONNECTIONS
+    })
+    .await;
+    drop(server.client().await);
+    // Every place but one, each held by a client that made one authenticated call and keeps
+    // its connection, idle.
+    let mut idle = Vec::new();
+    for _ in 1..MAX_CONNECTIONS {
+        let mut c = pb::coordinator_client::CoordinatorClient::new(channel_to(&server).await);
+        c.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)).await.unwrap();
+        idle.push(c);
+    }
+    // New clients that keep their connections too: the first takes the last place, every later
+    // one finds only idle authenticated connections to make room.
+    for _ in 0..3 {
+        idle.push(fresh_list_jobs(server.addr).await);
+    }
+    // The clients whose connections were closed to make room reconnect on their next call.
+    for c in &mut idle {
+        let again = match c.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)).await {
+            Ok(r) => r,
+            // A call that raced the close is retried, as any client would.
+            Err(_) => c.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)).await.unwrap(),
+        };
+        assert!(again.into_inner().jobs.is_empty());
+    }
+    drop(idle);
+    server.stop().await;
+}
+
+/// A request body that sends `first` and then nothing, as a stalled client does.
+struct Stalled(Option<bytes::Bytes>);
+
+impl tonic::codegen::Body for Stalled {
+    type Data = bytes::Bytes;
+    type Error = tonic::Status;
+
+    fn poll_frame(
+        mut self: std::pin::Pin<&mut Self>,
+        _: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Option<Result<http_body::Frame<bytes::Bytes>, tonic::Status>>> {
+        match self.0.take() {
+            Some(b) => std::task::Poll::Ready(Some(Ok(http_body::Frame::data(b)))),
+            // Never woken: the body holds for as long as the call lasts.
+            None => std::task::Poll::Pending,
+        }
+    }
+}
+
+/// Calls whose SubmitJob body never finished (the frame header and part of the message sent,
+/// then nothing) held their streams, and through them their connections, which are never
+/// closed to make room: a few on every connection place kept ListJobs and health checks from
+/// new clients until `REQUEST_TIMEOUT`, and then, their connections authenticated and idle,
+/// for the idle timeout. Each ends at the body deadline now, `DeadlineExceeded`, and its
+/// connection, idle, makes room.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stalled_request_bodies_end_at_their_deadline_and_lock_no_one_out() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start_with(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN), |c| {
+        c.max_connections = 8;
+        c.request_body_timeout_ms = 500;
+    })
+    .await;
+    drop(server.client().await);
+    let addr = server.addr;
+    // Every place, each connection with several stalled calls.
+    const STALLS_PER_CONNECTION: usize = 4;
+    let mut stalls = Vec::new();
+    for _ in 0..8 {
+        let channel = channel_to(&server).await;
+        for _ in 0..STALLS_PER_CONNECTION {
+            let mut channel = channel.clone();
+            // A frame header that promises 100 bytes, and 3 of them.
+            let body =
+                tonic::body::Body::new(Stalled(Some(bytes::Bytes::from_static(&[0, 0, 0, 0, 100, b'a', b'b', b'c']))));
+            stalls.push(tokio::spawn(async move { raw_call_with(&mut channel, "SubmitJob", body).await }));
+        }
+    }
+    // A new client arrives while they hold.
+    let fresh = tokio::spawn(async move { drop(fresh_list_jobs(addr).await) });
+    let mut deadline_exceeded = 0;
+    for s in stalls {
+        let ended = tokio::time::timeout(Duration::from_secs(5), s)
+            .await
+            .expect("a stalled call ends within 5 s")
+            .expect("the stalled call's task does not panic");
+        deadline_exceeded += usize::from(matches!(ended, Ok(Code::DeadlineExceeded)));
+    }
+    // The connection closed for the new client may go before its answers reach the client.
+    assert!(deadline_exceeded >= 7 * STALLS_PER_CONNECTION, "only {deadline_exceeded} calls ended DeadlineExceeded");
+    fresh.await.expect("the fresh client is answered");
+    let status = metahrl_serve::health::check(&format!("http://{}", server.addr), "", Duration::from_secs(5))
+        .await
+        .expect("a health check is answered after the stalled calls");
+    assert_eq!(status, metahrl_serve::health::ServingStatus::Serving);
     server.stop().await;
 }
