@@ -119,3 +119,24 @@ def test_ant_maze_env_steps_the_maze_the_master_view_steps(skill_files):
     fo, _ = flat.reset(seed=3)
     assert mo.tobytes() == fo.tobytes()
     assert mo.shape == (metahrl.MASTER_OBS_DIM,)
+
+
+def test_vector_env_does_not_depend_on_thread_count():
+    # The threads claim envs one at a time, so which thread steps which env changes from step to
+    # step; the results must not.
+    n, seed, steps = 5, 123, 70
+    configs = [None, "low_friction", metahrl.sample_config(2), None, metahrl.sample_config(9)]
+    acts = np.random.default_rng(4).uniform(-1, 1, (steps, n, metahrl.ACT_DIM)).astype(np.float32)
+    runs = []
+    for threads in (1, 2, 3, 5):
+        vec = metahrl.SkillVectorEnv(n, skill="-y", configs=configs, max_episode_steps=20, threads=threads)
+        obs, _ = vec.reset(seed=seed)
+        run = [obs.tobytes()]
+        for a in acts:
+            obs, rew, term, trunc, infos = vec.step(a)
+            run += [obs.tobytes(), rew.tobytes(), term.tobytes(), trunc.tobytes(),
+                    infos["velocity_along"].tobytes(), infos["velocity_across"].tobytes(),
+                    repr(infos["episode_end"].tolist())]
+        runs.append(run)
+        vec.close()
+    assert all(r == runs[0] for r in runs[1:])
