@@ -19,8 +19,11 @@
 //! Bad input raises `ValueError` naming the field (`config.ankle_scale[3] = -1: ...`); a Rust
 //! panic would surface as `pyo3_runtime.PanicException`, never abort the interpreter.
 
+use std::panic::AssertUnwindSafe;
 use std::path::Path;
-use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Condvar, Mutex, PoisonError};
+use std::time::{Duration, Instant};
 
 use metahrl_actor::env::maze::Maze;
 use metahrl_actor::env::{Env, EnvParams, MazeEnv, SkillEnv, compile_ant};
@@ -494,16 +497,135 @@ struct SlotOut {
     across: f64,
 }
 
-/// N skill envs on `threads` worker threads; `step` releases the GIL while they run.
-/// Autoreset is Gymnasium's next-step mode: the step after an episode ended resets that env
-/// (its action is ignored, reward 0, neither terminated nor truncated).
+/// One env with its action in and its observation and step out: whichever thread claims the
+/// env in a step owns all of it for that step, so no two threads ever share an env's data.
+struct Cell {
+    slot: Slot,
+    action: [f32; ACT_DIM],
+    obs: [f32; SKILL_OBS_DIM],
+    out: SlotOut,
+}
+
+/// How long a thread that has run out of work keeps checking for more before it sleeps. A
+/// sleeping thread costs a scheduler wake-up (tens to hundreds of microseconds on a busy or
+/// virtual machine) to get back; the Python side between two vector steps takes far less than
+/// this, so a worker stepping in a loop never sleeps, and one left idle sleeps soon.
+const SPIN: Duration = Duration::from_micros(200);
+
+/// The first part of [`SPIN`], spent checking without giving the core away: what is waited
+/// for is most often this close (the other thread finishing its last env, or Python handing
+/// over the next step).
+const BUSY: Duration = Duration::from_micros(20);
+
+/// Spins, then yields the core, then sleeps on `cv` until `ready` holds. Whoever makes
+/// `ready` true must then take `lock` and notify `cv`, so a sleeper cannot miss it.
+fn wait_until(lock: &Mutex<()>, cv: &Condvar, ready: impl Fn() -> bool) {
+    let start = Instant::now();
+    while !ready() {
+        let waited = start.elapsed();
+        if waited > SPIN {
+            let mut guard = lock.lock().unwrap_or_else(PoisonError::into_inner);
+            while !ready() {
+                guard = cv.wait(guard).unwrap_or_else(PoisonError::into_inner);
+            }
+            return;
+        }
+        if waited > BUSY {
+            // On a machine whose cores are all busy, the thread waited for may need this core.
+            std::thread::yield_now();
+        } else {
+            std::hint::spin_loop();
+        }
+    }
+}
+
+/// What the calling thread and the workers share. A step is a round: the caller writes the
+/// actions into the cells, resets the claim counter and starts the round; every thread then
+/// claims the next unclaimed env until none is left. Claiming one env at a time (not a fixed
+/// share per thread) means a thread the scheduler holds back, or wakes late, leaves its envs
+/// to the others instead of holding the whole step up; and since each env is stepped alone on
+/// its own data, which thread steps it changes nothing in the result.
+struct Shared {
+    cells: Vec<Mutex<Cell>>,
+    /// The next env to claim in the current round (>= the env count: none left).
+    next: AtomicUsize,
+    /// Envs stepped in the current round.
+    done: AtomicUsize,
+    /// Rounds started; a worker waits for it to move past the last round it saw.
+    round: AtomicU64,
+    /// An env's step panicked: its state is lost, and the vector with it.
+    failed: AtomicBool,
+    /// The vector is being dropped: the workers return.
+    stop: AtomicBool,
+    /// Sleeping threads' lock: workers wait on `start` for a round, the caller on `finish`.
+    lock: Mutex<()>,
+    start: Condvar,
+    finish: Condvar,
+}
+
+impl Shared {
+    /// Steps claimed envs until none is left in this round.
+    fn work(&self) {
+        let n = self.cells.len();
+        loop {
+            let i = self.next.fetch_add(1, Ordering::AcqRel);
+            if i >= n {
+                return;
+            }
+            let stepped = {
+                let mut cell = self.cells[i].lock().unwrap_or_else(PoisonError::into_inner);
+                let cell = &mut *cell;
+                std::panic::catch_unwind(AssertUnwindSafe(|| {
+                    step_slot(&mut cell.slot, &mut cell.obs, &cell.action, &mut cell.out);
+                }))
+            };
+            if stepped.is_err() {
+                self.failed.store(true, Ordering::Release);
+            }
+            if self.done.fetch_add(1, Ordering::AcqRel) + 1 == n {
+                drop(self.lock.lock().unwrap_or_else(PoisonError::into_inner));
+                self.finish.notify_all();
+            }
+        }
+    }
+
+    fn worker(&self) {
+        let mut seen = 0u64;
+        loop {
+            wait_until(&self.lock, &self.start, || {
+                self.stop.load(Ordering::Acquire) || self.round.load(Ordering::Acquire) != seen
+            });
+            if self.stop.load(Ordering::Acquire) {
+                return;
+            }
+            seen = self.round.load(Ordering::Acquire);
+            self.work();
+        }
+    }
+
+    /// One round, run by the calling thread with the workers; the actions are in the cells.
+    fn step(&self) {
+        // `done` before `next`: a worker still looping from the last round may claim an env of
+        // this one as soon as `next` is back at 0, and its step must count in this round.
+        self.done.store(0, Ordering::Release);
+        self.next.store(0, Ordering::Release);
+        self.round.fetch_add(1, Ordering::AcqRel);
+        drop(self.lock.lock().unwrap_or_else(PoisonError::into_inner));
+        self.start.notify_all();
+        self.work();
+        let n = self.cells.len();
+        wait_until(&self.lock, &self.finish, || self.done.load(Ordering::Acquire) == n);
+    }
+}
+
+/// N skill envs on `threads` threads (the calling one and `threads - 1` workers); `step`
+/// releases the GIL while they run. Autoreset is Gymnasium's next-step mode: the step after an
+/// episode ended resets that env (its action is ignored, reward 0, neither terminated nor
+/// truncated).
 #[pyclass(module = "metahrl._native")]
 pub struct SkillVecCore {
-    slots: Vec<Slot>,
-    /// Workers besides the calling thread (none for one thread).
-    pool: Option<rayon::ThreadPool>,
-    /// Envs per thread.
-    chunk: usize,
+    shared: Arc<Shared>,
+    workers: Vec<std::thread::JoinHandle<()>>,
     obs: Vec<f32>,
     actions: Vec<f32>,
     out: Vec<SlotOut>,
@@ -513,6 +635,37 @@ pub struct SkillVecCore {
 /// (obs bytes, rewards bytes f64, end codes bytes (255: none), along bytes f64, across bytes f64)
 type VecStep<'py> =
     (Bound<'py, PyBytes>, Bound<'py, PyBytes>, Bound<'py, PyBytes>, Bound<'py, PyBytes>, Bound<'py, PyBytes>);
+
+impl SkillVecCore {
+    fn check_failed(&self) -> PyResult<()> {
+        if self.shared.failed.load(Ordering::Acquire) {
+            return Err(PyRuntimeError::new_err("an env of the vector panicked in a step; make a new vector env"));
+        }
+        Ok(())
+    }
+
+    /// Copies every env's observation and step out, in env order.
+    fn gather(&mut self) {
+        for (i, cell) in self.shared.cells.iter().enumerate() {
+            let cell = cell.lock().unwrap_or_else(PoisonError::into_inner);
+            self.obs[i * SKILL_OBS_DIM..(i + 1) * SKILL_OBS_DIM].copy_from_slice(&cell.obs);
+            self.out[i] = cell.out;
+        }
+    }
+}
+
+impl Drop for SkillVecCore {
+    fn drop(&mut self) {
+        self.shared.stop.store(true, Ordering::Release);
+        drop(self.shared.lock.lock().unwrap_or_else(PoisonError::into_inner));
+        self.shared.start.notify_all();
+        for w in self.workers.drain(..) {
+            // A worker catches the envs' panics, so it only ends by returning; should it have
+            // ended otherwise, there is nothing left of it to clean up.
+            let _ = w.join();
+        }
+    }
+}
 
 #[pymethods]
 impl SkillVecCore {
@@ -532,71 +685,93 @@ impl SkillVecCore {
         let reward = reward_from(reward)?;
         let max = max_steps_from(max_episode_steps)?;
         let params = EnvParams::default();
-        let mut slots = Vec::with_capacity(configs.len());
+        let mut cells = Vec::with_capacity(configs.len());
         for (i, c) in configs.iter().enumerate() {
             let config = config_named(c.as_deref(), &format!("configs[{i}]"))?;
             let env = SkillEnv::new(&config, &params, direction, reward, max).map_err(env_error)?;
-            slots.push(Slot { env, episodes: Episodes::default(), ended: false });
+            cells.push(Mutex::new(Cell {
+                slot: Slot { env, episodes: Episodes::default(), ended: false },
+                action: [0.0; ACT_DIM],
+                obs: [0.0; SKILL_OBS_DIM],
+                out: SlotOut::default(),
+            }));
         }
+        let n = cells.len();
         let threads = if threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { threads };
-        let threads = threads.clamp(1, slots.len());
-        let pool = if threads == 1 {
-            None
-        } else {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads - 1)
-                .thread_name(|i| format!("metahrl-vec-{i}"))
-                .build()
-                .map_err(|e| PyRuntimeError::new_err(format!("worker threads: {e}")))?;
-            Some(pool)
-        };
-        let chunk = slots.len().div_ceil(threads);
-        let n = slots.len();
-        Ok(SkillVecCore {
-            slots,
-            pool,
-            chunk,
+        let threads = threads.clamp(1, n);
+        let shared = Arc::new(Shared {
+            cells,
+            next: AtomicUsize::new(0),
+            done: AtomicUsize::new(0),
+            round: AtomicU64::new(0),
+            failed: AtomicBool::new(false),
+            stop: AtomicBool::new(false),
+            lock: Mutex::new(()),
+            start: Condvar::new(),
+            finish: Condvar::new(),
+        });
+        let mut core = SkillVecCore {
+            shared,
+            workers: Vec::with_capacity(threads - 1),
             obs: vec![0.0; n * SKILL_OBS_DIM],
             actions: vec![0.0; n * ACT_DIM],
             out: vec![SlotOut::default(); n],
             started: false,
-        })
+        };
+        for i in 1..threads {
+            let shared = Arc::clone(&core.shared);
+            let worker = std::thread::Builder::new()
+                .name(format!("metahrl-vec-{i}"))
+                .spawn(move || shared.worker())
+                // Dropping `core` here stops and joins the workers already started.
+                .map_err(|e| PyRuntimeError::new_err(format!("worker threads: {e}")))?;
+            core.workers.push(worker);
+        }
+        Ok(core)
     }
 
     #[getter]
     fn num_envs(&self) -> usize {
-        self.slots.len()
+        self.shared.cells.len()
     }
 
     /// Resets every env: env i with `seeds[i]` (None continues its episode numbering).
     fn reset<'py>(&mut self, py: Python<'py>, seeds: Vec<Option<u64>>) -> PyResult<Bound<'py, PyBytes>> {
-        if seeds.len() != self.slots.len() {
-            return Err(value_error("seed", format!("expected {} seeds, got {}", self.slots.len(), seeds.len())));
+        self.check_failed()?;
+        let n = self.shared.cells.len();
+        if seeds.len() != n {
+            return Err(value_error("seed", format!("expected {n} seeds, got {}", seeds.len())));
         }
-        for (i, (slot, seed)) in self.slots.iter_mut().zip(&seeds).enumerate() {
-            let mut rng = slot
+        for (i, (cell, seed)) in self.shared.cells.iter().zip(&seeds).enumerate() {
+            let mut cell = cell.lock().unwrap_or_else(PoisonError::into_inner);
+            let cell = &mut *cell;
+            let mut rng = cell
+                .slot
                 .episodes
                 .next(*seed)
                 .map_err(|_| value_error(&format!("seed[{i}]"), "the first reset needs a seed"))?;
-            slot.env.reset(&mut rng);
-            slot.env.observe(&mut self.obs[i * SKILL_OBS_DIM..(i + 1) * SKILL_OBS_DIM]);
-            slot.ended = false;
+            cell.slot.env.reset(&mut rng);
+            cell.slot.env.observe(&mut cell.obs);
+            cell.slot.ended = false;
         }
+        self.gather();
         self.started = true;
         Ok(f32_bytes(py, &self.obs))
     }
 
     fn step<'py>(&mut self, py: Python<'py>, actions: &[u8]) -> PyResult<VecStep<'py>> {
+        self.check_failed()?;
         if !self.started {
             return Err(PyRuntimeError::new_err("step() before reset()"));
         }
-        let n = self.slots.len();
+        let n = self.shared.cells.len();
         if actions.len() != n * ACT_DIM * 4 {
             return Err(value_error(
                 "actions",
                 format!("expected {n}x{ACT_DIM} float32 values, got {} bytes", actions.len()),
             ));
         }
+        // Every action is checked before any env moves, so a refused step leaves all as they were.
         for (i, (a, c)) in self.actions.iter_mut().zip(actions.chunks_exact(4)).enumerate() {
             *a = f32::from_le_bytes(c.try_into().expect("chunks_exact(4) yields 4 bytes"));
             if !a.is_finite() {
@@ -606,35 +781,13 @@ impl SkillVecCore {
                 ));
             }
         }
-        let (slots, obs, acts, out, pool) = (&mut self.slots, &mut self.obs, &self.actions, &mut self.out, &self.pool);
-        let chunk = self.chunk;
-        py.detach(|| {
-            // Contiguous chunks of envs: the calling thread steps the first itself (a hand-off
-            // to a sleeping worker costs a scheduler wake-up, dear on a busy machine), the pool's
-            // workers the others.
-            let mut parts = slots
-                .chunks_mut(chunk)
-                .zip(obs.chunks_mut(chunk * SKILL_OBS_DIM))
-                .zip(acts.chunks(chunk * ACT_DIM))
-                .zip(out.chunks_mut(chunk));
-            let first = parts.next().expect("a vector has at least one env");
-            let step_part = |(((slots, obs), acts), out): Part<'_>| {
-                for (((slot, obs), action), out) in
-                    slots.iter_mut().zip(obs.chunks_mut(SKILL_OBS_DIM)).zip(acts.chunks(ACT_DIM)).zip(out.iter_mut())
-                {
-                    step_slot(slot, obs, action, out);
-                }
-            };
-            match pool {
-                Some(pool) => pool.in_place_scope(|s| {
-                    for part in parts {
-                        s.spawn(move |_| step_part(part));
-                    }
-                    step_part(first);
-                }),
-                None => step_part(first),
-            }
-        });
+        for (cell, action) in self.shared.cells.iter().zip(self.actions.chunks_exact(ACT_DIM)) {
+            cell.lock().unwrap_or_else(PoisonError::into_inner).action.copy_from_slice(action);
+        }
+        let shared = &self.shared;
+        py.detach(|| shared.step());
+        self.check_failed()?;
+        self.gather();
         let rewards: Vec<f64> = self.out.iter().map(|o| o.reward).collect();
         let ends: Vec<u8> = self.out.iter().map(|o| o.end.map_or(255, EpisodeEnd::code)).collect();
         let along: Vec<f64> = self.out.iter().map(|o| o.along).collect();
@@ -648,9 +801,6 @@ impl SkillVecCore {
         ))
     }
 }
-
-/// One thread's share of a vector step: its envs, their observations, actions and outputs.
-type Part<'a> = (((&'a mut [Slot], &'a mut [f32]), &'a [f32]), &'a mut [SlotOut]);
 
 fn step_slot(slot: &mut Slot, obs: &mut [f32], action: &[f32], out: &mut SlotOut) {
     if slot.ended {
