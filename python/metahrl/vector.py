@@ -17,8 +17,19 @@ from gymnasium.vector.utils import batch_space
 from . import _native
 from .envs import _F32, _config_text, _reward_text
 
-_END = {code: (name, terminal) for code, name, terminal in _native.episode_end_names()}
-_NO_END = 255
+_F64 = np.dtype("<f8")
+_U8 = np.dtype(np.uint8)
+
+# By end code (255: the episode goes on): terminated, truncated and the end's name, so a step
+# turns its codes into the three arrays by indexing rather than a Python loop over the envs.
+_TERMINATED = np.zeros(256, dtype=bool)
+_TRUNCATED = np.zeros(256, dtype=bool)
+_END_NAME = np.full(256, None, dtype=object)
+for _code, _name, _terminal in _native.episode_end_names():
+    _TERMINATED[_code] = _terminal
+    _TRUNCATED[_code] = not _terminal
+    _END_NAME[_code] = _name
+del _code, _name, _terminal
 
 
 class SkillVectorEnv(VectorEnv):
@@ -69,19 +80,12 @@ class SkillVectorEnv(VectorEnv):
         a = np.asarray(actions, dtype=_F32)
         if a.shape != (self.num_envs, _native.ACT_DIM):
             raise ValueError(f"actions: expected shape {(self.num_envs, _native.ACT_DIM)}, got {a.shape}")
+        # The core's buffers are fresh bytearrays: the arrays over them are writable and the
+        # caller's own, with no copy.
         obs, rew, ends, along, across = self._core.step(a.tobytes())
-        obs = np.frombuffer(obs, dtype=_F32).reshape(self.num_envs, -1).copy()
-        rewards = np.frombuffer(rew, dtype="<f8").copy()
-        codes = np.frombuffer(ends, dtype=np.uint8)
-        terminated = np.zeros(self.num_envs, dtype=bool)
-        truncated = np.zeros(self.num_envs, dtype=bool)
-        names = [None] * self.num_envs
-        for i in np.flatnonzero(codes != _NO_END):
-            name, terminal = _END[int(codes[i])]
-            names[i] = name
-            terminated[i] = terminal
-            truncated[i] = not terminal
-        infos = {"velocity_along": np.frombuffer(along, dtype="<f8").copy(),
-                 "velocity_across": np.frombuffer(across, dtype="<f8").copy(),
-                 "episode_end": np.array(names, dtype=object)}
-        return obs, rewards, terminated, truncated, infos
+        codes = np.frombuffer(ends, dtype=_U8)
+        infos = {"velocity_along": np.frombuffer(along, dtype=_F64),
+                 "velocity_across": np.frombuffer(across, dtype=_F64),
+                 "episode_end": _END_NAME[codes]}
+        return (np.frombuffer(obs, dtype=_F32).reshape(self.num_envs, -1), np.frombuffer(rew, dtype=_F64),
+                _TERMINATED[codes], _TRUNCATED[codes], infos)

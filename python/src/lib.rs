@@ -41,7 +41,7 @@ use mujoco_rs::prelude::*;
 use mujoco_rs::renderer::MjRenderer;
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
-use pyo3::types::PyBytes;
+use pyo3::types::{PyByteArray, PyBytes};
 
 fn value_error(field: &str, msg: impl std::fmt::Display) -> PyErr {
     PyValueError::new_err(format!("{field}: {msg}"))
@@ -157,20 +157,24 @@ fn action_from(bytes: &[u8], out: &mut [f32; ACT_DIM]) -> PyResult<()> {
     Ok(())
 }
 
-fn f32_bytes<'py>(py: Python<'py>, v: &[f32]) -> Bound<'py, PyBytes> {
+fn f32_le(v: &[f32]) -> Vec<u8> {
     let mut b = Vec::with_capacity(v.len() * 4);
     for x in v {
         b.extend_from_slice(&x.to_le_bytes());
     }
-    PyBytes::new(py, &b)
+    b
 }
 
-fn f64_bytes<'py>(py: Python<'py>, v: &[f64]) -> Bound<'py, PyBytes> {
+fn f64_le(v: &[f64]) -> Vec<u8> {
     let mut b = Vec::with_capacity(v.len() * 8);
     for x in v {
         b.extend_from_slice(&x.to_le_bytes());
     }
-    PyBytes::new(py, &b)
+    b
+}
+
+fn f32_bytes<'py>(py: Python<'py>, v: &[f32]) -> Bound<'py, PyBytes> {
+    PyBytes::new(py, &f32_le(v))
 }
 
 /// Which episode of which seed comes next, as the rollout numbers them.
@@ -632,9 +636,15 @@ pub struct SkillVecCore {
     started: bool,
 }
 
-/// (obs bytes, rewards bytes f64, end codes bytes (255: none), along bytes f64, across bytes f64)
-type VecStep<'py> =
-    (Bound<'py, PyBytes>, Bound<'py, PyBytes>, Bound<'py, PyBytes>, Bound<'py, PyBytes>, Bound<'py, PyBytes>);
+/// (obs f32, rewards f64, end codes (255: none), along f64, across f64), each a bytearray:
+/// numpy arrays over a bytearray are writable, so Python hands them out without a copy.
+type VecStep<'py> = (
+    Bound<'py, PyByteArray>,
+    Bound<'py, PyByteArray>,
+    Bound<'py, PyByteArray>,
+    Bound<'py, PyByteArray>,
+    Bound<'py, PyByteArray>,
+);
 
 impl SkillVecCore {
     fn check_failed(&self) -> PyResult<()> {
@@ -793,11 +803,11 @@ impl SkillVecCore {
         let along: Vec<f64> = self.out.iter().map(|o| o.along).collect();
         let across: Vec<f64> = self.out.iter().map(|o| o.across).collect();
         Ok((
-            f32_bytes(py, &self.obs),
-            f64_bytes(py, &rewards),
-            PyBytes::new(py, &ends),
-            f64_bytes(py, &along),
-            f64_bytes(py, &across),
+            PyByteArray::new(py, &f32_le(&self.obs)),
+            PyByteArray::new(py, &f64_le(&rewards)),
+            PyByteArray::new(py, &ends),
+            PyByteArray::new(py, &f64_le(&along)),
+            PyByteArray::new(py, &f64_le(&across)),
         ))
     }
 }

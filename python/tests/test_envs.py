@@ -42,6 +42,15 @@ def test_registered_ids_make_the_envs(skill_files):
     assert isinstance(vec, metahrl.SkillVectorEnv)
     obs, _ = vec.reset(seed=1)
     assert obs.shape == (2, 27)
+    # The step's arrays are the caller's own: writable, as Gymnasium wrappers that normalise in
+    # place expect, and not changed by the next step.
+    obs, rew, term, trunc, infos = vec.step(np.zeros((2, 8), np.float32))
+    assert obs.dtype == np.float32 and rew.dtype == np.float64 and term.dtype == bool and trunc.dtype == bool
+    arrays = [obs, rew, term, trunc, infos["velocity_along"], infos["velocity_across"], infos["episode_end"]]
+    assert all(x.flags.writeable and x.shape[0] == 2 for x in arrays)
+    kept = obs.copy()
+    vec.step(np.ones((2, 8), np.float32))
+    np.testing.assert_array_equal(obs, kept)
 
 
 def test_seeding_repeats_and_episodes_differ():
