@@ -10,9 +10,9 @@
 # STAGE: floor (chance and both oracles at each h), master (masters on difficult and low
 # friction at the h the floor chose, MASTER_H) or more (asymmetric friction at MASTER_H, and
 # difficult for 200 updates, whose first 100 are the master stage's bit for bit) or budget
-# (asymmetric and low friction for 200 updates); floor and master when absent. The kept data
-# ran floor, master (MASTER_H=800), more and budget, in that order. One core per command; pairs
-# run side by side. Reports land in OUT_DIR (docs/data/maze/horizon/). METAHRL_REPO names the
+# (asymmetric and low friction for 200 updates) or transfer (below); floor and master when
+# absent. The kept data ran floor, master (MASTER_H=800), more, budget and transfer, in that
+# order. One core per command; pairs run side by side. Reports land in OUT_DIR (docs/data/maze/horizon/). METAHRL_REPO names the
 # checkout when this file is run from a copy (a running script must not be edited).
 set -euo pipefail
 repo=${METAHRL_REPO:-$(cd "$(dirname "${BASH_SOURCE[0]}")/../../.." && pwd)}
@@ -55,4 +55,14 @@ fi
 if [ "$stage" = budget ]; then
   H=${MASTER_H:?MASTER_H: the h the floor chose}
   master "asym-h$H-200" asymmetric_friction_torque25 "$H" 200 & master "low-h$H-200" low_friction_torque25 "$H" 200 & wait
+fi
+# The 200-update masters of h = 800, evaluated choosing every 200 and every 400 steps on the
+# same 50 episodes: does a master trained at one h choose well at another?
+if [ "$stage" = transfer ]; then
+  for k in asym:asymmetric_friction_torque25 diff:difficult_torque25 low:low_friction_torque25; do
+    for h in 200 400; do
+      $B bench maze --json --run "masters-${k%%:*}-h800-200" --settings "${k#*:}" --inits pretrained \
+        --skill-horizon "$h" --arms master --episodes 50 --threads 1 > "eval-h$h-master-${k%%:*}-h800-200.json"
+    done
+  done
 fi
