@@ -7,13 +7,14 @@
 # the path needs about (path / step)^2 choices, so doubling h halves the choices it has but
 # quarters the choices it needs.
 #   bash docs/experiments/maze/horizon.sh OUT_DIR [STAGE]
-# STAGE: floor (chance and both oracles at each h), master (masters on difficult and low
-# friction at the h the floor chose, MASTER_H) or more (asymmetric friction at MASTER_H, and
-# difficult for 200 updates, whose first 100 are the master stage's bit for bit) or budget
-# (asymmetric and low friction for 200 updates) or transfer (below); floor and master when
+# STAGE: floor (chance and both oracles at each h); master (masters on difficult and low
+# friction at MASTER_H, the h the floor chose); more (asymmetric friction at MASTER_H, and
+# difficult for 200 updates, whose first 100 are the master stage's bit for bit); budget
+# (asymmetric and low friction for 200 updates); transfer (below). Floor and master when
 # absent. The kept data ran floor, master (MASTER_H=800), more, budget and transfer, in that
-# order. One core per command; pairs run side by side. Reports land in OUT_DIR (docs/data/maze/horizon/). METAHRL_REPO names the
-# checkout when this file is run from a copy (a running script must not be edited).
+# order. One core per command; pairs run side by side. Reports land in OUT_DIR
+# (docs/data/maze/horizon/). METAHRL_REPO names the checkout when this file is run from a copy
+# (a running script must not be edited).
 set -euo pipefail
 repo=${METAHRL_REPO:-$(cd "$(dirname "${BASH_SOURCE[0]}")/../../.." && pwd)}
 out=${1:?OUT_DIR}; stage=${2:-all}; mkdir -p "$out"; cd "$out"
