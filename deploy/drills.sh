@@ -59,6 +59,9 @@ EOF
 }
 
 # start_coordinator DATA_DIR PORT [extra config JSON fields]: a coordinator training in-process.
+# The drills' ports (20391-20398) lie below Linux's ephemeral range (32768-60999 by default): a
+# port inside it can be held, as the local end of an outgoing connection, by any client on the
+# host, and the coordinator's bind then fails however free the port looked a moment before.
 start_coordinator() {
   local data="$1" port="$2" extra="${3:-}"
   ADDR="127.0.0.1:$port"
@@ -110,7 +113,7 @@ drill_disk() {
   log "disk: a 48 MiB tmpfs as the data dir"
   mkdir -p "$WORK/disk"
   mount -t tmpfs -o size=48m tmpfs "$WORK/disk"
-  start_coordinator "$WORK/disk/data" 50391
+  start_coordinator "$WORK/disk/data" 20391
   # The first job trains long enough (40 meta-iterations per skill) to be mid-unit, writing
   # progress rows and checkpoints, when the disk fills; the two behind it wait in the queue.
   local ids=() i
@@ -150,7 +153,7 @@ drill_disk() {
 drill_paging() {
   local n=6000
   log "paging: $n submissions"
-  start_coordinator "$WORK/paging" 50392 "\"max_queued_jobs\": 7000"
+  start_coordinator "$WORK/paging" 20392 "\"max_queued_jobs\": 7000"
   local body
   body="$(job_body 1)"
   seq "$n" | xargs -P 8 -I{} "$GRPCURL" -plaintext -d "$body" "$ADDR" metahrl.v1.Coordinator/SubmitJob >/dev/null ||
@@ -190,7 +193,7 @@ drill_flood() {
     ulimit -n 256
     # No max_connections: the default follows the descriptor limit (half of it, 128 here),
     # so the job keeps descriptors for its files without the operator's help.
-    start_coordinator "$WORK/flood" 50393
+    start_coordinator "$WORK/flood" 20393
     id="$(submit 3)"
     python3 - "$ADDR" <<'EOF' &
 import socket, sys, time
@@ -219,7 +222,7 @@ EOF
 
 drill_poison() {
   log "poison: jobs that would take the service down, refused at submit"
-  start_coordinator "$WORK/poison" 50394
+  start_coordinator "$WORK/poison" 20394
   local body field out
   for case in 'hyper|{"maml": {"hidden": [100000000]}}|hyperparameters.maml.hidden[0]' \
     'hyper|{"maml": {"hidden": [64, 64, 64, 64, 64, 64, 64, 64, 64]}}|hyperparameters.maml.hidden' \
@@ -251,7 +254,7 @@ print(json.dumps(body))' "$kind" "$value")"
   stop_coordinator
   "$BIN" coordinator --data-dir "$WORK/poison" --cancel "$id" | grep -q "$id cancelled" ||
     die "poison: the offline cancel did not cancel $id"
-  start_coordinator "$WORK/poison" 50394
+  start_coordinator "$WORK/poison" 20394
   [ "$(status_of "$id")" = cancelled ] || die "poison: $id is $(status_of "$id") after the offline cancel"
   stop_coordinator
   log "poison: every poison job refused by field; the offline cancel holds"
@@ -274,9 +277,9 @@ EOF
 
 drill_preface() {
   log "preface: 257 idle HTTP/2 connections against a coordinator under ulimit -n 256"
-  local metrics=127.0.0.1:50396 ready="$WORK/preface.ready" id i
+  local metrics=127.0.0.1:20396 ready="$WORK/preface.ready" id i
   # No max_connections: the default follows the descriptor limit (128 here).
-  COORD_NOFILE=256 start_coordinator "$WORK/preface" 50395 "\"metrics_listen\": \"$metrics\""
+  COORD_NOFILE=256 start_coordinator "$WORK/preface" 20395 "\"metrics_listen\": \"$metrics\""
   id="$(submit 4 20)"
   python3 - "$ADDR" "$metrics" "$ready" <<'EOF' &
 import socket, sys, time
@@ -316,7 +319,7 @@ EOF
 
 drill_churn() {
   log "churn: 300 WatchJob streams opened and dropped while a job runs"
-  start_coordinator "$WORK/churn" 50397
+  start_coordinator "$WORK/churn" 20397
   local id before after
   id="$(submit 6 20)"
   before="$(ls "/proc/$COORD_PID/fd" | wc -l)"
@@ -338,7 +341,7 @@ drill_idle() {
   log "idle: 128 connections that made one call each and sit idle, under ulimit -n 256"
   local ready="$WORK/idle.ready" i
   # No max_connections: the default follows the descriptor limit (128 here).
-  COORD_NOFILE=256 start_coordinator "$WORK/idle" 50398
+  COORD_NOFILE=256 start_coordinator "$WORK/idle" 20398
   # Raw HTTP/2, as no HTTP/2 library is assumed: per connection the preface, SETTINGS, one
   # ListJobs (HPACK literals without indexing or Huffman) and its answer, then nothing.
   python3 - "$ADDR" "$ready" <<'EOF' &
