@@ -10,9 +10,9 @@
 # STAGE: floor (chance and both oracles at each h); master (masters on difficult and low
 # friction at MASTER_H, the h the floor chose); more (asymmetric friction at MASTER_H, and
 # difficult for 200 updates, whose first 100 are the master stage's bit for bit); budget
-# (asymmetric and low friction for 200 updates); transfer (below). Floor and master when
-# absent. The kept data ran floor, master (MASTER_H=800), more, budget and transfer, in that
-# order. One core per command; pairs run side by side. Reports land in OUT_DIR
+# (asymmetric and low friction for 200 updates); transfer and long (below). Floor and master
+# when absent. The kept data ran floor, master (MASTER_H=800), more, budget, transfer and long,
+# in that order. One core per command; pairs run side by side. Reports land in OUT_DIR
 # (docs/data/maze/horizon/). METAHRL_REPO names the checkout when this file is run from a copy
 # (a running script must not be edited).
 set -euo pipefail
@@ -66,4 +66,9 @@ if [ "$stage" = transfer ]; then
         --skill-horizon "$h" --arms master --episodes 50 --threads 1 > "eval-h$h-master-${k%%:*}-h800-200.json"
     done
   done
+fi
+# Low friction's master at h = 800 for 400 updates (the first 200 are budget's bit for bit):
+# does its half success hold at an entropy of 0.08, or decay?
+if [ "$stage" = long ]; then
+  master low-h800-400 low_friction_torque25 800 400
 fi
