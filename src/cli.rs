@@ -745,7 +745,12 @@ pub struct MazeArgs {
 impl MazeArgs {
     /// The maze asked for, validated (errors name the flag's field).
     fn spec(&self) -> Result<MazeSpec> {
-        let spec = MazeSpec { layout: self.maze.clone(), cell_size: self.cell_size, wall_height: self.wall_height };
+        let spec = MazeSpec {
+            layout: self.maze.clone(),
+            cell_size: self.cell_size,
+            wall_height: self.wall_height,
+            skill_stall: None,
+        };
         spec.validate().map_err(|e| anyhow::anyhow!("--maze {e}"))?;
         Ok(spec)
     }

@@ -12,12 +12,12 @@ use std::collections::HashMap;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use metahrl_core::layout::{ACT_DIM, MASTER_OBS_DIM, N_SKILLS, SKILL_OBS_DIM};
-use metahrl_core::maze::MazeSpec;
+use metahrl_core::maze::{MazeSpec, SkillStall};
 use metahrl_core::policy::{Actor, Decision, Head, WeightError};
 use metahrl_core::rng::Rng;
 use metahrl_core::task::{PolicyBundle, RolloutLength, Takeover, TaskKind};
 use metahrl_core::trajectory::{EpisodeEnd, EpisodeSummary};
-use metahrl_core::{EnvConfig, RolloutTask, Trajectory};
+use metahrl_core::{EnvConfig, RolloutTask, SkillDirection, Trajectory};
 
 use crate::env::maze::{self, Maze};
 use crate::env::{Ant, Env, EnvError, EnvParams, MazeEnv, SkillEnv, compile_ant};
@@ -297,7 +297,11 @@ fn run_observed(
             let grid = maze::grid(maze).map_err(env_err)?;
             let ant = cache.take(&task.env, Some((maze, &grid)), params).map_err(env_err)?;
             let mut env = MazeEnv::with_ant(ant, grid, params, task.max_episode_steps).map_err(env_err)?;
-            let opts = MasterOptions { horizon: *skill_horizon, deterministic_skills: *deterministic_skills };
+            let opts = MasterOptions {
+                horizon: *skill_horizon,
+                deterministic_skills: *deterministic_skills,
+                stall: maze.skill_stall,
+            };
             let mut chooser = Master { actor: &mut master, deterministic: task.deterministic };
             let traj =
                 maze_rollout(task.seed, budget, &mut env, &mut chooser, &mut skill_actors, opts, progress, observe);
@@ -449,6 +453,8 @@ impl<F: FnMut(&MazeEnv, &mut Rng) -> usize> Chooser for ChooseBy<F> {
 struct MasterOptions {
     horizon: u32,
     deterministic_skills: bool,
+    /// Ends a choice early when its skill stops advancing (none: every choice lasts `horizon`).
+    stall: Option<SkillStall>,
 }
 
 /// One maze episode of `skills` sequenced by `chooser`, every `skill_horizon` env steps, with
@@ -465,7 +471,7 @@ pub fn maze_episode(
 ) -> Result<(Trajectory, Maze, Vec<[f64; 2]>), EnvError> {
     let params = EnvParams::default();
     let mut env = MazeEnv::new(config, &params, maze, max_episode_steps.max(1))?;
-    let opts = MasterOptions { horizon: skill_horizon.max(1), deterministic_skills: false };
+    let opts = MasterOptions { horizon: skill_horizon.max(1), deterministic_skills: false, stall: maze.skill_stall };
     let budget = Budget { episodes: Some(1), steps: None };
     let mut path = Vec::new();
     let traj = maze_rollout(seed, budget, &mut env, chooser, skills, opts, &mut |_, _| {}, &mut |env| {
@@ -476,7 +482,8 @@ pub fn maze_episode(
 
 /// Algorithm 2's rollout: every `opts.horizon` env steps `chooser` picks a skill from the master
 /// observation, and the skill acts on its own 27 values for that many steps (or until the
-/// episode ends); the decision's reward is the sum over its steps.
+/// episode ends, the chooser decides again, or the skill stalls under `opts.stall`); the
+/// decision's reward is the sum over its steps.
 #[allow(clippy::too_many_arguments)]
 fn maze_rollout(
     seed: u64,
@@ -494,6 +501,8 @@ fn maze_rollout(
     let mut obs = [0.0f32; MASTER_OBS_DIM];
     let mut action = [0.0f32; ACT_DIM];
     let mut episode = 0u32;
+    // The ant's position along the chosen skill's direction since the choice began.
+    let mut along = Vec::with_capacity(if opts.stall.is_some() { opts.horizon as usize + 1 } else { 0 });
     while budget.more_episodes(episode) && budget.step_budget_left(traj.len()) {
         let mut rng = Rng::derived(seed, &[episode as u64]);
         env.reset(&mut rng);
@@ -513,6 +522,16 @@ fn maze_rollout(
             let skill = &mut skills[choice];
             let mut reward = 0.0;
             let mut end = None;
+            // The four skills are the four directions, in index order.
+            let direction = SkillDirection::ALL[choice.min(N_SKILLS - 1)];
+            let along_direction = |env: &MazeEnv| {
+                let [x, y] = env.ant.com_position();
+                direction.along(x, y)
+            };
+            along.clear();
+            if opts.stall.is_some() {
+                along.push(along_direction(env));
+            }
             for _ in 0..opts.horizon {
                 // The skill sees only its own 27 values, the head of the master observation.
                 skill.act_gaussian_no_value(&obs[..SKILL_OBS_DIM], &mut rng, opts.deterministic_skills, &mut action);
@@ -526,6 +545,12 @@ fn maze_rollout(
                 }
                 if chooser.decide_again(env) {
                     break;
+                }
+                if let Some(stall) = &opts.stall {
+                    along.push(along_direction(env));
+                    if stall.stalled(&along) {
+                        break;
+                    }
                 }
             }
             traj.rewards.push(reward as f32);

@@ -78,7 +78,12 @@ pub fn corridor(skill: SkillDirection, cells: usize, cell_size: f64, wall_height
     } else {
         free.iter().map(|c| format!("1 {c} 1")).collect()
     };
-    metahrl_core::maze::MazeSpec { layout: metahrl_core::maze::MazeLayout::Grid(rows), cell_size, wall_height }
+    metahrl_core::maze::MazeSpec {
+        layout: metahrl_core::maze::MazeLayout::Grid(rows),
+        cell_size,
+        wall_height,
+        skill_stall: None,
+    }
 }
 
 impl LearnSetup {

@@ -58,11 +58,65 @@ pub struct MazeSpec {
     pub cell_size: f64,
     /// Height of the wall boxes, m.
     pub wall_height: f64,
+    /// When a skill choice of the hierarchy ends before its h steps (none: always after h, as
+    /// in the paper's Algorithm 2). Part of the maze task rather than of its geometry; a skill
+    /// arena, which has no choices, ignores it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub skill_stall: Option<SkillStall>,
 }
 
 impl Default for MazeSpec {
     fn default() -> Self {
-        MazeSpec { layout: MazeLayout::Maze1, cell_size: 2.0, wall_height: 1.0 }
+        MazeSpec { layout: MazeLayout::Maze1, cell_size: 2.0, wall_height: 1.0, skill_stall: None }
+    }
+}
+
+/// A skill choice that has stopped paying ends early: once the chosen skill has run `window`
+/// env steps, the choice ends as soon as the ant's centre of mass has advanced less than
+/// `min_progress_m` along the skill's direction over the last `window` steps (a skill pressed
+/// against a wall, or walking into a corner), and the chooser decides again.
+///
+/// This gives a long h its exploration (a choice carries the ant far across open floor) without
+/// its cost at a wall, where a skill that cannot advance would otherwise spend the rest of its
+/// h steps there. The master's decisions then last a varying number of env steps; its return
+/// is still discounted per decision.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SkillStall {
+    /// Env steps over which progress is measured, and the least a choice lasts.
+    pub window: u32,
+    /// Least advance along the skill's direction over `window` steps, m.
+    pub min_progress_m: f64,
+}
+
+/// Accepted stall windows (env steps) and progress thresholds (m).
+pub const STALL_WINDOW_RANGE: [u32; 2] = [1, 10_000];
+pub const STALL_PROGRESS_RANGE: [f64; 2] = [1e-3, 100.0];
+
+impl SkillStall {
+    /// The field (relative to the maze: `skill_stall.window`) and reason of a rule out of range.
+    pub fn check(&self) -> Result<(), MazeError> {
+        let [lo, hi] = STALL_WINDOW_RANGE;
+        if !(lo..=hi).contains(&self.window) {
+            return Err(MazeError::new(
+                "skill_stall.window",
+                format!("{} is outside {lo}..={hi} env steps", self.window),
+            ));
+        }
+        let [lo, hi] = STALL_PROGRESS_RANGE;
+        let v = self.min_progress_m;
+        if !(v.is_finite() && (lo..=hi).contains(&v)) {
+            return Err(MazeError::new("skill_stall.min_progress_m", format!("{v} is outside {lo}..={hi} m")));
+        }
+        Ok(())
+    }
+
+    /// Whether a choice has stalled, given the ant's position along the skill's direction (m)
+    /// at the choice's start (`along[0]`) and after each of its env steps so far.
+    pub fn stalled(&self, along: &[f64]) -> bool {
+        let w = self.window as usize;
+        let n = along.len();
+        n > w && along[n - 1] - along[n - 1 - w] < self.min_progress_m
     }
 }
 
@@ -71,14 +125,22 @@ impl MazeSpec {
         *self == MazeSpec::default()
     }
 
-    /// `maze1, 2 m cells, 1 m walls`: the geometry named in every report.
+    /// `maze1, 2 m cells, 1 m walls`: the geometry named in every report, with the stall rule
+    /// when there is one (`..., a choice ends on under 0.5 m in 100 steps`).
     pub fn label(&self) -> String {
-        format!("{}, {} m cells, {} m walls", self.layout.label(), self.cell_size, self.wall_height)
+        let mut label = format!("{}, {} m cells, {} m walls", self.layout.label(), self.cell_size, self.wall_height);
+        if let Some(s) = &self.skill_stall {
+            label.push_str(&format!(", a choice ends on under {} m in {} steps", s.min_progress_m, s.window));
+        }
+        label
     }
 
-    /// Checks the geometry and parses the grid; the error names the field (`cell_size`,
-    /// `layout.grid[2]`).
+    /// Checks the geometry and the stall rule and parses the grid; the error names the field
+    /// (`cell_size`, `layout.grid[2]`, `skill_stall.window`).
     pub fn validate(&self) -> Result<(), MazeError> {
+        if let Some(s) = &self.skill_stall {
+            s.check()?;
+        }
         self.grid().map(|_| ())
     }
 
@@ -415,6 +477,30 @@ mod tests {
         assert_eq!(cell_oracle(&m, &d, [0.0, 0.0]), 0);
         assert_eq!(cell_oracle(&m, &d, [4.5, 0.0]), 2, "in the corner cell: toward (4, 2)");
         assert_eq!(cell_oracle(&m, &d, [4.0, 4.0]), 1);
+    }
+
+    #[test]
+    fn a_stall_is_too_little_progress_over_the_last_window() {
+        let stall = SkillStall { window: 3, min_progress_m: 0.5 };
+        // Under `window` steps in, a choice never stalls, however still the ant.
+        assert!(!stall.stalled(&[0.0, 0.0, 0.0]));
+        assert!(stall.stalled(&[0.0, 0.1, 0.2, 0.3]));
+        assert!(!stall.stalled(&[0.0, 0.2, 0.4, 0.6]));
+        // Only the last `window` steps count: a fast start does not carry a stuck end.
+        assert!(stall.stalled(&[0.0, 2.0, 4.0, 4.1, 4.2, 4.3]));
+        // Going backwards is no progress.
+        assert!(stall.stalled(&[0.0, -1.0, -2.0, -3.0]));
+        for (bad, field) in [
+            (SkillStall { window: 0, min_progress_m: 0.5 }, "skill_stall.window"),
+            (SkillStall { window: 3, min_progress_m: 0.0 }, "skill_stall.min_progress_m"),
+            (SkillStall { window: 3, min_progress_m: f64::NAN }, "skill_stall.min_progress_m"),
+        ] {
+            let maze = MazeSpec { skill_stall: Some(bad), ..MazeSpec::default() };
+            assert_eq!(maze.validate().unwrap_err().field, field);
+        }
+        let maze = MazeSpec { skill_stall: Some(stall), ..MazeSpec::default() };
+        assert_eq!(maze.label(), "maze1, 2 m cells, 1 m walls, a choice ends on under 0.5 m in 3 steps");
+        assert_eq!(MazeSpec::default().label(), "maze1, 2 m cells, 1 m walls");
     }
 
     #[test]

@@ -43,6 +43,17 @@ impl SkillDirection {
         self as usize
     }
 
+    /// The component of the planar vector (x, y) along the direction: how far a displacement
+    /// (or velocity) goes the skill's way.
+    pub fn along(self, x: f64, y: f64) -> f64 {
+        match self {
+            SkillDirection::PlusX => x,
+            SkillDirection::MinusX => -x,
+            SkillDirection::PlusY => y,
+            SkillDirection::MinusY => -y,
+        }
+    }
+
     /// The paper's reward: velocity along the direction minus twice the drift across it.
     /// `r_+x = v_x - 2|v_y|`, `r_-x = -v_x - 2|v_y|`, `r_+y = v_y - 2|v_x|`, `r_-y = -v_y - 2|v_x|`.
     pub fn reward(self, vx: f64, vy: f64) -> f64 {

@@ -277,7 +277,9 @@ pub fn estimate(spec: &JobSpec) -> Cost {
         compute
             .push((planned.meta_test as f64 * (SIM_FLOP_PER_STEP + 8.0 * skill_p), "budget.meta_test_eval_episodes"));
     }
-    let decisions_per_episode = (f(b.maze_episode_length) / f(b.skill_horizon)).ceil();
+    // A choice lasts h env steps, or as few as the stall window where choices end on a stall.
+    let shortest_choice = f(spec.maze.skill_stall.map_or(b.skill_horizon, |s| s.window.min(b.skill_horizon)));
+    let decisions_per_episode = (f(b.maze_episode_length) / shortest_choice).ceil();
     let master_sample = sample_bytes(MASTER_OBS_DIM, 1);
     if spec.runs(Stage::Master) {
         // The fine-tuning of four skills, then PPO over the frozen skills.
@@ -296,7 +298,7 @@ pub fn estimate(spec: &JobSpec) -> Cost {
         peak = larger(peak, Peak { bytes: params + batch + activations, field });
         let per_step = SIM_FLOP_PER_STEP
             + 2.0 * skill_p
-            + (2.0 * master_p + 6.0 * master_p * m.update_epochs as f64) / f(b.skill_horizon);
+            + (2.0 * master_p + 6.0 * master_p * m.update_epochs as f64) / shortest_choice;
         let field = if m.update_epochs > 10 {
             "hyperparameters.master_ppo.update_epochs"
         } else if per_step > 2.0 * SIM_FLOP_PER_STEP {
@@ -307,7 +309,7 @@ pub fn estimate(spec: &JobSpec) -> Cost {
         compute.push((planned.master as f64 * per_step, field));
     }
     if spec.runs(Stage::Evaluate) {
-        let per_step = SIM_FLOP_PER_STEP + 2.0 * skill_p + 2.0 * master_p / f(b.skill_horizon);
+        let per_step = SIM_FLOP_PER_STEP + 2.0 * skill_p + 2.0 * master_p / shortest_choice;
         compute.push((planned.evaluate as f64 * per_step, "budget.eval_episodes"));
     }
     let compute_flop = compute.iter().map(|(c, _)| c).sum();

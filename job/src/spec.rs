@@ -363,6 +363,17 @@ impl JobSpec {
         }
         no_duplicates("variants", &self.variants)?;
         self.maze.validate().map_err(|e| err(format!("maze.{}", e.field), e.reason))?;
+        if let Some(stall) = &self.maze.skill_stall
+            && stall.window >= self.budget.skill_horizon
+        {
+            return Err(err(
+                "maze.skill_stall.window",
+                format!(
+                    "{} is not shorter than a choice (h = {}), so no choice could end early",
+                    stall.window, self.budget.skill_horizon
+                ),
+            ));
+        }
         // Later stages consume earlier stages' artifacts from the same job.
         for (stage, needs) in
             [(Stage::MetaTest, Stage::Skills), (Stage::Master, Stage::Skills), (Stage::Evaluate, Stage::Master)]

@@ -178,6 +178,11 @@ pub trait Trainer: Send + Sync + 'static {
 
 /// One unit's work as a value, for a trainer in another process (the learner service).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[allow(
+    clippy::large_enum_variant,
+    reason = "built once per unit of minutes of training and sent across a process; boxing the \
+              variants would buy nothing measurable"
+)]
 pub enum UnitRequest {
     TrainSkill(SkillTraining),
     MetaTest(MetaTest),

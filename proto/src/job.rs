@@ -405,6 +405,7 @@ pub(crate) mod tests {
             ]),
             cell_size: 4.0,
             wall_height: 0.5,
+            skill_stall: Some(metahrl_core::maze::SkillStall { window: 3, min_progress_m: 0.5 }),
         };
         spec.hyperparameters =
             Hyperparameters::from_patch(&serde_json::json!({"skill_start": {"fraction": 0.5, "heading_range": 2.5}}))
@@ -423,6 +424,22 @@ pub(crate) mod tests {
             (serde_json::json!({"wall_height": -1}), "maze.wall_height", "outside"),
             (serde_json::json!({"layout": "maze3"}), "maze.layout", "unknown variant"),
             (serde_json::json!({"cells": 3}), "maze.cells", "unknown field"),
+            (
+                serde_json::json!({"skill_stall": {"window": 0, "min_progress_m": 0.5}}),
+                "maze.skill_stall.window",
+                "outside",
+            ),
+            (
+                serde_json::json!({"skill_stall": {"window": 3, "min_progress_m": -1}}),
+                "maze.skill_stall.min_progress_m",
+                "outside",
+            ),
+            (serde_json::json!({"skill_stall": {"window": 3}}), "maze.skill_stall", "missing field `min_progress_m`"),
+            (
+                serde_json::json!({"skill_stall": {"window": 6, "min_progress_m": 0.5}}),
+                "maze.skill_stall.window",
+                "h = 5",
+            ),
         ];
         for (maze, field, reason) in cases {
             let mut file = serde_json::to_value(tiny()).unwrap();

@@ -8,7 +8,7 @@
 use std::sync::Arc;
 
 use bytes::Bytes;
-use metahrl_core::maze::{MazeLayout, MazeSpec};
+use metahrl_core::maze::{MazeLayout, MazeSpec, SkillStall};
 use metahrl_core::policy::{Head, Mlp, MlpShape, ObsNormalizer, PolicyNet};
 use metahrl_core::task::{
     PAPER_DRIFT_WEIGHT, PolicyBundle, RolloutLength, SkillRewardOptions, SkillStart, Takeover, TaskKind,
@@ -160,6 +160,7 @@ fn maze_from_wire(
     grid: &[String],
     cell_size: f64,
     wall_height: f64,
+    skill_stall: Option<SkillStall>,
 ) -> Result<MazeSpec, FieldError> {
     let layout = match id {
         1 => MazeLayout::Maze1,
@@ -170,9 +171,15 @@ fn maze_from_wire(
     if id != 3 && !grid.is_empty() {
         return Err(FieldError::new(format!("{prefix}.grid"), "is only read for maze 3 (a user's grid)"));
     }
-    let maze = MazeSpec { layout, cell_size, wall_height };
+    let maze = MazeSpec { layout, cell_size, wall_height, skill_stall };
     maze.validate().map_err(|e| {
-        let field = if e.field.starts_with("layout.") { e.field.replacen("layout.", "", 1) } else { e.field };
+        // The wire spells the job file's nested fields flat: `grid[2]`, `stall_window`.
+        let field = match e.field.as_str() {
+            f if f.starts_with("layout.") => f.replacen("layout.", "", 1),
+            "skill_stall.window" => "stall_window".into(),
+            "skill_stall.min_progress_m" => "stall_min_progress_m".into(),
+            _ => e.field,
+        };
         FieldError::new(format!("{prefix}.{field}"), e.reason)
     })?;
     Ok(maze)
@@ -215,6 +222,8 @@ pub fn task_to_wire(t: &RolloutTask, slot: &mut dyn FnMut(&PolicyBundle) -> pb::
                 grid,
                 cell_size: maze.cell_size,
                 wall_height: maze.wall_height,
+                stall_window: maze.skill_stall.map_or(0, |s| s.window),
+                stall_min_progress_m: maze.skill_stall.map_or(0.0, |s| s.min_progress_m),
             })
         }
     };
@@ -317,12 +326,19 @@ pub fn task_from_wire(
             };
             let arena = match &s.arena {
                 None => None,
-                Some(a) => Some(maze_from_wire("skill.arena", a.maze, &a.grid, a.cell_size, a.wall_height)?),
+                Some(a) => Some(maze_from_wire("skill.arena", a.maze, &a.grid, a.cell_size, a.wall_height, None)?),
             };
             TaskKind::Skill { direction, reward, start, takeover, arena }
         }
         Some(pb::rollout_task::Kind::Maze(mz)) => {
-            let maze = maze_from_wire("maze", mz.maze, &mz.grid, mz.cell_size, mz.wall_height)?;
+            let stall = match (mz.stall_window, mz.stall_min_progress_m) {
+                (0, 0.0) => None,
+                (0, _) => {
+                    return Err(FieldError::new("maze.stall_min_progress_m", "is only read with a stall_window"));
+                }
+                (window, min_progress_m) => Some(SkillStall { window, min_progress_m }),
+            };
+            let maze = maze_from_wire("maze", mz.maze, &mz.grid, mz.cell_size, mz.wall_height, stall)?;
             if mz.skill_horizon == 0 {
                 return Err(FieldError::new("maze.skill_horizon", "must be positive"));
             }
@@ -637,7 +653,12 @@ mod tests {
         let skill = Arc::new(bundle(1, Head::Gaussian { act_dim: 2 }, 2));
         let maze = RolloutTask {
             kind: TaskKind::Maze {
-                maze: MazeSpec { layout: MazeLayout::Maze2, cell_size: 3.0, wall_height: 0.5 },
+                maze: MazeSpec {
+                    layout: MazeLayout::Maze2,
+                    cell_size: 3.0,
+                    wall_height: 0.5,
+                    skill_stall: Some(SkillStall { window: 50, min_progress_m: 0.25 }),
+                },
                 skill_horizon: 200,
                 skills: [skill.clone(), skill.clone(), skill.clone(), skill],
                 deterministic_skills: true,
@@ -696,6 +717,7 @@ mod tests {
             layout: MazeLayout::Grid(vec!["1 1 1 1".into(), "1 r 0 g".into(), "1 1 1 1".into()]),
             cell_size: 2.0,
             wall_height: 1.0,
+            skill_stall: None,
         };
         if let TaskKind::Skill { arena, .. } = &mut walled.kind {
             *arena = Some(corridor);
@@ -729,6 +751,21 @@ mod tests {
         assert_eq!(with(&|m| m.cell_size = 0.0), "maze.cell_size");
         assert_eq!(with(&|m| m.wall_height = f64::INFINITY), "maze.wall_height");
         assert_eq!(with(&|m| m.maze = 9), "maze.maze");
+        assert_eq!(with(&|m| m.stall_min_progress_m = 0.5), "maze.stall_min_progress_m");
+        assert_eq!(
+            with(&|m| {
+                m.stall_window = 20;
+                m.stall_min_progress_m = f64::NAN;
+            }),
+            "maze.stall_min_progress_m"
+        );
+        assert_eq!(
+            with(&|m| {
+                m.stall_window = 20_000;
+                m.stall_min_progress_m = 0.5;
+            }),
+            "maze.stall_window"
+        );
         assert_eq!(
             with(&|m| {
                 m.maze = 3;

@@ -475,6 +475,7 @@ mod tests {
                 layout: MazeLayout::Grid(vec!["1 1 1 1".into(), "1 r g 1".into(), "1 1 1 1".into()]),
                 cell_size: 3.5,
                 wall_height: 0.5,
+                skill_stall: None,
             },
             skills: skills.clone(),
             fine_tuned: master.skills(),

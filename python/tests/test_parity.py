@@ -85,15 +85,20 @@ def test_vector_env_matches_single_envs():
     assert resets >= 2 * n
 
 
-def test_maze_env_matches_rust_hierarchical_loop(skill_files):
+# Maze 1 as it is, and with a stall rule that ends some choices before their h steps.
+STALL = '{"layout": "maze1", "skill_stall": {"window": 10, "min_progress_m": 0.02}}'
+
+
+@pytest.mark.parametrize("maze", ["maze1", STALL])
+def test_maze_env_matches_rust_hierarchical_loop(skill_files, maze):
     seed, max_steps, horizon = 9, 700, 50
     choices = [0, 2, 2, 1, 3, 0, 0, 2, 1, 3, 3, 2, 0, 1]
-    obs, rews, eps = _native._maze_episode(skill_files, "asymmetric_friction", "maze1", choices, seed, max_steps,
+    obs, rews, eps = _native._maze_episode(skill_files, "asymmetric_friction", maze, choices, seed, max_steps,
                                            horizon)
     obs = np.frombuffer(obs, F32).reshape(-1, metahrl.MASTER_OBS_DIM)
     rews = np.frombuffer(rews, F32)
     (start, length, env_steps, end, ret), = eps
-    env = metahrl.MazeEnv(skill_files, config="asymmetric_friction", maze="maze1", skill_horizon=horizon,
+    env = metahrl.MazeEnv(skill_files, config="asymmetric_friction", maze=maze, skill_horizon=horizon,
                           max_episode_steps=max_steps)
     o, _ = env.reset(seed=seed)
     total_steps, total = 0, 0.0
@@ -107,6 +112,8 @@ def test_maze_env_matches_rust_hierarchical_loop(skill_files):
     assert info["episode_end"] == end
     assert total_steps == env_steps
     assert total == ret
+    if maze == STALL:
+        assert length > -(-env_steps // horizon), "some choices ended early"
 
 
 def test_ant_maze_env_steps_the_maze_the_master_view_steps(skill_files):

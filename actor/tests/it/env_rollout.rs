@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use metahrl_actor::rollout;
 use metahrl_core::layout::{ACT_DIM, HIDDEN, MASTER_OBS_DIM, N_SKILLS, SKILL_OBS_DIM};
-use metahrl_core::maze::{MazeLayout, MazeSpec};
+use metahrl_core::maze::{MazeLayout, MazeSpec, SkillStall};
 use metahrl_core::policy::{Head, Mlp, MlpShape, ObsNormalizer, PolicyNet};
 use metahrl_core::rng::Rng;
 use metahrl_core::task::{PolicyBundle, RolloutLength, SkillRewardOptions, Takeover, TaskKind};
@@ -114,7 +114,7 @@ fn an_arenas_walls_act_on_the_skill_episodes() {
     if let TaskKind::Skill { arena, .. } = &mut walled.kind {
         // 1 m cells: the walls stand half a metre from the start, inside the legs' 0.8 m reach.
         let rows = vec!["1 1 1 1".into(), "1 r g 1".into(), "1 1 1 1".into()];
-        *arena = Some(MazeSpec { layout: MazeLayout::Grid(rows), cell_size: 1.0, wall_height: 1.0 });
+        *arena = Some(MazeSpec { layout: MazeLayout::Grid(rows), cell_size: 1.0, wall_height: 1.0, skill_stall: None });
     }
     let a = rollout::run(&walled).unwrap();
     let b = rollout::run(&walled).unwrap();
@@ -187,6 +187,59 @@ fn a_maze_rollout_is_bit_identical_twice_and_differs_with_the_seed() {
     }
     assert!(a.actions.iter().all(|&c| c == c.round() && (0.0..4.0).contains(&c)));
     assert_ne!(a.digest(), rollout::run(&maze_task(22)).unwrap().digest());
+}
+
+/// Under a stall rule a choice ends at the first step, `window` or more into it, where the ant
+/// advanced less than `min_progress_m` along the chosen skill's direction over the last `window`
+/// steps, or after h steps: every choice's end, recorded by the chooser, is where the rule
+/// applied to the traced path puts it.
+#[test]
+fn a_choice_ends_early_when_its_skill_stops_advancing() {
+    use metahrl_actor::env::Env;
+    use metahrl_core::policy::Actor;
+    let (h, window, min_progress) = (25, 10, 0.02);
+    let stall = SkillStall { window: window as u32, min_progress_m: min_progress };
+    let maze = MazeSpec { layout: MazeLayout::Maze2, skill_stall: Some(stall), ..MazeSpec::default() };
+    let mut skills: Vec<Actor> = (2..6).map(|s| Actor::from_bundle(&skill_bundle(s)).unwrap()).collect();
+    let mut choices = Vec::new();
+    let mut chooser = rollout::ChooseBy(|env: &metahrl_actor::env::MazeEnv, rng: &mut Rng| {
+        let choice = rng.below(4) as usize;
+        choices.push((env.steps() as usize, choice));
+        choice
+    });
+    let (traj, _, path) =
+        rollout::maze_episode(&EnvConfig::default(), &maze, &mut skills, &mut chooser, 21, 300, h as u32).unwrap();
+    let steps = traj.episodes[0].env_steps as usize;
+    let ends: Vec<usize> = choices.iter().skip(1).map(|&(at, _)| at).chain([steps]).collect();
+    let mut early = 0;
+    for (&(start, choice), &end) in choices.iter().zip(&ends) {
+        let direction = SkillDirection::ALL[choice];
+        let along = |k: usize| direction.along(path[k][0], path[k][1]);
+        let stalled = |k: usize| k - start >= window && along(k) - along(k - window) < min_progress;
+        let mut k = start + 1;
+        while k < steps && k - start < h && !stalled(k) {
+            k += 1;
+        }
+        assert_eq!(end, k, "the choice of {choice} from step {start}");
+        early += usize::from(end - start < h && end < steps);
+    }
+    assert!(early > 0 && early < choices.len(), "{early} of {} choices ended early", choices.len());
+    // A threshold no skill can reach ends every choice after exactly `window` steps.
+    let never = RolloutTask {
+        kind: match maze_task(21).kind {
+            TaskKind::Maze { maze, skill_horizon, skills, deterministic_skills } => TaskKind::Maze {
+                maze: MazeSpec { skill_stall: Some(SkillStall { window: 10, min_progress_m: 100.0 }), ..maze },
+                skill_horizon,
+                skills,
+                deterministic_skills,
+            },
+            TaskKind::Skill { .. } => unreachable!("maze_task builds a maze task"),
+        },
+        ..maze_task(21)
+    };
+    let short = rollout::run(&never).unwrap();
+    assert_eq!(short.actions.len(), (short.episodes[0].env_steps as usize).div_ceil(10));
+    assert_eq!(short.digest(), rollout::run(&never).unwrap().digest());
 }
 
 #[test]
