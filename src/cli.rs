@@ -10,7 +10,7 @@ use metahrl_coordinator::learner_client::RemoteTrainer;
 use metahrl_coordinator::store::JobStatus;
 use metahrl_core::SkillDirection;
 use metahrl_core::config::{Preset, TestConfig};
-use metahrl_core::maze::{MazeLayout, MazeSpec};
+use metahrl_core::maze::{MazeLayout, MazeSpec, SkillStall};
 use metahrl_serve::Auth;
 use metahrl_trainer::{AntTrainer, LearnerConfig, LocalSampler, PoolConfig, Sampling};
 
@@ -740,6 +740,18 @@ pub struct MazeArgs {
     /// Height of the walls, m (the authors': 1).
     #[arg(long, default_value_t = 1.0)]
     pub wall_height: f64,
+    /// The maze's stall rule as `WINDOW,METRES` (`100,0.5`): a skill choice ends once the ant
+    /// advanced less than METRES along the skill's direction over the last WINDOW env steps.
+    /// None by default: every choice lasts `--skill-horizon` steps.
+    #[arg(long, value_parser = parse_stall, value_name = "WINDOW,METRES")]
+    pub skill_stall: Option<SkillStall>,
+}
+
+fn parse_stall(text: &str) -> Result<SkillStall, String> {
+    let (window, metres) = text.split_once(',').ok_or("expected WINDOW,METRES, e.g. 100,0.5")?;
+    let window = window.trim().parse().map_err(|e| format!("WINDOW {window:?}: {e}"))?;
+    let min_progress_m = metres.trim().parse().map_err(|e| format!("METRES {metres:?}: {e}"))?;
+    Ok(SkillStall { window, min_progress_m })
 }
 
 impl MazeArgs {
@@ -749,7 +761,7 @@ impl MazeArgs {
             layout: self.maze.clone(),
             cell_size: self.cell_size,
             wall_height: self.wall_height,
-            skill_stall: None,
+            skill_stall: self.skill_stall,
         };
         spec.validate().map_err(|e| anyhow::anyhow!("--maze {e}"))?;
         Ok(spec)

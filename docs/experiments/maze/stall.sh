@@ -10,8 +10,12 @@
 # STAGE: floor (chance and both oracles at h = 800 under two rules: W = 100 steps (2 s) with
 # P = 0.5 m, and W = 50 with P = 0.25 m, the same least mean speed, 0.25 m/s); master (masters
 # on the three settings at h = 800 under the first rule, 200 updates of 4 episodes, evaluated on
-# 50 episodes). One core per command. METAHRL_REPO names the checkout when this file is run
-# from a copy (a running script must not be edited).
+# 50 episodes); kl (low friction's master again with the skills' stabiliser, target_kl 0.02,
+# the one change); seeds (the torque limit's other two seeds, 21 as options.sh trains it and
+# 31, and their chance and oracles at h = 800 with and without the first rule). Floor and
+# master when absent; the kept data ran floor, master, kl and seeds. One core per command.
+# METAHRL_REPO names the checkout when this file is run from a copy (a running script must not
+# be edited).
 set -euo pipefail
 repo=${METAHRL_REPO:-$(cd "$(dirname "${BASH_SOURCE[0]}")/../../.." && pwd)}
 out=${1:?OUT_DIR}; stage=${2:-all}; mkdir -p "$out"; cd "$out"
@@ -43,4 +47,25 @@ master() { # TAG SETTING [UPDATES, default 200]
 if [ "$stage" = all ] || [ "$stage" = master ]; then
   master asym-h800-stall100 asymmetric_friction_torque25 & master diff-h800-stall100 difficult_torque25 &
   master low-h800-stall100 low_friction_torque25 & wait
+fi
+if [ "$stage" = kl ]; then
+  $B bench master --json --run t41 --out masters-low-h800-stall100-kl02 --maze "$(rule 100 0.5)" \
+    --settings low_friction_torque25 --inits pretrained --skill-horizon 800 --updates 200 --episodes-per-update 4 \
+    --ppo '{"target_kl": 0.02}' --threads 1 > master-low-h800-stall100-kl02.json
+  $B bench maze --json --run masters-low-h800-stall100-kl02 --settings low_friction_torque25 --inits pretrained \
+    --skill-horizon 800 --arms master --episodes 50 --threads 1 > master-low-h800-stall100-kl02-maze.json
+fi
+seed_floor() { # SEED TAG MAZE
+  $B bench maze --json --run "t$1" --maze "$3" --settings "$S" --inits pretrained --skill-horizon 800 \
+    --arms random,cell-oracle,waypoint-oracle --episodes 50 --threads 1 > "floor8-h800$2-s$1.json"
+}
+if [ "$stage" = seeds ]; then
+  # Seed 21 as options.sh trains its torque arm: all four skills in one command.
+  [ -f t21/policies/skills/my__pretrained.safetensors ] ||
+    $B bench learn --json --job "$J" --method ppo --all-skills --ppo-env-steps 3000000 --seed 21 --threads 1 \
+      --run-out t21 > t21-learn.json &
+  train_seed "$B" "$J" 31 & wait
+  for s in 21 31; do
+    seed_floor "$s" "" '{"cell_size": 8}' & seed_floor "$s" -stall100 "$(rule 100 0.5)" & wait
+  done
 fi
