@@ -15,10 +15,21 @@ pub const LEG_DIRECTIONS: [[f64; 2]; 4] = [[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0]
 /// Largest accepted size multiplier: beyond this the legs interpenetrate the torso or the
 /// model stops being an ant.
 pub const MAX_SCALE: f64 = 4.0;
+/// Smallest accepted size multiplier: a tenth of the nominal torso or ankle is already far
+/// from any ant the paper varies (its smallest is 0.5), and below it MuJoCo still compiles a
+/// torso of 1e-300 and trains on a model with no body to speak of, so the job "succeeded" on
+/// nothing.
+pub const MIN_SCALE: f64 = 0.1;
 /// Largest accepted friction coefficient.
 pub const MAX_FRICTION: f64 = 10.0;
+/// Smallest accepted friction coefficient: the paper's lowest is 0.05, and MuJoCo refuses a
+/// friction under its `mjMINVAL` (1e-15) only when the model is compiled, after a job's skills
+/// have trained.
+pub const MIN_FRICTION: f64 = 0.001;
 /// Largest accepted actuator control range.
 pub const MAX_CTRL_RANGE: f64 = 1000.0;
+/// Smallest accepted actuator control range: below it the ant cannot lift itself.
+pub const MIN_CTRL_RANGE: f64 = 0.1;
 
 /// One environment configuration: fixed for a whole episode.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -41,32 +52,34 @@ impl Default for EnvConfig {
     }
 }
 
-/// A rejected configuration value; `field` names it as a user would write it.
+/// A rejected configuration value; `field` names it as a user would write it, `reason` says
+/// what is wrong with it and, for a number, the range it must lie in.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("invalid {field} = {value}: {reason}")]
 pub struct ConfigError {
     pub field: String,
     pub value: f64,
-    pub reason: &'static str,
+    pub reason: String,
 }
 
 impl ConfigError {
-    pub fn new(field: impl Into<String>, value: f64, reason: &'static str) -> Self {
-        ConfigError { field: field.into(), value, reason }
+    pub fn new(field: impl Into<String>, value: f64, reason: impl Into<String>) -> Self {
+        ConfigError { field: field.into(), value, reason: reason.into() }
     }
 }
 
-fn check_range(field: String, value: f64, lo_exclusive: bool, lo: f64, hi: f64) -> Result<(), ConfigError> {
+/// `value` within `[lo, hi]`; the refusal says which side it is on and the whole range, so a
+/// value such as 5e-324 is told "too small", never "too large".
+fn check_range(field: String, value: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
+    let range = format!("(the range is {lo} to {hi})");
     if !value.is_finite() {
-        return Err(ConfigError::new(field, value, "must be finite"));
+        return Err(ConfigError::new(field, value, format!("must be finite {range}")));
     }
-    let below = if lo_exclusive { value <= lo } else { value < lo };
-    if below {
-        let reason = if lo_exclusive { "must be positive" } else { "must not be negative" };
-        return Err(ConfigError::new(field, value, reason));
+    if value < lo {
+        return Err(ConfigError::new(field, value, format!("is too small {range}")));
     }
     if value > hi {
-        return Err(ConfigError::new(field, value, "is too large"));
+        return Err(ConfigError::new(field, value, format!("is too large {range}")));
     }
     Ok(())
 }
@@ -87,13 +100,13 @@ impl EnvConfig {
     /// Checks every field; the error names the first bad one (`friction[1]`, `ankle_scale[2]`...).
     pub fn validate(&self) -> Result<(), ConfigError> {
         for (i, &mu) in self.friction.iter().enumerate() {
-            check_range(format!("friction[{i}]"), mu, false, 0.0, MAX_FRICTION)?;
+            check_range(format!("friction[{i}]"), mu, MIN_FRICTION, MAX_FRICTION)?;
         }
-        check_range("torso_scale".into(), self.torso_scale, true, 0.0, MAX_SCALE)?;
+        check_range("torso_scale".into(), self.torso_scale, MIN_SCALE, MAX_SCALE)?;
         for (i, &a) in self.ankle_scale.iter().enumerate() {
-            check_range(format!("ankle_scale[{i}]"), a, true, 0.0, MAX_SCALE)?;
+            check_range(format!("ankle_scale[{i}]"), a, MIN_SCALE, MAX_SCALE)?;
         }
-        check_range("ctrl_range".into(), self.ctrl_range, true, 0.0, MAX_CTRL_RANGE)?;
+        check_range("ctrl_range".into(), self.ctrl_range, MIN_CTRL_RANGE, MAX_CTRL_RANGE)?;
         Ok(())
     }
 
@@ -326,7 +339,7 @@ impl TestConfig {
             return Ok(());
         }
         let n = &self.name;
-        let bad = |reason| Err(ConfigError { field: "name".into(), value: f64::NAN, reason });
+        let bad = |reason: &str| Err(ConfigError::new("name", f64::NAN, reason));
         if n.is_empty() || n.len() > MAX_CONFIG_NAME_LEN {
             return bad("must be 1 to 64 characters");
         }

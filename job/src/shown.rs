@@ -52,4 +52,33 @@ mod tests {
         assert_eq!(e.field, "table1_presets[0].friction[0]");
         assert!(e.reason.starts_with("-5e-324 "), "{e}");
     }
+
+    /// Friction 5e-324 was refused as "too large", and a torso of 1e-300 was accepted and
+    /// trained on: each is refused now naming the field, the value as given, which side of the
+    /// range it is on and the range.
+    #[test]
+    fn values_out_of_range_say_which_side_and_the_range() {
+        let config = |friction: f64, torso: f64, ankle: f64| {
+            serde_json::json!([{"name": "r", "friction": [friction, 1], "torso_scale": torso,
+                                "ankle_scale": [1, 1, ankle, 1]}])
+        };
+        for (c, field, shown) in [
+            (
+                config(5e-324, 1.0, 1.0),
+                "table1_presets[0].friction[0]",
+                "5e-324 is too small (the range is 0.001 to 10)",
+            ),
+            (config(1.0, 1e-300, 1.0), "table1_presets[0].torso_scale", "1e-300 is too small (the range is 0.1 to 4)"),
+            (
+                config(1.0, 1.0, 1e-300),
+                "table1_presets[0].ankle_scale[2]",
+                "1e-300 is too small (the range is 0.1 to 4)",
+            ),
+            (config(1.0, 1.0, 5.0), "table1_presets[0].ankle_scale[2]", "5.0 is too large (the range is 0.1 to 4)"),
+        ] {
+            let e = refused(c);
+            assert_eq!(e.field, field, "{e}");
+            assert_eq!(e.reason, shown, "{e}");
+        }
+    }
 }
