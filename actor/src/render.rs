@@ -47,7 +47,15 @@ pub fn render_ant(
         env.step(&[0.0; 8]);
     }
     let model = env.ant.model();
-    let mut renderer = MjRenderer::new(model, width, height, 0).map_err(|e| RenderError::Gl(e.to_string()))?;
+    let renderer = MjRenderer::new(model, width, height, 0).map_err(|e| RenderError::Gl(e.to_string()))?;
+    let drawn = draw_ant(config, &env, renderer, out);
+    release_egl_thread();
+    drawn
+}
+
+/// [`render_ant`]'s frame, drawn with `renderer`, which is dropped before it returns.
+fn draw_ant(config: &EnvConfig, env: &SkillEnv, mut renderer: MjRenderer, out: &Path) -> Result<(), RenderError> {
+    let model = env.ant.model();
     let [x, y, _] = env.ant.torso_position();
     let cam = renderer.camera_mut();
     cam.lookat = [x, y, 0.3];
@@ -303,8 +311,6 @@ pub struct SkillVideo {
 /// one a rollout of seed `seed` runs (`Rng::derived(seed, [0])`, sampled actions). Returns the
 /// frames written and the episode's env steps.
 pub fn render_skill_video(v: &SkillVideo) -> Result<(u32, u32), RenderError> {
-    use metahrl_core::layout::{ACT_DIM, SKILL_OBS_DIM};
-
     let mut actor =
         metahrl_core::policy::Actor::from_bundle(&v.policy).map_err(|e| RenderError::Policy(e.to_string()))?;
     let params = EnvParams::default();
@@ -314,7 +320,27 @@ pub fn render_skill_video(v: &SkillVideo) -> Result<(u32, u32), RenderError> {
     // The camera's own copy of the model: the episode's ant is stepped while frames are drawn.
     let view = crate::env::compile_ant(&v.config, &params, &[])?;
     let model = view.model();
-    let mut renderer = MjRenderer::new(model, v.width, v.height, 0).map_err(|e| RenderError::Gl(e.to_string()))?;
+    let renderer = MjRenderer::new(model, v.width, v.height, 0).map_err(|e| RenderError::Gl(e.to_string()))?;
+    let frames = film_episode(v, &mut actor, &mut env, &mut rng, model, renderer);
+    release_egl_thread();
+    let frames = frames?;
+    let delay_ms = (f64::from(v.every.max(1)) * params.ant.timestep * 1000.0).round() as u16;
+    write_apng(&v.out, &frames, v.width, v.height, delay_ms)?;
+    Ok((frames.len() as u32, env.steps()))
+}
+
+/// The frames of [`render_skill_video`]'s episode, drawn with `renderer`, which is dropped
+/// before it returns.
+fn film_episode(
+    v: &SkillVideo,
+    actor: &mut metahrl_core::policy::Actor,
+    env: &mut SkillEnv,
+    rng: &mut Rng,
+    model: &MjModel,
+    mut renderer: MjRenderer,
+) -> Result<Vec<Vec<u8>>, RenderError> {
+    use metahrl_core::layout::{ACT_DIM, SKILL_OBS_DIM};
+
     let mut data = MjData::new(model);
     let mut frames: Vec<Vec<u8>> = Vec::new();
     let mut film = |env: &SkillEnv, renderer: &mut MjRenderer, data: &mut MjData<_>| -> Result<(), RenderError> {
@@ -331,24 +357,55 @@ pub fn render_skill_video(v: &SkillVideo) -> Result<(u32, u32), RenderError> {
         frames.push(renderer.rgb_flat().ok_or_else(|| RenderError::Gl("RGB rendering is off".into()))?.to_vec());
         Ok(())
     };
-    film(&env, &mut renderer, &mut data)?;
+    film(env, &mut renderer, &mut data)?;
     let (mut obs, mut action) = ([0f32; SKILL_OBS_DIM], [0f32; ACT_DIM]);
     env.observe(&mut obs);
     let every = v.every.max(1);
     loop {
-        actor.act_gaussian(&obs, &mut rng, false, &mut action);
+        actor.act_gaussian(&obs, rng, false, &mut action);
         let step = env.step(&action);
         env.observe(&mut obs);
         if env.steps() % every == 0 || step.end.is_some() {
-            film(&env, &mut renderer, &mut data)?;
+            film(env, &mut renderer, &mut data)?;
         }
         if step.end.is_some() {
             break;
         }
     }
-    let delay_ms = (f64::from(every) * params.ant.timestep * 1000.0).round() as u16;
-    write_apng(&v.out, &frames, v.width, v.height, delay_ms)?;
-    Ok((frames.len() as u32, env.steps()))
+    Ok(frames)
+}
+
+/// Releases the calling thread's EGL state, once its renderer is dropped.
+///
+/// Why: a renderer's context is current on the thread that drew with it, and EGL defers
+/// deleting a context that is current until it stops being current. Dropping a `MjRenderer`
+/// destroys its context while it is still current, so nothing was ever freed: each skill video
+/// kept its context and Mesa's software rasteriser buffers (about 35 MB), and a coordinator
+/// that films four skills per job grew by about 130 MB per job, for good. `eglReleaseThread`
+/// makes no context current on the thread, which frees the deleted one.
+fn release_egl_thread() {
+    // SAFETY: libEGL is a C library with no initialisers of ours to run; the renderer just
+    // dropped loaded the same library, so this only takes another reference to it.
+    let lib = match unsafe { libloading::Library::new("libEGL.so.1") } {
+        Ok(lib) => lib,
+        Err(e) => {
+            tracing::debug!(error = %e, "libEGL not loaded; no EGL thread state to release");
+            return;
+        }
+    };
+    // SAFETY: `eglReleaseThread` takes no arguments and returns an EGLBoolean (u32), as the
+    // EGL 1.2+ specification declares it; the symbol lives as long as `lib`, which outlives
+    // the call.
+    unsafe {
+        match lib.get::<unsafe extern "C" fn() -> u32>(b"eglReleaseThread\0") {
+            Ok(release) => {
+                if release() == 0 {
+                    tracing::warn!("eglReleaseThread failed; the renderer's memory may stay allocated");
+                }
+            }
+            Err(e) => tracing::debug!(error = %e, "libEGL has no eglReleaseThread"),
+        }
+    }
 }
 
 /// Frames of `width x height` RGB as an animated PNG that loops, `delay_ms` per frame.

@@ -5,3 +5,4 @@ mod env_physics;
 mod env_rollout;
 mod env_tasks;
 mod mujoco_links;
+mod render_memory;
