@@ -769,9 +769,13 @@ pub async fn run(
         .http2_max_header_list_size(Some(16 * 1024))
         .layer(connections.layer())
         .layer(body_deadline)
-        .add_service(reflection_v1)
-        .add_service(reflection_v1alpha)
-        .add_service(health_service)
+        // A request that is not gRPC is HTTP 415 (the gRPC spec), before any service decodes it.
+        .layer(metahrl_serve::content_type::GrpcOnlyLayer)
+        // Health checks and reflection answer an undecodable request `InvalidArgument` too, as
+        // the job API does: `Internal` would say the server failed.
+        .add_service(listen::DecodeErrorsAreInvalid(reflection_v1))
+        .add_service(listen::DecodeErrorsAreInvalid(reflection_v1alpha))
+        .add_service(listen::DecodeErrorsAreInvalid(health_service))
         .add_service(api)
         .serve_with_incoming_shutdown(connections.incoming(listener), async move {
             let _ = server_stop.wait_for(|s| *s).await;

@@ -48,6 +48,13 @@ fn internal(e: StoreError) -> Status {
     }
 }
 
+/// A refused request (`InvalidArgument`), its message bounded: a refusal may echo what the
+/// client sent (a preset's name, a serde error quoting a field), and a 64 KiB echo made
+/// trailers past what a client accepts (see `metahrl_serve::shown`).
+fn invalid(e: impl std::fmt::Display) -> Status {
+    Status::invalid_argument(metahrl_serve::shown::bounded_message(&e.to_string()))
+}
+
 /// Job ids are short and printable; anything else cannot name a job.
 fn check_id(id: &str) -> Result<(), Status> {
     if id.is_empty() {
@@ -207,13 +214,13 @@ impl pb::coordinator_server::Coordinator for CoordinatorService {
             (Some(_), p) if !p.is_empty() => {
                 return Err(Status::invalid_argument("preset: give either a spec or a preset, not both"));
             }
-            (Some(m), _) => JobSpec::try_from(m).map_err(|e| Status::invalid_argument(e.to_string()))?,
+            (Some(m), _) => JobSpec::try_from(m).map_err(invalid)?,
             (None, "") => return Err(Status::invalid_argument("spec: is required (or name a preset)")),
-            (None, name) => crate::builtin_preset(name).map_err(|e| Status::invalid_argument(e.to_string()))?,
+            (None, name) => crate::builtin_preset(name).map_err(invalid)?,
         };
         match self.inner.submit(spec) {
             Ok(r) => Ok(Response::new(self.message(&r))),
-            Err(SubmitError::Invalid(e)) => Err(Status::invalid_argument(e.to_string())),
+            Err(SubmitError::Invalid(e)) => Err(invalid(e)),
             Err(e @ SubmitError::QueueFull { .. }) => Err(Status::resource_exhausted(e.to_string())),
             Err(SubmitError::Store(e)) => Err(internal(e)),
         }

@@ -6,8 +6,10 @@
 //!   gateway use it.
 //! - [`listen`]: listener hardening (bounded connections, a handshake deadline, keepalive,
 //!   accept errors that back off) and `InvalidArgument` for undecodable requests.
+//! - [`content_type`]: requests that are not gRPC answered HTTP 415, as the gRPC spec says.
 //! - [`deadline`]: a deadline for a request body to arrive whole, so that a stalled call ends
 //!   and its connection can be closed to make room.
+//! - [`shown`]: error messages of a bounded size, whatever a client sent.
 //! - [`health`]: the client side of `grpc.health.v1` (`metahrl health`).
 //! - [`resolve`]: one server URL, several addresses (a scaled service's DNS name), re-resolved
 //!   on demand: how the coordinator finds its learners and an actor its pools.
@@ -15,10 +17,12 @@
 //!   exports which metric, and [`serve_metrics`], the `/metrics` and `/healthz` endpoint.
 
 pub mod auth;
+pub mod content_type;
 pub mod deadline;
 pub mod health;
 pub mod listen;
 pub mod resolve;
+pub mod shown;
 pub mod telemetry;
 
 pub use auth::{Auth, AuthError};

@@ -512,3 +512,77 @@ async fn stalled_request_bodies_end_at_their_deadline_and_lock_no_one_out() {
     assert_eq!(status, metahrl_serve::health::ServingStatus::Serving);
     server.stop().await;
 }
+
+/// The HTTP response to a POST of `body` to `path` with `content_type` (none if `None`): its
+/// HTTP status and its gRPC status, from the headers or the trailers, if it has one.
+async fn post(
+    channel: &mut tonic::transport::Channel,
+    path: &str,
+    content_type: Option<&str>,
+    body: Vec<u8>,
+) -> (tonic::codegen::http::StatusCode, Option<tonic::Status>) {
+    use tonic::codegen::{Body as _, Service as _, http};
+    let mut request =
+        http::Request::builder().method("POST").uri(format!("http://localhost{path}")).header("te", "trailers");
+    if let Some(t) = content_type {
+        request = request.header("content-type", t);
+    }
+    let body = tonic::body::Body::new(String::from_utf8(body).expect("the test bodies are ASCII"));
+    std::future::poll_fn(|cx| channel.poll_ready(cx)).await.expect("the channel is ready");
+    let response = channel.call(request.body(body).unwrap()).await.expect("the server answers");
+    let code = response.status();
+    if let Some(status) = tonic::Status::from_header_map(response.headers()) {
+        return (code, Some(status));
+    }
+    let mut body = std::pin::pin!(response.into_body());
+    while let Some(Ok(frame)) = std::future::poll_fn(|cx| body.as_mut().poll_frame(cx)).await {
+        if let Some(status) = frame.trailers_ref().and_then(tonic::Status::from_header_map) {
+            return (code, Some(status));
+        }
+    }
+    (code, None)
+}
+
+/// `grpc.health.v1.Health/Check` with a body that is not a HealthCheckRequest was `Internal`,
+/// as if the server had failed, where the job API says `InvalidArgument`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_malformed_health_check_is_invalid_argument() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
+    let _ready = server.client().await;
+    let mut channel = channel_to(&server).await;
+    // A whole frame whose message has field 1 with wire type 7, which does not exist; then a
+    // frame cut short.
+    for body in [vec![0, 0, 0, 0, 2, 0x0f, 0x01], vec![0, 0, 0, 0, 100, b'a']] {
+        let (_, status) = post(&mut channel, "/grpc.health.v1.Health/Check", Some("application/grpc"), body).await;
+        let status = status.expect("a gRPC status");
+        assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+    }
+    let (_, ok) = post(&mut channel, "/grpc.health.v1.Health/Check", Some("application/grpc"), vec![0; 5]).await;
+    assert_eq!(ok.expect("a gRPC status").code(), Code::Ok, "a well-formed check still works");
+    server.stop().await;
+}
+
+/// A request whose content-type is not gRPC was answered as if it were; the gRPC spec says
+/// HTTP 415, which a gRPC client reads as `Unknown`. The server keeps answering after them.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_request_that_is_not_grpc_is_unsupported_media_type() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
+    let _ready = server.client().await;
+    let mut channel = channel_to(&server).await;
+    for path in ["/metahrl.v1.Coordinator/ListJobs", "/grpc.health.v1.Health/Check", "/no.such.Service/Call"] {
+        for content_type in [Some("application/json"), Some("text/plain"), Some("application/grpcx"), None] {
+            let (code, _) = post(&mut channel, path, content_type, vec![0; 5]).await;
+            assert_eq!(code, tonic::codegen::http::StatusCode::UNSUPPORTED_MEDIA_TYPE, "{path} {content_type:?}");
+        }
+    }
+    let (code, status) =
+        post(&mut channel, "/grpc.health.v1.Health/Check", Some("application/grpc+proto"), vec![0; 5]).await;
+    assert_eq!(
+        (code.as_u16(), status.map(|s| s.code())),
+        (200, Some(Code::Ok)),
+        "gRPC with its encoding named is gRPC"
+    );
+    server.stop().await;
+}

@@ -11,6 +11,7 @@ mod listeners;
 mod metrics;
 mod no_false_success;
 mod poison;
+mod refusals;
 mod service;
 mod sigkill;
 mod store_recovery;
