@@ -101,11 +101,14 @@ pub struct CoordinatorConfig {
     pub idle_timeout_ms: u64,
     /// Time a call's request body has to arrive whole, from the call's start (ms); a call
     /// whose body has not is answered `DeadlineExceeded`, so that a client that sends part of
-    /// a request and then nothing holds neither the stream nor, through it, a connection.
+    /// a request and then nothing holds neither the stream nor, through it, a connection. A
+    /// new connection is not closed to make room for this long either, unless it has begun a
+    /// request: the time it has to send its first one.
     #[serde(default = "default_request_body_timeout_ms")]
     pub request_body_timeout_ms: u64,
-    /// Most job API connections of one IP address that have not yet made an authenticated
-    /// call; past it the peer's oldest idle one is closed to make room.
+    /// Most job API connections of one IP address, authenticated ones too (a client with the
+    /// token cannot hold more whatever it sends; clients behind one address share it); past
+    /// it the peer's oldest idle one is closed to make room, or the new one refused.
     #[serde(default = "default_max_connections_per_peer")]
     pub max_connections_per_peer: usize,
     /// Job API connections kept for clients that authenticated (at most half of
@@ -746,6 +749,9 @@ pub async fn run(
         idle_timeout: std::time::Duration::from_millis(config.idle_timeout_ms),
         max_connections_per_peer: config.max_connections_per_peer,
         reserved_connections: config.reserved_connections,
+        // A new connection has as long to send its first request as that request has to
+        // arrive whole.
+        first_request_grace: std::time::Duration::from_millis(config.request_body_timeout_ms),
     };
     let connections = listen::Connections::new(limits, fairness, "job API");
     let mut server_stop = stop_rx.clone();

@@ -17,7 +17,10 @@
 //! - an idle timeout: a connection with no open stream for [`Fairness::idle_timeout`] is closed
 //!   (grpc-go's `MaxConnectionIdle`; keepalive pings do not count as use);
 //! - a per-peer cap: at most [`Fairness::max_connections_per_peer`] connections of one IP
-//!   address that have not authenticated;
+//!   address, authenticated ones too: a client holding the token once kept every place with
+//!   request bodies that never finished, reconnecting as each was cut, and a fresh client
+//!   waited 7-9 s. A client that shares its address with a flood (the same host, the same
+//!   NAT) shares its cap: no rule can tell the two apart;
 //! - places kept for authenticated clients: anonymous connections hold at most
 //!   `max_connections - reserved_connections` places (Postgres'
 //!   `superuser_reserved_connections`).
@@ -31,8 +34,10 @@
 //! ([`Connection::authenticated`], called by [`crate::auth::Interceptor`]). When a new connection
 //! would go past a bound, an idle connection (no open stream) is closed to make room: closing
 //! one loses nothing, its client reconnects on its next call as after grpc-go's GOAWAY or
-//! `MaxConnectionIdle`. A new client connects and sends its request at once, so it is the
-//! newest and is never the one closed.
+//! `MaxConnectionIdle`. A connection that has not yet begun a request is not closed to make
+//! room for [`Fairness::first_request_grace`] after it was accepted (the request body
+//! deadline): a new client connects and then sends its request, and closing it in between
+//! failed 8-20% of the calls made during a flood.
 //!
 //! - Past the per-peer cap or the anonymous share, the oldest idle anonymous connection (of
 //!   that peer, for the per-peer cap) is closed: closing an authenticated one would not bring
@@ -44,10 +49,17 @@
 //!   it waits (the accept loop with it, so later ones wait in the kernel's backlog) until a
 //!   connection closes or becomes idle.
 //!
-//! When no idle anonymous connection is left to close under the per-peer cap or the anonymous
-//! share, the new one is refused (closed at once) rather than left to wait behind them. A
-//! connection with an open stream is never closed to make room: a request in progress is
+//! When no idle connection of the peer is left to close under the per-peer cap, or every
+//! anonymous connection is busy under the anonymous share, the new one is refused (closed at
+//! once) rather than left to wait behind them. When the only ones that could make room under
+//! the anonymous share are still in their grace, the new one waits until the first grace ends.
+//! A connection with an open stream is never closed to make room: a request in progress is
 //! bounded by the server's own deadlines instead (the coordinator's request body deadline).
+//!
+//! Admission is in arrival order: one accept loop admits one connection at a time, and while
+//! it waits for room the later ones wait in the kernel's backlog behind it, so a client that
+//! reconnects at once after being cut goes to the back. A peer past its cap is refused without
+//! waiting, so its flood costs the others one accept each.
 
 use std::collections::HashMap;
 use std::io;
@@ -103,6 +115,10 @@ pub struct Fairness {
     /// [`Limits::max_connections`] is kept, so that a new client always has a place to
     /// authenticate in.
     pub reserved_connections: usize,
+    /// A new connection that has not begun its first request is never closed to make room
+    /// for this long after it was accepted: the time it has to send that request (the
+    /// server's request body deadline).
+    pub first_request_grace: Duration,
 }
 
 /// One open connection as the accept loop and the server's layers see it.
@@ -111,6 +127,10 @@ struct Conn {
     /// In accept order: the smallest is the oldest.
     id: u64,
     peer: IpAddr,
+    /// When it was accepted, for [`Fairness::first_request_grace`].
+    accepted: Instant,
+    /// It has begun a request (opened a stream, health watches included).
+    served: AtomicBool,
     streams: AtomicUsize,
     authenticated: AtomicBool,
     /// Closed to make room; its next read fails.
@@ -119,8 +139,8 @@ struct Conn {
     idle_since: Mutex<Instant>,
     /// The connection's reader, woken when the conditions of its reads change.
     reader: Mutex<Option<Waker>>,
-    /// The registry's [`Registry::became_idle`].
-    became_idle: Arc<Notify>,
+    /// The registry's [`Registry::changed`].
+    changed: Arc<Notify>,
 }
 
 impl Conn {
@@ -137,6 +157,13 @@ impl Conn {
     fn is_authenticated(&self) -> bool {
         self.authenticated.load(Ordering::SeqCst)
     }
+
+    /// When its first-request grace ends, if it has not begun a request and the grace has not
+    /// ended by `now`: until then it is never closed to make room.
+    fn protected_until(&self, grace: Duration, now: Instant) -> Option<Instant> {
+        let until = self.accepted + grace;
+        (!self.served.load(Ordering::SeqCst) && now < until).then_some(until)
+    }
 }
 
 /// The open connections of one listener, by remote address.
@@ -147,9 +174,10 @@ struct Registry {
     fairness: Fairness,
     next_id: AtomicU64,
     open: Mutex<HashMap<SocketAddr, Arc<Conn>>>,
-    /// Told whenever a connection's last stream ends: a new connection waiting for a place
-    /// (see [`Registry::place_for`]) looks again for one to close.
-    became_idle: Arc<Notify>,
+    /// Told whenever a connection's last stream ends, a connection authenticates or one is
+    /// removed: a new connection waiting for room (see [`Registry::admit`] and
+    /// [`Registry::place_for`]) looks again.
+    changed: Arc<Notify>,
 }
 
 impl Registry {
@@ -160,7 +188,7 @@ impl Registry {
             fairness,
             next_id: AtomicU64::new(0),
             open: Mutex::new(HashMap::new()),
-            became_idle: Arc::new(Notify::new()),
+            changed: Arc::new(Notify::new()),
         }
     }
 
@@ -183,9 +211,14 @@ impl Registry {
         victims: Victims,
         why: &'static str,
     ) -> bool {
+        let (grace, now) = (self.fairness.first_request_grace, Instant::now());
         let victim = open
             .iter()
             .filter(|(_, c)| c.idle() && which(c) && (victims == Victims::AnyIdle || !c.is_authenticated()))
+            // A connection that has not yet had the time to send its first request is not idle
+            // but new: closing it failed 8-20% of the calls of clients that connected during a
+            // flood, between their connect and their request.
+            .filter(|(_, c)| c.protected_until(grace, now).is_none())
             // `false` (anonymous) sorts before `true`, then the oldest first.
             .min_by_key(|(_, c)| (c.is_authenticated(), c.id))
             .map(|(a, _)| *a);
@@ -205,38 +238,75 @@ impl Registry {
     }
 
     /// Registers a new connection from `addr`, first making room under the per-peer cap and
-    /// the anonymous share; `None`: no room can be made, refuse it.
-    fn admit(&self, addr: SocketAddr) -> Option<Arc<Conn>> {
-        let mut open = self.lock();
-        let anonymous =
-            |c: &Conn, ip: Option<IpAddr>| !c.authenticated.load(Ordering::SeqCst) && ip.is_none_or(|ip| c.peer == ip);
-        let ip = addr.ip();
-        let of_peer = open.values().filter(|c| anonymous(c, Some(ip))).count();
-        if of_peer >= self.fairness.max_connections_per_peer.max(1)
-            && !self.evict_oldest(&mut open, |c| c.peer == ip, Victims::Anonymous, "per-peer connection cap")
-        {
-            tracing::warn!(listener = self.name, peer = %addr, "connection refused: per-peer cap of anonymous connections");
-            return None;
+    /// the anonymous share; `None`: no room can be made, refuse it. Where the only connections
+    /// that could make room under the anonymous share are new ones still in their
+    /// first-request grace, it waits until one of them may be closed (or closes, or
+    /// authenticates), and the accept loop with it, so that later connections wait behind it
+    /// in the kernel's backlog: admission stays in arrival order.
+    async fn admit(&self, addr: SocketAddr) -> Option<Arc<Conn>> {
+        loop {
+            // Enabled before looking, so that a change in between is not missed.
+            let changed = self.changed.notified();
+            tokio::pin!(changed);
+            changed.as_mut().enable();
+            match self.try_admit(addr) {
+                Admission::In(conn) => return Some(conn),
+                Admission::Refused => return None,
+                Admission::WaitUntil(t) => {
+                    tokio::select! {
+                        _ = changed => {}
+                        _ = tokio::time::sleep_until(t) => {}
+                    }
+                }
+            }
         }
-        let all = open.values().filter(|c| anonymous(c, None)).count();
+    }
+
+    /// One try of [`Registry::admit`].
+    fn try_admit(&self, addr: SocketAddr) -> Admission {
+        let mut open = self.lock();
+        let ip = addr.ip();
+        // Every connection of the peer counts, authenticated ones too: a client holding the
+        // token once kept every place with stalled requests, and one reconnecting at once was
+        // let in again each time one was cut, so that a fresh client waited 7-9 s.
+        let of_peer = open.values().filter(|c| c.peer == ip).count();
+        if of_peer >= self.fairness.max_connections_per_peer.max(1)
+            && !self.evict_oldest(&mut open, |c| c.peer == ip, Victims::AnyIdle, "per-peer connection cap")
+        {
+            tracing::warn!(listener = self.name, peer = %addr, "connection refused: the peer holds its share of connections");
+            return Admission::Refused;
+        }
+        let all = open.values().filter(|c| !c.is_authenticated()).count();
         if all >= self.anonymous_share()
             && !self.evict_oldest(&mut open, |_| true, Victims::Anonymous, "places kept for authenticated clients")
         {
+            let now = Instant::now();
+            let grace = self.fairness.first_request_grace;
+            let fresh = open
+                .values()
+                .filter(|c| !c.is_authenticated() && c.idle())
+                .filter_map(|c| c.protected_until(grace, now))
+                .min();
+            if let Some(t) = fresh {
+                return Admission::WaitUntil(t);
+            }
             tracing::warn!(listener = self.name, peer = %addr, "connection refused: every anonymous place is busy");
-            return None;
+            return Admission::Refused;
         }
         let conn = Arc::new(Conn {
             id: self.next_id.fetch_add(1, Ordering::SeqCst),
             peer: ip,
+            accepted: Instant::now(),
+            served: AtomicBool::new(false),
             streams: AtomicUsize::new(0),
             authenticated: AtomicBool::new(false),
             evicted: AtomicBool::new(false),
             idle_since: Mutex::new(Instant::now()),
             reader: Mutex::new(None),
-            became_idle: self.became_idle.clone(),
+            changed: self.changed.clone(),
         });
         open.insert(addr, conn.clone());
-        Some(conn)
+        Admission::In(conn)
     }
 
     /// A place under [`Limits::max_connections`] for `newcomer`, admitted and waiting: a free
@@ -250,9 +320,9 @@ impl Registry {
                 return p;
             }
             // Enabled before looking, so that a stream that ends in between is not missed.
-            let became_idle = self.became_idle.notified();
-            tokio::pin!(became_idle);
-            became_idle.as_mut().enable();
+            let changed = self.changed.notified();
+            tokio::pin!(changed);
+            changed.as_mut().enable();
             let others = |c: &Conn| c.id != newcomer.id;
             if self.evict_oldest(&mut self.lock(), others, Victims::AnyIdle, "connection limit reached") {
                 // The closed connection gives its place back once its task drops it.
@@ -267,9 +337,25 @@ impl Registry {
                      the new connection waits until one closes or becomes idle"
                 );
             }
+            // A connection under its first-request grace may be closed once the grace ends.
+            let now = Instant::now();
+            let grace = self.fairness.first_request_grace;
+            let next_grace_end = self
+                .lock()
+                .values()
+                .filter(|c| c.id != newcomer.id && c.idle())
+                .filter_map(|c| c.protected_until(grace, now))
+                .min();
+            let grace_ends = async {
+                match next_grace_end {
+                    Some(t) => tokio::time::sleep_until(t).await,
+                    None => std::future::pending().await,
+                }
+            };
             tokio::select! {
                 p = places.clone().acquire_owned() => return p.expect("the semaphore is never closed"),
-                _ = became_idle => {}
+                _ = changed => {}
+                _ = grace_ends => {}
             }
         }
     }
@@ -279,7 +365,17 @@ impl Registry {
         if open.get(&addr).is_some_and(|c| Arc::ptr_eq(c, conn)) {
             open.remove(&addr);
         }
+        drop(open);
+        self.changed.notify_waiters();
     }
+}
+
+/// What [`Registry::try_admit`] found.
+enum Admission {
+    In(Arc<Conn>),
+    Refused,
+    /// No room now; a connection in its first-request grace may make room at this instant.
+    WaitUntil(Instant),
 }
 
 /// Which idle connections [`Registry::evict_oldest`] may close.
@@ -301,11 +397,15 @@ impl Connection {
     /// The connection's client passed the token check: it may use the reserved places, and it
     /// is never closed to make room.
     pub fn authenticated(&self) {
-        self.0.authenticated.store(true, Ordering::SeqCst);
+        if !self.0.authenticated.swap(true, Ordering::SeqCst) {
+            // It no longer counts against the anonymous share.
+            self.0.changed.notify_waiters();
+        }
     }
 
     /// An open stream: the connection is not idle until the returned guard is dropped.
     pub fn open_stream(&self) -> OpenStream {
+        self.0.served.store(true, Ordering::SeqCst);
         self.0.streams.fetch_add(1, Ordering::SeqCst);
         OpenStream(self.0.clone())
     }
@@ -321,7 +421,7 @@ impl Drop for OpenStream {
             *self.0.idle_since.lock().unwrap_or_else(|p| p.into_inner()) = Instant::now();
             // The reader may be waiting with no idle timer armed; it arms one now.
             self.0.wake();
-            self.0.became_idle.notify_waiters();
+            self.0.changed.notify_waiters();
         }
     }
 }
@@ -523,7 +623,11 @@ fn accept_loop(listener: TcpListener, limits: Limits, registry: Option<Arc<Regis
                         Ok(permit) => (permit, None),
                         Err(r) => {
                             let Ok(addr) = inner.peer_addr() else { continue };
-                            let Some(conn) = r.admit(addr) else { continue };
+                            let admitted = tokio::select! {
+                                c = r.admit(addr) => c,
+                                _ = tx.closed() => return,
+                            };
+                            let Some(conn) = admitted else { continue };
                             let permit = tokio::select! {
                                 p = r.place_for(&conn, &places) => p,
                                 _ = tx.closed() => return,
@@ -601,6 +705,8 @@ where
         // watcher reconnects and is told the current status at once) or to make room.
         let open = conn.as_ref().filter(|_| req.uri().path() != HEALTH_WATCH_PATH).map(Connection::open_stream);
         if let Some(c) = conn {
+            // Any request, a health watch too, ends the connection's first-request grace.
+            c.0.served.store(true, Ordering::SeqCst);
             req.extensions_mut().insert(c);
         }
         let fut = self.inner.call(req);
@@ -777,7 +883,12 @@ where
 mod tests {
     use super::*;
 
+    /// A registry with no first-request grace: a connection may be closed as soon as it is in.
     fn registry(max_connections: usize, per_peer: usize, reserved: usize) -> Registry {
+        registry_with_grace(max_connections, per_peer, reserved, Duration::ZERO)
+    }
+
+    fn registry_with_grace(max_connections: usize, per_peer: usize, reserved: usize, grace: Duration) -> Registry {
         let limits = Limits {
             max_connections,
             handshake_timeout: Duration::from_secs(1),
@@ -787,8 +898,17 @@ mod tests {
             idle_timeout: Duration::from_secs(1),
             max_connections_per_peer: per_peer,
             reserved_connections: reserved,
+            first_request_grace: grace,
         };
         Registry::new("test", limits, fairness)
+    }
+
+    /// [`Registry::try_admit`], where waiting counts as not admitted.
+    fn admit(r: &Registry, addr: SocketAddr) -> Option<Arc<Conn>> {
+        match r.try_admit(addr) {
+            Admission::In(c) => Some(c),
+            Admission::Refused | Admission::WaitUntil(_) => None,
+        }
     }
 
     fn addr(host: u8, port: u16) -> SocketAddr {
@@ -798,36 +918,117 @@ mod tests {
     #[tokio::test]
     async fn a_peer_past_its_cap_closes_its_own_oldest_idle_connection() {
         let r = registry(100, 2, 0);
-        let first = r.admit(addr(1, 1)).unwrap();
-        let second = r.admit(addr(1, 2)).unwrap();
-        let other = r.admit(addr(2, 1)).unwrap();
-        let _third = r.admit(addr(1, 3)).unwrap();
+        let first = admit(&r, addr(1, 1)).unwrap();
+        let second = admit(&r, addr(1, 2)).unwrap();
+        let other = admit(&r, addr(2, 1)).unwrap();
+        let _third = admit(&r, addr(1, 3)).unwrap();
         assert!(first.evicted.load(Ordering::SeqCst), "the peer's oldest makes room");
         assert!(!second.evicted.load(Ordering::SeqCst) && !other.evicted.load(Ordering::SeqCst));
-        // Busy and authenticated connections are never closed to make room: a new one is
-        // refused instead.
+        // Busy connections are never closed to make room: a new one is refused instead.
         let _busy = Connection(second.clone()).open_stream();
-        Connection(r.lock()[&addr(1, 3)].clone()).authenticated();
-        let fourth = r.admit(addr(1, 4)).expect("the authenticated one does not count against the cap");
-        let _busy_too = Connection(fourth).open_stream();
-        assert!(!second.evicted.load(Ordering::SeqCst));
-        assert!(r.admit(addr(1, 5)).is_none(), "every anonymous connection of the peer is busy");
+        let third = r.lock()[&addr(1, 3)].clone();
+        Connection(third.clone()).authenticated();
+        let _third_busy = Connection(third.clone()).open_stream();
+        assert!(admit(&r, addr(1, 4)).is_none(), "every connection of the peer is busy");
+        assert!(!second.evicted.load(Ordering::SeqCst) && !third.evicted.load(Ordering::SeqCst));
+    }
+
+    /// A client holding the token kept every place with stalled requests, reconnecting as
+    /// each was cut; its authenticated connections count against its cap now, busy or idle.
+    #[tokio::test]
+    async fn authenticated_connections_count_against_their_peers_cap() {
+        let r = registry(100, 2, 0);
+        let a = admit(&r, addr(1, 1)).unwrap();
+        let b = admit(&r, addr(1, 2)).unwrap();
+        for c in [&a, &b] {
+            Connection(c.clone()).authenticated();
+        }
+        let a_busy = Connection(a.clone()).open_stream();
+        let _b_busy = Connection(b.clone()).open_stream();
+        assert!(admit(&r, addr(1, 3)).is_none(), "a third connection of the peer is refused");
+        assert!(admit(&r, addr(2, 1)).is_some(), "another peer is not");
+        // An idle one of the peer's own, authenticated or not, makes room for its new one.
+        drop(a_busy);
+        assert!(admit(&r, addr(1, 4)).is_some());
+        assert!(a.evicted.load(Ordering::SeqCst) && !b.evicted.load(Ordering::SeqCst));
+    }
+
+    /// Fresh connections of clients that connected during a flood were closed to make room
+    /// before they had sent their first request; none is now, until its grace ends.
+    #[tokio::test]
+    async fn a_new_connection_is_not_closed_before_it_could_send_its_first_request() {
+        let grace = Duration::from_millis(300);
+        let r = registry_with_grace(100, 2, 0, grace);
+        let fresh = admit(&r, addr(1, 1)).unwrap();
+        let served = admit(&r, addr(1, 2)).unwrap();
+        // `served` made a request, which has ended: it is idle, and it has had its chance.
+        drop(Connection(served.clone()).open_stream());
+        assert!(admit(&r, addr(1, 3)).is_some());
+        assert!(served.evicted.load(Ordering::SeqCst), "an idle connection that made its request makes room");
+        assert!(!fresh.evicted.load(Ordering::SeqCst), "the fresh one is kept though it is older");
+        assert!(admit(&r, addr(1, 4)).is_none(), "with only fresh ones left, the newcomer is refused");
+        assert!(!fresh.evicted.load(Ordering::SeqCst));
+        // Past max_connections too: a waiting newcomer takes a fresh one's place only once
+        // its grace has ended.
+        // (Two places for anonymous connections in the registry, so that the newcomer is
+        // admitted; one place under the limit, which the fresh one holds.)
+        let r = registry_with_grace(2, 100, 0, grace);
+        let places = Arc::new(Semaphore::new(1));
+        let fresh = admit(&r, addr(1, 1)).unwrap();
+        let fresh_place = places.clone().try_acquire_owned().unwrap();
+        let newcomer = admit(&r, addr(2, 1)).unwrap();
+        let place = r.place_for(&newcomer, &places);
+        tokio::pin!(place);
+        assert!(tokio::time::timeout(grace / 3, place.as_mut()).await.is_err(), "the fresh one keeps its place");
+        assert!(!fresh.evicted.load(Ordering::SeqCst));
+        // After its grace the fresh one is closed (the test drops its place, as its task would).
+        let closed = tokio::time::timeout(Duration::from_secs(10), async {
+            while !fresh.evicted.load(Ordering::SeqCst) {
+                tokio::select! {
+                    _ = place.as_mut() => panic!("a place appeared while the fresh one held it"),
+                    _ = tokio::time::sleep(Duration::from_millis(20)) => {}
+                }
+            }
+        })
+        .await;
+        assert!(closed.is_ok(), "the fresh connection was not closed after its grace");
+        drop(fresh_place);
+        let _place = tokio::time::timeout(Duration::from_secs(5), place).await.expect("its place goes to the newcomer");
+        // Under the anonymous share (one place here) a newcomer waits for the fresh one's
+        // grace too, rather than close it or be refused; it is let in once the grace ends.
+        let r = registry_with_grace(2, 100, 1, grace);
+        let fresh = admit(&r, addr(1, 1)).unwrap();
+        assert!(matches!(r.try_admit(addr(2, 1)), Admission::WaitUntil(_)));
+        let started = Instant::now();
+        let newcomer = tokio::time::timeout(Duration::from_secs(10), r.admit(addr(2, 1))).await;
+        assert!(newcomer.expect("admitted once the grace ended").is_some());
+        assert!(started.elapsed() >= grace / 2 && fresh.evicted.load(Ordering::SeqCst));
+        // A fresh connection that authenticates leaves the anonymous share at once.
+        let r = registry_with_grace(2, 100, 1, Duration::from_secs(3600));
+        let fresh = admit(&r, addr(1, 1)).unwrap();
+        let waiting = r.admit(addr(2, 1));
+        tokio::pin!(waiting);
+        assert!(tokio::time::timeout(grace / 3, waiting.as_mut()).await.is_err());
+        Connection(fresh.clone()).authenticated();
+        let newcomer = tokio::time::timeout(Duration::from_secs(5), waiting).await;
+        assert!(newcomer.expect("admitted once the fresh one authenticated").is_some());
+        assert!(!fresh.evicted.load(Ordering::SeqCst));
     }
 
     #[tokio::test]
     async fn anonymous_connections_never_take_the_reserved_places() {
         // 4 places, 2 kept for authenticated clients.
         let r = registry(4, 100, 2);
-        let a = r.admit(addr(1, 1)).unwrap();
-        let b = r.admit(addr(2, 1)).unwrap();
-        let c = r.admit(addr(3, 1)).unwrap();
+        let a = admit(&r, addr(1, 1)).unwrap();
+        let b = admit(&r, addr(2, 1)).unwrap();
+        let c = admit(&r, addr(3, 1)).unwrap();
         assert!(a.evicted.load(Ordering::SeqCst), "a third anonymous one closes the oldest");
         Connection(b.clone()).authenticated();
         Connection(c.clone()).authenticated();
-        let d = r.admit(addr(4, 1)).unwrap();
-        let e = r.admit(addr(5, 1)).unwrap();
+        let d = admit(&r, addr(4, 1)).unwrap();
+        let e = admit(&r, addr(5, 1)).unwrap();
         assert!(!d.evicted.load(Ordering::SeqCst) && !e.evicted.load(Ordering::SeqCst));
-        let _f = r.admit(addr(6, 1)).unwrap();
+        let _f = admit(&r, addr(6, 1)).unwrap();
         assert!(d.evicted.load(Ordering::SeqCst), "anonymous ones share what is not reserved");
         assert!(!b.evicted.load(Ordering::SeqCst) && !c.evicted.load(Ordering::SeqCst));
         // Never more than half is reserved: a new client always has a place to authenticate in.
@@ -837,15 +1038,15 @@ mod tests {
     #[tokio::test]
     async fn past_the_connection_limit_idle_connections_make_room_anonymous_ones_first() {
         let r = registry(100, 100, 0);
-        let old = r.admit(addr(1, 1)).unwrap();
+        let old = admit(&r, addr(1, 1)).unwrap();
         Connection(old.clone()).authenticated();
-        let young = r.admit(addr(2, 1)).unwrap();
+        let young = admit(&r, addr(2, 1)).unwrap();
         Connection(young.clone()).authenticated();
-        let anonymous = r.admit(addr(3, 1)).unwrap();
-        let busy = r.admit(addr(4, 1)).unwrap();
+        let anonymous = admit(&r, addr(3, 1)).unwrap();
+        let busy = admit(&r, addr(4, 1)).unwrap();
         Connection(busy.clone()).authenticated();
         let _open = Connection(busy.clone()).open_stream();
-        let newcomer = r.admit(addr(5, 1)).unwrap();
+        let newcomer = admit(&r, addr(5, 1)).unwrap();
         let evict = || r.evict_oldest(&mut r.lock(), |c| c.id != newcomer.id, Victims::AnyIdle, "test");
         let evicted = |c: &Conn| c.evicted.load(Ordering::SeqCst);
         assert!(evict() && evicted(&anonymous), "the anonymous one goes first, though it is younger");
@@ -859,15 +1060,15 @@ mod tests {
     async fn a_waiting_connection_takes_the_place_of_one_that_becomes_idle() {
         let r = registry(2, 100, 0);
         let places = Arc::new(Semaphore::new(2));
-        let a = r.admit(addr(1, 1)).unwrap();
+        let a = admit(&r, addr(1, 1)).unwrap();
         let a_place = places.clone().try_acquire_owned().unwrap();
-        let b = r.admit(addr(2, 1)).unwrap();
+        let b = admit(&r, addr(2, 1)).unwrap();
         let _b_place = places.clone().try_acquire_owned().unwrap();
         Connection(a.clone()).authenticated();
         Connection(b.clone()).authenticated();
         let a_stream = Connection(a.clone()).open_stream();
         let _b_stream = Connection(b.clone()).open_stream();
-        let newcomer = r.admit(addr(3, 1)).unwrap();
+        let newcomer = admit(&r, addr(3, 1)).unwrap();
         let place = r.place_for(&newcomer, &places);
         tokio::pin!(place);
         let short = Duration::from_millis(50);

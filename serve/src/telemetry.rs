@@ -496,6 +496,8 @@ pub async fn serve_metrics(
         max_connections_per_peer: METRICS_MAX_CONNECTIONS_PER_PEER,
         // The endpoint has no token: nobody could use a reserved place.
         reserved_connections: 0,
+        // The request's own deadline.
+        first_request_grace: Duration::from_secs(5),
     };
     let mut incoming = crate::listen::Connections::new(limits, fairness, "metrics").incoming(listener);
     loop {

@@ -65,8 +65,9 @@ pub struct PoolConfig {
     /// (ms): one that sent the HTTP/2 preface and then nothing would otherwise hold its place
     /// for ever. Actors call every heartbeat, so theirs never idle; keepalive pings are no call.
     pub idle_timeout_ms: u64,
-    /// Most gateway connections of one IP address that have not yet made a call with the
-    /// shared token; past it the peer's oldest idle one is closed to make room.
+    /// Most gateway connections of one IP address, those that presented the token too (one
+    /// host's actors share it); past it the peer's oldest idle one is closed to make room, or
+    /// the new one refused.
     pub max_connections_per_peer: usize,
     /// Gateway connections kept for actors that presented the token (at most half of
     /// `max_connections`): connections without it never hold them.
@@ -365,6 +366,8 @@ impl Pool {
             idle_timeout: Duration::from_millis(self.shared.config.idle_timeout_ms),
             max_connections_per_peer: self.shared.config.max_connections_per_peer,
             reserved_connections: self.shared.config.reserved_connections,
+            // As long as a new connection has for its preface.
+            first_request_grace: Duration::from_millis(self.shared.config.handshake_timeout_ms),
         };
         let connections = Connections::new(limits, fairness, "actor gateway");
         // The accept loop sets TCP_NODELAY: without it, Nagle and delayed ACKs hold small

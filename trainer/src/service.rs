@@ -217,6 +217,7 @@ pub const FAIRNESS: Fairness = Fairness {
     idle_timeout: std::time::Duration::from_secs(300),
     max_connections_per_peer: 16,
     reserved_connections: 16,
+    first_request_grace: std::time::Duration::from_secs(10),
 };
 
 /// Serves `metahrl.v1.Learner` on `listener` until `shutdown` resolves, under [`LIMITS`] and
@@ -322,7 +323,15 @@ mod tests {
     }
 
     async fn preface(addr: std::net::SocketAddr) -> tokio::net::TcpStream {
-        let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+        preface_from(addr, 1).await
+    }
+
+    /// [`preface`] from 127.0.0.`host`: connections are capped per address, so a flood that
+    /// must not lock out a client comes from another address than the client's.
+    async fn preface_from(addr: std::net::SocketAddr, host: u8) -> tokio::net::TcpStream {
+        let socket = tokio::net::TcpSocket::new_v4().unwrap();
+        socket.bind(std::net::SocketAddr::from(([127, 0, 0, host], 0))).unwrap();
+        let mut s = socket.connect(addr).await.unwrap();
         // The server may already have closed it to make room for a later one.
         let _ = s.write_all(PREFACE).await;
         s
@@ -337,8 +346,9 @@ mod tests {
 
     /// Connections that sent the preface and then nothing passed the learner's handshake
     /// deadline and held all its places for as long as they liked: the coordinator (and a
-    /// health check) waited behind them. Now one address holds at most its cap of anonymous
-    /// connections, its oldest idle one making room, so a new client is answered.
+    /// health check) waited behind them. Now one address holds at most its cap of connections
+    /// (its further ones refused while its own are new), so a client from another address is
+    /// answered.
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn a_preface_flood_cannot_hold_the_learner() {
         let limits = Limits { max_connections: 16, ..LIMITS };
@@ -346,13 +356,13 @@ mod tests {
         let (addr, stop) = learner(limits, fairness).await;
         let mut flood = Vec::new();
         for _ in 0..40 {
-            flood.push(preface(addr).await);
+            flood.push(preface_from(addr, 2).await);
         }
         let status = metahrl_serve::health::check(&format!("http://{addr}"), "", LIVENESS)
             .await
             .expect("a health check is answered through the flood");
         assert_eq!(status, metahrl_serve::health::ServingStatus::Serving);
-        assert!(closed(flood.remove(0)).await, "the oldest idle connection of the peer still holds its place");
+        assert!(closed(flood.pop().expect("40 connections")).await, "a connection past the peer's cap was let in");
         let _ = stop.send(());
     }
 

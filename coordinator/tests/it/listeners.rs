@@ -64,6 +64,15 @@ async fn idle_connections_are_closed_and_cannot_starve_the_api() {
 /// The HTTP/2 client preface: a connection that sent it has passed the handshake deadline.
 const PREFACE: &[u8] = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n";
 
+/// A TCP connection to `addr` from 127.0.0.2: a flood from another address than the clients
+/// it must not lock out (who connect from 127.0.0.1). Connections are capped per address, so
+/// a client that shares its address with a flood shares its cap.
+async fn connect_from_another_address(addr: std::net::SocketAddr) -> std::io::Result<tokio::net::TcpStream> {
+    let socket = tokio::net::TcpSocket::new_v4()?;
+    socket.bind(std::net::SocketAddr::from(([127, 0, 0, 2], 0)))?;
+    socket.connect(addr).await
+}
+
 /// A fresh client's call and a fresh `/healthz`, each on a new connection, timed.
 async fn fresh_calls(server: &TestServer) -> (Duration, Duration) {
     let started = Instant::now();
@@ -86,8 +95,9 @@ async fn fresh_calls(server: &TestServer) -> (Duration, Duration) {
 
 /// 257 connections that send the HTTP/2 preface and then sit idle (and as many silent ones on
 /// the metrics port) once held every place of a coordinator under `ulimit -n 256` (128
-/// connections): new clients waited, `/healthz` too. Now a peer's anonymous connections are
-/// capped and its oldest idle one makes room, so a fresh client is answered at once.
+/// connections): new clients waited, `/healthz` too. Now a peer's connections are capped (its
+/// further ones refused while its own are new), so a fresh client from another address is
+/// answered at once.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_preface_flood_locks_out_neither_the_api_nor_healthz() {
     let dir = tempfile::tempdir().unwrap();
@@ -107,11 +117,11 @@ async fn a_preface_flood_locks_out_neither_the_api_nor_healthz() {
         .job_id;
     let mut flood = Vec::new();
     for _ in 0..257 {
-        let mut s = tokio::net::TcpStream::connect(server.addr).await.unwrap();
-        // The server may already have closed it to make room for a later one.
+        let mut s = connect_from_another_address(server.addr).await.unwrap();
+        // The server may already have closed it, past the peer's cap.
         let _ = s.write_all(PREFACE).await;
         flood.push(s);
-        flood.push(tokio::net::TcpStream::connect(server.metrics_addr).await.unwrap());
+        flood.push(connect_from_another_address(server.metrics_addr).await.unwrap());
     }
     // Throughout the flood (the flood's connections are all still held on our side).
     for _ in 0..3 {
@@ -584,5 +594,146 @@ async fn a_request_that_is_not_grpc_is_unsupported_media_type() {
         (200, Some(Code::Ok)),
         "gRPC with its encoding named is gRPC"
     );
+    server.stop().await;
+}
+
+/// A client holding the token, from 127.0.0.2, that keeps every connection it can get busy with
+/// SubmitJob bodies that never finish, and reconnects at once whenever one is cut or closed.
+struct StalledFlood {
+    stop: Arc<std::sync::atomic::AtomicBool>,
+    tasks: Vec<tokio::task::JoinHandle<()>>,
+}
+
+impl StalledFlood {
+    fn start(addr: std::net::SocketAddr, connections: usize) -> StalledFlood {
+        let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let tasks = (0..connections)
+            .map(|_| {
+                let stop = stop.clone();
+                tokio::spawn(async move {
+                    while !stop.load(std::sync::atomic::Ordering::SeqCst) {
+                        let endpoint = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
+                            .unwrap()
+                            .local_address(Some([127, 0, 0, 2].into()));
+                        let Ok(channel) = endpoint.connect().await else {
+                            tokio::time::sleep(Duration::from_millis(5)).await;
+                            continue;
+                        };
+                        let calls: Vec<_> = (0..4)
+                            .map(|_| {
+                                let mut channel = channel.clone();
+                                // A frame header that promises 100 bytes, and 3 of them.
+                                let body = tonic::body::Body::new(Stalled(Some(bytes::Bytes::from_static(&[
+                                    0, 0, 0, 0, 100, b'a', b'b', b'c',
+                                ]))));
+                                tokio::spawn(async move { raw_call_with(&mut channel, "SubmitJob", body).await })
+                            })
+                            .collect();
+                        for c in calls {
+                            let _ = c.await;
+                        }
+                    }
+                })
+            })
+            .collect();
+        StalledFlood { stop, tasks }
+    }
+
+    fn stop(self) {
+        self.stop.store(true, std::sync::atomic::Ordering::SeqCst);
+        for t in self.tasks {
+            t.abort();
+        }
+    }
+}
+
+/// A client with the token that kept every connection busy with stalled SubmitJob bodies, each
+/// cut by the body deadline and sent again at once on a new connection, locked authenticated
+/// clients out: a fresh ListJobs took 7-9 s and health checks failed. Its connections count
+/// against its address's cap now, authenticated or not, so the rest of the places stay for
+/// others and a fresh client is answered at once, throughout.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_token_holders_stalled_flood_locks_no_one_out() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start_with(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN), |c| {
+        c.max_connections = 16;
+        c.max_connections_per_peer = 4;
+        // Longer than a fresh client is given below: a client that has to wait for a stalled
+        // body to be cut fails the test.
+        c.request_body_timeout_ms = 8_000;
+    })
+    .await;
+    drop(server.client().await);
+    let flood = StalledFlood::start(server.addr, 32);
+    // Let the flood take what it can.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    for round in 0..5 {
+        let started = Instant::now();
+        drop(fresh_list_jobs(server.addr).await);
+        let took = started.elapsed();
+        assert!(took < Duration::from_secs(3), "round {round}: ListJobs took {took:?} during the flood");
+        let status = metahrl_serve::health::check(&format!("http://{}", server.addr), "", Duration::from_secs(3))
+            .await
+            .unwrap_or_else(|e| panic!("round {round}: the health check failed during the flood: {e}"));
+        assert_eq!(status, metahrl_serve::health::ServingStatus::Serving);
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    }
+    flood.stop();
+    server.stop().await;
+}
+
+/// Whether the server has closed `s` (EOF or an error), reading whatever it sent (its HTTP/2
+/// settings) until it has been quiet for a moment.
+async fn closed_by_server(s: &mut tokio::net::TcpStream) -> bool {
+    let mut buf = [0u8; 1024];
+    loop {
+        match tokio::time::timeout(Duration::from_millis(200), s.read(&mut buf)).await {
+            Err(_) => return false,
+            Ok(Ok(0) | Err(_)) => return true,
+            Ok(Ok(_)) => {}
+        }
+    }
+}
+
+/// Clients that connected during a flood of idle connections from many addresses had their
+/// new connections closed to make room before they had sent their first request (8-20% of
+/// their calls failed, those whose request was on its way). A connection is not closed to make
+/// room before it has had its request body deadline to send that request.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_new_connection_survives_a_flood_until_its_first_request() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start_with(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN), |c| {
+        // 16 places for anonymous connections; 4 per address.
+        c.max_connections = 32;
+        c.reserved_connections = 16;
+        c.max_connections_per_peer = 4;
+    })
+    .await;
+    drop(server.client().await);
+    // Clients that have connected and sent the preface, and not yet their request.
+    let mut clients = Vec::new();
+    for _ in 0..3 {
+        let mut s = tokio::net::TcpStream::connect(server.addr).await.unwrap();
+        s.write_all(PREFACE).await.unwrap();
+        clients.push(s);
+    }
+    // Idle connections from 8 other addresses, four times the anonymous places.
+    let mut flood = Vec::new();
+    for _ in 0..8 {
+        for host in 2..10u8 {
+            let socket = tokio::net::TcpSocket::new_v4().unwrap();
+            socket.bind(std::net::SocketAddr::from(([127, 0, 0, host], 0))).unwrap();
+            if let Ok(mut s) = socket.connect(server.addr).await {
+                let _ = s.write_all(PREFACE).await;
+                flood.push(s);
+            }
+        }
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    for (i, c) in clients.iter_mut().enumerate() {
+        assert!(!closed_by_server(c).await, "client {i}'s new connection was closed before its first request");
+    }
+    drop(flood);
+    drop(clients);
     server.stop().await;
 }
