@@ -16,9 +16,13 @@
 #           `/healthz` answer within a second throughout, and the running job succeeds;
 #   churn   300 WatchJob streams opened and dropped mid-stream while a job runs: the job
 #           succeeds and the coordinator holds no more descriptors than before;
-#   idle    128 connections that each make one call (authenticated: the drills run without a
-#           token, so every call passes the check) and then sit idle, every place under
-#           `ulimit -n 256`: ListJobs from a new client answers within a second throughout.
+#   idle    128 connections from four addresses that each make one call (authenticated: the
+#           drills run without a token, so every call passes the check) and then sit idle,
+#           every place under `ulimit -n 256`: ListJobs from a new client answers within a
+#           second throughout.
+# The floods come from 127.0.0.2 and up, the clients they must not lock out from 127.0.0.1:
+# connections are capped per address, and a client sharing an address with a flood shares
+# its cap.
 # Usage: deploy/drills.sh [disk|paging|flood|poison|preface|churn|idle ...]   (default: all seven)
 # Needs root (to mount the tmpfs); without it the script FAILS: a drill that cannot run must
 # not look like one that passed.
@@ -201,7 +205,8 @@ host, port = sys.argv[1].rsplit(":", 1)
 held = []
 for _ in range(300):
     try:
-        held.append(socket.create_connection((host, int(port)), timeout=5))
+        # From 127.0.0.2, as every flood here (see the header).
+        held.append(socket.create_connection((host, int(port)), timeout=5, source_address=("127.0.0.2", 0)))
     except OSError:
         pass
 time.sleep(60)
@@ -288,14 +293,18 @@ def addr(a):
     host, port = a.rsplit(":", 1)
     return host, int(port)
 held = []
+# From 127.0.0.2: connections are capped per address, and the clients the flood must not lock
+# out (grpcurl, /healthz) come from 127.0.0.1. A client sharing an address with a flood shares
+# its cap.
+other = ("127.0.0.2", 0)
 for _ in range(257):
-    s = socket.create_connection(addr(api), timeout=5)
+    s = socket.create_connection(addr(api), timeout=5, source_address=other)
     try:
         s.sendall(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n")
     except OSError:
-        pass  # closed at once to make room for a later one: what the drill is about
+        pass  # refused at once, past the address's cap: what the drill is about
     held.append(s)
-    held.append(socket.create_connection(addr(metrics), timeout=5))
+    held.append(socket.create_connection(addr(metrics), timeout=5, source_address=other))
 open(ready, "w").close()
 time.sleep(120)
 EOF
@@ -376,8 +385,10 @@ def one_call(s):
         if kind == 1 and stream == 1 and flags & 1:
             return
 held = []
-for _ in range(128):
-    s = socket.create_connection((host, int(port)), timeout=10)
+for i in range(128):
+    # From four addresses other than grpcurl's, 32 each: an address holds at most its cap of
+    # connections (32), made calls or not, so one address could not hold every place.
+    s = socket.create_connection((host, int(port)), timeout=10, source_address=(f"127.0.0.{2 + i % 4}", 0))
     one_call(s)
     held.append(s)
 open(ready, "w").close()
