@@ -8,8 +8,9 @@
 #   flood   300 idle TCP connections under `ulimit -n 256`: the API still answers and the
 #           running job still succeeds (fault 3);
 #   poison  jobs that would exhaust memory, never finish or fail late (a 10^8-unit layer,
-#           10^9 epochs, 2,000 layers, a friction under MuJoCo's minimum, no name) are refused
-#           at submit naming the field, the coordinator stays up, and a queued job is
+#           10^9 epochs, 2,000 layers, a friction under MuJoCo's minimum, a torso of 1e-300,
+#           no name) are refused at submit naming the field, the coordinator stays up, and a
+#           queued job is
 #           cancelled offline with `metahrl coordinator --cancel`;
 #   preface 257 connections that send the HTTP/2 preface and then sit idle (and 257 silent
 #           ones on the metrics port) against a coordinator under `ulimit -n 256`: ListJobs and
@@ -234,7 +235,8 @@ drill_poison() {
     'hyper|{"skill_ppo": {"update_epochs": 1000000000}}|hyperparameters.skill_ppo.update_epochs' \
     'hyper|{"maml": {"outer_steps": 1000000000000}}|hyperparameters.maml.outer_steps' \
     'hyper|{"maml": {"hidden": [4096, 4096, 4096, 4096]}}|hyperparameters.maml.hidden' \
-    'table1|{"name": "slippery", "friction": [5e-324, 1], "torso_scale": 1, "ankle_scale": [1, 1, 1, 1]}|table1_presets[1]' \
+    'table1|{"name": "slippery", "friction": [5e-324, 1], "torso_scale": 1, "ankle_scale": [1, 1, 1, 1]}|table1_presets[1].friction[0]' \
+    'table1|{"name": "no_torso", "friction": [1, 1], "torso_scale": 1e-300, "ankle_scale": [1, 1, 1, 1]}|table1_presets[1].torso_scale' \
     'name||name'; do
     IFS='|' read -r kind value field <<<"$case"
     body="$(job_body 1 | python3 -c '

@@ -219,9 +219,9 @@ async fn a_job_is_cancelled_offline_on_the_data_directory() {
     server.stop().await;
 }
 
-/// A user's own configuration that is in range but does not make a MuJoCo model, refused at
-/// submit instead of failing the job after its skills trained; an empty name is refused; the
-/// value is shown as given.
+/// A user's own configuration that would not make a MuJoCo model (a friction under MuJoCo's
+/// minimum, a vanishing ankle), refused at submit naming the value's field instead of failing
+/// the job after its skills trained; an empty name is refused; the value is shown as given.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn what_a_unit_will_need_is_checked_at_submit() {
     let dir = tempfile::tempdir().unwrap();
@@ -239,8 +239,16 @@ async fn what_a_unit_will_need_is_checked_at_submit() {
         pb::JobSpec::from(&spec)
     };
     let cases = [
-        (wire(&|s| s.table1_presets.push(inline("slippery", [5e-324, 1.0], 1.0))), "table1_presets[2]", "5e-324"),
-        (wire(&|s| s.table2_presets.push(inline("thin", [1.0, 1.0], 1e-300))), "table2_presets[2]", "1e-300"),
+        (
+            wire(&|s| s.table1_presets.push(inline("slippery", [5e-324, 1.0], 1.0))),
+            "table1_presets[2].friction[0]",
+            "5e-324 is too small",
+        ),
+        (
+            wire(&|s| s.table2_presets.push(inline("thin", [1.0, 1.0], 1e-300))),
+            "table2_presets[2].ankle_scale[0]",
+            "1e-300 is too small",
+        ),
         (wire(&|s| s.name = String::new()), "name", "empty"),
         (wire(&|s| s.name = "  ".into()), "name", "empty"),
         (wire(&|s| s.table1_presets.push(inline("", [1.0, 1.0], 1.0))), "table1_presets[2].name", "\"\""),
