@@ -10,8 +10,7 @@
 #   poison  jobs that would exhaust memory, never finish or fail late (a 10^8-unit layer,
 #           10^9 epochs, 2,000 layers, a friction under MuJoCo's minimum, a torso of 1e-300,
 #           no name) are refused at submit naming the field, the coordinator stays up, and a
-#           queued job is
-#           cancelled offline with `metahrl coordinator --cancel`;
+#           queued job is cancelled offline with `metahrl coordinator --cancel`;
 #   preface 257 connections that send the HTTP/2 preface and then sit idle (and 257 silent
 #           ones on the metrics port) against a coordinator under `ulimit -n 256`: ListJobs and
 #           `/healthz` answer within a second throughout, and the running job succeeds;

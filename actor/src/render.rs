@@ -365,7 +365,7 @@ fn film_episode(
         actor.act_gaussian(&obs, rng, false, &mut action);
         let step = env.step(&action);
         env.observe(&mut obs);
-        if env.steps() % every == 0 || step.end.is_some() {
+        if env.steps().is_multiple_of(every) || step.end.is_some() {
             film(env, &mut renderer, &mut data)?;
         }
         if step.end.is_some() {
