@@ -665,14 +665,6 @@ pub const MAX_REQUEST_BYTES: usize = 64 * 1024;
 /// Most open streams (calls in progress, WatchJob streams included) of one job API connection.
 pub const MAX_STREAMS_PER_CONNECTION: u32 = 64;
 
-/// The client-streaming calls the job API's server answers (gRPC reflection, which `grpcurl`
-/// uses): their request stream stays open between messages, so the request body deadline
-/// leaves them out. Every other call (the job API's, `grpc.health.v1`'s) sends one message.
-const STREAMING_REQUESTS: &[&str] = &[
-    "/grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
-    "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo",
-];
-
 /// Serves the job API on `listener` (and `/metrics` on `metrics_listener`) and runs jobs, until
 /// `shutdown` resolves; then stops the running unit at its next step, waits for it, and returns
 /// with the database closed.
@@ -755,9 +747,12 @@ pub async fn run(
     };
     let connections = listen::Connections::new(limits, fairness, "job API");
     let mut server_stop = stop_rx.clone();
+    // Every call, reflection's streams too: `grpcurl` sends its few reflection requests and
+    // ends the stream within milliseconds, and a reflection stream left open was use of its
+    // connection that no deadline bounded, so that anonymous clients could hold places with
+    // them for as long as they liked.
     let body_deadline =
-        deadline::BodyDeadlineLayer::new(std::time::Duration::from_millis(config.request_body_timeout_ms))
-            .except(STREAMING_REQUESTS);
+        deadline::BodyDeadlineLayer::new(std::time::Duration::from_millis(config.request_body_timeout_ms));
     let served = tonic::transport::Server::builder()
         .timeout(REQUEST_TIMEOUT)
         // Established connections: a peer that stops answering pings is dropped.

@@ -11,9 +11,12 @@
 //! the call with `DeadlineExceeded` (not `Cancelled`, which tonic's decoder reads as a clean
 //! end of the request), the stream ends and its connection becomes idle.
 //!
-//! Only calls whose request is a single message are bounded: a client-streaming call (gRPC
-//! reflection's `ServerReflectionInfo`) may rightly keep its request stream open between
-//! messages, so its paths are left out ([`BodyDeadlineLayer::except`]).
+//! A client-streaming call may keep its request stream open between messages; a server
+//! whose streams must outlive the deadline leaves their paths out
+//! ([`BodyDeadlineLayer::except`]). The coordinator leaves out none: gRPC reflection's
+//! `ServerReflectionInfo` is the only one it answers, `grpcurl` ends it within milliseconds,
+//! and one left open was an open stream, so its connection was never idle and never made
+//! room.
 
 use std::pin::Pin;
 use std::task::{Context, Poll};

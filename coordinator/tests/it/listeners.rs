@@ -737,3 +737,36 @@ async fn a_new_connection_survives_a_flood_until_its_first_request() {
     drop(clients);
     server.stop().await;
 }
+
+/// A gRPC reflection stream whose client sent a request and then kept its side open was left
+/// out of the body deadline: an open stream, so its connection was never idle, and anonymous
+/// clients could hold places with them for good. It ends at the deadline like every call.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_reflection_stream_left_open_ends_at_the_body_deadline() {
+    use tonic::codegen::{Body as _, Service as _, http};
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start_with(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN), |c| {
+        c.request_body_timeout_ms = 500;
+    })
+    .await;
+    let _ready = server.client().await;
+    let mut channel = channel_to(&server).await;
+    // One whole ServerReflectionRequest (list_services = ""), then nothing, the stream open.
+    let body = tonic::body::Body::new(Stalled(Some(bytes::Bytes::from_static(&[0, 0, 0, 0, 2, 0x3a, 0x00]))));
+    let request = http::Request::builder()
+        .method("POST")
+        .uri("http://localhost/grpc.reflection.v1.ServerReflection/ServerReflectionInfo")
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .body(body)
+        .unwrap();
+    std::future::poll_fn(|cx| channel.poll_ready(cx)).await.unwrap();
+    let ended = tokio::time::timeout(Duration::from_secs(10), async {
+        let response = channel.call(request).await.expect("the server answers");
+        let mut body = std::pin::pin!(response.into_body());
+        while let Some(Ok(_)) = std::future::poll_fn(|cx| body.as_mut().poll_frame(cx)).await {}
+    })
+    .await;
+    assert!(ended.is_ok(), "a reflection stream left open is still open after 10 s");
+    server.stop().await;
+}
