@@ -8,17 +8,21 @@
 #   flood   300 idle TCP connections under `ulimit -n 256`: the API still answers and the
 #           running job still succeeds (fault 3);
 #   poison  jobs that would exhaust memory, never finish or fail late (a 10^8-unit layer,
-#           10^9 epochs, 2,000 layers, a friction under MuJoCo's minimum, no name) are refused
-#           at submit naming the field, the coordinator stays up, and a queued job is
-#           cancelled offline with `metahrl coordinator --cancel`;
+#           10^9 epochs, 2,000 layers, a friction under MuJoCo's minimum, a torso of 1e-300,
+#           no name) are refused at submit naming the field, the coordinator stays up, and a
+#           queued job is cancelled offline with `metahrl coordinator --cancel`;
 #   preface 257 connections that send the HTTP/2 preface and then sit idle (and 257 silent
 #           ones on the metrics port) against a coordinator under `ulimit -n 256`: ListJobs and
 #           `/healthz` answer within a second throughout, and the running job succeeds;
 #   churn   300 WatchJob streams opened and dropped mid-stream while a job runs: the job
 #           succeeds and the coordinator holds no more descriptors than before;
-#   idle    128 connections that each make one call (authenticated: the drills run without a
-#           token, so every call passes the check) and then sit idle, every place under
-#           `ulimit -n 256`: ListJobs from a new client answers within a second throughout.
+#   idle    128 connections from four addresses that each make one call (authenticated: the
+#           drills run without a token, so every call passes the check) and then sit idle,
+#           every place under `ulimit -n 256`: ListJobs from a new client answers within a
+#           second throughout.
+# The floods come from 127.0.0.2 and up, the clients they must not lock out from 127.0.0.1:
+# connections are capped per address, and a client sharing an address with a flood shares
+# its cap.
 # Usage: deploy/drills.sh [disk|paging|flood|poison|preface|churn|idle ...]   (default: all seven)
 # Needs root (to mount the tmpfs); without it the script FAILS: a drill that cannot run must
 # not look like one that passed.
@@ -201,7 +205,8 @@ host, port = sys.argv[1].rsplit(":", 1)
 held = []
 for _ in range(300):
     try:
-        held.append(socket.create_connection((host, int(port)), timeout=5))
+        # From 127.0.0.2, as every flood here (see the header).
+        held.append(socket.create_connection((host, int(port)), timeout=5, source_address=("127.0.0.2", 0)))
     except OSError:
         pass
 time.sleep(60)
@@ -229,7 +234,8 @@ drill_poison() {
     'hyper|{"skill_ppo": {"update_epochs": 1000000000}}|hyperparameters.skill_ppo.update_epochs' \
     'hyper|{"maml": {"outer_steps": 1000000000000}}|hyperparameters.maml.outer_steps' \
     'hyper|{"maml": {"hidden": [4096, 4096, 4096, 4096]}}|hyperparameters.maml.hidden' \
-    'table1|{"name": "slippery", "friction": [5e-324, 1], "torso_scale": 1, "ankle_scale": [1, 1, 1, 1]}|table1_presets[1]' \
+    'table1|{"name": "slippery", "friction": [5e-324, 1], "torso_scale": 1, "ankle_scale": [1, 1, 1, 1]}|table1_presets[1].friction[0]' \
+    'table1|{"name": "no_torso", "friction": [1, 1], "torso_scale": 1e-300, "ankle_scale": [1, 1, 1, 1]}|table1_presets[1].torso_scale' \
     'name||name'; do
     IFS='|' read -r kind value field <<<"$case"
     body="$(job_body 1 | python3 -c '
@@ -288,14 +294,18 @@ def addr(a):
     host, port = a.rsplit(":", 1)
     return host, int(port)
 held = []
+# From 127.0.0.2: connections are capped per address, and the clients the flood must not lock
+# out (grpcurl, /healthz) come from 127.0.0.1. A client sharing an address with a flood shares
+# its cap.
+other = ("127.0.0.2", 0)
 for _ in range(257):
-    s = socket.create_connection(addr(api), timeout=5)
+    s = socket.create_connection(addr(api), timeout=5, source_address=other)
     try:
         s.sendall(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n")
     except OSError:
-        pass  # closed at once to make room for a later one: what the drill is about
+        pass  # refused at once, past the address's cap: what the drill is about
     held.append(s)
-    held.append(socket.create_connection(addr(metrics), timeout=5))
+    held.append(socket.create_connection(addr(metrics), timeout=5, source_address=other))
 open(ready, "w").close()
 time.sleep(120)
 EOF
@@ -376,8 +386,10 @@ def one_call(s):
         if kind == 1 and stream == 1 and flags & 1:
             return
 held = []
-for _ in range(128):
-    s = socket.create_connection((host, int(port)), timeout=10)
+for i in range(128):
+    # From four addresses other than grpcurl's, 32 each: an address holds at most its cap of
+    # connections (32), made calls or not, so one address could not hold every place.
+    s = socket.create_connection((host, int(port)), timeout=10, source_address=(f"127.0.0.{2 + i % 4}", 0))
     one_call(s)
     held.append(s)
 open(ready, "w").close()

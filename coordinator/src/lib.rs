@@ -101,11 +101,14 @@ pub struct CoordinatorConfig {
     pub idle_timeout_ms: u64,
     /// Time a call's request body has to arrive whole, from the call's start (ms); a call
     /// whose body has not is answered `DeadlineExceeded`, so that a client that sends part of
-    /// a request and then nothing holds neither the stream nor, through it, a connection.
+    /// a request and then nothing holds neither the stream nor, through it, a connection. A
+    /// new connection is not closed to make room for this long either, unless it has begun a
+    /// request: the time it has to send its first one.
     #[serde(default = "default_request_body_timeout_ms")]
     pub request_body_timeout_ms: u64,
-    /// Most job API connections of one IP address that have not yet made an authenticated
-    /// call; past it the peer's oldest idle one is closed to make room.
+    /// Most job API connections of one IP address, authenticated ones too (a client with the
+    /// token cannot hold more whatever it sends; clients behind one address share it); past
+    /// it the peer's oldest idle one is closed to make room, or the new one refused.
     #[serde(default = "default_max_connections_per_peer")]
     pub max_connections_per_peer: usize,
     /// Job API connections kept for clients that authenticated (at most half of
@@ -662,14 +665,6 @@ pub const MAX_REQUEST_BYTES: usize = 64 * 1024;
 /// Most open streams (calls in progress, WatchJob streams included) of one job API connection.
 pub const MAX_STREAMS_PER_CONNECTION: u32 = 64;
 
-/// The client-streaming calls the job API's server answers (gRPC reflection, which `grpcurl`
-/// uses): their request stream stays open between messages, so the request body deadline
-/// leaves them out. Every other call (the job API's, `grpc.health.v1`'s) sends one message.
-const STREAMING_REQUESTS: &[&str] = &[
-    "/grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
-    "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo",
-];
-
 /// Serves the job API on `listener` (and `/metrics` on `metrics_listener`) and runs jobs, until
 /// `shutdown` resolves; then stops the running unit at its next step, waits for it, and returns
 /// with the database closed.
@@ -746,12 +741,18 @@ pub async fn run(
         idle_timeout: std::time::Duration::from_millis(config.idle_timeout_ms),
         max_connections_per_peer: config.max_connections_per_peer,
         reserved_connections: config.reserved_connections,
+        // A new connection has as long to send its first request as that request has to
+        // arrive whole.
+        first_request_grace: std::time::Duration::from_millis(config.request_body_timeout_ms),
     };
     let connections = listen::Connections::new(limits, fairness, "job API");
     let mut server_stop = stop_rx.clone();
+    // Every call, reflection's streams too: `grpcurl` sends its few reflection requests and
+    // ends the stream within milliseconds, and a reflection stream left open was use of its
+    // connection that no deadline bounded, so that anonymous clients could hold places with
+    // them for as long as they liked.
     let body_deadline =
-        deadline::BodyDeadlineLayer::new(std::time::Duration::from_millis(config.request_body_timeout_ms))
-            .except(STREAMING_REQUESTS);
+        deadline::BodyDeadlineLayer::new(std::time::Duration::from_millis(config.request_body_timeout_ms));
     let served = tonic::transport::Server::builder()
         .timeout(REQUEST_TIMEOUT)
         // Established connections: a peer that stops answering pings is dropped.
@@ -769,9 +770,13 @@ pub async fn run(
         .http2_max_header_list_size(Some(16 * 1024))
         .layer(connections.layer())
         .layer(body_deadline)
-        .add_service(reflection_v1)
-        .add_service(reflection_v1alpha)
-        .add_service(health_service)
+        // A request that is not gRPC is HTTP 415 (the gRPC spec), before any service decodes it.
+        .layer(metahrl_serve::content_type::GrpcOnlyLayer)
+        // Health checks and reflection answer an undecodable request `InvalidArgument` too, as
+        // the job API does: `Internal` would say the server failed.
+        .add_service(listen::DecodeErrorsAreInvalid(reflection_v1))
+        .add_service(listen::DecodeErrorsAreInvalid(reflection_v1alpha))
+        .add_service(listen::DecodeErrorsAreInvalid(health_service))
         .add_service(api)
         .serve_with_incoming_shutdown(connections.incoming(listener), async move {
             let _ = server_stop.wait_for(|s| *s).await;
