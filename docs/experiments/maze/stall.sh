@@ -10,10 +10,12 @@
 # STAGE: floor (chance and both oracles at h = 800 under two rules: W = 100 steps (2 s) with
 # P = 0.5 m, and W = 50 with P = 0.25 m, the same least mean speed, 0.25 m/s); master (masters
 # on the three settings at h = 800 under the first rule, 200 updates of 4 episodes, evaluated on
-# 50 episodes); kl (low friction's master again with the skills' stabiliser, target_kl 0.02,
-# the one change); seeds (the torque limit's other two seeds, 21 as options.sh trains it and
+# 50 episodes); kl (the masters again with the skills' stabiliser, target_kl 0.02, the one
+# change); seeds (the torque limit's other two seeds, 21 as options.sh trains it and
 # 31, and their chance and oracles at h = 800 with and without the first rule). Floor and
-# master when absent; the kept data ran floor, master, kl and seeds. One core per command.
+# master when absent. The kept data ran floor and master side by side, then kl's low friction
+# beside the seeds' training, the seeds' floors, and kl's other two settings. One core per
+# command.
 # METAHRL_REPO names the checkout when this file is run from a copy (a running script must not
 # be edited).
 set -euo pipefail
@@ -48,12 +50,17 @@ if [ "$stage" = all ] || [ "$stage" = master ]; then
   master asym-h800-stall100 asymmetric_friction_torque25 & master diff-h800-stall100 difficult_torque25 &
   master low-h800-stall100 low_friction_torque25 & wait
 fi
+kl() { # TAG SETTING
+  $B bench master --json --run t41 --out "masters-$1-h800-stall100-kl02" --maze "$(rule 100 0.5)" --settings "$2" \
+    --inits pretrained --skill-horizon 800 --updates 200 --episodes-per-update 4 --ppo '{"target_kl": 0.02}' \
+    --threads 1 > "master-$1-h800-stall100-kl02.json"
+  $B bench maze --json --run "masters-$1-h800-stall100-kl02" --settings "$2" --inits pretrained --skill-horizon 800 \
+    --arms master --episodes 50 --threads 1 > "master-$1-h800-stall100-kl02-maze.json"
+}
 if [ "$stage" = kl ]; then
-  $B bench master --json --run t41 --out masters-low-h800-stall100-kl02 --maze "$(rule 100 0.5)" \
-    --settings low_friction_torque25 --inits pretrained --skill-horizon 800 --updates 200 --episodes-per-update 4 \
-    --ppo '{"target_kl": 0.02}' --threads 1 > master-low-h800-stall100-kl02.json
-  $B bench maze --json --run masters-low-h800-stall100-kl02 --settings low_friction_torque25 --inits pretrained \
-    --skill-horizon 800 --arms master --episodes 50 --threads 1 > master-low-h800-stall100-kl02-maze.json
+  # Low friction ran first, alone; asymmetric friction and difficult after it, side by side.
+  kl low low_friction_torque25
+  kl asym asymmetric_friction_torque25 & kl diff difficult_torque25 & wait
 fi
 seed_floor() { # SEED TAG MAZE
   $B bench maze --json --run "t$1" --maze "$3" --settings "$S" --inits pretrained --skill-horizon 800 \
