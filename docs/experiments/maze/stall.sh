@@ -12,10 +12,11 @@
 # on the three settings at h = 800 under the first rule, 200 updates of 4 episodes, evaluated on
 # 50 episodes); kl (the masters again with the skills' stabiliser, target_kl 0.02, the one
 # change); seeds (the torque limit's other two seeds, 21 as options.sh trains it and
-# 31, and their chance and oracles at h = 800 with and without the first rule). Floor and
+# 31, and their chance and oracles at h = 800 with and without the first rule); seed-masters
+# (their masters as kl's, on the three settings). Floor and
 # master when absent. The kept data ran floor and master side by side, then kl's low friction
-# beside the seeds' training, the seeds' floors, and kl's other two settings. One core per
-# command.
+# beside the seeds' training, the seeds' floors, kl's other two settings, and seed-masters.
+# One core per command.
 # METAHRL_REPO names the checkout when this file is run from a copy (a running script must not
 # be edited).
 set -euo pipefail
@@ -75,4 +76,17 @@ if [ "$stage" = seeds ]; then
   for s in 21 31; do
     seed_floor "$s" "" '{"cell_size": 8}' & seed_floor "$s" -stall100 "$(rule 100 0.5)" & wait
   done
+fi
+if [ "$stage" = seed-masters ]; then
+  for s in 31 21; do
+    for k in asym:asymmetric_friction_torque25 diff:difficult_torque25 low:low_friction_torque25; do
+      t=s$s-${k%%:*}
+      ( $B bench master --json --run "t$s" --out "masters-$t-h800-stall100-kl02" --maze "$(rule 100 0.5)" \
+          --settings "${k#*:}" --inits pretrained --skill-horizon 800 --updates 200 --episodes-per-update 4 \
+          --ppo '{"target_kl": 0.02}' --threads 1 > "master-$t-h800-stall100-kl02.json"
+        $B bench maze --json --run "masters-$t-h800-stall100-kl02" --settings "${k#*:}" --inits pretrained \
+          --skill-horizon 800 --arms master --episodes 50 --threads 1 > "master-$t-h800-stall100-kl02-maze.json" ) &
+    done
+  done
+  wait
 fi
