@@ -12,7 +12,7 @@ use std::collections::HashMap;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use metahrl_core::layout::{ACT_DIM, MASTER_OBS_DIM, N_SKILLS, SKILL_OBS_DIM};
-use metahrl_core::maze::{MazeSpec, SkillStall};
+use metahrl_core::maze::{MazeSpec, SkillStall, StallWatch};
 use metahrl_core::policy::{Actor, Decision, Head, WeightError};
 use metahrl_core::rng::Rng;
 use metahrl_core::task::{PolicyBundle, RolloutLength, Takeover, TaskKind};
@@ -501,8 +501,7 @@ fn maze_rollout(
     let mut obs = [0.0f32; MASTER_OBS_DIM];
     let mut action = [0.0f32; ACT_DIM];
     let mut episode = 0u32;
-    // The ant's position along the chosen skill's direction since the choice began.
-    let mut along = Vec::with_capacity(if opts.stall.is_some() { opts.horizon as usize + 1 } else { 0 });
+    let mut stall = opts.stall.map(StallWatch::new);
     while budget.more_episodes(episode) && budget.step_budget_left(traj.len()) {
         let mut rng = Rng::derived(seed, &[episode as u64]);
         env.reset(&mut rng);
@@ -522,15 +521,9 @@ fn maze_rollout(
             let skill = &mut skills[choice];
             let mut reward = 0.0;
             let mut end = None;
-            // The four skills are the four directions, in index order.
-            let direction = SkillDirection::ALL[choice.min(N_SKILLS - 1)];
-            let along_direction = |env: &MazeEnv| {
-                let [x, y] = env.ant.com_position();
-                direction.along(x, y)
-            };
-            along.clear();
-            if opts.stall.is_some() {
-                along.push(along_direction(env));
+            if let Some(watch) = &mut stall {
+                // The four skills are the four directions, in index order.
+                watch.begin(SkillDirection::ALL[choice.min(N_SKILLS - 1)], env.ant.com_position());
             }
             for _ in 0..opts.horizon {
                 // The skill sees only its own 27 values, the head of the master observation.
@@ -546,11 +539,8 @@ fn maze_rollout(
                 if chooser.decide_again(env) {
                     break;
                 }
-                if let Some(stall) = &opts.stall {
-                    along.push(along_direction(env));
-                    if stall.stalled(&along) {
-                        break;
-                    }
+                if stall.as_mut().is_some_and(|watch| watch.stalled_after(env.ant.com_position())) {
+                    break;
                 }
             }
             traj.rewards.push(reward as f32);

@@ -13,6 +13,8 @@ use std::collections::VecDeque;
 
 use serde::{Deserialize, Serialize};
 
+use crate::task::SkillDirection;
+
 /// Maze 1 of the paper's Figure 1, first row at the lowest y.
 pub const MAZE1: &str = "1 1 1 1 1\n1 r 0 0 1\n1 1 1 0 1\n1 g 0 0 1\n1 1 1 1 1";
 
@@ -110,13 +112,42 @@ impl SkillStall {
         }
         Ok(())
     }
+}
 
-    /// Whether a choice has stalled, given the ant's position along the skill's direction (m)
-    /// at the choice's start (`along[0]`) and after each of its env steps so far.
-    pub fn stalled(&self, along: &[f64]) -> bool {
-        let w = self.window as usize;
-        let n = along.len();
-        n > w && along[n - 1] - along[n - 1 - w] < self.min_progress_m
+/// The stall rule applied to one choice as it runs. It keeps the ant's last `window + 1`
+/// positions along the chosen skill's direction, so that every hierarchical loop (the rollout's
+/// and Python's env) ends a choice on the same step.
+#[derive(Debug, Clone)]
+pub struct StallWatch {
+    rule: SkillStall,
+    direction: SkillDirection,
+    along: VecDeque<f64>,
+}
+
+impl StallWatch {
+    pub fn new(rule: SkillStall) -> Self {
+        StallWatch { rule, direction: SkillDirection::PlusX, along: VecDeque::with_capacity(rule.window as usize + 1) }
+    }
+
+    /// Starts a choice of the skill toward `direction`, with the ant's centre of mass at `xy`.
+    pub fn begin(&mut self, direction: SkillDirection, xy: [f64; 2]) {
+        self.direction = direction;
+        self.along.clear();
+        self.along.push_back(direction.along(xy[0], xy[1]));
+    }
+
+    /// Records where the ant is after one more env step of the choice; true once the choice has
+    /// run `window` steps and advanced less than `min_progress_m` over the last `window`.
+    pub fn stalled_after(&mut self, xy: [f64; 2]) -> bool {
+        let w = self.rule.window as usize;
+        if self.along.len() > w {
+            self.along.pop_front();
+        }
+        self.along.push_back(self.direction.along(xy[0], xy[1]));
+        match (self.along.front(), self.along.back()) {
+            (Some(first), Some(last)) if self.along.len() > w => last - first < self.rule.min_progress_m,
+            _ => false,
+        }
     }
 }
 
@@ -482,14 +513,35 @@ mod tests {
     #[test]
     fn a_stall_is_too_little_progress_over_the_last_window() {
         let stall = SkillStall { window: 3, min_progress_m: 0.5 };
-        // Under `window` steps in, a choice never stalls, however still the ant.
-        assert!(!stall.stalled(&[0.0, 0.0, 0.0]));
-        assert!(stall.stalled(&[0.0, 0.1, 0.2, 0.3]));
-        assert!(!stall.stalled(&[0.0, 0.2, 0.4, 0.6]));
-        // Only the last `window` steps count: a fast start does not carry a stuck end.
-        assert!(stall.stalled(&[0.0, 2.0, 4.0, 4.1, 4.2, 4.3]));
-        // Going backwards is no progress.
-        assert!(stall.stalled(&[0.0, -1.0, -2.0, -3.0]));
+        // Whether the watch, begun at the first position, calls each later step a stall.
+        let verdicts = |direction: SkillDirection, path: &[f64]| {
+            let mut watch = StallWatch::new(stall);
+            let xy = |a: f64| match direction {
+                SkillDirection::PlusX => [a, 7.0],
+                SkillDirection::MinusX => [-a, 7.0],
+                SkillDirection::PlusY => [7.0, a],
+                SkillDirection::MinusY => [7.0, -a],
+            };
+            watch.begin(direction, xy(path[0]));
+            path[1..].iter().map(|&a| watch.stalled_after(xy(a))).collect::<Vec<_>>()
+        };
+        for direction in SkillDirection::ALL {
+            // Under `window` steps in, a choice never stalls, however still the ant.
+            assert_eq!(verdicts(direction, &[0.0, 0.0, 0.0]), [false, false]);
+            assert_eq!(verdicts(direction, &[0.0, 0.1, 0.2, 0.3]), [false, false, true]);
+            assert_eq!(verdicts(direction, &[0.0, 0.2, 0.4, 0.6, 0.8]), [false; 4]);
+            // Only the last `window` steps count: a fast start does not carry a stuck end.
+            assert_eq!(verdicts(direction, &[0.0, 2.0, 4.0, 4.1, 4.2, 4.3]), [false, false, false, false, true]);
+            // Going backwards is no progress.
+            assert_eq!(verdicts(direction, &[0.0, -1.0, -2.0, -3.0]), [false, false, true]);
+        }
+        // A new choice forgets the last one's positions.
+        let mut watch = StallWatch::new(stall);
+        watch.begin(SkillDirection::PlusX, [0.0, 0.0]);
+        assert!(!watch.stalled_after([0.0, 0.0]) && !watch.stalled_after([0.0, 0.0]));
+        watch.begin(SkillDirection::PlusY, [0.0, 0.0]);
+        assert!(!watch.stalled_after([0.0, 1.0]) && !watch.stalled_after([0.0, 2.0]));
+        assert!(!watch.stalled_after([0.0, 3.0]));
         for (bad, field) in [
             (SkillStall { window: 0, min_progress_m: 0.5 }, "skill_stall.window"),
             (SkillStall { window: 3, min_progress_m: 0.0 }, "skill_stall.min_progress_m"),

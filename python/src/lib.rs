@@ -31,7 +31,7 @@ use metahrl_actor::eval::along_across;
 use metahrl_actor::rollout::{self, ChooseBy};
 use metahrl_core::config::{TestConfig, TrainingDistribution};
 use metahrl_core::layout::{ACT_DIM, MASTER_OBS_DIM, N_SKILLS, SKILL_OBS_DIM};
-use metahrl_core::maze::{MazeLayout, MazeSpec, SkillStall};
+use metahrl_core::maze::{MazeLayout, MazeSpec, StallWatch};
 use metahrl_core::policy::Actor;
 use metahrl_core::rng::Rng;
 use metahrl_core::task::{RolloutLength, SkillRewardOptions, SkillStart, TaskKind};
@@ -395,7 +395,7 @@ pub struct MazeCore {
     skills: Vec<Actor>,
     horizon: u32,
     /// The maze's stall rule: a choice ends early once its skill stops advancing.
-    stall: Option<SkillStall>,
+    stall: Option<StallWatch>,
     deterministic_skills: bool,
     episodes: Episodes,
     rng: Rng,
@@ -427,7 +427,7 @@ impl MazeCore {
             .filter(|&h| h > 0)
             .ok_or_else(|| value_error("skill_horizon", format!("{skill_horizon} must be a positive integer")))?;
         let skills = load_skills(&skills)?;
-        let stall = maze_spec_from(maze)?.skill_stall;
+        let stall = maze_spec_from(maze)?.skill_stall.map(StallWatch::new);
         let env = maze_env(config, maze, max_episode_steps)?;
         Ok(MazeCore {
             env,
@@ -461,12 +461,9 @@ impl MazeCore {
         let mut reward = 0.0;
         let mut end = None;
         let start = self.env.steps();
-        let direction = SkillDirection::ALL[k];
-        let along = |env: &MazeEnv| {
-            let [x, y] = env.ant.com_position();
-            direction.along(x, y)
-        };
-        let mut progress = if self.stall.is_some() { vec![along(&self.env)] } else { Vec::new() };
+        if let Some(watch) = &mut self.stall {
+            watch.begin(SkillDirection::ALL[k], self.env.ant.com_position());
+        }
         for _ in 0..self.horizon {
             // The skill sees only its own 27 values, the head of the master observation.
             self.skills[k].act_gaussian_no_value(
@@ -482,11 +479,8 @@ impl MazeCore {
                 end = step.end;
                 break;
             }
-            if let Some(stall) = &self.stall {
-                progress.push(along(&self.env));
-                if stall.stalled(&progress) {
-                    break;
-                }
+            if self.stall.as_mut().is_some_and(|watch| watch.stalled_after(self.env.ant.com_position())) {
+                break;
             }
         }
         if end.is_some() {
