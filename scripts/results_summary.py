@@ -55,7 +55,19 @@ def load(artifacts):
     opener = (lambda: open(plain)) if os.path.exists(plain) else (lambda: gzip.open(plain + ".gz", "rt"))
     with opener() as f:
         metrics = list(csv.DictReader(f))
+    # Jobs with inline configurations (the torque limit's `*_torque25`) name each row's preset by
+    # its configuration; the tables pair it with the paper's preset it varies.
+    for table, key, paper in (("table1", "preset", PAPER_T1), ("table2", "setting", PAPER_T2)):
+        for row in results["results"][table]:
+            row[key] = paper_preset(row[key], paper)
     return results, metrics
+
+
+def paper_preset(preset, paper):
+    """The paper's preset a row's preset is or varies: `low_friction_torque25` is `low_friction`."""
+    name = preset["name"] if isinstance(preset, dict) else preset
+    matches = [p for p in paper if name == p or name.startswith(p + "_")]
+    return max(matches, key=len) if matches else name
 
 
 def preset_spec(name):

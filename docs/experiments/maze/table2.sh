@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# Table 2 under the measured changes (docs/results.md, "Table 2"): the whole pipeline,
+# reproduce-torque25-cell8-stall.json (both initialisations, Maze 1 at 8 m cells, h = 800 with
+# the stall rule, the master's KL stop, 120 master updates), one seed per call, then the maze
+# apart from the master on that run's own fine-tuned skills: chance (a random skill every h),
+# both oracles and the run's masters, 50 paired episodes per setting and initialisation.
+#   bash docs/experiments/maze/table2.sh OUT_DIR SEED
+# Writes OUT_DIR/s$SEED/ (the run's data directory, run.log, wall.txt) and
+# OUT_DIR/maze-s$SEED.json (the bench). The kept data ran each seed alone on 2 cores (seed 1
+# beside a build at low priority), the bench beside the next seed.
+# METAHRL_REPO names the checkout when this file is run from a copy (a running script must not
+# be edited).
+set -euo pipefail
+repo=${METAHRL_REPO:-$(cd "$(dirname "${BASH_SOURCE[0]}")/../../.." && pwd)}
+out=${1:?OUT_DIR}; seed=${2:?SEED}; mkdir -p "$out/s$seed"; cd "$out"
+B=$repo/target/release/metahrl
+J=$repo/docs/experiments/maze/reproduce-torque25-cell8-stall.json
+
+start=$(date +%s)
+$B run --job "$J" --seed "$seed" --data-dir "s$seed/data" > "s$seed/run.log" 2>&1
+echo "$(( $(date +%s) - start )) s wall, $(nproc) cores" > "s$seed/wall.txt"
+$B bench maze --json --run "s$seed/data" --arms random,cell-oracle,waypoint-oracle,master --episodes 50 \
+  > "maze-s$seed.json"
