@@ -6,7 +6,7 @@
 //! descriptor limit of 256 made the coordinator stop answering, spin at 100% CPU on `accept`
 //! (EMFILE, retried at once) and fail the running job (`Too many open files`). Now at most
 //! `max_connections` are open at once (past it, new ones wait in the kernel's backlog and use
-//! no descriptor of ours), a connection that has not sent the HTTP/2 preface within
+//! no descriptor of ours, or under [`Connections`] are given room or refused), a connection that has not sent the HTTP/2 preface within
 //! `handshake_timeout` is closed, and a failed accept waits before the next try. Dead peers of
 //! established connections are found by HTTP/2 and TCP keepalives (see `metahrl_coordinator::run`).
 //!
@@ -32,34 +32,40 @@
 //!
 //! A connection counts as authenticated from its first request that passed the token check
 //! ([`Connection::authenticated`], called by [`crate::auth::Interceptor`]). When a new connection
-//! would go past a bound, an idle connection (no open stream) is closed to make room: closing
-//! one loses nothing, its client reconnects on its next call as after grpc-go's GOAWAY or
-//! `MaxConnectionIdle`. A connection that has not yet begun a request is not closed to make
-//! room for [`Fairness::first_request_grace`] after it was accepted (the request body
-//! deadline): a new client connects and then sends its request, and closing it in between
-//! failed 8-20% of the calls made during a flood.
+//! would go past a bound, another is closed to make room if one may be: its client reconnects
+//! on its next call, as after grpc-go's GOAWAY or `MaxConnectionIdle`. What a connection costs
+//! its client if closed decides which ([`Standing`]):
 //!
-//! - Past the per-peer cap or the anonymous share, the oldest idle anonymous connection (of
-//!   that peer, for the per-peer cap) is closed: closing an authenticated one would not bring
-//!   the anonymous count under its bound.
-//! - Past `max_connections`, the oldest idle anonymous connection is closed, or if none is
-//!   idle, the oldest idle authenticated one. Sparing authenticated ones once let 127 idle
-//!   connections that had each made one call lock every new client out for the whole idle
-//!   timeout. Only a connection that is actually waiting makes room, and while nothing is idle
-//!   it waits (the accept loop with it, so later ones wait in the kernel's backlog) until a
-//!   connection closes or becomes idle.
+//! - **idle**: no open stream, and past [`Fairness::first_request_grace`] or served once.
+//!   Closing it loses nothing; it may be closed for any newcomer.
+//! - **owed**: the server is waiting on its client: a new connection within its grace (it has
+//!   not begun its first request; the grace is the request body deadline), or one whose every
+//!   open stream still waits for its first request message. Nothing the server has started is
+//!   lost, but the client may be about to send. It is closed only for a newcomer from an
+//!   address that holds at least two fewer connections: a place then moves from a richer
+//!   address to a poorer one, never the other way, so a client whose address holds one
+//!   connection is never closed before its request, whatever arrives after it (closing fresh
+//!   connections between their connect and their request once failed 8-20% of the calls made
+//!   during a flood), while a flood from a few addresses yields its new connections and its
+//!   stalled calls to everyone else. Protecting every owed connection from every newcomer
+//!   was what let a flood that reconnects at once keep all places: 300 preface-only
+//!   connections from ten addresses locked fresh clients out, and 160 stalled SubmitJob bodies
+//!   from eight made every ListJobs wait 7-9 s for one of them to reach its deadline.
+//! - **working**: a stream whose request has arrived. Never closed to make room; a request in
+//!   progress is bounded by the server's own deadlines instead.
 //!
-//! When no idle connection of the peer is left to close under the per-peer cap, or every
-//! anonymous connection is busy under the anonymous share, the new one is refused (closed at
-//! once) rather than left to wait behind them. When the only ones that could make room under
-//! the anonymous share are still in their grace, the new one waits until the first grace ends.
-//! A connection with an open stream is never closed to make room: a request in progress is
-//! bounded by the server's own deadlines instead (the coordinator's request body deadline).
+//! Among those that may be closed: anonymous ones first (past the per-peer cap and the
+//! anonymous share only they would bring the count down; past `max_connections`, sparing
+//! authenticated ones once let 127 connections that had each made one call lock every new
+//! client out for the idle timeout), then idle before owed, then the address that holds most,
+//! then the oldest.
 //!
-//! Admission is in arrival order: one accept loop admits one connection at a time, and while
-//! it waits for room the later ones wait in the kernel's backlog behind it, so a client that
-//! reconnects at once after being cut goes to the back. A peer past its cap is refused without
-//! waiting, so its flood costs the others one accept each.
+//! When nothing may be closed: past the per-peer cap the newcomer is refused (closed at once;
+//! the address competes with itself). Past the other bounds it waits for room, off the accept
+//! loop, for at most the handshake timeout, one connection per address and [`MAX_WAITING`] in
+//! all; the rest are refused, as Postgres refuses a connection past `max_connections`. Waiting
+//! in the accept loop itself, as it once did, kept a queue of the flood's own reconnects in
+//! front of every fresh client. Refusals are logged at `warn` at most once a second.
 
 use std::collections::HashMap;
 use std::io;
@@ -109,15 +115,15 @@ pub struct Limits {
 pub struct Fairness {
     /// A connection with no open stream for this long is closed.
     pub idle_timeout: Duration,
-    /// Most connections of one IP address that have not authenticated.
+    /// Most connections of one IP address, authenticated or not.
     pub max_connections_per_peer: usize,
     /// Places that only authenticated connections may take; at most half of
     /// [`Limits::max_connections`] is kept, so that a new client always has a place to
     /// authenticate in.
     pub reserved_connections: usize,
-    /// A new connection that has not begun its first request is never closed to make room
-    /// for this long after it was accepted: the time it has to send that request (the
-    /// server's request body deadline).
+    /// A new connection that has not begun its first request is owed (see the module
+    /// documentation) for this long after it was accepted: the time it has to send that
+    /// request (the server's request body deadline).
     pub first_request_grace: Duration,
 }
 
@@ -132,6 +138,8 @@ struct Conn {
     /// It has begun a request (opened a stream, health watches included).
     served: AtomicBool,
     streams: AtomicUsize,
+    /// Open streams whose first request message has not arrived whole yet (see [`Standing`]).
+    receiving: AtomicUsize,
     authenticated: AtomicBool,
     /// Closed to make room; its next read fails.
     evicted: AtomicBool,
@@ -141,6 +149,27 @@ struct Conn {
     reader: Mutex<Option<Waker>>,
     /// The registry's [`Registry::changed`].
     changed: Arc<Notify>,
+}
+
+/// How long a connection whose last stream has ended still counts as owed (see
+/// [`Standing::Owed`]): its last response may still be on its way, and closing a socket with
+/// the client's bytes unread resets the connection and loses that response. Closed at once, a
+/// health check answered a moment before failed with a broken pipe during a flood.
+const IDLE_LINGER: Duration = Duration::from_secs(1);
+
+/// What closing a connection to make room would cost its client, from least to most.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+enum Standing {
+    /// No open stream, and it has had its chance to send a request: nothing is lost.
+    Idle,
+    /// The server is waiting on its client, or has just answered it: a new connection within
+    /// its first-request grace, one whose every open stream still waits for its first request
+    /// message, or one whose last stream ended less than [`IDLE_LINGER`] ago. Nothing the
+    /// server does is lost, but a client may be about to send or to read; only a newcomer from
+    /// an address that holds at least two fewer connections takes its place.
+    Owed,
+    /// A stream whose request has arrived: the server is working for it.
+    Working,
 }
 
 impl Conn {
@@ -158,13 +187,41 @@ impl Conn {
         self.authenticated.load(Ordering::SeqCst)
     }
 
-    /// When its first-request grace ends, if it has not begun a request and the grace has not
-    /// ended by `now`: until then it is never closed to make room.
-    fn protected_until(&self, grace: Duration, now: Instant) -> Option<Instant> {
-        let until = self.accepted + grace;
-        (!self.served.load(Ordering::SeqCst) && now < until).then_some(until)
+    /// When a connection with no open stream stops being owed, if it is owed at `now`: the end
+    /// of its first-request grace if it has not begun a request, else of its [`IDLE_LINGER`].
+    fn owed_until(&self, grace: Duration, now: Instant) -> Option<Instant> {
+        let until = match self.served.load(Ordering::SeqCst) {
+            false => self.accepted + grace,
+            true => *self.idle_since.lock().unwrap_or_else(|p| p.into_inner()) + IDLE_LINGER,
+        };
+        (now < until).then_some(until)
+    }
+
+    fn standing(&self, grace: Duration, now: Instant) -> Standing {
+        // `receiving` first: a stream is counted in `streams` before `receiving`, so a stream
+        // that opens in between reads as working, never the other way round.
+        let receiving = self.receiving.load(Ordering::SeqCst);
+        let streams = self.streams.load(Ordering::SeqCst);
+        match streams {
+            0 if self.owed_until(grace, now).is_some() => Standing::Owed,
+            0 => Standing::Idle,
+            _ if receiving >= streams => Standing::Owed,
+            _ => Standing::Working,
+        }
     }
 }
+
+/// Most connections that wait for room at once (see [`Registry::try_admit`]), one per address:
+/// each holds a descriptor beyond [`Limits::max_connections`].
+///
+/// An address's newest connection takes its waiting place from an older one, which is refused
+/// (the "adaptive LIFO" of overloaded servers): a client that gave up on a connection that
+/// hung has opened a new one, and the new one is the one still wanted.
+const MAX_WAITING: usize = 16;
+
+/// How often a refused connection is logged at `warn` (the others at `debug`): a flood that
+/// reconnects at once is refused thousands of times a second.
+const REFUSAL_LOG_EVERY: Duration = Duration::from_secs(1);
 
 /// The open connections of one listener, by remote address.
 #[derive(Debug)]
@@ -174,10 +231,44 @@ struct Registry {
     fairness: Fairness,
     next_id: AtomicU64,
     open: Mutex<HashMap<SocketAddr, Arc<Conn>>>,
+    /// The addresses with a connection waiting for room, at most one each, and its ticket.
+    waiting: Mutex<HashMap<IpAddr, u64>>,
+    next_ticket: AtomicU64,
     /// Told whenever a connection's last stream ends, a connection authenticates or one is
-    /// removed: a new connection waiting for room (see [`Registry::admit`] and
-    /// [`Registry::place_for`]) looks again.
+    /// removed: a connection waiting for room looks again.
     changed: Arc<Notify>,
+    /// When a refusal was last logged at `warn`, and how many were logged at `debug` since.
+    refusals: Mutex<(Option<Instant>, u64)>,
+}
+
+/// What [`Registry::try_admit`] found.
+#[derive(Debug)]
+enum Admission {
+    In(Arc<Conn>),
+    /// Closed at once, for this reason.
+    Refused(&'static str),
+    /// No room now: the connections that could make room are working, or may not be closed
+    /// for this newcomer; at this instant (if any) a new one's grace ends.
+    Blocked(Option<Instant>),
+}
+
+/// Which idle connections [`Registry::make_room`] may close.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Victims {
+    /// Under the anonymous share, which counts anonymous connections: closing an
+    /// authenticated one would not bring the count down.
+    Anonymous,
+    /// Under the per-peer cap and [`Limits::max_connections`], which count every connection.
+    Any,
+}
+
+/// Connections held by each address.
+fn held_by_peer(open: &HashMap<SocketAddr, Arc<Conn>>) -> HashMap<IpAddr, usize> {
+    let mut held = HashMap::new();
+    for c in open.values() {
+        *held.entry(c.peer).or_insert(0) += 1;
+    }
+    held
 }
 
 impl Registry {
@@ -188,7 +279,10 @@ impl Registry {
             fairness,
             next_id: AtomicU64::new(0),
             open: Mutex::new(HashMap::new()),
+            waiting: Mutex::new(HashMap::new()),
+            next_ticket: AtomicU64::new(0),
             changed: Arc::new(Notify::new()),
+            refusals: Mutex::new((None, 0)),
         }
     }
 
@@ -202,26 +296,41 @@ impl Registry {
         max - self.fairness.reserved_connections.min(max / 2)
     }
 
-    /// Closes the oldest idle connection that `which` selects: anonymous ones first and, with
-    /// [`Victims::AnyIdle`], authenticated ones when no anonymous one is idle; false if none.
-    fn evict_oldest(
+    /// Closes one connection that `which` and `victims` select, to make room for a newcomer
+    /// from an address that holds `held_by_newcomer` connections; false if none may be closed.
+    ///
+    /// Idle ones may be closed for anyone; owed ones (see [`Standing::Owed`]) only for a
+    /// newcomer from an address holding at least two fewer, which moves a place from a richer
+    /// address to a poorer one and never the other way: a client whose address holds one
+    /// connection is never closed before its first request, whatever arrives after it, while
+    /// a flood that holds many new connections from a few addresses yields them to everyone
+    /// else. Anonymous ones go first, then idle before owed, then those of the address that
+    /// holds most, then the oldest.
+    fn make_room(
         &self,
         open: &mut HashMap<SocketAddr, Arc<Conn>>,
+        held_by_newcomer: usize,
         which: impl Fn(&Conn) -> bool,
         victims: Victims,
         why: &'static str,
     ) -> bool {
         let (grace, now) = (self.fairness.first_request_grace, Instant::now());
+        let held = held_by_peer(open);
+        let held_by = |c: &Conn| held.get(&c.peer).copied().unwrap_or(0);
         let victim = open
             .iter()
-            .filter(|(_, c)| c.idle() && which(c) && (victims == Victims::AnyIdle || !c.is_authenticated()))
-            // A connection that has not yet had the time to send its first request is not idle
-            // but new: closing it failed 8-20% of the calls of clients that connected during a
-            // flood, between their connect and their request.
-            .filter(|(_, c)| c.protected_until(grace, now).is_none())
-            // `false` (anonymous) sorts before `true`, then the oldest first.
-            .min_by_key(|(_, c)| (c.is_authenticated(), c.id))
-            .map(|(a, _)| *a);
+            .filter(|(_, c)| which(c) && (victims == Victims::Any || !c.is_authenticated()))
+            .filter_map(|(a, c)| {
+                let standing = c.standing(grace, now);
+                let may = match standing {
+                    Standing::Idle => true,
+                    Standing::Owed => held_by(c) >= held_by_newcomer + 2,
+                    Standing::Working => false,
+                };
+                may.then(|| ((c.is_authenticated(), standing, std::cmp::Reverse(held_by(c)), c.id), *a))
+            })
+            .min_by_key(|(key, _)| *key)
+            .map(|(_, a)| a);
         let Some(addr) = victim else { return false };
         let conn = open.remove(&addr).expect("the victim was just found in the map");
         // Debug: a flood closes one per connection it opens.
@@ -230,78 +339,59 @@ impl Registry {
             peer = %addr,
             authenticated = conn.is_authenticated(),
             why,
-            "closed an idle connection to make room"
+            "closed a connection to make room"
         );
         conn.evicted.store(true, Ordering::SeqCst);
         conn.wake();
         true
     }
 
-    /// Registers a new connection from `addr`, first making room under the per-peer cap and
-    /// the anonymous share; `None`: no room can be made, refuse it. Where the only connections
-    /// that could make room under the anonymous share are new ones still in their
-    /// first-request grace, it waits until one of them may be closed (or closes, or
-    /// authenticates), and the accept loop with it, so that later connections wait behind it
-    /// in the kernel's backlog: admission stays in arrival order.
-    async fn admit(&self, addr: SocketAddr) -> Option<Arc<Conn>> {
-        loop {
-            // Enabled before looking, so that a change in between is not missed.
-            let changed = self.changed.notified();
-            tokio::pin!(changed);
-            changed.as_mut().enable();
-            match self.try_admit(addr) {
-                Admission::In(conn) => return Some(conn),
-                Admission::Refused => return None,
-                Admission::WaitUntil(t) => {
-                    tokio::select! {
-                        _ = changed => {}
-                        _ = tokio::time::sleep_until(t) => {}
-                    }
-                }
-            }
-        }
-    }
-
-    /// One try of [`Registry::admit`].
+    /// Registers a new connection from `addr`, first making room under the per-peer cap, the
+    /// anonymous share and [`Limits::max_connections`] (see [`Registry::make_room`]).
+    ///
+    /// Past the per-peer cap with none of the peer's own connections idle, the newcomer is
+    /// refused: the peer is competing with itself. Past the other two bounds with nothing
+    /// that may be closed for it, it is [`Admission::Blocked`]: the accept loop lets it wait
+    /// for room on its own (one per address, [`MAX_WAITING`] in all) and refuses the rest, so
+    /// that a connection that must wait never holds up the ones behind it. Waiting in the
+    /// accept loop itself let a flood that reconnects at once keep a queue of its own
+    /// connections in front of every fresh client.
     fn try_admit(&self, addr: SocketAddr) -> Admission {
         let mut open = self.lock();
         let ip = addr.ip();
+        let of_peer = |open: &HashMap<SocketAddr, Arc<Conn>>| open.values().filter(|c| c.peer == ip).count();
         // Every connection of the peer counts, authenticated ones too: a client holding the
-        // token once kept every place with stalled requests, and one reconnecting at once was
-        // let in again each time one was cut, so that a fresh client waited 7-9 s.
-        let of_peer = open.values().filter(|c| c.peer == ip).count();
-        if of_peer >= self.fairness.max_connections_per_peer.max(1)
-            && !self.evict_oldest(&mut open, |c| c.peer == ip, Victims::AnyIdle, "per-peer connection cap")
+        // token once kept every place with stalled requests.
+        let held = of_peer(&open);
+        if held >= self.fairness.max_connections_per_peer.max(1)
+            && !self.make_room(&mut open, held, |c| c.peer == ip, Victims::Any, "per-peer connection cap")
         {
-            tracing::warn!(listener = self.name, peer = %addr, "connection refused: the peer holds its share of connections");
-            return Admission::Refused;
+            return Admission::Refused("the peer holds its share of connections");
         }
-        let all = open.values().filter(|c| !c.is_authenticated()).count();
-        if all >= self.anonymous_share()
-            && !self.evict_oldest(&mut open, |_| true, Victims::Anonymous, "places kept for authenticated clients")
+        // The peer's own connection closed to make room, if any, no longer counts.
+        let held = of_peer(&open);
+        let anonymous = open.values().filter(|c| !c.is_authenticated()).count();
+        if anonymous >= self.anonymous_share()
+            && !self.make_room(&mut open, held, |_| true, Victims::Anonymous, "places kept for authenticated clients")
         {
-            let now = Instant::now();
-            let grace = self.fairness.first_request_grace;
-            let fresh = open
-                .values()
-                .filter(|c| !c.is_authenticated() && c.idle())
-                .filter_map(|c| c.protected_until(grace, now))
-                .min();
-            if let Some(t) = fresh {
-                return Admission::WaitUntil(t);
-            }
-            tracing::warn!(listener = self.name, peer = %addr, "connection refused: every anonymous place is busy");
-            return Admission::Refused;
+            return self.blocked(&open, |c| !c.is_authenticated());
         }
+        if open.len() >= self.limits.max_connections.max(1)
+            && !self.make_room(&mut open, held, |_| true, Victims::Any, "connection limit reached")
+        {
+            return self.blocked(&open, |_| true);
+        }
+        let now = Instant::now();
         let conn = Arc::new(Conn {
             id: self.next_id.fetch_add(1, Ordering::SeqCst),
             peer: ip,
-            accepted: Instant::now(),
+            accepted: now,
             served: AtomicBool::new(false),
             streams: AtomicUsize::new(0),
+            receiving: AtomicUsize::new(0),
             authenticated: AtomicBool::new(false),
             evicted: AtomicBool::new(false),
-            idle_since: Mutex::new(Instant::now()),
+            idle_since: Mutex::new(now),
             reader: Mutex::new(None),
             changed: self.changed.clone(),
         });
@@ -309,55 +399,55 @@ impl Registry {
         Admission::In(conn)
     }
 
-    /// A place under [`Limits::max_connections`] for `newcomer`, admitted and waiting: a free
-    /// one, or the one of the oldest idle connection (anonymous first, then authenticated),
-    /// closed for it. While every other connection has an open stream it waits for one to close
-    /// or to become idle.
-    async fn place_for(&self, newcomer: &Conn, places: &Arc<Semaphore>) -> OwnedSemaphorePermit {
-        let mut warned = false;
-        loop {
-            if let Ok(p) = places.clone().try_acquire_owned() {
-                return p;
-            }
-            // Enabled before looking, so that a stream that ends in between is not missed.
-            let changed = self.changed.notified();
-            tokio::pin!(changed);
-            changed.as_mut().enable();
-            let others = |c: &Conn| c.id != newcomer.id;
-            if self.evict_oldest(&mut self.lock(), others, Victims::AnyIdle, "connection limit reached") {
-                // The closed connection gives its place back once its task drops it.
-                return places.clone().acquire_owned().await.expect("the semaphore is never closed");
-            }
-            if !warned {
-                warned = true;
-                tracing::warn!(
-                    listener = self.name,
-                    max_connections = self.limits.max_connections,
-                    "connection limit reached and every connection has an open stream; \
-                     the new connection waits until one closes or becomes idle"
-                );
-            }
-            // A connection under its first-request grace may be closed once the grace ends.
-            let now = Instant::now();
-            let grace = self.fairness.first_request_grace;
-            let next_grace_end = self
-                .lock()
-                .values()
-                .filter(|c| c.id != newcomer.id && c.idle())
-                .filter_map(|c| c.protected_until(grace, now))
-                .min();
-            let grace_ends = async {
-                match next_grace_end {
-                    Some(t) => tokio::time::sleep_until(t).await,
-                    None => std::future::pending().await,
-                }
-            };
-            tokio::select! {
-                p = places.clone().acquire_owned() => return p.expect("the semaphore is never closed"),
-                _ = changed => {}
-                _ = grace_ends => {}
-            }
+    /// [`Admission::Blocked`], with the first instant at which one of the connections `which`
+    /// selects stops being owed and may be closed for anyone.
+    fn blocked(&self, open: &HashMap<SocketAddr, Arc<Conn>>, which: impl Fn(&Conn) -> bool) -> Admission {
+        let (grace, now) = (self.fairness.first_request_grace, Instant::now());
+        let next = open.values().filter(|c| which(c) && c.idle()).filter_map(|c| c.owed_until(grace, now)).min();
+        Admission::Blocked(next)
+    }
+
+    /// Takes the waiting place of `ip`, from its older waiting connection if it has one (see
+    /// [`MAX_WAITING`]); the ticket to hold it by, or `None` if every place is taken.
+    fn start_waiting(&self, ip: IpAddr) -> Option<u64> {
+        let mut waiting = self.waiting.lock().unwrap_or_else(|p| p.into_inner());
+        let full = waiting.len() >= MAX_WAITING.min(self.limits.max_connections.max(1));
+        if full && !waiting.contains_key(&ip) {
+            return None;
         }
+        let ticket = self.next_ticket.fetch_add(1, Ordering::SeqCst);
+        if waiting.insert(ip, ticket).is_some() {
+            // The older one gives up when it next looks.
+            self.changed.notify_waiters();
+        }
+        Some(ticket)
+    }
+
+    /// Whether `ticket` still holds the waiting place of `ip`.
+    fn still_waiting(&self, ip: IpAddr, ticket: u64) -> bool {
+        self.waiting.lock().unwrap_or_else(|p| p.into_inner()).get(&ip) == Some(&ticket)
+    }
+
+    fn stop_waiting(&self, ip: IpAddr, ticket: u64) {
+        let mut waiting = self.waiting.lock().unwrap_or_else(|p| p.into_inner());
+        if waiting.get(&ip) == Some(&ticket) {
+            waiting.remove(&ip);
+        }
+    }
+
+    /// Logs a refused connection: at `warn` once per [`REFUSAL_LOG_EVERY`], with the number
+    /// refused since, and otherwise at `debug`.
+    fn refused(&self, addr: SocketAddr, why: &'static str) {
+        let mut log = self.refusals.lock().unwrap_or_else(|p| p.into_inner());
+        let now = Instant::now();
+        if log.0.is_some_and(|t| now < t + REFUSAL_LOG_EVERY) {
+            log.1 += 1;
+            tracing::debug!(listener = self.name, peer = %addr, why, "connection refused");
+            return;
+        }
+        let since = std::mem::take(&mut log.1);
+        log.0 = Some(now);
+        tracing::warn!(listener = self.name, peer = %addr, why, refused_since_last_warning = since, "connection refused");
     }
 
     fn remove(&self, addr: SocketAddr, conn: &Arc<Conn>) {
@@ -370,24 +460,6 @@ impl Registry {
     }
 }
 
-/// What [`Registry::try_admit`] found.
-enum Admission {
-    In(Arc<Conn>),
-    Refused,
-    /// No room now; a connection in its first-request grace may make room at this instant.
-    WaitUntil(Instant),
-}
-
-/// Which idle connections [`Registry::evict_oldest`] may close.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Victims {
-    /// Under the per-peer cap and the anonymous share, which count anonymous connections:
-    /// closing an authenticated one would not bring the count down.
-    Anonymous,
-    /// Under [`Limits::max_connections`], which counts every connection.
-    AnyIdle,
-}
-
 /// The connection a request came on, in the request's extensions (put there by
 /// [`Connections::layer`]).
 #[derive(Debug, Clone)]
@@ -395,7 +467,7 @@ pub struct Connection(Arc<Conn>);
 
 impl Connection {
     /// The connection's client passed the token check: it may use the reserved places, and it
-    /// is never closed to make room.
+    /// is closed to make room only after every idle anonymous one.
     pub fn authenticated(&self) {
         if !self.0.authenticated.swap(true, Ordering::SeqCst) {
             // It no longer counts against the anonymous share.
@@ -403,11 +475,21 @@ impl Connection {
         }
     }
 
-    /// An open stream: the connection is not idle until the returned guard is dropped.
+    /// An open stream whose request has arrived: the connection is working, not idle, until
+    /// the returned guard is dropped.
     pub fn open_stream(&self) -> OpenStream {
         self.0.served.store(true, Ordering::SeqCst);
         self.0.streams.fetch_add(1, Ordering::SeqCst);
         OpenStream(self.0.clone())
+    }
+
+    /// An open stream whose first request message has not arrived yet: the connection is owed
+    /// (see [`Standing::Owed`]) until the returned [`Receiving`] is dropped.
+    fn open_receiving_stream(&self) -> (OpenStream, Receiving) {
+        let open = self.open_stream();
+        // After `streams` (see `Conn::standing`).
+        self.0.receiving.fetch_add(1, Ordering::SeqCst);
+        (open, Receiving(Some(self.0.clone())))
     }
 }
 
@@ -423,6 +505,24 @@ impl Drop for OpenStream {
             self.0.wake();
             self.0.changed.notify_waiters();
         }
+    }
+}
+
+/// A stream still waiting for its first request message, until [`Receiving::done`] or drop.
+#[derive(Debug)]
+struct Receiving(Option<Arc<Conn>>);
+
+impl Receiving {
+    fn done(&mut self) {
+        if let Some(c) = self.0.take() {
+            c.receiving.fetch_sub(1, Ordering::SeqCst);
+        }
+    }
+}
+
+impl Drop for Receiving {
+    fn drop(&mut self) {
+        self.done();
     }
 }
 
@@ -453,6 +553,16 @@ impl Drop for Guarded {
 }
 
 impl Guarded {
+    fn new(inner: TcpStream, limits: Limits, tracked: Option<Tracked>, permit: OwnedSemaphorePermit) -> Self {
+        Guarded {
+            inner,
+            deadline: Some(Box::pin(tokio::time::sleep(limits.handshake_timeout))),
+            read: 0,
+            tracked,
+            _permit: permit,
+        }
+    }
+
     /// The connection as a [`Connection`] (for a server that is not tonic's); `None` when it
     /// came from the plain [`incoming`].
     pub fn connection(&self) -> Option<Connection> {
@@ -589,72 +699,135 @@ fn accept_loop(listener: TcpListener, limits: Limits, registry: Option<Arc<Regis
             // Without a registry no connection can be closed to make room: a place is taken
             // before accepting, so that past the limit new connections wait in the kernel's
             // backlog and use no descriptor of ours. With one, a connection is accepted first
-            // and makes room (see `Registry::place_for`): an idle connection is closed only
-            // for a new one that is actually there.
-            // Ok: the place taken; Err: the registry that makes one after the accept.
-            let place = match &registry {
-                Some(r) => Err(r.clone()),
-                None => {
-                    let permit = match places.clone().try_acquire_owned() {
-                        Ok(p) => p,
-                        Err(_) => {
-                            tracing::warn!(
-                                listener = name,
-                                max_connections = limits.max_connections,
-                                "connection limit reached; new connections wait until one closes"
-                            );
-                            tokio::select! {
-                                p = places.clone().acquire_owned() => p.expect("the semaphore is never closed"),
-                                _ = tx.closed() => return,
-                            }
+            // and the registry makes room for it (see `Registry::try_admit`): a connection is
+            // closed only for a new one that is actually there.
+            let permit = match &registry {
+                Some(_) => None,
+                None => Some(match places.clone().try_acquire_owned() {
+                    Ok(p) => p,
+                    Err(_) => {
+                        tracing::warn!(
+                            listener = name,
+                            max_connections = limits.max_connections,
+                            "connection limit reached; new connections wait until one closes"
+                        );
+                        tokio::select! {
+                            p = places.clone().acquire_owned() => p.expect("the semaphore is never closed"),
+                            _ = tx.closed() => return,
                         }
-                    };
-                    Ok(permit)
-                }
+                    }
+                }),
             };
             let next = tokio::select! {
                 next = accepted.next() => next,
                 _ = tx.closed() => return,
             };
-            match next {
+            let inner = match next {
                 None => return,
-                Some(Ok(inner)) => {
-                    let (permit, tracked) = match place {
-                        Ok(permit) => (permit, None),
-                        Err(r) => {
-                            let Ok(addr) = inner.peer_addr() else { continue };
-                            let admitted = tokio::select! {
-                                c = r.admit(addr) => c,
-                                _ = tx.closed() => return,
-                            };
-                            let Some(conn) = admitted else { continue };
-                            let permit = tokio::select! {
-                                p = r.place_for(&conn, &places) => p,
-                                _ = tx.closed() => return,
-                            };
-                            let idle = Box::pin(tokio::time::sleep(r.fairness.idle_timeout));
-                            (permit, Some(Tracked { conn, addr, registry: r, idle }))
-                        }
-                    };
-                    let guarded = Guarded {
-                        inner,
-                        deadline: Some(Box::pin(tokio::time::sleep(limits.handshake_timeout))),
-                        read: 0,
-                        tracked,
-                        _permit: permit,
-                    };
-                    if tx.send(Ok(guarded)).await.is_err() {
-                        return;
-                    }
-                }
+                Some(Ok(inner)) => inner,
                 Some(Err(e)) => {
                     tracing::warn!(listener = name, error = %e, "accept failed; retrying shortly");
                     tokio::time::sleep(ACCEPT_BACKOFF).await;
+                    continue;
                 }
+            };
+            let Some(r) = &registry else {
+                let permit = permit.expect("a place is taken before accepting when there is no registry");
+                if tx.send(Ok(Guarded::new(inner, limits, None, permit))).await.is_err() {
+                    return;
+                }
+                continue;
+            };
+            let Ok(addr) = inner.peer_addr() else { continue };
+            match r.try_admit(addr) {
+                Admission::In(conn) => {
+                    if !hand_over(inner, addr, conn, r.clone(), &places, &tx).await {
+                        return;
+                    }
+                }
+                Admission::Refused(why) => r.refused(addr, why),
+                Admission::Blocked(_) => match r.start_waiting(addr.ip()) {
+                    Some(ticket) => {
+                        tokio::spawn(wait_for_room(inner, addr, ticket, r.clone(), places.clone(), tx.clone()));
+                    }
+                    None => r.refused(addr, "no room, and every waiting place is taken"),
+                },
             }
         }
     });
     tokio_stream::wrappers::ReceiverStream::new(rx)
+}
+
+/// Gives an admitted connection to the server once it has a descriptor place, which a
+/// connection closed to make room gives back as soon as its task ends; false if the server is
+/// gone.
+async fn hand_over(
+    inner: TcpStream,
+    addr: SocketAddr,
+    conn: Arc<Conn>,
+    registry: Arc<Registry>,
+    places: &Arc<Semaphore>,
+    tx: &tokio::sync::mpsc::Sender<Result<Guarded, io::Error>>,
+) -> bool {
+    let permit = tokio::select! {
+        p = places.clone().acquire_owned() => p.expect("the semaphore is never closed"),
+        _ = tx.closed() => return false,
+    };
+    let idle = Box::pin(tokio::time::sleep(registry.fairness.idle_timeout));
+    let limits = registry.limits;
+    let tracked = Tracked { conn, addr, registry, idle };
+    tx.send(Ok(Guarded::new(inner, limits, Some(tracked), permit))).await.is_ok()
+}
+
+/// A connection that found no room ([`Admission::Blocked`]) waits for some, off the accept
+/// loop, holding its address's waiting place by `ticket`, for at most the handshake timeout
+/// (the time it would have had to send its preface); then, or when a newer connection of its
+/// address takes the place, it is refused.
+async fn wait_for_room(
+    inner: TcpStream,
+    addr: SocketAddr,
+    ticket: u64,
+    registry: Arc<Registry>,
+    places: Arc<Semaphore>,
+    tx: tokio::sync::mpsc::Sender<Result<Guarded, io::Error>>,
+) {
+    /// Gives the address's waiting place back however the wait ends.
+    struct Waiting<'a>(&'a Registry, IpAddr, u64);
+    impl Drop for Waiting<'_> {
+        fn drop(&mut self) {
+            self.0.stop_waiting(self.1, self.2);
+        }
+    }
+    let waiting = Waiting(&registry, addr.ip(), ticket);
+    let give_up = Instant::now() + registry.limits.handshake_timeout;
+    loop {
+        // Enabled before looking, so that a change in between is not missed.
+        let changed = registry.changed.notified();
+        tokio::pin!(changed);
+        changed.as_mut().enable();
+        if !registry.still_waiting(addr.ip(), ticket) {
+            return registry.refused(addr, "a newer connection of the peer waits in its place");
+        }
+        match registry.try_admit(addr) {
+            Admission::In(conn) => {
+                drop(waiting);
+                hand_over(inner, addr, conn, registry.clone(), &places, &tx).await;
+                return;
+            }
+            Admission::Refused(why) => return registry.refused(addr, why),
+            Admission::Blocked(_) if Instant::now() >= give_up => {
+                return registry.refused(addr, "no room within the handshake timeout");
+            }
+            Admission::Blocked(next) => {
+                let until = next.map_or(give_up, |t| t.min(give_up));
+                tokio::select! {
+                    _ = changed => {}
+                    _ = tokio::time::sleep_until(until) => {}
+                    _ = tx.closed() => return,
+                }
+            }
+        }
+    }
 }
 
 /// See [`Connections::layer`].
@@ -672,7 +845,8 @@ impl<S> tower_layer::Layer<S> for StreamsLayer {
 }
 
 /// Counts each request as an open stream of its connection until its response body ends (a
-/// health watch excepted, see [`HEALTH_WATCH_PATH`]).
+/// health watch excepted, see [`HEALTH_WATCH_PATH`]), and as waiting on its client until its
+/// first request message has arrived whole.
 #[derive(Debug, Clone)]
 pub struct Streams<S> {
     inner: S,
@@ -682,9 +856,9 @@ pub struct Streams<S> {
 type HttpRequest<B> = tonic::codegen::http::Request<B>;
 type HttpResponse<B> = tonic::codegen::http::Response<B>;
 
-impl<S, B, R> tonic::codegen::Service<HttpRequest<B>> for Streams<S>
+impl<S, R> tonic::codegen::Service<HttpRequest<tonic::body::Body>> for Streams<S>
 where
-    S: tonic::codegen::Service<HttpRequest<B>, Response = HttpResponse<R>>,
+    S: tonic::codegen::Service<HttpRequest<tonic::body::Body>, Response = HttpResponse<R>>,
     S::Future: Send + 'static,
 {
     type Response = HttpResponse<StreamBody<R>>;
@@ -695,7 +869,7 @@ where
         self.inner.poll_ready(cx)
     }
 
-    fn call(&mut self, mut req: HttpRequest<B>) -> Self::Future {
+    fn call(&mut self, mut req: HttpRequest<tonic::body::Body>) -> Self::Future {
         let remote = req.extensions().get::<TcpConnectInfo>().and_then(|i| i.remote_addr());
         let conn = remote.and_then(|a| self.registry.lock().get(&a).cloned()).map(Connection);
         // A health watch needs no token and never ends by itself: counted as use, 32 of them
@@ -703,7 +877,14 @@ where
         // checks were refused behind them. It does not count as use, so a connection whose
         // only open streams are watches is idle: it is closed after the idle timeout (the
         // watcher reconnects and is told the current status at once) or to make room.
-        let open = conn.as_ref().filter(|_| req.uri().path() != HEALTH_WATCH_PATH).map(Connection::open_stream);
+        let counted = conn.as_ref().filter(|_| req.uri().path() != HEALTH_WATCH_PATH);
+        let (open, receiving) = counted.map(Connection::open_receiving_stream).unzip();
+        if let Some(receiving) = receiving {
+            // Until its first message has arrived, the stream is the client's to finish: 160
+            // stalled SubmitJob bodies from 8 addresses held every place as "busy" and each
+            // fresh client waited for one to reach its body deadline (7-9 s).
+            req = req.map(|body| tonic::body::Body::new(FirstMessage::new(body, receiving)));
+        }
         if let Some(c) = conn {
             // Any request, a health watch too, ends the connection's first-request grace.
             c.0.served.store(true, Ordering::SeqCst);
@@ -714,6 +895,71 @@ where
             let res = fut.await?;
             Ok(res.map(|body| StreamBody { body: Box::pin(body), _open: open }))
         })
+    }
+}
+
+/// Length of a gRPC message's frame header: a compressed flag and a 4-byte length.
+const GRPC_FRAME_HEADER: usize = 5;
+
+/// A request body that ends its stream's [`Receiving`] once its first gRPC message has
+/// arrived whole, or the body has ended or failed.
+struct FirstMessage {
+    body: tonic::body::Body,
+    receiving: Receiving,
+    /// The first frame header, as far as it has arrived.
+    header: [u8; GRPC_FRAME_HEADER],
+    /// Bytes of the first message (its header included) seen so far.
+    seen: u64,
+}
+
+impl FirstMessage {
+    fn new(body: tonic::body::Body, receiving: Receiving) -> Self {
+        FirstMessage { body, receiving, header: [0; GRPC_FRAME_HEADER], seen: 0 }
+    }
+
+    fn count(&mut self, data: &[u8]) {
+        let header = GRPC_FRAME_HEADER as u64;
+        for (i, b) in data.iter().take(GRPC_FRAME_HEADER.saturating_sub(self.seen as usize)).enumerate() {
+            self.header[self.seen as usize + i] = *b;
+        }
+        self.seen += data.len() as u64;
+        if self.seen >= header {
+            let [_, len @ ..] = self.header;
+            if self.seen >= header + u64::from(u32::from_be_bytes(len)) {
+                self.receiving.done();
+            }
+        }
+    }
+}
+
+impl http_body::Body for FirstMessage {
+    type Data = tonic::codegen::Bytes;
+    type Error = tonic::Status;
+
+    fn poll_frame(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<http_body::Frame<Self::Data>, Self::Error>>> {
+        let polled = Pin::new(&mut self.body).poll_frame(cx);
+        match &polled {
+            Poll::Ready(Some(Ok(frame))) => {
+                if let Some(data) = frame.data_ref().filter(|_| self.receiving.0.is_some()) {
+                    let data = data.clone();
+                    self.count(&data);
+                }
+            }
+            Poll::Ready(_) => self.receiving.done(),
+            Poll::Pending => {}
+        }
+        polled
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.body.is_end_stream()
+    }
+
+    fn size_hint(&self) -> http_body::SizeHint {
+        self.body.size_hint()
     }
 }
 
@@ -907,12 +1153,17 @@ mod tests {
     fn admit(r: &Registry, addr: SocketAddr) -> Option<Arc<Conn>> {
         match r.try_admit(addr) {
             Admission::In(c) => Some(c),
-            Admission::Refused | Admission::WaitUntil(_) => None,
+            Admission::Refused(_) | Admission::Blocked(_) => None,
         }
     }
 
     fn addr(host: u8, port: u16) -> SocketAddr {
         SocketAddr::from(([127, 0, 0, host], port))
+    }
+
+    /// `c` as if its last stream had ended [`IDLE_LINGER`] ago.
+    fn linger_over(c: &Conn) {
+        *c.idle_since.lock().unwrap() = Instant::now() - IDLE_LINGER;
     }
 
     #[tokio::test]
@@ -947,14 +1198,18 @@ mod tests {
         let _b_busy = Connection(b.clone()).open_stream();
         assert!(admit(&r, addr(1, 3)).is_none(), "a third connection of the peer is refused");
         assert!(admit(&r, addr(2, 1)).is_some(), "another peer is not");
-        // An idle one of the peer's own, authenticated or not, makes room for its new one.
+        // An idle one of the peer's own, authenticated or not, makes room for its new one, once
+        // its last response has had the time to reach its client.
         drop(a_busy);
+        assert!(admit(&r, addr(1, 4)).is_none(), "a has just answered");
+        linger_over(&a);
         assert!(admit(&r, addr(1, 4)).is_some());
         assert!(a.evicted.load(Ordering::SeqCst) && !b.evicted.load(Ordering::SeqCst));
     }
 
     /// Fresh connections of clients that connected during a flood were closed to make room
-    /// before they had sent their first request; none is now, until its grace ends.
+    /// before they had sent their first request; a client's lone new connection never is now,
+    /// whatever arrives after it.
     #[tokio::test]
     async fn a_new_connection_is_not_closed_before_it_could_send_its_first_request() {
         let grace = Duration::from_millis(300);
@@ -963,56 +1218,91 @@ mod tests {
         let served = admit(&r, addr(1, 2)).unwrap();
         // `served` made a request, which has ended: it is idle, and it has had its chance.
         drop(Connection(served.clone()).open_stream());
+        linger_over(&served);
         assert!(admit(&r, addr(1, 3)).is_some());
         assert!(served.evicted.load(Ordering::SeqCst), "an idle connection that made its request makes room");
         assert!(!fresh.evicted.load(Ordering::SeqCst), "the fresh one is kept though it is older");
-        assert!(admit(&r, addr(1, 4)).is_none(), "with only fresh ones left, the newcomer is refused");
+        assert!(admit(&r, addr(1, 4)).is_none(), "with only its own fresh ones left, the peer is refused");
         assert!(!fresh.evicted.load(Ordering::SeqCst));
-        // Past max_connections too: a waiting newcomer takes a fresh one's place only once
-        // its grace has ended.
-        // (Two places for anonymous connections in the registry, so that the newcomer is
-        // admitted; one place under the limit, which the fresh one holds.)
+        // Past max_connections, with every address holding one new connection, a newcomer
+        // waits until the oldest one's grace has ended, and then takes its place.
         let r = registry_with_grace(2, 100, 0, grace);
-        let places = Arc::new(Semaphore::new(1));
         let fresh = admit(&r, addr(1, 1)).unwrap();
-        let fresh_place = places.clone().try_acquire_owned().unwrap();
-        let newcomer = admit(&r, addr(2, 1)).unwrap();
-        let place = r.place_for(&newcomer, &places);
-        tokio::pin!(place);
-        assert!(tokio::time::timeout(grace / 3, place.as_mut()).await.is_err(), "the fresh one keeps its place");
-        assert!(!fresh.evicted.load(Ordering::SeqCst));
-        // After its grace the fresh one is closed (the test drops its place, as its task would).
-        let closed = tokio::time::timeout(Duration::from_secs(10), async {
-            while !fresh.evicted.load(Ordering::SeqCst) {
-                tokio::select! {
-                    _ = place.as_mut() => panic!("a place appeared while the fresh one held it"),
-                    _ = tokio::time::sleep(Duration::from_millis(20)) => {}
-                }
-            }
-        })
-        .await;
-        assert!(closed.is_ok(), "the fresh connection was not closed after its grace");
-        drop(fresh_place);
-        let _place = tokio::time::timeout(Duration::from_secs(5), place).await.expect("its place goes to the newcomer");
-        // Under the anonymous share (one place here) a newcomer waits for the fresh one's
-        // grace too, rather than close it or be refused; it is let in once the grace ends.
-        let r = registry_with_grace(2, 100, 1, grace);
-        let fresh = admit(&r, addr(1, 1)).unwrap();
-        assert!(matches!(r.try_admit(addr(2, 1)), Admission::WaitUntil(_)));
-        let started = Instant::now();
-        let newcomer = tokio::time::timeout(Duration::from_secs(10), r.admit(addr(2, 1))).await;
-        assert!(newcomer.expect("admitted once the grace ended").is_some());
-        assert!(started.elapsed() >= grace / 2 && fresh.evicted.load(Ordering::SeqCst));
-        // A fresh connection that authenticates leaves the anonymous share at once.
+        let other = admit(&r, addr(2, 1)).unwrap();
+        let Admission::Blocked(Some(until)) = r.try_admit(addr(3, 1)) else { panic!("the newcomer must wait") };
+        assert!(!fresh.evicted.load(Ordering::SeqCst) && !other.evicted.load(Ordering::SeqCst));
+        tokio::time::sleep_until(until).await;
+        assert!(admit(&r, addr(3, 1)).is_some(), "admitted once the grace ended");
+        assert!(fresh.evicted.load(Ordering::SeqCst) && !other.evicted.load(Ordering::SeqCst));
+        // Under the anonymous share (one place here) too; a fresh connection that
+        // authenticates leaves the share at once.
         let r = registry_with_grace(2, 100, 1, Duration::from_secs(3600));
         let fresh = admit(&r, addr(1, 1)).unwrap();
-        let waiting = r.admit(addr(2, 1));
-        tokio::pin!(waiting);
-        assert!(tokio::time::timeout(grace / 3, waiting.as_mut()).await.is_err());
+        assert!(matches!(r.try_admit(addr(2, 1)), Admission::Blocked(_)));
         Connection(fresh.clone()).authenticated();
-        let newcomer = tokio::time::timeout(Duration::from_secs(5), waiting).await;
-        assert!(newcomer.expect("admitted once the fresh one authenticated").is_some());
+        assert!(admit(&r, addr(2, 1)).is_some(), "admitted once the fresh one authenticated");
         assert!(!fresh.evicted.load(Ordering::SeqCst));
+    }
+
+    /// A flood of new connections from a few addresses (instant reconnects included) held
+    /// every place within its first-request grace, and fresh clients waited behind it. A
+    /// connection the server is waiting on yields now to a newcomer from an address holding
+    /// at least two fewer: places move from the addresses that hold most to those that hold
+    /// least, and never away from an address that holds one.
+    #[tokio::test]
+    async fn owed_connections_yield_to_addresses_that_hold_fewer() {
+        let r = registry_with_grace(4, 100, 0, Duration::from_secs(3600));
+        let flood: Vec<_> = (1..=3).map(|port| admit(&r, addr(2, port)).unwrap()).collect();
+        let lone = admit(&r, addr(3, 1)).unwrap();
+        let evicted = |c: &Conn| c.evicted.load(Ordering::SeqCst);
+        // The flood's own newcomers find no room, and wait.
+        assert!(matches!(r.try_admit(addr(2, 9)), Admission::Blocked(_)));
+        // A fresh client takes a place of the address that holds most, its oldest.
+        let fresh = admit(&r, addr(1, 1)).expect("a fresh client gets in at once");
+        assert!(evicted(&flood[0]) && !evicted(&flood[1]) && !evicted(&lone));
+        // 127.0.0.3, holding one, is no poorer than the flood (two now) by two: it waits.
+        assert!(matches!(r.try_admit(addr(3, 2)), Admission::Blocked(_)));
+        assert!(admit(&r, addr(4, 1)).is_some());
+        assert!(evicted(&flood[1]) && !evicted(&flood[2]));
+        // Every address holds one: nobody's new connection is closed for another's.
+        assert!(matches!(r.try_admit(addr(5, 1)), Admission::Blocked(_)));
+        assert!(!evicted(&lone) && !evicted(&fresh) && !evicted(&flood[2]));
+        // A stream still waiting for its first message is owed too, and yields the same way;
+        // once the message has arrived the connection is working and never closed.
+        let r = registry_with_grace(3, 100, 0, Duration::from_secs(3600));
+        let stalled: Vec<_> = (1..=2).map(|port| admit(&r, addr(2, port)).unwrap()).collect();
+        let streams: Vec<_> = stalled.iter().map(|c| Connection(c.clone()).open_receiving_stream()).collect();
+        let (_working, mut arrived) = Connection(admit(&r, addr(3, 1)).unwrap()).open_receiving_stream();
+        arrived.done();
+        assert!(admit(&r, addr(1, 1)).is_some(), "a stalled connection of the richer address makes room");
+        assert!(evicted(&stalled[0]) && !evicted(&stalled[1]));
+        assert!(matches!(r.try_admit(addr(4, 1)), Admission::Blocked(_)), "nobody holds two more now");
+        drop(streams);
+    }
+
+    /// The first request message is counted as it arrives, in pieces.
+    #[tokio::test]
+    async fn a_stream_waits_on_its_client_until_its_first_message_is_whole() {
+        let r = registry(4, 4, 0);
+        let conn = Connection(admit(&r, addr(1, 1)).unwrap());
+        let (first, receiving) = conn.open_receiving_stream();
+        let mut body = FirstMessage::new(tonic::body::Body::empty(), receiving);
+        let waiting = |c: &Connection| c.0.standing(Duration::ZERO, Instant::now()) == Standing::Owed;
+        // A header that promises 100 bytes, in two pieces, and 3 of them.
+        body.count(&[0, 0]);
+        body.count(&[0, 0, 100, b'a', b'b', b'c']);
+        assert!(waiting(&conn));
+        body.count(&[b'x'; 96]);
+        assert!(waiting(&conn), "one byte short");
+        body.count(&[b'x'; 10]);
+        assert!(!waiting(&conn), "the message is whole; more of the stream does not matter");
+        drop(first);
+        // A stream whose body ends (or fails) before its message is no longer waited on.
+        let (_open, receiving) = conn.open_receiving_stream();
+        let mut body = std::pin::pin!(FirstMessage::new(tonic::body::Body::empty(), receiving));
+        assert!(waiting(&conn));
+        assert!(std::future::poll_fn(|cx| http_body::Body::poll_frame(body.as_mut(), cx)).await.is_none());
+        assert!(!waiting(&conn));
     }
 
     #[tokio::test]
@@ -1047,7 +1337,7 @@ mod tests {
         Connection(busy.clone()).authenticated();
         let _open = Connection(busy.clone()).open_stream();
         let newcomer = admit(&r, addr(5, 1)).unwrap();
-        let evict = || r.evict_oldest(&mut r.lock(), |c| c.id != newcomer.id, Victims::AnyIdle, "test");
+        let evict = || r.make_room(&mut r.lock(), 0, |c| c.id != newcomer.id, Victims::Any, "test");
         let evicted = |c: &Conn| c.evicted.load(Ordering::SeqCst);
         assert!(evict() && evicted(&anonymous), "the anonymous one goes first, though it is younger");
         assert!(evict() && evicted(&old) && !evicted(&young), "then the oldest authenticated one");
@@ -1059,25 +1349,30 @@ mod tests {
     #[tokio::test]
     async fn a_waiting_connection_takes_the_place_of_one_that_becomes_idle() {
         let r = registry(2, 100, 0);
-        let places = Arc::new(Semaphore::new(2));
         let a = admit(&r, addr(1, 1)).unwrap();
-        let a_place = places.clone().try_acquire_owned().unwrap();
         let b = admit(&r, addr(2, 1)).unwrap();
-        let _b_place = places.clone().try_acquire_owned().unwrap();
         Connection(a.clone()).authenticated();
         Connection(b.clone()).authenticated();
         let a_stream = Connection(a.clone()).open_stream();
         let _b_stream = Connection(b.clone()).open_stream();
-        let newcomer = admit(&r, addr(3, 1)).unwrap();
-        let place = r.place_for(&newcomer, &places);
-        tokio::pin!(place);
-        let short = Duration::from_millis(50);
-        assert!(tokio::time::timeout(short, place.as_mut()).await.is_err(), "every other connection is busy");
+        assert!(matches!(r.try_admit(addr(3, 1)), Admission::Blocked(None)), "every other connection is busy");
         drop(a_stream);
-        assert!(tokio::time::timeout(short, place.as_mut()).await.is_err(), "the place is back once a is dropped");
+        let Admission::Blocked(Some(until)) = r.try_admit(addr(3, 1)) else { panic!("a has just answered") };
+        tokio::time::sleep_until(until).await;
+        assert!(admit(&r, addr(3, 1)).is_some(), "a's place goes to the newcomer once a is idle");
         assert!(a.evicted.load(Ordering::SeqCst) && !b.evicted.load(Ordering::SeqCst));
-        drop(a_place);
-        let _place = tokio::time::timeout(Duration::from_secs(5), place).await.expect("a's place goes to the newcomer");
+        // One connection of an address waits at a time, the newest, and at most MAX_WAITING
+        // (here no more than the connection places) in all.
+        let ip = |host| addr(host, 1).ip();
+        let older = r.start_waiting(ip(4)).unwrap();
+        let newer = r.start_waiting(ip(4)).expect("the newer one takes the place");
+        assert!(!r.still_waiting(ip(4), older) && r.still_waiting(ip(4), newer));
+        r.stop_waiting(ip(4), older);
+        assert!(r.still_waiting(ip(4), newer), "the older one's end does not end the newer's wait");
+        assert!(r.start_waiting(ip(5)).is_some());
+        assert!(r.start_waiting(ip(6)).is_none(), "no more waiting places than connection places");
+        r.stop_waiting(ip(4), newer);
+        assert!(r.start_waiting(ip(6)).is_some());
     }
 
     #[test]

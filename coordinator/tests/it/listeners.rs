@@ -68,8 +68,14 @@ const PREFACE: &[u8] = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n";
 /// it must not lock out (who connect from 127.0.0.1). Connections are capped per address, so
 /// a client that shares its address with a flood shares its cap.
 async fn connect_from_another_address(addr: std::net::SocketAddr) -> std::io::Result<tokio::net::TcpStream> {
+    connect_from(2, addr).await
+}
+
+/// A TCP connection to `addr` from 127.0.0.`host` (Linux routes all of 127.0.0.0/8 to the
+/// loopback device).
+async fn connect_from(host: u8, addr: std::net::SocketAddr) -> std::io::Result<tokio::net::TcpStream> {
     let socket = tokio::net::TcpSocket::new_v4()?;
-    socket.bind(std::net::SocketAddr::from(([127, 0, 0, 2], 0)))?;
+    socket.bind(std::net::SocketAddr::from(([127, 0, 0, host], 0)))?;
     socket.connect(addr).await
 }
 
@@ -408,12 +414,24 @@ async fn a_deeply_nested_job_field_is_refused_naming_the_field_and_the_limit() {
 async fn fresh_list_jobs(
     addr: std::net::SocketAddr,
 ) -> pb::coordinator_client::CoordinatorClient<tonic::transport::Channel> {
+    fresh_list_jobs_within(addr, Duration::from_secs(5)).await
+}
+
+/// [`fresh_list_jobs`] within `limit`.
+async fn fresh_list_jobs_within(
+    addr: std::net::SocketAddr,
+    limit: Duration,
+) -> pb::coordinator_client::CoordinatorClient<tonic::transport::Channel> {
     let call = async {
-        let mut c = pb::coordinator_client::CoordinatorClient::connect(format!("http://{addr}")).await.unwrap();
+        let mut c = pb::coordinator_client::CoordinatorClient::connect(format!("http://{addr}"))
+            .await
+            .expect("a fresh client connects");
         c.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)).await.map(|_| c)
     };
-    let answer = tokio::time::timeout(Duration::from_secs(5), call).await;
-    answer.expect("a fresh client's ListJobs is answered within 5 s").expect("ListJobs succeeds")
+    let answer = tokio::time::timeout(limit, call).await;
+    answer
+        .unwrap_or_else(|_| panic!("a fresh client's ListJobs is answered within {limit:?}"))
+        .expect("ListJobs succeeds")
 }
 
 /// Connections that had each made one authenticated call and then sat idle once held every
@@ -597,8 +615,9 @@ async fn a_request_that_is_not_grpc_is_unsupported_media_type() {
     server.stop().await;
 }
 
-/// A client holding the token, from 127.0.0.2, that keeps every connection it can get busy with
-/// SubmitJob bodies that never finish, and reconnects at once whenever one is cut or closed.
+/// A client holding the token, from 127.0.0.2 (or from each of `hosts`), that keeps every
+/// connection it can get busy with SubmitJob bodies that never finish, and reconnects at once
+/// whenever one is cut or closed.
 struct StalledFlood {
     stop: Arc<std::sync::atomic::AtomicBool>,
     tasks: Vec<tokio::task::JoinHandle<()>>,
@@ -606,20 +625,26 @@ struct StalledFlood {
 
 impl StalledFlood {
     fn start(addr: std::net::SocketAddr, connections: usize) -> StalledFlood {
+        StalledFlood::from_hosts(addr, &[2], connections, 4)
+    }
+
+    /// `connections` connections spread over 127.0.0.`hosts`, each with `calls` stalled calls.
+    fn from_hosts(addr: std::net::SocketAddr, hosts: &[u8], connections: usize, calls: usize) -> StalledFlood {
         let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
         let tasks = (0..connections)
-            .map(|_| {
+            .map(|i| {
                 let stop = stop.clone();
+                let host = hosts[i % hosts.len()];
                 tokio::spawn(async move {
                     while !stop.load(std::sync::atomic::Ordering::SeqCst) {
                         let endpoint = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))
                             .unwrap()
-                            .local_address(Some([127, 0, 0, 2].into()));
+                            .local_address(Some([127, 0, 0, host].into()));
                         let Ok(channel) = endpoint.connect().await else {
                             tokio::time::sleep(Duration::from_millis(5)).await;
                             continue;
                         };
-                        let calls: Vec<_> = (0..4)
+                        let calls: Vec<_> = (0..calls)
                             .map(|_| {
                                 let mut channel = channel.clone();
                                 // A frame header that promises 100 bytes, and 3 of them.
@@ -697,8 +722,9 @@ async fn closed_by_server(s: &mut tokio::net::TcpStream) -> bool {
 
 /// Clients that connected during a flood of idle connections from many addresses had their
 /// new connections closed to make room before they had sent their first request (8-20% of
-/// their calls failed, those whose request was on its way). A connection is not closed to make
-/// room before it has had its request body deadline to send that request.
+/// their calls failed, those whose request was on its way). A client's new connection is not
+/// closed to make room before its first request while its address holds no more than any
+/// other: places go from the addresses that hold most to those that hold least.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_new_connection_survives_a_flood_until_its_first_request() {
     let dir = tempfile::tempdir().unwrap();
@@ -710,10 +736,12 @@ async fn a_new_connection_survives_a_flood_until_its_first_request() {
     })
     .await;
     drop(server.client().await);
-    // Clients that have connected and sent the preface, and not yet their request.
+    // Clients that have connected and sent the preface, and not yet their request, each from
+    // an address of its own (a client's channel is one connection; three new connections
+    // from one address, while 8 others hold two each, would be that address's flood).
     let mut clients = Vec::new();
-    for _ in 0..3 {
-        let mut s = tokio::net::TcpStream::connect(server.addr).await.unwrap();
+    for host in [1, 20, 21] {
+        let mut s = connect_from(host, server.addr).await.unwrap();
         s.write_all(PREFACE).await.unwrap();
         clients.push(s);
     }
@@ -768,5 +796,155 @@ async fn a_reflection_stream_left_open_ends_at_the_body_deadline() {
     })
     .await;
     assert!(ended.is_ok(), "a reflection stream left open is still open after 10 s");
+    server.stop().await;
+}
+
+/// Clients that send the HTTP/2 preface and then nothing, spread over 127.0.0.`hosts`, each
+/// reconnecting as soon as the server closes it; `held` counts those open at the moment.
+struct PrefaceFlood {
+    held: Arc<std::sync::atomic::AtomicUsize>,
+    tasks: Vec<tokio::task::JoinHandle<()>>,
+}
+
+impl PrefaceFlood {
+    fn start(
+        addr: std::net::SocketAddr,
+        hosts: std::ops::Range<u8>,
+        connections: usize,
+        opening: &'static [u8],
+    ) -> Self {
+        let held = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let hosts: Vec<u8> = hosts.collect();
+        let tasks = (0..connections)
+            .map(|i| {
+                let (held, host) = (held.clone(), hosts[i % hosts.len()]);
+                tokio::spawn(async move {
+                    loop {
+                        let Ok(mut s) = connect_from(host, addr).await else {
+                            tokio::time::sleep(Duration::from_millis(1)).await;
+                            continue;
+                        };
+                        if s.write_all(opening).await.is_err() {
+                            continue;
+                        }
+                        held.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                        // Whatever the server sends (its settings), until it closes.
+                        let mut buf = [0u8; 256];
+                        while let Ok(n) = s.read(&mut buf).await {
+                            if n == 0 {
+                                break;
+                            }
+                        }
+                        held.fetch_sub(1, std::sync::atomic::Ordering::SeqCst);
+                    }
+                })
+            })
+            .collect();
+        PrefaceFlood { held, tasks }
+    }
+
+    fn held(&self) -> usize {
+        self.held.load(std::sync::atomic::Ordering::SeqCst)
+    }
+
+    fn stop(self) {
+        for t in self.tasks {
+            t.abort();
+        }
+    }
+}
+
+/// A fresh client's ListJobs from 127.0.0.1 on a new connection, timed; it fails the test if
+/// it is not answered within 10 s.
+async fn timed_list_jobs(addr: std::net::SocketAddr) -> Duration {
+    let started = Instant::now();
+    drop(fresh_list_jobs_within(addr, Duration::from_secs(10)).await);
+    started.elapsed()
+}
+
+/// 300 connections from 127.0.0.2 to 127.0.0.11 that send the HTTP/2 preface, sit idle and
+/// reconnect as soon as they are closed, under `ulimit -n 256` (128 connections, 32 per
+/// address): 4 addresses' caps fill every place, a new connection could not be closed within
+/// its first-request grace, and a flood connection waiting for room held up the accept loop,
+/// so that 7 of 7 fresh ListJobs failed to connect within 10 s. A flood's new connections now
+/// yield to a newcomer from an address that holds fewer, and one that must wait for room waits
+/// off the accept loop.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_preface_flood_from_many_addresses_that_reconnects_at_once_locks_no_one_out() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start_with(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN), |c| {
+        // What the default comes to under `ulimit -n 256`; the rest are defaults.
+        c.max_connections = 128;
+    })
+    .await;
+    drop(server.client().await);
+    let flood = PrefaceFlood::start(server.addr, 2..12, 300, PREFACE);
+    // Let the flood take every place it can.
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    for round in 0..7 {
+        let held = flood.held();
+        let took = timed_list_jobs(server.addr).await;
+        assert!(
+            took < Duration::from_secs(1),
+            "round {round}: ListJobs took {took:?} with {held} flood connections open"
+        );
+        assert!(held >= 100, "round {round}: the flood held only {held} connections: no flood to test");
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    }
+    flood.stop();
+    server.stop().await;
+}
+
+/// 160 SubmitJob calls with the token whose bodies stall, one a connection, from 8 addresses,
+/// each sent again at once on a new connection when it is cut: with their connections busy,
+/// none could be closed, and every fresh ListJobs waited for a stalled body to reach its
+/// deadline (7.6-9 s). A connection whose every stream still waits for its request yields to
+/// a newcomer from an address that holds fewer.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stalled_bodies_from_many_addresses_lock_no_one_out() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start_with(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN), |c| {
+        c.max_connections = 128;
+    })
+    .await;
+    drop(server.client().await);
+    let flood = StalledFlood::from_hosts(server.addr, &[2, 3, 4, 5, 6, 7, 8, 9], 160, 1);
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    for round in 0..5 {
+        let took = timed_list_jobs(server.addr).await;
+        assert!(took < Duration::from_secs(1), "round {round}: ListJobs took {took:?} during the flood");
+        let status = metahrl_serve::health::check(&format!("http://{}", server.addr), "", Duration::from_secs(1))
+            .await
+            .unwrap_or_else(|e| panic!("round {round}: the health check failed during the flood: {e}"));
+        assert_eq!(status, metahrl_serve::health::ServingStatus::Serving);
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    }
+    flood.stop();
+    server.stop().await;
+}
+
+/// 64 HTTP requests to the metrics port that never finish their headers, from 8 addresses,
+/// held `/healthz` off for 7-9 s: every place was taken by a connection within its grace, and
+/// the next ones waited in the accept loop. The same rule as the job API's lets `/healthz` in.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn unfinished_metrics_requests_hold_healthz_off_no_longer() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
+    let flood = PrefaceFlood::start(server.metrics_addr, 2..10, 64, b"GET /healthz HTTP/1.1\r\nHost: x\r\n");
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    for round in 0..5 {
+        let held = flood.held();
+        let started = Instant::now();
+        let health =
+            tokio::time::timeout(Duration::from_secs(10), crate::common::http_get(server.metrics_addr, "/healthz"))
+                .await
+                .expect("/healthz answers a fresh connection within 10 s");
+        let took = started.elapsed();
+        assert!(health.starts_with("HTTP/1.1 200 OK"), "{health}");
+        assert!(took < Duration::from_secs(1), "round {round}: /healthz took {took:?} with {held} requests unfinished");
+        assert!(held >= 24, "round {round}: only {held} unfinished requests held: no flood to test");
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    }
+    flood.stop();
     server.stop().await;
 }
