@@ -11,9 +11,10 @@
 #           10^9 epochs, 2,000 layers, a friction under MuJoCo's minimum, a torso of 1e-300,
 #           no name) are refused at submit naming the field, the coordinator stays up, and a
 #           queued job is cancelled offline with `metahrl coordinator --cancel`;
-#   preface 257 connections that send the HTTP/2 preface and then sit idle (and 257 silent
-#           ones on the metrics port) against a coordinator under `ulimit -n 256`: ListJobs and
-#           `/healthz` answer within a second throughout, and the running job succeeds;
+#   preface 300 connections from ten addresses that send the HTTP/2 preface, sit idle and
+#           reconnect as soon as they are closed (and 64 unfinished requests from eight on the
+#           metrics port) against a coordinator under `ulimit -n 256`: ListJobs and `/healthz`
+#           answer within a second throughout, and the running job succeeds;
 #   churn   300 WatchJob streams opened and dropped mid-stream while a job runs: the job
 #           succeeds and the coordinator holds no more descriptors than before;
 #   idle    128 connections from four addresses that each make one call (authenticated: the
@@ -282,30 +283,39 @@ EOF
 }
 
 drill_preface() {
-  log "preface: 257 idle HTTP/2 connections against a coordinator under ulimit -n 256"
+  log "preface: 300 idle HTTP/2 connections from 10 addresses, reconnecting at once, under ulimit -n 256"
   local metrics=127.0.0.1:20396 ready="$WORK/preface.ready" id i
   # No max_connections: the default follows the descriptor limit (128 here).
   COORD_NOFILE=256 start_coordinator "$WORK/preface" 20395 "\"metrics_listen\": \"$metrics\""
   id="$(submit 4 20)"
   python3 - "$ADDR" "$metrics" "$ready" <<'EOF' &
-import socket, sys, time
+import socket, sys, threading, time
 api, metrics, ready = sys.argv[1:4]
 def addr(a):
     host, port = a.rsplit(":", 1)
     return host, int(port)
-held = []
-# From 127.0.0.2: connections are capped per address, and the clients the flood must not lock
-# out (grpcurl, /healthz) come from 127.0.0.1. A client sharing an address with a flood shares
-# its cap.
-other = ("127.0.0.2", 0)
-for _ in range(257):
-    s = socket.create_connection(addr(api), timeout=5, source_address=other)
-    try:
-        s.sendall(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n")
-    except OSError:
-        pass  # refused at once, past the address's cap: what the drill is about
-    held.append(s)
-    held.append(socket.create_connection(addr(metrics), timeout=5, source_address=other))
+# From 127.0.0.2 to 127.0.0.11, the clients the flood must not lock out (grpcurl, /healthz)
+# from 127.0.0.1: thirty connections from each of ten addresses stay under the per-address
+# cap (32), so only the connection bound stands between the flood and the job API. Each
+# connection sends its opening and then nothing, and reconnects as soon as it is closed.
+def flood(target, source, opening):
+    while True:
+        try:
+            with socket.create_connection(addr(target), timeout=5, source_address=(source, 0)) as s:
+                s.settimeout(None)
+                s.sendall(opening)
+                while s.recv(4096):
+                    pass
+        except OSError:
+            time.sleep(0.001)
+preface = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n"
+unfinished = b"GET /healthz HTTP/1.1\r\nHost: x\r\n"
+for i in range(300):
+    threading.Thread(target=flood, args=(api, f"127.0.0.{2 + i % 10}", preface), daemon=True).start()
+# And 64 requests from eight addresses on the metrics port that never finish their headers.
+for i in range(64):
+    threading.Thread(target=flood, args=(metrics, f"127.0.0.{2 + i % 8}", unfinished), daemon=True).start()
+time.sleep(2)
 open(ready, "w").close()
 time.sleep(120)
 EOF
