@@ -716,22 +716,26 @@ impl Pipeline {
     /// report to link. Optional: without a film there are no videos. A video that is already
     /// there is not filmed again; one whose filming fails (no EGL, a full disk) gets a
     /// `<video>.missing` file beside it saying why, which the report shows, and is tried again
-    /// before the job succeeds: a job never reports success with a video silently missing.
-    fn film_skills(&self, job_id: &str, spec: &JobSpec, dirs: &JobDirs) {
-        let Some(film) = self.film.get() else { return };
-        let Some(&init) = spec.inits().first() else { return };
+    /// before the job succeeds (see [`Pipeline::succeed`]). Returns the videos still missing,
+    /// with why.
+    fn film_skills(&self, job_id: &str, spec: &JobSpec, dirs: &JobDirs) -> Vec<(PathBuf, String)> {
+        let Some(film) = self.film.get() else { return Vec::new() };
+        let Some(&init) = spec.inits().first() else { return Vec::new() };
         let dir = dirs.root.join(VIDEO_DIR);
+        let videos = spec.skills.iter().map(|&skill| {
+            let out = dir.join(format!("{}__{}.png", metahrl_job::skill_file(skill), init.name()));
+            (skill, dirs.skill_policy(skill, init), out)
+        });
         if let Err(e) = std::fs::create_dir_all(&dir) {
             warn!(job_id, dir = %dir.display(), error = %e, "no skill videos");
-            return;
+            return videos.map(|(_, _, out)| (out, format!("creating {}: {e}", dir.display()))).collect();
         }
-        for &skill in &spec.skills {
-            let policy = dirs.skill_policy(skill, init);
-            let out = dir.join(format!("{}__{}.png", metahrl_job::skill_file(skill), init.name()));
+        let mut missing = Vec::new();
+        for (skill, policy, out) in videos {
             if !policy.exists() || out.exists() {
                 continue;
             }
-            let missing = report::missing_marker(&out);
+            let marker = report::missing_marker(&out);
             let clip = SkillClip {
                 out,
                 policy,
@@ -742,17 +746,21 @@ impl Pipeline {
                 seed: spec.seed,
             };
             match film(&clip) {
-                Ok(()) => {
-                    let _ = std::fs::remove_file(&missing);
+                Ok(()) if clip.out.exists() => {
+                    let _ = std::fs::remove_file(&marker);
                 }
+                // A film that says it wrote the video and did not is a failure like any other.
+                Ok(()) => missing.push((clip.out, "the film reported success but wrote no file".to_owned())),
                 Err(e) => {
                     warn!(job_id, video = %clip.out.display(), error = %e, "a skill video could not be filmed; the report says so");
-                    // Best effort: on a full disk the report cannot be written either, and the
-                    // job waits (running) until it can, filming again first.
-                    let _ = metahrl_core::fs::write_atomic(&missing, e.as_bytes());
+                    // Best effort here: a marker that cannot be written keeps the job from
+                    // succeeding (see `Pipeline::succeed`), so the video is never left unnamed.
+                    let _ = metahrl_core::fs::write_atomic(&marker, e.as_bytes());
+                    missing.push((clip.out, e));
                 }
             }
         }
+        missing
     }
 
     /// Cancels a job that no runner runs now (an offline cancel).
@@ -787,11 +795,31 @@ impl Pipeline {
     fn succeed(&self, job_id: &str) -> Result<JobRecord, PipelineError> {
         let mut done = self.store.get(job_id)?.ok_or_else(|| PipelineError::NoJob(job_id.to_owned()))?;
         // Videos that failed when the skills stage ended (a full disk since freed) get another try.
-        if done.spec.runs(Stage::Skills) {
-            self.film_skills(job_id, &done.spec, &JobDirs::new(&self.data_dir, job_id));
+        let missing = match done.spec.runs(Stage::Skills) {
+            true => self.film_skills(job_id, &done.spec, &JobDirs::new(&self.data_dir, job_id)),
+            false => Vec::new(),
+        };
+        // A video missing for a passing reason (a full disk), or whose reason could not be put
+        // beside it for the report to name, is filmed again before the job may succeed: the
+        // job stays running, its error saying why. A job once succeeded with a video neither
+        // linked nor named, its film and its marker both refused by a full disk.
+        let retry =
+            missing.iter().find(|(video, why)| is_transient_text(why) || !report::missing_marker(video).is_file());
+        if let Some((video, why)) = retry {
+            warn!(job_id, video = %video.display(), error = %why, "a skill video is missing; the job stays running to film it again");
+            return Err(PipelineError::Transient {
+                job_id: job_id.to_owned(),
+                error: format!("skill video {}: {why}", video.display()),
+            });
         }
+        // Missing for good (no EGL): the job has delivered what it can, and says what it has
+        // not, in its report and in GetJob's `error`.
+        let shortfall = (!missing.is_empty()).then(|| {
+            let named: Vec<String> = missing.iter().map(|(v, why)| format!("{}: {why}", v.display())).collect();
+            format!("succeeded without {} skill video(s): {}", missing.len(), named.join("; "))
+        });
         done.status = JobStatus::Succeeded;
-        done.error = None;
+        done.error = shortfall.clone();
         if let Err(e) = self.try_write_reports(&done) {
             if is_transient_text(&e) {
                 warn!(job_id, error = %e, "the report cannot be written yet; the job stays running");
@@ -802,7 +830,7 @@ impl Pipeline {
         }
         let record = self.store.update(job_id, None, |r| {
             r.status = JobStatus::Succeeded;
-            r.error = None;
+            r.error = shortfall;
             r.updated_unix_ms = now_ms();
         })?;
         self.hub.publish(&record);
@@ -1264,7 +1292,8 @@ impl Pipeline {
         if let Some(record) = stage_done {
             info!(job_id, stage = unit.stage.name(), "stage done");
             if unit.stage == Stage::Skills {
-                self.film_skills(job.job_id, job.spec, job.dirs);
+                // What is missing now is filmed again when the job ends.
+                let _ = self.film_skills(job.job_id, job.spec, job.dirs);
             }
             self.write_reports(&record);
         }
