@@ -10,7 +10,7 @@ use metahrl_proto::pb;
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
 
-use crate::store::{JobRecord, StoreError};
+use crate::store::{JobRecord, JobStatus, StoreError};
 use crate::{Coordinator, SubmitError};
 
 /// `ListJobs` page size when the request gives none, and the largest accepted. A maximal job
@@ -66,11 +66,23 @@ fn check_id(id: &str) -> Result<(), Status> {
     Ok(())
 }
 
+/// The status a client is shown: `cancelling` for a running job whose cancel was asked for
+/// and whose units are still stopping. CancelJob answered `running` there, which read as if the
+/// cancel had been ignored.
+fn shown_status(r: &JobRecord) -> &'static str {
+    match r.status {
+        JobStatus::Running if r.cancel_requested => "cancelling",
+        status => status.name(),
+    }
+}
+
 fn progress(r: &JobRecord) -> pb::JobProgress {
     let p = &r.progress;
+    // A job that has ended runs nothing, whatever its last progress report said.
+    let running = if r.status.is_terminal() { &[][..] } else { &p.running[..] };
     pb::JobProgress {
         job_id: r.id.clone(),
-        status: r.status.name().to_owned(),
+        status: shown_status(r).to_owned(),
         stage: p.stage.clone(),
         unit: p.unit.clone(),
         unit_index: p.unit_index,
@@ -81,8 +93,7 @@ fn progress(r: &JobRecord) -> pb::JobProgress {
         env_steps_per_s: p.env_steps_per_s,
         metrics: p.metrics.iter().map(|(name, value)| pb::Metric { name: name.clone(), value: *value }).collect(),
         units_done: p.units_done,
-        running: p
-            .running
+        running: running
             .iter()
             .map(|u| pb::RunningUnit {
                 unit: u.unit.clone(),
@@ -100,7 +111,7 @@ fn progress(r: &JobRecord) -> pb::JobProgress {
 pub fn job_message(r: &JobRecord, artifacts_dir: String) -> pb::Job {
     pb::Job {
         job_id: r.id.clone(),
-        status: r.status.name().to_owned(),
+        status: shown_status(r).to_owned(),
         spec: Some(pb::JobSpec::from(&r.spec)),
         progress: Some(progress(r)),
         error: r.error.clone().unwrap_or_default(),

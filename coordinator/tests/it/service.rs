@@ -217,11 +217,17 @@ async fn cancel_running_and_queued_jobs() {
             break;
         }
     }
-    c.cancel_job(authed(pb::CancelJobRequest { job_id: a.clone() }, TOKEN)).await.unwrap();
+    // The answer says the cancel is under way, not that the job runs on.
+    let job = c.cancel_job(authed(pb::CancelJobRequest { job_id: a.clone() }, TOKEN)).await.unwrap().into_inner();
+    assert!(["cancelling", "cancelled"].contains(&job.status.as_str()), "CancelJob answered {:?}", job.status);
     let progress = watch_to_end(&mut c, &a, TOKEN).await;
     let last = progress.last().unwrap();
     assert_eq!(last.status, "cancelled");
     assert!(last.unit_index < last.units_total);
+    // An ended job lists no running units.
+    let job = c.get_job(authed(pb::GetJobRequest { job_id: a.clone() }, TOKEN)).await.unwrap().into_inner();
+    assert_eq!(job.status, "cancelled");
+    assert!(job.progress.unwrap().running.is_empty(), "a cancelled job lists running units");
     let list = c.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)).await.unwrap().into_inner();
     assert!(list.jobs.iter().all(|j| j.status == "cancelled"));
     drop(c);
