@@ -770,6 +770,11 @@ pub async fn run(
         .http2_max_header_list_size(Some(16 * 1024))
         .layer(connections.layer())
         .layer(body_deadline)
+        // A unary call's request is one message: tonic served a body of several from the first.
+        .layer(metahrl_serve::one_message::OneMessageLayer::new().except(&[
+            "/grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
+            "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo",
+        ]))
         // A request that is not gRPC is HTTP 415 (the gRPC spec), before any service decodes it.
         .layer(metahrl_serve::content_type::GrpcOnlyLayer)
         // Health checks and reflection answer an undecodable request `InvalidArgument` too, as

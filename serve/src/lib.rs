@@ -9,6 +9,7 @@
 //! - [`content_type`]: requests that are not gRPC answered HTTP 415, as the gRPC spec says.
 //! - [`deadline`]: a deadline for a request body to arrive whole, so that a stalled call ends
 //!   and its connection can be closed to make room.
+//! - [`one_message`]: a unary call's request is one message, not the first of several.
 //! - [`shown`]: error messages of a bounded size, whatever a client sent.
 //! - [`health`]: the client side of `grpc.health.v1` (`metahrl health`).
 //! - [`resolve`]: one server URL, several addresses (a scaled service's DNS name), re-resolved
@@ -21,6 +22,7 @@ pub mod content_type;
 pub mod deadline;
 pub mod health;
 pub mod listen;
+pub mod one_message;
 pub mod resolve;
 pub mod shown;
 pub mod telemetry;

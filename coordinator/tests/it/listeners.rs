@@ -365,6 +365,22 @@ async fn a_truncated_request_is_invalid_argument() {
     server.stop().await;
 }
 
+/// A unary call whose body held two messages was served from the first, the second dropped
+/// without a word; it is refused whole. Reflection's streams still take several.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_unary_call_with_two_messages_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
+    let _ready = server.client().await;
+    let mut channel = channel_to(&server).await;
+    let two = vec![0, 0, 0, 0, 0, 0, 0, 0, 0, 0];
+    for method in ["ListJobs", "GetJob", "SubmitJob"] {
+        assert_eq!(raw_call(&mut channel, method, two.clone()).await, Code::InvalidArgument, "{method}");
+    }
+    assert_eq!(raw_call(&mut channel, "ListJobs", vec![0, 0, 0, 0, 0]).await, Code::Ok, "one message is fine");
+    server.stop().await;
+}
+
 /// `field` of `number` with wire type 2 (length-delimited) holding `bytes`, as protobuf
 /// encodes it.
 fn length_delimited(number: u64, bytes: &[u8]) -> Vec<u8> {
