@@ -10,7 +10,8 @@
 //! - [`deadline`]: a deadline for a request body to arrive whole, so that a stalled call ends
 //!   and its connection can be closed to make room.
 //! - [`one_message`]: a unary call's request is one message, not the first of several.
-//! - [`shown`]: error messages of a bounded size, whatever a client sent.
+//! - [`shown`]: error messages of a bounded size, whatever a client sent, with control and
+//!   invisible characters escaped.
 //! - [`health`]: the client side of `grpc.health.v1` (`metahrl health`).
 //! - [`resolve`]: one server URL, several addresses (a scaled service's DNS name), re-resolved
 //!   on demand: how the coordinator finds its learners and an actor its pools.

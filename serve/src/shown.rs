@@ -6,6 +6,11 @@
 //! client saw a protocol error instead of the refusal. [`bounded_message`] keeps every long
 //! word (what an echoed value is) to its start and an ellipsis, and the whole message under a
 //! limit, so the refusal still names the field and says what was wrong.
+//!
+//! It also shows control characters (NUL, ESC, newlines) and the invisible ones that change
+//! how text around them reads (zero-width characters, bidirectional overrides) as Rust escapes
+//! (`\u{1b}`): an echoed name with an ESC sequence in it recoloured or rewrote the terminal
+//! that printed the refusal, and a NUL cut it short in C clients.
 
 /// Longest word (run of non-whitespace) kept whole, in characters.
 pub const MAX_SHOWN_WORD_CHARS: usize = 120;
@@ -25,6 +30,22 @@ pub fn bounded_message(message: &str) -> String {
             out.push_str(ELLIPSIS);
             return out;
         }
+        if is_hidden(c) {
+            // Escaped, and part of the word it is in.
+            word += 1;
+            if word > MAX_SHOWN_WORD_CHARS {
+                if word == MAX_SHOWN_WORD_CHARS + 1 {
+                    out.push_str(ELLIPSIS);
+                    chars += 1;
+                }
+                continue;
+            }
+            for e in c.escape_unicode() {
+                out.push(e);
+                chars += 1;
+            }
+            continue;
+        }
         if c.is_whitespace() {
             word = 0;
         } else {
@@ -41,6 +62,14 @@ pub fn bounded_message(message: &str) -> String {
         chars += 1;
     }
     out
+}
+
+/// Characters a message shows escaped: controls, and the invisible ones that change how the
+/// text around them reads (zero-width spaces and joiners, bidirectional marks, embeddings,
+/// overrides and isolates, the byte-order mark).
+pub fn is_hidden(c: char) -> bool {
+    c.is_control()
+        || matches!(c, '\u{200B}'..='\u{200F}' | '\u{202A}'..='\u{202E}' | '\u{2060}'..='\u{2069}' | '\u{FEFF}')
 }
 
 #[cfg(test)]
@@ -61,6 +90,19 @@ mod tests {
         let long = "a ".repeat(10_000);
         let got = bounded_message(&long);
         assert_eq!(got.chars().count(), MAX_MESSAGE_CHARS + 1);
+        assert!(got.ends_with(ELLIPSIS));
+    }
+
+    /// An echoed name with NUL and an ESC sequence came back as it was, and a terminal that
+    /// printed the refusal took the sequence as a command.
+    #[test]
+    fn control_and_invisible_characters_are_shown_escaped() {
+        let got = bounded_message("preset: unknown job preset `a\0b\x1b[31mred\u{202E}cba` (known: quick)");
+        assert_eq!(got, "preset: unknown job preset `a\\u{0}b\\u{1b}[31mred\\u{202e}cba` (known: quick)");
+        assert!(!got.chars().any(is_hidden), "{got:?}");
+        // A long run of them is cut like any long word.
+        let got = bounded_message(&"\0".repeat(10_000));
+        assert!(got.chars().count() <= MAX_SHOWN_WORD_CHARS * 6 + 1, "{}", got.len());
         assert!(got.ends_with(ELLIPSIS));
     }
 }
