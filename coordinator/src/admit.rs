@@ -13,10 +13,24 @@ use metahrl_core::EnvConfig;
 use metahrl_core::config::{TestConfig, TrainingDistribution};
 use metahrl_job::{FieldError, JobSpec};
 
-/// The job's name: what its run directory and reports are called.
+/// The job's name: what its run directory and reports are called. It must show something (a
+/// name of zero-width characters only reads as empty), and it may not reorder the text around
+/// it: a bidirectional override or isolate makes a listing show another name than the one
+/// stored (Unicode's "Trojan Source").
 pub fn check_name(spec: &JobSpec) -> Result<(), FieldError> {
-    if spec.name.trim().is_empty() {
+    let invisible = |c: char| c.is_whitespace() || metahrl_serve::shown::is_hidden(c);
+    if spec.name.chars().all(invisible) {
         return Err(FieldError::new("name", format!("{:?} is empty: name the job", spec.name)));
+    }
+    let reorders = |c: &char| matches!(c, '\u{202A}'..='\u{202E}' | '\u{2066}'..='\u{2069}');
+    if let Some(c) = spec.name.chars().find(reorders) {
+        let reason = format!(
+            "{:?} holds the bidirectional control U+{:04X}, which makes the name read as another; \
+             leave it out",
+            spec.name,
+            u32::from(c)
+        );
+        return Err(FieldError::new("name", reason));
     }
     Ok(())
 }
@@ -67,5 +81,29 @@ fn corner(d: &TrainingDistribution, k: usize) -> EnvConfig {
         torso_scale: d.torso_scale[k],
         ankle_scale: [0, 1, 2, 3].map(|i| d.ankle_scale.leg(i)[k]),
         ctrl_range: d.ctrl_range,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_name_must_show_something_and_read_as_itself() {
+        let mut spec = JobSpec::from_json(metahrl_job::PRESETS[0].1).expect("the first preset parses");
+        for bad in ["", "   ", "\u{200B}", "\u{200B}\u{200D}\u{FEFF}", " \u{2060} "] {
+            spec.name = bad.into();
+            let e = check_name(&spec).unwrap_err();
+            assert!(e.field == "name" && e.reason.contains("is empty"), "{bad:?}: {e:?}");
+        }
+        for bad in ["abc\u{202E}fdp.exe", "a\u{2066}b", "\u{202A}x"] {
+            spec.name = bad.into();
+            let e = check_name(&spec).unwrap_err();
+            assert!(e.field == "name" && e.reason.contains("bidirectional control U+"), "{bad:?}: {e:?}");
+        }
+        for good in ["quick run", "実験", "a\u{200d}b", "שלום"] {
+            spec.name = good.into();
+            assert_eq!(check_name(&spec), Ok(()), "{good:?}");
+        }
     }
 }
