@@ -35,6 +35,24 @@ pub fn check_name(spec: &JobSpec) -> Result<(), FieldError> {
     Ok(())
 }
 
+/// The hyperparameters the job's own checks let through but the trainer sets for each unit
+/// regardless. `maml.threads` was taken and dropped without a word (the rollout threads of
+/// `--threads` decide it), so a job asked for what it did not get; it is refused instead, as
+/// the seed's and the budget's fields are.
+pub fn check_trainer_owned(spec: &JobSpec) -> Result<(), FieldError> {
+    let default = metahrl_learner::hyper::Hyperparameters::default();
+    if spec.hyperparameters.maml.threads != default.maml.threads {
+        return Err(FieldError::new(
+            "hyperparameters.maml.threads",
+            format!(
+                "{} is set by the trainer for each unit (the coordinator's or learner's --threads); remove it here",
+                spec.hyperparameters.maml.threads
+            ),
+        ));
+    }
+    Ok(())
+}
+
 fn show(c: &EnvConfig) -> String {
     format!(
         "friction {:?}, torso_scale {:?}, ankle_scale {:?}, ctrl_range {:?}",
@@ -105,5 +123,18 @@ mod tests {
             spec.name = good.into();
             assert_eq!(check_name(&spec), Ok(()), "{good:?}");
         }
+    }
+
+    #[test]
+    fn a_hyperparameter_the_trainer_sets_is_refused_naming_it() {
+        let patch = serde_json::json!({"maml": {"threads": 8}});
+        let mut spec = JobSpec::from_json(metahrl_job::PRESETS[0].1).expect("the first preset parses");
+        spec.hyperparameters =
+            metahrl_learner::hyper::Hyperparameters::from_patch(&patch).expect("threads is a known field");
+        let e = check_trainer_owned(&spec).unwrap_err();
+        assert_eq!(e.field, "hyperparameters.maml.threads");
+        assert!(e.reason.contains("--threads"), "{}", e.reason);
+        spec.hyperparameters = metahrl_learner::hyper::Hyperparameters::default();
+        assert_eq!(check_trainer_owned(&spec), Ok(()));
     }
 }

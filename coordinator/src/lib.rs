@@ -432,6 +432,7 @@ impl Coordinator {
             ..*self.cost_limits.lock().unwrap_or_else(|p| p.into_inner())
         };
         admit::check_name(&spec).map_err(SubmitError::Invalid)?;
+        admit::check_trainer_owned(&spec).map_err(SubmitError::Invalid)?;
         metahrl_job::limits::check_cost(&spec, &limits).map_err(SubmitError::Invalid)?;
         admit::check_models(&spec).map_err(SubmitError::Invalid)?;
         let units = pipeline::plan(&spec).len() as u32;

@@ -47,6 +47,8 @@ async fn a_poison_job_is_refused_at_submit_naming_the_field_and_the_limit() {
             "hyperparameters.maml.outer_steps",
             "at most 100",
         ),
+        // Taken and dropped without a word: the trainer sets it for each unit.
+        (serde_json::json!({"maml": {"threads": 8}}), "hyperparameters.maml.threads", "--threads"),
         // Each value within its maximum; together tens of GiB.
         (
             serde_json::json!({"maml": {"hidden": [4096, 4096, 4096, 4096]}}),
