@@ -62,8 +62,8 @@
 //!
 //! When nothing may be closed: past the per-peer cap the newcomer is refused (closed at once;
 //! the address competes with itself). Past the other bounds it waits for room, off the accept
-//! loop, for at most the handshake timeout, one connection per address and [`MAX_WAITING`] in
-//! all; the rest are refused, as Postgres refuses a connection past `max_connections`. Waiting
+//! loop, for at most the handshake timeout, one connection per address and one per 32 places
+//! in all ([`MAX_WAITING`]); the rest are refused, as Postgres refuses a connection past `max_connections`. Waiting
 //! in the accept loop itself, as it once did, kept a queue of the flood's own reconnects in
 //! front of every fresh client. Refusals are logged at `warn` at most once a second.
 
@@ -212,7 +212,10 @@ impl Conn {
 }
 
 /// Most connections that wait for room at once (see [`Registry::try_admit`]), one per address:
-/// each holds a descriptor beyond [`Limits::max_connections`].
+/// one for every 32 places of [`Limits::max_connections`], at least one and at most 16. Each
+/// holds a descriptor beyond `max_connections`, which is half the descriptor limit by default
+/// ([`connections_within_descriptors`]): 16 for each of the job API and the metrics port ran a
+/// coordinator under `ulimit -n 256` out of descriptors during a flood.
 ///
 /// An address's newest connection takes its waiting place from an older one, which is refused
 /// (the "adaptive LIFO" of overloaded servers): a client that gave up on a connection that
@@ -411,7 +414,7 @@ impl Registry {
     /// [`MAX_WAITING`]); the ticket to hold it by, or `None` if every place is taken.
     fn start_waiting(&self, ip: IpAddr) -> Option<u64> {
         let mut waiting = self.waiting.lock().unwrap_or_else(|p| p.into_inner());
-        let full = waiting.len() >= MAX_WAITING.min(self.limits.max_connections.max(1));
+        let full = waiting.len() >= (self.limits.max_connections / 32).clamp(1, MAX_WAITING);
         if full && !waiting.contains_key(&ip) {
             return None;
         }
@@ -1361,18 +1364,20 @@ mod tests {
         tokio::time::sleep_until(until).await;
         assert!(admit(&r, addr(3, 1)).is_some(), "a's place goes to the newcomer once a is idle");
         assert!(a.evicted.load(Ordering::SeqCst) && !b.evicted.load(Ordering::SeqCst));
-        // One connection of an address waits at a time, the newest, and at most MAX_WAITING
-        // (here no more than the connection places) in all.
+        // One connection of an address waits at a time, the newest, and here (2 places) one in
+        // all.
         let ip = |host| addr(host, 1).ip();
         let older = r.start_waiting(ip(4)).unwrap();
         let newer = r.start_waiting(ip(4)).expect("the newer one takes the place");
         assert!(!r.still_waiting(ip(4), older) && r.still_waiting(ip(4), newer));
         r.stop_waiting(ip(4), older);
         assert!(r.still_waiting(ip(4), newer), "the older one's end does not end the newer's wait");
-        assert!(r.start_waiting(ip(5)).is_some());
-        assert!(r.start_waiting(ip(6)).is_none(), "no more waiting places than connection places");
+        assert!(r.start_waiting(ip(5)).is_none(), "one waiting place for 2 connection places");
         r.stop_waiting(ip(4), newer);
-        assert!(r.start_waiting(ip(6)).is_some());
+        assert!(r.start_waiting(ip(5)).is_some());
+        // One for every 32 connection places.
+        let r = registry(128, 32, 0);
+        assert_eq!((1..=10).filter(|h| r.start_waiting(ip(*h)).is_some()).count(), 4);
     }
 
     #[test]
