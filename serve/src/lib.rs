@@ -9,7 +9,9 @@
 //! - [`content_type`]: requests that are not gRPC answered HTTP 415, as the gRPC spec says.
 //! - [`deadline`]: a deadline for a request body to arrive whole, so that a stalled call ends
 //!   and its connection can be closed to make room.
-//! - [`shown`]: error messages of a bounded size, whatever a client sent.
+//! - [`one_message`]: a unary call's request is one message, not the first of several.
+//! - [`shown`]: error messages of a bounded size, whatever a client sent, with control and
+//!   invisible characters escaped.
 //! - [`health`]: the client side of `grpc.health.v1` (`metahrl health`).
 //! - [`resolve`]: one server URL, several addresses (a scaled service's DNS name), re-resolved
 //!   on demand: how the coordinator finds its learners and an actor its pools.
@@ -21,6 +23,7 @@ pub mod content_type;
 pub mod deadline;
 pub mod health;
 pub mod listen;
+pub mod one_message;
 pub mod resolve;
 pub mod shown;
 pub mod telemetry;
