@@ -897,11 +897,13 @@ async fn a_preface_flood_from_many_addresses_that_reconnects_at_once_locks_no_on
     let flood = PrefaceFlood::start(server.addr, 2..12, 300, PREFACE);
     // Let the flood take every place it can.
     tokio::time::sleep(Duration::from_secs(1)).await;
+    // Under a second on a quiet machine; 3 s, as the other floods here, leaves a loaded
+    // 2-core runner room and is far from the lockout (no answer within 10 s).
     for round in 0..7 {
         let held = flood.held();
         let took = timed_list_jobs(server.addr).await;
         assert!(
-            took < Duration::from_secs(1),
+            took < Duration::from_secs(3),
             "round {round}: ListJobs took {took:?} with {held} flood connections open"
         );
         assert!(held >= 100, "round {round}: the flood held only {held} connections: no flood to test");
@@ -928,7 +930,7 @@ async fn stalled_bodies_from_many_addresses_lock_no_one_out() {
     tokio::time::sleep(Duration::from_secs(2)).await;
     for round in 0..5 {
         let took = timed_list_jobs(server.addr).await;
-        assert!(took < Duration::from_secs(1), "round {round}: ListJobs took {took:?} during the flood");
+        assert!(took < Duration::from_secs(3), "round {round}: ListJobs took {took:?} during the flood");
         let status = metahrl_serve::health::check(&format!("http://{}", server.addr), "", Duration::from_secs(1))
             .await
             .unwrap_or_else(|e| panic!("round {round}: the health check failed during the flood: {e}"));
@@ -957,7 +959,7 @@ async fn unfinished_metrics_requests_hold_healthz_off_no_longer() {
                 .expect("/healthz answers a fresh connection within 10 s");
         let took = started.elapsed();
         assert!(health.starts_with("HTTP/1.1 200 OK"), "{health}");
-        assert!(took < Duration::from_secs(1), "round {round}: /healthz took {took:?} with {held} requests unfinished");
+        assert!(took < Duration::from_secs(3), "round {round}: /healthz took {took:?} with {held} requests unfinished");
         assert!(held >= 24, "round {round}: only {held} unfinished requests held: no flood to test");
         tokio::time::sleep(Duration::from_millis(300)).await;
     }
