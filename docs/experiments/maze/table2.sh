@@ -4,9 +4,11 @@
 # the stall rule, the master's KL stop, 120 master updates), one seed per call, then the maze
 # apart from the master on that run's own fine-tuned skills: chance (a random skill every h),
 # both oracles and the run's masters, 50 paired episodes per setting and initialisation.
-#   bash docs/experiments/maze/table2.sh OUT_DIR SEED
+#   bash docs/experiments/maze/table2.sh OUT_DIR SEED [long]
 # Writes OUT_DIR/s$SEED/ (the run's data directory, run.log, wall.txt) and
-# OUT_DIR/maze-s$SEED.json (the bench). The kept data ran each seed alone on 2 cores (seed 1
+# OUT_DIR/maze-s$SEED.json (the bench). `long` (after the run): low friction's masters again on
+# the run's fine-tuned skills for twice the job's updates (240), one core each side by side,
+# evaluated on 50 episodes: does a curve still rising at 120 updates pay in evaluation? The kept data ran each seed alone on 2 cores (seed 1
 # beside a build at low priority), the bench beside the next seed.
 # METAHRL_REPO names the checkout when this file is run from a copy (a running script must not
 # be edited).
@@ -15,6 +17,17 @@ repo=${METAHRL_REPO:-$(cd "$(dirname "${BASH_SOURCE[0]}")/../../.." && pwd)}
 out=${1:?OUT_DIR}; seed=${2:?SEED}; mkdir -p "$out/s$seed"; cd "$out"
 B=$repo/target/release/metahrl
 J=$repo/docs/experiments/maze/reproduce-torque25-cell8-stall.json
+
+long() { # INIT
+  $B bench master --json --run "s$seed/data" --settings low_friction_torque25 --inits "$1" --updates 240 --threads 1 \
+    --out "long-s$seed-$1" > "master-s$seed-low_friction-$1-240.json"
+  $B bench maze --json --run "long-s$seed-$1" --settings low_friction_torque25 --inits "$1" --arms master \
+    --episodes 50 --threads 1 > "master-s$seed-low_friction-$1-240-maze.json"
+}
+if [ "${3:-}" = long ]; then
+  long maml_second_order & long pretrained & wait
+  exit
+fi
 
 start=$(date +%s)
 $B run --job "$J" --seed "$seed" --data-dir "s$seed/data" > "s$seed/run.log" 2>&1
