@@ -30,23 +30,9 @@ pub fn bounded_message(message: &str) -> String {
             out.push_str(ELLIPSIS);
             return out;
         }
-        if is_hidden(c) {
-            // Escaped, and part of the word it is in.
-            word += 1;
-            if word > MAX_SHOWN_WORD_CHARS {
-                if word == MAX_SHOWN_WORD_CHARS + 1 {
-                    out.push_str(ELLIPSIS);
-                    chars += 1;
-                }
-                continue;
-            }
-            for e in c.escape_unicode() {
-                out.push(e);
-                chars += 1;
-            }
-            continue;
-        }
-        if c.is_whitespace() {
+        let hidden = is_hidden(c);
+        // A hidden character is escaped and counts as part of the word it is in, even a newline.
+        if c.is_whitespace() && !hidden {
             word = 0;
         } else {
             word += 1;
@@ -58,8 +44,15 @@ pub fn bounded_message(message: &str) -> String {
                 continue;
             }
         }
-        out.push(c);
-        chars += 1;
+        if hidden {
+            for e in c.escape_unicode() {
+                out.push(e);
+                chars += 1;
+            }
+        } else {
+            out.push(c);
+            chars += 1;
+        }
     }
     out
 }
