@@ -8,8 +8,8 @@
 # Writes OUT_DIR/s$SEED/ (the run's data directory, run.log, wall.txt) and
 # OUT_DIR/maze-s$SEED.json (the bench). `long` (after the run): low friction's masters again on
 # the run's fine-tuned skills for twice the job's updates (240), one core each side by side,
-# evaluated on 50 episodes: does a curve still rising at 120 updates pay in evaluation? The kept data ran each seed alone on 2 cores (seed 1
-# beside a build at low priority), the bench beside the next seed.
+# evaluated on 50 episodes: does a curve still rising at 120 updates pay in evaluation? Each kept
+# seed's wall.txt says what shared its 2 cores.
 # METAHRL_REPO names the checkout when this file is run from a copy (a running script must not
 # be edited).
 set -euo pipefail
