@@ -776,7 +776,8 @@ pub async fn run(
             "/grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
             "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo",
         ]))
-        // A request that is not gRPC is HTTP 415 (the gRPC spec), before any service decodes it.
+        // A request that is not gRPC (not a POST, or another content-type) is HTTP 405 or 415,
+        // before any service decodes it.
         .layer(metahrl_serve::content_type::GrpcOnlyLayer)
         // Health checks and reflection answer an undecodable request `InvalidArgument` too, as
         // the job API does: `Internal` would say the server failed.

@@ -4,6 +4,11 @@
 //! gRPC. The gRPC over HTTP/2 spec says a server should answer a request whose content-type does
 //! not begin with `application/grpc` with HTTP 415 (Unsupported Media Type), which a gRPC client
 //! reads as `Unknown` and another HTTP/2 client as what it is; [`GrpcOnlyLayer`] does.
+//!
+//! tonic routes by path alone, so a `GET`, `PUT`, `DELETE` or `HEAD` with a gRPC content-type
+//! was served as the call it named: a `DELETE` of ListJobs answered `OK` with the jobs. Every
+//! gRPC call is a `POST` (the spec's `:method POST`); any other method is HTTP 405 (Method Not
+//! Allowed, with `Allow: POST`), checked before the content-type, as an HTTP server would.
 
 use std::pin::Pin;
 use std::task::{Context, Poll};
@@ -56,19 +61,35 @@ where
     }
 
     fn call(&mut self, req: Request<B>) -> Self::Future {
+        if req.method() != http::Method::POST {
+            tracing::debug!(path = req.uri().path(), method = %req.method(), "request refused: not a POST");
+            let mut res = refusal(
+                StatusCode::METHOD_NOT_ALLOWED,
+                "method not allowed: this server answers gRPC only, whose calls are POST\n",
+            );
+            res.headers_mut().insert(http::header::ALLOW, HeaderValue::from_static("POST"));
+            return Box::pin(std::future::ready(Ok(res)));
+        }
         if req.headers().get(http::header::CONTENT_TYPE).is_some_and(is_grpc) {
             return Box::pin(self.inner.call(req));
         }
         let given =
             req.headers().get(http::header::CONTENT_TYPE).map(|v| String::from_utf8_lossy(v.as_bytes()).into_owned());
         tracing::debug!(path = req.uri().path(), content_type = ?given, "request refused: not gRPC");
-        let mut res = Response::new(tonic::body::Body::new(String::from(
+        let res = refusal(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
             "unsupported content-type: this server answers gRPC only (application/grpc)\n",
-        )));
-        *res.status_mut() = StatusCode::UNSUPPORTED_MEDIA_TYPE;
-        res.headers_mut().insert(http::header::CONTENT_TYPE, HeaderValue::from_static("text/plain; charset=utf-8"));
+        );
         Box::pin(std::future::ready(Ok(res)))
     }
+}
+
+/// An HTTP answer with `status` and `text` as its plain-text body.
+fn refusal(status: StatusCode, text: &'static str) -> Response<tonic::body::Body> {
+    let mut res = Response::new(tonic::body::Body::new(String::from(text)));
+    *res.status_mut() = status;
+    res.headers_mut().insert(http::header::CONTENT_TYPE, HeaderValue::from_static("text/plain; charset=utf-8"));
+    res
 }
 
 #[cfg(test)]
@@ -83,5 +104,49 @@ mod tests {
         for bad in ["application/json", "application/grpcx", "text/plain", "application/gr", ""] {
             assert!(!is_grpc(&HeaderValue::from_static(bad)), "{bad}");
         }
+    }
+
+    /// What the refusals are put in front of: answers every request 200.
+    #[derive(Clone)]
+    struct Served;
+
+    impl tonic::codegen::Service<Request<()>> for Served {
+        type Response = Response<tonic::body::Body>;
+        type Error = std::convert::Infallible;
+        type Future = std::future::Ready<Result<Self::Response, Self::Error>>;
+
+        fn poll_ready(&mut self, _: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
+            Poll::Ready(Ok(()))
+        }
+
+        fn call(&mut self, _: Request<()>) -> Self::Future {
+            std::future::ready(Ok(Response::new(tonic::body::Body::empty())))
+        }
+    }
+
+    async fn status_of(method: http::Method, content_type: Option<&'static str>) -> (StatusCode, Option<HeaderValue>) {
+        use tonic::codegen::Service as _;
+        use tower_layer::Layer as _;
+        let mut req = Request::builder().method(method).uri("/metahrl.v1.Coordinator/ListJobs");
+        if let Some(t) = content_type {
+            req = req.header(http::header::CONTENT_TYPE, t);
+        }
+        let res = GrpcOnlyLayer.layer(Served).call(req.body(()).unwrap()).await.unwrap();
+        (res.status(), res.headers().get(http::header::ALLOW).cloned())
+    }
+
+    #[tokio::test]
+    async fn only_a_post_is_served_and_any_other_method_is_405() {
+        assert_eq!(status_of(http::Method::POST, Some("application/grpc")).await.0, StatusCode::OK);
+        for method in
+            [http::Method::GET, http::Method::PUT, http::Method::DELETE, http::Method::HEAD, http::Method::PATCH]
+        {
+            for content_type in [Some("application/grpc"), None] {
+                let (status, allow) = status_of(method.clone(), content_type).await;
+                assert_eq!(status, StatusCode::METHOD_NOT_ALLOWED, "{method} {content_type:?}");
+                assert_eq!(allow.as_ref().map(|v| v.as_bytes()), Some(&b"POST"[..]), "{method}");
+            }
+        }
+        assert_eq!(status_of(http::Method::POST, Some("application/json")).await.0, StatusCode::UNSUPPORTED_MEDIA_TYPE);
     }
 }

@@ -26,7 +26,9 @@ use metahrl_core::{RolloutTask, Trajectory};
 use metahrl_proto::pb;
 use metahrl_proto::pb::actor_gateway_server::{ActorGateway, ActorGatewayServer};
 use metahrl_proto::rollout as wire;
-use metahrl_serve::listen::{Connection, Connections, Fairness, Limits};
+use metahrl_serve::content_type::GrpcOnlyLayer;
+use metahrl_serve::listen::{Connection, Connections, DecodeErrorsAreInvalid, Fairness, Limits};
+use metahrl_serve::one_message::OneMessageLayer;
 use metahrl_serve::{Auth, AuthError};
 use prost::Message;
 use serde::{Deserialize, Serialize};
@@ -370,6 +372,10 @@ impl Pool {
             first_request_grace: Duration::from_millis(self.shared.config.handshake_timeout_ms),
         };
         let connections = Connections::new(limits, fairness, "actor gateway");
+        // grpc.health.v1 without a token, as the coordinator's and the learner's: SERVING for
+        // "" and the gateway while it serves.
+        let (health, health_service) = tonic_health::server::health_reporter();
+        health.set_serving::<ActorGatewayServer<Gateway>>().await;
         // The accept loop sets TCP_NODELAY: without it, Nagle and delayed ACKs hold small
         // replies (task pulls) back by up to 40 ms each.
         let served = tonic::transport::Server::builder()
@@ -380,7 +386,15 @@ impl Pool {
             .http2_max_header_list_size(Some(16 * 1024))
             // Counts each connection's open streams; the token check marks it authenticated.
             .layer(connections.layer())
-            .add_service(self.service())
+            // As the job API: a unary call's request is one message (PushChunks' is a stream
+            // by design), and a request that is not gRPC (not a POST, or another
+            // content-type) is HTTP 405 or 415 before anything decodes it.
+            .layer(OneMessageLayer::new().except(&["/metahrl.v1.ActorGateway/PushChunks"]))
+            .layer(GrpcOnlyLayer)
+            // A request the actor got wrong is `InvalidArgument`, not `Internal` (the
+            // gateway's fault).
+            .add_service(DecodeErrorsAreInvalid(health_service))
+            .add_service(DecodeErrorsAreInvalid(self.service()))
             .serve_with_incoming_shutdown(connections.incoming(listener), shutdown);
         // run() reaps silent actors only while a batch runs; between batches (while the
         // learner waits for the coordinator's next unit) a dead actor would otherwise stay

@@ -28,7 +28,9 @@ use tracing::{info, warn};
 use metahrl_job::{Context, FieldError, Progress, TrainError, Trainer, UnitRequest};
 use metahrl_proto::unit::MAX_MESSAGE_BYTES;
 use metahrl_serve::auth::{Auth, Interceptor};
-use metahrl_serve::listen::{Connections, Fairness, Limits};
+use metahrl_serve::content_type::GrpcOnlyLayer;
+use metahrl_serve::listen::{Connections, DecodeErrorsAreInvalid, Fairness, Limits};
+use metahrl_serve::one_message::OneMessageLayer;
 use metahrl_serve::{Api, ProgressClock, Telemetry};
 
 type EventResult = Result<pb::UnitEvent, Status>;
@@ -267,8 +269,14 @@ pub async fn serve_with_limits(
         .http2_max_header_list_size(Some(16 * 1024))
         // Counts each connection's open streams and hands the token check its connection.
         .layer(connections.layer())
-        .add_service(health_service)
-        .add_service(tonic::service::interceptor::InterceptedService::new(svc, interceptor))
+        // As the job API: RunUnit's request is one message, and a request that is not gRPC
+        // (not a POST, or another content-type) is HTTP 405 or 415 before anything decodes it.
+        .layer(OneMessageLayer::new())
+        .layer(GrpcOnlyLayer)
+        // A request the client got wrong is `InvalidArgument`, not `Internal` (the server's
+        // fault), on the health service too.
+        .add_service(DecodeErrorsAreInvalid(health_service))
+        .add_service(DecodeErrorsAreInvalid(tonic::service::interceptor::InterceptedService::new(svc, interceptor)))
         .serve_with_incoming_shutdown(connections.incoming(listener), shutdown)
         .await
 }
@@ -372,6 +380,73 @@ mod tests {
         let fairness = Fairness { idle_timeout: std::time::Duration::from_millis(300), ..FAIRNESS };
         let (addr, stop) = learner(LIMITS, fairness).await;
         assert!(closed(preface(addr).await).await, "an idle connection that sent the preface is still open");
+        let _ = stop.send(());
+    }
+
+    /// The HTTP answer to `method` of `path` with `content_type` (none if `None`), the
+    /// learner's token and `body`: its HTTP status and its gRPC status, from the headers or the
+    /// trailers, if it has one.
+    async fn raw(
+        addr: std::net::SocketAddr,
+        method: &str,
+        path: &str,
+        content_type: Option<&str>,
+        body: Vec<u8>,
+    ) -> (tonic::codegen::http::StatusCode, Option<tonic::Code>) {
+        use tonic::codegen::{Body as _, Service as _, http};
+        let mut channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}")).unwrap().connect_lazy();
+        let mut request = http::Request::builder()
+            .method(method)
+            .uri(format!("http://{addr}{path}"))
+            .header("te", "trailers")
+            .header("authorization", "Bearer tok");
+        if let Some(t) = content_type {
+            request = request.header("content-type", t);
+        }
+        let body = tonic::body::Body::new(String::from_utf8(body).expect("the test bodies are ASCII"));
+        std::future::poll_fn(|cx| channel.poll_ready(cx)).await.expect("the channel is ready");
+        let response = tokio::time::timeout(LIVENESS, channel.call(request.body(body).unwrap()))
+            .await
+            .expect("the learner answers within the liveness bound")
+            .expect("the learner answers");
+        let code = response.status();
+        if let Some(status) = tonic::Status::from_header_map(response.headers()) {
+            return (code, Some(status.code()));
+        }
+        let mut body = std::pin::pin!(response.into_body());
+        while let Some(Ok(frame)) = std::future::poll_fn(|cx| body.as_mut().poll_frame(cx)).await {
+            if let Some(status) = frame.trailers_ref().and_then(tonic::Status::from_header_map) {
+                return (code, Some(status.code()));
+            }
+        }
+        (code, None)
+    }
+
+    /// The learner answered a request that was not gRPC (a GET, a JSON body, none at all) as
+    /// if it were, and a body the client got wrong `Internal`, as if the learner had failed;
+    /// the job API says 405, 415 and `InvalidArgument`.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn the_learner_refuses_what_is_not_grpc_and_malformed_bodies_are_invalid_argument() {
+        let (addr, stop) = learner(LIMITS, FAIRNESS).await;
+        let run_unit = "/metahrl.v1.Learner/RunUnit";
+        let check = "/grpc.health.v1.Health/Check";
+        for path in [run_unit, check] {
+            for method in ["GET", "PUT", "DELETE"] {
+                let (code, _) = raw(addr, method, path, Some("application/grpc"), vec![0; 5]).await;
+                assert_eq!(code.as_u16(), 405, "{method} {path}");
+            }
+            for content_type in [Some("application/json"), None] {
+                let (code, _) = raw(addr, "POST", path, content_type, vec![0; 5]).await;
+                assert_eq!(code.as_u16(), 415, "{path} {content_type:?}");
+            }
+            // Field 1 with wire type 7, which does not exist; a frame cut short; two messages.
+            for body in [vec![0, 0, 0, 0, 2, 0x0f, 0x01], vec![0, 0, 0, 0, 100, b'a'], vec![0; 10]] {
+                let (_, status) = raw(addr, "POST", path, Some("application/grpc"), body.clone()).await;
+                assert_eq!(status, Some(tonic::Code::InvalidArgument), "{path} {body:?}");
+            }
+        }
+        let (_, ok) = raw(addr, "POST", check, Some("application/grpc"), vec![0; 5]).await;
+        assert_eq!(ok, Some(tonic::Code::Ok), "a well-formed health check still works");
         let _ = stop.send(());
     }
 }

@@ -565,9 +565,20 @@ async fn post(
     content_type: Option<&str>,
     body: Vec<u8>,
 ) -> (tonic::codegen::http::StatusCode, Option<tonic::Status>) {
+    send(channel, "POST", path, content_type, body).await
+}
+
+/// [`post`] with another HTTP method.
+async fn send(
+    channel: &mut tonic::transport::Channel,
+    method: &str,
+    path: &str,
+    content_type: Option<&str>,
+    body: Vec<u8>,
+) -> (tonic::codegen::http::StatusCode, Option<tonic::Status>) {
     use tonic::codegen::{Body as _, Service as _, http};
     let mut request =
-        http::Request::builder().method("POST").uri(format!("http://localhost{path}")).header("te", "trailers");
+        http::Request::builder().method(method).uri(format!("http://localhost{path}")).header("te", "trailers");
     if let Some(t) = content_type {
         request = request.header("content-type", t);
     }
@@ -628,6 +639,28 @@ async fn a_request_that_is_not_grpc_is_unsupported_media_type() {
         (200, Some(Code::Ok)),
         "gRPC with its encoding named is gRPC"
     );
+    server.stop().await;
+}
+
+/// tonic routes by path alone: a GET, PUT or DELETE with a gRPC content-type was served as the
+/// call it named (a DELETE of ListJobs answered `OK` with the jobs). Every gRPC call is a POST;
+/// anything else is HTTP 405, token or not.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_request_that_is_not_a_post_is_method_not_allowed() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
+    let _ready = server.client().await;
+    let mut channel = channel_to(&server).await;
+    for path in ["/metahrl.v1.Coordinator/ListJobs", "/grpc.health.v1.Health/Check", "/no.such.Service/Call"] {
+        for method in ["GET", "PUT", "DELETE", "PATCH"] {
+            for content_type in [Some("application/grpc"), None] {
+                let (code, status) = send(&mut channel, method, path, content_type, vec![0; 5]).await;
+                assert_eq!(code.as_u16(), 405, "{method} {path} {content_type:?}: {status:?}");
+            }
+        }
+    }
+    let (code, status) = post(&mut channel, "/grpc.health.v1.Health/Check", Some("application/grpc"), vec![0; 5]).await;
+    assert_eq!((code.as_u16(), status.map(|s| s.code())), (200, Some(Code::Ok)), "a POST is still served");
     server.stop().await;
 }
 

@@ -163,3 +163,76 @@ async fn an_idle_connection_to_the_actor_gateway_is_closed() {
     assert!(closed.is_ok(), "an idle connection that sent the preface is still open");
     gateway.stop().await;
 }
+
+/// The HTTP answer to `method` of `path` with `content_type` (none if `None`), the shared
+/// token and `body`: its HTTP status and its gRPC status, from the headers or the trailers, if
+/// it has one.
+async fn raw(
+    addr: std::net::SocketAddr,
+    method: &str,
+    path: &str,
+    content_type: Option<&str>,
+    body: Vec<u8>,
+) -> (tonic::codegen::http::StatusCode, Option<tonic::Code>) {
+    use tonic::codegen::{Body as _, Service as _, http};
+    let mut channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}")).unwrap().connect_lazy();
+    let mut request = http::Request::builder()
+        .method(method)
+        .uri(format!("http://{addr}{path}"))
+        .header("te", "trailers")
+        .header(metahrl_actor::transport::grpc::TOKEN_KEY, "right");
+    if let Some(t) = content_type {
+        request = request.header("content-type", t);
+    }
+    let body = tonic::body::Body::new(String::from_utf8(body).expect("the test bodies are ASCII"));
+    std::future::poll_fn(|cx| channel.poll_ready(cx)).await.expect("the channel is ready");
+    let response = tokio::time::timeout(LIMIT, channel.call(request.body(body).unwrap()))
+        .await
+        .expect("the gateway answers within the limit")
+        .expect("the gateway answers");
+    let code = response.status();
+    if let Some(status) = tonic::Status::from_header_map(response.headers()) {
+        return (code, Some(status.code()));
+    }
+    let mut body = std::pin::pin!(response.into_body());
+    while let Some(Ok(frame)) = std::future::poll_fn(|cx| body.as_mut().poll_frame(cx)).await {
+        if let Some(status) = frame.trailers_ref().and_then(tonic::Status::from_header_map) {
+            return (code, Some(status.code()));
+        }
+    }
+    (code, None)
+}
+
+/// The gateway answered a request that was not gRPC (a GET, a JSON body, none at all) as if it
+/// were, a body the actor got wrong `Internal`, as if the gateway had failed, and had no health
+/// service; the job API says 405, 415 and `InvalidArgument`, and answers health checks.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_gateway_refuses_what_is_not_grpc_and_malformed_bodies_are_invalid_argument() {
+    let pool = Pool::new(PoolConfig { token: Some("right".into()), ..Default::default() }).unwrap();
+    let gateway = Gateway::start(&pool).await;
+    let status = metahrl_serve::health::check(&format!("http://{}", gateway.addr), "", LIMIT)
+        .await
+        .expect("the gateway answers health checks");
+    assert_eq!(status, metahrl_serve::health::ServingStatus::Serving);
+    let pull = "/metahrl.v1.ActorGateway/PullTask";
+    let push = "/metahrl.v1.ActorGateway/PushChunks";
+    for path in [pull, push, "/grpc.health.v1.Health/Check"] {
+        for method in ["GET", "PUT", "DELETE"] {
+            let (code, _) = raw(gateway.addr, method, path, Some("application/grpc"), vec![0; 5]).await;
+            assert_eq!(code.as_u16(), 405, "{method} {path}");
+        }
+        for content_type in [Some("application/json"), None] {
+            let (code, _) = raw(gateway.addr, "POST", path, content_type, vec![0; 5]).await;
+            assert_eq!(code.as_u16(), 415, "{path} {content_type:?}");
+        }
+        // Field 1 with wire type 7, which does not exist; a frame cut short.
+        for body in [vec![0, 0, 0, 0, 2, 0x0f, 0x01], vec![0, 0, 0, 0, 100, b'a']] {
+            let (_, status) = raw(gateway.addr, "POST", path, Some("application/grpc"), body.clone()).await;
+            assert_eq!(status, Some(tonic::Code::InvalidArgument), "{path} {body:?}");
+        }
+    }
+    // Two messages where the call takes one.
+    let (_, status) = raw(gateway.addr, "POST", pull, Some("application/grpc"), vec![0; 10]).await;
+    assert_eq!(status, Some(tonic::Code::InvalidArgument));
+    gateway.stop().await;
+}
