@@ -666,6 +666,21 @@ pub const MAX_REQUEST_BYTES: usize = 64 * 1024;
 /// Most open streams (calls in progress, WatchJob streams included) of one job API connection.
 pub const MAX_STREAMS_PER_CONNECTION: u32 = 64;
 
+/// gRPC reflection's request streams, each message checked with its own decoder
+/// (`metahrl_serve::streamed`): reflection itself answers `OK` to a stream that does not decode.
+const REFLECTION_REQUESTS: &[(&str, metahrl_serve::streamed::Check)] = &[
+    ("/grpc.reflection.v1.ServerReflection/ServerReflectionInfo", decodes_as_v1_reflection),
+    ("/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo", decodes_as_v1alpha_reflection),
+];
+
+fn decodes_as_v1_reflection(message: &[u8]) -> bool {
+    <tonic_reflection::pb::v1::ServerReflectionRequest as prost::Message>::decode(message).is_ok()
+}
+
+fn decodes_as_v1alpha_reflection(message: &[u8]) -> bool {
+    <tonic_reflection::pb::v1alpha::ServerReflectionRequest as prost::Message>::decode(message).is_ok()
+}
+
 /// Serves the job API on `listener` (and `/metrics` on `metrics_listener`) and runs jobs, until
 /// `shutdown` resolves; then stops the running unit at its next step, waits for it, and returns
 /// with the database closed.
@@ -776,6 +791,9 @@ pub async fn run(
             "/grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
             "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo",
         ]))
+        // Reflection ends a request stream that does not decode as if the client had finished:
+        // the call says so instead of `OK`.
+        .layer(metahrl_serve::streamed::StreamedRequestsLayer::new(REFLECTION_REQUESTS))
         // A request that is not gRPC (not a POST, or another content-type) is HTTP 405 or 415,
         // before any service decodes it.
         .layer(metahrl_serve::content_type::GrpcOnlyLayer)

@@ -10,6 +10,8 @@
 //! - [`deadline`]: a deadline for a request body to arrive whole, so that a stalled call ends
 //!   and its connection can be closed to make room.
 //! - [`one_message`]: a unary call's request is one message, not the first of several.
+//! - [`streamed`]: a streamed request with a malformed message ends its call with an error,
+//!   not `OK` (gRPC reflection's).
 //! - [`shown`]: error messages of a bounded size, whatever a client sent, with control and
 //!   invisible characters escaped.
 //! - [`health`]: the client side of `grpc.health.v1` (`metahrl health`).
@@ -26,6 +28,7 @@ pub mod listen;
 pub mod one_message;
 pub mod resolve;
 pub mod shown;
+pub mod streamed;
 pub mod telemetry;
 
 pub use auth::{Auth, AuthError};

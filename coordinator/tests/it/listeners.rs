@@ -664,6 +664,36 @@ async fn a_request_that_is_not_a_post_is_method_not_allowed() {
     server.stop().await;
 }
 
+/// gRPC reflection read its request stream up to a message that did not decode (or a body cut
+/// off inside a frame, or a compressed flag) and ended the call `OK`, a wrong success; now the
+/// call ends with the decoder's status.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_malformed_reflection_stream_does_not_end_ok() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
+    let _ready = server.client().await;
+    let mut channel = channel_to(&server).await;
+    // ListServices: field 7, an empty string.
+    let list_services = vec![0, 0, 0, 0, 2, 0x3a, 0x00];
+    for path in [
+        "/grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
+        "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo",
+    ] {
+        let (_, ok) = post(&mut channel, path, Some("application/grpc"), list_services.clone()).await;
+        assert_eq!(ok.map(|s| s.code()), Some(Code::Ok), "{path}: a well-formed stream is answered");
+        let garbage = [list_services.clone(), vec![0, 0, 0, 0, 2, 0x0f, 0x01]].concat();
+        let truncated = [list_services.clone(), vec![0, 0, 0, 0, 50, 0x3a]].concat();
+        let compressed = vec![1, 0, 0, 0, 2, 0x3a, 0x00];
+        for (body, want) in
+            [(garbage, Code::InvalidArgument), (truncated, Code::InvalidArgument), (compressed, Code::Internal)]
+        {
+            let (_, status) = post(&mut channel, path, Some("application/grpc"), body.clone()).await;
+            assert_eq!(status.as_ref().map(|s| s.code()), Some(want), "{path} {body:?}: {status:?}");
+        }
+    }
+    server.stop().await;
+}
+
 /// A client holding the token, from 127.0.0.2 (or from each of `hosts`), that keeps every
 /// connection it can get busy with SubmitJob bodies that never finish, and reconnects at once
 /// whenever one is cut or closed.
