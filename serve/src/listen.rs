@@ -83,7 +83,8 @@ use tokio::time::Instant;
 use tokio_stream::StreamExt as _;
 use tonic::transport::server::{Connected, TcpConnectInfo, TcpIncoming};
 
-/// Length of the HTTP/2 client preface; a connection that has sent it has begun to speak.
+/// The HTTP/2 client preface; a connection that has sent as many bytes has begun to speak.
+const PREFACE: &[u8; PREFACE_LEN] = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n";
 const PREFACE_LEN: usize = 24;
 /// `grpc.health.v1.Health/Watch`: a stream that does not count as use of its connection (see
 /// [`Streams`]).
@@ -532,12 +533,102 @@ impl Drop for Receiving {
 /// One accepted connection: holds its place under [`Limits::max_connections`] until dropped,
 /// and fails its reads if the peer has not spoken within the handshake timeout, or (under
 /// [`Connections`]) has had no open stream for the idle timeout, or was closed to make room.
+///
+/// A connection closed under [`Connections`] is first sent an HTTP/2 GOAWAY (`NO_ERROR`),
+/// as grpc-go's `MaxConnectionIdle` and a server's graceful shutdown do: a client whose
+/// connection vanished with no word saw a reset, and a gRPC client one it may not retry on
+/// (`Unavailable`, "transport is closing"), where GOAWAY tells it the connection is going away
+/// and which of its streams the server never acted on (those above its last stream id), so
+/// that it opens a new connection for its next call and retries those streams there. The
+/// frame is written only between the server's own frames (after its SETTINGS, and when its
+/// last write went out whole), never into the middle of one.
 pub struct Guarded {
     inner: TcpStream,
     deadline: Option<Pin<Box<tokio::time::Sleep>>>,
     read: usize,
     tracked: Option<Tracked>,
+    /// The client's frames as they arrive, for the streams it has opened.
+    frames: ClientFrames,
+    /// The server has written bytes, and the last of them ended a write call whole: the
+    /// server's frames stand complete on the wire, so a frame of ours may follow.
+    between_frames: bool,
+    /// The GOAWAY being written before the connection is closed, if it is closing.
+    closing: Option<Closing>,
     _permit: OwnedSemaphorePermit,
+}
+
+/// Length of an HTTP/2 frame header.
+const FRAME_HEADER_LEN: usize = 9;
+/// A GOAWAY frame with no debug data: the header, the last stream id and the error code.
+const GOAWAY_LEN: usize = FRAME_HEADER_LEN + 8;
+/// HTTP/2 frame types.
+const FRAME_HEADERS: u8 = 0x1;
+const FRAME_GOAWAY: u8 = 0x7;
+
+/// A GOAWAY (`NO_ERROR`) that names `last_stream` as the last stream the server acted on.
+fn goaway(last_stream: u32) -> [u8; GOAWAY_LEN] {
+    let mut f = [0; GOAWAY_LEN];
+    f[2] = 8;
+    f[3] = FRAME_GOAWAY;
+    f[FRAME_HEADER_LEN..FRAME_HEADER_LEN + 4].copy_from_slice(&(last_stream & 0x7fff_ffff).to_be_bytes());
+    f
+}
+
+/// Follows the client's side of a connection: its preface, then its frames, for the highest
+/// stream it has opened (its HEADERS).
+#[derive(Debug, Default)]
+struct ClientFrames {
+    /// Bytes of the preface passed, and whether one of them was not the preface's: the
+    /// connection is not HTTP/2 (the metrics port's HTTP/1.1), and no GOAWAY is written to it.
+    preface_seen: usize,
+    not_http2: bool,
+    header: [u8; FRAME_HEADER_LEN],
+    header_seen: usize,
+    payload_left: usize,
+    /// The highest stream id the client opened.
+    opened: u32,
+}
+
+impl ClientFrames {
+    fn follow(&mut self, mut data: &[u8]) {
+        let n = data.len().min(PREFACE_LEN - self.preface_seen);
+        self.not_http2 |= data[..n] != PREFACE[self.preface_seen..self.preface_seen + n];
+        self.preface_seen += n;
+        data = &data[n..];
+        while !data.is_empty() {
+            if self.payload_left > 0 {
+                let n = data.len().min(self.payload_left);
+                self.payload_left -= n;
+                data = &data[n..];
+                continue;
+            }
+            let n = data.len().min(FRAME_HEADER_LEN - self.header_seen);
+            self.header[self.header_seen..self.header_seen + n].copy_from_slice(&data[..n]);
+            self.header_seen += n;
+            data = &data[n..];
+            if self.header_seen == FRAME_HEADER_LEN {
+                self.header_seen = 0;
+                let h = self.header;
+                self.payload_left = usize::from(h[0]) << 16 | usize::from(h[1]) << 8 | usize::from(h[2]);
+                let stream = u32::from_be_bytes([h[5], h[6], h[7], h[8]]) & 0x7fff_ffff;
+                if h[3] == FRAME_HEADERS {
+                    self.opened = self.opened.max(stream);
+                }
+            }
+        }
+    }
+
+    /// The client spoke HTTP/2: it sent the whole preface.
+    fn http2(&self) -> bool {
+        self.preface_seen == PREFACE_LEN && !self.not_http2
+    }
+}
+
+/// A connection being closed: its GOAWAY, how much of it is written, and why it closes.
+struct Closing {
+    frame: [u8; GOAWAY_LEN],
+    written: usize,
+    why: Option<io::Error>,
 }
 
 struct Tracked {
@@ -562,7 +653,49 @@ impl Guarded {
             deadline: Some(Box::pin(tokio::time::sleep(limits.handshake_timeout))),
             read: 0,
             tracked,
+            frames: ClientFrames::default(),
+            between_frames: false,
+            closing: None,
             _permit: permit,
+        }
+    }
+
+    /// Begins closing the connection for `why`: with a GOAWAY if the client speaks HTTP/2 and
+    /// one can be written whole between the server's frames (it has sent its own first, its
+    /// SETTINGS, and no frame of its is half written), else at once.
+    fn close(&mut self, why: io::Error) {
+        if self.closing.is_some() {
+            return;
+        }
+        // The last stream id is the newest stream the client opened: the server may have
+        // acted on any of them (which open stream still waits for its request is not known
+        // here), so that is never a lie, and every stream the client opens once the GOAWAY is
+        // on its way is above it: one sent in the moment the connection closes is one a gRPC
+        // client knows it may retry elsewhere.
+        let frame = goaway(self.frames.opened);
+        let written = if self.between_frames && self.frames.http2() { 0 } else { GOAWAY_LEN };
+        self.closing = Some(Closing { frame, written, why: Some(why) });
+    }
+
+    /// Writes the closing GOAWAY as far as the socket takes it now, and the error the
+    /// connection's reads and writes then fail with. It is not waited for: a client that
+    /// reads nothing, whose socket buffer is full, would otherwise keep its place for as long
+    /// as it liked; its connection closes without the frame, as before there was one.
+    fn closed(&mut self, cx: &mut Context<'_>) -> io::Error {
+        let c = self.closing.as_mut().expect("closed() is called on a closing connection only");
+        while c.written < GOAWAY_LEN {
+            match Pin::new(&mut self.inner).poll_write(cx, &c.frame[c.written..]) {
+                Poll::Ready(Ok(n)) if n > 0 => c.written += n,
+                _ => c.written = GOAWAY_LEN,
+            }
+        }
+        c.why.take().unwrap_or_else(|| io::Error::new(io::ErrorKind::ConnectionAborted, "connection closed"))
+    }
+
+    /// Records what a write of `wanted` bytes that wrote `r` leaves on the wire.
+    fn wrote(&mut self, r: &Poll<io::Result<usize>>, wanted: usize) {
+        if let Poll::Ready(Ok(n)) = r {
+            self.between_frames = *n == wanted;
         }
     }
 
@@ -605,10 +738,17 @@ impl Connected for Guarded {
 impl AsyncRead for Guarded {
     fn poll_read(self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &mut ReadBuf<'_>) -> Poll<io::Result<()>> {
         let this = self.get_mut();
+        if this.closing.is_some() {
+            return Poll::Ready(Err(this.closed(cx)));
+        }
         let before = buf.filled().len();
         match Pin::new(&mut this.inner).poll_read(cx, buf) {
             Poll::Ready(r) => {
-                this.read += buf.filled().len() - before;
+                let got = &buf.filled()[before..];
+                this.read += got.len();
+                if this.tracked.is_some() {
+                    this.frames.follow(got);
+                }
                 if this.read >= PREFACE_LEN {
                     this.deadline = None;
                 }
@@ -623,7 +763,10 @@ impl AsyncRead for Guarded {
                     )));
                 }
                 match this.must_close(cx) {
-                    Some(e) => Poll::Ready(Err(e)),
+                    Some(e) => {
+                        this.close(e);
+                        Poll::Ready(Err(this.closed(cx)))
+                    }
                     None => Poll::Pending,
                 }
             }
@@ -633,11 +776,21 @@ impl AsyncRead for Guarded {
 
 impl AsyncWrite for Guarded {
     fn poll_write(self: Pin<&mut Self>, cx: &mut Context<'_>, buf: &[u8]) -> Poll<io::Result<usize>> {
-        Pin::new(&mut self.get_mut().inner).poll_write(cx, buf)
+        let this = self.get_mut();
+        if this.closing.is_some() {
+            return Poll::Ready(Err(this.closed(cx)));
+        }
+        let r = Pin::new(&mut this.inner).poll_write(cx, buf);
+        this.wrote(&r, buf.len());
+        r
     }
 
     fn poll_flush(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
-        Pin::new(&mut self.get_mut().inner).poll_flush(cx)
+        let this = self.get_mut();
+        if this.closing.is_some() {
+            return Poll::Ready(Err(this.closed(cx)));
+        }
+        Pin::new(&mut this.inner).poll_flush(cx)
     }
 
     fn poll_shutdown(self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
@@ -649,7 +802,13 @@ impl AsyncWrite for Guarded {
         cx: &mut Context<'_>,
         bufs: &[io::IoSlice<'_>],
     ) -> Poll<io::Result<usize>> {
-        Pin::new(&mut self.get_mut().inner).poll_write_vectored(cx, bufs)
+        let this = self.get_mut();
+        if this.closing.is_some() {
+            return Poll::Ready(Err(this.closed(cx)));
+        }
+        let r = Pin::new(&mut this.inner).poll_write_vectored(cx, bufs);
+        this.wrote(&r, bufs.iter().map(|b| b.len()).sum());
+        r
     }
 
     fn is_write_vectored(&self) -> bool {
@@ -1167,6 +1326,132 @@ mod tests {
     /// `c` as if its last stream had ended [`IDLE_LINGER`] ago.
     fn linger_over(c: &Conn) {
         *c.idle_since.lock().unwrap() = Instant::now() - IDLE_LINGER;
+    }
+
+    /// A server's end of a real loopback connection under `registry`, its client's end, and
+    /// its entry in the registry.
+    async fn guarded_pair(r: Arc<Registry>) -> (Guarded, TcpStream, Arc<Conn>) {
+        let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let client = TcpStream::connect(listener.local_addr().unwrap()).await.unwrap();
+        let (server, peer) = listener.accept().await.unwrap();
+        let conn = admit(&r, peer).unwrap();
+        let permit = Arc::new(Semaphore::new(1)).try_acquire_owned().unwrap();
+        let idle = Box::pin(tokio::time::sleep(r.fairness.idle_timeout));
+        let tracked = Tracked { conn: conn.clone(), addr: peer, registry: r.clone(), idle };
+        (Guarded::new(server, r.limits, Some(tracked), permit), client, conn)
+    }
+
+    /// An HTTP/2 frame header.
+    fn frame_header(len: usize, kind: u8, stream: u32) -> Vec<u8> {
+        let mut h = (len as u32).to_be_bytes()[1..].to_vec();
+        h.extend_from_slice(&[kind, 0]);
+        h.extend_from_slice(&stream.to_be_bytes());
+        h
+    }
+
+    /// Everything the server sent `client` until it closed.
+    async fn sent_until_closed(mut client: TcpStream) -> Vec<u8> {
+        use tokio::io::AsyncReadExt as _;
+        let mut got = Vec::new();
+        let _ = tokio::time::timeout(Duration::from_secs(5), client.read_to_end(&mut got)).await.expect("closed");
+        got
+    }
+
+    /// A connection closed to make room vanished without a word: its client saw a reset, and
+    /// a call it was about to make failed. It is sent a GOAWAY first, naming the newest stream
+    /// the client opened, so that what it opens next goes to a new connection.
+    #[tokio::test]
+    async fn a_connection_closed_to_make_room_is_sent_a_goaway_first() {
+        use tokio::io::{AsyncReadExt as _, AsyncWriteExt as _};
+        let r = Arc::new(registry(100, 100, 0));
+        let (mut server, mut client, conn) = guarded_pair(r.clone()).await;
+        let settings = frame_header(0, 0x4, 0);
+        server.write_all(&settings).await.unwrap();
+        // The preface, then HEADERS of streams 1 and 3 (their payloads are not read as HPACK
+        // here), in pieces that cut the frames anywhere.
+        let mut sent = PREFACE.to_vec();
+        for stream in [1, 3] {
+            sent.extend(frame_header(2, FRAME_HEADERS, stream));
+            sent.extend_from_slice(b"ab");
+        }
+        for piece in sent.chunks(7) {
+            client.write_all(piece).await.unwrap();
+        }
+        let mut buf = vec![0; sent.len()];
+        let mut read = 0;
+        while read < sent.len() {
+            read += server.read(&mut buf[read..]).await.unwrap();
+        }
+        conn.evicted.store(true, Ordering::SeqCst);
+        conn.wake();
+        let err = server.read(&mut buf).await.unwrap_err();
+        assert_eq!(err.kind(), io::ErrorKind::ConnectionAborted);
+        drop(server);
+        let got = sent_until_closed(client).await;
+        assert_eq!(got, [settings, goaway(3).to_vec()].concat(), "the server's SETTINGS, then GOAWAY(last stream 3)");
+        assert_eq!(&goaway(3)[..9], &frame_header(8, FRAME_GOAWAY, 0)[..], "a GOAWAY of 8 bytes on stream 0");
+        assert_eq!(&goaway(3)[9..], &[0, 0, 0, 3, 0, 0, 0, 0], "last stream 3, NO_ERROR");
+    }
+
+    /// A GOAWAY is never written into a frame of the server's own: after a write that went
+    /// out in part, or before the server's SETTINGS, the connection closes without one.
+    #[tokio::test]
+    async fn no_goaway_is_written_into_a_frame_half_sent() {
+        use tokio::io::{AsyncReadExt as _, AsyncWriteExt as _};
+        let r = Arc::new(registry(100, 100, 0));
+        let (mut server, client, conn) = guarded_pair(r.clone()).await;
+        conn.evicted.store(true, Ordering::SeqCst);
+        assert!(server.read(&mut [0; 8]).await.is_err());
+        drop(server);
+        assert_eq!(sent_until_closed(client).await, b"", "nothing before the server's own first frame");
+
+        let (mut server, client, conn) = guarded_pair(r).await;
+        server.write_all(b"half a frame").await.unwrap();
+        // As if the socket had taken only part of the server's last write.
+        server.between_frames = false;
+        conn.evicted.store(true, Ordering::SeqCst);
+        assert!(server.read(&mut [0; 8]).await.is_err());
+        drop(server);
+        assert_eq!(sent_until_closed(client).await, b"half a frame", "no GOAWAY after a partial write");
+    }
+
+    /// The metrics port speaks HTTP/1.1 under the same rules: a GOAWAY there would be junk
+    /// after the answer.
+    #[tokio::test]
+    async fn no_goaway_is_written_to_a_client_that_does_not_speak_http2() {
+        use tokio::io::{AsyncReadExt as _, AsyncWriteExt as _};
+        let r = Arc::new(registry(100, 100, 0));
+        let (mut server, mut client, conn) = guarded_pair(r).await;
+        let request = b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n";
+        client.write_all(request).await.unwrap();
+        let mut buf = vec![0; request.len()];
+        server.read_exact(&mut buf).await.unwrap();
+        server.write_all(b"HTTP/1.1 200 OK\r\n\r\n").await.unwrap();
+        conn.evicted.store(true, Ordering::SeqCst);
+        assert!(server.read(&mut buf).await.is_err());
+        drop(server);
+        assert_eq!(sent_until_closed(client).await, b"HTTP/1.1 200 OK\r\n\r\n");
+    }
+
+    #[test]
+    fn the_client_s_streams_are_followed_through_its_frames() {
+        let mut f = ClientFrames::default();
+        let mut bytes = PREFACE.to_vec();
+        // HEADERS of stream 5 with a payload that looks like a HEADERS header of stream 99,
+        // DATA of stream 7, a HEADERS of stream 9 with the reserved bit set.
+        bytes.extend(frame_header(9, FRAME_HEADERS, 5));
+        bytes.extend(frame_header(0, FRAME_HEADERS, 99));
+        bytes.extend(frame_header(3, 0x0, 7));
+        bytes.extend_from_slice(b"xyz");
+        bytes.extend(frame_header(0, FRAME_HEADERS, 0x8000_0009));
+        for piece in bytes.chunks(5) {
+            f.follow(piece);
+        }
+        assert_eq!(f.opened, 9, "a payload is skipped, DATA opens nothing, the reserved bit is not the id");
+        assert!(f.http2());
+        let mut http1 = ClientFrames::default();
+        http1.follow(b"GET / HTTP/1.1\r\nHost: x\r\n\r\n");
+        assert!(!http1.http2());
     }
 
     #[tokio::test]

@@ -175,6 +175,10 @@ async fn connections_without_an_open_stream_are_closed_when_idle() {
     let mut buf = Vec::new();
     let closed = tokio::time::timeout(Duration::from_secs(10), idle.read_to_end(&mut buf)).await;
     assert!(closed.is_ok(), "an idle connection that sent the preface is still open");
+    // Told before it is closed, as grpc-go's idle connections are: a GOAWAY with NO_ERROR
+    // that names no stream as processed (it opened none).
+    let goaway = [0, 0, 8, 7, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0];
+    assert!(buf.ends_with(&goaway), "closed without a GOAWAY: {buf:?}");
     // The authenticated connection, idle now, is closed too; the client reconnects on its own.
     tokio::time::sleep(Duration::from_millis(1500)).await;
     let again = c.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)).await;
