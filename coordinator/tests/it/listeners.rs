@@ -175,6 +175,10 @@ async fn connections_without_an_open_stream_are_closed_when_idle() {
     let mut buf = Vec::new();
     let closed = tokio::time::timeout(Duration::from_secs(10), idle.read_to_end(&mut buf)).await;
     assert!(closed.is_ok(), "an idle connection that sent the preface is still open");
+    // Told before it is closed, as grpc-go's idle connections are: a GOAWAY with NO_ERROR
+    // that names no stream as processed (it opened none).
+    let goaway = [0, 0, 8, 7, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0];
+    assert!(buf.ends_with(&goaway), "closed without a GOAWAY: {buf:?}");
     // The authenticated connection, idle now, is closed too; the client reconnects on its own.
     tokio::time::sleep(Duration::from_millis(1500)).await;
     let again = c.list_jobs(authed(pb::ListJobsRequest::default(), TOKEN)).await;
@@ -565,9 +569,20 @@ async fn post(
     content_type: Option<&str>,
     body: Vec<u8>,
 ) -> (tonic::codegen::http::StatusCode, Option<tonic::Status>) {
+    send(channel, "POST", path, content_type, body).await
+}
+
+/// [`post`] with another HTTP method.
+async fn send(
+    channel: &mut tonic::transport::Channel,
+    method: &str,
+    path: &str,
+    content_type: Option<&str>,
+    body: Vec<u8>,
+) -> (tonic::codegen::http::StatusCode, Option<tonic::Status>) {
     use tonic::codegen::{Body as _, Service as _, http};
     let mut request =
-        http::Request::builder().method("POST").uri(format!("http://localhost{path}")).header("te", "trailers");
+        http::Request::builder().method(method).uri(format!("http://localhost{path}")).header("te", "trailers");
     if let Some(t) = content_type {
         request = request.header("content-type", t);
     }
@@ -628,6 +643,58 @@ async fn a_request_that_is_not_grpc_is_unsupported_media_type() {
         (200, Some(Code::Ok)),
         "gRPC with its encoding named is gRPC"
     );
+    server.stop().await;
+}
+
+/// tonic routes by path alone: a GET, PUT or DELETE with a gRPC content-type was served as the
+/// call it named (a DELETE of ListJobs answered `OK` with the jobs). Every gRPC call is a POST;
+/// anything else is HTTP 405, token or not.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_request_that_is_not_a_post_is_method_not_allowed() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
+    let _ready = server.client().await;
+    let mut channel = channel_to(&server).await;
+    for path in ["/metahrl.v1.Coordinator/ListJobs", "/grpc.health.v1.Health/Check", "/no.such.Service/Call"] {
+        for method in ["GET", "PUT", "DELETE", "PATCH"] {
+            for content_type in [Some("application/grpc"), None] {
+                let (code, status) = send(&mut channel, method, path, content_type, vec![0; 5]).await;
+                assert_eq!(code.as_u16(), 405, "{method} {path} {content_type:?}: {status:?}");
+            }
+        }
+    }
+    let (code, status) = post(&mut channel, "/grpc.health.v1.Health/Check", Some("application/grpc"), vec![0; 5]).await;
+    assert_eq!((code.as_u16(), status.map(|s| s.code())), (200, Some(Code::Ok)), "a POST is still served");
+    server.stop().await;
+}
+
+/// gRPC reflection read its request stream up to a message that did not decode (or a body cut
+/// off inside a frame, or a compressed flag) and ended the call `OK`, a wrong success; now the
+/// call ends with the decoder's status.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_malformed_reflection_stream_does_not_end_ok() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = TestServer::start(dir.path(), Arc::new(FakeTrainer::default()), Some(TOKEN)).await;
+    let _ready = server.client().await;
+    let mut channel = channel_to(&server).await;
+    // ListServices: field 7, an empty string.
+    let list_services = vec![0, 0, 0, 0, 2, 0x3a, 0x00];
+    for path in [
+        "/grpc.reflection.v1.ServerReflection/ServerReflectionInfo",
+        "/grpc.reflection.v1alpha.ServerReflection/ServerReflectionInfo",
+    ] {
+        let (_, ok) = post(&mut channel, path, Some("application/grpc"), list_services.clone()).await;
+        assert_eq!(ok.map(|s| s.code()), Some(Code::Ok), "{path}: a well-formed stream is answered");
+        let garbage = [list_services.clone(), vec![0, 0, 0, 0, 2, 0x0f, 0x01]].concat();
+        let truncated = [list_services.clone(), vec![0, 0, 0, 0, 50, 0x3a]].concat();
+        let compressed = vec![1, 0, 0, 0, 2, 0x3a, 0x00];
+        for (body, want) in
+            [(garbage, Code::InvalidArgument), (truncated, Code::InvalidArgument), (compressed, Code::Internal)]
+        {
+            let (_, status) = post(&mut channel, path, Some("application/grpc"), body.clone()).await;
+            assert_eq!(status.as_ref().map(|s| s.code()), Some(want), "{path} {body:?}: {status:?}");
+        }
+    }
     server.stop().await;
 }
 
