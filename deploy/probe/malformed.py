@@ -298,6 +298,7 @@ def main():
     if len(sys.argv) > 7:
         with open(sys.argv[7], "w") as f:
             json.dump(results, f, indent=1)
+    sys.exit(1 if findings else 0)
 
 
 if __name__ == "__main__":
