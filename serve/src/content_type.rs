@@ -8,7 +8,9 @@
 //! tonic routes by path alone, so a `GET`, `PUT`, `DELETE` or `HEAD` with a gRPC content-type
 //! was served as the call it named: a `DELETE` of ListJobs answered `OK` with the jobs. Every
 //! gRPC call is a `POST` (the spec's `:method POST`); any other method is HTTP 405 (Method Not
-//! Allowed, with `Allow: POST`), checked before the content-type, as an HTTP server would.
+//! Allowed, with `Allow: POST`), checked before the content-type, as an HTTP server would. The
+//! answer to a `HEAD` has no body: HTTP forbids one (RFC 9110, 9.3.2), and the server under
+//! tonic does not remove it.
 
 use std::pin::Pin;
 use std::task::{Context, Poll};
@@ -67,6 +69,9 @@ where
                 StatusCode::METHOD_NOT_ALLOWED,
                 "method not allowed: this server answers gRPC only, whose calls are POST\n",
             );
+            if req.method() == http::Method::HEAD {
+                *res.body_mut() = tonic::body::Body::empty();
+            }
             res.headers_mut().insert(http::header::ALLOW, HeaderValue::from_static("POST"));
             return Box::pin(std::future::ready(Ok(res)));
         }
@@ -124,7 +129,11 @@ mod tests {
         }
     }
 
-    async fn status_of(method: http::Method, content_type: Option<&'static str>) -> (StatusCode, Option<HeaderValue>) {
+    /// The status, the `Allow` header and the body's length of the answer to `method`.
+    async fn status_of(
+        method: http::Method,
+        content_type: Option<&'static str>,
+    ) -> (StatusCode, Option<HeaderValue>, Option<u64>) {
         use tonic::codegen::Service as _;
         use tower_layer::Layer as _;
         let mut req = Request::builder().method(method).uri("/metahrl.v1.Coordinator/ListJobs");
@@ -132,7 +141,8 @@ mod tests {
             req = req.header(http::header::CONTENT_TYPE, t);
         }
         let res = GrpcOnlyLayer.layer(Served).call(req.body(()).unwrap()).await.unwrap();
-        (res.status(), res.headers().get(http::header::ALLOW).cloned())
+        let body_len = http_body::Body::size_hint(res.body()).exact();
+        (res.status(), res.headers().get(http::header::ALLOW).cloned(), body_len)
     }
 
     #[tokio::test]
@@ -142,9 +152,15 @@ mod tests {
             [http::Method::GET, http::Method::PUT, http::Method::DELETE, http::Method::HEAD, http::Method::PATCH]
         {
             for content_type in [Some("application/grpc"), None] {
-                let (status, allow) = status_of(method.clone(), content_type).await;
+                let (status, allow, body_len) = status_of(method.clone(), content_type).await;
                 assert_eq!(status, StatusCode::METHOD_NOT_ALLOWED, "{method} {content_type:?}");
                 assert_eq!(allow.as_ref().map(|v| v.as_bytes()), Some(&b"POST"[..]), "{method}");
+                // A HEAD's answer carries no body; the others say why they were refused.
+                if method == http::Method::HEAD {
+                    assert_eq!(body_len, Some(0), "HEAD {content_type:?}");
+                } else {
+                    assert!(body_len.is_some_and(|n| n > 0), "{method} {content_type:?}: {body_len:?}");
+                }
             }
         }
         assert_eq!(status_of(http::Method::POST, Some("application/json")).await.0, StatusCode::UNSUPPORTED_MEDIA_TYPE);
