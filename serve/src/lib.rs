@@ -14,6 +14,8 @@
 //!   not `OK` (gRPC reflection's).
 //! - [`shown`]: error messages of a bounded size, whatever a client sent, with control and
 //!   invisible characters escaped.
+//! - [`fixtures`]: raw HTTP/2 requests and their HTTP and gRPC statuses, for the servers'
+//!   tests.
 //! - [`health`]: the client side of `grpc.health.v1` (`metahrl health`).
 //! - [`resolve`]: one server URL, several addresses (a scaled service's DNS name), re-resolved
 //!   on demand: how the coordinator finds its learners and an actor its pools.
@@ -23,6 +25,7 @@
 pub mod auth;
 pub mod content_type;
 pub mod deadline;
+pub mod fixtures;
 pub mod health;
 pub mod listen;
 pub mod one_message;

@@ -1405,14 +1405,22 @@ mod tests {
         drop(server);
         assert_eq!(sent_until_closed(client).await, b"", "nothing before the server's own first frame");
 
-        let (mut server, client, conn) = guarded_pair(r).await;
+        // A client that has sent its preface and been sent the server's SETTINGS would be sent
+        // a GOAWAY (the test above); only the half-sent frame stops it here.
+        let (mut server, mut client, conn) = guarded_pair(r).await;
+        client.write_all(PREFACE).await.unwrap();
+        let mut preface = vec![0; PREFACE.len()];
+        server.read_exact(&mut preface).await.unwrap();
+        let settings = frame_header(0, 0x4, 0);
+        server.write_all(&settings).await.unwrap();
         server.write_all(b"half a frame").await.unwrap();
         // As if the socket had taken only part of the server's last write.
         server.between_frames = false;
         conn.evicted.store(true, Ordering::SeqCst);
         assert!(server.read(&mut [0; 8]).await.is_err());
         drop(server);
-        assert_eq!(sent_until_closed(client).await, b"half a frame", "no GOAWAY after a partial write");
+        let got = sent_until_closed(client).await;
+        assert_eq!(got, [settings, b"half a frame".to_vec()].concat(), "no GOAWAY after a partial write");
     }
 
     /// The metrics port speaks HTTP/1.1 under the same rules: a GOAWAY there would be junk

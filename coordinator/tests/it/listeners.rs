@@ -323,7 +323,7 @@ async fn raw_call_with(
     method: &str,
     body: tonic::body::Body,
 ) -> Result<Code, Box<dyn std::error::Error + Send + Sync>> {
-    use tonic::codegen::{Body as _, Service as _, http};
+    use tonic::codegen::http;
     let request = http::Request::builder()
         .method("POST")
         .uri(format!("http://localhost/metahrl.v1.Coordinator/{method}"))
@@ -332,18 +332,10 @@ async fn raw_call_with(
         .header("authorization", format!("Bearer {TOKEN}"))
         .body(body)
         .unwrap();
-    std::future::poll_fn(|cx| channel.poll_ready(cx)).await?;
-    let response = channel.call(request).await?;
-    if let Some(status) = tonic::Status::from_header_map(response.headers()) {
-        return Ok(status.code());
+    match metahrl_serve::fixtures::call(channel, request).await? {
+        (_, Some(status)) => Ok(status.code()),
+        (_, None) => Err(format!("{method}: no grpc-status in the response").into()),
     }
-    let mut body = std::pin::pin!(response.into_body());
-    while let Some(frame) = std::future::poll_fn(|cx| body.as_mut().poll_frame(cx)).await {
-        if let Some(status) = frame?.trailers_ref().and_then(tonic::Status::from_header_map) {
-            return Ok(status.code());
-        }
-    }
-    Err(format!("{method}: no grpc-status in the response").into())
 }
 
 /// A body cut off inside its gRPC frame, one shorter than a frame header and one with no
@@ -580,26 +572,8 @@ async fn send(
     content_type: Option<&str>,
     body: Vec<u8>,
 ) -> (tonic::codegen::http::StatusCode, Option<tonic::Status>) {
-    use tonic::codegen::{Body as _, Service as _, http};
-    let mut request =
-        http::Request::builder().method(method).uri(format!("http://localhost{path}")).header("te", "trailers");
-    if let Some(t) = content_type {
-        request = request.header("content-type", t);
-    }
-    let body = tonic::body::Body::new(String::from_utf8(body).expect("the test bodies are ASCII"));
-    std::future::poll_fn(|cx| channel.poll_ready(cx)).await.expect("the channel is ready");
-    let response = channel.call(request.body(body).unwrap()).await.expect("the server answers");
-    let code = response.status();
-    if let Some(status) = tonic::Status::from_header_map(response.headers()) {
-        return (code, Some(status));
-    }
-    let mut body = std::pin::pin!(response.into_body());
-    while let Some(Ok(frame)) = std::future::poll_fn(|cx| body.as_mut().poll_frame(cx)).await {
-        if let Some(status) = frame.trailers_ref().and_then(tonic::Status::from_header_map) {
-            return (code, Some(status));
-        }
-    }
-    (code, None)
+    let request = metahrl_serve::fixtures::request(method, &format!("http://localhost{path}"), content_type, &[], body);
+    metahrl_serve::fixtures::call(channel, request).await.expect("the server answers")
 }
 
 /// `grpc.health.v1.Health/Check` with a body that is not a HealthCheckRequest was `Internal`,

@@ -174,33 +174,16 @@ async fn raw(
     content_type: Option<&str>,
     body: Vec<u8>,
 ) -> (tonic::codegen::http::StatusCode, Option<tonic::Code>) {
-    use tonic::codegen::{Body as _, Service as _, http};
+    use metahrl_serve::fixtures;
     let mut channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}")).unwrap().connect_lazy();
-    let mut request = http::Request::builder()
-        .method(method)
-        .uri(format!("http://{addr}{path}"))
-        .header("te", "trailers")
-        .header(metahrl_actor::transport::grpc::TOKEN_KEY, "right");
-    if let Some(t) = content_type {
-        request = request.header("content-type", t);
-    }
-    let body = tonic::body::Body::new(String::from_utf8(body).expect("the test bodies are ASCII"));
-    std::future::poll_fn(|cx| channel.poll_ready(cx)).await.expect("the channel is ready");
-    let response = tokio::time::timeout(LIMIT, channel.call(request.body(body).unwrap()))
+    let uri = format!("http://{addr}{path}");
+    let token = [(metahrl_actor::transport::grpc::TOKEN_KEY, "right")];
+    let request = fixtures::request(method, &uri, content_type, &token, body);
+    let (code, status) = tokio::time::timeout(LIMIT, fixtures::call(&mut channel, request))
         .await
         .expect("the gateway answers within the limit")
         .expect("the gateway answers");
-    let code = response.status();
-    if let Some(status) = tonic::Status::from_header_map(response.headers()) {
-        return (code, Some(status.code()));
-    }
-    let mut body = std::pin::pin!(response.into_body());
-    while let Some(Ok(frame)) = std::future::poll_fn(|cx| body.as_mut().poll_frame(cx)).await {
-        if let Some(status) = frame.trailers_ref().and_then(tonic::Status::from_header_map) {
-            return (code, Some(status.code()));
-        }
-    }
-    (code, None)
+    (code, status.map(|s| s.code()))
 }
 
 /// The gateway answered a request that was not gRPC (a GET, a JSON body, none at all) as if it
