@@ -540,8 +540,9 @@ impl Drop for Receiving {
 /// (`Unavailable`, "transport is closing"), where GOAWAY tells it the connection is going away
 /// and which of its streams the server never acted on (those above its last stream id), so
 /// that it opens a new connection for its next call and retries those streams there. The
-/// frame is written only between the server's own frames (after its SETTINGS, and when its
-/// last write went out whole), never into the middle of one.
+/// frame is written only between the server's own frames (after its SETTINGS, and where the
+/// bytes it has written end a frame, followed by the frames' lengths as the client's are),
+/// never into the middle of one.
 pub struct Guarded {
     inner: TcpStream,
     deadline: Option<Pin<Box<tokio::time::Sleep>>>,
@@ -549,9 +550,11 @@ pub struct Guarded {
     tracked: Option<Tracked>,
     /// The client's frames as they arrive, for the streams it has opened.
     frames: ClientFrames,
-    /// The server has written bytes, and the last of them ended a write call whole: the
-    /// server's frames stand complete on the wire, so a frame of ours may follow.
-    between_frames: bool,
+    /// The server's frames as it writes them: whether the bytes on the wire end a frame, so
+    /// that a frame of ours may follow. Followed by their lengths rather than trusted to the
+    /// write calls, which need not end where frames do (h2 writes a large DATA frame's header
+    /// and its payload in two calls when the socket is not written vectored).
+    server: Frames,
     /// The GOAWAY being written before the connection is closed, if it is closing.
     closing: Option<Closing>,
     _permit: OwnedSemaphorePermit,
@@ -574,27 +577,21 @@ fn goaway(last_stream: u32) -> [u8; GOAWAY_LEN] {
     f
 }
 
-/// Follows the client's side of a connection: its preface, then its frames, for the highest
-/// stream it has opened (its HEADERS).
+/// One direction of an HTTP/2 connection, frame by frame: each frame's header as it completes,
+/// and whether the bytes so far end a frame.
 #[derive(Debug, Default)]
-struct ClientFrames {
-    /// Bytes of the preface passed, and whether one of them was not the preface's: the
-    /// connection is not HTTP/2 (the metrics port's HTTP/1.1), and no GOAWAY is written to it.
-    preface_seen: usize,
-    not_http2: bool,
+struct Frames {
     header: [u8; FRAME_HEADER_LEN],
     header_seen: usize,
     payload_left: usize,
-    /// The highest stream id the client opened.
-    opened: u32,
+    /// Whole frame headers seen.
+    headers: u64,
 }
 
-impl ClientFrames {
-    fn follow(&mut self, mut data: &[u8]) {
-        let n = data.len().min(PREFACE_LEN - self.preface_seen);
-        self.not_http2 |= data[..n] != PREFACE[self.preface_seen..self.preface_seen + n];
-        self.preface_seen += n;
-        data = &data[n..];
+impl Frames {
+    /// Follows `data`, the next bytes of the direction, calling `on_header` with each frame
+    /// header that completes in it.
+    fn follow(&mut self, mut data: &[u8], mut on_header: impl FnMut(&[u8; FRAME_HEADER_LEN])) {
         while !data.is_empty() {
             if self.payload_left > 0 {
                 let n = data.len().min(self.payload_left);
@@ -608,14 +605,45 @@ impl ClientFrames {
             data = &data[n..];
             if self.header_seen == FRAME_HEADER_LEN {
                 self.header_seen = 0;
+                self.headers += 1;
                 let h = self.header;
                 self.payload_left = usize::from(h[0]) << 16 | usize::from(h[1]) << 8 | usize::from(h[2]);
-                let stream = u32::from_be_bytes([h[5], h[6], h[7], h[8]]) & 0x7fff_ffff;
-                if h[3] == FRAME_HEADERS {
-                    self.opened = self.opened.max(stream);
-                }
+                on_header(&h);
             }
         }
+    }
+
+    /// At least one frame has been followed, and the bytes so far end one.
+    fn between_frames(&self) -> bool {
+        self.headers > 0 && self.header_seen == 0 && self.payload_left == 0
+    }
+}
+
+/// Follows the client's side of a connection: its preface, then its frames, for the highest
+/// stream it has opened (its HEADERS).
+#[derive(Debug, Default)]
+struct ClientFrames {
+    /// Bytes of the preface passed, and whether one of them was not the preface's: the
+    /// connection is not HTTP/2 (the metrics port's HTTP/1.1), and no GOAWAY is written to it.
+    preface_seen: usize,
+    not_http2: bool,
+    frames: Frames,
+    /// The highest stream id the client opened.
+    opened: u32,
+}
+
+impl ClientFrames {
+    fn follow(&mut self, data: &[u8]) {
+        let n = data.len().min(PREFACE_LEN - self.preface_seen);
+        self.not_http2 |= data[..n] != PREFACE[self.preface_seen..self.preface_seen + n];
+        self.preface_seen += n;
+        let opened = &mut self.opened;
+        self.frames.follow(&data[n..], |h| {
+            let stream = u32::from_be_bytes([h[5], h[6], h[7], h[8]]) & 0x7fff_ffff;
+            if h[3] == FRAME_HEADERS {
+                *opened = (*opened).max(stream);
+            }
+        });
     }
 
     /// The client spoke HTTP/2: it sent the whole preface.
@@ -654,7 +682,7 @@ impl Guarded {
             read: 0,
             tracked,
             frames: ClientFrames::default(),
-            between_frames: false,
+            server: Frames::default(),
             closing: None,
             _permit: permit,
         }
@@ -673,7 +701,7 @@ impl Guarded {
         // on its way is above it: one sent in the moment the connection closes is one a gRPC
         // client knows it may retry elsewhere.
         let frame = goaway(self.frames.opened);
-        let written = if self.between_frames && self.frames.http2() { 0 } else { GOAWAY_LEN };
+        let written = if self.server.between_frames() && self.frames.http2() { 0 } else { GOAWAY_LEN };
         self.closing = Some(Closing { frame, written, why: Some(why) });
     }
 
@@ -692,10 +720,18 @@ impl Guarded {
         c.why.take().unwrap_or_else(|| io::Error::new(io::ErrorKind::ConnectionAborted, "connection closed"))
     }
 
-    /// Records what a write of `wanted` bytes that wrote `r` leaves on the wire.
-    fn wrote(&mut self, r: &Poll<io::Result<usize>>, wanted: usize) {
-        if let Poll::Ready(Ok(n)) = r {
-            self.between_frames = *n == wanted;
+    /// Follows the bytes a write of `bufs` that returned `r` put on the wire. Only a connection
+    /// that is tracked (that a GOAWAY can be sent on) needs it.
+    fn wrote<'a>(&mut self, r: &Poll<io::Result<usize>>, bufs: impl IntoIterator<Item = &'a [u8]>) {
+        let (Poll::Ready(Ok(n)), Some(_)) = (r, &self.tracked) else { return };
+        let mut left = *n;
+        for b in bufs {
+            let taken = left.min(b.len());
+            self.server.follow(&b[..taken], |_| {});
+            left -= taken;
+            if left == 0 {
+                break;
+            }
         }
     }
 
@@ -781,7 +817,7 @@ impl AsyncWrite for Guarded {
             return Poll::Ready(Err(this.closed(cx)));
         }
         let r = Pin::new(&mut this.inner).poll_write(cx, buf);
-        this.wrote(&r, buf.len());
+        this.wrote(&r, [buf]);
         r
     }
 
@@ -807,7 +843,7 @@ impl AsyncWrite for Guarded {
             return Poll::Ready(Err(this.closed(cx)));
         }
         let r = Pin::new(&mut this.inner).poll_write_vectored(cx, bufs);
-        this.wrote(&r, bufs.iter().map(|b| b.len()).sum());
+        this.wrote(&r, bufs.iter().map(|b| &**b));
         r
     }
 
@@ -1393,8 +1429,9 @@ mod tests {
         assert_eq!(&goaway(3)[9..], &[0, 0, 0, 3, 0, 0, 0, 0], "last stream 3, NO_ERROR");
     }
 
-    /// A GOAWAY is never written into a frame of the server's own: after a write that went
-    /// out in part, or before the server's SETTINGS, the connection closes without one.
+    /// A GOAWAY is never written into a frame of the server's own: before the server's
+    /// SETTINGS, or while a frame it began is not whole on the wire, the connection closes
+    /// without one; once the frame is whole, it gets one.
     #[tokio::test]
     async fn no_goaway_is_written_into_a_frame_half_sent() {
         use tokio::io::{AsyncReadExt as _, AsyncWriteExt as _};
@@ -1406,21 +1443,39 @@ mod tests {
         assert_eq!(sent_until_closed(client).await, b"", "nothing before the server's own first frame");
 
         // A client that has sent its preface and been sent the server's SETTINGS would be sent
-        // a GOAWAY (the test above); only the half-sent frame stops it here.
+        // a GOAWAY (the test above); here a frame of 10 bytes is cut after its header and 3 of
+        // its bytes, in one write call and then in two (as h2 writes a DATA frame's header and
+        // its payload when it does not write vectored).
+        let settings = frame_header(0, 0x4, 0);
+        let data = [frame_header(10, 0x0, 1), b"0123456789".to_vec()].concat();
+        for calls in [vec![&data[..12]], vec![&data[..9], &data[9..12]]] {
+            let (mut server, mut client, conn) = guarded_pair(r.clone()).await;
+            client.write_all(PREFACE).await.unwrap();
+            let mut preface = vec![0; PREFACE.len()];
+            server.read_exact(&mut preface).await.unwrap();
+            server.write_all(&settings).await.unwrap();
+            for c in &calls {
+                server.write_all(c).await.unwrap();
+            }
+            conn.evicted.store(true, Ordering::SeqCst);
+            assert!(server.read(&mut [0; 8]).await.is_err());
+            drop(server);
+            let got = sent_until_closed(client).await;
+            assert_eq!(got, [&settings[..], &data[..12]].concat(), "no GOAWAY inside a frame ({} calls)", calls.len());
+        }
+
         let (mut server, mut client, conn) = guarded_pair(r).await;
         client.write_all(PREFACE).await.unwrap();
         let mut preface = vec![0; PREFACE.len()];
         server.read_exact(&mut preface).await.unwrap();
-        let settings = frame_header(0, 0x4, 0);
         server.write_all(&settings).await.unwrap();
-        server.write_all(b"half a frame").await.unwrap();
-        // As if the socket had taken only part of the server's last write.
-        server.between_frames = false;
+        server.write_all(&data[..12]).await.unwrap();
+        server.write_all(&data[12..]).await.unwrap();
         conn.evicted.store(true, Ordering::SeqCst);
         assert!(server.read(&mut [0; 8]).await.is_err());
         drop(server);
         let got = sent_until_closed(client).await;
-        assert_eq!(got, [settings, b"half a frame".to_vec()].concat(), "no GOAWAY after a partial write");
+        assert_eq!(got, [&settings[..], &data[..], &goaway(0)[..]].concat(), "a GOAWAY once the frame is whole");
     }
 
     /// The metrics port speaks HTTP/1.1 under the same rules: a GOAWAY there would be junk
