@@ -584,8 +584,8 @@ struct Frames {
     header: [u8; FRAME_HEADER_LEN],
     header_seen: usize,
     payload_left: usize,
-    /// Whole frame headers seen.
-    headers: u64,
+    /// A whole frame header has been seen.
+    started: bool,
 }
 
 impl Frames {
@@ -605,7 +605,7 @@ impl Frames {
             data = &data[n..];
             if self.header_seen == FRAME_HEADER_LEN {
                 self.header_seen = 0;
-                self.headers += 1;
+                self.started = true;
                 let h = self.header;
                 self.payload_left = usize::from(h[0]) << 16 | usize::from(h[1]) << 8 | usize::from(h[2]);
                 on_header(&h);
@@ -615,7 +615,7 @@ impl Frames {
 
     /// At least one frame has been followed, and the bytes so far end one.
     fn between_frames(&self) -> bool {
-        self.headers > 0 && self.header_seen == 0 && self.payload_left == 0
+        self.started && self.header_seen == 0 && self.payload_left == 0
     }
 }
 
