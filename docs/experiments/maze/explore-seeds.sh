@@ -13,6 +13,10 @@
 # e.g. RUN_SEED 2, SETTING low_friction_torque25, TRAIN_SEED 1 2 3. Writes
 # OUT_DIR/{master,maze}-sRUN_SEED-SETTING-ARM-tTRAIN_SEED.json; an arm whose maze file exists is
 # skipped, so a stopped study resumes where it was.
+# ARMS picks the arms, in order (default "base ent01"): base240 is base with twice the job's
+# master updates (240), whose first 120 updates are base's own (the master's learning rate is
+# constant and its seeds do not depend on the number of updates), so its curve says whether
+# base's budget ended before the curve flattened.
 # METAHRL_BIN names the binary when a long run must not see a rebuild (a copy in target/release).
 set -euo pipefail
 repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/../../.." && pwd)
@@ -32,6 +36,12 @@ arm() { # NAME TRAIN_SEED BENCH-MASTER-FLAGS...
   mv "maze-$name.json.tmp" "maze-$name.json"
 }
 for t in "$@"; do
-  arm base "$t"
-  arm ent01 "$t" --ppo '{"ent_coef": 0.01}'
+  for a in ${ARMS:-base ent01}; do
+    case $a in
+      base) arm base "$t" ;;
+      ent01) arm ent01 "$t" --ppo '{"ent_coef": 0.01}' ;;
+      base240) arm base240 "$t" --updates 240 ;;
+      *) echo "unknown arm $a (base, ent01, base240)" >&2; exit 2 ;;
+    esac
+  done
 done
