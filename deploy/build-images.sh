@@ -6,12 +6,13 @@
 #   2. metahrl:local            deploy/Dockerfile.local on top of it, with the host-built
 #                               target/release/metahrl and .mujoco/lib/libmujoco.so.*.
 # It also creates deploy/metahrl.env with random tokens if it does not exist yet, and the .env
-# files (repository root, deploy/) whose METAHRL_ENV_FILE tells compose where it is.
+# files (repository root, deploy/) whose METAHRL_ENV_FILE tells compose where it is and whose
+# COMPOSE_PROJECT_NAME makes every way of calling compose address the same project.
 # Idempotent: a second run reuses the base image and docker's build cache. Users with a registry
 # build deploy/Dockerfile instead (see README, "## Docker").
 #
 # Usage: deploy/build-images.sh [all|base|env]   (base: only the Debian base image and the env
-# file; env: only the env file, no Docker needed, e.g. before `docker compose up --build` on a
+# files; env: only the env files, no Docker needed, e.g. before `docker compose up --build` on a
 # machine with a registry)
 # Environment: METAHRL_IMAGE (runtime tag, default metahrl:local), METAHRL_BASE_IMAGE (default
 # metahrl/debian:bookworm), METAHRL_DEBIAN_MIRROR, METAHRL_REBUILD_BASE=1 to redo the base,
@@ -55,13 +56,26 @@ fi
 # clone's `docker compose up` fails naming this script): one line in the `.env` of each directory
 # compose runs from, the repository root and deploy/ (compose reads the one beside the first
 # compose file). A user's own settings in those files are kept.
-for dotenv in "$root/.env" "$root/deploy/.env"; do
-  if ! grep -qs '^METAHRL_ENV_FILE=' "$dotenv"; then
+#
+# COMPOSE_PROJECT_NAME goes into both for the same reason: without it the project is named
+# after the directory of the compose file, so `docker-compose up` at the root (project
+# `<clone folder>`) and `docker-compose -f deploy/docker-compose.yml ...` (project `deploy`)
+# would be two deployments with two networks, and a scale or `ps` through the other file would
+# reach the wrong one. A top-level `name:` in the compose file would say it once, but Compose
+# 1.29 (Debian bookworm's) refuses that key; `.env` is read by 1.29 and v2 alike. `-p` or the
+# variable in the shell still win, which is how the tests keep their projects apart.
+set_dotenv() {
+  local dotenv="$1" key="$2" value="$3"
+  if ! grep -qs "^$key=" "$dotenv"; then
     # A last line without its newline is finished first, not joined to ours.
     if [ -s "$dotenv" ] && [ -n "$(tail -c 1 "$dotenv")" ]; then echo >> "$dotenv"; fi
-    echo "METAHRL_ENV_FILE=metahrl.env" >> "$dotenv"
-    log "wrote METAHRL_ENV_FILE=metahrl.env into ${dotenv#"$root/"}"
+    echo "$key=$value" >> "$dotenv"
+    log "wrote $key=$value into ${dotenv#"$root/"}"
   fi
+}
+for dotenv in "$root/.env" "$root/deploy/.env"; do
+  set_dotenv "$dotenv" METAHRL_ENV_FILE metahrl.env
+  set_dotenv "$dotenv" COMPOSE_PROJECT_NAME metahrl
 done
 
 # Compose cannot start without these files, whatever else is missing: they come first, and

@@ -10,8 +10,10 @@
 # On a fresh clone compose stops at once with "Couldn't find env file: .../deploy/metahrl.env,
 # written by 'bash deploy/build-images.sh' (run it first; ...)": that is the one command to run
 # first. It writes the tokens file deploy/metahrl.env (random tokens), the `.env` files (here
-# and at the repository root) that name it as METAHRL_ENV_FILE, and builds metahrl:local from
-# local parts (`bash deploy/build-images.sh env` writes only the files). That message is the
+# and at the repository root) that name it as METAHRL_ENV_FILE and set COMPOSE_PROJECT_NAME=metahrl
+# (so this file and the root docker-compose.yml are one project, not `deploy` and the clone's
+# folder name), and builds metahrl:local from local parts (`bash deploy/build-images.sh env`
+# writes only the files). That message is the
 # default of METAHRL_ENV_FILE, so the missing file's name says what makes it. It is not a
 # required variable (`${METAHRL_ENV_FILE:?message}`): docker stack deploy's loader (Docker 20.10
 # to at least 28) reads a message with a `-` in it as `${NAME-default}` and opens a file named
