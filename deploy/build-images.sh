@@ -11,16 +11,18 @@
 # Idempotent: a second run reuses the base image and docker's build cache. Users with a registry
 # build deploy/Dockerfile instead (see README, "## Docker").
 #
-# Usage: deploy/build-images.sh [all|base|env]   (base: only the Debian base image and the env
-# files; env: only the env files, no Docker needed, e.g. before `docker compose up --build` on a
-# machine with a registry)
+# Usage: deploy/build-images.sh [all|base|env|tensorboard]   (base: only the Debian base image
+# and the env files; env: only the env files, no Docker needed, e.g. before `docker compose up
+# --build` on a machine with a registry; tensorboard: the base image if missing and
+# metahrl/tensorboard:local for the optional `tensorboard` service, which `all` leaves out)
 # Environment: METAHRL_IMAGE (runtime tag, default metahrl:local), METAHRL_BASE_IMAGE (default
 # metahrl/debian:bookworm), METAHRL_DEBIAN_MIRROR, METAHRL_REBUILD_BASE=1 to redo the base,
-# METAHRL_BIN (the binary to ship, default target/release/metahrl).
+# METAHRL_BIN (the binary to ship, default target/release/metahrl), METAHRL_TENSORBOARD_IMAGE
+# (default metahrl/tensorboard:local).
 set -euo pipefail
 
 what="${1:-all}"
-case "$what" in all|base|env) ;; *) echo "usage: $0 [all|base|env]" >&2; exit 2 ;; esac
+case "$what" in all|base|env|tensorboard) ;; *) echo "usage: $0 [all|base|env|tensorboard]" >&2; exit 2 ;; esac
 
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -122,6 +124,32 @@ else
 fi
 
 [ "$what" = base ] && exit 0
+
+# --- tensorboard image (only when asked) ---------------------------------------------------------
+# tensorboard and its dependencies as wheels fetched by the host's pip, for Debian bookworm's
+# python3 (3.11, glibc 2.36) in the image, whatever python the host runs: the image installs
+# them offline (see deploy/Dockerfile.tensorboard for why).
+if [ "$what" = tensorboard ]; then
+  TB_IMAGE="${METAHRL_TENSORBOARD_IMAGE:-metahrl/tensorboard:local}"
+  TB_VERSION=2.21.0
+  command -v python3 >/dev/null 2>&1 || die "python3 with pip is needed to fetch tensorboard's wheels"
+  ctx="$(mktemp -d /var/tmp/metahrl-tb-ctx.XXXXXX)"
+  trap 'rm -rf "$ctx"' EXIT
+  platforms=(--platform manylinux2014_x86_64)
+  for minor in $(seq 17 36); do platforms+=(--platform "manylinux_2_${minor}_x86_64"); done
+  log "fetching tensorboard $TB_VERSION and its dependencies as wheels (about 45 MB)"
+  python3 -m pip download --quiet --disable-pip-version-check --only-binary=:all: \
+    --implementation cp --python-version 3.11 --abi cp311 "${platforms[@]}" \
+    -d "$ctx/wheels" "tensorboard==$TB_VERSION" > "$ctx/pip.log" 2>&1 \
+    || { cat "$ctx/pip.log" >&2; die "pip download of tensorboard failed (log above)"; }
+  cp "$root/deploy/Dockerfile.tensorboard" "$ctx/Dockerfile"
+  log "building $TB_IMAGE from $BASE_IMAGE (python3 from Debian's mirror; about a minute)"
+  docker build --quiet --build-arg BASE_IMAGE="$BASE_IMAGE" --build-arg TENSORBOARD_VERSION="$TB_VERSION" \
+    -t "$TB_IMAGE" "$ctx" >/dev/null 2> "$ctx/build.log" \
+    || { cat "$ctx/build.log" >&2; die "docker build of $TB_IMAGE failed (log above)"; }
+  log "ok: $TB_IMAGE (tensorboard $(docker run --rm "$TB_IMAGE" --version 2>/dev/null | tail -n 1))"
+  exit 0
+fi
 
 # --- host parts -------------------------------------------------------------------------------
 bin="${METAHRL_BIN:-$root/target/release/metahrl}"

@@ -2,7 +2,7 @@
 # The deploy issue's end-to-end test (issue 7). Skips, with the reason, when no Docker engine
 # answers; otherwise:
 #   1. builds the images (deploy/build-images.sh) and checks that the root docker-compose.yml
-#      gives the same configuration as deploy/docker-compose.yml;
+#      gives the same configuration as deploy/docker-compose.yml with deploy/tensorboard.yml;
 #   2. run "calm": compose up (2 actors, gRPC), `grpcurl list`, the tiny job (tiny-job.json) to
 #      the end, its result digest;
 #   3. run "faults": the same job and seed on a fresh project (1 actor, iceoryx2), scaled to 4
@@ -95,11 +95,13 @@ done
 rm -f "$no_env"
 pass "without .env compose says to run bash deploy/build-images.sh first"
 
-root_cfg="$(cd "$repo_root" && "${COMPOSE[@]}" config 2>&1 | sort)" || die "the root docker-compose.yml does not parse: $root_cfg"
-deploy_cfg="$(compose metahrl-test-config config 2>&1 | sort)" || die "deploy/docker-compose.yml does not parse: $deploy_cfg"
+# One project name for both renderings: Compose v2 prints it (and volume names made from it).
+root_cfg="$(cd "$repo_root" && "${COMPOSE[@]}" -p metahrl-test-config config 2>&1 | sort)" || die "the root docker-compose.yml does not parse: $root_cfg"
+deploy_cfg="$("${COMPOSE[@]}" -f "$deploy_dir/docker-compose.yml" -f "$deploy_dir/tensorboard.yml" -p metahrl-test-config config 2>&1 | sort)" \
+  || die "deploy/docker-compose.yml with deploy/tensorboard.yml does not parse: $deploy_cfg"
 [ "$root_cfg" = "$deploy_cfg" ] \
-  || die "the root docker-compose.yml and deploy/docker-compose.yml differ: $(diff <(echo "$root_cfg") <(echo "$deploy_cfg") | head -20)"
-pass "root docker-compose.yml = deploy/docker-compose.yml"
+  || die "the root docker-compose.yml and deploy/docker-compose.yml + deploy/tensorboard.yml differ: $(diff <(echo "$root_cfg") <(echo "$deploy_cfg") | head -20)"
+pass "root docker-compose.yml = deploy/docker-compose.yml + deploy/tensorboard.yml"
 
 # The same file as `docker stack deploy` reads it: the stack loader is another implementation
 # of the Compose format (it once opened a file named after the fresh-clone message), so its
