@@ -1,6 +1,6 @@
 # Each target installs what it needs first (scripts/setup.sh is idempotent), so any of them
 # works as the first command on a fresh clone.
-.PHONY: setup build run test python bench bench-python bench-torch fmt lint
+.PHONY: setup build run test python bench bench-python bench-torch fmt lint docker-up docker-down docker-notice
 
 CARGO ?= cargo
 JOB ?= quick
@@ -40,6 +40,35 @@ bench-python: build python
 bench-torch: build
 	bash scripts/setup_torch.sh
 	./target/release/metahrl bench learner --json --torch .venv-torch/bin/python
+
+# The release binary as a file, for targets that need only it (docker-up): `make build` runs
+# when the binary is missing or older than any file it is built from (the crates' folders, the
+# presets and examples it embeds, the manifests and toolchain). cargo decides what to compile;
+# the touch keeps a build that had nothing to relink from running again next time.
+RUST_INPUTS := Cargo.toml Cargo.lock rust-toolchain.toml .cargo/config.toml \
+	$(shell find src core learner job proto serve actor trainer coordinator bench python/src \
+	  python/Cargo.toml presets examples docs/experiments/adaptation -type f -not -name '*.swp' 2>/dev/null)
+target/release/metahrl: $(RUST_INPUTS)
+	@echo "make: compiling target/release/metahrl (about 10 minutes on 2 cores from a cold cache, seconds when warm)"
+	@$(MAKE) --no-print-directory build
+	@touch $@
+
+# Docker Compose from the repository root (README "## Docker"): the binary if missing or stale,
+# the images if missing (deploy/build-images.sh; the Debian base by debootstrap once), then
+# `up -d` and the next commands. TENSORBOARD=1 adds the optional tensorboard service on :6006.
+# docker-notice comes first so that the time a first build takes is said before it starts.
+docker-up: docker-notice target/release/metahrl
+	@bash deploy/up.sh $(if $(TENSORBOARD),--tensorboard)
+
+docker-notice:
+	@if $(MAKE) --no-print-directory -s -q target/release/metahrl; then compile=; else compile=--compile; fi; \
+	  bash deploy/up.sh --notice $$compile $(if $(TENSORBOARD),--tensorboard)
+
+# Stops and removes the containers and the network; keeps the volumes, so the jobs (database and
+# artifacts, volume metahrl_data) are there at the next docker-up. `bash deploy/compose.sh down -v`
+# drops them too.
+docker-down:
+	@bash deploy/compose.sh down --remove-orphans
 
 fmt:
 	$(CARGO) fmt --all
