@@ -2,7 +2,8 @@
 # The deploy issue's end-to-end test (issue 7). Skips, with the reason, when no Docker engine
 # answers; otherwise:
 #   1. builds the images (deploy/build-images.sh) and checks that the root docker-compose.yml
-#      gives the same configuration as deploy/docker-compose.yml with deploy/tensorboard.yml;
+#      gives the same configuration as deploy/docker-compose.yml with deploy/tensorboard.yml,
+#      and that both files address one compose project (the .env files' COMPOSE_PROJECT_NAME);
 #   2. run "calm": compose up (2 actors, gRPC), `grpcurl list`, the tiny job (tiny-job.json) to
 #      the end, its result digest;
 #   3. run "faults": the same job and seed on a fresh project (1 actor, iceoryx2), scaled to 4
@@ -95,13 +96,38 @@ done
 rm -f "$no_env"
 pass "without .env compose says to run bash deploy/build-images.sh first"
 
-# One project name for both renderings: Compose v2 prints it (and volume names made from it).
+# One project name for both renderings: Compose v2 prints it (and volume names made from it),
+# and the root's own comes from .env, checked below.
 root_cfg="$(cd "$repo_root" && "${COMPOSE[@]}" -p metahrl-test-config config 2>&1 | sort)" || die "the root docker-compose.yml does not parse: $root_cfg"
 deploy_cfg="$("${COMPOSE[@]}" -f "$deploy_dir/docker-compose.yml" -f "$deploy_dir/tensorboard.yml" -p metahrl-test-config config 2>&1 | sort)" \
   || die "deploy/docker-compose.yml with deploy/tensorboard.yml does not parse: $deploy_cfg"
 [ "$root_cfg" = "$deploy_cfg" ] \
   || die "the root docker-compose.yml and deploy/docker-compose.yml + deploy/tensorboard.yml differ: $(diff <(echo "$root_cfg") <(echo "$deploy_cfg") | head -20)"
 pass "root docker-compose.yml = deploy/docker-compose.yml + deploy/tensorboard.yml"
+
+# `docker-compose up` at the root and `docker-compose -f deploy/docker-compose.yml ...` must be
+# one project (else README's `ps`, `docker cp` and scale commands reach another network):
+# both .env files name it. Then, unless a deployment of that name is on this host (never
+# touched here), containers created from the root are seen through deploy/'s file.
+project_of() { sed -n 's/^COMPOSE_PROJECT_NAME=//p' "$1" | tail -n 1; }
+root_project="$(project_of "$repo_root/.env")"
+[ -n "$root_project" ] || die ".env has no COMPOSE_PROJECT_NAME= line (deploy/build-images.sh writes it)"
+[ "$root_project" = "$(project_of "$deploy_dir/.env")" ] \
+  || die "the .env files name two compose projects: .env $root_project, deploy/.env $(project_of "$deploy_dir/.env")"
+if [ -n "$(docker ps -aq --filter "label=com.docker.compose.project=$root_project")$(docker volume ls -q --filter "label=com.docker.compose.project=$root_project")$(docker network ls -q --filter "label=com.docker.compose.project=$root_project")" ]; then
+  log "not checked live: project $root_project exists on this host (a deployment); both .env files name it"
+else
+  live_projects+=("$root_project")
+  out="$(cd "$repo_root" && env -u COMPOSE_PROJECT_NAME "${COMPOSE[@]}" up --no-start coordinator 2>&1)" \
+    || die "compose up --no-start at the repository root failed: $out"
+  created="$(cd "$repo_root" && env -u COMPOSE_PROJECT_NAME "${COMPOSE[@]}" ps -q coordinator)"
+  seen="$(cd "$repo_root" && env -u COMPOSE_PROJECT_NAME "${COMPOSE[@]}" -f deploy/docker-compose.yml ps -q coordinator)"
+  [ -n "$created" ] && [ "$created" = "$seen" ] \
+    || die "a coordinator created from the root docker-compose.yml ($created) is not the one -f deploy/docker-compose.yml sees (${seen:-none})"
+  compose "$root_project" down -v --remove-orphans >/dev/null 2>&1 || die "compose down -v of $root_project failed"
+  live_projects=("${live_projects[@]/$root_project}")
+  pass "root docker-compose.yml and -f deploy/docker-compose.yml address one project, $root_project"
+fi
 
 # The same file as `docker stack deploy` reads it: the stack loader is another implementation
 # of the Compose format (it once opened a file named after the fresh-clone message), so its
