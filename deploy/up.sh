@@ -105,7 +105,7 @@ ${addr_note}  $bin job submit deploy/tiny-job.json        # prints the job id; a
   $bin job watch job-000001                    # progress until it ends (exit 0: succeeded)
   $bin job results job-000001
   $bin job fetch job-000001 artifacts/compose/job-000001   # report.md, metrics.csv, plots, policies
-  $bin job submit quick                        # the quick preset: about 15 to 35 minutes on 2 cores
+  $bin job submit quick                        # the quick preset: about 10 minutes on 2 cores
 EOF
 else
   # This binary has no `job` client: the same steps with grpcurl.
