@@ -143,10 +143,20 @@ if [ "$what" = tensorboard ]; then
     -d "$ctx/wheels" "tensorboard==$TB_VERSION" > "$ctx/pip.log" 2>&1 \
     || { cat "$ctx/pip.log" >&2; die "pip download of tensorboard failed (log above)"; }
   cp "$root/deploy/Dockerfile.tensorboard" "$ctx/Dockerfile"
+  previous="$(docker image inspect -f '{{.Id}}' "$TB_IMAGE" 2>/dev/null || true)"
   log "building $TB_IMAGE from $BASE_IMAGE (python3 from Debian's mirror; about a minute)"
   docker build --quiet --build-arg BASE_IMAGE="$BASE_IMAGE" --build-arg TENSORBOARD_VERSION="$TB_VERSION" \
     -t "$TB_IMAGE" "$ctx" >/dev/null 2> "$ctx/build.log" \
     || { cat "$ctx/build.log" >&2; die "docker build of $TB_IMAGE failed (log above)"; }
+  # The install stage's leftover image, by its label: no other image on the engine is touched.
+  docker image prune -f --filter label=metahrl.build-stage=tensorboard-install >/dev/null \
+    || log "note: could not remove the tensorboard install stage's image"
+  # As for metahrl:local below: the image this tag named before, if nothing else names it.
+  current="$(docker image inspect -f '{{.Id}}' "$TB_IMAGE")"
+  if [ -n "$previous" ] && [ "$previous" != "$current" ] \
+     && [ "$(docker image inspect -f '{{len .RepoTags}}' "$previous" 2>/dev/null || echo 1)" = 0 ]; then
+    docker rmi "$previous" >/dev/null 2>&1 || log "note: could not remove the previous $TB_IMAGE ($previous); a container may still use it"
+  fi
   log "ok: $TB_IMAGE (tensorboard $(docker run --rm "$TB_IMAGE" --version 2>/dev/null | tail -n 1))"
   exit 0
 fi
