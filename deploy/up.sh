@@ -101,7 +101,7 @@ if "$bin" job --help >/dev/null 2>&1; then
   cat <<EOF
 
 Next (the client reads the token from deploy/metahrl.env):
-${addr_note}  $bin job submit deploy/tiny-job.json        # prints the job id; about 1.5 minutes on 2 cores
+${addr_note}  $bin job submit deploy/tiny-job.json        # prints the job id; 1.5 to 2 minutes on 2 cores
   $bin job watch job-000001                    # progress until it ends (exit 0: succeeded)
   $bin job results job-000001
   $bin job fetch job-000001 artifacts/compose/job-000001   # report.md, metrics.csv, plots, policies
