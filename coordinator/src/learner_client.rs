@@ -177,7 +177,10 @@ impl RemoteTrainer {
         let outputs: HashMap<String, PathBuf> =
             unit.outputs().into_iter().map(|p| (p.display().to_string(), p.clone())).collect();
         let unit_request = pb::UnitRequest::from(&unit);
-        let name = unit_name(&unit);
+        // The pipeline's names, so that the learner's log lines of a unit read like the
+        // coordinator's; outside a pipeline (no job) the request's own.
+        let (job_id, key) = ctx.identity();
+        let (job_id, name) = (job_id.to_owned(), if key.is_empty() { unit_name(&unit) } else { key.to_owned() });
         let mut attempts = 0u32;
         loop {
             if ctx.stop_requested() {
@@ -187,7 +190,7 @@ impl RemoteTrainer {
                 Ok(a) => a,
                 Err(reason) => {
                     attempts += 1;
-                    warn!(unit = %name, attempts, %reason, "no learner available; waiting for one");
+                    warn!(%job_id, unit = %name, attempts, %reason, "no learner available; waiting for one");
                     ctx.waiting(Some(format!(
                         "no learner available ({reason}); retrying every {} ms (attempt {attempts})",
                         self.retry_delay.as_millis()
@@ -202,6 +205,7 @@ impl RemoteTrainer {
             let checkpoint =
                 ctx.load_checkpoint()?.map(|(iteration, state)| pb::UnitCheckpoint { iteration, state: state.into() });
             info!(
+                %job_id,
                 unit = %name,
                 learner = %learner.addr,
                 attempt = attempts + 1,
@@ -210,7 +214,7 @@ impl RemoteTrainer {
                 "unit assigned to a learner"
             );
             let request = pb::RunUnitRequest {
-                job_id: String::new(),
+                job_id: job_id.clone(),
                 unit: name.clone(),
                 unit_request: Some(unit_request.clone()),
                 inputs: inputs.clone(),
@@ -223,6 +227,7 @@ impl RemoteTrainer {
                     attempts += 1;
                     lock(&self.loads).mark_down(learner.addr, Instant::now() + self.down_for);
                     warn!(
+                        %job_id,
                         unit = %name,
                         learner = %learner.addr,
                         attempts,
@@ -322,12 +327,20 @@ impl RemoteTrainer {
     }
 }
 
+/// A unit's name from its request alone, its initialisation included: the MAML and the
+/// pre-trained unit of one skill are two units.
 fn unit_name(unit: &UnitRequest) -> String {
     match unit {
-        UnitRequest::TrainSkill(j) => format!("train_skill/{}", j.skill.name()),
-        UnitRequest::MetaTest(j) => format!("meta_test/{}/{}", j.preset.name(), j.skill.name()),
-        UnitRequest::Master(j) => format!("master/{}", j.setting.name()),
-        UnitRequest::Evaluate(j) => format!("evaluate/{}", j.setting.name()),
+        UnitRequest::TrainSkill(j) => {
+            let init = match j.method {
+                metahrl_job::SkillMethod::Maml(v) => metahrl_job::Init::Maml(v),
+                metahrl_job::SkillMethod::Pretrain => metahrl_job::Init::Pretrained,
+            };
+            format!("train_skill/{}/{}", j.skill.name(), init.name())
+        }
+        UnitRequest::MetaTest(j) => format!("meta_test/{}/{}/{}", j.preset.name(), j.skill.name(), j.init.name()),
+        UnitRequest::Master(j) => format!("master/{}/{}", j.setting.name(), j.init.name()),
+        UnitRequest::Evaluate(j) => format!("evaluate/{}/{}", j.setting.name(), j.init.name()),
     }
 }
 

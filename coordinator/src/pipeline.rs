@@ -543,6 +543,10 @@ impl Context for UnitContext<'_> {
         self.job.stop_requested()
     }
 
+    fn identity(&self) -> (&str, &str) {
+        (self.job.job_id, &self.unit_key)
+    }
+
     fn waiting(&mut self, why: Option<String>) {
         match why {
             Some(why) => self.pipeline.set_blocked(self.job.job_id, format!("blocked: {}: {why}", self.unit_key)),

@@ -166,6 +166,12 @@ pub trait Context {
     /// learner is reachable), or proceeds again (`None`). The pipeline shows it as the job's
     /// error while the job stays `running`, so that `running` with no error means it moves.
     fn waiting(&mut self, _why: Option<String>) {}
+    /// The job and the unit this context records for (`job-000001`,
+    /// `skills/+x/maml_second_order`), so that a trainer in another process (the learner) logs
+    /// the names the coordinator's logs, metrics and WatchJob use; empty outside a job.
+    fn identity(&self) -> (&str, &str) {
+        ("", "")
+    }
 }
 
 /// The training work of the pipeline's four stages.

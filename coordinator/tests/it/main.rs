@@ -7,6 +7,7 @@ mod disk_full;
 mod embedded;
 mod grpcurl;
 mod integrity;
+mod learner_names;
 mod listeners;
 mod metrics;
 mod no_false_success;
