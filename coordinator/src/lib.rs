@@ -123,6 +123,15 @@ pub struct CoordinatorConfig {
     /// Largest estimated compute of a job (floating-point operations, simulation included).
     #[serde(default = "default_max_job_compute_flop")]
     pub max_job_compute_flop: f64,
+    /// Least time between two WatchJob messages that only move env steps, iterations or
+    /// metrics (ms); a change of a job's status or units is sent at once. 0 = every recorded
+    /// step, as many as the units report (thousands for a small job).
+    #[serde(default = "default_watch_interval_ms")]
+    pub watch_interval_ms: u64,
+    /// Seconds between two progress lines in the log while a job runs (fields job_id,
+    /// units_done, units, env_steps); 0 = none.
+    #[serde(default = "default_progress_log_s")]
+    pub progress_log_s: u64,
     /// The trainer runs in this process (no learner service): `/metrics` then exports the
     /// training metrics too (env steps, updates, the pool), which a learner owns otherwise
     /// (see `metahrl_serve::telemetry`). Set by whoever builds the trainer, not by the file.
@@ -141,6 +150,21 @@ fn default_max_job_memory_bytes() -> u64 {
 fn default_max_job_compute_flop() -> f64 {
     metahrl_job::limits::DEFAULT_MAX_COMPUTE_FLOP
 }
+
+fn default_watch_interval_ms() -> u64 {
+    DEFAULT_WATCH_INTERVAL_MS
+}
+
+fn default_progress_log_s() -> u64 {
+    DEFAULT_PROGRESS_LOG_S
+}
+
+/// Default [`CoordinatorConfig::watch_interval_ms`]: a second, as often as a person reads a
+/// progress line; the tiny job's watch went from some two thousand messages to a few hundred.
+pub const DEFAULT_WATCH_INTERVAL_MS: u64 = 1000;
+/// Default [`CoordinatorConfig::progress_log_s`]: a line every half minute says a long job
+/// moves without filling the log.
+pub const DEFAULT_PROGRESS_LOG_S: u64 = 30;
 
 fn default_retry_limit_s() -> u64 {
     DEFAULT_RETRY_LIMIT_S
@@ -233,6 +257,8 @@ impl Default for CoordinatorConfig {
             reserved_connections: DEFAULT_RESERVED_CONNECTIONS,
             max_job_memory_bytes: metahrl_job::limits::DEFAULT_MAX_MEMORY_BYTES,
             max_job_compute_flop: metahrl_job::limits::DEFAULT_MAX_COMPUTE_FLOP,
+            watch_interval_ms: DEFAULT_WATCH_INTERVAL_MS,
+            progress_log_s: DEFAULT_PROGRESS_LOG_S,
             trains_here: false,
         }
     }
@@ -301,6 +327,13 @@ pub struct Coordinator {
     cost_limits: Mutex<metahrl_job::limits::CostLimits>,
     /// Jobs the scheduler is running now (0 or 1; a job may run several units), for `metahrl_jobs{state="running"}`.
     running: Arc<std::sync::atomic::AtomicU64>,
+    /// The id of the job the scheduler runs now, for its units on `/metrics`.
+    running_job: Arc<Mutex<Option<String>>>,
+    /// [`CoordinatorConfig::watch_interval_ms`].
+    watch_interval_ms: std::sync::atomic::AtomicU64,
+    /// [`CoordinatorConfig::progress_log_s`]; 0 (none) unless set: `metahrl run` shows its own
+    /// progress.
+    progress_log_s: std::sync::atomic::AtomicU64,
 }
 
 impl std::fmt::Debug for Coordinator {
@@ -346,12 +379,20 @@ impl Coordinator {
         // Job states at each scrape: unfinished jobs are the database's (one counted read),
         // running ones the scheduler's; the rest of the unfinished wait.
         let running = Arc::new(std::sync::atomic::AtomicU64::new(0));
-        let (s, r) = (store.clone(), running.clone());
+        let running_job: Arc<Mutex<Option<String>>> = Arc::default();
+        let (s, r, job) = (store.clone(), running.clone(), running_job.clone());
         telemetry.on_scrape(move |t| {
             if let Ok(unfinished) = s.count_unfinished() {
                 let running = r.load(Ordering::SeqCst);
                 t.set_jobs((unfinished as u64).saturating_sub(running), running);
             }
+            // The running job's units from its record (one read a scrape); none when no job
+            // runs, so that a finished job's series go.
+            let id = job.lock().unwrap_or_else(|p| p.into_inner()).clone();
+            let units = id
+                .and_then(|id| s.get(&id).ok().flatten())
+                .map(|r| (r.id.clone(), u64::from(r.units_done()), u64::from(r.progress.units_total)));
+            t.set_running_job_units(units.as_ref().map(|(id, done, total)| (id.as_str(), *done, *total)));
         });
         let pipeline = Pipeline {
             store: store.clone(),
@@ -377,6 +418,9 @@ impl Coordinator {
             retry_limit_s: std::sync::atomic::AtomicU64::new(DEFAULT_RETRY_LIMIT_S),
             cost_limits: Mutex::new(metahrl_job::limits::CostLimits::default()),
             running,
+            running_job,
+            watch_interval_ms: std::sync::atomic::AtomicU64::new(DEFAULT_WATCH_INTERVAL_MS),
+            progress_log_s: std::sync::atomic::AtomicU64::new(0),
         }))
     }
 
@@ -416,6 +460,38 @@ impl Coordinator {
         let mut l = self.cost_limits.lock().unwrap_or_else(|p| p.into_inner());
         l.max_memory_bytes = max_memory_bytes;
         l.max_compute_flop = max_compute_flop;
+    }
+
+    /// Sets the least time between two WatchJob messages that only move steps or metrics.
+    pub fn set_watch_interval(&self, ms: u64) {
+        self.watch_interval_ms.store(ms, Ordering::SeqCst);
+    }
+
+    /// [`CoordinatorConfig::watch_interval_ms`] as a duration.
+    pub fn watch_interval(&self) -> std::time::Duration {
+        std::time::Duration::from_millis(self.watch_interval_ms.load(Ordering::SeqCst))
+    }
+
+    /// Sets the seconds between two progress lines in the log while a job runs (0: none).
+    pub fn set_progress_log(&self, seconds: u64) {
+        self.progress_log_s.store(seconds, Ordering::SeqCst);
+    }
+
+    /// One progress line of job `id` in the log.
+    fn log_progress(&self, id: &str) {
+        // A failed read is the runner's to report; the next line comes at the next tick.
+        if let Ok(Some(r)) = self.store.get(id) {
+            let p = &r.progress;
+            let running: Vec<&str> = p.running.iter().map(|u| u.unit.as_str()).collect();
+            info!(
+                job_id = %r.id,
+                units_done = r.units_done(),
+                units = p.units_total,
+                env_steps = p.env_steps,
+                running = %running.join(","),
+                "job progress"
+            );
+        }
     }
 
     /// Sets the most units of a job that run at once (at least one).
@@ -541,7 +617,21 @@ impl Coordinator {
                     let (me, job_id) = (self.clone(), id.clone());
                     let stop = StopFlags { cancel: self.cancel_flag(&id), shutdown: self.shutdown.clone() };
                     self.running.store(1, Ordering::SeqCst);
-                    let result = tokio::task::spawn_blocking(move || me.pipeline.run_job(&job_id, &stop)).await;
+                    *self.running_job.lock().unwrap_or_else(|p| p.into_inner()) = Some(id.clone());
+                    let mut runner = tokio::task::spawn_blocking(move || me.pipeline.run_job(&job_id, &stop));
+                    // The progress lines come from this task, not one of their own: a task
+                    // holding the coordinator would keep the database open past `run`'s return.
+                    let every = self.progress_log_s.load(Ordering::SeqCst);
+                    let period = std::time::Duration::from_secs(every.max(1));
+                    let mut tick = tokio::time::interval_at(tokio::time::Instant::now() + period, period);
+                    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+                    let result = loop {
+                        tokio::select! {
+                            result = &mut runner => break result,
+                            _ = tick.tick(), if every > 0 => self.log_progress(&id),
+                        }
+                    };
+                    *self.running_job.lock().unwrap_or_else(|p| p.into_inner()) = None;
                     self.running.store(0, Ordering::SeqCst);
                     match result {
                         Ok(Ok(status)) => {
@@ -705,6 +795,8 @@ pub async fn run(
     coordinator.set_concurrent_units(config.concurrent_units);
     coordinator.set_retry_limit(config.retry_limit_s);
     coordinator.set_cost_limits(config.max_job_memory_bytes, config.max_job_compute_flop);
+    coordinator.set_watch_interval(config.watch_interval_ms);
+    coordinator.set_progress_log(config.progress_log_s);
     if let Some(film) = film {
         coordinator.set_skill_film(film);
     }

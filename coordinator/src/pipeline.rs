@@ -518,6 +518,8 @@ impl Context for UnitContext<'_> {
             .update(self.job.job_id, Some(&row), |r| {
                 r.updated_unix_ms = now_ms();
                 r.starts_without_progress = 0;
+                let mut latest_metrics = std::mem::take(&mut r.progress.latest_metrics);
+                latest_metrics.extend(p.metrics.iter().cloned());
                 r.progress = ProgressSnapshot {
                     stage,
                     unit: unit_key,
@@ -530,6 +532,7 @@ impl Context for UnitContext<'_> {
                     metrics: p.metrics,
                     units_done: r.units_done(),
                     running,
+                    latest_metrics,
                 };
             })
             .map_err(|e| TrainError::Failed(format!("recording progress: {e}")))?;

@@ -92,6 +92,11 @@ fn progress(r: &JobRecord) -> pb::JobProgress {
         env_steps: p.env_steps,
         env_steps_per_s: p.env_steps_per_s,
         metrics: p.metrics.iter().map(|(name, value)| pb::Metric { name: name.clone(), value: *value }).collect(),
+        latest_metrics: p
+            .latest_metrics
+            .iter()
+            .map(|(name, value)| pb::Metric { name: name.clone(), value: *value })
+            .collect(),
         units_done: p.units_done,
         running: running
             .iter()
@@ -106,6 +111,23 @@ fn progress(r: &JobRecord) -> pb::JobProgress {
             })
             .collect(),
     }
+}
+
+/// A WatchJob message: the job's progress without the last step's metrics, which
+/// `latest_metrics` holds (see `WatchJob` in coordinator.proto).
+fn watch_message(r: &JobRecord) -> pb::JobProgress {
+    pb::JobProgress { metrics: Vec::new(), ..progress(r) }
+}
+
+/// Whether `next` must go to a watcher at once rather than at the next interval: the status,
+/// the units done or planned, or which units run changed. Env steps, iterations, rates and
+/// metrics alone wait for the interval.
+fn changes_units_or_status(last: &pb::JobProgress, next: &pb::JobProgress) -> bool {
+    last.status != next.status
+        || last.units_done != next.units_done
+        || last.units_total != next.units_total
+        || last.running.len() != next.running.len()
+        || last.running.iter().zip(&next.running).any(|(a, b)| a.unit_index != b.unit_index)
 }
 
 pub fn job_message(r: &JobRecord, artifacts_dir: String) -> pb::Job {
@@ -290,22 +312,52 @@ impl pb::coordinator_server::Coordinator for CoordinatorService {
 
     type WatchJobStream = ProgressStream;
 
+    /// The job's state now, then what changed (see `WatchJob` in coordinator.proto): the hub
+    /// publishes every recorded step, some ten a second for a small job with two units, and
+    /// sending each made thousands of messages per job. Here a change of the status or of the
+    /// units goes at once, anything else at most once per `watch_interval`, as the newest
+    /// state then; the final status always goes, as the stream's last message.
     async fn watch_job(&self, request: Request<pb::WatchJobRequest>) -> Result<Response<Self::WatchJobStream>, Status> {
         let current = self.job(&request.into_inner().job_id)?;
         let mut rx = self.inner.hub.subscribe(&current);
+        let interval = self.inner.watch_interval();
         let stream = async_stream(move |tx| async move {
+            let record = rx.borrow_and_update().clone();
+            let mut last = watch_message(&record);
+            if tx.send(Ok(last.clone())).await.is_err() || record.status.is_terminal() {
+                return;
+            }
+            let mut last_at = tokio::time::Instant::now();
+            // A change that waits for the interval.
+            let mut pending = false;
             loop {
-                let record = rx.borrow_and_update().clone();
-                let done = record.status.is_terminal();
-                if tx.send(Ok(progress(&record))).await.is_err() || done {
+                let record = tokio::select! {
+                    changed = rx.changed() => {
+                        if changed.is_err() {
+                            return;
+                        }
+                        let record = rx.borrow_and_update().clone();
+                        let next = watch_message(&record);
+                        let now_or_later = record.status.is_terminal()
+                            || changes_units_or_status(&last, &next)
+                            || last_at.elapsed() >= interval;
+                        if next == last || !now_or_later {
+                            pending |= next != last;
+                            continue;
+                        }
+                        record
+                    }
+                    () = tokio::time::sleep_until(last_at + interval), if pending => rx.borrow_and_update().clone(),
+                    // A client that went away must free its stream now, not at the job's next
+                    // change: a stalled job has none, and every abandoned watcher stayed.
+                    () = tx.closed() => return,
+                };
+                last = watch_message(&record);
+                if tx.send(Ok(last.clone())).await.is_err() || record.status.is_terminal() {
                     return;
                 }
-                // A client that went away must free its stream now, not at the job's next
-                // change: a stalled job has none, and every abandoned watcher stayed.
-                tokio::select! {
-                    changed = rx.changed() => if changed.is_err() { return },
-                    () = tx.closed() => return,
-                }
+                last_at = tokio::time::Instant::now();
+                pending = false;
             }
         });
         Ok(Response::new(stream))
@@ -368,6 +420,7 @@ mod tests {
         record.id = "job-999999".into();
         record.error = Some("e".repeat(1024));
         record.progress.metrics = (0..64).map(|i| (format!("metric/{i:0>40}"), f64::MAX)).collect();
+        record.progress.latest_metrics = record.progress.metrics.iter().cloned().collect();
         let one = job_message(&record, "a".repeat(256));
         let page = pb::ListJobsResponse { jobs: vec![one; MAX_PAGE_SIZE], next_page_token: "job-999999".into() };
         let bytes = page.encoded_len();

@@ -96,6 +96,10 @@ pub struct ProgressSnapshot {
     /// the fields above are those of the unit that reported last.
     #[serde(default)]
     pub running: Vec<RunningUnit>,
+    /// The latest value of every metric the job's units have reported, by name: what WatchJob
+    /// sends instead of every step's metrics (bounded by the metric names, some tens).
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub latest_metrics: std::collections::BTreeMap<String, f64>,
 }
 
 /// Where one running unit is.

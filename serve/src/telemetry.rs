@@ -11,6 +11,7 @@
 //! | --- | --- |
 //! | `metahrl_build_info{version}` (1), `process_*` | every process |
 //! | `metahrl_jobs{state="queued"\|"running"}` | coordinator |
+//! | `metahrl_job_units_done{job_id}`, `metahrl_job_units{job_id}` (the running job's units done, of its plan) | coordinator |
 //! | `metahrl_unit_seconds{stage,outcome}` (histogram: one unit's wall time in this process) | coordinator |
 //! | `metahrl_auth_refused_total{api="jobs"}` | coordinator |
 //! | `metahrl_env_steps_total`, `metahrl_tasks_reissued_total` | the process that trains (*) |
@@ -85,6 +86,7 @@ impl Api {
 type Label = [(&'static str, &'static str); 1];
 type ScrapeHook = dyn Fn(&Telemetry) + Send + Sync;
 type UnitLabels = [(&'static str, String); 2];
+type JobLabel = [(&'static str, String); 1];
 type HistogramFamily<L> = Family<L, Histogram, fn() -> Histogram>;
 
 fn update_histogram() -> Histogram {
@@ -105,6 +107,8 @@ pub struct Telemetry {
     /// Run before each encoding, to copy counters kept elsewhere (the actor pool's refusals).
     scrape_hooks: Mutex<Vec<Box<ScrapeHook>>>,
     jobs: Family<Label, Gauge>,
+    job_units_done: Family<JobLabel, Gauge>,
+    job_units: Family<JobLabel, Gauge>,
     unit_seconds: HistogramFamily<UnitLabels>,
     refused: Family<Label, Counter>,
     env_steps: Counter,
@@ -158,6 +162,8 @@ impl Telemetry {
             registry: Registry::default(),
             scrape_hooks: Mutex::new(Vec::new()),
             jobs: Family::default(),
+            job_units_done: Family::default(),
+            job_units: Family::default(),
             unit_seconds: Family::new_with_constructor(unit_histogram),
             refused: Family::default(),
             env_steps: Counter::default(),
@@ -219,6 +225,8 @@ impl Telemetry {
             let _ = t.jobs.get_or_create(&[("state", state)]);
         }
         t.registry.register("metahrl_jobs", "Jobs by state", t.jobs.clone());
+        t.registry.register("metahrl_job_units_done", "Units done of the running job", t.job_units_done.clone());
+        t.registry.register("metahrl_job_units", "Units in the plan of the running job", t.job_units.clone());
         t.registry.register(
             "metahrl_unit_seconds",
             "Wall time of one unit in this process, by stage and outcome (done, stopped, failed)",
@@ -254,6 +262,17 @@ impl Telemetry {
     pub fn set_jobs(&self, queued: u64, running: u64) {
         self.jobs.get_or_create(&[("state", "queued")]).set(gauge(queued));
         self.jobs.get_or_create(&[("state", "running")]).set(gauge(running));
+    }
+
+    /// The running job's units done and planned (`job`: id, done, units), or no job: the
+    /// series of a job no longer running go, so that the label's values stay the running ones.
+    pub fn set_running_job_units(&self, job: Option<(&str, u64, u64)>) {
+        self.job_units_done.clear();
+        self.job_units.clear();
+        if let Some((id, done, units)) = job {
+            self.job_units_done.get_or_create(&[("job_id", id.to_owned())]).set(gauge(done));
+            self.job_units.get_or_create(&[("job_id", id.to_owned())]).set(gauge(units));
+        }
     }
 
     /// One unit's wall time in this process; `outcome` is `done`, `stopped` or `failed`.

@@ -22,7 +22,11 @@ fn submit_req(spec: &metahrl_coordinator::JobSpec) -> pb::SubmitJobRequest {
 /// Submits `spec` and stops the server while the job's first unit is past `iteration`, so that
 /// its checkpoints are on disk. Returns the job id.
 async fn stop_mid_unit(dir: &Path, spec: &metahrl_coordinator::JobSpec, iteration: u64) -> String {
-    let server = TestServer::start(dir, Arc::new(FakeTrainer::new(Duration::from_millis(25))), Some(TOKEN)).await;
+    // Every recorded step goes to the watcher: the stop is at a step inside a unit, which the
+    // default interval (one message a second for steps alone) would skip.
+    let every_step = |c: &mut metahrl_coordinator::CoordinatorConfig| c.watch_interval_ms = 0;
+    let trainer = Arc::new(FakeTrainer::new(Duration::from_millis(25)));
+    let server = TestServer::start_with(dir, trainer, Some(TOKEN), every_step).await;
     let mut c = server.client().await;
     let id = c.submit_job(authed(submit_req(spec), TOKEN)).await.unwrap().into_inner().job_id;
     let mut stream = c.watch_job(authed(pb::WatchJobRequest { job_id: id.clone() }, TOKEN)).await.unwrap().into_inner();

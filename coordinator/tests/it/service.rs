@@ -259,7 +259,9 @@ async fn restart_mid_job_resumes_and_matches_an_undisturbed_run() {
     let fake_b = Arc::new(FakeTrainer::new(Duration::from_millis(3)));
     let mut submitted = None;
     for stop_at in [("skills", 7u32), ("master", 38u32)] {
-        let server = TestServer::start(dir_b.path(), fake_b.clone(), Some(TOKEN)).await;
+        // Every recorded step goes to the watcher, which stops at one inside a unit.
+        let every_step = |c: &mut metahrl_coordinator::CoordinatorConfig| c.watch_interval_ms = 0;
+        let server = TestServer::start_with(dir_b.path(), fake_b.clone(), Some(TOKEN), every_step).await;
         let mut c = server.client().await;
         let id = match &submitted {
             None => c.submit_job(authed(submit_req(&spec), TOKEN)).await.unwrap().into_inner().job_id,
@@ -347,4 +349,54 @@ async fn reflection_v1_and_v1alpha_list_the_job_api_without_a_token() {
         assert!(!names.iter().any(|n| n == "metahrl.v1.ActorGateway"), "{names:?}");
     }
     server.stop().await;
+}
+
+/// WatchJob sent one message per recorded step, each with the step's metrics: thousands for a
+/// small job. It sends the state at once, a change of status or units at once, and steps and
+/// metrics at most once per interval; the last message is GetJob's final state, and the
+/// latest value of each metric is there without the steps' lists.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn watch_sends_what_changed_and_ends_on_the_final_state() {
+    let mut counts = Vec::new();
+    for every_step in [true, false] {
+        let dir = tempfile::tempdir().unwrap();
+        let trainer = Arc::new(FakeTrainer::new(Duration::from_millis(5)));
+        let server = TestServer::start_with(dir.path(), trainer, Some(TOKEN), |c| {
+            if every_step {
+                c.watch_interval_ms = 0;
+            }
+        })
+        .await;
+        let mut c = server.client().await;
+        let id = c.submit_job(authed(submit_req(&tiny_spec(8)), TOKEN)).await.unwrap().into_inner().job_id;
+        let started = std::time::Instant::now();
+        let watched = watch_to_end(&mut c, &id, TOKEN).await;
+        let seconds = started.elapsed().as_secs();
+        let last = watched.last().unwrap();
+        let job = c.get_job(authed(pb::GetJobRequest { job_id: id.clone() }, TOKEN)).await.unwrap().into_inner();
+        let p = job.progress.unwrap();
+        assert_eq!(job.status, "succeeded");
+        assert_eq!(
+            (last.status.as_str(), last.units_done, last.units_total),
+            ("succeeded", p.units_done, p.units_total)
+        );
+        assert_eq!((last.env_steps, &last.latest_metrics), (p.env_steps, &p.latest_metrics));
+        assert!(watched.iter().all(|m| m.metrics.is_empty()), "WatchJob carries latest_metrics only");
+        assert!(!p.metrics.is_empty(), "GetJob keeps the last step's metrics");
+        let names: Vec<&str> = last.latest_metrics.iter().map(|m| m.name.as_str()).collect();
+        for name in ["charts/episodic_return", "eval/success_fraction", "losses/approx_kl"] {
+            assert!(names.contains(&name), "{name} in {names:?}");
+        }
+        let units = u64::from(last.units_total);
+        if !every_step {
+            // Each unit starts and ends once; the steps add one a second.
+            let bound = 2 * units + seconds + 3;
+            assert!(watched.len() as u64 <= bound, "{} messages for {units} units in {seconds} s", watched.len());
+        }
+        counts.push(watched.len());
+        drop(c);
+        server.stop().await;
+    }
+    eprintln!("WatchJob messages of tiny_spec(8): every step {}, what changed {}", counts[0], counts[1]);
+    assert!(counts[1] < counts[0], "every step {} against changes {}", counts[0], counts[1]);
 }

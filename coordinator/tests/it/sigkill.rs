@@ -22,7 +22,10 @@ fn child_server() {
     let dir = PathBuf::from(dir);
     let rt = tokio::runtime::Runtime::new().expect("child runtime");
     rt.block_on(async move {
-        let server = TestServer::start(&dir, Arc::new(FakeTrainer::new(Duration::from_millis(3))), Some(TOKEN)).await;
+        // Every recorded step goes to the watcher, which stops at one inside a meta-test.
+        let every_step = |c: &mut metahrl_coordinator::CoordinatorConfig| c.watch_interval_ms = 0;
+        let trainer = Arc::new(FakeTrainer::new(Duration::from_millis(3)));
+        let server = TestServer::start_with(&dir, trainer, Some(TOKEN), every_step).await;
         drop(server.client().await);
         let tmp = dir.join("addr.tmp");
         std::fs::write(&tmp, server.addr.to_string()).expect("write address");
