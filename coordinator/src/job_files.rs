@@ -249,9 +249,117 @@ pub fn unknown_job_dirs(data_dir: &Path, known: impl Fn(&str) -> bool) -> Result
     Ok(out)
 }
 
+/// A path inside a job directory as a client names it (`FetchJobFiles.path`): relative,
+/// `/`-separated, no `.`, `..` or empty components (one trailing `/` is allowed), so that it can
+/// only name something under the job directory. Empty = the whole directory.
+pub fn relative_path(path: &str) -> Result<PathBuf, String> {
+    const MAX_LEN: usize = 1024;
+    if path.len() > MAX_LEN {
+        return Err(format!("longer than {MAX_LEN} bytes"));
+    }
+    if path.is_empty() {
+        return Ok(PathBuf::new());
+    }
+    if path.starts_with('/') {
+        return Err(format!("{path:?} is absolute; give a path relative to the job directory"));
+    }
+    let trimmed = path.strip_suffix('/').unwrap_or(path);
+    let mut out = PathBuf::new();
+    for part in trimmed.split('/') {
+        if part.is_empty() || part == "." || part == ".." || part.contains(['\\', '\0']) {
+            return Err(format!("{path:?} has a component {part:?}; only plain names separated by '/' are allowed"));
+        }
+        out.push(part);
+    }
+    Ok(out)
+}
+
+/// The regular files under `root/within` (a file, or a directory walked recursively), each with
+/// its path relative to `root` joined by `/`, in that name's order. Symbolic links are neither
+/// followed nor listed: a link could lead out of the job directory. `None` when `within` names
+/// nothing there (or a link, or a name that is not UTF-8); an empty list when `within` is empty
+/// and the job has no directory yet.
+pub fn list_files(root: &Path, within: &Path) -> std::io::Result<Option<Vec<(String, PathBuf)>>> {
+    let start = root.join(within);
+    let meta = match std::fs::symlink_metadata(&start) {
+        Ok(m) => m,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return Ok(within.as_os_str().is_empty().then(Vec::new));
+        }
+        Err(e) => return Err(e),
+    };
+    let Some(name) = within.to_str() else { return Ok(None) };
+    let mut out = Vec::new();
+    if meta.is_file() {
+        out.push((name.to_owned(), start));
+    } else if meta.is_dir() {
+        walk(&start, name, &mut out)?;
+    } else {
+        return Ok(None);
+    }
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(Some(out))
+}
+
+fn walk(dir: &Path, name: &str, out: &mut Vec<(String, PathBuf)>) -> std::io::Result<()> {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        // Removed since it was seen (a running job's checkpoint directory of a unit now done).
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(e),
+    };
+    for entry in entries {
+        let entry = entry?;
+        let Some(part) = entry.file_name().to_str().map(str::to_owned) else {
+            tracing::warn!(dir = %dir.display(), "a file name that is not UTF-8 is not listed");
+            continue;
+        };
+        let child = if name.is_empty() { part } else { format!("{name}/{part}") };
+        let kind = entry.file_type()?;
+        if kind.is_file() {
+            out.push((child, entry.path()));
+        } else if kind.is_dir() {
+            walk(&entry.path(), &child, out)?;
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn client_paths_stay_inside_the_job_directory() {
+        assert_eq!(relative_path("").unwrap(), PathBuf::new());
+        assert_eq!(relative_path("report.md").unwrap(), PathBuf::from("report.md"));
+        assert_eq!(relative_path("policies/skills/").unwrap(), PathBuf::from("policies/skills"));
+        for bad in ["/etc/passwd", "..", "../job-000002", "a/../../b", "./report.md", "a//b", "a\\..\\b", "a\0b"] {
+            assert!(relative_path(bad).is_err(), "{bad:?}");
+        }
+        assert!(relative_path(&"a/".repeat(600)).is_err());
+    }
+
+    #[test]
+    fn files_are_listed_relative_and_sorted_without_links() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("job");
+        assert_eq!(list_files(&root, Path::new("")).unwrap(), Some(Vec::new()), "a job that never ran");
+        assert_eq!(list_files(&root, Path::new("report.md")).unwrap(), None);
+        std::fs::create_dir_all(root.join("b/c")).unwrap();
+        std::fs::write(root.join("b/c/x"), b"x").unwrap();
+        std::fs::write(root.join("a"), b"a").unwrap();
+        std::fs::write(dir.path().join("outside"), b"secret").unwrap();
+        std::os::unix::fs::symlink(dir.path().join("outside"), root.join("link")).unwrap();
+        std::os::unix::fs::symlink(dir.path(), root.join("b/dirlink")).unwrap();
+        let names = |within: &str| {
+            list_files(&root, Path::new(within)).unwrap().map(|l| l.into_iter().map(|(n, _)| n).collect::<Vec<_>>())
+        };
+        assert_eq!(names(""), Some(vec!["a".to_owned(), "b/c/x".to_owned()]));
+        assert_eq!(names("b"), Some(vec!["b/c/x".to_owned()]));
+        assert_eq!(names("a"), Some(vec!["a".to_owned()]));
+        assert_eq!(names("link"), None, "a link is not followed");
+    }
 
     fn owner(id: &str) -> Owner {
         Owner { job_id: id.into(), spec_digest: "d1".into() }

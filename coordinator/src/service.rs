@@ -238,6 +238,11 @@ impl CoordinatorService {
 }
 
 type ProgressStream = Pin<Box<dyn Stream<Item = Result<pb::JobProgress, Status>> + Send + 'static>>;
+type FileStream = Pin<Box<dyn Stream<Item = Result<pb::JobFileChunk, Status>> + Send + 'static>>;
+
+/// Bytes of one `JobFileChunk`: well under the 4 MiB a default client accepts, large enough
+/// that a policy of some MB is a few messages.
+pub const FILE_CHUNK_BYTES: usize = 256 * 1024;
 
 #[tonic::async_trait]
 impl pb::coordinator_server::Coordinator for CoordinatorService {
@@ -373,6 +378,104 @@ impl pb::coordinator_server::Coordinator for CoordinatorService {
     async fn get_results(&self, request: Request<pb::GetResultsRequest>) -> Result<Response<pb::JobResults>, Status> {
         let r = self.job(&request.into_inner().job_id)?;
         Ok(Response::new(results_message(&r)))
+    }
+
+    type FetchJobFilesStream = FileStream;
+
+    /// The job directory's files as chunks (see `FetchJobFiles` in coordinator.proto): the
+    /// files are listed first, so that a path with nothing there is an error before the stream
+    /// starts, then read and sent one after another on a blocking thread, a few chunks ahead of
+    /// the client at most.
+    async fn fetch_job_files(
+        &self,
+        request: Request<pb::FetchJobFilesRequest>,
+    ) -> Result<Response<Self::FetchJobFilesStream>, Status> {
+        let req = request.into_inner();
+        let record = self.job(&req.job_id)?;
+        let within = crate::job_files::relative_path(&req.path).map_err(|why| invalid(format!("path: {why}")))?;
+        let root = self.inner.job_dir(&record.id);
+        let listed = {
+            let (root, within) = (root.clone(), within.clone());
+            tokio::task::spawn_blocking(move || crate::job_files::list_files(&root, &within))
+                .await
+                .map_err(|e| Status::internal(format!("listing the job's files: {e}")))?
+        };
+        let files = match listed {
+            Ok(Some(files)) => files,
+            Ok(None) => {
+                return Err(Status::not_found(format!(
+                    "path: no file or directory {:?} in the directory of job {}",
+                    req.path, record.id
+                )));
+            }
+            Err(e) => return Err(Status::unavailable(format!("listing the files of job {}: {e}", record.id))),
+        };
+        let (tx, rx) = tokio::sync::mpsc::channel(4);
+        tokio::task::spawn_blocking(move || {
+            for (name, path) in files {
+                match send_file(&tx, &name, &path) {
+                    Ok(()) => {}
+                    // Gone since it was listed: a running job removes a unit's checkpoints
+                    // when the unit is done.
+                    Err(SendFileError::Io(e)) if e.kind() == std::io::ErrorKind::NotFound => {}
+                    Err(SendFileError::Io(e)) => {
+                        let _ = tx.blocking_send(Err(Status::unavailable(format!("reading {name}: {e}"))));
+                        return;
+                    }
+                    Err(SendFileError::Closed) => return,
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
+    }
+}
+
+/// Why a file was not sent whole.
+enum SendFileError {
+    Io(std::io::Error),
+    /// The client went away.
+    Closed,
+}
+
+/// Sends the file at `path` as `name`: chunks in offset order, up to the size it had when
+/// opened, the last one marked and carrying the SHA-256 of what was sent.
+fn send_file(
+    tx: &tokio::sync::mpsc::Sender<Result<pb::JobFileChunk, Status>>,
+    name: &str,
+    path: &std::path::Path,
+) -> Result<(), SendFileError> {
+    use sha2::Digest as _;
+    use std::io::Read as _;
+    let file = std::fs::File::open(path).map_err(SendFileError::Io)?;
+    let size = file.metadata().map_err(SendFileError::Io)?.len();
+    // Only the bytes there when it was opened: a file the job appends to meanwhile (its event
+    // files, metrics) is sent as a consistent prefix, not as a moving target.
+    let mut file = file.take(size);
+    let (mut offset, mut hash) = (0u64, sha2::Sha256::new());
+    loop {
+        let mut data = Vec::with_capacity(FILE_CHUNK_BYTES.min(size.saturating_sub(offset) as usize));
+        (&mut file).take(FILE_CHUNK_BYTES as u64).read_to_end(&mut data).map_err(SendFileError::Io)?;
+        hash.update(&data);
+        let end = offset + data.len() as u64;
+        // The end of the file as opened, or earlier if it was shortened meanwhile.
+        let last = end >= size || data.is_empty();
+        let chunk = pb::JobFileChunk {
+            path: name.to_owned(),
+            offset,
+            data: data.into(),
+            size,
+            last,
+            sha256: if last {
+                std::mem::take(&mut hash).finalize().iter().map(|b| format!("{b:02x}")).collect()
+            } else {
+                String::new()
+            },
+        };
+        tx.blocking_send(Ok(chunk)).map_err(|_| SendFileError::Closed)?;
+        if last {
+            return Ok(());
+        }
+        offset = end;
     }
 }
 
