@@ -1,10 +1,13 @@
 //! `metahrl`: one binary, one subcommand per role. This file only parses arguments, sets up
 //! logging and the shutdown signal, and hands over to a library's `run`.
 
+use std::process::ExitCode;
+
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 
 mod cli;
+mod job_client;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -47,14 +50,18 @@ enum Command {
     Health(cli::HealthArgs),
     /// Benchmarks; each prints one JSON line.
     Bench(metahrl_bench::BenchArgs),
+    /// A client of a coordinator's job API: submit, watch, results, fetch, list, cancel.
+    Job(job_client::JobArgs),
 }
 
-fn main() -> Result<()> {
+fn main() -> Result<ExitCode> {
     let args = Args::parse();
     // `metahrl run`'s progress bars, which log lines are written around.
     let bars = indicatif::MultiProgress::new();
     cli::init_tracing(args.log_json, &bars);
-    match args.command {
+    let done = match args.command {
+        // Its exit status says how the job ended (see `metahrl job watch --help`).
+        Command::Job(a) => return Ok(job_client::run(a)),
         Command::Run(a) => cli::run(a, bars),
         Command::Coordinator(a) => cli::coordinator(a),
         Command::Learner(a) => cli::learner(a),
@@ -66,5 +73,6 @@ fn main() -> Result<()> {
         Command::Mjcf(a) => cli::mjcf(a),
         Command::Health(a) => cli::health(a),
         Command::Bench(a) => metahrl_bench::run(a, cli::load_job),
-    }
+    };
+    done.map(|()| ExitCode::SUCCESS)
 }
