@@ -79,6 +79,7 @@ pub enum JobCommand {
     },
     /// Print Table 1, Figure 2 and Table 2 as aligned text (partial while the job runs).
     Results {
+        /// The job id (`job-000001`).
         id: String,
         /// Print the GetResults message as JSON instead: proto field names (snake_case, as in
         /// job files), every field including zeros.
@@ -89,6 +90,7 @@ pub enum JobCommand {
     /// left), and print that directory. A running job's files may be fetched, each as it is
     /// when read.
     Fetch {
+        /// The job id (`job-000001`).
         id: String,
         /// The directory to put the job's directory in.
         dir: PathBuf,
@@ -99,7 +101,10 @@ pub enum JobCommand {
     /// List the jobs, oldest first: id, status, units done/total, env steps, name.
     List,
     /// Cancel a job (a running one stops at its next step) and print its id and status.
-    Cancel { id: String },
+    Cancel {
+        /// The job id (`job-000001`).
+        id: String,
+    },
 }
 
 /// Runs one `metahrl job` command; errors are printed here, as the exit status says more

@@ -89,33 +89,110 @@ async fn scrape(addr: SocketAddr) -> String {
     out
 }
 
+/// A coordinator in this process on 127.0.0.1:0 that trains with MuJoCo on 2 threads.
+struct Stack {
+    addr: SocketAddr,
+    metrics_addr: SocketAddr,
+    data: PathBuf,
+    stop: tokio::sync::oneshot::Sender<()>,
+    server: tokio::task::JoinHandle<Result<(), metahrl_coordinator::CoordinatorError>>,
+}
+
+impl Stack {
+    async fn start(data: PathBuf) -> (Stack, CoordinatorClient<tonic::transport::Channel>) {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let metrics = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let (addr, metrics_addr) = (listener.local_addr().unwrap(), metrics.local_addr().unwrap());
+        let config = metahrl_coordinator::CoordinatorConfig {
+            listen: addr,
+            metrics_listen: Some(metrics_addr),
+            data_dir: data.clone(),
+            token: Some(TOKEN.into()),
+            trains_here: true,
+            ..Default::default()
+        };
+        let trainer = AntTrainer::new(LocalSampler::new(2), data.join("scratch"));
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let server =
+            tokio::spawn(metahrl_coordinator::run(config, listener, Some(metrics), trainer, None, async move {
+                let _ = stopped.await;
+            }));
+        let url = format!("http://{addr}");
+        let client = loop {
+            if let Ok(c) = CoordinatorClient::connect(url.clone()).await {
+                break c;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        };
+        (Stack { addr, metrics_addr, data, stop, server }, client)
+    }
+
+    async fn stop(self) {
+        let _ = self.stop.send(());
+        tokio::time::timeout(Duration::from_secs(60), self.server).await.expect("the server stops").unwrap().unwrap();
+    }
+}
+
+/// Every WatchJob message of job `id` until it ends: how many, their encoded bytes, the last.
+async fn count_watch(
+    mut client: CoordinatorClient<tonic::transport::Channel>,
+    id: String,
+) -> (usize, usize, pb::JobProgress) {
+    use prost::Message as _;
+    let mut stream = client.watch_job(authed(pb::WatchJobRequest { job_id: id })).await.unwrap().into_inner();
+    let (mut n, mut bytes, mut last) = (0usize, 0usize, None);
+    while let Some(m) = stream.message().await.unwrap() {
+        n += 1;
+        bytes += m.encoded_len();
+        assert!(m.metrics.is_empty(), "WatchJob messages carry latest_metrics only");
+        last = Some(m);
+    }
+    (n, bytes, last.expect("at least one message"))
+}
+
+/// Steps the job recorded (distinct unit and iteration of metrics.csv): one WatchJob message
+/// each, before WatchJob sent only what changed.
+fn recorded_steps(job_dir: &Path) -> usize {
+    std::fs::read_to_string(job_dir.join("metrics.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| l.splitn(5, ',').take(4).collect::<Vec<_>>().join(","))
+        .collect::<std::collections::BTreeSet<_>>()
+        .len()
+}
+
+/// The job the WatchJob firehose was measured on (deploy/tiny-job.json: 2,182 messages, 3.9 MB
+/// in 3.5 minutes) sends a few hundred messages now, and ends on GetJob's state.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_deploy_tiny_jobs_watch_is_a_few_hundred_messages() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (stack, mut client) = Stack::start(tmp.path().join("data")).await;
+    let url = format!("http://{}", stack.addr);
+    let tiny = repo().join("deploy/tiny-job.json");
+    let out = job_async(tmp.path(), &["submit", tiny.to_str().unwrap(), "--addr", &url, "--token", TOKEN], &[]).await;
+    assert!(out.status.success(), "submit: {}", text(&out.stderr));
+    let id = text(&out.stdout).trim().to_owned();
+    let (n, bytes, last) = tokio::time::timeout(Duration::from_secs(1800), count_watch(client.clone(), id.clone()))
+        .await
+        .expect("the job ends within 30 minutes");
+    let got = client.get_job(authed(pb::GetJobRequest { job_id: id.clone() })).await.unwrap().into_inner();
+    let p = got.progress.clone().unwrap();
+    assert_eq!(got.status, "succeeded", "{}", got.error);
+    assert_eq!((last.status.as_str(), last.units_done, last.units_total), ("succeeded", p.units_done, p.units_total));
+    assert_eq!(last.env_steps, p.env_steps);
+    let steps = recorded_steps(&stack.data.join("jobs").join(&id));
+    eprintln!("WatchJob of deploy/tiny-job.json: {n} messages, {bytes} bytes; the job recorded {steps} steps");
+    assert!(n <= 400, "{n} WatchJob messages for the tiny job ({steps} recorded steps)");
+    stack.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn submit_watch_results_fetch_the_tiny_job() {
     let tmp = tempfile::tempdir().unwrap();
-    let data = tmp.path().join("data");
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let metrics = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let (addr, metrics_addr) = (listener.local_addr().unwrap(), metrics.local_addr().unwrap());
-    let config = metahrl_coordinator::CoordinatorConfig {
-        listen: addr,
-        metrics_listen: Some(metrics_addr),
-        data_dir: data.clone(),
-        token: Some(TOKEN.into()),
-        trains_here: true,
-        ..Default::default()
-    };
-    let trainer = AntTrainer::new(LocalSampler::new(2), data.join("scratch"));
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(metahrl_coordinator::run(config, listener, Some(metrics), trainer, None, async move {
-        let _ = stopped.await;
-    }));
-    let url = format!("http://{addr}");
-    let mut client = loop {
-        if let Ok(c) = CoordinatorClient::connect(url.clone()).await {
-            break c;
-        }
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    };
+    let (stack, mut client) = Stack::start(tmp.path().join("data")).await;
+    let (data, metrics_addr) = (stack.data.clone(), stack.metrics_addr);
+    let url = format!("http://{}", stack.addr);
     let cwd = tmp.path();
     let with_token = [("METAHRL_ADDR", url.as_str()), ("METAHRL_TOKEN", TOKEN)];
 
@@ -142,22 +219,7 @@ async fn submit_watch_results_fetch_the_tiny_job() {
     assert!(text(&out.stderr).contains("Unauthenticated"), "{}", text(&out.stderr));
 
     // Every WatchJob message of the run, counted beside the client's watch.
-    let mut raw = client.clone();
-    let counted = tokio::spawn({
-        let id = id.clone();
-        async move {
-            let mut stream = raw.watch_job(authed(pb::WatchJobRequest { job_id: id })).await.unwrap().into_inner();
-            let (mut n, mut bytes, mut last) = (0usize, 0usize, None);
-            while let Some(m) = stream.message().await.unwrap() {
-                use prost::Message as _;
-                n += 1;
-                bytes += m.encoded_len();
-                assert!(m.metrics.is_empty(), "WatchJob messages carry latest_metrics only");
-                last = Some(m);
-            }
-            (n, bytes, last.expect("at least one message"))
-        }
-    });
+    let counted = tokio::spawn(count_watch(client.clone(), id.clone()));
     // The running job's units on /metrics.
     let gauge = format!("metahrl_job_units_done{{job_id=\"{id}\"}}");
     let mut seen_gauge = false;
@@ -189,13 +251,7 @@ async fn submit_watch_results_fetch_the_tiny_job() {
     assert_eq!((got.status.as_str(), p.units_done), ("succeeded", p.units_total));
     let head = format!("succeeded units={0}/{0} env_steps={1}", p.units_total, p.env_steps);
     assert!(last_line.starts_with(&head), "{last_line:?}, expected {head:?}");
-    let steps = std::fs::read_to_string(data.join("jobs").join(&id).join("metrics.csv"))
-        .unwrap()
-        .lines()
-        .skip(1)
-        .map(|l| l.splitn(5, ',').take(4).collect::<Vec<_>>().join(","))
-        .collect::<std::collections::BTreeSet<_>>()
-        .len();
+    let steps = recorded_steps(&data.join("jobs").join(&id));
     eprintln!(
         "WatchJob of {id}: {n} messages, {bytes} bytes; the job recorded {steps} steps (one message each before); \
          the client printed {} lines",
@@ -275,6 +331,5 @@ async fn submit_watch_results_fetch_the_tiny_job() {
     assert!(gone, "{gauge} after the job ended");
 
     drop(client);
-    let _ = stop.send(());
-    tokio::time::timeout(Duration::from_secs(60), server).await.expect("the server stops").unwrap().unwrap();
+    stack.stop().await;
 }
