@@ -46,6 +46,21 @@ find_grpcurl() {
   [ -x "$GRPCURL" ] || die "scripts/setup.sh did not install .tools/bin/grpcurl"
 }
 
+# CLIENT: the `metahrl job` client of the host's build, the binary the image ships.
+find_client() {
+  CLIENT="$repo_root/target/release/metahrl"
+  "$CLIENT" job --help >/dev/null 2>&1 || die "target/release/metahrl has no \`job\` client (make build)"
+}
+
+# client ADDR ARGS...: `metahrl job ARGS` against ADDR (host:port), run from the repository root
+# with no METAHRL_TOKEN, so that the token comes from deploy/metahrl.env as a user's would.
+# CLIENT_TIMEOUT=S before the call bounds it to S seconds (exit 124 when it runs out).
+client() {
+  local addr="$1"; shift
+  (cd "$repo_root" && env -u METAHRL_TOKEN METAHRL_ADDR="http://$addr" \
+    ${CLIENT_TIMEOUT:+timeout "$CLIENT_TIMEOUT"} "$CLIENT" job "$@")
+}
+
 # ensure_env_file: deploy/metahrl.env with random tokens, and the .env files naming it
 # (build-images.sh makes the same files).
 ensure_env_file() {

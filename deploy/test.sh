@@ -1,11 +1,14 @@
 #!/usr/bin/env bash
-# The deploy issue's end-to-end test (issue 7). Skips, with the reason, when no Docker engine
+# The compose deployment's end-to-end test. Skips, with the reason, when no Docker engine
 # answers; otherwise:
 #   1. builds the images (deploy/build-images.sh) and checks that the root docker-compose.yml
 #      gives the same configuration as deploy/docker-compose.yml with deploy/tensorboard.yml,
 #      and that both files address one compose project (the .env files' COMPOSE_PROJECT_NAME);
 #   2. run "calm": compose up (2 actors, gRPC), `grpcurl list`, the tiny job (tiny-job.json) to
-#      the end, its result digest;
+#      the end through the terminal client as README says (`metahrl job submit`, `watch`, whose
+#      exit status must be 0, `results --json`, whose digest must be GetResults', and `fetch`,
+#      whose directory must equal the volume's byte for byte), then a second job cancelled
+#      (`watch` exits 3) and `list` showing both; its result digest;
 #   3. run "faults": the same job and seed on a fresh project (1 actor, iceoryx2), scaled to 4
 #      actors while it runs, one actor SIGKILLed (`docker kill`) mid-job, the learner container
 #      restarted (stop + start) mid-unit: it must exit 0 on SIGTERM within its grace period, and
@@ -43,6 +46,7 @@ die() { fail_reason="$*"; echo "[$script_name] FAIL: $*" >&2; exit 1; }
 skip_without_docker
 find_compose
 find_grpcurl
+find_client
 
 JOB_FILE="${METAHRL_TEST_JOB:-$deploy_dir/tiny-job.json}"
 JOB_TIMEOUT="${METAHRL_TEST_JOB_TIMEOUT:-1800}"
@@ -259,17 +263,39 @@ run_job() {
   local addr; addr="$(api_addr "$p")"
   wait_api "$addr" 60
   local methods; methods="$("$GRPCURL" -plaintext "$addr" list metahrl.v1.Coordinator)"
-  for m in SubmitJob GetJob ListJobs WatchJob CancelJob GetResults; do
+  for m in SubmitJob GetJob ListJobs WatchJob CancelJob GetResults FetchJobFiles; do
     grep -qx "metahrl.v1.Coordinator.$m" <<<"$methods" || die "[$name] grpcurl list lacks $m: $methods"
   done
-  pass "[$name] grpcurl list: metahrl.v1.Coordinator with its six methods"
+  pass "[$name] grpcurl list: metahrl.v1.Coordinator with its seven methods"
 
-  local job; job="$(submit_job "$addr" "$JOB_FILE")"
+  # The calm run goes through the terminal client as README's Docker section does (submit,
+  # watch, results, fetch); the fault runs through grpcurl, since they read the unit and the
+  # iteration at every poll to place their faults.
+  local job
+  if [ "$faults" = 0 ]; then
+    job="$(client "$addr" submit "$JOB_FILE")" || die "[$name] metahrl job submit failed: $job"
+    [[ "$job" =~ ^job-[0-9]{6}$ ]] || die "[$name] metahrl job submit printed '$job', not a job id alone"
+    pass "[$name] metahrl job submit printed the id alone ($job)"
+  else
+    job="$(submit_job "$addr" "$JOB_FILE")"
+  fi
   local t_job=$SECONDS phase=0 killed="" last_unit="" scaled_steps=0
   local restart_unit="" restart_ckpt=0 min_after=-1 seen_after=0 restart_since=""
   local status stage unit uidx iter steps rate total running learner t_stop code it_now
-  while poll_job "$name" "$addr" "$job" "$t_job"; do
-    if [ "$faults" = 1 ] && [ "$status" = running ]; then
+  if [ "$faults" = 0 ]; then
+    # watch's exit status is the job's outcome (0 succeeded, 1 failed, 3 cancelled, 2 usage or
+    # connection); off a terminal it prints one line per change, the final state last.
+    local watch_out rc=0
+    watch_out="$(CLIENT_TIMEOUT="$JOB_TIMEOUT" client "$addr" watch "$job" 2>&1)" || rc=$?
+    [ "$rc" = 0 ] || die "[$name] metahrl job watch exited $rc (1 failed, 3 cancelled, 2 usage or connection, 124 timeout): $(tail -n 3 <<<"$watch_out")"
+    [ "$(wc -l <<<"$watch_out")" -ge 3 ] || die "[$name] metahrl job watch printed fewer than 3 progress lines: $watch_out"
+    grep -q '^succeeded ' <<<"$(tail -n 1 <<<"$watch_out")" \
+      || die "[$name] metahrl job watch's last line does not say succeeded: $(tail -n 1 <<<"$watch_out")"
+    pass "[$name] metahrl job watch exited 0 after $(wc -l <<<"$watch_out") lines, the last: $(tail -n 1 <<<"$watch_out")"
+    poll_job "$name" "$addr" "$job" "$t_job" && die "[$name] metahrl job watch ended while GetJob says $status"
+  fi
+  while [ "$faults" = 1 ] && poll_job "$name" "$addr" "$job" "$t_job"; do
+    if [ "$status" = running ]; then
       case "$phase" in
         0) # Work is flowing: add three actors while it runs.
           if [ "$steps" -gt 0 ]; then
@@ -360,6 +386,40 @@ run_job() {
   report="$(docker exec "$(compose "$p" ps -q coordinator)" bash -c "ls /data/jobs/$job/report.md" 2>&1)" \
     || die "[$name] no report in the coordinator's volume at /data/jobs/$job/report.md: $report"
   pass "[$name] report at /data/jobs/$job/report.md in the coordinator's volume"
+
+  if [ "$faults" = 0 ]; then
+    local cdigest
+    cdigest="$(client "$addr" results "$job" --json | json_get results_digest)" \
+      || die "[$name] metahrl job results --json failed"
+    [ "$cdigest" = "$DIGEST" ] || die "[$name] metahrl job results --json gives digest $cdigest, GetResults $DIGEST"
+    pass "[$name] metahrl job results --json: the digest GetResults gives"
+    # The job's files over the API equal the volume's, byte for byte. A finished job's
+    # checkpoints/ is an empty folder, which fetch (files only) does not make.
+    local tmp d
+    tmp="$(mktemp -d)"
+    client "$addr" fetch "$job" "$tmp/fetched" >/dev/null || { rm -rf "$tmp"; die "[$name] metahrl job fetch failed"; }
+    docker cp "$(compose "$p" ps -q coordinator):/data/jobs/$job" "$tmp/volume" \
+      || { rm -rf "$tmp"; die "[$name] docker cp of /data/jobs/$job failed"; }
+    d="$(diff <(cd "$tmp/volume" && find . -type f | sort) <(cd "$tmp/fetched/$job" && find . -type f | sort))" \
+      || { rm -rf "$tmp"; die "[$name] the fetched files are not the volume's: $d"; }
+    d="$(diff -r "$tmp/volume" "$tmp/fetched/$job" 2>&1 | grep -v '^Only in .*: checkpoints$' || true)"
+    local nfiles; nfiles="$(cd "$tmp/volume" && find . -type f | wc -l)"
+    rm -rf "$tmp"
+    [ -z "$d" ] || die "[$name] a fetched file's bytes differ from the volume's: $(head -n 5 <<<"$d")"
+    pass "[$name] metahrl job fetch: DIR/$job equals the volume's /data/jobs/$job ($nfiles files)"
+    # A second job cancelled at once: watch exits 3, list shows both.
+    local second rc=0 listing
+    second="$(client "$addr" submit "$JOB_FILE")" || die "[$name] second metahrl job submit failed"
+    client "$addr" cancel "$second" >/dev/null || die "[$name] metahrl job cancel $second failed"
+    CLIENT_TIMEOUT=120 client "$addr" watch "$second" >/dev/null 2>&1 || rc=$?
+    [ "$rc" = 3 ] || die "[$name] metahrl job watch of a cancelled job exited $rc, not 3"
+    listing="$(client "$addr" list)" || die "[$name] metahrl job list failed"
+    grep -q "^$job	succeeded	" <<<"$listing" || die "[$name] metahrl job list lacks $job as succeeded: $listing"
+    grep -q "^$second	cancel" <<<"$listing" || die "[$name] metahrl job list lacks $second as cancelled: $listing"
+    rc=0; client "127.0.0.1:1" list >/dev/null 2>&1 || rc=$?
+    [ "$rc" = 2 ] || die "metahrl job list against a closed port exited $rc, not 2"
+    pass "[$name] metahrl job cancel and list: a cancelled job's watch exits 3, list shows both, no server exits 2"
+  fi
 
   stop_and_clean "$p" "$killed"
   local what="$actors actor(s)"
