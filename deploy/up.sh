@@ -104,7 +104,7 @@ Next (the client reads the token from deploy/metahrl.env):
 ${addr_note}  $bin job submit deploy/tiny-job.json        # prints the job id; 1.5 to 2 minutes on 2 cores
   $bin job watch job-000001                    # progress until it ends (exit 0: succeeded)
   $bin job results job-000001
-  $bin job fetch job-000001 artifacts/compose/job-000001   # report.md, metrics.csv, plots, policies
+  $bin job fetch job-000001 out/               # into out/job-000001/: report.md, metrics.csv, plots, policies
   $bin job submit quick                        # the quick preset: about 10 minutes on 2 cores
 EOF
 else
