@@ -17,7 +17,16 @@ fn job_files(dir: &Path) -> Vec<PathBuf> {
 fn shipped_job_files_are_valid_jobs() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let mut checked = 0;
-    for dir in ["examples", "presets"] {
+    let dirs = [
+        "examples",
+        "presets",
+        "deploy",
+        "docs/experiments",
+        "docs/experiments/adaptation",
+        "docs/experiments/learn",
+        "docs/experiments/maze",
+    ];
+    for dir in dirs {
         for path in job_files(&root.join(dir)) {
             let text = std::fs::read_to_string(&path).unwrap();
             let value: serde_json::Value = serde_json::from_str(&text).unwrap();
@@ -29,7 +38,7 @@ fn shipped_job_files_are_valid_jobs() {
             checked += 1;
         }
     }
-    assert!(checked >= 5, "found {checked} job files");
+    assert!(checked >= 40, "found {checked} job files");
 }
 
 #[test]

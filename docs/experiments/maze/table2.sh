@@ -10,13 +10,14 @@
 # the run's fine-tuned skills for twice the job's updates (240), one core each side by side,
 # evaluated on 50 episodes: does a curve still rising at 120 updates pay in evaluation? Each kept
 # seed's wall.txt says what shared its 2 cores.
-# METAHRL_REPO names the checkout when this file is run from a copy (a running script must not
-# be edited).
+# METAHRL_TABLE2_JOB names another job file for the run (e.g. reproduce-torque25-cell8-stall-m240.json,
+# the same job with 240 master updates). METAHRL_REPO names the checkout when this file is run
+# from a copy (a running script must not be edited).
 set -euo pipefail
 repo=${METAHRL_REPO:-$(cd "$(dirname "${BASH_SOURCE[0]}")/../../.." && pwd)}
 out=${1:?OUT_DIR}; seed=${2:?SEED}; mkdir -p "$out/s$seed"; cd "$out"
 B=$repo/target/release/metahrl
-J=$repo/docs/experiments/maze/reproduce-torque25-cell8-stall.json
+J=${METAHRL_TABLE2_JOB:-$repo/docs/experiments/maze/reproduce-torque25-cell8-stall.json}
 
 long() { # INIT
   $B bench master --json --run "s$seed/data" --settings low_friction_torque25 --inits "$1" --updates 240 --threads 1 \
