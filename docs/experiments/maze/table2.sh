@@ -15,9 +15,10 @@
 # from a copy (a running script must not be edited).
 set -euo pipefail
 repo=${METAHRL_REPO:-$(cd "$(dirname "${BASH_SOURCE[0]}")/../../.." && pwd)}
+# The job file as an absolute path: it is read after the cd below.
+J=$(realpath "${METAHRL_TABLE2_JOB:-$repo/docs/experiments/maze/reproduce-torque25-cell8-stall.json}")
 out=${1:?OUT_DIR}; seed=${2:?SEED}; mkdir -p "$out/s$seed"; cd "$out"
 B=$repo/target/release/metahrl
-J=${METAHRL_TABLE2_JOB:-$repo/docs/experiments/maze/reproduce-torque25-cell8-stall.json}
 
 long() { # INIT
   $B bench master --json --run "s$seed/data" --settings low_friction_torque25 --inits "$1" --updates 240 --threads 1 \
