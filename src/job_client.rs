@@ -19,6 +19,7 @@ use std::time::Duration;
 
 use anyhow::{Context as _, Result, anyhow, bail};
 use clap::{Args, Subcommand};
+use metahrl_coordinator::store::JobStatus;
 use metahrl_proto::pb;
 use metahrl_proto::pb::coordinator_client::CoordinatorClient;
 use tonic::transport::Channel;
@@ -190,10 +191,10 @@ async fn dispatch(args: JobArgs) -> Result<u8> {
 
 /// `watch`'s exit status for a job's final status.
 pub fn exit_code(status: &str) -> u8 {
-    match status {
-        "succeeded" => 0,
-        "failed" => EXIT_FAILED,
-        "cancelled" => EXIT_CANCELLED,
+    match JobStatus::from_name(status) {
+        Some(JobStatus::Succeeded) => 0,
+        Some(JobStatus::Failed) => EXIT_FAILED,
+        Some(JobStatus::Cancelled) => EXIT_CANCELLED,
         _ => EXIT_ERROR,
     }
 }
@@ -396,8 +397,9 @@ impl Api {
     }
 }
 
+/// Whether a message's status is one a job does not leave: the coordinator's own rule.
 fn is_terminal(status: &str) -> bool {
-    matches!(status, "succeeded" | "failed" | "cancelled")
+    JobStatus::from_name(status).is_some_and(JobStatus::is_terminal)
 }
 
 /// Puts the chunks of `FetchJobFiles` into files under `root`: each file in a temporary file

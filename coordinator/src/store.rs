@@ -71,6 +71,13 @@ impl JobStatus {
         }
     }
 
+    /// The status a [`JobStatus::name`] names, as the job API's messages carry it.
+    pub fn from_name(name: &str) -> Option<JobStatus> {
+        [JobStatus::Queued, JobStatus::Running, JobStatus::Succeeded, JobStatus::Failed, JobStatus::Cancelled]
+            .into_iter()
+            .find(|s| s.name() == name)
+    }
+
     pub fn is_terminal(self) -> bool {
         matches!(self, JobStatus::Succeeded | JobStatus::Failed | JobStatus::Cancelled)
     }
