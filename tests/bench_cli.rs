@@ -145,6 +145,19 @@ fn bench_adapt_pairs_before_and_after_and_warm_starts_are_labelled() {
     assert!(rows[1]["step_kl"].as_f64().unwrap() > 0.0, "{v}");
     assert_eq!(rows[0]["return_before"], rows[1]["return_before"], "the same episodes before: {v}");
 
+    // On a test preset, with the meta-test's rule patched to the KL-normalised step: every
+    // update lands on its KL target (f64), and the body is the preset's, not the drawn ones.
+    let adapt = ["bench", "adapt", "--json", "--job", "examples/tiny.json", "--policy", &policy, "--configs", "2"];
+    let kl = r#"{"inner_rule": {"rule": "kl_normalized", "kl_target": 0.004}}"#;
+    let v_preset =
+        run(&[&adapt[..], &["--config", "difficult", "--meta-test", kl, "--eval-episodes", "4", "--threads", "1"]]
+            .concat());
+    let row = &v_preset["rows"][0];
+    assert_eq!(v_preset["config"].as_str(), Some("difficult"), "{v_preset}");
+    assert_eq!(v_preset["inner_rule"]["rule"].as_str(), Some("kl_normalized"), "{v_preset}");
+    assert!((row["step_kl_exact"].as_f64().unwrap() - 0.004).abs() < 1e-6, "{v_preset}");
+    assert_ne!(row["return_before"], rows[0]["return_before"], "another body than the drawn ones: {v_preset}");
+
     let v = run(&[
         "bench",
         "learn",
@@ -221,6 +234,9 @@ fn enum_like_flags_list_their_values() {
     let out = cli(&["bench", "adapt", "--policy", "p", "--config", "nominl"]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && stderr.contains("--config") && stderr.contains("training, nominal"), "{stderr}");
+    let out = cli(&["bench", "adapt", "--policy", "p", "--meta-test", r#"{"inner_rul": 1}"#]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("--meta-test") && stderr.contains("inner_rul"), "{stderr}");
     let out = cli(&["actor", "--transport", "shm"]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && stderr.contains("--transport") && stderr.contains("grpc, iceoryx2"), "{stderr}");

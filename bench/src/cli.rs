@@ -8,7 +8,7 @@ use clap::{Args, Subcommand};
 use metahrl_actor::transport::TransportKind;
 use metahrl_job::JobSpec;
 
-use crate::learn::{CurveRow, LearnSetup, paired_adaptation, targets, train_maml, train_ppo, write_curve};
+use crate::learn::{Configs, CurveRow, LearnSetup, paired_adaptation, targets, train_maml, train_ppo, write_curve};
 
 /// Reads a `--job` argument (a preset name or a job file) into a job.
 pub type JobLoader = fn(&str) -> Result<JobSpec>;
@@ -352,7 +352,7 @@ fn bench_learn(a: &LearnBenchArgs, load_job: JobLoader) -> Result<()> {
     let job = load_job(&a.job)?;
     let skill = metahrl_core::SkillDirection::from_name(&a.skill)
         .ok_or_else(|| anyhow::anyhow!("--skill: expected +x, -x, +y or -y, got {:?}", a.skill))?;
-    let distribution = learn_distribution(&job, &a.config)?;
+    let configs = learn_configs(&job, &a.config, false)?;
     let (ppo, maml) = match a.method.as_str() {
         "ppo" => (true, false),
         "maml" => (false, true),
@@ -362,7 +362,7 @@ fn bench_learn(a: &LearnBenchArgs, load_job: JobLoader) -> Result<()> {
     let setup = LearnSetup {
         skill,
         reward: job.skill_reward,
-        distribution,
+        configs,
         episode_length: job.budget.episode_length,
         start: job.hyperparameters.skill_start,
         takeover: None,
@@ -559,12 +559,19 @@ pub struct AdaptBenchArgs {
     pub job: String,
     #[arg(long, value_parser = ["+x", "-x", "+y", "-y"], default_value = "+x", allow_hyphen_values = true)]
     pub skill: String,
-    /// `training` or `nominal`.
-    #[arg(long, value_parser = ["training", "nominal"], default_value = "training")]
+    /// `training` (a new draw for each of `--configs`), `nominal`, or a test preset's name (the
+    /// job's or the paper's six: `low_friction_big_torso`): every one of `--configs` is then an
+    /// independent adaptation on that preset, so the gain's standard error covers the
+    /// adaptation's own sampling, as a meta-test's gain on a Table 1 preset.
+    #[arg(long, default_value = "training")]
     pub config: String,
     /// Step sizes, comma-separated (default: the job's `inner_lr`).
     #[arg(long, value_delimiter = ',')]
     pub lrs: Vec<f64>,
+    /// A JSON object merged over the job's `hyperparameters.meta_test` (e.g. `{"inner_rule":
+    /// {"rule": "kl_normalized", "kl_target": 0.003}}`), as `bench learn --maml` does for MAML.
+    #[arg(long)]
+    pub meta_test: Option<String>,
     /// Episodes per update (default: the job's K).
     #[arg(long)]
     pub k: Option<u32>,
@@ -583,11 +590,24 @@ pub struct AdaptBenchArgs {
     pub threads: Option<usize>,
 }
 
-fn learn_distribution(job: &JobSpec, config: &str) -> Result<Option<metahrl_core::config::TrainingDistribution>> {
+/// `--config`: `training`, `nominal`, or (where a fixed configuration is meaningful) the name
+/// of one of the job's test presets or of the paper's six.
+fn learn_configs(job: &JobSpec, config: &str, fixed_allowed: bool) -> Result<Configs> {
     match config {
-        "training" => Ok(Some(job.training_distribution)),
-        "nominal" => Ok(None),
-        other => bail!("--config: expected training or nominal, got {other:?}"),
+        "training" => return Ok(Configs::Drawn(job.training_distribution)),
+        "nominal" => return Ok(Configs::Nominal),
+        _ => {}
+    }
+    if !fixed_allowed {
+        bail!("--config: expected training or nominal, got {config:?}");
+    }
+    let preset = job.table1_presets.iter().chain(&job.table2_presets).find(|p| p.name() == config);
+    match (preset, metahrl_core::config::Preset::from_name(config)) {
+        (Some(p), _) => Ok(Configs::Fixed(p.config())),
+        (None, Some(p)) => Ok(Configs::Fixed(p.config())),
+        (None, None) => {
+            bail!("--config: expected training, nominal, or a test preset of the job or the paper, got {config:?}")
+        }
     }
 }
 
@@ -595,13 +615,16 @@ fn bench_adapt(a: &AdaptBenchArgs, load_job: JobLoader) -> Result<()> {
     let job = load_job(&a.job)?;
     let skill = metahrl_core::SkillDirection::from_name(&a.skill)
         .ok_or_else(|| anyhow::anyhow!("--skill: expected +x, -x, +y or -y, got {:?}", a.skill))?;
+    // Flags before files: a misspelt preset is named even when the policy is missing too.
+    let configs = learn_configs(&job, &a.config, true)?;
+    let meta_test = patched(&job.hyperparameters.meta_test, a.meta_test.as_deref(), "--meta-test")?;
     let init =
         metahrl_trainer::policy_file::load(&a.policy).with_context(|| format!("loading {}", a.policy.display()))?;
     let b = &job.budget;
     let setup = LearnSetup {
         skill,
         reward: job.skill_reward,
-        distribution: learn_distribution(&job, &a.config)?,
+        configs,
         episode_length: b.episode_length,
         start: job.hyperparameters.skill_start,
         takeover: None,
@@ -625,7 +648,7 @@ fn bench_adapt(a: &AdaptBenchArgs, load_job: JobLoader) -> Result<()> {
             gae_lambda: maml.gae_lambda,
             baseline: maml.baseline,
             normalize_adv: maml.normalize_adv,
-            ..job.hyperparameters.meta_test.clone()
+            ..meta_test.clone()
         };
         mt.validate().with_context(|| format!("--lrs {lr}"))?;
         let p = paired_adaptation(&setup, &mut sampler, &init, &mt, a.configs)?;
@@ -660,7 +683,7 @@ fn bench_adapt(a: &AdaptBenchArgs, load_job: JobLoader) -> Result<()> {
         "configs": a.configs,
         "eval_episodes": a.eval_episodes,
         "skill_reward": job.skill_reward,
-        "inner_rule": job.hyperparameters.meta_test.inner_rule,
+        "inner_rule": meta_test.inner_rule,
         "rows": rows,
     });
     println!("{out}");

@@ -34,8 +34,8 @@ fn err(e: impl std::fmt::Display) -> LearnError {
 pub struct LearnSetup {
     pub skill: SkillDirection,
     pub reward: SkillRewardOptions,
-    /// A new configuration from this distribution every episode; None: the nominal ant.
-    pub distribution: Option<TrainingDistribution>,
+    /// The body and floor of each episode.
+    pub configs: Configs,
     pub episode_length: u32,
     /// Where training episodes start (the job's `hyperparameters.skill_start`); the evaluation
     /// starts from the reset pose.
@@ -86,11 +86,25 @@ pub fn corridor(skill: SkillDirection, cells: usize, cell_size: f64, wall_height
     }
 }
 
+/// Where an episode's body and floor come from.
+#[derive(Debug, Clone)]
+pub enum Configs {
+    /// The nominal ant on the nominal floor.
+    Nominal,
+    /// A new draw from the distribution for every episode (the job's training distribution).
+    Drawn(TrainingDistribution),
+    /// One configuration throughout: a test preset, where `bench adapt` measures what the
+    /// meta-test's updates gain on it (each of its `--configs` is then an independent
+    /// adaptation on the same body and floor).
+    Fixed(EnvConfig),
+}
+
 impl LearnSetup {
     fn config(&self, seed: u64) -> EnvConfig {
-        match &self.distribution {
-            Some(d) => d.sample(&mut Rng::new(seed)),
-            None => EnvConfig::default(),
+        match &self.configs {
+            Configs::Nominal => EnvConfig::default(),
+            Configs::Drawn(d) => d.sample(&mut Rng::new(seed)),
+            Configs::Fixed(c) => *c,
         }
     }
 
