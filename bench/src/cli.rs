@@ -95,6 +95,11 @@ pub struct MazeBenchArgs {
     pub episodes: u32,
     #[command(flatten)]
     pub task: MazeTaskArgs,
+    /// The skills act with this Gaussian noise (std, in action units) in every dimension in
+    /// place of their trained log-std: does a hierarchy's exploration come from its skills'
+    /// noise? Default: as trained.
+    #[arg(long)]
+    pub skill_action_std: Option<f64>,
 }
 
 /// The maze task a maze or master bench runs, the job's unless overridden.
@@ -126,6 +131,9 @@ pub struct SwitchBenchArgs {
     /// Env steps of the second skill after it.
     #[arg(long, default_value_t = 200)]
     pub after: u32,
+    /// As `bench maze --skill-action-std`: both skills act with this noise.
+    #[arg(long)]
+    pub skill_action_std: Option<f64>,
 }
 
 #[derive(Args, Debug)]
@@ -222,6 +230,7 @@ fn bench_maze(a: &MazeBenchArgs) -> Result<()> {
         settings: a.skills.settings.clone(),
         inits: inits(&a.skills.inits)?,
         raw: a.skills.raw,
+        skill_action_std: action_std(a.skill_action_std)?,
         seed: a.skills.seed,
         threads: a.skills.threads.unwrap_or_else(cores),
     };
@@ -241,11 +250,20 @@ fn bench_switch(a: &SwitchBenchArgs) -> Result<()> {
         settings: a.skills.settings.clone(),
         inits: inits(&a.skills.inits)?,
         raw: a.skills.raw,
+        skill_action_std: action_std(a.skill_action_std)?,
         seed: a.skills.seed,
         threads: a.skills.threads.unwrap_or_else(cores),
     };
     println!("{}", serde_json::to_string(&crate::maze::bench_switch(&b)?)?);
     Ok(())
+}
+
+/// `--skill-action-std`: a standard deviation, so finite and above zero.
+fn action_std(std: Option<f64>) -> Result<Option<f64>> {
+    match std {
+        Some(s) if !(s.is_finite() && s > 0.0) => bail!("--skill-action-std must be finite and above 0, got {s}"),
+        s => Ok(s),
+    }
 }
 
 #[derive(Args, Debug)]

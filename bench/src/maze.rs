@@ -131,6 +131,25 @@ pub fn skills_for(
     Ok(Skills { skills: tuned.map(Arc::new), master: None, source: SkillSource::FineTunedHere })
 }
 
+impl Skills {
+    /// The skills acting with the Gaussian noise `std` in every action dimension in place of
+    /// their trained `log_std` (`None`: as trained); the mean action, the critic and the
+    /// normaliser are untouched. An experiment's knob: whether a skill's exploration in the maze
+    /// comes from its noise or from the mean action's reach.
+    pub fn with_action_std(mut self, std: Option<f64>) -> Skills {
+        let Some(std) = std else { return self };
+        for skill in &mut self.skills {
+            let mut b = (**skill).clone();
+            let n = b.policy.shape.n_params();
+            for ls in &mut b.policy.params[n..] {
+                *ls = std.ln() as f32;
+            }
+            *skill = Arc::new(b);
+        }
+        self
+    }
+}
+
 /// How the episodes of one report cell ended.
 #[derive(Debug, Clone, Default, Serialize, PartialEq)]
 pub struct Ends {
@@ -220,6 +239,8 @@ pub struct MazeBench {
     pub settings: Vec<String>,
     pub inits: Vec<Init>,
     pub raw: bool,
+    /// The skills' action noise, in place of their trained one ([`Skills::with_action_std`]).
+    pub skill_action_std: Option<f64>,
     pub seed: u64,
     pub threads: usize,
 }
@@ -232,6 +253,8 @@ pub struct MazeReport {
     pub skill_horizon: u32,
     pub max_steps: u32,
     pub seed: u64,
+    /// The skills' action noise where the bench set it (null: as trained).
+    pub skill_action_std: Option<f64>,
     pub arms: BTreeMap<String, BTreeMap<String, BTreeMap<String, Cell>>>,
     /// (arm, setting, init) cells left out, with the reason (a master arm where the run kept
     /// no master).
@@ -270,12 +293,14 @@ pub fn bench_maze(b: &MazeBench) -> Result<MazeReport> {
         skill_horizon: h,
         max_steps,
         seed: b.seed,
+        skill_action_std: b.skill_action_std,
         arms: BTreeMap::new(),
         skipped: Vec::new(),
     };
     for (index, setting) in &settings {
         for &init in &inits {
-            let s = skills_for(&run, setting, *index, init, b.raw, b.seed, b.threads)?;
+            let s =
+                skills_for(&run, setting, *index, init, b.raw, b.seed, b.threads)?.with_action_std(b.skill_action_std);
             let hierarchy = Hierarchy {
                 config: setting.config(),
                 maze: maze.clone(),
@@ -320,6 +345,8 @@ pub struct SwitchBench {
     pub settings: Vec<String>,
     pub inits: Vec<Init>,
     pub raw: bool,
+    /// The skills' action noise, in place of their trained one ([`Skills::with_action_std`]).
+    pub skill_action_std: Option<f64>,
     pub seed: u64,
     pub threads: usize,
 }
@@ -358,6 +385,8 @@ pub struct SwitchReport {
     pub after: u32,
     pub episodes: u32,
     pub seed: u64,
+    /// The skills' action noise where the bench set it (null: as trained).
+    pub skill_action_std: Option<f64>,
     /// `{SETTING: {INIT: SwitchCell}}`.
     pub settings: BTreeMap<String, BTreeMap<String, SwitchCell>>,
 }
@@ -479,11 +508,13 @@ pub fn bench_switch(b: &SwitchBench) -> Result<SwitchReport> {
         after: b.after,
         episodes: b.episodes,
         seed: b.seed,
+        skill_action_std: b.skill_action_std,
         settings: BTreeMap::new(),
     };
     for (index, setting) in &settings {
         for &init in &inits {
-            let s = skills_for(&run, setting, *index, init, b.raw, b.seed, b.threads)?;
+            let s =
+                skills_for(&run, setting, *index, init, b.raw, b.seed, b.threads)?.with_action_std(b.skill_action_std);
             let config = setting.config();
             let mut from_reset = BTreeMap::new();
             let mut after: BTreeMap<String, BTreeMap<String, Takeover>> = BTreeMap::new();
@@ -512,4 +543,27 @@ pub fn bench_switch(b: &SwitchBench) -> Result<SwitchReport> {
         }
     }
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use metahrl_actor::fixtures::skill_bundle;
+
+    /// `--skill-action-std` replaces the log-std of every skill and nothing else.
+    #[test]
+    fn an_action_std_sets_every_skills_noise_and_leaves_the_mean_action() {
+        let trained: [Arc<PolicyBundle>; 4] = std::array::from_fn(|i| Arc::new(skill_bundle(1, i as u64)));
+        let skills = || Skills { skills: trained.clone(), master: None, source: SkillSource::Raw };
+        let same = skills().with_action_std(None);
+        assert!(same.skills.iter().zip(&trained).all(|(a, b)| a == b));
+        let noisy = skills().with_action_std(Some(0.7));
+        for (a, b) in noisy.skills.iter().zip(&trained) {
+            let n = b.policy.shape.n_params();
+            assert_eq!(a.policy.params[..n], b.policy.params[..n], "the mean action's weights");
+            assert_eq!(a.policy.log_std(), &[0.7f64.ln() as f32; ACT_DIM][..]);
+            assert_ne!(b.policy.log_std(), a.policy.log_std());
+            assert_eq!((&a.critic, &a.normalizer), (&b.critic, &b.normalizer));
+        }
+    }
 }
