@@ -1,0 +1,87 @@
+#!/usr/bin/env bash
+# The adaptation study's meta-test axis on kept meta-trainings (docs/adaptation.md): the +x
+# skills of `reproduce` seeds 1-3 (MAML second order, the paper's vanilla inner step at K = 2,
+# and the pre-trained baseline) and of the no-inner-step ablation (seed 1), adapted by four
+# updates on each Table 1 preset with
+#   rule    vanilla (the paper's policy-gradient step at a step size) or kl_normalized (each
+#           update scaled to a KL from the policy before it),
+#   K       2, 10 or 20 episodes per update,
+# the step size (or KL target) chosen per (initialisation, rule, K) on the training
+# distribution only (seed 1's policies, 10 drawn configurations), never on a test preset; and
+# the paper's rule (vanilla, 0.01, K = 2: Table 1's meta-test) beside them.
+#   bash docs/experiments/adaptation/metatest.sh OUT_DIR [search|presets|all]
+# Each measurement is `metahrl bench adapt`: per preset 10 independent adaptations (--configs),
+# each evaluated before and after on the same 4 episode seeds, so the gain is paired and its
+# standard error covers the adaptation's own sampling. Writes OUT_DIR/search-*.json and
+# OUT_DIR/preset-*.json, one JSON line each; a file that exists is skipped, so a stopped study
+# resumes. JOBS processes at once (default 2), one rollout thread each. METAHRL_BIN names the
+# binary when a long run must not see a rebuild, METAHRL_REPO the checkout when this file is
+# run from a copy (a running script must not be edited).
+set -euo pipefail
+repo=${METAHRL_REPO:-$(cd "$(dirname "${BASH_SOURCE[0]}")/../../.." && pwd)}
+B=${METAHRL_BIN:-$repo/target/release/metahrl}
+out=${1:?OUT_DIR}; stage=${2:-all}
+mkdir -p "$out"; out=$(cd "$out" && pwd)
+d=$repo/docs/data
+policy() { # INIT SEED
+  local run
+  case $1:$2 in
+    no_inner:1) echo "$d/reproduce-no-inner-s1/jobs/job-000001/policies/skills/px__maml_second_order.safetensors"; return ;;
+    *:1) run=reproduce-s1-gated ;;
+    *) run=reproduce-s$2 ;;
+  esac
+  local init=$1; [ "$init" = maml ] && init=maml_second_order
+  echo "$d/$run/jobs/job-000001/policies/skills/px__$init.safetensors"
+}
+LRS=0.003,0.01,0.03,0.1
+KLS="0.001 0.003 0.01 0.03"
+kl() { echo "{\"inner_rule\": {\"rule\": \"kl_normalized\", \"kl_target\": $1}}"; }
+# One command per line: OUTPUT_FILE then bench adapt's arguments.
+commands() {
+  case $1 in
+    search)
+      for init in maml pretrained; do
+        for k in 2 10 20; do
+          echo "search-$init-vanilla-k$k.json --policy $(policy $init 1) --config training --k $k --lrs $LRS"
+          for t in $KLS; do
+            echo "search-$init-kl$t-k$k.json --policy $(policy $init 1) --config training --k $k --meta-test '$(kl "$t")'"
+          done
+        done
+      done ;;
+    presets)
+      # Seed by seed, and within a seed the paper's rule and K = 2 and 20 before K = 10, so a
+      # study stopped part-way has whole seeds of the main arms.
+      for seed in 1 2 3; do
+        for p in low_friction_big_torso asymmetric_ankles asymmetric_friction_big_torso; do
+          for init in maml pretrained no_inner; do
+            [ "$init" = no_inner ] && [ "$seed" != 1 ] && continue
+            # The no-inner-step ablation takes MAML's choices: it is MAML trained another way.
+            chosen=$init; [ "$init" = no_inner ] && chosen=maml
+            pol=$(policy "$init" "$seed") name=preset-$p-$init-s$seed
+            echo "$name-paper.json --policy $pol --config $p --k 2 --lrs 0.01"
+            for k in 2 20 10; do
+              choice=$(python3 "$repo/scripts/adaptation_summary.py" --choose "$out" "$chosen" "$k")
+              lr=${choice% *} t=${choice#* }
+              echo "$name-vanilla-k$k.json --policy $pol --config $p --k $k --lrs $lr"
+              echo "$name-kl-k$k.json --policy $pol --config $p --k $k --meta-test '$(kl "$t")'"
+            done
+          done
+        done
+      done ;;
+  esac
+}
+run() { # "OUTPUT_FILE ARGS..." (one line of `commands`)
+  local f=${1%% *} args=${1#* }
+  [ -s "$out/$f" ] && return 0
+  # eval: the line's single quotes keep a --meta-test object one argument.
+  eval "$B bench adapt --json --job reproduce --skill +x --updates 4 --configs 10 --eval-episodes 40 --seed 1 \
+    --threads 1 $args" > "$out/$f.tmp" 2> "$out/$f.log"
+  mv "$out/$f.tmp" "$out/$f"; rm -f "$out/$f.log"
+}
+export -f run; export B out
+for s in search presets; do
+  [ "$stage" = all ] || [ "$stage" = "$s" ] || continue
+  # The list first, so that a failed choice stops the study before it runs anything.
+  commands "$s" > "$out/$s.commands"
+  xargs -d '\n' -P "${JOBS:-2}" -n 1 bash -c 'run "$1"' _ < "$out/$s.commands"
+done
