@@ -11,7 +11,8 @@
 # evaluated on 50 episodes: does a curve still rising at 120 updates pay in evaluation? Each kept
 # seed's wall.txt says what shared its 2 cores.
 # METAHRL_TABLE2_JOB names another job file for the run (e.g. reproduce-torque25-cell8-stall-m240.json,
-# the same job with 240 master updates). METAHRL_REPO names the checkout when this file is run
+# the same job with 240 master updates), METAHRL_TABLE2_ARMS the bench's arms (default all four;
+# `master` where the run's skills are a kept run's, whose other arms are already measured). METAHRL_REPO names the checkout when this file is run
 # from a copy (a running script must not be edited).
 set -euo pipefail
 repo=${METAHRL_REPO:-$(cd "$(dirname "${BASH_SOURCE[0]}")/../../.." && pwd)}
@@ -34,5 +35,5 @@ fi
 start=$(date +%s)
 $B run --job "$J" --seed "$seed" --data-dir "s$seed/data" > "s$seed/run.log" 2>&1
 echo "$(( $(date +%s) - start )) s wall, $(nproc) cores" > "s$seed/wall.txt"
-$B bench maze --json --run "s$seed/data" --arms random,cell-oracle,waypoint-oracle,master --episodes 50 \
-  > "maze-s$seed.json"
+$B bench maze --json --run "s$seed/data" --arms "${METAHRL_TABLE2_ARMS:-random,cell-oracle,waypoint-oracle,master}" \
+  --episodes 50 > "maze-s$seed.json"
