@@ -111,6 +111,8 @@ def summary(d):
                 "pretrained_gain": pg,
                 "pretrained_gain_se": pg_se,
                 "pretrained_gain_per_seed": {str(s): [r["return_gain"], r["return_gain_se"]] for s, r in by["pretrained"]},
+                "pretrained_step_kl": mean_se([r["step_kl"] for _, r in by["pretrained"]])[0],
+                "pretrained_step_lr": mean_se([r["step_lr"] for _, r in by["pretrained"]])[0],
                 "no_inner_gain_per_seed": {str(s): [r["return_gain"], r["return_gain_se"]] for s, r in by["no_inner"]},
                 "seeds_maml_gain_beyond_2se": sum(r["return_gain"] > 2 * r["return_gain_se"] for _, r in by["maml"]),
                 "seeds_maml_pays": sum(pays(s, r) for s, r in by["maml"]),
@@ -132,9 +134,10 @@ def fmt(x, se=None):
 
 
 def tables(s):
-    print("| meta-test arm | preset | MAML before | MAML gain (3 seeds) | per seed (± SE) | "
-          "seeds > 2 SE | seeds that pay | pre-trained gain | per seed | no inner step | step KL | step size |")
-    print("| --- | --- | ---: | ---: | --- | ---: | ---: | ---: | --- | --- | ---: | --- |")
+    print("| meta-test arm | preset | MAML before | MAML gain (mean of seeds ± SE) | per seed (± SE) | "
+          "seeds > 2 SE | seeds that pay | pre-trained gain | per seed | no inner step | MAML step KL | pre-trained step KL | "
+          "MAML step size |")
+    print("| --- | --- | ---: | ---: | --- | ---: | ---: | ---: | --- | --- | ---: | ---: | --- |")
     for arm, a in s["arms"].items():
         for p, v in a["presets"].items():
             per = " / ".join(fmt(g, e) for g, e in v["maml_gain_per_seed"].values())
@@ -145,7 +148,7 @@ def tables(s):
             print(f"| {arm.split('/test:')[1]} | {p} | {v['maml_return_before']:.0f} | "
                   f"{fmt(v['maml_gain'], v['maml_gain_se'])} | {per} | {v['seeds_maml_gain_beyond_2se']} | "
                   f"{v['seeds_maml_pays']} | {fmt(v['pretrained_gain'], v['pretrained_gain_se'])} | {pper} | {ni} | "
-                  f"{v['maml_step_kl']:.4f} | {size} |")
+                  f"{v['maml_step_kl']:.4f} | {v['pretrained_step_kl']:.4f} | {size} |")
 
 
 def search_table(d):
