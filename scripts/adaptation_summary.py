@@ -77,6 +77,24 @@ def preset_rows(d):
     return out
 
 
+def per_seed(cells):
+    """{seed: [gain, its standard error]} of one initialisation's (seed, row) cells."""
+    return {str(s): [r["return_gain"], r["return_gain_se"]] for s, r in cells}
+
+
+def side(init, cells):
+    """One initialisation's figures of a (test arm, preset) row, over its seeds."""
+    g, g_se = mean_se([r["return_gain"] for _, r in cells])
+    return {
+        f"{init}_return_before": mean_se([r["return_before"] for _, r in cells])[0],
+        f"{init}_gain": g,
+        f"{init}_gain_se": g_se,
+        f"{init}_gain_per_seed": per_seed(cells),
+        f"{init}_step_kl": mean_se([r["step_kl"] for _, r in cells])[0],
+        f"{init}_step_lr": mean_se([r["step_lr"] for _, r in cells])[0],
+    }
+
+
 def summary(d):
     rows = preset_rows(d)
     arms = {}
@@ -87,10 +105,7 @@ def summary(d):
                   for init in ("maml", "pretrained", "no_inner")}
             if not by["maml"]:
                 continue
-            maml, pre = dict(by["maml"]), dict(by["pretrained"])
-            gains = [r["return_gain"] for _, r in by["maml"]]
-            g, g_se = mean_se(gains)
-            pg, pg_se = mean_se([r["return_gain"] for _, r in by["pretrained"]])
+            pre = dict(by["pretrained"])
 
             def pays(s, r):
                 # The target's per-seed test: 10% of the return, beyond two of its standard
@@ -101,19 +116,9 @@ def summary(d):
                 return beyond and tenth and ahead
 
             presets[p] = {
-                "maml_return_before": mean_se([r["return_before"] for _, r in by["maml"]])[0],
-                "maml_gain": g,
-                "maml_gain_se": g_se,
-                "maml_gain_per_seed": {str(s): [r["return_gain"], r["return_gain_se"]] for s, r in by["maml"]},
-                "maml_step_kl": mean_se([r["step_kl"] for _, r in by["maml"]])[0],
-                "maml_step_lr": mean_se([r["step_lr"] for _, r in by["maml"]])[0],
-                "pretrained_return_before": mean_se([r["return_before"] for _, r in by["pretrained"]])[0],
-                "pretrained_gain": pg,
-                "pretrained_gain_se": pg_se,
-                "pretrained_gain_per_seed": {str(s): [r["return_gain"], r["return_gain_se"]] for s, r in by["pretrained"]},
-                "pretrained_step_kl": mean_se([r["step_kl"] for _, r in by["pretrained"]])[0],
-                "pretrained_step_lr": mean_se([r["step_lr"] for _, r in by["pretrained"]])[0],
-                "no_inner_gain_per_seed": {str(s): [r["return_gain"], r["return_gain_se"]] for s, r in by["no_inner"]},
+                **side("maml", by["maml"]),
+                **side("pretrained", by["pretrained"]),
+                "no_inner_gain_per_seed": per_seed(by["no_inner"]),
                 "seeds_maml_gain_beyond_2se": sum(r["return_gain"] > 2 * r["return_gain_se"] for _, r in by["maml"]),
                 "seeds_maml_pays": sum(pays(s, r) for s, r in by["maml"]),
             }
