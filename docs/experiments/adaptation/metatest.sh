@@ -9,7 +9,11 @@
 # the step size (or KL target) chosen per (initialisation, rule, K) on the training
 # distribution only (seed 1's policies, 10 drawn configurations), never on a test preset; and
 # the paper's rule (vanilla, 0.01, K = 2: Table 1's meta-test) beside them.
-#   bash docs/experiments/adaptation/metatest.sh OUT_DIR [search|presets|all]
+#   bash docs/experiments/adaptation/metatest.sh OUT_DIR [search|presets|metatrain|all]
+# `metatrain` (not part of `all`) adapts the +x policies of the meta-training arms
+# (metatrain.sh; kept in docs/data/adaptation/metatrain/, or METAHRL_METATRAIN) the same way,
+# with MAML's step sizes from the search: the rule and K are the meta-test's axes, the
+# meta-training is the initialisation's.
 # Each measurement is `metahrl bench adapt`: per preset 10 independent adaptations (--configs),
 # each evaluated before and after on the same 4 episode seeds, so the gain is paired and its
 # standard error covers the adaptation's own sampling. Writes OUT_DIR/search-*.json and
@@ -23,6 +27,7 @@ B=${METAHRL_BIN:-$repo/target/release/metahrl}
 out=${1:?OUT_DIR}; stage=${2:-all}
 mkdir -p "$out"; out=$(cd "$out" && pwd)
 d=$repo/docs/data
+mt=${METAHRL_METATRAIN:-$d/adaptation/metatrain}
 policy() { # INIT SEED
   local run
   case $1:$2 in
@@ -36,6 +41,17 @@ policy() { # INIT SEED
 LRS=0.003,0.01,0.03,0.1
 KLS="0.001 0.003 0.01 0.03"
 kl() { echo "{\"inner_rule\": {\"rule\": \"kl_normalized\", \"kl_target\": $1}}"; }
+# The study's six meta-test arms of one policy on one preset, one command line each: the
+# vanilla and the KL rule at K = 2, 20 and 10, at the step sizes the search chose for CHOSEN.
+arms() { # NAME POLICY PRESET CHOSEN
+  local k choice lr t
+  for k in 2 20 10; do
+    choice=$(python3 "$repo/scripts/adaptation_summary.py" --choose "$out" "$4" "$k")
+    lr=${choice% *} t=${choice#* }
+    echo "$1-vanilla-k$k.json --policy $2 --config $3 --k $k --lrs $lr"
+    echo "$1-kl-k$k.json --policy $2 --config $3 --k $k --meta-test '$(kl "$t")'"
+  done
+}
 # One command per line: OUTPUT_FILE then bench adapt's arguments.
 commands() {
   case $1 in
@@ -59,12 +75,21 @@ commands() {
             chosen=$init; [ "$init" = no_inner ] && chosen=maml
             pol=$(policy "$init" "$seed") name=preset-$p-$init-s$seed
             echo "$name-paper.json --policy $pol --config $p --k 2 --lrs 0.01"
-            for k in 2 20 10; do
-              choice=$(python3 "$repo/scripts/adaptation_summary.py" --choose "$out" "$chosen" "$k")
-              lr=${choice% *} t=${choice#* }
-              echo "$name-vanilla-k$k.json --policy $pol --config $p --k $k --lrs $lr"
-              echo "$name-kl-k$k.json --policy $pol --config $p --k $k --meta-test '$(kl "$t")'"
-            done
+            arms "$name" "$pol" "$p" "$chosen"
+          done
+        done
+      done ;;
+    metatrain)
+      # Seed by seed, as the presets: the arms' policies that exist (a study part-way adapts
+      # what it has). Named by arm, as the presets' inits: `preset-P-metatrain-ARM-sS-...`.
+      for seed in 1 2 3; do
+        for f in "$mt"/*-s"$seed"-maml.safetensors; do
+          [ -e "$f" ] || continue
+          local arm; arm=$(basename "$f" "-s$seed-maml.safetensors")
+          for p in low_friction_big_torso asymmetric_ankles asymmetric_friction_big_torso; do
+            name=preset-$p-metatrain-$arm-s$seed
+            echo "$name-paper.json --policy $f --config $p --k 2 --lrs 0.01"
+            arms "$name" "$f" "$p" maml
           done
         done
       done ;;
@@ -74,13 +99,15 @@ run() { # "OUTPUT_FILE ARGS..." (one line of `commands`)
   local f=${1%% *} args=${1#* }
   [ -s "$out/$f" ] && return 0
   # eval: the line's single quotes keep a --meta-test object one argument.
+  # xargs runs this in a shell without `set -e`: a failure must say so and stop the study
+  # (xargs stops at status 255), not leave an empty file behind.
   eval "$B bench adapt --json --job reproduce --skill +x --updates 4 --configs 10 --eval-episodes 40 --seed 1 \
-    --threads 1 $args" > "$out/$f.tmp" 2> "$out/$f.log"
+    --threads 1 $args" > "$out/$f.tmp" 2> "$out/$f.log" || { echo "$f failed: $out/$f.log" >&2; return 255; }
   mv "$out/$f.tmp" "$out/$f"; rm -f "$out/$f.log"
 }
 export -f run; export B out
-for s in search presets; do
-  [ "$stage" = all ] || [ "$stage" = "$s" ] || continue
+for s in search presets metatrain; do
+  { [ "$stage" = all ] && [ "$s" != metatrain ]; } || [ "$stage" = "$s" ] || continue
   # The list first, so that a failed choice stops the study before it runs anything.
   commands "$s" > "$out/$s.commands"
   xargs -d '\n' -P "${JOBS:-2}" -n 1 bash -c 'run "$1"' _ < "$out/$s.commands"
