@@ -2,10 +2,15 @@
 """Markdown tables from `metahrl bench maze --json` and `metahrl bench switch --json` reports.
 
     python3 scripts/maze_summary.py docs/data/maze/*.json
+    python3 scripts/maze_summary.py --takeover LABEL=SWITCH_REPORT...
 
 Each file is one report; maze reports give a row per (arm, setting, initialisation), switch
 reports a matrix per (setting, initialisation): along-direction velocity of the skill in the
 column after the skill in the row ran h steps, with the share of stalled episodes.
+`--takeover` sets switch reports side by side, one row per (label, setting, initialisation)
+and the mean of each (label, initialisation) over its settings: the new skill's velocity along
+its direction after a 90-degree turn (the mean over the 8 turns) and the share of stalled
+episodes after a turn and after a reversal.
 """
 import json
 import sys
@@ -58,7 +63,37 @@ def turn_share(c, skills, turns):
     return sum(v) / len(v)
 
 
+def takeover(c, skills, turns):
+    """(mean along-direction m/s, mean stalled share) over the turns (turns=True) or reversals."""
+    cells = [c["after"][a][b] for a in skills for b in skills if a != b and (OPPOSITE[a] != b) == turns]
+    return (sum(x["along_m_s"] for x in cells) / len(cells),
+            sum(x["stalled_fraction"] for x in cells) / len(cells))
+
+
+def takeover_table(labelled):
+    print("| run | setting | init | after a turn: m/s along | stalled | after a reversal: stalled |")
+    print("| --- | --- | --- | ---: | ---: | ---: |")
+    means = {}
+    for label, path in labelled:
+        with open(path) as f:
+            r = json.load(f)
+        for setting, inits in r["settings"].items():
+            for init, c in inits.items():
+                skills = list(c["from_reset"].keys())
+                (along, stalled), (_, rev) = takeover(c, skills, True), takeover(c, skills, False)
+                means.setdefault((label, init), []).append((along, stalled, rev))
+                print(f"| {label} | {setting} | {init} ({c['skills']}) | {along:.2f} | {stalled:.2f} | {rev:.2f} |")
+    print("\n| run | init | settings | after a turn: m/s along | stalled | after a reversal: stalled |")
+    print("| --- | --- | ---: | ---: | ---: | ---: |")
+    for (label, init), rows in means.items():
+        m = [sum(x[i] for x in rows) / len(rows) for i in range(3)]
+        print(f"| {label} | {init} | {len(rows)} | {m[0]:.2f} | {m[1]:.2f} | {m[2]:.2f} |")
+
+
 def main(paths):
+    if paths[:1] == ["--takeover"]:
+        takeover_table([tuple(a.split("=", 1)) for a in paths[1:]])
+        return
     for p in paths:
         with open(p) as f:
             r = json.load(f)
