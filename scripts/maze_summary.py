@@ -49,22 +49,16 @@ def switch_table(r):
                 print(f"| {a} | " + " | ".join(f"{row[s]['along_m_s']:.2f} ({row[s]['stalled_fraction']:.1f})" for s in skills) + " |")
             turns = [c["after"][a][b]["stalled_fraction"] for a in skills for b in skills if a != b]
             print(f"\nstalled after a switch: {sum(turns) / len(turns):.2f} of episodes, mean over the "
-                  f"{len(turns)} switches (turns alone {turn_share(c, skills, True):.2f}, reversals alone "
-                  f"{turn_share(c, skills, False):.2f})")
+                  f"{len(turns)} switches (turns alone {takeover(c, skills, True)[1]:.2f}, reversals alone "
+                  f"{takeover(c, skills, False)[1]:.2f})")
 
 
 OPPOSITE = {"+x": "-x", "-x": "+x", "+y": "-y", "-y": "+y"}
 
 
-def turn_share(c, skills, turns):
-    """Mean stalled share over the 90-degree turns (turns=True) or the reversals."""
-    v = [c["after"][a][b]["stalled_fraction"] for a in skills for b in skills
-         if a != b and (OPPOSITE[a] != b) == turns]
-    return sum(v) / len(v)
-
-
 def takeover(c, skills, turns):
-    """(mean along-direction m/s, mean stalled share) over the turns (turns=True) or reversals."""
+    """(mean along-direction m/s, mean stalled share) over the 90-degree turns (turns=True) or
+    the reversals."""
     cells = [c["after"][a][b] for a in skills for b in skills if a != b and (OPPOSITE[a] != b) == turns]
     return (sum(x["along_m_s"] for x in cells) / len(cells),
             sum(x["stalled_fraction"] for x in cells) / len(cells))
