@@ -6,9 +6,11 @@
 
 DIR holds `search-INIT-vanilla-kK.json` (bench adapt at several step sizes on the training
 distribution), `search-INIT-klT-kK.json` (the KL-normalised rule at target T) and
-`preset-PRESET-INIT-sSEED-ARM.json` (the four updates on a Table 1 preset). The choice of a
-step size is the one with the largest mean gain on the training distribution; the test presets
-never enter it.
+`preset-PRESET-INIT-sSEED-ARM.json` (the four updates on a Table 1 preset). INIT is `maml`
+(`reproduce`'s MAML), `pretrained`, `no_inner` or `metatrain-TRAIN` (MAML meta-trained by the
+arm TRAIN of docs/experiments/adaptation/metatrain.sh, beside the same seeds' pre-trained
+baseline and ablation). The choice of a step size is the one with the largest mean gain on the
+training distribution; the test presets never enter it.
 
 A gain is `after - before` of the mean return over a preset's 10 independent adaptations, each
 evaluated before and after on the same episode seeds; its standard error is over those 10. Over
@@ -65,7 +67,7 @@ def preset_rows(d):
     out = {}
     for path in glob.glob(os.path.join(d, "preset-*.json")):
         name = os.path.basename(path)[len("preset-"):-len(".json")]
-        m = re.match(r"(.+)-(maml|pretrained|no_inner)-s(\d+)-(.+)$", name)
+        m = re.match(r"(.+)-(maml|pretrained|no_inner|metatrain-[a-z0-9-]+)-s(\d+)-(.+)$", name)
         if not m:
             continue
         preset, init, seed, arm = m.group(1), m.group(2), int(m.group(3)), m.group(4)
@@ -98,11 +100,15 @@ def side(init, cells):
 def summary(d):
     rows = preset_rows(d)
     arms = {}
-    for arm in TEST_ARMS:
+    # `reproduce`'s MAML first, then each meta-training arm's, each beside the same baselines.
+    trained = ["maml"] + sorted({i for (_, i, _, _) in rows if i.startswith("metatrain-")})
+    for maml, arm in ((m, a) for m in trained for a in TEST_ARMS):
+        training = TRAINING if maml == "maml" else maml[len("metatrain-"):]
         presets = {}
         for p in PRESETS:
             by = {init: sorted((s, r) for (pp, i, s, a), r in rows.items() if pp == p and i == init and a == arm)
-                  for init in ("maml", "pretrained", "no_inner")}
+                  for init in (maml, "pretrained", "no_inner")}
+            by["maml"] = by.pop(maml)
             if not by["maml"]:
                 continue
             pre = dict(by["pretrained"])
@@ -128,7 +134,7 @@ def summary(d):
             presets[p]["lr"] = rule["lr"]
         if presets:
             seeds = max(len(v["maml_gain_per_seed"]) for v in presets.values())
-            arms[f"train:{TRAINING}/test:{arm}"] = {"seeds": seeds, "presets": presets}
+            arms[f"train:{training}/test:{arm}"] = {"seeds": seeds, "presets": presets}
     return {"source": "docs/experiments/adaptation/metatest.sh", "arms": arms}
 
 
@@ -139,11 +145,20 @@ def fmt(x, se=None):
 
 
 def tables(s):
+    """One table per meta-training, `reproduce`'s (the paper's rule, TRAINING) first."""
+    trainings = sorted({a.split("/test:")[0] for a in s["arms"]}, key=lambda t: (t != f"train:{TRAINING}", t))
+    for t in trainings:
+        if t != f"train:{TRAINING}":
+            print(f"\nMAML meta-trained by `{t[len('train:'):]}` (docs/experiments/adaptation/metatrain.sh):\n")
+        table({a: v for a, v in s["arms"].items() if a.startswith(t + "/")})
+
+
+def table(arms):
     print("| meta-test arm | preset | MAML before | MAML gain (mean of seeds ± SE) | per seed (± SE) | "
           "seeds > 2 SE | seeds that pay | pre-trained gain | per seed | no inner step | MAML step KL | pre-trained step KL | "
           "MAML step size |")
     print("| --- | --- | ---: | ---: | --- | ---: | ---: | ---: | --- | --- | ---: | ---: | --- |")
-    for arm, a in s["arms"].items():
+    for arm, a in arms.items():
         for p, v in a["presets"].items():
             per = " / ".join(fmt(g, e) for g, e in v["maml_gain_per_seed"].values())
             pper = " / ".join(fmt(g, e) for g, e in v["pretrained_gain_per_seed"].values())

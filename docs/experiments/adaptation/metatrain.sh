@@ -2,6 +2,7 @@
 # The adaptation study's meta-training arms (docs/adaptation.md, Part 2): MAML's +x skill
 # meta-trained another way than `reproduce` (the paper's vanilla inner step at K = 2), three
 # seeds per arm, each by `metahrl bench learn` on the training distribution:
+#   vanilla-k2    `reproduce`'s own rule and sizes (the control: the same trainer as the others)
 #   vanilla-k20   the vanilla step on K = K' = 20 episodes per task, meta-batch 5, 25M env steps
 #   kl-k2         the KL-normalised step (0.01 nats) on K = K' = 2, meta-batch 20, 10M env steps
 #   kl-k20        the KL-normalised step (0.01 nats) on K = K' = 20, meta-batch 5, 25M env steps
@@ -25,15 +26,15 @@ mkdir -p "$out"; out=$(cd "$out" && pwd)
 pairs=("$@")
 if [ ${#pairs[@]} -eq 0 ]; then
   for seed in 1 2 3; do
-    for arm in kl-k2 kl-k20 vanilla-k20; do pairs+=("$arm:$seed"); done
+    for arm in vanilla-k2 kl-k2 kl-k20 vanilla-k20; do pairs+=("$arm:$seed"); done
   done
 fi
 one() { # ARM:SEED
   local arm=${1%:*} seed=${1#*:} steps
   case $arm in
-    kl-k2) steps=10000000 ;;
+    vanilla-k2 | kl-k2) steps=10000000 ;;
     kl-k20 | vanilla-k20) steps=25000000 ;;
-    *) echo "unknown arm $arm (kl-k2, kl-k20, vanilla-k20)" >&2; return 255 ;;
+    *) echo "unknown arm $arm (vanilla-k2, kl-k2, kl-k20, vanilla-k20)" >&2; return 255 ;;
   esac
   local p=$out/$arm-s$seed
   [ -s "$p.json" ] && return 0
