@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The adaptation study's meta-training arms (docs/adaptation.md, Part 2): MAML's +x skill
-# meta-trained another way than `reproduce` (the paper's vanilla inner step at K = 2), three
-# seeds per arm, each by `metahrl bench learn` on the training distribution:
+# meta-trained with `reproduce`'s rule (the paper's vanilla inner step at K = 2) and with other
+# rules and K, three seeds per arm, each by `metahrl bench learn` on the training distribution:
 #   vanilla-k2    `reproduce`'s own rule and sizes (the control: the same trainer as the others)
 #   vanilla-k20   the vanilla step on K = K' = 20 episodes per task, meta-batch 5, 25M env steps
 #   kl-k2         the KL-normalised step (0.01 nats) on K = K' = 2, meta-batch 20, 10M env steps
@@ -10,7 +10,7 @@
 # number of outer updates `reproduce` makes (125 meta-iterations) at the arm's sizes; episodes
 # that end early leave room for a few more iterations, as in every `bench learn` run.
 #   bash docs/experiments/adaptation/metatrain.sh OUT_DIR [ARM:SEED ...]
-# Default: the three arms' seeds 1 first, then 2, then 3, so a study stopped part-way has whole
+# Default: the four arms' seeds 1 first, then 2, then 3, so a study stopped part-way has whole
 # seeds. Writes OUT_DIR/ARM-sSEED.json (the bench's report: training by tenths, inner KL, wall
 # time, env steps, the final policy's walk), ARM-sSEED-maml.csv (the curve) and
 # ARM-sSEED-maml.safetensors (the policy `metatest.sh metatrain` adapts). A pair whose report
