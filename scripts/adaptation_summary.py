@@ -103,7 +103,9 @@ def summary(d):
     # `reproduce`'s MAML first, then each meta-training arm's, each beside the same baselines.
     trained = ["maml"] + sorted({i for (_, i, _, _) in rows if i.startswith("metatrain-")})
     for maml, arm in ((m, a) for m in trained for a in TEST_ARMS):
-        training = TRAINING if maml == "maml" else maml[len("metatrain-"):]
+        # A meta-training arm keeps its `metatrain-` prefix: `metatrain-vanilla-k2` is TRAINING's
+        # rule by another trainer, and must not take `reproduce`'s rows' name.
+        training = TRAINING if maml == "maml" else maml
         presets = {}
         for p in PRESETS:
             by = {init: sorted((s, r) for (pp, i, s, a), r in rows.items() if pp == p and i == init and a == arm)
@@ -149,7 +151,7 @@ def tables(s):
     trainings = sorted({a.split("/test:")[0] for a in s["arms"]}, key=lambda t: (t != f"train:{TRAINING}", t))
     for t in trainings:
         if t != f"train:{TRAINING}":
-            print(f"\nMAML meta-trained by `{t[len('train:'):]}` (docs/experiments/adaptation/metatrain.sh):\n")
+            print(f"\nMAML meta-trained by the arm `{t[len('train:metatrain-'):]}` of docs/experiments/adaptation/metatrain.sh:\n")
         table({a: v for a, v in s["arms"].items() if a.startswith(t + "/")})
 
 
