@@ -50,7 +50,9 @@ def load(root):
             res = json.load(f)
         t2 = {}
         for row in res["results"]["table2"]:
-            t2[(paper_setting(row["setting"]["name"]), init_name(row["init"]))] = row
+            # A built-in preset is its name; an inline configuration carries its own.
+            name = row["setting"] if isinstance(row["setting"], str) else row["setting"]["name"]
+            t2[(paper_setting(name), init_name(row["init"]))] = row
         bench = {}
         path = os.path.join(root, f"maze-s{seed}.json")
         if os.path.exists(path):
