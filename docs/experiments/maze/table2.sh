@@ -8,7 +8,8 @@
 # Writes OUT_DIR/s$SEED/ (the run's data directory, run.log, wall.txt) and
 # OUT_DIR/maze-s$SEED.json (the bench). `long` (after the run): low friction's masters again on
 # the run's fine-tuned skills for twice the job's updates (240), one core each side by side,
-# evaluated on 50 episodes: does a curve still rising at 120 updates pay in evaluation? Each kept
+# evaluated on 50 episodes: does a curve still rising at 120 updates pay in evaluation? (`long`
+# names the halved range's setting, low_friction_torque25: it is for the default job only.) Each kept
 # seed's wall.txt says what shared its 2 cores.
 # METAHRL_TABLE2_JOB names another job file for the run (e.g. reproduce-torque25-cell8-stall-m240.json,
 # the same job with 240 master updates), METAHRL_TABLE2_ARMS the bench's arms (default all four;
