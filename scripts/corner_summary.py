@@ -41,10 +41,8 @@ def main(directories):
     for directory, seed, setting, init, cell, waypoint in (r for d in directories for r in rows(d)):
         print(f"| `{directory}` | {seed} | {setting} | {init} | {cell['ends']['goal']}/{cell['episodes']} | "
               f"{corner(cell)} | {waypoint['ends']['goal']}/{waypoint['episodes']} | {corner(waypoint)} |")
-        s = sums.setdefault(setting, [0, 0, 0, 0, 0])
-        for i, v in enumerate((cell["ends"]["goal"], corner(cell), waypoint["ends"]["goal"], corner(waypoint),
-                               cell["episodes"])):
-            s[i] += v
+        row = (cell["ends"]["goal"], corner(cell), waypoint["ends"]["goal"], corner(waypoint), cell["episodes"])
+        sums[setting] = [a + b for a, b in zip(sums.get(setting, [0] * len(row)), row)]
     print("\n| setting | episodes per oracle | cell oracle: goals | stopped at the first corner | waypoint oracle: goals | stopped at the first corner |")
     print("| --- | ---: | ---: | ---: | ---: | ---: |")
     for setting, (cg, cc, wg, wc, n) in sums.items():
