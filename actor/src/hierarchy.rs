@@ -65,6 +65,8 @@ pub struct MazeRun {
     pub env_steps: u32,
     /// Skill chosen at each decision (0 +x, 1 -x, 2 +y, 3 -y).
     pub choices: Vec<usize>,
+    /// Where the ant was, and how fast it moved, when each of `choices` was made.
+    pub decided_at: Vec<DecisionPoint>,
     /// The furthest cell of the maze's shortest path the ant's centre of mass entered, as an
     /// index into that path (0 = the start cell; the path's last index = the goal).
     pub furthest_cell: usize,
@@ -73,6 +75,35 @@ pub struct MazeRun {
 impl MazeRun {
     pub fn reached_goal(&self) -> bool {
         self.end == EpisodeEnd::Goal
+    }
+}
+
+/// The ant's centre of mass and its velocity (world frame, m and m/s) at a decision.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DecisionPoint {
+    pub position: [f64; 2],
+    pub velocity: [f64; 2],
+}
+
+/// A chooser watched from outside: it records the ant's state at every decision and leaves
+/// the choice, and the random stream, to the chooser it wraps.
+struct Watched<'a> {
+    inner: &'a mut dyn Chooser,
+    points: Vec<DecisionPoint>,
+}
+
+impl Chooser for Watched<'_> {
+    fn choose(&mut self, env: &MazeEnv, obs: &[f32], rng: &mut Rng) -> (usize, metahrl_core::policy::Decision) {
+        self.points.push(DecisionPoint { position: env.ant.com_position(), velocity: env.ant.com_velocity() });
+        self.inner.choose(env, obs, rng)
+    }
+
+    fn value(&mut self, obs: &[f32]) -> f32 {
+        self.inner.value(obs)
+    }
+
+    fn decide_again(&mut self, env: &MazeEnv) -> bool {
+        self.inner.decide_again(env)
     }
 }
 
@@ -143,8 +174,9 @@ pub fn run_episode(h: &Hierarchy, arm: Arm, seed: u64) -> Result<MazeRun, Hierar
             &mut trained
         }
     };
+    let mut watched = Watched { inner: chooser, points: Vec::new() };
     let (traj, maze, path) =
-        maze_episode(&h.config, &h.maze, &mut skills, chooser, seed, h.max_steps, h.skill_horizon)?;
+        maze_episode(&h.config, &h.maze, &mut skills, &mut watched, seed, h.max_steps, h.skill_horizon)?;
     let episode = traj.episodes.first().ok_or(HierarchyError::Policy {
         what: "episode",
         reason: "the rollout ended without closing its episode".into(),
@@ -155,6 +187,7 @@ pub fn run_episode(h: &Hierarchy, arm: Arm, seed: u64) -> Result<MazeRun, Hierar
         end: episode.end,
         env_steps: episode.env_steps,
         choices: traj.actions.iter().map(|&a| a as usize).collect(),
+        decided_at: watched.points,
         furthest_cell,
         maze,
         path,

@@ -24,7 +24,7 @@ use metahrl_actor::eval::along_across;
 use metahrl_actor::hierarchy::{Arm, Hierarchy, MazeRun, run_episodes};
 use metahrl_core::config::TestConfig;
 use metahrl_core::layout::{ACT_DIM, SKILL_OBS_DIM};
-use metahrl_core::maze::MazeSpec;
+use metahrl_core::maze::{Maze, MazeSpec, skill_toward};
 use metahrl_core::policy::Actor;
 use metahrl_core::rng::{Rng, derive_seed};
 use metahrl_core::task::PolicyBundle;
@@ -181,7 +181,114 @@ pub struct Cell {
     pub furthest_cell: Furthest,
     /// The skill decisions per episode, mean (the master and cell oracle: env steps / h).
     pub decisions_mean: f64,
+    pub first_turn: FirstTurn,
     pub skills: SkillSource,
+}
+
+/// Upper edges (m/s) of the speed bins of [`FirstTurn::by_speed`]; the last bin is open.
+const TURN_SPEED_EDGES: [f64; 3] = [0.25, 0.5, 1.0];
+
+/// The path's first corner, and the ant's state when the chooser first ordered the skill of
+/// the leg after it: whether a turn ordered while the ant still walks along the first leg
+/// fails more often than one ordered from a stop. For the oracles that order is the turn;
+/// for the master and chance it is just the first choice of that skill, wherever it fell.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct FirstTurn {
+    /// Path index of the corner cell (where the path first changes direction).
+    pub corner_cell: usize,
+    /// Episodes in which the second leg's skill was chosen at all.
+    pub ordered: u32,
+    /// Of those, the episodes whose ant entered a path cell beyond the corner afterwards.
+    pub passed: u32,
+    /// At the order, mean centre-of-mass speed along the first leg's direction (m/s), over
+    /// the episodes that passed the corner and over those that did not.
+    pub speed_along_first_leg_m_s: PassedStopped,
+    /// At the order, mean offset of the centre of mass from the corner cell's centre along the
+    /// first leg (m; positive: beyond the centre, toward the end wall).
+    pub offset_from_corner_centre_m: PassedStopped,
+    /// The ordered episodes by speed along the first leg at the order, in bins up to 0.25,
+    /// 0.5, 1 m/s and above.
+    pub by_speed: Vec<SpeedBin>,
+}
+
+/// A mean over the episodes that passed the corner, and over those that did not (null where
+/// there were none).
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct PassedStopped {
+    pub passed: Option<f64>,
+    pub stopped: Option<f64>,
+}
+
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct SpeedBin {
+    /// The bin's upper edge (m/s); null for the open last bin.
+    pub below_m_s: Option<f64>,
+    pub ordered: u32,
+    pub passed: u32,
+}
+
+/// One episode's first turn: speed along the first leg and offset from the corner's centre
+/// at the order, and whether the ant went on past the corner.
+struct TurnOrder {
+    speed: f64,
+    offset: f64,
+    passed: bool,
+}
+
+/// The first corner of `path` (cells of `maze`): its path index, the first leg's skill and the
+/// second leg's. `None` for a path without a corner.
+fn first_corner(maze: &Maze, path: &[(usize, usize)]) -> Option<(usize, usize, usize)> {
+    let leg = |k: usize| skill_toward(maze.cell_center(path[k]), maze.cell_center(path[k + 1]));
+    let first = leg(0);
+    (1..path.len().saturating_sub(1)).map(|k| (k, leg(k))).find(|&(_, l)| l != first).map(|(k, l)| (k, first, l))
+}
+
+fn first_turn_of(run: &MazeRun, corner: usize, first: usize, second: usize) -> Option<TurnOrder> {
+    let i = run.choices.iter().position(|&c| c == second)?;
+    let at = run.decided_at.get(i)?;
+    let shortest = run.maze.shortest_path()?;
+    let centre = run.maze.cell_center(shortest[corner]);
+    let direction = SkillDirection::ALL[first];
+    let offset = [at.position[0] - centre[0], at.position[1] - centre[1]];
+    Some(TurnOrder {
+        speed: along_across(direction, at.velocity).0,
+        offset: along_across(direction, offset).0,
+        passed: run.furthest_cell > corner,
+    })
+}
+
+/// [`FirstTurn`] over `runs` (all in one maze).
+pub fn first_turn(runs: &[MazeRun]) -> FirstTurn {
+    let Some(maze) = runs.first().map(|r| &r.maze) else { return FirstTurn::default() };
+    let Some((corner, first, second)) = maze.shortest_path().and_then(|p| first_corner(maze, &p)) else {
+        return FirstTurn::default();
+    };
+    let orders: Vec<TurnOrder> = runs.iter().filter_map(|r| first_turn_of(r, corner, first, second)).collect();
+    let mean_of = |passed: bool, f: fn(&TurnOrder) -> f64| {
+        let v: Vec<f64> = orders.iter().filter(|o| o.passed == passed).map(f).collect();
+        (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+    };
+    let group = |f: fn(&TurnOrder) -> f64| PassedStopped { passed: mean_of(true, f), stopped: mean_of(false, f) };
+    let bin_of = |speed: f64| TURN_SPEED_EDGES.iter().position(|&e| speed < e).unwrap_or(TURN_SPEED_EDGES.len());
+    let mut by_speed: Vec<SpeedBin> = TURN_SPEED_EDGES
+        .iter()
+        .map(|&e| Some(e))
+        .chain([None])
+        .map(|below_m_s| SpeedBin { below_m_s, ..SpeedBin::default() })
+        .collect();
+    for o in &orders {
+        let bin = &mut by_speed[bin_of(o.speed)];
+        bin.ordered += 1;
+        bin.passed += u32::from(o.passed);
+    }
+    FirstTurn {
+        corner_cell: corner,
+        ordered: orders.len() as u32,
+        passed: orders.iter().filter(|o| o.passed).count() as u32,
+        speed_along_first_leg_m_s: group(|o| o.speed),
+        offset_from_corner_centre_m: group(|o| o.offset),
+        by_speed,
+    }
 }
 
 fn median(v: &mut [f64]) -> Option<f64> {
@@ -219,6 +326,7 @@ pub fn summarise(runs: &[MazeRun], source: SkillSource) -> Cell {
         median_steps_to_goal: median(&mut steps),
         furthest_cell: Furthest { path_cells, mean: mean(&|r| r.furthest_cell as f64), histogram },
         decisions_mean: mean(&|r| r.choices.len() as f64),
+        first_turn: first_turn(runs),
         ends,
         skills: source,
     }
@@ -549,6 +657,7 @@ pub fn bench_switch(b: &SwitchBench) -> Result<SwitchReport> {
 mod tests {
     use super::*;
     use metahrl_actor::fixtures::skill_bundle;
+    use metahrl_actor::hierarchy::DecisionPoint;
 
     /// `--skill-action-std` replaces the log-std of every skill and nothing else.
     #[test]
@@ -565,5 +674,50 @@ mod tests {
             assert_ne!(b.policy.log_std(), a.policy.log_std());
             assert_eq!((&a.critic, &a.normalizer), (&b.critic, &b.normalizer));
         }
+    }
+
+    /// The first turn is read at the first decision that chose the second leg's skill, in
+    /// the first leg's frame, and split by whether the ant got beyond the corner cell.
+    #[test]
+    fn the_first_turn_is_read_where_the_second_legs_skill_was_first_chosen() {
+        let maze = MazeSpec::default().grid().expect("the default layout is Maze 1, which parses");
+        let path = maze.shortest_path().expect("Maze 1 joins its start and goal");
+        let (corner, first, second) = first_corner(&maze, &path).expect("Maze 1 turns");
+        assert_eq!((corner, first, second), (2, 0, 2), "Maze 1 goes +x to its first corner, then +y");
+        let centre = maze.cell_center(path[corner]);
+        let elsewhere = DecisionPoint { position: [9.0, 9.0], velocity: [9.0, 9.0] };
+        // The first leg is +x: speed and offset along it are the x components.
+        let episode = |speed: f64, offset: f64, furthest_cell: usize, turns: bool| MazeRun {
+            maze: maze.clone(),
+            path: Vec::new(),
+            end: EpisodeEnd::TimeLimit,
+            env_steps: 100,
+            choices: vec![first, first, if turns { second } else { first }, second],
+            decided_at: vec![
+                elsewhere,
+                elsewhere,
+                DecisionPoint { position: [centre[0] + offset, centre[1] - 0.3], velocity: [speed, 0.4] },
+                elsewhere,
+            ],
+            furthest_cell,
+        };
+        let runs = [
+            episode(0.1, 0.5, 3, true),
+            episode(0.8, -0.6, 2, true),
+            episode(1.5, -0.9, 2, true),
+            // Turns only at its last decision, from `elsewhere`, and gets past the corner.
+            episode(0.0, 0.0, 4, false),
+        ];
+        let t = first_turn(&runs);
+        assert_eq!((t.corner_cell, t.ordered, t.passed), (2, 4, 2));
+        let close = |a: Option<f64>, b: f64| (a.expect("both groups have episodes") - b).abs() < 1e-12;
+        assert!(close(t.speed_along_first_leg_m_s.passed, (0.1 + 9.0) / 2.0), "{t:?}");
+        assert!(close(t.speed_along_first_leg_m_s.stopped, (0.8 + 1.5) / 2.0), "{t:?}");
+        assert!(close(t.offset_from_corner_centre_m.passed, (0.5 + 9.0 - centre[0]) / 2.0), "{t:?}");
+        assert!(close(t.offset_from_corner_centre_m.stopped, (-0.6 - 0.9) / 2.0), "{t:?}");
+        let bins: Vec<(Option<f64>, u32, u32)> =
+            t.by_speed.iter().map(|b| (b.below_m_s, b.ordered, b.passed)).collect();
+        assert_eq!(bins, [(Some(0.25), 1, 1), (Some(0.5), 0, 0), (Some(1.0), 1, 0), (None, 2, 1)]);
+        assert_eq!(first_turn(&[]), FirstTurn::default());
     }
 }
