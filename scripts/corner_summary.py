@@ -9,6 +9,13 @@ steps or on a stall) and of the waypoint oracle (chosen again as soon as the ant
 next waypoint on the corridors' centre lines), each with the episodes whose furthest path
 cell is the first corner (path cell 2: the ant never got into the second corridor). Then the
 sums per setting. The two oracles run on the same episode seeds, so the columns are paired.
+
+Then, for every `first-turn-sN-*.json` (the same bench on the same episode seeds, run again
+with the report's `first_turn` field: the ant's state when the second corridor's skill was
+first ordered), the oracles' turns summed per setting and initialisation: how many passed the corner, the mean
+speed along the first corridor at the order for the episodes that passed and for those that
+stopped, and the share that passed by that speed. Each such report's goals and furthest cells
+are checked against the kept `maze-sN.json` of the same seed: the episodes are the same ones.
 """
 import json
 import pathlib
@@ -34,6 +41,53 @@ def corner(c):
     return c["furthest_cell"]["histogram"][FIRST_CORNER]
 
 
+def turn_reports(directory):
+    """(seed, arm, setting, init, cell) of every first-turn report, checked against the kept bench."""
+    for path in sorted(pathlib.Path(directory).glob("first-turn-s*-*.json")):
+        seed = path.stem.removeprefix("first-turn-s").split("-")[0]
+        kept = json.loads((pathlib.Path(directory) / f"maze-s{seed}.json").read_text())["arms"]
+        for arm, settings in json.loads(path.read_text())["arms"].items():
+            for setting, inits in settings.items():
+                for init, cell in inits.items():
+                    old = kept[arm][setting][init]
+                    if (cell["ends"], cell["furthest_cell"]) != (old["ends"], old["furthest_cell"]):
+                        sys.exit(f"{path}: {arm} {setting} {init} differs from maze-s{seed}.json's episodes")
+                    yield seed, arm, setting.removesuffix("_torque25"), init, cell
+
+
+def turns(directories):
+    sums = {}
+    for directory in directories:
+        for seed, arm, setting, init, cell in turn_reports(directory):
+            t = cell["first_turn"]
+            s = sums.setdefault((setting, directory, arm, init), {"seeds": set(), "episodes": 0, "ordered": 0,
+                                                             "passed": 0, "speed_passed": 0.0, "speed_stopped": 0.0,
+                                                             "bins": [[0, 0] for _ in t["by_speed"]]})
+            s["seeds"].add(seed)
+            s["episodes"] += cell["episodes"]
+            s["ordered"] += t["ordered"]
+            s["passed"] += t["passed"]
+            # Means weighted back into sums by their group's episodes.
+            s["speed_passed"] += (t["speed_along_first_leg_m_s"]["passed"] or 0.0) * t["passed"]
+            s["speed_stopped"] += (t["speed_along_first_leg_m_s"]["stopped"] or 0.0) * (t["ordered"] - t["passed"])
+            for acc, b in zip(s["bins"], t["by_speed"]):
+                acc[0] += b["ordered"]
+                acc[1] += b["passed"]
+            edges = [b["below_m_s"] for b in t["by_speed"]]
+    if not sums:
+        return
+    labels = [f"< {e} m/s" if e is not None else f">= {edges[-2]} m/s" for e in edges]
+    print("\n| setting | run | oracle | init | seeds | episodes | turn ordered | passed the corner |"
+          " speed at the order: passed | stopped | " + " | ".join(f"passed/ordered {l}" for l in labels) + " |")
+    print("| --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | " + " | ".join("---:" for _ in labels) + " |")
+    for (setting, directory, arm, init), s in sorted(sums.items()):
+        stopped = s["ordered"] - s["passed"]
+        mean = lambda total, n: f"{total / n:.2f}" if n else "-"
+        bins = " | ".join(f"{p}/{o}" for o, p in s["bins"])
+        print(f"| {setting} | `{directory}` | {arm} | {init} | {len(s['seeds'])} | {s['episodes']} | {s['ordered']} | {s['passed']} | "
+              f"{mean(s['speed_passed'], s['passed'])} | {mean(s['speed_stopped'], stopped)} | {bins} |")
+
+
 def main(directories):
     print("| run | seed | setting | init | cell oracle: goals | stopped at the first corner | waypoint oracle: goals | stopped at the first corner |")
     print("| --- | ---: | --- | --- | ---: | ---: | ---: | ---: |")
@@ -47,6 +101,7 @@ def main(directories):
     print("| --- | ---: | ---: | ---: | ---: | ---: |")
     for setting, (cg, cc, wg, wc, n) in sums.items():
         print(f"| {setting} | {n} | {cg} | {cc} | {wg} | {wc} |")
+    turns(directories)
 
 
 if __name__ == "__main__":
