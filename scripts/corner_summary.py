@@ -12,9 +12,9 @@ sums per setting. The two oracles run on the same episode seeds, so the columns 
 
 Then, for every `first-turn-sN-*.json` (the same bench on the same episode seeds, run again
 with the report's `first_turn` field: the ant's state when the second corridor's skill was
-first ordered), the oracles' turns summed per setting and initialisation: how many passed the corner, the mean
-speed along the first corridor at the order for the episodes that passed and for those that
-stopped, and the share that passed by that speed. Each such report's goals and furthest cells
+first ordered), the oracles' turns summed per setting and initialisation: how many passed the
+corner, the mean speed along the first corridor at the order for the episodes that passed and
+for those that stopped, and the share that passed by that speed. Each such report's goals and furthest cells
 are checked against the kept `maze-sN.json` of the same seed: the episodes are the same ones.
 """
 import json
@@ -43,9 +43,12 @@ def corner(c):
 
 def turn_reports(directory):
     """(seed, arm, setting, init, cell) of every first-turn report, checked against the kept bench."""
+    kept_by_seed = {}
     for path in sorted(pathlib.Path(directory).glob("first-turn-s*-*.json")):
         seed = path.stem.removeprefix("first-turn-s").split("-")[0]
-        kept = json.loads((pathlib.Path(directory) / f"maze-s{seed}.json").read_text())["arms"]
+        if seed not in kept_by_seed:
+            kept_by_seed[seed] = json.loads((pathlib.Path(directory) / f"maze-s{seed}.json").read_text())["arms"]
+        kept = kept_by_seed[seed]
         for arm, settings in json.loads(path.read_text())["arms"].items():
             for setting, inits in settings.items():
                 for init, cell in inits.items():
@@ -55,8 +58,13 @@ def turn_reports(directory):
                     yield seed, arm, setting.removesuffix("_torque25"), init, cell
 
 
+def mean(total, n):
+    return f"{total / n:.2f}" if n else "-"
+
+
 def turns(directories):
     sums = {}
+    edges = []
     for directory in directories:
         for seed, arm, setting, init, cell in turn_reports(directory):
             t = cell["first_turn"]
@@ -73,7 +81,7 @@ def turns(directories):
             for acc, b in zip(s["bins"], t["by_speed"]):
                 acc[0] += b["ordered"]
                 acc[1] += b["passed"]
-            edges = [b["below_m_s"] for b in t["by_speed"]]
+            edges = edges or [b["below_m_s"] for b in t["by_speed"]]
     if not sums:
         return
     labels = [f"< {e} m/s" if e is not None else f">= {edges[-2]} m/s" for e in edges]
@@ -82,7 +90,6 @@ def turns(directories):
     print("| --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | " + " | ".join("---:" for _ in labels) + " |")
     for (setting, directory, arm, init), s in sorted(sums.items()):
         stopped = s["ordered"] - s["passed"]
-        mean = lambda total, n: f"{total / n:.2f}" if n else "-"
         bins = " | ".join(f"{p}/{o}" for o, p in s["bins"])
         print(f"| {setting} | `{directory}` | {arm} | {init} | {len(s['seeds'])} | {s['episodes']} | {s['ordered']} | {s['passed']} | "
               f"{mean(s['speed_passed'], s['passed'])} | {mean(s['speed_stopped'], stopped)} | {bins} |")
