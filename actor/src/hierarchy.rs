@@ -1,4 +1,4 @@
-//! Maze episodes of four frozen skills sequenced by one of three choosers, watched from
+//! Maze episodes of four frozen skills sequenced by one of five choosers, watched from
 //! outside: how each episode ended, after how many env steps, and how far along the maze's
 //! shortest path the ant got. This is how the maze task is measured apart from the master
 //! (`metahrl bench maze`, `metahrl render --oracle`):
@@ -9,6 +9,10 @@
 //!   the corridors' centre lines), deciding again as soon as the ant reaches it, and after h
 //!   steps at the latest ([`metahrl_core::maze::WaypointOracle`]). Where it succeeds and the
 //!   cell oracle does not, h is too long for the cells; where both fail, the skills are.
+//! - [`Arm::BrakingOracle`]: the waypoint oracle, but a turn is ordered only once the ant has
+//!   slowed to a walk, braking with the opposite skill until then
+//!   ([`metahrl_core::maze::BrakingOracle`]): whether the turns fail because they are ordered
+//!   at speed.
 //! - [`Arm::Master`]: the trained master, sampled, as Table 2's evaluation runs it.
 //!
 //! An episode is the rollout's loop (`rollout::maze_episode`) with the chooser in the master's
@@ -18,7 +22,7 @@
 use std::sync::Arc;
 
 use metahrl_core::EnvConfig;
-use metahrl_core::maze::{self as grid, MazeSpec, WaypointOracle};
+use metahrl_core::maze::{self as grid, BrakingOracle, MazeSpec, WaypointOracle};
 use metahrl_core::policy::Actor;
 use metahrl_core::rng::Rng;
 use metahrl_core::task::PolicyBundle;
@@ -32,6 +36,7 @@ use crate::rollout::{ChooseBy, Chooser, master_chooser, maze_episode};
 pub enum Arm {
     CellOracle,
     WaypointOracle,
+    BrakingOracle,
     Master,
     /// A skill drawn uniformly every h steps: what an untrained master finds by chance, the
     /// floor its exploration starts from.
@@ -39,12 +44,13 @@ pub enum Arm {
 }
 
 impl Arm {
-    pub const ALL: [Arm; 4] = [Arm::CellOracle, Arm::WaypointOracle, Arm::Master, Arm::Random];
+    pub const ALL: [Arm; 5] = [Arm::CellOracle, Arm::WaypointOracle, Arm::BrakingOracle, Arm::Master, Arm::Random];
 
     pub fn name(self) -> &'static str {
         match self {
             Arm::CellOracle => "cell-oracle",
             Arm::WaypointOracle => "waypoint-oracle",
+            Arm::BrakingOracle => "braking-oracle",
             Arm::Master => "master",
             Arm::Random => "random",
         }
@@ -124,6 +130,24 @@ impl Chooser for Waypoints {
     }
 }
 
+/// The braking oracle as a [`Chooser`].
+struct Braking(BrakingOracle);
+
+impl Chooser for Braking {
+    fn choose(&mut self, env: &MazeEnv, _: &[f32], _: &mut Rng) -> (usize, metahrl_core::policy::Decision) {
+        let skill = self.0.choose(env.ant.com_position(), env.ant.com_velocity());
+        (skill, metahrl_core::policy::Decision { log_prob: 0.0, value: 0.0 })
+    }
+
+    fn value(&mut self, _: &[f32]) -> f32 {
+        0.0
+    }
+
+    fn decide_again(&mut self, env: &MazeEnv) -> bool {
+        self.0.decide_again(env.ant.com_position(), env.ant.com_velocity())
+    }
+}
+
 /// What a hierarchy episode needs besides its arm.
 #[derive(Debug, Clone)]
 pub struct Hierarchy {
@@ -163,11 +187,13 @@ pub fn run_episode(h: &Hierarchy, arm: Arm, seed: u64) -> Result<MazeRun, Hierar
     let dist = maze.distances_to_goal();
     let mut cell = ChooseBy(|env: &MazeEnv, _: &mut Rng| grid::cell_oracle(&env.maze, &dist, env.ant.com_position()));
     let mut waypoints = Waypoints(WaypointOracle::new(&maze));
+    let mut braking = Braking(BrakingOracle::new(&maze));
     let mut random = ChooseBy(|_: &MazeEnv, rng: &mut Rng| rng.below(4) as usize);
     let mut trained;
     let chooser: &mut dyn Chooser = match arm {
         Arm::CellOracle => &mut cell,
         Arm::WaypointOracle => &mut waypoints,
+        Arm::BrakingOracle => &mut braking,
         Arm::Random => &mut random,
         Arm::Master => {
             trained = master_chooser(master.as_mut().expect("the master arm was given a master above"), false);

@@ -86,8 +86,10 @@ pub struct MazeBenchArgs {
     pub json: bool,
     #[command(flatten)]
     pub skills: RunSkillArgs,
-    /// Who chooses the skills: `cell-oracle`, `waypoint-oracle`, `master`, `random` (a skill drawn
-    /// uniformly every h steps: what an untrained master finds by chance); comma-separated.
+    /// Who chooses the skills: `cell-oracle`, `waypoint-oracle`, `braking-oracle` (the waypoint
+    /// oracle, turning only once the ant is under 0.25 m/s, braking with the opposite skill),
+    /// `master`, `random` (a skill drawn uniformly every h steps: what an untrained master finds
+    /// by chance); comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "cell-oracle,waypoint-oracle,master")]
     pub arms: Vec<String>,
     /// Episodes per (arm, setting, initialisation).
@@ -212,7 +214,9 @@ fn bench_maze(a: &MazeBenchArgs) -> Result<()> {
         .iter()
         .map(|n| {
             Arm::from_name(n).ok_or_else(|| {
-                anyhow::anyhow!("--arms: expected cell-oracle, waypoint-oracle, master or random, got {n:?}")
+                anyhow::anyhow!(
+                    "--arms: expected cell-oracle, waypoint-oracle, braking-oracle, master or random, got {n:?}"
+                )
             })
         })
         .collect::<Result<Vec<_>>>()?;

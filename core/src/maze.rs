@@ -458,6 +458,63 @@ impl WaypointOracle {
     }
 }
 
+/// The waypoint oracle with a rule for turns: where its next skill leaves the axis of the
+/// skill the ant is walking with, it first orders the opposite skill, a brake, until the ant
+/// moves along its walk at no more than `slow`, and orders the turn only then. The waypoint
+/// oracle orders low friction's first turn at 1 m/s or more, and turns ordered from near a stop
+/// pass that corner more often at the halved motor range: this oracle measures whether turning
+/// from near a stop is enough, by a rule a master could learn, since it uses only the four
+/// skills.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BrakingOracle {
+    pub waypoints: WaypointOracle,
+    /// Speed (m/s) along the walk at or under which a turn is ordered.
+    pub slow: f64,
+    /// The last skill ordered other than a brake.
+    walking: Option<usize>,
+    braking: bool,
+}
+
+impl BrakingOracle {
+    /// The speed under which the measurements of the first corner count a turn as slow.
+    pub const SLOW: f64 = 0.25;
+
+    pub fn new(maze: &Maze) -> Self {
+        BrakingOracle { waypoints: WaypointOracle::new(maze), slow: Self::SLOW, walking: None, braking: false }
+    }
+
+    fn speed_along(skill: usize, velocity: [f64; 2]) -> f64 {
+        SkillDirection::ALL[skill].along(velocity[0], velocity[1])
+    }
+
+    /// The skill for the ant at `at` moving at `velocity`: the waypoint oracle's, or a brake.
+    pub fn choose(&mut self, at: [f64; 2], velocity: [f64; 2]) -> usize {
+        let next = self.waypoints.choose(at);
+        // Skills 0 and 1 are the x axis, 2 and 3 the y axis; `^ 1` is the opposite direction.
+        match self.walking {
+            Some(walk) if next / 2 != walk / 2 && Self::speed_along(walk, velocity) > self.slow => {
+                self.braking = true;
+                walk ^ 1
+            }
+            _ => {
+                self.braking = false;
+                self.walking = Some(next);
+                next
+            }
+        }
+    }
+
+    /// Whether to decide again now: a brake as soon as the ant is slow, a walk when the
+    /// waypoint oracle would.
+    pub fn decide_again(&mut self, at: [f64; 2], velocity: [f64; 2]) -> bool {
+        let moved_on = self.waypoints.advance(at);
+        match (self.braking, self.walking) {
+            (true, Some(walk)) => Self::speed_along(walk, velocity) <= self.slow,
+            _ => moved_on,
+        }
+    }
+}
+
 /// How far along `path` the point `at` is: the index of its cell in the path, if it is on it.
 pub fn path_index(maze: &Maze, path: &[(usize, usize)], at: [f64; 2]) -> Option<usize> {
     let c = maze.cell_at(at[0], at[1])?;
@@ -499,6 +556,31 @@ mod tests {
             assert_eq!(o.choose(at), skill, "at {at:?}");
         }
         assert_eq!(o.next, o.waypoints.len() - 1);
+    }
+
+    #[test]
+    fn the_braking_oracle_turns_only_from_near_a_stop() {
+        let m = maze1();
+        let mut o = BrakingOracle::new(&m);
+        let still = [0.0, 0.0];
+        assert_eq!(o.choose([0.0, 0.0], still), 0, "start: the waypoint oracle's +x");
+        assert!(!o.decide_again([1.0, 0.0], [2.0, 0.0]), "walking on to the first waypoint");
+        assert!(o.decide_again([1.85, 0.0], [2.0, 0.0]), "the first waypoint reached");
+        assert_eq!(o.choose([1.85, 0.0], [2.0, 0.0]), 0, "on along the same axis: no brake");
+        // At the corner (4, 0), walking +x at 2 m/s: brake with -x, whatever the lateral speed.
+        assert!(o.decide_again([3.85, 0.0], [2.0, 0.0]), "the corner's waypoint reached");
+        assert_eq!(o.choose([3.85, 0.0], [2.0, 1.0]), 1);
+        assert!(!o.decide_again([4.3, 0.0], [0.3, 0.0]), "still faster than 0.25 m/s along +x");
+        assert!(o.decide_again([4.4, 0.0], [0.2, 0.0]), "slow: decide again");
+        assert_eq!(o.choose([4.4, 0.0], [0.2, 0.0]), 2, "then the turn, +y");
+        // Walking back along -x at speed is not walking along +x: no brake is needed.
+        let mut back = BrakingOracle::new(&m);
+        assert_eq!(back.choose([0.0, 0.0], still), 0);
+        assert_eq!(back.choose([3.85, 0.0], [-1.0, 0.0]), 2);
+        // The second corner (4, 4), walking +y: brake with -y, then -x.
+        assert!(!o.decide_again([4.0, 1.0], [0.0, 1.5]), "walking up the second corridor");
+        assert_eq!(o.choose([4.0, 3.9], [0.0, 1.5]), 3);
+        assert_eq!(o.choose([4.0, 4.2], [0.1, 0.1]), 1);
     }
 
     #[test]
