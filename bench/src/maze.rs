@@ -243,11 +243,11 @@ fn first_corner(maze: &Maze, path: &[(usize, usize)]) -> Option<(usize, usize, u
     (1..path.len().saturating_sub(1)).map(|k| (k, leg(k))).find(|&(_, l)| l != first).map(|(k, l)| (k, first, l))
 }
 
-fn first_turn_of(run: &MazeRun, corner: usize, first: usize, second: usize) -> Option<TurnOrder> {
+/// `run`'s first order of the `second` leg's skill, measured against the corner cell (path
+/// index `corner`, centre `centre`) that the `first` leg's skill walks into.
+fn first_turn_of(run: &MazeRun, corner: usize, centre: [f64; 2], first: usize, second: usize) -> Option<TurnOrder> {
     let i = run.choices.iter().position(|&c| c == second)?;
     let at = run.decided_at.get(i)?;
-    let shortest = run.maze.shortest_path()?;
-    let centre = run.maze.cell_center(shortest[corner]);
     let direction = SkillDirection::ALL[first];
     let offset = [at.position[0] - centre[0], at.position[1] - centre[1]];
     Some(TurnOrder {
@@ -260,10 +260,14 @@ fn first_turn_of(run: &MazeRun, corner: usize, first: usize, second: usize) -> O
 /// [`FirstTurn`] over `runs` (all in one maze).
 pub fn first_turn(runs: &[MazeRun]) -> FirstTurn {
     let Some(maze) = runs.first().map(|r| &r.maze) else { return FirstTurn::default() };
-    let Some((corner, first, second)) = maze.shortest_path().and_then(|p| first_corner(maze, &p)) else {
+    // One path for every run: they share the maze, so its corner is found once.
+    let Some((corner, centre, first, second)) = maze
+        .shortest_path()
+        .and_then(|p| first_corner(maze, &p).map(|(k, first, second)| (k, maze.cell_center(p[k]), first, second)))
+    else {
         return FirstTurn::default();
     };
-    let orders: Vec<TurnOrder> = runs.iter().filter_map(|r| first_turn_of(r, corner, first, second)).collect();
+    let orders: Vec<TurnOrder> = runs.iter().filter_map(|r| first_turn_of(r, corner, centre, first, second)).collect();
     let mean_of = |passed: bool, f: fn(&TurnOrder) -> f64| {
         let v: Vec<f64> = orders.iter().filter(|o| o.passed == passed).map(f).collect();
         (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
