@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""The two oracles at Maze 1's first corner, from `metahrl bench maze --json` reports.
+"""The oracles at Maze 1's first corner, from `metahrl bench maze --json` reports.
 
     python3 scripts/corner_summary.py docs/data/maze/table2 docs/data/maze/table2-full
 
@@ -10,12 +10,18 @@ next waypoint on the corridors' centre lines), each with the episodes whose furt
 cell is the first corner (path cell 2: the ant never got into the second corridor). Then the
 sums per setting. The two oracles run on the same episode seeds, so the columns are paired.
 
+Then, for every `braking-sN.json` (`bench maze --arms braking-oracle` on the same episode seeds:
+the waypoint oracle ordering a turn only once the ant has slowed under 0.25 m/s, braking with
+the opposite skill until then), its goals and first-corner stops beside the waypoint oracle's,
+summed over seeds per setting and initialisation.
+
 Then, for every `first-turn-sN-*.json` (the same bench on the same episode seeds, run again
 with the report's `first_turn` field: the ant's state when the second corridor's skill was
-first ordered), the oracles' turns summed per setting and initialisation: how many passed the
-corner, the mean speed along the first corridor at the order for the episodes that passed and
-for those that stopped, and the share that passed by that speed. Each such report's goals and furthest cells
-are checked against the kept `maze-sN.json` of the same seed: the episodes are the same ones.
+first ordered) and every `braking-sN.json`, the oracles' turns summed per setting and
+initialisation: how many passed the corner, the mean speed along the first corridor at the
+order for the episodes that passed and for those that stopped, and the share that passed by
+that speed. The goals and furthest cells of each arm the kept `maze-sN.json` of the same seed
+also has are checked against it: the episodes are the same ones.
 """
 import json
 import pathlib
@@ -42,20 +48,47 @@ def corner(c):
 
 
 def turn_reports(directory):
-    """(seed, arm, setting, init, cell) of every first-turn report, checked against the kept bench."""
+    """(seed, arm, setting, init, cell) of every first-turn and braking report; the arms the kept
+    bench also has are checked against it."""
     kept_by_seed = {}
-    for path in sorted(pathlib.Path(directory).glob("first-turn-s*-*.json")):
-        seed = path.stem.removeprefix("first-turn-s").split("-")[0]
+    d = pathlib.Path(directory)
+    for path in sorted(d.glob("first-turn-s*-*.json")) + sorted(d.glob("braking-s*.json")):
+        seed = path.stem.split("-s", 1)[1].split("-")[0]
         if seed not in kept_by_seed:
-            kept_by_seed[seed] = json.loads((pathlib.Path(directory) / f"maze-s{seed}.json").read_text())["arms"]
+            kept_by_seed[seed] = json.loads((d / f"maze-s{seed}.json").read_text())["arms"]
         kept = kept_by_seed[seed]
         for arm, settings in json.loads(path.read_text())["arms"].items():
             for setting, inits in settings.items():
                 for init, cell in inits.items():
-                    old = kept[arm][setting][init]
-                    if (cell["ends"], cell["furthest_cell"]) != (old["ends"], old["furthest_cell"]):
+                    old = kept.get(arm, {}).get(setting, {}).get(init)
+                    if old and (cell["ends"], cell["furthest_cell"]) != (old["ends"], old["furthest_cell"]):
                         sys.exit(f"{path}: {arm} {setting} {init} differs from maze-s{seed}.json's episodes")
                     yield seed, arm, setting.removesuffix("_torque25"), init, cell
+
+
+def braking(directories):
+    """The braking oracle beside the waypoint oracle it brakes for, on the same episode seeds."""
+    sums = {}
+    for directory in directories:
+        d = pathlib.Path(directory)
+        for path in sorted(d.glob("braking-s*.json")):
+            seed = path.stem.removeprefix("braking-s").split("-")[0]
+            kept = json.loads((d / f"maze-s{seed}.json").read_text())["arms"]["waypoint-oracle"]
+            for setting, inits in json.loads(path.read_text())["arms"]["braking-oracle"].items():
+                for init, cell in inits.items():
+                    waypoint = kept[setting][init]
+                    if waypoint["episodes"] != cell["episodes"]:
+                        sys.exit(f"{path}: {setting} {init} has {cell['episodes']} episodes, the kept bench {waypoint['episodes']}")
+                    row = (1, cell["episodes"], waypoint["ends"]["goal"], corner(waypoint), cell["ends"]["goal"], corner(cell))
+                    key = (setting.removesuffix("_torque25"), directory, init)
+                    sums[key] = [a + b for a, b in zip(sums.get(key, [0] * len(row)), row)]
+    if not sums:
+        return
+    print("\n| setting | run | init | seeds | episodes per oracle | waypoint oracle: goals | stopped at the first corner |"
+          " braking oracle: goals | stopped at the first corner |")
+    print("| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for (setting, directory, init), (seeds, n, wg, wc, bg, bc) in sorted(sums.items()):
+        print(f"| {setting} | `{directory}` | {init} | {seeds} | {n} | {wg} | {wc} | {bg} | {bc} |")
 
 
 def mean(total, n):
@@ -108,6 +141,7 @@ def main(directories):
     print("| --- | ---: | ---: | ---: | ---: | ---: |")
     for setting, (cg, cc, wg, wc, n) in sums.items():
         print(f"| {setting} | {n} | {cg} | {cc} | {wg} | {wc} |")
+    braking(directories)
     turns(directories)
 
 
