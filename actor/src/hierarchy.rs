@@ -10,7 +10,7 @@
 //!   steps at the latest ([`metahrl_core::maze::WaypointOracle`]). Where it succeeds and the
 //!   cell oracle does not, h is too long for the cells; where both fail, the skills are.
 //! - [`Arm::BrakingOracle`]: the waypoint oracle, but a turn is ordered only once the ant has
-//!   slowed to a walk, braking with the opposite skill until then
+//!   slowed to 0.25 m/s along its walk, braking with the opposite skill until then
 //!   ([`metahrl_core::maze::BrakingOracle`]): whether the turns fail because they are ordered
 //!   at speed.
 //! - [`Arm::Master`]: the trained master, sampled, as Table 2's evaluation runs it.

@@ -461,10 +461,10 @@ impl WaypointOracle {
 /// The waypoint oracle with a rule for turns: where its next skill leaves the axis of the
 /// skill the ant is walking with, it first orders the opposite skill, a brake, until the ant
 /// moves along its walk at no more than `slow`, and orders the turn only then. The waypoint
-/// oracle orders low friction's first turn at 1 m/s or more, and turns ordered from near a stop
-/// pass that corner more often at the halved motor range: this oracle measures whether turning
-/// from near a stop is enough, by a rule a master could learn, since it uses only the four
-/// skills.
+/// oracle orders low friction's first turn with the ant still walking at 1 m/s or more, and a
+/// skill taking over at speed on that floor often stalls: this oracle measures how much turning
+/// from near a stop gives, by a rule a master could learn, since it uses only the four skills
+/// and the ant's velocity, which the master observes.
 #[derive(Debug, Clone, PartialEq)]
 pub struct BrakingOracle {
     pub waypoints: WaypointOracle,
