@@ -23,6 +23,7 @@ order for the episodes that passed and for those that stopped, and the share tha
 that speed. The goals and furthest cells of each arm the kept `maze-sN.json` of the same seed
 also has are checked against it: the episodes are the same ones.
 """
+import functools
 import json
 import pathlib
 import sys
@@ -32,11 +33,10 @@ FIRST_CORNER = 2  # path cell index: 0 the start, 2 the first corner of Maze 1
 
 def rows(directory):
     for path in sorted(pathlib.Path(directory).glob("maze-s*.json")):
-        report = json.loads(path.read_text())
-        arms = report["arms"]
+        seed = seed_of(path)
+        arms = kept_arms(directory, seed)
         if "cell-oracle" not in arms or "waypoint-oracle" not in arms:
             continue
-        seed = path.stem.removeprefix("maze-s")
         for setting, inits in arms["waypoint-oracle"].items():
             for init, waypoint in inits.items():
                 cell = arms["cell-oracle"][setting][init]
@@ -47,16 +47,24 @@ def corner(c):
     return c["furthest_cell"]["histogram"][FIRST_CORNER]
 
 
+def seed_of(path):
+    """The seed N of a report named `maze-sN.json`, `first-turn-sN-SETTINGS.json` or `braking-sN.json`."""
+    return path.stem.split("-s", 1)[1].split("-")[0]
+
+
+@functools.cache
+def kept_arms(directory, seed):
+    """The arms of the kept bench `maze-sN.json` in `directory`, read once per seed."""
+    return json.loads((pathlib.Path(directory) / f"maze-s{seed}.json").read_text())["arms"]
+
+
 def turn_reports(directory):
     """(seed, arm, setting, init, cell) of every first-turn and braking report; the arms the kept
     bench also has are checked against it."""
-    kept_by_seed = {}
     d = pathlib.Path(directory)
     for path in sorted(d.glob("first-turn-s*-*.json")) + sorted(d.glob("braking-s*.json")):
-        seed = path.stem.split("-s", 1)[1].split("-")[0]
-        if seed not in kept_by_seed:
-            kept_by_seed[seed] = json.loads((d / f"maze-s{seed}.json").read_text())["arms"]
-        kept = kept_by_seed[seed]
+        seed = seed_of(path)
+        kept = kept_arms(directory, seed)
         for arm, settings in json.loads(path.read_text())["arms"].items():
             for setting, inits in settings.items():
                 for init, cell in inits.items():
@@ -70,10 +78,9 @@ def braking(directories):
     """The braking oracle beside the waypoint oracle it brakes for, on the same episode seeds."""
     sums = {}
     for directory in directories:
-        d = pathlib.Path(directory)
-        for path in sorted(d.glob("braking-s*.json")):
-            seed = path.stem.removeprefix("braking-s").split("-")[0]
-            kept = json.loads((d / f"maze-s{seed}.json").read_text())["arms"]["waypoint-oracle"]
+        for path in sorted(pathlib.Path(directory).glob("braking-s*.json")):
+            seed = seed_of(path)
+            kept = kept_arms(directory, seed)["waypoint-oracle"]
             for setting, inits in json.loads(path.read_text())["arms"]["braking-oracle"].items():
                 for init, cell in inits.items():
                     waypoint = kept[setting][init]
