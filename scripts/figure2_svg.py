@@ -61,21 +61,36 @@ def nice_range(lo, hi):
 
 
 def svg(preset, curves, seeds):
+    """The reproduction's Figure 2 for one preset: each initialisation of the runs."""
     inits = [i for i in COLOURS if (preset, i) in curves]
-    stats = {}
-    for i in inits:
-        cs = curves[(preset, i)]
-        mean = [statistics.mean(c[u] for c in cs) for u in range(len(cs[0]))]
-        std = [statistics.stdev(c[u] for c in cs) if len(cs) > 1 else 0.0 for u in range(len(cs[0]))]
-        stats[i] = (cs, mean, std)
-    values = [v for cs, m, s in stats.values() for c in cs for v in c]
-    values += [m[u] + k * s[u] for _, m, s in stats.values() for u in range(len(m)) for k in (-1, 1)]
     # The paper's Table 1 (its reward after the same 4 updates): hollow diamonds at the last update.
     pp = PAPER_T1.get(preset)
-    paper = {i: v for i, v in (("maml_second_order", pp[2]), ("pretrained", pp[0])) if i in stats} if pp else {}
-    values += list(paper.values())
+    paper = {i: v for i, v in (("maml_second_order", pp[2]), ("pretrained", pp[0])) if i in inits} if pp else {}
+    series = [{"curves": curves[(preset, i)], "colour": COLOURS[i], "label": LABELS[i], "paper": paper.get(i)}
+              for i in inits]
+    return draw(f"Figure 2: {TITLES.get(preset, preset)} (seeds {', '.join(map(str, seeds))})", series,
+                "reward (mean over the 4 skills, 50 episodes each)",
+                "thick: mean over seeds ± std; thin: each seed; hollow diamond: the paper’s Table 1")
+
+
+def draw(title, series, ylabel, footnote, legend_columns=2, legend_width=200):
+    """Reward against updates: each series (a dict of `curves`, one per seed, `colour`, `label`,
+    optional `dash` and `paper`, a value drawn as a hollow diamond at the last update) as its
+    mean over seeds (thick, ± one standard deviation across seeds) with every seed thin beside
+    it; the legend in rows of `legend_columns` entries `legend_width` px apart."""
+    stats = []
+    for sr in series:
+        cs = sr["curves"]
+        mean = [statistics.mean(c[u] for c in cs) for u in range(len(cs[0]))]
+        std = [statistics.stdev(c[u] for c in cs) if len(cs) > 1 else 0.0 for u in range(len(cs[0]))]
+        stats.append((cs, mean, std))
+    values = [v for cs, m, s in stats for c in cs for v in c]
+    values += [m[u] + k * s[u] for _, m, s in stats for u in range(len(m)) for k in (-1, 1)]
+    values += [sr["paper"] for sr in series if sr.get("paper") is not None]
     y0, y1, ystep = nice_range(min(values), max(values))
-    n = max(len(m) for _, m, _ in stats.values())
+    n = max(len(m) for _, m, _ in stats)
+    rows = -(-len(series) // legend_columns)
+    height = H + 20 * (rows - 1)
     pw, ph = W - LEFT - RIGHT, H - TOP - BOTTOM
 
     def x(u):
@@ -84,11 +99,10 @@ def svg(preset, curves, seeds):
     def y(v):
         return TOP + ph * (1 - (v - y0) / (y1 - y0))
 
-    out = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" viewBox="0 0 {W} {H}" '
+    out = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{height}" viewBox="0 0 {W} {height}" '
            'font-family="sans-serif" font-size="13">',
-           f'<rect width="{W}" height="{H}" fill="white"/>',
-           f'<text x="{W / 2}" y="22" text-anchor="middle" font-size="15">Figure 2: {TITLES.get(preset, preset)} '
-           f'(seeds {", ".join(map(str, seeds))})</text>']
+           f'<rect width="{W}" height="{height}" fill="white"/>',
+           f'<text x="{W / 2}" y="22" text-anchor="middle" font-size="15">{title}</text>']
     tick = y0
     while tick <= y1 + 1e-9:
         out.append(f'<line x1="{LEFT}" x2="{W - RIGHT}" y1="{y(tick):.1f}" y2="{y(tick):.1f}" stroke="#ddd"/>')
@@ -98,31 +112,30 @@ def svg(preset, curves, seeds):
         out.append(f'<text x="{x(u):.1f}" y="{TOP + ph + 18}" text-anchor="middle">{u}</text>')
     out.append(f'<rect x="{LEFT}" y="{TOP}" width="{pw}" height="{ph}" fill="none" stroke="#444"/>')
     out.append(f'<text x="{LEFT + pw / 2}" y="{TOP + ph + 38}" text-anchor="middle">gradient updates</text>')
-    out.append(f'<text transform="translate(16 {TOP + ph / 2}) rotate(-90)" text-anchor="middle">'
-               'reward (mean over the 4 skills, 50 episodes each)</text>')
-    for k, i in enumerate(inits):
-        cs, mean, std = stats[i]
-        c = COLOURS[i]
+    out.append(f'<text transform="translate(16 {TOP + ph / 2}) rotate(-90)" text-anchor="middle">{ylabel}</text>')
+    for k, (sr, (cs, mean, std)) in enumerate(zip(series, stats)):
+        c = sr["colour"]
+        dash = f' stroke-dasharray="{sr["dash"]}"' if sr.get("dash") else ""
         for curve in cs:  # each seed, thin
             pts = " ".join(f"{x(u):.1f},{y(v):.1f}" for u, v in enumerate(curve))
-            out.append(f'<polyline points="{pts}" fill="none" stroke="{c}" stroke-opacity="0.35" stroke-width="1"/>')
-        dx = 4 * (k - (len(inits) - 1) / 2)  # bars of the two initialisations side by side
+            out.append(f'<polyline points="{pts}" fill="none" stroke="{c}" stroke-opacity="0.35" stroke-width="1"{dash}/>')
+        dx = 4 * (k - (len(series) - 1) / 2)  # the series' bars side by side
         for u, (m, s) in enumerate(zip(mean, std)):
             if s > 0:
                 out.append(f'<line x1="{x(u) + dx:.1f}" x2="{x(u) + dx:.1f}" y1="{y(m - s):.1f}" y2="{y(m + s):.1f}" '
                            f'stroke="{c}" stroke-width="1.5"/>')
         pts = " ".join(f"{x(u):.1f},{y(v):.1f}" for u, v in enumerate(mean))
-        out.append(f'<polyline points="{pts}" fill="none" stroke="{c}" stroke-width="2.5"/>')
+        out.append(f'<polyline points="{pts}" fill="none" stroke="{c}" stroke-width="2.5"{dash}/>')
         out += [f'<circle cx="{x(u):.1f}" cy="{y(v):.1f}" r="3.5" fill="{c}"/>' for u, v in enumerate(mean)]
-        if i in paper:
-            px, py = x(n - 1) - 10, y(paper[i])
+        if sr.get("paper") is not None:
+            px, py = x(n - 1) - 10, y(sr["paper"])
             out.append(f'<path d="M{px - 6:.1f},{py:.1f} L{px:.1f},{py - 6:.1f} L{px + 6:.1f},{py:.1f} '
                        f'L{px:.1f},{py + 6:.1f} Z" fill="white" stroke="{c}" stroke-width="2"/>')
-        lx = LEFT + 10 + 200 * k
-        out.append(f'<line x1="{lx}" x2="{lx + 24}" y1="{H - 28}" y2="{H - 28}" stroke="{c}" stroke-width="2.5"/>')
-        out.append(f'<text x="{lx + 30}" y="{H - 24}">{LABELS[i]}</text>')
-    out.append(f'<text x="{LEFT + 10}" y="{H - 6}" fill="#666">'
-               'thick: mean over seeds ± std; thin: each seed; hollow diamond: the paper’s Table 1</text>')
+        row, col = divmod(k, legend_columns)
+        lx, ly = LEFT + 10 + legend_width * col, H - 28 + 20 * row
+        out.append(f'<line x1="{lx}" x2="{lx + 24}" y1="{ly}" y2="{ly}" stroke="{c}" stroke-width="2.5"{dash}/>')
+        out.append(f'<text x="{lx + 30}" y="{ly + 4}">{sr["label"]}</text>')
+    out.append(f'<text x="{LEFT + 10}" y="{height - 6}" fill="#666">{footnote}</text>')
     out.append("</svg>")
     return "\n".join(out) + "\n"
 
