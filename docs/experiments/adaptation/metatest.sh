@@ -9,11 +9,12 @@
 # the step size (or KL target) chosen per (initialisation, rule, K) on the training
 # distribution only (seed 1's policies, 10 drawn configurations), never on a test preset; and
 # the paper's rule (vanilla, 0.01, K = 2: Table 1's meta-test) beside them.
-#   bash docs/experiments/adaptation/metatest.sh OUT_DIR [search|presets|metatrain|all]
+#   bash docs/experiments/adaptation/metatest.sh OUT_DIR [search|presets|metatrain|figure2|all]
 # `metatrain` (not part of `all`) adapts the +x policies of the meta-training arms
 # (metatrain.sh; kept in docs/data/adaptation/metatrain/, or METAHRL_METATRAIN) the same way,
 # with MAML's step sizes from the search: the rule and K are the meta-test's axes, the
-# meta-training is the initialisation's.
+# meta-training is the initialisation's. `figure2` (not part of `all` either) adds the points
+# after 1-3 updates for the closest pair's Figure 2.
 # Each measurement is `metahrl bench adapt`: per preset 10 independent adaptations (--configs),
 # each evaluated before and after on the same 4 episode seeds, so the gain is paired and its
 # standard error covers the adaptation's own sampling. Writes OUT_DIR/search-*.json and
@@ -93,6 +94,29 @@ commands() {
           done
         done
       done ;;
+    figure2)
+      # Figure 2 for the study's closest pair (docs/adaptation.md, "The study's reading"): the
+      # kl-k2 meta-training's MAML and the same seed's pre-trained baseline, adapted by the KL
+      # rule at K = 10 (each initialisation's chosen target) and by the paper's rule, evaluated
+      # after 1, 2 and 3 updates. The points after 0 and 4 updates are the preset files': the
+      # seeds of update u's episodes do not depend on how many updates follow, so each point is
+      # a prefix of the same four-update adaptation.
+      for seed in 1 2 3; do
+        for p in low_friction_big_torso asymmetric_ankles asymmetric_friction_big_torso; do
+          for init in maml pretrained; do
+            if [ "$init" = maml ]; then
+              pol=$mt/kl-k2-s$seed-maml.safetensors name=figure2-$p-metatrain-kl-k2-s$seed
+            else
+              pol=$(policy pretrained "$seed") name=figure2-$p-pretrained-s$seed
+            fi
+            choice=$(python3 "$repo/scripts/adaptation_summary.py" --choose "$out" "$init" 10)
+            for u in 1 2 3; do
+              echo "$name-paper-u$u.json --policy $pol --config $p --k 2 --lrs 0.01 --updates $u"
+              echo "$name-kl-k10-u$u.json --policy $pol --config $p --k 10 --meta-test '$(kl "${choice#* }")' --updates $u"
+            done
+          done
+        done
+      done ;;
   esac
 }
 run() { # "OUTPUT_FILE ARGS..." (one line of `commands`)
@@ -101,13 +125,15 @@ run() { # "OUTPUT_FILE ARGS..." (one line of `commands`)
   # eval: the line's single quotes keep a --meta-test object one argument.
   # xargs runs this in a shell without `set -e`: a failure must say so and stop the study
   # (xargs stops at status 255), not leave an empty file behind.
-  eval "$B bench adapt --json --job reproduce --skill +x --updates 4 --configs 10 --eval-episodes 40 --seed 1 \
+  # Four updates unless the line says otherwise (Figure 2's points).
+  local updates="--updates 4"; case " $args " in *" --updates "*) updates= ;; esac
+  eval "$B bench adapt --json --job reproduce --skill +x $updates --configs 10 --eval-episodes 40 --seed 1 \
     --threads 1 $args" > "$out/$f.tmp" 2> "$out/$f.log" || { echo "$f failed: $out/$f.log" >&2; return 255; }
   mv "$out/$f.tmp" "$out/$f"; rm -f "$out/$f.log"
 }
 export -f run; export B out
-for s in search presets metatrain; do
-  { [ "$stage" = all ] && [ "$s" != metatrain ]; } || [ "$stage" = "$s" ] || continue
+for s in search presets metatrain figure2; do
+  { [ "$stage" = all ] && [ "$s" != metatrain ] && [ "$s" != figure2 ]; } || [ "$stage" = "$s" ] || continue
   # The list first, so that a failed choice stops the study before it runs anything.
   commands "$s" > "$out/$s.commands"
   xargs -d '\n' -P "${JOBS:-2}" -n 1 bash -c 'run "$1"' _ < "$out/$s.commands"
