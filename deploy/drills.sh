@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
-# Issue 17 drills against the real binary, the ones that need a real file system or descriptor
-# limit and so cannot run in `cargo test`:
+# Fault drills against the real binary (nothing wrong may be reported as success): the ones
+# that need a real file system or descriptor limit and so cannot run in `cargo test`:
 #   disk    a full tmpfs under the coordinator's data dir, freed again: the service stays up,
-#           no job fails, and every job succeeds once there is space (fault 4);
+#           no job fails, and every job succeeds once there is space;
 #   paging  6,000 submissions, then ListJobs paged to the end: every job exactly once and
-#           every page under the 4 MiB client limit (fault 6);
+#           every page under the 4 MiB client limit;
 #   flood   300 idle TCP connections under `ulimit -n 256`: the API still answers and the
-#           running job still succeeds (fault 3);
+#           running job still succeeds;
 #   poison  jobs that would exhaust memory, never finish or fail late (a 10^8-unit layer,
 #           10^9 epochs, 2,000 layers, a friction under MuJoCo's minimum, a torso of 1e-300,
 #           no name) are refused at submit naming the field, the coordinator stays up, and a

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Env steps/s of the compose deployment with 1, 2, 4 and 8 actor containers (issue 7's
-# acceptance: progress without thrash or OOM on 2 cores). For each count: a fresh project, the
+# Env steps/s of the compose deployment with 1, 2, 4 and 8 actor containers (what scaling
+# must give: progress without thrash or OOM on 2 cores). For each count: a fresh project, the
 # same job (bench-job.json, the same seed), to the end; then down -v. Counts are taken in turn,
 # round after round (METAHRL_BENCH_RUNS), so that a change in the machine's load spreads over
 # all of them instead of biasing one.

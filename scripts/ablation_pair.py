@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""A paired ablation against its base run, preset by preset (issue 16).
+"""A paired ablation against its base run, preset by preset.
 
 Usage: python3 scripts/ablation_pair.py BASE_DIR ABLATION_DIR
 

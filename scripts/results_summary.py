@@ -177,7 +177,7 @@ def main(dirs):
               "(preset, skill, seed) cells")
         print()
 
-    # How the skills walk on the training distribution (issue 16's condition): the 20 episodes of
+    # How the skills walk on the training distribution (the skill gate's condition): the 20 episodes of
     # `metahrl episodes --walk` (walk-training.jsonl) and, for runs with the skill gate, each
     # training's check (results.json's skill_gate).
     print("### Skills on the training distribution (m/s along the skill's direction / across it, per seed)")

@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""How the skills of a finished run walk on its Table 1 presets after meta-test (issue 16).
+"""How the skills of a finished run walk on its Table 1 presets after meta-test (a return
+alone can hide a skill that stands still).
 
 Usage: python3 scripts/walk_sweep.py [--episodes N] [--jobs J] [--metahrl PATH] RUN_DIR
 

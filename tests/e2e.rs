@@ -278,8 +278,8 @@ fn check_diagnosis_tools(job: &Path, dir: &Path) {
     assert_eq!(line["outcome"]["eval_episodes"], 4, "{line}");
     assert_eq!(line["lr"], 0.1, "{line}");
     assert!(line.get("walk").is_none(), "no walk unless asked: {line}");
-    // How the fine-tuned policy walks (issue 16): the same outcome, and a pure function of the
-    // seed like the rest.
+    // How the fine-tuned policy walks (a return alone can hide a skill that stands still): the
+    // same outcome, and a pure function of the seed like the rest.
     let walk_args = ["--skill=+x", "--preset", "asymmetric_ankles", "--lr", "0.1", "--walk-episodes", "3"];
     let out = meta_test(&walk_args);
     assert!(out.status.success(), "meta-test --walk-episodes: {}", String::from_utf8_lossy(&out.stderr));
@@ -298,7 +298,7 @@ fn check_diagnosis_tools(job: &Path, dir: &Path) {
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--skill"));
     let out = meta_test(&["--skill=+x", "--preset", "moon"]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--preset"));
-    // Your own robot, inline (issue 20): named in the output with its values.
+    // Your own robot, inline: named in the output with its values.
     let mine = r#"{"name": "my_robot", "friction": [0.6, 0.2], "torso_scale": 0.9, "ankle_scale": [1, 1, 1, 0.5]}"#;
     let out = meta_test(&["--skill=+x", "--config", mine]);
     assert!(out.status.success(), "meta-test --config: {}", String::from_utf8_lossy(&out.stderr));
@@ -346,7 +346,7 @@ fn check_diagnosis_tools(job: &Path, dir: &Path) {
         .expect("metahrl render starts");
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success() && stdout.contains("maze-oracle-"), "oracle: {stdout}");
-    // An episode of a trained skill, filmed (issue 18): an animated PNG of several frames.
+    // An episode of a trained skill, filmed: an animated PNG of several frames.
     let video = dir.join("px.png");
     let out = Command::new(metahrl())
         .args(["render", "--video", video.to_str().unwrap(), "--skill=+x", "--policy"])
@@ -391,7 +391,7 @@ fn number(v: &serde_json::Value) -> u64 {
 fn distributed_job_through_grpcurl_equals_the_embedded_run() {
     let Some(bin) = grpcurl() else { return };
     let tmp = tempfile::tempdir().unwrap();
-    // tiny.json with a user's own configuration beside the preset in each table (issue 20):
+    // tiny.json with a user's own configuration beside the preset in each table:
     // the same job file runs embedded and is the body submitted through grpcurl.
     let mut job: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(repo().join("examples/tiny.json")).unwrap()).unwrap();

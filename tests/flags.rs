@@ -1,4 +1,4 @@
-//! Issue 18: one flag name per idea across subcommands (`--data-dir`, `--threads`), the old
+//! One flag name per idea across subcommands (`--data-dir`, `--threads`), the old
 //! names kept as hidden aliases so existing scripts keep working.
 
 use std::process::{Command, Output};

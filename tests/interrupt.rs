@@ -1,4 +1,4 @@
-//! Issue 18: Ctrl-C on `metahrl run`. The first stops at the unit's next step, resumable; a
+//! Ctrl-C on `metahrl run`. The first stops at the unit's next step, resumable; a
 //! second exits at once with 130, as a shell reports a SIGINT death.
 
 use std::io::{BufRead as _, BufReader};

@@ -642,7 +642,7 @@ mod tests {
         assert_eq!(stream.next().await.unwrap().unwrap().status, "cancelled");
     }
 
-    /// Issue 17: a job without tables reported e3b0c442..., the SHA-256 of nothing, as if it
+    /// A job without tables once reported e3b0c442..., the SHA-256 of nothing, as if it
     /// were a results digest that every such job shares.
     #[test]
     fn no_tables_no_digest() {

@@ -725,7 +725,7 @@ mod tests {
         assert_eq!(rows, vec![expected]);
     }
 
-    /// Issue 17 fault 4: after one failed commit redb refuses every later write ("Previous I/O
+    /// A full disk: after one failed commit redb refuses every later write ("Previous I/O
     /// error occurred") until the database is reopened, also once space is back. The store
     /// reopens it by itself; the failed change is not there, the earlier ones are.
     #[test]

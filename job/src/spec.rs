@@ -119,7 +119,9 @@ impl Init {
     }
 }
 
-/// Sizes of every stage (see shared/spec/algorithms.md for the paper's values).
+/// Sizes of every stage. The paper fixes few of them (4 meta-test updates at lr 0.01, 50
+/// evaluation episodes, 10,000-step maze episodes, a master update every 4 episodes); the
+/// `reproduce` preset uses those and says where it departs.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Budget {

@@ -325,7 +325,8 @@ mod tests {
         d
     }
 
-    /// Issue 17: one flipped bit in a checkpoint's weights used to resume silently.
+    /// One flipped bit in a checkpoint's weights once resumed silently: a damaged checkpoint
+    /// must stop the resume, not poison the job.
     #[test]
     fn a_flipped_bit_in_either_file_fails_the_load_naming_it() {
         let ppo =

@@ -42,7 +42,8 @@ pub struct Hyperparameters {
     pub skill_start: SkillStart,
 }
 
-/// The check a trained skill must pass (issue 16): its policy's mean velocity along its own
+/// The check a trained skill must pass, so that no table is measured on skills that stand
+/// still: its policy's mean velocity along its own
 /// direction, over `episodes` episodes from the training distribution (sampled actions, the
 /// job's episode length), at least `min_forward_velocity_m_s`. A skill that fails is trained
 /// again from scratch with a new seed, up to `attempts` trainings in all; the last one is kept

@@ -71,8 +71,9 @@ pub enum HvpMethod {
     CentralDifferences,
 }
 
-/// MAML hyperparameters; defaults from `spec/algorithms.md` (MAML-RL practice) and ProMP
-/// (Rothfuss et al. 2019) for the outer loop, as measured in `docs/learning.md`.
+/// MAML hyperparameters; defaults from MAML-RL practice (Finn et al., ProMP, garage and
+/// learn2learn use these magnitudes) and ProMP (Rothfuss et al. 2019) for the outer loop, as
+/// measured in `docs/learning.md`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MamlConfig {

@@ -61,8 +61,9 @@ pub enum WeightInit {
     Orthogonal,
 }
 
-/// PPO hyperparameters, one documented field each; defaults from `spec/algorithms.md` and the
-/// measurements in `docs/learning.md` (the source of each default is named beside it).
+/// PPO hyperparameters, one documented field each; defaults from the paper (Adam at 5e-4,
+/// discount 0.995, 10 epochs), common PPO practice where it is silent, and the measurements in
+/// `docs/learning.md` (the source of each default is named beside it).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PpoConfig {

@@ -596,7 +596,7 @@ pub(crate) mod tests {
         }
     }
 
-    /// Issue 17: this body wrapped in release builds (planned as 4,721,792 env steps, really
+    /// This body once wrapped in release builds (planned as 4,721,792 env steps, really
     /// about 1.2e21) and was accepted; it must be refused naming a budget field.
     #[test]
     fn overflowing_budgets_are_refused_naming_the_field() {

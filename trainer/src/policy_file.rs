@@ -283,7 +283,7 @@ mod tests {
         assert_eq!(decode(&encode(&b)).unwrap(), b, "an infinite clip survives the text metadata");
     }
 
-    /// Issue 17: one flipped bit in a weight used to load silently.
+    /// One flipped bit in a weight once loaded silently: a damaged file must never pass for a policy.
     #[test]
     fn a_flipped_bit_fails_the_load_naming_the_file() {
         let dir = tempfile::tempdir().unwrap();

@@ -1,4 +1,4 @@
-//! Issue 17's logging gaps: an actor refused at the gateway (wrong or missing shared token) is
+//! What the logs must say: an actor refused at the gateway (wrong or missing shared token) is
 //! logged with its peer address and the reason, and counted, and the token itself never reaches
 //! the log; an actor that never reached its pool says so, with the address, instead of "lost".
 

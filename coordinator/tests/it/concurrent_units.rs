@@ -1,4 +1,4 @@
-//! Issue 15: a job runs independent units at once, and its results do not depend on how many.
+//! A job runs independent units at once, and its results do not depend on how many.
 //! The fake trainer is a pure function of its request and checkpoint, as the real one must be;
 //! its delay makes concurrent units overlap, so they finish out of plan order.
 

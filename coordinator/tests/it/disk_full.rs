@@ -1,4 +1,4 @@
-//! Issue 17 fault 4: a full disk is transient. The running unit is retried with backoff from
+//! A full disk is transient. The running unit is retried with backoff from
 //! its last checkpoint instead of failing the job for good, the queued job behind it is not
 //! failed, and what the failed attempts left behind (`scratch/ckpt-*`) is cleaned up.
 

@@ -1,4 +1,4 @@
-//! Issue 18: `metahrl run` (`embedded::run`) on a data directory that other runs used.
+//! `metahrl run` (`embedded::run`) on a data directory that other runs used.
 
 use std::path::Path;
 use std::sync::Arc;

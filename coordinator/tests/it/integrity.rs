@@ -1,4 +1,4 @@
-//! Issue 17: nothing wrong reported as success. A lost database, a damaged checkpoint and a
+//! Nothing wrong reported as success. A lost database, a damaged checkpoint and a
 //! job directory of another spec must not lead to a `succeeded` job with wrong results; lists
 //! are paged and the queue is bounded.
 
@@ -49,7 +49,7 @@ fn the_checkpoint(dir: &Path, id: &str) -> PathBuf {
     ck
 }
 
-/// Issue 17 fault 2: deleting or truncating `coordinator.redb` made the next job reuse
+/// Deleting or truncating `coordinator.redb` made the next job reuse
 /// `job-000001`, resume the dead job's checkpoints and report `succeeded`.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_lost_database_is_refused_at_start_naming_the_job_directory() {
@@ -89,7 +89,7 @@ fn files_under(dir: &Path) -> Vec<PathBuf> {
     out
 }
 
-/// Issue 17 fault 5: one flipped bit in a checkpoint resumed silently and finished `succeeded`
+/// One flipped bit in a checkpoint resumed silently and finished `succeeded`
 /// with another digest. Now the damaged checkpoint is set aside, the unit resumes from the
 /// previous one, and the results are those of an undisturbed run. The damaged file is kept
 /// for inspection after its unit is done (it was set aside in the unit's checkpoint
@@ -197,7 +197,7 @@ async fn a_job_directory_of_another_spec_fails_the_job() {
     server.stop().await;
 }
 
-/// Issue 17 fault 6: ListJobs returned every job in one message (4.9 MB after 6,000).
+/// ListJobs once returned every job in one message (4.9 MB after 6,000).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn list_jobs_is_paged() {
     const JOBS: usize = 1234;

@@ -1,4 +1,4 @@
-//! The coordinator's `/metrics` (issues 17 and 18): Prometheus text that a parser reads, the
+//! The coordinator's `/metrics`: Prometheus text that a parser reads, the
 //! job API's refused tokens counted, HEAD and `/healthz` answered, and no training counters
 //! when the trainer is another process's (the learner owns those).
 

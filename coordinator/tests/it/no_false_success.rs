@@ -1,4 +1,4 @@
-//! Issue 17: nothing wrong is reported as success, and nothing waits forever in silence.
+//! Nothing wrong is reported as success, and nothing waits forever in silence.
 //! A job whose report cannot be written does not end `succeeded`; a job whose runner keeps
 //! failing on a disk that never clears fails after the retry limit, saying why, and the job
 //! queued behind it runs.

@@ -1,4 +1,4 @@
-//! Issue 17: the job database after a crash. redb repairs a file that was not closed cleanly
+//! The job database after a crash. redb repairs a file that was not closed cleanly
 //! (rolling back a torn or corrupt newest commit); the coordinator says so, naming the file.
 
 use std::io::Write;

@@ -1,4 +1,4 @@
-//! Issue 18: the report links one video per skill, filmed when the skills stage ends by the
+//! The report links one video per skill, filmed when the skills stage ends by the
 //! film the binary hands over; a film that fails (no EGL) leaves the job intact and the report
 //! names the missing videos; a video that failed once is filmed again before the job succeeds.
 

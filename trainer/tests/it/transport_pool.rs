@@ -420,7 +420,7 @@ fn a_dead_actor_is_noticed_between_batches() {
     assert!(!reply.known);
 }
 
-/// Issue 15: batches of units running at once are served together by the same actors, each
+/// Batches of units running at once are served together by the same actors, each
 /// gets its own trajectories in its own order, and a task id already running is refused.
 #[test]
 fn concurrent_batches_share_the_actors_and_keep_their_own_results() {
