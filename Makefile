@@ -53,7 +53,7 @@ target/release/metahrl: $(RUST_INPUTS)
 	@$(MAKE) --no-print-directory build
 	@touch $@
 
-# Docker Compose from the repository root (README "## Docker"): the binary if missing or stale,
+# Docker Compose from the repository root (docs/deploy.md): the binary if missing or stale,
 # the images if missing (deploy/build-images.sh; the Debian base by debootstrap once), then
 # `up -d` and the next commands. TENSORBOARD=1 adds the optional tensorboard service on :6006.
 # docker-notice comes first so that the time a first build takes is said before it starts.

@@ -9,7 +9,7 @@
 # files (repository root, deploy/) whose METAHRL_ENV_FILE tells compose where it is and whose
 # COMPOSE_PROJECT_NAME makes every way of calling compose address the same project.
 # Idempotent: a second run reuses the base image and docker's build cache. Users with a registry
-# build deploy/Dockerfile instead (see README, "## Docker").
+# build deploy/Dockerfile instead (see docs/deploy.md).
 #
 # Usage: deploy/build-images.sh [all|base|env|tensorboard]   (base: only the Debian base image
 # and the env files; env: only the env files, no Docker needed, e.g. before `docker compose up
@@ -33,7 +33,7 @@ MIRROR="${METAHRL_DEBIAN_MIRROR:-http://deb.debian.org/debian}"
 SUITE=bookworm
 # Beyond minbase (which already has bash, coreutils, libc6, libgcc-s1, libstdc++6 and passwd):
 # nothing. libmujoco needs only libc/libm/libdl/libpthread/librt for simulation; its EGL/GL use
-# (`metahrl render`) is loaded at run time and is not part of the services, see the README.
+# (`metahrl render`) is loaded at run time and is not part of the services, see docs/deploy.md.
 INCLUDE="${METAHRL_BASE_INCLUDE:-}"
 
 log() { echo "build-images: $*" >&2; }

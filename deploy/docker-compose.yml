@@ -26,7 +26,7 @@
 # Settings, all optional, read by compose from the shell or a .env file beside this one:
 #   METAHRL_IMAGE            image of every service                     [metahrl:local]
 #   METAHRL_PUBLISH_ADDR     host address the ports are published on    [127.0.0.1]
-#                            (0.0.0.0 for remote actors, see README "## Docker")
+#                            (0.0.0.0 for remote actors, see docs/deploy.md)
 #   METAHRL_API_PORT, METAHRL_COORDINATOR_METRICS_PORT
 #                            the coordinator's host ports [50051, 9101]; set to an empty
 #                            string for a free port chosen by Docker (the tests do)
@@ -34,7 +34,7 @@
 #                            the learner's host ports (coordinator link 50052, actors' pool
 #                            50061, /metrics 9102) [free ports chosen by Docker]: fixed ones
 #                            would collide with `--scale learner=2`. `docker-compose port
-#                            [--index=N] learner 50061` tells which; a remote actor (README
+#                            [--index=N] learner 50061` tells which; a remote actor (docs/deploy.md
 #                            "## Docker") takes them all, comma-separated, or run one learner
 #                            with METAHRL_ACTOR_PORT=50061 for a fixed address
 #   METAHRL_ACTOR_TRANSPORT  iceoryx2 (shared memory with the learner, same host) or grpc

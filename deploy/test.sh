@@ -5,7 +5,7 @@
 #      gives the same configuration as deploy/docker-compose.yml with deploy/tensorboard.yml,
 #      and that both files address one compose project (the .env files' COMPOSE_PROJECT_NAME);
 #   2. run "calm": compose up (2 actors, gRPC), `grpcurl list`, the tiny job (tiny-job.json) to
-#      the end through the terminal client as README says (`metahrl job submit`, `watch`, whose
+#      the end through the terminal client as docs/deploy.md says (`metahrl job submit`, `watch`, whose
 #      exit status must be 0, `results --json`, whose digest must be GetResults', and `fetch`,
 #      whose directory must equal the volume's byte for byte), then a second job cancelled
 #      (`watch` exits 3) and `list` showing both; its result digest;
@@ -110,7 +110,7 @@ deploy_cfg="$("${COMPOSE[@]}" -f "$deploy_dir/docker-compose.yml" -f "$deploy_di
 pass "root docker-compose.yml = deploy/docker-compose.yml + deploy/tensorboard.yml"
 
 # `docker-compose up` at the root and `docker-compose -f deploy/docker-compose.yml ...` must be
-# one project (else README's `ps`, `docker cp` and scale commands reach another network):
+# one project (else docs/deploy.md's `ps`, `docker cp` and scale commands reach another network):
 # both .env files name it. Then, unless a deployment of that name is on this host (never
 # touched here), containers created from the root are seen through deploy/'s file.
 project_of() { sed -n 's/^COMPOSE_PROJECT_NAME=//p' "$1" | tail -n 1; }
@@ -268,7 +268,7 @@ run_job() {
   done
   pass "[$name] grpcurl list: metahrl.v1.Coordinator with its seven methods"
 
-  # The calm run goes through the terminal client as README's Docker section does (submit,
+  # The calm run goes through the terminal client as docs/deploy.md does (submit,
   # watch, results, fetch); the fault runs through grpcurl, since they read the unit and the
   # iteration at every poll to place their faults.
   local job

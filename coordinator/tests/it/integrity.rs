@@ -126,7 +126,7 @@ async fn a_flipped_bit_in_a_checkpoint_never_changes_the_results_and_the_damaged
         .join("checkpoints")
         .join("skills__px__maml_second_order")
         .join("checkpoint.corrupt.1");
-    assert_eq!(kept, vec![expected], "the damaged checkpoint, kept once, where the README says");
+    assert_eq!(kept, vec![expected], "the damaged checkpoint, kept once, where docs/job-api.md says");
     assert!(!ck.parent().unwrap().exists(), "the done unit's checkpoints are removed");
 }
 
