@@ -168,10 +168,11 @@ if [ ! -x "$bin" ] && [ -z "${METAHRL_BIN:-}" ]; then
   make -C "$root" build
 fi
 [ -x "$bin" ] || die "no executable binary at $bin"
-lib="$(ls "$root"/.mujoco/lib/libmujoco.so.*.*.* 2>/dev/null | head -n 1 || true)"
+mujoco_lib() { find "$root/.mujoco/lib" -maxdepth 1 -name "libmujoco.so.*.*.*" 2>/dev/null | sort | head -n 1 || true; }
+lib="$(mujoco_lib)"
 if [ -z "$lib" ]; then
   bash "$root/scripts/setup.sh"
-  lib="$(ls "$root"/.mujoco/lib/libmujoco.so.*.*.* 2>/dev/null | head -n 1 || true)"
+  lib="$(mujoco_lib)"
 fi
 [ -n "$lib" ] || die "no .mujoco/lib/libmujoco.so.X.Y.Z after scripts/setup.sh"
 # A binary older than the last commit of the Rust sources is shipped as it is, but said, since

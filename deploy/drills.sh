@@ -88,6 +88,8 @@ start_coordinator() {
 }
 
 stop_coordinator() {
+  # Whether the kill or the wait fails (it already exited), the coordinator is gone.
+  # shellcheck disable=SC2015
   kill "$COORD_PID" && wait "$COORD_PID" 2>/dev/null || true
   COORD_PID=""
 }
@@ -184,6 +186,7 @@ EOF
   local total unique
   total="$(wc -l <"$seen")"
   unique="$(sort -u "$seen" | wc -l)"
+  # shellcheck disable=SC2015 # both tests hold, or die
   [ "$total" = "$n" ] && [ "$unique" = "$n" ] || die "paged $total ids ($unique distinct), want $n"
   log "paging: $n jobs in $pages pages, each exactly once"
   stop_coordinator
@@ -342,7 +345,7 @@ drill_churn() {
   start_coordinator "$WORK/churn" 20397
   local id before after
   id="$(submit 6 20)"
-  before="$(ls "/proc/$COORD_PID/fd" | wc -l)"
+  before="$(find "/proc/$COORD_PID/fd" -mindepth 1 -maxdepth 1 | wc -l)"
   # Each watcher is killed mid-stream, as a client that goes away without a word.
   seq 300 | xargs -P 8 -I{} timeout 0.5 "$GRPCURL" -plaintext -d "{\"job_id\": \"$id\"}" "$ADDR" \
     metahrl.v1.Coordinator/WatchJob >/dev/null 2>&1 || true
@@ -351,7 +354,7 @@ drill_churn() {
   wait_all_succeeded 300 "$id"
   # The dropped streams' connections are closed by now (HTTP/2 resets, TCP FINs).
   sleep 2
-  after="$(ls "/proc/$COORD_PID/fd" | wc -l)"
+  after="$(find "/proc/$COORD_PID/fd" -mindepth 1 -maxdepth 1 | wc -l)"
   [ "$after" -le $((before + 8)) ] || die "churn: $before descriptors before the churn, $after after"
   stop_coordinator
   log "churn: the job succeeded; descriptors $before before, $after after"

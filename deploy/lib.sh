@@ -15,6 +15,7 @@ trap 'echo "[$script_name] FAIL: \`$BASH_COMMAND\` exited $? (${BASH_SOURCE[0]##
 # The tiny job's results are a pure function of the code and the job file: a refactoring must
 # leave them alone, under compose (test.sh) and as a stack (swarm-test.sh). A change meant to
 # change results (a new default, a fixed bug) updates this line in the same commit and says why.
+# shellcheck disable=SC2034 # read by test.sh and swarm-test.sh, which source this file
 TINY_DIGEST=3b0547b6bd576e9118576d93c8815319d1cd49745614f843fd00e278be98f936
 
 # skip_without_docker: the tests need a Docker engine; without one they say why and pass, so

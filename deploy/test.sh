@@ -126,6 +126,7 @@ else
     || die "compose up --no-start at the repository root failed: $out"
   created="$(cd "$repo_root" && env -u COMPOSE_PROJECT_NAME "${COMPOSE[@]}" ps -q coordinator)"
   seen="$(cd "$repo_root" && env -u COMPOSE_PROJECT_NAME "${COMPOSE[@]}" -f deploy/docker-compose.yml ps -q coordinator)"
+  # shellcheck disable=SC2015 # both tests hold, or die
   [ -n "$created" ] && [ "$created" = "$seen" ] \
     || die "a coordinator created from the root docker-compose.yml ($created) is not the one -f deploy/docker-compose.yml sees (${seen:-none})"
   compose "$root_project" down -v --remove-orphans >/dev/null 2>&1 || die "compose down -v of $root_project failed"
@@ -208,6 +209,7 @@ stop_and_clean() {
   while read -r name status code; do
     [ -n "$name" ] || continue
     [ "$name" = "/$skip" ] && continue
+    # shellcheck disable=SC2015 # both tests hold, or die
     [ "$status" = exited ] && [ "$code" = 0 ] \
       || die "$name did not stop cleanly on SIGTERM: $status, exit code $code (137 = killed after the grace period)"
   done < <(container_exit_codes "$p")
@@ -543,9 +545,11 @@ pass "result digest with two learners, one killed = undisturbed run ($calm_diges
 # The recorded digest of tiny-job.json (TINY_DIGEST, in lib.sh, which says when it changes).
 # Another job file (METAHRL_TEST_JOB) has no reference.
 if [ "$JOB_FILE" = "$deploy_dir/tiny-job.json" ]; then
-  [ "$calm_digest" = "$TINY_DIGEST" ] \
-    && pass "result digest = the recorded one of tiny-job.json" \
-    || soft_fail "result digest $calm_digest differs from the recorded $TINY_DIGEST of tiny-job.json"
+  if [ "$calm_digest" = "$TINY_DIGEST" ]; then
+    pass "result digest = the recorded one of tiny-job.json"
+  else
+    soft_fail "result digest $calm_digest differs from the recorded $TINY_DIGEST of tiny-job.json"
+  fi
 fi
 
 wall=$((SECONDS - started))

@@ -136,5 +136,6 @@ for s in search presets metatrain figure2; do
   { [ "$stage" = all ] && [ "$s" != metatrain ] && [ "$s" != figure2 ]; } || [ "$stage" = "$s" ] || continue
   # The list first, so that a failed choice stops the study before it runs anything.
   commands "$s" > "$out/$s.commands"
+  # shellcheck disable=SC2016 # $1 is the inner shell's
   xargs -d '\n' -P "${JOBS:-2}" -n 1 bash -c 'run "$1"' _ < "$out/$s.commands"
 done

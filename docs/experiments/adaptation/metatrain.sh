@@ -46,4 +46,5 @@ one() { # ARM:SEED
 export -f one; export B out repo
 # xargs runs `one` in a shell without `set -e`: a failure returns 255, which stops xargs and
 # this script with it.
+# shellcheck disable=SC2016 # $1 is the inner shell's
 printf '%s\n' "${pairs[@]}" | xargs -d '\n' -P "${JOBS:-2}" -n 1 bash -c 'one "$1"' _

@@ -29,6 +29,7 @@ straight "$repo/docs/data/reproduce-s2" 2 > reproduce-s2-straight2.json
 # Among walls: 1M more env steps per skill from seed 41's, half the episodes after another
 # frozen skill's 50-300-step prefix, every episode (and prefix) in a 6-cell corridor of 2 m
 # cells along the skill; the control the same on the open floor.
+# shellcheck disable=SC2054 # 50,300 is one argument, the prefix's range
 common=(bench learn --json --job "$J" --method ppo --all-skills --from-run t41 --from-init pretrained
   --ppo-env-steps 1000000 --seed 21 --threads 1 --takeover-fraction 0.5 --takeover-steps 50,300)
 $B "${common[@]}" --corridor-cells 6 --corridor-cell-size 2 --run-out corridor > corridor-learn.json &
