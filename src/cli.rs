@@ -170,7 +170,7 @@ pub struct ActorArgs {
     /// Connect without a token (only to a pool that has authentication disabled).
     #[arg(long, alias = "auth-disabled")]
     pub no_auth: bool,
-    /// Name in the pool's logs [default: actor-<pid>].
+    /// Name in the pool's logs [default: actor-PID, the process id].
     #[arg(long)]
     pub name: Option<String>,
     /// Rollout threads (environments) [default: 2] (`--workers`, its old name, still works).

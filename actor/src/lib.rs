@@ -1,7 +1,7 @@
 //! `metahrl-actor`: stateless workers that turn rollout tasks into trajectories.
 //!
 //! - [`sim`]: the link to MuJoCo (through mujoco-rs): compiling models, stepping them.
-//! - [`env`]: the Ant environments: MJCF generator, skill and maze tasks, ray sensor.
+//! - [`mod@env`]: the Ant environments: MJCF generator, skill and maze tasks, ray sensor.
 //! - [`eval`]: how well a skill policy walks: velocity along and across its direction.
 //! - [`hierarchy`]: maze episodes of frozen skills sequenced by an oracle or the master, and
 //!   how far each got (the maze task measured apart from the master).

@@ -401,7 +401,7 @@ fn skill_rollout(
 /// The master and the frozen skills it chooses among.
 /// Who picks the skill at each decision of a maze episode: in training and evaluation the
 /// master policy (Algorithm 2); in pictures a stand-in that knows the maze (an oracle) or
-/// chooses at random. All of them drive the one hierarchical loop, [`maze_rollout`].
+/// chooses at random. All of them drive the one hierarchical loop, `maze_rollout`.
 pub trait Chooser {
     /// The skill (0 +x, 1 -x, 2 +y, 3 -y) for the decision at `obs`, the master observation,
     /// with its log-probability and value (zeros for a chooser without a policy).

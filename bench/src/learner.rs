@@ -75,7 +75,7 @@ pub struct LearnerBench {
     pub maml_meta_step_wall_s_second_order_f64_2_threads: f64,
     pub maml_gflops_second_order: f64,
     pub maml_gflops_second_order_f64: f64,
-    /// This core's f32 multiply-add peak, measured in the same run (see [`fma_peak_gflops`]):
+    /// This core's f32 multiply-add peak, measured in the same run (see `fma_peak_gflops`):
     /// what the achieved rates are to be read against.
     pub core_f32_fma_peak_gflops: f64,
     /// The SIMD width the learner's kernels ran with: "avx512", "avx2" or "portable".

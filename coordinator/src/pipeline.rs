@@ -352,11 +352,11 @@ impl Pipeline {
     }
 }
 
-/// Default [`Pipeline::concurrent_units`]: two, so that on two cores one unit's update runs
+/// Default `Pipeline::concurrent_units`: two, so that on two cores one unit's update runs
 /// while another's rollouts do.
 pub const DEFAULT_CONCURRENT_UNITS: usize = 2;
 
-/// The job directory's folder of damaged files kept for inspection (see [`JobDirs::set_aside_checkpoints`]).
+/// The job directory's folder of damaged files kept for inspection (see `JobDirs::set_aside_checkpoints`).
 pub const SET_ASIDE_DIR: &str = "set-aside";
 
 /// The job directory's folder of skill videos.

@@ -249,8 +249,8 @@ fn reduce_lanes(a: &[f32; LANES]) -> f32 {
     ((a[0] + a[4]) + (a[2] + a[6])) + ((a[1] + a[5]) + (a[3] + a[7]))
 }
 
-/// `sum(w[i] * x[i])` in a fixed order: lane k adds the terms i = k mod [`LANES`] of the
-/// full chunks, in order; the lanes are combined by [`reduce_lanes`]; the tail is added last,
+/// `sum(w[i] * x[i])` in a fixed order: lane k adds the terms i = k mod `LANES` of the
+/// full chunks, in order; the lanes are combined by `reduce_lanes`; the tail is added last,
 /// left to right. It differs from a strict left-to-right sum only by rounding, and it
 /// vectorises where the sequential sum cannot (each addition would wait for the previous one).
 #[inline(always)]

@@ -7,7 +7,7 @@
 //! (f64) tile of C lives in registers across the whole k loop.
 //!
 //! Every element of C is one fused multiply-add chain over `p = 0..k` in order (`k` split into
-//! blocks of [`KC`], each block's sum added to C), so the result does not depend on the CPU:
+//! blocks of `KC`, each block's sum added to C), so the result does not depend on the CPU:
 //! with AVX-512 an intrinsics kernel runs the same chains 16 (f32) or 8 (f64) lanes wide, tiles
 //! of up to 4 registers per row with the last one masked (so a width of 27 or 8 needs no
 //! narrower tiles); with AVX2 + FMA the portable code is compiled for those units; without

@@ -11,7 +11,7 @@ use crate::gemm::{gemm, gemm_bias};
 use crate::scalar::Scalar;
 
 /// Activations of one batched forward pass, kept for the backward pass (and the backward
-/// pass's intermediates, kept for the R-operator in [`crate::hvp`]); reused across calls so the
+/// pass's intermediates, kept for the R-operator of `rop.rs`); reused across calls so the
 /// training loop allocates only when the batch grows.
 #[derive(Debug, Clone, Default)]
 pub struct MlpTape<T> {
@@ -312,8 +312,8 @@ pub fn policy_log_prob<'t, T: Scalar>(
     (&tape.logp, entropy)
 }
 
-/// Backward pass of the last [`policy_log_prob`]: `grad += sum_i d_logp[i] * d logp_i / d params
-/// + d_entropy * d (mean entropy) / d params`.
+/// Backward pass of the last [`policy_log_prob`]: `grad += sum_i d_logp[i] * d logp_i / d params +
+/// d_entropy * d (mean entropy) / d params`.
 pub fn policy_backward<T: Scalar>(
     spec: &PolicySpec,
     params: &[T],

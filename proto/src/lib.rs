@@ -8,7 +8,7 @@
 //!   from the core types, with packed little-endian arrays and digest-referenced policies.
 //! - `job.rs`: the wire form of the job a user submits (`coordinator.proto`), converted to and
 //!   from `metahrl_job::JobSpec` with the field-naming validation.
-//! - [`unit`]: the learner service's messages (`learner.proto`) to and from the units of
+//! - [`mod@unit`]: the learner service's messages (`learner.proto`) to and from the units of
 //!   `metahrl_job`.
 //! - [`tensorboard`]: TensorBoard's event messages (`proto/tensorboard/event.proto`), for the
 //!   event files every job writes beside `metrics.csv`.

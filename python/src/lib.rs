@@ -8,7 +8,7 @@
 //!   skill acting for `skill_horizon` env steps exactly as the rollout's hierarchical loop.
 //! - [`SkillVecCore`]: N skill envs stepped together on worker threads, without the GIL.
 //! - [`RenderCore`]: `render_mode="rgb_array"` pictures, MuJoCo's offscreen renderer (EGL).
-//! - [`sample_config`], [`parse_config`]: the training distribution and the job's config JSON.
+//! - `sample_config`, `parse_config`: the training distribution and the job's config JSON.
 //! - `_rollout_skill`, `_maze_episode`, `_write_test_skill`: the Rust rollouts themselves, for
 //!   the parity tests (same config, seed and actions give the same values, bit for bit).
 //!

@@ -34,7 +34,7 @@
 //! ([`Connection::authenticated`], called by [`crate::auth::Interceptor`]). When a new connection
 //! would go past a bound, another is closed to make room if one may be: its client reconnects
 //! on its next call, as after grpc-go's GOAWAY or `MaxConnectionIdle`. What a connection costs
-//! its client if closed decides which ([`Standing`]):
+//! its client if closed decides which (`Standing`):
 //!
 //! - **idle**: no open stream, and past [`Fairness::first_request_grace`] or served once.
 //!   Closing it loses nothing; it may be closed for any newcomer.
@@ -63,7 +63,7 @@
 //! When nothing may be closed: past the per-peer cap the newcomer is refused (closed at once;
 //! the address competes with itself). Past the other bounds it waits for room, off the accept
 //! loop, for at most the handshake timeout, one connection per address and one per 32 places
-//! in all ([`MAX_WAITING`]); the rest are refused, as Postgres refuses a connection past `max_connections`. Waiting
+//! in all (`MAX_WAITING`); the rest are refused, as Postgres refuses a connection past `max_connections`. Waiting
 //! in the accept loop itself, as it once did, kept a queue of the flood's own reconnects in
 //! front of every fresh client. Refusals are logged at `warn` at most once a second.
 
@@ -1193,7 +1193,7 @@ impl<B: http_body::Body> http_body::Body for StreamBody<B> {
 /// `InvalidArgument` (the message stays tonic's). Internal errors of the server's own, and a
 /// compressed flag without `grpc-encoding` (which the gRPC spec says must be `Internal`), are
 /// left as they are. A request past the decoder's size limit stays `OutOfRange`, with a message
-/// that says which limit and that the whole request was refused ([`too_large_message`]).
+/// that says which limit and that the whole request was refused (`too_large_message`).
 #[derive(Debug, Clone)]
 pub struct DecodeErrorsAreInvalid<S>(pub S);
 
