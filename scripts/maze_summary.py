@@ -3,6 +3,7 @@
 
     python3 scripts/maze_summary.py docs/data/maze/*.json
     python3 scripts/maze_summary.py --takeover LABEL=SWITCH_REPORT...
+    python3 scripts/maze_summary.py --compare LABEL=MAZE_REPORT[+MAZE_REPORT...][@INIT]...
 
 Each file is one report; maze reports give a row per (arm, setting, initialisation), switch
 reports a matrix per (setting, initialisation): along-direction velocity of the skill in the
@@ -11,6 +12,10 @@ column after the skill in the row ran h steps, with the share of stalled episode
 and the mean of each (label, initialisation) over its settings: the new skill's velocity along
 its direction after a 90-degree turn (the mean over the 8 turns) and the share of stalled
 episodes after a turn and after a reversal.
+`--compare` sets maze reports of the same episodes side by side, one row per label: each
+setting's successes under every oracle the reports hold (several reports of one run join
+their arms), the episodes that got no further than the first corner (path cell 2), and the
+sums over settings. `@INIT` picks one initialisation of a report that holds several.
 """
 import json
 import sys
@@ -84,9 +89,53 @@ def takeover_table(labelled):
         print(f"| {label} | {init} | {len(rows)} | {m[0]:.2f} | {m[1]:.2f} | {m[2]:.2f} |")
 
 
+ORACLES = ("cell-oracle", "waypoint-oracle", "braking-oracle")
+
+
+def compare_table(specs):
+    """specs: LABEL=FILE[+FILE...][@INIT] strings."""
+    rows = []
+    for spec in specs:
+        label, rest = spec.split("=", 1)
+        files, _, init = rest.partition("@")
+        cells = {}  # (oracle, setting) -> the report's cell
+        for path in files.split("+"):
+            with open(path) as f:
+                r = json.load(f)
+            for arm, settings in r["arms"].items():
+                if arm not in ORACLES:
+                    continue
+                for setting, inits in settings.items():
+                    if not init and len(inits) != 1:
+                        sys.exit(f"{path}: {setting} holds {sorted(inits)}: name one as @INIT")
+                    cells[(arm, setting)] = inits[init] if init else next(iter(inits.values()))
+        rows.append((label, cells))
+    oracles = [o for o in ORACLES if all(any(k[0] == o for k in c) for _, c in rows)]
+    settings = sorted({k[1] for _, c in rows for k in c})
+    head = " | ".join(f"{s}: goals ({' / '.join(o.split('-')[0] for o in oracles)}), stopped at the first corner"
+                      for s in settings)
+    print(f"| run | {head} | all settings: goals, stopped at the first corner |")
+    print("| --- |" + " --- |" * (len(settings) + 1))
+    for label, cells in rows:
+        out, total, stopped = [], [0] * len(oracles), [0] * len(oracles)
+        for s in settings:
+            cs = [cells[(o, s)] for o in oracles]
+            goals = [c["ends"]["goal"] for c in cs]
+            first = [c["furthest_cell"]["histogram"][2] for c in cs]
+            total = [a + b for a, b in zip(total, goals)]
+            stopped = [a + b for a, b in zip(stopped, first)]
+            n = cs[0]["episodes"]
+            out.append(f"{' / '.join(map(str, goals))} of {n}; {' / '.join(map(str, first))}")
+        out.append(f"{' / '.join(map(str, total))}; {' / '.join(map(str, stopped))}")
+        print(f"| {label} | " + " | ".join(out) + " |")
+
+
 def main(paths):
     if paths[:1] == ["--takeover"]:
         takeover_table([tuple(a.split("=", 1)) for a in paths[1:]])
+        return
+    if paths[:1] == ["--compare"]:
+        compare_table(paths[1:])
         return
     for p in paths:
         with open(p) as f:
