@@ -1,5 +1,5 @@
 # `docker-compose up` / `docker compose up` from the repository root: the services of
-# deploy/docker-compose.yml (the file to read and edit; see README "## Docker"), and the
+# deploy/docker-compose.yml (the file to read and edit; see docs/deploy.md), and the
 # optional `tensorboard` of deploy/tensorboard.yml (profile `tensorboard`: `up` alone leaves it
 # out). The project is `metahrl` whichever file compose is given: COMPOSE_PROJECT_NAME in the
 # `.env` beside each (deploy/build-images.sh writes both), so `docker-compose -f

@@ -34,8 +34,8 @@
 #                            the learner's host ports (coordinator link 50052, actors' pool
 #                            50061, /metrics 9102) [free ports chosen by Docker]: fixed ones
 #                            would collide with `--scale learner=2`. `docker-compose port
-#                            [--index=N] learner 50061` tells which; a remote actor (docs/deploy.md
-#                            "## Docker") takes them all, comma-separated, or run one learner
+#                            [--index=N] learner 50061` tells which; a remote actor (docs/deploy.md)
+#                            takes them all, comma-separated, or run one learner
 #                            with METAHRL_ACTOR_PORT=50061 for a fixed address
 #   METAHRL_ACTOR_TRANSPORT  iceoryx2 (shared memory with the learner, same host) or grpc
 #                            [iceoryx2]
