@@ -28,7 +28,8 @@ import json
 import pathlib
 import sys
 
-FIRST_CORNER = 2  # path cell index: 0 the start, 2 the first corner of Maze 1
+# The first corner's cell and the count of episodes stopped there: maze_summary's (this directory).
+from maze_summary import corner
 
 
 def rows(directory):
@@ -41,10 +42,6 @@ def rows(directory):
             for init, waypoint in inits.items():
                 cell = arms["cell-oracle"][setting][init]
                 yield directory, seed, setting, init, cell, waypoint
-
-
-def corner(c):
-    return c["furthest_cell"]["histogram"][FIRST_CORNER]
 
 
 def seed_of(path):

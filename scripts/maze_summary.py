@@ -90,6 +90,12 @@ def takeover_table(labelled):
 
 
 ORACLES = ("cell-oracle", "waypoint-oracle", "braking-oracle")
+FIRST_CORNER = 2  # path cell index: 0 the start, 2 the first corner of Maze 1
+
+
+def corner(c):
+    """Episodes of a report's cell that got no further than the first corner."""
+    return c["furthest_cell"]["histogram"][FIRST_CORNER]
 
 
 def compare_table(specs):
@@ -121,7 +127,7 @@ def compare_table(specs):
         for s in settings:
             cs = [cells[(o, s)] for o in oracles]
             goals = [c["ends"]["goal"] for c in cs]
-            first = [c["furthest_cell"]["histogram"][2] for c in cs]
+            first = [corner(c) for c in cs]
             total = [a + b for a, b in zip(total, goals)]
             stopped = [a + b for a, b in zip(stopped, first)]
             n = cs[0]["episodes"]
